@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labrig.session import create_session, frames_sha256, open_session
+from labrig.session import create_session, frames_checksum, open_session
 
 
 def sensor_frames(n: int, h: int, w: int, *, rng: np.random.Generator) -> np.ndarray:
@@ -99,7 +99,7 @@ def time_archive(frames: np.ndarray, folder: Path, *, compression: str, live: st
     with open_session(path) as r:  # lossless and checksummed
         for j, c in enumerate(r.captures()):
             chunk = frames[j * per_capture:(j + 1) * per_capture]
-            assert c.sha256 == frames_sha256(chunk) and np.array_equal(c.frame(0), chunk[0])
+            assert c.checksum == frames_checksum(chunk) and np.array_equal(c.frame(0), chunk[0])
     path.unlink()
     return t_add, c_add, t_all, size
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig.session import Problem, _AnalysisMeta, _CaptureMeta, _State, frames_sha256
+from labrig.session import Problem, _AnalysisMeta, _CaptureMeta, _State, frames_checksum
 
 
 class MemoryStore:
@@ -36,7 +36,7 @@ class MemoryStore:
         stored.flags.writeable = False
         self._frames[meta.name] = stored
         self._per_frame[meta.name] = {k: v.copy() for k, v in per_frame.items()}
-        return frames_sha256(stored), None
+        return frames_checksum(stored), None
 
     def read_frames(self, meta: _CaptureMeta, index: int | None) -> np.ndarray:
         a = self._frames[meta.name]

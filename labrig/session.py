@@ -34,9 +34,12 @@ Frames and checksums
 --------------------
 Frames are stored one per chunk. By default a capture is committed uncompressed (``live_compression="none"``,
 so that ``add_capture`` keeps up with the disk) and compressed losslessly (gzip level 1 with shuffle, in
-threads) when ``close()`` consolidates; every frame's SHA-256 is computed in parallel with the write, and the
-capture's ``sha256`` is the SHA-256 of those digests (:func:`frames_sha256`), so that ``verify`` names the
-damaged frame. ``bench/archive_throughput.py`` measures each choice.
+threads, deflate by ISA-L) when ``close()`` consolidates. Every frame's BLAKE3 digest is computed in parallel
+with the write, and the capture's ``checksum`` is the BLAKE3 of those digests (:func:`frames_checksum`), so
+that ``verify`` names the damaged frame. BLAKE3 rather than SHA-256 (what DESIGN.md started from): it is a
+cryptographic hash as well and six times faster here (6 GB/s against 1.1 GB/s on one core), which is what
+lets ``add_capture`` keep pace with ``ndarray.tofile``; ``b3sum`` gives a frame's digest from its raw bytes. Texts
+(protocol, rig) keep SHA-256. ``bench/archive_throughput.py`` measures each choice.
 
 Example
 -------
@@ -70,6 +73,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import blake3
 import numpy as np
 
 from labrig import __version__
@@ -78,10 +82,10 @@ from labrig.errors import ArchiveError, InputError
 __all__ = [
     "FORMAT_VERSION", "SESSION_STATUSES", "STEP_STATUSES", "SAMPLE_KINDS", "FORBIDDEN_SAMPLE_KEYS",
     "COMPRESSIONS", "StepRecord", "Capture", "Problem", "Session", "MemorySession", "create_session",
-    "open_session", "check_subject_code", "frames_sha256", "frame_digests", "combine_digests",
+    "open_session", "check_subject_code", "frames_checksum", "array_checksum", "frame_digests", "combine_digests",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: BLAKE3 checksums (attributes ``blake3``); 1 (labrig 0.1.0) had SHA-256
 SESSION_STATUSES = ("running", "complete", "aborted")
 STEP_STATUSES = ("pending", "running", "done", "skipped", "failed")
 SAMPLE_KINDS = ("phantom", "subject", "reference")
@@ -107,7 +111,7 @@ _EMAIL_RE = re.compile(r"[^@\s]+@[^@\s]+\.[A-Za-z]{2,}")
 # angle of a dark frame taken before the rotator was homed).
 _FINITE_PER_FRAME = frozenset({"exposure_s", "gain", "timestamp", "black_level", "white_level"})
 #: Capture attributes the archive sets itself; user ``attrs`` may not use them.
-CAPTURE_SYSTEM_ATTRS = frozenset({"NX_class", "signal", "kind", "seq", "sample", "step", "sha256", "n_frames",
+CAPTURE_SYSTEM_ATTRS = frozenset({"NX_class", "signal", "kind", "seq", "sample", "step", "blake3", "n_frames",
                                   "created", "attempt", "superseded", "frame_shape"})
 #: Analysis attributes the archive sets itself.
 ANALYSIS_SYSTEM_ATTRS = frozenset({"NX_class", "sources", "fingerprint", "created", "arrays"})
@@ -118,13 +122,18 @@ def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
+def _digest(data: Any) -> bytes:
+    """BLAKE3 digest (32 bytes) of a contiguous buffer; the hash releases the GIL."""
+    return blake3.blake3(memoryview(data).cast("B")).digest()
+
+
 def _frame_digest(frame: np.ndarray) -> bytes:
-    return hashlib.sha256(np.ascontiguousarray(frame, dtype="<u2").data).digest()
+    return _digest(np.ascontiguousarray(frame, dtype="<u2"))
 
 
 def frame_digests(frames: np.ndarray, *, workers: int = 1) -> list[bytes]:
-    """SHA-256 digest of each frame's bytes (uint16 little-endian, C order); ``workers`` threads hash
-    frames in parallel (hashlib releases the GIL)."""
+    """BLAKE3 digest of each frame's bytes (uint16 little-endian, C order); ``workers`` threads hash
+    frames in parallel (blake3 releases the GIL)."""
     a = np.asarray(frames)
     if workers > 1 and a.shape[0] > 1:
         from concurrent.futures import ThreadPoolExecutor
@@ -135,23 +144,23 @@ def frame_digests(frames: np.ndarray, *, workers: int = 1) -> list[bytes]:
 
 
 def combine_digests(digests: Sequence[bytes]) -> str:
-    """A capture's sha256 (hex): SHA-256 of its frames' SHA-256 digests, concatenated in frame order."""
-    return hashlib.sha256(b"".join(digests)).hexdigest()
+    """A capture's checksum (hex): BLAKE3 of its frames' BLAKE3 digests, concatenated in frame order."""
+    return _digest(b"".join(digests)).hex()
 
 
-def frames_sha256(frames: np.ndarray, *, workers: int = 1) -> str:
-    """The capture checksum of ``frames`` (n, H, W[, 3]): SHA-256 over the per-frame SHA-256 digests of the
+def frames_checksum(frames: np.ndarray, *, workers: int = 1) -> str:
+    """The capture checksum of ``frames`` (n, H, W[, 3]): BLAKE3 over the per-frame BLAKE3 digests of the
     frame bytes (uint16 little-endian, C order). Hashing frame by frame lets the digests be computed in
     parallel while the frames are written, and lets verify name the damaged frame."""
     return combine_digests(frame_digests(frames, workers=workers))
 
 
-def array_sha256(a: np.ndarray) -> str:
-    """SHA-256 (hex) of an array's values: little-endian C-order bytes; strings as their UTF-8 JSON list."""
+def array_checksum(a: np.ndarray) -> str:
+    """BLAKE3 (hex) of an array's values: little-endian C-order bytes; strings as their UTF-8 JSON list."""
     a = np.asarray(a)
     if a.dtype.kind in "US":
-        return hashlib.sha256(json.dumps([str(x) for x in a.ravel().tolist()]).encode()).hexdigest()
-    return hashlib.sha256(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).data).hexdigest()
+        return _digest(json.dumps([str(x) for x in a.ravel().tolist()]).encode()).hex()
+    return _digest(np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).reshape(-1).view(np.uint8)).hex()
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -203,10 +212,10 @@ class _CaptureMeta:
     sample: str | None
     step: str
     attrs: dict[str, Any]
-    sha256: str | None  # None until consolidation when the session checksums at close
+    checksum: str | None  # None until consolidation when the session checksums at close
     n_frames: int
     frame_shape: list[int]
-    per_frame_sha256: dict[str, str]
+    per_frame_checksum: dict[str, str]
     created: str
     attempt: int
     superseded: bool = False
@@ -219,7 +228,7 @@ class _AnalysisMeta:
     attrs: dict[str, Any]
     sources: list[str]
     fingerprint: str
-    arrays_sha256: dict[str, str]
+    arrays_checksum: dict[str, str]
     created: str
     part: str | None = None
 
@@ -454,7 +463,7 @@ class Capture:
     name : "<seq:04d>_<kind>", unique in the session.
     kind, sample, step : what was captured, of which sample (None if none), in which step.
     attrs : the capture's own attributes (exposure plan, bayer pattern, pixel_mm, ...), a copy.
-    sha256 : checksum of the frame bytes: SHA-256 over the per-frame SHA-256 digests (:func:`frames_sha256`);
+    checksum : checksum of the frame bytes: BLAKE3 over the per-frame BLAKE3 digests (:func:`frames_checksum`);
         None for a capture of a session with ``checksum="close"`` that was not consolidated yet.
     n_frames : number of frames n.
     frame_shape : (H, W) or (H, W, 3).
@@ -471,7 +480,7 @@ class Capture:
     sample = property(lambda self: self._meta.sample)
     step = property(lambda self: self._meta.step)
     seq = property(lambda self: self._meta.seq)
-    sha256 = property(lambda self: self._meta.sha256)
+    checksum = property(lambda self: self._meta.checksum)
     n_frames = property(lambda self: self._meta.n_frames)
     created = property(lambda self: self._meta.created)
     superseded = property(lambda self: self._meta.superseded)
@@ -788,11 +797,11 @@ class Session:
         uattrs = _norm_attrs(attrs, "attrs", reserved=CAPTURE_SYSTEM_ATTRS)
         seq = self._state.next_seq
         name = f"{seq:04d}_{kind}"
-        meta = _CaptureMeta(name=name, seq=seq, kind=kind, sample=sample, step=step, attrs=uattrs, sha256="",
+        meta = _CaptureMeta(name=name, seq=seq, kind=kind, sample=sample, step=step, attrs=uattrs, checksum="",
                             n_frames=n, frame_shape=list(frames.shape[1:]),
-                            per_frame_sha256={k: array_sha256(v) for k, v in pf.items()}, created=_now(),
+                            per_frame_checksum={k: array_checksum(v) for k, v in pf.items()}, created=_now(),
                             attempt=rec_step.attempts)
-        meta.sha256, meta.part = self._store.write_capture(meta, frames, pf)
+        meta.checksum, meta.part = self._store.write_capture(meta, frames, pf)
         self._commit({"op": "capture", **meta.__dict__})
         return name
 
@@ -867,7 +876,7 @@ class Session:
                                    path=self._path_str)
         arr = _check_arrays(arrays, allow_nonfinite)
         for other, m in self._state.analyses.items():
-            if path.startswith(other + "/") and path[len(other) + 1:].split("/")[0] in m.arrays_sha256:
+            if path.startswith(other + "/") and path[len(other) + 1:].split("/")[0] in m.arrays_checksum:
                 raise InputError(f"analysis {other!r} has an array named like a part of {path!r}; choose another "
                                  "path", name="path")
             if other.startswith(path + "/") and other[len(path) + 1:].split("/")[0] in arr:
@@ -875,7 +884,7 @@ class Session:
                                  name="arrays")
         uattrs = _norm_attrs(attrs, "attrs", reserved=ANALYSIS_SYSTEM_ATTRS)
         meta = _AnalysisMeta(path=path, attrs=uattrs, sources=srcs, fingerprint=fingerprint,
-                             arrays_sha256={k: array_sha256(v) for k, v in arr.items()}, created=_now())
+                             arrays_checksum={k: array_checksum(v) for k, v in arr.items()}, created=_now())
         meta.part = self._store.write_analysis(meta, arr)
         self._commit({"op": "analysis", **meta.__dict__})
 
@@ -928,11 +937,11 @@ class Session:
             except Exception as err:  # damaged storage surfaces as h5py/OS errors of many kinds
                 problems.append(Problem(where, f"cannot be read: {err}"))
                 continue
-            if set(arrays) != set(a.arrays_sha256):
-                problems.append(Problem(where, f"arrays {sorted(arrays)} != recorded {sorted(a.arrays_sha256)}"))
+            if set(arrays) != set(a.arrays_checksum):
+                problems.append(Problem(where, f"arrays {sorted(arrays)} != recorded {sorted(a.arrays_checksum)}"))
             for k, v in arrays.items():
-                if k in a.arrays_sha256 and array_sha256(v) != a.arrays_sha256[k]:
-                    problems.append(Problem(f"{where}/{k}", "checksum mismatch (sha256)"))
+                if k in a.arrays_checksum and array_checksum(v) != a.arrays_checksum[k]:
+                    problems.append(Problem(f"{where}/{k}", "checksum mismatch (blake3)"))
         return problems
 
     def _verify_capture(self, store: Any, m: _CaptureMeta) -> list[Problem]:
@@ -951,27 +960,27 @@ class Session:
         if frames.shape != (m.n_frames, *m.frame_shape):
             out.append(Problem(f"{where}/frames", f"shape {frames.shape}, recorded "
                                                   f"{(m.n_frames, *m.frame_shape)}"))
-        elif m.sha256 is not None:  # None: committed with checksum="close", hashed at consolidation
+        elif m.checksum is not None:  # None: committed with checksum="close", hashed at consolidation
             digests = frame_digests(frames)
-            if combine_digests(digests) != m.sha256:
+            if combine_digests(digests) != m.checksum:
                 stored = store.read_frame_digests(m)
                 bad = [i for i, d in enumerate(digests) if stored is not None and i < len(stored)
                        and d.hex() != stored[i]]
                 which = f" (frame(s) {bad})" if bad else ""
-                out.append(Problem(f"{where}/frames", f"checksum mismatch (sha256): the frames are damaged{which}"))
+                out.append(Problem(f"{where}/frames", f"checksum mismatch (blake3): the frames are damaged{which}"))
         try:
             pf = store.read_per_frame(m)
         except Exception as err:  # damaged storage surfaces as h5py/OS errors of many kinds
             return out + [Problem(f"{where}/per_frame", f"cannot be read: {err}")]
-        if set(pf) != set(m.per_frame_sha256):
+        if set(pf) != set(m.per_frame_checksum):
             out.append(Problem(f"{where}/per_frame", f"keys {sorted(pf)} != recorded "
-                                                     f"{sorted(m.per_frame_sha256)}"))
+                                                     f"{sorted(m.per_frame_checksum)}"))
         for k, v in pf.items():
             if v.shape != (frames.shape[0],):
                 out.append(Problem(f"{where}/per_frame/{k}", f"{v.shape[0] if v.ndim else 0} values for "
                                                              f"{frames.shape[0]} frames"))
-            if k in m.per_frame_sha256 and array_sha256(v) != m.per_frame_sha256[k]:
-                out.append(Problem(f"{where}/per_frame/{k}", "checksum mismatch (sha256)"))
+            if k in m.per_frame_checksum and array_checksum(v) != m.per_frame_checksum[k]:
+                out.append(Problem(f"{where}/per_frame/{k}", "checksum mismatch (blake3)"))
         return out
 
 
@@ -1068,13 +1077,13 @@ def create_session(path: str | Path, *, protocol: str, protocol_text: str, opera
         "scaleoffset" (HDF5's integer bit packing) or "none".
     live_compression : compression of each capture as it is committed (same choices; default "none", so
         that ``add_capture`` keeps up with the disk). When it differs from ``compression`` the frames are
-        compressed at ``close()``, while the side folder is consolidated (checked against their sha256).
+        compressed at ``close()``, while the side folder is consolidated (checked against their checksums).
         bench/archive_throughput.py measures both paths.
     durable : fsync each capture and journal record, so that a committed capture survives a power cut too
         (a SIGKILL is survived either way).
     workers : threads that hash and compress frames (default: up to 8, one per CPU).
-    checksum : "capture" (default): every frame's SHA-256 is computed while the capture is written, so each
-        committed capture carries its sha256. "close": captures are committed without it (``Capture.sha256``
+    checksum : "capture" (default): every frame's BLAKE3 digest is computed while the capture is written, so
+        each committed capture carries its checksum. "close": captures are committed without it (``Capture.checksum``
         is None, verify skips them) and hashed while ``close()`` consolidates, which takes the hashing, the
         larger part of add_capture's CPU time, off the capture path.
     """

@@ -257,10 +257,10 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
                 ch_settings = dict(settings)
                 if model == "sog":
                     ch_settings["channel"] = ch
-                key = {"capture_sha256": cap.sha256, "capture": cap.name, "channel": ch, "model": model,
+                key = {"capture_checksum": cap.checksum, "capture": cap.name, "channel": ch, "model": model,
                        "settings": ch_settings, "amplitude": amplitude, "seed": seed, "max_steps": max_steps,
                        "nwalkers": nwalkers, "n_bins": n_bins, "noise": noise, "labrig": __version__,
-                       "flat": None if flat_capture is None else session.capture(flat_capture).sha256}
+                       "flat": None if flat_capture is None else session.capture(flat_capture).checksum}
                 fp = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
                 where = f"psf/{cap.name}/{ch}/{model}"
                 if not refit and session.find_analysis(fp) is not None:

@@ -10,7 +10,7 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "verify", help="check a session file: structure, frame counts, per-dataset checksums",
         description="Check a session archive: its structure, the frame count of every capture against its "
-                    "per-frame metadata, and the sha256 of every frame stack, per-frame dataset and analysis "
+                    "per-frame metadata, and the BLAKE3 checksum of every frame stack, per-frame dataset and analysis "
                     "array. Exits 0 when intact, 1 on any damage (each problem printed with its HDF5 path).")
     p.add_argument("session", help="the session file (SESSION.h5)")
     p.add_argument("-q", "--quiet", action="store_true", help="print only problems")
@@ -32,9 +32,9 @@ def run(args: argparse.Namespace) -> int:
         n_frames = sum(c.n_frames for c in caps)
         n_analyses = len(session.analyses())
         notes = session.recovery_notes
-        unhashed = [c.name for c in caps if c.sha256 is None]
+        unhashed = [c.name for c in caps if c.checksum is None]
         if unhashed:
-            notes.append(f"{len(unhashed)} capture(s) committed without sha256 (checksum='close'); closing the "
+            notes.append(f"{len(unhashed)} capture(s) committed without a checksum (checksum='close'); closing the "
                          "session (open_session(path, 'a').close()) hashes them")
         interrupted = session.interrupted
     if problems:

@@ -161,7 +161,7 @@ def check_killed(path: Path, report: Path) -> str:
     s = open_session(path, "r")
     try:
         assert s.verify() == [], f"{path}: {[str(p) for p in s.verify()]}"
-        present = {c.name: c.sha256 for c in s.captures(superseded=True)}
+        present = {c.name: c.checksum for c in s.captures(superseded=True)}
         caps = reported(report)
         for name, sha, _step in caps:
             assert present.get(name) == sha, f"{path}: capture {name} was reported complete but is " \
@@ -253,7 +253,7 @@ def chain(z: Zygote, i: int, folder: Path, rig: Path, proto: Path, ref: list[Any
     try:
         assert s.status == "complete" and s.verify() == []
         assert session_digest(s) == ref, f"chain {i}: the resumed session differs from the uninterrupted one"
-        present = {c.name: c.sha256 for c in s.captures(superseded=True)}
+        present = {c.name: c.checksum for c in s.captures(superseded=True)}
         for name, sha, _step in reported(report):
             assert present.get(name) == sha, f"chain {i}: reported capture {name} is gone after resume"
     finally:

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from labrig.session import create_session, frames_sha256, open_session
+from labrig.session import create_session, frames_checksum, open_session
 
 STEPS = [f"s{i:02d}" for i in range(30)]
 CAPS_PER_STEP = 2
@@ -75,7 +75,7 @@ def writer(path: str, log: str, durable: bool, finish: bool, checksum: str = "ca
                 kind, frames, pf = capture_for(step, j)
                 say("CAPSTART", step)
                 name = s.add_capture(kind, frames, pf, sample="P01", step=step, attrs={"j": j})
-                say("CAP", name, frames_sha256(frames), step)  # computed here, independently
+                say("CAP", name, frames_checksum(frames), step)  # computed here, independently
             s.finish_step(step)
             say("END", step)
             done += 1

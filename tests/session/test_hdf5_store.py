@@ -32,7 +32,7 @@ def test_layout_is_nexus_like(h5, mk):
     _one(path, hdr, mk).close()
     assert not path.with_name("s.h5.wal").exists()
     with h5py.File(path, "r") as f:
-        assert f.attrs["NX_class"] == "NXroot" and f.attrs["format_version"] == 1
+        assert f.attrs["NX_class"] == "NXroot" and f.attrs["format_version"] == 2
         assert f.attrs["labrig_version"] and f.attrs["created"].endswith("+00:00")
         s = f["session"]
         assert s.attrs["NX_class"] == "NXentry"
@@ -46,6 +46,8 @@ def test_layout_is_nexus_like(h5, mk):
         assert d.dtype == np.uint16 and d.shape == (3, 10, 12) and d.chunks == (1, 10, 12)
         assert d.compression == "gzip" and d.shuffle
         assert c["per_frame/exposure_s"].shape == (3,)
+        assert len(c.attrs["blake3"]) == 64 and c["frames_blake3"].shape == (3,)
+        assert len(c["per_frame/exposure_s"].attrs["blake3"]) == 64
         assert f["analysis/fit/P1"].attrs["NX_class"] == "NXprocess"
 
 
@@ -216,7 +218,7 @@ def test_memory_and_hdf5_agree(h5, mk):
     a = open_session(path)
     for get in (lambda s: s.samples(), lambda s: s.instruments(), lambda s: s.steps,
                 lambda s: s.calibration("polarizer"), lambda s: [c.attrs for c in s.captures()],
-                lambda s: [c.sha256 for c in s.captures()],
+                lambda s: [c.checksum for c in s.captures()],
                 lambda s: [{k: v.tolist() for k, v in c.per_frame.items()} for c in s.captures()]):
         va, vb = get(a), get(b)
         if isinstance(va, list) and va and hasattr(va[0], "started"):
@@ -238,23 +240,32 @@ def test_memory_verify_detects_tampering(mk):
     assert [p.where for p in s.verify()] == [f"/session/captures/{name}/frames"]
 
 
+def test_format_1_is_refused_with_the_way_to_read_it(h5, mk):
+    path, hdr = h5
+    _one(path, hdr, mk).close()
+    with h5py.File(path, "a") as f:
+        f.attrs["format_version"] = np.int64(1)
+    with pytest.raises(ArchiveError, match="labrig==0.1.0"):
+        open_session(path)
+
+
 def test_checksum_at_close(h5, mk, capsys):
-    import hashlib
+    import blake3
 
     path, hdr = h5
     f = mk.frames(3, 10, 12)
-    expected = hashlib.sha256(b"".join(hashlib.sha256(x.tobytes()).digest() for x in f)).hexdigest()
+    expected = blake3.blake3(b"".join(blake3.blake3(x.tobytes()).digest() for x in f)).hexdigest()
     s = create_session(path, **hdr, checksum="close")
     s.begin_step("a")
     name = s.add_capture("dark", f, mk.per_frame(3), sample=None, step="a")
-    assert s.capture(name).sha256 is None and s.verify() == []
+    assert s.capture(name).checksum is None and s.verify() == []
     s._store._release()  # killed before close
     assert main(["verify", str(path)]) == 0
-    assert "without sha256" in capsys.readouterr().out
+    assert "without a checksum" in capsys.readouterr().out
     with open_session(path, "a") as r:  # resumed and closed: hashed while consolidating
-        assert r.capture(name).sha256 is None
+        assert r.capture(name).checksum is None
     with open_session(path) as r:
-        assert r.capture(name).sha256 == expected and r.verify() == []
+        assert r.capture(name).checksum == expected and r.verify() == []
         np.testing.assert_array_equal(r.capture(name).frames, f)
     with pytest.raises(Exception, match="checksum"):
         create_session(path.with_name("x.h5"), **hdr, checksum="never")

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import hashlib
 import tempfile
 from pathlib import Path
 
+import blake3
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -54,8 +54,8 @@ def test_write_then_read_is_identity(cap):
                 s = open_session(path)
             c = s.capture(name)
             np.testing.assert_array_equal(c.frames, frames)
-            digests = [hashlib.sha256(x.astype("<u2").tobytes()).digest() for x in frames]
-            assert c.sha256 == hashlib.sha256(b"".join(digests)).hexdigest()
+            digests = [blake3.blake3(x.astype("<u2").tobytes()).digest() for x in frames]
+            assert c.checksum == blake3.blake3(b"".join(digests)).hexdigest()
             pf = c.per_frame
             assert pf["exposure_s"].tolist() == per_frame["exposure_s"]
             assert pf["laser_on"].tolist() == per_frame["laser_on"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 
+import blake3
 import numpy as np
 import pytest
 
@@ -28,6 +29,18 @@ def test_header_and_provenance(store):
     s.close()
 
 
+def test_checksum_is_blake3():
+    """The archive's checksums are BLAKE3: the official test vector for empty input, and a capture's checksum
+    is BLAKE3 over its frames' digests (what b3sum prints for each frame's raw bytes)."""
+    from labrig.session import array_checksum, frame_digests, frames_checksum
+
+    empty = "af1349b9f5f9a1a6a0404dea36dcc9499bcb25c9adc112b7cc9a93cae41f3262"  # BLAKE3 spec, test_vectors.json
+    assert array_checksum(np.zeros(0, np.uint8)) == empty
+    f = np.arange(2 * 3 * 4, dtype=np.uint16).reshape(2, 3, 4)
+    assert [d.hex() for d in frame_digests(f, workers=2)] == [blake3.blake3(x.tobytes()).hexdigest() for x in f]
+    assert frames_checksum(f) == blake3.blake3(b"".join(frame_digests(f))).hexdigest()
+
+
 def test_capture_roundtrip(store, mk):
     s = store.new()
     s.add_sample("P050", "phantom", concentration_pct=0.5)
@@ -46,9 +59,9 @@ def test_capture_roundtrip(store, mk):
     np.testing.assert_array_equal(c.frames, f)
     assert c.frames.dtype == np.uint16
     np.testing.assert_array_equal(c.frame(-1), f[2])
-    # SHA-256 of the per-frame SHA-256 digests of the frame bytes, computed independently
-    digests = [hashlib.sha256(x.astype("<u2").tobytes()).digest() for x in f]
-    assert c.sha256 == hashlib.sha256(b"".join(digests)).hexdigest()
+    # BLAKE3 of the per-frame BLAKE3 digests of the frame bytes, computed independently
+    digests = [blake3.blake3(x.astype("<u2").tobytes()).digest() for x in f]
+    assert c.checksum == blake3.blake3(b"".join(digests)).hexdigest()
     assert c.attrs == {"bayer": "RGGB", "bit_depth": 12, "pixel_mm": 0.01, "flags": [True, False]}
     pf = c.per_frame
     assert pf["exposure_s"].tolist() == [0.01, 0.02, 0.03] and pf["exposure_s"].dtype == np.float64
@@ -133,7 +146,7 @@ def test_capture_validation(store, mk):
         (dict(per_frame=pf | {"laser_mw": [np.inf, 0.0]}), "infinite"),
         (dict(per_frame=pf | {"exposure_s": [np.nan, 0.1]}), "NaN"),
         (dict(per_frame=pf | {"laser_line": [None, "532nm"]}), "cannot be archived"),
-        (dict(attrs={"sha256": "x"}), "set by the archive"),
+        (dict(attrs={"blake3": "x"}), "set by the archive"),
         (dict(attrs={"x": float("nan")}), "finite"),
         (dict(attrs={"x": {1, 2}}), "cannot be archived"),
         (dict(kind="bad kind"), "capture kind"),

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labrig.session import frames_sha256, open_session
+from labrig.session import frames_checksum, open_session
 
 WRITER = Path(__file__).with_name("_sigkill_writer.py")
 _spec = importlib.util.spec_from_file_location("_sigkill_writer", WRITER)
@@ -104,8 +104,8 @@ def check_survivor(path: Path, logs: list[Path]) -> str:
         caps = {c.name: c for c in s.captures(superseded=True)}
         for name, sha in reported.items():
             assert name in caps, f"logged capture {name} lost"
-            assert frames_sha256(caps[name].frames) == sha
-            assert caps[name].sha256 in (sha, None)  # None: checksum="close", not consolidated yet
+            assert frames_checksum(caps[name].frames) == sha
+            assert caps[name].checksum in (sha, None)  # None: checksum="close", not consolidated yet
         # A writer killed inside add_capture may have committed that capture without logging it: at most one
         # per such writer, and a later writer that redid the step superseded it.
         killed_inside = [lg for lg in logs if lg.exists() and lg.read_text().rsplit("\n", 2)[-2:][0]
@@ -132,7 +132,7 @@ def _signature(path: Path) -> list[tuple]:
     with open_session(path, "r") as s:
         assert s.verify() == []
         assert s.status == "complete" and all(r.status == "done" for r in s.steps)
-        return [(c.kind, c.step, c.sample, c.sha256, c.n_frames, c.frame_shape, sorted(c.attrs.items()),
+        return [(c.kind, c.step, c.sample, c.checksum, c.n_frames, c.frame_shape, sorted(c.attrs.items()),
                  {k: v.tolist() for k, v in c.per_frame.items()}) for c in s.captures()]
 
 
@@ -173,8 +173,8 @@ def test_sigkill_at_random_moments(tmp_path, zygote):
             assert s.verify() == []
             assert len(s.captures(superseded=True)) == n_before + W.CAPS_PER_STEP * (step is not None)
             assert not s.path.with_name(s.path.name + ".wal").exists()
-            caps = {c.name: frames_sha256(c.frames) for c in s.captures(superseded=True)}
-            assert all(c.sha256 == caps[c.name] for c in s.captures(superseded=True))
+            caps = {c.name: frames_checksum(c.frames) for c in s.captures(superseded=True)}
+            assert all(c.checksum == caps[c.name] for c in s.captures(superseded=True))
             assert {e[1]: e[2] for e in _events(logs) if e[0] == "CAP"}.items() <= caps.items()
     from collections import Counter
 
@@ -222,6 +222,6 @@ def test_sigkill_inside_consolidation(tmp_path, zygote, point, checksum):
         assert [r.status for r in s.steps[:2]] == ["done", "done"] and len(s.captures()) == 4
     with open_session(path) as s:
         assert s.verify() == [] and not s.interrupted and len(s.captures()) == 4
-        assert all(c.sha256 == frames_sha256(c.frames) for c in s.captures())
+        assert all(c.checksum == frames_checksum(c.frames) for c in s.captures())
     assert not path.with_name("s.h5.wal").exists()
     assert not path.with_name("s.h5.consolidating.tmp").exists()

@@ -65,7 +65,7 @@ def _child(argv: list[str], out: str, report: str) -> int:
 
     def add_capture(self, kind, frames, per_frame, **kw):  # noqa: ANN001, ANN003, ANN202
         name = original(self, kind, frames, per_frame, **kw)
-        os.write(rep, f"CAP {name} {self.capture(name).sha256} {kw.get('step')}\n".encode())
+        os.write(rep, f"CAP {name} {self.capture(name).checksum} {kw.get('step')}\n".encode())
         return name
 
     Session.add_capture = add_capture  # type: ignore[method-assign]

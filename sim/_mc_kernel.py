@@ -34,11 +34,18 @@ _SM_M1 = np.uint64(0xBF58476D1CE4E5B9)
 _SM_M2 = np.uint64(0x94D049BB133111EB)
 _TWO_M53 = 1.0 / 9007199254740992.0  # 2^-53
 
+# Compiler flags of the layered loop and the pieces it shares. error_model="numpy": no Python
+# ZeroDivisionError checks on float division (a division by zero would give inf/nan as in C; every divisor
+# there is nonzero for validated layers); the phantom loops keep numba's default checks. fastmath: fused multiply-add,
+# reciprocal instead of division, sign of zero ignored -- rounding-level changes only; "nnan"/"ninf" are
+# left out on purpose, because a semi-infinite layer's bottom boundary is math.inf.
+_FAST = {"contract", "arcp", "nsz"}
+
 # Record layout of one escaping photon: x, y, z (mm), ux, uy, uz (direction after refraction), weight, side.
 REC_FIELDS = 8
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rng_init(seed):
     """xoshiro256+ state (4,) uint64 from an integer seed, filled by splitmix64 (Vigna's recommendation)."""
     st = np.empty(4, dtype=np.uint64)
@@ -52,7 +59,7 @@ def rng_init(seed):
     return st
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def rnd(st):
     """Next uniform double in [0, 1) from xoshiro256+ (upper 53 bits of s0 + s3); advances ``st``."""
     s0 = st[0]
@@ -74,7 +81,7 @@ def rnd(st):
     return float(r >> uint64(11)) * _TWO_M53
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def fresnel(n1, n2, ca1):
     """Unpolarized Fresnel reflectance and transmitted-angle cosine.
 
@@ -102,7 +109,7 @@ def fresnel(n1, n2, ca1):
     return r, ca2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def hg_cos(g, xi):
     """Sample cos(theta) from Henyey-Greenstein with anisotropy g (inverse CDF; MCML manual, scattering)."""
     if abs(g) < 1e-9:
@@ -116,34 +123,58 @@ def hg_cos(g, xi):
     return c
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def hg_pdf(g, c):
     """Henyey-Greenstein phase function per steradian: (1-g^2) / (4 pi (1 + g^2 - 2 g c)^1.5) (HG 1941)."""
     d = 1.0 + g * g - 2.0 * g * c
     return (1.0 - g * g) / (4.0 * math.pi * d * math.sqrt(d))
 
 
-@njit(cache=True)
-def rotate(ux, uy, uz, cost, psi):
-    """New direction after deflection by (theta, psi) from (ux, uy, uz) (MCML manual, scattering)."""
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
+def azimuth(st):
+    """``(cos psi, sin psi)`` for psi uniform in [0, 2 pi), without trigonometric calls; advances ``st``.
+
+    A point (a, b) uniform in the unit disc has a uniform polar angle phi; psi = 2 phi is then uniform too,
+    with cos psi = (a^2 - b^2) / (a^2 + b^2) and sin psi = 2ab / (a^2 + b^2) (von Neumann 1951, "Various
+    techniques used in connection with random digits"). Costs 8/pi ~ 2.5 uniforms on average.
+    """
+    while True:
+        a = 2.0 * rnd(st) - 1.0
+        b = 2.0 * rnd(st) - 1.0
+        q = a * a + b * b
+        if 0.0 < q <= 1.0:
+            inv = 1.0 / q
+            return (a * a - b * b) * inv, 2.0 * a * b * inv
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
+def spin(ux, uy, uz, cost, cosp, sinp):
+    """New direction after deflection by theta (cosine ``cost``) and azimuth psi (``cosp``, ``sinp``).
+
+    MCML's update (MCML manual, scattering), special case |uz| ~ 1 included; the result is a unit vector
+    up to round-off when (ux, uy, uz) is.
+    """
     sint = math.sqrt(max(0.0, 1.0 - cost * cost))
-    cosp = math.cos(psi)
-    sinp = math.sin(psi)
     if abs(uz) > COS_ZERO:  # special case |uz| ~ 1 (MCML manual, scattering)
-        nx = sint * cosp
-        ny = sint * sinp
-        nz = cost if uz >= 0.0 else -cost
-    else:
-        temp = math.sqrt(1.0 - uz * uz)
-        nx = sint * (ux * uz * cosp - uy * sinp) / temp + ux * cost
-        ny = sint * (uy * uz * cosp + ux * sinp) / temp + uy * cost
-        nz = -sint * cosp * temp + uz * cost
+        return sint * cosp, sint * sinp, (cost if uz >= 0.0 else -cost)
+    temp = math.sqrt(1.0 - uz * uz)
+    f = sint / temp
+    nx = f * (ux * uz * cosp - uy * sinp) + ux * cost
+    ny = f * (uy * uz * cosp + ux * sinp) + uy * cost
+    nz = -sint * cosp * temp + uz * cost
+    return nx, ny, nz
+
+
+@njit(cache=True, error_model="numpy")
+def rotate(ux, uy, uz, cost, psi):
+    """:func:`spin` by the azimuth angle ``psi`` (radians), renormalized to unit length."""
+    nx, ny, nz = spin(ux, uy, uz, cost, math.cos(psi), math.sin(psi))
     # renormalize against round-off drift over thousands of scatterings
     inv = 1.0 / math.sqrt(nx * nx + ny * ny + nz * nz)
     return nx * inv, ny * inv, nz * inv
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sigma, r_edges, scal_row, rr_row,
                    tr_row, rec_rows):
     """Trace ``n_photons`` pencil-beam packets through a layer stack; returns the number of exit records.
@@ -188,33 +219,54 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
         w_r = 0.0
         w_t = 0.0
         alive = True
+        new_layer = True
+        # per-layer constants, refreshed when the photon changes layer (initialised here for the compiler)
+        mut = inv_mut = albedo = z_top = z_bot = g = hg_a = hg_b = hg_c = hg_d = hg_e = 0.0
         while alive:
-            mut = mua[layer] + mus[layer]
+            if new_layer:
+                new_layer = False
+                mut = mua[layer] + mus[layer]
+                inv_mut = 1.0 / mut
+                albedo = mus[layer] * inv_mut  # weight kept at an interaction, 1 - mu_a/mu_t
+                z_top = zb[layer]
+                z_bot = zb[layer + 1]
+                g = gg[layer]
+                # Henyey-Greenstein inverse CDF cos = (1 + g^2 - ((1 - g^2)/(1 - g + 2 g xi))^2) / (2 g),
+                # as cos = (hg_d - (hg_a / (hg_b + hg_c xi))^2) * hg_e (MCML manual, scattering; see hg_cos)
+                hg_a = 1.0 - g * g
+                hg_b = 1.0 - g
+                hg_c = 2.0 * g
+                hg_d = 1.0 + g * g
+                hg_e = 0.5 / g if abs(g) >= 1e-9 else 0.0
             if s_left == 0.0:
                 xi = rnd(st)
                 while xi <= 0.0:
                     xi = rnd(st)
                 s_left = -math.log(xi)  # step -ln(xi) / mu_t (MCML manual, step size)
-            s = s_left / mut
+            s = s_left * inv_mut
+            # boundary test without a division: does the step end beyond the layer? (MCML manual, boundary)
+            zn = z + s * uz
             if uz > 0.0:
-                db = (zb[layer + 1] - z) / uz
-            elif uz < 0.0:
-                db = (zb[layer] - z) / uz
+                down = True
+                hit = zn >= z_bot
             else:
-                db = math.inf
-            if s >= db:
+                down = False
+                hit = zn <= z_top and uz < 0.0
+            if hit:
+                if down:
+                    db = (z_bot - z) / uz
+                    z = z_bot
+                    nxt = layer + 1
+                else:
+                    db = (z_top - z) / uz
+                    z = z_top
+                    nxt = layer - 1
                 # hit a boundary: move there, keep the rest of the step (MCML manual, boundary crossing)
                 x += db * ux
                 y += db * uy
                 s_left -= db * mut
                 if s_left < 0.0:
                     s_left = 0.0
-                if uz < 0.0:
-                    z = zb[layer]
-                    nxt = layer - 1
-                else:
-                    z = zb[layer + 1]
-                    nxt = layer + 1
                 n1 = nn[layer]
                 if nxt < 0:
                     n2 = n_top
@@ -222,21 +274,23 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
                     n2 = n_bot
                 else:
                     n2 = nn[nxt]
-                ca1 = abs(uz)
-                r, ca2 = fresnel(n1, n2, ca1)
-                if rnd(st) <= r:
-                    uz = -uz  # internal reflection, all or none (MCML manual, boundary crossing)
+                r, ca2 = fresnel(n1, n2, abs(uz))
+                # internal reflection, all or none by a draw (MCML manual, boundary crossing); no draw is
+                # needed when r is 0 (matched indices) or 1 (total internal reflection)
+                if r >= 1.0 or (r > 0.0 and rnd(st) <= r):
+                    uz = -uz
                 else:
                     if nxt < 0 or nxt >= nl:
                         # escapes into the ambient medium; direction after refraction (Snell's law)
                         ratio = n1 / n2
                         ex = ux * ratio
                         ey = uy * ratio
-                        ez = ca2 if uz > 0.0 else -ca2
-                        rad = math.sqrt(x * x + y * y)
+                        ez = ca2 if down else -ca2
                         ib = nr
-                        if nr > 0 and r_edges[0] <= rad < r_edges[nr]:
-                            ib = np.searchsorted(r_edges, rad, side="right") - 1
+                        if nr > 0:
+                            rad = math.sqrt(x * x + y * y)
+                            if r_edges[0] <= rad < r_edges[nr]:
+                                ib = np.searchsorted(r_edges, rad, side="right") - 1
                         if nxt < 0:
                             w_r += w
                             if ib < nr:
@@ -264,20 +318,36 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
                         ratio = n1 / n2  # refraction into the next layer (Snell's law)
                         ux *= ratio
                         uy *= ratio
-                        uz = ca2 if uz > 0.0 else -ca2
+                        uz = ca2 if down else -ca2
                         layer = nxt
+                        new_layer = True
             else:
                 x += s * ux
                 y += s * uy
-                z += s * uz
+                z = zn
                 s_left = 0.0
-                dw = w * mua[layer] / mut  # absorbed fraction mu_a/mu_t (MCML manual, absorption)
-                ab += dw
+                w_kept = w * albedo
+                ab += w - w_kept  # absorbed fraction mu_a/mu_t (MCML manual, absorption)
                 events += 1.0
-                w -= dw
-                cost = hg_cos(gg[layer], rnd(st))
-                psi = 2.0 * math.pi * rnd(st)
-                ux, uy, uz = rotate(ux, uy, uz, cost, psi)
+                w = w_kept
+                xi = rnd(st)
+                if hg_e == 0.0:
+                    cost = 2.0 * xi - 1.0  # isotropic (MCML manual, scattering, g = 0)
+                else:
+                    q = hg_a / (hg_b + hg_c * xi)
+                    cost = (hg_d - q * q) * hg_e
+                    if cost < -1.0:
+                        cost = -1.0
+                    elif cost > 1.0:
+                        cost = 1.0
+                cosp, sinp = azimuth(st)
+                ux, uy, uz = spin(ux, uy, uz, cost, cosp, sinp)
+                # against round-off drift of |u| over thousands of scatterings: one Newton step of
+                # 1/sqrt(n2) about 1, exact to O((n2 - 1)^2) (the drift per step is ~1e-16)
+                c = 1.5 - 0.5 * (ux * ux + uy * uy + uz * uz)
+                ux *= c
+                uy *= c
+                uz *= c
                 scattered = True
                 if w < WEIGHT_THRESHOLD:  # Russian roulette (MCML manual, roulette)
                     if w == 0.0:
@@ -300,7 +370,7 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
     return n_rec
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def run_layered(seeds, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sigma, r_edges, scal, rr, tr, rec, nrec):
     """Run one batch per entry of ``seeds`` in parallel (prange); batch b writes only row b of the outputs.
 

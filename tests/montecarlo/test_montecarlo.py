@@ -263,6 +263,30 @@ def test_hg_sampling_mean_cosine_is_g(g):
     assert abs(frac - p_fwd) < 3 * math.sqrt(p_fwd * (1 - p_fwd) / c.size) + 1e-6
 
 
+def test_azimuth_is_a_uniform_angle_on_the_unit_circle():
+    st = k.rng_init(5)
+    n = 40_000
+    cs = np.array([k.azimuth(st) for _ in range(n)])
+    assert np.allclose(np.hypot(cs[:, 0], cs[:, 1]), 1.0, atol=1e-12)
+    psi = np.arctan2(cs[:, 1], cs[:, 0])
+    # uniform on (-pi, pi]: Kolmogorov-Smirnov against the uniform law
+    from scipy import stats
+
+    assert stats.kstest(psi, stats.uniform(loc=-np.pi, scale=2 * np.pi).cdf).pvalue > 1e-3
+    # the rejection step must not leave the quadrants unequal: counts per quadrant are multinomial(1/4)
+    counts = np.histogram(psi, bins=4, range=(-np.pi, np.pi))[0]
+    assert np.all(np.abs(counts - n / 4) < 4 * math.sqrt(n * 0.25 * 0.75))
+
+
+def test_spin_azimuth_is_measured_from_the_old_plane():
+    # deflection by psi = 0 keeps the new direction in the plane of u and the z axis (MCML's convention)
+    u = np.array([0.6, 0.0, 0.8])
+    v = np.array(k.spin(u[0], u[1], u[2], 0.5, 1.0, 0.0))
+    assert abs(v[1]) < 1e-15
+    assert float(u @ v) == pytest.approx(0.5, abs=1e-12)
+    assert np.linalg.norm(v) == pytest.approx(1.0, abs=1e-12)
+
+
 def test_rotate_keeps_unit_length_and_deflection_angle():
     rng = np.random.default_rng(1)
     for _ in range(200):

@@ -11,12 +11,16 @@ few hundred MB in all, archived in captures of ``--per-capture`` frames. Each co
 
 Configurations: ``live -> file`` names the compression as each capture is committed and in SESSION.h5
 after ``close()`` (the default is ``none -> gzip``: commit uncompressed, compress while consolidating).
+An uncompressed capture is committed as one raw file (frames by ``tofile``, a JSON trailer) whose BLAKE3
+frame digests are computed in a second thread during the write: on a quiet 2-core machine the hash is
+hidden behind the write, on a loaded one it is not (compare the CPU columns, which the load hardly moves).
 Columns: ``add_capture`` is the time the protocol waits for (every capture committed: written, renamed and
 journaled); ``+close`` adds creating the session and the consolidation into the single SESSION.h5 at the end
 (a copy of the capture files into it, compressing them where live and file differ). ``durable`` fsyncs each capture and its journal line (so a power cut cannot lose a committed
 capture); its baseline is tofile followed by fsync. Ratios > 1 mean faster than numpy. ``ratio`` in the last
 column but two is raw bytes / bytes on disk; the CPU columns are process CPU seconds per GB (all threads) of
-tofile and of add_capture: a busy machine stretches wall times but hardly these. Lossless round trip and sha256 are checked on every archive written.
+tofile and of add_capture: a busy machine stretches wall times but hardly these. Lossless round trip and checksums are checked
+on every archive written.
 
 Run: ``python bench/archive_throughput.py [--frames 48] [--repeats 2] [--dir DIR] [--quick]``.
 """
@@ -156,7 +160,7 @@ def main() -> int:
         print("\nratio: numpy tofile time / the archive's time for the same bytes, same folder, same durability"
               " (fsync when durable), fastest of the alternating repeats.\nlive: compression as each capture is "
               "committed; file: compression in SESSION.h5 after close(); xN: gzip threads;\nhash@close: "
-              "checksum='close' (SHA-256 while consolidating, not in add_capture). First row: the default.")
+              "checksum='close' (BLAKE3 while consolidating, not in add_capture). First row: the default.")
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     return 0

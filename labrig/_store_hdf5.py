@@ -5,8 +5,12 @@ while it is open for writing or after a kill, a side folder ``SESSION.h5.wal/``:
 
     SESSION.h5.wal/journal.jsonl      one JSON record per line, "<json>\\t<crc32 hex>\\n"; line 1 names the
                                       journal, the session and the generation of SESSION.h5 it extends
-    SESSION.h5.wal/parts/<name>.h5    one finished capture (or analysis) each, written as <name>.h5.tmp and
-                                      renamed when complete; it counts once the journal names it
+    SESSION.h5.wal/parts/<name>.frames  one finished capture, uncompressed (live_compression "none"): the
+                                      frames' raw bytes (uint16 little-endian, C order) then a JSON trailer
+                                      (shape, per-frame metadata, frame digests), its length and a magic; it
+                                      is written with one ``tofile`` so committing costs what numpy's write does
+    SESSION.h5.wal/parts/<name>.h5    one finished capture with live compression, or an analysis
+    (each part is written as <part>.tmp and renamed when complete; it counts once the journal names it)
 
 Layout of SESSION.h5 (NeXus classes in ``NX_class`` attributes)::
 
@@ -28,10 +32,13 @@ Layout of SESSION.h5 (NeXus classes in ``NX_class`` attributes)::
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import json
+import math
 import os
 import shutil
+import struct
 import uuid
 import zlib
 from collections import deque
@@ -163,6 +170,85 @@ def _deflate(frame: np.ndarray) -> bytes:
     faster here at the same ratio (770 against 70 MB/s on one core, 1.86x against 1.84x on 12-bit frames)."""
     shuffled = np.ascontiguousarray(frame.reshape(-1).view(np.uint8).reshape(-1, 2).T)
     return isal_zlib.compress(shuffled.data, 1)
+
+
+_RAW_MAGIC = b"labrig-frames-v1"  # the last 16 bytes of a raw capture part, after the trailer's length
+_RAW_SUFFIX = ".frames"
+
+
+def _encode_per_frame(per_frame: dict[str, np.ndarray]) -> dict[str, list[Any]]:
+    """Per-frame arrays as JSON: [dtype, base64 of the little-endian bytes], or ["U", [strings]]."""
+    out: dict[str, list[Any]] = {}
+    for k, a in per_frame.items():
+        if a.dtype.kind == "U":
+            out[k] = ["U", [str(x) for x in a.tolist()]]
+        else:
+            le = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+            out[k] = [le.dtype.str, base64.b64encode(le.tobytes()).decode()]
+    return out
+
+
+def _decode_per_frame(enc: dict[str, list[Any]]) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for k, (dt, data) in enc.items():
+        if dt == "U":
+            out[k] = np.array(data, dtype=str)
+        else:
+            out[k] = np.frombuffer(base64.b64decode(data), dtype=np.dtype(dt)).astype(np.dtype(dt).newbyteorder("="))
+    return out
+
+
+def _write_raw_part(path: Path, frames: np.ndarray, per_frame: dict[str, np.ndarray], *, workers: int,
+                    checksum: bool, durable: bool) -> str | None:
+    """Write one uncompressed capture part (see the module docstring); returns the capture's checksum, or
+    None when ``checksum`` is False. The frame digests are computed in threads while the frames are written
+    (blake3 and the write both release the GIL)."""
+    frames = np.ascontiguousarray(frames, dtype="<u2")
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        futures = [ex.submit(_frame_digest, frames[i]) for i in range(frames.shape[0])] if checksum else []
+        with open(path, "wb") as fh:
+            frames.tofile(fh)
+            dig = [f.result() for f in futures]
+            trailer = json.dumps({"shape": list(frames.shape), "dtype": "<u2",
+                                  "per_frame": _encode_per_frame(per_frame),
+                                  "frame_digests": [d.hex() for d in dig] if checksum else None},
+                                 separators=(",", ":")).encode()
+            fh.write(trailer + struct.pack("<Q", len(trailer)) + _RAW_MAGIC)
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
+    return combine_digests(dig) if checksum else None
+
+
+def _read_raw_trailer(path: Path) -> tuple[dict[str, Any], int]:
+    """(trailer, bytes of frames) of a raw capture part; ArchiveError when it is not whole."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        if size >= 24:
+            fh.seek(size - 24)
+            tail = fh.read(24)
+            if tail[8:] == _RAW_MAGIC:
+                (n,) = struct.unpack("<Q", tail[:8])
+                if n <= size - 24:
+                    fh.seek(size - 24 - n)
+                    try:
+                        trailer = json.loads(fh.read(n))
+                        nbytes = 2 * math.prod(trailer["shape"])
+                    except (ValueError, KeyError, TypeError):
+                        trailer, nbytes = None, -1
+                    if trailer is not None and nbytes == size - 24 - n:
+                        return trailer, nbytes
+    raise ArchiveError("is not a whole raw capture part (trailer missing or damaged); run labrig verify",
+                       path=str(path))
+
+
+def _read_raw_frames(path: Path, index: int | None) -> np.ndarray:
+    trailer, _ = _read_raw_trailer(path)
+    shape = tuple(trailer["shape"])
+    if index is None:
+        return np.fromfile(path, dtype="<u2", count=math.prod(shape)).reshape(shape)
+    one = math.prod(shape[1:])
+    return np.fromfile(path, dtype="<u2", count=one, offset=2 * one * index).reshape(shape[1:])
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -600,15 +686,20 @@ class Hdf5Store:
 
     def write_capture(self, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray]
                       ) -> tuple[str | None, str]:
-        part = f"{meta.name}.h5"
+        raw = self.live_compression == "none"
+        part = meta.name + (_RAW_SUFFIX if raw else ".h5")
         tmp = self.parts / (part + ".tmp")
         try:
-            with h5py.File(tmp, "w") as f:
-                sha = write_capture_group(f.create_group("capture"), meta, frames, per_frame,
-                                          compression=self.live_compression, workers=self.workers,
-                                          checksum=self.checksum == "capture")
-            if self.durable:
-                _fsync_path(tmp)
+            if raw:
+                sha = _write_raw_part(tmp, frames, per_frame, workers=self.workers,
+                                      checksum=self.checksum == "capture", durable=self.durable)
+            else:
+                with h5py.File(tmp, "w") as f:
+                    sha = write_capture_group(f.create_group("capture"), meta, frames, per_frame,
+                                              compression=self.live_compression, workers=self.workers,
+                                              checksum=self.checksum == "capture")
+                if self.durable:
+                    _fsync_path(tmp)
             os.replace(tmp, self.parts / part)
         except BaseException:
             tmp.unlink(missing_ok=True)
@@ -637,18 +728,28 @@ class Hdf5Store:
         with h5py.File(self.parts / part, "r") as f:
             yield f[inside]
 
+    def _raw(self, meta: _CaptureMeta) -> Path | None:
+        return self.parts / meta.part if meta.part is not None and meta.part.endswith(_RAW_SUFFIX) else None
+
     def read_frames(self, meta: _CaptureMeta, index: int | None) -> np.ndarray:
+        if (raw := self._raw(meta)) is not None:
+            return _read_raw_frames(raw, index)
         with self._group_of(meta.part, "capture", f"session/captures/{meta.name}") as g:
             d = g["frames"]
             return np.asarray(d[()] if index is None else d[index])
 
     def read_frame_digests(self, meta: _CaptureMeta) -> list[str] | None:
+        if (raw := self._raw(meta)) is not None:
+            digests = _read_raw_trailer(raw)[0]["frame_digests"]
+            return None if digests is None else [str(x) for x in digests]
         with self._group_of(meta.part, "capture", f"session/captures/{meta.name}") as g:
             if "frames_blake3" not in g:
                 return None
             return [x.decode() for x in g["frames_blake3"][()]]
 
     def read_per_frame(self, meta: _CaptureMeta) -> dict[str, np.ndarray]:
+        if (raw := self._raw(meta)) is not None:
+            return _decode_per_frame(_read_raw_trailer(raw)[0]["per_frame"])
         with self._group_of(meta.part, "capture", f"session/captures/{meta.name}") as g:
             return _read_per_frame(g)
 
@@ -680,6 +781,18 @@ class Hdf5Store:
         finally:
             self._release()
 
+    def _rewrite(self, caps: Any, m: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray]) -> None:
+        """Write a committed part's capture into the consolidated file with its compression, checking it
+        against the checksum it was committed with (or hashing it now, for checksum="close")."""
+        sha = write_capture_group(caps.create_group(m.name), m, frames, per_frame, compression=self.compression,
+                                  workers=self.workers)
+        if m.checksum is None:
+            m.checksum = sha  # checksum="close": hashed now, from the committed part
+            caps[m.name].attrs["blake3"] = sha
+        elif sha != m.checksum:
+            raise ArchiveError(f"capture {m.part} no longer matches its checksum; nothing was changed, run "
+                               "labrig verify", path=str(self.path), where=m.name)
+
     def _consolidate(self, state: _State) -> None:
         """Fold the side folder into a copy of the file and put the copy in its place (atomic rename)."""
         if self.n_records == 0:
@@ -697,21 +810,15 @@ class Hdf5Store:
                     if m.part is not None:
                         if m.name in caps:
                             del caps[m.name]
-                        with h5py.File(self.parts / m.part, "r") as pf:
-                            src = pf["capture"]
-                            if compression_of(src["frames"]) == self.compression and m.checksum is not None:
-                                pf.copy(src, caps, name=m.name)
-                            else:
-                                sha = write_capture_group(caps.create_group(m.name), m, src["frames"][()],
-                                                          _read_per_frame(src), compression=self.compression,
-                                                          workers=self.workers)
-                                if m.checksum is None:
-                                    m.checksum = sha  # checksum="close": hashed now, from the committed part
-                                    caps[m.name].attrs["blake3"] = sha
-                                elif sha != m.checksum:
-                                    raise ArchiveError(f"capture {m.part} no longer matches its checksum; "
-                                                       "nothing was changed, run labrig verify",
-                                                       path=str(self.path), where=m.name)
+                        if self._raw(m) is not None:
+                            self._rewrite(caps, m, self.read_frames(m, None), self.read_per_frame(m))
+                        else:
+                            with h5py.File(self.parts / m.part, "r") as pf:
+                                src = pf["capture"]
+                                if compression_of(src["frames"]) == self.compression and m.checksum is not None:
+                                    pf.copy(src, caps, name=m.name)
+                                else:
+                                    self._rewrite(caps, m, src["frames"][()], _read_per_frame(src))
                     caps[m.name].attrs["superseded"] = np.bool_(m.superseded)
                 for a in state.analyses.values():
                     if a.part is None:

@@ -269,3 +269,39 @@ def test_checksum_at_close(h5, mk, capsys):
         np.testing.assert_array_equal(r.capture(name).frames, f)
     with pytest.raises(Exception, match="checksum"):
         create_session(path.with_name("x.h5"), **hdr, checksum="never")
+
+
+def test_uncompressed_part_before_consolidation(h5, mk):
+    """A capture committed uncompressed (the default) is read back from its raw part, as after a kill:
+    frames (one and all), every per-frame type (NaN included), the digests; then damage to the part is
+    named by verify, and a part without its trailer is refused by name."""
+    path, hdr = h5
+    f = mk.frames(4, 10, 12, rgb=True)
+    pf = mk.per_frame(4) | {"laser_mw": [0.5, float("nan"), 0.0, 1.5], "laser_line": ["", "635", "", "450"]}
+    s = create_session(path, **hdr)
+    s.begin_step("a")
+    name = s.add_capture("psf", f, pf, sample=None, step="a")
+    part = path.with_name("s.h5.wal") / "parts" / f"{name}.frames"
+    assert part.exists() and part.stat().st_size > f.nbytes
+    s._store._release()  # killed before close
+    with open_session(path) as r:
+        c = r.capture(name)
+        np.testing.assert_array_equal(c.frames, f)
+        np.testing.assert_array_equal(c.frame(2), f[2])
+        got = c.per_frame
+        assert got["laser_line"].tolist() == pf["laser_line"] and got["black_level"].dtype == np.int64
+        assert got["laser_on"].dtype == bool and np.isnan(got["laser_mw"][1])
+        assert r.verify() == []
+    raw = bytearray(part.read_bytes())
+    raw[2 * 10 * 12 * 3 + 5] ^= 0xFF  # frame 1
+    part.write_bytes(bytes(raw))
+    with open_session(path) as r:
+        problems = r.verify()
+        assert len(problems) == 1 and "frame(s) [1]" in problems[0].message
+    part.write_bytes(bytes(raw[:-3]))
+    with open_session(path) as r:
+        problems = r.verify()
+        assert problems and "trailer" in problems[0].message and part.name in problems[0].message
+    with pytest.raises(ArchiveError, match="no longer matches|trailer"):
+        open_session(path, "a").close()
+    assert part.exists()  # nothing captured is thrown away

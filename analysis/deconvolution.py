@@ -24,6 +24,11 @@ Boundaries: the map is padded by half-sample symmetric reflection by the radius 
 designed kernel's absolute value (where its support ends), so the circular FFT never wraps one edge onto the
 other. Frequencies use cycles/mm and lengths mm throughout.
 
+Band: the kernel grid keeps only the values above ``u / N`` (unit roundoff over the grid size, which moves
+no output by more than half an ulp of the map's mean) and only the rows and columns that hold one; a broader
+target's kernel is zero beyond a fraction of the Nyquist frequency, so the multiply touches that band only,
+and no subnormal number (which costs x86 CPUs tens of cycles per operation) reaches the inverse FFT.
+
 References
 ----------
 .. [1] B. R. Hunt, "The application of constrained least squares estimation to image restoration by digital
@@ -482,43 +487,95 @@ def _lambda(nsr: PowerLaw | None, noise: float, f: np.ndarray) -> np.ndarray | f
     return np.where(f == 0, 0.0, lam)
 
 
-def _grid_index(shape: tuple[int, int], pixel_mm: float, df: float) -> tuple[np.ndarray, np.ndarray]:
-    """Table position of the rfft2 frequencies of ``shape`` with ``fy >= 0`` (rows 0..ny//2): integer part
-    (int32) and fraction (float32). A radial kernel is even in ``fy``, so the other rows are mirror images
-    (see :func:`_apply_kernel`): half the memory.
+def _flush_level(npix: int, dtype) -> float:
+    """Kernel values below this are set to exactly 0 on a grid of ``npix`` points.
 
-    Not cached: it is needed only to build kernel grids, which are cached themselves."""
-    fy = np.abs(sfft.fftfreq(shape[0], d=pixel_mm)[: shape[0] // 2 + 1])
-    fx = sfft.rfftfreq(shape[1], d=pixel_mm)
-    pos = np.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2) / df
-    idx = pos.astype(np.int32)
-    frac = (pos - idx).astype(np.float32)
-    return idx, frac
+    Dropping kernel values ``|K| < tau`` changes an output pixel by at most ``(1/N) sum |X(f)| tau <= N tau
+    mean|x|`` (``|X(f)| <= sum |x|``), so ``tau = u / N`` (``u`` the unit roundoff) moves it by under half an
+    ulp of the map's mean magnitude, below the FFT's own rounding (Schatzman 1996). It also keeps subnormal
+    numbers (here a kernel falls to 1e-45) out of the spectra, where they cost x86 CPUs tens of cycles each."""
+    return float(np.finfo(dtype).eps) / 2.0 / max(int(npix), 1)
 
 
-def _kernel_grid(table: np.ndarray, pos: tuple[np.ndarray, np.ndarray], key: tuple, dtype) -> np.ndarray:
-    """Linear interpolation of the 1-D table onto the grid (error <= df^2 |K''| / 8), cached."""
+def _kernel_grid(table: np.ndarray, shape: tuple[int, int], pixel_mm: float, df: float, key: tuple,
+                 dtype) -> np.ndarray:
+    """The kernel on the ``fy >= 0`` half of the rfft2 grid of ``shape``, cropped to its band, cached.
+
+    Linear interpolation of the 1-D table (error <= df^2 |K''| / 8). Values under :func:`_flush_level` are set
+    to 0, and the grid is cropped to the rows and columns that hold a nonzero value (the kernel is zero
+    beyond them): an array ``(ry, rx)``, ``ry <= ny // 2 + 1``, ``rx <= nx // 2 + 1``. A radial kernel is even
+    in ``fy``, so the other rows are mirror images (see :func:`_apply_kernel`): half the memory, and a
+    sharp target's kernel (zero beyond some frequency) takes only its band."""
     hit = _cache_get(key)
     if hit is not None:
         return hit  # type: ignore[return-value]
-    idx, frac = pos
-    t = table.astype(dtype)
-    step = np.diff(t, append=t[-1:])
-    grid = t[idx]
-    grid += frac.astype(dtype, copy=False) * step[idx]
+    ny, nx = shape
+    tau = _flush_level(ny * nx, dtype)
+    big = np.flatnonzero(np.abs(table) >= tau)
+    if big.size == 0:
+        grid = np.zeros((0, 0), dtype=dtype)
+    else:
+        # Beyond f_last both table neighbours of every point are below tau, and so is their interpolation.
+        f_last = (int(big[-1]) + 1) * df
+        ry = min(ny // 2 + 1, int(math.ceil(f_last * ny * pixel_mm)))
+        rx = min(nx // 2 + 1, int(math.ceil(f_last * nx * pixel_mm)))
+        fy = np.arange(ry) / (ny * pixel_mm)  # |fftfreq| of rows 0 .. ny // 2
+        fx = np.arange(rx) / (nx * pixel_mm)  # rfftfreq
+        pos = np.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)
+        pos /= df
+        idx = pos.astype(np.intp)
+        frac = (pos - idx).astype(dtype)
+        del pos
+        t = table.astype(dtype)
+        step = np.diff(t, append=t[-1:])
+        grid = t[idx]
+        frac *= step[idx]
+        grid += frac
+        del frac, idx
+        grid[np.abs(grid) < tau] = 0
+        rows = np.flatnonzero(np.any(grid != 0, axis=1))
+        cols = np.flatnonzero(np.any(grid != 0, axis=0))
+        if rows.size == 0:
+            grid = np.zeros((0, 0), dtype=dtype)
+        else:
+            grid = np.ascontiguousarray(grid[: rows[-1] + 1, : cols[-1] + 1])
     _cache_put(key, grid)
     return grid
 
 
-def _apply_kernel(spec: np.ndarray, khalf: np.ndarray, out: np.ndarray) -> None:
-    """``out = spec * K`` on the rfft2 grid from the ``fy >= 0`` half of a kernel even in ``fy``.
+def _band_rows(ny: int, ry: int) -> tuple[slice, slice]:
+    """Rows of an rfft2 grid of ``ny`` rows that a kernel half of ``ry`` rows reaches: ``[0, ry)`` and the
+    mirrored ``[s, ny)``; row ``r >= ny // 2 + 1`` has ``|fy|`` of half-row ``ny - r``."""
+    return slice(0, ry), slice(max(ny // 2 + 1, ny - ry + 1), ny)
 
-    Row ``r >= nh`` has ``|fy| = (ny - r) / ny``, i.e. half-row ``ny - r``."""
+
+def _apply_kernel(spec: np.ndarray, khalf: np.ndarray, out: np.ndarray,
+                  written: tuple[int, int] | None = None) -> tuple[int, int]:
+    """``out = spec * K`` on the rfft2 grid, from the ``fy >= 0`` half of a kernel even in ``fy``, cropped to
+    its band (``khalf`` of shape ``(ry, rx)``; zero outside it). ``out`` may be ``spec`` (in place).
+
+    written : (ry, rx), optional
+        The band of an earlier call on the same ``out``, outside which ``out`` is known to be zero; None:
+        ``out`` holds anything (all of it outside the band is zeroed).
+
+    Returns
+    -------
+    (ry, rx), the band now written (for the next call's ``written``).
+    """
     ny = spec.shape[0]
-    nh = khalf.shape[0]
-    np.multiply(spec[:nh], khalf, out=out[:nh])
-    if ny > nh:
-        np.multiply(spec[nh:], khalf[ny - nh:0:-1], out=out[nh:])
+    ry, rx = khalf.shape
+    a, b = _band_rows(ny, ry)
+    if written is None:
+        out[:, rx:] = 0
+        out[a.stop:b.start, :rx] = 0
+    elif written[0] > ry or written[1] > rx:
+        pa, pb = _band_rows(ny, written[0])
+        out[pa, : written[1]] = 0
+        out[pb, : written[1]] = 0
+    np.multiply(spec[a, :rx], khalf, out=out[a, :rx])
+    if b.start < ny:
+        np.multiply(spec[b, :rx], khalf[ny - b.start:0:-1], out=out[b, :rx])
+    return ry, rx
 
 
 def kernel_radius_px(
@@ -657,6 +714,129 @@ def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int) -> tuple[np.nd
     return sub, (plans[0][2], plans[1][2]), (shape[0], shape[1])
 
 
+class _PSFChange:
+    """One map's PSF change into several channels: everything :func:`change_psf` does before the inverse FFTs
+    (noise, signal spectrum, kernel radii, the padded frame's one forward FFT), and :meth:`channel` for each
+    output channel. Internal: lets :mod:`labrig.analysis.translucency` take each channel's result where it
+    lies, without the (C, H, W) copy.
+
+    ``x`` is a finite 2-D map in the working precision ``wdt`` (the caller checked it); ``box`` its
+    processed region (:func:`_bbox`).
+    """
+
+    def __init__(self, x: np.ndarray, sources: Sequence[RadialTransfer | None],
+                 targets: Sequence[RadialTransfer | None], p: float, *, noise: float | None,
+                 box: tuple[int, int, int, int], energy: float, wdt: np.dtype, name: str) -> None:
+        self.x, self.box, self.wdt, self.name, self.p = x, box, wdt, name, p
+        self.sources, self.targets = list(sources), list(targets)
+        nchan = len(sources)
+        self.active = [k for k in range(nchan) if sources[k] != targets[k]]
+        self.spec: np.ndarray | None = None
+        if not self.active:
+            self.info = [ChannelFilter(True, 0.0, None, 0) for _ in range(nchan)]
+            return
+        y0, y1, x0, x1 = box
+        core = x[y0:y1, x0:x1]
+        sample = core[:: max(1, core.shape[0] // 512), :: max(1, core.shape[1] // 512)].astype(np.float64)
+        rms = float(np.sqrt(np.mean(np.square(sample))))
+        spread = float(np.std(sample))
+        # Noise floor: FFT rounding (relative to the rms), plus the wrap-around the padding leaves: at most
+        # (1 - energy) of the kernel's weight reaches a pixel from beyond the padding radius, and the mirror
+        # images there differ from the true surroundings by about the map's spread (a constant map is
+        # reflected exactly).
+        floor = math.hypot(rounding_noise(rms, core.size, wdt), (1.0 - energy) * spread)
+        if noise is None:
+            sigma = estimate_noise(core) if min(core.shape) >= 4 else 0.0
+        else:
+            sigma = float(noise)
+            if not math.isfinite(sigma) or sigma < 0:
+                raise InputError(f"noise must be a finite standard deviation >= 0, got {noise!r}", name="noise")
+        sig_tot = math.hypot(sigma, floor)
+        self.sig_tot = sig_tot
+
+        # Signal spectrum, only where a channel deconvolves. Estimated on the unpadded core.
+        spectrum = None
+        if any(sources[k] is not None for k in self.active):
+            sub = core
+            # A strided map (<= 250 k samples) has the same spectrum shape at pitch stride * p up to its
+            # Nyquist frequency; the maps deconvolved here are source-blurred, so aliasing is negligible.
+            stride = max(1, int(math.ceil(math.sqrt(core.size / 250_000))))
+            if stride > 1:
+                sub = core[::stride, ::stride]
+            spectrum = radial_power_spectrum(sub, p * stride, nbins=40)
+
+        self.signals: list[PowerLaw | None] = []
+        radii: list[int] = []
+        for k in range(nchan):
+            if k not in self.active:
+                self.signals.append(None)
+                radii.append(0)
+                continue
+            sig_model = None
+            src_k = sources[k]
+            if src_k is not None and spectrum is not None:
+                f, pw, cnt = spectrum
+                sig_model = fit_power_law(f, pw, cnt, src_k(f), sig_tot)
+            self.signals.append(sig_model)
+            radii.append(kernel_radius_px(sources[k], targets[k], p, nsr=sig_model, noise=sig_tot, energy=energy,
+                                          max_px=max(x.shape)))
+        self.r = max(radii)
+        self.info = [ChannelFilter(True, sig_tot, None, 0) if k not in self.active
+                     else ChannelFilter(False, sig_tot, self.signals[k], self.r) for k in range(nchan)]
+
+        padded, self.offset, self.shape = _frame(x, box, self.r)
+        self.spec = sfft.rfft2(padded, workers=FFT_WORKERS)
+        del padded
+        self.df = 1.0 / (32.0 * max(self.shape) * p)  # table spacing: 1/32 of the grid's
+        self.f_max = math.hypot(0.5 / p, 0.5 / p)
+        self._buf: np.ndarray | None = None
+        self._written: tuple[int, int] | None = None
+        self._left = len(self.active)
+
+    def kernel(self, k: int) -> np.ndarray:
+        """Channel ``k``'s kernel grid (see :func:`_kernel_grid`), from the cache or designed now."""
+        gkey = ("grid", self.sources[k], self.targets[k], self.signals[k], _sig(self.sig_tot), self.df,
+                self.shape, self.wdt.str)
+        kgrid = _cache_get(gkey)
+        if kgrid is None:
+            tab = _table(self.sources[k], self.targets[k], self.signals[k], self.sig_tot, self.df, self.f_max)
+            kgrid = _kernel_grid(tab, self.shape, self.p, self.df, gkey, self.wdt)
+        return kgrid  # type: ignore[return-value]
+
+    def channel(self, k: int) -> np.ndarray:
+        """Channel ``k`` on the box: a (y1 - y0, x1 - x0) view of its inverse FFT, or ``x`` itself (the whole
+        map) for a skipped channel. Each active channel may be asked for once; the spectrum is released after
+        the last."""
+        if k not in self.active:
+            return self.x
+        if self.spec is None:
+            raise RuntimeError("channel() called again after the last active channel")
+        kgrid = self.kernel(k)
+        self._left -= 1
+        if self._left == 0:
+            # The last channel multiplies the spectrum in place (no second spectrum-sized buffer) and lets the
+            # inverse FFT work in it.
+            buf, self.spec, self._buf = self.spec, None, None
+            _apply_kernel(buf, kgrid, buf)
+            full = sfft.irfft2(buf, s=self.shape, workers=FFT_WORKERS, overwrite_x=True)
+        else:
+            if self._buf is None:
+                self._buf = np.zeros(self.spec.shape, self.spec.dtype)  # calloc: pages outside the kernels' band are never touched
+                self._written = (0, 0)
+            buf = self._buf
+            self._written = _apply_kernel(self.spec, kgrid, buf, self._written)
+            full = sfft.irfft2(buf, s=self.shape, workers=FFT_WORKERS)  # buf kept: zero outside the band
+        del buf
+        y0, y1, x0, x1 = self.box
+        oy, ox = self.offset
+        res = full[oy:oy + (y1 - y0), ox:ox + (x1 - x0)]
+        if not _all_finite(res):
+            raise InputError(f"channel {k} produced non-finite values; the map's range exceeds {self.wdt}",
+                             name=self.name)
+        return res
+
+
+
 def change_psf(
     image: np.ndarray,
     sources: Sequence[RadialTransfer | None],
@@ -712,91 +892,21 @@ def change_psf(
     if wdt not in (np.dtype(np.float32), np.dtype(np.float64)):
         raise InputError(f"working precision must be float32 or float64, got {wdt}", name="dtype")
     x = x.astype(wdt, copy=False)
-    nchan = len(sources)
-    out = np.empty((nchan,) + x.shape, dtype=wdt)
-    active = [k for k in range(nchan) if sources[k] != targets[k]]
-    for k in range(nchan):
-        if k not in active:
+    filtering = any(s != t for s, t in zip(sources, targets, strict=True))
+    box = _bbox(mask, x.shape) if filtering else (0, x.shape[0], 0, x.shape[1])
+    job = _PSFChange(x, sources, targets, p, noise=noise, box=box, energy=energy, wdt=wdt, name=name)
+    y0, y1, x0, x1 = job.box
+    out = np.empty((len(sources),) + x.shape, dtype=wdt)
+    for k in range(len(sources)):
+        res = job.channel(k)
+        if res is x:
             out[k] = x
-    if not active:
-        return out, [ChannelFilter(True, 0.0, None, 0) for _ in range(nchan)]
-
-    box = _bbox(mask, x.shape)
-    y0, y1, x0, x1 = box
-    core = x[y0:y1, x0:x1]
-    sample = core[:: max(1, core.shape[0] // 512), :: max(1, core.shape[1] // 512)].astype(np.float64)
-    rms = float(np.sqrt(np.mean(np.square(sample))))
-    spread = float(np.std(sample))
-    # Noise floor: FFT rounding (relative to the rms), plus the wrap-around the padding leaves: at most
-    # (1 - energy) of the kernel's weight reaches a pixel from beyond the padding radius, and the mirror images
-    # there differ from the true surroundings by about the map's spread (a constant map is reflected exactly).
-    floor = math.hypot(rounding_noise(rms, core.size, wdt), (1.0 - energy) * spread)
-    if noise is None:
-        sigma = estimate_noise(core) if min(core.shape) >= 4 else 0.0
-    else:
-        sigma = float(noise)
-        if not math.isfinite(sigma) or sigma < 0:
-            raise InputError(f"noise must be a finite standard deviation >= 0, got {noise!r}", name="noise")
-    sig_tot = math.hypot(sigma, floor)
-
-    # Signal spectrum, only where a channel deconvolves. Estimated on the unpadded core.
-    need_signal = any(sources[k] is not None for k in active)
-    spectrum = None
-    if need_signal:
-        sub = core
-        # A strided map (<= 250 k samples) has the same spectrum shape at pitch stride * p up to its Nyquist
-        # frequency; the maps deconvolved here are source-blurred, so aliasing is negligible.
-        stride = max(1, int(math.ceil(math.sqrt(core.size / 250_000))))
-        if stride > 1:
-            sub = core[::stride, ::stride]
-        spectrum = (radial_power_spectrum(sub, p * stride, nbins=40), stride)
-
-    signals: list[PowerLaw | None] = []
-    radii: list[int] = []
-    for k in range(nchan):
-        if k not in active:
-            signals.append(None)
-            radii.append(0)
             continue
-        sig_model = None
-        src_k = sources[k]
-        if src_k is not None and spectrum is not None:
-            (f, pw, cnt), _ = spectrum
-            sig_model = fit_power_law(f, pw, cnt, src_k(f), sig_tot)
-        signals.append(sig_model)
-        radii.append(kernel_radius_px(sources[k], targets[k], p, nsr=sig_model, noise=sig_tot, energy=energy,
-                                      max_px=max(x.shape)))
-    r = max(radii)
-
-    padded, (oy, ox), shape = _frame(x, box, r)
-    spec = sfft.rfft2(padded, workers=FFT_WORKERS)
-    del padded
-    df = 1.0 / (32.0 * max(shape) * p)  # table spacing: 1/32 of the grid's
-    f_max = math.hypot(0.5 / p, 0.5 / p)
-    idx: tuple[np.ndarray, np.ndarray] | None = None  # built only if some kernel grid is not cached
-    buf = np.empty_like(spec)
-    info: list[ChannelFilter] = []
-    for k in range(nchan):
-        if k not in active:
-            info.append(ChannelFilter(True, sig_tot, None, 0))
-            continue
-        gkey = ("grid", sources[k], targets[k], signals[k], _sig(sig_tot), df, shape, wdt.str)
-        kgrid = _cache_get(gkey)
-        if kgrid is None:
-            if idx is None:
-                idx = _grid_index(shape, p, df)
-            tab = _table(sources[k], targets[k], signals[k], sig_tot, df, f_max)
-            kgrid = _kernel_grid(tab, idx, gkey, wdt)
-        _apply_kernel(spec, kgrid, buf)
-        full = sfft.irfft2(buf, s=shape, workers=FFT_WORKERS, overwrite_x=True)
-        res = full[oy:oy + (y1 - y0), ox:ox + (x1 - x0)]
-        if not _all_finite(res):
-            raise InputError(f"channel {k} produced non-finite values; the map's range exceeds {wdt}", name=name)
         if (y1 - y0, x1 - x0) != x.shape:
             out[k] = x
         out[k, y0:y1, x0:x1] = res
-        info.append(ChannelFilter(False, sig_tot, signals[k], r))
-    return out, info
+        del res
+    return out, job.info
 
 
 def deconvolve(

@@ -35,7 +35,15 @@ from typing import Any, Protocol
 import numpy as np
 from scipy import optimize
 
-from labrig.analysis.deconvolution import ChannelFilter, RadialTransfer, _all_finite, change_psf, gaussian_transfer
+from labrig.analysis.deconvolution import (
+    ChannelFilter,
+    RadialTransfer,
+    _all_finite,
+    _bbox,
+    _PSFChange,
+    change_psf,
+    gaussian_transfer,
+)
 from labrig.errors import InputError
 
 __all__ = [
@@ -515,6 +523,16 @@ def _count_any(img: np.ndarray, level: np.ndarray, op, mask: np.ndarray | None) 
     return int(np.count_nonzero(hit))
 
 
+def _count_planes(planes: np.ndarray, level: np.ndarray, op, mask: np.ndarray | None) -> int:
+    """:func:`_count_any` on planes (3, H, W): contiguous compares; ``level`` compared in float64."""
+    hit = op(planes[0], np.float64(level[0]))
+    for k in (1, 2):
+        hit |= op(planes[k], np.float64(level[k]))
+    if mask is not None:
+        hit &= mask
+    return int(np.count_nonzero(hit))
+
+
 def _context(c: np.ndarray, region: np.ndarray) -> np.ndarray:
     if region.all():
         return c
@@ -610,15 +628,16 @@ def change_translucency(
         if bad.any():
             raise InputError(f"{int(bad.sum())} pixel(s) are NaN or Inf; fill or mask them", name="specular")
     region = m if m is not None else np.ones(hw, dtype=bool)
-    report["n_above_white"] = _count_any(work, w, np.greater, m)
     edits = edits or Edits()
     filters: dict[str, list[ChannelFilter]] = {}
     components: dict[str, np.ndarray] = {}
     jnd = None
 
+    planes: np.ndarray | None = None  # the result as planes (3, H, W) where the method made it so
     if separation is None:
         if not edits.is_zero():
             raise InputError("component edits need a pigment separation; pass separation=...", name="edits")
+        report["n_above_white"] = _count_any(work, w, np.greater, m)
         out = np.empty(hw + (3,), dtype=wdt)
         filters["diffuse"] = []
         for k in range(3):
@@ -635,73 +654,120 @@ def change_translucency(
         c_s = _map(separation.shading, hw, "separation.shading", wdt)
         c_m = _map(separation.melanin, hw, "separation.melanin", wdt)
         for name, cm in (("melanin", c_m), ("hemoglobin", c_h), ("shading", c_s)):
-            if not np.all(np.isfinite(cm if m is None else cm[region])):
+            if not (_all_finite(cm) if m is None else np.all(np.isfinite(cm[region]))):
                 raise InputError("NaN or Inf inside the processed region", name=f"separation.{name}")
-        d, _ = _density(work, w, wdt)
-        report["n_floored"] = _count_any(work, w / 131070.0, np.less, m)
-        # Centre the exponents (the PSF change is linear, so a constant factor commutes with it) and bound them.
+        for name, cm, scale in (("hemoglobin", c_h, float(np.max(np.abs(B[:, 1])))), ("shading", c_s, 1.0)):
+            inside = cm if m is None else cm[region]
+            rng_ = (float(np.max(inside)) - float(np.min(inside))) * scale
+            if rng_ > _MAX_EXPONENT_RANGE:
+                raise InputError(f"the map spans {rng_:.3g} density units (limit {_MAX_EXPONENT_RANGE:g}): the "
+                                 "separation is unusable (nearly parallel basis vectors?)", name=f"separation.{name}")
+        box = _bbox(m, hw)
+        y0, y1, x0, x1 = box
+        bsl = (slice(y0, y1), slice(x0, x1))
+        full_box = (y1 - y0, x1 - x0) == hw
+        # The result, planar (3, H, W): first max(diffuse, floor), the diffuse values the density was taken of.
+        # With the density d = -ln(max(diffuse, floor) / white) the untouched melanin-and-bias factor is
+        #   white exp(-(d - b_H c_H - c_S)) = max(diffuse, floor) / (h s),   h = exp(-b_H c_H), s = exp(-c_S),
+        # so the result is max(diffuse, floor) * T[h] / h * T[s] / s: no logarithm and no exponential of it.
+        dplan = np.empty((3,) + hw, dtype=wdt)
+        floor = w / 131070.0
+        any_low = any_high = False
+        for k in range(3):
+            np.copyto(dplan[k], work[..., k], casting="same_kind")
+            # one min and max per plane; the per-pixel counts (an OR over channels) only where they are not 0
+            any_low |= float(np.min(dplan[k])) < floor[k]
+            any_high |= float(np.max(dplan[k])) > w[k]
+        if any_high:
+            report["n_above_white"] = _count_planes(dplan, w, np.greater, m)
+        if any_low:
+            report["n_floored"] = _count_planes(dplan, floor, np.less, m)
+            for k in range(3):
+                np.maximum(dplan[k], wdt.type(floor[k]), out=dplan[k])
+        # Centre the exponents (the PSF change is linear, so a constant factor commutes with it).
         ch_mean = float(np.mean(c_h if m is None else c_h[region], dtype=np.float64))
         cs_mean = float(np.mean(c_s if m is None else c_s[region], dtype=np.float64))
         # Outside the mask the maps are context only: clipped to the region's range, non-finite -> the mean.
         ch_c = (c_h if m is None else _context(c_h, region)) - wdt.type(ch_mean)
-        cs_c = (c_s if m is None else _context(c_s, region)) - wdt.type(cs_mean)
-        for name, cm, scale in (("hemoglobin", ch_c, float(np.max(np.abs(B[:, 1])))), ("shading", cs_c, 1.0)):
-            rng_ = float(np.ptp(cm if m is None else cm[region])) * scale
-            if rng_ > _MAX_EXPONENT_RANGE:
-                raise InputError(f"the map spans {rng_:.3g} density units (limit {_MAX_EXPONENT_RANGE:g}): the "
-                                 "separation is unusable (nearly parallel basis vectors?)", name=f"separation.{name}")
+        cs_ctx = c_s if m is None else _context(c_s, region)
         sig_d = None if noise is None else float(noise)
         inv = np.linalg.inv(B)
+        lin = np.empty(hw, dtype=wdt)  # the linear map being filtered (shading, then each hemoglobin channel)
+
+        def mean_in(a: np.ndarray) -> float:
+            return float(np.mean(a if m is None else a[region]))
+
         # Shading: one linear map, one forward FFT, three channel kernels.
-        s_lin = np.negative(cs_c)
-        np.exp(s_lin, out=s_lin)
-        sig_s = None if sig_d is None else sig_d * float(np.linalg.norm(inv[2])) * float(np.mean(s_lin[region]))
-        s_out, filters["shading"] = change_psf(s_lin, src, tgt, pixel_mm, noise=sig_s, mask=m, energy=energy,
-                                               dtype=wdt, name="shading")
-        del s_lin
-        filters["hemoglobin"] = []
-        h_all = []
+        np.subtract(wdt.type(cs_mean), cs_ctx, out=lin)
+        np.exp(lin, out=lin)
+        sig_s = None if sig_d is None else sig_d * float(np.linalg.norm(inv[2])) * mean_in(lin)
+        job = _PSFChange(lin, src, tgt, float(pixel_mm), noise=sig_s, box=box, energy=energy, wdt=wdt,
+                         name="shading")
+        filters["shading"] = job.info
+        s_out = np.empty((3,) + hw, dtype=wdt)  # the shading component T[s] exp(-mean c_S)
+        s_scale = wdt.type(math.exp(-cs_mean))
         for k in range(3):
-            h_lin = np.multiply(ch_c, wdt.type(-B[k, 1]))
-            np.exp(h_lin, out=h_lin)
-            sig_h = None if sig_d is None else (sig_d * float(np.linalg.norm(inv[1])) * abs(B[k, 1])
-                                                * float(np.mean(h_lin[region])))
-            h_out, info = change_psf(h_lin, [src[k]], [tgt[k]], pixel_mm, noise=sig_h, mask=m, energy=energy,
-                                     dtype=wdt, name=f"hemoglobin[{_CHANNELS[k]}]")
-            del h_lin
-            filters["hemoglobin"] += info
-            h_all.append(h_out[0])
-            # exp(-(d - b_H c_H - c_S)) is melanin + bias, untouched; with the centred maps the centring
-            # constants cancel: exp(-(d - b_H ch_c - cs_c)) * T[h] * T[s] = diffuse when T is the identity.
-            # Computed in place in the planar density buffer d[k] (no channel-interleaved writes).
-            rest = d[k]
-            rest -= ch_c * wdt.type(B[k, 1])
-            rest -= cs_c
-            np.negative(rest, out=rest)
-            np.exp(rest, out=rest)
-            rest *= wdt.type(w[k])
-            rest *= h_out[0]
-            rest *= s_out[k]
-        out = np.moveaxis(d, 0, -1)  # (H, W, 3) view of the planar result
-        del d
+            if k in job.active:
+                np.divide(dplan[k][bsl], lin[bsl], out=dplan[k][bsl])
+        for k in range(3):
+            res = job.channel(k)
+            if k in job.active:
+                dplan[k][bsl] *= res
+                if not full_box:
+                    np.multiply(lin, s_scale, out=s_out[k])
+                np.multiply(res, s_scale, out=s_out[k][bsl])
+            else:
+                np.multiply(lin, s_scale, out=s_out[k])
+            del res
+        del job
+        filters["hemoglobin"] = []
+        h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
+        for k in range(3):
+            np.multiply(ch_c, wdt.type(-B[k, 1]), out=lin)
+            np.exp(lin, out=lin)
+            sig_h = None if sig_d is None else (sig_d * float(np.linalg.norm(inv[1])) * abs(B[k, 1]) * mean_in(lin))
+            job = _PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm), noise=sig_h, box=box, energy=energy,
+                             wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]")
+            filters["hemoglobin"] += job.info
+            h_scale = wdt.type(math.exp(-B[k, 1] * ch_mean))
+            if job.active:
+                np.divide(dplan[k][bsl], lin[bsl], out=dplan[k][bsl])
+                res = job.channel(0)
+                dplan[k][bsl] *= res
+                if not full_box:
+                    np.multiply(lin, h_scale, out=h_out[k])
+                np.multiply(res, h_scale, out=h_out[k][bsl])
+                del res
+            else:
+                np.multiply(lin, h_scale, out=h_out[k])
+            del job
+        del lin, ch_c
         if not edits.is_zero():
             ref = (np.asarray(reference_rgb, dtype=np.float64) if reference_rgb is not None
                    else np.mean(work[region] / w, axis=0))
             jnd = JND.for_colour(B, np.clip(ref, 1e-6, None))
             dm, dh, ds = (jnd.density(c, getattr(edits, c)) for c in ("melanin", "hemoglobin", "shading"))
             shift = dm * B[:, 0] + dh * B[:, 1] + ds * B[:, 2]
-            out *= np.exp(-shift).astype(wdt)
+            for k in range(3):
+                dplan[k] *= wdt.type(math.exp(-shift[k]))
             c_m = c_m + dm
-        components = {"melanin": c_m, "hemoglobin": np.stack(h_all, axis=-1) * np.exp(-B[:, 1] * ch_mean),
-                      "shading": np.moveaxis(s_out, 0, -1) * math.exp(-cs_mean)}
+        components = {"melanin": c_m, "hemoglobin": np.moveaxis(h_out, 0, -1),
+                      "shading": np.moveaxis(s_out, 0, -1)}
         method = "components"
+        planes = dplan
 
+    if planes is not None:
+        out = np.moveaxis(planes, 0, -1)  # (H, W, 3) view of the planar result
+        finite = _all_finite(planes) if m is None else all(bool(np.all(np.isfinite(p[region]))) for p in planes)
+        report["n_negative"] = _count_planes(planes, np.zeros(3), np.less, m)
+    else:
+        finite = _all_finite(out) if m is None else bool(np.all(np.isfinite(out[region])))
+        report["n_negative"] = _count_any(out, np.zeros(3), np.less, m)
     if m is not None:
         out = np.where(m[..., None], out, dif.astype(wdt, copy=False))
-    if not (_all_finite(out) if m is None else np.all(np.isfinite(out[region]))):
+    if not finite:
         raise InputError("the result is not finite: the PSF change amplified the data past the working precision; "
                          "use dtype=float64 or a less extreme target", name="target")
-    report["n_negative"] = _count_any(out, np.zeros(3), np.less, m)
     image = out if spec_arr is None else out + spec_arr.astype(wdt, copy=False)
     return TranslucencyResult(image=image, diffuse=out, components=components, method=method, filters=filters,
                               jnd=jnd, report=report)

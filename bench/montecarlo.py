@@ -10,13 +10,14 @@ The C reference (bench/mcml_ref/mcml_ref.c) stands in for the classic single-thr
 of the MCML algorithm for one layer written from the paper and the MCML manual (not a copy of mcml.c), compiled
 here at run time with the system C compiler at -O2 (no -march, no -ffast-math); it uses xoshiro256+, the
 generator labrig uses, where mcml.c uses ran3; it scores no A(r, z) grid, so it does less work per photon
-than mcml.c. (labrig's numba kernel is compiled by LLVM for this machine's CPU, FMA included; the C
-reference for the compiler's generic target, as mcml.c is usually built.) Its Rd and Tt are checked against labrig's (within 3 combined standard errors) and against
-the reference values, so the throughput comparison is between two programs that compute the same thing.
-Without a C compiler the script says "C reference skipped: no compiler" and goes on.
+than mcml.c. labrig's numba kernel is compiled by LLVM for this machine's CPU (FMA included), the C
+reference for the compiler's generic target, as mcml.c is usually built. The C reference's Rd and Tt are
+checked against labrig's (within 3 combined standard errors) and against the reference values, so the
+throughput comparison is between two programs that compute the same thing. Without a C compiler the
+script says "C reference skipped: no compiler" and goes on.
 
-    python bench/montecarlo.py            # about 4-6 minutes on 2 cores
-    python bench/montecarlo.py --quick    # about a minute
+    python bench/montecarlo.py            # about 2 minutes on 2 idle cores
+    python bench/montecarlo.py --quick    # about 15 seconds
 """
 
 from __future__ import annotations

@@ -35,10 +35,10 @@ _SM_M2 = np.uint64(0x94D049BB133111EB)
 _TWO_M53 = 1.0 / 9007199254740992.0  # 2^-53
 
 # Compiler flags of the layered loop and the pieces it shares. error_model="numpy": no Python
-# ZeroDivisionError checks on float division (a division by zero would give inf/nan as in C; every divisor
-# there is nonzero for validated layers); the phantom loops keep numba's default checks. fastmath: fused multiply-add,
-# reciprocal instead of division, sign of zero ignored -- rounding-level changes only; "nnan"/"ninf" are
-# left out on purpose, because a semi-infinite layer's bottom boundary is math.inf.
+# ZeroDivisionError checks on float division (a division by zero would give inf/nan as in C; every
+# divisor there is nonzero for validated layers); the phantom loops keep numba's default checks.
+# fastmath: fused multiply-add, reciprocal instead of division, sign of zero ignored -- rounding-level
+# changes only; "nnan"/"ninf" are left out on purpose: a semi-infinite layer's bottom boundary is math.inf.
 _FAST = {"contract", "arcp", "nsz"}
 
 # Record layout of one escaping photon: x, y, z (mm), ux, uy, uz (direction after refraction), weight, side.

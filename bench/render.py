@@ -5,12 +5,18 @@ Run: ``python bench/render.py`` (``--size 1024x768`` for a quicker run, ``--repe
 Each row times one step of the renderer and, where a shortcut is taken, the simple baseline it replaces,
 measured in the same run, with the error of the shortcut against that baseline:
 
-* cold frame (empty cache) vs cached frame of the same sample;
+* cold frame (a new World: empty cache; best of ``--repeat`` new worlds) vs the plain float64 evaluation of
+  the same frame (``render.reference_scene``: normals over the whole frame, transfer on the whole DCT grid,
+  full transforms, specular lobe everywhere; then the same sensor step). Error: largest deviation of the
+  photon rate from the reference, relative to the reference's local mean (15 x 15 pixels);
+* first frame after a sample change (the world has rendered another sample: its geometry, sensor and, for
+  phantoms, the shading spectrum are cached) and cached frame, both vs the cold frame;
 * PP/PS pair from the cache;
 * PSF spot frame (lamp off, one laser line), windowed spot vs the spot evaluated over the whole frame
   (error: largest per-pixel difference in electrons, in units of the read noise);
-* subsurface blur: symmetric DCT convolution vs padded FFT convolution with the model's pixel kernel
-  (scipy.signal.fftconvolve, symmetric padding by the kernel radius), error relative to the mean;
+* subsurface blur: the renderer's band-limited DCT (frequencies where |H| > ``render.TRANSFER_FLOOR``) vs the
+  full DCT, and the full DCT convolution vs padded FFT convolution with the model's pixel kernel
+  (scipy.signal.fftconvolve, symmetric padding by the kernel radius), errors relative to the mean;
 * shot noise: hybrid Poisson/normal draw vs exact Poisson for every pixel (error: relative difference of
   the measured variance / mean of a flat field, which is 1 for both).
 """
@@ -25,6 +31,7 @@ import time
 
 import numpy as np
 import scipy.signal
+from scipy.ndimage import uniform_filter
 
 from labrig.analysis.psf_models import get_model
 from labrig.sim import render
@@ -65,16 +72,41 @@ def main() -> None:
     cfg = WorldConfig(sensor=SensorConfig(width=width, height=height), optics=OpticsConfig(pixel_mm=0.015))
     rows: list[tuple[str, float, str, float | None, str]] = []
 
-    # -- cold vs cached ------------------------------------------------------------------------------------
+    # -- cold vs reference, sample change, cached -----------------------------------------------------------
     warm = World(cfg)  # first frame of the process: imports, FFT plans, model set-up
     warm.set_sample("white")
     t_first, _ = timed(lambda: render_frame(warm, 0.01, 1.0))
     rows.append(("first frame in the process (white)", t_first, "", None, "one-time set-up"))
-    for sid in ("phantom_0.5", "skin"):
-        w = World(cfg)
-        w.set_sample(sid)
-        w.set_rotator("analyzer", OFFSET)
-        t_cold, (f_cold, _) = timed(lambda w=w: render_frame(w, 0.01, 1.0, frame_index=0))
+    for sid, before in (("phantom_0.5", "phantom_0.2"), ("skin", "phantom_0.5")):
+        def cold_world(sid: str = sid) -> World:
+            cw = World(cfg)
+            cw.set_sample(sid)
+            cw.set_rotator("analyzer", OFFSET)
+            return cw
+
+        worlds = [cold_world() for _ in range(args.repeat)]
+        t_cold, (f_cold, _) = timed(lambda worlds=worlds: render_frame(worlds.pop(), 0.01, 1.0, frame_index=0),
+                                    args.repeat)
+        w = cold_world()
+        rate, info = render.photon_rate(w, 0.01, 1.0)
+
+        def reference_frame(sid: str = sid, info: dict = info) -> tuple[np.ndarray, np.ndarray]:
+            rw = cold_world()
+            d, s = render.reference_scene(rw, sid)
+            ref = d / 2 + (s * info["analyzer_transmission"] if info["specular"] else 0.0)
+            return ref, Scene.sensor(rw).expose(ref.astype(np.float32), 0.01, 1.0, rng=render.frame_rng(0, 0))
+
+        t_ref, (ref, _) = timed(reference_frame)
+        dev = float(np.max(np.abs(rate - ref) / uniform_filter(ref, 15, mode="nearest")))
+        rows.append((f"{sid} frame, cold (empty cache)", t_cold, "plain float64 evaluation", t_ref,
+                     f"max dev {dev:.1e} of local mean"))
+        sw = World(cfg)
+        sw.set_sample(before)
+        render_frame(sw, 0.01, 1.0)
+        sw.set_sample(sid)
+        sw.set_rotator("analyzer", OFFSET)
+        t_change, _ = timed(lambda sw=sw: render_frame(sw, 0.01, 1.0, frame_index=0))
+        rows.append((f"{sid} frame, first after {before}", t_change, "cold (empty cache)", t_cold, ""))
         t_hot, (f_hot, _) = timed(lambda w=w: render_frame(w, 0.01, 1.0, frame_index=0), args.repeat)
         same = "bit-identical" if np.array_equal(f_cold, f_hot) else "DIFFERENT"
         rows.append((f"{sid} frame, cached", t_hot, "cold (empty cache)", t_cold, same))
@@ -120,14 +152,26 @@ def main() -> None:
         rows.append((f"  spot photon rate {power} mW, windowed", t_win, "whole frame", t_full,
                      f"max diff {err_e:.1e} read-noise sigma"))
 
-    # -- subsurface blur: DCT vs padded FFT with the pixel kernel --------------------------------------------
+    # -- subsurface blur: band-limited DCT vs full DCT vs padded FFT -----------------------------------------
     sample = cfg.sample("phantom_0.5")
     model = get_model("dipole", n=sample.n)
     th = sample.theta()[1]
     p = cfg.optics.pixel_mm
-    img = render._geometry(World(cfg), sample).cos_i
+    bw = World(cfg)
+    img = render._geometry(bw, sample).cos_i
     hd = dct_transfer(model, th, img.shape, p)
     t_dct, out_dct = timed(lambda: blur(img, hd), args.repeat)
+    hb = render._sample_transfer(bw, sample)[1]
+
+    def band_limited() -> np.ndarray:
+        spec = render._dct_lowpass(img, hb.shape)
+        spec *= hb
+        return render._idct_lowpass(spec, img.shape)
+
+    t_bl, out_bl = timed(band_limited, args.repeat)
+    err = float(np.max(np.abs(out_bl - out_dct)) / img.mean())
+    rows.append((f"subsurface blur, band-limited DCT ({hb.shape[0]} x {hb.shape[1]})", t_bl, "full DCT",
+                 t_dct, f"max diff {err:.1e} of mean"))
     kern = model.kernel(p, th, energy=0.999)
     half = kern.shape[0] // 2
 
@@ -137,7 +181,7 @@ def main() -> None:
 
     t_fft, out_fft = timed(padded, args.repeat)
     err = float(np.max(np.abs(out_dct - out_fft)) / img.mean())
-    rows.append((f"subsurface blur (DCT), kernel {kern.shape[0]} px", t_dct,
+    rows.append((f"subsurface blur (full DCT), kernel {kern.shape[0]} px", t_dct,
                  "padded FFT with pixel kernel", t_fft, f"max diff {err:.1e} of mean"))
 
     # -- shot noise: hybrid vs exact Poisson ----------------------------------------------------------------

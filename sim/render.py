@@ -27,7 +27,13 @@ Forward model (per colour band c, sample-plane position x; units in :mod:`labrig
 
 Only what a frame needs is computed: the specular term is skipped where even its largest possible value
 times the analyzer's transmission is below ``render.skip_floor_sigma`` of the noise floor; the laser spot
-is evaluated only inside the radius where it exceeds that floor. Irradiance, PSF transfers, diffuse and
+is evaluated only inside the radius where it exceeds that floor. The blur keeps only the DCT frequencies
+where the sample's transfer exceeds ``TRANSFER_FLOOR`` (1e-10 of H(0); the dipole's H falls like
+exp(-2 pi f z_r), so this is a small block of the grid), normals are computed only where the surface
+tilts (flat phantoms: the window around the cuts), and the specular lobe is evaluated in float32.
+:func:`reference_scene` is the plain float64 evaluation without these shortcuts; the photon rates agree
+with it to ~1e-5 of the local mean (tests/sim_world/test_render_fast.py, bench/render.py). Irradiance,
+shading and its spectrum (shared by samples with one surface and index), PSF transfers, diffuse and
 specular images and laser-profile tables are cached in ``world.cache`` keyed by the configuration parts
 they depend on.
 
@@ -70,6 +76,7 @@ __all__ = [
     "dct_transfer",
     "ground_truth",
     "GroundTruth",
+    "reference_scene",
 ]
 
 _WORKERS = 2  # FFT threads (the machine this runs on is small)
@@ -92,10 +99,23 @@ def fresnel_rp(cos_i: np.ndarray | float, n: float) -> np.ndarray:
     """
     a = np.asarray(cos_i)
     c = np.clip(a if a.dtype == np.float32 else a.astype(np.float64), 0.0, 1.0)  # float32 stays float32
-    sin_t2 = (1.0 - c * c) / (n * n)
-    cos_t = np.sqrt(1.0 - sin_t2)
-    rp = (n * c - cos_t) / (n * c + cos_t)
-    return rp * rp
+    if c.ndim == 0:
+        sin_t2 = (1.0 - c * c) / (n * n)
+        cos_t = np.sqrt(1.0 - sin_t2)
+        rp = (n * c - cos_t) / (n * c + cos_t)
+        return rp * rp
+    # the same operations in place (frames: four arrays instead of eleven)
+    cos_t = np.multiply(c, c)
+    np.subtract(1.0, cos_t, out=cos_t)
+    cos_t /= n * n  # sin^2 theta_t
+    np.subtract(1.0, cos_t, out=cos_t)
+    np.sqrt(cos_t, out=cos_t)
+    c *= n
+    den = c + cos_t
+    c -= cos_t
+    c /= den
+    c *= c
+    return c
 
 
 def beckmann(cos_h: np.ndarray, m: float) -> np.ndarray:
@@ -135,8 +155,15 @@ def _normalize(v: tuple[float, float, float]) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------
 @dataclass
 class _Geometry:
+    """Surface geometry of a sample under the lamp.
+
+    The normals are held over ``window`` only: outside it the surface is flat (normal +z) and lit, so
+    ``cos_i`` is the lamp's l_z there. A curved surface (dome, undulation) has the whole frame as window.
+    """
+
     cos_i: np.ndarray  # (H, W) float32, n . l clipped at 0, times the lit mask
-    nx: np.ndarray  # (H, W) float32, surface normal components
+    window: tuple[slice, slice]  # rows, columns of the frame that the normals below cover
+    nx: np.ndarray  # window-sized float32, surface normal components
     ny: np.ndarray
     nz: np.ndarray
     nz_min: float  # smallest n . v among lit pixels (bounds the specular term)
@@ -196,38 +223,114 @@ def _shadow_lit(cuts: np.ndarray, light_dir: np.ndarray, pixel_mm: float) -> np.
     ux, uy = lx / horiz, ly / horiz
     pad = n_steps + 1
     padded = np.pad(cuts, pad)
+    w_pad = padded.shape[1]
+    flat_padded = padded.ravel()
+    # deepest points first: after step k only the points with h(x) + s_k / tan(theta) < 0 can still be
+    # shadowed (the ray is above the relief, which is <= 0, for the others), a prefix of this order
     here = cuts[ii, jj]
+    order = np.argsort(here)
+    ii, jj, here = ii[order], jj[order], here[order]
+    at = (ii + pad) * w_pad + (jj + pad)
     ok = np.ones(ii.size, dtype=bool)
-    pi, pj = ii + pad, jj + pad
     for k in range(1, n_steps + 1):
         dj = int(round(k * ux))
         di = int(round(k * uy))
         if dj == 0 and di == 0:
             continue
-        s_mm = math.hypot(dj, di) * pixel_mm
-        ok &= padded[pi + di, pj + dj] <= here + np.float32(s_mm * rise_per_mm)
+        rise = np.float32(math.hypot(dj, di) * pixel_mm * rise_per_mm)
+        m = int(np.searchsorted(here, -rise, side="left"))  # here < -rise <=> here + rise < 0
+        if m == 0:
+            break  # the ray only climbs from here on
+        ok[:m] &= np.take(flat_padded, at[:m] + (di * w_pad + dj)) <= here[:m] + rise
     lit[ii, jj] = ok
     return lit
 
 
-def _geometry(world: World, sample: SampleConfig) -> _Geometry:
+def _relief_window(cuts: np.ndarray) -> tuple[slice, slice]:
+    """Rows and columns holding every nonzero pixel of ``cuts`` with a margin of 2 pixels (clipped to the
+    frame): outside them the surface is flat, and so are the one-sided differences np.gradient takes at
+    the window's edges (they see only zeros there, as the central differences of the whole frame do)."""
+    h, w = cuts.shape
+    nonzero = cuts != 0
+    rows = np.flatnonzero(nonzero.any(axis=1))
+    if rows.size == 0:
+        return slice(0, 0), slice(0, 0)
+    cols = np.flatnonzero(nonzero.any(axis=0))
+    return (slice(max(int(rows[0]) - 2, 0), min(int(rows[-1]) + 3, h)),
+            slice(max(int(cols[0]) - 2, 0), min(int(cols[-1]) + 3, w)))
+
+
+def _geometry_key(world: World, sample: SampleConfig) -> tuple[Any, ...]:
     cfg = world.config
-    key = ("geometry", sample.surface, cfg.light.direction(), cfg.optics.pixel_mm, cfg.sensor.shape)
+    return ("geometry", sample.surface, cfg.light.direction(), cfg.optics.pixel_mm, cfg.sensor.shape)
+
+
+def _geometry(world: World, sample: SampleConfig) -> _Geometry:
+    """Normals, lamp incidence and shadows of the sample's surface (shared by samples with one surface)."""
+    cfg = world.config
 
     def make() -> _Geometry:
         p = cfg.optics.pixel_mm
-        base, cuts = height_map(sample.surface, cfg.sensor.shape, p)
-        gy, gx = np.gradient(base + cuts, np.float32(p))
-        nz = 1.0 / np.sqrt(gx * gx + gy * gy + np.float32(1.0))
-        nx, ny = -gx * nz, -gy * nz
+        shape = cfg.sensor.shape
+        surf = sample.surface
+        base, cuts = height_map(surf, shape, p)
         lv = _normalize(cfg.light.direction()).astype(np.float32)
-        cos_i = np.clip(nx * lv[0] + ny * lv[1] + nz * lv[2], 0.0, None)
-        cos_i *= _shadow_lit(cuts, lv, p)
-        nz_lit = nz[cos_i > 0]
-        return _Geometry(cos_i.astype(np.float32), nx.astype(np.float32), ny.astype(np.float32),
-                         nz.astype(np.float32), float(nz_lit.min()) if nz_lit.size else 1.0)
+        cut_win = _relief_window(cuts)
+        if surf.dome_mm[2] > 0 or surf.undulation_mm > 0:  # curved base: normals everywhere
+            win: tuple[slice, slice] = (slice(0, shape[0]), slice(0, shape[1]))
+            height = base + cuts
+        else:  # flat base (height_map returns zeros): only the cuts tilt the surface
+            win = cut_win
+            height = cuts
+        hw = height[win]
+        whole = hw.size == height.size
+        if not whole:  # flat pixels: n = +z, n . l = l_z (and lit: the cuts never rise above the surface)
+            cos_i = np.full(shape, lv[2], dtype=np.float32)
+        if hw.size == 0:
+            empty = np.zeros((0, 0), dtype=np.float32)
+            return _Geometry(cos_i, win, empty, empty, empty, 1.0)
+        gy, gx = np.gradient(hw, np.float32(p))
+        nz = gx * gx
+        nz += gy * gy
+        nz += np.float32(1.0)
+        np.sqrt(nz, out=nz)
+        np.divide(np.float32(1.0), nz, out=nz)
+        nx = np.multiply(np.negative(gx, out=gx), nz, out=gx)
+        ny = np.multiply(np.negative(gy, out=gy), nz, out=gy)
+        ci = nx * lv[0]
+        ci += ny * lv[1]
+        ci += nz * lv[2]
+        np.clip(ci, 0.0, None, out=ci)
+        if whole:
+            cos_i = ci
+        else:
+            cos_i[win] = ci
+        if cuts[cut_win].size:  # cuts are 0 outside their window, as outside the frame
+            cos_i[cut_win] *= _shadow_lit(cuts[cut_win], lv, p)
+        nz_min = float(np.min(nz, where=cos_i[win] > 0, initial=1.0))  # 1: flat pixels, or none lit
+        return _Geometry(cos_i, win, nx, ny, nz, nz_min)
 
-    return _cached(world, key, make)
+    return _cached(world, _geometry_key(world, sample), make)
+
+
+def _shading(world: World, sample: SampleConfig) -> np.ndarray:
+    """Irradiance factor entering the sample, T_p(theta_i) cos(theta_i) * lit, (H, W) float32 (cached;
+    shared by samples with one surface and index)."""
+
+    def make() -> np.ndarray:
+        geo = _geometry(world, sample)
+        out = np.empty_like(geo.cos_i)
+        if geo.nx.size < out.size:  # outside the window every pixel has the flat value
+            lz = np.full(1, _normalize(world.config.light.direction()).astype(np.float32)[2])
+            out.fill(((1.0 - fresnel_rp(lz, sample.n)).astype(np.float32) * lz)[0])
+        ci = geo.cos_i[geo.window]
+        t = fresnel_rp(ci, sample.n)
+        np.subtract(1.0, t, out=t)
+        t *= ci
+        out[geo.window] = t
+        return out
+
+    return _cached(world, ("shading", _geometry_key(world, sample), sample.n), make)
 
 
 def _model(world: World, name: str, n: float, waist_mm: float) -> PSFModel:
@@ -238,22 +341,127 @@ def _model(world: World, name: str, n: float, waist_mm: float) -> PSFModel:
     return _cached(world, ("psf_model", name, n, waist_mm), lambda: get_model(name, **settings))
 
 
-def _dct_transfer(world: World, sample: SampleConfig) -> np.ndarray:
-    """H_c on the DCT-II grid, (3, H, W) float32.
+_N_TAB = 8192  # radial frequencies of the transfer table (geometric), see dct_transfer
+_DIRECT_TRANSFER_PX = 65536  # grids up to this size evaluate H directly (no table, no band limit)
+#: Transfer values below this fraction of H(0) are dropped (the band limit of the subsurface blur).
+TRANSFER_FLOOR = 1e-10
 
-    The DCT-II of size N diagonalizes circular convolution over period 2N, so H is needed at
-    f = k / (2 N p): this is ``transfer_grid(model, theta, (2H, 2W), p)[:H, :W]`` (tested).
-    """
+
+def _dct_freqs(shape: tuple[int, int], pixel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Frequencies (1/mm) of the DCT-II grid along rows and columns: k / (2 N pixel_mm)."""
+    h, w = shape
+    return np.arange(h) / (2.0 * h * pixel_mm), np.arange(w) / (2.0 * w * pixel_mm)
+
+
+def _table_freqs(shape: tuple[int, int], pixel_mm: float) -> tuple[np.ndarray, float, float]:
+    """The geometric radial table of the grid: f_tab (n_tab + 1,) with f_tab[0] = 0 and f0 e^(k dl) after,
+    reaching just beyond the grid's largest frequency; and f0, dl."""
+    h, w = shape
+    fy, fx = _dct_freqs(shape, pixel_mm)
+    f_pos = [float(v) for v in (fy[1] if h > 1 else 0.0, fx[1] if w > 1 else 0.0) if v > 0]
+    f0 = min(f_pos) / 16.0
+    dl = math.log(math.hypot(fy[-1], fx[-1]) * 1.001 / f0) / (_N_TAB - 1)
+    return np.concatenate([[0.0], f0 * np.exp(dl * np.arange(_N_TAB))]), f0, dl
+
+
+def _dct_grid(shape: tuple[int, int], pixel_mm: float,
+              block: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Where the DCT-II grid frequencies (of the top-left ``block`` of the grid) fall in the table of
+    :func:`_table_freqs`: f lies between f_tab[index] and f_tab[index + 1], at the fraction ``weight`` of
+    the way in log f. Returns index (intp) and weight (float32)."""
+    fy, fx = _dct_freqs(shape, pixel_mm)
+    if block is not None:
+        fy, fx = fy[:block[0]], fx[:block[1]]
+    _, f0, dl = _table_freqs(shape, pixel_mm)
+    # table position u = 1 + log(f / f0) / dl = 1 + log(f^2 / f0^2) / (2 dl), in float32 (the interpolation
+    # is accurate to ~1e-6 anyway); only f = 0 (k = 0, 0) lies below f0: it gets u = 0, the f = 0 entry
+    u = np.add.outer((fy * fy).astype(np.float32), (fx * fx).astype(np.float32))
+    u[0, 0] = f0 * f0
+    u *= np.float32(1.0 / (f0 * f0))
+    np.log(u, out=u)
+    u *= np.float32(0.5 / dl)
+    u += np.float32(1.0)
+    u[0, 0] = 0.0
+    index = u.astype(np.intp)
+    np.minimum(index, _N_TAB - 1, out=index)
+    u -= index  # exact in float32 (u < 2^13)
+    return index, u
+
+
+def _transfer_tables(model: PSFModel, theta: Any, f_tab: np.ndarray) -> np.ndarray:
+    """H at the table frequencies and its steps to the next entry, (c, 2, n_tab + 1) float32."""
+    rows = np.atleast_2d(model.transfer(f_tab, np.asarray(theta, dtype=float))).astype(np.float32)
+    return np.stack([np.stack([row, np.diff(row, append=row[-1:])]) for row in rows])
+
+
+def _fill_transfer(out: np.ndarray, table: np.ndarray, index: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """``out`` = H on the grid by linear interpolation in log f: row[i] + step[i] * weight (float32)."""
+    # np.take: ~10x faster than fancy indexing for a small table; mode="clip" skips buffering ``out``
+    np.take(table[0], index, out=out, mode="clip")
+    step = np.take(table[1], index, mode="clip")
+    step *= weight
+    out += step
+    return out
+
+
+def _band_limit(f_tab: np.ndarray, row: np.ndarray, n: int, pixel_mm: float) -> int:
+    """Number of DCT-II frequencies k < K (of N = ``n``) to keep: beyond K every frequency lies above the
+    last table frequency where |H| > TRANSFER_FLOOR * H(0)."""
+    above = np.flatnonzero(np.abs(row) > TRANSFER_FLOOR * abs(float(row[0])))
+    if above.size == 0:
+        return 1
+    j = int(above[-1]) + 1
+    if j >= f_tab.size:
+        return n
+    return min(n, int(math.ceil(f_tab[j] * 2.0 * n * pixel_mm)) + 1)  # f = k / (2 N p)
+
+
+def _sample_transfer(world: World, sample: SampleConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sample's transfer per band on the DCT-II grid, each only over the top-left block (K_y, K_x) of
+    frequencies where |H| exceeds ``TRANSFER_FLOOR`` (all of the grid on small frames); float32, cached."""
     cfg = world.config
     shape = cfg.sensor.shape
     p = cfg.optics.pixel_mm
-    key = ("dct_transfer", sample.psf_model, sample.n, sample.theta(), shape, p)
+    key = ("transfer", sample.psf_model, sample.n, sample.theta(), shape, p)
 
-    def make() -> np.ndarray:
+    def make() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         model = _model(world, sample.psf_model, sample.n, 0.0)
-        return dct_transfer(model, np.asarray(sample.theta()), shape, p)
+        if shape[0] * shape[1] <= _DIRECT_TRANSFER_PX:
+            full = dct_transfer(model, np.asarray(sample.theta()), shape, p)
+            return full[0], full[1], full[2]
+        f_tab, _, _ = _table_freqs(shape, p)
+        blocks = []
+        for table in _transfer_tables(model, sample.theta(), f_tab):
+            block = (_band_limit(f_tab, table[0], shape[0], p), _band_limit(f_tab, table[0], shape[1], p))
+            index, weight = _dct_grid(shape, p, block)
+            blocks.append(_fill_transfer(np.empty(block, dtype=np.float32), table, index, weight))
+        return blocks[0], blocks[1], blocks[2]
 
     return _cached(world, key, make)
+
+
+def _dct_lowpass(image: np.ndarray, block: tuple[int, int]) -> np.ndarray:
+    """The top-left ``block`` of dctn(image, type 2, ortho): rows first (all of them), then the columns
+    that are kept. Exact (the DCT is separable)."""
+    k1, k2 = block
+    if (k1, k2) == image.shape:
+        return scipy.fft.dctn(image, type=2, norm="ortho", workers=_WORKERS)
+    part = scipy.fft.dct(image, type=2, norm="ortho", axis=1, workers=_WORKERS)[:, :k2]
+    return scipy.fft.dct(part, type=2, norm="ortho", axis=0, workers=_WORKERS, overwrite_x=True)[:k1]
+
+
+def _idct_lowpass(spec: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """idctn (type 2, ortho) onto ``shape`` of a spectrum that is zero outside its top-left block ``spec``:
+    columns first (only those that are nonzero), then every row. Exact."""
+    k1, k2 = spec.shape
+    if (k1, k2) == shape:
+        return scipy.fft.idctn(spec, type=2, norm="ortho", workers=_WORKERS, overwrite_x=True)
+    cols = np.zeros((shape[0], k2), dtype=spec.dtype)
+    cols[:k1] = spec
+    cols = scipy.fft.idct(cols, type=2, norm="ortho", axis=0, workers=_WORKERS, overwrite_x=True)
+    full = np.zeros(shape, dtype=spec.dtype)
+    full[:, :k2] = cols
+    return scipy.fft.idct(full, type=2, norm="ortho", axis=1, workers=_WORKERS, overwrite_x=True)
 
 
 def blur(image: np.ndarray, transfer_dct: np.ndarray) -> np.ndarray:
@@ -263,15 +471,17 @@ def blur(image: np.ndarray, transfer_dct: np.ndarray) -> np.ndarray:
     half-sample-symmetric extension of x with the PSF periodized over (2H, 2W): edges reflect, no wrap.
     Use :func:`dct_transfer` for ``transfer_dct``.
     """
-    return scipy.fft.idctn(scipy.fft.dctn(image, type=2, norm="ortho", workers=_WORKERS) * transfer_dct,
-                           type=2, norm="ortho", workers=_WORKERS)
+    spec = scipy.fft.dctn(image, type=2, norm="ortho", workers=_WORKERS)
+    spec *= transfer_dct
+    return scipy.fft.idctn(spec, type=2, norm="ortho", workers=_WORKERS, overwrite_x=True)
 
 
 def dct_transfer(model: PSFModel, theta: Any, shape: tuple[int, int], pixel_mm: float) -> np.ndarray:
     """Transfer H of ``model`` on the DCT-II grid f = (k_y / 2H, k_x / 2W) / pixel_mm, float32.
 
     Equal to ``transfer_grid(model, theta, (2H, 2W), pixel_mm)[:H, :W]`` (to 1e-6 on large grids, where H,
-    radial and smooth, is interpolated linearly from a geometric table of 8192 radial frequencies).
+    radial and smooth, is interpolated linearly in log f from a geometric table of 8192 radial
+    frequencies).
 
     Parameters
     ----------
@@ -285,31 +495,15 @@ def dct_transfer(model: PSFModel, theta: Any, shape: tuple[int, int], pixel_mm: 
     (H, W) or (c, H, W) float32
     """
     h, w = shape
-    fy = np.arange(h) / (2.0 * h * pixel_mm)
-    fx = np.arange(w) / (2.0 * w * pixel_mm)
     th = np.asarray(theta, dtype=float)
-    if h * w <= 65536:
+    if h * w <= _DIRECT_TRANSFER_PX:
+        fy, fx = _dct_freqs(shape, pixel_mm)
         return model.transfer(np.hypot(fy[:, None], fx[None, :]), th).astype(np.float32)
-    # float32 grid: the table interpolation below is accurate to ~1e-6 anyway
-    f = np.sqrt(np.add.outer((fy * fy).astype(np.float32), (fx * fx).astype(np.float32)))
-    f_pos = [v for v in (fy[1] if h > 1 else 0.0, fx[1] if w > 1 else 0.0) if v > 0]
-    f0 = min(f_pos) / 16.0
-    n_tab = 8192
-    dl = math.log(float(f.max()) * 1.001 / f0) / (n_tab - 1)
-    f_tab = np.concatenate([[0.0], f0 * np.exp(dl * np.arange(n_tab))])
-    t_tab = np.atleast_2d(model.transfer(f_tab, th))  # (c, n_tab + 1)
-    # table position of every grid frequency: u = 1 + log(f / f0) / dl; only f = 0 lies below f0 (-> 0)
-    u = np.log(np.maximum(f, f0) * (1.0 / f0)).astype(np.float32)
-    u *= np.float32(1.0 / dl)
-    u += np.float32(1.0)
-    u[f < f0] = 0.0
-    i = np.minimum(u.astype(np.intp), n_tab - 1)
-    wgt = u - i
-    out = np.empty((t_tab.shape[0], h, w), dtype=np.float32)
-    for c, row in enumerate(t_tab.astype(np.float32)):
-        slope = np.diff(row, append=row[-1:])
-        out[c] = np.take(row, i)  # np.take: ~10x faster than fancy indexing for a small table
-        out[c] += np.take(slope, i) * wgt
+    index, weight = _dct_grid(shape, pixel_mm)
+    tables = _transfer_tables(model, th, _table_freqs(shape, pixel_mm)[0])
+    out = np.empty((tables.shape[0], h, w), dtype=np.float32)
+    for c, table in enumerate(tables):
+        _fill_transfer(out[c], table, index, weight)
     return out if th.ndim > 1 else out[0]
 
 
@@ -321,38 +515,94 @@ def _pigments(world: World, sample: SampleConfig) -> tuple[np.ndarray, np.ndarra
                                                     seed=cfg.seed, sample_id=sample.id))
 
 
-def _diffuse_exitance(world: World, sample: SampleConfig) -> np.ndarray:
-    """Radiant exitance of the diffuse (depolarized) light per band, photons s^-1 mm^-2, (3, H, W) float32."""
+def _shading_spectrum(world: World, sample: SampleConfig, block: tuple[int, int]) -> np.ndarray:
+    """The top-left ``block`` of the DCT-II of :func:`_shading` (cached, and shared by the samples with the
+    same surface and index: one forward transform for all their bands; grown when a sample needs more)."""
+    key = ("shading_dct", _geometry_key(world, sample), sample.n)
+    with world.lock:
+        have = world.cache.get(key)
+    if have is None or have.shape[0] < block[0] or have.shape[1] < block[1]:
+        if have is not None:
+            block = (max(block[0], have.shape[0]), max(block[1], have.shape[1]))
+        have = _dct_lowpass(_shading(world, sample), block)
+        with world.lock:
+            world.cache.pop(key, None)
+        have = _cached(world, key, lambda: have)
+    return have[:block[0], :block[1]]
+
+
+def _sites(pattern: str | None, c: int) -> list[tuple[slice, slice]]:
+    """The parts of the frame that hold band ``c``: the whole frame (``pattern`` None), or the strided
+    Bayer sites of colour ``c`` in ``pattern``."""
+    if pattern is None:
+        return [(slice(None), slice(None))]
+    tl = bayer_tile(pattern)
+    return [(slice(dy, None, 2), slice(dx, None, 2)) for dy in (0, 1) for dx in (0, 1) if tl[dy, dx] == c]
+
+
+def _diffuse_exitance(world: World, sample: SampleConfig, *, mosaic: str | None = None) -> np.ndarray:
+    """Radiant exitance of the diffuse (depolarized) light per band, photons s^-1 mm^-2, (3, H, W) float32;
+    with ``mosaic`` (a Bayer pattern) only its (H, W) mosaic: each pixel the band of its colour.
+
+    The blur keeps, per band, only the block of DCT frequencies where |H| > ``TRANSFER_FLOOR`` (the dipole's
+    H falls like exp(-2 pi f z_r)): orthonormality bounds the error of the dropped rest by
+    2 sqrt(H W) TRANSFER_FLOOR rms(input), ~4e-7 of the mean for a 2048 x 1536 frame (tested against the
+    full transform).
+    """
     cfg = world.config
     bands = cfg.light.band_irradiance()
-    geo = _geometry(world, sample)
     shape = cfg.sensor.shape
+    out = np.empty(shape if mosaic else (3,) + shape, dtype=np.float32)
+
+    def target(c: int, site: tuple[slice, slice]) -> np.ndarray:
+        return out[site] if mosaic else out[c]
+
     if sample.kind == "dark":
-        return np.zeros((3,) + shape, dtype=np.float32)
+        out[...] = 0.0
+        return out
+    geo = _geometry(world, sample)
     if sample.kind == "white":
-        return np.stack([np.float32(r * e) * geo.cos_i for r, e in zip(sample.reflectance, bands,
-                                                                          strict=True)])
+        for c, (r, e) in enumerate(zip(sample.reflectance, bands, strict=True)):
+            for site in _sites(mosaic, c):
+                np.multiply(geo.cos_i[site], np.float32(r * e), out=target(c, site))
+        return out
     model = _model(world, sample.psf_model, sample.n, 0.0)
     rd = np.asarray(model.total(np.asarray(sample.theta())), dtype=np.float64)
-    trans = (1.0 - fresnel_rp(geo.cos_i, sample.n)).astype(np.float32) * geo.cos_i
-    hdct = _dct_transfer(world, sample)
-    out = np.empty((3,) + shape, dtype=np.float32)
-    if sample.kind == "skin":
-        assert sample.skin is not None
+    transfer = _sample_transfer(world, sample)
+    skin = sample.skin if sample.kind == "skin" else None
+    if skin is not None:
         c_m, c_h = _pigments(world, sample)
-        for c in range(3):
-            e_in = trans * np.exp(-c_h * sample.skin.b_hemoglobin[c]).astype(np.float32)
-            blurred = blur(e_in, hdct[c])
-            out[c] = blurred * np.exp(-c_m * sample.skin.b_melanin[c]).astype(np.float32) \
-                * np.float32(rd[c] * bands[c])
-    else:
-        spec = scipy.fft.dctn(trans, type=2, norm="ortho", workers=_WORKERS)  # one forward for all bands
-        for c in range(3):
-            out[c] = scipy.fft.idctn(spec * hdct[c], type=2, norm="ortho", workers=_WORKERS) \
-                * np.float32(rd[c] * bands[c])
-    np.clip(out, 0.0, None, out=out)  # FFT round-off can leave -1e-9 where the light is zero
-    if sample.polarized_fraction > 0:
-        out *= np.float32(1.0 - sample.polarized_fraction)  # the rest leaves polarized (_shallow_exitance)
+        trans = _shading(world, sample)
+        e_in = np.empty(shape, dtype=np.float32)
+    else:  # one forward transform for all bands
+        spec = _shading_spectrum(world, sample, (max(t.shape[0] for t in transfer),
+                                                 max(t.shape[1] for t in transfer)))
+    keep = np.float32(1.0 - sample.polarized_fraction)  # the rest leaves polarized (_shallow_exitance)
+    for c in range(3):
+        hc = transfer[c]
+        if skin is not None:
+            # hemoglobin (dermis) before the blur, melanin (epidermis) after it
+            np.multiply(c_h, np.float32(-skin.b_hemoglobin[c]), out=e_in)
+            np.exp(e_in, out=e_in)
+            e_in *= trans
+            prod = _dct_lowpass(e_in, hc.shape)
+        else:
+            prod = spec[:hc.shape[0], :hc.shape[1]].copy()
+        prod *= hc
+        blurred = _idct_lowpass(prod, shape)
+        gain = np.float32(rd[c] * bands[c])
+        for site in _sites(mosaic, c):
+            dst = target(c, site)
+            if skin is not None:
+                np.multiply(c_m[site], np.float32(-skin.b_melanin[c]), out=dst)
+                np.exp(dst, out=dst)
+                dst *= blurred[site]
+            else:
+                dst[...] = blurred[site]
+            dst *= gain
+            np.clip(dst, 0.0, None, out=dst)  # FFT round-off can leave -1e-9 where the light is zero
+            if sample.polarized_fraction > 0:
+                dst *= keep
     return out
 
 
@@ -366,10 +616,9 @@ def _shallow_exitance(world: World, sample: SampleConfig) -> np.ndarray | None:
     if f <= 0 or not sample.subsurface:
         return None
     cfg = world.config
-    geo = _geometry(world, sample)
     model = _model(world, sample.psf_model, sample.n, 0.0)
     rd = np.asarray(model.total(np.asarray(sample.theta())), dtype=np.float64)
-    trans = (1.0 - fresnel_rp(geo.cos_i, sample.n)).astype(np.float32) * geo.cos_i
+    trans = _shading(world, sample)
     bands = cfg.light.band_irradiance()
     out = np.stack([trans * np.float32(f * rd[c] * bands[c]) for c in range(3)])
     if sample.kind == "skin":
@@ -387,7 +636,11 @@ def _has_polarized(sample: SampleConfig) -> bool:
 
 
 def _specular_factor(world: World, sample: SampleConfig) -> np.ndarray:
-    """S / E_perp: Lambertian-equivalent specular exitance per unit beam irradiance, (H, W) float32."""
+    """S / E_perp: Lambertian-equivalent specular exitance per unit beam irradiance, (H, W) float32.
+
+    Evaluated in float32 (relative error ~1e-6, tested against a float64 evaluation), over the geometry's
+    window only: flat pixels outside it share one value.
+    """
     cfg = world.config
     geo = _geometry(world, sample)
     lv = _normalize(cfg.light.direction())
@@ -395,24 +648,51 @@ def _specular_factor(world: World, sample: SampleConfig) -> np.ndarray:
     cos_d = float(lv @ hv)  # angle between l and h: the same for every pixel
     f_p = float(fresnel_rp(cos_d, sample.n))
     m = sample.surface.roughness
+    h0, h1, h2 = (np.float32(v) for v in hv)
+    g_scale = np.float32(2.0 / hv[2])  # 2 / (v . h)
+    k = np.float32(math.pi * f_p / 4.0)
 
-    def lobe(nx: np.ndarray, ny: np.ndarray, nz: np.ndarray) -> np.ndarray:
-        n_h = nx * hv[0] + ny * hv[1] + nz * hv[2]
-        n_l = nx * lv[0] + ny * lv[1] + nz * lv[2]
-        v_h = hv[2]
-        # Cook-Torrance geometric attenuation G = min(1, 2 (n.h)(n.v)/(v.h), 2 (n.h)(n.l)/(v.h))
-        g = np.clip(np.minimum(2 * n_h * nz / v_h, 2 * n_h * n_l / v_h), 0.0, 1.0)
-        return np.pi * f_p * beckmann(n_h, m) * g / (4.0 * nz)
+    def lobe(nx: np.ndarray, ny: np.ndarray, nz: np.ndarray, n_l: np.ndarray) -> np.ndarray:
+        """pi F_p D(n.h) G / (4 n.v), float32; ``n_l`` = n . l (only where it is > 0 does the value count)."""
+        n_h = nx * h0
+        if h1 != 0:
+            n_h += ny * h1
+        n_h += nz * h2
+        # Cook-Torrance G = min(1, 2 (n.h)(n.v)/(v.h), 2 (n.h)(n.l)/(v.h)), clipped at 0 (n.h < 0: no light)
+        g = np.minimum(nz, n_l)
+        g *= n_h
+        g *= g_scale
+        np.clip(g, 0.0, 1.0, out=g)
+        s = _beckmann32(n_h, m)
+        s *= g
+        s /= nz
+        s *= k
+        return s
 
-    # flat pixels (normal = +z) share one value; the lobe is evaluated only where the surface tilts
-    tilted = (geo.nx != 0) | (geo.ny != 0)
-    if np.count_nonzero(tilted) > tilted.size // 2:  # a curved surface: evaluate everywhere
-        s = lobe(geo.nx, geo.ny, geo.nz).astype(np.float32)
-    else:
-        s = np.full(geo.cos_i.shape, float(lobe(np.zeros(1), np.zeros(1), np.ones(1))[0]), dtype=np.float32)
-        s[tilted] = lobe(geo.nx[tilted], geo.ny[tilted], geo.nz[tilted])
-    s *= geo.cos_i > 0  # no light, no reflection (attached and cast shadows)
+    s = np.empty(geo.cos_i.shape, dtype=np.float32)
+    if geo.nx.size < s.size:  # flat pixels (normal = +z) share one value
+        one = np.ones(1, dtype=np.float32)
+        s.fill(lobe(one * 0, one * 0, one, one * np.float32(lv[2]))[0])
+    ci = geo.cos_i[geo.window]
+    if ci.size:
+        sw = lobe(geo.nx, geo.ny, geo.nz, ci)
+        sw *= ci > 0  # no light, no reflection (attached and cast shadows)
+        s[geo.window] = sw
     return s
+
+
+def _beckmann32(cos_h: np.ndarray, m: float) -> np.ndarray:
+    """:func:`beckmann` for float32 input, in place on a new array: exp(-tan^2 a / m^2) / (pi m^2 cos^4 a)."""
+    c2 = np.clip(cos_h, np.float32(1e-6), np.float32(1.0))
+    c2 *= c2
+    d = np.reciprocal(c2)  # 1 / cos^2 = 1 + tan^2
+    c2 *= c2
+    c2 *= np.float32(math.pi * m * m)  # pi m^2 cos^4
+    d -= np.float32(1.0)
+    d *= np.float32(-1.0 / (m * m))
+    np.exp(d, out=d)
+    d /= c2
+    return d
 
 
 def _specular_bound(world: World, sample: SampleConfig) -> float:
@@ -458,7 +738,7 @@ class Scene:
         key = ("diffuse_mosaic", sample, cfg.light, cfg.optics, cfg.sensor.shape, cfg.sensor.bayer, cfg.seed)
 
         def make() -> np.ndarray:
-            out = _mosaic(_diffuse_exitance(world, sample), cfg.sensor.bayer)
+            out = _diffuse_exitance(world, sample, mosaic=cfg.sensor.bayer)
             out *= np.float32(cfg.optics.exitance_to_pixel_mm2())
             return out
 
@@ -541,7 +821,7 @@ def ground_truth(world: World, sample_id: str) -> GroundTruth:
         model = _model(world, sample.psf_model, sample.n, 0.0)
         theta = np.asarray(sample.theta(), dtype=np.float64)
         rd = np.asarray(model.total(theta), dtype=np.float64)
-        shading = (1.0 - fresnel_rp(geo.cos_i, sample.n)).astype(np.float32) * geo.cos_i
+        shading = _shading(world, sample)
     c_m = c_h = None
     if sample.kind == "skin":
         c_m, c_h = _pigments(world, sample)
@@ -552,6 +832,73 @@ def ground_truth(world: World, sample_id: str) -> GroundTruth:
         _mosaic(shallow, cfg.sensor.bayer) * np.float32(cfg.optics.exitance_to_pixel_mm2())
     return GroundTruth(sample, _diffuse_exitance(world, sample), Scene.diffuse(world, sample), spec,
                        shallow_rate, shading, c_m, c_h, model, theta, rd)
+
+
+def reference_scene(world: World, sample_id: str) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`Scene.diffuse` and :meth:`Scene.specular` of ``sample_id`` by the plain evaluation the fast
+    path replaces, in float64: normals over the whole frame, the transfer on the whole DCT grid
+    (:func:`dct_transfer`) and full transforms (no band limit), the specular lobe at every pixel.
+
+    Slow (several times a cold frame); tests and ``bench/render.py`` check the renderer against it.
+    Shadows are the same discrete ray march (:func:`_shadow_lit`) on the whole frame.
+
+    Returns
+    -------
+    diffuse_rate, specular_rate : (H, W) float64, photons/s per pixel in its band, before the analyzer.
+    """
+    cfg = world.config
+    sample = cfg.sample(sample_id)
+    p, shape = cfg.optics.pixel_mm, cfg.sensor.shape
+    bands = cfg.light.band_irradiance()
+    kappa = cfg.optics.exitance_to_pixel_mm2()
+    base, cuts = height_map(sample.surface, shape, p)
+    gy, gx = np.gradient((base + cuts).astype(np.float64), p)
+    nz = 1.0 / np.sqrt(gx * gx + gy * gy + 1.0)
+    nx, ny = -gx * nz, -gy * nz
+    lv = _normalize(cfg.light.direction())
+    cos_i = np.clip(nx * lv[0] + ny * lv[1] + nz * lv[2], 0.0, None)
+    cos_i *= _shadow_lit(cuts, lv.astype(np.float32), p)
+    c_m = c_h = None
+    if sample.kind == "skin":
+        assert sample.skin is not None
+        c_m, c_h = (a.astype(np.float64) for a in pigment_maps(sample.skin, shape, p, seed=cfg.seed,
+                                                                 sample_id=sample.id))
+    diffuse = np.zeros((3,) + shape)
+    specular = np.zeros((3,) + shape)
+    if sample.kind == "white":
+        diffuse = np.stack([r * e * cos_i for r, e in zip(sample.reflectance, bands, strict=True)])
+    elif sample.subsurface:
+        model = _model(world, sample.psf_model, sample.n, 0.0)
+        theta = np.asarray(sample.theta(), dtype=np.float64)
+        rd = np.asarray(model.total(theta), dtype=np.float64)
+        hdct = dct_transfer(model, theta, shape, p).astype(np.float64)
+        shading = (1.0 - fresnel_rp(cos_i, sample.n)) * cos_i
+        f = sample.polarized_fraction
+        skin = sample.skin
+        for c in range(3):
+            e_in = shading if c_h is None or skin is None else shading * np.exp(-c_h * skin.b_hemoglobin[c])
+            out = scipy.fft.idctn(scipy.fft.dctn(e_in, type=2, norm="ortho") * hdct[c], type=2, norm="ortho")
+            epidermis = 1.0 if c_m is None or skin is None else np.exp(-c_m * skin.b_melanin[c])
+            diffuse[c] = np.clip(out * epidermis * rd[c] * bands[c], 0.0, None) * (1.0 - f)
+            if f > 0:
+                specular[c] = f * rd[c] * bands[c] * shading * epidermis  # shallow, unblurred
+    if sample.specular and sample.kind not in ("white", "dark"):
+        hv = _normalize((lv[0], lv[1], lv[2] + 1.0))
+        f_p = float(fresnel_rp(float(lv @ hv), sample.n))
+        n_h = nx * hv[0] + ny * hv[1] + nz * hv[2]
+        n_l = nx * lv[0] + ny * lv[1] + nz * lv[2]
+        g = np.clip(np.minimum(2 * n_h * nz / hv[2], 2 * n_h * n_l / hv[2]), 0.0, 1.0)
+        lobe = np.pi * f_p * beckmann(n_h, sample.surface.roughness) * g / (4.0 * nz) * (cos_i > 0)
+        specular += np.stack([lobe * e for e in bands])
+    tl = bayer_tile(cfg.sensor.bayer)
+    rates = []
+    for rgb in (diffuse, specular):
+        mosaic = np.empty(shape)
+        for dy in (0, 1):
+            for dx in (0, 1):
+                mosaic[dy::2, dx::2] = rgb[tl[dy, dx], dy::2, dx::2] * kappa
+        rates.append(mosaic)
+    return rates[0], rates[1]
 
 
 # ----------------------------------------------------------------------------------------------------------

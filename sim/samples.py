@@ -179,8 +179,12 @@ def height_map(surface: SurfaceConfig, shape: tuple[int, int], pixel_mm: float) 
     ax, ay, c = surface.dome_mm
     base = np.zeros(shape, dtype=np.float32)
     if c > 0:
-        q = np.clip(1.0 - (x / ax) ** 2 - (y / ay) ** 2, 0.0, None)
-        base = (c * np.sqrt(q) - c).astype(np.float32)
+        q = np.subtract(1.0 - (x / ax) ** 2, (y / ay) ** 2)  # in place below: no frame-sized temporaries
+        np.clip(q, 0.0, None, out=q)
+        np.sqrt(q, out=q)
+        q *= c
+        q -= c
+        base = q.astype(np.float32)
     if surface.undulation_mm > 0:
         k = 2 * np.pi / surface.undulation_period_mm
         base = base + (surface.undulation_mm * np.cos(k * x) * np.cos(0.7 * k * y + 0.5)).astype(np.float32)
@@ -222,7 +226,9 @@ def _gaussian_blur_fft(a: np.ndarray, sigma_px: float) -> np.ndarray:
     fx = np.fft.rfftfreq(a.shape[1]).astype(np.float32)[None, :]
     k = np.float32(-2.0 * np.pi**2 * sigma_px**2)
     tr = np.exp(k * fx**2) * np.exp(k * fy**2)  # separable: one exp per axis
-    return scipy.fft.irfft2(scipy.fft.rfft2(a.astype(np.float32), workers=2) * tr, s=a.shape, workers=2)
+    spec = scipy.fft.rfft2(np.asarray(a, dtype=np.float32), workers=2)
+    spec *= tr
+    return scipy.fft.irfft2(spec, s=a.shape, workers=2, overwrite_x=True)
 
 
 def pigment_maps(skin: SkinConfig, shape: tuple[int, int], pixel_mm: float, *, seed: int,
@@ -262,4 +268,4 @@ def pigment_maps(skin: SkinConfig, shape: tuple[int, int], pixel_mm: float, *, s
     z = z / sd if sd > 1e-6 else np.zeros_like(z)
     s = skin.hemoglobin_sigma
     c_h = np.float32(skin.hemoglobin_base) * np.exp(np.float32(s) * z - np.float32(0.5 * s * s))
-    return np.clip(c_m, 0.0, None).astype(np.float32), c_h.astype(np.float32)
+    return np.clip(c_m, 0.0, None).astype(np.float32, copy=False), c_h.astype(np.float32, copy=False)

@@ -192,6 +192,12 @@ def _moments(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return m3, m4
 
 
+def _second_moments(z: np.ndarray) -> np.ndarray:
+    """m2 = (E{z1^2}, E{z1 z2}, E{z2^2}) of (N, 2) data."""
+    z1, z2 = z[:, 0], z[:, 1]
+    return np.array([np.mean(z1 * z1), np.mean(z1 * z2), np.mean(z2 * z2)])
+
+
 def _projected(p: np.ndarray, q: np.ndarray, m3: np.ndarray, m4: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """E{y^3} and E{y^4} of y = p z1 + q z2 from the moments (binomial expansion)."""
     e3 = p**3 * m3[0] + 3 * p**2 * q * m3[1] + 3 * p * q**2 * m3[2] + q**3 * m3[3]
@@ -200,13 +206,19 @@ def _projected(p: np.ndarray, q: np.ndarray, m3: np.ndarray, m4: np.ndarray) -> 
     return e3, e4
 
 
-def _contrast(theta: np.ndarray, m3: np.ndarray, m4: np.ndarray) -> np.ndarray:
-    """Sum of the two outputs' negentropy approximations J = E{y^3}^2/12 + kurt^2/48 ([8]_)."""
+def _contrast(theta: np.ndarray, m3: np.ndarray, m4: np.ndarray, m2: np.ndarray | None = None) -> np.ndarray:
+    """Sum of the two outputs' negentropy approximations J = kappa3^2/12 + kappa4^2/48 ([8]_).
+
+    Without ``m2`` the data are white (E{y^2} = 1): kappa3 = E{y^3}, kappa4 = E{y^4} - 3. With ``m2`` (data
+    whitened for their noise-free covariance, plus Gaussian noise) kappa4 = E{y^4} - 3 E{y^2}^2: Gaussian
+    noise adds nothing to third and fourth cumulants, so J is that of the noise-free outputs ([3]_, 15.3).
+    """
     c, s = np.cos(theta), np.sin(theta)
     total = np.zeros_like(np.asarray(theta, dtype=np.float64))
     for p, q in ((c, s), (-s, c)):
         e3, e4 = _projected(p, q, m3, m4)
-        total = total + e3**2 / 12.0 + (e4 - 3.0) ** 2 / 48.0
+        e2 = 1.0 if m2 is None else p * p * m2[0] + 2.0 * p * q * m2[1] + q * q * m2[2]
+        total = total + e3**2 / 12.0 + (e4 - 3.0 * e2 * e2) ** 2 / 48.0
     return total
 
 
@@ -259,7 +271,7 @@ def _refine(f: Any, center: float, half: float) -> tuple[float, float]:
 
 
 def _best_angle(z: np.ndarray, m3: np.ndarray, m4: np.ndarray, contrast: str,
-                theta0: float | None = None) -> tuple[float, float, float]:
+                theta0: float | None = None, m2: np.ndarray | None = None) -> tuple[float, float, float]:
     """ICA rotation angle of whitened (N, 2) data: (angle rad in [0, pi/2), contrast, uniqueness).
 
     Global grid over one period [0, 90) degrees, then bounded refinement (no random start). With
@@ -267,7 +279,7 @@ def _best_angle(z: np.ndarray, m3: np.ndarray, m4: np.ndarray, contrast: str,
     """
     if contrast == "cumulant":
         def f(t: Any) -> Any:
-            return _contrast(np.asarray(t, dtype=np.float64), m3, m4)
+            return _contrast(np.asarray(t, dtype=np.float64), m3, m4, m2)
         grid = _GRID
     else:
         def f(t: Any) -> Any:
@@ -294,12 +306,22 @@ PLANES: tuple[str, ...] = ("gradient", "regression", "pca")
 CONTRASTS: tuple[str, ...] = ("robust", "cumulant")
 
 
-def _grey_on_chroma(diffs: np.ndarray) -> np.ndarray:
-    """Least-squares slope ``alpha`` of the grey part ``1.d/3`` on the chromatic part ``E^T d`` (2,)."""
+def _grey_on_chroma(diffs: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares slope ``alpha`` of the grey part ``1.d/3`` on the chromatic part ``E^T d`` (2,).
+
+    ``noise``: covariance (3x3) of the noise in ``diffs``. Noise in the regressor biases a least-squares
+    slope towards zero (errors in variables); its moments are removed from the normal equations
+    (method of moments: alpha = (E{y y^T} - E^T N E)^-1 (E{y g} - E^T N 1/3)).
+    """
     y = diffs @ _E
     g = diffs @ _ONE / 3.0
-    alpha, *_ = np.linalg.lstsq(y, g, rcond=None)
-    return alpha
+    if noise is None:
+        alpha, *_ = np.linalg.lstsq(y, g, rcond=None)
+        return alpha
+    n = y.shape[0]
+    a = y.T @ y / n - _E.T @ noise @ _E
+    b = y.T @ g / n - _E.T @ noise @ _ONE / 3.0
+    return np.linalg.solve(a, b)
 
 
 _CHI2_MEDIAN = {2: 2.0 * np.log(2.0), 3: 2.365974}  # median of a chi-square with k degrees of freedom
@@ -372,7 +394,8 @@ class _Trimmer:
 
 def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: str = "robust",
                    plane_samples: np.ndarray | None = None, theta0_deg: float | None = None,
-                   diagnostics: bool = True, trim_sigma: float | None = 6.0) -> BasisEstimate:
+                   diagnostics: bool = True, trim_sigma: float | None = 6.0,
+                   noise_cov: np.ndarray | None = None) -> BasisEstimate:
     """Estimate ``b_M`` and ``b_H`` from density samples by deterministic 2-D ICA (steps 1-5, module notes).
 
     Parameters
@@ -398,6 +421,12 @@ def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: st
         Drop samples farther than this many robust standard deviations from the bulk, in the chromatic
         plane (``samples``) and in 3-D (``plane_samples``), before estimating: a fraction of a percent of
         hair, specks or glare otherwise turns the basis by tens of degrees. None keeps everything.
+    noise_cov : (3, 3) float array, optional
+        Covariance of the per-pixel density noise (e.g. :func:`density_noise`). Given, the estimate is
+        made for the noise-free densities: the noise covariance is removed before whitening and from the
+        plane regression (twice for ``plane_samples``, which are differences of two noisy pixels), and the
+        ICA angle maximizes the cumulant contrast, which Gaussian noise leaves unchanged (``contrast`` is
+        then not used). Without it, sensor noise of a few percent turns the basis by tens of degrees.
 
     Returns
     -------
@@ -426,21 +455,33 @@ def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: st
             raise InputError("fewer than 100 samples left after removing outliers", name="samples")
     xc = x - x.mean(axis=0)
     y = xc @ _E  # chromatic coordinates, no shading (step 2)
-    lam, U = np.linalg.eigh(np.cov(y, rowvar=False))
+    noise = None if noise_cov is None else np.asarray(noise_cov, dtype=np.float64)
+    if noise is not None and (noise.shape != (3, 3) or not np.all(np.isfinite(noise))):
+        raise InputError(f"must be a finite 3x3 covariance, got shape {noise.shape}", name="noise_cov")
+    cy = np.cov(y, rowvar=False)
+    if noise is not None:
+        cy = cy - _E.T @ noise @ _E  # the pigments' own chromatic covariance
+    lam, U = np.linalg.eigh(cy)
     if lam[0] <= 1e-9 * max(lam[1], 1e-300):
+        if noise is not None and lam[0] <= 0:
+            raise InputError("the noise is as large as the pigments' colour variation in this region; "
+                             "average more frames or choose a more varied region", name="noise_cov")
         raise InputError("the densities vary along one colour direction only; ICA needs two pigments that "
                          "vary (choose a larger or more varied skin region, or give basis=)", name="d")
     W = (U / np.sqrt(lam)).T  # whitening: z = W y (step 3)
     z = y @ W.T
+    if noise is not None:
+        contrast = "cumulant"
     m3, m4 = _moments(z) if contrast == "cumulant" else (np.zeros(4), np.zeros(5))
     theta, jbest, uniq = _best_angle(z, m3, m4, contrast,
-                                     None if theta0_deg is None else float(np.deg2rad(theta0_deg)))
+                                     None if theta0_deg is None else float(np.deg2rad(theta0_deg)),
+                                     m2=None if noise is None else _second_moments(z))
     c, s = np.cos(theta), np.sin(theta)
     R = np.array([[c, s], [-s, c]])
     A_y = np.linalg.inv(R @ W)  # mixing in chromatic coordinates; columns = projected pigment vectors
     tilt_deg = 0.0
     if plane == "pca":
-        lam3, V = np.linalg.eigh(np.cov(xc, rowvar=False))
+        lam3, V = np.linalg.eigh(np.cov(xc, rowvar=False) - (0.0 if noise is None else noise))
         n = V[:, 0]  # normal of the skin colour plane (smallest principal component)
         n_one = float(n @ _ONE) / np.sqrt(3.0)
         if abs(n_one) < 0.05:
@@ -453,7 +494,11 @@ def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: st
         vs = [_E @ A_y[:, k] for k in range(2)]
         bs = [v - (n @ v) / (n @ _ONE) * _ONE for v in vs]  # slide along (1,1,1) onto the plane (step 5)
     else:
-        alpha = _grey_on_chroma(xc if plane == "regression" else np.asarray(plane_samples, dtype=np.float64))
+        if plane == "regression":
+            alpha = _grey_on_chroma(xc, noise)
+        else:
+            alpha = _grey_on_chroma(np.asarray(plane_samples, dtype=np.float64),
+                                    None if noise is None else 2.0 * noise)
         bs = [_E @ A_y[:, k] + float(alpha @ A_y[:, k]) * _ONE for k in range(2)]  # lift (step 5)
     bs = [_unit_positive(b) for b in bs]
     sig = [b[2] - b[1] for b in bs]  # blue minus green: melanin's is the larger
@@ -481,7 +526,7 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _bootstrap_deg(x: np.ndarray, px: np.ndarray | None, est: BasisEstimate, *, plane: str, contrast: str,
-                   n_boot: int, rng: np.random.Generator) -> float:
+                   n_boot: int, rng: np.random.Generator, noise_cov: np.ndarray | None = None) -> float:
     """RMS over bootstrap resamples of the larger of the b_M and b_H direction changes (degrees)."""
     spreads = []
     for _ in range(n_boot):
@@ -489,7 +534,8 @@ def _bootstrap_deg(x: np.ndarray, px: np.ndarray | None, est: BasisEstimate, *, 
         pb = None if px is None else px[rng.integers(0, px.shape[0], px.shape[0])]
         try:
             eb = estimate_basis(xb, plane=plane, contrast=contrast, plane_samples=pb,
-                                theta0_deg=est.angle_deg, diagnostics=False, trim_sigma=None)
+                                theta0_deg=est.angle_deg, diagnostics=False, trim_sigma=None,
+                                noise_cov=noise_cov)
         except InputError:
             spreads.append(90.0)
             continue
@@ -498,7 +544,7 @@ def _bootstrap_deg(x: np.ndarray, px: np.ndarray | None, est: BasisEstimate, *, 
 
 
 def _split_deg(img: _Img, reg: Region, n: int, lag: int, *, plane: str, contrast: str, theta0_deg: float,
-               rng: np.random.Generator, trim: _Trimmer) -> float:
+               rng: np.random.Generator, trim: _Trimmer, noise_cov: np.ndarray | None = None) -> float:
     """Split-half disagreement of the basis (degrees): halves top/bottom and left/right, estimated apart.
 
     Half the RMS over the two splits of the larger b_M / b_H angle between the halves' estimates: for a
@@ -519,7 +565,8 @@ def _split_deg(img: _Img, reg: Region, n: int, lag: int, *, plane: str, contrast
             xs, px, _ = trim(xs, px)
             try:
                 ests.append(estimate_basis(xs, plane=plane, contrast=contrast, plane_samples=px,
-                                           theta0_deg=theta0_deg, diagnostics=False, trim_sigma=None))
+                                           theta0_deg=theta0_deg, diagnostics=False, trim_sigma=None,
+                                           noise_cov=noise_cov))
             except InputError:
                 break
         if len(ests) == 2:
@@ -528,6 +575,53 @@ def _split_deg(img: _Img, reg: Region, n: int, lag: int, *, plane: str, contrast
         else:
             diffs.append(90.0)  # a half without usable skin: the region cannot vouch for itself
     return 0.5 * float(np.sqrt(np.mean(np.square(diffs))))
+
+
+# ------------------------------------------------------------------------------------------------ noise
+def density_noise(d: np.ndarray, mask: np.ndarray | None = None, *, max_pairs: int = 50_000) -> np.ndarray:
+    """Covariance (3x3) of the per-pixel noise of a density image, from differences of neighbouring pixels.
+
+    For noise that is independent from pixel to pixel with covariance N, and a signal smooth over a pixel
+    or two, the covariance of differences ``lag`` pixels apart (rows and columns) is C(L) = 2 N + S(L) with
+    the signal's part S(L) = L^2 S(1) + O(L^4) (Taylor expansion), so N = (4 C(1) - C(2)) / 6
+    (Richardson extrapolation to lag 0). Right for raw colour superpixels (one value per Bayer site, as
+    :func:`labrig.pipeline.pair_images` gives); for interpolated (demosaiced) images, whose noise is
+    correlated between neighbours, it is an underestimate. Returned symmetric and positive semi-definite.
+
+    Parameters
+    ----------
+    d : float array, shape (H, W, 3)
+        Density image (non-finite pixels are left out).
+    mask : bool array, shape (H, W), optional
+        Pixels to use (both pixels of a difference must be in it).
+    max_pairs : int
+        About this many pixel pairs per lag and direction, from evenly strided rows (the estimate's
+        relative error is about sqrt(2 / max_pairs)).
+    """
+    x = np.asarray(d)
+    if x.ndim != 3 or x.shape[2] != 3 or min(x.shape[:2]) < 3:
+        raise InputError(f"expected an (H, W, 3) density image of at least 3 x 3 pixels, got {x.shape}", name="d")
+    h, w = x.shape[:2]
+    # rows r, r + 1, r + 2 for evenly strided r: about max_pairs differences per lag and direction
+    rows = np.arange(0, h - 2, max(1, int(h * w // max_pairs)))
+    m = None if mask is None else np.asarray(mask, dtype=bool)
+    if m is not None and m.shape != (h, w):
+        raise InputError(f"shape {m.shape} differs from the image's {(h, w)}", name="mask")
+    planes = {k: x[rows + k].astype(np.float64) for k in (0, 1, 2)}  # the sampled rows only
+    oks = {k: np.isfinite(v).all(axis=-1) & (True if m is None else m[rows + k]) for k, v in planes.items()}
+    cov = []
+    for lag in (1, 2):
+        a, b, oa, ob = planes[0], planes[lag], oks[0], oks[lag]
+        parts = [(b - a)[oa & ob], (a[:, lag:] - a[:, :-lag])[oa[:, lag:] & oa[:, :-lag]]]
+        diffs = np.concatenate(parts)
+        if diffs.shape[0] < 100:
+            raise InputError("fewer than 100 pairs of neighbouring valid pixels; cannot estimate the noise",
+                             name="mask")
+        cov.append(diffs.T @ diffs / diffs.shape[0])
+    n = (4.0 * cov[0] - cov[1]) / 6.0
+    n = 0.5 * (n + n.T)
+    lam, v = np.linalg.eigh(n)
+    return (v * np.clip(lam, 0.0, None)) @ v.T
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -678,6 +772,45 @@ class _Img:
         return x, np.concatenate(diffs)
 
 
+#: ``separate(noise="auto")`` corrects for the estimated noise when its share of the skin's colour variance,
+#: along the colour-plane direction where that share is largest, lies between these two: below, it is
+#: negligible; above, the "noise" is mostly texture that changes from pixel to pixel, which the estimate
+#: (:func:`density_noise`) cannot tell from noise.
+NOISE_NEGLIGIBLE = 0.01
+NOISE_UNRESOLVED = 0.5
+
+
+def _noise_for(noise: Any, x: np.ndarray, valid: np.ndarray, img: _Img, whole: Region,
+               trim: _Trimmer) -> tuple[np.ndarray | None, float]:
+    """(noise covariance to correct for or None, noise variance / chromatic variance of the skin)."""
+    if noise is None:
+        return None, float("nan")
+    if isinstance(noise, str):
+        if noise != "auto":
+            raise InputError(f"unknown noise {noise!r}; use 'auto', a 3x3 covariance or None", name="noise")
+        try:
+            cov = density_noise(x, valid)
+        except InputError:
+            return None, float("nan")  # too few neighbouring pixels: the region search says what is wrong
+    else:
+        cov = np.asarray(noise, dtype=np.float64)
+        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+            raise InputError(f"must be a finite 3x3 covariance, got shape {cov.shape}", name="noise")
+    xs, _ = img.sample(whole, 20000)
+    xs, _, _ = trim(xs, None)
+    # the largest share of noise in the colour variance along any direction of the colour plane: the
+    # largest generalized eigenvalue of (noise, colour covariance)
+    cy = np.cov(xs @ _E, rowvar=False)
+    try:
+        li = np.linalg.cholesky(np.linalg.inv(cy))
+        frac = float(np.linalg.eigvalsh(li.T @ (_E.T @ cov @ _E) @ li).max())
+    except np.linalg.LinAlgError:
+        return None, float("nan")  # degenerate colour data: estimate_basis says why
+    if isinstance(noise, str) and not NOISE_NEGLIGIBLE < frac < NOISE_UNRESOLVED:
+        return None, frac
+    return cov, frac
+
+
 # ------------------------------------------------------------------------------------------------ public
 def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
              basis: tuple[np.ndarray, np.ndarray] | None = None, region: Any = None,
@@ -685,7 +818,8 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
              lag: int = 2, tiles: tuple[int, ...] = (1, 2, 3), min_region_pixels: int = 2000,
              max_samples: int = 50000, search_samples: int = 6000, n_bootstrap: int = 4,
              score_tolerance: float = 1.5, homogeneity: float = 3.0, trim_sigma: float | None = 6.0,
-             dtype: type = np.float32, rng: np.random.Generator | int | None = None) -> SeparationResult:
+             noise: Any = "auto", dtype: type = np.float32,
+             rng: np.random.Generator | int | None = None) -> SeparationResult:
     """Separate a density image into melanin, hemoglobin and shading maps.
 
     Parameters
@@ -728,6 +862,13 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
     trim_sigma : float or None
         Outlier rejection radius of the basis estimate (:func:`estimate_basis`); None keeps all samples.
         The maps are computed for every valid pixel either way.
+    noise : "auto", (3, 3) array or None
+        Covariance of the per-pixel density noise, for an estimate made for the noise-free densities (see
+        :func:`estimate_basis`, ``noise_cov``). "auto" (default) estimates it from the image
+        (:func:`density_noise`) and uses it where it matters and can be told from texture: when its share
+        of the skin's colour variance (along the direction where it is largest) is between
+        ``NOISE_NEGLIGIBLE`` and ``NOISE_UNRESOLVED`` (otherwise the noise-free estimate, with ``contrast``,
+        is made; the share is ``diagnostics["noise_fraction"]``). None: no correction.
     dtype : float type
         Type of the output maps (float32 by default; see :func:`apply_basis`).
     rng : numpy Generator or int, optional
@@ -791,6 +932,7 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
     img = _Img(x_safe, valid, use_lag, 3 * max(int(max_samples), int(search_samples)), gen)
     whole = _candidates(valid, (1,))[0]
     trim = _Trimmer(*img.sample(whole, 20000), trim_sigma)  # outlier model of all the skin
+    noise_cov, noise_fraction = _noise_for(noise, x_safe, valid, img, whole, trim)
     if region is not None:
         cands = [_as_region(region, x.shape[:2])]
     else:
@@ -808,13 +950,14 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
             xs, px, _ = trim(xs, px)
             try:
                 est = estimate_basis(xs, plane=plane, contrast="cumulant", plane_samples=px, diagnostics=False,
-                                     trim_sigma=None)
+                                     trim_sigma=None, noise_cov=noise_cov)
                 boot = _bootstrap_deg(xs, px, est, plane=plane, contrast="cumulant",
-                                      n_boot=min(int(n_bootstrap), 3), rng=gen)
+                                      n_boot=min(int(n_bootstrap), 3), rng=gen, noise_cov=noise_cov)
             except InputError:
                 continue
             split = _split_deg(img, reg, int(search_samples) // 2, use_lag, plane=plane,
-                               contrast="cumulant", theta0_deg=est.angle_deg, rng=gen, trim=trim)
+                               contrast="cumulant", theta0_deg=est.angle_deg, rng=gen, trim=trim,
+                               noise_cov=noise_cov)
             if i == 0:
                 # Split halves and the bootstrap see the same noise at this sample size (split ~ boot for
                 # homogeneous skin); a larger split or tilt means the region mixes different skin.
@@ -838,18 +981,22 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
     reg = cands[0]
     xs, px = img.sample(reg, int(max_samples))
     xs, px, trimmed = trim(xs, px)
-    est = estimate_basis(xs, plane=plane, contrast=contrast, plane_samples=px, trim_sigma=None)
-    boot = _bootstrap_deg(xs, px, est, plane=plane, contrast=contrast, n_boot=int(n_bootstrap), rng=gen)
+    est = estimate_basis(xs, plane=plane, contrast=contrast, plane_samples=px, trim_sigma=None,
+                         noise_cov=noise_cov)
+    boot = _bootstrap_deg(xs, px, est, plane=plane, contrast=contrast, n_boot=int(n_bootstrap), rng=gen,
+                          noise_cov=noise_cov)
     split = _split_deg(img, reg, int(max_samples) // 2, use_lag, plane=plane, contrast=contrast,
-                       theta0_deg=est.angle_deg, rng=gen, trim=trim)
+                       theta0_deg=est.angle_deg, rng=gen, trim=trim, noise_cov=noise_cov)
     score = float(np.sqrt(boot**2 + split**2 + est.plane_tilt_deg**2))
     B = basis_matrix(est.melanin, est.hemoglobin)
     comps = apply_basis(x_safe, B, valid=valid, bias=bias, dtype=dtype)
     diag = {"bootstrap_deg": boot, "split_half_deg": split, "plane_tilt_deg": est.plane_tilt_deg, "dependence": est.dependence,
             "contrast": est.contrast, "uniqueness": est.uniqueness, "angle_deg": est.angle_deg,
             "identification_margin": est.identification_margin, "n_samples": int(xs.shape[0]),
-            "trimmed_fraction": trimmed,
-            "plane": plane, "ica_contrast": contrast, "candidates": ranking}
+            "trimmed_fraction": trimmed, "noise_fraction": noise_fraction,
+            "noise_corrected": noise_cov is not None,
+            "plane": plane, "ica_contrast": "cumulant" if noise_cov is not None else contrast,
+            "candidates": ranking}
     return SeparationResult(comps, valid, B, reg, score, diag)
 
 

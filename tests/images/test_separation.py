@@ -281,3 +281,38 @@ def test_outlier_pixels_do_not_turn_the_basis():
     assert corr(res.melanin.ravel()[keep], cm.ravel()[keep]) > 0.99
     raw = sep.separate(d, trim_sigma=None, tiles=(1,))
     assert basis_error_deg(raw.B) > 3.0  # without the rejection the specks dominate the statistics
+
+
+def test_density_noise_recovers_a_known_noise_covariance():
+    """White noise with correlated channels over a signal smooth across pixels (texture 4 px wide)."""
+    rng = np.random.default_rng(3)
+    smooth = np.stack([gaussian_filter(rng.normal(size=(300, 300)), 4.0) for _ in range(3)], -1)  # sd 0.07
+    L = np.array([[0.02, 0.0, 0.0], [0.006, 0.012, 0.0], [0.004, 0.003, 0.03]])  # noise = L L^T
+    d = smooth + rng.normal(size=smooth.shape) @ L.T
+    est = sep.density_noise(d)
+    truth = L @ L.T
+    assert np.allclose(est, truth, atol=0.05 * truth.max()), (est, truth)
+    np.testing.assert_allclose(np.diag(est), np.diag(truth), rtol=0.05)
+    mask = np.ones(d.shape[:2], bool)
+    mask[:, 150:] = False  # half the image: the same noise
+    np.testing.assert_allclose(np.diag(sep.density_noise(d, mask)), np.diag(truth), rtol=0.06)
+    assert np.allclose(sep.density_noise(smooth), 0.0, atol=0.02 * truth.max())  # no noise: (almost) none
+    with pytest.raises(InputError, match="d"):
+        sep.density_noise(np.zeros((2, 5, 3)))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_sensor_noise_of_a_few_percent_does_not_turn_the_basis(seed):
+    """2-3 % density noise (40 % of the colour variance along its worst direction) turns the noise-blind
+    estimate by about 25 degrees; corrected for the estimated noise it stays within a degree."""
+    d, cm, ch, _ = skin(seed, ("blobs", "blobs"), noise=0.0)
+    d = d + np.random.default_rng(100 + seed).normal(size=d.shape) * np.array([0.02, 0.014, 0.03])
+    corrected = sep.separate(d)
+    assert corrected.diagnostics["noise_corrected"] and 0.2 < corrected.diagnostics["noise_fraction"] < 0.5
+    assert basis_error_deg(corrected.B) < 1.0
+    blind = sep.separate(d, noise=None)
+    assert basis_error_deg(blind.B) > 10.0
+    given = sep.separate(d, noise=np.diag(np.array([0.02, 0.014, 0.03]) ** 2))
+    assert basis_error_deg(given.B) < 1.0
+    with pytest.raises(InputError, match="noise"):
+        sep.separate(d, noise="loud")

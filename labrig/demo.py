@@ -281,6 +281,8 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
             ax.axis("off")
         rep.figure(fig, "The simulated face, and its translucency changed with its own fitted PSF.", "face")
         sep_rows = [["ICA separation score (deg, smaller is better)", getattr(sep_ica, "score", float("nan"))],
+                    ["sensor noise share of the colour variance (corrected for when 1-50 %)",
+                     sep_ica.diagnostics.get("noise_fraction", float("nan"))],
                     ["ICA melanin vector (RGB)", np.round(sep_ica.B[:, 0], 4).tolist()],
                     ["ICA hemoglobin vector (RGB)", np.round(sep_ica.B[:, 1], 4).tolist()],
                     ["basis used for the translucency change", "ICA" if use_ica else
@@ -295,7 +297,9 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
                                  float(np.degrees(np.arccos(np.clip(abs(e @ t), -1, 1))))])
         rep.table(["quantity", "value"], sep_rows, caption="Pigment separation of the face (independent component "
                   "analysis on the skin colour plane), against the simulated skin's true pigment vectors. The "
-                  "simulated skin blurs hemoglobin by the dermis' PSF, so the density model holds only approximately.")
+                  "simulated skin blurs hemoglobin by the dermis' PSF (red: a diffusion length of several mm), so the density "
+                  "model holds only approximately: the hemoglobin direction the ICA finds is the blurred one, "
+                  "about 12 degrees from the absorption direction even without noise.")
     else:
         rep.text("No face capture with a fitted PSF in this session.")
     timings["face"] = time.perf_counter() - t0

@@ -8,6 +8,8 @@ gamma-encoded; colour order RGB.
 from __future__ import annotations
 
 import abc
+import contextlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -143,3 +145,26 @@ class Camera(Device):
     @abc.abstractmethod
     def exposure_range(self) -> tuple[float, float]:
         """Shortest and longest exposure in seconds."""
+
+
+# -- retries a driver makes on its own ---------------------------------------------------------------------
+#: Observers of the retries drivers make inside one call (a lost or garbled reply asked again, a busy
+#: device polled again): each is called with (device, what was retried, the error) before the retry.
+#: ``labrig.protocols`` records them in the session's fault log; with no observer nothing happens.
+_RETRY_OBSERVERS: list[Callable[[str, str, BaseException], None]] = []
+
+
+def note_retry(device: str | None, what: str, err: BaseException) -> None:
+    """Tell the observers that ``device`` retries ``what`` after ``err`` (drivers call this)."""
+    for observer in tuple(_RETRY_OBSERVERS):
+        observer(device or "?", what, err)
+
+
+@contextlib.contextmanager
+def observe_retries(observer: Callable[[str, str, BaseException], None]) -> Iterator[None]:
+    """Call ``observer(device, what, error)`` for every driver-internal retry inside the ``with`` block."""
+    _RETRY_OBSERVERS.append(observer)
+    try:
+        yield
+    finally:
+        _RETRY_OBSERVERS.remove(observer)

@@ -40,7 +40,7 @@ import re
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
-from labrig.drivers._base import DeviceIdentity, LaserSource
+from labrig.drivers._base import DeviceIdentity, LaserSource, note_retry
 from labrig.drivers._usbtmc import USBTMCTransport
 from labrig.errors import (
     ConfigError,
@@ -180,6 +180,7 @@ class CLD101x(LaserSource):
                     self._drain_quietly()  # the failed exchange's -420/-410 entries are not the next command's
                 if i + 1 >= attempts:
                     raise self._err(err) from None
+                note_retry(self.name, repr(command), err)
         raise AssertionError("unreachable")
 
     def _write(self, command: str) -> None:
@@ -190,6 +191,7 @@ class CLD101x(LaserSource):
             except DeviceBusy as err:
                 if i >= self.retries:
                     raise self._err(err) from None
+                note_retry(self.name, repr(command), err)
 
     def _drain_quietly(self) -> None:
         try:

@@ -42,7 +42,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from labrig.drivers._base import DeviceIdentity, Rotator
+from labrig.drivers._base import DeviceIdentity, Rotator, note_retry
 from labrig.drivers._serial import SerialTransport, config_number
 from labrig.errors import (
     ConfigError,
@@ -278,6 +278,8 @@ class ElliptecBus:
         last: DeviceError | None = None
         with self.lock:
             for _ in range(self.retries + 1):
+                if last is not None:
+                    note_retry(device, repr(command), last)
                 try:
                     self.transport.write(msg)
                     frame = self._read_reply(address, self.timeout_s, device)

@@ -30,7 +30,7 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from labrig.drivers._base import DeviceIdentity, LaserSource
+from labrig.drivers._base import DeviceIdentity, LaserSource, note_retry
 from labrig.drivers._serial import SerialTransport, config_number
 from labrig.errors import (
     ConfigError,
@@ -178,6 +178,8 @@ class ObisLaser(LaserSource):
     def _retrying(self, cmd: str, *, query: bool, parse: Callable[[str], Any] | None = None) -> Any:
         last: DeviceError | None = None
         for _ in range(self.retries + 1):
+            if last is not None:
+                note_retry(self.name, repr(cmd), last)
             try:
                 value = self._exchange(cmd, query=query)
                 return value if parse is None or value is None else parse(value)

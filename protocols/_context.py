@@ -29,6 +29,7 @@ class Stats:
     bracket_frames: int = 0
     bracket_frames_max: int = 0  # what a fixed bracket of max_frames would have taken
     retries: int = 0
+    driver_retries: int = 0  # retries a driver made inside one call (note_retry), also in the fault log
     reconnects: int = 0
     laser_energy_mj: float = 0.0
     faults: list[dict[str, Any]] = field(default_factory=list)
@@ -104,6 +105,12 @@ class Context:
                 self._record(device, err, "retry")
                 self.stats.retries += 1
                 time.sleep(self.retry_pause_s * attempt)
+
+    def driver_retry(self, device: str, what: str, err: BaseException) -> None:
+        """A retry a driver made on its own inside one call (see labrig.drivers._base.note_retry): logged
+        like the retries made here, with the action "driver retry" and what was asked again."""
+        self._record(device, err if isinstance(err, Exception) else Exception(str(err)), "driver retry", what)
+        self.stats.driver_retries += 1
 
     def _record(self, device: str, err: Exception, action: str, detail: str = "") -> None:
         message = str(err) + (f" [{detail}]" if detail else "")

@@ -15,6 +15,7 @@ import time
 from dataclasses import asdict
 from typing import Any, TextIO
 
+from labrig.drivers._base import observe_retries
 from labrig.errors import DeviceError, LabrigError, LaserSafetyError
 from labrig.protocols._context import Context, Pause
 from labrig.protocols._spec import ProtocolSpec
@@ -117,7 +118,8 @@ class Runner:
             except ValueError:  # not the main thread
                 old = None
         try:
-            return self._run()
+            with observe_retries(self.ctx.driver_retry):
+                return self._run()
         finally:
             self.rig.lasers_off()
             if old is not None:

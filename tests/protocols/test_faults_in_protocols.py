@@ -402,6 +402,10 @@ def test_obis_port_answered_by_another_head_after_a_disconnect_aborts(rig_text: 
 def test_cld_lost_or_garbled_reply_is_recovered_by_the_driver(rig_text: str, reference: list, kind: str) -> None:
     out = run(rig_text, device="laser_green", rules=(FaultRule(kind, match="OUTP?", after=1, count=1),))
     assert_recovered(out, reference, kind)
+    # the driver asked again by itself; the session's fault log still says so
+    assert out.stats["retries"] == 0 and out.stats["driver_retries"] == 1
+    (entry,) = out.fault_log
+    assert "laser_green" in entry and "driver retry" in entry and "'OUTP?'" in entry
 
 
 def test_cld_busy_beyond_the_driver_retry_is_retried_and_recorded(rig_text: str, reference: list) -> None:
@@ -409,9 +413,10 @@ def test_cld_busy_beyond_the_driver_retry_is_retried_and_recorded(rig_text: str,
     out = run(rig_text, device="laser_green", rules=(FaultRule("busy", match="OUTP ON", after=1, count=2),))
     assert out.plan.hits("busy") == 2
     assert_recovered(out, reference, "busy")
-    assert out.stats["retries"] == 1
-    (entry,) = out.fault_log
-    assert "laser_green DeviceBusy retry" in entry
+    assert out.stats["retries"] == 1 and out.stats["driver_retries"] == 1
+    driver, context = out.fault_log
+    assert "laser_green DeviceBusy driver retry" in driver and "'OUTP ON'" in driver
+    assert "laser_green DeviceBusy retry" in context
 
 
 def test_cld_disconnect_while_switching_on_reconnects_off_first(rig_text: str, reference: list) -> None:

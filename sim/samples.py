@@ -259,13 +259,22 @@ def pigment_maps(skin: SkinConfig, shape: tuple[int, int], pixel_mm: float, *, s
         np.add.at(imp, (rows, cols), amp)
     sig = skin.melanin_spot_radius_mm / pixel_mm
     # a unit impulse blurred by a 2-D Gaussian has peak 1 / (2 pi sigma^2); rescale to peak = amplitude
-    c_m = np.float32(skin.melanin_base) + _gaussian_blur_fft(imp, sig) * np.float32(2 * np.pi * sig**2)
+    c_m = _gaussian_blur_fft(imp, sig)
+    c_m *= np.float32(2 * np.pi * sig**2)
+    c_m += np.float32(skin.melanin_base)
     # hemoglobin: log-normal of a unit-variance smooth Gaussian field
     rng_h = sample_rng(seed, sample_id, 2)
     z = _gaussian_blur_fft(rng_h.standard_normal(shape, dtype=np.float32), skin.hemoglobin_scale_mm / pixel_mm)
     sd = float(z.std())
     # a frame much smaller than the correlation length holds (almost) one value: uniform hemoglobin there
-    z = z / sd if sd > 1e-6 else np.zeros_like(z)
+    if sd > 1e-6:
+        z /= sd
+    else:
+        z = np.zeros_like(z)
     s = skin.hemoglobin_sigma
-    c_h = np.float32(skin.hemoglobin_base) * np.exp(np.float32(s) * z - np.float32(0.5 * s * s))
-    return np.clip(c_m, 0.0, None).astype(np.float32, copy=False), c_h.astype(np.float32, copy=False)
+    z *= np.float32(s)  # c_h = base * exp(s z - s^2 / 2), in place
+    z -= np.float32(0.5 * s * s)
+    np.exp(z, out=z)
+    z *= np.float32(skin.hemoglobin_base)
+    np.clip(c_m, 0.0, None, out=c_m)
+    return c_m.astype(np.float32, copy=False), z.astype(np.float32, copy=False)

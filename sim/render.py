@@ -290,17 +290,18 @@ def _geometry(world: World, sample: SampleConfig) -> _Geometry:
             empty = np.zeros((0, 0), dtype=np.float32)
             return _Geometry(cos_i, win, empty, empty, empty, 1.0)
         gy, gx = np.gradient(hw, np.float32(p))
-        nz = gx * gx
-        nz += gy * gy
+        nz = np.multiply(gx, gx)
+        tmp = np.multiply(gy, gy)
+        nz += tmp
         nz += np.float32(1.0)
         np.sqrt(nz, out=nz)
         np.divide(np.float32(1.0), nz, out=nz)
         nx = np.multiply(np.negative(gx, out=gx), nz, out=gx)
         ny = np.multiply(np.negative(gy, out=gy), nz, out=gy)
-        ci = nx * lv[0]
-        ci += ny * lv[1]
-        ci += nz * lv[2]
-        np.clip(ci, 0.0, None, out=ci)
+        ci = np.multiply(nx, lv[0])
+        ci += np.multiply(ny, lv[1], out=tmp)
+        ci += np.multiply(nz, lv[2], out=tmp)
+        np.maximum(ci, 0.0, out=ci)  # = clip at 0 (no NaN here)
         if whole:
             cos_i = ci
         else:
@@ -1152,13 +1153,14 @@ def photon_rate(world: World, exposure_s: float, gain: float = 1.0, *,
         return None, info
     rate: np.ndarray | None = None
     if lamp:
-        rate = Scene.diffuse(world, sample) * np.float32(0.5)
+        rate = np.multiply(Scene.diffuse(world, sample), np.float32(0.5))
         bound = _specular_bound(world, sample)
         if bound > 0:
             e_max = (bound * max(cfg.light.band_irradiance()) * cfg.optics.exitance_to_pixel_mm2()
                      * trans * max(cfg.sensor.qe) * t)
             if e_max > floor_e:
-                rate += Scene.specular(world, sample) * np.float32(trans)
+                polarized = np.multiply(Scene.specular(world, sample), np.float32(trans))
+                rate += polarized
                 info["specular"] = True
     for name, ls in lasers_on.items():
         line = cfg.laser(name)

@@ -67,7 +67,7 @@ class Sensor:
                     hot = rng.random(config.shape) < config.hot_pixel_fraction
                     dark[hot] = config.dark_current_e_per_s * config.hot_pixel_factor
                 self.dark = dark.astype(np.float32)
-        self.response = response.astype(np.float32)
+        self.response = response.astype(np.float32, copy=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -106,7 +106,8 @@ class Sensor:
         if a.shape != self.shape:
             raise InputError(f"photon rate has shape {a.shape}, the sensor is {self.shape}; render at the "
                              "sensor's size", name="photon_rate")
-        if not np.all(np.isfinite(a)) or np.any(a < 0):
+        lo, hi = (float(a.min()), float(a.max())) if a.size else (0.0, 0.0)  # NaN propagates into both
+        if not (lo >= 0 and np.isfinite(hi)):
             raise InputError("photon rate must be finite and >= 0 photons/s everywhere", name="photon_rate")
         return a
 
@@ -123,8 +124,7 @@ class Sensor:
         dark = self.dark * np.float32(t) if isinstance(self.dark, np.ndarray) else np.float32(self.dark * t)
         if rate is None:
             return np.broadcast_to(dark, self.shape).astype(np.float32)
-        mu = rate.astype(np.float32, copy=True)
-        mu *= self.response
+        mu = np.multiply(rate, self.response, dtype=np.float32)  # float32(rate) * response
         mu *= np.float32(t)
         mu += dark
         return mu
@@ -157,17 +157,24 @@ class Sensor:
         bright = mu >= GAUSSIAN_ABOVE_E
         n_bright = int(np.count_nonzero(bright))
         if n_bright == mu.size:
-            electrons[...] = mu + np.sqrt(mu) * rng.standard_normal(mu.shape, dtype=np.float32)
+            np.sqrt(mu, out=electrons)
+            electrons *= rng.standard_normal(mu.shape, dtype=np.float32)
+            electrons += mu
         elif n_bright == 0:
             electrons[...] = rng.poisson(mu)
         else:
             mb = mu[bright]
-            electrons[bright] = mb + np.sqrt(mb) * rng.standard_normal(mb.shape, dtype=np.float32)
+            z = rng.standard_normal(mb.shape, dtype=np.float32)
+            z *= np.sqrt(mb)
+            z += mb
+            electrons[bright] = z
             dim = ~bright
             electrons[dim] = rng.poisson(mu[dim])
         np.minimum(electrons, np.float32(cfg.full_well_e), out=electrons)
         if cfg.read_noise_e > 0:
-            electrons += np.float32(cfg.read_noise_e) * rng.standard_normal(mu.shape, dtype=np.float32)
+            z = rng.standard_normal(mu.shape, dtype=np.float32)
+            z *= np.float32(cfg.read_noise_e)
+            electrons += z
         electrons *= np.float32(1.0 / k)
         electrons += np.float32(cfg.black_level)
         np.rint(electrons, out=electrons)

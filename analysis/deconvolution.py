@@ -688,9 +688,36 @@ def _axis_plan(n: int, lo: int, hi: int, r: int) -> tuple[int, int, int, bool]:
     return lo - r, hi + r, r, False
 
 
-def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int) -> tuple[np.ndarray, tuple[int, int], tuple[int, int]]:
+def _reflect_fill(f: np.ndarray, axis: int, lo: int, hi: int) -> None:
+    """Fill ``f`` outside ``[lo, hi)`` along ``axis`` by half-sample symmetric reflection of what lies inside,
+    in place (as ``np.pad(..., mode="symmetric")``, reflecting again where a pad is longer than the data)."""
+    n = f.shape[axis]
+
+    def sl(s: slice) -> tuple[slice, ...]:
+        return (slice(None), s) if axis == 1 else (s,)
+
+    # Each side reflects only itself and the data, so every mirror axis lies a multiple of the data's length
+    # from its edge (an axis of the periodic symmetric extension).
+    lo0, hi0 = lo, hi
+    while lo > 0:
+        k = min(lo, hi0 - lo)
+        f[sl(slice(lo - k, lo))] = f[sl(slice(lo + k - 1, lo - 1, -1))]
+        lo -= k
+    while hi < n:
+        k = min(n - hi, hi - lo0)
+        f[sl(slice(hi, hi + k))] = f[sl(slice(hi - 1, hi - 1 - k if hi - 1 - k >= 0 else None, -1))]
+        hi += k
+
+
+def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int, scratch: list[np.ndarray] | None = None
+           ) -> tuple[np.ndarray, tuple[int, int], tuple[int, int]]:
     """The map's FFT frame around ``box`` (see :func:`_axis_plan`): returns frame, (oy, ox) box offsets, and
-    the fast FFT shape (the frame is already that shape)."""
+    the fast FFT shape (the frame is already that shape).
+
+    scratch : list holding at most one 1-D array, optional
+        A buffer kept between calls (of one caller): the frame is written into its first ``ny * nx`` elements
+        (C order) instead of a new array, so consecutive maps do not fault in fresh pages; it is replaced by a
+        larger one (or one of ``x``'s dtype) where needed."""
     y0, y1, x0, x1 = box
     h, w = x.shape
     plans = [_axis_plan(h, y0, y1, r), _axis_plan(w, x0, x1, r)]
@@ -710,7 +737,18 @@ def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int) -> tuple[np.nd
             pads.append((c0 - a0, stop - c1))
     sub = x[sub_slices[0], sub_slices[1]]
     if any(p for pair in pads for p in pair):
-        sub = np.pad(sub, pads, mode="symmetric")
+        ny, nx = shape
+        if scratch is None:
+            f = np.empty((ny, nx), dtype=x.dtype)
+        else:
+            if not scratch or scratch[0].dtype != x.dtype or scratch[0].size < ny * nx:
+                scratch[:] = [np.empty(ny * nx, dtype=x.dtype)]
+            f = scratch[0][: ny * nx].reshape(ny, nx)
+        (py, _), (px, _) = pads
+        f[py:py + sub.shape[0], px:px + sub.shape[1]] = sub
+        _reflect_fill(f[py:py + sub.shape[0]], 1, px, px + sub.shape[1])  # rows first, then whole columns
+        _reflect_fill(f, 0, py, py + sub.shape[0])
+        sub = f
     return sub, (plans[0][2], plans[1][2]), (shape[0], shape[1])
 
 
@@ -726,7 +764,8 @@ class _PSFChange:
 
     def __init__(self, x: np.ndarray, sources: Sequence[RadialTransfer | None],
                  targets: Sequence[RadialTransfer | None], p: float, *, noise: float | None,
-                 box: tuple[int, int, int, int], energy: float, wdt: np.dtype, name: str) -> None:
+                 box: tuple[int, int, int, int], energy: float, wdt: np.dtype, name: str,
+                 scratch: list[np.ndarray] | None = None) -> None:
         self.x, self.box, self.wdt, self.name, self.p = x, box, wdt, name, p
         self.sources, self.targets = list(sources), list(targets)
         nchan = len(sources)
@@ -784,7 +823,7 @@ class _PSFChange:
         self.info = [ChannelFilter(True, sig_tot, None, 0) if k not in self.active
                      else ChannelFilter(False, sig_tot, self.signals[k], self.r) for k in range(nchan)]
 
-        padded, self.offset, self.shape = _frame(x, box, self.r)
+        padded, self.offset, self.shape = _frame(x, box, self.r, scratch)
         self.spec = sfft.rfft2(padded, workers=FFT_WORKERS)
         del padded
         self.df = 1.0 / (32.0 * max(self.shape) * p)  # table spacing: 1/32 of the grid's
@@ -803,10 +842,10 @@ class _PSFChange:
             kgrid = _kernel_grid(tab, self.shape, self.p, self.df, gkey, self.wdt)
         return kgrid  # type: ignore[return-value]
 
-    def channel(self, k: int) -> np.ndarray:
+    def channel(self, k: int, *, check: bool = True) -> np.ndarray:
         """Channel ``k`` on the box: a (y1 - y0, x1 - x0) view of its inverse FFT, or ``x`` itself (the whole
         map) for a skipped channel. Each active channel may be asked for once; the spectrum is released after
-        the last."""
+        the last. ``check=False``: the caller checks a result that every non-finite value here reaches."""
         if k not in self.active:
             return self.x
         if self.spec is None:
@@ -830,7 +869,7 @@ class _PSFChange:
         y0, y1, x0, x1 = self.box
         oy, ox = self.offset
         res = full[oy:oy + (y1 - y0), ox:ox + (x1 - x0)]
-        if not _all_finite(res):
+        if check and not _all_finite(res):
             raise InputError(f"channel {k} produced non-finite values; the map's range exceeds {self.wdt}",
                              name=self.name)
         return res

@@ -523,6 +523,26 @@ def _count_any(img: np.ndarray, level: np.ndarray, op, mask: np.ndarray | None) 
     return int(np.count_nonzero(hit))
 
 
+#: Elements per block of a fused elementwise chain: a block of each operand (256 KiB in float32) stays in the
+#: cache from one operation of the chain to the next, so the chain reads and writes memory about once.
+_BLOCK = 1 << 16
+
+
+def _blocks(n_rows: int, n_cols: int) -> list[slice]:
+    """Row slices of about ``_BLOCK`` elements each."""
+    step = max(1, _BLOCK // max(n_cols, 1))
+    return [slice(r, min(r + step, n_rows)) for r in range(0, n_rows, step)]
+
+
+def _apply_change(d: np.ndarray, lin: np.ndarray, res: np.ndarray, scale, comp: np.ndarray) -> None:
+    """``d *= res / lin`` and ``comp = res * scale`` in place, block by block (2-D views of one shape)."""
+    for rs in _blocks(*d.shape):
+        dr = d[rs]
+        np.divide(dr, lin[rs], out=dr)
+        np.multiply(dr, res[rs], out=dr)
+        np.multiply(res[rs], scale, out=comp[rs])
+
+
 def _count_planes(planes: np.ndarray, level: np.ndarray, op, mask: np.ndarray | None) -> int:
     """:func:`_count_any` on planes (3, H, W): contiguous compares; ``level`` compared in float64."""
     hit = op(planes[0], np.float64(level[0]))
@@ -653,12 +673,19 @@ def change_translucency(
         c_h = _map(separation.hemoglobin, hw, "separation.hemoglobin", wdt)
         c_s = _map(separation.shading, hw, "separation.shading", wdt)
         c_m = _map(separation.melanin, hw, "separation.melanin", wdt)
+        # One min and max per map: they are finite iff the map is (NaN and Inf reach them), and give its range.
+        lims = {}
         for name, cm in (("melanin", c_m), ("hemoglobin", c_h), ("shading", c_s)):
-            if not (_all_finite(cm) if m is None else np.all(np.isfinite(cm[region]))):
-                raise InputError("NaN or Inf inside the processed region", name=f"separation.{name}")
-        for name, cm, scale in (("hemoglobin", c_h, float(np.max(np.abs(B[:, 1])))), ("shading", c_s, 1.0)):
             inside = cm if m is None else cm[region]
-            rng_ = (float(np.max(inside)) - float(np.min(inside))) * scale
+            if name == "melanin":
+                ok = _all_finite(inside)
+            else:
+                lims[name] = (float(np.min(inside)), float(np.max(inside)))
+                ok = math.isfinite(lims[name][0]) and math.isfinite(lims[name][1])
+            if not ok:
+                raise InputError("NaN or Inf inside the processed region", name=f"separation.{name}")
+        for name, scale in (("hemoglobin", float(np.max(np.abs(B[:, 1])))), ("shading", 1.0)):
+            rng_ = (lims[name][1] - lims[name][0]) * scale
             if rng_ > _MAX_EXPONENT_RANGE:
                 raise InputError(f"the map spans {rng_:.3g} density units (limit {_MAX_EXPONENT_RANGE:g}): the "
                                  "separation is unusable (nearly parallel basis vectors?)", name=f"separation.{name}")
@@ -671,16 +698,15 @@ def change_translucency(
         #   white exp(-(d - b_H c_H - c_S)) = max(diffuse, floor) / (h s),   h = exp(-b_H c_H), s = exp(-c_S),
         # so the result is max(diffuse, floor) * T[h] / h * T[s] / s: no logarithm and no exponential of it.
         dplan = np.empty((3,) + hw, dtype=wdt)
+        for rs in _blocks(*hw):  # each block of the interleaved image is read from memory once
+            blk = work[rs]
+            for k in range(3):
+                np.copyto(dplan[k, rs], blk[..., k], casting="unsafe")
         floor = w / 131070.0
-        any_low = any_high = False
-        for k in range(3):
-            np.copyto(dplan[k], work[..., k], casting="same_kind")
-            # one min and max per plane; the per-pixel counts (an OR over channels) only where they are not 0
-            any_low |= float(np.min(dplan[k])) < floor[k]
-            any_high |= float(np.max(dplan[k])) > w[k]
-        if any_high:
+        # the per-pixel counts (an OR over channels) only where a plane's min or max says they are not 0
+        if any(float(np.max(dplan[k])) > w[k] for k in range(3)):
             report["n_above_white"] = _count_planes(dplan, w, np.greater, m)
-        if any_low:
+        if any(float(np.min(dplan[k])) < floor[k] for k in range(3)):
             report["n_floored"] = _count_planes(dplan, floor, np.less, m)
             for k in range(3):
                 np.maximum(dplan[k], wdt.type(floor[k]), out=dplan[k])
@@ -688,60 +714,59 @@ def change_translucency(
         ch_mean = float(np.mean(c_h if m is None else c_h[region], dtype=np.float64))
         cs_mean = float(np.mean(c_s if m is None else c_s[region], dtype=np.float64))
         # Outside the mask the maps are context only: clipped to the region's range, non-finite -> the mean.
-        ch_c = (c_h if m is None else _context(c_h, region)) - wdt.type(ch_mean)
+        ch_ctx = c_h if m is None else _context(c_h, region)
         cs_ctx = c_s if m is None else _context(c_s, region)
         sig_d = None if noise is None else float(noise)
         inv = np.linalg.inv(B)
         lin = np.empty(hw, dtype=wdt)  # the linear map being filtered (shading, then each hemoglobin channel)
+        scratch: list[np.ndarray] = []  # one FFT frame buffer for the four maps
+        # Without a mask the final check sees every pixel each channel's result reaches (it multiplies the
+        # result); with one, each channel's box is checked where it is made.
+        check = m is not None
 
-        def mean_in(a: np.ndarray) -> float:
-            return float(np.mean(a if m is None else a[region]))
+        def noise_of(a: np.ndarray, gain: float) -> float | None:
+            if sig_d is None or sig_d == 0:
+                return sig_d
+            return sig_d * gain * float(np.mean(a if m is None else a[region]))
 
         # Shading: one linear map, one forward FFT, three channel kernels.
-        np.subtract(wdt.type(cs_mean), cs_ctx, out=lin)
-        np.exp(lin, out=lin)
-        sig_s = None if sig_d is None else sig_d * float(np.linalg.norm(inv[2])) * mean_in(lin)
-        job = _PSFChange(lin, src, tgt, float(pixel_mm), noise=sig_s, box=box, energy=energy, wdt=wdt,
-                         name="shading")
+        for rs in _blocks(*hw):
+            np.subtract(wdt.type(cs_mean), cs_ctx[rs], out=lin[rs])
+            np.exp(lin[rs], out=lin[rs])
+        job = _PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
+                         box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch)
         filters["shading"] = job.info
         s_out = np.empty((3,) + hw, dtype=wdt)  # the shading component T[s] exp(-mean c_S)
         s_scale = wdt.type(math.exp(-cs_mean))
         for k in range(3):
             if k in job.active:
-                np.divide(dplan[k][bsl], lin[bsl], out=dplan[k][bsl])
-        for k in range(3):
-            res = job.channel(k)
-            if k in job.active:
-                dplan[k][bsl] *= res
                 if not full_box:
                     np.multiply(lin, s_scale, out=s_out[k])
-                np.multiply(res, s_scale, out=s_out[k][bsl])
+                _apply_change(dplan[k][bsl], lin[bsl], job.channel(k, check=check), s_scale, s_out[k][bsl])
             else:
                 np.multiply(lin, s_scale, out=s_out[k])
-            del res
         del job
         filters["hemoglobin"] = []
         h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
         for k in range(3):
-            np.multiply(ch_c, wdt.type(-B[k, 1]), out=lin)
-            np.exp(lin, out=lin)
-            sig_h = None if sig_d is None else (sig_d * float(np.linalg.norm(inv[1])) * abs(B[k, 1]) * mean_in(lin))
-            job = _PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm), noise=sig_h, box=box, energy=energy,
-                             wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]")
+            b = wdt.type(B[k, 1])
+            for rs in _blocks(*hw):  # exp(-b_H (c_H - mean))
+                np.multiply(ch_ctx[rs], -b, out=lin[rs])
+                lin[rs] += wdt.type(B[k, 1] * ch_mean)
+                np.exp(lin[rs], out=lin[rs])
+            job = _PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
+                             noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
+                             energy=energy, wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]", scratch=scratch)
             filters["hemoglobin"] += job.info
             h_scale = wdt.type(math.exp(-B[k, 1] * ch_mean))
             if job.active:
-                np.divide(dplan[k][bsl], lin[bsl], out=dplan[k][bsl])
-                res = job.channel(0)
-                dplan[k][bsl] *= res
                 if not full_box:
                     np.multiply(lin, h_scale, out=h_out[k])
-                np.multiply(res, h_scale, out=h_out[k][bsl])
-                del res
+                _apply_change(dplan[k][bsl], lin[bsl], job.channel(0, check=check), h_scale, h_out[k][bsl])
             else:
                 np.multiply(lin, h_scale, out=h_out[k])
             del job
-        del lin, ch_c
+        del lin, scratch
         if not edits.is_zero():
             ref = (np.asarray(reference_rgb, dtype=np.float64) if reference_rgb is not None
                    else np.mean(work[region] / w, axis=0))
@@ -758,8 +783,14 @@ def change_translucency(
 
     if planes is not None:
         out = np.moveaxis(planes, 0, -1)  # (H, W, 3) view of the planar result
-        finite = _all_finite(planes) if m is None else all(bool(np.all(np.isfinite(p[region]))) for p in planes)
-        report["n_negative"] = _count_planes(planes, np.zeros(3), np.less, m)
+        if m is None:
+            lows = [float(np.min(p)) for p in planes]  # NaN and Inf reach the min or the max
+            finite = all(math.isfinite(v) for v in lows) and all(math.isfinite(float(np.max(p))) for p in planes)
+            negative = finite and min(lows) < 0
+        else:
+            finite = all(bool(np.all(np.isfinite(p[region]))) for p in planes)
+            negative = True
+        report["n_negative"] = _count_planes(planes, np.zeros(3), np.less, m) if negative else 0
     else:
         finite = _all_finite(out) if m is None else bool(np.all(np.isfinite(out[region])))
         report["n_negative"] = _count_any(out, np.zeros(3), np.less, m)

@@ -146,3 +146,29 @@ def test_broad_target_matches_direct_filtering(scenes):
     ref = sfft.irfft2(sfft.rfft2(np.pad(x.astype(np.float64), 40, mode="symmetric"))
                       * _full_kernel(src, tgt, (208, 240), None, 0.0), s=(208, 240))[40:-40, 40:-40]
     assert np.max(np.abs(out[0] - ref)) < 5e-3  # differs only by padding size and float32
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 9), st.integers(1, 9), st.integers(0, 30), st.integers(0, 30), st.integers(0, 30),
+       st.integers(0, 30))
+def test_in_place_reflection_equals_numpy_symmetric_pad(h, w, top, bottom, left, right):
+    x = np.random.default_rng(h * 10 + w).random((h, w))
+    f = np.full((h + top + bottom, w + left + right), np.nan)
+    f[top:top + h, left:left + w] = x
+    D._reflect_fill(f[top:top + h], 1, left, left + w)
+    D._reflect_fill(f, 0, top, top + h)
+    np.testing.assert_array_equal(f, np.pad(x, ((top, bottom), (left, right)), mode="symmetric"))
+
+
+@pytest.mark.parametrize("box", [(0, 40, 0, 50), (10, 30, 5, 45), (0, 12, 38, 50)])
+@pytest.mark.parametrize("r", [0, 3, 17, 60])
+def test_frame_into_scratch_equals_a_fresh_frame(box, r):
+    x = np.random.default_rng(r).random((40, 50)).astype(np.float32)
+    fresh, off, shape = D._frame(x, box, r)
+    scratch: list[np.ndarray] = [np.full(10, np.nan, np.float32)]  # too small: replaced
+    for _ in range(2):  # the second call reuses the buffer
+        into, off2, shape2 = D._frame(x, box, r, scratch)
+        assert (off2, shape2) == (off, shape) and into.shape == shape
+        np.testing.assert_array_equal(into, fresh)
+    if not np.shares_memory(fresh, x):
+        assert np.shares_memory(into, scratch[0])

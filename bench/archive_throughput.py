@@ -11,7 +11,7 @@ few hundred MB in all, archived in captures of ``--per-capture`` frames. Each co
 
 Configurations: ``live -> file`` names the compression as each capture is committed and in SESSION.h5
 after ``close()`` (the default is ``none -> gzip``: commit uncompressed, compress while consolidating).
-An uncompressed capture is committed as one raw file (frames by ``tofile``, a JSON trailer) whose BLAKE3
+An uncompressed capture is committed as one raw file (frames by ``tofile``, a JSON trailer) whose XXH3-128
 frame digests are computed in a second thread during the write: on a quiet 2-core machine the hash is
 hidden behind the write, on a loaded one it is not (compare the CPU columns, which the load hardly moves).
 Columns: ``add_capture`` is the time the protocol waits for (every capture committed: written, renamed and
@@ -160,7 +160,7 @@ def main() -> int:
         print("\nratio: numpy tofile time / the archive's time for the same bytes, same folder, same durability"
               " (fsync when durable), fastest of the alternating repeats.\nlive: compression as each capture is "
               "committed; file: compression in SESSION.h5 after close(); xN: gzip threads;\nhash@close: "
-              "checksum='close' (BLAKE3 while consolidating, not in add_capture). First row: the default.")
+              "checksum='close' (XXH3-128 while consolidating, not in add_capture). First row: the default.")
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     return 0

@@ -24,10 +24,10 @@ Layout of SESSION.h5 (NeXus classes in ``NX_class`` attributes)::
     /session/samples/<id>      NXsample: kind and the sample's attributes
     /session/calibrations/<c>  NXcollection: the calibration's values
     /session/captures/<name>   NXdata (signal "frames"): frames (n, H, W[, 3]) uint16, one frame per chunk,
-                               lossless filters; per_frame/<key> (n,), each with its blake3; attrs kind, seq,
-                               sample, step, blake3, n_frames, frame_shape, created, attempt, superseded, and
-                               the capture's own attributes; frames_blake3 (n,): each frame's BLAKE3
-    /analysis/<path>           NXprocess: arrays (each with blake3), attrs sources, fingerprint, created, ...
+                               lossless filters; per_frame/<key> (n,), each with its xxh3; attrs kind, seq,
+                               sample, step, xxh3, n_frames, frame_shape, created, attempt, superseded, and
+                               the capture's own attributes; frames_xxh3 (n,): each frame's XXH3-128
+    /analysis/<path>           NXprocess: arrays (each with xxh3), attrs sources, fingerprint, created, ...
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ def _write_per_frame(g: Any, per_frame: dict[str, np.ndarray], sha: dict[str, st
             d = pg.create_dataset(k, data=np.array(a.tolist(), dtype=h5py.string_dtype()))
         else:
             d = pg.create_dataset(k, data=a)
-        d.attrs["blake3"] = sha[k]
+        d.attrs["xxh3"] = sha[k]
 
 
 def _read_per_frame(g: Any) -> dict[str, np.ndarray]:
@@ -202,7 +202,7 @@ def _write_raw_part(path: Path, frames: np.ndarray, per_frame: dict[str, np.ndar
                     checksum: bool, durable: bool) -> str | None:
     """Write one uncompressed capture part (see the module docstring); returns the capture's checksum, or
     None when ``checksum`` is False. The frame digests are computed in threads while the frames are written
-    (blake3 and the write both release the GIL)."""
+    (the write releases the GIL; the hash, 0.04 s/GB, holds it only briefly per frame)."""
     frames = np.ascontiguousarray(frames, dtype="<u2")
     with ThreadPoolExecutor(max_workers=workers) as ex:
         futures = [ex.submit(_frame_digest, frames[i]) for i in range(frames.shape[0])] if checksum else []
@@ -272,7 +272,7 @@ def write_capture_group(g: Any, meta: _CaptureMeta, frames: np.ndarray, per_fram
     d.attrs["units"] = "counts"
     zero = (0,) * len(fshape)
     with ThreadPoolExecutor(max_workers=workers) as ex:
-        # per-frame digests in the pool while this thread writes (hashlib and zlib release the GIL)
+        # per-frame digests in the pool while this thread writes (the deflate and the write release the GIL)
         digests = [ex.submit(_frame_digest, frames[i]) for i in range(n)] if checksum else []
         if compression == "gzip" and workers > 1 and n > 1 and frames[0].nbytes >= _PARALLEL_MIN_BYTES:
             pending: deque[Any] = deque()
@@ -293,14 +293,14 @@ def write_capture_group(g: Any, meta: _CaptureMeta, frames: np.ndarray, per_fram
         dig = [f.result() for f in digests]
     sha = combine_digests(dig) if checksum else None
     if checksum:
-        g.create_dataset("frames_blake3", data=np.array([x.hex() for x in dig], dtype="S64"))
+        g.create_dataset("frames_xxh3", data=np.array([x.hex() for x in dig], dtype="S32"))
     _write_per_frame(g, per_frame, meta.per_frame_checksum)
     g.attrs["NX_class"] = "NXdata"
     g.attrs["signal"] = "frames"
     _set_attrs(g, meta.attrs)
     _set_attrs(g, {"kind": meta.kind, "seq": meta.seq, "sample": meta.sample or "", "step": meta.step,
                    "n_frames": meta.n_frames, "frame_shape": list(meta.frame_shape), "created": meta.created,
-                   "attempt": meta.attempt, "superseded": meta.superseded, "blake3": sha or ""})
+                   "attempt": meta.attempt, "superseded": meta.superseded, "xxh3": sha or ""})
     return sha
 
 
@@ -313,10 +313,10 @@ def compression_of(d: Any) -> str:
 
 def read_capture_meta(g: Any, name: str) -> _CaptureMeta:
     a = g.attrs
-    pf_sha = {k: str(_py(d.attrs.get("blake3", ""))) for k, d in g.get("per_frame", {}).items()}
+    pf_sha = {k: str(_py(d.attrs.get("xxh3", ""))) for k, d in g.get("per_frame", {}).items()}
     user = {k: _py(v) for k, v in a.items() if k not in CAPTURE_SYSTEM_ATTRS}
     return _CaptureMeta(name=name, seq=int(a["seq"]), kind=str(_py(a["kind"])), sample=_none(_py(a["sample"])),
-                        step=str(_py(a["step"])), attrs=user, checksum=str(_py(a["blake3"])) or None,
+                        step=str(_py(a["step"])), attrs=user, checksum=str(_py(a["xxh3"])) or None,
                         n_frames=int(a["n_frames"]), frame_shape=[int(x) for x in _py(a["frame_shape"])],
                         per_frame_checksum=pf_sha, created=str(_py(a.get("created", ""))),
                         attempt=int(a.get("attempt", 1)), superseded=bool(a.get("superseded", False)), part=None)
@@ -332,7 +332,7 @@ def write_analysis_group(g: Any, meta: _AnalysisMeta, arrays: dict[str, np.ndarr
         if a.ndim and a.size > 4096:
             kw = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
         d = g.create_dataset(k, data=a, **kw)
-        d.attrs["blake3"] = meta.arrays_checksum[k]
+        d.attrs["xxh3"] = meta.arrays_checksum[k]
     g.attrs["NX_class"] = "NXprocess"
     _set_attrs(g, meta.attrs)
     _set_attrs(g, {"sources": list(meta.sources), "fingerprint": meta.fingerprint, "created": meta.created,
@@ -473,7 +473,7 @@ def load_file(f: Any, where: str) -> tuple[_State, list[Problem]]:
                         path=path, attrs={k: _py(v) for k, v in a.items() if k not in ANALYSIS_SYSTEM_ATTRS},
                         sources=[str(x) for x in _py(a.get("sources", []))],
                         fingerprint=str(_py(a["fingerprint"])),
-                        arrays_checksum={k: str(_py(obj[k].attrs.get("blake3", ""))) if k in obj else "missing"
+                        arrays_checksum={k: str(_py(obj[k].attrs.get("xxh3", ""))) if k in obj else "missing"
                                        for k in arrays},
                         created=str(_py(a.get("created", ""))), part=None)
                 except KeyError as err:
@@ -743,9 +743,9 @@ class Hdf5Store:
             digests = _read_raw_trailer(raw)[0]["frame_digests"]
             return None if digests is None else [str(x) for x in digests]
         with self._group_of(meta.part, "capture", f"session/captures/{meta.name}") as g:
-            if "frames_blake3" not in g:
+            if "frames_xxh3" not in g:
                 return None
-            return [x.decode() for x in g["frames_blake3"][()]]
+            return [x.decode() for x in g["frames_xxh3"][()]]
 
     def read_per_frame(self, meta: _CaptureMeta) -> dict[str, np.ndarray]:
         if (raw := self._raw(meta)) is not None:
@@ -788,7 +788,7 @@ class Hdf5Store:
                                   workers=self.workers)
         if m.checksum is None:
             m.checksum = sha  # checksum="close": hashed now, from the committed part
-            caps[m.name].attrs["blake3"] = sha
+            caps[m.name].attrs["xxh3"] = sha
         elif sha != m.checksum:
             raise ArchiveError(f"capture {m.part} no longer matches its checksum; nothing was changed, run "
                                "labrig verify", path=str(self.path), where=m.name)

@@ -34,12 +34,15 @@ Frames and checksums
 --------------------
 Frames are stored one per chunk. By default a capture is committed uncompressed (``live_compression="none"``,
 so that ``add_capture`` keeps up with the disk) and compressed losslessly (gzip level 1 with shuffle, in
-threads, deflate by ISA-L) when ``close()`` consolidates. Every frame's BLAKE3 digest is computed in parallel
-with the write, and the capture's ``checksum`` is the BLAKE3 of those digests (:func:`frames_checksum`), so
-that ``verify`` names the damaged frame. BLAKE3 rather than SHA-256 (what DESIGN.md started from): it is a
-cryptographic hash as well and six times faster here (6 GB/s against 1.1 GB/s on one core), which is what
-lets ``add_capture`` keep pace with ``ndarray.tofile``; ``b3sum`` gives a frame's digest from its raw bytes. Texts
-(protocol, rig) keep SHA-256. ``bench/archive_throughput.py`` measures each choice.
+threads, deflate by ISA-L) when ``close()`` consolidates. Every frame's XXH3-128 digest is computed in
+parallel with the write, and the capture's ``checksum`` is the XXH3-128 of those digests
+(:func:`frames_checksum`), so that ``verify`` names the damaged frame. Why XXH3-128 and not SHA-256 (what
+DESIGN.md started from): the checksums sit in the file they guard, so they detect damage (bit rot, a torn
+copy, a bad disk), never tampering, which would rewrite them too; for damage a 128-bit non-cryptographic
+hash is as sure (a 2^-128 chance of missing it) and it runs at 24 GB/s on one core here against SHA-256's
+1.1 GB/s (BLAKE3: 6 GB/s), so hashing no longer costs more than writing the frames and ``add_capture``
+keeps pace with ``ndarray.tofile`` even when the second core is busy. ``xxh128sum`` gives a frame's digest
+from its raw bytes. Texts (protocol, rig) keep SHA-256. ``bench/archive_throughput.py`` measures it.
 
 Example
 -------
@@ -73,8 +76,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import blake3
 import numpy as np
+import xxhash
 
 from labrig import __version__
 from labrig.errors import ArchiveError, InputError
@@ -85,7 +88,7 @@ __all__ = [
     "open_session", "check_subject_code", "frames_checksum", "array_checksum", "frame_digests", "combine_digests",
 ]
 
-FORMAT_VERSION = 2  # 2: BLAKE3 checksums (attributes ``blake3``); 1 (labrig 0.1.0) had SHA-256
+FORMAT_VERSION = 2  # 2: XXH3-128 checksums (attributes ``xxh3``); 1 (labrig 0.1.0) had SHA-256
 SESSION_STATUSES = ("running", "complete", "aborted")
 STEP_STATUSES = ("pending", "running", "done", "skipped", "failed")
 SAMPLE_KINDS = ("phantom", "subject", "reference")
@@ -111,7 +114,7 @@ _EMAIL_RE = re.compile(r"[^@\s]+@[^@\s]+\.[A-Za-z]{2,}")
 # angle of a dark frame taken before the rotator was homed).
 _FINITE_PER_FRAME = frozenset({"exposure_s", "gain", "timestamp", "black_level", "white_level"})
 #: Capture attributes the archive sets itself; user ``attrs`` may not use them.
-CAPTURE_SYSTEM_ATTRS = frozenset({"NX_class", "signal", "kind", "seq", "sample", "step", "blake3", "n_frames",
+CAPTURE_SYSTEM_ATTRS = frozenset({"NX_class", "signal", "kind", "seq", "sample", "step", "xxh3", "n_frames",
                                   "created", "attempt", "superseded", "frame_shape"})
 #: Analysis attributes the archive sets itself.
 ANALYSIS_SYSTEM_ATTRS = frozenset({"NX_class", "sources", "fingerprint", "created", "arrays"})
@@ -123,8 +126,8 @@ def _now() -> str:
 
 
 def _digest(data: Any) -> bytes:
-    """BLAKE3 digest (32 bytes) of a contiguous buffer; the hash releases the GIL."""
-    return blake3.blake3(memoryview(data).cast("B")).digest()
+    """XXH3-128 digest (16 bytes) of a contiguous buffer."""
+    return xxhash.xxh3_128(memoryview(data).cast("B")).digest()
 
 
 def _frame_digest(frame: np.ndarray) -> bytes:
@@ -132,8 +135,8 @@ def _frame_digest(frame: np.ndarray) -> bytes:
 
 
 def frame_digests(frames: np.ndarray, *, workers: int = 1) -> list[bytes]:
-    """BLAKE3 digest of each frame's bytes (uint16 little-endian, C order); ``workers`` threads hash
-    frames in parallel (blake3 releases the GIL)."""
+    """XXH3-128 digest of each frame's bytes (uint16 little-endian, C order); ``workers`` threads hash
+    frames in parallel (0.04 s/GB on one core here, the GIL held for each frame)."""
     a = np.asarray(frames)
     if workers > 1 and a.shape[0] > 1:
         from concurrent.futures import ThreadPoolExecutor
@@ -144,19 +147,19 @@ def frame_digests(frames: np.ndarray, *, workers: int = 1) -> list[bytes]:
 
 
 def combine_digests(digests: Sequence[bytes]) -> str:
-    """A capture's checksum (hex): BLAKE3 of its frames' BLAKE3 digests, concatenated in frame order."""
+    """A capture's checksum (hex): XXH3-128 of its frames' XXH3-128 digests, concatenated in frame order."""
     return _digest(b"".join(digests)).hex()
 
 
 def frames_checksum(frames: np.ndarray, *, workers: int = 1) -> str:
-    """The capture checksum of ``frames`` (n, H, W[, 3]): BLAKE3 over the per-frame BLAKE3 digests of the
+    """The capture checksum of ``frames`` (n, H, W[, 3]): XXH3-128 over the per-frame XXH3-128 digests of the
     frame bytes (uint16 little-endian, C order). Hashing frame by frame lets the digests be computed in
     parallel while the frames are written, and lets verify name the damaged frame."""
     return combine_digests(frame_digests(frames, workers=workers))
 
 
 def array_checksum(a: np.ndarray) -> str:
-    """BLAKE3 (hex) of an array's values: little-endian C-order bytes; strings as their UTF-8 JSON list."""
+    """XXH3-128 (hex) of an array's values: little-endian C-order bytes; strings as their UTF-8 JSON list."""
     a = np.asarray(a)
     if a.dtype.kind in "US":
         return _digest(json.dumps([str(x) for x in a.ravel().tolist()]).encode()).hex()
@@ -463,7 +466,7 @@ class Capture:
     name : "<seq:04d>_<kind>", unique in the session.
     kind, sample, step : what was captured, of which sample (None if none), in which step.
     attrs : the capture's own attributes (exposure plan, bayer pattern, pixel_mm, ...), a copy.
-    checksum : checksum of the frame bytes: BLAKE3 over the per-frame BLAKE3 digests (:func:`frames_checksum`);
+    checksum : checksum of the frame bytes: XXH3-128 over the per-frame XXH3-128 digests (:func:`frames_checksum`);
         None for a capture of a session with ``checksum="close"`` that was not consolidated yet.
     n_frames : number of frames n.
     frame_shape : (H, W) or (H, W, 3).
@@ -941,7 +944,7 @@ class Session:
                 problems.append(Problem(where, f"arrays {sorted(arrays)} != recorded {sorted(a.arrays_checksum)}"))
             for k, v in arrays.items():
                 if k in a.arrays_checksum and array_checksum(v) != a.arrays_checksum[k]:
-                    problems.append(Problem(f"{where}/{k}", "checksum mismatch (blake3)"))
+                    problems.append(Problem(f"{where}/{k}", "checksum mismatch (xxh3)"))
         return problems
 
     def _verify_capture(self, store: Any, m: _CaptureMeta) -> list[Problem]:
@@ -967,7 +970,7 @@ class Session:
                 bad = [i for i, d in enumerate(digests) if stored is not None and i < len(stored)
                        and d.hex() != stored[i]]
                 which = f" (frame(s) {bad})" if bad else ""
-                out.append(Problem(f"{where}/frames", f"checksum mismatch (blake3): the frames are damaged{which}"))
+                out.append(Problem(f"{where}/frames", f"checksum mismatch (xxh3): the frames are damaged{which}"))
         try:
             pf = store.read_per_frame(m)
         except Exception as err:  # damaged storage surfaces as h5py/OS errors of many kinds
@@ -980,7 +983,7 @@ class Session:
                 out.append(Problem(f"{where}/per_frame/{k}", f"{v.shape[0] if v.ndim else 0} values for "
                                                              f"{frames.shape[0]} frames"))
             if k in m.per_frame_checksum and array_checksum(v) != m.per_frame_checksum[k]:
-                out.append(Problem(f"{where}/per_frame/{k}", "checksum mismatch (blake3)"))
+                out.append(Problem(f"{where}/per_frame/{k}", "checksum mismatch (xxh3)"))
         return out
 
 
@@ -1082,7 +1085,7 @@ def create_session(path: str | Path, *, protocol: str, protocol_text: str, opera
     durable : fsync each capture and journal record, so that a committed capture survives a power cut too
         (a SIGKILL is survived either way).
     workers : threads that hash and compress frames (default: up to 8, one per CPU).
-    checksum : "capture" (default): every frame's BLAKE3 digest is computed while the capture is written, so
+    checksum : "capture" (default): every frame's XXH3-128 digest is computed while the capture is written, so
         each committed capture carries its checksum. "close": captures are committed without it (``Capture.checksum``
         is None, verify skips them) and hashed while ``close()`` consolidates, which takes the hashing, the
         larger part of add_capture's CPU time, off the capture path.

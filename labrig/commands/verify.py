@@ -10,7 +10,7 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "verify", help="check a session file: structure, frame counts, per-dataset checksums",
         description="Check a session archive: its structure, the frame count of every capture against its "
-                    "per-frame metadata, and the BLAKE3 checksum of every frame stack, per-frame dataset and analysis "
+                    "per-frame metadata, and the XXH3-128 checksum of every frame stack, per-frame dataset and analysis "
                     "array. Exits 0 when intact, 1 on any damage (each problem printed with its HDF5 path).")
     p.add_argument("session", help="the session file (SESSION.h5)")
     p.add_argument("-q", "--quiet", action="store_true", help="print only problems")

@@ -46,8 +46,8 @@ def test_layout_is_nexus_like(h5, mk):
         assert d.dtype == np.uint16 and d.shape == (3, 10, 12) and d.chunks == (1, 10, 12)
         assert d.compression == "gzip" and d.shuffle
         assert c["per_frame/exposure_s"].shape == (3,)
-        assert len(c.attrs["blake3"]) == 64 and c["frames_blake3"].shape == (3,)
-        assert len(c["per_frame/exposure_s"].attrs["blake3"]) == 64
+        assert len(c.attrs["xxh3"]) == 32 and c["frames_xxh3"].shape == (3,)
+        assert len(c["per_frame/exposure_s"].attrs["xxh3"]) == 32
         assert f["analysis/fit/P1"].attrs["NX_class"] == "NXprocess"
 
 
@@ -250,11 +250,11 @@ def test_format_1_is_refused_with_the_way_to_read_it(h5, mk):
 
 
 def test_checksum_at_close(h5, mk, capsys):
-    import blake3
+    import xxhash
 
     path, hdr = h5
     f = mk.frames(3, 10, 12)
-    expected = blake3.blake3(b"".join(blake3.blake3(x.tobytes()).digest() for x in f)).hexdigest()
+    expected = xxhash.xxh3_128(b"".join(xxhash.xxh3_128(x.tobytes()).digest() for x in f)).hexdigest()
     s = create_session(path, **hdr, checksum="close")
     s.begin_step("a")
     name = s.add_capture("dark", f, mk.per_frame(3), sample=None, step="a")

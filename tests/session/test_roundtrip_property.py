@@ -5,8 +5,8 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-import blake3
 import numpy as np
+import xxhash
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -54,8 +54,8 @@ def test_write_then_read_is_identity(cap):
                 s = open_session(path)
             c = s.capture(name)
             np.testing.assert_array_equal(c.frames, frames)
-            digests = [blake3.blake3(x.astype("<u2").tobytes()).digest() for x in frames]
-            assert c.checksum == blake3.blake3(b"".join(digests)).hexdigest()
+            digests = [xxhash.xxh3_128(x.astype("<u2").tobytes()).digest() for x in frames]
+            assert c.checksum == xxhash.xxh3_128(b"".join(digests)).hexdigest()
             pf = c.per_frame
             assert pf["exposure_s"].tolist() == per_frame["exposure_s"]
             assert pf["laser_on"].tolist() == per_frame["laser_on"]

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import hashlib
 
-import blake3
 import numpy as np
 import pytest
+import xxhash
 
 from labrig.errors import ArchiveError, InputError
 from labrig.session import FORMAT_VERSION, StepRecord
@@ -29,16 +29,17 @@ def test_header_and_provenance(store):
     s.close()
 
 
-def test_checksum_is_blake3():
-    """The archive's checksums are BLAKE3: the official test vector for empty input, and a capture's checksum
-    is BLAKE3 over its frames' digests (what b3sum prints for each frame's raw bytes)."""
+def test_checksum_is_xxh3_128():
+    """The archive's checksums are XXH3-128: the reference vectors for "" and "abc", and a capture's checksum
+    is XXH3-128 over its frames' digests (what xxh128sum prints for each frame's raw bytes)."""
     from labrig.session import array_checksum, frame_digests, frames_checksum
 
-    empty = "af1349b9f5f9a1a6a0404dea36dcc9499bcb25c9adc112b7cc9a93cae41f3262"  # BLAKE3 spec, test_vectors.json
-    assert array_checksum(np.zeros(0, np.uint8)) == empty
+    # xxHash's reference vectors (XXH3_128bits, seed 0)
+    assert array_checksum(np.zeros(0, np.uint8)) == "99aa06d3014798d86001c324468d497f"
+    assert array_checksum(np.frombuffer(b"abc", np.uint8)) == "06b05ab6733a618578af5f94892f3950"
     f = np.arange(2 * 3 * 4, dtype=np.uint16).reshape(2, 3, 4)
-    assert [d.hex() for d in frame_digests(f, workers=2)] == [blake3.blake3(x.tobytes()).hexdigest() for x in f]
-    assert frames_checksum(f) == blake3.blake3(b"".join(frame_digests(f))).hexdigest()
+    assert [d.hex() for d in frame_digests(f, workers=2)] == [xxhash.xxh3_128(x.tobytes()).hexdigest() for x in f]
+    assert frames_checksum(f) == xxhash.xxh3_128(b"".join(frame_digests(f))).hexdigest()
 
 
 def test_capture_roundtrip(store, mk):
@@ -59,9 +60,9 @@ def test_capture_roundtrip(store, mk):
     np.testing.assert_array_equal(c.frames, f)
     assert c.frames.dtype == np.uint16
     np.testing.assert_array_equal(c.frame(-1), f[2])
-    # BLAKE3 of the per-frame BLAKE3 digests of the frame bytes, computed independently
-    digests = [blake3.blake3(x.astype("<u2").tobytes()).digest() for x in f]
-    assert c.checksum == blake3.blake3(b"".join(digests)).hexdigest()
+    # XXH3-128 of the per-frame XXH3-128 digests of the frame bytes, computed independently
+    digests = [xxhash.xxh3_128(x.astype("<u2").tobytes()).digest() for x in f]
+    assert c.checksum == xxhash.xxh3_128(b"".join(digests)).hexdigest()
     assert c.attrs == {"bayer": "RGGB", "bit_depth": 12, "pixel_mm": 0.01, "flags": [True, False]}
     pf = c.per_frame
     assert pf["exposure_s"].tolist() == [0.01, 0.02, 0.03] and pf["exposure_s"].dtype == np.float64
@@ -146,7 +147,7 @@ def test_capture_validation(store, mk):
         (dict(per_frame=pf | {"laser_mw": [np.inf, 0.0]}), "infinite"),
         (dict(per_frame=pf | {"exposure_s": [np.nan, 0.1]}), "NaN"),
         (dict(per_frame=pf | {"laser_line": [None, "532nm"]}), "cannot be archived"),
-        (dict(attrs={"blake3": "x"}), "set by the archive"),
+        (dict(attrs={"xxh3": "x"}), "set by the archive"),
         (dict(attrs={"x": float("nan")}), "finite"),
         (dict(attrs={"x": {1, 2}}), "cannot be archived"),
         (dict(kind="bad kind"), "capture kind"),

@@ -591,20 +591,54 @@ def _diffuse_exitance(world: World, sample: SampleConfig, *, mosaic: str | None 
             prod = spec[:hc.shape[0], :hc.shape[1]].copy()
         prod *= hc
         blurred = _idct_lowpass(prod, shape)
-        gain = np.float32(rd[c] * bands[c])
         for site in _sites(mosaic, c):
-            dst = target(c, site)
-            if skin is not None:
-                np.multiply(c_m[site], np.float32(-skin.b_melanin[c]), out=dst)
-                np.exp(dst, out=dst)
-                dst *= blurred[site]
-            else:
-                dst[...] = blurred[site]
-            dst *= gain
-            np.clip(dst, 0.0, None, out=dst)  # FFT round-off can leave -1e-9 where the light is zero
-            if sample.polarized_fraction > 0:
-                dst *= keep
+            target(c, site)[...] = blurred[site]
+        if not mosaic:
+            _epidermis_and_gain(out[c], c_m if skin is not None else None,
+                                np.float32(-skin.b_melanin[c]) if skin is not None else None,
+                                np.float32(rd[c] * bands[c]), keep)
+    if mosaic:  # one contiguous pass over the mosaic, with per-pixel factors (strided ones are slow)
+        _epidermis_and_gain(out, c_m if skin is not None else None,
+                            _bayer_rows([-skin.b_melanin[c] for c in range(3)], mosaic, shape[1])
+                            if skin is not None else None,
+                            _bayer_rows([rd[c] * bands[c] for c in range(3)], mosaic, shape[1]), keep)
     return out
+
+
+def _bayer_rows(values: Any, pattern: str, width: int) -> np.ndarray:
+    """(1, 2, W) float32: ``values[c]`` at each pixel of colour c in the two rows of a ``pattern`` tile;
+    multiplies an (H, W) image viewed as (H/2, 2, W) (:func:`_pairs`) without a frame-sized map."""
+    tl = bayer_tile(pattern)
+    rows = np.empty((1, 2, width), dtype=np.float32)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            rows[0, dy, dx::2] = np.float32(values[tl[dy, dx]])  # rounded to float32 as the scalar would be
+    return rows
+
+
+def _pairs(a: np.ndarray) -> np.ndarray:
+    """View an (H, W) array (H even) as (H/2, 2, W): row pairs, to broadcast :func:`_bayer_rows` over."""
+    if not a.flags.c_contiguous:  # reshape would copy, and writes through the view must reach ``a``
+        raise ValueError("_pairs needs a C-contiguous array")
+    return a.reshape(a.shape[0] // 2, 2, a.shape[1])
+
+
+def _epidermis_and_gain(dst: np.ndarray, c_m: np.ndarray | None, minus_b_m: Any, gain: Any,
+                        keep: np.float32) -> None:
+    """In place: dst *= exp(-c_M b_M) (skin), *= Rd E (``gain``), clipped at 0, *= 1 - polarized fraction.
+
+    ``minus_b_m`` and ``gain`` are float32 scalars (``dst`` one band) or :func:`_bayer_rows` (``dst`` a
+    mosaic)."""
+    mosaic = np.ndim(gain) == 3
+    view = _pairs(dst) if mosaic else dst
+    if c_m is not None:
+        t = np.multiply(_pairs(c_m) if mosaic else c_m, minus_b_m)
+        np.exp(t, out=t)
+        view *= t
+    view *= gain
+    np.clip(dst, 0.0, None, out=dst)  # FFT round-off can leave -1e-9 where the light is zero
+    if keep != 1:
+        dst *= keep
 
 
 def _shallow_exitance(world: World, sample: SampleConfig) -> np.ndarray | None:
@@ -756,11 +790,8 @@ class Scene:
             kappa = cfg.optics.exitance_to_pixel_mm2()
             if sample.specular and sample.kind not in ("white", "dark"):
                 spec = _specular_factor(world, sample)
-                tl = bayer_tile(cfg.sensor.bayer)
-                bands = cfg.light.band_irradiance()
-                for dy in (0, 1):
-                    for dx in (0, 1):
-                        spec[dy::2, dx::2] *= np.float32(bands[tl[dy, dx]] * kappa)
+                _pairs(spec)[...] *= _bayer_rows([e * kappa for e in cfg.light.band_irradiance()],
+                                                 cfg.sensor.bayer, cfg.sensor.shape[1])
             else:
                 spec = np.zeros(cfg.sensor.shape, dtype=np.float32)
             shallow = _shallow_exitance(world, sample)

@@ -671,11 +671,17 @@ def _has_polarized(sample: SampleConfig) -> bool:
 
 
 def _specular_factor(world: World, sample: SampleConfig) -> np.ndarray:
-    """S / E_perp: Lambertian-equivalent specular exitance per unit beam irradiance, (H, W) float32.
+    """S / E_perp: Lambertian-equivalent specular exitance per unit beam irradiance, (H, W) float32 (cached,
+    shared by samples with one surface and index: do not modify).
 
     Evaluated in float32 (relative error ~1e-6, tested against a float64 evaluation), over the geometry's
     window only: flat pixels outside it share one value.
     """
+    return _cached(world, ("specular_factor", _geometry_key(world, sample), sample.n),
+                   lambda: _make_specular_factor(world, sample))
+
+
+def _make_specular_factor(world: World, sample: SampleConfig) -> np.ndarray:
     cfg = world.config
     geo = _geometry(world, sample)
     lv = _normalize(cfg.light.direction())
@@ -789,9 +795,9 @@ class Scene:
         def make() -> np.ndarray:
             kappa = cfg.optics.exitance_to_pixel_mm2()
             if sample.specular and sample.kind not in ("white", "dark"):
-                spec = _specular_factor(world, sample)
-                _pairs(spec)[...] *= _bayer_rows([e * kappa for e in cfg.light.band_irradiance()],
-                                                 cfg.sensor.bayer, cfg.sensor.shape[1])
+                rows = _bayer_rows([e * kappa for e in cfg.light.band_irradiance()], cfg.sensor.bayer,
+                                   cfg.sensor.shape[1])
+                spec = np.multiply(_pairs(_specular_factor(world, sample)), rows).reshape(cfg.sensor.shape)
             else:
                 spec = np.zeros(cfg.sensor.shape, dtype=np.float32)
             shallow = _shallow_exitance(world, sample)

@@ -28,13 +28,16 @@ Kernels, padding, noise: :mod:`labrig.analysis.deconvolution`.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+import os
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 from scipy import optimize
 
+from labrig.analysis import deconvolution as _deconv
 from labrig.analysis.deconvolution import (
     ChannelFilter,
     RadialTransfer,
@@ -534,13 +537,62 @@ def _blocks(n_rows: int, n_cols: int) -> list[slice]:
     return [slice(r, min(r + step, n_rows)) for r in range(0, n_rows, step)]
 
 
-def _apply_change(d: np.ndarray, lin: np.ndarray, res: np.ndarray, scale, comp: np.ndarray) -> None:
+class _Rows:
+    """Runs a per-block function over the row blocks of a plane on ``workers`` threads (numpy releases the
+    GIL inside its loops), each thread taking one contiguous run of blocks. Blocks are disjoint, so results
+    do not depend on the number of threads."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = max(1, int(workers))
+        self.pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
+
+    def run(self, fn: Callable[[slice], Any], n_rows: int, n_cols: int, *, whole: bool = False) -> list[Any]:
+        """``[fn(rows) for rows in _blocks(n_rows, n_cols)]``, in that order; ``whole``: one slice per thread
+        instead (for reductions, which numpy runs fastest on long runs)."""
+        if whole:
+            cut = [round(i * n_rows / self.workers) for i in range(self.workers + 1)]
+            blocks = [slice(a, b) for a, b in zip(cut[:-1], cut[1:], strict=True) if b > a]
+            if self.pool is None or len(blocks) < 2:
+                return [fn(rs) for rs in blocks]
+            return [f.result() for f in [self.pool.submit(fn, rs) for rs in blocks]]
+        blocks = _blocks(n_rows, n_cols)
+        if self.pool is None or len(blocks) < 2 * self.workers:
+            return [fn(rs) for rs in blocks]
+        cut = [round(i * len(blocks) / self.workers) for i in range(self.workers + 1)]
+        futures = [self.pool.submit(lambda part: [fn(rs) for rs in part], blocks[a:b])
+                   for a, b in zip(cut[:-1], cut[1:], strict=True)]
+        return [v for f in futures for v in f.result()]
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+def _apply_change(rows: _Rows, d: np.ndarray, lin: np.ndarray, res: np.ndarray, scale, comp: np.ndarray) -> None:
     """``d *= res / lin`` and ``comp = res * scale`` in place, block by block (2-D views of one shape)."""
-    for rs in _blocks(*d.shape):
+
+    def block(rs: slice) -> None:
         dr = d[rs]
         np.divide(dr, lin[rs], out=dr)
         np.multiply(dr, res[rs], out=dr)
         np.multiply(res[rs], scale, out=comp[rs])
+
+    rows.run(block, *d.shape)
+
+
+def _min_max_sum(rows: _Rows, a: np.ndarray, total: bool = False) -> tuple[float, float, float]:
+    """(min, max, float64 sum or 0) of a 2-D map in one blocked pass; NaN and Inf reach the min or the max."""
+
+    def block(rs: slice) -> tuple[float, float, float]:
+        b = a[rs]
+        return float(np.min(b)), float(np.max(b)), float(np.sum(b, dtype=np.float64)) if total else 0.0
+
+    parts = rows.run(block, *a.shape, whole=True)
+    lo = [v[0] for v in parts]
+    hi = [v[1] for v in parts]
+    if any(math.isnan(v) for v in lo + hi):
+        return math.nan, math.nan, math.nan
+    return min(lo), max(hi), math.fsum(v[2] for v in parts)
 
 
 def _count_planes(planes: np.ndarray, level: np.ndarray, op, mask: np.ndarray | None) -> int:
@@ -559,6 +611,162 @@ def _context(c: np.ndarray, region: np.ndarray) -> np.ndarray:
     inside = c[region]
     lo, hi = float(inside.min()), float(inside.max())
     return np.where(region, c, np.clip(np.nan_to_num(c, nan=float(inside.mean())), lo, hi))
+
+
+def _change_components(work: np.ndarray, separation: SeparationLike, src: tuple, tgt: tuple, pixel_mm: float,
+                       w: np.ndarray, m: np.ndarray | None, region: np.ndarray, noise: float | None,
+                       energy: float, wdt: np.dtype, edits: Edits, reference_rgb: Sequence[float] | None,
+                       report: dict[str, int], filters: dict[str, list[ChannelFilter]]
+                       ) -> tuple[np.ndarray, dict[str, np.ndarray], JND | None]:
+    """The component method of :func:`change_translucency`: the result as planes (3, H, W), the components,
+    the JND used. Elementwise work runs in cache-sized blocks on ``FFT_WORKERS`` threads."""
+    n_cpu = os.cpu_count() or 1
+    fw = _deconv.FFT_WORKERS
+    rows = _Rows(min(n_cpu, fw) if fw > 0 else max(1, n_cpu + 1 + fw))  # scipy's convention: -1 = all CPUs
+    try:
+        return _components_on(rows, work, separation, src, tgt, pixel_mm, w, m, region, noise, energy, wdt, edits,
+                              reference_rgb, report, filters)
+    finally:
+        rows.close()
+
+
+def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, src: tuple, tgt: tuple,
+                   pixel_mm: float, w: np.ndarray, m: np.ndarray | None, region: np.ndarray, noise: float | None,
+                   energy: float, wdt: np.dtype, edits: Edits, reference_rgb: Sequence[float] | None,
+                   report: dict[str, int], filters: dict[str, list[ChannelFilter]]
+                   ) -> tuple[np.ndarray, dict[str, np.ndarray], JND | None]:
+    hw = work.shape[:2]
+    B = _check_basis(separation.B)
+    c_h = _map(separation.hemoglobin, hw, "separation.hemoglobin", wdt)
+    c_s = _map(separation.shading, hw, "separation.shading", wdt)
+    c_m = _map(separation.melanin, hw, "separation.melanin", wdt)
+    # One blocked pass per map: min and max are finite iff the map is (NaN and Inf reach them) and give its
+    # range; the sum gives the mean the exponents are centred on.
+    stats = {}
+    for name, cm in (("melanin", c_m), ("hemoglobin", c_h), ("shading", c_s)):
+        if m is None:
+            lo, hi, tot = _min_max_sum(rows, cm, total=name != "melanin")
+            stats[name] = (lo, hi, tot / cm.size)
+        else:
+            inside = cm[region]
+            lo, hi = float(np.min(inside)), float(np.max(inside))
+            stats[name] = (lo, hi, float(np.mean(inside, dtype=np.float64)))
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise InputError("NaN or Inf inside the processed region", name=f"separation.{name}")
+    for name, scale in (("hemoglobin", float(np.max(np.abs(B[:, 1])))), ("shading", 1.0)):
+        rng_ = (stats[name][1] - stats[name][0]) * scale
+        if rng_ > _MAX_EXPONENT_RANGE:
+            raise InputError(f"the map spans {rng_:.3g} density units (limit {_MAX_EXPONENT_RANGE:g}): the "
+                             "separation is unusable (nearly parallel basis vectors?)", name=f"separation.{name}")
+    box = _bbox(m, hw)
+    y0, y1, x0, x1 = box
+    bsl = (slice(y0, y1), slice(x0, x1))
+    full_box = (y1 - y0, x1 - x0) == hw
+    # The result, planar (3, H, W): first max(diffuse, floor), the diffuse values the density was taken of.
+    # With the density d = -ln(max(diffuse, floor) / white) the untouched melanin-and-bias factor is
+    #   white exp(-(d - b_H c_H - c_S)) = max(diffuse, floor) / (h s),   h = exp(-b_H c_H), s = exp(-c_S),
+    # so the result is max(diffuse, floor) * T[h] / h * T[s] / s: no logarithm and no exponential of it.
+    dplan = np.empty((3,) + hw, dtype=wdt)
+
+    def planar(rs: slice) -> tuple[list[float], list[float]]:  # each block of the image read from memory once
+        blk = work[rs]
+        for k in range(3):
+            np.copyto(dplan[k, rs], blk[..., k], casting="unsafe")
+        return [float(np.min(dplan[k, rs])) for k in range(3)], [float(np.max(dplan[k, rs])) for k in range(3)]
+
+    parts = rows.run(planar, *hw)
+    floor = w / 131070.0
+    # the per-pixel counts (an OR over channels) only where a plane's min or max says they are not 0
+    if any(max(v[1][k] for v in parts) > w[k] for k in range(3)):
+        report["n_above_white"] = _count_planes(dplan, w, np.greater, m)
+    if any(min(v[0][k] for v in parts) < floor[k] for k in range(3)):
+        report["n_floored"] = _count_planes(dplan, floor, np.less, m)
+        for k in range(3):
+            np.maximum(dplan[k], wdt.type(floor[k]), out=dplan[k])
+    # Centre the exponents (the PSF change is linear, so a constant factor commutes with it).
+    ch_mean, cs_mean = stats["hemoglobin"][2], stats["shading"][2]
+    # Outside the mask the maps are context only: clipped to the region's range, non-finite -> the mean.
+    ch_ctx = c_h if m is None else _context(c_h, region)
+    cs_ctx = c_s if m is None else _context(c_s, region)
+    sig_d = None if noise is None else float(noise)
+    inv = np.linalg.inv(B)
+    lin = np.empty(hw, dtype=wdt)  # the linear map being filtered (shading, then each hemoglobin channel)
+    scratch: list[np.ndarray] = []  # one FFT frame buffer for the four maps
+    # Without a mask the final check sees every pixel each channel's result reaches (it multiplies the
+    # result); with one, each channel's box is checked where it is made.
+    check = m is not None
+
+    def noise_of(a: np.ndarray, gain: float) -> float | None:
+        if sig_d is None or sig_d == 0:
+            return sig_d
+        return sig_d * gain * float(np.mean(a if m is None else a[region]))
+
+    # Shading: one linear map, one forward FFT, three channel kernels.
+    def shading(rs: slice) -> None:
+        np.subtract(wdt.type(cs_mean), cs_ctx[rs], out=lin[rs])
+        np.exp(lin[rs], out=lin[rs])
+
+    rows.run(shading, *hw)
+    job = _PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
+                     box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch)
+    filters["shading"] = job.info
+    s_out = np.empty((3,) + hw, dtype=wdt)  # the shading component T[s] exp(-mean c_S)
+    s_scale = wdt.type(math.exp(-cs_mean))
+    for k in range(3):
+        if k in job.active:
+            if not full_box:
+                np.multiply(lin, s_scale, out=s_out[k])
+            _apply_change(rows, dplan[k][bsl], lin[bsl], job.channel(k, check=check), s_scale, s_out[k][bsl])
+        else:
+            np.multiply(lin, s_scale, out=s_out[k])
+    del job
+    filters["hemoglobin"] = []
+    h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
+    for k in range(3):
+        b, shift = wdt.type(-B[k, 1]), wdt.type(B[k, 1] * ch_mean)
+
+        def hemoglobin(rs: slice, b=b, shift=shift) -> None:  # exp(-b_H (c_H - mean))
+            np.multiply(ch_ctx[rs], b, out=lin[rs])
+            lin[rs] += shift
+            np.exp(lin[rs], out=lin[rs])
+
+        rows.run(hemoglobin, *hw)
+        job = _PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
+                         noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
+                         energy=energy, wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]", scratch=scratch)
+        filters["hemoglobin"] += job.info
+        h_scale = wdt.type(math.exp(-B[k, 1] * ch_mean))
+        if job.active:
+            if not full_box:
+                np.multiply(lin, h_scale, out=h_out[k])
+            _apply_change(rows, dplan[k][bsl], lin[bsl], job.channel(0, check=check), h_scale, h_out[k][bsl])
+        else:
+            np.multiply(lin, h_scale, out=h_out[k])
+        del job
+    jnd = None
+    if not edits.is_zero():
+        ref = (np.asarray(reference_rgb, dtype=np.float64) if reference_rgb is not None
+               else np.mean(work[region] / w, axis=0))
+        jnd = JND.for_colour(B, np.clip(ref, 1e-6, None))
+        dm, dh, ds = (jnd.density(c, getattr(edits, c)) for c in ("melanin", "hemoglobin", "shading"))
+        shift3 = dm * B[:, 0] + dh * B[:, 1] + ds * B[:, 2]
+        for k in range(3):
+            dplan[k] *= wdt.type(math.exp(-shift3[k]))
+        c_m = c_m + dm
+    components = {"melanin": c_m, "hemoglobin": np.moveaxis(h_out, 0, -1), "shading": np.moveaxis(s_out, 0, -1)}
+    if m is None:
+        # NaN and Inf reach a plane's min or max; the negatives are counted only if the min says there are some
+        mm = [_min_max_sum(rows, dplan[k]) for k in range(3)]
+        finite = all(math.isfinite(v[0]) and math.isfinite(v[1]) for v in mm)
+        report["n_negative"] = _count_planes(dplan, np.zeros(3), np.less, m) if finite and min(
+            v[0] for v in mm) < 0 else 0
+    else:
+        finite = all(bool(np.all(np.isfinite(p[region]))) for p in dplan)
+        report["n_negative"] = _count_planes(dplan, np.zeros(3), np.less, m)
+    if not finite:
+        raise InputError("the result is not finite: the PSF change amplified the data past the working precision; "
+                         "use dtype=float64 or a less extreme target", name="target")
+    return dplan, components, jnd
 
 
 def change_translucency(
@@ -669,136 +877,22 @@ def change_translucency(
             filters["diffuse"] += info
         method = "plain"
     else:
-        B = _check_basis(separation.B)
-        c_h = _map(separation.hemoglobin, hw, "separation.hemoglobin", wdt)
-        c_s = _map(separation.shading, hw, "separation.shading", wdt)
-        c_m = _map(separation.melanin, hw, "separation.melanin", wdt)
-        # One min and max per map: they are finite iff the map is (NaN and Inf reach them), and give its range.
-        lims = {}
-        for name, cm in (("melanin", c_m), ("hemoglobin", c_h), ("shading", c_s)):
-            inside = cm if m is None else cm[region]
-            if name == "melanin":
-                ok = _all_finite(inside)
-            else:
-                lims[name] = (float(np.min(inside)), float(np.max(inside)))
-                ok = math.isfinite(lims[name][0]) and math.isfinite(lims[name][1])
-            if not ok:
-                raise InputError("NaN or Inf inside the processed region", name=f"separation.{name}")
-        for name, scale in (("hemoglobin", float(np.max(np.abs(B[:, 1])))), ("shading", 1.0)):
-            rng_ = (lims[name][1] - lims[name][0]) * scale
-            if rng_ > _MAX_EXPONENT_RANGE:
-                raise InputError(f"the map spans {rng_:.3g} density units (limit {_MAX_EXPONENT_RANGE:g}): the "
-                                 "separation is unusable (nearly parallel basis vectors?)", name=f"separation.{name}")
-        box = _bbox(m, hw)
-        y0, y1, x0, x1 = box
-        bsl = (slice(y0, y1), slice(x0, x1))
-        full_box = (y1 - y0, x1 - x0) == hw
-        # The result, planar (3, H, W): first max(diffuse, floor), the diffuse values the density was taken of.
-        # With the density d = -ln(max(diffuse, floor) / white) the untouched melanin-and-bias factor is
-        #   white exp(-(d - b_H c_H - c_S)) = max(diffuse, floor) / (h s),   h = exp(-b_H c_H), s = exp(-c_S),
-        # so the result is max(diffuse, floor) * T[h] / h * T[s] / s: no logarithm and no exponential of it.
-        dplan = np.empty((3,) + hw, dtype=wdt)
-        for rs in _blocks(*hw):  # each block of the interleaved image is read from memory once
-            blk = work[rs]
-            for k in range(3):
-                np.copyto(dplan[k, rs], blk[..., k], casting="unsafe")
-        floor = w / 131070.0
-        # the per-pixel counts (an OR over channels) only where a plane's min or max says they are not 0
-        if any(float(np.max(dplan[k])) > w[k] for k in range(3)):
-            report["n_above_white"] = _count_planes(dplan, w, np.greater, m)
-        if any(float(np.min(dplan[k])) < floor[k] for k in range(3)):
-            report["n_floored"] = _count_planes(dplan, floor, np.less, m)
-            for k in range(3):
-                np.maximum(dplan[k], wdt.type(floor[k]), out=dplan[k])
-        # Centre the exponents (the PSF change is linear, so a constant factor commutes with it).
-        ch_mean = float(np.mean(c_h if m is None else c_h[region], dtype=np.float64))
-        cs_mean = float(np.mean(c_s if m is None else c_s[region], dtype=np.float64))
-        # Outside the mask the maps are context only: clipped to the region's range, non-finite -> the mean.
-        ch_ctx = c_h if m is None else _context(c_h, region)
-        cs_ctx = c_s if m is None else _context(c_s, region)
-        sig_d = None if noise is None else float(noise)
-        inv = np.linalg.inv(B)
-        lin = np.empty(hw, dtype=wdt)  # the linear map being filtered (shading, then each hemoglobin channel)
-        scratch: list[np.ndarray] = []  # one FFT frame buffer for the four maps
-        # Without a mask the final check sees every pixel each channel's result reaches (it multiplies the
-        # result); with one, each channel's box is checked where it is made.
-        check = m is not None
-
-        def noise_of(a: np.ndarray, gain: float) -> float | None:
-            if sig_d is None or sig_d == 0:
-                return sig_d
-            return sig_d * gain * float(np.mean(a if m is None else a[region]))
-
-        # Shading: one linear map, one forward FFT, three channel kernels.
-        for rs in _blocks(*hw):
-            np.subtract(wdt.type(cs_mean), cs_ctx[rs], out=lin[rs])
-            np.exp(lin[rs], out=lin[rs])
-        job = _PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
-                         box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch)
-        filters["shading"] = job.info
-        s_out = np.empty((3,) + hw, dtype=wdt)  # the shading component T[s] exp(-mean c_S)
-        s_scale = wdt.type(math.exp(-cs_mean))
-        for k in range(3):
-            if k in job.active:
-                if not full_box:
-                    np.multiply(lin, s_scale, out=s_out[k])
-                _apply_change(dplan[k][bsl], lin[bsl], job.channel(k, check=check), s_scale, s_out[k][bsl])
-            else:
-                np.multiply(lin, s_scale, out=s_out[k])
-        del job
-        filters["hemoglobin"] = []
-        h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
-        for k in range(3):
-            b = wdt.type(B[k, 1])
-            for rs in _blocks(*hw):  # exp(-b_H (c_H - mean))
-                np.multiply(ch_ctx[rs], -b, out=lin[rs])
-                lin[rs] += wdt.type(B[k, 1] * ch_mean)
-                np.exp(lin[rs], out=lin[rs])
-            job = _PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
-                             noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
-                             energy=energy, wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]", scratch=scratch)
-            filters["hemoglobin"] += job.info
-            h_scale = wdt.type(math.exp(-B[k, 1] * ch_mean))
-            if job.active:
-                if not full_box:
-                    np.multiply(lin, h_scale, out=h_out[k])
-                _apply_change(dplan[k][bsl], lin[bsl], job.channel(0, check=check), h_scale, h_out[k][bsl])
-            else:
-                np.multiply(lin, h_scale, out=h_out[k])
-            del job
-        del lin, scratch
-        if not edits.is_zero():
-            ref = (np.asarray(reference_rgb, dtype=np.float64) if reference_rgb is not None
-                   else np.mean(work[region] / w, axis=0))
-            jnd = JND.for_colour(B, np.clip(ref, 1e-6, None))
-            dm, dh, ds = (jnd.density(c, getattr(edits, c)) for c in ("melanin", "hemoglobin", "shading"))
-            shift = dm * B[:, 0] + dh * B[:, 1] + ds * B[:, 2]
-            for k in range(3):
-                dplan[k] *= wdt.type(math.exp(-shift[k]))
-            c_m = c_m + dm
-        components = {"melanin": c_m, "hemoglobin": np.moveaxis(h_out, 0, -1),
-                      "shading": np.moveaxis(s_out, 0, -1)}
+        planes, components, jnd = _change_components(work, separation, src, tgt, float(pixel_mm), w, m, region,
+                                                     noise, energy, wdt, edits, reference_rgb, report, filters)
         method = "components"
-        planes = dplan
 
     if planes is not None:
-        out = np.moveaxis(planes, 0, -1)  # (H, W, 3) view of the planar result
-        if m is None:
-            lows = [float(np.min(p)) for p in planes]  # NaN and Inf reach the min or the max
-            finite = all(math.isfinite(v) for v in lows) and all(math.isfinite(float(np.max(p))) for p in planes)
-            negative = finite and min(lows) < 0
-        else:
-            finite = all(bool(np.all(np.isfinite(p[region]))) for p in planes)
-            negative = True
-        report["n_negative"] = _count_planes(planes, np.zeros(3), np.less, m) if negative else 0
+        out = np.moveaxis(planes, 0, -1)  # (H, W, 3) view of the planar result, checked and counted already
+        if m is not None:
+            out = np.where(m[..., None], out, dif.astype(wdt, copy=False))
     else:
         finite = _all_finite(out) if m is None else bool(np.all(np.isfinite(out[region])))
         report["n_negative"] = _count_any(out, np.zeros(3), np.less, m)
-    if m is not None:
-        out = np.where(m[..., None], out, dif.astype(wdt, copy=False))
-    if not finite:
-        raise InputError("the result is not finite: the PSF change amplified the data past the working precision; "
-                         "use dtype=float64 or a less extreme target", name="target")
+        if m is not None:
+            out = np.where(m[..., None], out, dif.astype(wdt, copy=False))
+        if not finite:
+            raise InputError("the result is not finite: the PSF change amplified the data past the working "
+                             "precision; use dtype=float64 or a less extreme target", name="target")
     image = out if spec_arr is None else out + spec_arr.astype(wdt, copy=False)
     return TranslucencyResult(image=image, diffuse=out, components=components, method=method, filters=filters,
                               jnd=jnd, report=report)

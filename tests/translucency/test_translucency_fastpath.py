@@ -172,3 +172,32 @@ def test_frame_into_scratch_equals_a_fresh_frame(box, r):
         np.testing.assert_array_equal(into, fresh)
     if not np.shares_memory(fresh, x):
         assert np.shares_memory(into, scratch[0])
+
+
+def test_result_does_not_depend_on_the_number_of_threads(scenes, monkeypatch):
+    src = T.parse_psf_spec(scenes.SKIN1)
+    dif = scenes.render(scenes.latent_maps((150, 120), np.random.default_rng(25)), src, P).astype(np.float32)
+    sep = T.separate_with_basis(dif)
+    sep = T.Components(*(np.asarray(a, np.float32) for a in (sep.melanin, sep.hemoglobin, sep.shading)), sep.B)
+    out = []
+    for workers in (1, 2, 3):
+        monkeypatch.setattr(D, "FFT_WORKERS", workers)
+        monkeypatch.setattr(T, "_BLOCK", 512)  # many blocks even on a small image
+        res = T.change_translucency(dif, None, sep, src, src.scaled(1.5), P, noise=0.0)
+        out.append((res.diffuse, res.components["hemoglobin"], res.components["shading"]))
+    for other in out[1:]:
+        for a, b in zip(out[0], other, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_rows_runs_every_block_once_in_order():
+    rows = T._Rows(3)
+    try:
+        for n_rows, n_cols in ((1, 5), (7, 1 << 17), (1000, 300)):
+            got = rows.run(lambda rs: (rs.start, rs.stop), n_rows, n_cols)
+            assert [a for a, _ in got] == sorted(a for a, _ in got) and got[0][0] == 0 and got[-1][1] == n_rows
+            assert all(b == c for (_, b), (c, _) in zip(got[:-1], got[1:], strict=True))
+            whole = rows.run(lambda rs: (rs.start, rs.stop), n_rows, n_cols, whole=True)
+            assert whole[0][0] == 0 and whole[-1][1] == n_rows and len(whole) <= 3
+    finally:
+        rows.close()

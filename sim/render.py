@@ -516,20 +516,13 @@ def _pigments(world: World, sample: SampleConfig) -> tuple[np.ndarray, np.ndarra
                                                     seed=cfg.seed, sample_id=sample.id))
 
 
-def _shading_spectrum(world: World, sample: SampleConfig, block: tuple[int, int]) -> np.ndarray:
-    """The top-left ``block`` of the DCT-II of :func:`_shading` (cached, and shared by the samples with the
-    same surface and index: one forward transform for all their bands; grown when a sample needs more)."""
-    key = ("shading_dct", _geometry_key(world, sample), sample.n)
-    with world.lock:
-        have = world.cache.get(key)
-    if have is None or have.shape[0] < block[0] or have.shape[1] < block[1]:
-        if have is not None:
-            block = (max(block[0], have.shape[0]), max(block[1], have.shape[1]))
-        have = _dct_lowpass(_shading(world, sample), block)
-        with world.lock:
-            world.cache.pop(key, None)
-        have = _cached(world, key, lambda: have)
-    return have[:block[0], :block[1]]
+def _shading_spectrum(world: World, sample: SampleConfig) -> np.ndarray:
+    """dctn (type 2, ortho) of :func:`_shading`, float32 (cached, and shared by the samples with the same
+    surface and index: one forward transform for all their bands). Always the whole transform, which each
+    sample slices: a block computed for one sample's band limit would differ from another's in round-off,
+    and frames must not depend on which samples the cache has seen."""
+    return _cached(world, ("shading_dct", _geometry_key(world, sample), sample.n),
+                   lambda: scipy.fft.dctn(_shading(world, sample), type=2, norm="ortho", workers=_WORKERS))
 
 
 def _sites(pattern: str | None, c: int) -> list[tuple[slice, slice]]:
@@ -576,8 +569,7 @@ def _diffuse_exitance(world: World, sample: SampleConfig, *, mosaic: str | None 
         trans = _shading(world, sample)
         e_in = np.empty(shape, dtype=np.float32)
     else:  # one forward transform for all bands
-        spec = _shading_spectrum(world, sample, (max(t.shape[0] for t in transfer),
-                                                 max(t.shape[1] for t in transfer)))
+        spec = _shading_spectrum(world, sample)
     keep = np.float32(1.0 - sample.polarized_fraction)  # the rest leaves polarized (_shallow_exitance)
     for c in range(3):
         hc = transfer[c]

@@ -135,3 +135,24 @@ def test_early_stopping_shadow_march_equals_the_plain_march(azimuth, incidence):
     lit = render._shadow_lit(cuts, lv, 0.05)
     assert np.array_equal(lit, _plain_march(cuts, lv, 0.05))
     assert (lit == 0).any()
+
+
+@pytest.mark.parametrize("cfg", [MEDIUM, WorldConfig()], ids=["320x240", "640x480"])
+def test_frames_do_not_depend_on_what_the_cache_holds(cfg):
+    # samples share cached parts (geometry, shading and its transform): a phantom rendered after others, in
+    # a fresh world, or with a cache that evicts everything has the same photon rate, bit for bit (at
+    # 640 x 480, 0.05 mm, phantom_0.5's blue transfer keeps the whole grid, phantom_0.1's a small block)
+    import dataclasses
+
+    tight = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, cache_mb=0.0))
+    rates = {}
+    for name, c, before in (("fresh", cfg, ()), ("after", cfg, ("phantom_0.5", "skin")),
+                            ("after-rev", cfg, ("phantom_0.05", "phantom_0.2")), ("evicting", tight, ())):
+        w = World(c)
+        for sid in before + ("phantom_0.1",):
+            w.set_sample(sid)
+            w.set_rotator("analyzer", 12.3)
+            rate, _ = render.photon_rate(w, 0.01, 1.0)
+        rates[name] = rate
+    for name, rate in rates.items():
+        assert np.array_equal(rate, rates["fresh"]), name

@@ -9,13 +9,26 @@ by the Jensen et al. 2001 Skin1 dipole, n = 1.4) at 0.05 mm/pixel, noise-free; t
 rendered with the target PSF (all lengths x K). Both methods get the same pigment maps and the same
 regularization (the power-law signal model and noise floor that labrig fits).
 
-- labrig: ``change_translucency`` (float32, rfft2 with 2 workers, one forward FFT of the shading shared by
-  three channel kernels, reflection padding by the kernel's support, kernels cached; "cold" designs the
-  kernels, "warm" reuses them).
-- bare FFTs: the 4 forward rfft2 and 6 inverse irfft2 of the same frames (shading 1 + 3, hemoglobin 3 + 3).
+- labrig: ``change_translucency`` (float32, rfft2 with ``FFT_WORKERS`` threads). Per channel the
+  deconvolution by the source PSF and the convolution with the target's are one transfer function (the
+  Wiener-Hunt kernel ``H_t H_s / (H_s^2 + lambda)``), so each map takes one forward FFT and one inverse per
+  channel; the shading's one forward FFT serves its three channel kernels. Reflection padding by the
+  kernel's support; kernel grids cut to their band (values under u/N dropped, no subnormals); the result
+  formed as ``max(diffuse, floor) * T[h]/h * T[s]/s`` in planes (no density log/exp pass), its elementwise
+  work in cache-sized blocks on the same number of threads as the FFTs; kernels cached.
+  "cold" is the first call of the process after ``clear_cache`` (kernel design, and the process's first
+  FFTs of these sizes); "warm" reuses the kernels.
+- bare FFTs: the 4 forward rfft2 and 6 inverse irfft2 the change must do (shading 1 + 3, hemoglobin 3 + 3),
+  as plain ``scipy.fft`` calls on float32 planes of the very frame shapes labrig transformed (the same
+  planning code), inputs made outside the timing. It is the floor of this method, not of every method: a
+  pruned FFT that skips the band-limited spectra's zero columns would do less (labrig does not).
 - straightforward: per component and channel, a Wiener deconvolution with full-size complex float64 FFTs
-  (no padding) and then ``scipy.signal.fftconvolve(..., mode="same")`` with the target's pixel kernel
-  (``psf_models`` ``kernel``, energy 0.999).
+  (no padding; frequency and source-transfer grids made once per channel and frame shape) and then
+  ``scipy.signal.fftconvolve(..., mode="same")`` with the target's pixel kernel (``psf_models`` ``kernel``,
+  energy 0.999); "+ the same reflection padding" pads each map by labrig's radii, for equal error.
+
+Times are the best of ``--reps`` alternated runs (the machine may be shared); the CPU column is this
+process's CPU time (all threads), the ratio columns divide by the bare FFTs' row.
 
 Run: ``python bench/translucency.py`` (``--size 1000x750`` for a quick run).
 """
@@ -78,36 +91,45 @@ def straightforward(dif, sep, src, tgt, p, filters, pad=None):
     out = np.empty(dif.shape)
     for k in range(3):
         ker = model.kernel(p, np.array(tgt.theta[k]), energy=0.999)
+        grids: dict = {}  # this channel's frequency and source-transfer grids, once per frame shape
         parts = []
         for name, x in (("shading", s_lin), ("hemoglobin", np.exp(-B[k, 1] * sep.hemoglobin))):
             r = 0 if pad is None else pad[name][k]
             xp = np.pad(x, r, mode="symmetric") if r else x
             hw = xp.shape
-            f = np.hypot(sfft.fftfreq(hw[0], d=p)[:, None], sfft.fftfreq(hw[1], d=p)[None, :])
-            hs = psf_models.transfer_grid(model, np.array(src.theta[k]), hw, p, rfft=False)
+            if hw not in grids:
+                grids[hw] = (np.hypot(sfft.fftfreq(hw[0], d=p)[:, None], sfft.fftfreq(hw[1], d=p)[None, :]),
+                             psf_models.transfer_grid(model, np.array(src.theta[k]), hw, p, rfft=False))
+            f, hs = grids[hw]
             info = filters[name][k]
             lam = D._lambda(info.signal, info.noise, f)
             X = sfft.fft2(xp, workers=D.FFT_WORKERS)
             dec = sfft.ifft2(X * hs / (hs * hs + lam), workers=D.FFT_WORKERS).real
             conv = signal.fftconvolve(dec, ker, mode="same")
             parts.append(conv[r:r + x.shape[0], r:r + x.shape[1]] if r else conv)
+        del grids
         mel = np.exp(-(sep.melanin * B[k, 0]))
         out[..., k] = mel * parts[0] * parts[1]
     return out
 
 
-def bare_ffts(shape_s, shapes_h):
-    """Time of the FFTs the change cannot avoid: shading 1 rfft2 + 3 irfft2 on its frame, and per channel
-    1 rfft2 + 1 irfft2 of the hemoglobin map on that channel's frame (float32, same workers)."""
-    a = np.random.default_rng(0).random(shape_s, dtype=np.float32)
-    hs = [np.random.default_rng(1).random(sh, dtype=np.float32) for sh in shapes_h]
-    t = time.perf_counter()
+def fft_inputs(shape_s, shapes_h):
+    """Float32 planes of the frames' shapes (made once, outside every timing)."""
+    return (np.random.default_rng(0).random(shape_s, dtype=np.float32),
+            [np.random.default_rng(1).random(sh, dtype=np.float32) for sh in shapes_h])
+
+
+def bare_ffts(inputs):
+    """The FFTs the change cannot avoid: the shading plane's 1 rfft2 and 3 irfft2 (one per channel kernel)
+    on its padded frame, and per channel 1 rfft2 + 1 irfft2 of that channel's hemoglobin plane on its frame
+    (float32, the same workers and scipy.fft calls; no kernel multiply, no copies)."""
+    a, hs = inputs
     A = sfft.rfft2(a, workers=D.FFT_WORKERS)
     for _ in range(3):
-        sfft.irfft2(A, s=shape_s, workers=D.FFT_WORKERS)
-    for b, sh in zip(hs, shapes_h, strict=True):
-        sfft.irfft2(sfft.rfft2(b, workers=D.FFT_WORKERS), s=sh, workers=D.FFT_WORKERS)
-    return time.perf_counter() - t
+        sfft.irfft2(A, s=a.shape, workers=D.FFT_WORKERS)
+    del A
+    for b in hs:
+        sfft.irfft2(sfft.rfft2(b, workers=D.FFT_WORKERS), s=b.shape, workers=D.FFT_WORKERS)
 
 
 def timed(fn):
@@ -127,7 +149,7 @@ def main() -> None:
     ap.add_argument("--size", default="4000x3000", help="WxH [4000x3000 = 12 MP]")
     ap.add_argument("--scale", type=float, default=1.5, help="target = source lengths x K [1.5]")
     ap.add_argument("--skip-straightforward", action="store_true")
-    ap.add_argument("--reps", type=int, default=3, help="repetitions of the warm and bare timings [3]")
+    ap.add_argument("--reps", type=int, default=5, help="repetitions of the warm and bare timings [5]")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.lower().split("x"))
     p = PIXEL_MM
@@ -160,10 +182,11 @@ def main() -> None:
     frame_s = D._frame(zero, (0, h, 0, w), r_s)[2]
     frames_h = [D._frame(zero, (0, h, 0, w), r)[2] for r in r_h]
     del zero
+    inputs = fft_inputs(frame_s, frames_h)
     # The machine is shared: alternate the two measurements and keep the best of `reps` (wall and CPU).
     warm, bare = [], []
     for _ in range(args.reps):
-        bare.append(timed(lambda: bare_ffts(frame_s, frames_h)))
+        bare.append(timed(lambda x=inputs: bare_ffts(x)))
         warm.append(timed(lambda: T.change_translucency(dif, None, sep32, src, tgt, p, noise=0.0)))
     t_bare, c_bare = (min(v) for v in zip(*bare, strict=True))
     t_warm, c_warm = (min(v) for v in zip(*warm, strict=True))
@@ -187,7 +210,10 @@ def main() -> None:
         _, c_inner_total = timed(lambda: T.change_translucency(dif, None, sep32, src, tgt, p, noise=0.0))
     finally:
         D.sfft = real
-    t_bare_img, _ = timed(lambda: bare_ffts((h, w), [(h, w)] * 3))
+    del inputs
+    img_inputs = fft_inputs((h, w), [(h, w)] * 3)
+    t_bare_img = min(timed(lambda x=img_inputs: bare_ffts(x))[0] for _ in range(args.reps))
+    del img_inputs
 
     d64 = dif.astype(np.float64)
     t_64, c_64 = timed(lambda d=d64: T.change_translucency(d, None, sep, src, tgt, p, noise=0.0))

@@ -44,9 +44,12 @@ References
 from __future__ import annotations
 
 import math
+import os
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.fft as sfft
@@ -543,6 +546,51 @@ def _kernel_grid(table: np.ndarray, shape: tuple[int, int], pixel_mm: float, df:
     return grid
 
 
+#: Elements per block of a fused elementwise chain: a block of each operand (256 KiB in float32) stays in the
+#: cache from one operation of the chain to the next, so the chain reads and writes memory about once.
+_BLOCK = 1 << 16
+
+
+def _blocks(n_rows: int, n_cols: int) -> list[slice]:
+    """Row slices of about ``_BLOCK`` elements each."""
+    step = max(1, _BLOCK // max(n_cols, 1))
+    return [slice(r, min(r + step, n_rows)) for r in range(0, n_rows, step)]
+
+
+class _Rows:
+    """Runs a per-block function over the row blocks of a plane on ``workers`` threads (numpy releases the
+    GIL inside its loops), each thread taking one contiguous run of blocks. Blocks are disjoint, so results
+    do not depend on the number of threads."""
+
+    def __init__(self, workers: int | None = None) -> None:
+        if workers is None:  # as many as the FFTs use (scipy's convention: -1 = all CPUs, -2 all but one, ...)
+            n_cpu = os.cpu_count() or 1
+            workers = min(n_cpu, FFT_WORKERS) if FFT_WORKERS > 0 else n_cpu + 1 + FFT_WORKERS
+        self.workers = max(1, int(workers))
+        self.pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
+
+    def run(self, fn: Callable[[slice], Any], n_rows: int, n_cols: int, *, whole: bool = False) -> list[Any]:
+        """``[fn(rows) for rows in _blocks(n_rows, n_cols)]``, in that order; ``whole``: one slice per thread
+        instead (for reductions, which numpy runs fastest on long runs)."""
+        if whole:
+            cut = [round(i * n_rows / self.workers) for i in range(self.workers + 1)]
+            blocks = [slice(a, b) for a, b in zip(cut[:-1], cut[1:], strict=True) if b > a]
+            if self.pool is None or len(blocks) < 2:
+                return [fn(rs) for rs in blocks]
+            return [f.result() for f in [self.pool.submit(fn, rs) for rs in blocks]]
+        blocks = _blocks(n_rows, n_cols)
+        if self.pool is None or len(blocks) < 2 * self.workers:
+            return [fn(rs) for rs in blocks]
+        cut = [round(i * len(blocks) / self.workers) for i in range(self.workers + 1)]
+        futures = [self.pool.submit(lambda part: [fn(rs) for rs in part], blocks[a:b])
+                   for a, b in zip(cut[:-1], cut[1:], strict=True)]
+        return [v for f in futures for v in f.result()]
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
 def _band_rows(ny: int, ry: int) -> tuple[slice, slice]:
     """Rows of an rfft2 grid of ``ny`` rows that a kernel half of ``ry`` rows reaches: ``[0, ry)`` and the
     mirrored ``[s, ny)``; row ``r >= ny // 2 + 1`` has ``|fy|`` of half-row ``ny - r``."""
@@ -550,13 +598,15 @@ def _band_rows(ny: int, ry: int) -> tuple[slice, slice]:
 
 
 def _apply_kernel(spec: np.ndarray, khalf: np.ndarray, out: np.ndarray,
-                  written: tuple[int, int] | None = None) -> tuple[int, int]:
+                  written: tuple[int, int] | None = None, rows: _Rows | None = None) -> tuple[int, int]:
     """``out = spec * K`` on the rfft2 grid, from the ``fy >= 0`` half of a kernel even in ``fy``, cropped to
     its band (``khalf`` of shape ``(ry, rx)``; zero outside it). ``out`` may be ``spec`` (in place).
 
     written : (ry, rx), optional
         The band of an earlier call on the same ``out``, outside which ``out`` is known to be zero; None:
         ``out`` holds anything (all of it outside the band is zeroed).
+    rows : _Rows, optional
+        Threads to split the rows over.
 
     Returns
     -------
@@ -565,16 +615,34 @@ def _apply_kernel(spec: np.ndarray, khalf: np.ndarray, out: np.ndarray,
     ny = spec.shape[0]
     ry, rx = khalf.shape
     a, b = _band_rows(ny, ry)
-    if written is None:
-        out[:, rx:] = 0
-        out[a.stop:b.start, :rx] = 0
-    elif written[0] > ry or written[1] > rx:
-        pa, pb = _band_rows(ny, written[0])
-        out[pa, : written[1]] = 0
-        out[pb, : written[1]] = 0
-    np.multiply(spec[a, :rx], khalf, out=out[a, :rx])
-    if b.start < ny:
-        np.multiply(spec[b, :rx], khalf[ny - b.start:0:-1], out=out[b, :rx])
+    old = None
+    if written is not None and (written[0] > ry or written[1] > rx):
+        old = (_band_rows(ny, written[0]), written[1])
+
+    def block(rs: slice) -> None:
+        r0, r1 = rs.start, rs.stop
+        if written is None:  # the complement of the band, in these rows
+            out[r0:r1, rx:] = 0
+            s, e = max(r0, a.stop), min(r1, b.start)
+            if s < e:
+                out[s:e, :rx] = 0
+        elif old is not None:  # the earlier band, where the new one does not cover it
+            for zone in old[0]:
+                s, e = max(r0, zone.start), min(r1, zone.stop)
+                if s < e:
+                    out[s:e, : old[1]] = 0
+        s, e = r0, min(r1, a.stop)
+        if s < e:
+            np.multiply(spec[s:e, :rx], khalf[s:e], out=out[s:e, :rx])
+        s, e = max(r0, b.start), r1
+        if s < e:  # row r >= b.start takes half-row ny - r
+            np.multiply(spec[s:e, :rx], khalf[ny - s:ny - e:-1] if ny - e > 0 else khalf[ny - s:0:-1],
+                        out=out[s:e, :rx])
+
+    if rows is None:
+        block(slice(0, ny))
+    else:
+        rows.run(block, ny, out.shape[1], whole=True)
     return ry, rx
 
 
@@ -709,8 +777,8 @@ def _reflect_fill(f: np.ndarray, axis: int, lo: int, hi: int) -> None:
         hi += k
 
 
-def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int, scratch: list[np.ndarray] | None = None
-           ) -> tuple[np.ndarray, tuple[int, int], tuple[int, int]]:
+def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int, scratch: list[np.ndarray] | None = None,
+           rows: _Rows | None = None) -> tuple[np.ndarray, tuple[int, int], tuple[int, int]]:
     """The map's FFT frame around ``box`` (see :func:`_axis_plan`): returns frame, (oy, ox) box offsets, and
     the fast FFT shape (the frame is already that shape).
 
@@ -745,9 +813,22 @@ def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int, scratch: list[
                 scratch[:] = [np.empty(ny * nx, dtype=x.dtype)]
             f = scratch[0][: ny * nx].reshape(ny, nx)
         (py, _), (px, _) = pads
-        f[py:py + sub.shape[0], px:px + sub.shape[1]] = sub
-        _reflect_fill(f[py:py + sub.shape[0]], 1, px, px + sub.shape[1])  # rows first, then whole columns
-        _reflect_fill(f, 0, py, py + sub.shape[0])
+        sh, sw = sub.shape
+        inner = f[py:py + sh]
+
+        def fill_rows(rs: slice) -> None:  # the data, then its rows' reflections
+            inner[rs, px:px + sw] = sub[rs]
+            _reflect_fill(inner[rs], 1, px, px + sw)
+
+        def fill_columns(cs: slice) -> None:  # then whole columns' reflections
+            _reflect_fill(f[:, cs], 0, py, py + sh)
+
+        if rows is None:
+            fill_rows(slice(0, sh))
+            fill_columns(slice(0, nx))
+        else:
+            rows.run(fill_rows, sh, nx, whole=True)
+            rows.run(fill_columns, nx, ny, whole=True)
         sub = f
     return sub, (plans[0][2], plans[1][2]), (shape[0], shape[1])
 
@@ -765,8 +846,8 @@ class _PSFChange:
     def __init__(self, x: np.ndarray, sources: Sequence[RadialTransfer | None],
                  targets: Sequence[RadialTransfer | None], p: float, *, noise: float | None,
                  box: tuple[int, int, int, int], energy: float, wdt: np.dtype, name: str,
-                 scratch: list[np.ndarray] | None = None) -> None:
-        self.x, self.box, self.wdt, self.name, self.p = x, box, wdt, name, p
+                 scratch: list[np.ndarray] | None = None, rows: _Rows | None = None) -> None:
+        self.x, self.box, self.wdt, self.name, self.p, self.rows = x, box, wdt, name, p, rows
         self.sources, self.targets = list(sources), list(targets)
         nchan = len(sources)
         self.active = [k for k in range(nchan) if sources[k] != targets[k]]
@@ -823,7 +904,7 @@ class _PSFChange:
         self.info = [ChannelFilter(True, sig_tot, None, 0) if k not in self.active
                      else ChannelFilter(False, sig_tot, self.signals[k], self.r) for k in range(nchan)]
 
-        padded, self.offset, self.shape = _frame(x, box, self.r, scratch)
+        padded, self.offset, self.shape = _frame(x, box, self.r, scratch, rows)
         self.spec = sfft.rfft2(padded, workers=FFT_WORKERS)
         del padded
         self.df = 1.0 / (32.0 * max(self.shape) * p)  # table spacing: 1/32 of the grid's
@@ -856,14 +937,14 @@ class _PSFChange:
             # The last channel multiplies the spectrum in place (no second spectrum-sized buffer) and lets the
             # inverse FFT work in it.
             buf, self.spec, self._buf = self.spec, None, None
-            _apply_kernel(buf, kgrid, buf)
+            _apply_kernel(buf, kgrid, buf, rows=self.rows)
             full = sfft.irfft2(buf, s=self.shape, workers=FFT_WORKERS, overwrite_x=True)
         else:
             if self._buf is None:
                 self._buf = np.zeros(self.spec.shape, self.spec.dtype)  # calloc: pages outside the kernels' band are never touched
                 self._written = (0, 0)
             buf = self._buf
-            self._written = _apply_kernel(self.spec, kgrid, buf, self._written)
+            self._written = _apply_kernel(self.spec, kgrid, buf, self._written, self.rows)
             full = sfft.irfft2(buf, s=self.shape, workers=FFT_WORKERS)  # buf kept: zero outside the band
         del buf
         y0, y1, x0, x1 = self.box

@@ -28,22 +28,20 @@ Kernels, padding, noise: :mod:`labrig.analysis.deconvolution`.
 from __future__ import annotations
 
 import math
-import os
-from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 from scipy import optimize
 
-from labrig.analysis import deconvolution as _deconv
 from labrig.analysis.deconvolution import (
     ChannelFilter,
     RadialTransfer,
     _all_finite,
     _bbox,
     _PSFChange,
+    _Rows,
     change_psf,
     gaussian_transfer,
 )
@@ -526,66 +524,31 @@ def _count_any(img: np.ndarray, level: np.ndarray, op, mask: np.ndarray | None) 
     return int(np.count_nonzero(hit))
 
 
-#: Elements per block of a fused elementwise chain: a block of each operand (256 KiB in float32) stays in the
-#: cache from one operation of the chain to the next, so the chain reads and writes memory about once.
-_BLOCK = 1 << 16
+def _apply_change(rows: _Rows, d: np.ndarray, res: np.ndarray, scale, comp: np.ndarray, *,
+                  limits: bool = False) -> tuple[float, float] | None:
+    """``d *= res`` and ``comp = res * scale`` in place, block by block (2-D views of one shape); with
+    ``limits`` also the min and max of the new ``d`` (NaN if any value is NaN)."""
 
-
-def _blocks(n_rows: int, n_cols: int) -> list[slice]:
-    """Row slices of about ``_BLOCK`` elements each."""
-    step = max(1, _BLOCK // max(n_cols, 1))
-    return [slice(r, min(r + step, n_rows)) for r in range(0, n_rows, step)]
-
-
-class _Rows:
-    """Runs a per-block function over the row blocks of a plane on ``workers`` threads (numpy releases the
-    GIL inside its loops), each thread taking one contiguous run of blocks. Blocks are disjoint, so results
-    do not depend on the number of threads."""
-
-    def __init__(self, workers: int) -> None:
-        self.workers = max(1, int(workers))
-        self.pool = ThreadPoolExecutor(self.workers) if self.workers > 1 else None
-
-    def run(self, fn: Callable[[slice], Any], n_rows: int, n_cols: int, *, whole: bool = False) -> list[Any]:
-        """``[fn(rows) for rows in _blocks(n_rows, n_cols)]``, in that order; ``whole``: one slice per thread
-        instead (for reductions, which numpy runs fastest on long runs)."""
-        if whole:
-            cut = [round(i * n_rows / self.workers) for i in range(self.workers + 1)]
-            blocks = [slice(a, b) for a, b in zip(cut[:-1], cut[1:], strict=True) if b > a]
-            if self.pool is None or len(blocks) < 2:
-                return [fn(rs) for rs in blocks]
-            return [f.result() for f in [self.pool.submit(fn, rs) for rs in blocks]]
-        blocks = _blocks(n_rows, n_cols)
-        if self.pool is None or len(blocks) < 2 * self.workers:
-            return [fn(rs) for rs in blocks]
-        cut = [round(i * len(blocks) / self.workers) for i in range(self.workers + 1)]
-        futures = [self.pool.submit(lambda part: [fn(rs) for rs in part], blocks[a:b])
-                   for a, b in zip(cut[:-1], cut[1:], strict=True)]
-        return [v for f in futures for v in f.result()]
-
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown()
-
-
-def _apply_change(rows: _Rows, d: np.ndarray, lin: np.ndarray, res: np.ndarray, scale, comp: np.ndarray) -> None:
-    """``d *= res / lin`` and ``comp = res * scale`` in place, block by block (2-D views of one shape)."""
-
-    def block(rs: slice) -> None:
+    def block(rs: slice) -> tuple[float, float] | None:
         dr = d[rs]
-        np.divide(dr, lin[rs], out=dr)
         np.multiply(dr, res[rs], out=dr)
         np.multiply(res[rs], scale, out=comp[rs])
+        return (float(np.min(dr)), float(np.max(dr))) if limits else None
 
-    rows.run(block, *d.shape)
+    parts = rows.run(block, *d.shape)
+    if not limits:
+        return None
+    vals = [v for v in parts if v is not None]
+    lo, hi = [v[0] for v in vals], [v[1] for v in vals]
+    return (math.nan, math.nan) if any(math.isnan(v) for v in lo + hi) else (min(lo), max(hi))
 
 
 def _min_max_sum(rows: _Rows, a: np.ndarray, total: bool = False) -> tuple[float, float, float]:
-    """(min, max, float64 sum or 0) of a 2-D map in one blocked pass; NaN and Inf reach the min or the max."""
+    """(min, max, sum or 0) of a 2-D map, one pass per thread; NaN and Inf reach the min or the max."""
 
     def block(rs: slice) -> tuple[float, float, float]:
-        b = a[rs]
-        return float(np.min(b)), float(np.max(b)), float(np.sum(b, dtype=np.float64)) if total else 0.0
+        b = a[rs]  # the sum in the map's precision (pairwise): the mean only centres, any nearby value does
+        return float(np.min(b)), float(np.max(b)), float(np.sum(b)) if total else 0.0
 
     parts = rows.run(block, *a.shape, whole=True)
     lo = [v[0] for v in parts]
@@ -620,9 +583,7 @@ def _change_components(work: np.ndarray, separation: SeparationLike, src: tuple,
                        ) -> tuple[np.ndarray, dict[str, np.ndarray], JND | None]:
     """The component method of :func:`change_translucency`: the result as planes (3, H, W), the components,
     the JND used. Elementwise work runs in cache-sized blocks on ``FFT_WORKERS`` threads."""
-    n_cpu = os.cpu_count() or 1
-    fw = _deconv.FFT_WORKERS
-    rows = _Rows(min(n_cpu, fw) if fw > 0 else max(1, n_cpu + 1 + fw))  # scipy's convention: -1 = all CPUs
+    rows = _Rows()
     try:
         return _components_on(rows, work, separation, src, tgt, pixel_mm, w, m, region, noise, energy, wdt, edits,
                               reference_rgb, report, filters)
@@ -667,22 +628,7 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
     #   white exp(-(d - b_H c_H - c_S)) = max(diffuse, floor) / (h s),   h = exp(-b_H c_H), s = exp(-c_S),
     # so the result is max(diffuse, floor) * T[h] / h * T[s] / s: no logarithm and no exponential of it.
     dplan = np.empty((3,) + hw, dtype=wdt)
-
-    def planar(rs: slice) -> tuple[list[float], list[float]]:  # each block of the image read from memory once
-        blk = work[rs]
-        for k in range(3):
-            np.copyto(dplan[k, rs], blk[..., k], casting="unsafe")
-        return [float(np.min(dplan[k, rs])) for k in range(3)], [float(np.max(dplan[k, rs])) for k in range(3)]
-
-    parts = rows.run(planar, *hw)
     floor = w / 131070.0
-    # the per-pixel counts (an OR over channels) only where a plane's min or max says they are not 0
-    if any(max(v[1][k] for v in parts) > w[k] for k in range(3)):
-        report["n_above_white"] = _count_planes(dplan, w, np.greater, m)
-    if any(min(v[0][k] for v in parts) < floor[k] for k in range(3)):
-        report["n_floored"] = _count_planes(dplan, floor, np.less, m)
-        for k in range(3):
-            np.maximum(dplan[k], wdt.type(floor[k]), out=dplan[k])
     # Centre the exponents (the PSF change is linear, so a constant factor commutes with it).
     ch_mean, cs_mean = stats["hemoglobin"][2], stats["shading"][2]
     # Outside the mask the maps are context only: clipped to the region's range, non-finite -> the mean.
@@ -702,13 +648,34 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
         return sig_d * gain * float(np.mean(a if m is None else a[region]))
 
     # Shading: one linear map, one forward FFT, three channel kernels.
-    def shading(rs: slice) -> None:
-        np.subtract(wdt.type(cs_mean), cs_ctx[rs], out=lin[rs])
-        np.exp(lin[rs], out=lin[rs])
+    s_on = [src[k] != tgt[k] for k in range(3)]
 
-    rows.run(shading, *hw)
+    def shading(rs: slice) -> tuple[list[float], list[float]]:
+        # s = exp(-(c_S - mean)); then, per block of the image read from memory once, the planes
+        # max(diffuse, floor) / s (where the channel's shading changes), and the raw planes' min and max
+        ls = lin[rs]
+        np.subtract(wdt.type(cs_mean), cs_ctx[rs], out=ls)
+        np.exp(ls, out=ls)
+        blk = work[rs]
+        lo, hi = [], []
+        for k in range(3):
+            dk = dplan[k, rs]
+            np.copyto(dk, blk[..., k], casting="unsafe")
+            lo.append(float(np.min(dk)))
+            hi.append(float(np.max(dk)))
+            np.maximum(dk, wdt.type(floor[k]), out=dk)
+            if s_on[k]:
+                np.divide(dk, ls, out=dk)
+        return lo, hi
+
+    parts = rows.run(shading, *hw)
+    # the per-pixel counts (an OR over channels) only where a plane's min or max says they are not 0
+    if any(max(v[1][k] for v in parts) > w[k] for k in range(3)):
+        report["n_above_white"] = _count_any(work, w, np.greater, m)
+    if any(min(v[0][k] for v in parts) < floor[k] for k in range(3)):
+        report["n_floored"] = _count_any(work, floor, np.less, m)
     job = _PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
-                     box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch)
+                     box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch, rows=rows)
     filters["shading"] = job.info
     s_out = np.empty((3,) + hw, dtype=wdt)  # the shading component T[s] exp(-mean c_S)
     s_scale = wdt.type(math.exp(-cs_mean))
@@ -716,30 +683,37 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
         if k in job.active:
             if not full_box:
                 np.multiply(lin, s_scale, out=s_out[k])
-            _apply_change(rows, dplan[k][bsl], lin[bsl], job.channel(k, check=check), s_scale, s_out[k][bsl])
+            _apply_change(rows, dplan[k][bsl], job.channel(k, check=check), s_scale, s_out[k][bsl])
         else:
             np.multiply(lin, s_scale, out=s_out[k])
     del job
     filters["hemoglobin"] = []
     h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
+    limits: list[tuple[float, float] | None] = [None, None, None]  # of the finished planes
     for k in range(3):
-        b, shift = wdt.type(-B[k, 1]), wdt.type(B[k, 1] * ch_mean)
+        b, shift, h_on = wdt.type(-B[k, 1]), wdt.type(B[k, 1] * ch_mean), src[k] != tgt[k]
 
-        def hemoglobin(rs: slice, b=b, shift=shift) -> None:  # exp(-b_H (c_H - mean))
-            np.multiply(ch_ctx[rs], b, out=lin[rs])
-            lin[rs] += shift
-            np.exp(lin[rs], out=lin[rs])
+        def hemoglobin(rs: slice, k=k, b=b, shift=shift, h_on=h_on) -> None:
+            # h = exp(-b_H (c_H - mean)), and the plane divided by it where the channel changes
+            lh = lin[rs]
+            np.multiply(ch_ctx[rs], b, out=lh)
+            lh += shift
+            np.exp(lh, out=lh)
+            if h_on:
+                np.divide(dplan[k, rs], lh, out=dplan[k, rs])
 
         rows.run(hemoglobin, *hw)
         job = _PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
                          noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
-                         energy=energy, wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]", scratch=scratch)
+                         energy=energy, wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]", scratch=scratch,
+                         rows=rows)
         filters["hemoglobin"] += job.info
         h_scale = wdt.type(math.exp(-B[k, 1] * ch_mean))
         if job.active:
             if not full_box:
                 np.multiply(lin, h_scale, out=h_out[k])
-            _apply_change(rows, dplan[k][bsl], lin[bsl], job.channel(0, check=check), h_scale, h_out[k][bsl])
+            limits[k] = _apply_change(rows, dplan[k][bsl], job.channel(0, check=check), h_scale, h_out[k][bsl],
+                                      limits=full_box)
         else:
             np.multiply(lin, h_scale, out=h_out[k])
         del job
@@ -756,7 +730,9 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
     components = {"melanin": c_m, "hemoglobin": np.moveaxis(h_out, 0, -1), "shading": np.moveaxis(s_out, 0, -1)}
     if m is None:
         # NaN and Inf reach a plane's min or max; the negatives are counted only if the min says there are some
-        mm = [_min_max_sum(rows, dplan[k]) for k in range(3)]
+        if not edits.is_zero():
+            limits = [None, None, None]
+        mm = [v if v is not None else _min_max_sum(rows, dplan[k])[:2] for k, v in enumerate(limits)]
         finite = all(math.isfinite(v[0]) and math.isfinite(v[1]) for v in mm)
         report["n_negative"] = _count_planes(dplan, np.zeros(3), np.less, m) if finite and min(
             v[0] for v in mm) < 0 else 0

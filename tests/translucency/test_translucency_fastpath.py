@@ -182,7 +182,7 @@ def test_result_does_not_depend_on_the_number_of_threads(scenes, monkeypatch):
     out = []
     for workers in (1, 2, 3):
         monkeypatch.setattr(D, "FFT_WORKERS", workers)
-        monkeypatch.setattr(T, "_BLOCK", 512)  # many blocks even on a small image
+        monkeypatch.setattr(D, "_BLOCK", 512)  # many blocks even on a small image
         res = T.change_translucency(dif, None, sep, src, src.scaled(1.5), P, noise=0.0)
         out.append((res.diffuse, res.components["hemoglobin"], res.components["shading"]))
     for other in out[1:]:
@@ -191,7 +191,7 @@ def test_result_does_not_depend_on_the_number_of_threads(scenes, monkeypatch):
 
 
 def test_rows_runs_every_block_once_in_order():
-    rows = T._Rows(3)
+    rows = D._Rows(3)
     try:
         for n_rows, n_cols in ((1, 5), (7, 1 << 17), (1000, 300)):
             got = rows.run(lambda rs: (rs.start, rs.stop), n_rows, n_cols)
@@ -199,5 +199,30 @@ def test_rows_runs_every_block_once_in_order():
             assert all(b == c for (_, b), (c, _) in zip(got[:-1], got[1:], strict=True))
             whole = rows.run(lambda rs: (rs.start, rs.stop), n_rows, n_cols, whole=True)
             assert whole[0][0] == 0 and whole[-1][1] == n_rows and len(whole) <= 3
+    finally:
+        rows.close()
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(4, 40), st.integers(4, 40), st.integers(0, 21), st.integers(0, 21), st.integers(1, 3))
+def test_threaded_kernel_multiply_equals_the_serial_one(ny, nx, ry, rx, workers):
+    nh, nxh = ny // 2 + 1, nx // 2 + 1
+    rng = np.random.default_rng(ny * 41 + nx)
+    spec = rng.standard_normal((ny, nxh)) + 1j * rng.standard_normal((ny, nxh))
+    k = rng.random((min(ry, nh), min(rx, nxh)))
+    serial = np.full_like(spec, np.nan)
+    D._apply_kernel(spec, k, serial)
+    rows = D._Rows(workers)
+    try:
+        threaded = np.full_like(spec, np.nan)
+        D._apply_kernel(spec, k, threaded, rows=rows)
+        np.testing.assert_array_equal(threaded, serial)
+        # and the frame fill
+        x = rng.random((ny, nx))
+        for box, r in (((0, ny, 0, nx), 3), ((1, ny - 1, 2, nx - 1), 9)):
+            a = D._frame(x, box, r)
+            b = D._frame(x, box, r, [], rows)
+            assert a[1:] == b[1:]
+            np.testing.assert_array_equal(a[0], b[0])
     finally:
         rows.close()

@@ -650,9 +650,12 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
     # Shading: one linear map, one forward FFT, three channel kernels.
     s_on = [src[k] != tgt[k] for k in range(3)]
 
+    floor_w = [wdt.type(floor[k]) for k in range(3)]
+
     def shading(rs: slice) -> tuple[list[float], list[float]]:
         # s = exp(-(c_S - mean)); then, per block of the image read from memory once, the planes
-        # max(diffuse, floor) / s (where the channel's shading changes), and the raw planes' min and max
+        # max(diffuse, floor) / s (where the channel's shading changes), and their min and max before the
+        # division (a min at the floor says some pixel may lie below it)
         ls = lin[rs]
         np.subtract(wdt.type(cs_mean), cs_ctx[rs], out=ls)
         np.exp(ls, out=ls)
@@ -660,19 +663,19 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
         lo, hi = [], []
         for k in range(3):
             dk = dplan[k, rs]
-            np.copyto(dk, blk[..., k], casting="unsafe")
+            np.maximum(blk[..., k], floor_w[k], out=dk, casting="unsafe")
             lo.append(float(np.min(dk)))
             hi.append(float(np.max(dk)))
-            np.maximum(dk, wdt.type(floor[k]), out=dk)
             if s_on[k]:
                 np.divide(dk, ls, out=dk)
         return lo, hi
 
     parts = rows.run(shading, *hw)
-    # the per-pixel counts (an OR over channels) only where a plane's min or max says they are not 0
+    # the per-pixel counts (an OR over channels, on the input itself) only where a plane's min or max says
+    # they may not be 0
     if any(max(v[1][k] for v in parts) > w[k] for k in range(3)):
         report["n_above_white"] = _count_any(work, w, np.greater, m)
-    if any(min(v[0][k] for v in parts) < floor[k] for k in range(3)):
+    if any(min(v[0][k] for v in parts) <= floor_w[k] for k in range(3)):
         report["n_floored"] = _count_any(work, floor, np.less, m)
     job = _PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
                      box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch, rows=rows)

@@ -149,7 +149,7 @@ def main() -> None:
     ap.add_argument("--size", default="4000x3000", help="WxH [4000x3000 = 12 MP]")
     ap.add_argument("--scale", type=float, default=1.5, help="target = source lengths x K [1.5]")
     ap.add_argument("--skip-straightforward", action="store_true")
-    ap.add_argument("--reps", type=int, default=5, help="repetitions of the warm and bare timings [5]")
+    ap.add_argument("--reps", type=int, default=7, help="repetitions of the warm and bare timings [7]")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.lower().split("x"))
     p = PIXEL_MM

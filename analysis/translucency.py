@@ -636,7 +636,10 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
     cs_ctx = c_s if m is None else _context(c_s, region)
     sig_d = None if noise is None else float(noise)
     inv = np.linalg.inv(B)
-    lin = np.empty(hw, dtype=wdt)  # the linear map being filtered (shading, then each hemoglobin channel)
+    # The linear map being filtered lives in a plane of the hemoglobin component until that plane is written
+    # (the shading map in plane 0, each hemoglobin map in its own): no memory of its own to fault in.
+    h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
+    lin = h_out[0]
     scratch: list[np.ndarray] = []  # one FFT frame buffer for the four maps
     # Without a mask the final check sees every pixel each channel's result reaches (it multiplies the
     # result); with one, each channel's box is checked where it is made.
@@ -691,12 +694,12 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
             np.multiply(lin, s_scale, out=s_out[k])
     del job
     filters["hemoglobin"] = []
-    h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
     limits: list[tuple[float, float] | None] = [None, None, None]  # of the finished planes
     for k in range(3):
         b, shift, h_on = wdt.type(-B[k, 1]), wdt.type(B[k, 1] * ch_mean), src[k] != tgt[k]
+        lin = h_out[k]
 
-        def hemoglobin(rs: slice, k=k, b=b, shift=shift, h_on=h_on) -> None:
+        def hemoglobin(rs: slice, k=k, b=b, shift=shift, h_on=h_on, lin=lin) -> None:
             # h = exp(-b_H (c_H - mean)), and the plane divided by it where the channel changes
             lh = lin[rs]
             np.multiply(ch_ctx[rs], b, out=lh)
@@ -834,7 +837,7 @@ def change_translucency(
             bad &= m
         if bad.any():
             raise InputError(f"{int(bad.sum())} pixel(s) are NaN or Inf; fill or mask them", name="specular")
-    region = m if m is not None else np.ones(hw, dtype=bool)
+    region = m if m is not None else np.broadcast_to(True, hw)  # all pixels, no memory
     edits = edits or Edits()
     filters: dict[str, list[ChannelFilter]] = {}
     components: dict[str, np.ndarray] = {}

@@ -636,10 +636,7 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
     cs_ctx = c_s if m is None else _context(c_s, region)
     sig_d = None if noise is None else float(noise)
     inv = np.linalg.inv(B)
-    # The linear map being filtered lives in a plane of the hemoglobin component until that plane is written
-    # (the shading map in plane 0, each hemoglobin map in its own): no memory of its own to fault in.
-    h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
-    lin = h_out[0]
+    lin = np.empty(hw, dtype=wdt)  # the linear map being filtered (shading, then each hemoglobin channel)
     scratch: list[np.ndarray] = []  # one FFT frame buffer for the four maps
     # Without a mask the final check sees every pixel each channel's result reaches (it multiplies the
     # result); with one, each channel's box is checked where it is made.
@@ -694,12 +691,12 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
             np.multiply(lin, s_scale, out=s_out[k])
     del job
     filters["hemoglobin"] = []
+    h_out = np.empty((3,) + hw, dtype=wdt)  # the hemoglobin component T[h] exp(-b_H mean c_H)
     limits: list[tuple[float, float] | None] = [None, None, None]  # of the finished planes
     for k in range(3):
         b, shift, h_on = wdt.type(-B[k, 1]), wdt.type(B[k, 1] * ch_mean), src[k] != tgt[k]
-        lin = h_out[k]
 
-        def hemoglobin(rs: slice, k=k, b=b, shift=shift, h_on=h_on, lin=lin) -> None:
+        def hemoglobin(rs: slice, k=k, b=b, shift=shift, h_on=h_on) -> None:
             # h = exp(-b_H (c_H - mean)), and the plane divided by it where the channel changes
             lh = lin[rs]
             np.multiply(ch_ctx[rs], b, out=lh)

@@ -57,7 +57,8 @@ T = TypeVar("T")
 THORLABS_VID = 0x1313
 CLD101X_PID = 0x804F  # devices.md §2.1 [CLD-B]
 _ERR = re.compile(r"""^\s*([+-]?\d+)\s*,\s*(["'])(.*)\2\s*$""")
-_NUM = re.compile(r"^\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*$")
+_NUM = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")  # NR1/NR2/NR3, ASCII only
+_SCPI_SPACE = " \t\r\n"  # what a reply may carry around a number (str.strip() would take \x1c-\x1f too)
 
 
 def parse_error_reply(text: str) -> tuple[int, str]:
@@ -73,9 +74,10 @@ def parse_error_reply(text: str) -> tuple[int, str]:
 
 def parse_number(text: str, *, what: str = "reply") -> float:
     """Parse an SCPI NR1/NR2/NR3 number; raise ReplyError for anything else, NaN or Inf included."""
-    if _NUM.match(text) is None:
+    t = text.strip(_SCPI_SPACE)
+    if _NUM.fullmatch(t) is None:
         raise ReplyError(f"{what} is not a number", reply=text.encode("ascii", "replace"))
-    value = float(text)
+    value = float(t)
     if not math.isfinite(value):
         raise ReplyError(f"{what} is not a finite number", reply=text.encode("ascii", "replace"))
     return value

@@ -4,7 +4,7 @@ simulator's SCPI behaviour (short/long forms, error queue, limits, protections, 
 from __future__ import annotations
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from labrig.drivers._usbtmc import USBTMCTransport
@@ -204,6 +204,9 @@ def test_refused_power_above_limit_sends_nothing(drv, sim_cld):
 
 # -- reply parsers fed arbitrary text: only ReplyError escapes ---------------------------------------------
 @given(st.text(max_size=40))
+@example("0\x1f")  # a separator str.strip() takes as space but float() does not (found by hypothesis)
+@example("\u0663")  # a non-ASCII digit
+@example("1\n")
 def test_reply_parsers_on_arbitrary_text(text):
     for parse in (parse_error_reply, parse_number, parse_bool, parse_idn):
         try:

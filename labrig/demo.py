@@ -299,7 +299,10 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
                   "analysis on the skin colour plane), against the simulated skin's true pigment vectors. The "
                   "simulated skin blurs hemoglobin by the dermis' PSF (red: a diffusion length of several mm), so the density "
                   "model holds only approximately: the hemoglobin direction the ICA finds is the blurred one, "
-                  "about 12 degrees from the absorption direction even without noise.")
+                  "about 12 degrees from the absorption direction even for noise-free, co-sited colours. The rest "
+                  "of the hemoglobin error comes from the Bayer superpixels: their R and B samples sit half a "
+                  "superpixel apart, which turns shading gradients into colour at fine scales and tilts the skin "
+                  "plane. Sensor noise, the other large error, is corrected for (melanin within a degree).")
     else:
         rep.text("No face capture with a fitted PSF in this session.")
     timings["face"] = time.perf_counter() - t0

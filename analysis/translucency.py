@@ -33,7 +33,6 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
-from scipy import optimize
 
 from labrig.analysis.deconvolution import (
     ChannelFilter,
@@ -374,6 +373,9 @@ def jnd_density(vector: Sequence[float] | np.ndarray, reference_rgb: Sequence[fl
                 delta_e: float = 1.0) -> float:
     """Density step along ``vector`` that changes ``reference_rgb`` by ``delta_e`` in CIELAB (Delta E*ab 1976).
 
+    One definition for the whole package: :func:`labrig.analysis.separation.jnd_density` (bisection to
+    machine precision), called with ``reference_rgb`` as its base colour.
+
     Parameters
     ----------
     vector : (3,)
@@ -388,22 +390,13 @@ def jnd_density(vector: Sequence[float] | np.ndarray, reference_rgb: Sequence[fl
     float
         ``t > 0`` with ``|Lab(ref * exp(-t v)) - Lab(ref)| = delta_e``.
     """
-    v = np.asarray(vector, dtype=np.float64)
+    from labrig.analysis.separation import jnd_density as _jnd
+
     ref = np.asarray(reference_rgb, dtype=np.float64)
     if ref.shape != (3,) or not np.all(np.isfinite(ref)) or np.any(ref <= 0):
         raise InputError(f"reference colour must be 3 positive linear values, got {reference_rgb!r}",
                          name="reference_rgb")
-    lab0 = srgb_to_lab(ref)
-
-    def de(t: float) -> float:
-        return float(np.linalg.norm(srgb_to_lab(ref * np.exp(-t * v)) - lab0)) - delta_e
-
-    hi = 1e-3
-    while de(hi) < 0:
-        hi *= 2
-        if hi > 50:
-            raise InputError("this vector does not change the colour measurably", name="vector")
-    return float(optimize.brentq(de, 0.0, hi, xtol=1e-12))
+    return _jnd(np.asarray(vector, dtype=np.float64), base_rgb=ref, delta_e=delta_e)
 
 
 @dataclass(frozen=True)

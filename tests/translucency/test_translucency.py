@@ -147,8 +147,15 @@ def test_edits_without_separation_refused(skin):
         T.change_translucency(dif, None, None, src, src, P, edits=T.Edits(melanin=1))
 
 
-def test_jnd_agrees_with_separation_module():
-    # labrig.analysis.separation implements the same definition independently (its own Lab code).
+def test_jnd_meets_its_definition_in_an_independent_lab():
+    # jnd_density is labrig.analysis.separation's (one definition); the step it returns must move the colour
+    # by exactly delta_e in this module's own sRGB -> CIELAB code, for pigment vectors, shading and both signs.
     sep = pytest.importorskip("labrig.analysis.separation")
-    for vec in (sep.DEFAULT_MELANIN, sep.DEFAULT_HEMOGLOBIN, np.ones(3)):
-        assert T.jnd_density(vec, sep.DEFAULT_SKIN_RGB) == pytest.approx(sep.jnd_density(vec), rel=1e-3)
+    ref = np.asarray(sep.DEFAULT_SKIN_RGB, dtype=float)
+    for vec in (sep.DEFAULT_MELANIN, sep.DEFAULT_HEMOGLOBIN, np.ones(3), -np.asarray(sep.DEFAULT_MELANIN)):
+        for de in (1.0, 2.3):
+            t = T.jnd_density(vec, ref, delta_e=de)
+            moved = np.linalg.norm(T.srgb_to_lab(ref * np.exp(-t * np.asarray(vec))) - T.srgb_to_lab(ref))
+            assert moved == pytest.approx(de, rel=1e-3)
+    with pytest.raises(InputError, match="reference_rgb"):
+        T.jnd_density((1, 1, 1), (0.5, 0.0, 0.5))

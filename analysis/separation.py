@@ -33,6 +33,15 @@ Estimating ``b_M`` and ``b_H`` (the method of [1]_, [2]_, made deterministic):
 5. The mixing vectors follow by inverting the rotation and the whitening, and lifting onto the skin plane;
    the one whose blue component exceeds its green is melanin (hemoglobin absorbs most in green).
 
+Sensor noise (labrig's addition): white noise N in the density adds N to the chromatic covariance that is
+whitened in step 3, and 2N to the moments of the lag differences regressed in step 1 (errors in variables,
+which flattens the regression slope); a few percent of noise, common in skin images, turns the basis by
+tens of degrees. :func:`density_noise` estimates N from neighbouring-pixel differences (white noise is the
+part of the lag-1 and lag-2 difference covariances that does not grow with the lag), :func:`estimate_basis`
+subtracts it from both, and the ICA angle then maximizes the cumulant contrast with
+kappa4 = E{y^4} - 3 E{y^2}^2, to which Gaussian noise adds nothing ([3]_, ch. 15). ``separate(noise="auto")``
+does this when the noise is a noticeable but resolvable share of the colour variance.
+
 Quality score (labrig's definition): ``score``, an estimate of the imprecision of the basis directions in
 degrees (smaller is better), the root-sum-square of
 

@@ -789,7 +789,7 @@ NOISE_NEGLIGIBLE = 0.01
 NOISE_UNRESOLVED = 0.5
 
 
-def _noise_for(noise: Any, x: np.ndarray, valid: np.ndarray, img: _Img, whole: Region,
+def _noise_for(noise: Any, x: np.ndarray, valid: np.ndarray, skin: np.ndarray,
                trim: _Trimmer) -> tuple[np.ndarray | None, float]:
     """(noise covariance to correct for or None, noise variance / chromatic variance of the skin)."""
     if noise is None:
@@ -805,8 +805,7 @@ def _noise_for(noise: Any, x: np.ndarray, valid: np.ndarray, img: _Img, whole: R
         cov = np.asarray(noise, dtype=np.float64)
         if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
             raise InputError(f"must be a finite 3x3 covariance, got shape {cov.shape}", name="noise")
-    xs, _ = img.sample(whole, 20000)
-    xs, _, _ = trim(xs, None)
+    xs, _, _ = trim(skin, None)
     # the largest share of noise in the colour variance along any direction of the colour plane: the
     # largest generalized eigenvalue of (noise, colour covariance)
     cy = np.cov(xs @ _E, rowvar=False)
@@ -940,8 +939,9 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
     use_lag = int(lag) if plane == "gradient" else 0
     img = _Img(x_safe, valid, use_lag, 3 * max(int(max_samples), int(search_samples)), gen)
     whole = _candidates(valid, (1,))[0]
-    trim = _Trimmer(*img.sample(whole, 20000), trim_sigma)  # outlier model of all the skin
-    noise_cov, noise_fraction = _noise_for(noise, x_safe, valid, img, whole, trim)
+    skin, skin_px = img.sample(whole, 20000)
+    trim = _Trimmer(skin, skin_px, trim_sigma)  # outlier model of all the skin
+    noise_cov, noise_fraction = _noise_for(noise, x_safe, valid, skin, trim)
     if region is not None:
         cands = [_as_region(region, x.shape[:2])]
     else:

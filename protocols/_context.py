@@ -109,10 +109,10 @@ class Context:
     def driver_retry(self, device: str, what: str, err: BaseException) -> None:
         """A retry a driver made on its own inside one call (see labrig.drivers._base.note_retry): logged
         like the retries made here, with the action "driver retry" and what was asked again."""
-        self._record(device, err if isinstance(err, Exception) else Exception(str(err)), "driver retry", what)
+        self._record(device, err, "driver retry", what)
         self.stats.driver_retries += 1
 
-    def _record(self, device: str, err: Exception, action: str, detail: str = "") -> None:
+    def _record(self, device: str, err: BaseException, action: str, detail: str = "") -> None:
         message = str(err) + (f" [{detail}]" if detail else "")
         self.stats.faults.append({"step": self.step_id, "device": device, "error": type(err).__name__,
                                   "message": message, "action": action, "t": self.now()})

@@ -4,15 +4,19 @@ A Bayer pattern string names the colours of the 2x2 tile in raster order (top-le
 bottom-left, bottom-right), as LibRaw's ``color_desc`` / ``raw_pattern`` do: "RGGB", "BGGR", "GRBG",
 "GBRG". Channel indices follow the RGB colour order of the suite: 0 = R, 1 = G, 2 = B.
 
-Nothing here interpolates (no demosaicing): per-channel samples are strided views of the mosaic, and
-binning averages the samples of one 2x2 tile, so that radiometric analysis (PSF profiles, densities) sees
-only measured values.
+Nothing here demosaics: per-channel samples are strided views of the mosaic, and binning averages the
+samples of one 2x2 tile, so that radiometric analysis (PSF profiles) sees only measured values. The one
+interpolation is :func:`centre_binned`, for image analysis that compares channels pixel by pixel
+(densities, pigment separation): it moves a binned image's R and B by a quarter superpixel to the tile
+centre, where the mean of the two greens already is, so that a gradient does not read as a colour.
 
 References
 ----------
 .. [1] B. E. Bayer, "Color imaging array", US Patent 3,971,065 (1976).
 .. [2] LibRaw / rawpy documentation, ``raw_pattern``, ``raw_colors`` and ``color_desc`` attributes,
        https://letmaik.github.io/rawpy/api/rawpy.RawPy.html
+.. [3] T. I. Laakso, V. Valimaki, M. Karjalainen, U. K. Laine, "Splitting the unit delay", IEEE Signal
+       Processing Magazine 13(1):30 (1996) (the Lagrange interpolator of :func:`centre_binned`).
 """
 
 from __future__ import annotations
@@ -178,6 +182,135 @@ def bin_mask(valid: np.ndarray, pattern: str) -> np.ndarray:
     """
     p = split(np.asarray(valid, dtype=bool), pattern)
     return np.stack([p.r, p.g1 & p.g2, p.b], axis=-1)
+
+
+#: Taps per side of the interpolation kernel of :func:`centre_binned` (2 x 4 = 8 taps per axis).
+INTERP_HALF_TAPS = 4
+
+
+def _delay_taps(delta: float) -> tuple[int, np.ndarray]:
+    """(first offset k0, weights w) with sum_j w[j] x[i + k0 + j] ~ x(i + delta), |delta| < 1.
+
+    Lagrange fractional-delay weights (Laakso et al. 1996, eq. 42): w_j = prod_{m != j} (delta - k_m) /
+    (k_j - k_m) on the 2 ``INTERP_HALF_TAPS`` integers k around delta. The filter is maximally flat at zero
+    frequency: exact for polynomials up to degree 7, so constants, gradients and curvature move by exactly
+    ``delta``."""
+    k0 = int(np.floor(delta)) - INTERP_HALF_TAPS + 1
+    k = np.arange(k0, k0 + 2 * INTERP_HALF_TAPS, dtype=np.float64)
+    w = np.array([np.prod([(delta - km) / (kj - km) for km in k if km != kj]) for kj in k])
+    return k0, w
+
+
+def _shift_axis(x: np.ndarray, delta: float, axis: int) -> np.ndarray:
+    """x sampled at i + delta along ``axis`` (:func:`_delay_taps`, symmetric extension at the edges)."""
+    k0, w = _delay_taps(delta)
+    n = x.shape[axis]
+    lo, hi = -k0, k0 + len(w) - 1
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (lo, hi)
+    xp = np.pad(x, pad, mode="symmetric")
+    out = np.zeros_like(x)
+    for j, wj in enumerate(w):
+        sl = [slice(None)] * x.ndim
+        sl[axis] = slice(j, j + n)
+        out += wj * xp[tuple(sl)]
+    return out
+
+
+def _spread_axis(bad: np.ndarray, delta: float, axis: int) -> np.ndarray:
+    """Where the taps of :func:`_shift_axis` reach a True of ``bad`` (the outputs it would spoil)."""
+    k0, w = _delay_taps(delta)
+    n = bad.shape[axis]
+    out = np.zeros_like(bad)
+    for k in range(k0, k0 + len(w)):
+        src = [slice(None)] * bad.ndim
+        dst = [slice(None)] * bad.ndim
+        # out[i] |= bad[i + k] for the i where i + k is inside the frame
+        src[axis] = slice(max(k, 0), n + min(k, 0))
+        dst[axis] = slice(max(-k, 0), n - max(k, 0))
+        out[tuple(dst)] |= bad[tuple(src)]
+    return out
+
+
+def centre_binned(rgb_half: np.ndarray, pattern: str, valid: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Move R and B of a :func:`bin2x2` image to the centre of each tile, where its green already is.
+
+    In a binned tile the R sample sits half a sensor pixel (a quarter superpixel) off the tile centre in
+    each axis and B the opposite way, while the mean of the two (diagonal) greens is centred. Comparing
+    channels pixel by pixel then turns every intensity gradient into a false colour of size
+    (gradient x half a sensor pixel): on shaded skin it dominates the hemoglobin signal of a density
+    image. Here R and B are resampled at the tile centre, separably, by Lagrange interpolation (8 taps
+    per axis, :func:`_delay_taps`); the green is returned unchanged.
+
+    Parameters
+    ----------
+    rgb_half : float array, shape (h, w, 3)
+        Output of :func:`bin2x2` for ``pattern``.
+    pattern : str
+        Bayer tile the image was binned from.
+    valid : bool array, shape (h, w, 3), optional
+        Per-channel validity (:func:`bin_mask`). Invalid samples are replaced by 0 before the
+        interpolation, and every output whose taps reach one is marked invalid (so the mask of R and B grows
+        by 3-4 superpixels around saturated areas); nothing else depends on them.
+
+    Returns
+    -------
+    (centred, valid_out) : float array (h, w, 3), and the bool array (h, w, 3) or None when ``valid`` is
+    None.
+
+    Notes
+    -----
+    The symmetric extension at the frame edges makes the outermost 3-4 rows and columns of R and B an
+    approximation (exact for a constant). Inside, polynomials up to degree 7 move exactly; a sinusoid keeps
+    its amplitude within 0.04 % at 0.3 and 1.5 % at 0.5 of the superpixel Nyquist frequency (it is damped
+    above: 22 % at 0.8), and its phase is exact to the same order.
+    """
+    a = np.asarray(rgb_half)
+    if a.ndim != 3 or a.shape[2] != 3 or a.size == 0:
+        raise InputError(f"expected an (h, w, 3) binned image, got shape {a.shape}", name="rgb_half")
+    if not np.issubdtype(a.dtype, np.floating):
+        a = a.astype(np.float64)
+    off = _offsets(pattern)
+    out = a.copy()
+    vout = None
+    if valid is not None:
+        v = np.asarray(valid, dtype=bool)
+        if v.shape != a.shape:
+            raise InputError(f"valid has shape {v.shape}; it must match the image's {a.shape}", name="valid")
+        vout = v.copy()
+    for c, key in ((0, "r"), (2, "b")):
+        dy, dx = ((0.5 - o) / 2.0 for o in off[key])  # tile centre minus the sample, in superpixels
+        plane = a[..., c]
+        bad = None
+        if vout is not None and not vout[..., c].all():
+            bad = ~vout[..., c]
+            plane = np.where(bad, 0.0, plane)
+        out[..., c] = _shift_axis(_shift_axis(plane, dy, 0), dx, 1)
+        if bad is not None and vout is not None:
+            vout[..., c] = ~_spread_axis(_spread_axis(bad, dy, 0), dx, 1)
+    return out, vout
+
+
+Filter1D = tuple[int, np.ndarray]
+
+
+def centring_filters(pattern: str) -> tuple[tuple[Filter1D, Filter1D], ...]:
+    """The 1-D filters :func:`centre_binned` applies, per channel (R, G, B): (along rows, along columns).
+
+    Each is (k0, w): output(i) = sum_j w[j] input(i + k0 + j) along that axis. Green is the identity
+    (0, [1]). They say how the centring correlates the noise of neighbouring pixels (for
+    :func:`labrig.analysis.separation.density_noise`)."""
+    off = _offsets(pattern)
+    ident: Filter1D = (0, np.ones(1))
+    out: list[tuple[Filter1D, Filter1D]] = []
+    for key in ("r", None, "b"):
+        if key is None:
+            out.append((ident, ident))
+            continue
+        dy, dx = ((0.5 - o) / 2.0 for o in off[key])
+        out.append((_delay_taps(dy), _delay_taps(dx)))
+    return tuple(out)
 
 
 def mosaic(rgb: np.ndarray, pattern: str) -> np.ndarray:

@@ -2,7 +2,9 @@
 
 Analysis functions take arrays; this module turns a session's raw captures into those arrays with the
 calibrations the session recorded: dark frames subtracted, saturation masked, Bayer tiles binned to RGB
-(no interpolation: each 2x2 tile is one RGB pixel, so the pixel scale doubles), counts turned into rates
+(no demosaicing: each 2x2 tile is one RGB pixel, so the pixel scale doubles; its R and B are moved a
+quarter superpixel to the tile centre, where the greens' mean is, so that channels compare at one point:
+:func:`labrig.analysis.bayer.centre_binned`), counts turned into rates
 by the exposure, the polarization pair split with the analyzer's measured extinction, and the diffuse
 image normalized to the white reference.
 """
@@ -14,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig.analysis.bayer import bin2x2, bin_mask
+from labrig.analysis.bayer import Filter1D, bin2x2, bin_mask, centre_binned, centring_filters
 from labrig.analysis.polarization import split_pair
 from labrig.analysis.raw import linearize
 from labrig.errors import ArchiveError
@@ -26,6 +28,9 @@ class PairImages:
 
     ``diffuse`` and ``specular`` are relative to the white reference's diffuse level (1 = white) when a white
     reference was archived, else rates in counts per second; ``valid`` is False where any input saturated.
+    ``noise_filters`` are the per-channel filters that centred the Bayer superpixels (None for a camera
+    without a mosaic): pass them to :func:`labrig.analysis.separation.separate` so that its noise estimate
+    knows that the noise of neighbouring R (B) pixels is correlated.
     """
 
     diffuse: np.ndarray  # (H, W, 3)
@@ -36,6 +41,7 @@ class PairImages:
     sample: str | None
     white_normalized: bool
     extinction: float
+    noise_filters: tuple[tuple[Filter1D, Filter1D], ...] | None = None
 
 
 def _capture(session: Any, name: str) -> Any:
@@ -55,7 +61,9 @@ def _rgb_rate(frame: np.ndarray, black: float, white: float, exposure_s: float, 
               dark: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     lin, valid = linearize(frame, black, white, dark=dark, pattern=bayer)
     if bayer:
-        return bin2x2(lin, bayer) / exposure_s, np.all(bin_mask(valid, bayer), axis=-1)
+        rgb, ok = centre_binned(bin2x2(lin, bayer), bayer, bin_mask(valid, bayer))
+        assert ok is not None
+        return rgb / exposure_s, np.all(ok, axis=-1)
     return lin / exposure_s, valid if valid.ndim == 2 else np.all(valid, axis=-1)
 
 
@@ -128,6 +136,8 @@ def pair_images(session: Any, capture: str | Any | list[Any], *, white: np.ndarr
         valid = valid & ok
         normalized = True
     cap = caps[0]
-    pixel = float(cap.attrs.get("pixel_mm", np.nan)) * (2.0 if cap.attrs.get("bayer") else 1.0)
+    bayer = cap.attrs.get("bayer") or None
+    pixel = float(cap.attrs.get("pixel_mm", np.nan)) * (2.0 if bayer else 1.0)
     return PairImages(diffuse=d, specular=s, valid=valid, pixel_mm=pixel, capture=",".join(c.name for c in caps),
-                      sample=cap.sample, white_normalized=normalized, extinction=eps)
+                      sample=cap.sample, white_normalized=normalized, extinction=eps,
+                      noise_filters=centring_filters(bayer) if bayer else None)

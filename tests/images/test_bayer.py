@@ -80,3 +80,75 @@ def test_green_is_mean_of_two_greens_and_mask():
     assert bayer.bin2x2(m, "RGGB")[0, 0].tolist() == [10.0, 30.0, 7.0]
     valid = np.array([[True, False], [True, True]])
     assert bayer.bin_mask(valid, "RGGB")[0, 0].tolist() == [True, False, True]
+
+
+def _scene(pattern_shape, kind):
+    """A smooth full-resolution RGB scene (function of sensor coordinates) and its values at tile centres."""
+    h, w = pattern_shape
+
+    def f(y, x, c):
+        if kind == "poly":  # cubic: the interpolator is exact for degree <= 7
+            return 1.0 + 0.01 * (c + 1) * y - 0.02 * x + 1e-4 * x * y + 3e-6 * (y ** 3 - 2 * x ** 3) / (c + 1)
+        return 1.0 + 0.3 * np.sin(2 * np.pi * (y / (23.0 + c) + x / (31.0 - c))) + 0.002 * (x - y)
+
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    full = np.stack([f(yy, xx, c) for c in range(3)], -1)
+    cy, cx = np.mgrid[0:h // 2, 0:w // 2].astype(np.float64) * 2 + 0.5  # tile centres, sensor coordinates
+    centres = np.stack([f(cy, cx, c) for c in range(3)], -1)
+    return full, centres
+
+
+@pytest.mark.parametrize("pattern", bayer.PATTERNS)
+@pytest.mark.parametrize("kind", ["poly", "wave"])
+def test_centre_binned_puts_every_channel_at_the_tile_centre(pattern, kind):
+    full, centres = _scene((96, 128), kind)
+    binned = bayer.bin2x2(bayer.mosaic(full, pattern), pattern)
+    out, v = bayer.centre_binned(binned, pattern)
+    assert v is None
+    inner = (slice(4, -4), slice(4, -4))  # the symmetric extension approximates the outer 3-4 pixels
+    err = np.abs(out - centres)[inner]
+    before = np.abs(binned - centres)[inner]
+    # green: the mean of the two diagonal greens is centred already (exact for a linear scene, and
+    # returned unchanged)
+    np.testing.assert_array_equal(out[..., 1], binned[..., 1])
+    for c in (0, 2):
+        if kind == "poly":
+            assert err[..., c].max() < 1e-9
+        else:  # about 1/23 cycles per sensor pixel: 0.09 of the superpixel Nyquist
+            assert err[..., c].max() < 5e-6
+        assert before[..., c].max() > 5e-3  # the uncentred sample really is off (1000 times more)
+
+
+def test_centre_binned_keeps_constants_exactly_to_the_edges():
+    img = np.full((10, 14, 3), 0.37)
+    out, _ = bayer.centre_binned(img, "RGGB")
+    np.testing.assert_allclose(out, img, rtol=1e-14)
+
+
+@pytest.mark.parametrize("pattern", bayer.PATTERNS)
+def test_centre_binned_spreads_invalid_samples_to_exactly_the_outputs_they_reach(pattern):
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0.5, 1.0, size=(40, 40, 3))
+    valid = np.ones(img.shape, bool)
+    valid[20, 15, :] = False
+    img[20, 15, :] = np.inf  # a saturated superpixel's value must not reach any output kept valid
+    out, v = bayer.centre_binned(img, pattern, valid)
+    assert v is not None and np.all(np.isfinite(out[v]))
+    filters = bayer.centring_filters(pattern)
+    for c in range(3):
+        (ky, wy), (kx, wx) = filters[c]
+        # output i uses inputs i + k0 .. i + k0 + len(w) - 1, so the input at p spoils i = p - k0 - len(w) + 1 .. p - k0
+        rows = np.arange(20 - ky - len(wy) + 1, 20 - ky + 1)
+        cols = np.arange(15 - kx - len(wx) + 1, 15 - kx + 1)
+        expect = np.ones((40, 40), bool)
+        expect[np.ix_(rows, cols)] = False
+        np.testing.assert_array_equal(v[..., c], expect)
+        # and every output kept valid equals the centring of an image whose bad sample is anything finite
+        other = img.copy()
+        other[20, 15, :] = 123.0
+        out2, _ = bayer.centre_binned(other, pattern, valid)
+        np.testing.assert_array_equal(out[..., c][expect], out2[..., c][expect])
+    assert len(filters[0][0][1]) == 8 and len(filters[2][1][1]) == 8
+    assert filters[1][0][1].tolist() == [1.0] and filters[1][1][1].tolist() == [1.0]
+    with pytest.raises(InputError, match="valid"):
+        bayer.centre_binned(img, pattern, valid[..., 0])

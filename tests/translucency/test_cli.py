@@ -119,11 +119,16 @@ def test_session_pair_input_is_split_and_normalized(tmp_path, scenes, capsys):
     spec[10:20, 10:30] = 0.3
     path = tmp_path / "s.h5"
     _session_with_pair(path, dif * white, spec * white, white, eps=0.002)
-    d, s, pixel, usable = _load_session(str(path), None)
+    d, s, pixel, usable, filters = _load_session(str(path), None)
     assert usable is None  # nothing saturated
+    assert filters is not None and len(filters) == 3  # a Bayer session: R and B were centred
     assert pixel == pytest.approx(P)
-    np.testing.assert_allclose(d, dif, atol=2e-3)  # 16-bit rounding of ~4e4 counts
-    np.testing.assert_allclose(s, spec, atol=2e-3)
+    from labrig.analysis.bayer import centre_binned
+
+    # each raw tile holds one RGB value (expand); the pipeline reads R and B as sampled off the tile centre
+    # and moves them there, exactly as centre_binned does; the rest is 16-bit rounding of ~4e4 counts
+    np.testing.assert_allclose(d, centre_binned(dif, "RGGB")[0], atol=2e-3)
+    np.testing.assert_allclose(s, centre_binned(spec, "RGGB")[0], atol=2e-3)
     out = tmp_path / "o.tif"
     assert main(["translucency", str(path), "-o", str(out), "--source-psf", src.to_text(), "--scale", "1.2"]) == 0
     assert "1 PP/PS pair" in capsys.readouterr().out

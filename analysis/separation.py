@@ -40,7 +40,11 @@ tens of degrees. :func:`density_noise` estimates N from neighbouring-pixel diffe
 part of the lag-1 and lag-2 difference covariances that does not grow with the lag), :func:`estimate_basis`
 subtracts it from both, and the ICA angle then maximizes the cumulant contrast with
 kappa4 = E{y^4} - 3 E{y^2}^2, to which Gaussian noise adds nothing ([3]_, ch. 15). ``separate(noise="auto")``
-does this when the noise is a noticeable but resolvable share of the colour variance.
+does this when the noise is a noticeable but resolvable share of the colour variance. Images from an
+archive have their Bayer R and B resampled to the tile centre (:func:`labrig.analysis.bayer.centre_binned`),
+which correlates the noise of neighbouring pixels: given those filters (``noise_filters``), the estimate of
+N and the noise of the differences (:func:`difference_noise`) account for it; taken for white, the
+correlated noise turns the basis by several degrees.
 
 Quality score (labrig's definition): ``score``, an estimate of the imprecision of the basis directions in
 degrees (smaller is better), the root-sum-square of
@@ -404,7 +408,8 @@ class _Trimmer:
 def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: str = "robust",
                    plane_samples: np.ndarray | None = None, theta0_deg: float | None = None,
                    diagnostics: bool = True, trim_sigma: float | None = 6.0,
-                   noise_cov: np.ndarray | None = None) -> BasisEstimate:
+                   noise_cov: np.ndarray | None = None,
+                   diff_noise_cov: np.ndarray | None = None) -> BasisEstimate:
     """Estimate ``b_M`` and ``b_H`` from density samples by deterministic 2-D ICA (steps 1-5, module notes).
 
     Parameters
@@ -436,6 +441,9 @@ def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: st
         plane regression (twice for ``plane_samples``, which are differences of two noisy pixels), and the
         ICA angle maximizes the cumulant contrast, which Gaussian noise leaves unchanged (``contrast`` is
         then not used). Without it, sensor noise of a few percent turns the basis by tens of degrees.
+    diff_noise_cov : (3, 3) float array, optional
+        Covariance of the noise in ``plane_samples``; default ``2 noise_cov`` (white noise). Noise
+        correlated between neighbours (resampled channels) needs its own: :func:`difference_noise`.
 
     Returns
     -------
@@ -506,8 +514,9 @@ def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: st
         if plane == "regression":
             alpha = _grey_on_chroma(xc, noise)
         else:
-            alpha = _grey_on_chroma(np.asarray(plane_samples, dtype=np.float64),
-                                    None if noise is None else 2.0 * noise)
+            dn = None if noise is None else (2.0 * noise if diff_noise_cov is None
+                                             else np.asarray(diff_noise_cov, dtype=np.float64))
+            alpha = _grey_on_chroma(np.asarray(plane_samples, dtype=np.float64), dn)
         bs = [_E @ A_y[:, k] + float(alpha @ A_y[:, k]) * _ONE for k in range(2)]  # lift (step 5)
     bs = [_unit_positive(b) for b in bs]
     sig = [b[2] - b[1] for b in bs]  # blue minus green: melanin's is the larger
@@ -535,7 +544,8 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _bootstrap_deg(x: np.ndarray, px: np.ndarray | None, est: BasisEstimate, *, plane: str, contrast: str,
-                   n_boot: int, rng: np.random.Generator, noise_cov: np.ndarray | None = None) -> float:
+                   n_boot: int, rng: np.random.Generator, noise_cov: np.ndarray | None = None,
+                   diff_noise_cov: np.ndarray | None = None) -> float:
     """RMS over bootstrap resamples of the larger of the b_M and b_H direction changes (degrees)."""
     spreads = []
     for _ in range(n_boot):
@@ -544,7 +554,7 @@ def _bootstrap_deg(x: np.ndarray, px: np.ndarray | None, est: BasisEstimate, *, 
         try:
             eb = estimate_basis(xb, plane=plane, contrast=contrast, plane_samples=pb,
                                 theta0_deg=est.angle_deg, diagnostics=False, trim_sigma=None,
-                                noise_cov=noise_cov)
+                                noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
         except InputError:
             spreads.append(90.0)
             continue
@@ -553,7 +563,8 @@ def _bootstrap_deg(x: np.ndarray, px: np.ndarray | None, est: BasisEstimate, *, 
 
 
 def _split_deg(img: _Img, reg: Region, n: int, lag: int, *, plane: str, contrast: str, theta0_deg: float,
-               rng: np.random.Generator, trim: _Trimmer, noise_cov: np.ndarray | None = None) -> float:
+               rng: np.random.Generator, trim: _Trimmer, noise_cov: np.ndarray | None = None,
+               diff_noise_cov: np.ndarray | None = None) -> float:
     """Split-half disagreement of the basis (degrees): halves top/bottom and left/right, estimated apart.
 
     Half the RMS over the two splits of the larger b_M / b_H angle between the halves' estimates: for a
@@ -575,7 +586,7 @@ def _split_deg(img: _Img, reg: Region, n: int, lag: int, *, plane: str, contrast
             try:
                 ests.append(estimate_basis(xs, plane=plane, contrast=contrast, plane_samples=px,
                                            theta0_deg=theta0_deg, diagnostics=False, trim_sigma=None,
-                                           noise_cov=noise_cov))
+                                           noise_cov=noise_cov, diff_noise_cov=diff_noise_cov))
             except InputError:
                 break
         if len(ests) == 2:
@@ -587,15 +598,43 @@ def _split_deg(img: _Img, reg: Region, n: int, lag: int, *, plane: str, contrast
 
 
 # ------------------------------------------------------------------------------------------------ noise
-def density_noise(d: np.ndarray, mask: np.ndarray | None = None, *, max_pairs: int = 50_000) -> np.ndarray:
+def _filter_overlaps(filters: Any, lags: tuple[int, ...]) -> np.ndarray:
+    """A[L, a, b]: the noise covariance of channels a and b at a lag of L pixels, per unit covariance of
+    the white noise before the separable filters, averaged over differences along rows and along columns.
+
+    Along one axis it is (sum_k f_a(k) f_b(k - L)) (sum_k g_a(k) g_b(k)), f the filters along the lag's
+    axis and g along the other (at lag 0), averaged over the lag's two signs."""
+    taps = [[{int(k0) + j: float(v) for j, v in enumerate(np.asarray(w, dtype=np.float64))}
+             for k0, w in pair] for pair in filters]
+
+    def corr(a: int, b: int, axis: int, lag: int) -> float:
+        fa, fb = taps[a][axis], taps[b][axis]
+        return sum(v * fb.get(k - lag, 0.0) for k, v in fa.items())
+
+    out = np.zeros((len(lags), 3, 3))
+    for i, lag in enumerate(lags):
+        for a in range(3):
+            for b in range(3):
+                for axis in (0, 1):
+                    along = 0.5 * (corr(a, b, axis, lag) + corr(a, b, axis, -lag))
+                    out[i, a, b] += 0.5 * along * corr(a, b, 1 - axis, 0)
+    return out
+
+
+def density_noise(d: np.ndarray, mask: np.ndarray | None = None, *, max_pairs: int = 50_000,
+                  filters: Any = None) -> np.ndarray:
     """Covariance (3x3) of the per-pixel noise of a density image, from differences of neighbouring pixels.
 
     For noise that is independent from pixel to pixel with covariance N, and a signal smooth over a pixel
     or two, the covariance of differences ``lag`` pixels apart (rows and columns) is C(L) = 2 N + S(L) with
     the signal's part S(L) = L^2 S(1) + O(L^4) (Taylor expansion), so N = (4 C(1) - C(2)) / 6
-    (Richardson extrapolation to lag 0). Right for raw colour superpixels (one value per Bayer site, as
-    :func:`labrig.pipeline.pair_images` gives); for interpolated (demosaiced) images, whose noise is
-    correlated between neighbours, it is an underestimate. Returned symmetric and positive semi-definite.
+    (Richardson extrapolation to lag 0). Right for raw colour superpixels. Where the channels were
+    resampled by known linear filters (:func:`labrig.analysis.bayer.centre_binned`, whose
+    :func:`~labrig.analysis.bayer.centring_filters` ``filters`` names), the noise is correlated between
+    neighbours: C(L) = 2 N_w o (A(0) - A(L)) + S(L) for the white noise N_w before the filters and their
+    overlaps A (:func:`_filter_overlaps`), so N_w = (4 C(1) - C(2)) / (2 (3 A(0) - 4 A(1) + A(2))) and the
+    image's noise is N_w o A(0) (o: elementwise). For other interpolated (demosaiced) images the white
+    formula underestimates. Returned symmetric and positive semi-definite.
 
     Parameters
     ----------
@@ -606,6 +645,10 @@ def density_noise(d: np.ndarray, mask: np.ndarray | None = None, *, max_pairs: i
     max_pairs : int
         About this many pixel pairs per lag and direction, from evenly strided rows (the estimate's
         relative error is about sqrt(2 / max_pairs)).
+    filters : sequence of 3 ((k0, weights) along rows, (k0, weights) along columns), optional
+        Per channel, the separable filter applied after the noise arose (output(i) = sum_j w[j]
+        input(i + k0 + j) along each axis), as :func:`labrig.analysis.bayer.centring_filters` gives;
+        None: white noise.
     """
     x = np.asarray(d)
     if x.ndim != 3 or x.shape[2] != 3 or min(x.shape[:2]) < 3:
@@ -627,10 +670,28 @@ def density_noise(d: np.ndarray, mask: np.ndarray | None = None, *, max_pairs: i
             raise InputError("fewer than 100 pairs of neighbouring valid pixels; cannot estimate the noise",
                              name="mask")
         cov.append(diffs.T @ diffs / diffs.shape[0])
-    n = (4.0 * cov[0] - cov[1]) / 6.0
+    if filters is None:
+        n = (4.0 * cov[0] - cov[1]) / 6.0
+    else:
+        if len(filters) != 3:
+            raise InputError(f"filters must hold one (row filter, column filter) pair per channel, got "
+                             f"{len(filters)}", name="filters")
+        a = _filter_overlaps(filters, (0, 1, 2))
+        n = (4.0 * cov[0] - cov[1]) / (2.0 * (3.0 * a[0] - 4.0 * a[1] + a[2])) * a[0]
     n = 0.5 * (n + n.T)
     lam, v = np.linalg.eigh(n)
     return (v * np.clip(lam, 0.0, None)) @ v.T
+
+
+def difference_noise(noise_cov: np.ndarray, lag: int, filters: Any = None) -> np.ndarray:
+    """Noise covariance of density differences ``lag`` pixels apart (along rows and columns, pooled),
+    for per-pixel noise ``noise_cov``: 2 N for white noise, 2 N o (A(0) - A(L)) / A(0) for noise resampled
+    by ``filters`` (:func:`density_noise`, whose estimate N already includes the A(0))."""
+    n = np.asarray(noise_cov, dtype=np.float64)
+    if filters is None:
+        return 2.0 * n
+    a = _filter_overlaps(filters, (0, int(lag)))
+    return 2.0 * n * (a[0] - a[1]) / a[0]
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -790,7 +851,7 @@ NOISE_UNRESOLVED = 0.5
 
 
 def _noise_for(noise: Any, x: np.ndarray, valid: np.ndarray, skin: np.ndarray,
-               trim: _Trimmer) -> tuple[np.ndarray | None, float]:
+               trim: _Trimmer, filters: Any = None) -> tuple[np.ndarray | None, float]:
     """(noise covariance to correct for or None, noise variance / chromatic variance of the skin)."""
     if noise is None:
         return None, float("nan")
@@ -798,7 +859,7 @@ def _noise_for(noise: Any, x: np.ndarray, valid: np.ndarray, skin: np.ndarray,
         if noise != "auto":
             raise InputError(f"unknown noise {noise!r}; use 'auto', a 3x3 covariance or None", name="noise")
         try:
-            cov = density_noise(x, valid)
+            cov = density_noise(x, valid, filters=filters)
         except InputError:
             return None, float("nan")  # too few neighbouring pixels: the region search says what is wrong
     else:
@@ -826,7 +887,7 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
              lag: int = 2, tiles: tuple[int, ...] = (1, 2, 3), min_region_pixels: int = 2000,
              max_samples: int = 50000, search_samples: int = 6000, n_bootstrap: int = 4,
              score_tolerance: float = 1.5, homogeneity: float = 3.0, trim_sigma: float | None = 6.0,
-             noise: Any = "auto", dtype: type = np.float32,
+             noise: Any = "auto", noise_filters: Any = None, dtype: type = np.float32,
              rng: np.random.Generator | int | None = None) -> SeparationResult:
     """Separate a density image into melanin, hemoglobin and shading maps.
 
@@ -877,6 +938,10 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
         of the skin's colour variance (along the direction where it is largest) is between
         ``NOISE_NEGLIGIBLE`` and ``NOISE_UNRESOLVED`` (otherwise the noise-free estimate, with ``contrast``,
         is made; the share is ``diagnostics["noise_fraction"]``). None: no correction.
+    noise_filters : sequence of 3 (row filter, column filter), optional
+        How the image's channels were resampled after the noise arose, for the "auto" estimate
+        (:func:`density_noise` ``filters``); :attr:`labrig.pipeline.PairImages.noise_filters` gives them for
+        images from an archive. None: the noise is white.
     dtype : float type
         Type of the output maps (float32 by default; see :func:`apply_basis`).
     rng : numpy Generator or int, optional
@@ -941,7 +1006,8 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
     whole = _candidates(valid, (1,))[0]
     skin, skin_px = img.sample(whole, 20000)
     trim = _Trimmer(skin, skin_px, trim_sigma)  # outlier model of all the skin
-    noise_cov, noise_fraction = _noise_for(noise, x_safe, valid, skin, trim)
+    noise_cov, noise_fraction = _noise_for(noise, x_safe, valid, skin, trim, noise_filters)
+    diff_noise_cov = None if noise_cov is None or not use_lag else difference_noise(noise_cov, use_lag, noise_filters)
     if region is not None:
         cands = [_as_region(region, x.shape[:2])]
     else:
@@ -959,14 +1025,14 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
             xs, px, _ = trim(xs, px)
             try:
                 est = estimate_basis(xs, plane=plane, contrast="cumulant", plane_samples=px, diagnostics=False,
-                                     trim_sigma=None, noise_cov=noise_cov)
+                                     trim_sigma=None, noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
                 boot = _bootstrap_deg(xs, px, est, plane=plane, contrast="cumulant",
-                                      n_boot=min(int(n_bootstrap), 3), rng=gen, noise_cov=noise_cov)
+                                      n_boot=min(int(n_bootstrap), 3), rng=gen, noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
             except InputError:
                 continue
             split = _split_deg(img, reg, int(search_samples) // 2, use_lag, plane=plane,
                                contrast="cumulant", theta0_deg=est.angle_deg, rng=gen, trim=trim,
-                               noise_cov=noise_cov)
+                               noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
             if i == 0:
                 # Split halves and the bootstrap see the same noise at this sample size (split ~ boot for
                 # homogeneous skin); a larger split or tilt means the region mixes different skin.
@@ -991,11 +1057,11 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
     xs, px = img.sample(reg, int(max_samples))
     xs, px, trimmed = trim(xs, px)
     est = estimate_basis(xs, plane=plane, contrast=contrast, plane_samples=px, trim_sigma=None,
-                         noise_cov=noise_cov)
+                         noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
     boot = _bootstrap_deg(xs, px, est, plane=plane, contrast=contrast, n_boot=int(n_bootstrap), rng=gen,
-                          noise_cov=noise_cov)
+                          noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
     split = _split_deg(img, reg, int(max_samples) // 2, use_lag, plane=plane, contrast=contrast,
-                       theta0_deg=est.angle_deg, rng=gen, trim=trim, noise_cov=noise_cov)
+                       theta0_deg=est.angle_deg, rng=gen, trim=trim, noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
     score = float(np.sqrt(boot**2 + split**2 + est.plane_tilt_deg**2))
     B = basis_matrix(est.melanin, est.hemoglobin)
     comps = apply_basis(x_safe, B, valid=valid, bias=bias, dtype=dtype)

@@ -251,7 +251,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         from labrig.analysis.density import density
 
         d, valid, _report = density(pi.diffuse, np.ones(3), mask=pi.valid)
-        sep_ica = separate(d, mask=valid, rng=seed or 0)
+        sep_ica = separate(d, mask=valid, rng=seed or 0, noise_filters=pi.noise_filters)
         # The ICA basis is used when its score (bootstrap / split-half spread, degrees) says it is well
         # determined; otherwise the published default vectors (a user override of the basis) are used.
         from labrig.analysis.separation import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
@@ -299,10 +299,9 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
                   "analysis on the skin colour plane), against the simulated skin's true pigment vectors. The "
                   "simulated skin blurs hemoglobin by the dermis' PSF (red: a diffusion length of several mm), so the density "
                   "model holds only approximately: the hemoglobin direction the ICA finds is the blurred one, "
-                  "about 12 degrees from the absorption direction even for noise-free, co-sited colours. The rest "
-                  "of the hemoglobin error comes from the Bayer superpixels: their R and B samples sit half a "
-                  "superpixel apart, which turns shading gradients into colour at fine scales and tilts the skin "
-                  "plane. Sensor noise, the other large error, is corrected for (melanin within a degree).")
+                  "about 12 degrees from the absorption direction even for noise-free, co-sited colours. The Bayer "
+                  "superpixels' R and B are moved to the tile centre before the split, and the sensor noise "
+                  "(correlated between neighbours by that move) is corrected for, so neither adds to it.")
     else:
         rep.text("No face capture with a fitted PSF in this session.")
     timings["face"] = time.perf_counter() - t0

@@ -316,3 +316,43 @@ def test_sensor_noise_of_a_few_percent_does_not_turn_the_basis(seed):
     assert basis_error_deg(given.B) < 1.0
     with pytest.raises(InputError, match="noise"):
         sep.separate(d, noise="loud")
+
+
+@pytest.mark.parametrize("pattern", ["RGGB", "GRBG"])
+def test_density_noise_of_centred_superpixels(pattern):
+    """Noise that was white in the mosaic is correlated between neighbours once R and B are centred
+    (:func:`bayer.centre_binned`); given the centring filters, the estimate matches the covariance of
+    the centred noise itself (measured on the noise alone), where the white formula is 20-30 % low."""
+    from labrig.analysis import bayer
+
+    rng = np.random.default_rng(5)
+    smooth = np.stack([gaussian_filter(rng.normal(size=(300, 300)), 4.0) for _ in range(3)], -1)
+    white = rng.normal(size=smooth.shape) * np.array([0.02, 0.012, 0.03])
+    d, _ = bayer.centre_binned(smooth + white, pattern)
+    noise_only, _ = bayer.centre_binned(white, pattern)
+    truth = np.cov(noise_only[8:-8, 8:-8].reshape(-1, 3), rowvar=False)
+    filters = bayer.centring_filters(pattern)
+    est = sep.density_noise(d, filters=filters)
+    np.testing.assert_allclose(np.diag(est), np.diag(truth), rtol=0.05)
+    assert np.abs(est - truth).max() < 0.05 * truth.max()
+    naive = sep.density_noise(d)
+    assert np.all(np.diag(naive)[[0, 2]] < 0.85 * np.diag(truth)[[0, 2]])  # the white formula is low for R, B
+    np.testing.assert_allclose(naive[1, 1], truth[1, 1], rtol=0.05)  # green is not resampled
+    with pytest.raises(InputError, match="filters"):
+        sep.density_noise(d, filters=filters[:2])
+
+
+def test_separation_with_centred_noise_needs_the_filters():
+    """Sensor noise centred with R and B (as :func:`labrig.pipeline.pair_images` gives it): told the
+    centring filters, the separation stays within a degree; taken for white noise, it turns by about 7."""
+    from labrig.analysis import bayer
+
+    filters = bayer.centring_filters("RGGB")
+    for seed in range(3):
+        d, _cm, _ch, _ = skin(seed, ("blobs", "blobs"), noise=0.0)
+        white = np.random.default_rng(200 + seed).normal(size=d.shape) * np.array([0.02, 0.014, 0.03])
+        noise, _ = bayer.centre_binned(white, "RGGB")
+        told = sep.separate(d + noise, noise_filters=filters)
+        assert told.diagnostics["noise_corrected"]
+        assert basis_error_deg(told.B) < 1.0, seed
+        assert basis_error_deg(sep.separate(d + noise).B) > 3.0, seed

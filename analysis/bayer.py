@@ -250,9 +250,11 @@ def centre_binned(rgb_half: np.ndarray, pattern: str, valid: np.ndarray | None =
     pattern : str
         Bayer tile the image was binned from.
     valid : bool array, shape (h, w, 3), optional
-        Per-channel validity (:func:`bin_mask`). Invalid samples are replaced by 0 before the
-        interpolation, and every output whose taps reach one is marked invalid (so the mask of R and B grows
-        by 3-4 superpixels around saturated areas); nothing else depends on them.
+        Per-channel validity (:func:`bin_mask`). Every output whose taps reach an invalid sample is
+        marked invalid (so the mask of R and B grows by 3-4 superpixels around saturated areas), and no
+        valid output depends on one. Invalid samples keep their value in the interpolation (a clipped
+        value is a fair guess for what users of the unmasked image see), except non-finite ones, taken
+        as 0.
 
     Returns
     -------
@@ -285,7 +287,7 @@ def centre_binned(rgb_half: np.ndarray, pattern: str, valid: np.ndarray | None =
         bad = None
         if vout is not None and not vout[..., c].all():
             bad = ~vout[..., c]
-            plane = np.where(bad, 0.0, plane)
+            plane = np.where(bad & ~np.isfinite(plane), 0.0, plane)
         out[..., c] = _shift_axis(_shift_axis(plane, dy, 0), dx, 1)
         if bad is not None and vout is not None:
             vout[..., c] = ~_spread_axis(_spread_axis(bad, dy, 0), dx, 1)

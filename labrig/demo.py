@@ -251,17 +251,22 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         from labrig.analysis.density import density
 
         d, valid, _report = density(pi.diffuse, np.ones(3), mask=pi.valid)
-        sep_ica = separate(d, mask=valid, rng=seed or 0, noise_filters=pi.noise_filters)
+        # The basis from superpixels with R and B centred on their tile (channels compared at one point);
+        # the maps for the translucency change from the plain ones, which the deconvolution's white-noise
+        # estimate reads right.
+        pi_c = pair_images(session, skin_pairs[-1], centre=True)
+        d_c, valid_c, _ = density(pi_c.diffuse, np.ones(3), mask=pi_c.valid)
+        sep_ica = separate(d_c, mask=valid_c, rng=seed or 0, noise_filters=pi_c.noise_filters)
         # The ICA basis is used when its score (bootstrap / split-half spread, degrees) says it is well
         # determined; otherwise the published default vectors (a user override of the basis) are used.
         from labrig.analysis.separation import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
 
         use_ica = float(getattr(sep_ica, "score", np.inf)) <= 1.0
-        sep = sep_ica if use_ica else separate(d, mask=valid, basis=(np.asarray(DEFAULT_MELANIN),
-                                                                     np.asarray(DEFAULT_HEMOGLOBIN)))
+        sep = separate(d, mask=valid, basis=(sep_ica.B[:, 0], sep_ica.B[:, 1]) if use_ica else
+                       (np.asarray(DEFAULT_MELANIN), np.asarray(DEFAULT_HEMOGLOBIN)))
         from labrig.figures_components import components_figure
 
-        rep.figure(components_figure(sep_ica, image_rgb=pi.diffuse), "ICA pigment separation of the face: "
+        rep.figure(components_figure(sep_ica, image_rgb=pi_c.diffuse), "ICA pigment separation of the face: "
                    "melanin, hemoglobin and shading maps.", "components")
         src = specs["skin"]
         results = {}

@@ -141,7 +141,7 @@ def _load_session(path: str, extinction: float | None):
     n_bad = int(np.count_nonzero(~img.valid))
     print(f"session {path}: {len(pairs)} PP/PS pair(s), extinction {img.extinction:g}, {img.pixel_mm:g} mm/px "
           f"(2x2 binned); {n_bad} saturated or unreferenced pixel(s) left unchanged")
-    return img.diffuse, img.specular, img.pixel_mm, (None if n_bad == 0 else img.valid), img.noise_filters
+    return img.diffuse, img.specular, img.pixel_mm, (None if n_bad == 0 else img.valid)
 
 
 class _WithExtinction:
@@ -163,16 +163,14 @@ def _load_input(path: str, extinction: float | None = None):
     from labrig.imageio import read_image
 
     if path.lower().endswith((".h5", ".hdf5")):
-        diffuse, specular, pixel_mm, usable, filters = _load_session(path, extinction)
-        return diffuse, specular, "linear16", pixel_mm, usable, filters
+        diffuse, specular, pixel_mm, usable = _load_session(path, extinction)
+        return diffuse, specular, "linear16", pixel_mm, usable
     img = read_image(path)
-    return img.rgb, None, img.encoding, img.pixel_mm, None, None
+    return img.rgb, None, img.encoding, img.pixel_mm, None
 
 
-def _separate(diffuse, basis: str, noise_filters=None):
+def _separate(diffuse, basis: str):
     """Pigment separation: labrig.analysis.separation's ICA (automatic region search), or the default basis.
-
-    ``noise_filters``: how the image's channels were resampled (an archive's centred Bayer superpixels).
 
     Returns (separation, mask of pixels with a usable density or None when all are usable)."""
     import numpy as np
@@ -184,7 +182,7 @@ def _separate(diffuse, basis: str, noise_filters=None):
 
         d, valid, _rep = density.density(diffuse, np.ones(3))
         try:
-            sep = separation.separate(d, mask=valid, rng=0, noise_filters=noise_filters)
+            sep = separation.separate(d, mask=valid, rng=0)
         except InputError as err:
             print(f"separation: ICA failed ({err}); using the default basis")
         else:
@@ -203,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     from labrig.analysis.translucency import Edits, change_translucency
     from labrig.imageio import write_image
 
-    diffuse, specular, encoding, file_pixel, usable, noise_filters = _load_input(args.input, args.extinction)
+    diffuse, specular, encoding, file_pixel, usable = _load_input(args.input, args.extinction)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
         raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
@@ -225,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
     separation = None
     mask = None
     if args.method == "components":
-        separation, mask = _separate(diffuse, args.basis, noise_filters)
+        separation, mask = _separate(diffuse, args.basis)
     elif not edits.is_zero():
         raise ConfigError("component edits need --method components", source="--melanin")
     if usable is not None:

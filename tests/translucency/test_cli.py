@@ -119,16 +119,11 @@ def test_session_pair_input_is_split_and_normalized(tmp_path, scenes, capsys):
     spec[10:20, 10:30] = 0.3
     path = tmp_path / "s.h5"
     _session_with_pair(path, dif * white, spec * white, white, eps=0.002)
-    d, s, pixel, usable, filters = _load_session(str(path), None)
+    d, s, pixel, usable = _load_session(str(path), None)
     assert usable is None  # nothing saturated
-    assert filters is not None and len(filters) == 3  # a Bayer session: R and B were centred
     assert pixel == pytest.approx(P)
-    from labrig.analysis.bayer import centre_binned
-
-    # each raw tile holds one RGB value (expand); the pipeline reads R and B as sampled off the tile centre
-    # and moves them there, exactly as centre_binned does; the rest is 16-bit rounding of ~4e4 counts
-    np.testing.assert_allclose(d, centre_binned(dif, "RGGB")[0], atol=2e-3)
-    np.testing.assert_allclose(s, centre_binned(spec, "RGGB")[0], atol=2e-3)
+    np.testing.assert_allclose(d, dif, atol=2e-3)  # 16-bit rounding of ~4e4 counts
+    np.testing.assert_allclose(s, spec, atol=2e-3)
     out = tmp_path / "o.tif"
     assert main(["translucency", str(path), "-o", str(out), "--source-psf", src.to_text(), "--scale", "1.2"]) == 0
     assert "1 PP/PS pair" in capsys.readouterr().out
@@ -157,3 +152,29 @@ def test_psf_fit_read_from_session(tmp_path, scenes, capsys):
     assert spec == T.parse_psf_spec("dipole:n=1.4:mua=0.03,0.17,0.48:musp=0.74,0.88,1.01")
     with pytest.raises(Exception, match="no PSF capture"):
         _spec_from_session(f"{path}:nobody", "--source-psf")
+
+
+def test_pair_images_centres_bayer_superpixels_on_request(tmp_path, scenes):
+    """Each raw tile of this session holds one RGB value; ``centre=True`` reads R and B as sampled off
+    the tile centre and moves them there (exactly :func:`centre_binned`), and names the filters."""
+    from labrig.analysis.bayer import centre_binned, centring_filters
+    from labrig.pipeline import pair_images
+    from labrig.session import open_session
+
+    dif = scenes.render(scenes.latent_maps((48, 64), np.random.default_rng(22)), T.parse_psf_spec(scenes.SKIN1), P)
+    white = np.array([4.0e6, 3.5e6, 3.0e6])
+    path = tmp_path / "s.h5"
+    _session_with_pair(path, dif * white, 0 * dif, white, eps=0.002)
+    with open_session(path) as s:
+        (cap,) = s.captures(kind="pair")
+        plain = pair_images(s, cap)
+        centred = pair_images(s, cap, centre=True)
+    assert plain.noise_filters is None
+    np.testing.assert_allclose(plain.diffuse, dif, atol=2e-3)  # 16-bit rounding of ~4e4 counts
+    np.testing.assert_allclose(centred.diffuse, centre_binned(dif, "RGGB")[0], atol=2e-3)
+    np.testing.assert_array_equal(centred.diffuse[..., 1], plain.diffuse[..., 1])  # green stays
+    assert np.abs(centred.diffuse - plain.diffuse)[..., 0].max() > 5e-3  # R really moved
+    assert centred.noise_filters is not None
+    for got, want in zip(centred.noise_filters, centring_filters("RGGB"), strict=True):
+        for (k0, w), (k1, v) in zip(got, want, strict=True):
+            assert k0 == k1 and np.array_equal(w, v)

@@ -27,6 +27,7 @@ Errors and retries:
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -83,13 +84,15 @@ def error_code(line: str) -> int | None:
     return int(digits) if digits.isdigit() and len(digits) <= 6 else -1
 
 
+#: A reply number: ASCII decimal, optional sign, fraction and exponent (Python's float() also takes digit
+#: separators "1_0", non-ASCII digits and "inf", none of which a laser sends).
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
 def parse_float(line: str, what: str, *, device: str | None = None, port: str | None = None) -> float:
     """A finite number from a reply line, else ReplyError."""
-    try:
-        v = float(line)
-    except ValueError:
-        v = math.nan
-    if not math.isfinite(v) or not line or line.strip() != line:
+    v = float(line) if _NUMBER.fullmatch(line) else math.nan
+    if not math.isfinite(v):
         raise ReplyError(f"{what} reply is not a finite number", reply=line.encode("ascii", "replace"),
                          device=device, port=port)
     return v

@@ -244,8 +244,11 @@ def test_sim_disconnect_raises_and_close_still_works(world):  # noqa: ANN001
 
 
 def test_parsers_reject_bad_values():
-    with pytest.raises(ReplyError):
-        obis.parse_float("nan", "x")
+    for garbled in ("nan", "inf", "1_0", "\u0661\u0662", " 1", "1 ", "", "1e", "--1", "0x1A", "1.2.3"):
+        with pytest.raises(ReplyError):
+            obis.parse_float(garbled, "x")
+    for text, value in (("0.100", 0.1), ("1.000e-01", 0.1), ("-5", -5.0), (".5", 0.5), ("2.", 2.0), ("+1E+2", 100.0)):
+        assert obis.parse_float(text, "x") == value
     with pytest.raises(ReplyError):
         obis.parse_onoff("MAYBE", "x")
     with pytest.raises(ReplyError):

@@ -150,7 +150,9 @@ class SeparationResult:
         ``score_deg`` of the module notes (degrees, smaller is better); None for a user basis.
     diagnostics : dict
         ``bootstrap_deg``, ``plane_tilt_deg``, ``dependence``, ``contrast``, ``uniqueness``,
-        ``identification_margin``, ``n_samples``, ``candidates`` (region, score) pairs, ``plane``.
+        ``identification_margin``, ``n_samples``, ``candidates`` (region, score) pairs, ``plane``,
+        ``physical`` (both pigment vectors non-negative within ``NONNEGATIVE_TOL``: an absorber's density
+        cannot fall when it increases; False flags an estimate to distrust whatever its score).
     """
 
     components: np.ndarray
@@ -695,6 +697,18 @@ def difference_noise(noise_cov: np.ndarray, lag: int, filters: Any = None) -> np
 
 
 # ------------------------------------------------------------------------------------------------ helpers
+#: Most negative component a unit pigment vector may have and still count as physical (about a degree of
+#: rotation past non-negativity, the precision the separation aims at).
+NONNEGATIVE_TOL = 0.02
+
+
+def is_physical(*vectors: np.ndarray) -> bool:
+    """Whether every pigment density vector is non-negative (within :data:`NONNEGATIVE_TOL` once
+    normalized): more of an absorber cannot make any channel brighter."""
+    return all(float(np.min(np.asarray(v, dtype=np.float64) / np.linalg.norm(v))) >= -NONNEGATIVE_TOL
+               for v in vectors)
+
+
 def basis_matrix(melanin: np.ndarray, hemoglobin: np.ndarray) -> np.ndarray:
     """``B = [b_M b_H 1]`` (3x3) from two pigment vectors (normalized to unit length here)."""
     cols = []
@@ -1071,7 +1085,7 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
             "trimmed_fraction": trimmed, "noise_fraction": noise_fraction,
             "noise_corrected": noise_cov is not None,
             "plane": plane, "ica_contrast": "cumulant" if noise_cov is not None else contrast,
-            "candidates": ranking}
+            "candidates": ranking, "physical": is_physical(est.melanin, est.hemoglobin)}
     return SeparationResult(comps, valid, B, reg, score, diag)
 
 

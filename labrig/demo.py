@@ -258,10 +258,11 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         d_c, valid_c, _ = density(pi_c.diffuse, np.ones(3), mask=pi_c.valid)
         sep_ica = separate(d_c, mask=valid_c, rng=seed or 0, noise_filters=pi_c.noise_filters)
         # The ICA basis is used when its score (bootstrap / split-half spread, degrees) says it is well
-        # determined; otherwise the published default vectors (a user override of the basis) are used.
+        # determined and both vectors are physical; otherwise the published default vectors (a user
+        # override of the basis) are used.
         from labrig.analysis.separation import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
 
-        use_ica = float(getattr(sep_ica, "score", np.inf)) <= 1.0
+        use_ica = float(getattr(sep_ica, "score", np.inf)) <= 1.0 and bool(sep_ica.diagnostics.get("physical"))
         sep = separate(d, mask=valid, basis=(sep_ica.B[:, 0], sep_ica.B[:, 1]) if use_ica else
                        (np.asarray(DEFAULT_MELANIN), np.asarray(DEFAULT_HEMOGLOBIN)))
         from labrig.figures_components import components_figure
@@ -290,8 +291,9 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
                      sep_ica.diagnostics.get("noise_fraction", float("nan"))],
                     ["ICA melanin vector (RGB)", np.round(sep_ica.B[:, 0], 4).tolist()],
                     ["ICA hemoglobin vector (RGB)", np.round(sep_ica.B[:, 1], 4).tolist()],
+                    ["both ICA vectors physical (non-negative)", bool(sep_ica.diagnostics.get("physical"))],
                     ["basis used for the translucency change", "ICA" if use_ica else
-                     "published default vectors (ICA score above 1 degree)"]]
+                     "published default vectors (ICA score above 1 degree, or a vector unphysical)"]]
         if world_truth is not None:
             skin = world_truth.sample("skin").skin
             for label, est, true in (("ICA melanin", sep_ica.B[:, 0], skin.b_melanin),

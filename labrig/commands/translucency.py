@@ -119,9 +119,11 @@ def _spec_from_session(text: str, option: str):
     return PSFSpec(model, tuple(theta), tuple(sorted((settings or {}).items())))
 
 
-def _load_session(path: str, extinction: float | None):
+def _load_session(path: str, extinction: float | None, centred: bool = False):
     """PP/PS pairs of a session -> (diffuse, specular) normalized by the white reference's diffuse, pixel_mm,
-    mask of usable pixels (see :func:`labrig.pipeline.pair_images`; repeats are averaged)."""
+    mask of usable pixels (see :func:`labrig.pipeline.pair_images`; repeats are averaged), and with
+    ``centred`` the same pairs with Bayer R and B centred on their tiles (PairImages, for the basis
+    estimate; else None)."""
 
     import numpy as np
 
@@ -138,10 +140,11 @@ def _load_session(path: str, extinction: float | None):
         # the caller's extinction, when given, instead of the session's calibration
         view = session if extinction is None else _WithExtinction(session, float(extinction))
         img = pair_images(view, pairs)
+        img_c = pair_images(view, pairs, centre=True) if centred else None
     n_bad = int(np.count_nonzero(~img.valid))
     print(f"session {path}: {len(pairs)} PP/PS pair(s), extinction {img.extinction:g}, {img.pixel_mm:g} mm/px "
           f"(2x2 binned); {n_bad} saturated or unreferenced pixel(s) left unchanged")
-    return img.diffuse, img.specular, img.pixel_mm, (None if n_bad == 0 else img.valid)
+    return img.diffuse, img.specular, img.pixel_mm, (None if n_bad == 0 else img.valid), img_c
 
 
 class _WithExtinction:
@@ -158,20 +161,22 @@ class _WithExtinction:
         return getattr(self._s, name)
 
 
-def _load_input(path: str, extinction: float | None = None):
+def _load_input(path: str, extinction: float | None = None, centred: bool = False):
     """-> (diffuse, specular or None, encoding, pixel_mm or None, mask of usable pixels or None)."""
     from labrig.imageio import read_image
 
     if path.lower().endswith((".h5", ".hdf5")):
-        diffuse, specular, pixel_mm, usable = _load_session(path, extinction)
-        return diffuse, specular, "linear16", pixel_mm, usable
+        diffuse, specular, pixel_mm, usable, img_c = _load_session(path, extinction, centred)
+        return diffuse, specular, "linear16", pixel_mm, usable, img_c
     img = read_image(path)
-    return img.rgb, None, img.encoding, img.pixel_mm, None
+    return img.rgb, None, img.encoding, img.pixel_mm, None, None
 
 
-def _separate(diffuse, basis: str):
+def _separate(diffuse, basis: str, centred=None):  # noqa: ANN001
     """Pigment separation: labrig.analysis.separation's ICA (automatic region search), or the default basis.
 
+    ``centred``: the same image with Bayer R and B centred on their tiles (PairImages), on which the basis
+    is estimated (channels compared at one point); the maps are then computed on ``diffuse``.
     Returns (separation, mask of pixels with a usable density or None when all are usable)."""
     import numpy as np
 
@@ -182,14 +187,22 @@ def _separate(diffuse, basis: str):
 
         d, valid, _rep = density.density(diffuse, np.ones(3))
         try:
-            sep = separation.separate(d, mask=valid, rng=0)
+            if centred is not None:
+                d_c, valid_c, _ = density.density(centred.diffuse, np.ones(3), mask=centred.valid)
+                est = separation.separate(d_c, mask=valid_c, rng=0, noise_filters=centred.noise_filters)
+            else:
+                est = separation.separate(d, mask=valid, rng=0)
         except InputError as err:
             print(f"separation: ICA failed ({err}); using the default basis")
         else:
-            bm, bh = sep.B[:, 0], sep.B[:, 1]
+            bm, bh = est.B[:, 0], est.B[:, 1]
             print(f"separation: ICA basis b_M=({bm[0]:.4f},{bm[1]:.4f},{bm[2]:.4f}), "
-                  f"b_H=({bh[0]:.4f},{bh[1]:.4f},{bh[2]:.4f}), score {sep.score:.3g} deg, region {sep.region}")
-            return sep, (None if bool(np.all(valid)) else valid)
+                  f"b_H=({bh[0]:.4f},{bh[1]:.4f},{bh[2]:.4f}), score {est.score:.3g} deg, region {est.region}")
+            if not est.diagnostics.get("physical", True):
+                print("separation: an ICA vector has a negative component (unphysical); using the default basis")
+            else:
+                sep = est if centred is None else separation.separate(d, mask=valid, basis=(bm, bh))
+                return sep, (None if bool(np.all(valid)) else valid)
     print("separation: default basis b_M=(0.4143,0.3570,0.8372), b_H=(0.2988,0.6838,0.6657)")
     return separate_with_basis(diffuse), None
 
@@ -201,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
     from labrig.analysis.translucency import Edits, change_translucency
     from labrig.imageio import write_image
 
-    diffuse, specular, encoding, file_pixel, usable = _load_input(args.input, args.extinction)
+    ica = args.method == "components" and args.basis == "ica"
+    diffuse, specular, encoding, file_pixel, usable, centred = _load_input(args.input, args.extinction, ica)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
         raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
@@ -223,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
     separation = None
     mask = None
     if args.method == "components":
-        separation, mask = _separate(diffuse, args.basis)
+        separation, mask = _separate(diffuse, args.basis, centred)
     elif not edits.is_zero():
         raise ConfigError("component edits need --method components", source="--melanin")
     if usable is not None:

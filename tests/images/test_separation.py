@@ -356,3 +356,12 @@ def test_separation_with_centred_noise_needs_the_filters():
         assert told.diagnostics["noise_corrected"]
         assert basis_error_deg(told.B) < 1.0, seed
         assert basis_error_deg(sep.separate(d + noise).B) > 3.0, seed
+
+
+def test_physical_flag_for_negative_pigment_vectors():
+    assert sep.is_physical(sep.DEFAULT_MELANIN, sep.DEFAULT_HEMOGLOBIN)
+    assert sep.is_physical(np.array([0.0, 0.7, 0.7]))
+    assert sep.is_physical(np.array([-0.01, 0.7, 0.7]))  # within a degree of non-negative
+    assert not sep.is_physical(sep.DEFAULT_MELANIN, np.array([-0.49, 0.46, 0.74]))  # the old demo's failure
+    d, *_ = skin(0)
+    assert sep.separate(d).diagnostics["physical"]

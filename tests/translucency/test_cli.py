@@ -119,7 +119,8 @@ def test_session_pair_input_is_split_and_normalized(tmp_path, scenes, capsys):
     spec[10:20, 10:30] = 0.3
     path = tmp_path / "s.h5"
     _session_with_pair(path, dif * white, spec * white, white, eps=0.002)
-    d, s, pixel, usable = _load_session(str(path), None)
+    d, s, pixel, usable, centred = _load_session(str(path), None)
+    assert centred is None  # only asked for by an ICA separation
     assert usable is None  # nothing saturated
     assert pixel == pytest.approx(P)
     np.testing.assert_allclose(d, dif, atol=2e-3)  # 16-bit rounding of ~4e4 counts
@@ -178,3 +179,17 @@ def test_pair_images_centres_bayer_superpixels_on_request(tmp_path, scenes):
     for got, want in zip(centred.noise_filters, centring_filters("RGGB"), strict=True):
         for (k0, w), (k1, v) in zip(got, want, strict=True):
             assert k0 == k1 and np.array_equal(w, v)
+
+
+def test_session_ica_basis_comes_from_centred_superpixels(tmp_path, scenes, capsys):
+    src = T.parse_psf_spec(scenes.SKIN1)
+    dif = scenes.render(scenes.latent_maps((96, 128), np.random.default_rng(23)), src, P)
+    white = np.array([4.0e6, 3.5e6, 3.0e6])
+    path = tmp_path / "s.h5"
+    _session_with_pair(path, dif * white, 0 * dif, white, eps=0.002)
+    out = tmp_path / "o.tif"
+    assert main(["translucency", str(path), "-o", str(out), "--source-psf", src.to_text(), "--scale", "1.2",
+                 "--method", "components", "--basis", "ica"]) == 0
+    text = capsys.readouterr().out
+    assert "separation: ICA basis" in text  # estimated (on the centred superpixels), maps on the plain ones
+    assert imageio.read_image(out).rgb.shape == dif.shape

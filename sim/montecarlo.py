@@ -303,6 +303,11 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
         if math.isinf(la.thickness):
             raise ConfigError(f"layer {i} is semi-infinite but is not the last layer; "
                               "give it a thickness in mm.", source="layers")
+    if math.isinf(layers[-1].thickness) and layers[-1].mua <= 0.0:
+        # A photon in a non-absorbing half-space returns to the surface, but its expected path length is
+        # infinite (the first-return time of a random walk has a heavy tail): the run would not end.
+        raise ConfigError("the semi-infinite bottom layer has mua = 0, where photons can wander for unbounded "
+                          "time; give it mua > 0 (e.g. 1e-4 /mm) or a finite thickness.", source="mua")
     n_above = _check_number(n_above, "n_above", lo=1.0, fix="Ambient index is >= 1 (air 1.0).")
     n_below = _check_number(n_below, "n_below", lo=1.0, fix="Ambient index is >= 1 (air 1.0).")
     seed = check_seed(seed)

@@ -328,6 +328,9 @@ def test_bad_budget_and_options():
         simulate(lay, photons=10, seed=-1)
     with pytest.raises(ConfigError, match="not the last layer"):
         simulate([lay, lay], photons=10)
+    with pytest.raises(ConfigError, match="mua = 0"):  # a clear half-space: photons could wander forever
+        simulate(Layer(0.0, 9.0, 0.75, 1.0), photons=10)
+    assert simulate(Layer(0.0, 9.0, 0.75, 1.0, 1.0), photons=1000, seed=1).Rd > 0  # a clear slab is fine
     with pytest.raises(ConfigError, match="threads"):
         simulate(lay, photons=10, threads=99)
 

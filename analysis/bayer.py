@@ -24,6 +24,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+from scipy.ndimage import correlate1d
 
 from labrig.errors import InputError
 
@@ -204,17 +205,8 @@ def _delay_taps(delta: float) -> tuple[int, np.ndarray]:
 def _shift_axis(x: np.ndarray, delta: float, axis: int) -> np.ndarray:
     """x sampled at i + delta along ``axis`` (:func:`_delay_taps`, symmetric extension at the edges)."""
     k0, w = _delay_taps(delta)
-    n = x.shape[axis]
-    lo, hi = -k0, k0 + len(w) - 1
-    pad = [(0, 0)] * x.ndim
-    pad[axis] = (lo, hi)
-    xp = np.pad(x, pad, mode="symmetric")
-    out = np.zeros_like(x)
-    for j, wj in enumerate(w):
-        sl = [slice(None)] * x.ndim
-        sl[axis] = slice(j, j + n)
-        out += wj * xp[tuple(sl)]
-    return out
+    # correlate1d: out[i] = sum_j w[j] x[i + j - len(w) // 2 - origin]; "reflect" is the symmetric extension
+    return correlate1d(np.asarray(x, dtype=np.float64), w, axis=axis, mode="reflect", origin=-k0 - len(w) // 2)
 
 
 def _spread_axis(bad: np.ndarray, delta: float, axis: int) -> np.ndarray:
@@ -283,7 +275,7 @@ def centre_binned(rgb_half: np.ndarray, pattern: str, valid: np.ndarray | None =
         vout = v.copy()
     for c, key in ((0, "r"), (2, "b")):
         dy, dx = ((0.5 - o) / 2.0 for o in off[key])  # tile centre minus the sample, in superpixels
-        plane = a[..., c]
+        plane = np.ascontiguousarray(a[..., c], dtype=np.float64)
         bad = None
         if vout is not None and not vout[..., c].all():
             bad = ~vout[..., c]

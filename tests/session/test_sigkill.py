@@ -184,19 +184,27 @@ def test_sigkill_at_random_moments(tmp_path, zygote):
     # (test_sigkill_inside_consolidation kills close() at each of its stages deterministically)
     inside = last_events.count("CAPSTART")
     # How much of the run is spent inside add_capture depends on the machine (a fast disk leaves most of the
-    # time to close()): aim extra kills, in fresh sessions, at the delays that reached the capture phase.
-    aimed = [d for d, e in delays if e in ("CAPSTART", "CAP", "BEGIN", "END")] or [MAX_DELAY_S / 4]
-    lo, hi = min(aimed) * 0.8, max(aimed) * 1.2
+    # time to close()): aim extra kills, in fresh sessions, at delays near those that landed inside it
+    # (a fresh writer reaches the same phase at about the same delay), else near the capture phase.
+    hits = [d for d, e in delays if e == "CAPSTART"]
+    near = [d for d, e in delays if e in ("CAP", "BEGIN", "END")] or [MAX_DELAY_S / 4]
     extra = 0
-    while inside < 10 and extra < 60:
+    while inside < 10 and extra < 200:
+        base = hits if hits and rng.uniform() < 0.8 else near
+        delay = float(base[int(rng.integers(len(base)))] * rng.uniform(0.93, 1.07))
         path = tmp_path / f"aimed{extra}.h5"
         log = tmp_path / f"aimed{extra}.log"
-        sig, code = zygote.run(path, log, durable=True, mode="kill", delay=float(rng.uniform(lo, hi)))
+        sig, code = zygote.run(path, log, durable=True, mode="kill", delay=delay)
         assert code in (0, -1), f"writer failed (exit {code}) in aimed kill {extra}"
         event = check_survivor(path, [log])
-        inside += event == "CAPSTART"
+        if event == "CAPSTART":
+            inside += 1
+            hits.append(delay)
+        elif event in ("CAP", "BEGIN", "END"):
+            near.append(delay)
         extra += 1
-    assert inside >= 10, f"only {inside} kills landed inside add_capture: {last_events}"
+    print(f"{extra} aimed kills; {inside} kills inside add_capture in all")
+    assert inside >= 10, f"only {inside} kills landed inside add_capture ({extra} aimed): {last_events}"
 
     # one chain, resumed to the end, equals an uninterrupted session capture for capture
     ref = tmp_path / "reference.h5"

@@ -170,12 +170,15 @@ class _Geometry:
 
 
 def _nbytes(value: Any) -> int:
+    """Bytes of the arrays a cache entry holds: an array, a tuple or list of entries, or an object's array
+    attributes (the geometry, the sensor's response and dark maps, a spot's radial table)."""
     if isinstance(value, np.ndarray):
         return int(value.nbytes)
     if isinstance(value, (tuple, list)):
         return sum(_nbytes(v) for v in value)
-    if isinstance(value, _Geometry):
-        return sum(_nbytes(v) for v in (value.cos_i, value.nx, value.ny, value.nz))
+    attrs = getattr(value, "__dict__", None)
+    if attrs:
+        return sum(int(v.nbytes) for v in attrs.values() if isinstance(v, np.ndarray))
     return 0
 
 

@@ -530,3 +530,14 @@ def test_shallow_fraction_scales_the_spot_tail():
         rate, _ = render.photon_rate(w, 2e-3, 1.0)
         tails.append(rate[95, 140:200])  # 0.6 - 3.6 mm from the centre: no beam light there
     assert np.allclose(tails[1], (1 - f) * tails[0], rtol=1e-5)
+
+
+def test_cache_budget_counts_objects_arrays():
+    """The sensor's maps and a spot's radial table count against ``render.cache_mb`` like plain arrays."""
+    world = World(WorldConfig())
+    sensor = render.Scene.sensor(world)
+    expect = sensor.channels.nbytes + sensor.response.nbytes + (sensor.dark.nbytes if isinstance(sensor.dark, np.ndarray) else 0)
+    assert render._nbytes(sensor) == expect > 0
+    table = render._RadialTable(0.05, 5.0, lambda r: np.exp(-r))
+    assert render._nbytes(table) == table.r.nbytes + table.R.nbytes + table.logR.nbytes + table.slope.nbytes
+    assert render._nbytes((sensor, [table])) == expect + render._nbytes(table)

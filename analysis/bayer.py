@@ -215,6 +215,8 @@ def _spread_axis(bad: np.ndarray, delta: float, axis: int) -> np.ndarray:
     n = bad.shape[axis]
     out = np.zeros_like(bad)
     for k in range(k0, k0 + len(w)):
+        if abs(k) >= n:  # no i has i + k inside the frame (the symmetric extension only reads samples
+            continue     # that nearer taps reach)
         src = [slice(None)] * bad.ndim
         dst = [slice(None)] * bad.ndim
         # out[i] |= bad[i + k] for the i where i + k is inside the frame

@@ -84,6 +84,12 @@ def _extinction(session: Any) -> float:
 def white_diffuse(session: Any, *, centre: bool = False) -> np.ndarray | None:
     """Diffuse rate image (RGB) of the latest white reference, or None if none was archived (``centre``:
     as :func:`pair_images`)."""
+    found = _white(session, centre)
+    return None if found is None else found[0]
+
+
+def _white(session: Any, centre: bool) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`white_diffuse` and where all its frames were valid (H, W), or None."""
     caps = session.captures(kind="white")
     if not caps:
         return None
@@ -98,10 +104,12 @@ def white_diffuse(session: Any, *, centre: bool = False) -> np.ndarray | None:
     crs = [i for i, a in enumerate(analyzer) if a == "crossed"]
     if not pars or not crs:
         raise ArchiveError(f"white capture {cap.name} lacks parallel and crossed frames", path=str(session.path))
-    pp = np.mean([_frame_rate(cap, i, dark, centre)[0] for i in pars], axis=0)
-    ps = np.mean([_frame_rate(cap, i, dark, centre)[0] for i in crs], axis=0)
+    rates = {i: _frame_rate(cap, i, dark, centre) for i in pars + crs}
+    pp = np.mean([rates[i][0] for i in pars], axis=0)
+    ps = np.mean([rates[i][0] for i in crs], axis=0)
+    ok = np.logical_and.reduce([rates[i][1] for i in pars + crs])
     d, _ = split_pair(pp, ps, extinction=_extinction(session))
-    return d
+    return d, ok
 
 
 def pair_images(session: Any, capture: str | Any | list[Any], *, white: np.ndarray | None | bool = True,
@@ -109,8 +117,9 @@ def pair_images(session: Any, capture: str | Any | list[Any], *, white: np.ndarr
     """Diffuse and specular images from an archived polarization pair (capture kind "pair").
 
     ``capture`` may be a list of repeats (same sample and exposure): their PP and PS rates are averaged before
-    the split. ``white=True`` normalizes by the session's latest white reference (if there is one), ``False``
-    leaves rates, an array uses that white diffuse image.
+    the split. ``white=True`` normalizes by the session's latest white reference (if there is one; pixels
+    where it saturated are marked invalid), ``False`` leaves rates, an array uses that white diffuse image
+    (made with the same ``centre``).
 
     ``centre=True`` moves each Bayer superpixel's R and B to the tile centre
     (:func:`labrig.analysis.bayer.centre_binned`): right for analysis that compares channels pixel by
@@ -136,11 +145,16 @@ def pair_images(session: Any, capture: str | Any | list[Any], *, white: np.ndarr
     assert valid is not None
     eps = _extinction(session)
     d, s = split_pair(np.mean(pps, axis=0), np.mean(pss, axis=0), extinction=eps)
-    w = white_diffuse(session, centre=centre) if white is True else (None if white is False else white)
+    w_ok: np.ndarray | bool = True
+    if white is True:
+        found = _white(session, centre)
+        w, w_ok = (None, True) if found is None else found
+    else:
+        w = None if white is False else white
     normalized = False
     if w is not None:
         w = np.asarray(w, dtype=np.float64)
-        ok = np.all(w > 0, axis=-1)
+        ok = np.all(w > 0, axis=-1) & w_ok  # a saturated white pixel normalizes nothing
         safe = np.where(w > 0, w, 1.0)
         d, s = d / safe, s / safe
         valid = valid & ok

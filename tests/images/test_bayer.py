@@ -152,3 +152,22 @@ def test_centre_binned_spreads_invalid_samples_to_exactly_the_outputs_they_reach
     assert filters[1][0][1].tolist() == [1.0] and filters[1][1][1].tolist() == [1.0]
     with pytest.raises(InputError, match="valid"):
         bayer.centre_binned(img, pattern, valid[..., 0])
+
+
+@pytest.mark.parametrize("pattern", ["RGGB", "GBRG"])
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (2, 20), (3, 3), (20, 3), (5, 5)])
+def test_centre_binned_small_images_with_invalid_samples(pattern, shape):
+    """Frames narrower than the 8 taps: the symmetric extension reads only samples that nearer taps reach,
+    so an invalid sample still spoils exactly the outputs that change with it (checked by perturbing it)."""
+    rng = np.random.default_rng(sum(shape))
+    img = rng.uniform(0.5, 1.0, size=shape + (3,))
+    valid = np.ones(img.shape, bool)
+    valid[0, 0, :] = False
+    out, v = bayer.centre_binned(img, pattern, valid)
+    other = img.copy()
+    other[0, 0, :] = 7.0
+    out2, _ = bayer.centre_binned(other, pattern, valid)
+    assert v is not None
+    changed = out != out2
+    np.testing.assert_array_equal(changed[..., [0, 2]], ~v[..., [0, 2]])  # R and B: invalid exactly where spoilt
+    np.testing.assert_allclose(bayer.centre_binned(np.full(shape + (3,), 0.4), pattern)[0], 0.4, rtol=1e-13)

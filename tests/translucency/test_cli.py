@@ -193,3 +193,20 @@ def test_session_ica_basis_comes_from_centred_superpixels(tmp_path, scenes, caps
     text = capsys.readouterr().out
     assert "separation: ICA basis" in text  # estimated (on the centred superpixels), maps on the plain ones
     assert imageio.read_image(out).rgb.shape == dif.shape
+
+
+def test_pair_images_masks_where_the_white_reference_saturated(tmp_path, scenes):
+    from labrig.pipeline import pair_images
+    from labrig.session import open_session
+
+    dif = scenes.render(scenes.latent_maps((48, 64), np.random.default_rng(24)), T.parse_psf_spec(scenes.SKIN1), P)
+    white = np.full(dif.shape, 4.0e6)
+    white[5, 7, 1] = 13_087_000.0  # 100 + rate x 0.01 s / 2 (each analyzer frame) = 65535: the white level
+    path = tmp_path / "s.h5"
+    _session_with_pair(path, dif * 4.0e6, 0 * dif, white, eps=0.002)
+    with open_session(path) as s:
+        (cap,) = s.captures(kind="pair")
+        for centre in (False, True):
+            pi = pair_images(s, cap, centre=centre)
+            assert not pi.valid[5, 7]
+            assert pi.valid.sum() >= pi.valid.size - (1 if not centre else 64)

@@ -21,8 +21,6 @@ a small protocol run (polarizer calibration, white, one phantom with pair and a 
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import sys
 import types
@@ -31,8 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
+from _labrig_testing.sessions import session_digest, write_small_world
 
 from labrig.errors import DeviceError, LabrigError
 from labrig.protocols import Runner, WorldOperator, parse_protocol
@@ -41,7 +39,6 @@ from labrig.rig import open_rig, parse_rig
 from labrig.session import open_session
 from labrig.sim import _serial_host
 from labrig.sim.cld101x import SimCLD101x
-from labrig.sim.config import WorldConfig
 from labrig.sim.faults import FaultPlan, FaultRule, register_plan, unregister_plan
 from labrig.sim.usb_backend import get_backend
 
@@ -74,11 +71,7 @@ SPEC = parse_protocol(PROTOCOL, "faults-small.toml")
 @pytest.fixture(scope="module")
 def rig_text(tmp_path_factory: pytest.TempPathFactory) -> str:
     """The fault rig pointed at a 320 x 240 world (see the rig file's header)."""
-    folder = tmp_path_factory.mktemp("fault-world")
-    wc = WorldConfig()
-    wc = wc.replace(sensor=dataclasses.replace(wc.sensor, width=320, height=240))
-    world = folder / "world.toml"
-    world.write_text(wc.to_toml(), encoding="utf-8")
+    world = write_small_world(tmp_path_factory.mktemp("fault-world"))
     text = RIG.read_text(encoding="utf-8")
     return text.replace("[simulation]\n", f"[simulation]\nworld_config = {json.dumps(str(world))}\n", 1)
 
@@ -91,24 +84,6 @@ def no_plans() -> Iterator[None]:
     for name in PLANS:
         unregister_plan(name)
     _serial_host.forget_moved()
-
-
-def digest(session: Any) -> list[tuple[str, ...]]:
-    """Capture-for-capture summary without sequence numbers or timestamps (references by position)."""
-    caps = session.captures()
-    index = {c.name: f"#{i}" for i, c in enumerate(caps)}
-
-    def ref(x: Any) -> Any:
-        return index.get(x, x) if isinstance(x, str) else x
-
-    out: list[tuple[str, ...]] = []
-    for c in caps:
-        pf = {k: [ref(x) for x in np.asarray(v).tolist()] for k, v in sorted(c.per_frame.items())
-              if k != "timestamp"}
-        attrs = sorted((k, [ref(x) for x in v] if isinstance(v, list) else ref(v)) for k, v in c.attrs.items())
-        out.append((c.kind, str(c.sample), c.step, hashlib.sha256(c.frames.tobytes()).hexdigest(), str(pf),
-                    str(attrs)))
-    return out
 
 
 @dataclass
@@ -163,7 +138,7 @@ def run(rig_text: str, *, device: str | None = None, rules: tuple[FaultRule, ...
             session = open_session(path, "r")
         log = session.calibration("fault_log") or {}
         return Outcome(status=session.status, reason=session.status_reason, raised=raised, lasers_on=lasers,
-                       digest=digest(session), problems=[str(p) for p in session.verify()],
+                       digest=session_digest(session), problems=[str(p) for p in session.verify()],
                        fault_log=[log[k] for k in sorted(log)], stats=session.calibration("run_stats") or {},
                        steps={s.id: s.status for s in session.steps}, plan=live,
                        ports={n: d.identity().port for n, d in rig.devices.items()})

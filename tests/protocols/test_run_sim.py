@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _labrig_testing.sessions import session_digest
 
 from labrig.errors import DeviceError
 from labrig.protocols import Runner, WorldOperator, dry_run, load_protocol, parse_protocol, resume_protocol
@@ -58,20 +58,6 @@ def _run(spec, path=None, *, operator=None, pause_after=None, memory=True):  # n
         return session, status, lasers, rig.world
     finally:
         rig.close()
-
-
-def _digest(session) -> list[tuple]:  # noqa: ANN001
-    out = []
-    caps = session.captures()
-    index = {c.name: f"#{i}" for i, c in enumerate(caps)}  # references by position, not by sequence number
-    for c in caps:
-        # Timestamps differ: after a resume the mount starts from home, so moves take other times.
-        pf = {k: [index.get(x, x) if isinstance(x, str) else x for x in np.asarray(v).tolist()]
-              for k, v in sorted(c.per_frame.items()) if k != "timestamp"}
-        # Sequence numbers differ: the archive keeps the superseded captures of the interrupted attempt.
-        out.append((c.kind, c.sample, c.step, hashlib.sha256(c.frames.tobytes()).hexdigest(), str(pf),
-                    str(sorted((k, index.get(v, v) if isinstance(v, str) else v) for k, v in c.attrs.items()))))
-    return out
 
 
 def test_polarizer_calibration_finds_the_true_parallel_angle() -> None:
@@ -130,7 +116,7 @@ def test_resume_equals_an_uninterrupted_session(tmp_path: Path) -> None:
     part.close()
     resumed = resume_protocol(tmp_path / "part.h5", progress=False, handle_sigint=False)
     assert resumed.status == "complete"
-    assert _digest(resumed) == _digest(whole)
+    assert session_digest(resumed) == session_digest(whole)
     resumed.close()
     whole.close()
 

@@ -22,8 +22,6 @@ side. One reference run and one resume also go through a real ``python -m labrig
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import os
 import subprocess
@@ -35,9 +33,9 @@ from typing import Any
 
 import numpy as np
 import pytest
+from _labrig_testing.sessions import session_digest, write_small_world
 
 from labrig.session import open_session
-from labrig.sim.config import WorldConfig
 
 pytestmark = pytest.mark.slow
 
@@ -73,17 +71,9 @@ steps = [
 
 
 def write_small_rig(folder: Path) -> tuple[Path, Path]:
-    """A small world (320 x 240 sensor at 0.1 mm per pixel: the shipped field of view at a quarter of the
-    pixels) and the shipped sim rig pointed at it. Returns (rig path, protocol path).
-
-    160 x 120 is too few pixels for the polarizer calibration's Malus fit on the phantom (its parallel-angle
-    uncertainty exceeds the 2 degree limit and the step refuses the sample), so 320 x 240 is the smallest
-    sensor with which the protocol completes.
-    """
-    wc = WorldConfig()
-    wc = wc.replace(sensor=dataclasses.replace(wc.sensor, width=320, height=240))
-    world = folder / "small-world.toml"
-    world.write_text(wc.to_toml(), encoding="utf-8")
+    """A small world (:data:`SMALL_SENSOR` at 0.1 mm per pixel: the shipped field of view at a quarter of
+    the pixels) and the shipped sim rig pointed at it. Returns (rig path, protocol path)."""
+    world = write_small_world(folder)
     text = SIM_RIG.read_text(encoding="utf-8")
     assert "instant = true" in text and "pixel_mm = 0.05" in text
     text = text.replace("instant = true", f"instant = true\nworld_config = {json.dumps(str(world))}", 1)
@@ -93,24 +83,6 @@ def write_small_rig(folder: Path) -> tuple[Path, Path]:
     proto = folder / "kill-small.toml"
     proto.write_text(PROTOCOL, encoding="utf-8")
     return rig, proto
-
-
-def session_digest(session: Any) -> list[tuple[str, ...]]:
-    """Capture-for-capture summary of a session that does not depend on sequence numbers or timestamps."""
-    out: list[tuple[str, ...]] = []
-    caps = session.captures()
-    index = {c.name: f"#{i}" for i, c in enumerate(caps)}  # references by position, not by sequence number
-
-    def ref(x: Any) -> Any:
-        return index.get(x, x) if isinstance(x, str) else x
-
-    for c in caps:
-        pf = {k: [ref(x) for x in np.asarray(v).tolist()] for k, v in sorted(c.per_frame.items())
-              if k != "timestamp"}
-        attrs = sorted((k, [ref(x) for x in v] if isinstance(v, list) else ref(v)) for k, v in c.attrs.items())
-        out.append((c.kind, str(c.sample), c.step, hashlib.sha256(c.frames.tobytes()).hexdigest(), str(pf),
-                    str(attrs)))
-    return out
 
 
 class Zygote:

@@ -255,14 +255,20 @@ class _PortThatVanishes:
         return model_from_query(query)
 
 
-def test_rotator_reappearing_on_another_port_is_found_by_serial(rig_text: str, reference: list,
-                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+def _vanishing_analyzer_port(monkeypatch: pytest.MonkeyPatch) -> tuple[_PortThatVanishes, str]:
+    """Register a ``sim://usbadapter`` device factory whose port vanishes after the first open; returns the
+    port and the analyzer URL that uses it."""
     port = _PortThatVanishes()
     module = types.ModuleType("labrig_test_vanishing_port")
     module.model_from_query = port.model_from_query  # type: ignore[attr-defined]
     monkeypatch.setitem(sys.modules, module.__name__, module)
     monkeypatch.setitem(_serial_host.DEVICE_FACTORIES, "usbadapter", f"{module.__name__}:model_from_query")
-    vanishing = ANALYZER_URL.replace("sim://elliptec", "sim://usbadapter")
+    return port, ANALYZER_URL.replace("sim://elliptec", "sim://usbadapter")
+
+
+def test_rotator_reappearing_on_another_port_is_found_by_serial(rig_text: str, reference: list,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    port, vanishing = _vanishing_analyzer_port(monkeypatch)
 
     def edit(text: str) -> str:
         assert ANALYZER_URL in text
@@ -282,12 +288,7 @@ def test_rotator_reappearing_on_another_port_is_found_by_serial(rig_text: str, r
 
 def test_rotator_gone_for_good_aborts_naming_the_ports_tried(rig_text: str, reference: list,
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
-    port = _PortThatVanishes()
-    module = types.ModuleType("labrig_test_vanishing_port2")
-    module.model_from_query = port.model_from_query  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, module.__name__, module)
-    monkeypatch.setitem(_serial_host.DEVICE_FACTORIES, "usbadapter", f"{module.__name__}:model_from_query")
-    vanishing = ANALYZER_URL.replace("sim://elliptec", "sim://usbadapter")
+    _, vanishing = _vanishing_analyzer_port(monkeypatch)
 
     def edit(text: str) -> str:
         return text.replace(f'"{ANALYZER_URL}"', f'"{vanishing}"\ncandidate_ports = ["sim://moved/nothing-here"]')

@@ -185,11 +185,14 @@ def bin_mask(valid: np.ndarray, pattern: str) -> np.ndarray:
     return np.stack([p.r, p.g1 & p.g2, p.b], axis=-1)
 
 
+#: A 1-D filter (k0, w): output(i) = sum_j w[j] input(i + k0 + j).
+Filter1D = tuple[int, np.ndarray]
+
 #: Taps per side of the interpolation kernel of :func:`centre_binned` (2 x 4 = 8 taps per axis).
 INTERP_HALF_TAPS = 4
 
 
-def _delay_taps(delta: float) -> tuple[int, np.ndarray]:
+def _delay_taps(delta: float) -> Filter1D:
     """(first offset k0, weights w) with sum_j w[j] x[i + k0 + j] ~ x(i + delta), |delta| < 1.
 
     Lagrange fractional-delay weights (Laakso et al. 1996, eq. 42): w_j = prod_{m != j} (delta - k_m) /
@@ -202,16 +205,16 @@ def _delay_taps(delta: float) -> tuple[int, np.ndarray]:
     return k0, w
 
 
-def _shift_axis(x: np.ndarray, delta: float, axis: int) -> np.ndarray:
-    """x sampled at i + delta along ``axis`` (:func:`_delay_taps`, symmetric extension at the edges)."""
-    k0, w = _delay_taps(delta)
+def _shift_axis(x: np.ndarray, taps: Filter1D, axis: int) -> np.ndarray:
+    """``taps`` (k0, w) along ``axis``: out[i] = sum_j w[j] x[i + k0 + j], symmetric extension at the edges."""
+    k0, w = taps
     # correlate1d: out[i] = sum_j w[j] x[i + j - len(w) // 2 - origin]; "reflect" is the symmetric extension
     return correlate1d(np.asarray(x, dtype=np.float64), w, axis=axis, mode="reflect", origin=-k0 - len(w) // 2)
 
 
-def _spread_axis(bad: np.ndarray, delta: float, axis: int) -> np.ndarray:
-    """Where the taps of :func:`_shift_axis` reach a True of ``bad`` (the outputs it would spoil)."""
-    k0, w = _delay_taps(delta)
+def _spread_axis(bad: np.ndarray, taps: Filter1D, axis: int) -> np.ndarray:
+    """Where ``taps`` (as in :func:`_shift_axis`) reach a True of ``bad`` (the outputs it would spoil)."""
+    k0, w = taps
     n = bad.shape[axis]
     out = np.zeros_like(bad)
     for k in range(k0, k0 + len(w)):
@@ -267,7 +270,7 @@ def centre_binned(rgb_half: np.ndarray, pattern: str, valid: np.ndarray | None =
         raise InputError(f"expected an (h, w, 3) binned image, got shape {a.shape}", name="rgb_half")
     if not np.issubdtype(a.dtype, np.floating):
         a = a.astype(np.float64)
-    off = _offsets(pattern)
+    filters = centring_filters(pattern)
     out = a.copy()
     vout = None
     if valid is not None:
@@ -275,27 +278,24 @@ def centre_binned(rgb_half: np.ndarray, pattern: str, valid: np.ndarray | None =
         if v.shape != a.shape:
             raise InputError(f"valid has shape {v.shape}; it must match the image's {a.shape}", name="valid")
         vout = v.copy()
-    for c, key in ((0, "r"), (2, "b")):
-        dy, dx = ((0.5 - o) / 2.0 for o in off[key])  # tile centre minus the sample, in superpixels
+    for c in (0, 2):  # green's filters are the identity
+        rows, cols = filters[c]
         plane = np.ascontiguousarray(a[..., c], dtype=np.float64)
         bad = None
         if vout is not None and not vout[..., c].all():
             bad = ~vout[..., c]
             plane = np.where(bad & ~np.isfinite(plane), 0.0, plane)
-        out[..., c] = _shift_axis(_shift_axis(plane, dy, 0), dx, 1)
+        out[..., c] = _shift_axis(_shift_axis(plane, rows, 0), cols, 1)
         if bad is not None and vout is not None:
-            vout[..., c] = ~_spread_axis(_spread_axis(bad, dy, 0), dx, 1)
+            vout[..., c] = ~_spread_axis(_spread_axis(bad, rows, 0), cols, 1)
     return out, vout
-
-
-Filter1D = tuple[int, np.ndarray]
 
 
 def centring_filters(pattern: str) -> tuple[tuple[Filter1D, Filter1D], ...]:
     """The 1-D filters :func:`centre_binned` applies, per channel (R, G, B): (along rows, along columns).
 
-    Each is (k0, w): output(i) = sum_j w[j] input(i + k0 + j) along that axis. Green is the identity
-    (0, [1]). They say how the centring correlates the noise of neighbouring pixels (for
+    Each is a :data:`Filter1D` (k0, w) shifting by the tile centre minus the sample's position, in
+    superpixels: (0.5 - offset) / 2. Green is the identity (0, [1]). They also say how the centring correlates the noise of neighbouring pixels (for
     :func:`labrig.analysis.separation.density_noise`)."""
     off = _offsets(pattern)
     ident: Filter1D = (0, np.ones(1))
@@ -304,7 +304,7 @@ def centring_filters(pattern: str) -> tuple[tuple[Filter1D, Filter1D], ...]:
         if key is None:
             out.append((ident, ident))
             continue
-        dy, dx = ((0.5 - o) / 2.0 for o in off[key])
+        dy, dx = ((0.5 - o) / 2.0 for o in off[key])  # tile centre minus the sample
         out.append((_delay_taps(dy), _delay_taps(dx)))
     return tuple(out)
 

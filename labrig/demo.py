@@ -306,7 +306,9 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
                   "analysis on the skin colour plane), against the simulated skin's true pigment vectors. The "
                   "simulated skin blurs hemoglobin by the dermis' PSF (red: a diffusion length of several mm), so the density "
                   "model holds only approximately: the hemoglobin direction the ICA finds is the blurred one, "
-                  "about 12 degrees from the absorption direction even for noise-free, co-sited colours. The Bayer "
+                  "about 12 degrees from the absorption direction even for noise-free, co-sited colours; and were "
+                  "the model exact, this frame's own smooth maps would still give up to about 2 degrees "
+                  "noise-free and 4 with noise on some seeds (bench/separation_blur.py). The Bayer "
                   "superpixels' R and B are moved to the tile centre before the split, and the sensor noise "
                   "(correlated between neighbours by that move) is corrected for, so neither adds to it.")
     else:

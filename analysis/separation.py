@@ -46,11 +46,26 @@ which correlates the noise of neighbouring pixels: given those filters (``noise_
 N and the noise of the differences (:func:`difference_noise`) account for it; taken for white, the
 correlated noise turns the basis by several degrees.
 
+Skin under a blurring dermis (labrig's addition; measured in ``bench/separation_blur.py``). Hemoglobin lies in
+the dermis, so the light it absorbs has spread by the channel's PSF before it leaves: its texture at spatial
+frequency f changes the density along H_c(f) b_H,c (H_c the PSF transfer of channel c), not along b_H, and
+(1) holds only for uniform changes. The hemoglobin vector found is then a blur-weighted mean of those
+directions: on the simulated face (Jensen's Skin1 dermis, red diffusion length 3.7 mm, hemoglobin varying on
+1.2 mm) 9-12 degrees from the absorption vector b_H, with or without noise; melanin (epidermis, unblurred)
+stays within a degree. A separation that models the blur cannot be told the answer by the image either: per
+spatial frequency the three channels hold three unknowns (C_M, C_H, C_S), so every b_H explains the image
+exactly, and only the independence of the maps can choose. One frame of smooth textures limits that: the
+face's own maps, made to obey (1) exactly, give hemoglobin errors up to about 2 degrees noise-free and 4 with
+the demo's noise (smooth maps: a lag of 4-8 helps against noise). ``score`` does not include the blur's turn.
+
 Quality score (labrig's definition): ``score``, an estimate of the imprecision of the basis directions in
 degrees (smaller is better), the root-sum-square of
 
-(a) the bootstrap spread: RMS over resamples of the region's samples of the larger of the b_M and b_H
-    direction changes;
+(a) the bootstrap spread: RMS over resamples of the larger of the b_M and b_H direction changes. A
+    resample draws 12 x 12 blocks of the region with replacement, within strata of 3 x 3 neighbouring
+    blocks (a stratified block bootstrap): skin texture is correlated over neighbouring pixels, and
+    resampling single pixels, as if each were independent, reads the spread of smooth skin 4-5 times low;
+    the strata keep differences between distant parts of the region out of (a), since (b) measures them;
 (b) the split-half disagreement: half the RMS, over a top/bottom and a left/right split, of the angle
     between the two halves' estimates; for homogeneous skin about the error of the whole estimate, large
     where the region mixes skin that breaks the model (other chromophores, pigments that vary together);
@@ -58,13 +73,14 @@ degrees (smaller is better), the root-sum-square of
     ``lambda_3 / (lambda_2 |n . 1/sqrt 3|)`` radians (first-order eigenvector perturbation, as if all of
     ``lambda_3`` were shading; an upper estimate, since noise adds to ``lambda_3`` too).
 
-It does not see the finite-sample dependence of the true maps themselves (two independent textures still
-correlate a little in one image), so true errors can exceed it by a factor of 2-3 for spotty maps.
+On smooth skin (maps correlated over ~6 pixels, 10 seeds) its RMS is 1.07 times the RMS basis error.
 The automatic region search scores the skin's bounding box with the fast cumulant contrast; if its
-split-half disagreement is within ``homogeneity`` times its bootstrap spread the skin is homogeneous and
-the box is used. Otherwise it scores the n x n tiles (``tiles``) too and keeps the *largest* candidate
-whose score is within ``score_tolerance`` of the best (the minimum over many noisy scores is biased low).
-The final basis is estimated there with the chosen contrast and up to ``max_samples`` pixels. The residual dependence (norm of the third- and
+split-half disagreement is within ``homogeneity`` times its single-pixel bootstrap spread the skin is
+homogeneous and the box is used. Otherwise it scores the n x n tiles (``tiles``) too (the single-pixel
+part of (a) scaled to the final sample count, the block part not: more pixels of one texture add no
+independent patches) and keeps the *largest* candidate whose score is within ``score_tolerance`` of the
+best (the minimum over many noisy scores is biased low). The final basis is estimated there with the
+chosen contrast and up to ``max_samples`` pixels. The residual dependence (norm of the third- and
 fourth-order cross-cumulants of the separated, whitened components) is reported as a diagnostic.
 
 JND normalization (labrig's definition; no published one exists): a just-noticeable difference of a
@@ -398,13 +414,17 @@ class _Trimmer:
         self.mp = (_fit_inliers(px, float(radius)) if self.on and radius is not None and px is not None
                    and px.shape[0] >= 100 else None)
 
+    def masks(self, xs: np.ndarray, px: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The samples (and differences) that are kept."""
+        keep = _within(self.mx, xs @ _E) if self.on else np.ones(xs.shape[0], dtype=bool)
+        keep_p = None if px is None else (_within(self.mp, px) if self.on else np.ones(px.shape[0], dtype=bool))
+        return keep, keep_p
+
     def __call__(self, xs: np.ndarray, px: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, float]:
         if not self.on:
             return xs, px, 0.0
-        keep = _within(self.mx, xs @ _E)
-        if px is not None:
-            px = px[_within(self.mp, px)]
-        return xs[keep], px, 1.0 - float(keep.mean())
+        keep, keep_p = self.masks(xs, px)
+        return xs[keep], None if px is None or keep_p is None else px[keep_p], 1.0 - float(keep.mean())
 
 
 def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: str = "robust",
@@ -547,12 +567,36 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 def _bootstrap_deg(x: np.ndarray, px: np.ndarray | None, est: BasisEstimate, *, plane: str, contrast: str,
                    n_boot: int, rng: np.random.Generator, noise_cov: np.ndarray | None = None,
-                   diff_noise_cov: np.ndarray | None = None) -> float:
-    """RMS over bootstrap resamples of the larger of the b_M and b_H direction changes (degrees)."""
+                   diff_noise_cov: np.ndarray | None = None,
+                   blocks: tuple[np.ndarray, np.ndarray | None, int] | None = None) -> float:
+    """RMS over bootstrap resamples of the larger of the b_M and b_H direction changes (degrees).
+
+    ``blocks`` = (block index of every sample, of every difference, blocks per side nb) makes it a
+    stratified block bootstrap: each resample draws whole blocks with replacement (Kuensch, Ann. Statist.
+    17:1217, 1989), so that texture correlated over neighbouring pixels is resampled as the unit it is, and
+    draws them within strata of 3 x 3 neighbouring blocks, so that the spread does not also count
+    differences between distant parts of the region (the split-half term of the score sees those).
+    Without ``blocks``, samples are drawn singly.
+    """
     spreads = []
+    strata: list[np.ndarray] = []
+    size = 0
+    if blocks is not None:
+        nb = blocks[2]
+        occupied = np.unique(np.concatenate([b for b in blocks[:2] if b is not None]))
+        stratum = (occupied // nb) // 3 * ((nb + 2) // 3) + (occupied % nb) // 3
+        strata = [occupied[stratum == k] for k in np.unique(stratum)]
+        size = int(occupied[-1]) + 1
     for _ in range(n_boot):
-        xb = x[rng.integers(0, x.shape[0], x.shape[0])]
-        pb = None if px is None else px[rng.integers(0, px.shape[0], px.shape[0])]
+        if blocks is None:
+            xb = x[rng.integers(0, x.shape[0], x.shape[0])]
+            pb = None if px is None else px[rng.integers(0, px.shape[0], px.shape[0])]
+        else:
+            counts = np.zeros(size, dtype=np.intp)
+            for members in strata:
+                np.add.at(counts, members[rng.integers(0, members.size, members.size)], 1)
+            xb = np.repeat(x, counts[blocks[0]], axis=0)
+            pb = None if px is None or blocks[1] is None else np.repeat(px, counts[blocks[1]], axis=0)
         try:
             eb = estimate_basis(xb, plane=plane, contrast=contrast, plane_samples=pb,
                                 theta0_deg=est.angle_deg, diagnostics=False, trim_sigma=None,
@@ -843,17 +887,47 @@ class _Img:
             self._counts[reg] = int(np.count_nonzero(self.valid[reg.slices]))
         return self._counts[reg]
 
-    def sample(self, reg: Region, n: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """Up to ``n`` valid densities of ``reg``, and up to ``n`` differences with both pixels inside."""
+    def _pick(self, reg: Region, n: int) -> tuple[np.ndarray, list[np.ndarray] | None]:
+        """Pool indices of the samples of :meth:`sample`, and of its differences per direction."""
         inside = (self.r >= reg.r0) & (self.r < reg.r1) & (self.c >= reg.c0) & (self.c < reg.c1)
         idx = np.flatnonzero(inside)[:n]
-        x = self.x[idx]
         if self.lag <= 0:
-            return x, None
+            return idx, None
         # Pairs whose first pixel lies lag away from the region's far edges stay inside in both directions.
         inner = inside & (self.r < reg.r1 - self.lag) & (self.c < reg.c1 - self.lag)
-        diffs = [dd[np.flatnonzero(inner & ok)[: n // 2]] for ok, dd in self.diff]
-        return x, np.concatenate(diffs)
+        return idx, [np.flatnonzero(inner & ok)[: n // 2] for ok, _ in self.diff]
+
+    def sample(self, reg: Region, n: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Up to ``n`` valid densities of ``reg``, and up to ``n`` differences with both pixels inside."""
+        idx, didx = self._pick(reg, n)
+        if didx is None:
+            return self.x[idx], None
+        return self.x[idx], np.concatenate([dd[i] for i, (_, dd) in zip(didx, self.diff, strict=True)])
+
+    def blocks(self, reg: Region, n: int, nb: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Block index (``reg`` cut into nb x nb blocks) of each sample and difference of :meth:`sample`
+        (a difference belongs to the block of its first pixel)."""
+        h, w = max(reg.r1 - reg.r0, 1), max(reg.c1 - reg.c0, 1)
+
+        def ids(i: np.ndarray) -> np.ndarray:
+            return ((self.r[i] - reg.r0) * nb // h) * nb + (self.c[i] - reg.c0) * nb // w
+
+        idx, didx = self._pick(reg, n)
+        return ids(idx), None if didx is None else np.concatenate([ids(i) for i in didx])
+
+
+def _sample_trimmed(img: _Img, trim: _Trimmer, reg: Region, n: int, nb: int
+                    ) -> tuple[np.ndarray, np.ndarray | None, float, tuple[np.ndarray, np.ndarray | None, int] | None]:
+    """:meth:`_Img.sample` without the outliers, the trimmed fraction, and (``nb`` > 0) the block index of
+    every kept sample and difference for a block bootstrap (:meth:`_Img.blocks`)."""
+    xs, px = img.sample(reg, n)
+    keep, keep_p = trim.masks(xs, px)
+    blocks = None
+    if nb > 0:
+        bx, bp = img.blocks(reg, n, nb)
+        blocks = (bx[keep], None if bp is None or keep_p is None else bp[keep_p], nb)
+    return (xs[keep], None if px is None or keep_p is None else px[keep_p], 1.0 - float(keep.mean()),
+            blocks)
 
 
 #: ``separate(noise="auto")`` corrects for the estimated noise when its share of the skin's colour variance,
@@ -900,6 +974,7 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
              bias: np.ndarray | None = None, plane: str = "gradient", contrast: str = "robust",
              lag: int = 2, tiles: tuple[int, ...] = (1, 2, 3), min_region_pixels: int = 2000,
              max_samples: int = 50000, search_samples: int = 6000, n_bootstrap: int = 4,
+             bootstrap_blocks: int = 12,
              score_tolerance: float = 1.5, homogeneity: float = 3.0, trim_sigma: float | None = 6.0,
              noise: Any = "auto", noise_filters: Any = None, dtype: type = np.float32,
              rng: np.random.Generator | int | None = None) -> SeparationResult:
@@ -936,6 +1011,11 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
         searching.
     n_bootstrap : int
         Bootstrap resamples for the score.
+    bootstrap_blocks : int
+        The score's bootstrap resamples the region as ``bootstrap_blocks`` x ``bootstrap_blocks`` blocks
+        (within strata of 3 x 3 blocks), which keeps texture that is correlated between neighbouring pixels
+        together (smooth hemoglobin); 0 resamples single pixels, which reads the imprecision of such skin
+        several times too low (``bench/separation_blur.py``).
     score_tolerance : float
         The search keeps the largest candidate whose score is at most this factor times the best one.
     homogeneity : float
@@ -1015,6 +1095,10 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
         comps = apply_basis(x_safe, B, valid=valid, bias=bias, dtype=dtype)
         return SeparationResult(comps, valid, B, None, None, {"plane": None, "user_basis": True})
 
+    nb = int(bootstrap_blocks)
+    if nb < 0:
+        raise InputError(f"bootstrap_blocks must be >= 0 (0: single-pixel bootstrap), got {bootstrap_blocks!r}",
+                         name="bootstrap_blocks")
     use_lag = int(lag) if plane == "gradient" else 0
     img = _Img(x_safe, valid, use_lag, 3 * max(int(max_samples), int(search_samples)), gen)
     whole = _candidates(valid, (1,))[0]
@@ -1035,13 +1119,15 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
         for i, reg in enumerate(cands):
             if i == 1 and ranking and ranking[0][1] == whole and homogeneous:
                 break  # the whole skin is homogeneous: no tile can do better than all of it
-            xs, px = img.sample(reg, int(search_samples))
-            xs, px, _ = trim(xs, px)
+            xs, px, _, blocks = _sample_trimmed(img, trim, reg, int(search_samples), nb)
             try:
                 est = estimate_basis(xs, plane=plane, contrast="cumulant", plane_samples=px, diagnostics=False,
                                      trim_sigma=None, noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
                 boot = _bootstrap_deg(xs, px, est, plane=plane, contrast="cumulant",
                                       n_boot=min(int(n_bootstrap), 3), rng=gen, noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
+                boot_blocks = boot if blocks is None else _bootstrap_deg(
+                    xs, px, est, plane=plane, contrast="cumulant", n_boot=min(int(n_bootstrap), 3), rng=gen,
+                    noise_cov=noise_cov, diff_noise_cov=diff_noise_cov, blocks=blocks)
             except InputError:
                 continue
             split = _split_deg(img, reg, int(search_samples) // 2, use_lag, plane=plane,
@@ -1051,10 +1137,12 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
                 # Split halves and the bootstrap see the same noise at this sample size (split ~ boot for
                 # homogeneous skin); a larger split or tilt means the region mixes different skin.
                 homogeneous = bool(np.hypot(split, est.plane_tilt_deg) <= float(homogeneity) * boot)
-            # The final estimate uses up to max_samples pixels: scale the spread by sqrt(n_search / n_final).
+            # The final estimate uses up to max_samples pixels: the single-pixel spread scales by
+            # sqrt(n_search / n_final); what the block bootstrap adds (the texture's own spread) does not.
             n_final = min(img.count(reg), int(max_samples))
-            boot *= float(np.sqrt(xs.shape[0] / max(n_final, 1)))
-            ranking.append((float(np.sqrt(boot**2 + split**2 + est.plane_tilt_deg**2)), reg))
+            texture = max(boot_blocks**2 - boot**2, 0.0)
+            spread2 = boot**2 * xs.shape[0] / max(n_final, 1) + texture
+            ranking.append((float(np.sqrt(spread2 + split**2 + est.plane_tilt_deg**2)), reg))
         if ranking:
             # The largest region whose score is within score_tolerance of the best: the scores are noisy,
             # and the minimum over many small tiles is biased low (the best of many draws).
@@ -1068,12 +1156,11 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
                          "colour variation; enlarge the mask, lower min_region_pixels, or give basis=",
                          name="region")
     reg = cands[0]
-    xs, px = img.sample(reg, int(max_samples))
-    xs, px, trimmed = trim(xs, px)
+    xs, px, trimmed, blocks = _sample_trimmed(img, trim, reg, int(max_samples), nb)
     est = estimate_basis(xs, plane=plane, contrast=contrast, plane_samples=px, trim_sigma=None,
                          noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
     boot = _bootstrap_deg(xs, px, est, plane=plane, contrast=contrast, n_boot=int(n_bootstrap), rng=gen,
-                          noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
+                          noise_cov=noise_cov, diff_noise_cov=diff_noise_cov, blocks=blocks)
     split = _split_deg(img, reg, int(max_samples) // 2, use_lag, plane=plane, contrast=contrast,
                        theta0_deg=est.angle_deg, rng=gen, trim=trim, noise_cov=noise_cov, diff_noise_cov=diff_noise_cov)
     score = float(np.sqrt(boot**2 + split**2 + est.plane_tilt_deg**2))

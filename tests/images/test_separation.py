@@ -267,6 +267,35 @@ def test_robust_contrast_constants_by_quadrature():
     assert sep._contrast_robust(np.array([0.3]), gauss)[0] < 1e-3 < sep._contrast_robust(np.array([0.0]), unif)[0]
 
 
+def smooth_skin(seed: int, shape=(256, 256), scale=6.0) -> np.ndarray:
+    """Skin whose maps vary smoothly (correlated over ~``scale`` pixels, like hemoglobin under a lens):
+    log-normal hemoglobin, melanin spots of a smooth field's top fifth."""
+    rng = np.random.default_rng(seed)
+    f = gaussian_filter(rng.normal(size=shape), scale, mode="wrap")
+    ch = 0.3 * np.exp(0.5 * f / f.std() - 0.125)
+    g = gaussian_filter(rng.normal(size=shape), 0.6 * scale, mode="wrap")
+    cm = 0.2 + 0.25 * gaussian_filter((g > np.quantile(g, 0.79)).astype(float), 1.5, mode="wrap")
+    return np.stack([cm, ch, shading(shape, 0.05)], -1) @ TRUE_B.T + BIAS + rng.normal(0, 0.001, shape + (3,))
+
+
+def test_score_sees_smooth_texture_that_a_pixel_bootstrap_misses():
+    # Ten seeds of smooth skin: the basis error comes from the few independent texture patches in the frame,
+    # which resampling single pixels cannot see; resampling blocks can.
+    err, score, block, single, regions = [], [], [], [], set()
+    for seed in range(10):
+        d = smooth_skin(seed)
+        res, pix = sep.separate(d), sep.separate(d, bootstrap_blocks=0)
+        err.append(basis_error_deg(res.B))
+        score.append(res.score)
+        block.append(res.diagnostics["bootstrap_deg"])
+        single.append(pix.diagnostics["bootstrap_deg"])
+        regions.add(res.region)
+    rms = [float(np.sqrt(np.mean(np.square(v)))) for v in (err, score, block, single)]
+    assert 0.7 < rms[1] / rms[0] < 1.5, rms  # the score is the RMS error it claims to be
+    assert rms[2] > 0.5 * rms[0] and rms[3] < 0.25 * rms[0], rms  # single pixels read it 4x low
+    assert regions == {sep.Region(0, 256, 0, 256)}  # homogeneous skin is analysed whole
+
+
 def test_outlier_pixels_do_not_turn_the_basis():
     # 0.5 % of pixels with random dark specks (hair, dirt): far from the skin colours in every direction.
     d, cm, ch, _ = skin(10, ("laplace", "uniform"))

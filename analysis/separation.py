@@ -627,7 +627,7 @@ def _split_deg(img: _Img, reg: Region, n: int, lag: int, *, plane: str, contrast
         for half in pair:
             if half.r1 <= half.r0 or half.c1 <= half.c0 or img.count(half) < 100:
                 break
-            xs, px = img.sample(half, n)
+            xs, px, _ = img.sample(half, n)
             xs, px, _ = trim(xs, px)
             try:
                 ests.append(estimate_basis(xs, plane=plane, contrast=contrast, plane_samples=px,
@@ -887,44 +887,36 @@ class _Img:
             self._counts[reg] = int(np.count_nonzero(self.valid[reg.slices]))
         return self._counts[reg]
 
-    def _pick(self, reg: Region, n: int) -> tuple[np.ndarray, list[np.ndarray] | None]:
-        """Pool indices of the samples of :meth:`sample`, and of its differences per direction."""
+    def sample(self, reg: Region, n: int, nb: int = 0
+               ) -> tuple[np.ndarray, np.ndarray | None, tuple[np.ndarray, np.ndarray | None] | None]:
+        """Up to ``n`` valid densities of ``reg``, up to ``n`` differences with both pixels inside, and
+        (``nb`` > 0) the block index of each (``reg`` cut into nb x nb blocks; a difference belongs to the
+        block of its first pixel), for a block bootstrap."""
         inside = (self.r >= reg.r0) & (self.r < reg.r1) & (self.c >= reg.c0) & (self.c < reg.c1)
         idx = np.flatnonzero(inside)[:n]
-        if self.lag <= 0:
-            return idx, None
-        # Pairs whose first pixel lies lag away from the region's far edges stay inside in both directions.
-        inner = inside & (self.r < reg.r1 - self.lag) & (self.c < reg.c1 - self.lag)
-        return idx, [np.flatnonzero(inner & ok)[: n // 2] for ok, _ in self.diff]
-
-    def sample(self, reg: Region, n: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """Up to ``n`` valid densities of ``reg``, and up to ``n`` differences with both pixels inside."""
-        idx, didx = self._pick(reg, n)
-        if didx is None:
-            return self.x[idx], None
-        return self.x[idx], np.concatenate([dd[i] for i, (_, dd) in zip(didx, self.diff, strict=True)])
-
-    def blocks(self, reg: Region, n: int, nb: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """Block index (``reg`` cut into nb x nb blocks) of each sample and difference of :meth:`sample`
-        (a difference belongs to the block of its first pixel)."""
         h, w = max(reg.r1 - reg.r0, 1), max(reg.c1 - reg.c0, 1)
 
         def ids(i: np.ndarray) -> np.ndarray:
             return ((self.r[i] - reg.r0) * nb // h) * nb + (self.c[i] - reg.c0) * nb // w
 
-        idx, didx = self._pick(reg, n)
-        return ids(idx), None if didx is None else np.concatenate([ids(i) for i in didx])
+        if self.lag <= 0:
+            return self.x[idx], None, (ids(idx), None) if nb > 0 else None
+        # Pairs whose first pixel lies lag away from the region's far edges stay inside in both directions.
+        inner = inside & (self.r < reg.r1 - self.lag) & (self.c < reg.c1 - self.lag)
+        didx = [np.flatnonzero(inner & ok)[: n // 2] for ok, _ in self.diff]
+        px = np.concatenate([dd[i] for i, (_, dd) in zip(didx, self.diff, strict=True)])
+        return self.x[idx], px, (ids(idx), np.concatenate([ids(i) for i in didx])) if nb > 0 else None
 
 
 def _sample_trimmed(img: _Img, trim: _Trimmer, reg: Region, n: int, nb: int
                     ) -> tuple[np.ndarray, np.ndarray | None, float, tuple[np.ndarray, np.ndarray | None, int] | None]:
     """:meth:`_Img.sample` without the outliers, the trimmed fraction, and (``nb`` > 0) the block index of
-    every kept sample and difference for a block bootstrap (:meth:`_Img.blocks`)."""
-    xs, px = img.sample(reg, n)
+    every kept sample and difference for a block bootstrap (:meth:`_Img.sample`)."""
+    xs, px, ids = img.sample(reg, n, nb)
     keep, keep_p = trim.masks(xs, px)
     blocks = None
-    if nb > 0:
-        bx, bp = img.blocks(reg, n, nb)
+    if ids is not None:
+        bx, bp = ids
         blocks = (bx[keep], None if bp is None or keep_p is None else bp[keep_p], nb)
     return (xs[keep], None if px is None or keep_p is None else px[keep_p], 1.0 - float(keep.mean()),
             blocks)
@@ -1102,7 +1094,7 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
     use_lag = int(lag) if plane == "gradient" else 0
     img = _Img(x_safe, valid, use_lag, 3 * max(int(max_samples), int(search_samples)), gen)
     whole = _candidates(valid, (1,))[0]
-    skin, skin_px = img.sample(whole, 20000)
+    skin, skin_px, _ = img.sample(whole, 20000)
     trim = _Trimmer(skin, skin_px, trim_sigma)  # outlier model of all the skin
     noise_cov, noise_fraction = _noise_for(noise, x_safe, valid, skin, trim, noise_filters)
     diff_noise_cov = None if noise_cov is None or not use_lag else difference_noise(noise_cov, use_lag, noise_filters)

@@ -290,6 +290,10 @@ class Context:
                 requested=planned, cap=self.budget_mj)
         dev_name = self.rig.config.lines[line].device
         self.call(dev_name, guard.set_power_mw, power_mw)
+        # Write-ahead: the energy is charged and committed before the laser fires, so that the recorded total
+        # is never below what was delivered, whatever moment the run is killed at (a resume restores it).
+        self.stats.laser_energy_mj += planned
+        self.session.set_calibration("laser_energy", {"mj": self.stats.laser_energy_mj})
         try:
             self.call(dev_name, guard.on)
             frames = self.grab(exposure_s, gain, n)
@@ -301,5 +305,4 @@ class Context:
                 self._record(dev_name, off_err, "off failed after error", detail=f"{type(err).__name__}: {err}")
             raise
         guard.off()
-        self.stats.laser_energy_mj += planned
         return frames

@@ -51,7 +51,35 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="shading edit, JND units; positive darkens [0]")
     p.add_argument("--extinction", type=float, metavar="EPS",
                    help="analyzer extinction ratio for a session's PP/PS split [the session's calibration]")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace OUTPUT (and the component files) if they exist; an input is never replaced")
     p.set_defaults(func=run)
+
+
+COMPONENT_FILES = ("diffuse.tif", "hemoglobin.tif", "shading.tif", "melanin.tif", "scales.json")
+
+
+def _psf_file(spec: str | None) -> str | None:
+    """The file a PSF option reads (a JSON file, or the session of SESSION.h5:SAMPLE), if any."""
+    if not spec:
+        return None
+    for ext in (".h5:", ".hdf5:"):
+        if ext in spec:
+            return spec.partition(ext)[0] + ext[:-1]
+    return spec if os.path.isfile(spec) else None
+
+
+def _check_files(args: argparse.Namespace) -> None:
+    """Every output checked against every input before the work starts (labrig.outputs)."""
+    from labrig.outputs import check_outputs
+
+    inputs = [i for i in (args.input, _psf_file(args.source_psf), _psf_file(args.target_psf)) if i]
+    check_outputs([(args.output, "-o")], inputs, overwrite=args.overwrite)
+    if args.components:
+        if os.path.exists(args.components) and not os.path.isdir(args.components):
+            raise ConfigError(f"{args.components} exists and is not a folder", source="--components")
+        check_outputs([(os.path.join(args.components, f), "--components") for f in COMPONENT_FILES], inputs,
+                      overwrite=args.overwrite, need_folder=False)
 
 
 def _resolve_spec(text: str, option: str):
@@ -214,6 +242,10 @@ def run(args: argparse.Namespace) -> int:
     from labrig.analysis.translucency import Edits, change_translucency
     from labrig.imageio import write_image
 
+    if args.pixel_mm is not None and not (args.pixel_mm > 0 and np.isfinite(args.pixel_mm)):
+        raise ConfigError(f"--pixel-mm must be a positive, finite pixel pitch in mm, got {args.pixel_mm}",
+                          source="--pixel-mm")
+    _check_files(args)
     ica = args.method == "components" and args.basis == "ica"
     diffuse, specular, encoding, file_pixel, usable, centred = _load_input(args.input, args.extinction, ica)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel

@@ -210,3 +210,47 @@ def test_pair_images_masks_where_the_white_reference_saturated(tmp_path, scenes)
             pi = pair_images(s, cap, centre=centre)
             assert not pi.valid[5, 7]
             assert pi.valid.sum() >= pi.valid.size - (1 if not centre else 64)
+
+
+def test_outputs_never_replace_an_input_and_existing_files_need_overwrite(skin_file, tmp_path, capsys):
+    path, _, src = skin_file
+    original = path.read_bytes()
+    base = ["--source-psf", src.to_text(), "--scale", "1.5", "--basis", "default"]
+    link = tmp_path / "link.tif"
+    link.symlink_to(path)
+    hard = tmp_path / "hard.tif"
+    hard.hardlink_to(path)
+    for out in (path, link, hard):  # the input itself, a symbolic link to it, a hard link to it
+        assert main(["translucency", str(path), "-o", str(out), *base, "--overwrite"]) == 1
+        assert "is also an input" in capsys.readouterr().err
+    comp = tmp_path / "comp"
+    comp.mkdir()
+    inside = comp / "diffuse.tif"
+    inside.write_bytes(original)
+    assert main(["translucency", str(inside), "-o", str(tmp_path / "x.tif"), *base, "--components",
+                 str(comp), "--overwrite"]) == 1
+    assert "--components" in capsys.readouterr().err
+    out = tmp_path / "out.tif"
+    out.write_bytes(b"keep me")
+    assert main(["translucency", str(path), "-o", str(out), *base]) == 1
+    assert "--overwrite" in capsys.readouterr().err and out.read_bytes() == b"keep me"
+    assert main(["translucency", str(path), "-o", str(out), *base, "--overwrite"]) == 0
+    assert path.read_bytes() == original and inside.read_bytes() == original
+    assert main(["translucency", str(path), "-o", str(tmp_path / "o2.tif"), *base, "--pixel-mm", "0"]) == 1
+    err = capsys.readouterr().err
+    assert "--pixel-mm must be a positive" in err and "carries no pixel scale" not in err
+
+
+def test_output_that_is_the_session_or_psf_file_is_refused(tmp_path, scenes, capsys):
+    spec = tmp_path / "target.json"
+    spec.write_text(json.dumps({"model": "dipole", "settings": {"n": 1.4},
+                                "params": {"mua": [0.02, 0.1, 0.3], "musp": [0.5, 0.6, 0.7]}}))
+    img = tmp_path / "in.tif"
+    imageio.write_image(img, np.full((16, 16, 3), 0.3), pixel_mm=P)
+    assert main(["translucency", str(img), "-o", str(spec), "--source-psf", str(spec), "--scale", "2",
+                 "--overwrite"]) == 1
+    assert "is also an input" in capsys.readouterr().err
+    sess = tmp_path / "s.h5"
+    sess.write_bytes(b"not really")
+    assert main(["translucency", str(sess), "-o", str(sess), "--scale", "2", "--overwrite"]) == 1
+    assert "is also an input" in capsys.readouterr().err and sess.read_bytes() == b"not really"

@@ -12,6 +12,13 @@ while it is open for writing or after a kill, a side folder ``SESSION.h5.wal/``:
     SESSION.h5.wal/parts/<name>.h5    one finished capture with live compression, or an analysis
     (each part is written as <part>.tmp and renamed when complete; it counts once the journal names it)
 
+Each part also describes itself: the journal record that commits it, the session it belongs to (uuid,
+generation, journal id) and the records it depends on (its sample's), in the raw trailer or as root
+attributes ``labrig_record``, ``labrig_owner``, ``labrig_context`` of an ``.h5`` part. A damaged, cut or
+missing journal then loses no committed capture: opening to write refuses and names ``labrig salvage``,
+which rebuilds the session from the parts (labrig._salvage). A healthy journal with one part it does not
+name is what a kill between the part's rename and its journal line leaves; that part is dropped.
+
 Layout of SESSION.h5 (NeXus classes in ``NX_class`` attributes)::
 
     /                          NXroot: format_version, labrig_version, created, session_uuid, generation,
@@ -34,6 +41,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import copy
 import json
 import math
 import os
@@ -50,12 +58,14 @@ import h5py
 import numpy as np
 from isal import isal_zlib
 
-from labrig import __version__
+from labrig import __version__, _h5meta
+from labrig._salvage import PartInfo, SalvagePlan, journal_lines, laser_mj, part_files, read_part, rebuild
 from labrig.errors import ArchiveError
 from labrig.session import (
     ANALYSIS_SYSTEM_ATTRS,
     CAPTURE_SYSTEM_ATTRS,
     FORMAT_VERSION,
+    META_DIGEST_ATTR,
     Problem,
     StepRecord,
     _AnalysisMeta,
@@ -63,9 +73,12 @@ from labrig.session import (
     _frame_digest,
     _now,
     _State,
+    array_checksum,
     combine_digests,
+    frames_checksum,
 )
 
+_META = frozenset({"NX_class", META_DIGEST_ATTR})  # structural attributes, not values a user set
 _PARALLEL_MIN_BYTES = 1 << 20  # compress in threads only frames at least this large
 
 try:
@@ -98,7 +111,7 @@ def _to_h5(v: Any) -> Any:
         if not v:
             return np.array([], dtype=np.float64)
         if isinstance(v[0], str):
-            return np.array(v, dtype=h5py.string_dtype())
+            return _h5meta.fixed_string(v)[0]
         if isinstance(v[0], bool):
             return np.array(v, dtype=bool)
         if all(isinstance(x, int) for x in v):
@@ -110,6 +123,8 @@ def _to_h5(v: Any) -> Any:
         return np.int64(v)
     if isinstance(v, float):
         return np.float64(v)
+    if isinstance(v, str):
+        return _h5meta.fixed_string(v)[0]  # fixed-length UTF-8: no global heap (see labrig._h5meta)
     return v
 
 
@@ -144,7 +159,8 @@ def _write_per_frame(g: Any, per_frame: dict[str, np.ndarray], sha: dict[str, st
     pg = _group(g, "per_frame", "NXcollection")
     for k, a in per_frame.items():
         if a.dtype.kind == "U":
-            d = pg.create_dataset(k, data=np.array(a.tolist(), dtype=h5py.string_dtype()))
+            data, dt = _h5meta.fixed_string(a.tolist())  # fixed-length: no global heap (see labrig._h5meta)
+            d = pg.create_dataset(k, data=data, dtype=dt)
         else:
             d = pg.create_dataset(k, data=a)
         d.attrs["xxh3"] = sha[k]
@@ -198,26 +214,38 @@ def _decode_per_frame(enc: dict[str, list[Any]]) -> dict[str, np.ndarray]:
     return out
 
 
+def capture_record(meta: _CaptureMeta, checksum: str | None, part: str) -> dict[str, Any]:
+    """The journal record that commits a capture (also stored in its part, which so describes itself)."""
+    return {"op": "capture", **(meta.__dict__ | {"checksum": checksum, "part": part})}
+
+
 def _write_raw_part(path: Path, frames: np.ndarray, per_frame: dict[str, np.ndarray], *, workers: int,
-                    checksum: bool, durable: bool) -> str | None:
+                    checksum: bool, durable: bool, meta: _CaptureMeta | None = None,
+                    owner: dict[str, Any] | None = None, part: str = "",
+                    context: list[dict[str, Any]] | None = None) -> str | None:
     """Write one uncompressed capture part (see the module docstring); returns the capture's checksum, or
     None when ``checksum`` is False. The frame digests are computed in threads while the frames are written
-    (the write releases the GIL; the hash, 0.04 s/GB, holds it only briefly per frame)."""
+    (the write releases the GIL; the hash, 0.04 s/GB, holds it only briefly per frame). With ``meta`` and
+    ``owner`` the trailer also holds the capture's journal record and the session it belongs to, so that the
+    part can be recovered without the journal (labrig.salvage)."""
     frames = np.ascontiguousarray(frames, dtype="<u2")
     with ThreadPoolExecutor(max_workers=workers) as ex:
         futures = [ex.submit(_frame_digest, frames[i]) for i in range(frames.shape[0])] if checksum else []
         with open(path, "wb") as fh:
             frames.tofile(fh)
             dig = [f.result() for f in futures]
-            trailer = json.dumps({"shape": list(frames.shape), "dtype": "<u2",
-                                  "per_frame": _encode_per_frame(per_frame),
-                                  "frame_digests": [d.hex() for d in dig] if checksum else None},
-                                 separators=(",", ":")).encode()
+            sha = combine_digests(dig) if checksum else None
+            desc: dict[str, Any] = {"shape": list(frames.shape), "dtype": "<u2",
+                                    "per_frame": _encode_per_frame(per_frame),
+                                    "frame_digests": [d.hex() for d in dig] if checksum else None}
+            if meta is not None:
+                desc |= {"record": capture_record(meta, sha, part), "owner": owner, "context": context or []}
+            trailer = json.dumps(desc, separators=(",", ":"), allow_nan=False).encode()
             fh.write(trailer + struct.pack("<Q", len(trailer)) + _RAW_MAGIC)
             if durable:
                 fh.flush()
                 os.fsync(fh.fileno())
-    return combine_digests(dig) if checksum else None
+    return sha
 
 
 def _read_raw_trailer(path: Path) -> tuple[dict[str, Any], int]:
@@ -302,6 +330,15 @@ def write_capture_group(g: Any, meta: _CaptureMeta, frames: np.ndarray, per_fram
                    "n_frames": meta.n_frames, "frame_shape": list(meta.frame_shape), "created": meta.created,
                    "attempt": meta.attempt, "superseded": meta.superseded, "xxh3": sha or ""})
     return sha
+
+
+def _describe_part(f: Any, record: dict[str, Any], owner: dict[str, Any],
+                   context: list[dict[str, Any]] | None = None) -> None:
+    """Make an HDF5 part self-describing: the journal record that commits it, the session it belongs to and
+    the records it depends on, as JSON attributes of its root (read back by labrig._salvage.read_part)."""
+    f.attrs["labrig_record"] = json.dumps(record, separators=(",", ":"), allow_nan=False)
+    f.attrs["labrig_owner"] = json.dumps(owner, separators=(",", ":"))
+    f.attrs["labrig_context"] = json.dumps(context or [], separators=(",", ":"), allow_nan=False)
 
 
 def compression_of(d: Any) -> str:
@@ -414,7 +451,7 @@ def load_file(f: Any, where: str) -> tuple[_State, list[Problem]]:
     for k in need:
         if k not in sa:
             problems.append(Problem("/session", f"attribute {k!r} is missing"))
-    prov = {k: _py(v) for k, v in s["provenance"].attrs.items() if k != "NX_class"} if "provenance" in s else {}
+    prov = {k: _py(v) for k, v in s["provenance"].attrs.items() if k not in _META} if "provenance" in s else {}
     for k in ("seed",):
         prov.setdefault(k, None)
     try:
@@ -445,11 +482,11 @@ def load_file(f: Any, where: str) -> tuple[_State, list[Problem]]:
                                        int(a.get("attempts", 0)))
     for gname, target in (("instrument", st.instruments), ("samples", st.samples)):
         for k, g in (s[gname].items() if gname in s else []):
-            target[k] = {a: _py(v) for a, v in g.attrs.items() if a != "NX_class"}
+            target[k] = {a: _py(v) for a, v in g.attrs.items() if a not in _META}
     if "calibrations" in s:
         def visit_cal(path: str, obj: Any) -> None:
             if isinstance(obj, h5py.Group) and _py(obj.attrs.get("NX_class", "")) == "NXparameters":
-                st.calibrations[path] = {a: _py(v) for a, v in obj.attrs.items() if a != "NX_class"}
+                st.calibrations[path] = {a: _py(v) for a, v in obj.attrs.items() if a not in _META}
         s["calibrations"].visititems(visit_cal)
     for name, g in (s["captures"].items() if "captures" in s else []):
         where_c = f"/session/captures/{name}"
@@ -541,6 +578,9 @@ class Hdf5Store:
         self.generation = 0
         self.n_records = 0
         self.interrupted = False
+        self.salvaging = False  # open(salvage=True): a damaged side folder is folded in at close
+        self.salvage_plan: SalvagePlan | None = None
+        self.kept_wal: Path | None = None  # after a salvage: where the side folder was set aside
         self.notes: list[str] = []
         self.problems: list[Problem] = []
 
@@ -557,10 +597,11 @@ class Hdf5Store:
             raise ArchiveError(f"folder {path.parent} does not exist; create it first", path=str(path))
         self.session_uuid = uuid.uuid4().hex
         tmp = path.with_name(path.name + ".creating.tmp")
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", libver=_h5meta.LIBVER) as f:
             write_header(f, state)
             f.attrs["session_uuid"] = self.session_uuid
             f.attrs["generation"] = np.int64(0)
+            _h5meta.stamp(f)
         if durable:
             _fsync_path(tmp)
         os.replace(tmp, path)
@@ -572,31 +613,42 @@ class Hdf5Store:
 
     @classmethod
     def open(cls, path: Path, *, writable: bool, compression: str, live_compression: str, durable: bool,
-             workers: int | None, checksum: str = "capture") -> tuple[Hdf5Store, _State]:
+             workers: int | None, checksum: str = "capture", salvage: bool = False) -> tuple[Hdf5Store, _State]:
         self = cls(path, writable=writable, compression=compression, live_compression=live_compression,
                    durable=durable, workers=workers, checksum=checksum)
+        self.salvaging = salvage and writable
         if not path.exists():
             hint = f" (but {self.wal.name} is there: the file was moved or deleted)" if self.wal.exists() else ""
             raise ArchiveError(f"no such session file{hint}; check the path", path=str(path))
         try:
             self.base = h5py.File(path, "r")
-        except OSError as err:
+        except Exception as err:  # h5py raises OSError, and others on a damaged superblock
             raise ArchiveError(f"cannot be opened as HDF5 ({err}); the file is damaged or not a session",
                                path=str(path)) from None
         try:
-            state, self.problems = load_file(self.base, str(path))
-            self.session_uuid = str(_py(self.base.attrs.get("session_uuid", "")))
-            self.generation = int(self.base.attrs.get("generation", 0))
-            absorbed = str(_py(self.base.attrs.get("absorbed_journal", "")))
+            try:
+                state, self.problems = load_file(self.base, str(path))
+                self.session_uuid = str(_py(self.base.attrs.get("session_uuid", "")))
+                self.generation = int(self.base.attrs.get("generation", 0))
+                absorbed = str(_py(self.base.attrs.get("absorbed_journal", "")))
+            except ArchiveError:
+                raise
+            except Exception as err:  # damaged metadata surfaces as h5py OSError/RuntimeError/KeyError/...
+                where = next((str(p) for p in _h5meta.check(self.base)[:1]), "its metadata")
+                raise ArchiveError(f"is damaged and cannot be read ({type(err).__name__}: {err}) at {where}; "
+                                   "run labrig verify for the full list, restore it from a backup",
+                                   path=str(path)) from None
             if writable:
                 for leftover in (path.with_name(path.name + ".creating.tmp"),
                                  path.with_name(path.name + ".consolidating.tmp")):
                     leftover.unlink(missing_ok=True)
-            if self.journal.exists():
+            if self.wal.exists():
                 self._replay(state, absorbed)
-            elif self.wal.exists() and writable:
-                shutil.rmtree(self.wal)
-            if writable and self.fd is None:
+            if self.salvaging:
+                if self.salvage_plan is None:
+                    raise ArchiveError("its side journal is intact: there is nothing to salvage; use "
+                                       "`labrig resume` or `labrig verify`", path=str(path))
+            elif writable and self.fd is None:
                 self._start_journal()
         except BaseException:
             self._release()
@@ -604,8 +656,10 @@ class Hdf5Store:
         return self, state
 
     def _replay(self, state: _State, absorbed: str) -> None:
+        """Replay the side journal over the file's state; a damaged, cut or missing journal goes to
+        :meth:`_damaged` (labrig._salvage), which recovers the committed parts from their own records."""
         path = str(self.path)
-        if self.writable:
+        if self.writable and self.journal.exists():
             self.fd = os.open(self.journal, os.O_RDWR | os.O_APPEND)
             try:
                 _lock(self.fd)
@@ -614,46 +668,126 @@ class Hdf5Store:
                 self.fd = None
                 raise ArchiveError("another process has this session open for writing; close it first",
                                    path=path) from None
+        for p in sorted(self.parts.glob("*.tmp")) if self.parts.is_dir() else []:
+            self.notes.append(f"incomplete capture file {p.name} (never committed) "
+                              + ("removed" if self.writable else "ignored"))
+            if self.writable:
+                p.unlink()
+        parts = part_files(self.parts)
+        file_state = copy.deepcopy(state)
+        if not self.journal.exists():
+            if parts:
+                return self._damaged(state, file_state, b"", "the journal is missing")
+            if self.writable:
+                self._drop_wal()  # killed while starting the side folder: nothing was committed
+            return
         data = self.journal.read_bytes()
         recs, end, bad = read_journal(data)
         head = recs[0] if recs and recs[0].get("op") == "journal" else None
-        if head is None or head.get("journal_id") == absorbed:
-            # an empty journal (killed while starting it) or one already absorbed by the file
-            if self.writable:
+        if head is not None and head.get("journal_id") == absorbed:
+            if self.writable:  # already absorbed by the file (killed before the side folder was removed)
                 self._drop_wal()
             return
-        if head.get("session_uuid") != self.session_uuid or head.get("generation") != self.generation:
+        if head is not None and (head.get("session_uuid") != self.session_uuid
+                                 or head.get("generation") != self.generation):
             raise ArchiveError(f"{self.journal} belongs to another session or version of this file; move it "
                                "away to open the file as consolidated", path=path)
+        if head is None:
+            if bad is None and not parts:  # empty, or its first line torn by a kill: nothing committed
+                if self.writable:
+                    self._drop_wal()
+                return
+            why = "the journal is empty" if not data else "journal line 1 (its header) is damaged"
+            return self._damaged(state, file_state, data, why)
         if bad is not None:
-            msg = (f"journal line {bad + 1} is damaged; {len(data[end:].splitlines())} line(s) from there on "
-                   "are ignored")
-            self.problems.append(Problem(str(self.journal), msg))
-            if self.writable:
-                raise ArchiveError(msg + "; open read-only to see what is intact", path=path)
+            return self._damaged(state, file_state, data, f"journal line {bad + 1} is damaged; "
+                                 f"{len(data[end:].splitlines())} line(s) from there on are not trusted")
         self.journal_id = str(head["journal_id"])
-        self.interrupted = True
+        referenced: set[str] = set()
         for rec in recs[1:]:
             try:
                 state.apply(rec)
             except (KeyError, TypeError) as err:
                 self.problems.append(Problem(str(self.journal), f"record {rec.get('op')!r} unusable ({err})"))
+            if rec.get("part"):
+                referenced.add(str(rec["part"]))
+        orphans = [p for p in parts if p.name not in referenced]
+        if orphans and not self._interrupted_commit(orphans, state):
+            return self._damaged(state, file_state, data, f"{len(orphans)} committed part(s) are not in the "
+                                 "journal (it was cut or replaced)")
+        used = [m.part for m in state.captures.values()] + [a.part for a in state.analyses.values()]
+        missing = sorted({p for p in used if p is not None and not (self.parts / p).exists()})
+        if missing:
+            return self._damaged(state, file_state, data, f"committed part(s) {', '.join(missing)} are missing "
+                                 "from the side folder (deleted or moved)")
+        self.interrupted = True
         self.n_records = len(recs) - 1
         if end < len(data):
             self.notes.append(f"dropped a torn journal line ({len(data) - end} bytes) left by the kill")
             if self.writable:
                 os.truncate(self.journal, end)
-        referenced = {m.part for m in state.captures.values() if m.part} | \
-                     {a.part for a in state.analyses.values() if a.part}
-        for p in sorted(self.parts.iterdir()) if self.parts.is_dir() else []:
-            if p.name not in referenced:
-                self.notes.append(f"incomplete capture file {p.name} (never committed) "
-                                  + ("removed" if self.writable else "ignored"))
-                if self.writable:
-                    p.unlink()
-        for part in sorted(referenced):
-            if not (self.parts / part).exists():
-                self.problems.append(Problem(str(self.parts / part), "committed in the journal but missing"))
+        for p in orphans:  # the one part whose journal line the kill prevented
+            self.notes.append(f"capture file {p.name} was written but never committed (killed before its "
+                              "journal line); " + ("removed" if self.writable else "ignored"))
+            if self.writable:
+                p.unlink()
+
+    def _interrupted_commit(self, orphans: list[Path], state: _State) -> bool:
+        """True when the parts the journal does not name are what one kill leaves: a single part, written
+        and renamed, whose journal line never came (a capture then has the next sequence number)."""
+        if len(orphans) != 1:
+            return False
+        info = read_part(orphans[0])
+        if info.record is None:
+            return True  # a part of an older labrig: the one leftover a kill can leave
+        return info.record.get("op") == "analysis" or info.record.get("seq") == state.next_seq
+
+    def _damaged(self, state: _State, file_state: _State, data: bytes, reason: str) -> None:
+        """The journal cannot be trusted: rebuild the state from the file, the journal lines that still
+        check and the parts' own records (labrig._salvage). Read-only, the rebuilt state is shown with the
+        damage as a problem; for writing, only :meth:`open` with ``salvage=True`` proceeds."""
+        recs, bad_lines, header_ok = journal_lines(data)
+        head = recs[0] if header_ok else None
+        if head is not None:
+            self.journal_id = str(head["journal_id"])
+        infos = [read_part(p) for p in part_files(self.parts)]
+        plan = SalvagePlan(reason, lost_lines=bad_lines)
+        mine: list[PartInfo] = []
+        for info in infos:
+            own = info.owner or {}
+            if info.problem is None and own.get("session_uuid") == self.session_uuid and \
+                    isinstance(own.get("generation"), int) and own["generation"] < self.generation:
+                continue  # absorbed by an earlier consolidation: already in the file
+            if info.problem is None and (own.get("session_uuid") != self.session_uuid
+                                         or own.get("generation") != self.generation
+                                         or (head is not None and own.get("journal_id") != head["journal_id"])):
+                info.problem = "belongs to another session or version of this file"
+            if info.problem is not None:
+                plan.unusable.append(f"{info.file}: {info.problem}")
+            else:
+                mine.append(info)
+        trusted = [r for r in recs if r.get("op") != "journal"] if (head is not None or mine) else []
+        state.__dict__.update(copy.deepcopy(file_state).__dict__)
+        if not mine and not plan.unusable and (head is None or not trusted):
+            self.notes.append(f"{reason}, but it committed nothing that is not in the file; "
+                              + ("the side folder was removed" if self.writable else "it is ignored"))
+            if self.writable:
+                self._drop_wal()
+            return
+
+        def energy(st: _State) -> float:
+            return sum(laser_mj(self.read_per_frame(m)) for m in st.captures.values())
+
+        rebuild(state, trusted, mine, plan, energy, {p.name for p in part_files(self.parts)})
+        self.salvage_plan = plan
+        self.interrupted = True
+        if self.writable and not self.salvaging:
+            raise ArchiveError(f"{reason}; nothing was changed. {plan.summary()}. Run `labrig salvage "
+                               f"{self.path}` to fold what is intact into the file (the side folder is kept "
+                               "beside it), then `labrig resume`", path=str(self.path))
+        if not self.writable:
+            self.problems.append(Problem(str(self.journal), f"{reason}; shown as `labrig salvage` would rebuild "
+                                         f"it: {plan.summary()}"))
 
     def _start_journal(self) -> None:
         self.parts.mkdir(parents=True, exist_ok=True)
@@ -679,25 +813,33 @@ class Hdf5Store:
         if self.durable:
             os.fsync(self.fd)
 
+    def owner(self) -> dict[str, Any]:
+        """What a part records of the session it belongs to (see labrig._salvage)."""
+        return {"session_uuid": self.session_uuid, "generation": self.generation, "journal_id": self.journal_id}
+
     # -- the store interface used by Session ---------------------------------------------------------------
     def append(self, rec: dict[str, Any]) -> None:
         self._write_line(rec)
         self.n_records += 1
 
-    def write_capture(self, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray]
-                      ) -> tuple[str | None, str]:
+    def write_capture(self, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
+                      context: list[dict[str, Any]] | None = None) -> tuple[str | None, str]:
+        """Write a capture's part; ``context`` holds the records it depends on (its sample's), stored in the
+        part so that it can be recovered without the journal."""
         raw = self.live_compression == "none"
         part = meta.name + (_RAW_SUFFIX if raw else ".h5")
         tmp = self.parts / (part + ".tmp")
         try:
             if raw:
                 sha = _write_raw_part(tmp, frames, per_frame, workers=self.workers,
-                                      checksum=self.checksum == "capture", durable=self.durable)
+                                      checksum=self.checksum == "capture", durable=self.durable, meta=meta,
+                                      owner=self.owner(), part=part, context=context)
             else:
-                with h5py.File(tmp, "w") as f:
+                with h5py.File(tmp, "w", libver=_h5meta.LIBVER) as f:
                     sha = write_capture_group(f.create_group("capture"), meta, frames, per_frame,
                                               compression=self.live_compression, workers=self.workers,
                                               checksum=self.checksum == "capture")
+                    _describe_part(f, capture_record(meta, sha, part), self.owner(), context)
                 if self.durable:
                     _fsync_path(tmp)
             os.replace(tmp, self.parts / part)
@@ -710,8 +852,9 @@ class Hdf5Store:
         part = f"analysis-{uuid.uuid4().hex[:12]}.h5"
         tmp = self.parts / (part + ".tmp")
         try:
-            with h5py.File(tmp, "w") as f:
+            with h5py.File(tmp, "w", libver=_h5meta.LIBVER) as f:
                 write_analysis_group(f.create_group("analysis"), meta, arrays)
+                _describe_part(f, {"op": "analysis", **(meta.__dict__ | {"part": part})}, self.owner())
             if self.durable:
                 _fsync_path(tmp)
             os.replace(tmp, self.parts / part)
@@ -720,20 +863,42 @@ class Hdf5Store:
             raise
         return part
 
+    def _part(self, part: str) -> Path:
+        """A committed part file; a clear error when it is gone."""
+        p = self.parts / part
+        if not p.exists():
+            raise ArchiveError(f"the committed part {p} is missing (deleted or moved); put it back, or run "
+                               "labrig salvage to keep the rest", path=str(self.path))
+        return p
+
+    @contextlib.contextmanager
+    def _reading(self, where: str) -> Any:
+        """Damaged storage (h5py's OSError, RuntimeError, KeyError, ... or a short raw part) as an ArchiveError
+        naming the object."""
+        try:
+            yield
+        except ArchiveError:
+            raise
+        except Exception as err:  # of many kinds, see above
+            raise ArchiveError(f"{where} cannot be read ({type(err).__name__}: {err}); the file is damaged: run "
+                               "labrig verify", path=str(self.path)) from None
+
     @contextlib.contextmanager
     def _group_of(self, part: str | None, inside: str, main: str) -> Any:
-        if part is None:
-            yield self.base[main]
-            return
-        with h5py.File(self.parts / part, "r") as f:
-            yield f[inside]
+        with self._reading("/" + main if part is None else f"{self.parts / part}:/{inside}"):
+            if part is None:
+                yield self.base[main]
+                return
+            with h5py.File(self._part(part), "r") as f:
+                yield f[inside]
 
     def _raw(self, meta: _CaptureMeta) -> Path | None:
-        return self.parts / meta.part if meta.part is not None and meta.part.endswith(_RAW_SUFFIX) else None
+        return self._part(meta.part) if meta.part is not None and meta.part.endswith(_RAW_SUFFIX) else None
 
     def read_frames(self, meta: _CaptureMeta, index: int | None) -> np.ndarray:
         if (raw := self._raw(meta)) is not None:
-            return _read_raw_frames(raw, index)
+            with self._reading(str(raw)):
+                return _read_raw_frames(raw, index)
         with self._group_of(meta.part, "capture", f"session/captures/{meta.name}") as g:
             d = g["frames"]
             return np.asarray(d[()] if index is None else d[index])
@@ -758,11 +923,14 @@ class Hdf5Store:
             return read_analysis_arrays(g)
 
     def structure_problems(self) -> list[Problem]:
-        out = list(self.problems)
+        out = list(self.problems) + _h5meta.check(self.base)
         for name, nx in (("/", "NXroot"), ("/session", "NXentry"), ("/session/captures", "NXcollection"),
                          ("/session/instrument", "NXinstrument")):
-            if name in self.base and _py(self.base[name].attrs.get("NX_class", "")) != nx:
-                out.append(Problem(name, f"NX_class should be {nx}"))
+            try:
+                if name in self.base and _py(self.base[name].attrs.get("NX_class", "")) != nx:
+                    out.append(Problem(name, f"NX_class should be {nx}"))
+            except Exception:  # damaged metadata, already reported by _h5meta.check
+                continue
         return out
 
     # -- closing -----------------------------------------------------------------------------------------
@@ -776,7 +944,7 @@ class Hdf5Store:
 
     def close(self, state: _State, *, consolidate: bool) -> None:
         try:
-            if consolidate and self.fd is not None:
+            if consolidate and (self.fd is not None or self.salvaging):
                 self._consolidate(state)
         finally:
             self._release()
@@ -795,7 +963,7 @@ class Hdf5Store:
 
     def _consolidate(self, state: _State) -> None:
         """Fold the side folder into a copy of the file and put the copy in its place (atomic rename)."""
-        if self.n_records == 0:
+        if self.n_records == 0 and not self.salvaging:
             self._drop_wal()
             return
         self.base.close()
@@ -803,7 +971,7 @@ class Hdf5Store:
         tmp = self.path.with_name(self.path.name + ".consolidating.tmp")
         shutil.copyfile(self.path, tmp)
         try:
-            with h5py.File(tmp, "a") as f:
+            with h5py.File(tmp, "a", libver=_h5meta.LIBVER) as f:
                 write_header(f, state)
                 caps = f["session/captures"]
                 for m in sorted(state.captures.values(), key=lambda c: c.seq):
@@ -813,7 +981,7 @@ class Hdf5Store:
                         if self._raw(m) is not None:
                             self._rewrite(caps, m, self.read_frames(m, None), self.read_per_frame(m))
                         else:
-                            with h5py.File(self.parts / m.part, "r") as pf:
+                            with h5py.File(self._part(m.part), "r") as pf:
                                 src = pf["capture"]
                                 if compression_of(src["frames"]) == self.compression and m.checksum is not None:
                                     pf.copy(src, caps, name=m.name)
@@ -828,11 +996,14 @@ class Hdf5Store:
                         g = g.require_group(seg)
                         if "NX_class" not in g.attrs:
                             g.attrs["NX_class"] = "NXcollection"
-                    with h5py.File(self.parts / a.part, "r") as pf:
+                    with h5py.File(self._part(a.part), "r") as pf:
                         write_analysis_group(g, a, read_analysis_arrays(pf["analysis"]))
                 f.attrs["generation"] = np.int64(self.generation + 1)
-                f.attrs["absorbed_journal"] = self.journal_id or ""
+                f.attrs["absorbed_journal"] = self.journal_id or f"salvaged-{uuid.uuid4().hex}"
                 f.attrs["updated_by"] = __version__
+                _h5meta.stamp(f)
+            if self.salvaging:
+                self._check_consolidated(tmp, state)
             if self.durable:
                 _fsync_path(tmp)
             os.replace(tmp, self.path)
@@ -841,4 +1012,35 @@ class Hdf5Store:
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
+        if self.salvaging:  # nothing is deleted: the damaged side folder is set aside, named in the report
+            if self.fd is not None:
+                os.close(self.fd)
+                self.fd = None
+            stamp = _now().replace(":", "").replace("-", "")[:15]
+            self.kept_wal = self.wal.with_name(f"{self.wal.name}-salvaged-{stamp}")
+            os.replace(self.wal, self.kept_wal)
+            return
         self._drop_wal()
+
+    def _check_consolidated(self, tmp: Path, state: _State) -> None:
+        """Read the consolidated copy back: every capture's frames and per-frame data, every analysis's
+        arrays against their checksums (a salvage removes nothing until this holds)."""
+        with h5py.File(tmp, "r") as f:
+            st, problems = load_file(f, str(tmp))
+            for m in state.captures.values():
+                g = f.get(f"session/captures/{m.name}")
+                if g is None:
+                    problems.append(Problem(m.name, "missing from the consolidated file"))
+                    continue
+                if m.checksum and frames_checksum(np.asarray(g["frames"][()])) != m.checksum:
+                    problems.append(Problem(m.name, "frames differ from their checksum"))
+                pf = _read_per_frame(g)
+                if any(array_checksum(v) != m.per_frame_checksum.get(k) for k, v in pf.items()):
+                    problems.append(Problem(m.name, "per-frame data differ from their checksums"))
+            for a in state.analyses.values():
+                arrays = read_analysis_arrays(f[f"analysis/{a.path}"])
+                if any(array_checksum(v) != a.arrays_checksum.get(k) for k, v in arrays.items()):
+                    problems.append(Problem(a.path, "arrays differ from their checksums"))
+        if problems:
+            raise ArchiveError("the salvaged copy did not check out (" + "; ".join(map(str, problems[:5]))
+                               + "); nothing was changed", path=str(self.path))

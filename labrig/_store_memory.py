@@ -30,8 +30,8 @@ class MemoryStore:
     def append(self, rec: dict[str, Any]) -> None:
         self.records.append(rec)
 
-    def write_capture(self, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray]
-                      ) -> tuple[str, str | None]:
+    def write_capture(self, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
+                      context: list[dict[str, Any]] | None = None) -> tuple[str, str | None]:
         stored = np.array(frames, dtype=np.uint16, copy=True)
         stored.flags.writeable = False
         self._frames[meta.name] = stored

@@ -85,7 +85,7 @@ from labrig.errors import ArchiveError, InputError
 __all__ = [
     "FORMAT_VERSION", "SESSION_STATUSES", "STEP_STATUSES", "SAMPLE_KINDS", "FORBIDDEN_SAMPLE_KEYS",
     "COMPRESSIONS", "StepRecord", "Capture", "Problem", "Session", "MemorySession", "create_session",
-    "open_session", "check_subject_code", "frames_checksum", "array_checksum", "frame_digests", "combine_digests",
+    "open_session", "salvage_session", "check_subject_code", "frames_checksum", "array_checksum", "frame_digests", "combine_digests",
 ]
 
 FORMAT_VERSION = 2  # 2: XXH3-128 checksums (attributes ``xxh3``); 1 (labrig 0.1.0) had SHA-256
@@ -113,11 +113,14 @@ _EMAIL_RE = re.compile(r"[^@\s]+@[^@\s]+\.[A-Za-z]{2,}")
 # Per-frame keys that must be finite (NaN elsewhere means "not known / not applicable", e.g. the analyzer
 # angle of a dark frame taken before the rotator was homed).
 _FINITE_PER_FRAME = frozenset({"exposure_s", "gain", "timestamp", "black_level", "white_level"})
+#: The attribute holding each HDF5 object's metadata digest (labrig._h5meta).
+META_DIGEST_ATTR = "labrig_meta_xxh3"
 #: Capture attributes the archive sets itself; user ``attrs`` may not use them.
-CAPTURE_SYSTEM_ATTRS = frozenset({"NX_class", "signal", "kind", "seq", "sample", "step", "xxh3", "n_frames",
+CAPTURE_SYSTEM_ATTRS = frozenset({META_DIGEST_ATTR, "NX_class", "signal", "kind", "seq", "sample", "step", "xxh3",
+                                  "n_frames",
                                   "created", "attempt", "superseded", "frame_shape"})
 #: Analysis attributes the archive sets itself.
-ANALYSIS_SYSTEM_ATTRS = frozenset({"NX_class", "sources", "fingerprint", "created", "arrays"})
+ANALYSIS_SYSTEM_ATTRS = frozenset({META_DIGEST_ATTR, "NX_class", "sources", "fingerprint", "created", "arrays"})
 
 
 def _now() -> str:
@@ -654,7 +657,7 @@ class Session:
         replaces its identity (a device re-identified after a reconnect)."""
         self._check_writable()
         _check_name(name, "instrument name")
-        ident = _norm_attrs(identity, "identity", reserved=frozenset({"NX_class"}))
+        ident = _norm_attrs(identity, "identity", reserved=frozenset({"NX_class", META_DIGEST_ATTR}))
         self._commit({"op": "instrument", "name": name, "identity": ident})
 
     def instruments(self) -> dict[str, dict[str, Any]]:
@@ -682,7 +685,7 @@ class Session:
                 raise InputError(f"attribute {key!r} would identify a person; the archive holds no names, birth "
                                  "dates or contact details. Describe phantoms with e.g. 'label' and keep "
                                  "subjects' identities outside the archive", name="add_sample")
-        norm = _norm_attrs(attrs, "sample attrs", reserved=frozenset({"kind", "NX_class"}))
+        norm = _norm_attrs(attrs, "sample attrs", reserved=frozenset({"kind", "NX_class", META_DIGEST_ATTR}))
         if kind == "subject":
             for key, v in norm.items():
                 for s in (v if isinstance(v, list) else [v]):
@@ -804,7 +807,12 @@ class Session:
                             n_frames=n, frame_shape=list(frames.shape[1:]),
                             per_frame_checksum={k: array_checksum(v) for k, v in pf.items()}, created=_now(),
                             attempt=rec_step.attempts)
-        meta.checksum, meta.part = self._store.write_capture(meta, frames, pf)
+        context = []
+        if sample is not None:
+            sattrs = self._state.samples[sample]
+            context.append({"op": "sample", "id": sample, "kind": sattrs["kind"],
+                            "attrs": {k: v for k, v in sattrs.items() if k != "kind"}})
+        meta.checksum, meta.part = self._store.write_capture(meta, frames, pf, context)
         self._commit({"op": "capture", **meta.__dict__})
         return name
 
@@ -837,7 +845,7 @@ class Session:
             raise InputError("must be a non-empty string like 'polarizer'", name="name")
         for seg in name.split("/"):
             _check_name(seg, "calibration name")
-        vals = _norm_attrs(values, "values", reserved=frozenset({"NX_class"}))
+        vals = _norm_attrs(values, "values", reserved=frozenset({"NX_class", META_DIGEST_ATTR}))
         self._commit({"op": "calibration", "name": name, "values": vals, "time": _now()})
 
     def calibration(self, name: str) -> dict[str, Any] | None:
@@ -1119,3 +1127,26 @@ def open_session(path: str | Path, mode: str = "r", *, compression: str = "gzip"
                                   live_compression=live_compression, durable=durable, workers=workers,
                                   checksum=checksum)
     return Session(store, state, writable=(mode == "a"))
+
+
+def salvage_session(path: str | Path, *, durable: bool = True, workers: int | None = None) -> Any:
+    """Fold what is intact in a session's damaged side folder into its file; returns the plan it followed
+    (:class:`labrig._salvage.SalvagePlan`: what was recovered, which steps' outcome is unknown, what could
+    not be used, where the side folder was set aside).
+
+    Used when the journal in ``SESSION.h5.wal/`` is damaged, cut or missing (``open_session(path, "a")``
+    then refuses): every committed part carries its own record, so captures and analyses are recovered
+    without it; steps whose end the journal no longer shows are marked failed (a resume takes them again),
+    and the session is marked aborted with the reason. The consolidated copy is read back and checked
+    before it replaces the file; the side folder is then renamed aside, not deleted. Raises ArchiveError
+    when the journal is intact (nothing to salvage) or the copy does not check out (nothing changed).
+    """
+    from labrig._store_hdf5 import Hdf5Store
+
+    store, state = Hdf5Store.open(Path(path), writable=True, compression="gzip", live_compression="none",
+                                  durable=durable, workers=workers, salvage=True)
+    plan = store.salvage_plan
+    assert plan is not None  # open(salvage=True) refuses an intact journal
+    store.close(state, consolidate=True)
+    plan.kept = None if store.kept_wal is None else str(store.kept_wal)
+    return plan

@@ -27,11 +27,37 @@ def _one(path, hdr, mk, **kw):
     return s
 
 
+class _Decoded:
+    """An h5py file whose attributes read as str (fixed-length UTF-8 strings come back as bytes)."""
+
+    def __init__(self, path):
+        self.f = h5py.File(path, "r")
+
+    def __enter__(self):
+        return _Node(self.f)
+
+    def __exit__(self, *exc):
+        self.f.close()
+
+
+class _Node:
+    def __init__(self, obj):
+        self.obj = obj
+        self.attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in obj.attrs.items()}
+
+    def __getitem__(self, name):
+        got = self.obj[name]
+        return _Node(got) if isinstance(got, h5py.Group) else got
+
+
 def test_layout_is_nexus_like(h5, mk):
     path, hdr = h5
     _one(path, hdr, mk).close()
     assert not path.with_name("s.h5.wal").exists()
-    with h5py.File(path, "r") as f:
+    # strings are fixed-length UTF-8 (inside the checksummed object headers): h5py reads them as bytes
+    with h5py.File(path, "r") as raw:
+        assert h5py.check_string_dtype(raw.attrs.get_id("NX_class").dtype).length is not None
+    with _Decoded(path) as f:
         assert f.attrs["NX_class"] == "NXroot" and f.attrs["format_version"] == 2
         assert f.attrs["labrig_version"] and f.attrs["created"].endswith("+00:00")
         s = f["session"]

@@ -41,6 +41,22 @@ class Lines:
         return self.nth(rf"^\s*\[+\s*{re.escape(dotted)}\s*\]+")
 
 
+def unknown_key(table: dict[str, Any], allowed: Any, what: str, noun: str = "key") -> str | None:
+    """The message for the first key of ``table`` not in ``allowed`` (with the nearest valid key), or None.
+
+    >>> unknown_key({"descriptoin": "x"}, ("name", "description"), "[protocol]")
+    "[protocol] has no key 'descriptoin'; did you mean 'description'? (its keys: description, name)"
+    """
+    import difflib
+
+    extra = sorted(set(table) - set(allowed))
+    if not extra:
+        return None
+    near = difflib.get_close_matches(extra[0], list(allowed), n=1, cutoff=0.6)
+    hint = f"; did you mean {near[0]!r}?" if near else ";"
+    return f"{what} has no {noun} {extra[0]!r}{hint} (its {noun}s: {', '.join(sorted(allowed))})"
+
+
 def loads(text: str, source: str) -> dict[str, Any]:
     try:
         return tomllib.loads(text)

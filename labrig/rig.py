@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labrig._toml import Lines, loads, read_named, shipped_names
+from labrig._toml import Lines, loads, read_named, shipped_names, unknown_key
 from labrig.errors import ConfigError, DeviceError, LabrigError, RigOpenError
 
 #: driver name -> "module:function" returning an opened device for a config table.
@@ -135,6 +135,18 @@ def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
         k = sorted(unknown)[0]
         raise fail(f"unknown table [{k}]; allowed: [rig], [devices.NAME], [simulation]", f"[{k}")
     rig = doc.get("rig", {})
+    if not isinstance(rig, dict):
+        raise fail("[rig] must be a table", "[rig]")
+    if (msg := unknown_key(rig, ("name", "analyzer"), "[rig]")) is not None:
+        raise fail(msg, "[rig]", sorted(set(rig) - {"name", "analyzer"})[0])
+    sim_doc = doc.get("simulation")
+    if isinstance(sim_doc, dict):
+        sim_keys = {"world": str, "seed": int, "instant": bool, "world_config": str}
+        if (msg := unknown_key(sim_doc, sim_keys, "[simulation]")) is not None:
+            raise fail(msg, "[simulation]", sorted(set(sim_doc) - set(sim_keys))[0])
+        for key, typ in sim_keys.items():
+            if key in sim_doc and (not isinstance(sim_doc[key], typ) or (typ is int and isinstance(sim_doc[key], bool))):
+                raise fail(f"[simulation] {key} = {sim_doc[key]!r} must be a {typ.__name__}", "[simulation]", key)
     devices_doc = doc.get("devices")
     if not isinstance(devices_doc, dict) or not devices_doc:
         raise fail("no devices: add [devices.NAME] tables with kind, driver and port")

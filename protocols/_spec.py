@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labrig._toml import Lines, loads, read_named, shipped_names
+from labrig._toml import Lines, loads, read_named, shipped_names, unknown_key
 from labrig.errors import ConfigError
 
 #: step type -> {field: (python type(s), default)}; a default of ... means required.
@@ -126,8 +126,8 @@ def _check_fields(stype: str, table: dict[str, Any], fail: Any, where: str, line
         if key in ("type", "id"):
             continue
         if key not in fields:
-            raise fail(f"{where}: {stype} has no field {key!r}; its fields are {sorted(fields)}",
-                       lines.key_after(line, key))
+            msg = unknown_key({key: None}, fields, f"{where}: {stype}", noun="field")
+            raise fail(str(msg), lines.key_after(line, key))
     for key, (typ, default) in fields.items():
         if key in table:
             val = table[key]
@@ -195,6 +195,9 @@ def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolSpec:
     head = doc.get("protocol")
     if not isinstance(head, dict) or "name" not in head:
         raise fail("missing [protocol] table with name = \"...\"", lines.nth(r"^\s*\[protocol\]", 0))
+    hline = lines.nth(r"^\s*\[protocol\]", 0)
+    if (msg := unknown_key(head, ("name", "description", "session_kind"), "[protocol]")) is not None:
+        raise fail(msg, lines.key_after(hline, sorted(set(head) - {"name", "description", "session_kind"})[0]))
     kind = head.get("session_kind", "phantom")
     if kind not in ("phantom", "subject"):
         raise fail(f"session_kind = {kind!r}; use \"phantom\" or \"subject\"", lines.nth(r"session_kind", 0))
@@ -225,6 +228,8 @@ def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolSpec:
         if forbidden:
             raise fail(f"subject.{sorted(forbidden)[0]}: no names or birth dates in a protocol or archive; "
                        "identify subjects by their pseudonymous code only", lines.key_after(sline, sorted(forbidden)[0]))
+        if (msg := unknown_key(subj, ("code", "sites", "budget_mj"), "[subject]")) is not None:
+            raise fail(msg, lines.key_after(sline, sorted(set(subj) - {"code", "sites", "budget_mj"})[0]))
         budget = subj.get("budget_mj")
         if not isinstance(budget, int | float) or isinstance(budget, bool) or budget <= 0:
             raise fail("subject.budget_mj must be a positive laser energy budget for the session (mJ)",

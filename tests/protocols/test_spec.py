@@ -61,6 +61,8 @@ def test_subject_protocol_has_code_budget_and_sites() -> None:
     ('sample = "skin"\n', "", 4, "needs sample"),
     ("power_mw = 1.0", "power_mw = -1.0", 13, "positive"),
     ('name = "t"', 'name = "t"\n[extra]', 3, "unknown table"),
+    ('name = "t"', 'name = "t"\ndescriptoin = "x"', 3, "no key 'descriptoin'; did you mean 'description'?"),
+    ("power_mw = 1.0", "powr_mw = 1.0", 13, "no field 'powr_mw'; did you mean 'power_mw'?"),
 ])
 def test_mistakes_name_line_and_fix(old: str, new: str, line: int, words: str) -> None:
     text = BASE.replace(old, new, 1)
@@ -80,4 +82,10 @@ def test_subject_protocol_refuses_names() -> None:
 def test_subject_code_must_be_pseudonymous() -> None:
     text = load_protocol("subject-calibration").text.replace('code = "S001"', 'code = "Jane Doe 1980-01-01"')
     with pytest.raises(ConfigError, match="pseudonymous"):
+        parse_protocol(text, "s.toml")
+
+
+def test_subject_table_keys_are_checked() -> None:
+    text = load_protocol("subject-calibration").text.replace("budget_mj = 60.0", "budget_mJ = 60.0", 1)
+    with pytest.raises(ConfigError, match="no key 'budget_mJ'; did you mean 'budget_mj'"):
         parse_protocol(text, "s.toml")

@@ -77,3 +77,15 @@ def test_toml_syntax_error_has_line() -> None:
 def test_unknown_rig_name_lists_shipped() -> None:
     with pytest.raises(ConfigError, match="sim"):
         load_rig("no-such-rig")
+
+
+@pytest.mark.parametrize(("extra", "words"), [
+    ('[rig]\nname = "t"\nanalyser = "analyzer"\n', "no key 'analyser'; did you mean 'analyzer'?"),
+    ('[simulation]\nseed = "abc"\n', "seed = 'abc' must be a int"),
+    ('[simulation]\nsed = 3\n', "no key 'sed'; did you mean 'seed'?"),
+])
+def test_unknown_or_mistyped_keys_name_the_nearest(extra: str, words: str) -> None:
+    text = GOOD.replace('[rig]\nname = "t"\n', "", 1) + extra
+    with pytest.raises(ConfigError) as exc:
+        parse_rig(text, "r.toml")
+    assert words in str(exc.value) and exc.value.line is not None

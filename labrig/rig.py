@@ -32,6 +32,7 @@ never loads OpenCV, rawpy or pyusb. Every driver module provides ``from_config(n
 from __future__ import annotations
 
 import importlib
+import math
 import re
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -179,7 +180,7 @@ def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
                 raise fail(f"devices.{name}: wavelength and caps must be numbers ({err})", head) from err
             if not (200 <= wl <= 2000):
                 raise fail(f"devices.{name}: wavelength_nm = {wl} is outside 200..2000 nm", head, "wavelength_nm")
-            if cap_p < 0 or cap_s < 0 or cap_s > cap_p:
+            if not (math.isfinite(cap_p) and math.isfinite(cap_s)) or cap_p < 0 or cap_s < 0 or cap_s > cap_p:
                 raise fail(f"devices.{name}: caps must be >= 0 and max_mw_subject <= max_mw_phantom", head,
                            "max_mw_subject")
             chans = tuple(str(c) for c in table.get("channels", ()))

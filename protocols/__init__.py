@@ -7,10 +7,17 @@ phantom-series, subject-calibration.
 from labrig.protocols._operator import Operator, TerminalOperator, WorldOperator
 from labrig.protocols._run import resume_protocol, run_protocol, start_session
 from labrig.protocols._runner import Progress, Runner, dry_run
-from labrig.protocols._spec import ProtocolSpec, StepSpec, load_protocol, parse_protocol, shipped_protocols
+from labrig.protocols._spec import (
+    ProtocolSpec,
+    StepSpec,
+    check_against_rig,
+    load_protocol,
+    parse_protocol,
+    shipped_protocols,
+)
 
 __all__ = [
     "Operator", "Progress", "ProtocolSpec", "Runner", "StepSpec", "TerminalOperator", "WorldOperator",
-    "dry_run", "load_protocol", "parse_protocol", "resume_protocol", "run_protocol", "shipped_protocols",
+    "check_against_rig", "dry_run", "load_protocol", "parse_protocol", "resume_protocol", "run_protocol", "shipped_protocols",
     "start_session",
 ]

@@ -10,7 +10,7 @@ from typing import Any
 from labrig.errors import ArchiveError
 from labrig.protocols._operator import TerminalOperator, WorldOperator
 from labrig.protocols._runner import Progress, Runner, dry_run
-from labrig.protocols._spec import ProtocolSpec, parse_protocol
+from labrig.protocols._spec import ProtocolSpec, check_against_rig, parse_protocol
 from labrig.rig import RigConfig, open_rig, parse_rig
 
 
@@ -48,6 +48,7 @@ def run_protocol(spec: ProtocolSpec, rig_config: RigConfig, path: str | Path | N
                  operator_name: str | None = None, progress: bool = True, memory: bool = False,
                  handle_sigint: bool = True) -> Any:
     """Open the rig, run the protocol into a new session, close the rig; returns the (open) session."""
+    check_against_rig(spec, rig_config)
     rig = open_rig(rig_config, session_kind=spec.session_kind)
     try:
         session = start_session(spec, rig, path, operator_name=operator_name, memory=memory)
@@ -82,6 +83,7 @@ def resume_protocol(path: str | Path, *, operator: Any = None, progress: bool = 
 def _resume(session: Any, path: str | Path, *, operator: Any, progress: bool, handle_sigint: bool) -> Any:
     spec = parse_protocol(session.protocol_text, f"{path}:/session/protocol")
     rig_config = parse_rig(session.rig_toml, f"{path}:/session/rig")
+    check_against_rig(spec, rig_config)
     world_config = None
     if session.sim_config:
         from importlib import import_module

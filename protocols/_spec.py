@@ -25,6 +25,7 @@ Every problem is reported with the file, the line and the fix (:class:`labrig.er
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,6 +142,11 @@ def _check_fields(stype: str, table: dict[str, Any], fail: Any, where: str, line
             params[key] = default
     # value checks
     kline = lambda k: lines.key_after(line, k)  # noqa: E731
+    for key, val in params.items():
+        nums = val if isinstance(val, list) else [val]
+        flat = [x for v in nums for x in (v if isinstance(v, list) else [v])]
+        if any(isinstance(x, float) and not math.isfinite(x) for x in flat):
+            raise fail(f"{where}: {key} = {val!r} must be a finite number", kline(key))
     for key in ("repeats", "frames", "max_frames"):
         if key in params and params[key] < 1:
             raise fail(f"{where}: {key} = {params[key]} must be at least 1", kline(key))
@@ -307,3 +313,24 @@ def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolSpec:
     return ProtocolSpec(name=str(head["name"]), description=str(head.get("description", "")),
                         session_kind=kind, steps=tuple(steps), samples=samples, text=text, source=source,
                         budget_mj=None if budget is None else float(budget), subject_code=code)
+
+
+def check_against_rig(spec: ProtocolSpec, rig: Any) -> None:
+    """Validate every step against the rig file before anything moves (the dry run does it too): laser lines
+    the rig has, laser powers within the line's cap for the session kind (phantom or subject). Raises
+    ConfigError naming the protocol file, the step's line and the fix."""
+    for st in spec.steps:
+        if st.type != "psf":
+            continue
+        where = f"step {st.id}"
+        for line in st.params["lines"]:
+            ll = rig.lines.get(line)
+            if ll is None:
+                raise ConfigError(f"{where}: the rig has no laser line {line!r} (it has {sorted(rig.lines)}); edit "
+                                  "the step's lines", source=spec.source, line=st.line)
+            cap = ll.cap_mw(spec.session_kind)
+            if st.params["power_mw"] > cap:
+                raise ConfigError(f"{where}: power_mw = {st.params['power_mw']:g} exceeds the {spec.session_kind} "
+                                  f"cap of line {line} ({cap:g} mW in {rig.source}); lower power_mw, or raise "
+                                  f"max_mw_{spec.session_kind} in the rig file only if your safety assessment "
+                                  "allows it", source=spec.source, line=st.line)

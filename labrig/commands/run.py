@@ -13,18 +13,41 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--operator", help="operator name recorded in the session [login name]")
     p.add_argument("--dry-run", action="store_true", help="print the steps, frame count and duration; move nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--allow-skips", action="store_true",
+                   help="exit 0 even when a step was skipped (e.g. for laser safety); the summary lists them")
     p.set_defaults(func=run)
     r = sub.add_parser("resume", help="continue an interrupted session at its first unfinished step")
     r.add_argument("session", help="session file (HDF5)")
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--allow-skips", action="store_true", help="exit 0 even when a step was skipped")
     r.set_defaults(func=resume)
+
+#: exit code of a run that completed with skipped steps (without --allow-skips)
+EXIT_SKIPPED = 3
+
+
+def _summary(path: str, session: object, allow_skips: bool) -> int:
+    """Print the session's outcome and the steps it skipped, with why; the exit code."""
+    status = session.status  # type: ignore[attr-defined]
+    n = len(session.captures())  # type: ignore[attr-defined]
+    skipped = [r for r in session.steps if r.status == "skipped"]  # type: ignore[attr-defined]
+    session.close()  # type: ignore[attr-defined]
+    print(f"session {path}: {status}, {n} captures" + (f", {len(skipped)} step(s) skipped" if skipped else ""))
+    for r in skipped:
+        print(f"  skipped {r.id}: {r.reason}")
+    if status != "complete":
+        return 1
+    if skipped and not allow_skips:
+        print(f"  (exit {EXIT_SKIPPED}: steps were skipped; pass --allow-skips to accept that)")
+        return EXIT_SKIPPED
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from labrig.errors import ConfigError
-    from labrig.protocols import dry_run, load_protocol, run_protocol
+    from labrig.protocols import check_against_rig, dry_run, load_protocol, run_protocol
     from labrig.rig import load_rig
 
     spec = load_protocol(args.protocol)
@@ -34,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         raise ConfigError(f"the protocol uses laser lines {missing} that the rig does not have "
                           f"(it has {sorted(rig_config.lines)}); edit the protocol's lines", source=spec.source)
+    check_against_rig(spec, rig_config)
     if args.dry_run:
         lines, frames, seconds = dry_run(spec)
         print(f"protocol {spec.name} ({spec.source}), {len(spec.steps)} steps, session kind {spec.session_kind}")
@@ -47,18 +71,11 @@ def run(args: argparse.Namespace) -> int:
                           f"{args.output}`", source="-o")
     session = run_protocol(spec, rig_config, args.output, operator_name=args.operator,
                            progress=not args.no_progress)
-    status = session.status
-    n = len(session.captures())
-    session.close()
-    print(f"session {args.output}: {status}, {n} captures")
-    return 0 if status == "complete" else 1
+    return _summary(args.output, session, args.allow_skips)
 
 
 def resume(args: argparse.Namespace) -> int:
     from labrig.protocols import resume_protocol
 
     session = resume_protocol(args.session, progress=not args.no_progress)
-    status, n = session.status, len(session.captures())
-    session.close()
-    print(f"session {args.session}: {status}, {n} captures")
-    return 0 if status == "complete" else 1
+    return _summary(args.session, session, args.allow_skips)

@@ -111,7 +111,7 @@ def test_a_resumed_run_stops_on_the_budget_it_restored(rig, tmp_path):
     session, ledger = tmp_path / "b.h5", tmp_path / "b.ledger"
     shots = len(ref_ledger.read_text().split())
     assert child(rig, proto, session, ledger, shots) == -9  # killed in the last shot
-    child(rig, proto, session, ledger, 0, resume=True)
+    assert child(rig, proto, session, ledger, 0, resume=True) == 3  # complete, with the PSF step skipped
     assert delivered(ledger) <= budget + 1e-9
     with open_session(session) as s:
         psf = [r for r in s.steps if r.id.endswith(":psf")]

@@ -89,3 +89,25 @@ def test_subject_table_keys_are_checked() -> None:
     text = load_protocol("subject-calibration").text.replace("budget_mj = 60.0", "budget_mJ = 60.0", 1)
     with pytest.raises(ConfigError, match="no key 'budget_mJ'; did you mean 'budget_mj'"):
         parse_protocol(text, "s.toml")
+
+
+@pytest.mark.parametrize(("power", "words"), [("6.0", "exceeds the phantom cap of line red (5 mW"),
+                                              ("nan", "must be a finite number"),
+                                              ("inf", "must be a finite number")])
+def test_dry_run_checks_laser_power_against_the_rig(tmp_path, capsys, power: str, words: str) -> None:
+    from labrig.cli import main
+
+    proto = tmp_path / "p.toml"
+    proto.write_text(BASE.replace("power_mw = 1.0", f"power_mw = {power}"), encoding="utf-8")
+    assert main(["run", str(proto), "--rig", "sim", "--dry-run"]) == 1
+    err = capsys.readouterr().err
+    assert words in err and f"{proto}:" in err
+
+
+def test_subject_cap_applies_to_subject_protocols() -> None:
+    from labrig.protocols import check_against_rig
+    from labrig.rig import load_rig
+
+    text = load_protocol("subject-calibration").text.replace("power_mw = 0.5", "power_mw = 2.0")
+    with pytest.raises(ConfigError, match="exceeds the subject cap"):
+        check_against_rig(parse_protocol(text, "s.toml"), load_rig("sim"))

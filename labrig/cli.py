@@ -46,9 +46,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except LabrigError as err:
         print(f"labrig {args.command}: error: {err}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"labrig {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as err:
+        advice = getattr(err, "advice", None)  # labrig.protocols' Interrupted: what was saved, how to resume
+        print(f"labrig {args.command}: {advice() if advice else 'interrupted'}", file=sys.stderr)
+        return int(getattr(err, "exit_code", 130))
 
 
 if __name__ == "__main__":

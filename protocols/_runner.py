@@ -34,6 +34,29 @@ def dry_run(spec: ProtocolSpec) -> tuple[list[str], int, float]:
     return lines, frames, seconds
 
 
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by Ctrl-C (a second one), SIGTERM or SIGHUP (a dropped remote shell). Raised after the
+    lasers were switched off, the step marked failed and the session marked aborted; carries what the user is
+    told: the signal, the session file and how many captures it keeps."""
+
+    def __init__(self, why: str, signum: int, session_path: str | None = None, n_captures: int = 0) -> None:
+        super().__init__(why)
+        self.why, self.signum, self.session_path, self.n_captures = why, signum, session_path, n_captures
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + int(self.signum)  # the shell's convention for death by a signal
+
+    def advice(self) -> str:
+        if self.session_path is None:
+            return f"interrupted ({self.why}); lasers are off"
+        return (f"interrupted ({self.why}); lasers are off; {self.session_path} keeps the {self.n_captures} "
+                f"capture(s) completed; continue with `labrig resume {self.session_path}`")
+
+
+_TERM_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
 class Progress:
     """A one-line progress bar with an ETA on stderr (a line per step when not a terminal)."""
 
@@ -109,21 +132,29 @@ class Runner:
             return None
         return {"frames_rendered": int(world.frames_rendered), "clock_s": float(world.clock.now())}
 
+    def _on_term(self, signum: int, frame: Any) -> None:
+        from labrig.drivers.laser_guard import all_lasers_off
+
+        all_lasers_off()  # first, whatever the process was doing
+        raise Interrupted(signal.Signals(signum).name, signum)
+
     def run(self) -> str:
         """Run to completion; returns the session status ("complete" or "aborted")."""
-        old = None
+        old: dict[int, Any] = {}
         if self.handle_sigint:
             try:
-                old = signal.signal(signal.SIGINT, self._on_sigint)
+                old[signal.SIGINT] = signal.signal(signal.SIGINT, self._on_sigint)
+                for sig in _TERM_SIGNALS:
+                    old[sig] = signal.signal(sig, self._on_term)
             except ValueError:  # not the main thread
-                old = None
+                pass
         try:
             with observe_retries(self.ctx.driver_retry):
                 return self._run()
         finally:
             self.rig.lasers_off()
-            if old is not None:
-                signal.signal(signal.SIGINT, old)
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
             if self.progress is not None:
                 self.progress.close()
 
@@ -161,10 +192,14 @@ class Runner:
                 self.session.finish_step(st.id, status="skipped", reason=f"laser safety: {err}")
                 self._save_stats()
                 continue
-            except KeyboardInterrupt:
-                self.session.finish_step(st.id, status="failed", reason="interrupted (Ctrl-C)")
-                self._abort("interrupted (Ctrl-C)")
-                raise
+            except KeyboardInterrupt as err:
+                why = err.why if isinstance(err, Interrupted) else "Ctrl-C"
+                self.rig.lasers_off()
+                self.session.finish_step(st.id, status="failed", reason=f"interrupted ({why})")
+                self._abort(f"interrupted ({why})")
+                path = None if self.session.path is None else str(self.session.path)
+                raise Interrupted(why, err.signum if isinstance(err, Interrupted) else signal.SIGINT, path,
+                                  len(self.session.captures())) from None
             except (DeviceError, LabrigError) as err:
                 self.session.finish_step(st.id, status="failed", reason=f"{type(err).__name__}: {err}")
                 self._abort(f"{type(err).__name__}: {err}")

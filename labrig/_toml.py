@@ -74,6 +74,26 @@ def shipped_names(package: str, folder: str) -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
+def read_text(path: Any, what: str) -> str:
+    """A text file's content as str: UTF-8, with a byte-order mark (as Excel writes) removed; a binary file or
+    one in another encoding is a ConfigError naming the file and where it stops being text."""
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"cannot read the {what} ({err.strerror}); give a readable path", source=str(p)) from None
+    if b"\x00" in data[:65536]:
+        raise ConfigError(f"is a binary file, not a {what} (text); check the path", source=str(p))
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b"\n") + 1
+        raise ConfigError(f"is not UTF-8 text (byte {err.start}: {data[err.start:err.start + 1]!r}); save the "
+                          f"{what} as UTF-8", source=str(p), line=line) from None
+
+
 def read_named(spec: Any, *, package: str, folder: str, what: str, option: str) -> tuple[str, str]:
     """(text, source) of a TOML file given by path, or by the name of one shipped in ``package``/``folder``."""
     from importlib import resources
@@ -81,11 +101,10 @@ def read_named(spec: Any, *, package: str, folder: str, what: str, option: str) 
 
     p = Path(spec)
     if p.suffix == ".toml" or p.is_file():
-        try:
-            return p.read_text(encoding="utf-8"), str(p)
-        except OSError as err:
-            raise ConfigError(f"cannot read {what} file ({err.strerror}); give a readable path or one of the "
-                              f"shipped {what}s {shipped_names(package, folder)}", source=str(p)) from err
+        if not p.is_file():
+            raise ConfigError(f"no {what} file here; give a readable path or one of the shipped {what}s "
+                              f"{shipped_names(package, folder)}", source=str(p))
+        return read_text(p, f"{what} file"), str(p)
     res = resources.files(package).joinpath(folder).joinpath(f"{spec}.toml")
     if not res.is_file():
         raise ConfigError(f"no shipped {what} named {spec!r}: give a path to a {what} TOML file or one of "

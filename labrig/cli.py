@@ -9,6 +9,7 @@ parsed namespace and returning an exit code). Subcommands import their heavy dep
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import pkgutil
 import sys
@@ -35,6 +36,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_OS_ADVICE = {
+    errno.ENOSPC: "the disk is full: free space, then run the command again",
+    errno.EDQUOT: "the disk quota is used up: free space, then run the command again",
+    errno.EROFS: "the file system is read-only: write to another folder",
+    errno.EACCES: "permission denied: write to a folder you own, or fix the permissions",
+    errno.EPERM: "operation not permitted: check the permissions",
+    errno.ENOENT: "no such file or folder: check the path",
+}
+
+
+def os_error_message(err: OSError) -> str:
+    """An OSError as the user needs it: what, where, and what to do; what was committed is kept."""
+    where = " -> ".join(str(p) for p in (err.filename, err.filename2) if p is not None) or "a file"
+    advice = _OS_ADVICE.get(err.errno or -1, "check the path and the disk")
+    return (f"{err.strerror or err} ({where}); {advice}. Anything a session had committed before is kept "
+            "(labrig verify SESSION.h5 says what)")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -45,6 +64,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except LabrigError as err:
         print(f"labrig {args.command}: error: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:  # the file system said no: full disk, read-only, permissions, a vanished file
+        print(f"labrig {args.command}: error: {os_error_message(err)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as err:
         advice = getattr(err, "advice", None)  # labrig.protocols' Interrupted: what was saved, how to resume

@@ -16,6 +16,7 @@ import json
 import math
 import sys
 
+from labrig.argtypes import int_in
 from labrig.errors import ConfigError
 
 
@@ -28,12 +29,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--thickness", type=float, default=None,
                         help="slab thickness, mm (omit for a semi-infinite medium)")
     budget = parser.add_mutually_exclusive_group(required=True)
-    budget.add_argument("--photons", type=int, default=None, help="photons to launch")
+    budget.add_argument("--photons", type=int_in(1, 10**12, "photons to launch"), default=None,
+                        help="photons to launch")
     budget.add_argument("--target-error", type=float, default=None,
                         help="stop when the relative standard error of Rd is at most this (e.g. 0.01)")
-    parser.add_argument("--max-photons", type=int, default=None,
+    parser.add_argument("--max-photons", type=int_in(1, 10**12, "photons"), default=None,
                         help="upper bound on photons with --target-error (default 5e7)")
-    parser.add_argument("--seed", type=int, default=0, help="master seed (non-negative integer)")
+    parser.add_argument("--seed", type=int_in(0, 2**63 - 1, "a non-negative seed"), default=0,
+                        help="master seed (non-negative integer)")
     parser.add_argument("--radial-bins", type=int, default=0, help="number of radial bins for R(r)")
     parser.add_argument("--r-max", type=float, default=None, help="outer radius of the radial bins, mm")
     parser.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")

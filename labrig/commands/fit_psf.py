@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from labrig.argtypes import int_in
 from labrig.errors import ConfigError
 
 
@@ -35,9 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--channel", default=None, help="R, G or B: the d'Eon table column for --model sog")
     p.add_argument("--amplitude", choices=("free", "fixed"), default="free",
                    help="free: fit a scale factor (default); fixed: the profile is R(r) in 1/mm^2")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the sampler [0]")
-    p.add_argument("--max-steps", type=int, default=20000, help="cap on MCMC steps [20000]")
-    p.add_argument("--nwalkers", type=int, default=64, help="ensemble size [64]")
+    p.add_argument("--seed", type=int_in(0, 2**63 - 1, "a non-negative seed"), default=0,
+                   help="random seed of the sampler [0]")
+    p.add_argument("--max-steps", type=int_in(100, 10**8, "MCMC steps, at least one convergence check"),
+                   default=20000, help="cap on MCMC steps [20000]")
+    p.add_argument("--nwalkers", type=int_in(8, 10**5, "walkers, at least twice the parameters"), default=64,
+                   help="ensemble size [64]")
     p.add_argument("--lsq", action="store_true", help="also report the least-squares fit and its covariance")
     p.add_argument("--indent", type=int, default=2, help="JSON indent [2]")
     g = p.add_argument_group("session mode")
@@ -78,16 +82,14 @@ def run(args: argparse.Namespace) -> int:
         return run_session(args)
     import warnings
 
+    from labrig._toml import read_text
     from labrig.analysis.psf_fit import fit_psf, fit_psf_lsq
     from labrig.analysis.psf_models import get_model
     from labrig.analysis.psf_profile import RadialProfile
     from labrig.errors import ConvergenceWarning
 
     path = Path(args.profile)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise ConfigError(f"cannot read the profile: {err.strerror}", source=str(path)) from None
+    text = read_text(path, "profile CSV")
     profile = RadialProfile.from_csv(text)
     model = get_model(args.model, **model_settings(args))
     with warnings.catch_warnings(record=True) as caught:

@@ -196,3 +196,27 @@ def test_session_mode_flat_field_removes_vignetting_bias(tmp_path, capsys):
         assert attrs["flat_capture"] == flat_name and flat_name in attrs["sources"]
     assert main(["fit-psf", str(path), "--flat-capture", "0999_nope"]) == 1
     assert "no flat capture" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--max-steps", "0"], "--max-steps: 0 is outside"), (["--seed", "-1"], "--seed: -1 is outside"),
+    (["--nwalkers", "abc"], "'abc' is not a whole number"),
+])
+def test_impossible_sampler_settings_are_usage_errors(tmp_path, capsys, argv, words):
+    with pytest.raises(SystemExit) as exc:
+        main(["fit-psf", "--profile", str(_csv(tmp_path)), "--model", "dipole", *argv])
+    assert exc.value.code == 2 and words in capsys.readouterr().err
+
+
+def test_binary_and_bom_csv_files(tmp_path, capsys):
+    binary = tmp_path / "b.csv"
+    binary.write_bytes(b"\xff\xfe\x00\x01")
+    assert main(["fit-psf", "--profile", str(binary), "--model", "dipole"]) == 1
+    assert "binary file" in capsys.readouterr().err
+    latin = tmp_path / "l.csv"
+    latin.write_bytes(b"r_mm,intensity,sigma\n0.1,1,\xe9\n")
+    assert main(["fit-psf", "--profile", str(latin), "--model", "dipole"]) == 1
+    assert "not UTF-8" in capsys.readouterr().err
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + _csv(tmp_path).read_bytes())
+    assert main(["fit-psf", "--profile", str(bom), "--model", "dipole", "--max-steps", "300"]) == 0

@@ -5,7 +5,7 @@ The transport speaks the bulk-endpoint framing of the USBTMC specification (USB-
 backend: ``None`` lets pyusb pick libusb for a real bench; :mod:`labrig.sim.usb_backend` provides a fake
 backend hosting simulated instruments, so the code under test is the code that runs on the bench.
 
-Wire format (devices.md §2.2; python-usbtmc ``pack_*``; pyvisa-py ``BulkOutMessage``): every bulk transfer
+Wire format (docs/devices.md §2.2; python-usbtmc ``pack_*``; pyvisa-py ``BulkOutMessage``): every bulk transfer
 starts with a 12-byte header and is zero-padded to a multiple of 4 bytes.
 
 ======  =================================  =====================================  ==================

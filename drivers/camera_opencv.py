@@ -1,6 +1,6 @@
 """UVC / V4L2 cameras through OpenCV ``VideoCapture``, set up for radiometric work.
 
-Facts (shared/reference/devices.md §3.1): on V4L2, ``CAP_PROP_AUTO_EXPOSURE`` = 1 is manual (3 is aperture
+Facts (docs/devices.md §3.1): on V4L2, ``CAP_PROP_AUTO_EXPOSURE`` = 1 is manual (3 is aperture
 priority), ``CAP_PROP_EXPOSURE`` is in 100 µs units, gain has no physical scale, unsupported controls make
 ``set`` return False, and frames already queued were exposed with the old settings, so ``buffer_frames``
 frames are discarded after any change. A 16-bit raw stream (Y16) needs ``CAP_PROP_FOURCC`` = "Y16 " and

@@ -2,7 +2,7 @@
 
 The tethering software (or ``trigger_cmd``, e.g. gphoto2) takes the picture; this driver waits for the new
 file, decodes it with rawpy and returns the raw Bayer mosaic with its black and white levels — no demosaic,
-no gamma, no auto brightness (shared/reference/devices.md §3.3). ``linear_rgb`` gives the demosaiced linear
+no gamma, no auto brightness (docs/devices.md §3.3). ``linear_rgb`` gives the demosaiced linear
 image LibRaw would make with every automatic adjustment off, for users who want one.
 
 Files already in the folder when the camera opens are never mistaken for new captures.

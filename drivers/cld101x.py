@@ -1,7 +1,7 @@
 """Thorlabs CLD101x laser-diode controller (CLD1010LP, CLD1011LP, CLD1015): SCPI over USBTMC.
 
 One controller drives one laser diode, which is one laser line of the rig. The driver speaks SCPI
-(devices.md §2.3: sources CLD-A, CLD-B, ITC-A..D; the official programmer's reference was not retrieved, so
+(docs/devices.md §2.3: sources CLD-A, CLD-B, ITC-A..D; the official programmer's reference was not retrieved, so
 the command subset is the one those sources agree on) through :class:`labrig.drivers._usbtmc.USBTMCTransport`.
 
 Units: the API is in mA and mW, the wire in A (``SOUR:CURR 0.045000`` sets 45 mA).
@@ -55,7 +55,7 @@ from labrig.errors import (
 
 T = TypeVar("T")
 THORLABS_VID = 0x1313
-CLD101X_PID = 0x804F  # devices.md §2.1 [CLD-B]
+CLD101X_PID = 0x804F  # docs/devices.md §2.1 [CLD-B]
 _ERR = re.compile(r"""^\s*([+-]?\d+)\s*,\s*(["'])(.*)\2\s*$""")
 _NUM = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?")  # NR1/NR2/NR3, ASCII only
 _SCPI_SPACE = " \t\r\n"  # what a reply may carry around a number (str.strip() would take \x1c-\x1f too)

@@ -1,6 +1,6 @@
 """Thorlabs Elliptec ELL14 rotation mount / ELL18 rotation stage over serial (ELLx protocol).
 
-Wire protocol (``shared/reference/devices.md`` §1, from the ELLx protocol manual, Issue 10): 9600 8N1, no
+Wire protocol (``docs/devices.md`` §1, from the ELLx protocol manual, Issue 10): 9600 8N1, no
 handshake; the host sends ``ADDRESS + command + data`` (1 hex address char, 2 lowercase chars, fixed-length
 uppercase hex data, no terminator), the module answers ``ADDRESS + COMMAND + data + CR LF``.
 
@@ -54,7 +54,7 @@ from labrig.errors import (
     ReplyError,
 )
 
-STATUS_MEANINGS: dict[int, str] = {  # [devices.md §1.5; MAN §STATUS]
+STATUS_MEANINGS: dict[int, str] = {  # [docs/devices.md §1.5; MAN §STATUS]
     0x00: "OK, no error",
     0x01: "communication time out",
     0x02: "mechanical time out",
@@ -70,7 +70,7 @@ STATUS_MEANINGS: dict[int, str] = {  # [devices.md §1.5; MAN §STATUS]
     0x0C: "out of range",
     0x0D: "over current",
 }
-# reply data lengths [devices.md §1.4, PLL-E _default_data_lengths]
+# reply data lengths [docs/devices.md §1.4, PLL-E _default_data_lengths]
 REPLY_DATA_LENGTH: dict[str, int] = {"IN": 30, "GS": 2, "I1": 22, "I2": 22, "PO": 8, "HO": 8, "GJ": 8,
                                      "GV": 2, "BS": 2, "BO": 8}
 UNSOLICITED = ("BS", "BO")
@@ -104,7 +104,7 @@ class ElliptecFrame:
 
 @dataclass(frozen=True)
 class ElliptecInfo:
-    """The ``in`` reply, decoded [devices.md §1.4].
+    """The ``in`` reply, decoded [docs/devices.md §1.4].
 
     ``pulses`` is the pulse count over ``travel`` (degrees for rotary stages); ``pulses_per_deg`` follows.
     """
@@ -153,20 +153,20 @@ def parse_frame(raw: bytes, *, device: str | None = None, port: str | None = Non
 
 
 def decode_s32(h: str) -> int:
-    """8 hex characters, two's complement signed 32-bit [devices.md §1.2]."""
+    """8 hex characters, two's complement signed 32-bit [docs/devices.md §1.2]."""
     v = int(h, 16)
     return v - (1 << 32) if v & 0x80000000 else v
 
 
 def encode_s32(v: int) -> str:
-    """Signed 32-bit integer as 8 uppercase hex characters [devices.md §1.2]."""
+    """Signed 32-bit integer as 8 uppercase hex characters [docs/devices.md §1.2]."""
     if not -(1 << 31) <= v < (1 << 31):
         raise ConfigError(f"position {v} pulses does not fit a signed 32-bit long; use a smaller angle")
     return format(v & 0xFFFFFFFF, "08X")
 
 
 def parse_info(data: str, *, device: str | None = None, port: str | None = None) -> ElliptecInfo:
-    """Decode the 30 data characters of an ``IN`` reply [devices.md §1.4, MAN §INFORMATION]."""
+    """Decode the 30 data characters of an ``IN`` reply [docs/devices.md §1.4, MAN §INFORMATION]."""
     raw = data.encode("ascii", "replace")
     if len(data) != 30 or not set(data) <= _HEX:
         raise ReplyError("IN data must be 30 hex characters", reply=raw, device=device, port=port)

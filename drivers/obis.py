@@ -1,6 +1,6 @@
 """Coherent OBIS laser over its virtual COM port (SCPI-like text), as a :class:`LaserSource`.
 
-Wire protocol (``shared/reference/devices.md`` §2.4): 115200 8N1; commands end with CR LF; with
+Wire protocol (``docs/devices.md`` §2.4): 115200 8N1; commands end with CR LF; with
 ``SYSTem:COMMunicate:HANDshaking ON`` (the driver turns it on when it opens the port) every command is
 acknowledged with ``OK`` and a query answers a value line followed by ``OK``. An error answers ``ERR-<n>``
 instead; that format is unconfirmed (it is what an open-source OBIS driver parses), so the parser also

@@ -1,7 +1,7 @@
 """A simulated Thorlabs CLD101x laser-diode controller: SCPI over USBTMC, behind the fake pyusb backend.
 
 The model answers byte for byte through :class:`labrig.sim.usb_backend.SimUSBTMCDevice` (bulk framing,
-class requests, faults) and implements the SCPI subset of devices.md §2.3 (sources CLD-A, CLD-B, ITC-A..D):
+class requests, faults) and implements the SCPI subset of docs/devices.md §2.3 (sources CLD-A, CLD-B, ITC-A..D):
 
 ========================================================  ===============================================
 command (long form; short form = upper-case letters)      behaviour
@@ -57,7 +57,7 @@ from labrig.sim.usb_backend import FakeUSBBackend, SimUSBTMCDevice, get_backend
 from labrig.sim.world import World, get_world
 
 THORLABS_VID = 0x1313
-CLD101X_PID = 0x804F  # devices.md §2.1 [CLD-B]; other CLD variants' PIDs are unconfirmed
+CLD101X_PID = 0x804F  # docs/devices.md §2.1 [CLD-B]; other CLD variants' PIDs are unconfirmed
 TRANSCRIPT_ENV = "LABRIG_SIM_TRANSCRIPT"
 
 ERRORS = {

@@ -1,6 +1,6 @@
 """Simulated Thorlabs Elliptec bus (ELL14 rotation mounts, ELL18 rotation stages), byte for byte.
 
-Wire behaviour follows the ELLx protocol manual as summarised in ``shared/reference/devices.md`` §1:
+Wire behaviour follows the ELLx protocol manual as summarised in ``docs/devices.md`` §1:
 ``ADDRESS + command (2 lowercase chars) + fixed-length hex data`` in, ``ADDRESS + COMMAND (uppercase) + data
 + CR LF`` out; a CR or LF resets the parser; a partial command is dropped after 2 s without bytes; frames
 for an address not on the bus get no answer; errors are stored and returned (and cleared) by ``gs``; moves
@@ -38,7 +38,7 @@ from labrig.errors import ConfigError
 from labrig.sim._serial_host import Reply, SerialDeviceModel, query_bool, query_float, world_for
 from labrig.sim.clock import SimClock
 
-# host -> device data length per command [devices.md §1.4, MAN]; unknown commands carry no data.
+# host -> device data length per command [docs/devices.md §1.4, MAN]; unknown commands carry no data.
 COMMAND_DATA_LENGTH: dict[str, int] = {
     "in": 0, "gs": 0, "us": 0, "ca": 1, "i1": 0, "i2": 0, "f1": 4, "f2": 4, "b1": 4, "b2": 4, "s1": 0,
     "s2": 0, "c1": 0, "c2": 0, "is": 2, "ho": 1, "ma": 8, "mr": 8, "gp": 0, "go": 0, "so": 8, "gj": 0,
@@ -50,7 +50,7 @@ INTERBYTE_TIMEOUT_S = 2.0  # MAN §3: a partial packet is dropped after 2 s with
 
 
 def _s32(h: str) -> int:
-    # signed 32-bit two's complement from 8 hex chars [devices.md §1.2]
+    # signed 32-bit two's complement from 8 hex chars [docs/devices.md §1.2]
     v = int(h, 16)
     return v - (1 << 32) if v & 0x80000000 else v
 
@@ -242,7 +242,7 @@ class ElliptecBusModel(SerialDeviceModel):
             return [self._gs(unit, 0x03)]
         return handler(unit, data)
 
-    # -- commands (one method per command; see the table in devices.md §1.4) ----------------------------
+    # -- commands (one method per command; see the table in docs/devices.md §1.4) ----------------------------
     def _cmd_in(self, u: ElliptecUnit, data: str) -> list[Reply]:
         body = (f"{MODEL_CODES[u.model]:02X}{u.serial}{u.year:04d}{u.firmware}{u.hardware}"
                 f"{u.travel:04X}{u.pulses:08X}")

@@ -1,6 +1,6 @@
 """Simulated Coherent OBIS laser: SCPI-like text over a virtual COM port, byte for byte.
 
-Wire behaviour (``shared/reference/devices.md`` §2.4, from python-microscope's OBIS driver and an open-source
+Wire behaviour (``docs/devices.md`` §2.4, from python-microscope's OBIS driver and an open-source
 C++ OBIS driver): commands end with CR LF (a lone CR or LF is accepted too), replies end with CR LF. With
 ``SYSTem:COMMunicate:HANDshaking ON`` every command is acknowledged with ``OK``; a query answers its value
 line and then ``OK``. An error answers ``ERR-<n>`` instead (no ``OK``). SCPI short and long forms are

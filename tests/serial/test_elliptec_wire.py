@@ -14,7 +14,7 @@ from labrig.drivers.elliptec import (
 )
 from labrig.errors import ConfigError, DeviceBusy, DeviceDisconnected, DeviceTimeout, ReplyError
 
-IN0 = (b"0in", b"0IN0E1140051720231701016800023000\r\n")  # a real ELL14's reply [devices.md §1.4 FIELD]
+IN0 = (b"0in", b"0IN0E1140051720231701016800023000\r\n")  # a real ELL14's reply [docs/devices.md §1.4 FIELD]
 
 
 def rotator(transport, address=0, retries=2):  # noqa: ANN001, ANN201
@@ -32,7 +32,7 @@ def test_identify_reads_every_field_from_the_reply():
 
 
 def test_pulses_come_from_the_reply_not_a_table():
-    # the manual's 262144 pulses per turn: 45 deg is then 0x8000 pulses [devices.md §1.6]
+    # the manual's 262144 pulses per turn: 45 deg is then 0x8000 pulses [docs/devices.md §1.6]
     script = [(b"0in", b"0IN0E1140051720231701016800040000\r\n"),
               (b"0ma00008000", b"0PO00008000\r\n")]
     with wire.expected_protocol(script) as t:
@@ -42,7 +42,7 @@ def test_pulses_come_from_the_reply_not_a_table():
 def test_home_move_absolute_relative_and_position():
     script = [IN0,
               (b"0ho0", b"0PO00000000\r\n"),
-              (b"0ma00008C00", b"0PO00008C00\r\n"),  # 90 deg = 35840 pulses [devices.md §1.6]
+              (b"0ma00008C00", b"0PO00008C00\r\n"),  # 90 deg = 35840 pulses [docs/devices.md §1.6]
               (b"0mrFFFFBA00", b"0PO00004600\r\n"),  # -45 deg relative
               (b"0gp", b"0PO00004600\r\n")]
     with wire.expected_protocol(script) as t:

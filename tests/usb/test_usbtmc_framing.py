@@ -19,7 +19,7 @@ from labrig.errors import ConfigError, ReplyError
 
 
 def test_idn_frame_matches_the_worked_example_in_devices_md():
-    # devices.md §2.2, worked by hand from the USBTMC tables: *IDN?\n with bTag 1, 20 bytes
+    # docs/devices.md §2.2, worked by hand from the USBTMC tables: *IDN?\n with bTag 1, 20 bytes
     want = bytes.fromhex("01 01 FE 00 06 00 00 00 01 00 00 00 2A 49 44 4E 3F 0A 00 00")
     assert pack_dev_dep_msg_out(1, b"*IDN?\n") == want
 

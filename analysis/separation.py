@@ -113,12 +113,13 @@ from typing import Any
 
 import numpy as np
 
+from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
 from labrig.errors import InputError
 
 #: Default melanin and hemoglobin unit vectors (RGB) of the Chiba group's public code (physics.md);
 #: used for the JND constants and as a sanity reference, never silently as a result.
-DEFAULT_MELANIN = np.array([0.4143, 0.3570, 0.8372]) / np.linalg.norm([0.4143, 0.3570, 0.8372])
-DEFAULT_HEMOGLOBIN = np.array([0.2988, 0.6838, 0.6657]) / np.linalg.norm([0.2988, 0.6838, 0.6657])
+DEFAULT_MELANIN = np.array(DEFAULT_MELANIN_RGB) / np.linalg.norm(DEFAULT_MELANIN_RGB)
+DEFAULT_HEMOGLOBIN = np.array(DEFAULT_HEMOGLOBIN_RGB) / np.linalg.norm(DEFAULT_HEMOGLOBIN_RGB)
 
 #: Linear RGB (white = 1) of a typical light skin, about sRGB (224, 172, 150) after gamma: the base colour
 #: at which :data:`DENSITY_PER_JND` is evaluated.

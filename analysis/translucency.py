@@ -34,6 +34,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
 from labrig.analysis.deconvolution import (
     ChannelFilter,
     RadialTransfer,
@@ -64,7 +65,7 @@ __all__ = [
 ]
 
 #: Default basis, columns [b_M, b_H, (1,1,1)] (RGB rows): the Chiba group's public defaults (physics.md).
-B_DEFAULT = np.array([[0.4143, 0.2988, 1.0], [0.3570, 0.6838, 1.0], [0.8372, 0.6657, 1.0]])
+B_DEFAULT = np.column_stack([DEFAULT_MELANIN_RGB, DEFAULT_HEMOGLOBIN_RGB, np.ones(3)])
 
 #: Largest accepted condition number of the basis B. Above it the pigment maps are dominated by noise
 #: (a density error delta maps to component errors up to cond(B) * delta) and the separation is refused.

@@ -163,7 +163,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         for r in rows:
             try:
                 s_true = world_truth.sample(r["sample"])
-            except Exception:  # noqa: BLE001 - a sample the world does not have
+            except Exception:  # a sample the world does not have
                 continue
             ch = "RGB".index(r["channel"])
             truth_rows.append([r["sample"], r["channel"], r["mua_median"], s_true.mua[ch], r["musp_median"],
@@ -257,14 +257,12 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         pi_c = pair_images(session, skin_pairs[-1], centre=True)
         d_c, valid_c, _ = density(pi_c.diffuse, np.ones(3), mask=pi_c.valid)
         sep_ica = separate(d_c, mask=valid_c, rng=seed or 0, noise_filters=pi_c.noise_filters)
-        # The ICA basis is used when its score (bootstrap / split-half spread, degrees) says it is well
-        # determined and both vectors are physical; otherwise the published default vectors (a user
-        # override of the basis) are used.
-        from labrig.analysis.separation import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
+        # One basis policy for the demo, the CLI and the app (labrig.analysis.basis.choose_basis).
+        from labrig.analysis.basis import choose_basis
 
-        use_ica = float(getattr(sep_ica, "score", np.inf)) <= 1.0 and bool(sep_ica.diagnostics.get("physical"))
-        sep = separate(d, mask=valid, basis=(sep_ica.B[:, 0], sep_ica.B[:, 1]) if use_ica else
-                       (np.asarray(DEFAULT_MELANIN), np.asarray(DEFAULT_HEMOGLOBIN)))
+        choice = choose_basis(sep_ica)
+        use_ica = choice.source == "ica"
+        sep = separate(d, mask=valid, basis=(choice.melanin, choice.hemoglobin))
         from labrig.figures_components import components_figure
 
         rep.figure(components_figure(sep_ica, image_rgb=pi_c.diffuse), "ICA pigment separation of the face: "
@@ -292,8 +290,8 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
                     ["ICA melanin vector (RGB)", np.round(sep_ica.B[:, 0], 4).tolist()],
                     ["ICA hemoglobin vector (RGB)", np.round(sep_ica.B[:, 1], 4).tolist()],
                     ["both ICA vectors physical (non-negative)", bool(sep_ica.diagnostics.get("physical"))],
-                    ["basis used for the translucency change", "ICA" if use_ica else
-                     "published default vectors (ICA score above 1 degree, or a vector unphysical)"]]
+                    ["basis used for the translucency change", ("ICA" if use_ica else "published default vectors")
+                     + f" ({choice.reason})"]]
         if world_truth is not None:
             skin = world_truth.sample("skin").skin
             for label, est, true in (("ICA melanin", sep_ica.B[:, 0], skin.b_melanin),

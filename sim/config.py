@@ -34,6 +34,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
 from labrig.errors import ConfigError
 
 RGB = tuple[float, float, float]
@@ -460,8 +461,8 @@ class SkinConfig:
         Correlation length of the hemoglobin field.
     """
 
-    b_melanin: RGB = (0.4143, 0.3570, 0.8372)
-    b_hemoglobin: RGB = (0.2988, 0.6838, 0.6657)
+    b_melanin: RGB = DEFAULT_MELANIN_RGB
+    b_hemoglobin: RGB = DEFAULT_HEMOGLOBIN_RGB
     melanin_base: float = 0.25
     melanin_spot_density_per_mm2: float = 0.4
     melanin_spot_radius_mm: float = 0.35

@@ -178,14 +178,14 @@ def _load_session(path: str, extinction: float | None, centred: bool = False):
 class _WithExtinction:
     """A read-only session view whose polarizer calibration carries a given extinction ratio."""
 
-    def __init__(self, session, extinction: float) -> None:  # noqa: ANN001
+    def __init__(self, session, extinction: float) -> None:
         self._s, self._eps = session, extinction
 
-    def calibration(self, name: str):  # noqa: ANN201
+    def calibration(self, name: str):
         cal = self._s.calibration(name)
         return {**(cal or {}), "extinction": self._eps} if name == "polarizer" else cal
 
-    def __getattr__(self, name: str):  # noqa: ANN204
+    def __getattr__(self, name: str):
         return getattr(self._s, name)
 
 
@@ -200,7 +200,7 @@ def _load_input(path: str, extinction: float | None = None, centred: bool = Fals
     return img.rgb, None, img.encoding, img.pixel_mm, None, None
 
 
-def _separate(diffuse, basis: str, centred=None):  # noqa: ANN001
+def _separate(diffuse, basis: str, centred=None):
     """Pigment separation: labrig.analysis.separation's ICA (automatic region search), or the default basis.
 
     ``centred``: the same image with Bayer R and B centred on their tiles (PairImages), on which the basis
@@ -208,30 +208,34 @@ def _separate(diffuse, basis: str, centred=None):  # noqa: ANN001
     Returns (separation, mask of pixels with a usable density or None when all are usable)."""
     import numpy as np
 
+    from labrig.analysis.basis import choose_basis, default_basis
     from labrig.analysis.translucency import separate_with_basis
 
-    if basis == "ica":
-        from labrig.analysis import density, separation
+    if basis != "ica":
+        choice = default_basis("--basis default")
+        print(f"separation: {choice.describe()}")
+        return separate_with_basis(diffuse), None
+    from labrig.analysis import density, separation
 
-        d, valid, _rep = density.density(diffuse, np.ones(3))
-        try:
-            if centred is not None:
-                d_c, valid_c, _ = density.density(centred.diffuse, np.ones(3), mask=centred.valid)
-                est = separation.separate(d_c, mask=valid_c, rng=0, noise_filters=centred.noise_filters)
-            else:
-                est = separation.separate(d, mask=valid, rng=0)
-        except InputError as err:
-            print(f"separation: ICA failed ({err}); using the default basis")
+    d, valid, _rep = density.density(diffuse, np.ones(3))
+    est, failure = None, None
+    try:
+        if centred is not None:
+            d_c, valid_c, _ = density.density(centred.diffuse, np.ones(3), mask=centred.valid)
+            est = separation.separate(d_c, mask=valid_c, rng=0, noise_filters=centred.noise_filters)
         else:
-            bm, bh = est.B[:, 0], est.B[:, 1]
-            print(f"separation: ICA basis b_M=({bm[0]:.4f},{bm[1]:.4f},{bm[2]:.4f}), "
-                  f"b_H=({bh[0]:.4f},{bh[1]:.4f},{bh[2]:.4f}), score {est.score:.3g} deg, region {est.region}")
-            if not est.diagnostics.get("physical", True):
-                print("separation: an ICA vector has a negative component (unphysical); using the default basis")
-            else:
-                sep = est if centred is None else separation.separate(d, mask=valid, basis=(bm, bh))
-                return sep, (None if bool(np.all(valid)) else valid)
-    print("separation: default basis b_M=(0.4143,0.3570,0.8372), b_H=(0.2988,0.6838,0.6657)")
+            est = separation.separate(d, mask=valid, rng=0)
+    except InputError as err:
+        failure = str(err)
+    if est is not None:
+        bm, bh = est.B[:, 0], est.B[:, 1]
+        print(f"separation: ICA estimate b_M=({bm[0]:.4f},{bm[1]:.4f},{bm[2]:.4f}), "
+              f"b_H=({bh[0]:.4f},{bh[1]:.4f},{bh[2]:.4f}), score {est.score:.3g} deg, region {est.region}")
+    choice = choose_basis(est, failure=failure)
+    print(f"separation: {choice.describe()}")
+    if choice.source == "ica":
+        sep = est if centred is None else separation.separate(d, mask=valid, basis=(bm, bh))
+        return sep, (None if bool(np.all(valid)) else valid)
     return separate_with_basis(diffuse), None
 
 

@@ -455,7 +455,7 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     ln_s0 = float(np.clip(0.5 * math.log(max(excess, 1e-6)), logp.lo[-1] + 1.0, logp.hi[-1] - 1.0))
     p0 = _start_ball(u_model, cov, ln_s0, nwalkers, logp, rng)
 
-    import emcee  # noqa: PLC0415  (heavy import kept local)
+    import emcee  # heavy import kept local
 
     # differential-evolution proposals (ter Braak 2006): about 3x shorter tau than
     # the stretch move on these posteriors (bench/psf_fit.py prints both)

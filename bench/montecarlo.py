@@ -37,7 +37,7 @@ from labrig.sim.mc_phantom import render_phantom, wrinkle_cuts
 from labrig.sim.montecarlo import Layer, resolve_threads, simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mcml_ref import runner as c_ref  # noqa: E402  (bench/ is not a package; run as a script)
+from mcml_ref import runner as c_ref  # bench/ is not a package; run as a script
 
 
 def _adding_doubling(mua: float, mus: float, g: float, n: float, d: float) -> tuple[float, float] | None:

@@ -43,7 +43,7 @@ class Device(abc.ABC):
         """A snapshot of the device's state for ``labrig devices`` and the archive."""
         return {}
 
-    def __enter__(self):  # noqa: ANN204
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc: object) -> None:

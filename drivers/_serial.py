@@ -101,7 +101,7 @@ class SerialTransport:
         self._closed = True
         try:
             self.serial.close()
-        except Exception:  # noqa: BLE001 - a vanished port may fail to close; it is closed either way
+        except Exception:  # a vanished port may fail to close; it is closed either way
             pass
 
     def __enter__(self) -> SerialTransport:
@@ -185,7 +185,7 @@ class SerialTransport:
             if not self._closed:
                 try:
                     self.serial.timeout = self.timeout_s
-                except Exception:  # noqa: BLE001 - the port died; the next call reports it
+                except Exception:  # the port died; the next call reports it
                     pass
         return bytes(out)
 

@@ -226,7 +226,7 @@ class LaserGuard(LaserSource):
         """Switch off; return the error instead of raising it (exit paths must not hide the first error)."""
         try:
             self.off()
-        except Exception as err:  # noqa: BLE001 - reported to the caller, who attaches it to the exit cause
+        except Exception as err:  # reported to the caller, who attaches it to the exit cause
             return err
         return None
 

@@ -248,7 +248,7 @@ class Rig:
         for line, guard in self.lasers.items():
             try:
                 guard.off()
-            except Exception:  # noqa: BLE001 - every line must get its chance to go off
+            except Exception:  # every line must get its chance to go off
                 failed.append(line)
         return failed
 
@@ -258,7 +258,7 @@ class Rig:
         if old is not None:
             try:
                 old.close()
-            except Exception:  # noqa: BLE001
+            except Exception:  # every line must get its chance to go off
                 pass
         dev = _open_device(self.config.devices[name], self.config)
         self.devices[name] = dev
@@ -275,12 +275,12 @@ class Rig:
         for guard in self.lasers.values():
             try:
                 guard.close()  # leaves the exit-path registry (the laser is already off)
-            except Exception:  # noqa: BLE001
+            except Exception:  # every line must get its chance to go off
                 pass
         for dev in self.devices.values():
             try:
                 dev.close()
-            except Exception:  # noqa: BLE001 - close everything we can
+            except Exception:  # every line must get its chance to go off
                 pass
 
     def __enter__(self) -> Rig:

@@ -301,7 +301,7 @@ class Context:
             # Off on the way out, without hiding the error that got us here behind a second one.
             try:
                 guard.off()
-            except Exception as off_err:  # noqa: BLE001
+            except Exception as off_err:
                 self._record(dev_name, off_err, "off failed after error", detail=f"{type(err).__name__}: {err}")
             raise
         guard.off()

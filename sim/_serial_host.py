@@ -337,7 +337,7 @@ def query_bool(query: dict[str, str], key: str, default: bool) -> bool:
     raise ConfigError(f"sim:// URL key {key}={raw!r} must be true or false")
 
 
-def world_for(query: dict[str, str]):  # noqa: ANN201 - a labrig.sim.world.World
+def world_for(query: dict[str, str]):  # a labrig.sim.world.World
     """The simulated world a URL names (``world=NAME``, default ``default``)."""
     from labrig.sim.world import get_world
 

@@ -101,7 +101,7 @@ class ElliptecBusModel(SerialDeviceModel):
     interim_busy : emit ``GS09`` before the final ``PO`` of a move.
     """
 
-    def __init__(self, units: list[ElliptecUnit], *, clock: SimClock, world=None,  # noqa: ANN001
+    def __init__(self, units: list[ElliptecUnit], *, clock: SimClock, world=None,
                  speed_deg_s: float = 430.0, settle_s: float = 0.05, range_mode: str = "wrap",
                  interim_busy: bool = False) -> None:
         super().__init__(clock)
@@ -150,7 +150,7 @@ class ElliptecBusModel(SerialDeviceModel):
 
     # -- replies ---------------------------------------------------------------------------------------
     @staticmethod
-    def _frame(addr: str, cmd: str, data: str = "", delay_s: float = 0.0, action=None) -> Reply:  # noqa: ANN001
+    def _frame(addr: str, cmd: str, data: str = "", delay_s: float = 0.0, action=None) -> Reply:
         return Reply(f"{addr}{cmd}{data}\r\n".encode("ascii"), delay_s, action)
 
     def _gs(self, unit: ElliptecUnit, code: int, delay_s: float = 0.0) -> Reply:

@@ -199,7 +199,7 @@ class PhantomImage:
     seconds: float
     events_per_photon: float
 
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:  # noqa: D105 - np.asarray(phantom) is its image
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:  # np.asarray(phantom) is its image
         return self.image if dtype is None else self.image.astype(dtype)
 
 

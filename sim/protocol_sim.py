@@ -22,7 +22,7 @@ from labrig.sim._serial_host import PortGone, SerialHost, open_url
 class Serial(SerialBase):
     """A pyserial port whose far end is a simulated device."""
 
-    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003 - pyserial's signature
+    def __init__(self, *args, **kwargs) -> None:  # pyserial's signature
         self.sim_host: SerialHost | None = None
         super().__init__(*args, **kwargs)
 
@@ -56,7 +56,7 @@ class Serial(SerialBase):
             raise ValueError(f"invalid baudrate: {baud!r}")
 
     @property
-    def sim_device(self):  # noqa: ANN201 - the device model
+    def sim_device(self):  # the device model
         return None if self.sim_host is None else self.sim_host.model
 
     def _host(self) -> SerialHost:
@@ -79,7 +79,7 @@ class Serial(SerialBase):
         except PortGone as err:
             raise SerialException(f"read failed: {err}") from None
 
-    def write(self, data) -> int:  # noqa: ANN001 - bytes-like, as pyserial accepts
+    def write(self, data) -> int:  # bytes-like, as pyserial accepts
         host = self._host()
         try:
             return host.write(to_bytes(data))

@@ -11,7 +11,7 @@ import argparse
 import importlib
 
 
-def _deferred(module: str, attr: str):  # noqa: ANN202 - returns the loaded function
+def _deferred(module: str, attr: str):  # returns the loaded function
     def call(args: argparse.Namespace) -> int:
         return int(getattr(importlib.import_module(module), attr)(args) or 0)
 

@@ -34,7 +34,7 @@ steps = [
 """
 
 
-def _run(spec, path=None, *, operator=None, pause_after=None, memory=True):  # noqa: ANN001, ANN202
+def _run(spec, path=None, *, operator=None, pause_after=None, memory=True):
     rig = open_rig(load_rig("sim"), session_kind=spec.session_kind)
     try:
         session = start_session(spec, rig, path, operator_name="tester", memory=memory)
@@ -44,7 +44,7 @@ def _run(spec, path=None, *, operator=None, pause_after=None, memory=True):  # n
             orig = runner.ctx.archive
             count = {"n": 0}
 
-            def archive(*a, **k):  # noqa: ANN002, ANN003, ANN202
+            def archive(*a, **k):
                 name = orig(*a, **k)
                 count["n"] += 1
                 if count["n"] == pause_after:
@@ -147,7 +147,7 @@ def test_unrecoverable_device_fault_aborts_with_reason_and_keeps_captures() -> N
         real = cam.capture
         calls = {"n": 0}
 
-        def failing():  # noqa: ANN202
+        def failing():
             calls["n"] += 1
             if calls["n"] > 30:
                 raise DeviceError("sensor fault", device="camera")

@@ -263,7 +263,7 @@ def test_sigkill_at_random_moments_then_resume_equals_uninterrupted(tmp_path: Pa
                     return
                 try:
                     chain(z, i, tmp_path, rig, proto, ref, tally)
-                except BaseException as err:  # noqa: BLE001 - re-raised in the test's thread
+                except BaseException as err:  # re-raised in the test's thread
                     with tally.lock:
                         tally.errors.append(err)
                     return

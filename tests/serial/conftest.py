@@ -19,7 +19,7 @@ from labrig.sim import world as sim_world  # noqa: E402
 
 
 @pytest.fixture
-def world(request: pytest.FixtureRequest):  # noqa: ANN201
+def world(request: pytest.FixtureRequest):
     """A fresh simulated world (instant clock) registered under a name unique to the test."""
     name = "serialtest-" + request.node.name.replace("[", "-").replace("]", "").replace("/", "-")
     w = sim_world.World()  # the default world configuration

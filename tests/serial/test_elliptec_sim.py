@@ -10,17 +10,17 @@ from labrig.drivers._serial import SerialTransport
 from labrig.errors import ConfigError, DeviceNotFound, DeviceTimeout
 
 
-def url(world, **keys) -> str:  # noqa: ANN001
+def url(world, **keys) -> str:
     q = "&".join(f"{k}={v}" for k, v in {"world": world.name, **keys}.items())
     return f"sim://elliptec?{q}"
 
 
-def open_rot(world, name="analyzer", address=0, **keys):  # noqa: ANN001, ANN201
+def open_rot(world, name="analyzer", address=0, **keys):
     return elliptec.from_config(name, {"port": url(world, **keys), "address": address, "timeout_s": 0.2,
                                        "move_timeout_s": 0.3, "retries": 2, "kind": "rotator"})
 
 
-def test_identity_comes_from_the_simulated_in_reply(world):  # noqa: ANN001
+def test_identity_comes_from_the_simulated_in_reply(world):
     with open_rot(world, serial="11400999", pulses=262144) as r:
         ident = r.identity()
         assert ident.serial == "11400999" and ident.model == "ELL14"
@@ -28,7 +28,7 @@ def test_identity_comes_from_the_simulated_in_reply(world):  # noqa: ANN001
         assert ident.port.startswith("sim://elliptec")
 
 
-def test_home_move_position_and_the_world_follows(world):  # noqa: ANN001
+def test_home_move_position_and_the_world_follows(world):
     with open_rot(world) as r:
         assert r.home() == 0.0
         assert r.move_to(90) == pytest.approx(90.0, abs=1 / r.pulses_per_deg)
@@ -38,7 +38,7 @@ def test_home_move_position_and_the_world_follows(world):  # noqa: ANN001
         assert world.rotator("analyzer") == pytest.approx(315.0, abs=0.01)
 
 
-def test_moves_take_motor_time_on_the_sim_clock(world):  # noqa: ANN001
+def test_moves_take_motor_time_on_the_sim_clock(world):
     with open_rot(world, speed=90, settle=0.1) as r:
         t0 = world.clock.now()
         r.move_to(90)  # 90 deg at 90 deg/s + 0.1 s settle
@@ -49,7 +49,7 @@ def test_moves_take_motor_time_on_the_sim_clock(world):  # noqa: ANN001
         assert world.clock.now() - t1 == pytest.approx(2.1)
 
 
-def test_two_modules_on_one_bus_share_one_transport(world):  # noqa: ANN001
+def test_two_modules_on_one_bus_share_one_transport(world):
     port = url(world, bus="0:ELL14,1:ELL18", key="analyzer,polarizer")
     a = elliptec.from_config("a", {"port": port, "address": 0})
     b = elliptec.from_config("b", {"port": port, "address": 1})
@@ -72,12 +72,12 @@ def test_two_modules_on_one_bus_share_one_transport(world):  # noqa: ANN001
         assert not b.bus.transport.is_open
 
 
-def test_missing_address_is_a_timeout(world):  # noqa: ANN001
+def test_missing_address_is_a_timeout(world):
     with pytest.raises(DeviceTimeout):
         open_rot(world, address=5)
 
 
-def test_reject_range_mode_answers_out_of_range(world):  # noqa: ANN001
+def test_reject_range_mode_answers_out_of_range(world):
     with open_rot(world, range="reject") as r:
         r.move_to(350)
         with pytest.raises(elliptec.ElliptecFault) as info:
@@ -86,12 +86,12 @@ def test_reject_range_mode_answers_out_of_range(world):  # noqa: ANN001
         assert r.position() == pytest.approx(350, abs=0.01)
 
 
-def test_interim_busy_mode(world):  # noqa: ANN001
+def test_interim_busy_mode(world):
     with open_rot(world, interim_busy="true") as r:
         assert r.move_to(30) == pytest.approx(30, abs=0.01)
 
 
-def test_simulator_framing_byte_for_byte(world):  # noqa: ANN001
+def test_simulator_framing_byte_for_byte(world):
     ser = serial.serial_for_url(url(world, bus="0:ELL14,2:ELL14"), timeout=0.05)
     try:
         ser.write(b"0gs\r\n")  # a trailing CR LF is accepted
@@ -117,7 +117,7 @@ def test_simulator_framing_byte_for_byte(world):  # noqa: ANN001
         ser.close()
 
 
-def test_sim_url_errors_name_the_key(world):  # noqa: ANN001
+def test_sim_url_errors_name_the_key(world):
     with pytest.raises(ConfigError, match="bogus"):
         SerialTransport(url(world, bogus=1), device="x")
     with pytest.raises(ConfigError, match="address"):
@@ -172,11 +172,11 @@ def test_simulator_drops_a_partial_command_after_two_seconds_of_silence():
 
 @pytest.mark.parametrize("cfg", [{"timeout_s": "soon"}, {"retries": -1}, {"retries": 1.5},
                                  {"move_timeout_s": float("nan")}])
-def test_bad_config_values_are_config_errors(world, cfg):  # noqa: ANN001
+def test_bad_config_values_are_config_errors(world, cfg):
     with pytest.raises(ConfigError, match=next(iter(cfg))):
         elliptec.from_config("analyzer", {"port": url(world), **cfg})
 
 
-def test_unknown_fault_plan_in_the_url_is_a_config_error(world):  # noqa: ANN001
+def test_unknown_fault_plan_in_the_url_is_a_config_error(world):
     with pytest.raises(ConfigError, match="register_plan"):
         SerialTransport(url(world, faults="nope"), device="x")

@@ -17,7 +17,7 @@ from labrig.errors import ConfigError, DeviceBusy, DeviceDisconnected, DeviceTim
 IN0 = (b"0in", b"0IN0E1140051720231701016800023000\r\n")  # a real ELL14's reply [docs/devices.md §1.4 FIELD]
 
 
-def rotator(transport, address=0, retries=2):  # noqa: ANN001, ANN201
+def rotator(transport, address=0, retries=2):
     return ElliptecRotator(ElliptecBus(transport, retries=retries, timeout_s=0.05, move_timeout_s=0.05),
                            address, name="analyzer")
 
@@ -204,7 +204,7 @@ def test_closed_port_raises_disconnected():
 
 
 @pytest.mark.parametrize("address", [16, -1, "G", "10", True])
-def test_bad_address_names_the_fix(address):  # noqa: ANN001
+def test_bad_address_names_the_fix(address):
     with wire.expected_protocol([]) as t:
         with pytest.raises(ConfigError, match="0-15"):
             ElliptecRotator(ElliptecBus(t), address)

@@ -15,7 +15,7 @@ _names = itertools.count()
 
 
 @pytest.fixture
-def plan_name():  # noqa: ANN201
+def plan_name():
     names: list[str] = []
 
     def register(*rules: faults.FaultRule, seed: int = 0) -> str:
@@ -30,78 +30,78 @@ def plan_name():  # noqa: ANN201
     forget_moved()
 
 
-def open_rot(world, plan: str, *, retries=2, timeout_s=0.1, **keys):  # noqa: ANN001, ANN201
+def open_rot(world, plan: str, *, retries=2, timeout_s=0.1, **keys):
     q = "&".join(f"{k}={v}" for k, v in {"world": world.name, "faults": plan, **keys}.items())
     return elliptec.from_config("analyzer", {"port": f"sim://elliptec?{q}", "timeout_s": timeout_s,
                                              "move_timeout_s": timeout_s, "retries": retries})
 
 
-def sent(r) -> list[bytes]:  # noqa: ANN001
+def sent(r) -> list[bytes]:
     """Commands the simulated device received (bytes written by the driver)."""
     return [b for d, b in r.bus.transport.serial.sim_host.log if d == "rx"]
 
 
-def test_no_reply_to_a_query_is_retried(world, plan_name):  # noqa: ANN001
+def test_no_reply_to_a_query_is_retried(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("no_reply", match="0gp"))) as r:
         assert r.position() == 0.0
         assert sent(r)[-3:] == [b"0gp", b"\r", b"0gp"]
         assert r.bus.transport.serial.sim_host.faults.hits("no_reply") == 1
 
 
-def test_no_reply_forever_is_a_timeout_after_limited_retries(world, plan_name):  # noqa: ANN001
+def test_no_reply_forever_is_a_timeout_after_limited_retries(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("no_reply", match="0gp", count=-1)), retries=2) as r:
         with pytest.raises(DeviceTimeout, match="failed 3 times"):
             r.position()
         assert sent(r).count(b"0gp") == 3
 
 
-def test_no_reply_to_a_move_is_recovered_by_reading_the_position(world, plan_name):  # noqa: ANN001
+def test_no_reply_to_a_move_is_recovered_by_reading_the_position(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("no_reply", match="0ma"))) as r:
         assert r.move_to(90) == pytest.approx(90, abs=0.01)
         assert sent(r).count(b"0ma00008C00") == 1  # not re-sent
         assert world.rotator("analyzer") == pytest.approx(90, abs=0.01)
 
 
-def test_late_reply_within_the_timeout_is_simply_awaited(world, plan_name):  # noqa: ANN001
+def test_late_reply_within_the_timeout_is_simply_awaited(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("late_reply", match="0gp", delay_s=0.05)),
                   timeout_s=0.5) as r:
         assert r.position() == 0.0
         assert sent(r).count(b"0gp") == 1
 
 
-def test_late_reply_past_the_timeout_is_retried(world, plan_name):  # noqa: ANN001
+def test_late_reply_past_the_timeout_is_retried(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("late_reply", match="0gp", delay_s=0.3)),
                   timeout_s=0.1) as r:
         assert r.position() == 0.0
         assert sent(r).count(b"0gp") == 2
 
 
-def test_garbled_query_reply_is_retried(world, plan_name):  # noqa: ANN001
+def test_garbled_query_reply_is_retried(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("garble", match="0in"), seed=3)) as r:
         assert r.identity().serial == "11400517"
         assert sent(r).count(b"0in") == 2
 
 
-def test_garbled_move_reply_is_recovered_without_moving_again(world, plan_name):  # noqa: ANN001
+def test_garbled_move_reply_is_recovered_without_moving_again(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("garble", match="0ma"), seed=5)) as r:
         assert r.move_to(45) == pytest.approx(45, abs=0.01)
         assert sent(r).count(b"0ma00004600") == 1
 
 
-def test_truncated_reply_is_retried(world, plan_name):  # noqa: ANN001
+def test_truncated_reply_is_retried(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("truncate", match="0gp", count=2), seed=1)) as r:
         r.move_to(10)
         assert r.position() == pytest.approx(10, abs=0.01)
         assert sent(r).count(b"0gp") == 3
 
 
-def test_busy_query_is_retried(world, plan_name):  # noqa: ANN001
+def test_busy_query_is_retried(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("busy", match="0gv"))) as r:
         assert r.velocity() == 100
         assert sent(r).count(b"0gv") == 2
 
 
-def test_busy_move_is_not_resent_and_raises_busy(world, plan_name):  # noqa: ANN001
+def test_busy_move_is_not_resent_and_raises_busy(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("busy", match="0ma"))) as r:
         with pytest.raises(elliptec.ElliptecBusy, match="not re-sent") as info:
             r.move_to(45)
@@ -110,7 +110,7 @@ def test_busy_move_is_not_resent_and_raises_busy(world, plan_name):  # noqa: ANN
         assert r.move_to(45) == pytest.approx(45, abs=0.01)  # the caller may retry
 
 
-def test_stall_raises_mechanical_timeout_and_reports_where_the_mount_stopped(world, plan_name):  # noqa: ANN001
+def test_stall_raises_mechanical_timeout_and_reports_where_the_mount_stopped(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("stall", match="0ma"))) as r:
         with pytest.raises(elliptec.ElliptecMechanicalTimeout) as info:
             r.move_to(90)
@@ -119,7 +119,7 @@ def test_stall_raises_mechanical_timeout_and_reports_where_the_mount_stopped(wor
         assert r.status() == 0  # the driver already cleared the stored code
 
 
-def test_disconnect_mid_command_raises_disconnected_every_time(world, plan_name):  # noqa: ANN001
+def test_disconnect_mid_command_raises_disconnected_every_time(world, plan_name):
     with open_rot(world, plan_name(faults.FaultRule("disconnect", match="0ma"))) as r:
         with pytest.raises(DeviceDisconnected) as info:
             r.move_to(30)
@@ -128,7 +128,7 @@ def test_disconnect_mid_command_raises_disconnected_every_time(world, plan_name)
             r.position()
 
 
-def test_reappear_on_another_port_is_found_by_serial(world, plan_name):  # noqa: ANN001
+def test_reappear_on_another_port_is_found_by_serial(world, plan_name):
     plan = plan_name(faults.FaultRule("reappear", match="0ma", target="usb7"))
     r = open_rot(world, plan, serial="11400777")
     with r:
@@ -145,7 +145,7 @@ def test_reappear_on_another_port_is_found_by_serial(world, plan_name):  # noqa:
         elliptec.find_port("11400778", candidates, addresses=[0], timeout_s=0.05)
 
 
-def test_faults_are_reachable_from_the_open_port_and_replay_identically(world, plan_name):  # noqa: ANN001
+def test_faults_are_reachable_from_the_open_port_and_replay_identically(world, plan_name):
     name = plan_name(faults.FaultRule("garble", match="0gp", count=-1, probability=0.5), seed=42)
     runs = []
     for _ in range(2):

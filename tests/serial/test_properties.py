@@ -29,7 +29,7 @@ frames = st.one_of(st.binary(max_size=60),
 
 @FAST
 @given(frames)
-def test_elliptec_frame_parser_raises_only_reply_errors(raw):  # noqa: ANN001
+def test_elliptec_frame_parser_raises_only_reply_errors(raw):
     try:
         f = elliptec.parse_frame(raw)
     except ReplyError:
@@ -41,7 +41,7 @@ def test_elliptec_frame_parser_raises_only_reply_errors(raw):  # noqa: ANN001
 
 @FAST
 @given(st.one_of(hexchars, st.text(max_size=40)))
-def test_elliptec_info_parser_raises_only_reply_errors(data):  # noqa: ANN001
+def test_elliptec_info_parser_raises_only_reply_errors(data):
     try:
         info = elliptec.parse_info(data)
     except ReplyError:
@@ -51,7 +51,7 @@ def test_elliptec_info_parser_raises_only_reply_errors(data):  # noqa: ANN001
 
 @FAST
 @given(st.binary(max_size=80))
-def test_elliptec_driver_fed_arbitrary_reply_bytes_raises_only_labrig_errors(reply):  # noqa: ANN001
+def test_elliptec_driver_fed_arbitrary_reply_bytes_raises_only_labrig_errors(reply):
     ser = wire.ScriptedSerial([(b"0in", b"0IN0E1140051720231701016800023000\r\n"), (b"0gp", reply)],
                               strict=False)
     t = SerialTransport.from_serial(ser, url="script://", device="dut", timeout_s=0.01)
@@ -69,7 +69,7 @@ def test_elliptec_driver_fed_arbitrary_reply_bytes_raises_only_labrig_errors(rep
 
 @FAST
 @given(st.binary(max_size=60))
-def test_obis_line_parsers_raise_only_reply_errors(raw):  # noqa: ANN001
+def test_obis_line_parsers_raise_only_reply_errors(raw):
     try:
         line = obis.decode_line(raw)
     except ReplyError:
@@ -86,21 +86,21 @@ def test_obis_line_parsers_raise_only_reply_errors(raw):  # noqa: ANN001
 
 @FAST
 @given(st.integers(min_value=-(2**31), max_value=2**31 - 1))
-def test_s32_hex_round_trip(v):  # noqa: ANN001
+def test_s32_hex_round_trip(v):
     h = elliptec.encode_s32(v)
     assert len(h) == 8 and elliptec.decode_s32(h) == v
 
 
 @FAST
 @given(st.integers(min_value=-(2**31) + 1, max_value=2**31 - 1), st.sampled_from([143360, 262144, 65536, 1000]))
-def test_pulses_to_degrees_and_back_is_exact(p, per_turn):  # noqa: ANN001
+def test_pulses_to_degrees_and_back_is_exact(p, per_turn):
     ppd = per_turn / 360
     assert elliptec.deg_to_pulses(elliptec.pulses_to_deg(p, ppd), ppd) == p
 
 
 @FAST
 @given(st.floats(min_value=-1e4, max_value=1e4, allow_nan=False), st.sampled_from([143360, 262144]))
-def test_degrees_to_pulses_is_within_half_a_pulse(deg, per_turn):  # noqa: ANN001
+def test_degrees_to_pulses_is_within_half_a_pulse(deg, per_turn):
     ppd = per_turn / 360
     back = elliptec.pulses_to_deg(elliptec.deg_to_pulses(deg, ppd), ppd)
     assert abs(back - deg) <= 0.5 / ppd + 1e-9 * max(1.0, abs(deg))
@@ -115,7 +115,7 @@ def test_rounding_is_half_to_even():
 
 @FAST
 @given(st.binary(max_size=200))
-def test_elliptec_simulator_survives_any_bytes(data):  # noqa: ANN001
+def test_elliptec_simulator_survives_any_bytes(data):
     model = ElliptecBusModel([ElliptecUnit("0", "ELL14", "11400517", 143360, "analyzer")],
                              clock=SimClock(instant=True))
     host = SerialHost(model)
@@ -126,7 +126,7 @@ def test_elliptec_simulator_survives_any_bytes(data):  # noqa: ANN001
 
 @FAST
 @given(st.binary(max_size=200))
-def test_obis_simulator_survives_any_bytes(data):  # noqa: ANN001
+def test_obis_simulator_survives_any_bytes(data):
     host = SerialHost(ObisModel(clock=SimClock(instant=True), world=None))
     host.write(data + b"\r\n")
     out = host.read(10_000, 0)
@@ -135,7 +135,7 @@ def test_obis_simulator_survives_any_bytes(data):  # noqa: ANN001
 
 @FAST
 @given(st.integers(0, 5), st.integers(-1, 5), st.integers(0, 12))
-def test_fault_rule_fires_after_skipping_and_count_times(after, count, n):  # noqa: ANN001
+def test_fault_rule_fires_after_skipping_and_count_times(after, count, n):
     plan = faults.FaultPlan([faults.FaultRule("garble", match="0gp", after=after, count=count)])
     fired = [plan.check("garble", "0gp") is not None for _ in range(n)]
     expect = max(n - after, 0) if count == -1 else min(max(n - after, 0), count)

@@ -56,7 +56,7 @@ class ScriptedSerial(SerialBase):
     def _reconfigure_port(self) -> None:
         pass
 
-    def write(self, data) -> int:  # noqa: ANN001
+    def write(self, data) -> int:
         if not self.is_open:
             raise PortNotOpenError()
         data = bytes(data)

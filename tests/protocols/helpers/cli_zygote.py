@@ -30,21 +30,21 @@ def _warm() -> None:
     import scipy.ndimage  # noqa: F401
     import usb.core  # noqa: F401
 
-    import labrig._store_hdf5  # noqa: F401
-    import labrig.analysis.polarization  # noqa: F401
+    import labrig._store_hdf5
+    import labrig.analysis.polarization
     import labrig.cli
-    import labrig.commands.run  # noqa: F401
-    import labrig.drivers.cld101x  # noqa: F401
-    import labrig.drivers.elliptec  # noqa: F401
-    import labrig.drivers.laser_guard  # noqa: F401
-    import labrig.drivers.obis  # noqa: F401
-    import labrig.protocols  # noqa: F401
-    import labrig.rig  # noqa: F401
-    import labrig.session  # noqa: F401
-    import labrig.sim.camera  # noqa: F401
-    import labrig.sim.cld101x  # noqa: F401
-    import labrig.sim.render  # noqa: F401
-    import labrig.sim.setup  # noqa: F401
+    import labrig.commands.run
+    import labrig.drivers.cld101x
+    import labrig.drivers.elliptec
+    import labrig.drivers.laser_guard
+    import labrig.drivers.obis
+    import labrig.protocols
+    import labrig.rig
+    import labrig.session
+    import labrig.sim.camera
+    import labrig.sim.cld101x
+    import labrig.sim.render
+    import labrig.sim.setup
 
     labrig.cli.build_parser()
 
@@ -63,7 +63,7 @@ def _child(argv: list[str], out: str, report: str) -> int:
 
     original = Session.add_capture
 
-    def add_capture(self, kind, frames, per_frame, **kw):  # noqa: ANN001, ANN003, ANN202
+    def add_capture(self, kind, frames, per_frame, **kw):
         name = original(self, kind, frames, per_frame, **kw)
         os.write(rep, f"CAP {name} {self.capture(name).checksum} {kw.get('step')}\n".encode())
         return name

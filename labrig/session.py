@@ -37,7 +37,7 @@ so that ``add_capture`` keeps up with the disk) and compressed losslessly (gzip 
 threads, deflate by ISA-L) when ``close()`` consolidates. Every frame's XXH3-128 digest is computed in
 parallel with the write, and the capture's ``checksum`` is the XXH3-128 of those digests
 (:func:`frames_checksum`), so that ``verify`` names the damaged frame. Why XXH3-128 and not SHA-256 (what
-DESIGN.md started from): the checksums sit in the file they guard, so they detect damage (bit rot, a torn
+the first design started from): the checksums sit in the file they guard, so they detect damage (bit rot, a torn
 copy, a bad disk), never tampering, which would rewrite them too; for damage a 128-bit non-cryptographic
 hash is as sure (a 2^-128 chance of missing it) and it runs at 24 GB/s on one core here against SHA-256's
 1.1 GB/s (BLAKE3: 6 GB/s), so hashing no longer costs more than writing the frames and ``add_capture``

@@ -1,4 +1,4 @@
-"""Pigment separation on synthetic skin with known basis and maps (density model of physics.md)."""
+"""Pigment separation on synthetic skin with known basis and maps (density model of docs/physics.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Guardrails of the package layout (STYLE.md): one distribution, subpackages from top-level folders."""
+"""Guardrails of the package layout (docs/design.md, "Layout"): one distribution, subpackages from top-level folders."""
 
 from __future__ import annotations
 

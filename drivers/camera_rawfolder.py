@@ -6,6 +6,18 @@ no gamma, no auto brightness (docs/devices.md §3.3). ``linear_rgb`` gives the d
 image LibRaw would make with every automatic adjustment off, for users who want one.
 
 Files already in the folder when the camera opens are never mistaken for new captures.
+
+White (saturation) level. A RAW container's maximum is not where the sensor stops being linear: a Sony ARW
+declares 15360 inside a 14-bit container (16383), so counts between the two are clipped, not measured.
+LibRaw reads such a declaration into ``color.linear_max[4]`` (per CFA colour, black not subtracted; 0 where
+the file declares none: Sony tag 0x787f, Canon SpecularWhiteLevel, the DNG LinearResponseLimit tag, ...),
+exposed by rawpy as ``camera_white_level_per_channel`` (None unless all four are > 0); rawpy's
+``white_level`` is LibRaw's ``color.maximum``, the format maximum. :func:`white_levels` takes, per colour,
+the declared level where there is one and the format maximum otherwise (never above the format maximum).
+``Frame.white_level`` is one number, so the frame carries the *lowest* level of the colours in the CFA
+pattern: a pixel at or above it may be clipped, which over-masks a few counts of the other colours rather
+than letting clipped pixels through as valid. The per-colour levels travel in ``Frame.meta``
+(``white_level_per_channel``, ``white_level_tile`` for :func:`labrig.analysis.raw.linearize`).
 """
 
 from __future__ import annotations
@@ -14,7 +26,7 @@ import fnmatch
 import os
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -24,11 +36,52 @@ from labrig.drivers._base import Camera, DeviceIdentity, Frame
 from labrig.errors import ConfigError, DeviceError, DeviceTimeout, ReplyError
 
 
+def white_levels(format_max: float, declared: Sequence[float] | None, black: Sequence[float],
+                 channels: Iterable[int] | None = None) -> tuple[float, list[float], str]:
+    """Saturation level of a RAW file: the conservative single level, the per-colour levels, their source.
+
+    Parameters
+    ----------
+    format_max : the format maximum (rawpy ``white_level``, LibRaw ``color.maximum``).
+    declared : per-colour linear maxima the file declares (rawpy ``camera_white_level_per_channel``,
+        LibRaw ``color.linear_max``), indexed like ``black_level_per_channel``; None, or 0 for a colour,
+        where the file declares none. A declared level at or below that colour's black level is ignored.
+    black : per-colour black levels (rawpy ``black_level_per_channel``).
+    channels : colour indices present in the CFA pattern (default: all).
+
+    Returns
+    -------
+    white : the lowest level of the present colours (a pixel at or above it may be clipped).
+    per_channel : one level per colour index, ``min(declared, format_max)`` or ``format_max``.
+    source : "linear_max" where a declaration lowered a present colour's level below the format
+        maximum, else "format".
+    """
+    fmt = float(format_max)
+    per = [fmt] * max(4, len(black))
+    lowered: set[int] = set()
+    if declared is not None:
+        for c, v in enumerate(declared):
+            if c >= len(per):
+                break
+            v = float(v)
+            if np.isfinite(v) and v > 0 and (c >= len(black) or v > float(black[c])):
+                per[c] = min(v, fmt)
+                if v < fmt:
+                    lowered.add(c)
+    used = sorted(set(int(c) for c in channels)) if channels is not None else list(range(len(per)))
+    used = [c for c in used if 0 <= c < len(per)] or list(range(len(per)))
+    white = min(per[c] for c in used)
+    return white, per, ("linear_max" if lowered & set(used) else "format")
+
+
 def decode_raw(source: str | Path | Any) -> dict[str, Any]:
     """Decode a RAW file (path or binary file object) to the raw mosaic and its levels.
 
     Returns a dict with ``mosaic`` (uint16, visible area), ``bayer`` (e.g. "RGGB") or None,
-    ``black_level`` (per CFA colour, already including the common black), ``white_level``, ``bit_depth``.
+    ``black_level`` (per CFA colour, already including the common black), ``white_level`` (the lowest
+    per-colour saturation level, see :func:`white_levels`), ``white_level_per_channel`` (per CFA colour, indexed
+    like ``black_level``), ``white_level_tile`` (2x2 raster-order levels for a Bayer mosaic, else None),
+    ``white_level_source`` ("linear_max" or "format"), ``format_max`` and ``bit_depth`` (of the format maximum).
     """
     import rawpy
 
@@ -45,10 +98,15 @@ def decode_raw(source: str | Path | Any) -> dict[str, Any]:
         if pattern is not None and pattern.shape == (2, 2):
             bayer = "".join(desc[int(i)] for i in pattern.ravel())  # color_desc "RGBG": index 3 is green 2
         black = [float(b) for b in raw.black_level_per_channel]
-        white = float(raw.white_level)
-    bits = int(np.ceil(np.log2(white + 1)))
+        fmt = float(raw.white_level)
+        declared = raw.camera_white_level_per_channel
+    channels = [int(i) for i in np.asarray(pattern).ravel()] if pattern is not None else range(min(4, len(desc)))
+    white, per, src = white_levels(fmt, declared, black, channels)
+    tile = np.asarray(per)[np.asarray(pattern)].tolist() if bayer is not None else None
+    bits = int(np.ceil(np.log2(fmt + 1)))
     return {"mosaic": mosaic.astype(np.uint16, copy=False), "bayer": bayer, "black_level": black,
-            "white_level": white, "bit_depth": bits}
+            "white_level": white, "white_level_per_channel": per, "white_level_tile": tile,
+            "white_level_source": src, "format_max": fmt, "bit_depth": bits}
 
 
 def linear_rgb(path: str | Path, *, half_size: bool = True) -> np.ndarray:
@@ -153,11 +211,15 @@ class RawFolderCamera(Camera):
         self._fire()
         path = self.wait_for_file()
         d = decode_raw(path)
-        self._last = {"file": path.name, "bit_depth": d["bit_depth"]}
+        self._last = {"file": path.name, "bit_depth": d["bit_depth"], "white_level": d["white_level"],
+                      "white_level_source": d["white_level_source"]}
         black = float(np.mean(d["black_level"]))
+        meta = {"file": path.name, "black_level_per_channel": d["black_level"],
+                "white_level_per_channel": d["white_level_per_channel"], "white_level_tile": d["white_level_tile"],
+                "white_level_source": d["white_level_source"], "format_max": d["format_max"]}
         return Frame(data=d["mosaic"], exposure_s=self._exposure, gain=self._gain, black_level=black,
                      white_level=d["white_level"], bit_depth=d["bit_depth"], bayer=d["bayer"],
-                     timestamp=time.time(), meta={"file": path.name, "black_level_per_channel": d["black_level"]})
+                     timestamp=time.time(), meta=meta)
 
     def identity(self) -> DeviceIdentity:
         return DeviceIdentity(driver="rawfolder", model=self._model, serial=self._serial, firmware="", port=self.port)

@@ -113,3 +113,17 @@ def test_linearize_rgb_frame_with_per_channel_black():
     r = np.full((2, 2, 3), 100, dtype=np.uint16)
     lin, ok = raw.linearize(r, [10, 20, 30], 4095)
     assert lin[0, 0].tolist() == [90.0, 80.0, 70.0] and ok.all()
+
+
+def test_declared_linear_maximum_masks_counts_below_the_container_maximum():
+    # A Sony ARW declares 15360 inside a 14-bit container: 15360..16383 are clipped, not measured.
+    r = np.array([[15359, 15360, 16000, 16383]], dtype=np.uint16)
+    _, ok = raw.linearize(r, 512, 15360)
+    assert ok.tolist() == [[True, False, False, False]]
+    # per colour (a 2x2 Bayer-tile white level, as camera_rawfolder puts in Frame.meta["white_level_tile"])
+    tile = np.array([[15400, 15800], [15800, 15200]])
+    mosaic = np.full((4, 4), 15500, dtype=np.uint16)
+    _, ok = raw.linearize(mosaic, 512, tile)
+    assert ok[:2, :2].tolist() == [[False, True], [True, False]]
+    _, ok_min = raw.linearize(mosaic, 512, tile.min())  # the single conservative level masks every colour
+    assert not ok_min.any()

@@ -1,3 +1,3 @@
-from labrig.cli import main
+from labrig.ui.cli import main
 
 raise SystemExit(main())

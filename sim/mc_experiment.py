@@ -8,12 +8,12 @@ beam, so the shift-invariant kernel model is tested against transport it does no
 how far the assumption holds; the plain-blur straw man is the best Gaussian blur (as in
 :mod:`labrig.analysis.validation`).
 
-``labrig sim phantoms -o DIR`` runs it alone; ``labrig demo`` puts it in its report.
+``labrig sim phantoms -o DIR`` runs it alone and ``labrig demo`` puts it in its report (both through
+:mod:`labrig.ui.phantoms_report`).
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -76,61 +76,3 @@ def run_experiment(*, pixel_mm: float = 0.1, shape: tuple[int, int] = (8, 64), p
         nr_blur[c.target] = float(np.sqrt(np.mean((c.blurred[:, m:-m, 0] - t_n) ** 2)) / floor)
     return ExperimentResult(tuple(names), images, comps, nr_method, nr_blur, pixel_mm, photons,
                             time.perf_counter() - t0)
-
-
-def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000) -> ExperimentResult:
-    """Run the experiment and add its table and figures to a :class:`labrig.report.Report`."""
-    res = run_experiment(seed=seed, photons=photons, psf_photons=photons)
-    rep.heading("5. Numerical phantoms by Monte Carlo (the paper's Figs. 6-7, against exact transport)")
-    rep.text(f"Five semi-infinite media (μs' = {', '.join(f'{m:g}' for m in MUSP)} /mm; μa = {MUA} /mm, g = {G}, "
-             f"n = {N}) with the same V-shaped cuts, lit from 45 degrees and imaged from 0 degrees, all by Monte "
-             f"Carlo ({res.photons} photons per image and per PSF). Each phantom is synthesized from the most "
-             "scattering one with the Monte Carlo PSFs and compared with its own Monte Carlo image.")
-    rep.text("Reading the numbers: the method predicts each image from the source image and two PSFs only, while "
-             "the plain blur's width is fitted to the target itself (an oracle). A ratio near 1 to the Monte Carlo "
-             "noise means the difference cannot be told from the simulation's noise; at 2 million photons per "
-             "image (`labrig sim phantoms --photons 2000000`, about 12 minutes here) the method's ratios were "
-             "2.6-4.0 and the best blur's 2.6-2.9: the shift-invariant kernel built from the normal-incidence PSF "
-             "holds only roughly for cut surfaces under 45-degree light.")
-    rep.table(["target", "error: method", "error: best plain blur", "error: unprocessed source",
-               "method / MC noise", "plain blur / MC noise"],
-              [[c.target, c.error_method, c.error_blur, c.error_source, res.noise_ratio_method[c.target],
-                res.noise_ratio_blur[c.target]] for c in res.comparisons],
-              caption="Errors as in section 3 (RMS difference over the target's RMS contrast), and the RMS "
-                      "difference over the target's Monte Carlo standard error (1 = within the simulation's "
-                      "noise). Where the cut contrast of a very translucent phantom is below the noise, the "
-                      "contrast-normalized error is near 1 for any image: read the noise ratio there.")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(res.comparisons), 1, figsize=(9, 2.2 * len(res.comparisons)), squeeze=False)
-    for ax, c in zip(axes[:, 0], res.comparisons, strict=True):
-        ax.plot(c.profile_x_mm, c.profile_target, "k-", lw=1.5, label=f"{c.target} (Monte Carlo)")
-        ax.plot(c.profile_x_mm, c.profile_method, "C0-", lw=1, label="synthesized from μs'=2.5")
-        ax.plot(c.profile_x_mm, c.profile_blur, "C3--", lw=1, label="best plain blur")
-        ax.legend(fontsize=7, loc="lower right")
-        ax.set_ylabel("radiance (norm.)")
-    axes[-1, 0].set_xlabel("x across the cuts (mm)")
-    rep.figure(fig, "Profiles across the cuts: Monte Carlo images and their synthesis.", "mc_profiles")
-    return res
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("-o", "--output", default="mc-phantoms", help="report folder [mc-phantoms]")
-    parser.add_argument("--photons", type=int, default=200_000, help="photons per image and per PSF [200000]")
-    parser.add_argument("--seed", type=int, default=0)
-
-
-def run(args: argparse.Namespace) -> int:
-    from labrig.report import Report
-
-    rep = Report(args.output, "labrig: numerical phantoms by Monte Carlo")
-    res = report_section(rep, seed=args.seed, photons=args.photons)
-    path = rep.write()
-    for c in res.comparisons:
-        print(f"{c.target:<12} error method {c.error_method:.3f}  best plain blur {c.error_blur:.3f}  "
-              f"(/MC noise: {res.noise_ratio_method[c.target]:.2f} vs {res.noise_ratio_blur[c.target]:.2f})")
-    print(f"report: {path}  ({res.seconds:.0f} s)")
-    return 0

@@ -1,6 +1,6 @@
 """The ``labrig`` command line.
 
-Each subcommand lives in its own module in :mod:`labrig.commands`, which defines
+Each subcommand lives in its own module in :mod:`labrig.ui.commands`, which defines
 ``register(subparsers) -> None``; the module adds its parser and sets ``func`` (a callable taking the
 parsed namespace and returning an exit code). Subcommands import their heavy dependencies inside
 ``func`` so that ``labrig --help`` stays fast.
@@ -26,12 +26,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"labrig {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    import labrig.commands as commands
+    import labrig.ui.commands as commands
 
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         if info.name.startswith("_"):
             continue
-        module = importlib.import_module(f"labrig.commands.{info.name}")
+        module = importlib.import_module(f"labrig.ui.commands.{info.name}")
         module.register(sub)
     return parser
 

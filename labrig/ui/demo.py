@@ -87,9 +87,9 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
     from labrig.analysis.validation import compare_phantoms
     from labrig.pipeline import pair_images
     from labrig.protocols import load_protocol, run_protocol
-    from labrig.report import Report
     from labrig.rig import load_rig
     from labrig.session import open_session
+    from labrig.ui.report import Report
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -122,9 +122,9 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
     cal = session.calibration("polarizer") or {}
     world_truth = None
     if session.sim_config:
-        from importlib import import_module
+        from labrig.sim.config import WorldConfig
 
-        world_truth = import_module("labrig.sim.config").WorldConfig.from_toml(session.sim_config)
+        world_truth = WorldConfig.from_toml(session.sim_config)
     if cal:
         row = [["parallel (deg)", f"{cal['parallel_deg']:.2f} ± {cal['parallel_sigma_deg']:.2f}"],
                ["crossed (deg)", f"{cal['crossed_deg']:.2f} ± {cal['crossed_sigma_deg']:.2f}"]]
@@ -134,7 +134,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
 
     # 2. fits ---------------------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    from labrig.commands.fit_psf import fit_session
+    from labrig.ui.commands.fit_psf import fit_session
 
     session.close()
     # The lab knows its samples' refractive index (silicone phantoms and skin: about 1.4); the white
@@ -179,7 +179,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         from labrig.analysis.psf_fit import fit_psf
         from labrig.analysis.psf_models import get_model
         from labrig.analysis.psf_profile import RadialProfile
-        from labrig.figures_psf import corner_figure, profile_figure
+        from labrig.ui.figures_psf import corner_figure, profile_figure
 
         found = session.analysis(f"psf/{example['capture']}/{example['channel']}/dipole")
         assert found is not None  # fit_rows only lists fits that are in the archive
@@ -263,7 +263,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         choice = choose_basis(sep_ica)
         use_ica = choice.source == "ica"
         sep = separate(d, mask=valid, basis=(choice.melanin, choice.hemoglobin))
-        from labrig.figures_components import components_figure
+        from labrig.ui.figures_components import components_figure
 
         rep.figure(components_figure(sep_ica, image_rgb=pi_c.diffuse), "ICA pigment separation of the face: "
                    "melanin, hemoglobin and shading maps.", "components")
@@ -317,9 +317,9 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
     if mc:
         t0 = time.perf_counter()
         try:
-            from importlib import import_module
+            from labrig.ui.phantoms_report import report_section
 
-            import_module("labrig.sim.mc_experiment").report_section(rep, seed=seed or 0)
+            report_section(rep, seed=seed or 0)
         except ImportError as err:
             rep.text(f"Monte Carlo numerical phantoms not run: {err}")
         timings["monte_carlo"] = time.perf_counter() - t0

@@ -9,7 +9,7 @@ import pytest
 
 from labrig.analysis import separation as sep
 from labrig.errors import InputError
-from labrig.figures_components import components_figure
+from labrig.ui.figures_components import components_figure
 
 
 def test_components_figure_renders_in_memory():

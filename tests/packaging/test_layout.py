@@ -39,16 +39,60 @@ def test_analysis_imports_nothing_of_the_rig(folder: str) -> None:
     assert not bad, "analysis must stay arrays in, arrays out:\n" + "\n".join(bad)
 
 
+def _named_modules(path: Path) -> list[tuple[str, int]]:
+    """Dotted module names written as strings (``import_module("labrig.sim.x")``, ``"labrig.sim.x:attr"``):
+    imports the static scan does not see."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    return [(node.value.split(":")[0], node.lineno) for node in ast.walk(tree)
+            if isinstance(node, ast.Constant) and isinstance(node.value, str)
+            and node.value.startswith("labrig.") and " " not in node.value]
+
+
+def _below_the_roof(folder: str) -> list[Path]:
+    roof = ROOT / "labrig" / "ui"
+    return [p for p in _files(folder) if roof not in p.parents]
+
+
+#: The only places below the roof that name the simulator, and why: the rig's registry of drivers loads a
+#: simulated camera and the simulated world by name, for rigs with a [simulation] table (the transports
+#: sim:// and the fake pyusb backend come from there); resuming a simulated session rebuilds its world.
+SIM_BY_NAME = {("labrig/rig.py", "labrig.sim.camera"), ("labrig/rig.py", "labrig.sim.setup"),
+               ("protocols/_run.py", "labrig.sim.config")}
+
+
 @pytest.mark.parametrize("folder", ["drivers", "protocols", "labrig", "analysis"])
 def test_runtime_code_never_imports_the_simulator(folder: str) -> None:
-    bad = [f"{p.relative_to(ROOT)}:{ln}: {m}" for p in _files(folder) for m, ln in _imports(p)
+    bad = [f"{p.relative_to(ROOT)}:{ln}: {m}" for p in _below_the_roof(folder) for m, ln in _imports(p)
            if m.startswith("labrig.sim")]
     assert not bad, "reach simulated devices through transports, never by import:\n" + "\n".join(bad)
+    named = [f"{p.relative_to(ROOT)}:{ln}: {m}" for p in _below_the_roof(folder) for m, ln in _named_modules(p)
+             if m.startswith("labrig.sim") and (str(p.relative_to(ROOT)), m) not in SIM_BY_NAME]
+    assert not named, "a module named by string is an import too; add it to SIM_BY_NAME with its reason:\n" + \
+        "\n".join(named)
+
+
+#: Aliases kept for the paths people use (labrig.cli, labrig.demo, python -m labrig).
+ROOF_ALIASES = {"labrig/cli.py", "labrig/demo.py", "labrig/__main__.py"}
+
+
+@pytest.mark.parametrize("folder", ["drivers", "protocols", "labrig", "analysis", "sim"])
+def test_nothing_below_the_roof_imports_it(folder: str) -> None:
+    """Directions: core < archive, drivers, analysis < pipeline, protocols, sim < roof (labrig.ui)."""
+    bad = [f"{p.relative_to(ROOT)}:{ln}: {m}" for p in _below_the_roof(folder)
+           if str(p.relative_to(ROOT)) not in ROOF_ALIASES
+           for m, ln in _imports(p) + _named_modules(p) if m.startswith("labrig.ui")]
+    assert not bad, "the roof (labrig.ui) imports the rest, never the other way:\n" + "\n".join(bad)
+
+
+def test_analysis_imports_no_archive_or_roof() -> None:
+    bad = [f"{p.relative_to(ROOT)}:{ln}: {m}" for p in _files("analysis") for m, ln in _imports(p)
+           if m.startswith(("labrig.pipeline", "labrig.ui", "labrig.protocols", "labrig._store"))]
+    assert not bad, "\n".join(bad)
 
 
 def test_drivers_never_import_protocols_or_cli() -> None:
     bad = [f"{p.relative_to(ROOT)}:{ln}: {m}" for p in _files("drivers") for m, ln in _imports(p)
-           if m.startswith(("labrig.protocols", "labrig.cli", "labrig.commands", "labrig.session"))]
+           if m.startswith(("labrig.protocols", "labrig.ui.cli", "labrig.ui.commands", "labrig.session"))]
     assert not bad, "\n".join(bad)
 
 
@@ -60,7 +104,7 @@ def test_no_bare_top_level_imports() -> None:
 
 
 def test_import_labrig_stays_light() -> None:
-    code = ("import sys, labrig, labrig.errors, labrig.rig, labrig.cli; "
+    code = ("import sys, labrig, labrig.errors, labrig.rig, labrig.cli, labrig.ui.cli; "
             "heavy = [m for m in ('cv2', 'rawpy', 'usb', 'serial', 'h5py', 'numba', 'matplotlib') if m in sys.modules]; "
             "print(','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from labrig import imageio
-from labrig.cli import main
+from labrig.ui.cli import main
 
 
 @pytest.mark.parametrize(("code", "words"), [(errno.ENOSPC, "the disk is full"),

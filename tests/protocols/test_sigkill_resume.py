@@ -15,7 +15,7 @@ Kills that land before the session file exists (argument parsing, opening the ri
 resume of such a path must fail cleanly (exit 1, a ``labrig resume: error:`` line, no traceback). Kills that
 come after the process already ended are counted apart too. At least 50 kills must land during a run.
 
-The runs are forked from a warm zygote (helpers/cli_zygote.py) that calls ``labrig.cli.main`` with the
+The runs are forked from a warm zygote (helpers/cli_zygote.py) that calls ``labrig.ui.cli.main`` with the
 command line above, so that a kill costs a fork, not an interpreter start; two zygotes run chains side by
 side. One reference run and one resume also go through a real ``python -m labrig`` subprocess.
 """

@@ -95,7 +95,7 @@ def test_subject_table_keys_are_checked() -> None:
                                               ("nan", "must be a finite number"),
                                               ("inf", "must be a finite number")])
 def test_dry_run_checks_laser_power_against_the_rig(tmp_path, capsys, power: str, words: str) -> None:
-    from labrig.cli import main
+    from labrig.ui.cli import main
 
     proto = tmp_path / "p.toml"
     proto.write_text(BASE.replace("power_mw = 1.0", f"power_mw = {power}"), encoding="utf-8")

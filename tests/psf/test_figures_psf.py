@@ -11,7 +11,7 @@ from labrig.analysis.psf_fit import fit_psf, predict
 from labrig.analysis.psf_models import get_model
 from labrig.analysis.psf_profile import RadialProfile
 from labrig.errors import InputError
-from labrig.figures_psf import corner_figure, profile_figure
+from labrig.ui.figures_psf import corner_figure, profile_figure
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import pytest
 from labrig.analysis.bayer import channel_map
 from labrig.analysis.psf_models import get_model
 from labrig.analysis.psf_profile import RadialProfile
-from labrig.cli import main
+from labrig.ui.cli import main
 
 DIPOLE = get_model("dipole", n=1.4)
 TRUTH = (0.05, 1.5)

@@ -8,8 +8,8 @@ import tomllib
 
 import pytest
 
-from labrig.cli import main
 from labrig.session import open_session
+from labrig.ui.cli import main
 
 
 @pytest.mark.slow

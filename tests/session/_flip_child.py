@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from labrig.cli import main
 from labrig.errors import ArchiveError
 from labrig.session import open_session
+from labrig.ui.cli import main
 
 
 def reader_view(path) -> str:

@@ -6,9 +6,9 @@ import h5py
 import numpy as np
 import pytest
 
-from labrig.cli import main
 from labrig.errors import ArchiveError
 from labrig.session import COMPRESSIONS, MemorySession, create_session, open_session
+from labrig.ui.cli import main
 
 
 @pytest.fixture

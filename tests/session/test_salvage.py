@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labrig.cli import main
 from labrig.errors import ArchiveError
 from labrig.session import create_session, open_session, salvage_session
+from labrig.ui.cli import main
 
 HDR = dict(protocol="p", protocol_text="p", operator="op", rig_toml="[rig]", steps=["a", "b", "c"])
 

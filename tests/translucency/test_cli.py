@@ -9,7 +9,7 @@ import pytest
 
 from labrig import imageio
 from labrig.analysis import translucency as T
-from labrig.cli import main
+from labrig.ui.cli import main
 
 P = 0.05
 
@@ -110,7 +110,7 @@ def _session_with_pair(path, diffuse, specular, white_rgb, eps):
 
 
 def test_session_pair_input_is_split_and_normalized(tmp_path, scenes, capsys):
-    from labrig.commands.translucency import _load_session
+    from labrig.ui.commands.translucency import _load_session
 
     src = T.parse_psf_spec(scenes.SKIN1)
     dif = scenes.render(scenes.latent_maps((48, 64), np.random.default_rng(21)), src, P)
@@ -132,8 +132,8 @@ def test_session_pair_input_is_split_and_normalized(tmp_path, scenes, capsys):
 
 
 def test_psf_fit_read_from_session(tmp_path, scenes, capsys):
-    from labrig.commands.translucency import _spec_from_session
     from labrig.session import create_session
+    from labrig.ui.commands.translucency import _spec_from_session
 
     path = tmp_path / "fits.h5"
     s = create_session(path, protocol="t", protocol_text="", operator="t", rig_toml="", steps=["psf"])

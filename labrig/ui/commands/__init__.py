@@ -1,1 +1,1 @@
-"""Subcommands of the ``labrig`` CLI, one module each (see :mod:`labrig.cli`)."""
+"""Subcommands of the ``labrig`` CLI, one module each (see :mod:`labrig.ui.cli`)."""

@@ -21,8 +21,8 @@ def run(args: argparse.Namespace) -> int:
     import shutil
     from pathlib import Path
 
-    from labrig.demo import run_demo
     from labrig.errors import ConfigError
+    from labrig.ui.demo import run_demo
 
     out = Path(args.output)
     if args.replace and (out / "session.h5").exists():

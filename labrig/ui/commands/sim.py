@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     serve = simsub.add_parser("serve", help="serve a simulated serial device on a pty (prints its path first)")
     mc = simsub.add_parser("mc", help="Monte Carlo photon transport in a slab or semi-infinite medium")
     ph = simsub.add_parser("phantoms", help="the paper's numerical-phantom experiment by Monte Carlo, with a report")
-    for parser, module in ((serve, "labrig.sim.serve"), (mc, "labrig.sim.mc_cli"), (ph, "labrig.sim.mc_experiment")):
+    for parser, module in ((serve, "labrig.sim.serve"), (mc, "labrig.sim.mc_cli"), (ph, "labrig.ui.phantoms_report")):
         try:
             importlib.import_module(module).add_arguments(parser)
         except ImportError as err:  # a missing optional dependency: say so when the command is used

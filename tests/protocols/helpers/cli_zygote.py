@@ -1,7 +1,7 @@
 """A zygote for the protocol SIGKILL test: warm imports once, then fork one ``labrig`` CLI run per request.
 
 Run as a script. For each JSON line on stdin ``{"argv": [...], "out": PATH, "report": PATH, "delay": S}``
-it forks a child that runs ``labrig.cli.main(argv)`` (exactly what ``python -m labrig ...`` runs) with its
+it forks a child that runs ``labrig.ui.cli.main(argv)`` (exactly what ``python -m labrig ...`` runs) with its
 stdout and stderr sent to ``out``, prints ``pid <pid>``, SIGKILLs the child ``delay`` seconds after the
 fork unless it ended first (``delay`` null: never), reaps it and prints
 ``exit <pid> <signal or 0> <exit code or -1> <seconds from fork to end>``.
@@ -32,8 +32,6 @@ def _warm() -> None:
 
     import labrig._store_hdf5
     import labrig.analysis.polarization
-    import labrig.cli
-    import labrig.commands.run
     import labrig.drivers.cld101x
     import labrig.drivers.elliptec
     import labrig.drivers.laser_guard
@@ -45,8 +43,10 @@ def _warm() -> None:
     import labrig.sim.cld101x
     import labrig.sim.render
     import labrig.sim.setup
+    import labrig.ui.cli
+    import labrig.ui.commands.run
 
-    labrig.cli.build_parser()
+    labrig.ui.cli.build_parser()
 
 
 def _child(argv: list[str], out: str, report: str) -> int:
@@ -58,7 +58,7 @@ def _child(argv: list[str], out: str, report: str) -> int:
     sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
     rep = os.open(report, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
 
-    import labrig.cli
+    import labrig.ui.cli
     from labrig.session import Session
 
     original = Session.add_capture
@@ -69,7 +69,7 @@ def _child(argv: list[str], out: str, report: str) -> int:
         return name
 
     Session.add_capture = add_capture  # type: ignore[method-assign]
-    return labrig.cli.main(argv)
+    return labrig.ui.cli.main(argv)
 
 
 def main() -> None:

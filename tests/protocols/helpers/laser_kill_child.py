@@ -35,7 +35,7 @@ def main(rig: str, protocol: str, session: str, ledger: str, kill_at: int, resum
         return original(self, exposure_s, gain, n)
 
     _context.Context.grab = grab  # type: ignore[method-assign]
-    from labrig.cli import main as cli
+    from labrig.ui.cli import main as cli
 
     argv = ["resume", session] if resume else ["run", protocol, "--rig", rig, "-o", session]
     sys.exit(cli([*argv, "--no-progress"]))

@@ -92,7 +92,7 @@ def test_analysis_imports_no_archive_or_roof() -> None:
 
 def test_drivers_never_import_protocols_or_cli() -> None:
     bad = [f"{p.relative_to(ROOT)}:{ln}: {m}" for p in _files("drivers") for m, ln in _imports(p)
-           if m.startswith(("labrig.protocols", "labrig.ui.cli", "labrig.ui.commands", "labrig.session"))]
+           if m.startswith(("labrig.protocols", "labrig.ui", "labrig.session"))]
     assert not bad, "\n".join(bad)
 
 

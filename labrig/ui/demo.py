@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,38 +45,6 @@ def _show(img: np.ndarray) -> np.ndarray:
     """Linear RGB to a displayable sRGB-ish image (for figures only)."""
     x = np.clip(np.nan_to_num(img / max(np.percentile(img, 99.5), 1e-12)), 0, 1)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def fit_rows(session: Any, *, model: str = "dipole") -> list[dict[str, Any]]:
-    """One row per fitted (PSF capture, channel): sample, line, channel, medians, intervals, diagnostics."""
-    rows = []
-    for cap in session.captures(kind="psf"):
-        for ch in [str(c).upper() for c in (cap.attrs.get("channels") or [])]:
-            found = session.analysis(f"psf/{cap.name}/{ch}/{model}")
-            if found is None:
-                continue
-            _arrays, attrs = found
-            rows.append({"capture": cap.name, "sample": cap.sample, "line": cap.attrs.get("line"), "channel": ch,
-                         **{k: attrs.get(k) for k in ("mua_median", "mua_ci95", "musp_median", "musp_ci95",
-                                                      "converged", "seconds", "ess", "acceptance_fraction")},
-                         "settings": json.loads(attrs.get("settings_json", "{}"))})
-    return rows
-
-
-def fitted_specs(rows: list[dict[str, Any]], *, model: str = "dipole") -> dict[str, Any]:
-    """Per sample with all three channels fitted, a PSFSpec of the posterior medians (the last repeat wins)."""
-    from labrig.analysis.translucency import PSFSpec
-
-    by_sample: dict[str, dict[int, tuple[float, float]]] = {}
-    settings: dict[str, tuple[tuple[str, Any], ...]] = {}
-    for r in rows:
-        if r["sample"] is None or r["mua_median"] is None:
-            continue
-        by_sample.setdefault(r["sample"], {})["RGB".index(r["channel"])] = (float(r["mua_median"]),
-                                                                            float(r["musp_median"]))
-        settings[r["sample"]] = tuple(sorted((k, v) for k, v in r["settings"].items() if k != "beam_waist_mm"))
-    return {s: PSFSpec(model, (ch[0], ch[1], ch[2]), settings[s]) for s, ch in by_sample.items()
-            if set(ch) == {0, 1, 2}}
 
 
 def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, progress: bool = True,
@@ -134,7 +101,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
 
     # 2. fits ---------------------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    from labrig.ui.commands.fit_psf import fit_session
+    from labrig.psf_archive import fit_path, fit_rows, fit_session, fitted_specs
 
     session.close()
     # The lab knows its samples' refractive index (silicone phantoms and skin: about 1.4); the white
@@ -148,7 +115,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
     session = open_session(session_path, mode="a")
     timings["fits"] = time.perf_counter() - t0
     rows = fit_rows(session)
-    specs = fitted_specs(rows)
+    specs = fitted_specs(session)
     rep.heading("2. PSF fits (diffusion dipole, emcee)")
     rep.text("Each laser line's PSF capture is merged over its exposure bracket (saturated samples excluded), "
              "reduced to a radial profile from the raw Bayer samples of the line's channel, and fitted with the "
@@ -181,7 +148,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         from labrig.analysis.psf_profile import RadialProfile
         from labrig.ui.figures_psf import corner_figure, profile_figure
 
-        found = session.analysis(f"psf/{example['capture']}/{example['channel']}/dipole")
+        found = session.analysis(fit_path(example["capture"], example["channel"], "dipole"))
         assert found is not None  # fit_rows only lists fits that are in the archive
         arrays, _attrs = found
         prof = RadialProfile(r_mm=arrays["r_mm"], value=arrays["value"], sigma=arrays["sigma"],

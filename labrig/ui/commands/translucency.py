@@ -106,9 +106,10 @@ def _resolve_spec(text: str, option: str):
 
 
 def _spec_from_session(text: str, option: str):
-    """``SESSION.h5:SAMPLE[:MODEL]`` -> the PSF fits ``labrig fit-psf`` stored for that sample's latest PSF
-    capture (``/analysis/psf/<capture>/<R|G|B>/<model>``, posterior medians), as a PSFSpec."""
-    from labrig.analysis.translucency import PSFSpec
+    """``SESSION.h5:SAMPLE[:MODEL]`` -> the PSF that ``labrig fit-psf`` fitted for that sample (posterior
+    medians; labrig.psf_archive.fitted_spec), as a PSFSpec."""
+    from labrig.errors import ArchiveError
+    from labrig.psf_archive import fitted_spec
     from labrig.session import open_session
 
     path, _, rest = text.partition(".h5:") if ".h5:" in text else text.partition(".hdf5:")
@@ -117,34 +118,12 @@ def _spec_from_session(text: str, option: str):
     if not os.path.isfile(path):
         raise ConfigError(f"no session file {path}", source=option)
     with open_session(path, "r") as session:
-        caps = session.captures(kind="psf", sample=sample)
-        if not caps:
-            raise ConfigError(f"{path} holds no PSF capture of sample {sample!r} (samples: "
-                              f"{', '.join(session.samples())})", source=option)
-        cap = caps[-1]
-        fitted = [a for a in session.analyses() if a.startswith(f"psf/{cap.name}/")]
-        models = sorted({a.split("/")[3] for a in fitted if a.count("/") == 3})
-        if not models:
-            raise ConfigError(f"capture {cap.name} of sample {sample!r} has no PSF fit; run labrig fit-psf {path}",
-                              source=option)
-        if not model:
-            model = "dipole" if "dipole" in models else models[0]
-        if model not in models:
-            raise ConfigError(f"no {model!r} fit for {cap.name}; fitted models: {', '.join(models)}", source=option)
-        theta, settings = [], None
-        for ch in ("R", "G", "B"):
-            got = session.analysis(f"psf/{cap.name}/{ch}/{model}")
-            if got is None:
-                raise ConfigError(f"channel {ch} of {cap.name} has no {model} fit", source=option)
-            attrs = got[1]
-            theta.append(tuple(float(attrs[f"{n}_median"]) for n in attrs["param_names"]))
-            st = {k: v for k, v in json.loads(attrs.get("settings_json", "{}")).items() if k != "channel"}
-            if settings is not None and st != settings:
-                raise ConfigError(f"the {model} fits of {cap.name} differ in settings between channels",
-                                  source=option)
-            settings = st
-    print(f"{option}: {model} fit of {cap.name} (sample {sample})")
-    return PSFSpec(model, tuple(theta), tuple(sorted((settings or {}).items())))
+        try:
+            spec, model, caps = fitted_spec(session, sample, model or None)
+        except ArchiveError as err:
+            raise ConfigError(f"{path}: {err}", source=option) from None
+    print(f"{option}: {model} fit of {', '.join(caps)} (sample {sample})")
+    return spec
 
 
 def _load_session(path: str, extinction: float | None, centred: bool = False):

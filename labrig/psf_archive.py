@@ -1,0 +1,292 @@
+"""PSF fits in the session archive: where they live, how they are fitted from captures, how they are read.
+
+One place for the layout ``/analysis/psf/<capture>/<channel>/<model>`` (:func:`fit_path`), the fit settings
+as stored (``settings_json``, read back by :func:`fit_settings`), fitting a session's PSF captures
+(:func:`fit_session`, used by ``labrig fit-psf SESSION.h5`` and the demo) and reading the fitted PSF of a
+sample back as a :class:`labrig.analysis.translucency.PSFSpec` (:func:`fitted_spec`, used by
+``labrig translucency --source-psf SESSION.h5:SAMPLE`` and the demo).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from labrig.errors import ArchiveError
+
+#: Settings that describe the measurement, not the sample's PSF (the laser beam): dropped from a PSFSpec.
+MEASUREMENT_SETTINGS = frozenset({"beam_waist_mm", "channel"})
+
+
+def fit_path(capture: str, channel: str, model: str) -> str:
+    """The analysis path of one fit: ``psf/<capture>/<channel>/<model>``."""
+    return f"psf/{capture}/{channel}/{model}"
+
+
+def fit_settings(attrs: dict[str, Any]) -> dict[str, Any]:
+    """The model settings a fit was made with (its ``settings_json`` attribute)."""
+    return dict(json.loads(attrs.get("settings_json") or "{}"))
+
+
+def fit_rows(session: Any, *, model: str = "dipole") -> list[dict[str, Any]]:
+    """One row per fitted (PSF capture, channel), in capture order: sample, line, channel, medians, intervals,
+    diagnostics and settings."""
+    rows = []
+    for cap in session.captures(kind="psf"):
+        channels = [str(c).upper() for c in (cap.attrs.get("channels") or ["R", "G", "B"])]
+        for ch in channels:
+            found = session.analysis(fit_path(cap.name, ch, model))
+            if found is None:
+                continue
+            _arrays, attrs = found
+            rows.append({"capture": cap.name, "sample": cap.sample, "line": cap.attrs.get("line"), "channel": ch,
+                         **{k: attrs.get(k) for k in ("mua_median", "mua_ci95", "musp_median", "musp_ci95",
+                                                      "converged", "seconds", "ess", "acceptance_fraction")},
+                         "param_names": list(attrs.get("param_names") or []),
+                         "medians": {n: attrs.get(f"{n}_median") for n in (attrs.get("param_names") or [])},
+                         "settings": fit_settings(attrs)})
+    return rows
+
+
+def _spec_of(rows: list[dict[str, Any]], model: str, where: str) -> Any:
+    """A PSFSpec from the rows of one sample: per channel the last capture that fitted it."""
+    from labrig.analysis.translucency import PSFSpec
+
+    per: dict[str, dict[str, Any]] = {r["channel"]: r for r in rows}
+    missing = [c for c in "RGB" if c not in per]
+    if missing:
+        raise ArchiveError(f"no {model} fit for channel(s) {', '.join(missing)} of {where}; run labrig fit-psf")
+    theta = []
+    settings = None
+    for ch in "RGB":
+        r = per[ch]
+        if any(r["medians"].get(n) is None for n in r["param_names"]):
+            raise ArchiveError(f"the {model} fit of {r['capture']} channel {ch} has no posterior medians")
+        theta.append(tuple(float(r["medians"][n]) for n in r["param_names"]))
+        st = {k: v for k, v in r["settings"].items() if k not in MEASUREMENT_SETTINGS}
+        if settings is not None and st != settings:
+            raise ArchiveError(f"the {model} fits of {where} differ in settings between channels ({settings} "
+                               f"against {st}); refit them with the same settings")
+        settings = st
+    return PSFSpec(model, tuple(theta), tuple(sorted((settings or {}).items())))
+
+
+def fitted_spec(session: Any, sample: str, model: str | None = None) -> tuple[Any, str, list[str]]:
+    """The fitted PSF of ``sample`` as a PSFSpec of posterior medians: (spec, model, the captures used).
+
+    Per channel, the sample's last PSF capture that has a fit for that channel (a rig whose lines each light
+    one channel fits R, G and B from three captures). ``model`` None: "dipole" when fitted, else the first.
+    Raises ArchiveError when the sample has no PSF capture or a channel has no fit."""
+    caps = session.captures(kind="psf", sample=sample)
+    if not caps:
+        raise ArchiveError(f"no PSF capture of sample {sample!r} (samples: {', '.join(session.samples())})")
+    names = {c.name for c in caps}
+    fitted = sorted({a.split("/")[3] for a in session.analyses()
+                     if a.startswith("psf/") and a.count("/") == 3 and a.split("/")[1] in names})
+    if not fitted:
+        raise ArchiveError(f"the PSF captures of sample {sample!r} have no fit; run labrig fit-psf "
+                           f"{session.path}")
+    if model is None:
+        model = "dipole" if "dipole" in fitted else fitted[0]
+    if model not in fitted:
+        raise ArchiveError(f"no {model!r} fit for sample {sample!r}; fitted models: {', '.join(fitted)}")
+    rows = [r for r in fit_rows(session, model=model) if r["sample"] == sample]
+    spec = _spec_of(rows, model, f"sample {sample!r}")
+    return spec, model, sorted({r["capture"] for r in rows})
+
+
+def fitted_specs(session: Any, *, model: str = "dipole") -> dict[str, Any]:
+    """Every sample whose three channels are fitted with ``model``: sample -> PSFSpec (see fitted_spec)."""
+    rows = fit_rows(session, model=model)
+    out = {}
+    for sample in dict.fromkeys(r["sample"] for r in rows if r["sample"] is not None):
+        mine = [r for r in rows if r["sample"] == sample]
+        if {r["channel"] for r in mine} >= {"R", "G", "B"}:
+            out[sample] = _spec_of(mine, model, f"sample {sample!r}")
+    return out
+
+
+def _noise_params(session: Any, gain: float | None, read: float | None) -> tuple[float, float] | None:
+    """(electrons per count, read noise in electrons) from the command line or a "camera" calibration."""
+    if gain is not None and read is not None:
+        return float(gain), float(read)
+    cal = session.calibration("camera") or {}
+    g = gain if gain is not None else cal.get("gain_e_per_count", cal.get("e_per_count"))
+    r = read if read is not None else cal.get("read_noise_e")
+    if g is None or r is None:
+        return None
+    return float(g), float(r)
+
+
+def capture_rate(session: Any, cap: Any, noise: tuple[float, float] | None) -> tuple[Any, Any, Any, Any, list]:
+    """HDR-merge one PSF capture: (rate counts/s, variance or None, valid, saturated, dark capture names)."""
+    import numpy as np
+
+    from labrig.analysis.raw import merge_exposures
+    from labrig.errors import ArchiveError
+
+    pf = cap.per_frame
+    frames = cap.frames
+    pattern = cap.attrs.get("bayer") or None
+    dark_names = [str(d) for d in pf["dark"]] if "dark" in pf else []
+    darks = None
+    if dark_names:
+        cache: dict[str, Any] = {}
+        for d in dark_names:
+            if d not in cache:
+                try:
+                    cache[d] = session.capture(d).frames.astype(np.float64).mean(axis=0)
+                except ArchiveError as err:
+                    raise ArchiveError(f"PSF capture {cap.name} names dark {d!r}, which is missing: {err}",
+                                       path=str(session.path)) from None
+        darks = [cache[d] for d in dark_names]
+    black = float(pf["black_level"][0])
+    white = float(pf["white_level"][0])
+    if noise is None:
+        # no camera noise model: merge with unit conversion gain and read noise from the darks' scatter;
+        # the merged variance is then not trusted and the profile uses the pixel scatter only
+        read = float(np.std(darks[0] - black)) if darks else 1.0
+        g, rn = 1.0, max(read, 1e-3)
+    else:
+        g, rn = noise
+    gains = np.asarray(pf["gain"], dtype=float)
+    merged = merge_exposures(frames, list(pf["exposure_s"]), black, white, gain_e_per_count=g / float(gains[0]),
+                             read_noise_e=rn, darks=darks, pattern=pattern)
+    var = merged.variance if noise is not None else None
+    return merged.rate, var, merged.valid, merged.saturated, sorted(set(dark_names))
+
+
+def flat_field(session: Any, name: str, shape: tuple[int, ...], pattern: str) -> Any:
+    """Relative response (H, W) from a flat capture: mean frame minus black, each Bayer channel divided by
+    its median (so it corrects vignetting and pixel response, not the channels' colour balance)."""
+    import numpy as np
+
+    from labrig.analysis.bayer import channel_map
+    from labrig.errors import ArchiveError
+
+    try:
+        cap = session.capture(name)
+    except ArchiveError:
+        raise ArchiveError(f"no flat capture {name!r}; name one of {[c.name for c in session.captures()]}",
+                           path=str(session.path)) from None
+    frames = cap.frames.astype(np.float64)
+    if frames.shape[1:] != tuple(shape):
+        raise ArchiveError(f"flat capture {name} has frames {frames.shape[1:]}, the PSF capture {tuple(shape)}",
+                           path=str(session.path))
+    flat = frames.mean(axis=0) - float(cap.per_frame["black_level"][0])
+    cmap = channel_map(pattern, flat.shape)
+    out = np.empty_like(flat)
+    for c in range(3):
+        sel = cmap == c
+        med = float(np.median(flat[sel]))
+        if not med > 0:
+            raise ArchiveError(f"flat capture {name} has no signal in channel {'RGB'[c]}", path=str(session.path))
+        out[sel] = flat[sel] / med
+    if not (np.all(np.isfinite(out)) and np.all(out > 0.05)):
+        raise ArchiveError(f"flat capture {name} has pixels at < 5 % of the median (dark or dead); it cannot "
+                           "correct them", path=str(session.path))
+    return out
+
+
+def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
+                max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
+                read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
+                flat_capture: str | None = None) -> dict[str, Any]:
+    """Fit every PSF capture of a session, one fit per channel the capture's laser line lights.
+
+    Results go to ``/analysis/psf/<capture>/<channel>/<model>`` (arrays: the profile ``r_mm``, ``value``,
+    ``sigma``, ``n_pixels``, ``r_sd_mm`` (radius spread per bin, which the fit averages the model over),
+    the thinned ``chain`` and the ``correlation``; attrs: medians, intervals, diagnostics, settings),
+    with the capture and its darks as sources. The fingerprint digests the capture's frame checksum, the
+    model, its settings, the fit options and the labrig version: a re-run skips fits already present for
+    the same inputs (``refit=True`` fits again). ``flat_capture`` names a capture of a uniformly lit diffuser
+    whose relative response (vignetting, pixel response) divides the PSF's rate before the profile is
+    taken; without it the rate is used as is (vignetting then steepens the tail: on the simulated bench,
+    5 % corner vignetting biases mua by +1.5 to +3 %).
+
+    Returns
+    -------
+    dict: {"session", "fitted": [...], "skipped": [...]} with one entry per (capture, channel).
+    """
+    import hashlib
+    import warnings
+
+    import numpy as np
+
+    from labrig import __version__
+    from labrig.analysis.psf_fit import fit_psf
+    from labrig.analysis.psf_models import get_model
+    from labrig.analysis.psf_profile import radial_profile, spot_centre
+    from labrig.errors import ArchiveError, ConvergenceWarning
+    from labrig.session import open_session
+
+    get_model(model, **settings)  # validate before opening the archive for writing
+    out: dict[str, Any] = {"session": str(path), "fitted": [], "skipped": []}
+    with open_session(path, "a") as session:
+        caps = session.captures(kind="psf")
+        if not caps:
+            raise ArchiveError("the session holds no PSF captures (kind 'psf')", path=str(path))
+        noise = _noise_params(session, gain_e_per_count, read_noise_e)
+        if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
+            raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
+                               f"{[c.name for c in session.captures()]}", path=str(path))
+        for cap in caps:
+            attrs = cap.attrs
+            pattern = attrs.get("bayer") or ""
+            if not pattern:
+                raise ArchiveError(f"PSF capture {cap.name} is not a Bayer mosaic (no 'bayer' attribute)",
+                                   path=str(path))
+            pixel_mm = float(attrs["pixel_mm"])
+            channels = [str(c).upper() for c in (attrs.get("channels") or ["R", "G", "B"])]
+            merged = None
+            for ch in channels:
+                ch_settings = dict(settings)
+                if model == "sog":
+                    ch_settings["channel"] = ch
+                key = {"capture_checksum": cap.checksum, "capture": cap.name, "channel": ch, "model": model,
+                       "settings": ch_settings, "amplitude": amplitude, "seed": seed, "max_steps": max_steps,
+                       "nwalkers": nwalkers, "n_bins": n_bins, "noise": noise, "labrig": __version__,
+                       "flat": None if flat_capture is None else session.capture(flat_capture).checksum}
+                fp = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
+                where = fit_path(cap.name, ch, model)
+                if not refit and session.find_analysis(fp) is not None:
+                    out["skipped"].append({"capture": cap.name, "channel": ch, "analysis": where})
+                    continue
+                if merged is None:
+                    merged = capture_rate(session, cap, noise)
+                    if flat_capture is not None:
+                        fl = flat_field(session, flat_capture, merged[0].shape, pattern)
+                        merged = (merged[0] / fl, None if merged[1] is None else merged[1] / fl**2, *merged[2:])
+                rate, var, valid, saturated, dark_names = merged
+                sources = [cap.name, *dark_names] + ([flat_capture] if flat_capture is not None else [])
+                centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
+                prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins)
+                m = get_model(model, **ch_settings)
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always", ConvergenceWarning)
+                    fit = fit_psf(prof, m, amplitude=amplitude, seed=seed, max_steps=max_steps,
+                                  nwalkers=nwalkers)
+                fa: dict[str, Any] = {
+                    "model": model, "channel": ch, "settings_json": json.dumps(fit.settings, sort_keys=True),
+                    "param_names": list(fit.param_names), "amplitude_mode": amplitude,
+                    "converged": bool(fit.converged), "acceptance_fraction": fit.acceptance_fraction,
+                    "tau": list(fit.tau), "ess": list(fit.ess), "steps": fit.steps, "seconds": fit.seconds,
+                    "waic": fit.waic, "bic": fit.bic, "log_likelihood_max": fit.log_likelihood_max,
+                    "centre_px": list(centre), "pixel_mm": pixel_mm,
+                    "excluded_radius_mm": prof.excluded_radius_mm,
+                    "sigma_source": "max(scatter, noise model)" if var is not None else "pixel scatter",
+                    "seed": seed, "warnings": [str(w.message) for w in caught],
+                    "flat_capture": flat_capture or "",
+                }
+                for n, p in fit.params.items():
+                    fa[f"{n}_median"] = p["median"]
+                    fa[f"{n}_ci68"] = p["ci68"]
+                    fa[f"{n}_ci95"] = p["ci95"]
+                arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
+                          "n_pixels": prof.n_pixels.astype(np.int64), "chain": fit.chain,
+                          "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm),
+                          "correlation": fit.correlation}
+                session.write_analysis(where, arrays, fa, sources=sources, fingerprint=fp)
+                out["fitted"].append({"capture": cap.name, "channel": ch, "analysis": where,
+                                      "params": fit.params, "converged": bool(fit.converged)})
+    return out

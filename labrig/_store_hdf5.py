@@ -143,10 +143,29 @@ def _none(v: Any) -> Any:
     return None if v == "" else v
 
 
+# NeXus names are letters, digits and "_" (punx: [A-Za-z_][A-Za-z0-9_]*): the archive's flattened keys
+# ("extra.address") are written as "extra__address" and read back with the dot; files written before keep
+# their dotted names and read the same.
+_DOT_ON_DISK = "__"
+
+
+def _disk_name(k: str) -> str:
+    return k.replace(".", _DOT_ON_DISK)
+
+
+def _api_name(k: str) -> str:
+    return k.replace(_DOT_ON_DISK, ".")
+
+
 def _set_attrs(obj: Any, attrs: dict[str, Any]) -> None:
     for k, v in attrs.items():
         if v is not None:
-            obj.attrs[k] = _to_h5(v)
+            obj.attrs[_disk_name(k)] = _to_h5(v)
+
+
+#: NeXus base class of a device group, by driver (the others stay NXcollection).
+_NX_OF_DRIVER = {"elliptec": "NXpositioner", "obis": "NXsource", "cld101x": "NXsource", "opencv": "NXdetector",
+                 "rawfolder": "NXdetector", "sim-camera": "NXdetector"}
 
 
 def _group(parent: Any, name: str, nx_class: str) -> Any:
@@ -351,7 +370,7 @@ def compression_of(d: Any) -> str:
 def read_capture_meta(g: Any, name: str) -> _CaptureMeta:
     a = g.attrs
     pf_sha = {k: str(_py(d.attrs.get("xxh3", ""))) for k, d in g.get("per_frame", {}).items()}
-    user = {k: _py(v) for k, v in a.items() if k not in CAPTURE_SYSTEM_ATTRS}
+    user = {_api_name(k): _py(v) for k, v in a.items() if k not in CAPTURE_SYSTEM_ATTRS}
     return _CaptureMeta(name=name, seq=int(a["seq"]), kind=str(_py(a["kind"])), sample=_none(_py(a["sample"])),
                         step=str(_py(a["step"])), attrs=user, checksum=str(_py(a["xxh3"])) or None,
                         n_frames=int(a["n_frames"]), frame_shape=[int(x) for x in _py(a["frame_shape"])],
@@ -418,7 +437,7 @@ def write_header(f: Any, state: _State) -> None:
                     "finished": r.finished or "", "attempts": r.attempts})
     ins = _group(s, "instrument", "NXinstrument")
     for name, ident in state.instruments.items():
-        _set_attrs(_group(ins, name, "NXcollection"), ident)
+        _set_attrs(_group(ins, name, _NX_OF_DRIVER.get(str(ident.get("driver", "")), "NXcollection")), ident)
     sam = _group(s, "samples", "NXcollection")
     for sid, attrs in state.samples.items():
         _set_attrs(_group(sam, sid, "NXsample"), attrs)
@@ -451,7 +470,8 @@ def load_file(f: Any, where: str) -> tuple[_State, list[Problem]]:
     for k in need:
         if k not in sa:
             problems.append(Problem("/session", f"attribute {k!r} is missing"))
-    prov = {k: _py(v) for k, v in s["provenance"].attrs.items() if k not in _META} if "provenance" in s else {}
+    prov = {_api_name(k): _py(v) for k, v in s["provenance"].attrs.items() if k not in _META} \
+        if "provenance" in s else {}
     for k in ("seed",):
         prov.setdefault(k, None)
     try:
@@ -482,11 +502,11 @@ def load_file(f: Any, where: str) -> tuple[_State, list[Problem]]:
                                        int(a.get("attempts", 0)))
     for gname, target in (("instrument", st.instruments), ("samples", st.samples)):
         for k, g in (s[gname].items() if gname in s else []):
-            target[k] = {a: _py(v) for a, v in g.attrs.items() if a not in _META}
+            target[k] = {_api_name(a): _py(v) for a, v in g.attrs.items() if a not in _META}
     if "calibrations" in s:
         def visit_cal(path: str, obj: Any) -> None:
             if isinstance(obj, h5py.Group) and _py(obj.attrs.get("NX_class", "")) == "NXparameters":
-                st.calibrations[path] = {a: _py(v) for a, v in obj.attrs.items() if a not in _META}
+                st.calibrations[path] = {_api_name(a): _py(v) for a, v in obj.attrs.items() if a not in _META}
         s["calibrations"].visititems(visit_cal)
     for name, g in (s["captures"].items() if "captures" in s else []):
         where_c = f"/session/captures/{name}"
@@ -507,7 +527,8 @@ def load_file(f: Any, where: str) -> tuple[_State, list[Problem]]:
                 try:
                     arrays = [str(x) for x in _py(a.get("arrays", []))]
                     st.analyses[path] = _AnalysisMeta(
-                        path=path, attrs={k: _py(v) for k, v in a.items() if k not in ANALYSIS_SYSTEM_ATTRS},
+                        path=path, attrs={_api_name(k): _py(v) for k, v in a.items()
+                                          if k not in ANALYSIS_SYSTEM_ATTRS},
                         sources=[str(x) for x in _py(a.get("sources", []))],
                         fingerprint=str(_py(a["fingerprint"])),
                         arrays_checksum={k: str(_py(obj[k].attrs.get("xxh3", ""))) if k in obj else "missing"

@@ -373,8 +373,9 @@ def _norm_attrs(attrs: Mapping[str, Any] | None, what: str, reserved: frozenset[
         raise InputError(f"must be a dict of attribute name to value, not {type(attrs).__name__}", name=what)
     out: dict[str, Any] = {}
     for k, v in attrs.items():
-        if not isinstance(k, str) or not k or "/" in k or k.startswith("."):
-            raise InputError(f"attribute name {k!r} is not usable; use a non-empty string without '/'", name=what)
+        if not isinstance(k, str) or not k or "/" in k or k.startswith(".") or "__" in k:
+            raise InputError(f"attribute name {k!r} is not usable; use a non-empty string without '/' or '__'",
+                             name=what)
         if k in reserved:
             raise InputError(f"attribute {k!r} is set by the archive itself; rename yours", name=what)
         if v is None:

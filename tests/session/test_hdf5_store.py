@@ -331,3 +331,27 @@ def test_uncompressed_part_before_consolidation(h5, mk):
     with pytest.raises(ArchiveError, match="no longer matches|trailer"):
         open_session(path, "a").close()
     assert part.exists()  # nothing captured is thrown away
+
+
+def test_attribute_names_are_nexus_names_and_read_back_dotted(h5, mk):
+    # punx (the NeXus validator) refuses attribute names with a dot; flattened keys are stored with "__"
+    import re
+
+    path, hdr = h5
+    s = create_session(path, **hdr)
+    s.add_instrument("analyzer", {"driver": "elliptec", "model": "ELL14", "serial": "1", "firmware": "1",
+                                  "port": "sim://", "extra": {"address": "0", "pulses": 143360}})
+    s.add_instrument("laser_red", {"driver": "obis", "model": "OBIS", "serial": "2", "firmware": "1",
+                                   "port": "sim://", "extra": {"wavelength_nm": 637}})
+    s.set_calibration("camera", {"noise": {"read_e": 2.0}})
+    s.close()
+    names = []
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda n, o: names.extend(o.attrs))
+        names += list(f.attrs)
+        nx = {k: f[f"session/instrument/{k}"].attrs["NX_class"] for k in ("analyzer", "laser_red")}
+    assert all(re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", n) for n in names), [n for n in names if "." in n]
+    assert {k: v.decode() for k, v in nx.items()} == {"analyzer": "NXpositioner", "laser_red": "NXsource"}
+    with open_session(path) as r:
+        assert r.instruments()["analyzer"]["extra.pulses"] == 143360
+        assert r.calibration("camera") == {"noise.read_e": 2.0}

@@ -186,6 +186,26 @@ class PSFFit:
 # ---------------------------------------------------------------------------------------------------------
 
 
+def _check_signal(r: np.ndarray, y: np.ndarray, s: np.ndarray) -> None:
+    """Refuse a profile that is not a point-spread function: no signal above its noise, or one that does not
+    fall with radius (a flat or rising profile). Without this the sampler wanders the prior and may still
+    report convergence."""
+    snr = float(np.sqrt(np.sum((y / s) ** 2)))
+    if snr < 5.0:
+        raise InputError(f"the profile carries no signal above its noise (total S/N {snr:.2g} < 5); check the "
+                         "capture (laser on, exposure, spot centre)", name="profile")
+    # weighted least-squares slope of value against radius, and its standard error
+    w = 1.0 / s**2
+    rm = float(np.sum(w * r) / np.sum(w))
+    sxx = float(np.sum(w * (r - rm) ** 2))
+    if sxx > 0:
+        slope = float(np.sum(w * (r - rm) * y) / sxx)
+        if slope > -3.0 / math.sqrt(sxx):
+            raise InputError(f"the profile does not fall with radius (slope {slope:.3g} per mm, not below zero "
+                             "by 3 standard errors): a flat or rising profile is not a point-spread function; "
+                             "check the spot centre and the dark subtraction", name="profile")
+
+
 def _profile_arrays(profile: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """(r, value, sigma, r_sd or None) from a RadialProfile or a 3- or 4-tuple, checked."""
     if isinstance(profile, tuple | list) and len(profile) in (3, 4):
@@ -433,6 +453,7 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     if rng is None:
         rng = np.random.default_rng(seed)
     r, y, s, rsd = _profile_arrays(profile)
+    _check_signal(r, y, s)
     prob = _Problem(model, r, y, s, amplitude, rsd)
     sol, q, free_amp = _lsq_core(prob)
     u_model = sol.x[:q]

@@ -184,3 +184,12 @@ def test_interval_coverage_is_calibrated():
         tol = 3 * math.sqrt(nominal * (1 - nominal) / n)
         for name, c in cov.items():
             assert abs(c - nominal) <= tol, (level, name, c, tol)
+
+
+@pytest.mark.parametrize("kind", ["zero", "flat", "rising"])
+def test_a_profile_without_a_psf_is_refused_not_converged(kind):
+    r = np.linspace(0.2, 5.0, 30)
+    s = np.full_like(r, 0.01)
+    y = {"zero": np.zeros_like(r), "flat": np.full_like(r, 0.5), "rising": 0.1 + 0.05 * r}[kind]
+    with pytest.raises(InputError, match="no signal|does not fall"):
+        pf.fit_psf((r, y, s), DIPOLE, seed=1)

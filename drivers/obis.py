@@ -2,11 +2,18 @@
 
 Wire protocol (``docs/devices.md`` §2.4): 115200 8N1; commands end with CR LF; with
 ``SYSTem:COMMunicate:HANDshaking ON`` (the driver turns it on when it opens the port) every command is
-acknowledged with ``OK`` and a query answers a value line followed by ``OK``. An error answers ``ERR-<n>``
-instead; that format is unconfirmed (it is what an open-source OBIS driver parses), so the parser also
-accepts ``ERR<n>``.
+acknowledged with ``OK`` and a query answers a value line followed by ``OK``. An error answers ``ERR<code>``
+instead, the code being the manual's signed error number (``ERR-100``: unrecognized command); the parser also
+accepts a code without its sign.
 
 Units: mW at the API, W on the wire (``SOUR:POW:LEV:IMM:AMPL <W>``, 5 decimals as python-microscope sends).
+
+Read-backs beyond the :class:`LaserSource` contract: :meth:`ObisLaser.diode_current_a` (``SOUR:POW:CURR?``,
+A), :meth:`~ObisLaser.current_limits_a` (threshold and maximum diode current), :meth:`~ObisLaser.nominal_power_mw`,
+the base plate, diode and internal temperatures (``SOUR:TEMP:BAS?`` etc., replies such as ``28.4C``; degrees C),
+:meth:`~ObisLaser.operating_hours` and :meth:`~ObisLaser.diode_hours` (h), and
+:meth:`~ObisLaser.operating_mode` (``SOUR:AM:SOUR?``). Each reply is parsed strictly: anything else is a
+:class:`~labrig.errors.ReplyError` (and retried like any garbled query).
 
 Opening: handshaking on, identify (``*IDN?``, model, serial, firmware, wavelength, power limits), then
 emission off and constant-power mode (``SOUR:AM:INT CWP``), so a freshly opened laser is dark and its
@@ -44,17 +51,28 @@ from labrig.errors import (
     ReplyError,
 )
 
+#: ``ERR<code>`` meanings (the manual's error table, codes -400 ... -100 shown here without their sign).
 ERROR_MEANINGS = {0: "no error", 100: "unrecognized command/query", 102: "syntax error",
-                  109: "missing parameter", 203: "command protected", 220: "invalid parameter",
-                  221: "settings conflict", 241: "device unavailable", 310: "unexpected hardware or software fault"}
-# SYST:FAUL? bits [open-source C++ OBIS driver's FaultBits; unconfirmed]
+                  109: "missing parameter", 200: "execution error", 203: "command protected",
+                  220: "invalid parameter", 221: "settings conflict", 241: "device unavailable",
+                  256: "file does not exist", 257: "file to open not named",
+                  310: "unexpected hardware or software fault", 321: "out of memory", 350: "queue overflow",
+                  400: "query unavailable (queries cannot be broadcast)", 500: "CCB fault", 510: "I2C bus fault",
+                  520: "controller time out", 900: "CCB message timed out"}
+#: SYST:FAUL? bits (the manual's fault table as public OBIS drivers transcribe it).
 FAULT_BITS = {0x1: "base plate temperature out of range", 0x2: "diode temperature out of range",
               0x4: "internal temperature out of range", 0x8: "no electrical power to laser diode",
               0x10: "I2C bus error", 0x20: "diode over current", 0x40: "EEPROM checksum error",
-              0x100: "bus message buffer overflow", 0x200: "warm-up time limit exceeded",
-              0x400: "TE controller driver failure", 0x1000: "diode temperature off set point by > 5 C",
+              0x80: "EEPROM restored to default settings", 0x100: "bus message buffer overflow",
+              0x200: "warm-up time limit exceeded", 0x400: "TE controller driver failure",
+              0x800: "CCB (RS-485) bus error", 0x1000: "diode temperature off set point by > 5 C",
               0x2000: "failed to emit at set power level", 0x4000: "negative photodiode readout",
-              0x8000: "irrecoverable system failure", 0x100000: "output power above limit"}
+              0x8000: "irrecoverable system failure", 0x10000: "firmware start-up errors",
+              0x20000: "watchdog timer reset", 0x40000: "field calibration error",
+              0x100000: "output power above limit"}
+#: ``SOUR:AM:SOUR?`` replies: constant power / current, external digital, analog, mixed modulation (and the
+#: power-feedback variants some heads offer).
+OPERATING_MODES = ("CWP", "CWC", "DIGITAL", "ANALOG", "MIXED", "DIGSO", "MIXSO")
 
 
 class ObisError(DeviceFault):
@@ -106,6 +124,13 @@ def parse_onoff(line: str, what: str, *, device: str | None = None, port: str | 
         return False
     raise ReplyError(f"{what} reply is neither ON nor OFF", reply=line.encode("ascii", "replace"),
                      device=device, port=port)
+
+
+def parse_temperature(line: str, what: str, *, device: str | None = None, port: str | None = None) -> float:
+    """A temperature reply in degrees C: ``28.4C`` or a bare number; ``82.5F`` is converted. Else ReplyError."""
+    unit = line[-1:].upper() if line[-1:].upper() in ("C", "F") else ""
+    value = parse_float(line[:-1] if unit else line, what, device=device, port=port)
+    return (value - 32.0) * 5.0 / 9.0 if unit == "F" else value
 
 
 def parse_hex_word(line: str, what: str, *, device: str | None = None, port: str | None = None) -> int:
@@ -241,6 +266,59 @@ class ObisLaser(LaserSource):
     def is_on(self) -> bool:
         return self.query("SOUR:AM:STAT?", lambda v: parse_onoff(v, "SOUR:AM:STAT?", device=self.name,
                                                                  port=self.transport.url))
+
+    def diode_current_a(self) -> float:
+        """The laser diode current (A, ``SOUR:POW:CURR?``); 0 while emission is off."""
+        return self._nonnegative("SOUR:POW:CURR?")
+
+    def current_limits_a(self) -> tuple[float, float]:
+        """(threshold, maximum) diode current in A (``SOUR:CURR:LIM:LOW?`` / ``SOUR:CURR:LIM:HIGH?``)."""
+        return self._nonnegative("SOUR:CURR:LIM:LOW?"), self._nonnegative("SOUR:CURR:LIM:HIGH?")
+
+    def nominal_power_mw(self) -> float:
+        """The head's nominal CW output power (mW, ``SOUR:POW:NOM?``)."""
+        return 1000.0 * self._nonnegative("SOUR:POW:NOM?")
+
+    def baseplate_temperature_c(self) -> float:
+        """Base plate temperature (degrees C, ``SOUR:TEMP:BAS?``)."""
+        return self._temperature("SOUR:TEMP:BAS?")
+
+    def diode_temperature_c(self) -> float:
+        """Laser diode temperature (degrees C, ``SOUR:TEMP:DIOD?``; OBIS LX)."""
+        return self._temperature("SOUR:TEMP:DIOD?")
+
+    def internal_temperature_c(self) -> float:
+        """Internal (electronics) temperature (degrees C, ``SOUR:TEMP:INT?``; OBIS LX)."""
+        return self._temperature("SOUR:TEMP:INT?")
+
+    def operating_hours(self) -> float:
+        """Hours the head has been powered (``SYST:HOUR?``)."""
+        return self._nonnegative("SYST:HOUR?")
+
+    def diode_hours(self) -> float:
+        """Hours the laser diode has been emitting (``SYST:DIOD:HOUR?``)."""
+        return self._nonnegative("SYST:DIOD:HOUR?")
+
+    def operating_mode(self) -> str:
+        """The operating mode (``SOUR:AM:SOUR?``): one of :data:`OPERATING_MODES`."""
+        def parse(v: str) -> str:
+            if v.upper() not in OPERATING_MODES:
+                raise ReplyError("SOUR:AM:SOUR? reply is not an operating mode", reply=v.encode("ascii", "replace"),
+                                 device=self.name, port=self.transport.url)
+            return v.upper()
+        return self.query("SOUR:AM:SOUR?", parse)
+
+    def _nonnegative(self, cmd: str) -> float:
+        def parse(v: str) -> float:
+            x = parse_float(v, cmd, device=self.name, port=self.transport.url)
+            if x < 0:
+                raise ReplyError(f"{cmd} reply is negative", reply=v.encode("ascii", "replace"), device=self.name,
+                                 port=self.transport.url)
+            return x
+        return self.query(cmd, parse)
+
+    def _temperature(self, cmd: str) -> float:
+        return self.query(cmd, lambda v: parse_temperature(v, cmd, device=self.name, port=self.transport.url))
 
     def interlock_closed(self) -> bool:
         """Whether the remote interlock is closed (``SYST:LOCK?`` = ON; meaning **unconfirmed**)."""

@@ -35,7 +35,7 @@ OPEN = [
 CLOSE = [(b"SOUR:AM:STAT OFF\r\n", OK)]
 
 
-def laser(t, retries=1):  # noqa: ANN001, ANN201
+def laser(t, retries=1):
     return obis.ObisLaser(t, name="laser_red", line="red", retries=retries)
 
 
@@ -144,12 +144,12 @@ def test_busy_is_retried_then_raised_as_device_busy():
 _names = itertools.count()
 
 
-def sim_url(world, **keys) -> str:  # noqa: ANN001
+def sim_url(world, **keys) -> str:
     q = "&".join(f"{k}={v}" for k, v in {"world": world.name, "line": "red", **keys}.items())
     return f"sim://obis?{q}"
 
 
-def open_sim(world, plan=None, **keys):  # noqa: ANN001, ANN201
+def open_sim(world, plan=None, **keys):
     if plan is not None:
         name = f"obistest{next(_names)}"
         faults.register_plan(name, plan)
@@ -158,7 +158,7 @@ def open_sim(world, plan=None, **keys):  # noqa: ANN001, ANN201
                                           "wavelength_nm": keys.get("wavelength", 637), "channels": ["R"]})
 
 
-def test_sim_contract_on_power_off_and_world(world):  # noqa: ANN001
+def test_sim_contract_on_power_off_and_world(world):
     with open_sim(world, max_mw=50, serial="OB-7") as las:
         assert las.identity().serial == "OB-7" and las.max_mw == pytest.approx(50)
         las.set_power_mw(5.0)
@@ -172,19 +172,19 @@ def test_sim_contract_on_power_off_and_world(world):  # noqa: ANN001
     assert world.laser("red").on is False  # close switched it off
 
 
-def test_sim_interlock_refuses_emission_and_reports_it(world):  # noqa: ANN001
+def test_sim_interlock_refuses_emission_and_reports_it(world):
     with open_sim(world, interlock="open") as las:
         with pytest.raises(LaserSafetyError):
             las.on()
         assert not world.laser("red").on and las.faults() == ["interlock open"]
 
 
-def test_sim_wavelength_mismatch_is_a_config_error(world):  # noqa: ANN001
+def test_sim_wavelength_mismatch_is_a_config_error(world):
     with pytest.raises(ConfigError, match="wavelength"):
         obis.from_config("l", {"port": sim_url(world, wavelength=520), "wavelength_nm": 637})
 
 
-def test_sim_scpi_forms_and_error_replies_byte_for_byte(world):  # noqa: ANN001
+def test_sim_scpi_forms_and_error_replies_byte_for_byte(world):
     ser = serial.serial_for_url(sim_url(world, max_mw=100), timeout=0.05)
     try:
         ser.write(b"source:am:state?\r\n")  # long form, lower case
@@ -203,7 +203,7 @@ def test_sim_scpi_forms_and_error_replies_byte_for_byte(world):  # noqa: ANN001
 
 
 @pytest.mark.parametrize("kind", ["no_reply", "garble", "truncate", "late_reply"])
-def test_sim_faults_on_queries_are_retried(world, kind):  # noqa: ANN001
+def test_sim_faults_on_queries_are_retried(world, kind):
     plan = faults.FaultPlan([faults.FaultRule(kind, match="SOUR:POW:LEV?", delay_s=0.3)], seed=2)
     with open_sim(world, plan) as las:
         assert las.power_mw() == 0.0
@@ -213,7 +213,7 @@ def test_sim_faults_on_queries_are_retried(world, kind):  # noqa: ANN001
 
 
 @pytest.mark.parametrize("kind", ["no_reply", "garble", "truncate"])
-def test_sim_fault_on_emission_on_is_verified_not_resent(world, kind):  # noqa: ANN001
+def test_sim_fault_on_emission_on_is_verified_not_resent(world, kind):
     plan = faults.FaultPlan([faults.FaultRule(kind, match="SOUR:AM:STAT ON")], seed=4)
     with open_sim(world, plan) as las:
         las.on()
@@ -222,18 +222,18 @@ def test_sim_fault_on_emission_on_is_verified_not_resent(world, kind):  # noqa: 
         assert [b for d, b in host.log if d == "rx"].count(b"SOUR:AM:STAT ON\r\n") == 1
 
 
-def test_sim_busy_is_retried(world):  # noqa: ANN001
+def test_sim_busy_is_retried(world):
     with open_sim(world, faults.FaultPlan([faults.FaultRule("busy", match="SYST:STAT?")])) as las:
         assert las.status_word() & 0x4  # ready
 
 
-def test_sim_stall_does_not_apply_to_a_laser(world):  # noqa: ANN001
+def test_sim_stall_does_not_apply_to_a_laser(world):
     with open_sim(world, faults.FaultPlan([faults.FaultRule("stall", match="SOUR:AM:STAT ON")])) as las:
         las.on()  # not a motion command: the simulator acts normally
         assert las.is_on()
 
 
-def test_sim_disconnect_raises_and_close_still_works(world):  # noqa: ANN001
+def test_sim_disconnect_raises_and_close_still_works(world):
     las = open_sim(world, faults.FaultPlan([faults.FaultRule("disconnect", match="SOUR:POW:LEV:IMM:AMPL")]))
     with pytest.raises(DeviceDisconnected):
         las.set_power_mw(1.0)
@@ -257,6 +257,6 @@ def test_parsers_reject_bad_values():
 
 
 @pytest.mark.parametrize("cfg", [{"baudrate": "fast"}, {"timeout_s": 0}, {"wavelength_nm": "red"}])
-def test_obis_bad_config_values_are_config_errors(world, cfg):  # noqa: ANN001
+def test_obis_bad_config_values_are_config_errors(world, cfg):
     with pytest.raises(ConfigError):
         obis.from_config("laser", {"port": sim_url(world), **cfg})

@@ -56,13 +56,18 @@ def _spec_of(rows: list[dict[str, Any]], model: str, where: str) -> Any:
     missing = [c for c in "RGB" if c not in per]
     if missing:
         raise ArchiveError(f"no {model} fit for channel(s) {', '.join(missing)} of {where}; run labrig fit-psf")
+    from labrig.analysis.psf_models import get_model
+
     theta = []
     settings = None
     for ch in "RGB":
         r = per[ch]
-        if any(r["medians"].get(n) is None for n in r["param_names"]):
-            raise ArchiveError(f"the {model} fit of {r['capture']} channel {ch} has no posterior medians")
-        theta.append(tuple(float(r["medians"][n]) for n in r["param_names"]))
+        # the model's own parameters: a fit also reports its amplitude and jitter, which are not the PSF's
+        names = get_model(model, **r["settings"]).param_names
+        if any(r["medians"].get(n) is None for n in names):
+            raise ArchiveError(f"the {model} fit of {r['capture']} channel {ch} has no posterior medians of "
+                               f"{', '.join(names)}")
+        theta.append(tuple(float(r["medians"][n]) for n in names))
         st = {k: v for k, v in r["settings"].items() if k not in MEASUREMENT_SETTINGS}
         if settings is not None and st != settings:
             raise ArchiveError(f"the {model} fits of {where} differ in settings between channels ({settings} "

@@ -30,8 +30,9 @@ def _session(path, per_line: bool, settings=None):
         cap = caps[ch] if per_line else caps["R"]
         st = settings or {"n": 1.4, "beam_waist_mm": 0.05}
         s.write_analysis(fit_path(cap, ch, "dipole"), {"r_mm": np.arange(3.0)},
-                         {"model": "dipole", "param_names": ["mua", "musp"], "settings_json": json.dumps(st),
-                          "mua_median": mua[k], "musp_median": musp[k]}, sources=[cap], fingerprint=f"f{ch}")
+                         {"model": "dipole", "param_names": ["mua", "musp", "amplitude"],  # as fit_psf reports
+                          "settings_json": json.dumps(st), "mua_median": mua[k], "musp_median": musp[k],
+                          "amplitude_median": 3.0}, sources=[cap], fingerprint=f"f{ch}")
     s.close()
 
 

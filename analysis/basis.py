@@ -70,5 +70,5 @@ def choose_basis(estimate: Any | None, *, max_score_deg: float = MAX_ICA_SCORE_D
     else:
         return BasisChoice(_unit(estimate.B[:, 0]), _unit(estimate.B[:, 1]), "ica",
                            f"physical, score {score:.3g} deg <= {max_score_deg:g} deg", score, True)
-    return BasisChoice(base.melanin, base.hemoglobin, "default", f"{why}; using the published default vectors",
+    return BasisChoice(base.melanin, base.hemoglobin, "default", why,
                        score, physical)

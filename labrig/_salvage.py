@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig.session import StepRecord, _now, _State, array_checksum, combine_digests, frame_digests
+from labrig._records import StepRecord, _now, _State, array_checksum, combine_digests, frame_digests
 
 PART_SUFFIXES = (".frames", ".h5")
 

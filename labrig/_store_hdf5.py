@@ -59,9 +59,7 @@ import numpy as np
 from isal import isal_zlib
 
 from labrig import __version__, _h5meta
-from labrig._salvage import PartInfo, SalvagePlan, journal_lines, laser_mj, part_files, read_part, rebuild
-from labrig.errors import ArchiveError
-from labrig.session import (
+from labrig._records import (
     ANALYSIS_SYSTEM_ATTRS,
     CAPTURE_SYSTEM_ATTRS,
     FORMAT_VERSION,
@@ -77,6 +75,8 @@ from labrig.session import (
     combine_digests,
     frames_checksum,
 )
+from labrig._salvage import PartInfo, SalvagePlan, journal_lines, laser_mj, part_files, read_part, rebuild
+from labrig.errors import ArchiveError
 
 _META = frozenset({"NX_class", META_DIGEST_ATTR})  # structural attributes, not values a user set
 _PARALLEL_MIN_BYTES = 1 << 20  # compress in threads only frames at least this large

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig.session import Problem, _AnalysisMeta, _CaptureMeta, _State, frames_checksum
+from labrig._records import Problem, _AnalysisMeta, _CaptureMeta, _State, frames_checksum
 
 
 class MemoryStore:

@@ -97,6 +97,18 @@ def _lock(fd: int) -> None:
 # small helpers
 
 
+def replace_atomically(tmp: Path, dest: Path, *, durable: bool, synced: bool = False, sync_folder: bool = True
+                       ) -> None:
+    """The one atomic-write sequence: a complete ``tmp`` is fsynced (unless ``synced`` already), renamed over
+    ``dest`` (atomic on POSIX and Windows), and with ``sync_folder`` the folder is fsynced so that the rename
+    survives a power cut. ``durable=False`` skips the fsyncs (a SIGKILL is survived either way)."""
+    if durable and not synced:
+        _fsync_path(tmp)
+    os.replace(tmp, dest)
+    if durable and sync_folder:
+        _fsync_path(dest.parent)
+
+
 def _fsync_path(p: Path) -> None:
     fd = os.open(p, os.O_RDONLY)
     try:
@@ -623,11 +635,7 @@ class Hdf5Store:
             f.attrs["session_uuid"] = self.session_uuid
             f.attrs["generation"] = np.int64(0)
             _h5meta.stamp(f)
-        if durable:
-            _fsync_path(tmp)
-        os.replace(tmp, path)
-        if durable:
-            _fsync_path(path.parent)
+        replace_atomically(tmp, path, durable=durable)
         self._start_journal()
         self.base = h5py.File(path, "r")
         return self
@@ -861,9 +869,8 @@ class Hdf5Store:
                                               compression=self.live_compression, workers=self.workers,
                                               checksum=self.checksum == "capture")
                     _describe_part(f, capture_record(meta, sha, part), self.owner(), context)
-                if self.durable:
-                    _fsync_path(tmp)
-            os.replace(tmp, self.parts / part)
+            # the journal line that commits the part is fsynced after it; the raw writer synced its file
+            replace_atomically(tmp, self.parts / part, durable=self.durable, synced=raw, sync_folder=False)
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
@@ -876,9 +883,7 @@ class Hdf5Store:
             with h5py.File(tmp, "w", libver=_h5meta.LIBVER) as f:
                 write_analysis_group(f.create_group("analysis"), meta, arrays)
                 _describe_part(f, {"op": "analysis", **(meta.__dict__ | {"part": part})}, self.owner())
-            if self.durable:
-                _fsync_path(tmp)
-            os.replace(tmp, self.parts / part)
+            replace_atomically(tmp, self.parts / part, durable=self.durable, sync_folder=False)
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
@@ -1025,11 +1030,7 @@ class Hdf5Store:
                 _h5meta.stamp(f)
             if self.salvaging:
                 self._check_consolidated(tmp, state)
-            if self.durable:
-                _fsync_path(tmp)
-            os.replace(tmp, self.path)
-            if self.durable:
-                _fsync_path(self.path.parent)
+            replace_atomically(tmp, self.path, durable=self.durable)
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise

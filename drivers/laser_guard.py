@@ -243,6 +243,22 @@ class LaserGuard(LaserSource):
             self._maybe_on = False
             self.unsafe = None
 
+    def adopt(self, source: LaserSource) -> None:
+        """Drive ``source`` from now on (the same device, reopened after a disconnect): the guard the steps hold
+        keeps its cap and state and stays in the exit-path registry."""
+        with self._lock:
+            self.source = source
+            self._closed = False  # rig.reopen retired it with the driver it had
+            _unregister(self)
+            _register(self)
+
+    def retire(self) -> None:
+        """Leave the exit-path registry without touching the driver (it was closed, or another guard now
+        drives it): for a guard replaced after a reconnect."""
+        with self._lock:
+            self._closed = True
+            _unregister(self)
+
     def shutdown(self) -> bool:
         """Best-effort off for exit paths: reconnect first if the line is unsafe. True when confirmed off."""
         with self._lock:

@@ -264,7 +264,10 @@ class Rig:
         self.devices[name] = dev
         for line, ll in self.config.lines.items():
             if ll.device == name:
+                replaced = self.lasers.get(line)
                 self.lasers[line] = _guard(dev, ll, self.session_kind)
+                if replaced is not None:
+                    replaced.retire()  # its driver was closed above; it must not stay in the exit paths
         return dev
 
     def close(self) -> None:

@@ -163,8 +163,9 @@ class Context:
             notes.append(f"homed to {float(dev.home()):.3f} deg")
             self._analyzer_deg = None
         for ln, guard in guards.items():
-            rig.lasers[ln] = guard  # the guard the steps hold (rig.reopen made a new one) drives the new driver
-            guard.source = dev
+            rig.lasers[ln].retire()  # rig.reopen made a new guard; the one the steps hold drives the new driver
+            rig.lasers[ln] = guard
+            guard.adopt(dev)
             guard.off()
             if guard.is_on():
                 raise LaserSafetyError(f"laser line {ln} still reads on after reconnecting and switching off; "

@@ -40,3 +40,19 @@ def test_reopening_the_rig_binds_the_simulator_to_the_new_world():
         rig.lasers["green"].on()
         assert rig.world.laser("green").on is True  # the simulator writes into the world of this rig
         rig.lasers["green"].off()
+
+
+def test_reopening_a_laser_leaves_no_stale_guard_in_the_exit_paths():
+    # a reopened laser gets a new guard; the replaced one must leave the exit-path registry (a stale guard
+    # over a closed driver would make all_lasers_off report lines it cannot reach)
+    from labrig.drivers.laser_guard import all_lasers_off, open_guards
+
+    before = set(map(id, open_guards()))
+    with open_rig("sim") as rig:
+        for _ in range(3):
+            rig.reopen("laser_red")
+        mine = [g for g in open_guards() if id(g) not in before]
+        assert sorted(g.line for g in mine) == ["blue", "green", "red"]
+        assert all_lasers_off() == []
+        rig.lasers["red"].set_power_mw(1.0)  # the current guard works
+    assert not [g for g in open_guards() if id(g) not in before]

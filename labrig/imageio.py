@@ -96,10 +96,14 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
     if ext in (".tif", ".tiff"):
         import tifffile
 
-        with tifffile.TiffFile(p) as tf:
-            page = tf.pages[0]
-            a = page.asarray()
-            pixel_mm = _tiff_pixel_mm(page)
+        try:
+            with tifffile.TiffFile(p) as tf:
+                page = tf.pages[0]
+                a = page.asarray()
+                pixel_mm = _tiff_pixel_mm(page)
+        except (tifffile.TiffFileError, ValueError, IndexError, KeyError, OSError, EOFError) as err:
+            raise InputError(f"{p}: cannot be read as a TIFF image ({type(err).__name__}: {err})",
+                             name="INPUT") from None
         a = _as_rgb(np.asarray(a), p, bgr=False)
     elif ext in (".png", ".jpg", ".jpeg"):
         import cv2

@@ -86,11 +86,14 @@ def run(args: argparse.Namespace) -> int:
     from labrig.analysis.psf_fit import fit_psf, fit_psf_lsq
     from labrig.analysis.psf_models import get_model
     from labrig.analysis.psf_profile import RadialProfile
-    from labrig.errors import ConvergenceWarning
+    from labrig.errors import ConvergenceWarning, InputError
 
     path = Path(args.profile)
     text = read_text(path, "profile CSV")
-    profile = RadialProfile.from_csv(text)
+    try:
+        profile = RadialProfile.from_csv(text)
+    except InputError as err:
+        raise ConfigError(f"not a usable profile: {err}", source=str(path)) from None
     model = get_model(args.model, **model_settings(args))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)

@@ -225,9 +225,12 @@ def run(args: argparse.Namespace) -> int:
     from labrig.analysis.translucency import Edits, change_translucency
     from labrig.imageio import write_image
 
-    if args.pixel_mm is not None and not (args.pixel_mm > 0 and np.isfinite(args.pixel_mm)):
-        raise ConfigError(f"--pixel-mm must be a positive, finite pixel pitch in mm, got {args.pixel_mm}",
-                          source="--pixel-mm")
+    if args.pixel_mm is not None and not (0 < args.pixel_mm <= 10):
+        raise ConfigError(f"--pixel-mm must be a positive pixel pitch on the skin of at most 10 mm, got "
+                          f"{args.pixel_mm}", source="--pixel-mm")
+    if args.scale is not None and not (1e-3 <= args.scale <= 1e3):
+        raise ConfigError(f"--scale must be a factor on the skin's lengths within 0.001..1000, got {args.scale}",
+                          source="--scale")
     _check_files(args)
     ica = args.method == "components" and args.basis == "ica"
     diffuse, specular, encoding, file_pixel, usable, centred = _load_input(args.input, args.extinction, ica)
@@ -235,8 +238,6 @@ def run(args: argparse.Namespace) -> int:
     if pixel_mm is None or not pixel_mm > 0:
         raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
                           source="--pixel-mm")
-    if args.scale is not None and not args.scale > 0:
-        raise ConfigError(f"--scale must be a positive factor, got {args.scale}", source="--scale")
 
     if args.source_psf:
         source = _resolve_spec(args.source_psf, "--source-psf")

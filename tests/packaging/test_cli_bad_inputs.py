@@ -14,7 +14,9 @@ from hypothesis import strategies as st
 
 from labrig.cli import main
 
-SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomized: the same examples on every run, so that CI is repeatable (a run once drew 2.2e-309 for
+# --pixel-mm, which overflowed the transfer function: such values are listed explicitly below)
+SETTINGS = settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 
 def run(argv: list[str]) -> tuple[int, str]:
@@ -66,7 +68,8 @@ NUMBER_OPTIONS = [
      "--scale", "2", "--pixel-mm", "{}"],
 ]
 BAD_NUMBERS = st.one_of(st.sampled_from(["0", "-1", "nan", "inf", "-inf", "1e30", "abc", "", "1_0", "0x10",
-                                         "١٢", "-0", "1e-400"]),
+                                         "١٢", "-0", "1e-400", "2.225073858507203e-309", "5e-324",
+                                         "1e308", "1e-12"]),
                         st.integers(max_value=0).map(str), st.floats(allow_nan=True).map(repr))
 
 

@@ -239,7 +239,7 @@ def test_outputs_never_replace_an_input_and_existing_files_need_overwrite(skin_f
     assert path.read_bytes() == original and inside.read_bytes() == original
     assert main(["translucency", str(path), "-o", str(tmp_path / "o2.tif"), *base, "--pixel-mm", "0"]) == 1
     err = capsys.readouterr().err
-    assert "--pixel-mm must be a positive" in err and "carries no pixel scale" not in err
+    assert "--pixel-mm must be the pixel pitch" in err and "carries no pixel scale" not in err
 
 
 def test_output_that_is_the_session_or_psf_file_is_refused(tmp_path, scenes, capsys):

@@ -225,8 +225,8 @@ def run(args: argparse.Namespace) -> int:
     from labrig.analysis.translucency import Edits, change_translucency
     from labrig.imageio import write_image
 
-    if args.pixel_mm is not None and not (0 < args.pixel_mm <= 10):
-        raise ConfigError(f"--pixel-mm must be a positive pixel pitch on the skin of at most 10 mm, got "
+    if args.pixel_mm is not None and not (1e-4 <= args.pixel_mm <= 10):
+        raise ConfigError(f"--pixel-mm must be the pixel pitch on the skin, within 0.0001..10 mm, got "
                           f"{args.pixel_mm}", source="--pixel-mm")
     if args.scale is not None and not (1e-3 <= args.scale <= 1e3):
         raise ConfigError(f"--scale must be a factor on the skin's lengths within 0.001..1000, got {args.scale}",

@@ -2,7 +2,7 @@
 between an ICA estimate and those defaults, used by the demo, ``labrig translucency`` and the app.
 
 The defaults are the melanin and hemoglobin density vectors (linear RGB) of the Chiba group's public code
-for Tsumura et al.'s method (docs/physics.md, "Density model and pigment separation").
+for Tsumura et al.'s method (docs/physics.md §2, "Density model and pigment separation").
 
 Policy (:func:`choose_basis`): an ICA basis is used when both of its vectors are physical (no negative
 component: more of an absorber cannot brighten a channel) and its score (the spread of the estimate under

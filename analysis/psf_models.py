@@ -145,7 +145,7 @@ def invert_dipole(Rd: float, ld_mm: float, n: float = 1.4) -> tuple[float, float
 
     Solves the monotone closed form Rd(alpha') (Jensen et al. 2001 eq. 7) for alpha', then
     sigma_t' = 1/(ld sqrt(3(1-alpha'))), musp = alpha' sigma_t', mua = sigma_t' - musp
-    (docs/physics.md, "Inversion"); ld = 1/sigma_tr.
+    (docs/physics.md §3, "Inversion"); ld = 1/sigma_tr.
 
     Parameters
     ----------
@@ -566,7 +566,7 @@ class _PoleModel(PSFModel):
     def _common(self, mua: np.ndarray, musp: np.ndarray):
         sig_t = mua + musp
         alpha = musp / sig_t
-        sig_tr = np.sqrt(3.0 * mua * sig_t)  # sigma_tr = sqrt(3 mua sigma_t') (docs/physics.md)
+        sig_tr = np.sqrt(3.0 * mua * sig_t)  # sigma_tr = sqrt(3 mua sigma_t') (docs/physics.md §3)
         return alpha, sig_tr
 
     def _profile0(self, r, p):
@@ -640,7 +640,7 @@ class DipoleModel(_PoleModel):
 
     def _poles(self, mua, musp):
         zr = 1.0 / (mua + musp)
-        zv = zr * (1.0 + 4.0 * self.A / 3.0)  # z_v = z_r + 4AD, D = 1/(3 sigma_t') (docs/physics.md)
+        zv = zr * (1.0 + 4.0 * self.A / 3.0)  # z_v = z_r + 4AD, D = 1/(3 sigma_t') (docs/physics.md §3)
         return (zr, zv), (1.0, 1.0)
 
 

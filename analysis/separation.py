@@ -116,7 +116,7 @@ import numpy as np
 from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
 from labrig.errors import InputError
 
-#: Default melanin and hemoglobin unit vectors (RGB) of the Chiba group's public code (docs/physics.md);
+#: Default melanin and hemoglobin unit vectors (RGB) of the Chiba group's public code (docs/physics.md §2);
 #: used for the JND constants and as a sanity reference, never silently as a result.
 DEFAULT_MELANIN = np.array(DEFAULT_MELANIN_RGB) / np.linalg.norm(DEFAULT_MELANIN_RGB)
 DEFAULT_HEMOGLOBIN = np.array(DEFAULT_HEMOGLOBIN_RGB) / np.linalg.norm(DEFAULT_HEMOGLOBIN_RGB)

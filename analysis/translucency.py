@@ -1,7 +1,7 @@
 """Component-aware control of skin translucency (Tsumura et al., "Image-Based Control of Skin Translucency").
 
 Forward model. The diffuse image, normalized by the white reference, has per channel k the optical density
-(Tsumura et al. 1999, JOSA A 16:2169, eq. 5; labrig docs/physics.md "Density model")::
+(Tsumura et al. 1999, JOSA A 16:2169, eq. 5; labrig docs/physics.md §2 "Density model")::
 
     d_k = -ln(diffuse_k / white_k) = c_M b_M,k + c_H b_H,k + c_S + e_k
 
@@ -17,7 +17,7 @@ channel is transformed instead ("plain" method); :func:`plain_rgb_blur` is the p
 the whole RGB photograph with the target PSF.
 
 Component edits are given in just-noticeable differences. No published JND normalization of the pigment
-components exists (docs/physics.md); labrig defines one here: **one JND of a component is the density step along
+components exists (docs/physics.md §2); labrig defines one here: **one JND of a component is the density step along
 its vector that moves the mean skin colour by Delta E*ab = 1 in CIELAB** (CIE 1976 colour difference; ~1 is
 the classic threshold, Mahy et al. 1994, Color Res. Appl. 19:105, estimate 2.3). :func:`jnd_density` solves
 for that step.
@@ -64,7 +64,7 @@ __all__ = [
     "srgb_to_lab",
 ]
 
-#: Default basis, columns [b_M, b_H, (1,1,1)] (RGB rows): the Chiba group's public defaults (docs/physics.md).
+#: Default basis, columns [b_M, b_H, (1,1,1)] (RGB rows): the Chiba group's public defaults (docs/physics.md §2).
 B_DEFAULT = np.column_stack([DEFAULT_MELANIN_RGB, DEFAULT_HEMOGLOBIN_RGB, np.ones(3)])
 
 #: Largest accepted condition number of the basis B. Above it the pigment maps are dominated by noise

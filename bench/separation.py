@@ -2,7 +2,7 @@
 
 Run: ``python bench/separation.py`` (``--size 2000x1500`` for a quicker run, ``--repeat N``).
 
-Synthetic skin of known truth (density model of docs/physics.md: Laplacian melanin, uniform hemoglobin,
+Synthetic skin of known truth (density model of docs/physics.md §2: Laplacian melanin, uniform hemoglobin,
 strong smooth shading, bias, noise) is rendered to a linear diffuse image (float32). Rows, all measured in
 this run:
 

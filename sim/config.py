@@ -444,7 +444,7 @@ class SkinConfig:
     Parameters
     ----------
     b_melanin, b_hemoglobin : (3,) float
-        Unit density vectors (RGB); defaults are the Chiba group's public defaults (docs/physics.md).
+        Unit density vectors (RGB); defaults are the Chiba group's public defaults (docs/physics.md §2).
     melanin_base : float
         Melanin density everywhere.
     melanin_spot_density_per_mm2 : float
@@ -511,7 +511,7 @@ class SampleConfig:
         Whether the surface has a Fresnel specular lobe (False for a matte reference).
     polarized_fraction : float
         Fraction of the subsurface light that leaves through short, shallow paths and keeps the
-        illumination's polarization (docs/physics.md: light scattered just below the surface keeps part of its
+        illumination's polarization (docs/physics.md §1: light scattered just below the surface keeps part of its
         polarization, so PP - PS holds some of it). Rendered in the short-path limit: unblurred, polarized.
         0 (default): the subsurface light is fully depolarized.
     concentration_pct : float or None

@@ -22,7 +22,7 @@ assumptions, chosen so that the series spans skin-like (0.5 %: musp_G = 2.55 /mm
 
 Skin
 ----
-Dermis coefficients per band are Jensen et al. 2001's "Skin1" (as tabulated in pbrt, docs/physics.md), n = 1.4.
+Dermis coefficients per band are Jensen et al. 2001's "Skin1" (as tabulated in pbrt, docs/physics.md §5), n = 1.4.
 The pigments follow the density model d = c_M b_M + c_H b_H + c_S (1, 1, 1): melanin in the epidermis
 (applied after the subsurface blur), hemoglobin in the dermis (applied before it).
 """

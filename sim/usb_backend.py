@@ -719,7 +719,7 @@ class SimUSBTMCDevice(SimUSBDevice):
             caps[5] = 0x00  # no TermChar
             caps[12:14] = struct.pack("<H", 0x0100)  # bcdUSB488 1.00
             caps[14] = 0x04  # USB488.2 interface
-            caps[15] = 0x08  # SCPI device (USB488 Table 8, D3; bit meaning unconfirmed in docs/devices.md)
+            caps[15] = 0x08  # SCPI device (USB488 Table 8, D3; bit meaning unconfirmed, docs/devices.md §2.2)
             return bytes(caps)
         if request == 128:  # USB488 READ_STATUS_BYTE (§4.3.1): reply via interrupt-IN
             self._intr.append(bytes([0x80 | (value & 0x7F), self.status_byte]))

@@ -10,7 +10,7 @@ from labrig.errors import InputError
 
 
 def analyzer(D, S, theta_deg, eps, theta0_deg=0.0):
-    """Forward model: I = D/2 + S [(1 - eps) cos^2(theta - theta0) + eps] (docs/physics.md, polarization split)."""
+    """Forward model: I = D/2 + S [(1 - eps) cos^2(theta - theta0) + eps] (docs/physics.md §1, polarization split)."""
     c2 = np.cos(np.deg2rad(theta_deg - theta0_deg)) ** 2
     return D / 2 + S * ((1 - eps) * c2 + eps)
 

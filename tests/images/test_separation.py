@@ -1,4 +1,4 @@
-"""Pigment separation on synthetic skin with known basis and maps (density model of docs/physics.md)."""
+"""Pigment separation on synthetic skin with known basis and maps (density model of docs/physics.md §2)."""
 
 from __future__ import annotations
 

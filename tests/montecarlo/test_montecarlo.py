@@ -161,7 +161,7 @@ def test_target_error_stops_when_reached():
 
 
 def _dipole_profile(n: float):
-    """R(r) from labrig.analysis.psf_models when present, else the docs/physics.md dipole written out here."""
+    """R(r) from labrig.analysis.psf_models when present, else the docs/physics.md §3 dipole written out here."""
     try:
         from labrig.analysis.psf_models import get_model
 
@@ -171,7 +171,7 @@ def _dipole_profile(n: float):
         pass
 
     def profile(r, mua, musp):
-        # Jensen et al. 2001 eqs. 4-5 / Farrell et al. 1992 (docs/physics.md "Diffusion dipole")
+        # Jensen et al. 2001 eqs. 4-5 / Farrell et al. 1992 (docs/physics.md §3 "Diffusion dipole")
         mutp = mua + musp
         alpha = musp / mutp
         sigma_tr = math.sqrt(3 * mua * mutp)

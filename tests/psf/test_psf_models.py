@@ -37,7 +37,7 @@ def _extent(model, theta) -> float:
 
 
 def test_published_fresnel_constants():
-    # docs/physics.md: Fdr(1.3) = 0.44476, A = 2.6021; Fdr(1.4) = 0.52949, A = 3.2507
+    # docs/physics.md §3: Fdr(1.3) = 0.44476, A = 2.6021; Fdr(1.4) = 0.52949, A = 3.2507
     assert pm.fresnel_fdr(1.3) == pytest.approx(0.44476, abs=5e-6)
     assert pm.dipole_A(1.3) == pytest.approx(2.6021, abs=5e-5)
     assert pm.fresnel_fdr(1.4) == pytest.approx(0.52949, abs=5e-6)
@@ -59,7 +59,7 @@ def test_dipole_total_matches_jensen_closed_form(n, mua, musp):
     alpha = musp / (mua + musp)
     A = pm.dipole_A(n)
     q = math.sqrt(3 * (1 - alpha))
-    rd = alpha / 2 * (1 + math.exp(-4 / 3 * A * q)) * math.exp(-q)  # docs/physics.md, Jensen 2001 eq. 7
+    rd = alpha / 2 * (1 + math.exp(-4 / 3 * A * q)) * math.exp(-q)  # docs/physics.md §3, Jensen 2001 eq. 7
     assert m.total([mua, musp]) == pytest.approx(rd, rel=1e-12)
     assert float(pm.dipole_total(alpha, n)) == pytest.approx(rd, rel=1e-12)
 
@@ -228,7 +228,7 @@ def test_multipole_limits():
 
 
 def test_sog_moments_match_deon_table():
-    # docs/physics.md: <r^2> = 2 sum w_i v_i = 2.7657, 0.1363, 0.0495 mm^2 for R, G, B
+    # docs/physics.md §4: <r^2> = 2 sum w_i v_i = 2.7657, 0.1363, 0.0495 mm^2 for R, G, B
     for ch, want in (("R", 2.7657), ("G", 0.1363), ("B", 0.0495)):
         m = pm.get_model("sog", channel=ch)
         mom = _radial_quad(lambda r, m=m: 2 * np.pi * r**3 * m.profile(r, [1.0, 1.0]), 40.0)

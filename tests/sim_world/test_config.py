@@ -92,7 +92,7 @@ def test_phantom_series_scatters_less_as_loading_falls():
     prev = None
     for c in PHANTOM_CONCENTRATIONS:  # 0.5 ... 0.05
         mua, musp = phantom_coefficients(c)
-        ld = 1.0 / math.sqrt(3 * mua[1] * (mua[1] + musp[1]))  # diffusion length 1/sigma_tr (docs/physics.md)
+        ld = 1.0 / math.sqrt(3 * mua[1] * (mua[1] + musp[1]))  # diffusion length 1/sigma_tr (docs/physics.md §3)
         if prev is not None:
             assert musp[1] < prev[0] and ld > prev[1]
         prev = (musp[1], ld)
@@ -104,7 +104,7 @@ def test_phantom_series_scatters_less_as_loading_falls():
 
 def test_skin_coefficients_in_published_range():
     s = skin_sample()
-    # Jensen et al. 2001 Skin1/Skin2 (docs/physics.md): musp 0.74-1.79 /mm, mua 0.013-0.48 /mm
+    # Jensen et al. 2001 Skin1/Skin2 (docs/physics.md §5): musp 0.74-1.79 /mm, mua 0.013-0.48 /mm
     assert all(0.7 <= v <= 1.8 for v in s.musp)
     assert all(0.01 <= v <= 0.5 for v in s.mua)
 

@@ -491,7 +491,7 @@ def _with_polarized_fraction(cfg: WorldConfig, sid: str, f: float) -> WorldConfi
 
 @pytest.mark.parametrize("sid", ["phantom_0.2", "skin"])
 def test_shallow_polarized_subsurface_light_goes_to_pp_minus_ps(sid):
-    # docs/physics.md: light scattered just below the surface keeps part of its polarization
+    # docs/physics.md §1: light scattered just below the surface keeps part of its polarization
     from labrig.analysis.polarization import split_pair
 
     base = small_world().config

@@ -10,7 +10,7 @@ import pytest
 from labrig.analysis import deconvolution as D
 from labrig.analysis import translucency as T
 
-SKIN1 = "dipole:n=1.4:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01"  # Jensen et al. 2001 Skin1 (docs/physics.md)
+SKIN1 = "dipole:n=1.4:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01"  # Jensen et al. 2001 Skin1 (docs/physics.md §5)
 
 
 def powerlaw(shape: tuple[int, int], beta: float, rng: np.random.Generator) -> np.ndarray:

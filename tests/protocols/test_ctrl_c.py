@@ -14,24 +14,31 @@ import pytest
 from labrig.session import open_session
 
 
-@pytest.mark.slow
-def test_sigint_pauses_then_aborts_keeping_captures(tmp_path: Path) -> None:
-    out = tmp_path / "s.h5"
+def signal_a_run(out: Path, sig: int) -> tuple[int, str, str]:
+    """``labrig run phantom-series`` into ``out``, sent ``sig`` once it has captured for a while: (exit code,
+    stdout, stderr)."""
     proc = subprocess.Popen([sys.executable, "-m", "labrig", "run", "phantom-series", "--rig", "sim", "-o", str(out),
                              "--no-progress"], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
-        while not (out.with_name(out.name + ".wal").exists() or out.exists()) and time.monotonic() < deadline:
+        while not (out.with_name(out.name + ".wal") / "parts").is_dir() and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(1.5)  # let it capture something
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == 1, stderr
+    return proc.returncode, stdout, stderr
+
+
+@pytest.mark.slow
+def test_sigint_pauses_then_aborts_keeping_captures(tmp_path: Path) -> None:
+    out = tmp_path / "s.h5"
+    code, stdout, stderr = signal_a_run(out, signal.SIGINT)
+    assert code == 1, stderr
     assert "pause requested" in stderr
     with open_session(out) as s:
         assert s.status == "aborted", s.status
@@ -45,21 +52,8 @@ def test_sigint_pauses_then_aborts_keeping_captures(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
 def test_sigterm_and_sighup_say_what_was_kept_and_how_to_resume(tmp_path: Path, sig: int, code: int) -> None:
     out = tmp_path / "s.h5"
-    proc = subprocess.Popen([sys.executable, "-m", "labrig", "run", "phantom-series", "--rig", "sim", "-o", str(out),
-                             "--no-progress"], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        while not (out.with_name(out.name + ".wal") / "parts").is_dir() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(1.5)  # let it capture something
-        proc.send_signal(sig)
-        _, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == code, stderr
+    rc, _, stderr = signal_a_run(out, sig)
+    assert rc == code, stderr
     name = signal.Signals(sig).name
     assert f"interrupted ({name}); lasers are off" in stderr and f"labrig resume {out}" in stderr, stderr
     assert "Traceback" not in stderr

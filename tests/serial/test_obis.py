@@ -7,6 +7,7 @@ import itertools
 import pytest
 import serial
 import serial_wire as wire
+from _labrig_testing.serial_sims import OBIS_CLOSE, OK, obis_open_script
 
 from labrig.drivers import obis
 from labrig.errors import (
@@ -19,20 +20,8 @@ from labrig.errors import (
 )
 from labrig.sim import faults
 
-OK = b"OK\r\n"
-OPEN = [
-    (b"SYST:COMM:HAND ON\r\n", OK),
-    (b"*IDN?\r\n", b"Coherent, Inc - OBIS 637nm 100mW - 1.0.5\r\nOK\r\n"),
-    (b"SYST:INF:MOD?\r\n", b"OBIS 637nm LX 100mW\r\nOK\r\n"),
-    (b"SYST:INF:SNUM?\r\n", b"12345\r\nOK\r\n"),
-    (b"SYST:INF:FVER?\r\n", b"1.0.5\r\nOK\r\n"),
-    (b"SYST:INF:WAV?\r\n", b"637\r\nOK\r\n"),
-    (b"SOUR:POW:LIM:HIGH?\r\n", b"0.10000\r\nOK\r\n"),
-    (b"SOUR:POW:LIM:LOW?\r\n", b"0.00000\r\nOK\r\n"),
-    (b"SOUR:AM:STAT OFF\r\n", OK),
-    (b"SOUR:AM:INT CWP\r\n", OK),
-]
-CLOSE = [(b"SOUR:AM:STAT OFF\r\n", OK)]
+OPEN = obis_open_script(idn=b"Coherent, Inc - OBIS 637nm 100mW - 1.0.5", firmware=b"1.0.5")
+CLOSE = OBIS_CLOSE
 
 
 def laser(t, retries=1):

@@ -10,7 +10,6 @@ import itertools
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -19,6 +18,7 @@ from contextlib import contextmanager
 import pytest
 import serial
 import serial_wire as wire
+from _labrig_testing.serial_sims import OBIS_CLOSE, obis_open_script, served
 
 from labrig.drivers import obis
 from labrig.errors import ReplyError
@@ -360,20 +360,9 @@ def test_driver_read_backs_against_the_simulator(world):
         assert las.diode_current_a() == 0.0
 
 
-OK = b"OK\r\n"
-OPEN = [
-    (b"SYST:COMM:HAND ON\r\n", OK),
-    (b"*IDN?\r\n", b"Coherent, Inc - OBIS 637nm LX 100mW Laser - 12345 - V1.0.5 - 20240110\r\nOK\r\n"),
-    (b"SYST:INF:MOD?\r\n", b"OBIS 637nm LX 100mW\r\nOK\r\n"),
-    (b"SYST:INF:SNUM?\r\n", b"12345\r\nOK\r\n"),
-    (b"SYST:INF:FVER?\r\n", b"V1.0.5\r\nOK\r\n"),
-    (b"SYST:INF:WAV?\r\n", b"637\r\nOK\r\n"),
-    (b"SOUR:POW:LIM:HIGH?\r\n", b"0.10000\r\nOK\r\n"),
-    (b"SOUR:POW:LIM:LOW?\r\n", b"0.00000\r\nOK\r\n"),
-    (b"SOUR:AM:STAT OFF\r\n", OK),
-    (b"SOUR:AM:INT CWP\r\n", OK),
-]
-CLOSE = [(b"SOUR:AM:STAT OFF\r\n", OK)]
+OPEN = obis_open_script(idn=b"Coherent, Inc - OBIS 637nm LX 100mW Laser - 12345 - V1.0.5 - 20240110",
+                        firmware=b"V1.0.5")
+CLOSE = OBIS_CLOSE
 
 
 @pytest.mark.parametrize(("method", "command", "reply", "expected"), [
@@ -419,9 +408,6 @@ def test_driver_reports_an_unknown_command_as_the_manuals_error():
 
 
 # -- third-party clients over labrig sim serve obis --------------------------------------------------------
-SERVE = ("import argparse, sys; from labrig.sim import serve; p = argparse.ArgumentParser(); "
-         "serve.add_arguments(p); sys.exit(serve.run(p.parse_args(sys.argv[1:])))")
-
 #: obis-laser-controller (PyPI): pyvisa + easy_scpi, handshake OK after every message; reports JSON.
 OLC_CLIENT = """
 import json, sys
@@ -459,23 +445,6 @@ def _installed(*modules: str) -> bool:
     return all(importlib.util.find_spec(m) is not None for m in modules)
 
 
-@contextmanager
-def served(*argv: str) -> Iterator[str]:
-    with subprocess.Popen([sys.executable, "-c", SERVE, *argv], stdout=subprocess.PIPE,
-                          stderr=subprocess.DEVNULL, text=True) as proc:
-        try:
-            path = proc.stdout.readline().strip()  # the first line is the device path
-            assert path.startswith("/dev/"), path
-            yield path
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-
-
 def run_client(script: str, path: str) -> dict:
     done = subprocess.run([sys.executable, "-c", script, path], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -489,7 +458,7 @@ needs_pty = pytest.mark.skipif(not hasattr(os, "openpty"), reason="pty needs POS
 @pytest.mark.skipif(not _installed("obis_laser_controller", "pyvisa_py"),
                     reason="obis-laser-controller (with pyvisa-py) is not installed")
 def test_obis_laser_controller_reads_current_and_power_from_the_served_simulator():
-    with served("obis", "--wavelength", "488", "--max-mw", "50") as path:
+    with served("obis", "--wavelength", "488", "--max-mw", "50") as (path, _proc):
         out = run_client(OLC_CLIENT, path)
     assert out["idn"].startswith("Coherent, Inc - OBIS 488nm LX 50mW Laser - ")
     assert (out["nominal"], out["max"], out["min"], out["rating"]) == (0.05, 0.05, 0.0, 0.05)
@@ -502,7 +471,7 @@ def test_obis_laser_controller_reads_current_and_power_from_the_served_simulator
 @needs_pty
 @pytest.mark.skipif(not _installed("microscope"), reason="python-microscope is not installed")
 def test_python_microscope_drives_the_served_simulator():
-    with served("obis", "--max-mw", "100") as path:
+    with served("obis", "--max-mw", "100") as (path, _proc):
         out = run_client(MICROSCOPE_CLIENT, path)
     assert out["on"] is True and out["off"] is True and out["power"] == pytest.approx(0.25)
     assert "Measured power: 0.02500" in out["status"] and "Fault code? 00000000" in out["status"]

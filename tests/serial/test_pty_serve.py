@@ -9,8 +9,6 @@ from __future__ import annotations
 import os
 import select
 import signal
-import subprocess
-import sys
 import termios
 import time
 import tty
@@ -18,32 +16,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import pytest
+from _labrig_testing.serial_sims import served
 
 from labrig.drivers import elliptec, obis
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="pty needs POSIX")
-
-SERVE = ("import argparse, sys; from labrig.sim import serve; p = argparse.ArgumentParser(); "
-         "serve.add_arguments(p); sys.exit(serve.run(p.parse_args(sys.argv[1:])))")
-
-
-@contextmanager
-def served(*argv: str) -> Iterator[tuple[str, subprocess.Popen]]:
-    with subprocess.Popen([sys.executable, "-c", SERVE, *argv], stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True) as proc:
-        try:
-            path = proc.stdout.readline().strip()  # the FIRST line is the device path
-            assert path.startswith("/dev/"), (path, proc.stderr.read() if proc.poll() is not None else "")
-            yield path, proc
-        finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-
 
 def read_line(fd: int, timeout: float = 5.0) -> bytes:
     buf = b""

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import copy
 import json
 import math
 import os
@@ -703,10 +702,9 @@ class Hdf5Store:
             if self.writable:
                 p.unlink()
         parts = part_files(self.parts)
-        file_state = copy.deepcopy(state)
         if not self.journal.exists():
             if parts:
-                return self._damaged(state, file_state, b"", "the journal is missing")
+                return self._damaged(state, b"", "the journal is missing")
             if self.writable:
                 self._drop_wal()  # killed while starting the side folder: nothing was committed
             return
@@ -727,28 +725,29 @@ class Hdf5Store:
                     self._drop_wal()
                 return
             why = "the journal is empty" if not data else "journal line 1 (its header) is damaged"
-            return self._damaged(state, file_state, data, why)
+            return self._damaged(state, data, why)
         if bad is not None:
-            return self._damaged(state, file_state, data, f"journal line {bad + 1} is damaged; "
+            return self._damaged(state, data, f"journal line {bad + 1} is damaged; "
                                  f"{len(data[end:].splitlines())} line(s) from there on are not trusted")
+        # Check the journal against the parts before applying it, so that ``state`` is still the file's
+        # when it turns out damaged.
+        referenced = {str(r["part"]) for r in recs[1:] if r.get("part")}
+        orphans = [p for p in parts if p.name not in referenced]
+        seqs = [c.seq for c in state.captures.values()] + [int(r["seq"]) for r in recs[1:]
+                                                            if r.get("op") == "capture" and "seq" in r]
+        if orphans and not self._interrupted_commit(orphans, 1 + max(seqs, default=0)):
+            return self._damaged(state, data, f"{len(orphans)} committed part(s) are not in the "
+                                 "journal (it was cut or replaced)")
+        missing = sorted(p for p in referenced if not (self.parts / p).exists())
+        if missing:
+            return self._damaged(state, data, f"committed part(s) {', '.join(missing)} are missing "
+                                 "from the side folder (deleted or moved)")
         self.journal_id = str(head["journal_id"])
-        referenced: set[str] = set()
         for rec in recs[1:]:
             try:
                 state.apply(rec)
             except (KeyError, TypeError) as err:
                 self.problems.append(Problem(str(self.journal), f"record {rec.get('op')!r} unusable ({err})"))
-            if rec.get("part"):
-                referenced.add(str(rec["part"]))
-        orphans = [p for p in parts if p.name not in referenced]
-        if orphans and not self._interrupted_commit(orphans, state):
-            return self._damaged(state, file_state, data, f"{len(orphans)} committed part(s) are not in the "
-                                 "journal (it was cut or replaced)")
-        used = [m.part for m in state.captures.values()] + [a.part for a in state.analyses.values()]
-        missing = sorted({p for p in used if p is not None and not (self.parts / p).exists()})
-        if missing:
-            return self._damaged(state, file_state, data, f"committed part(s) {', '.join(missing)} are missing "
-                                 "from the side folder (deleted or moved)")
         self.interrupted = True
         self.n_records = len(recs) - 1
         if end < len(data):
@@ -761,7 +760,7 @@ class Hdf5Store:
             if self.writable:
                 p.unlink()
 
-    def _interrupted_commit(self, orphans: list[Path], state: _State) -> bool:
+    def _interrupted_commit(self, orphans: list[Path], next_seq: int) -> bool:
         """True when the parts the journal does not name are what one kill leaves: a single part, written
         and renamed, whose journal line never came (a capture then has the next sequence number)."""
         if len(orphans) != 1:
@@ -769,9 +768,9 @@ class Hdf5Store:
         info = read_part(orphans[0])
         if info.record is None:
             return True  # a part of an older labrig: the one leftover a kill can leave
-        return info.record.get("op") == "analysis" or info.record.get("seq") == state.next_seq
+        return info.record.get("op") == "analysis" or info.record.get("seq") == next_seq
 
-    def _damaged(self, state: _State, file_state: _State, data: bytes, reason: str) -> None:
+    def _damaged(self, state: _State, data: bytes, reason: str) -> None:
         """The journal cannot be trusted: rebuild the state from the file, the journal lines that still
         check and the parts' own records (labrig._salvage). Read-only, the rebuilt state is shown with the
         damage as a problem; for writing, only :meth:`open` with ``salvage=True`` proceeds."""
@@ -796,7 +795,6 @@ class Hdf5Store:
             else:
                 mine.append(info)
         trusted = [r for r in recs if r.get("op") != "journal"] if (head is not None or mine) else []
-        state.__dict__.update(copy.deepcopy(file_state).__dict__)
         if not mine and not plan.unusable and (head is None or not trusted):
             self.notes.append(f"{reason}, but it committed nothing that is not in the file; "
                               + ("the side folder was removed" if self.writable else "it is ignored"))

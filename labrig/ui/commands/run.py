@@ -52,12 +52,7 @@ def run(args: argparse.Namespace) -> int:
 
     spec = load_protocol(args.protocol)
     rig_config = load_rig(args.rig)
-    missing = sorted({ln for st in spec.steps if st.type == "psf" for ln in st.params["lines"]}
-                     - set(rig_config.lines))
-    if missing:
-        raise ConfigError(f"the protocol uses laser lines {missing} that the rig does not have "
-                          f"(it has {sorted(rig_config.lines)}); edit the protocol's lines", source=spec.source)
-    check_against_rig(spec, rig_config)
+    check_against_rig(spec, rig_config)  # laser lines and powers, before the dry run too
     if args.dry_run:
         lines, frames, seconds = dry_run(spec)
         print(f"protocol {spec.name} ({spec.source}), {len(spec.steps)} steps, session kind {spec.session_kind}")

@@ -30,14 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import optimize
 
-from labrig.analysis.deconvolution import (
-    RadialTransfer,
-    burley_transfer,
-    estimate_noise,
-    exp_over_r_transfer,
-    gaussian_transfer,
-    radial_power_spectrum,
-)
+from labrig.analysis.kernels import RadialTransfer, burley_transfer, exp_over_r_transfer, gaussian_transfer
+from labrig.analysis.spectra import estimate_noise, radial_power_spectrum
 from labrig.errors import InputError
 
 __all__ = ["FAMILIES", "BlindChannel", "BlindEstimate", "estimate_psf"]

@@ -37,14 +37,13 @@ import numpy as np
 from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
 from labrig.analysis.deconvolution import (
     ChannelFilter,
+    PSFChange,
     RadialTransfer,
-    _all_finite,
-    _bbox,
-    _PSFChange,
-    _Rows,
+    RowBlocks,
     change_psf,
     gaussian_transfer,
 )
+from labrig.analysis.maps import all_finite, mask_box
 from labrig.errors import InputError
 
 __all__ = [
@@ -485,7 +484,7 @@ def _check_rgb(a: Any, name: str, *, allow_nan_outside: np.ndarray | None = None
     if not np.issubdtype(x.dtype, np.number) or np.iscomplexobj(x):
         raise InputError(f"expected real numbers, got dtype {x.dtype}", name=name)
     if np.issubdtype(x.dtype, np.floating):
-        bad = None if _all_finite(x) else ~np.all(np.isfinite(x), axis=2)
+        bad = None if all_finite(x) else ~np.all(np.isfinite(x), axis=2)
         if bad is not None and allow_nan_outside is not None:
             bad &= allow_nan_outside
         if bad is not None and bad.any():
@@ -518,7 +517,7 @@ def _count_any(img: np.ndarray, level: np.ndarray, op, mask: np.ndarray | None) 
     return int(np.count_nonzero(hit))
 
 
-def _apply_change(rows: _Rows, d: np.ndarray, res: np.ndarray, scale, comp: np.ndarray, *,
+def _apply_change(rows: RowBlocks, d: np.ndarray, res: np.ndarray, scale, comp: np.ndarray, *,
                   limits: bool = False) -> tuple[float, float] | None:
     """``d *= res`` and ``comp = res * scale`` in place, block by block (2-D views of one shape); with
     ``limits`` also the min and max of the new ``d`` (NaN if any value is NaN)."""
@@ -537,7 +536,7 @@ def _apply_change(rows: _Rows, d: np.ndarray, res: np.ndarray, scale, comp: np.n
     return (math.nan, math.nan) if any(math.isnan(v) for v in lo + hi) else (min(lo), max(hi))
 
 
-def _min_max_sum(rows: _Rows, a: np.ndarray, total: bool = False) -> tuple[float, float, float]:
+def _min_max_sum(rows: RowBlocks, a: np.ndarray, total: bool = False) -> tuple[float, float, float]:
     """(min, max, sum or 0) of a 2-D map, one pass per thread; NaN and Inf reach the min or the max."""
 
     def block(rs: slice) -> tuple[float, float, float]:
@@ -577,7 +576,7 @@ def _change_components(work: np.ndarray, separation: SeparationLike, src: tuple,
                        ) -> tuple[np.ndarray, dict[str, np.ndarray], JND | None]:
     """The component method of :func:`change_translucency`: the result as planes (3, H, W), the components,
     the JND used. Elementwise work runs in cache-sized blocks on ``FFT_WORKERS`` threads."""
-    rows = _Rows()
+    rows = RowBlocks()
     try:
         return _components_on(rows, work, separation, src, tgt, pixel_mm, w, m, region, noise, energy, wdt, edits,
                               reference_rgb, report, filters)
@@ -585,7 +584,7 @@ def _change_components(work: np.ndarray, separation: SeparationLike, src: tuple,
         rows.close()
 
 
-def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, src: tuple, tgt: tuple,
+def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike, src: tuple, tgt: tuple,
                    pixel_mm: float, w: np.ndarray, m: np.ndarray | None, region: np.ndarray, noise: float | None,
                    energy: float, wdt: np.dtype, edits: Edits, reference_rgb: Sequence[float] | None,
                    report: dict[str, int], filters: dict[str, list[ChannelFilter]]
@@ -613,7 +612,7 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
         if rng_ > _MAX_EXPONENT_RANGE:
             raise InputError(f"the map spans {rng_:.3g} density units (limit {_MAX_EXPONENT_RANGE:g}): the "
                              "separation is unusable (nearly parallel basis vectors?)", name=f"separation.{name}")
-    box = _bbox(m, hw)
+    box = mask_box(m, hw)
     y0, y1, x0, x1 = box
     bsl = (slice(y0, y1), slice(x0, x1))
     full_box = (y1 - y0, x1 - x0) == hw
@@ -671,7 +670,7 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
         report["n_above_white"] = _count_any(work, w, np.greater, m)
     if any(min(v[0][k] for v in parts) <= floor_w[k] for k in range(3)):
         report["n_floored"] = _count_any(work, floor, np.less, m)
-    job = _PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
+    job = PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
                      box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch, rows=rows)
     filters["shading"] = job.info
     s_out = np.empty((3,) + hw, dtype=wdt)  # the shading component T[s] exp(-mean c_S)
@@ -700,7 +699,7 @@ def _components_on(rows: _Rows, work: np.ndarray, separation: SeparationLike, sr
                 np.divide(dplan[k, rs], lh, out=dplan[k, rs])
 
         rows.run(hemoglobin, *hw)
-        job = _PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
+        job = PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
                          noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
                          energy=energy, wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]", scratch=scratch,
                          rows=rows)
@@ -859,7 +858,7 @@ def change_translucency(
         if m is not None:
             out = np.where(m[..., None], out, dif.astype(wdt, copy=False))
     else:
-        finite = _all_finite(out) if m is None else bool(np.all(np.isfinite(out[region])))
+        finite = all_finite(out) if m is None else bool(np.all(np.isfinite(out[region])))
         report["n_negative"] = _count_any(out, np.zeros(3), np.less, m)
         if m is not None:
             out = np.where(m[..., None], out, dif.astype(wdt, copy=False))

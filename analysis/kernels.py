@@ -1,0 +1,409 @@
+"""Radial transfer functions and the kernels designed from them: the Wiener-Hunt kernel that changes a PSF,
+its radius, and its band-limited grid on an FFT frame.
+
+Forward model (one colour channel, one component map)::
+
+    y = h_s * x + n,            n white, variance sigma^2 per pixel
+
+with ``h_s`` the *source* PSF (normalized, plane integral 1, transfer ``H_s(f)``, ``H_s(0) = 1``). Changing the
+PSF to a *target* ``h_t`` means estimating ``h_t * x`` from ``y``. The minimum-mean-square-error linear estimate
+is the Wiener-Hunt filter [1]_ applied to ``y`` and followed by ``H_t``::
+
+    K(f) = H_t(f) conj(H_s(f)) / (|H_s(f)|^2 + lambda(f)),     lambda(f) = sigma^2 / S_x(f)
+
+with the noise ``sigma`` and the signal spectrum ``S_x`` of :mod:`labrig.analysis.spectra`. Increasing
+translucency (``h_t`` broader than ``h_s``) makes ``|K| <= 1``: well posed. Decreasing it is deconvolution:
+``K`` stays bounded by ``|H_t| / (2 sqrt(lambda))``, so the output is finite for every input.
+
+Band: a kernel grid keeps only the values above ``u / N`` (unit roundoff over the grid size, which moves no
+output by more than half an ulp of the map's mean) and only the rows and columns that hold one; a broader
+target's kernel is zero beyond a fraction of the Nyquist frequency, so the multiply touches that band only,
+and no subnormal number (which costs x86 CPUs tens of cycles per operation) reaches the inverse FFT.
+Frequencies use cycles/mm and lengths mm throughout. Tables, radii and grids are cached
+(:data:`KERNEL_CACHE`): a kernel is designed once per source, target, noise and frame.
+
+References
+----------
+.. [1] B. R. Hunt, "The application of constrained least squares estimation to image restoration by digital
+   computer", IEEE Trans. Computers C-22 (1973) 805-812; N. Wiener, *Extrapolation, Interpolation and Smoothing
+   of Stationary Time Series*, MIT Press (1949).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.fft as sfft
+
+from labrig.analysis.maps import positive_length
+from labrig.analysis.spectra import DEFAULT_FFT_WORKERS, PowerLaw, frequency_radius
+from labrig.errors import InputError
+
+__all__ = [
+    "RadialTransfer",
+    "gaussian_transfer",
+    "exp_over_r_transfer",
+    "burley_transfer",
+    "wiener_kernel",
+    "wiener_lambda",
+    "KernelCache",
+    "KERNEL_CACHE",
+    "clear_cache",
+    "round_key",
+    "kernel_table",
+    "flush_level",
+    "kernel_grid",
+    "kernel_radius_px",
+]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Radial transfer functions
+# --------------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RadialTransfer:
+    """A radially symmetric, normalized transfer function ``H(f)`` with ``H(0) = 1``.
+
+    Parameters
+    ----------
+    name : str
+        Model name, part of the cache key.
+    params : tuple of float
+        The parameters that, with ``name``, fully determine ``func`` (the cache key; two transfers with equal
+        ``name`` and ``params`` must be the same function).
+    func : callable
+        ``func(f_per_mm: ndarray) -> ndarray`` of the same shape, real; ``f`` in cycles/mm.
+    """
+
+    name: str
+    params: tuple[float, ...]
+    func: Callable[[np.ndarray], np.ndarray] = field(compare=False, hash=False, repr=False)
+
+    def __call__(self, f_per_mm: np.ndarray) -> np.ndarray:
+        f = np.asarray(f_per_mm, dtype=np.float64)
+        h = np.asarray(self.func(f), dtype=np.float64)
+        if h.shape != f.shape:
+            h = np.broadcast_to(h, f.shape).copy()
+        if not np.all(np.isfinite(h)):
+            raise InputError(f"transfer {self.name}{self.params} returned non-finite values; check its parameters",
+                             name="transfer")
+        return h
+
+    def __str__(self) -> str:
+        return f"{self.name}(" + ", ".join(f"{p:.6g}" for p in self.params) + ")"
+
+
+
+def gaussian_transfer(sigma_mm: float) -> RadialTransfer:
+    """Transfer of a 2-D Gaussian PSF ``exp(-r^2 / 2 s^2) / (2 pi s^2)``.
+
+    Parameters
+    ----------
+    sigma_mm : float
+        Standard deviation per axis, mm.
+
+    Returns
+    -------
+    RadialTransfer
+        ``H(f) = exp(-2 pi^2 s^2 f^2)`` (Fourier transform of a Gaussian, e.g. Bracewell, *The Fourier Transform
+        and its Applications*, 3rd ed., table 6.1).
+    """
+    s = positive_length(sigma_mm, "sigma_mm")
+    return RadialTransfer("gaussian", (s,), lambda f: np.exp(-2.0 * (math.pi * s * f) ** 2))
+
+
+def exp_over_r_transfer(ell_mm: float) -> RadialTransfer:
+    """Transfer of the 2-D PSF ``exp(-r / l) / (2 pi l r)`` (a single diffusion-like exponential term).
+
+    Parameters
+    ----------
+    ell_mm : float
+        Decay length ``l``, mm.
+
+    Returns
+    -------
+    RadialTransfer
+        ``H(f) = 1 / sqrt(1 + (2 pi l f)^2)``: the zero-order Hankel transform of ``exp(-r/l)/r`` is
+        ``1 / sqrt(l^-2 + q^2)`` (Gradshteyn & Ryzhik 6.611.1), ``q = 2 pi f``.
+    """
+    ell = positive_length(ell_mm, "ell_mm")
+    return RadialTransfer("exp_over_r", (ell,), lambda f: 1.0 / np.sqrt(1.0 + (2.0 * math.pi * ell * f) ** 2))
+
+
+def burley_transfer(d_mm: float) -> RadialTransfer:
+    """Transfer of the Christensen-Burley normalized diffusion profile with shape length ``d = l / s``.
+
+    ``R(r) = (e^(-r/d) + e^(-r/3d)) / (8 pi d r)`` (Christensen & Burley 2015, eq. 3, normalized): a weight-1/4
+    exponential of length ``d`` plus a weight-3/4 one of length ``3d``.
+
+    Parameters
+    ----------
+    d_mm : float
+        Shape length ``d``, mm.
+
+    Returns
+    -------
+    RadialTransfer
+        ``H(f) = 1/4 (1 + (2 pi d f)^2)^-1/2 + 3/4 (1 + (6 pi d f)^2)^-1/2`` (two terms of
+        :func:`exp_over_r_transfer`).
+    """
+    d = positive_length(d_mm, "d_mm")
+    q = 2.0 * math.pi * d
+
+    def func(f: np.ndarray) -> np.ndarray:
+        return 0.25 / np.sqrt(1.0 + (q * f) ** 2) + 0.75 / np.sqrt(1.0 + (3.0 * q * f) ** 2)
+
+    return RadialTransfer("burley", (d,), func)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Kernel design
+# --------------------------------------------------------------------------------------------------------------
+
+
+def wiener_kernel(
+    f_per_mm: np.ndarray,
+    source: RadialTransfer | None,
+    target: RadialTransfer | None,
+    noise_to_signal: Callable[[np.ndarray], np.ndarray] | np.ndarray | float,
+) -> np.ndarray:
+    """Kernel that changes the PSF from ``source`` to ``target``, regularized where the source meets the noise.
+
+    Parameters
+    ----------
+    f_per_mm : ndarray, any shape
+        Frequencies, cycles/mm.
+    source, target : RadialTransfer or None
+        ``None`` is the identity (a delta PSF): ``source=None`` convolves with the target, ``target=None``
+        deconvolves.
+    noise_to_signal : callable, ndarray or float
+        ``lambda(f) = sigma^2 / S_x(f) >= 0``.
+
+    Returns
+    -------
+    ndarray, same shape as ``f_per_mm``
+        ``K = H_t H_s / (H_s^2 + lambda)`` (Wiener-Hunt, Hunt 1973 eq. 19; ``H_s`` real for a symmetric PSF);
+        ``K = H_t`` when ``source`` is None. Finite: ``|K| <= |H_t| / (2 sqrt(lambda))``.
+    """
+    f = np.asarray(f_per_mm, dtype=np.float64)
+    ht = np.ones_like(f) if target is None else target(f)
+    if source is None:
+        return ht
+    hs = source(f)
+    lam = noise_to_signal(f) if callable(noise_to_signal) else np.broadcast_to(noise_to_signal, f.shape)
+    lam = np.asarray(lam, dtype=np.float64)
+    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
+        raise InputError("noise-to-signal ratio must be finite and >= 0", name="noise_to_signal")
+    den = hs * hs + lam
+    out = np.zeros_like(f)
+    np.divide(ht * hs, den, out=out, where=den > 0)
+    return out
+
+
+#: Upper bound of the cache of full-size kernel and frequency grids, bytes (least recently used dropped
+#: first). Small entries (1-D kernel tables, radii) are kept apart, up to SMALL_CACHE_ENTRIES, so that large
+#: grids never evict them.
+CACHE_LIMIT_BYTES = 768 * 2**20
+SMALL_CACHE_ENTRIES = 512
+_SMALL_BYTES = 4 * 2**20
+
+
+class KernelCache:
+    """Least-recently-used cache of kernel tables, radii and grids, keyed by tuples that name what they hold.
+
+    ``small`` holds entries of at most 4 MiB (up to :data:`SMALL_CACHE_ENTRIES`), ``large`` the others (up to
+    :data:`CACHE_LIMIT_BYTES` in all; a larger entry is not kept).
+    """
+
+    def __init__(self) -> None:
+        self.large: OrderedDict[tuple, object] = OrderedDict()
+        self.small: OrderedDict[tuple, object] = OrderedDict()
+        self.large_bytes = 0
+
+    def get(self, key: tuple):
+        """The entry under ``key`` (now the most recently used), or None."""
+        for store in (self.small, self.large):
+            if key in store:
+                store.move_to_end(key)
+                return store[key]
+        return None
+
+    def put(self, key: tuple, value) -> None:
+        """Keep ``value`` under ``key``, dropping the least recently used entries beyond the limits."""
+        size = int(getattr(value, "nbytes", 0))
+        if size <= _SMALL_BYTES:
+            self.small[key] = value
+            while len(self.small) > SMALL_CACHE_ENTRIES:
+                self.small.popitem(last=False)
+            return
+        if size > CACHE_LIMIT_BYTES:
+            return
+        self.large[key] = value
+        self.large_bytes += size
+        while self.large_bytes > CACHE_LIMIT_BYTES and self.large:
+            _, old = self.large.popitem(last=False)
+            self.large_bytes -= int(getattr(old, "nbytes", 0))
+
+    def clear(self) -> None:
+        """Empty both stores."""
+        self.large.clear()
+        self.small.clear()
+        self.large_bytes = 0
+
+
+#: The one cache every kernel design shares.
+KERNEL_CACHE = KernelCache()
+
+
+def clear_cache() -> None:
+    """Empty the kernel and frequency-grid caches."""
+    KERNEL_CACHE.clear()
+
+
+def round_key(x: float) -> float:
+    """Round to 4 significant digits for cache keys (kernels differing below that are the same kernel)."""
+    return float(f"{x:.4g}")
+
+
+def kernel_table(source, target, nsr: PowerLaw | None, noise: float, df: float, f_max: float) -> np.ndarray:
+    """The Wiener-Hunt kernel from ``source`` to ``target`` tabulated at ``f = 0, df, 2 df, ...`` past
+    ``f_max`` (cycles/mm), for the signal spectrum ``nsr`` and noise ``noise``; cached."""
+    key = ("table", source, target, nsr, round_key(noise), df, round_key(f_max))
+    hit = KERNEL_CACHE.get(key)
+    if hit is not None:
+        return hit  # type: ignore[return-value]
+    n = int(math.ceil(f_max / df)) + 2
+    f = np.arange(n) * df
+    vals = wiener_kernel(f, source, target, wiener_lambda(nsr, noise, f))
+    KERNEL_CACHE.put(key, vals)
+    return vals
+
+
+def wiener_lambda(nsr: PowerLaw | None, noise: float, f: np.ndarray) -> np.ndarray | float:
+    """lambda(f) = sigma^2 / S_x(f), and 0 at f = 0: the mean is measured by all N pixels and H(0) = 1 exactly,
+    so it is never regularized (a constant map stays constant)."""
+    if nsr is None:
+        return 0.0
+    lam = noise**2 / nsr(f)
+    return np.where(f == 0, 0.0, lam)
+
+
+def flush_level(npix: int, dtype) -> float:
+    """Kernel values below this are set to exactly 0 on a grid of ``npix`` points.
+
+    Dropping kernel values ``|K| < tau`` changes an output pixel by at most ``(1/N) sum |X(f)| tau <= N tau
+    mean|x|`` (``|X(f)| <= sum |x|``), so ``tau = u / N`` (``u`` the unit roundoff) moves it by under half an
+    ulp of the map's mean magnitude, below the FFT's own rounding (Schatzman 1996). It also keeps subnormal
+    numbers (here a kernel falls to 1e-45) out of the spectra, where they cost x86 CPUs tens of cycles each."""
+    return float(np.finfo(dtype).eps) / 2.0 / max(int(npix), 1)
+
+
+def kernel_grid(table: np.ndarray, shape: tuple[int, int], pixel_mm: float, df: float, key: tuple,
+                 dtype) -> np.ndarray:
+    """The kernel on the ``fy >= 0`` half of the rfft2 grid of ``shape``, cropped to its band, cached.
+
+    Linear interpolation of the 1-D table (error <= df^2 |K''| / 8). Values under :func:`flush_level` are set
+    to 0, and the grid is cropped to the rows and columns that hold a nonzero value (the kernel is zero
+    beyond them): an array ``(ry, rx)``, ``ry <= ny // 2 + 1``, ``rx <= nx // 2 + 1``. A radial kernel is even
+    in ``fy``, so the other rows are mirror images (the FFT engine multiplies both halves by it): half the memory, and a
+    sharp target's kernel (zero beyond some frequency) takes only its band."""
+    hit = KERNEL_CACHE.get(key)
+    if hit is not None:
+        return hit  # type: ignore[return-value]
+    ny, nx = shape
+    tau = flush_level(ny * nx, dtype)
+    big = np.flatnonzero(np.abs(table) >= tau)
+    if big.size == 0:
+        grid = np.zeros((0, 0), dtype=dtype)
+    else:
+        # Beyond f_last both table neighbours of every point are below tau, and so is their interpolation.
+        f_last = (int(big[-1]) + 1) * df
+        ry = min(ny // 2 + 1, int(math.ceil(f_last * ny * pixel_mm)))
+        rx = min(nx // 2 + 1, int(math.ceil(f_last * nx * pixel_mm)))
+        fy = np.arange(ry) / (ny * pixel_mm)  # |fftfreq| of rows 0 .. ny // 2
+        fx = np.arange(rx) / (nx * pixel_mm)  # rfftfreq
+        pos = np.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)
+        pos /= df
+        idx = pos.astype(np.intp)
+        frac = (pos - idx).astype(dtype)
+        del pos
+        t = table.astype(dtype)
+        step = np.diff(t, append=t[-1:])
+        grid = t[idx]
+        frac *= step[idx]
+        grid += frac
+        del frac, idx
+        grid[np.abs(grid) < tau] = 0
+        rows = np.flatnonzero(np.any(grid != 0, axis=1))
+        cols = np.flatnonzero(np.any(grid != 0, axis=0))
+        if rows.size == 0:
+            grid = np.zeros((0, 0), dtype=dtype)
+        else:
+            grid = np.ascontiguousarray(grid[: rows[-1] + 1, : cols[-1] + 1])
+    KERNEL_CACHE.put(key, grid)
+    return grid
+
+
+def kernel_radius_px(
+    source: RadialTransfer | None,
+    target: RadialTransfer | None,
+    pixel_mm: float,
+    *,
+    nsr: PowerLaw | None = None,
+    noise: float = 0.0,
+    energy: float = 0.999,
+    probe: int = 512,
+    max_px: int | None = None,
+    workers: int = DEFAULT_FFT_WORKERS,
+) -> int:
+    """Radius (pixels) holding ``energy`` of the absolute value of the designed spatial kernel.
+
+    The kernel is sampled on a probe grid of ``probe x probe`` points at pitch ``q = m * pixel_mm``,
+    ``m = 1, 4, 16, ...`` (coarser until the radius is inside a third of the probe), transformed back to
+    space, and ``|k|`` summed over rings. Coarse probes smooth the kernel by a Gaussian of width ``q`` first,
+    so they measure its tail (to about ``q``) rather than the ringing of its unresolved core.
+
+    max_px : int, optional
+        Stop once the radius is known to exceed this (the caller switches to an exact mirror frame).
+    workers : int
+        Threads of the inverse FFTs (scipy.fft ``workers``); the radius does not depend on them.
+
+    Returns
+    -------
+    int
+        ``r >= 1``; ``0`` if the kernel is the identity; at most ``max_px`` where given.
+    """
+    if source == target:
+        return 0
+    key = ("radius", source, target, nsr, round_key(noise), pixel_mm, energy, probe, max_px)
+    hit = KERNEL_CACHE.get(key)
+    if hit is not None:
+        return int(hit)  # type: ignore[call-overload]
+    yy, xx = np.indices((probe, probe))
+    rr = np.rint(np.hypot(yy - probe // 2, xx - probe // 2)).astype(np.int64).ravel()
+    r_mm = 0.0
+    for m in (1, 4, 16, 64, 256):
+        q = pixel_mm * m
+        fr = frequency_radius((probe, probe), q)
+        kf = wiener_kernel(fr, source, target, wiener_lambda(nsr, noise, fr))
+        if m > 1:
+            # On a coarse probe the kernel's sharp core would ring (Gibbs) across the whole probe and fake a
+            # tail: smooth it by a Gaussian of one probe pixel, which moves its tail radius by about q only.
+            kf = kf * np.exp(-2.0 * (math.pi * q * fr) ** 2)
+        k = sfft.irfft2(kf, s=(probe, probe), workers=workers)
+        ring = np.bincount(rr, weights=np.abs(sfft.fftshift(k)).ravel())
+        cum = np.cumsum(ring) / ring.sum()
+        r = int(np.searchsorted(cum, energy)) + 1
+        r_mm = r * q
+        if r < probe // 3 or (max_px is not None and r_mm / pixel_mm >= max_px):
+            break
+    out = max(1, int(math.ceil(r_mm / pixel_mm)))
+    if max_px is not None:
+        out = min(out, int(max_px))
+    KERNEL_CACHE.put(key, np.int64(out))
+    return out

@@ -19,9 +19,13 @@ from typing import Any
 import numpy as np
 
 #: Melanin and hemoglobin density vectors (R, G, B) as published (not normalized: each is within 1e-4 of
-#: unit length); labrig.analysis.separation normalizes them.
+#: unit length).
 DEFAULT_MELANIN_RGB = (0.4143, 0.3570, 0.8372)
 DEFAULT_HEMOGLOBIN_RGB = (0.2988, 0.6838, 0.6657)
+
+#: The same vectors normalized to unit length, as the separation and the JND units use them.
+DEFAULT_MELANIN = np.array(DEFAULT_MELANIN_RGB) / np.linalg.norm(DEFAULT_MELANIN_RGB)
+DEFAULT_HEMOGLOBIN = np.array(DEFAULT_HEMOGLOBIN_RGB) / np.linalg.norm(DEFAULT_HEMOGLOBIN_RGB)
 
 #: An ICA basis whose score exceeds this many degrees is not used.
 MAX_ICA_SCORE_DEG = 1.0

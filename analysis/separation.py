@@ -113,25 +113,39 @@ from typing import Any
 
 import numpy as np
 
-from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
+from labrig.analysis.basis import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
+from labrig.analysis.jnd import DEFAULT_SKIN_RGB, DENSITY_PER_JND, jnd_density, srgb_to_lab
 from labrig.errors import InputError
 
-#: Default melanin and hemoglobin unit vectors (RGB) of the Chiba group's public code (docs/physics.md §2);
-#: used for the JND constants and as a sanity reference, never silently as a result.
-DEFAULT_MELANIN = np.array(DEFAULT_MELANIN_RGB) / np.linalg.norm(DEFAULT_MELANIN_RGB)
-DEFAULT_HEMOGLOBIN = np.array(DEFAULT_HEMOGLOBIN_RGB) / np.linalg.norm(DEFAULT_HEMOGLOBIN_RGB)
+__all__ = [
+    "Region",
+    "SeparationResult",
+    "BasisEstimate",
+    "PLANES",
+    "CONTRASTS",
+    "estimate_basis",
+    "density_noise",
+    "difference_noise",
+    "NOISE_NEGLIGIBLE",
+    "NOISE_UNRESOLVED",
+    "NONNEGATIVE_TOL",
+    "is_physical",
+    "basis_matrix",
+    "apply_basis",
+    "recombine",
+    "separate",
+    "DEFAULT_MELANIN",
+    "DEFAULT_HEMOGLOBIN",
+    "DEFAULT_SKIN_RGB",
+    "DENSITY_PER_JND",
+    "jnd_density",
+]
 
-#: Linear RGB (white = 1) of a typical light skin, about sRGB (224, 172, 150) after gamma: the base colour
-#: at which :data:`DENSITY_PER_JND` is evaluated.
-DEFAULT_SKIN_RGB = np.array([0.745, 0.412, 0.305])
+_lab = srgb_to_lab  # the name the separation tests use
 
 # Orthonormal basis of the plane orthogonal to (1, 1, 1): the chromatic (shading-free) coordinates.
 _E = np.stack([np.array([1.0, -1.0, 0.0]) / np.sqrt(2.0), np.array([1.0, 1.0, -2.0]) / np.sqrt(6.0)], axis=1)
 _ONE = np.ones(3)
-
-# sRGB (linear) to CIE XYZ, D65 (IEC 61966-2-1 [5]_) and the D65 white point (Y = 1).
-_RGB2XYZ = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
-_WHITE_XYZ = _RGB2XYZ @ np.ones(3)
 
 
 # ----------------------------------------------------------------------------------------------- results
@@ -1167,66 +1181,3 @@ def separate(d: np.ndarray, *, mask: np.ndarray | None = None,
             "plane": plane, "ica_contrast": "cumulant" if noise_cov is not None else contrast,
             "candidates": ranking, "physical": is_physical(est.melanin, est.hemoglobin)}
     return SeparationResult(comps, valid, B, reg, score, diag)
-
-
-# ------------------------------------------------------------------------------------------------ JND
-def _lab(rgb: np.ndarray) -> np.ndarray:
-    """CIELAB (D65) of linear sRGB values, shape (..., 3) (CIE 15:2004 [6]_)."""
-    t = (np.asarray(rgb) @ _RGB2XYZ.T) / _WHITE_XYZ
-    delta = 6.0 / 29.0
-    f = np.where(t > delta**3, np.cbrt(t), t / (3 * delta**2) + 4.0 / 29.0)
-    return np.stack([116.0 * f[..., 1] - 16.0, 500.0 * (f[..., 0] - f[..., 1]),
-                     200.0 * (f[..., 1] - f[..., 2])], axis=-1)
-
-
-def jnd_density(vector: np.ndarray, *, base_rgb: np.ndarray = DEFAULT_SKIN_RGB, delta_e: float = 1.0
-                ) -> float:
-    """Component change (density units) that is one just-noticeable difference: labrig's definition.
-
-    Parameters
-    ----------
-    vector : array, shape (3,)
-        The component's density vector (a unit pigment vector, or (1, 1, 1) for shading).
-    base_rgb : array, shape (3,)
-        Linear RGB (white = 1) of the colour the change starts from.
-    delta_e : float
-        Colour difference counted as one JND (CIE 1976 Delta E*_ab; 1.0 by default, about the classic
-        threshold; Mahy et al. 1994 found about 2.3).
-
-    Returns
-    -------
-    float
-        ``dc > 0`` with ``|Lab(base exp(-dc v)) - Lab(base)| = delta_e`` (solved by bisection).
-    """
-    v = np.asarray(vector, dtype=np.float64).ravel()
-    base = np.asarray(base_rgb, dtype=np.float64).ravel()
-    if v.shape != (3,) or not np.all(np.isfinite(v)) or not np.any(v):
-        raise InputError(f"must be a finite non-zero RGB vector, got {vector!r}", name="vector")
-    if base.shape != (3,) or not np.all((base > 0) & np.isfinite(base)):
-        raise InputError(f"must be 3 positive linear RGB values, got {base_rgb!r}", name="base_rgb")
-    if not (np.isfinite(delta_e) and delta_e > 0):
-        raise InputError(f"must be > 0, got {delta_e!r}", name="delta_e")
-    lab0 = _lab(base)
-
-    def de(c: float) -> float:
-        return float(np.linalg.norm(_lab(base * np.exp(-c * v)) - lab0))
-
-    lo, hi = 0.0, 1e-3
-    while de(hi) < delta_e:
-        hi *= 2.0
-        if hi > 100.0:
-            raise InputError("no change of this component reaches delta_e", name="vector")
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if de(mid) < delta_e else (lo, mid)
-    return 0.5 * (lo + hi)
-
-
-#: labrig's JND of each component in density units (nepers): Delta E*_ab = 1 from DEFAULT_SKIN_RGB along
-#: the default melanin and hemoglobin vectors, and along (1, 1, 1) for shading. Used by the translucency
-#: tools to express maps and errors in JNDs.
-DENSITY_PER_JND: dict[str, float] = {
-    "melanin": jnd_density(DEFAULT_MELANIN),
-    "hemoglobin": jnd_density(DEFAULT_HEMOGLOBIN),
-    "shading": jnd_density(_ONE),
-}

@@ -16,33 +16,25 @@ and the specular (surface) component is added back unchanged. With ``separation=
 channel is transformed instead ("plain" method); :func:`plain_rgb_blur` is the paper's straw man, a blur of
 the whole RGB photograph with the target PSF.
 
-Component edits are given in just-noticeable differences. No published JND normalization of the pigment
-components exists (docs/physics.md §2); labrig defines one here: **one JND of a component is the density step along
-its vector that moves the mean skin colour by Delta E*ab = 1 in CIELAB** (CIE 1976 colour difference; ~1 is
-the classic threshold, Mahy et al. 1994, Color Res. Appl. 19:105, estimate 2.3). :func:`jnd_density` solves
-for that step.
-
-Kernels, padding, noise: :mod:`labrig.analysis.deconvolution`.
+Component edits are given in labrig's just-noticeable differences (:mod:`labrig.analysis.jnd`). The PSFs
+are :class:`PSFSpec` (:mod:`labrig.analysis.channel_psf`); kernels, padding and noise are the FFT engine's
+(:mod:`labrig.analysis.deconvolution`). The PSF specs and the JND are re-exported here.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
 from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
-from labrig.analysis.deconvolution import (
-    ChannelFilter,
-    PSFChange,
-    RadialTransfer,
-    RowBlocks,
-    change_psf,
-    gaussian_transfer,
-)
+from labrig.analysis.channel_psf import CHANNELS, PSFSpec, as_transfers, parse_psf_spec
+from labrig.analysis.deconvolution import ChannelFilter, PSFChange, RowBlocks, change_psf
+from labrig.analysis.jnd import JND, srgb_to_lab
+from labrig.analysis.jnd import jnd_density_at as jnd_density
 from labrig.analysis.maps import all_finite, mask_box
 from labrig.errors import InputError
 
@@ -73,207 +65,6 @@ MAX_BASIS_CONDITION = 1.0e4
 #: Largest exponent range (natural-log units) of a centred linear component map; exp() of it stays far
 #: inside float32 (max ~ e^88) with room for the kernels' gain.
 _MAX_EXPONENT_RANGE = 60.0
-
-
-# --------------------------------------------------------------------------------------------------------------
-# PSF specifications
-# --------------------------------------------------------------------------------------------------------------
-
-_OWN_MODELS = {"gaussian": ("sigma_mm",)}
-_CHANNELS = ("R", "G", "B")
-
-
-@dataclass(frozen=True)
-class PSFSpec:
-    """A PSF model with parameters per colour channel (hashable: used as a kernel-cache key).
-
-    Parameters
-    ----------
-    model : str
-        A :func:`labrig.analysis.psf_models.get_model` name, or ``"gaussian"`` (parameter ``sigma_mm``).
-    theta : tuple of 3 tuples of float
-        Parameters of the R, G and B channels, in the order of the model's ``param_names`` and its units
-        (dipole: ``mua, musp`` in 1/mm).
-    settings : tuple of (str, value) pairs
-        Model settings (dipole: ``n``). ``beam_waist_mm`` is dropped when kernels are made: a kernel is the
-        skin's own (pencil-beam) PSF, not the measuring beam's.
-    """
-
-    model: str
-    theta: tuple[tuple[float, ...], ...]
-    settings: tuple[tuple[str, Any], ...] = ()
-
-    def param_names(self) -> tuple[str, ...]:
-        if self.model in _OWN_MODELS:
-            return _OWN_MODELS[self.model]
-        return self._psf_model().param_names
-
-    def _psf_model(self, drop_beam: bool = False):
-        from labrig.analysis import psf_models
-
-        st = {k: v for k, v in self.settings if not (drop_beam and k == "beam_waist_mm")}
-        return psf_models.get_model(self.model, **st)
-
-    def transfers(self) -> tuple[RadialTransfer, RadialTransfer, RadialTransfer]:
-        """Normalized transfer functions of the R, G, B channels (cycles/mm)."""
-        if len(self.theta) != 3:
-            raise InputError(f"need parameters for 3 channels, got {len(self.theta)}", name="theta")
-        if self.model == "gaussian":
-            return tuple(gaussian_transfer(t[0]) for t in self.theta)  # type: ignore[return-value]
-        model = self._psf_model(drop_beam=True)
-        label = self.model + "".join(f":{k}={v}" for k, v in self.settings if k != "beam_waist_mm")
-        out = []
-        for t in self.theta:
-            th = np.asarray(t, dtype=np.float64)
-            model.check_theta(th)
-            out.append(RadialTransfer(label, tuple(float(v) for v in t),
-                                      lambda f, th=th: model.transfer(f, th)))
-        return tuple(out)  # type: ignore[return-value]
-
-    def scaled(self, k: float) -> PSFSpec:
-        """The same medium with every length (the diffuse mean free path among them) multiplied by ``k``.
-
-        Inverse lengths (``mua``, ``musp``) are divided by ``k``, lengths (``*_mm``) and width factors
-        (``scale``) multiplied, totals (``A``, ``Rd``) kept: the diffusion equation is invariant under
-        ``r -> k r, mu -> mu / k`` (Farrell et al. 1992, eq. 12 depends on ``mu r`` only), so
-        ``H'(f) = H(k f)``.
-        """
-        kk = float(k)
-        if not math.isfinite(kk) or kk <= 0:
-            raise InputError(f"the scale factor must be a positive number, got {k!r}", name="scale")
-        rule = []
-        for name in self.param_names():
-            if name in ("mua", "musp") or name.endswith("_per_mm"):
-                rule.append(1.0 / kk)
-            elif name.endswith("_mm") or name == "scale":
-                rule.append(kk)
-            elif name in ("A", "Rd"):
-                rule.append(1.0)
-            else:
-                raise InputError(f"cannot scale parameter {name!r} of model {self.model!r}; give a target PSF "
-                                 "explicitly instead of a scale", name="scale")
-        theta = tuple(tuple(v * m for v, m in zip(t, rule, strict=True)) for t in self.theta)
-        return PSFSpec(self.model, theta, self.settings)
-
-    def to_text(self) -> str:
-        """The inline form accepted by :func:`parse_psf_spec` (per channel R,G,B)."""
-        parts = [self.model]
-        parts += [f"{k}={v}" for k, v in self.settings]
-        for i, name in enumerate(self.param_names()):
-            parts.append(f"{name}=" + ",".join(f"{t[i]:.6g}" for t in self.theta))
-        return ":".join(parts)
-
-    @classmethod
-    def from_mapping(cls, data: Mapping[str, Any]) -> PSFSpec:
-        """Build from a JSON-like mapping.
-
-        Accepted forms: ``{"model": "dipole", "settings": {"n": 1.4}, "params": {"mua": [r, g, b],
-        "musp": [r, g, b]}}`` (a scalar applies to all channels; a value may be a fit summary
-        ``{"median": x, ...}``), or ``{"model": ..., "settings": ..., "channels": {"R": {...}, "G": {...},
-        "B": {...}}}`` where each channel holds ``{"params": {name: value or {"median": x}}}`` (the JSON that
-        ``labrig fit-psf --profile`` prints for one channel, ``params`` or ``parameters``).
-        """
-        if not isinstance(data, Mapping) or "model" not in data:
-            raise InputError("a PSF description needs a 'model' key", name="psf")
-        model = str(data["model"])
-        settings = data.get("settings", {}) or {}
-        if not isinstance(settings, Mapping):
-            raise InputError("'settings' must be a mapping of setting name to value", name="psf")
-        spec0 = cls(model, ((),) * 3, tuple(sorted(settings.items())))
-        names = spec0.param_names()
-
-        def value(v: Any, where: str) -> float:
-            if isinstance(v, Mapping):
-                if "median" not in v:
-                    raise InputError(f"{where}: a fit summary needs a 'median'", name="psf")
-                v = v["median"]
-            try:
-                out = float(v)
-            except (TypeError, ValueError):
-                raise InputError(f"{where}: not a number: {v!r}", name="psf") from None
-            if not math.isfinite(out):
-                raise InputError(f"{where}: must be finite, got {v!r}", name="psf")
-            return out
-
-        per = [[0.0] * len(names) for _ in range(3)]
-        if "channels" in data:
-            ch = data["channels"]
-            for c, cname in enumerate(_CHANNELS):
-                if cname not in ch:
-                    raise InputError(f"'channels' lacks channel {cname!r}", name="psf")
-                params = ch[cname].get("params", ch[cname].get("parameters"))
-                if params is None:
-                    raise InputError(f"channel {cname} has no 'params'", name="psf")
-                for i, n in enumerate(names):
-                    if n not in params:
-                        raise InputError(f"channel {cname} lacks parameter {n!r}", name="psf")
-                    per[c][i] = value(params[n], f"{cname}.{n}")
-        else:
-            params = data.get("params", data.get("parameters"))
-            if not isinstance(params, Mapping):
-                raise InputError("a PSF description needs 'params' (or 'channels')", name="psf")
-            for i, n in enumerate(names):
-                if n not in params:
-                    raise InputError(f"missing parameter {n!r} of model {model!r}", name="psf")
-                v = params[n]
-                vals = list(v) if isinstance(v, list | tuple) else [v]
-                vals = vals * 3 if len(vals) == 1 else vals
-                if len(vals) != 3:
-                    raise InputError(f"{n}: give 1 or 3 values (R,G,B), got {len(vals)}", name="psf")
-                for c in range(3):
-                    per[c][i] = value(vals[c], f"{n}[{_CHANNELS[c]}]")
-        spec = cls(model, tuple(tuple(p) for p in per), tuple(sorted(settings.items())))
-        spec.transfers()  # validate the parameters against the model's bounds now
-        return spec
-
-
-def parse_psf_spec(text: str) -> PSFSpec:
-    """Parse ``model:name=v[,v,v]:setting=v`` (per channel R,G,B), e.g. ``dipole:mua=0.03,0.17,0.48:musp=...``.
-
-    Keys that are parameters of the model take 1 value (all channels) or 3; other keys are model settings
-    (a number, or text such as ``channel=R``).
-    """
-    parts = [p.strip() for p in str(text).split(":") if p.strip()]
-    if not parts:
-        raise InputError("empty PSF specification; write e.g. dipole:mua=0.03,0.17,0.48:musp=0.74,0.88,1.01",
-                         name="psf")
-    model = parts[0]
-    params: dict[str, Any] = {}
-    settings: dict[str, Any] = {}
-    try:
-        names = PSFSpec(model, ((),) * 3).param_names()
-    except InputError as err:
-        raise InputError(f"{err}", name="psf") from None
-    for item in parts[1:]:
-        if "=" not in item:
-            raise InputError(f"{item!r} is not name=value", name="psf")
-        k, v = (s.strip() for s in item.split("=", 1))
-        if k in names:
-            params[k] = v.split(",")
-        else:
-            try:
-                settings[k] = float(v)
-            except ValueError:
-                settings[k] = v
-    return PSFSpec.from_mapping({"model": model, "settings": settings, "params": params})
-
-
-def as_transfers(psf: Any) -> tuple[RadialTransfer | None, ...]:
-    """Three per-channel transfers from a :class:`PSFSpec`, one RadialTransfer (all channels), a sequence of
-    three (RadialTransfer or None), or None (a delta PSF in every channel)."""
-    if psf is None:
-        return (None, None, None)
-    if isinstance(psf, PSFSpec):
-        return psf.transfers()
-    if isinstance(psf, RadialTransfer):
-        return (psf, psf, psf)
-    try:
-        seq = tuple(psf)
-    except TypeError:
-        raise InputError(f"not a PSF: {psf!r}; give a PSFSpec or three RadialTransfers", name="psf") from None
-    if len(seq) != 3 or not all(t is None or isinstance(t, RadialTransfer) for t in seq):
-        raise InputError("give three per-channel transfers (R, G, B)", name="psf")
-    return seq
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -350,81 +141,6 @@ def separate_with_basis(diffuse: np.ndarray, B: np.ndarray = B_DEFAULT, *, white
     d, _ = _density(dif, w, np.float64)
     c = np.tensordot(np.linalg.inv(b), d, axes=1)
     return Components(c[0], c[1], c[2], b)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# JND
-# --------------------------------------------------------------------------------------------------------------
-
-# IEC 61966-2-1 (sRGB) linear RGB -> XYZ (D65), and the D65 white point.
-_RGB2XYZ = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
-_WHITE_D65 = _RGB2XYZ.sum(axis=1)
-
-
-def srgb_to_lab(rgb_linear: np.ndarray) -> np.ndarray:
-    """CIELAB (CIE 15:2004, eqs. 8.3-8.6) of linear sRGB values relative to white (..., 3) -> (..., 3)."""
-    xyz = np.asarray(rgb_linear, dtype=np.float64) @ _RGB2XYZ.T / _WHITE_D65
-    eps = (6.0 / 29.0) ** 3
-    f = np.where(xyz > eps, np.cbrt(np.maximum(xyz, eps)), xyz / (3 * (6.0 / 29.0) ** 2) + 4.0 / 29.0)
-    return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], axis=-1)
-
-
-def jnd_density(vector: Sequence[float] | np.ndarray, reference_rgb: Sequence[float] | np.ndarray, *,
-                delta_e: float = 1.0) -> float:
-    """Density step along ``vector`` that changes ``reference_rgb`` by ``delta_e`` in CIELAB (Delta E*ab 1976).
-
-    One definition for the whole package: :func:`labrig.analysis.separation.jnd_density` (bisection to
-    machine precision), called with ``reference_rgb`` as its base colour.
-
-    Parameters
-    ----------
-    vector : (3,)
-        Density direction (b_M, b_H or (1,1,1)).
-    reference_rgb : (3,)
-        Linear RGB relative to white, in (0, 1].
-    delta_e : float
-        The colour difference one JND stands for (default 1).
-
-    Returns
-    -------
-    float
-        ``t > 0`` with ``|Lab(ref * exp(-t v)) - Lab(ref)| = delta_e``.
-    """
-    from labrig.analysis.separation import jnd_density as _jnd
-
-    ref = np.asarray(reference_rgb, dtype=np.float64)
-    if ref.shape != (3,) or not np.all(np.isfinite(ref)) or np.any(ref <= 0):
-        raise InputError(f"reference colour must be 3 positive linear values, got {reference_rgb!r}",
-                         name="reference_rgb")
-    return _jnd(np.asarray(vector, dtype=np.float64), base_rgb=ref, delta_e=delta_e)
-
-
-@dataclass(frozen=True)
-class JND:
-    """Density per JND of each component (natural-log density units), for one reference colour.
-
-    ``melanin``, ``hemoglobin``, ``shading`` are the steps up (more density); ``*_down`` the steps down (the
-    colour difference is not symmetric in density). ``n`` JNDs are ``n`` times the step of that direction.
-    """
-
-    melanin: float
-    hemoglobin: float
-    shading: float
-    melanin_down: float
-    hemoglobin_down: float
-    shading_down: float
-
-    @classmethod
-    def for_colour(cls, B: np.ndarray, reference_rgb: Sequence[float] | np.ndarray) -> JND:
-        b = np.asarray(B, dtype=np.float64)
-        up = [jnd_density(b[:, i], reference_rgb) for i in range(3)]
-        down = [jnd_density(-b[:, i], reference_rgb) for i in range(3)]
-        return cls(*up, *down)
-
-    def density(self, component: str, n: float) -> float:
-        """Density change of ``n`` JNDs (signed) of ``component``."""
-        step = getattr(self, component) if n >= 0 else getattr(self, component + "_down")
-        return n * step
 
 
 @dataclass(frozen=True)
@@ -701,7 +417,7 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
         rows.run(hemoglobin, *hw)
         job = PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
                          noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
-                         energy=energy, wdt=wdt, name=f"hemoglobin[{_CHANNELS[k]}]", scratch=scratch,
+                         energy=energy, wdt=wdt, name=f"hemoglobin[{CHANNELS[k]}]", scratch=scratch,
                          rows=rows)
         filters["hemoglobin"] += job.info
         h_scale = wdt.type(math.exp(-B[k, 1] * ch_mean))
@@ -844,7 +560,7 @@ def change_translucency(
             ch = work[..., k]
             sig = None if noise is None else float(noise) * float(np.mean(ch[region]))
             res, info = change_psf(ch, [src[k]], [tgt[k]], pixel_mm, noise=sig, mask=m, energy=energy,
-                                   dtype=wdt, name=f"diffuse[{_CHANNELS[k]}]")
+                                   dtype=wdt, name=f"diffuse[{CHANNELS[k]}]")
             out[..., k] = res[0]
             filters["diffuse"] += info
         method = "plain"
@@ -901,7 +617,7 @@ def plain_rgb_blur(
     out = np.empty(img.shape, dtype=wdt)
     for k in range(3):
         out[..., k] = change_psf(img[..., k], [None], [tgt[k]], pixel_mm, mask=mask, energy=energy, dtype=wdt,
-                                 name=f"image[{_CHANNELS[k]}]")[0][0]
+                                 name=f"image[{CHANNELS[k]}]")[0][0]
     if mask is not None:
         out = np.where(np.asarray(mask, dtype=bool)[..., None], out, img.astype(wdt, copy=False))
     return out

@@ -22,12 +22,18 @@ column but two is raw bytes / bytes on disk; the CPU columns are process CPU sec
 tofile and of add_capture: a busy machine stretches wall times but hardly these. Lossless round trip and checksums are checked
 on every archive written.
 
+First it prints, for one frame on one thread, the speed of the frame hash (XXH3-128) next to SHA-256 and of
+the archive's deflate (ISA-L) next to zlib's: the reasons for both choices, measured on the machine at hand.
+Dated figures from past runs are in docs/benchmarks.md.
+
 Run: ``python bench/archive_throughput.py [--frames 48] [--repeats 2] [--dir DIR] [--quick]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import hashlib
 import os
 import shutil
 import tempfile
@@ -36,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from labrig._store_hdf5 import fsync_path  # the archive's own fsync: the baseline syncs as the archive does
 from labrig.session import create_session, frames_checksum, open_session
 
 
@@ -57,12 +64,29 @@ def sensor_frames(n: int, h: int, w: int, *, rng: np.random.Generator) -> np.nda
     return out
 
 
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def time_codecs(frame: np.ndarray, *, repeats: int = 3) -> list[tuple[str, float]]:
+    """Single-thread speed (MB/s of raw frame bytes, fastest of ``repeats``) of the archive's frame hash
+    (XXH3-128) against SHA-256, and of its deflate (ISA-L, shuffled, level 1) against zlib's at the same level:
+    why the archive hashes with XXH3 and compresses with ISA-L (labrig._records, labrig._h5layout)."""
+    import zlib
+
+    from labrig._h5layout import deflate_chunk
+    from labrig._records import frame_digest
+
+    shuffled = np.ascontiguousarray(frame.reshape(-1).view(np.uint8).reshape(-1, 2).T)
+    runs = [("XXH3-128 (frame digest)", lambda: frame_digest(frame)),
+            ("SHA-256", lambda: hashlib.sha256(frame.data).digest()),
+            ("deflate ISA-L level 1 (shuffled)", lambda: deflate_chunk(frame)),
+            ("deflate zlib level 1 (shuffled)", lambda: zlib.compress(shuffled.data, 1))]
+    out = []
+    for name, run in runs:
+        best = float("inf")
+        for _ in range(repeats):
+            t = time.perf_counter()
+            run()
+            best = min(best, time.perf_counter() - t)
+        out.append((name, frame.nbytes / 1e6 / best))
+    return out
 
 
 def time_numpy(frames: np.ndarray, folder: Path, *, durable: bool) -> tuple[float, float]:
@@ -71,7 +95,7 @@ def time_numpy(frames: np.ndarray, folder: Path, *, durable: bool) -> tuple[floa
     t, c = time.perf_counter(), time.process_time()
     frames.tofile(p)
     if durable:
-        _fsync(p)
+        fsync_path(p)
     out = time.perf_counter() - t, time.process_time() - c
     p.unlink()
     return out
@@ -124,8 +148,12 @@ def main() -> int:
     mb = frames.nbytes / 1e6
     folder = Path(tempfile.mkdtemp(prefix="labrig-bench-", dir=args.dir))
     ncpu = os.cpu_count() or 1
-    print(f"{args.frames} frames 1536x2048 uint16 (12-bit), {mb:.0f} MB, captures of {args.per_capture}, "
-          f"folder {folder}, {ncpu} CPU(s); frames made in {time.perf_counter() - t:.1f} s")
+    print(f"{datetime.date.today().isoformat()}: {args.frames} frames 1536x2048 uint16 (12-bit), {mb:.0f} MB, "
+          f"captures of {args.per_capture}, folder {folder}, {ncpu} CPU(s); frames made in "
+          f"{time.perf_counter() - t:.1f} s")
+    print("\none frame, one thread (MB/s of raw frame bytes):")
+    for name, mbs in time_codecs(frames[0]):
+        print(f"  {name:<34} {mbs:8.0f}")
     # (file compression, live compression, gzip threads, checksum, durable); the default is the first
     configs = [("gzip", "none", None, "capture", True), ("none", "none", None, "capture", True),
                ("none", "none", None, "close", True), ("gzip", "none", None, "close", True),

@@ -29,7 +29,7 @@ CAPTURE_SYSTEM_ATTRS = frozenset({META_DIGEST_ATTR, "NX_class", "signal", "kind"
 ANALYSIS_SYSTEM_ATTRS = frozenset({META_DIGEST_ATTR, "NX_class", "sources", "fingerprint", "created", "arrays"})
 
 
-def _now() -> str:
+def utc_now() -> str:
     """UTC time, ISO 8601 with milliseconds (``2026-12-13T09:00:00.123+00:00``)."""
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
@@ -39,20 +39,21 @@ def _digest(data: Any) -> bytes:
     return xxhash.xxh3_128(memoryview(data).cast("B")).digest()
 
 
-def _frame_digest(frame: np.ndarray) -> bytes:
+def frame_digest(frame: np.ndarray) -> bytes:
+    """XXH3-128 digest (16 bytes) of one frame's bytes (uint16 little-endian, C order)."""
     return _digest(np.ascontiguousarray(frame, dtype="<u2"))
 
 
 def frame_digests(frames: np.ndarray, *, workers: int = 1) -> list[bytes]:
     """XXH3-128 digest of each frame's bytes (uint16 little-endian, C order); ``workers`` threads hash
-    frames in parallel (0.04 s/GB on one core here, the GIL held for each frame)."""
+    frames in parallel (each holds the GIL only while it hashes one frame)."""
     a = np.asarray(frames)
     if workers > 1 and a.shape[0] > 1:
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(max_workers=workers) as ex:
-            return list(ex.map(_frame_digest, a))
-    return [_frame_digest(f) for f in a]
+            return list(ex.map(frame_digest, a))
+    return [frame_digest(f) for f in a]
 
 
 def combine_digests(digests: Sequence[bytes]) -> str:
@@ -117,7 +118,9 @@ class Problem:
 
 
 @dataclass
-class _CaptureMeta:
+class CaptureMeta:
+    """A capture's metadata as journalled and stored (the frames themselves are in the store)."""
+
     name: str
     seq: int
     kind: str
@@ -135,7 +138,9 @@ class _CaptureMeta:
 
 
 @dataclass
-class _AnalysisMeta:
+class AnalysisMeta:
+    """An analysis's metadata as journalled and stored (its arrays are in the store)."""
+
     path: str
     attrs: dict[str, Any]
     sources: list[str]
@@ -146,7 +151,7 @@ class _AnalysisMeta:
 
 
 @dataclass
-class _State:
+class SessionState:
     """Everything but the bulk arrays; identical for both stores."""
 
     header: dict[str, Any]
@@ -155,9 +160,9 @@ class _State:
     instruments: dict[str, dict[str, Any]] = field(default_factory=dict)
     samples: dict[str, dict[str, Any]] = field(default_factory=dict)
     steps: dict[str, StepRecord] = field(default_factory=dict)
-    captures: dict[str, _CaptureMeta] = field(default_factory=dict)
+    captures: dict[str, CaptureMeta] = field(default_factory=dict)
     calibrations: dict[str, dict[str, Any]] = field(default_factory=dict)
-    analyses: dict[str, _AnalysisMeta] = field(default_factory=dict)
+    analyses: dict[str, AnalysisMeta] = field(default_factory=dict)
 
     @property
     def next_seq(self) -> int:
@@ -176,7 +181,7 @@ class _State:
             self.steps[rec["id"]] = StepRecord(rec["id"], rec["status"], rec.get("reason"), rec.get("started"),
                                                rec.get("finished"), int(rec.get("attempts", 0)))
         elif op == "capture":
-            m = _CaptureMeta(**{k: v for k, v in rec.items() if k != "op"})
+            m = CaptureMeta(**{k: v for k, v in rec.items() if k != "op"})
             self.captures[m.name] = m
         elif op == "supersede":
             for name in rec["names"]:
@@ -184,7 +189,7 @@ class _State:
         elif op == "calibration":
             self.calibrations[rec["name"]] = dict(rec["values"])
         elif op == "analysis":
-            a = _AnalysisMeta(**{k: v for k, v in rec.items() if k != "op"})
+            a = AnalysisMeta(**{k: v for k, v in rec.items() if k != "op"})
             self.analyses[a.path] = a
         else:
             raise ArchiveError(f"unknown journal record {op!r}; this file was written by a newer labrig, "
@@ -203,19 +208,19 @@ class Store(Protocol):
 
     def append(self, rec: dict[str, Any]) -> None: ...
 
-    def write_capture(self, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
+    def write_capture(self, meta: CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
                       context: list[dict[str, Any]] | None = None) -> tuple[str | None, str | None]: ...
 
-    def write_analysis(self, meta: _AnalysisMeta, arrays: dict[str, np.ndarray]) -> str | None: ...
+    def write_analysis(self, meta: AnalysisMeta, arrays: dict[str, np.ndarray]) -> str | None: ...
 
-    def read_frames(self, meta: _CaptureMeta, index: int | None) -> np.ndarray: ...
+    def read_frames(self, meta: CaptureMeta, index: int | None) -> np.ndarray: ...
 
-    def read_frame_digests(self, meta: _CaptureMeta) -> list[str] | None: ...
+    def read_frame_digests(self, meta: CaptureMeta) -> list[str] | None: ...
 
-    def read_per_frame(self, meta: _CaptureMeta) -> dict[str, np.ndarray]: ...
+    def read_per_frame(self, meta: CaptureMeta) -> dict[str, np.ndarray]: ...
 
-    def read_analysis(self, meta: _AnalysisMeta) -> dict[str, np.ndarray]: ...
+    def read_analysis(self, meta: AnalysisMeta) -> dict[str, np.ndarray]: ...
 
     def structure_problems(self) -> list[Problem]: ...
 
-    def close(self, state: _State, *, consolidate: bool) -> None: ...
+    def close(self, state: SessionState, *, consolidate: bool) -> None: ...

@@ -27,9 +27,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
-from labrig._records import StepRecord, _now, _State, array_checksum, combine_digests, frame_digests
+from labrig._h5layout import from_h5, read_analysis_arrays, read_per_frame_group
+from labrig._records import SessionState, StepRecord, array_checksum, combine_digests, frame_digests, utc_now
+from labrig._wal import decode_per_frame, read_raw_frames, read_raw_trailer
 
 PART_SUFFIXES = (".frames", ".h5")
 
@@ -110,18 +113,16 @@ def laser_mj(per_frame: dict[str, np.ndarray]) -> float:
 
 def read_part(path: Path) -> PartInfo:
     """Read a part's self-description and check its content against its own digests."""
-    from labrig import _store_hdf5 as h
-
     info = PartInfo(path.name)
     try:
         if path.name.endswith(".frames"):
-            trailer, _ = h._read_raw_trailer(path)
+            trailer, _ = read_raw_trailer(path)
             info.record, info.owner = trailer.get("record"), trailer.get("owner")
             info.context = list(trailer.get("context") or [])
-            per_frame = h._decode_per_frame(trailer["per_frame"])
+            per_frame = decode_per_frame(trailer["per_frame"])
             stored = trailer.get("frame_digests")
             if stored is not None:
-                frames = h._read_raw_frames(path, None)
+                frames = read_raw_frames(path, None)
                 digests = frame_digests(frames)
                 if [d.hex() for d in digests] != list(stored):
                     info.problem = "its frames no longer match their digests (damaged)"
@@ -129,22 +130,20 @@ def read_part(path: Path) -> PartInfo:
                     info.problem = "its checksum does not match its frames (damaged)"
             info.laser_mj = laser_mj(per_frame)
         else:
-            import h5py
-
             with h5py.File(path, "r") as f:
                 rec, own = f.attrs.get("labrig_record"), f.attrs.get("labrig_owner")
-                info.record = None if rec is None else json.loads(h._py(rec))
-                info.owner = None if own is None else json.loads(h._py(own))
-                info.context = json.loads(h._py(f.attrs.get("labrig_context", "[]")))
+                info.record = None if rec is None else json.loads(from_h5(rec))
+                info.owner = None if own is None else json.loads(from_h5(own))
+                info.context = json.loads(from_h5(f.attrs.get("labrig_context", "[]")))
                 if "capture" in f:
                     g = f["capture"]
                     frames = np.asarray(g["frames"][()])
                     if "frames_xxh3" in g and [d.hex() for d in frame_digests(frames)] != \
                             [x.decode() for x in g["frames_xxh3"][()]]:
                         info.problem = "its frames no longer match their digests (damaged)"
-                    info.laser_mj = laser_mj(h._read_per_frame(g))
+                    info.laser_mj = laser_mj(read_per_frame_group(g))
                 elif "analysis" in f:
-                    arrays = h.read_analysis_arrays(f["analysis"])
+                    arrays = read_analysis_arrays(f["analysis"])
                     want = (info.record or {}).get("arrays_checksum", {})
                     if any(k in want and array_checksum(v) != want[k] for k, v in arrays.items()):
                         info.problem = "its arrays no longer match their checksums (damaged)"
@@ -168,8 +167,8 @@ def part_files(parts: Path) -> list[Path]:
     return sorted(p for p in parts.iterdir() if p.is_file() and p.name.endswith(PART_SUFFIXES))
 
 
-def rebuild(state: _State, trusted: list[dict[str, Any]], parts: list[PartInfo], plan: SalvagePlan,
-            frames_mj: Callable[[_State], float], present: set[str]) -> None:
+def rebuild(state: SessionState, trusted: list[dict[str, Any]], parts: list[PartInfo], plan: SalvagePlan,
+            frames_mj: Callable[[SessionState], float], present: set[str]) -> None:
     """Apply the surviving records and the recovered parts to ``state`` (the file's), then settle what only
     the journal knew: step outcomes, supersession, the laser energy and the session status. ``present``:
     the part files that exist (a record whose part is gone is reported, not kept)."""
@@ -215,11 +214,11 @@ def rebuild(state: _State, trusted: list[dict[str, Any]], parts: list[PartInfo],
             state.steps[sid] = StepRecord(sid, "failed", r.reason if r.status == "failed" else
                                           "salvaged from a damaged journal: whether this step finished is unknown;"
                                           " its captures are kept and a resume takes it again",
-                                          r.started, r.finished or _now(), latest)
+                                          r.started, r.finished or utc_now(), latest)
     old = state.calibrations.get("laser_energy", {})
     plan.laser_mj = max(float(old.get("mj", 0.0)), frames_mj(state))
     state.calibrations["laser_energy"] = {"mj": plan.laser_mj, "salvaged": True}
-    state.calibrations["salvage"] = {"time": _now(), "reason": plan.reason, "recovered": plan.recovered,
+    state.calibrations["salvage"] = {"time": utc_now(), "reason": plan.reason, "recovered": plan.recovered,
                                      "uncertain_steps": plan.uncertain_steps, "lost_lines": plan.lost_lines}
     state.status = "aborted"
     state.status_reason = f"salvaged after journal damage ({plan.reason})"

@@ -1,16 +1,9 @@
 """HDF5 store behind :func:`labrig.session.create_session` and :func:`labrig.session.open_session`.
 
 On disk a session is ``SESSION.h5`` (the consolidated file, only ever replaced whole by ``rename``) and,
-while it is open for writing or after a kill, a side folder ``SESSION.h5.wal/``::
-
-    SESSION.h5.wal/journal.jsonl      one JSON record per line, "<json>\\t<crc32 hex>\\n"; line 1 names the
-                                      journal, the session and the generation of SESSION.h5 it extends
-    SESSION.h5.wal/parts/<name>.frames  one finished capture, uncompressed (live_compression "none"): the
-                                      frames' raw bytes (uint16 little-endian, C order) then a JSON trailer
-                                      (shape, per-frame metadata, frame digests), its length and a magic; it
-                                      is written with one ``tofile`` so committing costs what numpy's write does
-    SESSION.h5.wal/parts/<name>.h5    one finished capture with live compression, or an analysis
-    (each part is written as <part>.tmp and renamed when complete; it counts once the journal names it)
+while it is open for writing or after a kill, a side folder ``SESSION.h5.wal/``: a journal of JSON lines and
+one part file per committed capture or analysis. Their formats are in :mod:`labrig._wal`, the layout of
+SESSION.h5 in :mod:`labrig._h5layout`; this module holds the store that writes, replays and consolidates them.
 
 Each part also describes itself: the journal record that commits it, the session it belongs to (uuid,
 generation, journal id) and the records it depends on (its sample's), in the raw trailer or as root
@@ -18,67 +11,45 @@ attributes ``labrig_record``, ``labrig_owner``, ``labrig_context`` of an ``.h5``
 missing journal then loses no committed capture: opening to write refuses and names ``labrig salvage``,
 which rebuilds the session from the parts (labrig._salvage). A healthy journal with one part it does not
 name is what a kill between the part's rename and its journal line leaves; that part is dropped.
-
-Layout of SESSION.h5 (NeXus classes in ``NX_class`` attributes)::
-
-    /                          NXroot: format_version, labrig_version, created, session_uuid, generation,
-                               absorbed_journal, updated
-    /session                   NXentry: protocol, operator, status, status_reason, rig (TOML), protocol_text,
-                               protocol_sha256, sim_config, seed, extra_json, created
-    /session/provenance        NXcollection: labrig_version, created, operator, protocol, ... (attrs)
-    /session/steps             NXcollection: order; /<step id>: status, reason, started, finished, attempts
-    /session/instrument/<dev>  NXinstrument / NXcollection: the device identity
-    /session/samples/<id>      NXsample: kind and the sample's attributes
-    /session/calibrations/<c>  NXcollection: the calibration's values
-    /session/captures/<name>   NXdata (signal "frames"): frames (n, H, W[, 3]) uint16, one frame per chunk,
-                               lossless filters; per_frame/<key> (n,), each with its xxh3; attrs kind, seq,
-                               sample, step, xxh3, n_frames, frame_shape, created, attempt, superseded, and
-                               the capture's own attributes; frames_xxh3 (n,): each frame's XXH3-128
-    /analysis/<path>           NXprocess: arrays (each with xxh3), attrs sources, fingerprint, created, ...
 """
 
 from __future__ import annotations
 
-import base64
 import contextlib
-import json
-import math
 import os
 import shutil
-import struct
 import uuid
-import zlib
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
-from isal import isal_zlib
 
 from labrig import __version__, _h5meta
-from labrig._records import (
-    ANALYSIS_SYSTEM_ATTRS,
-    CAPTURE_SYSTEM_ATTRS,
-    FORMAT_VERSION,
-    META_DIGEST_ATTR,
-    Problem,
-    StepRecord,
-    _AnalysisMeta,
-    _CaptureMeta,
-    _frame_digest,
-    _now,
-    _State,
-    array_checksum,
-    combine_digests,
-    frames_checksum,
+from labrig._h5layout import (
+    compression_of,
+    describe_part,
+    from_h5,
+    load_file,
+    read_analysis_arrays,
+    read_per_frame_group,
+    write_analysis_group,
+    write_capture_group,
+    write_header,
 )
+from labrig._records import AnalysisMeta, CaptureMeta, Problem, SessionState, array_checksum, frames_checksum, utc_now
 from labrig._salvage import PartInfo, SalvagePlan, journal_lines, laser_mj, part_files, read_part, rebuild
+from labrig._wal import (
+    RAW_SUFFIX,
+    capture_record,
+    decode_per_frame,
+    journal_line,
+    read_journal,
+    read_raw_frames,
+    read_raw_trailer,
+    write_raw_part,
+)
 from labrig.errors import ArchiveError
-
-_META = frozenset({"NX_class", META_DIGEST_ATTR})  # structural attributes, not values a user set
-_PARALLEL_MIN_BYTES = 1 << 20  # compress in threads only frames at least this large
 
 try:
     import fcntl
@@ -102,490 +73,19 @@ def replace_atomically(tmp: Path, dest: Path, *, durable: bool, synced: bool = F
     ``dest`` (atomic on POSIX and Windows), and with ``sync_folder`` the folder is fsynced so that the rename
     survives a power cut. ``durable=False`` skips the fsyncs (a SIGKILL is survived either way)."""
     if durable and not synced:
-        _fsync_path(tmp)
+        fsync_path(tmp)
     os.replace(tmp, dest)
     if durable and sync_folder:
-        _fsync_path(dest.parent)
+        fsync_path(dest.parent)
 
 
-def _fsync_path(p: Path) -> None:
+def fsync_path(p: Path) -> None:
+    """fsync a file or a folder by path (the folder's, so that a rename in it survives a power cut)."""
     fd = os.open(p, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
-
-
-def _to_h5(v: Any) -> Any:
-    """A normalised attribute value (see labrig.session._norm_value) as h5py stores it."""
-    if isinstance(v, list):
-        if not v:
-            return np.array([], dtype=np.float64)
-        if isinstance(v[0], str):
-            return _h5meta.fixed_string(v)[0]
-        if isinstance(v[0], bool):
-            return np.array(v, dtype=bool)
-        if all(isinstance(x, int) for x in v):
-            return np.array(v, dtype=np.int64)
-        return np.array(v, dtype=np.float64)
-    if isinstance(v, bool):
-        return np.bool_(v)
-    if isinstance(v, int):
-        return np.int64(v)
-    if isinstance(v, float):
-        return np.float64(v)
-    if isinstance(v, str):
-        return _h5meta.fixed_string(v)[0]  # fixed-length UTF-8: no global heap (see labrig._h5meta)
-    return v
-
-
-def _py(v: Any) -> Any:
-    """An attribute value read by h5py, back as the Python value it was written from."""
-    if isinstance(v, bytes):
-        return v.decode("utf-8", "replace")
-    if isinstance(v, np.ndarray):
-        return [_py(x) for x in v.ravel().tolist()] if v.dtype.kind in "OS" else v.ravel().tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    return v
-
-
-def _none(v: Any) -> Any:
-    return None if v == "" else v
-
-
-# NeXus names are letters, digits and "_" (punx: [A-Za-z_][A-Za-z0-9_]*): the archive's flattened keys
-# ("extra.address") are written as "extra__address" and read back with the dot; files written before keep
-# their dotted names and read the same.
-_DOT_ON_DISK = "__"
-
-
-def _disk_name(k: str) -> str:
-    return k.replace(".", _DOT_ON_DISK)
-
-
-def _api_name(k: str) -> str:
-    return k.replace(_DOT_ON_DISK, ".")
-
-
-def _set_attrs(obj: Any, attrs: dict[str, Any]) -> None:
-    for k, v in attrs.items():
-        if v is not None:
-            obj.attrs[_disk_name(k)] = _to_h5(v)
-
-
-#: NeXus base class of a device group, by driver (the others stay NXcollection).
-_NX_OF_DRIVER = {"elliptec": "NXpositioner", "obis": "NXsource", "cld101x": "NXsource", "opencv": "NXdetector",
-                 "rawfolder": "NXdetector", "sim-camera": "NXdetector"}
-
-
-def _group(parent: Any, name: str, nx_class: str) -> Any:
-    g = parent.require_group(name)
-    g.attrs["NX_class"] = nx_class
-    return g
-
-
-def _write_per_frame(g: Any, per_frame: dict[str, np.ndarray], sha: dict[str, str]) -> None:
-    pg = _group(g, "per_frame", "NXcollection")
-    for k, a in per_frame.items():
-        if a.dtype.kind == "U":
-            data, dt = _h5meta.fixed_string(a.tolist())  # fixed-length: no global heap (see labrig._h5meta)
-            d = pg.create_dataset(k, data=data, dtype=dt)
-        else:
-            d = pg.create_dataset(k, data=a)
-        d.attrs["xxh3"] = sha[k]
-
-
-def _read_per_frame(g: Any) -> dict[str, np.ndarray]:
-    out: dict[str, np.ndarray] = {}
-    pg = g.get("per_frame")
-    if pg is None:
-        return out
-    for k, d in pg.items():
-        if h5py.check_string_dtype(d.dtype) is not None:
-            out[k] = np.array(d.asstr()[()].tolist(), dtype=str)
-        else:
-            out[k] = np.asarray(d[()])
-    return out
-
-
-def _deflate(frame: np.ndarray) -> bytes:
-    """One chunk through HDF5's shuffle then deflate filters (level 1): the bytes of each element are
-    regrouped by significance (HDF5 H5Z shuffle), then compressed into a zlib stream, which HDF5's deflate
-    filter (inflate) reads back. ISA-L's deflate writes the same format as zlib's compress2 about ten times
-    faster here at the same ratio (770 against 70 MB/s on one core, 1.86x against 1.84x on 12-bit frames)."""
-    shuffled = np.ascontiguousarray(frame.reshape(-1).view(np.uint8).reshape(-1, 2).T)
-    return isal_zlib.compress(shuffled.data, 1)
-
-
-_RAW_MAGIC = b"labrig-frames-v1"  # the last 16 bytes of a raw capture part, after the trailer's length
-_RAW_SUFFIX = ".frames"
-
-
-def _encode_per_frame(per_frame: dict[str, np.ndarray]) -> dict[str, list[Any]]:
-    """Per-frame arrays as JSON: [dtype, base64 of the little-endian bytes], or ["U", [strings]]."""
-    out: dict[str, list[Any]] = {}
-    for k, a in per_frame.items():
-        if a.dtype.kind == "U":
-            out[k] = ["U", [str(x) for x in a.tolist()]]
-        else:
-            le = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
-            out[k] = [le.dtype.str, base64.b64encode(le.tobytes()).decode()]
-    return out
-
-
-def _decode_per_frame(enc: dict[str, list[Any]]) -> dict[str, np.ndarray]:
-    out: dict[str, np.ndarray] = {}
-    for k, (dt, data) in enc.items():
-        if dt == "U":
-            out[k] = np.array(data, dtype=str)
-        else:
-            out[k] = np.frombuffer(base64.b64decode(data), dtype=np.dtype(dt)).astype(np.dtype(dt).newbyteorder("="))
-    return out
-
-
-def capture_record(meta: _CaptureMeta, checksum: str | None, part: str) -> dict[str, Any]:
-    """The journal record that commits a capture (also stored in its part, which so describes itself)."""
-    return {"op": "capture", **(meta.__dict__ | {"checksum": checksum, "part": part})}
-
-
-def _write_raw_part(path: Path, frames: np.ndarray, per_frame: dict[str, np.ndarray], *, workers: int,
-                    checksum: bool, durable: bool, meta: _CaptureMeta | None = None,
-                    owner: dict[str, Any] | None = None, part: str = "",
-                    context: list[dict[str, Any]] | None = None) -> str | None:
-    """Write one uncompressed capture part (see the module docstring); returns the capture's checksum, or
-    None when ``checksum`` is False. The frame digests are computed in threads while the frames are written
-    (the write releases the GIL; the hash, 0.04 s/GB, holds it only briefly per frame). With ``meta`` and
-    ``owner`` the trailer also holds the capture's journal record and the session it belongs to, so that the
-    part can be recovered without the journal (labrig.salvage)."""
-    frames = np.ascontiguousarray(frames, dtype="<u2")
-    with ThreadPoolExecutor(max_workers=workers) as ex:
-        futures = [ex.submit(_frame_digest, frames[i]) for i in range(frames.shape[0])] if checksum else []
-        with open(path, "wb") as fh:
-            frames.tofile(fh)
-            dig = [f.result() for f in futures]
-            sha = combine_digests(dig) if checksum else None
-            desc: dict[str, Any] = {"shape": list(frames.shape), "dtype": "<u2",
-                                    "per_frame": _encode_per_frame(per_frame),
-                                    "frame_digests": [d.hex() for d in dig] if checksum else None}
-            if meta is not None:
-                desc |= {"record": capture_record(meta, sha, part), "owner": owner, "context": context or []}
-            trailer = json.dumps(desc, separators=(",", ":"), allow_nan=False).encode()
-            fh.write(trailer + struct.pack("<Q", len(trailer)) + _RAW_MAGIC)
-            if durable:
-                fh.flush()
-                os.fsync(fh.fileno())
-    return sha
-
-
-def _read_raw_trailer(path: Path) -> tuple[dict[str, Any], int]:
-    """(trailer, bytes of frames) of a raw capture part; ArchiveError when it is not whole."""
-    size = path.stat().st_size
-    with open(path, "rb") as fh:
-        if size >= 24:
-            fh.seek(size - 24)
-            tail = fh.read(24)
-            if tail[8:] == _RAW_MAGIC:
-                (n,) = struct.unpack("<Q", tail[:8])
-                if n <= size - 24:
-                    fh.seek(size - 24 - n)
-                    try:
-                        trailer = json.loads(fh.read(n))
-                        nbytes = 2 * math.prod(trailer["shape"])
-                    except (ValueError, KeyError, TypeError):
-                        trailer, nbytes = None, -1
-                    if trailer is not None and nbytes == size - 24 - n:
-                        return trailer, nbytes
-    raise ArchiveError("is not a whole raw capture part (trailer missing or damaged); run labrig verify",
-                       path=str(path))
-
-
-def _read_raw_frames(path: Path, index: int | None) -> np.ndarray:
-    trailer, _ = _read_raw_trailer(path)
-    shape = tuple(trailer["shape"])
-    if index is None:
-        return np.fromfile(path, dtype="<u2", count=math.prod(shape)).reshape(shape)
-    one = math.prod(shape[1:])
-    return np.fromfile(path, dtype="<u2", count=one, offset=2 * one * index).reshape(shape[1:])
-
-
-# ------------------------------------------------------------------------------------------------------
-# writing a capture or an analysis group
-
-
-def write_capture_group(g: Any, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
-                        *, compression: str, workers: int, checksum: bool = True) -> str | None:
-    """Write one capture into group ``g``; returns its checksum (see labrig.session.frames_checksum), or None
-    when ``checksum`` is False (the frames are then not hashed)."""
-    frames = np.ascontiguousarray(frames, dtype="<u2")
-    n, fshape = frames.shape[0], frames.shape[1:]
-    kw: dict[str, Any] = {}
-    if compression == "gzip":
-        kw = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
-    elif compression == "lzf":
-        kw = {"compression": "lzf", "shuffle": True}
-    elif compression == "scaleoffset":
-        kw = {"scaleoffset": 0}
-    d = g.create_dataset("frames", shape=frames.shape, dtype="<u2", chunks=(1, *fshape), **kw)
-    d.attrs["units"] = "counts"
-    zero = (0,) * len(fshape)
-    with ThreadPoolExecutor(max_workers=workers) as ex:
-        # per-frame digests in the pool while this thread writes (the deflate and the write release the GIL)
-        digests = [ex.submit(_frame_digest, frames[i]) for i in range(n)] if checksum else []
-        if compression == "gzip" and workers > 1 and n > 1 and frames[0].nbytes >= _PARALLEL_MIN_BYTES:
-            pending: deque[Any] = deque()
-            for i in range(n):
-                pending.append(ex.submit(_deflate, frames[i]))
-                if len(pending) >= 2 * workers:
-                    j = i - len(pending) + 1
-                    d.id.write_direct_chunk((j, *zero), pending.popleft().result())
-            while pending:
-                j = n - len(pending)
-                d.id.write_direct_chunk((j, *zero), pending.popleft().result())
-        elif compression in ("gzip", "none"):
-            for i in range(n):
-                d.id.write_direct_chunk((i, *zero), _deflate(frames[i]) if compression == "gzip" else frames[i])
-        else:
-            for i in range(n):
-                d[i] = frames[i]
-        dig = [f.result() for f in digests]
-    sha = combine_digests(dig) if checksum else None
-    if checksum:
-        g.create_dataset("frames_xxh3", data=np.array([x.hex() for x in dig], dtype="S32"))
-    _write_per_frame(g, per_frame, meta.per_frame_checksum)
-    g.attrs["NX_class"] = "NXdata"
-    g.attrs["signal"] = "frames"
-    _set_attrs(g, meta.attrs)
-    _set_attrs(g, {"kind": meta.kind, "seq": meta.seq, "sample": meta.sample or "", "step": meta.step,
-                   "n_frames": meta.n_frames, "frame_shape": list(meta.frame_shape), "created": meta.created,
-                   "attempt": meta.attempt, "superseded": meta.superseded, "xxh3": sha or ""})
-    return sha
-
-
-def _describe_part(f: Any, record: dict[str, Any], owner: dict[str, Any],
-                   context: list[dict[str, Any]] | None = None) -> None:
-    """Make an HDF5 part self-describing: the journal record that commits it, the session it belongs to and
-    the records it depends on, as JSON attributes of its root (read back by labrig._salvage.read_part)."""
-    f.attrs["labrig_record"] = json.dumps(record, separators=(",", ":"), allow_nan=False)
-    f.attrs["labrig_owner"] = json.dumps(owner, separators=(",", ":"))
-    f.attrs["labrig_context"] = json.dumps(context or [], separators=(",", ":"), allow_nan=False)
-
-
-def compression_of(d: Any) -> str:
-    """The labrig name of a frames dataset's filter ("gzip", "lzf", "scaleoffset" or "none")."""
-    if d.compression in ("gzip", "lzf"):
-        return str(d.compression)
-    return "scaleoffset" if d.scaleoffset is not None else "none"
-
-
-def read_capture_meta(g: Any, name: str) -> _CaptureMeta:
-    a = g.attrs
-    pf_sha = {k: str(_py(d.attrs.get("xxh3", ""))) for k, d in g.get("per_frame", {}).items()}
-    user = {_api_name(k): _py(v) for k, v in a.items() if k not in CAPTURE_SYSTEM_ATTRS}
-    return _CaptureMeta(name=name, seq=int(a["seq"]), kind=str(_py(a["kind"])), sample=_none(_py(a["sample"])),
-                        step=str(_py(a["step"])), attrs=user, checksum=str(_py(a["xxh3"])) or None,
-                        n_frames=int(a["n_frames"]), frame_shape=[int(x) for x in _py(a["frame_shape"])],
-                        per_frame_checksum=pf_sha, created=str(_py(a.get("created", ""))),
-                        attempt=int(a.get("attempt", 1)), superseded=bool(a.get("superseded", False)), part=None)
-
-
-def write_analysis_group(g: Any, meta: _AnalysisMeta, arrays: dict[str, np.ndarray]) -> None:
-    for k in [k for k, v in g.items() if isinstance(v, h5py.Dataset)]:
-        del g[k]
-    for k in list(g.attrs):
-        del g.attrs[k]
-    for k, a in arrays.items():
-        kw: dict[str, Any] = {}
-        if a.ndim and a.size > 4096:
-            kw = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
-        d = g.create_dataset(k, data=a, **kw)
-        d.attrs["xxh3"] = meta.arrays_checksum[k]
-    g.attrs["NX_class"] = "NXprocess"
-    _set_attrs(g, meta.attrs)
-    _set_attrs(g, {"sources": list(meta.sources), "fingerprint": meta.fingerprint, "created": meta.created,
-                   "arrays": list(arrays)})
-    if not meta.sources:
-        g.attrs["sources"] = np.array([], dtype=h5py.string_dtype())
-    if not arrays:
-        g.attrs["arrays"] = np.array([], dtype=h5py.string_dtype())
-
-
-def read_analysis_arrays(g: Any) -> dict[str, np.ndarray]:
-    names = [str(x) for x in _py(g.attrs.get("arrays", []))]
-    return {k: np.asarray(g[k][()]) for k in names}
-
-
-# ------------------------------------------------------------------------------------------------------
-# header (everything but captures and analyses), written at creation and at every consolidation
-
-
-def write_header(f: Any, state: _State) -> None:
-    h = state.header
-    f.attrs["NX_class"] = "NXroot"
-    _set_attrs(f, {"format_version": h["format_version"], "labrig_version": h["labrig_version"],
-                   "created": h["created"], "creator": "labrig", "updated": _now()})
-    s = _group(f, "session", "NXentry")
-    _set_attrs(s, {"protocol": h["protocol"], "operator": h["operator"], "status": state.status,
-                   "status_reason": state.status_reason or "", "rig": h["rig_toml"],
-                   "protocol_text": h["protocol_text"], "protocol_sha256": h["provenance"]["protocol_sha256"],
-                   "created": h["created"], "extra_json": json.dumps(h.get("extra") or {})})
-    for k in ("sim_config", "seed"):
-        if k in s.attrs:
-            del s.attrs[k]
-    if h.get("sim_config") is not None:
-        s.attrs["sim_config"] = h["sim_config"]
-    if h.get("seed") is not None:
-        s.attrs["seed"] = np.int64(h["seed"])
-    for name in ("provenance", "steps", "instrument", "samples", "calibrations"):
-        if name in s:
-            del s[name]
-    _set_attrs(_group(s, "provenance", "NXcollection"), h["provenance"])
-    steps = _group(s, "steps", "NXcollection")
-    steps.attrs["order"] = np.array(list(state.steps), dtype=h5py.string_dtype())
-    for r in state.steps.values():
-        _set_attrs(_group(steps, r.id, "NXcollection"),
-                   {"status": r.status, "reason": r.reason or "", "started": r.started or "",
-                    "finished": r.finished or "", "attempts": r.attempts})
-    ins = _group(s, "instrument", "NXinstrument")
-    for name, ident in state.instruments.items():
-        _set_attrs(_group(ins, name, _NX_OF_DRIVER.get(str(ident.get("driver", "")), "NXcollection")), ident)
-    sam = _group(s, "samples", "NXcollection")
-    for sid, attrs in state.samples.items():
-        _set_attrs(_group(sam, sid, "NXsample"), attrs)
-    cal = _group(s, "calibrations", "NXcollection")
-    for name, vals in state.calibrations.items():
-        g = cal
-        for seg in name.split("/")[:-1]:
-            g = g.require_group(seg)
-            g.attrs.setdefault("NX_class", "NXcollection")
-        _set_attrs(_group(g, name.split("/")[-1], "NXparameters"), vals)
-    _group(s, "captures", "NXcollection")
-    _group(f, "analysis", "NXcollection")
-
-
-def load_file(f: Any, where: str) -> tuple[_State, list[Problem]]:
-    """Read the consolidated file into a state; damage that still lets the rest be read becomes Problems."""
-    problems: list[Problem] = []
-    if "format_version" not in f.attrs or "session" not in f:
-        raise ArchiveError("not a labrig session (no format_version or /session); check the path", path=where)
-    fv = int(f.attrs["format_version"])
-    if fv > FORMAT_VERSION:
-        raise ArchiveError(f"format_version {fv} is newer than this labrig reads ({FORMAT_VERSION}); upgrade",
-                           path=where)
-    if fv < FORMAT_VERSION:
-        raise ArchiveError(f"format_version {fv} (SHA-256 checksums, labrig 0.1.0) is older than this labrig "
-                           f"reads ({FORMAT_VERSION}); read it with `pip install labrig==0.1.0`", path=where)
-    s = f["session"]
-    sa = s.attrs
-    need = ("protocol", "operator", "status", "rig", "protocol_text")
-    for k in need:
-        if k not in sa:
-            problems.append(Problem("/session", f"attribute {k!r} is missing"))
-    prov = {_api_name(k): _py(v) for k, v in s["provenance"].attrs.items() if k not in _META} \
-        if "provenance" in s else {}
-    for k in ("seed",):
-        prov.setdefault(k, None)
-    try:
-        extra = json.loads(str(_py(sa.get("extra_json", "{}"))))
-    except ValueError:
-        problems.append(Problem("/session", "extra_json is not valid JSON"))
-        extra = {}
-    header = {"format_version": fv, "labrig_version": str(_py(f.attrs.get("labrig_version", ""))),
-              "created": str(_py(f.attrs.get("created", ""))), "protocol": str(_py(sa.get("protocol", ""))),
-              "protocol_text": str(_py(sa.get("protocol_text", ""))), "operator": str(_py(sa.get("operator", ""))),
-              "rig_toml": str(_py(sa.get("rig", ""))),
-              "sim_config": _py(sa["sim_config"]) if "sim_config" in sa else None,
-              "seed": int(sa["seed"]) if "seed" in sa else None, "extra": extra, "provenance": prov}
-    st = _State(header=header, status=str(_py(sa.get("status", ""))), status_reason=_none(_py(sa.get(
-        "status_reason", ""))))
-    for name in ("provenance", "steps", "instrument", "samples", "calibrations", "captures"):
-        if name not in s:
-            problems.append(Problem(f"/session/{name}", "group is missing"))
-    if "steps" in s:
-        sg = s["steps"]
-        for sid in [str(x) for x in _py(sg.attrs.get("order", []))]:
-            if sid not in sg:
-                problems.append(Problem(f"/session/steps/{sid}", "listed in order but missing"))
-                continue
-            a = sg[sid].attrs
-            st.steps[sid] = StepRecord(sid, str(_py(a.get("status", ""))), _none(_py(a.get("reason", ""))),
-                                       _none(_py(a.get("started", ""))), _none(_py(a.get("finished", ""))),
-                                       int(a.get("attempts", 0)))
-    for gname, target in (("instrument", st.instruments), ("samples", st.samples)):
-        for k, g in (s[gname].items() if gname in s else []):
-            target[k] = {_api_name(a): _py(v) for a, v in g.attrs.items() if a not in _META}
-    if "calibrations" in s:
-        def visit_cal(path: str, obj: Any) -> None:
-            if isinstance(obj, h5py.Group) and _py(obj.attrs.get("NX_class", "")) == "NXparameters":
-                st.calibrations[path] = {_api_name(a): _py(v) for a, v in obj.attrs.items() if a not in _META}
-        s["calibrations"].visititems(visit_cal)
-    for name, g in (s["captures"].items() if "captures" in s else []):
-        where_c = f"/session/captures/{name}"
-        try:
-            m = read_capture_meta(g, name)
-        except (KeyError, ValueError, TypeError) as err:
-            problems.append(Problem(where_c, f"attributes are incomplete ({err}); capture skipped"))
-            continue
-        if "frames" not in g:
-            problems.append(Problem(where_c, "no frames dataset"))
-        elif g["frames"].chunks is None or g["frames"].chunks[0] != 1:
-            problems.append(Problem(f"{where_c}/frames", f"chunks {g['frames'].chunks}, expected one frame each"))
-        st.captures[name] = m
-    if "analysis" in f:
-        def visit(path: str, obj: Any) -> None:
-            if isinstance(obj, h5py.Group) and _py(obj.attrs.get("NX_class", "")) == "NXprocess":
-                a = obj.attrs
-                try:
-                    arrays = [str(x) for x in _py(a.get("arrays", []))]
-                    st.analyses[path] = _AnalysisMeta(
-                        path=path, attrs={_api_name(k): _py(v) for k, v in a.items()
-                                          if k not in ANALYSIS_SYSTEM_ATTRS},
-                        sources=[str(x) for x in _py(a.get("sources", []))],
-                        fingerprint=str(_py(a["fingerprint"])),
-                        arrays_checksum={k: str(_py(obj[k].attrs.get("xxh3", ""))) if k in obj else "missing"
-                                       for k in arrays},
-                        created=str(_py(a.get("created", ""))), part=None)
-                except KeyError as err:
-                    problems.append(Problem(f"/analysis/{path}", f"incomplete ({err})"))
-        f["analysis"].visititems(visit)
-    return st, problems
-
-
-# ------------------------------------------------------------------------------------------------------
-# the journal
-
-
-def _line(rec: dict[str, Any]) -> bytes:
-    body = json.dumps(rec, separators=(",", ":"), allow_nan=False).encode()
-    return body + b"\t" + f"{zlib.crc32(body):08x}".encode() + b"\n"
-
-
-def read_journal(data: bytes) -> tuple[list[dict[str, Any]], int, int | None]:
-    """Parse journal bytes: (records, end offset of the last good line, index of a damaged line or None).
-
-    A damaged line is one whose CRC or JSON fails; what follows it is not trusted. A last line without its
-    newline is the torn tail of a kill and is not counted as damage.
-    """
-    recs: list[dict[str, Any]] = []
-    pos = 0
-    idx = 0
-    while pos < len(data):
-        nl = data.find(b"\n", pos)
-        if nl < 0:
-            return recs, pos, None  # torn tail
-        raw = data[pos:nl]
-        body, _, crc = raw.rpartition(b"\t")
-        try:
-            ok = crc and int(crc, 16) == zlib.crc32(body)
-            rec = json.loads(body) if ok else None
-        except ValueError:
-            rec = None
-        if not isinstance(rec, dict):
-            return recs, pos, idx
-        recs.append(rec)
-        pos = nl + 1
-        idx += 1
-    return recs, pos, None
 
 
 class Hdf5Store:
@@ -618,7 +118,7 @@ class Hdf5Store:
 
     # -- creation and opening ---------------------------------------------------------------------------
     @classmethod
-    def create(cls, path: Path, state: _State, *, compression: str, live_compression: str, durable: bool,
+    def create(cls, path: Path, state: SessionState, *, compression: str, live_compression: str, durable: bool,
                workers: int | None, checksum: str = "capture") -> Hdf5Store:
         self = cls(path, writable=True, compression=compression, live_compression=live_compression,
                    durable=durable, workers=workers, checksum=checksum)
@@ -641,7 +141,7 @@ class Hdf5Store:
 
     @classmethod
     def open(cls, path: Path, *, writable: bool, compression: str, live_compression: str, durable: bool,
-             workers: int | None, checksum: str = "capture", salvage: bool = False) -> tuple[Hdf5Store, _State]:
+             workers: int | None, checksum: str = "capture", salvage: bool = False) -> tuple[Hdf5Store, SessionState]:
         self = cls(path, writable=writable, compression=compression, live_compression=live_compression,
                    durable=durable, workers=workers, checksum=checksum)
         self.salvaging = salvage and writable
@@ -656,9 +156,9 @@ class Hdf5Store:
         try:
             try:
                 state, self.problems = load_file(self.base, str(path))
-                self.session_uuid = str(_py(self.base.attrs.get("session_uuid", "")))
+                self.session_uuid = str(from_h5(self.base.attrs.get("session_uuid", "")))
                 self.generation = int(self.base.attrs.get("generation", 0))
-                absorbed = str(_py(self.base.attrs.get("absorbed_journal", "")))
+                absorbed = str(from_h5(self.base.attrs.get("absorbed_journal", "")))
             except ArchiveError:
                 raise
             except Exception as err:  # damaged metadata surfaces as h5py OSError/RuntimeError/KeyError/...
@@ -683,7 +183,7 @@ class Hdf5Store:
             raise
         return self, state
 
-    def _replay(self, state: _State, absorbed: str) -> None:
+    def _replay(self, state: SessionState, absorbed: str) -> None:
         """Replay the side journal over the file's state; a damaged, cut or missing journal goes to
         :meth:`_damaged` (labrig._salvage), which recovers the committed parts from their own records."""
         path = str(self.path)
@@ -770,7 +270,7 @@ class Hdf5Store:
             return True  # a part of an older labrig: the one leftover a kill can leave
         return info.record.get("op") == "analysis" or info.record.get("seq") == next_seq
 
-    def _damaged(self, state: _State, data: bytes, reason: str) -> None:
+    def _damaged(self, state: SessionState, data: bytes, reason: str) -> None:
         """The journal cannot be trusted: rebuild the state from the file, the journal lines that still
         check and the parts' own records (labrig._salvage). Read-only, the rebuilt state is shown with the
         damage as a problem; for writing, only :meth:`open` with ``salvage=True`` proceeds."""
@@ -802,7 +302,7 @@ class Hdf5Store:
                 self._drop_wal()
             return
 
-        def energy(st: _State) -> float:
+        def energy(st: SessionState) -> float:
             return sum(laser_mj(self.read_per_frame(m)) for m in st.captures.values())
 
         rebuild(state, trusted, mine, plan, energy, {p.name for p in part_files(self.parts)})
@@ -822,9 +322,9 @@ class Hdf5Store:
         _lock(self.fd)
         self.journal_id = uuid.uuid4().hex
         self._write_line({"op": "journal", "journal_id": self.journal_id, "session_uuid": self.session_uuid,
-                          "generation": self.generation, "created": _now(), "labrig_version": __version__})
+                          "generation": self.generation, "created": utc_now(), "labrig_version": __version__})
         if self.durable:
-            _fsync_path(self.wal)
+            fsync_path(self.wal)
 
     def _drop_wal(self) -> None:
         if self.fd is not None:
@@ -834,7 +334,7 @@ class Hdf5Store:
 
     def _write_line(self, rec: dict[str, Any]) -> None:
         assert self.fd is not None
-        buf = memoryview(_line(rec))
+        buf = memoryview(journal_line(rec))
         while buf:
             buf = buf[os.write(self.fd, buf):]
         if self.durable:
@@ -849,16 +349,16 @@ class Hdf5Store:
         self._write_line(rec)
         self.n_records += 1
 
-    def write_capture(self, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
+    def write_capture(self, meta: CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
                       context: list[dict[str, Any]] | None = None) -> tuple[str | None, str]:
         """Write a capture's part; ``context`` holds the records it depends on (its sample's), stored in the
         part so that it can be recovered without the journal."""
         raw = self.live_compression == "none"
-        part = meta.name + (_RAW_SUFFIX if raw else ".h5")
+        part = meta.name + (RAW_SUFFIX if raw else ".h5")
         tmp = self.parts / (part + ".tmp")
         try:
             if raw:
-                sha = _write_raw_part(tmp, frames, per_frame, workers=self.workers,
+                sha = write_raw_part(tmp, frames, per_frame, workers=self.workers,
                                       checksum=self.checksum == "capture", durable=self.durable, meta=meta,
                                       owner=self.owner(), part=part, context=context)
             else:
@@ -866,7 +366,7 @@ class Hdf5Store:
                     sha = write_capture_group(f.create_group("capture"), meta, frames, per_frame,
                                               compression=self.live_compression, workers=self.workers,
                                               checksum=self.checksum == "capture")
-                    _describe_part(f, capture_record(meta, sha, part), self.owner(), context)
+                    describe_part(f, capture_record(meta, sha, part), self.owner(), context)
             # the journal line that commits the part is fsynced after it; the raw writer synced its file
             replace_atomically(tmp, self.parts / part, durable=self.durable, synced=raw, sync_folder=False)
         except BaseException:
@@ -874,13 +374,13 @@ class Hdf5Store:
             raise
         return sha, part
 
-    def write_analysis(self, meta: _AnalysisMeta, arrays: dict[str, np.ndarray]) -> str:
+    def write_analysis(self, meta: AnalysisMeta, arrays: dict[str, np.ndarray]) -> str:
         part = f"analysis-{uuid.uuid4().hex[:12]}.h5"
         tmp = self.parts / (part + ".tmp")
         try:
             with h5py.File(tmp, "w", libver=_h5meta.LIBVER) as f:
                 write_analysis_group(f.create_group("analysis"), meta, arrays)
-                _describe_part(f, {"op": "analysis", **(meta.__dict__ | {"part": part})}, self.owner())
+                describe_part(f, {"op": "analysis", **(meta.__dict__ | {"part": part})}, self.owner())
             replace_atomically(tmp, self.parts / part, durable=self.durable, sync_folder=False)
         except BaseException:
             tmp.unlink(missing_ok=True)
@@ -916,33 +416,33 @@ class Hdf5Store:
             with h5py.File(self._part(part), "r") as f:
                 yield f[inside]
 
-    def _raw(self, meta: _CaptureMeta) -> Path | None:
-        return self._part(meta.part) if meta.part is not None and meta.part.endswith(_RAW_SUFFIX) else None
+    def _raw(self, meta: CaptureMeta) -> Path | None:
+        return self._part(meta.part) if meta.part is not None and meta.part.endswith(RAW_SUFFIX) else None
 
-    def read_frames(self, meta: _CaptureMeta, index: int | None) -> np.ndarray:
+    def read_frames(self, meta: CaptureMeta, index: int | None) -> np.ndarray:
         if (raw := self._raw(meta)) is not None:
             with self._reading(str(raw)):
-                return _read_raw_frames(raw, index)
+                return read_raw_frames(raw, index)
         with self._group_of(meta.part, "capture", f"session/captures/{meta.name}") as g:
             d = g["frames"]
             return np.asarray(d[()] if index is None else d[index])
 
-    def read_frame_digests(self, meta: _CaptureMeta) -> list[str] | None:
+    def read_frame_digests(self, meta: CaptureMeta) -> list[str] | None:
         if (raw := self._raw(meta)) is not None:
-            digests = _read_raw_trailer(raw)[0]["frame_digests"]
+            digests = read_raw_trailer(raw)[0]["frame_digests"]
             return None if digests is None else [str(x) for x in digests]
         with self._group_of(meta.part, "capture", f"session/captures/{meta.name}") as g:
             if "frames_xxh3" not in g:
                 return None
             return [x.decode() for x in g["frames_xxh3"][()]]
 
-    def read_per_frame(self, meta: _CaptureMeta) -> dict[str, np.ndarray]:
+    def read_per_frame(self, meta: CaptureMeta) -> dict[str, np.ndarray]:
         if (raw := self._raw(meta)) is not None:
-            return _decode_per_frame(_read_raw_trailer(raw)[0]["per_frame"])
+            return decode_per_frame(read_raw_trailer(raw)[0]["per_frame"])
         with self._group_of(meta.part, "capture", f"session/captures/{meta.name}") as g:
-            return _read_per_frame(g)
+            return read_per_frame_group(g)
 
-    def read_analysis(self, meta: _AnalysisMeta) -> dict[str, np.ndarray]:
+    def read_analysis(self, meta: AnalysisMeta) -> dict[str, np.ndarray]:
         with self._group_of(meta.part, "analysis", f"analysis/{meta.path}") as g:
             return read_analysis_arrays(g)
 
@@ -951,7 +451,7 @@ class Hdf5Store:
         for name, nx in (("/", "NXroot"), ("/session", "NXentry"), ("/session/captures", "NXcollection"),
                          ("/session/instrument", "NXinstrument")):
             try:
-                if name in self.base and _py(self.base[name].attrs.get("NX_class", "")) != nx:
+                if name in self.base and from_h5(self.base[name].attrs.get("NX_class", "")) != nx:
                     out.append(Problem(name, f"NX_class should be {nx}"))
             except Exception:  # damaged metadata, already reported by _h5meta.check
                 continue
@@ -966,14 +466,14 @@ class Hdf5Store:
             os.close(self.fd)
             self.fd = None
 
-    def close(self, state: _State, *, consolidate: bool) -> None:
+    def close(self, state: SessionState, *, consolidate: bool) -> None:
         try:
             if consolidate and (self.fd is not None or self.salvaging):
                 self._consolidate(state)
         finally:
             self._release()
 
-    def _rewrite(self, caps: Any, m: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray]) -> None:
+    def _rewrite(self, caps: Any, m: CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray]) -> None:
         """Write a committed part's capture into the consolidated file with its compression, checking it
         against the checksum it was committed with (or hashing it now, for checksum="close")."""
         sha = write_capture_group(caps.create_group(m.name), m, frames, per_frame, compression=self.compression,
@@ -985,7 +485,7 @@ class Hdf5Store:
             raise ArchiveError(f"capture {m.part} no longer matches its checksum; nothing was changed, run "
                                "labrig verify", path=str(self.path), where=m.name)
 
-    def _consolidate(self, state: _State) -> None:
+    def _consolidate(self, state: SessionState) -> None:
         """Fold the side folder into a copy of the file and put the copy in its place (atomic rename)."""
         if self.n_records == 0 and not self.salvaging:
             self._drop_wal()
@@ -1010,7 +510,7 @@ class Hdf5Store:
                                 if compression_of(src["frames"]) == self.compression and m.checksum is not None:
                                     pf.copy(src, caps, name=m.name)
                                 else:
-                                    self._rewrite(caps, m, src["frames"][()], _read_per_frame(src))
+                                    self._rewrite(caps, m, src["frames"][()], read_per_frame_group(src))
                     caps[m.name].attrs["superseded"] = np.bool_(m.superseded)
                 for a in state.analyses.values():
                     if a.part is None:
@@ -1036,13 +536,13 @@ class Hdf5Store:
             if self.fd is not None:
                 os.close(self.fd)
                 self.fd = None
-            stamp = _now().replace(":", "").replace("-", "")[:15]
+            stamp = utc_now().replace(":", "").replace("-", "")[:15]
             self.kept_wal = self.wal.with_name(f"{self.wal.name}-salvaged-{stamp}")
             os.replace(self.wal, self.kept_wal)
             return
         self._drop_wal()
 
-    def _check_consolidated(self, tmp: Path, state: _State) -> None:
+    def _check_consolidated(self, tmp: Path, state: SessionState) -> None:
         """Read the consolidated copy back: every capture's frames and per-frame data, every analysis's
         arrays against their checksums (a salvage removes nothing until this holds)."""
         with h5py.File(tmp, "r") as f:
@@ -1054,7 +554,7 @@ class Hdf5Store:
                     continue
                 if m.checksum and frames_checksum(np.asarray(g["frames"][()])) != m.checksum:
                     problems.append(Problem(m.name, "frames differ from their checksum"))
-                pf = _read_per_frame(g)
+                pf = read_per_frame_group(g)
                 if any(array_checksum(v) != m.per_frame_checksum.get(k) for k, v in pf.items()):
                     problems.append(Problem(m.name, "per-frame data differ from their checksums"))
             for a in state.analyses.values():

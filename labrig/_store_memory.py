@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig._records import Problem, _AnalysisMeta, _CaptureMeta, _State, frames_checksum
+from labrig._records import AnalysisMeta, CaptureMeta, Problem, SessionState, frames_checksum
 
 
 class MemoryStore:
@@ -30,7 +30,7 @@ class MemoryStore:
     def append(self, rec: dict[str, Any]) -> None:
         self.records.append(rec)
 
-    def write_capture(self, meta: _CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
+    def write_capture(self, meta: CaptureMeta, frames: np.ndarray, per_frame: dict[str, np.ndarray],
                       context: list[dict[str, Any]] | None = None) -> tuple[str, str | None]:
         stored = np.array(frames, dtype=np.uint16, copy=True)
         stored.flags.writeable = False
@@ -38,25 +38,25 @@ class MemoryStore:
         self._per_frame[meta.name] = {k: v.copy() for k, v in per_frame.items()}
         return frames_checksum(stored), None
 
-    def read_frames(self, meta: _CaptureMeta, index: int | None) -> np.ndarray:
+    def read_frames(self, meta: CaptureMeta, index: int | None) -> np.ndarray:
         a = self._frames[meta.name]
         return a.copy() if index is None else a[index].copy()
 
-    def read_frame_digests(self, meta: _CaptureMeta) -> list[str] | None:
+    def read_frame_digests(self, meta: CaptureMeta) -> list[str] | None:
         return None  # nothing separate to compare with in memory
 
-    def read_per_frame(self, meta: _CaptureMeta) -> dict[str, np.ndarray]:
+    def read_per_frame(self, meta: CaptureMeta) -> dict[str, np.ndarray]:
         return {k: v.copy() for k, v in self._per_frame[meta.name].items()}
 
-    def write_analysis(self, meta: _AnalysisMeta, arrays: dict[str, np.ndarray]) -> str | None:
+    def write_analysis(self, meta: AnalysisMeta, arrays: dict[str, np.ndarray]) -> str | None:
         self._analyses[meta.path] = {k: v.copy() for k, v in arrays.items()}
         return None
 
-    def read_analysis(self, meta: _AnalysisMeta) -> dict[str, np.ndarray]:
+    def read_analysis(self, meta: AnalysisMeta) -> dict[str, np.ndarray]:
         return {k: v.copy() for k, v in self._analyses[meta.path].items()}
 
     def structure_problems(self) -> list[Problem]:
         return []
 
-    def close(self, state: _State, *, consolidate: bool) -> None:
+    def close(self, state: SessionState, *, consolidate: bool) -> None:
         """Nothing to write; the arrays stay readable only while the session is open."""

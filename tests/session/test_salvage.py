@@ -178,12 +178,12 @@ def test_a_part_written_but_never_journaled_is_the_kill_leftover(tmp_path, mk):
     # killed between renaming a capture's part into place and writing its journal line
     path = tmp_path / "s.h5"
     sums = killed(path, mk)
-    from labrig.session import _CaptureMeta
+    from labrig.session import CaptureMeta
 
     with open_session(path) as r:
         nxt = r._state.next_seq
     s = create_session(tmp_path / "other.h5", **HDR)  # only to borrow a store that writes a part
-    meta = _CaptureMeta(name=f"{nxt:04d}_ps", seq=nxt, kind="ps", sample="P1", step="c", attrs={}, checksum="",
+    meta = CaptureMeta(name=f"{nxt:04d}_ps", seq=nxt, kind="ps", sample="P1", step="c", attrs={}, checksum="",
                         n_frames=1, frame_shape=[8, 10], per_frame_checksum={}, created="t", attempt=1)
     s._store.parts = path.with_name("s.h5.wal") / "parts"
     with open_session(path) as r:

@@ -11,11 +11,19 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar, cast
 
 import numpy as np
 
+from labrig.drivers import Camera, Frame, LaserGuard, Rotator
 from labrig.errors import DeviceDisconnected, DeviceError, LabrigError, LaserSafetyError
+from labrig.protocols._operator import Operator
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    from labrig.rig import LaserLine, Rig
+    from labrig.session import Session
 
 T = TypeVar("T")
 
@@ -39,14 +47,23 @@ class Pause(Exception):
     """Raised at a safe point when the operator asked to pause and then chose to abort."""
 
 
+class ProgressSink(Protocol):
+    def advance(self, frames: int, step: str) -> None: ...
+
+
 class Context:
-    """Shared state of one protocol run."""
+    """Shared state of one protocol run: what a step may use (the public methods and attributes below).
+
+    Devices are reached through the rig by name on every call (a reconnect replaces them): the camera
+    (:class:`~labrig.drivers.Camera`), the analyzer (:class:`~labrig.drivers.Rotator`) and the laser lines
+    (:class:`~labrig.drivers.LaserGuard`, never the raw laser).
+    """
 
     max_retries = 3
     retry_pause_s = 0.02  # wall seconds before retry k is k times this
 
-    def __init__(self, rig: Any, session: Any, operator: Any, *, session_kind: str = "phantom",
-                 budget_mj: float | None = None, progress: Any = None,
+    def __init__(self, rig: Rig, session: Session, operator: Operator, *, session_kind: str = "phantom",
+                 budget_mj: float | None = None, progress: ProgressSink | None = None,
                  pause_check: Callable[[], None] | None = None) -> None:
         self.rig = rig
         self.session = session
@@ -60,6 +77,31 @@ class Context:
         self.illumination_on: bool | None = None
         self.step_id = ""
         self._analyzer_deg: float | None = None
+
+    # -- the rig, as the driver interfaces -------------------------------------------------------------
+    @property
+    def camera(self) -> Camera:
+        return cast(Camera, self.rig.devices[self.rig.config.camera])
+
+    @property
+    def analyzer(self) -> Rotator:
+        return cast(Rotator, self.rig.devices[self.rig.config.rotator])
+
+    @property
+    def laser_lines(self) -> Mapping[str, LaserLine]:
+        """The rig file's laser lines (wavelength, channels, device, caps) by name."""
+        return self.rig.config.lines
+
+    @property
+    def analyzer_extinction(self) -> float:
+        """The analyzer's rated extinction ratio from the rig file (0 when not given)."""
+        return float(self.rig.config.devices[self.rig.config.rotator].options.get("extinction_ratio", 0.0))
+
+    @property
+    def analyzer_deg(self) -> float:
+        """The analyzer's mechanical angle as last reached (degrees); NaN when unknown (not moved since the
+        run started or since the rotator was reconnected and homed)."""
+        return float("nan") if self._analyzer_deg is None else self._analyzer_deg
 
     # -- time ---------------------------------------------------------------------------------------
     def now(self) -> float:
@@ -235,20 +277,19 @@ class Context:
         return parallel + float(which)
 
     def set_analyzer(self, mech_deg: float) -> float:
-        name = self.rig.config.rotator
         if self._analyzer_deg is None or abs(self._analyzer_deg - mech_deg) > 1e-6:
-            self._analyzer_deg = float(self.call(name, self.rig.devices[name].move_to, mech_deg))
+            self._analyzer_deg = float(self.call(self.rig.config.rotator, self.analyzer.move_to, mech_deg))
         return self._analyzer_deg
 
     # -- frames ---------------------------------------------------------------------------------------
-    def grab(self, exposure_s: float, gain: float, n: int = 1) -> list[Any]:
+    def grab(self, exposure_s: float, gain: float, n: int = 1) -> list[Frame]:
         cam_name = self.rig.config.camera
-        cam = self.rig.devices[cam_name]
+        cam = self.camera
         self.call(cam_name, cam.set_exposure, exposure_s)
         self.call(cam_name, cam.set_gain, gain)
-        return [self.call(cam_name, self.rig.devices[cam_name].capture) for _ in range(n)]
+        return [self.call(cam_name, self.camera.capture) for _ in range(n)]
 
-    def archive(self, kind: str, frames: list[Any], *, sample: str | None, extra: dict[str, list[Any]],
+    def archive(self, kind: str, frames: list[Frame], *, sample: str | None, extra: dict[str, list[Any]],
                 attrs: dict[str, Any]) -> str:
         """Append frames as one capture with per-frame metadata; returns the capture name."""
         per_frame: dict[str, list[Any]] = {
@@ -276,9 +317,9 @@ class Context:
                 "laser_mw": [0.0] * n}
 
     # -- laser --------------------------------------------------------------------------------------
-    def laser_frames(self, line: str, power_mw: float, exposure_s: float, gain: float, n: int = 1) -> list[Any]:
+    def laser_frames(self, line: str, power_mw: float, exposure_s: float, gain: float, n: int = 1) -> list[Frame]:
         """Frames with one laser line emitting; the laser is on only while they are taken."""
-        guard = self.rig.lasers.get(line)
+        guard: LaserGuard | None = self.rig.lasers.get(line)
         if guard is None:
             raise LaserSafetyError(f"the rig has no laser line {line!r}; its lines are {sorted(self.rig.lasers)}",
                                    line=line)

@@ -13,20 +13,24 @@ import signal
 import sys
 import time
 from dataclasses import asdict
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from labrig.drivers._base import observe_retries
 from labrig.errors import DeviceError, LabrigError, LaserSafetyError
 from labrig.protocols._context import Context, Pause
+from labrig.protocols._operator import Operator
 from labrig.protocols._spec import ProtocolSpec
-from labrig.protocols._steps import STEPS, estimate
+
+if TYPE_CHECKING:
+    from labrig.rig import Rig
+    from labrig.session import Session
 
 
 def dry_run(spec: ProtocolSpec) -> tuple[list[str], int, float]:
     """Lines describing each step, the total frame count (upper bound) and the expected duration (s)."""
     lines, frames, seconds = [], 0, 0.0
     for i, st in enumerate(spec.steps, 1):
-        n, s = estimate(st)
+        n, s = st.step.estimate()
         frames += n
         seconds += s
         detail = ", ".join(f"{k}={v}" for k, v in st.params.items() if k != "sample")
@@ -91,7 +95,7 @@ class Progress:
 class Runner:
     """Runs the steps of a protocol that are not yet done in the session."""
 
-    def __init__(self, spec: ProtocolSpec, rig: Any, session: Any, operator: Any, *,
+    def __init__(self, spec: ProtocolSpec, rig: Rig, session: Session, operator: Operator, *,
                  progress: Progress | None = None, handle_sigint: bool = True) -> None:
         self.spec = spec
         self.rig = rig
@@ -181,7 +185,7 @@ class Runner:
             if state is not None:
                 self.session.set_calibration(f"sim_state/{st.id}", state)
             try:
-                STEPS[st.type](self.ctx, st)
+                st.step.run(self.ctx)
             except Pause as err:
                 self.session.finish_step(st.id, status="failed", reason=str(err))
                 self._abort(str(err))

@@ -25,58 +25,43 @@ Every problem is reported with the file, the line and the fix (:class:`labrig.er
 from __future__ import annotations
 
 import hashlib
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from labrig._toml import Lines, loads, read_named, shipped_names, unknown_key
 from labrig.errors import ConfigError
+from labrig.protocols._step import Invalid, Step
+from labrig.protocols._steps import STEP_TYPES  # the registry, once every step type is declared
 
-#: step type -> {field: (python type(s), default)}; a default of ... means required.
-STEP_FIELDS: dict[str, dict[str, tuple[Any, Any]]] = {
-    "change_sample": {"sample": (str, ...), "prompt": (str, "")},
-    "polarizer_calibration": {
-        "sample": (str, "white"), "start_deg": ((int, float), 0.0), "stop_deg": ((int, float), 180.0),
-        "step_deg": ((int, float), 10.0), "exposure_s": ((int, float), 0.02), "gain": ((int, float), 1.0),
-    },
-    "dark": {
-        "exposure_s": (list, ...), "gain": ((int, float), 1.0), "frames": (int, 2),
-        "max_age_s": ((int, float), 1800.0),
-    },
-    "white": {
-        "sample": (str, "white"), "frames": (int, 2), "gain": ((int, float), 1.0),
-        "max_age_s": ((int, float), 3600.0), "target_fraction": ((int, float), 0.6),
-    },
-    "pair": {
-        "sample": (str, ...), "repeats": (int, 1), "gain": ((int, float), 1.0),
-        "target_fraction": ((int, float), 0.7), "start_exposure_s": ((int, float), 0.01),
-        "roi": (list, []),
-    },
-    "psf": {
-        "sample": (str, ...), "lines": (list, ...), "power_mw": ((int, float), 2.0), "gain": ((int, float), 1.0),
-        "start_exposure_s": ((int, float), 1e-3), "factor": ((int, float), 4.0),
-        "max_exposure_s": ((int, float), 2.0), "max_frames": (int, 8), "repeats": (int, 1),
-        "positions_mm": (list, [[0.0, 0.0]]), "dark_max_age_s": ((int, float), 1800.0),
-    },
-}
-#: step fields that name a sample (filled in by a series).
-SAMPLE_STEPS = {"change_sample", "pair", "psf", "white", "polarizer_calibration"}
+if TYPE_CHECKING:
+    from labrig.rig import RigConfig
+
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:\-]{0,63}$")
 _CODE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]{1,15}$")
 
 
 @dataclass(frozen=True)
 class StepSpec:
+    """One step of a protocol: its id in the session, its declaration (typed fields) and its line."""
+
     id: str
-    type: str
-    params: dict[str, Any]
+    step: Step
     line: int | None = None
 
     @property
+    def type(self) -> str:
+        return self.step.type_name
+
+    @property
+    def params(self) -> dict[str, Any]:
+        """The step's fields (defaults filled in), as the protocol file writes them."""
+        return self.step.params
+
+    @property
     def sample(self) -> str | None:
-        s = self.params.get("sample")
+        s = getattr(self.step, "sample", None)
         return None if s is None else str(s)
 
 
@@ -117,72 +102,14 @@ def load_protocol(spec: str | Path) -> ProtocolSpec:
     return parse_protocol(text, source)
 
 
-def _check_fields(stype: str, table: dict[str, Any], fail: Any, where: str, line: int | None,
-                  lines: Lines) -> dict[str, Any]:
-    if stype not in STEP_FIELDS:
-        raise fail(f"{where}: unknown step type {stype!r}; use one of {sorted(STEP_FIELDS)}", line)
-    fields = STEP_FIELDS[stype]
-    params: dict[str, Any] = {}
-    for key in table:
-        if key in ("type", "id"):
-            continue
-        if key not in fields:
-            msg = unknown_key({key: None}, fields, f"{where}: {stype}", noun="field")
-            raise fail(str(msg), lines.key_after(line, key))
-    for key, (typ, default) in fields.items():
-        if key in table:
-            val = table[key]
-            if isinstance(val, bool) or not isinstance(val, typ):
-                tname = typ.__name__ if isinstance(typ, type) else "number"
-                raise fail(f"{where}: {key} = {val!r} must be a {tname}", lines.key_after(line, key))
-            params[key] = val
-        elif default is ...:
-            raise fail(f"{where}: {stype} needs {key} = ...", line)
-        else:
-            params[key] = default
-    # value checks
-    kline = lambda k: lines.key_after(line, k)  # noqa: E731
-    for key, val in params.items():
-        nums = val if isinstance(val, list) else [val]
-        flat = [x for v in nums for x in (v if isinstance(v, list) else [v])]
-        if any(isinstance(x, float) and not math.isfinite(x) for x in flat):
-            raise fail(f"{where}: {key} = {val!r} must be a finite number", kline(key))
-    for key in ("repeats", "frames", "max_frames"):
-        if key in params and params[key] < 1:
-            raise fail(f"{where}: {key} = {params[key]} must be at least 1", kline(key))
-    for key in ("gain", "power_mw", "factor", "start_exposure_s", "max_exposure_s", "exposure_s", "step_deg"):
-        if key in params and isinstance(params[key], int | float) and params[key] <= 0:
-            raise fail(f"{where}: {key} = {params[key]} must be positive", kline(key))
-    if "target_fraction" in params and not (0.05 <= params["target_fraction"] <= 0.95):
-        raise fail(f"{where}: target_fraction must be within 0.05..0.95", kline("target_fraction"))
-    if stype == "dark":
-        exp = params["exposure_s"]
-        if not exp or not all(isinstance(e, int | float) and e > 0 for e in exp):
-            raise fail(f"{where}: exposure_s must be a list of positive exposure times in seconds",
-                       kline("exposure_s"))
-    if stype == "psf":
-        if params["factor"] <= 1.5:
-            raise fail(f"{where}: factor = {params['factor']} must exceed 1.5 (the bracket ratio)", kline("factor"))
-        if params["max_exposure_s"] < params["start_exposure_s"]:
-            raise fail(f"{where}: max_exposure_s is below start_exposure_s", kline("max_exposure_s"))
-        if not params["lines"] or not all(isinstance(x, str) for x in params["lines"]):
-            raise fail(f"{where}: lines must list laser line names (as in the rig file)", kline("lines"))
-        pos = params["positions_mm"]
-        if not pos or not all(isinstance(p, list) and len(p) == 2 and all(isinstance(c, int | float) for c in p)
-                              for p in pos):
-            raise fail(f"{where}: positions_mm must be a list of [x, y] spot positions in mm",
-                       kline("positions_mm"))
-    if stype == "polarizer_calibration":
-        span = params["stop_deg"] - params["start_deg"]
-        if span < 90 or span / params["step_deg"] < 6:
-            raise fail(f"{where}: the sweep must span at least 90 degrees in at least 6 steps to fit Malus's law",
-                       kline("stop_deg"))
-    if stype == "pair" and params["roi"]:
-        roi = params["roi"]
-        if len(roi) != 4 or not all(isinstance(v, int) and v >= 0 for v in roi) or roi[2] <= roi[0] \
-                or roi[3] <= roi[1]:
-            raise fail(f"{where}: roi must be [x0, y0, x1, y1] in pixels with x1 > x0 and y1 > y0", kline("roi"))
-    return params
+def _declare(stype: str, table: dict[str, Any], fail: Any, where: str, line: int | None, lines: Lines) -> Step:
+    """The step a table declares, by its type's declaration; a problem names the field's line."""
+    if stype not in STEP_TYPES:
+        raise fail(f"{where}: unknown step type {stype!r}; use one of {sorted(STEP_TYPES)}", line)
+    try:
+        return STEP_TYPES[stype].from_table({k: v for k, v in table.items() if k not in ("type", "id")})
+    except Invalid as err:
+        raise fail(f"{where}: {err.message}", line if err.key is None else lines.key_after(line, err.key)) from None
 
 
 def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolSpec:
@@ -256,24 +183,24 @@ def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolSpec:
 
     def add(stype: Any, table: dict[str, Any], where: str, line: int | None, sample: str | None) -> None:
         if not isinstance(stype, str):
-            raise fail(f"{where}: every step needs type = \"...\" (one of {sorted(STEP_FIELDS)})", line)
+            raise fail(f"{where}: every step needs type = \"...\" (one of {sorted(STEP_TYPES)})", line)
         table = dict(table)
-        if sample is not None and stype in SAMPLE_STEPS:
+        if sample is not None and stype in STEP_TYPES and STEP_TYPES[stype].names_sample():
             table.setdefault("sample", sample)
-        params = _check_fields(stype, table, fail, where, line, lines)
-        sid = table.get("id") or ":".join(x for x in (params.get("sample"), stype) if x)
+        step = _declare(stype, table, fail, where, line, lines)
+        s = getattr(step, "sample", None)
+        sid = table.get("id") or ":".join(x for x in (s, stype) if x)
         base, n = sid, 2
         while sid in used_ids:
             sid, n = f"{base}#{n}", n + 1
         if not _ID.match(sid):
             raise fail(f"{where}: id {sid!r} must be letters, digits and . _ - : (at most 64)", line)
         used_ids.add(sid)
-        s = params.get("sample")
         if s is not None and s not in samples:
             # Samples not named as subject sites are references (white, dark, a calibration phantom) in a
             # subject session, phantoms otherwise.
             samples[s] = SampleSpec(s, "reference" if s in ("white", "dark") or kind == "subject" else "phantom", {})
-        steps.append(StepSpec(sid, stype, params, line))
+        steps.append(StepSpec(sid, step, line))
 
     raw_steps = doc.get("step", [])
     raw_series = doc.get("series", [])
@@ -315,22 +242,13 @@ def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolSpec:
                         budget_mj=None if budget is None else float(budget), subject_code=code)
 
 
-def check_against_rig(spec: ProtocolSpec, rig: Any) -> None:
-    """Validate every step against the rig file before anything moves (the dry run does it too): laser lines
-    the rig has, laser powers within the line's cap for the session kind (phantom or subject). Raises
-    ConfigError naming the protocol file, the step's line and the fix."""
+def check_against_rig(spec: ProtocolSpec, rig: RigConfig) -> None:
+    """Validate every step against the rig file before anything moves (the dry run does it too), by each
+    step's own :meth:`~labrig.protocols._step.Step.check_rig` (PSF steps: laser lines the rig has, powers
+    within the line's cap for the session kind). Raises ConfigError naming the protocol file, the step's line
+    and the fix."""
     for st in spec.steps:
-        if st.type != "psf":
-            continue
-        where = f"step {st.id}"
-        for line in st.params["lines"]:
-            ll = rig.lines.get(line)
-            if ll is None:
-                raise ConfigError(f"{where}: the rig has no laser line {line!r} (it has {sorted(rig.lines)}); edit "
-                                  "the step's lines", source=spec.source, line=st.line)
-            cap = ll.cap_mw(spec.session_kind)
-            if st.params["power_mw"] > cap:
-                raise ConfigError(f"{where}: power_mw = {st.params['power_mw']:g} exceeds the {spec.session_kind} "
-                                  f"cap of line {line} ({cap:g} mW in {rig.source}); lower power_mw, or raise "
-                                  f"max_mw_{spec.session_kind} in the rig file only if your safety assessment "
-                                  "allows it", source=spec.source, line=st.line)
+        try:
+            st.step.check_rig(rig, spec.session_kind)
+        except Invalid as err:
+            raise ConfigError(f"step {st.id}: {err.message}", source=spec.source, line=st.line) from None

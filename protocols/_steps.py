@@ -1,21 +1,31 @@
-"""The capture steps. Each takes the run's Context and its StepSpec and writes captures into the session.
+"""The capture steps, each declared once (see :mod:`labrig.protocols._step`): fields, checks, cost, run.
 
-Each step also says what it will cost before it runs (``estimate``: frames and seconds), for dry runs and
-the ETA. Steps skip what the scene does not need: darks and white references are reused while they match
+Each step says what it will cost before it runs (``estimate``: frames and seconds), for dry runs and the
+ETA. Steps skip what the scene does not need: darks and white references are reused while they match
 exposure, gain and age; metering frames are not archived; the PSF bracket stops once its range is covered.
+The shared mechanics (metering, dark reuse, the bracket's noise radius) are module functions, so that a
+benchmark can switch reuse and the early stop off by replacing them here.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
 from labrig.analysis.bayer import split
+from labrig.drivers import Frame
 from labrig.errors import InputError
 from labrig.protocols._context import Context
-from labrig.protocols._spec import StepSpec
+from labrig.protocols._step import STEP_TYPES, Invalid, Step, register
+
+if TYPE_CHECKING:
+    from labrig.rig import RigConfig
+
+__all__ = ["STEP_TYPES", "ChangeSample", "Dark", "Pair", "PolarizerCalibration", "Psf", "White", "channel_plane",
+           "get_dark", "meter"]
 
 MOVE_S = 1.5  # typical analyzer move (ELL14, 90 degrees), for estimates
 FRAME_OVERHEAD_S = 0.05  # readout and transfer per frame, for estimates
@@ -33,17 +43,17 @@ def channel_plane(mosaic: np.ndarray, bayer: str | None, channel: str) -> np.nda
     return np.asarray(planes.r if channel == "R" else planes.b, dtype=np.float64)
 
 
-def _signal(frame: Any, dark: Any | None = None) -> np.ndarray:
+def _signal(frame: Frame, dark: Frame | None = None) -> np.ndarray:
     data = frame.data.astype(np.float64)
     return data - (dark.data.astype(np.float64) if dark is not None else float(frame.black_level))
 
 
-def _saturated_fraction(frame: Any, roi: tuple[slice, slice] | None = None) -> float:
+def _saturated_fraction(frame: Frame, roi: tuple[slice, slice] | None = None) -> float:
     d = frame.data if roi is None else frame.data[roi]
     return float(np.mean(d >= frame.white_level))
 
 
-def _roi(frame: Any, roi: list[int] | None) -> tuple[slice, slice]:
+def _roi(frame: Frame, roi: list[int] | None) -> tuple[slice, slice]:
     h, w = frame.data.shape[:2]
     if roi:
         x0, y0, x1, y1 = roi
@@ -54,12 +64,12 @@ def _roi(frame: Any, roi: list[int] | None) -> tuple[slice, slice]:
 
 
 def meter(ctx: Context, exposure_s: float, gain: float, target: float, roi: list[int] | None,
-          grab: Callable[[float], Any] | None = None) -> float:
+          grab: Callable[[float], Frame] | None = None) -> float:
     """Choose an exposure putting the ROI's 99.9th percentile at ``target`` of the range, unsaturated.
 
     Metering frames are not archived. Converges in a few frames because the sensor is linear.
     """
-    cam = ctx.rig.camera
+    cam = ctx.camera
     lo, hi = cam.exposure_range
     t = float(np.clip(exposure_s, lo, hi))
     grab = grab or (lambda e: ctx.grab(e, gain)[0])
@@ -100,118 +110,18 @@ def get_dark(ctx: Context, exposure_s: float, gain: float, n: int, max_age_s: fl
         if mode == "lens_cap":
             ctx.operator.lens_cap(False)
     ctx.stats.darks_taken += 1
-    mech = ctx._analyzer_deg if ctx._analyzer_deg is not None else float("nan")
-    return ctx.archive("dark", frames, sample=ctx.current_sample, extra=ctx.polarization_meta(n, mech),
+    return ctx.archive("dark", frames, sample=ctx.current_sample, extra=ctx.polarization_meta(n, ctx.analyzer_deg),
                        attrs={"mode": mode})
 
 
-def _dark_frame(ctx: Context, name: str) -> Any:
+def _dark_frame(ctx: Context, name: str) -> Frame:
     cap = next(c for c in ctx.session.captures(kind="dark") if c.name == name)
-    from labrig.drivers import Frame
-
     pf = cap.per_frame
     data = np.mean(cap.frames.astype(np.float64), axis=0)
     return Frame(data=data, exposure_s=float(pf["exposure_s"][0]), gain=float(pf["gain"][0]),
                  black_level=float(pf["black_level"][0]), white_level=float(pf["white_level"][0]),
                  bit_depth=int(cap.attrs.get("bit_depth", 16)), bayer=cap.attrs.get("bayer") or None,
                  timestamp=float(pf["timestamp"][0]))
-
-
-# -- steps -------------------------------------------------------------------------------------------
-def change_sample(ctx: Context, spec: StepSpec) -> None:
-    ctx.current_sample = None  # force the change even if the world already shows it
-    ctx.ensure_sample(spec.params["sample"], spec.params.get("prompt", ""))
-
-
-def polarizer_calibration(ctx: Context, spec: StepSpec) -> None:
-    """Sweep the analyzer, fit Malus's law to the mean signal, store the parallel and crossed angles."""
-    from labrig.analysis.polarization import fit_malus
-
-    p = spec.params
-    ctx.ensure_sample(p["sample"])
-    ctx.ensure_illumination(True)
-    angles = np.arange(p["start_deg"], p["stop_deg"] + 1e-9, p["step_deg"])
-    exposure = float(p["exposure_s"])
-    for _attempt in range(6):
-        frames = []
-        for a in angles:
-            ctx.set_analyzer(float(a))
-            frames.append(ctx.grab(exposure, p["gain"])[0])
-        if max(_saturated_fraction(f, _roi(f, None)) for f in frames) <= 1e-4:
-            break
-        ctx.stats.frames_metering += len(frames)
-        exposure /= 4
-    means = np.array([np.mean(_signal(f)[_roi(f, None)]) for f in frames])
-    npx = frames[0].data[_roi(frames[0], None)].size
-    sigma = np.array([np.std(_signal(f)[_roi(f, None)]) for f in frames]) / np.sqrt(npx)
-    ctx.archive("polarizer_sweep", frames, sample=ctx.current_sample,
-                extra=ctx.polarization_meta(len(frames), 0.0) | {"polarizer_deg": [float(a) for a in angles]},
-                attrs={"exposure_s": exposure})
-    fit = fit_malus(angles, means, sigma)
-    if not (fit.amplitude > 5 * fit.amplitude_sigma) or fit.parallel_sigma_deg > 2.0:
-        raise InputError(f"the analyzer sweep over {p['sample']!r} shows no polarized light (modulation "
-                         f"{fit.amplitude:.3g} +- {fit.amplitude_sigma:.2g} counts): calibrate on a sample with a "
-                         "specular reflection (a phantom, skin, or a glossy black plate), not a diffuse white",
-                         name="sample")
-    ctx.session.set_calibration("polarizer", {
-        "parallel_deg": float(fit.parallel_deg) % 180.0, "parallel_sigma_deg": float(fit.parallel_sigma_deg),
-        "crossed_deg": float(fit.crossed_deg) % 180.0, "crossed_sigma_deg": float(fit.crossed_sigma_deg),
-        # i_min/i_max of this sample's mixed light, not the analyzer's extinction ratio (that needs fully
-        # polarized light); the split uses the analyzer's rated ratio from the rig file.
-        "modulation_min_over_max": float(fit.extinction),
-        "extinction": float(ctx.rig.config.devices[ctx.rig.config.rotator].options.get("extinction_ratio", 0.0)),
-        "step": spec.id,
-    })
-
-
-def dark(ctx: Context, spec: StepSpec) -> None:
-    p = spec.params
-    for t in p["exposure_s"]:
-        get_dark(ctx, float(t), p["gain"], p["frames"], p["max_age_s"], mode="lens_cap")
-
-
-def white(ctx: Context, spec: StepSpec) -> None:
-    """White reference at the parallel and crossed analyzer, reused while it matches gain and age."""
-    p = spec.params
-    now = ctx.now()
-    for cap in reversed(ctx.session.captures(kind="white")):
-        if np.allclose(cap.per_frame["gain"], p["gain"]) and now - float(np.max(cap.per_frame["timestamp"])) \
-                <= p["max_age_s"]:
-            return
-    ctx.ensure_sample(p["sample"])
-    ctx.ensure_illumination(True)
-    par, crs = ctx.analyzer_angle("parallel"), ctx.analyzer_angle("crossed")
-    ctx.set_analyzer(par)
-    t = meter(ctx, 0.01, p["gain"], p["target_fraction"], None)
-    frames, pol = [], []
-    for mech in (par, crs):
-        ctx.set_analyzer(mech)
-        frames += ctx.grab(t, p["gain"], p["frames"])
-        pol += [mech] * p["frames"]
-    ctx.archive("white", frames, sample=ctx.current_sample,
-                extra=ctx.polarization_meta(len(frames), 0.0) | {"polarizer_deg": pol},
-                attrs={"analyzer": ["parallel"] * p["frames"] + ["crossed"] * p["frames"]})
-    get_dark(ctx, t, p["gain"], 1, 1800.0, mode="lens_cap")
-
-
-def pair(ctx: Context, spec: StepSpec) -> None:
-    """PP and PS frames at an exposure that keeps the sample region unsaturated, with repeats."""
-    p = spec.params
-    ctx.ensure_sample(p["sample"])
-    ctx.ensure_illumination(True)
-    par, crs = ctx.analyzer_angle("parallel"), ctx.analyzer_angle("crossed")
-    ctx.set_analyzer(par)
-    t = meter(ctx, p["start_exposure_s"], p["gain"], p["target_fraction"], p["roi"] or None)
-    dark_name = get_dark(ctx, t, p["gain"], 2, 1800.0, mode="lens_cap")
-    ctx.ensure_illumination(True)
-    for rep in range(p["repeats"]):
-        frames = []
-        for mech in (par, crs):
-            ctx.set_analyzer(mech)
-            frames += ctx.grab(t, p["gain"])
-        ctx.archive("pair", frames, sample=ctx.current_sample,
-                    extra=ctx.polarization_meta(2, 0.0) | {"polarizer_deg": [par, crs]},
-                    attrs={"analyzer": ["parallel", "crossed"], "repeat": rep, "dark": dark_name})
 
 
 def _noise_radius(sig: np.ndarray, sigma_px: float, centre: tuple[float, float]) -> tuple[float, float]:
@@ -241,106 +151,315 @@ def _noise_radius(sig: np.ndarray, sigma_px: float, centre: tuple[float, float])
     return radius, r_edge
 
 
-def psf(ctx: Context, spec: StepSpec) -> None:
-    """Per line and spot position: an exposure bracket from an unsaturated centre to the noise floor."""
-    p = spec.params
-    ctx.ensure_sample(p["sample"])
-    ctx.ensure_illumination(False)
-    # Crossed analyzer: the surface glint at the spot's centre is extinguished, the subsurface PSF is not.
-    ctx.set_analyzer(ctx.analyzer_angle("crossed"))
-    lo, hi = ctx.rig.camera.exposure_range
-    for line in p["lines"]:
-        if line not in ctx.rig.config.lines:
-            raise InputError(f"no laser line {line!r} in the rig; its lines are {sorted(ctx.rig.config.lines)}",
-                             name="lines")
-        ll = ctx.rig.config.lines[line]
-        channel = ll.channels[0]
-        for pos in p["positions_mm"]:
-            ctx.operator.spot_position(line, (float(pos[0]), float(pos[1])))
-            for rep in range(p["repeats"]):
-                _bracket(ctx, spec, line, channel, (float(pos[0]), float(pos[1])), rep, lo, hi)
+# -- steps -------------------------------------------------------------------------------------------
+@register
+@dataclass(frozen=True, kw_only=True)
+class ChangeSample(Step):
+    """Put a sample in view (the operator, or the simulated changer), even if it already shows it."""
 
+    type_name: ClassVar[str] = "change_sample"
+    sample: str
+    prompt: str = ""
 
-def _bracket(ctx: Context, spec: StepSpec, line: str, channel: str, pos: tuple[float, float], rep: int,
-             lo: float, hi: float) -> None:
-    p = spec.params
-    t = float(np.clip(p["start_exposure_s"], lo, min(hi, p["max_exposure_s"])))
-    frames: list[Any] = []
-    darks: list[str] = []
-    centre = None
-    last_radius = 0.0
-    have_unsaturated_core = False
-    while len(frames) < p["max_frames"]:
-        dname = get_dark(ctx, t, p["gain"], 1, p["dark_max_age_s"], mode="laser_off")
-        f = ctx.laser_frames(line, p["power_mw"], t, p["gain"])[0]
-        frames.append(f)
-        darks.append(dname)
-        d = _dark_frame(ctx, dname)
-        sig = channel_plane(_signal(f, d), f.bayer, channel)
-        raw_plane = channel_plane(f.data, f.bayer, channel)
-        saturated = bool(np.any(raw_plane >= f.white_level))
-        if centre is None:
-            from scipy.ndimage import uniform_filter
-
-            sm = uniform_filter(sig, size=5)
-            cy, cx = np.unravel_index(int(np.argmax(sm)), sm.shape)
-            centre = (float(cx), float(cy))
-        if not saturated:
-            have_unsaturated_core = True
-        if saturated and not have_unsaturated_core and t / p["factor"] >= lo:
-            t /= p["factor"]  # the centre must be measured unsaturated once: go shorter first
-            continue
-        dark_plane = channel_plane(d.data - float(d.black_level), f.bayer, channel)
-        sigma_px = float(np.sqrt(max(np.var(dark_plane), 1.0)))
-        radius, r_edge = _noise_radius(sig, sigma_px, centre)
-        covered = (radius >= 0.95 * r_edge) or (last_radius > 0 and radius < 1.1 * last_radius)
-        last_radius = max(last_radius, radius)
-        longer = max(fr.exposure_s for fr in frames) * p["factor"]
-        if covered or longer > min(hi, p["max_exposure_s"]):
-            break
-        t = longer
-    order = np.argsort([fr.exposure_s for fr in frames])
-    frames = [frames[i] for i in order]
-    darks = [darks[i] for i in order]
-    ctx.stats.bracket_frames += len(frames)
-    ctx.stats.bracket_frames_max += p["max_frames"]
-    n = len(frames)
-    mech = ctx._analyzer_deg if ctx._analyzer_deg is not None else float("nan")
-    ll = ctx.rig.config.lines[line]
-    ctx.archive("psf", frames, sample=ctx.current_sample,
-                extra={"polarizer_deg": [mech] * n, "laser_on": [True] * n, "laser_line": [line] * n,
-                       "laser_mw": [float(p["power_mw"])] * n, "dark": darks},
-                attrs={"line": line, "wavelength_nm": ll.wavelength_nm, "channels": list(ll.channels),
-                       "spot_mm": list(pos), "repeat": rep, "centre_px_estimate": list(centre or (0, 0)),
-                       "range_covered": bool(frames)})
-
-
-STEPS: dict[str, Callable[[Context, StepSpec], None]] = {
-    "change_sample": change_sample,
-    "polarizer_calibration": polarizer_calibration,
-    "dark": dark,
-    "white": white,
-    "pair": pair,
-    "psf": psf,
-}
-
-
-def estimate(spec: StepSpec) -> tuple[int, float]:
-    """Archived frames (upper bound) and seconds a step is expected to take."""
-    p = spec.params
-    if spec.type == "change_sample":
+    def estimate(self) -> tuple[int, float]:
         return 0, 10.0
-    if spec.type == "polarizer_calibration":
-        n = int(np.floor((p["stop_deg"] - p["start_deg"]) / p["step_deg"])) + 1
-        return n, n * (p["exposure_s"] + FRAME_OVERHEAD_S + 0.3)
-    if spec.type == "dark":
-        return len(p["exposure_s"]) * p["frames"], sum(p["exposure_s"]) * p["frames"] + 2
-    if spec.type == "white":
-        return 2 * p["frames"] + 1, 4 * 0.05 + 2 * MOVE_S
-    if spec.type == "pair":
-        return 2 * p["repeats"] + 2, p["repeats"] * (2 * MOVE_S + 0.1) + 1
-    if spec.type == "psf":
-        n = len(p["lines"]) * len(p["positions_mm"]) * p["repeats"]
-        per = sum(p["start_exposure_s"] * p["factor"] ** k for k in range(p["max_frames"]))
-        return n * p["max_frames"], n * (2 * per + p["max_frames"] * 2 * FRAME_OVERHEAD_S)
-    return 0, 0.0
+
+    def run(self, ctx: Context) -> None:
+        ctx.current_sample = None  # force the change even if the world already shows it
+        ctx.ensure_sample(self.sample, self.prompt)
+
+
+@register
+@dataclass(frozen=True, kw_only=True)
+class PolarizerCalibration(Step):
+    """Sweep the analyzer, fit Malus's law to the mean signal, store the parallel and crossed angles."""
+
+    type_name: ClassVar[str] = "polarizer_calibration"
+    sample: str = "white"
+    start_deg: float = 0.0
+    stop_deg: float = 180.0
+    step_deg: float = 10.0
+    exposure_s: float = 0.02
+    gain: float = 1.0
+
+    def check(self) -> None:
+        self.positive("gain", "exposure_s", "step_deg")
+        span = self.stop_deg - self.start_deg
+        if span < 90 or span / self.step_deg < 6:
+            raise Invalid("the sweep must span at least 90 degrees in at least 6 steps to fit Malus's law",
+                          "stop_deg")
+
+    def estimate(self) -> tuple[int, float]:
+        n = int(np.floor((self.stop_deg - self.start_deg) / self.step_deg)) + 1
+        return n, n * (self.exposure_s + FRAME_OVERHEAD_S + 0.3)
+
+    def run(self, ctx: Context) -> None:
+        from labrig.analysis.polarization import fit_malus
+
+        ctx.ensure_sample(self.sample)
+        ctx.ensure_illumination(True)
+        angles = np.arange(self.start_deg, self.stop_deg + 1e-9, self.step_deg)
+        exposure = float(self.exposure_s)
+        for _attempt in range(6):
+            frames = []
+            for a in angles:
+                ctx.set_analyzer(float(a))
+                frames.append(ctx.grab(exposure, self.gain)[0])
+            if max(_saturated_fraction(f, _roi(f, None)) for f in frames) <= 1e-4:
+                break
+            ctx.stats.frames_metering += len(frames)
+            exposure /= 4
+        means = np.array([np.mean(_signal(f)[_roi(f, None)]) for f in frames])
+        npx = frames[0].data[_roi(frames[0], None)].size
+        sigma = np.array([np.std(_signal(f)[_roi(f, None)]) for f in frames]) / np.sqrt(npx)
+        ctx.archive("polarizer_sweep", frames, sample=ctx.current_sample,
+                    extra=ctx.polarization_meta(len(frames), 0.0) | {"polarizer_deg": [float(a) for a in angles]},
+                    attrs={"exposure_s": exposure})
+        fit = fit_malus(angles, means, sigma)
+        if not (fit.amplitude > 5 * fit.amplitude_sigma) or fit.parallel_sigma_deg > 2.0:
+            raise InputError(f"the analyzer sweep over {self.sample!r} shows no polarized light (modulation "
+                             f"{fit.amplitude:.3g} +- {fit.amplitude_sigma:.2g} counts): calibrate on a sample with "
+                             "a specular reflection (a phantom, skin, or a glossy black plate), not a diffuse white",
+                             name="sample")
+        ctx.session.set_calibration("polarizer", {
+            "parallel_deg": float(fit.parallel_deg) % 180.0, "parallel_sigma_deg": float(fit.parallel_sigma_deg),
+            "crossed_deg": float(fit.crossed_deg) % 180.0, "crossed_sigma_deg": float(fit.crossed_sigma_deg),
+            # i_min/i_max of this sample's mixed light, not the analyzer's extinction ratio (that needs fully
+            # polarized light); the split uses the analyzer's rated ratio from the rig file.
+            "modulation_min_over_max": float(fit.extinction),
+            "extinction": ctx.analyzer_extinction,
+            "step": ctx.step_id,
+        })
+
+
+@register
+@dataclass(frozen=True, kw_only=True)
+class Dark(Step):
+    """Dark captures (lens cap on) at each exposure, reused while they match exposure, gain and age."""
+
+    type_name: ClassVar[str] = "dark"
+    exposure_s: tuple[float, ...]
+    gain: float = 1.0
+    frames: int = 2
+    max_age_s: float = 1800.0
+
+    def check(self) -> None:
+        self.at_least_one("frames")
+        self.positive("gain")
+        if not self.exposure_s or not all(isinstance(e, int | float) and e > 0 for e in self.exposure_s):
+            raise Invalid("exposure_s must be a list of positive exposure times in seconds", "exposure_s")
+
+    def estimate(self) -> tuple[int, float]:
+        return len(self.exposure_s) * self.frames, sum(self.exposure_s) * self.frames + 2
+
+    def run(self, ctx: Context) -> None:
+        for t in self.exposure_s:
+            get_dark(ctx, float(t), self.gain, self.frames, self.max_age_s, mode="lens_cap")
+
+
+@register
+@dataclass(frozen=True, kw_only=True)
+class White(Step):
+    """White reference at the parallel and crossed analyzer, reused while it matches gain and age."""
+
+    type_name: ClassVar[str] = "white"
+    sample: str = "white"
+    frames: int = 2
+    gain: float = 1.0
+    max_age_s: float = 3600.0
+    target_fraction: float = 0.6
+
+    def check(self) -> None:
+        self.at_least_one("frames")
+        self.positive("gain")
+        _check_target(self.target_fraction)
+
+    def estimate(self) -> tuple[int, float]:
+        return 2 * self.frames + 1, 4 * 0.05 + 2 * MOVE_S
+
+    def run(self, ctx: Context) -> None:
+        now = ctx.now()
+        for cap in reversed(ctx.session.captures(kind="white")):
+            if np.allclose(cap.per_frame["gain"], self.gain) and now - float(np.max(cap.per_frame["timestamp"])) \
+                    <= self.max_age_s:
+                return
+        ctx.ensure_sample(self.sample)
+        ctx.ensure_illumination(True)
+        par, crs = ctx.analyzer_angle("parallel"), ctx.analyzer_angle("crossed")
+        ctx.set_analyzer(par)
+        t = meter(ctx, 0.01, self.gain, self.target_fraction, None)
+        frames, pol = [], []
+        for mech in (par, crs):
+            ctx.set_analyzer(mech)
+            frames += ctx.grab(t, self.gain, self.frames)
+            pol += [mech] * self.frames
+        ctx.archive("white", frames, sample=ctx.current_sample,
+                    extra=ctx.polarization_meta(len(frames), 0.0) | {"polarizer_deg": pol},
+                    attrs={"analyzer": ["parallel"] * self.frames + ["crossed"] * self.frames})
+        get_dark(ctx, t, self.gain, 1, 1800.0, mode="lens_cap")
+
+
+@register
+@dataclass(frozen=True, kw_only=True)
+class Pair(Step):
+    """PP and PS frames at an exposure that keeps the sample region unsaturated, with repeats."""
+
+    type_name: ClassVar[str] = "pair"
+    sample: str
+    repeats: int = 1
+    gain: float = 1.0
+    target_fraction: float = 0.7
+    start_exposure_s: float = 0.01
+    roi: tuple[int, ...] = ()
+
+    def check(self) -> None:
+        self.at_least_one("repeats")
+        self.positive("gain", "start_exposure_s")
+        _check_target(self.target_fraction)
+        roi = self.roi
+        if roi and (len(roi) != 4 or not all(isinstance(v, int) and v >= 0 for v in roi) or roi[2] <= roi[0]
+                    or roi[3] <= roi[1]):
+            raise Invalid("roi must be [x0, y0, x1, y1] in pixels with x1 > x0 and y1 > y0", "roi")
+
+    def estimate(self) -> tuple[int, float]:
+        return 2 * self.repeats + 2, self.repeats * (2 * MOVE_S + 0.1) + 1
+
+    def run(self, ctx: Context) -> None:
+        ctx.ensure_sample(self.sample)
+        ctx.ensure_illumination(True)
+        par, crs = ctx.analyzer_angle("parallel"), ctx.analyzer_angle("crossed")
+        ctx.set_analyzer(par)
+        t = meter(ctx, self.start_exposure_s, self.gain, self.target_fraction, list(self.roi) or None)
+        dark_name = get_dark(ctx, t, self.gain, 2, 1800.0, mode="lens_cap")
+        ctx.ensure_illumination(True)
+        for rep in range(self.repeats):
+            frames = []
+            for mech in (par, crs):
+                ctx.set_analyzer(mech)
+                frames += ctx.grab(t, self.gain)
+            ctx.archive("pair", frames, sample=ctx.current_sample,
+                        extra=ctx.polarization_meta(2, 0.0) | {"polarizer_deg": [par, crs]},
+                        attrs={"analyzer": ["parallel", "crossed"], "repeat": rep, "dark": dark_name})
+
+
+@register
+@dataclass(frozen=True, kw_only=True)
+class Psf(Step):
+    """Per line and spot position: an exposure bracket from an unsaturated centre to the noise floor."""
+
+    type_name: ClassVar[str] = "psf"
+    sample: str
+    lines: tuple[str, ...]
+    power_mw: float = 2.0
+    gain: float = 1.0
+    start_exposure_s: float = 1e-3
+    factor: float = 4.0
+    max_exposure_s: float = 2.0
+    max_frames: int = 8
+    repeats: int = 1
+    positions_mm: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
+    dark_max_age_s: float = 1800.0
+
+    def check(self) -> None:
+        self.at_least_one("repeats", "max_frames")
+        self.positive("gain", "power_mw", "factor", "start_exposure_s", "max_exposure_s")
+        if self.factor <= 1.5:
+            raise Invalid(f"factor = {self.factor} must exceed 1.5 (the bracket ratio)", "factor")
+        if self.max_exposure_s < self.start_exposure_s:
+            raise Invalid("max_exposure_s is below start_exposure_s", "max_exposure_s")
+        if not self.lines or not all(isinstance(x, str) for x in self.lines):
+            raise Invalid("lines must list laser line names (as in the rig file)", "lines")
+        pos = self.positions_mm
+        if not pos or not all(isinstance(p, tuple) and len(p) == 2 and all(isinstance(c, int | float) for c in p)
+                              for p in pos):
+            raise Invalid("positions_mm must be a list of [x, y] spot positions in mm", "positions_mm")
+
+    def check_rig(self, rig: RigConfig, session_kind: str) -> None:
+        """Laser lines the rig has, the power within each line's cap for the session kind."""
+        for line in self.lines:
+            ll = rig.lines.get(line)
+            if ll is None:
+                raise Invalid(f"the rig has no laser line {line!r} (it has {sorted(rig.lines)}); edit the step's "
+                              "lines", "lines")
+            cap = ll.cap_mw(session_kind)
+            if self.power_mw > cap:
+                raise Invalid(f"power_mw = {self.power_mw:g} exceeds the {session_kind} cap of line {line} "
+                              f"({cap:g} mW in {rig.source}); lower power_mw, or raise max_mw_{session_kind} in "
+                              "the rig file only if your safety assessment allows it", "power_mw")
+
+    def estimate(self) -> tuple[int, float]:
+        n = len(self.lines) * len(self.positions_mm) * self.repeats
+        per = sum(self.start_exposure_s * self.factor ** k for k in range(self.max_frames))
+        return n * self.max_frames, n * (2 * per + self.max_frames * 2 * FRAME_OVERHEAD_S)
+
+    def run(self, ctx: Context) -> None:
+        ctx.ensure_sample(self.sample)
+        ctx.ensure_illumination(False)
+        # Crossed analyzer: the surface glint at the spot's centre is extinguished, the subsurface PSF is not.
+        ctx.set_analyzer(ctx.analyzer_angle("crossed"))
+        lo, hi = ctx.camera.exposure_range
+        lines = ctx.laser_lines
+        for line in self.lines:
+            if line not in lines:
+                raise InputError(f"no laser line {line!r} in the rig; its lines are {sorted(lines)}", name="lines")
+            channel = lines[line].channels[0]
+            for pos in self.positions_mm:
+                ctx.operator.spot_position(line, (float(pos[0]), float(pos[1])))
+                for rep in range(self.repeats):
+                    self._bracket(ctx, line, channel, (float(pos[0]), float(pos[1])), rep, lo, hi)
+
+    def _bracket(self, ctx: Context, line: str, channel: str, pos: tuple[float, float], rep: int,
+                 lo: float, hi: float) -> None:
+        t = float(np.clip(self.start_exposure_s, lo, min(hi, self.max_exposure_s)))
+        frames: list[Frame] = []
+        darks: list[str] = []
+        centre = None
+        last_radius = 0.0
+        have_unsaturated_core = False
+        while len(frames) < self.max_frames:
+            dname = get_dark(ctx, t, self.gain, 1, self.dark_max_age_s, mode="laser_off")
+            f = ctx.laser_frames(line, self.power_mw, t, self.gain)[0]
+            frames.append(f)
+            darks.append(dname)
+            d = _dark_frame(ctx, dname)
+            sig = channel_plane(_signal(f, d), f.bayer, channel)
+            raw_plane = channel_plane(f.data, f.bayer, channel)
+            saturated = bool(np.any(raw_plane >= f.white_level))
+            if centre is None:
+                from scipy.ndimage import uniform_filter
+
+                sm = uniform_filter(sig, size=5)
+                cy, cx = np.unravel_index(int(np.argmax(sm)), sm.shape)
+                centre = (float(cx), float(cy))
+            if not saturated:
+                have_unsaturated_core = True
+            if saturated and not have_unsaturated_core and t / self.factor >= lo:
+                t /= self.factor  # the centre must be measured unsaturated once: go shorter first
+                continue
+            dark_plane = channel_plane(d.data - float(d.black_level), f.bayer, channel)
+            sigma_px = float(np.sqrt(max(np.var(dark_plane), 1.0)))
+            radius, r_edge = _noise_radius(sig, sigma_px, centre)
+            covered = (radius >= 0.95 * r_edge) or (last_radius > 0 and radius < 1.1 * last_radius)
+            last_radius = max(last_radius, radius)
+            longer = max(fr.exposure_s for fr in frames) * self.factor
+            if covered or longer > min(hi, self.max_exposure_s):
+                break
+            t = longer
+        order = np.argsort([fr.exposure_s for fr in frames])
+        frames = [frames[i] for i in order]
+        darks = [darks[i] for i in order]
+        ctx.stats.bracket_frames += len(frames)
+        ctx.stats.bracket_frames_max += self.max_frames
+        n = len(frames)
+        ll = ctx.laser_lines[line]
+        ctx.archive("psf", frames, sample=ctx.current_sample,
+                    extra={"polarizer_deg": [ctx.analyzer_deg] * n, "laser_on": [True] * n, "laser_line": [line] * n,
+                           "laser_mw": [float(self.power_mw)] * n, "dark": darks},
+                    attrs={"line": line, "wavelength_nm": ll.wavelength_nm, "channels": list(ll.channels),
+                           "spot_mm": list(pos), "repeat": rep, "centre_px_estimate": list(centre or (0, 0)),
+                           "range_covered": bool(frames)})
+
+
+def _check_target(fraction: float) -> None:
+    if not 0.05 <= fraction <= 0.95:
+        raise Invalid("target_fraction must be within 0.05..0.95", "target_fraction")

@@ -38,8 +38,10 @@ FILE_COMMANDS = [
     (["fit-psf", "--profile", "{}", "--model", "dipole"], ".csv"),
     (["run", "{}", "--rig", "sim", "--dry-run"], ".toml"),
     (["run", "polarization-pair", "--rig", "{}", "--dry-run"], ".toml"),
-    (["translucency", "{}", "-o", "OUT", "--scale", "2", "--pixel-mm", "0.1", "--method", "plain"], ".png"),
-    (["translucency", "{}", "-o", "OUT", "--scale", "2", "--pixel-mm", "0.1", "--method", "plain"], ".tif"),
+    (["translucency", "{}", "-o", "OUT", "--scale", "2", "--pixel-mm", "0.1", "--method", "plain", "--mask", "all"],
+     ".png"),
+    (["translucency", "{}", "-o", "OUT", "--scale", "2", "--pixel-mm", "0.1", "--method", "plain", "--mask", "all"],
+     ".tif"),
 ]
 
 
@@ -62,10 +64,10 @@ NUMBER_OPTIONS = [
     ["fit-psf", "--profile", "P.csv", "--model", "dipole", "--max-steps", "{}"],
     ["fit-psf", "--profile", "P.csv", "--model", "dipole", "--nwalkers", "{}"],
     ["sim", "mc", "--mua", "0.1", "--mus", "1", "--g", "0.9", "--n", "1.4", "--photons", "{}"],
-    ["translucency", "IMG", "-o", "OUT", "--method", "plain", "--source-psf", "gaussian:sigma_mm=0.1,0.2,0.3",
-     "--pixel-mm", "0.1", "--scale", "{}"],
-    ["translucency", "IMG", "-o", "OUT", "--method", "plain", "--source-psf", "gaussian:sigma_mm=0.1,0.2,0.3",
-     "--scale", "2", "--pixel-mm", "{}"],
+    ["translucency", "IMG", "-o", "OUT", "--method", "plain", "--mask", "all", "--source-psf",
+     "gaussian:sigma_mm=0.1,0.2,0.3", "--pixel-mm", "0.1", "--scale", "{}"],
+    ["translucency", "IMG", "-o", "OUT", "--method", "plain", "--mask", "all", "--source-psf",
+     "gaussian:sigma_mm=0.1,0.2,0.3", "--scale", "2", "--pixel-mm", "{}"],
 ]
 BAD_NUMBERS = st.one_of(st.sampled_from(["0", "-1", "nan", "inf", "-inf", "1e30", "abc", "", "1_0", "0x10",
                                          "١٢", "-0", "1e-400", "2.225073858507203e-309", "5e-324",

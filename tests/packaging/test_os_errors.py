@@ -26,7 +26,7 @@ def test_translucency_output_failure_is_a_message(tmp_path, monkeypatch, capsys,
 
     monkeypatch.setattr(imageio, "write_image", fail)
     rc = main(["translucency", str(src), "-o", str(out), "--source-psf", "gaussian:sigma_mm=0.1,0.2,0.3",
-               "--scale", "1.5", "--basis", "default"])
+               "--scale", "1.5", "--basis", "default", "--mask", "all"])
     err = capsys.readouterr().err
     assert rc == 1 and words in err and str(out) in err and "Traceback" not in err
 

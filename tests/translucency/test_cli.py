@@ -27,7 +27,7 @@ def test_inline_source_and_scale_writes_result_and_components(skin_file, tmp_pat
     path, dif, src = skin_file
     out = tmp_path / "out.tif"
     rc = main(["translucency", str(path), "-o", str(out), "--source-psf", src.to_text(), "--scale", "1.5",
-               "--components", str(tmp_path / "comp"), "--basis", "default"])
+               "--components", str(tmp_path / "comp"), "--basis", "default", "--mask", "all"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "target: dipole" in text
@@ -48,7 +48,7 @@ def test_json_target_and_srgb8_input(skin_file, tmp_path, capsys):
                                 "params": {"mua": [0.02, 0.1, 0.3], "musp": [0.5, 0.6, 0.7]}}))
     out = tmp_path / "out.png"
     rc = main(["translucency", str(png), "-o", str(out), "--source-psf", src.to_text(), "--target-psf", str(spec),
-               "--pixel-mm", str(P)])  # ICA separation (labrig.analysis.separation), the default
+               "--pixel-mm", str(P), "--mask", "all"])  # ICA separation (labrig.analysis.separation), the default
     assert rc == 0
     assert "separation: ICA" in capsys.readouterr().out
     assert imageio.read_image(out).encoding == "srgb8"
@@ -189,7 +189,7 @@ def test_session_ica_basis_comes_from_centred_superpixels(tmp_path, scenes, caps
     _session_with_pair(path, dif * white, 0 * dif, white, eps=0.002)
     out = tmp_path / "o.tif"
     assert main(["translucency", str(path), "-o", str(out), "--source-psf", src.to_text(), "--scale", "1.2",
-                 "--method", "components", "--basis", "ica"]) == 0
+                 "--method", "components", "--basis", "ica", "--mask", "all"]) == 0
     text = capsys.readouterr().out
     assert "separation: ICA estimate" in text  # estimated (on the centred superpixels), maps on the plain ones
     assert "separation: ICA basis" in text or "exceeds 1 deg" in text or "unphysical" in text  # the policy said

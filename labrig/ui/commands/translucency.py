@@ -38,9 +38,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=("components", "plain"), default="components",
                    help="component-aware (shading and hemoglobin changed, melanin kept) or plain per-channel "
                         "[components]")
-    p.add_argument("--basis", choices=("ica", "default"), default="ica",
-                   help="pigment basis: estimated by ICA (labrig.analysis.separation) or the default "
-                        "Chiba-group vectors [ica]")
+    p.add_argument("--basis", default="ica", metavar="ica|default|FILE",
+                   help="pigment basis: estimated by ICA on the skin (used when physical and well determined, "
+                        "else the default), the default Chiba-group vectors, or a JSON file "
+                        '{"melanin": [R, G, B], "hemoglobin": [R, G, B]} [ica]')
+    p.add_argument("--mask", default="auto", metavar="auto|all|FILE",
+                   help="where to edit: the skin map (auto; faces found with OpenCV seed a skin colour model), "
+                        "the whole frame (all: the image is all skin, e.g. a close-up), or an image FILE of the "
+                        "input's size whose grey level is the skin weight (0 = leave alone) [auto]")
+    p.add_argument("--region", metavar="R0,R1,C0,C1",
+                   help="rows R0..R1 and columns C0..C1 (pixels) on which ICA estimates the basis [search]")
+    p.add_argument("--max-gain", type=float, default=None, metavar="G",
+                   help="largest amplification of any spatial frequency when sharpening (>= 1; 'inf' for none) "
+                        "[2: 6 dB]")
     p.add_argument("--noise", type=float, metavar="SIGMA",
                    help="relative noise of the image (density std); default: estimated from the image")
     p.add_argument("--blind-family", default="burley", choices=("burley", "gaussian"),
@@ -56,7 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-COMPONENT_FILES = ("diffuse.tif", "hemoglobin.tif", "shading.tif", "melanin.tif", "scales.json")
+COMPONENT_FILES = ("diffuse.tif", "hemoglobin.tif", "shading.tif", "melanin.tif", "skin.tif", "scales.json")
 
 
 def _psf_file(spec: str | None) -> str | None:
@@ -73,7 +83,8 @@ def _check_files(args: argparse.Namespace) -> None:
     """Every output checked against every input before the work starts (labrig.outputs)."""
     from labrig.outputs import check_outputs
 
-    inputs = [i for i in (args.input, _psf_file(args.source_psf), _psf_file(args.target_psf)) if i]
+    extra = [f for f in (args.mask, args.basis) if f not in ("auto", "all", "ica", "default")]
+    inputs = [i for i in (args.input, _psf_file(args.source_psf), _psf_file(args.target_psf), *extra) if i]
     check_outputs([(args.output, "-o")], inputs, overwrite=args.overwrite)
     if args.components:
         if os.path.exists(args.components) and not os.path.isdir(args.components):
@@ -179,7 +190,7 @@ def _load_input(path: str, extinction: float | None = None, centred: bool = Fals
     return img.rgb, None, img.encoding, img.pixel_mm, None, None
 
 
-def _separate(diffuse, basis: str, centred=None):
+def _separate(diffuse, basis, centred=None, region=None):
     """Pigment separation: labrig.analysis.separation's ICA (automatic region search), or the default basis.
 
     ``centred``: the same image with Bayer R and B centred on their tiles (PairImages), on which the basis
@@ -190,6 +201,12 @@ def _separate(diffuse, basis: str, centred=None):
     from labrig.analysis.basis import choose_basis, default_basis
     from labrig.analysis.translucency import separate_with_basis
 
+    if isinstance(basis, tuple):
+        bm, bh = (np.asarray(v, dtype=np.float64) for v in basis)
+        print(f"separation: given basis (--basis FILE) b_M={tuple(np.round(bm / np.linalg.norm(bm), 4))}, "
+              f"b_H={tuple(np.round(bh / np.linalg.norm(bh), 4))}")
+        B = np.column_stack([bm / np.linalg.norm(bm), bh / np.linalg.norm(bh), np.ones(3)])
+        return separate_with_basis(diffuse, B), None
     if basis != "ica":
         choice = default_basis("--basis default")
         print(f"separation: {choice.describe()}")
@@ -201,9 +218,9 @@ def _separate(diffuse, basis: str, centred=None):
     try:
         if centred is not None:
             d_c, valid_c, _ = density.density(centred.diffuse, np.ones(3), mask=centred.valid)
-            est = separation.separate(d_c, mask=valid_c, rng=0, noise_filters=centred.noise_filters)
+            est = separation.separate(d_c, mask=valid_c, rng=0, noise_filters=centred.noise_filters, region=region)
         else:
-            est = separation.separate(d, mask=valid, rng=0)
+            est = separation.separate(d, mask=valid, rng=0, region=region)
     except InputError as err:
         failure = str(err)
     if est is not None:
@@ -218,11 +235,69 @@ def _separate(diffuse, basis: str, centred=None):
     return separate_with_basis(diffuse), None
 
 
+def _read_mask(path: str, shape: tuple[int, int]):
+    """A mask file -> skin weight (H, W) in [0, 1]: grey level / full scale (colour files: their mean)."""
+    import numpy as np
+
+    from labrig.imageio import read_image
+
+    img = read_image(path, encoding="linear")
+    m = np.asarray(img.rgb, dtype=np.float64).mean(axis=2)
+    if m.shape != tuple(shape):
+        raise ConfigError(f"{path}: the mask is {m.shape[1]}x{m.shape[0]} px, the input {shape[1]}x{shape[0]}; give "
+                          "a mask of the input's size", source="--mask")
+    return np.clip(m, 0.0, 1.0)
+
+
+def _read_basis(path: str):
+    """A basis file {"melanin": [R, G, B], "hemoglobin": [R, G, B]} -> (b_M, b_H)."""
+    import math
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except OSError as err:
+        raise ConfigError(f"cannot read {path}: {err.strerror}", source="--basis") from None
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{path} is not valid JSON: {err.msg}", source="--basis", line=err.lineno) from None
+    vecs = []
+    for key in ("melanin", "hemoglobin"):
+        v = data.get(key) if isinstance(data, dict) else None
+        if not (isinstance(v, list) and len(v) == 3 and all(isinstance(a, (int, float)) and math.isfinite(a)
+                                                            for a in v) and any(a != 0 for a in v)):
+            raise ConfigError(f'{path}: "{key}" must be three finite numbers (R, G, B), not all 0; write e.g. '
+                              '{"melanin": [0.41, 0.36, 0.84], "hemoglobin": [0.30, 0.68, 0.67]}', source="--basis")
+        vecs.append(tuple(float(a) for a in v))
+    return vecs[0], vecs[1]
+
+
+def _parse_region(text: str | None, shape: tuple[int, int]):
+    if text is None:
+        return None
+    try:
+        r0, r1, c0, c1 = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--region must be four integers R0,R1,C0,C1, got {text!r}", source="--region") from None
+    if not (0 <= r0 < r1 <= shape[0] and 0 <= c0 < c1 <= shape[1]):
+        raise ConfigError(f"--region {text} lies outside the {shape[0]}x{shape[1]} (rows x columns) image",
+                          source="--region")
+    return (r0, r1, c0, c1)
+
+
+def _max_gain(value: float | None) -> float:
+    from labrig.analysis.skin_edit import MAX_GAIN
+
+    g = MAX_GAIN if value is None else float(value)
+    if not g >= 1.0:  # NaN fails too
+        raise ConfigError(f"--max-gain must be >= 1 (1: no sharpening; inf: no cap), got {value}", source="--max-gain")
+    return g
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from labrig.analysis import blind
-    from labrig.analysis.translucency import Edits, change_translucency
+    from labrig.analysis.translucency import Edits
     from labrig.imageio import write_image
 
     if args.pixel_mm is not None and not (1e-4 <= args.pixel_mm <= 10):
@@ -231,13 +306,17 @@ def run(args: argparse.Namespace) -> int:
     if args.scale is not None and not (1e-3 <= args.scale <= 1e3):
         raise ConfigError(f"--scale must be a factor on the skin's lengths within 0.001..1000, got {args.scale}",
                           source="--scale")
+    max_gain = _max_gain(args.max_gain)
+    basis_arg = args.basis if args.basis in ("ica", "default") else _read_basis(args.basis)
     _check_files(args)
-    ica = args.method == "components" and args.basis == "ica"
+    whole = args.mask == "all"
+    ica = whole and args.method == "components" and args.basis == "ica"
     diffuse, specular, encoding, file_pixel, usable, centred = _load_input(args.input, args.extinction, ica)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
         raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
                           source="--pixel-mm")
+    region = _parse_region(args.region, diffuse.shape[:2])
 
     if args.source_psf:
         source = _resolve_spec(args.source_psf, "--source-psf")
@@ -250,37 +329,28 @@ def run(args: argparse.Namespace) -> int:
     target = source.scaled(args.scale) if args.scale is not None else _resolve_spec(args.target_psf,
                                                                                     "--target-psf")
     edits = Edits(melanin=args.melanin, hemoglobin=args.hemoglobin, shading=args.shading)
-    separation = None
-    mask = None
-    if args.method == "components":
-        separation, mask = _separate(diffuse, args.basis, centred)
-    elif not edits.is_zero():
+    if args.method != "components" and not edits.is_zero():
         raise ConfigError("component edits need --method components", source="--melanin")
-    if usable is not None:
-        mask = usable if mask is None else (mask & usable)
-    res = change_translucency(diffuse, specular, separation, source, target, pixel_mm, noise=args.noise,
-                              edits=edits, mask=mask)
+    if whole:
+        image, comps, info = _edit_frame(args, diffuse, specular, usable, centred, source, target, pixel_mm, edits,
+                                         basis_arg, region, max_gain)
+    else:
+        image, comps, info = _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits,
+                                        basis_arg, region, max_gain)
     enc = encoding if encoding in ("linear16", "srgb8", "srgb16") else "linear16"
     if args.output.lower().endswith((".jpg", ".jpeg")):
         enc = "srgb8"
-    rep = write_image(args.output, res.image, encoding=enc, pixel_mm=pixel_mm)
+    rep = write_image(args.output, image, encoding=enc, pixel_mm=pixel_mm)
     print(f"source: {source.to_text()}")
     print(f"target: {target.to_text()}")
-    pads = sorted({f.radius_px for fl in res.filters.values() for f in fl if not f.skipped})
-    print(f"method: {res.method}; padding radius {pads or [0]} px; skipped channels: "
-          f"{sum(f.skipped for fl in res.filters.values() for f in fl)}")
+    for line in info:
+        print(line)
     print(f"wrote {rep.path} ({enc})")
     if rep.n_below_zero or rep.n_above_one:
         print(f"note: clipped {rep.n_below_zero} pixel(s) below 0 and {rep.n_above_one} above full scale",
               file=sys.stderr)
     if args.components:
         os.makedirs(args.components, exist_ok=True)
-        comps = {"diffuse": res.diffuse}
-        if "hemoglobin" in res.components:
-            comps["hemoglobin"] = res.components["hemoglobin"]
-            comps["shading"] = res.components["shading"]
-            b_m = separation.B[:, 0] if separation is not None else np.zeros(3)
-            comps["melanin"] = np.exp(-res.components["melanin"][..., None] * b_m)
         scales = {}
         for name, arr in comps.items():
             # 16-bit linear files hold [0, 1]: a component that exceeds 1 is divided by its maximum, and the
@@ -293,3 +363,60 @@ def run(args: argparse.Namespace) -> int:
         with open(os.path.join(args.components, "scales.json"), "w", encoding="utf-8") as fh:
             json.dump(scales, fh, indent=1)
     return 0
+
+
+def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits, basis, region, max_gain):
+    """The default: only the skin, through labrig.retouch (the path the demo and the app take)."""
+    import numpy as np
+
+    from labrig.retouch import prepare, retouch
+
+    mask = None if args.mask == "auto" else _read_mask(args.mask, diffuse.shape[:2])
+    prep = prepare(diffuse, encoding, method=args.method, basis=basis, mask=mask, usable=usable, region=region,
+                   pixel_mm=pixel_mm)
+    for line in prep.describe():
+        print(line)
+    res = retouch(prep, source, target, pixel_mm, edits=edits, max_gain=max_gain,
+                  noise=args.noise)
+    image = res.image if specular is None else res.image + np.asarray(specular).reshape(
+        diffuse.shape[:2] + (-1,))
+    rep = res.report
+    info = [f"method: {res.change.method} on the skin's box rows {res.box[0]}..{res.box[1]}, columns "
+            f"{res.box[2]}..{res.box[3]}; {rep['n_new_above_one']} pixel(s) newly above full scale, "
+            f"{rep['n_new_below_zero']} below 0",
+            "delivered: " + ", ".join(f"{ch} {'all frequencies' if f is None else f'up to {f:.3g} cycles/mm'}"
+                                      for ch, f in zip("RGB", rep["delivered_to"], strict=True))]
+    comps = {"diffuse": res.image, "skin": np.repeat(prep.skin.weight[..., None], 3, axis=2).astype(np.float64)}
+    if prep.basis is not None:
+        for name, k in (("melanin", 0), ("hemoglobin", 1)):
+            vec = prep.basis.melanin if k == 0 else prep.basis.hemoglobin
+            comps[name] = np.exp(-res.components[name][..., None] * vec)
+        comps["shading"] = np.repeat(np.exp(-res.components["shading"])[..., None], 3, axis=2)
+    return image, comps, info
+
+
+def _edit_frame(args, diffuse, specular, usable, centred, source, target, pixel_mm, edits, basis, region, max_gain):
+    """``--mask all``: the whole frame is skin (a close-up, the simulated face)."""
+    import numpy as np
+
+    from labrig.analysis.skin_edit import capped_targets
+    from labrig.analysis.translucency import change_translucency
+
+    separation = None
+    mask = None
+    if args.method == "components":
+        separation, mask = _separate(diffuse, basis, centred, region)
+    if usable is not None:
+        mask = usable if mask is None else (mask & usable)
+    res = change_translucency(diffuse, specular, separation, source, capped_targets(source, target, max_gain),
+                              pixel_mm, noise=args.noise, edits=edits, mask=mask)
+    pads = sorted({f.radius_px for fl in res.filters.values() for f in fl if not f.skipped})
+    info = [f"method: {res.method} on the whole frame; padding radius {pads or [0]} px; skipped channels: "
+            f"{sum(f.skipped for fl in res.filters.values() for f in fl)}"]
+    comps = {"diffuse": res.diffuse}
+    if "hemoglobin" in res.components:
+        comps["hemoglobin"] = res.components["hemoglobin"]
+        comps["shading"] = res.components["shading"]
+        b_m = separation.B[:, 0] if separation is not None else np.zeros(3)
+        comps["melanin"] = np.exp(-res.components["melanin"][..., None] * b_m)
+    return res.image, comps, info

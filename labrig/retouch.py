@@ -1,0 +1,144 @@
+"""One path from an image as a user has it to its translucency edit: used by ``labrig translucency``, the demo
+and the app, so they behave the same.
+
+image -> noise model (8-bit sRGB quantization or linear sensor noise, :mod:`labrig.analysis.photo_noise`)
+-> faces (:mod:`labrig.faces`) -> skin map with the default basis (:mod:`labrig.analysis.skin`, or the user's
+mask) -> basis (ICA on the skin only, under :func:`labrig.analysis.basis.choose_basis`; or the default, or
+the user's vectors) -> the edit on the skin (:mod:`labrig.analysis.skin_edit`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from labrig.analysis.basis import BasisChoice, choose_basis, default_basis
+from labrig.analysis.photo_noise import estimate_code_sigma, linear_density_noise, srgb8_density_noise
+from labrig.analysis.skin import SkinMap, estimate_white, skin_map, usable_levels
+from labrig.analysis.skin_edit import MAX_GAIN, SkinEditResult, edit_skin
+from labrig.analysis.translucency import Edits
+from labrig.errors import InputError
+from labrig.faces import check_scale, detect_faces
+
+__all__ = ["Prepared", "prepare", "basis_matrix", "retouch"]
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """What an image needs before any edit: its noise, skin map and basis (cached by the app)."""
+
+    rgb: np.ndarray
+    encoding: str
+    density_noise: np.ndarray  # (H, W, 3)
+    code_sigma: np.ndarray  # (3,) noise in the file's own units (codes for 8-bit)
+    skin: SkinMap
+    basis: BasisChoice | None  # None for the plain method
+    notes: tuple[str, ...] = field(default_factory=tuple)
+    chroma_subsampling: str | None = None  # JPEG's "4:2:0", "4:2:2", "4:4:4", or None
+
+    def describe(self) -> list[str]:
+        unit = "codes" if self.encoding.endswith("8") else "of full scale"
+        lines = [f"skin map: {self.skin.describe()}",
+                 f"noise: {', '.join(f'{s:.3g}' for s in self.code_sigma)} {unit} (R, G, B); median density noise "
+                 f"on the skin {self.median_noise():.3g}"]
+        if self.basis is not None:
+            lines.append(f"basis: {self.basis.describe()}")
+        lines += [f"note: {n}" for n in self.notes + self.skin.notes]
+        return lines
+
+    def median_noise(self) -> float:
+        on = self.skin.weight > 0
+        if not on.any():
+            return float("nan")
+        return float(np.median(np.sqrt(np.mean(np.square(self.density_noise[on]), axis=-1))))
+
+
+def basis_matrix(choice: BasisChoice) -> np.ndarray:
+    """Columns ``[b_M, b_H, (1, 1, 1)]`` of a basis choice."""
+    return np.column_stack([choice.melanin, choice.hemoglobin, np.ones(3)])
+
+
+def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    if encoding.startswith("srgb") and encoding.endswith("8"):
+        v = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.maximum(rgb, 0.0031308) ** (1 / 2.4) - 0.055)
+        sig = estimate_code_sigma(v * 255.0, where)
+        return srgb8_density_noise(rgb, sig), np.maximum(sig, 1 / np.sqrt(12))
+    sig = estimate_code_sigma(rgb, where)
+    return linear_density_noise(rgb, np.maximum(sig, 1e-6)), sig
+
+
+def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis: str | tuple = "ica",
+            mask: np.ndarray | None = None, usable: np.ndarray | None = None, region: Any = None,
+            pixel_mm: float | None = None, faces: Any = None, rng: int = 0,
+            chroma_subsampling: str | None = None) -> Prepared:
+    """Noise, skin map and basis for ``rgb`` (linear (H, W, 3)).
+
+    ``basis``: "ica" (ICA on the skin, used only when :func:`choose_basis` accepts it), "default", or
+    ``(b_M, b_H)`` given vectors. ``mask``: the user's skin weight (bool or [0, 1]) instead of the map.
+    ``region``: the region ICA estimates the basis on (see labrig.analysis.separation.separate)."""
+    x = np.asarray(rgb, dtype=np.float64)
+    notes: list[str] = []
+    dn0, _ = _noise(x, encoding, None)
+    found = detect_faces(x) if faces is None else tuple(faces)
+    if mask is not None:
+        m = np.asarray(mask, dtype=np.float64)
+        if m.shape != x.shape[:2]:
+            raise InputError(f"the mask has shape {m.shape}, the image {x.shape[:2]}; give a mask of the image's "
+                             "size", name="--mask")
+        dark, sat = usable_levels(x, dn0)
+        ok = ~(dark | sat) & np.all(np.isfinite(x), axis=2)
+        if usable is not None:
+            ok &= np.asarray(usable, dtype=bool)
+        weight = np.where(ok, np.clip(np.nan_to_num(m), 0.0, 1.0), 0.0).astype(np.float32)
+        sk = SkinMap(weight=weight, white=estimate_white(x, usable=ok if ok.any() else None), model="user mask",
+                     faces=found, n_dark=int(np.count_nonzero(dark)), n_saturated=int(np.count_nonzero(sat)),
+                     notes=("the skin map is the user's --mask",))
+    else:
+        sk = skin_map(x, faces=found, rel_noise=dn0, usable=usable)
+    if not np.any(sk.weight > 0):
+        raise InputError("no skin found in the image (the skin weight is 0 everywhere): give --mask FILE with the "
+                         "skin region, or check the image shows skin under neutral light", name="INPUT")
+    dn, sig = _noise(x, encoding, sk.weight >= 1.0)
+    if pixel_mm is not None:
+        warn = check_scale(pixel_mm, found)
+        if warn:
+            notes.append(warn)
+    if encoding.endswith("8"):
+        notes.append("a photograph has no PP/PS split: its specular sheen is treated as diffuse")
+    choice: BasisChoice | None = None
+    if method == "components":
+        choice = _choose(x, sk, basis, region, rng)
+    return Prepared(rgb=x, encoding=encoding, density_noise=dn, code_sigma=sig, skin=sk, basis=choice,
+                    notes=tuple(notes), chroma_subsampling=chroma_subsampling)
+
+
+def _choose(x: np.ndarray, sk: SkinMap, basis: Any, region: Any, rng: int) -> BasisChoice:
+    if isinstance(basis, tuple):
+        bm, bh = (np.asarray(v, dtype=np.float64) for v in basis)
+        return BasisChoice(bm / np.linalg.norm(bm), bh / np.linalg.norm(bh), "user", "given vectors (--basis FILE)",
+                           float("nan"), None)
+    if basis == "default":
+        return default_basis("--basis default")
+    from labrig.analysis import separation
+
+    core = sk.weight >= 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = -np.log(np.where(core[..., None], x, 1.0) / sk.white)
+    try:
+        est = separation.separate(d, mask=core, region=region, rng=rng)
+    except InputError as err:
+        return choose_basis(None, failure=str(err))
+    return choose_basis(est)
+
+
+def retouch(prep: Prepared, source: Any, target: Any, pixel_mm: float, *, edits: Edits | None = None,
+            max_gain: float = MAX_GAIN, noise: float | None = None, dtype: Any = np.float64) -> SkinEditResult:
+    """The edit of a prepared image: the component method with the chosen basis, or plain without one.
+
+    ``noise``: the density noise to regularize with, instead of the prepared noise model's."""
+    b = None if prep.basis is None else basis_matrix(prep.basis)
+    dn = prep.density_noise if noise is None else float(noise)
+    return edit_skin(prep.rgb, prep.skin, source, target, pixel_mm, basis=b, density_noise=dn, edits=edits,
+                     max_gain=max_gain, dtype=dtype)

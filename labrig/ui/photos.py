@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Photo", "PHOTOS", "available", "photo_path", "region_mask", "score_photo", "SOURCE_PSF", "PIXEL_MM"]
+__all__ = ["Photo", "PHOTOS", "available", "photo_path", "region_mask", "score_photo", "codes8", "psnr", "fine_detail",
+           "SOURCE_PSF", "PIXEL_MM"]
 
 #: The README's example PSF (Jensen et al. 2001 Skin1 as a dipole, docs/physics.md §5) and pixel pitch.
 SOURCE_PSF = "dipole:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01"
@@ -96,18 +97,18 @@ def region_mask(shape: tuple[int, int], polygon: tuple[tuple[int, int], ...] = (
     return m
 
 
-def _codes(x: np.ndarray) -> np.ndarray:
+def codes8(x: np.ndarray) -> np.ndarray:
     from labrig.imageio import linear_to_srgb
 
     return np.round(np.clip(linear_to_srgb(np.clip(x, 0.0, 1.0)), 0.0, 1.0) * 255.0)
 
 
-def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
     mse = float(np.mean((a - b) ** 2))
     return float("inf") if mse == 0 else 10.0 * np.log10(255.0**2 / mse)
 
 
-def _hf(x: np.ndarray, where: np.ndarray) -> float:
+def fine_detail(x: np.ndarray, where: np.ndarray) -> float:
     """Mean squared Laplacian of the luminance codes inside ``where`` (eroded): the fine detail."""
     from scipy import ndimage
 
@@ -143,8 +144,8 @@ def score_photo(name: str, *, method: str = "components", pixel_mm: float = PIXE
     prep2 = prepare(up.image, img.encoding, method=method, pixel_mm=pixel_mm,
                     basis=basis if basis is not None else "default", chroma_subsampling=chroma)
     back = retouch(prep2, src.scaled(2.0), src, pixel_mm)
-    c0 = _codes(x)
-    c_up, c_down, c_back = _codes(up.image), _codes(down.image), _codes(back.image)
+    c0 = codes8(x)
+    c_up, c_down, c_back = codes8(up.image), codes8(down.image), codes8(back.image)
     skin = prep.skin.weight > 0
     mean_in = x[face].mean(axis=0)
     return {
@@ -154,12 +155,12 @@ def score_photo(name: str, *, method: str = "components", pixel_mm: float = PIXE
         "not_skin_in_map": float(np.mean(skin[not_skin])),  # drawn non-skin inside the map
         "noise_codes": tuple(float(s) for s in prep.code_sigma),
         "x2_mean_shift": float(np.max(np.abs(up.image[face].mean(axis=0) / mean_in - 1.0))),
-        "x2_smoothing": _hf(c_up, face) / _hf(c0, face),
+        "x2_smoothing": fine_detail(c_up, face) / fine_detail(c0, face),
         "x2_not_skin_levels": float(np.max(np.abs(c_up[not_skin] - c0[not_skin]))),
         "x2_new_clipped": float(np.mean(np.any(up.image > 1.0, axis=2) & ~np.any(x >= 1.0, axis=2)
                                         | np.any(up.image < 0.0, axis=2))),
-        "x05_psnr": _psnr(c_down[face], c0[face]),
-        "x05_sharpening": _hf(c_down, face) / _hf(c0, face),
+        "x05_psnr": psnr(c_down[face], c0[face]),
+        "x05_sharpening": fine_detail(c_down, face) / fine_detail(c0, face),
         "x05_delivered_to": down.report["delivered_to"],
-        "roundtrip_psnr": _psnr(c_back[face], c0[face]),
+        "roundtrip_psnr": psnr(c_back[face], c0[face]),
     }

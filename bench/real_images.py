@@ -1,0 +1,162 @@
+"""Benchmark: the translucency tools on real photographs and on ground truth degraded as photographs are.
+
+Question 1: on ordinary colour portraits that ship in public packages (labrig/ui/photos.py: scikit-image's
+astronaut, Matplotlib's Grace Hopper; public domain), with the README's command (Skin1 dipole, 0.25 mm per
+pixel), does the edit keep the face's colour, leave what is not skin alone, and degrade gracefully when asked
+to sharpen? Each photograph runs labrig's path (``labrig.retouch``: skin map, ICA on the skin or the default
+basis, the change on the filled skin, blend), with the component and the plain per-channel method, next to
+the whole-frame change labrig made before the skin map ("frame"). Scores are taken on hand-drawn regions:
+
+- ``recall``: share of the drawn face skin inside the skin map; ``not skin``: share of the drawn non-skin
+  regions inside it;
+- ``x2 shift``: largest per-channel change of the face's mean linear colour at x2 (target <= 3 %);
+- ``x2 HF``: the face's fine detail (mean squared Laplacian of luminance) after / before, at x2;
+- ``x2 other``: largest change of a non-skin pixel, in 8-bit levels (target <= 3);
+- ``x2 clip``: share of pixels newly clipped at x2 (target <= 1 %);
+- ``x0.5 PSNR`` / ``x0.5 HF``: the face after sharpening against the original (not wilder than plain);
+- ``round trip``: x2, written as 8 bits, then x0.5 from the x2 PSF with the same basis, PSNR of the face
+  (target: at least the plain method's).
+
+Question 2: does the skin map hold across skin tones and the defects of real images? Synthetic skin (the
+density model, default basis, textured melanin and hemoglobin, smooth shading) of five melanin levels in an
+elliptical face on blue, grey, green and white backgrounds, then degraded: 8-bit sRGB, JPEG quality 75 with
+4:2:0 chroma, and a Bayer RGGB mosaic demosaiced bilinearly (OpenCV), all without a face detector (the
+generic chroma model). Recall and precision against the known skin, per tone and degradation.
+
+Run: ``python bench/real_images.py``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
+from labrig.analysis.translucency import change_translucency, parse_psf_spec
+from labrig.imageio import read_image, srgb_to_linear
+from labrig.ui import photos
+
+
+def frame_scores(name: str) -> dict:
+    """The whole-frame change (``--mask all``), the behaviour before the skin map, on the same regions."""
+    photo = photos.PHOTOS[name]
+    path = photos.photo_path(name)
+    assert path is not None
+    x = read_image(path).rgb
+    hw = x.shape[:2]
+    face = photos.region_mask(hw, photo.face, cut=photo.face_cut)
+    other = photos.region_mask(hw, boxes=photo.not_skin)
+    src = parse_psf_spec(photos.SOURCE_PSF)
+    p = photos.PIXEL_MM
+    up = change_translucency(x, None, None, src, src.scaled(2.0), p).image
+    down = change_translucency(x, None, None, src, src.scaled(0.5), p).image
+    upq = srgb_to_linear(photos.codes8(up) / 255.0)
+    back = change_translucency(upq, None, None, src.scaled(2.0), src, p).image
+    c0 = photos.codes8(x)
+    cu, cd, cb = photos.codes8(up), photos.codes8(down), photos.codes8(back)
+    return {"x2_mean_shift": float(np.max(np.abs(up[face].mean(0) / x[face].mean(0) - 1))),
+            "x2_smoothing": photos.fine_detail(cu, face) / photos.fine_detail(c0, face),
+            "x2_not_skin_levels": float(np.max(np.abs(cu[other] - c0[other]))),
+            "x2_new_clipped": float(np.mean(np.any(up > 1, 2) & ~np.any(x >= 1, 2) | np.any(up < 0, 2))),
+            "x05_psnr": photos.psnr(cd[face], c0[face]), "x05_sharpening": photos.fine_detail(cd, face) / photos.fine_detail(c0, face),
+            "roundtrip_psnr": photos.psnr(cb[face], c0[face]), "face_recall": 1.0, "not_skin_in_map": 1.0}
+
+
+def real_photographs() -> None:
+    print("Real photographs (README command: Skin1 dipole, 0.25 mm/px; regions drawn by hand)\n")
+    head = (f"{'photo':<13} {'method':<11} {'recall':>6} {'not skin':>8} {'x2 shift':>8} {'x2 HF':>6} "
+            f"{'x2 other':>8} {'x2 clip':>7} {'x0.5 PSNR':>9} {'x0.5 HF':>7} {'round trip':>10} {'time':>6}")
+    print(head)
+    print("-" * len(head))
+    for name in photos.available():
+        rows = []
+        for method in ("components", "plain"):
+            t = time.perf_counter()
+            s = photos.score_photo(name, method=method)
+            rows.append((method, s, time.perf_counter() - t))
+        t = time.perf_counter()
+        rows.append(("frame plain", frame_scores(name), time.perf_counter() - t))
+        for method, s, dt in rows:
+            print(f"{name:<13} {method:<11} {s['face_recall']:6.3f} {s['not_skin_in_map']:8.3f} "
+                  f"{100 * s['x2_mean_shift']:7.2f}% {s['x2_smoothing']:6.3f} {s['x2_not_skin_levels']:8.0f} "
+                  f"{100 * s['x2_new_clipped']:6.2f}% {s['x05_psnr']:7.1f}dB {s['x05_sharpening']:7.3f} "
+                  f"{s['roundtrip_psnr']:8.1f}dB {dt:5.1f}s")
+    print("\n'frame plain' is the whole frame changed per channel (labrig translucency --mask all --method plain);"
+          "\nits recall/not-skin columns are 1 by construction. Time: the three edits and their preparation.")
+
+
+def tone_scene(melanin: float, rng: np.random.Generator, shape=(240, 300)):
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    skin = ((yy - h / 2) / (0.38 * h)) ** 2 + ((xx - w / 2) / (0.22 * w)) ** 2 <= 1.0
+    bm, bh = np.asarray(DEFAULT_MELANIN_RGB), np.asarray(DEFAULT_HEMOGLOBIN_RGB)
+    from scipy import ndimage
+
+    tex = lambda s: ndimage.gaussian_filter(rng.standard_normal((h, w)), s)  # noqa: E731
+    c_m = melanin * (1 + 2.0 * tex(2.0))
+    c_h = 0.5 * (1 + 2.0 * tex(4.0))
+    c_s = 0.1 + 0.25 * (((xx - w / 2) / (0.22 * w)) ** 2)
+    d = c_m[..., None] * bm + c_h[..., None] * bh + c_s[..., None]
+    bg = np.zeros((h, w, 3))
+    for k, colour in enumerate([(0.05, 0.1, 0.5), (0.3, 0.3, 0.3), (0.1, 0.4, 0.1), (0.85, 0.85, 0.85)]):
+        bg[:, k * w // 4:(k + 1) * w // 4] = colour
+    return np.where(skin[..., None], np.exp(-d), bg), skin
+
+
+def degrade(rgb: np.ndarray, how: str) -> np.ndarray:
+    import cv2
+
+    from labrig.imageio import linear_to_srgb
+
+    codes = np.round(np.clip(linear_to_srgb(np.clip(rgb, 0, 1)), 0, 1) * 255).astype(np.uint8)
+    if how == "8-bit":
+        out = codes
+    elif how == "JPEG 75 4:2:0":
+        ok, buf = cv2.imencode(".jpg", codes[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 75,
+                                                          cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                                          cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420])
+        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+    elif how == "demosaiced":
+        mosaic = np.zeros(codes.shape[:2], np.uint8)
+        mosaic[0::2, 0::2] = codes[0::2, 0::2, 0]
+        mosaic[0::2, 1::2] = codes[0::2, 1::2, 1]
+        mosaic[1::2, 0::2] = codes[1::2, 0::2, 1]
+        mosaic[1::2, 1::2] = codes[1::2, 1::2, 2]
+        # OpenCV names a Bayer pattern by the second row's second and third pixels: RGGB is its "BG"
+        # (checked: a uniform colour comes back unchanged).
+        out = cv2.cvtColor(mosaic, cv2.COLOR_BayerBG2RGB)
+    else:
+        raise ValueError(how)
+    return srgb_to_linear(out.astype(np.float64) / 255.0)
+
+
+def tones() -> None:
+    from labrig.retouch import prepare
+
+    print("\nSkin map across skin tones and image defects (synthetic face, generic chroma model, no detector)\n")
+    kinds = ("clean", "8-bit", "JPEG 75 4:2:0", "demosaiced")
+    head = f"{'melanin':>7} " + " ".join(f"{k + ' rec/prec':>22}" for k in kinds)
+    print(head)
+    print("-" * len(head))
+    for melanin in (0.2, 0.6, 1.2, 1.8, 2.4):
+        rgb, truth = tone_scene(melanin, np.random.default_rng(int(10 * melanin)))
+        cells = []
+        for how in kinds:
+            img = rgb if how == "clean" else degrade(rgb, how)
+            prep = prepare(img, "linear16" if how == "clean" else "srgb8", method="plain", faces=())
+            on = prep.skin.weight > 0
+            rec = float(np.mean(on[truth]))
+            prec = float(np.mean(truth[on])) if on.any() else float("nan")
+            cells.append(f"{rec:10.3f} /{prec:6.3f}     ")
+        print(f"{melanin:7.1f} " + " ".join(cells))
+    print("\nMelanin in nepers of the default basis: 0.2 very light skin, 2.4 very dark skin.")
+
+
+def main() -> None:
+    real_photographs()
+    tones()
+
+
+if __name__ == "__main__":
+    main()

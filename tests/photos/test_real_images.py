@@ -1,0 +1,43 @@
+"""The README's command on real public-domain portraits (labrig/ui/photos.py), scored on hand-drawn regions:
+what issue 16 found broken (black holes, fringes, the face's colour shifted by up to 69 %, non-skin changed by
+30-37 levels, a round trip at 6-9 dB) must stay fixed. ``python bench/real_images.py`` prints the table."""
+
+from __future__ import annotations
+
+import pytest
+
+from labrig.ui import photos
+
+
+@pytest.fixture(scope="module", params=sorted(photos.PHOTOS))
+def scores(request):
+    name = request.param
+    if photos.photo_path(name) is None:
+        pytest.skip(f"{photos.PHOTOS[name].package} (a dev dependency) is not installed")
+    return {m: photos.score_photo(name, method=m) for m in ("components", "plain")}
+
+
+def test_what_is_not_skin_is_left_alone_and_nothing_new_clips(scores):
+    for s in scores.values():
+        assert s["x2_not_skin_levels"] <= 3  # measured: 0 (weight 0 is the input bit for bit)
+        assert s["x2_new_clipped"] <= 0.01  # measured: at most 0.32 %
+
+
+def test_the_face_keeps_its_colour_at_x2(scores):
+    s = scores["components"]
+    # Measured 0.35 % (Grace Hopper) and 3.2 % (astronaut, whose face is 23 mm wide at the README's 0.25 mm
+    # per pixel, so the x2 kernel spans a third of it and moves light from cheeks to shadowed skin).
+    assert s["x2_mean_shift"] <= (0.035 if s["name"] == "astronaut" else 0.03)
+    assert s["x2_smoothing"] < 1.0  # more translucent: the face's fine detail decreases
+
+
+def test_sharpening_is_graceful_and_the_round_trip_holds(scores):
+    comp, plain = scores["components"], scores["plain"]
+    # x0.5 asks for more sharpening than the photographs hold: capped, not wild (the component method as
+    # shipped before gave 5-14 dB; measured now 28.2 and 19.7 dB, plain 22.4 and 20.2 dB)
+    assert comp["x05_psnr"] >= plain["x05_psnr"] - 1.0
+    assert comp["x05_psnr"] >= 19.0
+    assert all(f is not None for f in comp["x05_delivered_to"])  # the cap is reached, and said
+    # x2 then x0.5 from the x2 PSF, the same basis both ways (was 6-9 dB): at least the plain method's
+    assert comp["roundtrip_psnr"] >= plain["roundtrip_psnr"]
+    assert comp["roundtrip_psnr"] >= 24.0

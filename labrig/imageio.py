@@ -25,6 +25,7 @@ the pixel scale.
 
 from __future__ import annotations
 
+import io
 import os
 import struct
 import zlib
@@ -326,15 +327,19 @@ class _Conversion:
     linear_trc: bool = False
     trcs: tuple = ()
     matrix: np.ndarray | None = None  # profile RGB -> linear sRGB
+    identity: bool = False  # sRGB primaries: no matrix product (a linear sRGB file reads back exactly)
 
 
-def _plan_conversion(icc: _Icc, path: str) -> _Conversion:
+def _plan_conversion(icc: _Icc, path: str, bits: str) -> _Conversion:
     if icc.colour_space != "RGB":
         raise _refuse_profile(path, icc, f"describes {icc.colour_space!r} data, not RGB")
     if icc.pcs not in ("XYZ", "Lab"):
         raise _refuse_profile(path, icc, f"has the connection space {icc.pcs!r}")
     if icc.has_lut:
-        raise _refuse_profile(path, icc, "is LUT-based (A2B tags), which labrig does not evaluate")
+        if bits == "8":
+            return _Conversion("lcms")
+        raise _refuse_profile(path, icc, f"is LUT-based (A2B tags), which labrig evaluates (through littleCMS) "
+                                         f"for 8-bit images only, and this one has {bits}-bit samples")
     if not icc.has_matrix_trc:
         raise _refuse_profile(path, icc, "has neither colourant nor tone-curve tags")
     try:
@@ -344,16 +349,73 @@ def _plan_conversion(icc: _Icc, path: str) -> _Conversion:
         raise _refuse_profile(path, icc, f"cannot be read ({err})") from None
     if abs(np.linalg.det(m)) < 1e-6:
         raise _refuse_profile(path, icc, "has colourants that do not span a colour space")
+    return _matrix_conversion(m, trcs, _SRGB_TO_XYZ_D50)
+
+
+def _matrix_conversion(m: np.ndarray, trcs: tuple, srgb_m: np.ndarray) -> _Conversion:
+    """RGB -> XYZ matrix ``m`` and tone curves -> how to reach linear sRGB (``srgb_m``: sRGB's matrix to the
+    same XYZ)."""
     grid = np.linspace(0.0, 1.0, 1025)
-    srgb_curve = srgb_to_linear(grid)
     curves = [np.asarray(t(grid), dtype=np.float64) for t in trcs]
-    if (np.max(np.abs(m - _SRGB_TO_XYZ_D50)) <= _SRGB_MATRIX_TOL
-            and all(np.max(np.abs(c - srgb_curve)) <= _SRGB_TRC_TOL for c in curves)):
+    srgb_primaries = bool(np.max(np.abs(m - srgb_m)) <= _SRGB_MATRIX_TOL)
+    if srgb_primaries and all(np.max(np.abs(c - srgb_to_linear(grid))) <= _SRGB_TRC_TOL for c in curves):
         return _Conversion("srgb")
     linear = all(np.max(np.abs(c - grid)) <= 1e-4 for c in curves)
-    # Relative colorimetric through the D50 PCS (ICC.1:2010 F.3): linear sRGB = M_sRGB,D50^-1 * M_profile * lin
-    conv = np.linalg.solve(_SRGB_TO_XYZ_D50, m)
-    return _Conversion("matrix", linear_trc=linear, trcs=trcs, matrix=conv)
+    # Relative colorimetric through the PCS (ICC.1:2010 F.3): linear sRGB = M_sRGB^-1 * M_profile * lin
+    conv = np.linalg.solve(srgb_m, m)
+    return _Conversion("matrix", linear_trc=linear, trcs=trcs, matrix=conv, identity=srgb_primaries)
+
+
+def _png_gamma_conversion(info: dict) -> tuple[_Conversion | None, str | None]:
+    """A PNG with gAMA (and perhaps cHRM) but neither iCCP nor sRGB (PNG 3rd ed., 11.3.3.2-11.3.3.3).
+
+    gAMA within 1 % of 1/2.2 with sRGB's chromaticities (or none) is what writers put beside sRGB data: read
+    as sRGB, as without it. Other values: the power law sample = linear^gamma, and cHRM's primaries."""
+    try:
+        g = float(info["gamma"])
+    except (TypeError, ValueError):
+        return None, None
+    chrm = info.get("chromaticity")
+    prims = SRGB_PRIMARIES
+    white = D65_XY
+    if isinstance(chrm, tuple) and len(chrm) == 8 and all(float(c) > 0 for c in chrm[1::2]):
+        white = (float(chrm[0]), float(chrm[1]))
+        prims = ((float(chrm[2]), float(chrm[3])), (float(chrm[4]), float(chrm[5])), (float(chrm[6]), float(chrm[7])))
+    srgb_like = max(abs(a - b) for pa, pb in zip(prims + (white,), SRGB_PRIMARIES + (D65_XY,), strict=True)
+                    for a, b in zip(pa, pb, strict=True)) <= 0.01
+    label = f"PNG gAMA {g:.5f}" + ("" if chrm is None else " cHRM")
+    if not g > 0:
+        return None, None
+    if srgb_like and abs(g * 2.2 - 1.0) <= 0.01:
+        return _Conversion("srgb"), label
+    trc = (lambda v: v) if abs(g - 1.0) < 1e-4 else (lambda v: np.power(np.maximum(v, 0.0), 1.0 / g))
+    # the file's XYZ, adapted from its white to D65 by Bradford, against sRGB's D65 matrix
+    m = bradford(_xy_to_xyz(white), _xy_to_xyz(D65_XY)) @ primaries_matrix(prims, white)
+    return _matrix_conversion(m, (trc, trc, trc), _SRGB_TO_XYZ_D65), label
+
+
+def _lcms_to_srgb8(a: np.ndarray, icc_bytes: bytes, icc: _Icc, path: str) -> np.ndarray:
+    """8-bit RGB through littleCMS (relative colorimetric, as the matrix path) to 8-bit sRGB codes."""
+    from PIL import Image as PILImage
+    from PIL import ImageCms
+
+    # littleCMS's default 8-bit transform interpolates a precomputed grid: up to 7 codes off near black
+    # (measured on a P3 LUT profile); NOOPTIMIZE evaluates the profile per colour (within 1 code), so only the
+    # distinct colours go through it
+    packed = (a[..., 0].astype(np.uint32) << 16) | (a[..., 1].astype(np.uint32) << 8) | a[..., 2]
+    colours, inverse = np.unique(packed.ravel(), return_inverse=True)
+    row = np.stack([(colours >> 16) & 255, (colours >> 8) & 255, colours & 255], axis=-1).astype(np.uint8)
+    try:
+        src = ImageCms.ImageCmsProfile(io.BytesIO(icc_bytes))
+        dst = ImageCms.ImageCmsProfile(ImageCms.createProfile("sRGB"))
+        t = ImageCms.buildTransform(src, dst, "RGB", "RGB", renderingIntent=ImageCms.Intent.RELATIVE_COLORIMETRIC,
+                                    flags=ImageCms.Flags.NOOPTIMIZE)
+        out = ImageCms.applyTransform(PILImage.fromarray(row[None, :, :]), t)
+    except (ImageCms.PyCMSError, OSError, ValueError) as err:
+        raise _refuse_profile(path, icc, f"is LUT-based and littleCMS cannot use it ({err})") from None
+    assert out is not None
+    mapped = np.asarray(out, dtype=np.float64)[0]
+    return mapped[inverse].reshape(a.shape)
 
 
 def _srgb_profile_bytes() -> bytes:
@@ -429,7 +491,11 @@ def _exif_upright(ex, upright_hw: tuple[int, int]) -> bytes | None:
 def _read_pillow_side(p: str, ext: str) -> dict[str, Any]:
     """Everything but the pixels, from Pillow (which reads headers lazily: no second decode)."""
     PILImage = _need_pillow(p)
+    limit = PILImage.MAX_IMAGE_PIXELS
     try:
+        # OpenCV has already decoded the pixels; Pillow reads the header only, so its decompression-bomb
+        # limit (178 Mpx) would refuse large panoramas for nothing
+        PILImage.MAX_IMAGE_PIXELS = None
         with PILImage.open(p) as im:
             info = dict(im.info)
             mode = im.mode
@@ -440,6 +506,8 @@ def _read_pillow_side(p: str, ext: str) -> dict[str, Any]:
                 out["quantization"] = ({int(k): tuple(int(x) for x in v) for k, v in q.items()} if q else None)
     except (OSError, SyntaxError, ValueError) as err:
         raise InputError(f"{p}: its header cannot be read ({type(err).__name__}: {err})", name="INPUT") from None
+    finally:
+        PILImage.MAX_IMAGE_PIXELS = limit
     return out
 
 
@@ -518,12 +586,6 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
     a = np.ascontiguousarray(_orient(a, orientation))
     exif_out = _exif_upright(exif, a.shape[:2])
 
-    icc = _parse_icc(icc_bytes, p) if icc_bytes else None
-    profile = icc.description if icc is not None else ("sRGB" if srgb_chunk else None)
-    conv = _Conversion("srgb") if srgb_chunk and icc is None else None
-    if encoding is None and icc is not None:
-        conv = _plan_conversion(icc, p)
-
     if a.dtype == np.uint8:
         v = a.astype(np.float64) / 255.0
         bits = "8"
@@ -538,6 +600,16 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
     else:
         raise InputError(f"{p}: unsupported sample type {a.dtype}; use 8/16-bit integers or float", name="INPUT")
 
+    icc = _parse_icc(icc_bytes, p) if icc_bytes else None
+    profile = icc.description if icc is not None else ("sRGB" if srgb_chunk else None)
+    conv: _Conversion | None = None
+    if icc is None and srgb_chunk:
+        conv = _Conversion("srgb")
+    elif icc is None and ext == ".png" and "gamma" in side.get("info", {}):
+        conv, profile = _png_gamma_conversion(side["info"])
+    if encoding is None and icc is not None:
+        conv = _plan_conversion(icc, p, bits)
+
     n_oog = 0
     if encoding is not None or conv is None or (conv.kind == "srgb" and bits == "8"):
         # as without a profile: 8-bit sRGB, 16-bit linear, float linear, unless encoding says otherwise
@@ -551,10 +623,14 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
     elif conv.kind == "srgb":  # 16-bit or float data that the file says is sRGB-encoded
         enc = {"16": "srgb16", "float": "srgb_float"}[bits]
         rgb = srgb_to_linear(v)
+    elif conv.kind == "lcms":  # a LUT-based profile, 8-bit: littleCMS to 8-bit sRGB (clips to sRGB's gamut)
+        assert icc is not None and icc_bytes is not None
+        enc = "srgb8"
+        rgb = srgb_to_linear(_lcms_to_srgb8(a, icc_bytes, icc, p) / 255.0)
     else:
         assert conv.matrix is not None
         lin = np.stack([np.asarray(t(v[..., i]), dtype=np.float64) for i, t in enumerate(conv.trcs)], axis=-1)
-        rgb = lin @ conv.matrix.T
+        rgb = lin if conv.identity else lin @ conv.matrix.T
         n_oog = int(np.count_nonzero(np.any((rgb < 0.0) | (rgb > 1.0), axis=2)))
         if bits == "float":
             enc = "float" if conv.linear_trc else "srgb_float"

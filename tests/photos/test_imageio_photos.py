@@ -73,12 +73,27 @@ def _tag_gamma(g: float) -> bytes:  # curveType with one entry: u8Fixed8 gamma
     return b"curv\0\0\0\0" + struct.pack(">IH", 1, int(round(g * 256))) + b"\0\0"
 
 
-def icc_profile(desc: str, primaries, trc: bytes, *, space: bytes = b"RGB ", extra: dict | None = None) -> bytes:
-    """A display-class matrix/TRC profile, v2.1, colourants adapted to D50 by Bradford (ICC.1:2010 Annex E)."""
+def _tag_lut16(primaries, trc, grid=5, n_in=4096) -> bytes:
+    """lut16Type (ICC.1:2010 10.10) for RGB -> XYZ: the tone curve in the input tables, the (linear) matrix in
+    the grid, identity output tables; XYZ in the 16-bit PCS encoding, 1.0 = 0x8000 (Table 11)."""
     m = _bradford_to_d50() @ _m(primaries)
-    tags = {b"desc": _tag_desc(desc), b"wtpt": _tag_xyz(D50), b"rXYZ": _tag_xyz(m[:, 0]),
-            b"gXYZ": _tag_xyz(m[:, 1]), b"bXYZ": _tag_xyz(m[:, 2]), b"rTRC": trc, b"gTRC": trc, b"bTRC": trc,
-            b"cprt": b"text\0\0\0\0test\0"}
+    head = b"mft2\0\0\0\0" + bytes([3, 3, grid, 0]) + b"".join(_s15(x) for x in np.eye(3).ravel())
+    head += struct.pack(">HH", n_in, 2)
+    curve = np.rint(np.clip(trc(np.linspace(0, 1, n_in)), 0, 1) * 65535).astype(">u2").tobytes()
+    nodes = np.linspace(0, 1, grid)
+    rgb = np.array([[r, g, b] for r in nodes for g in nodes for b in nodes])  # first channel slowest
+    clut = np.rint(np.clip(rgb @ m.T, 0, 65535 / 32768) * 32768).astype(">u2").tobytes()
+    return head + curve * 3 + clut + struct.pack(">HH", 0, 65535) * 3
+
+
+def icc_profile(desc: str, primaries, trc: bytes | None, *, space: bytes = b"RGB ", extra: dict | None = None) -> bytes:
+    """A display-class profile, v2.1: matrix/TRC (colourants adapted to D50 by Bradford, ICC.1:2010 Annex E)
+    unless ``trc`` is None (then only the tags in ``extra``)."""
+    m = _bradford_to_d50() @ _m(primaries)
+    tags = {b"desc": _tag_desc(desc), b"wtpt": _tag_xyz(D50), b"cprt": b"text\0\0\0\0test\0"}
+    if trc is not None:
+        tags.update({b"rXYZ": _tag_xyz(m[:, 0]), b"gXYZ": _tag_xyz(m[:, 1]), b"bXYZ": _tag_xyz(m[:, 2]),
+                     b"rTRC": trc, b"gTRC": trc, b"bTRC": trc})
     tags.update(extra or {})
     table, body = b"", b""
     off = 128 + 4 + 12 * len(tags)
@@ -94,6 +109,8 @@ def icc_profile(desc: str, primaries, trc: bytes, *, space: bytes = b"RGB ", ext
 
 
 P3 = icc_profile("Display P3", P3_XY, _tag_para_srgb())
+P3_LUT = icc_profile("Display P3 as a LUT", P3_XY, None, extra={b"A2B0": _tag_lut16(P3_XY, lambda v: np.where(
+    v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4))})
 ADOBE = icc_profile("Adobe RGB (1998)", ADOBE_XY, _tag_gamma(ADOBE_GAMMA))
 SRGB_LCMS = ImageCms.ImageCmsProfile(ImageCms.createProfile("sRGB")).tobytes()
 
@@ -111,15 +128,16 @@ def _save(path, arr, **kw):
     return path
 
 
-def _png_with_chunk(path, arr16: np.ndarray, kind: bytes, data: bytes):
-    """A 16-bit PNG (OpenCV) with one extra chunk after IHDR, written without labrig."""
+def _png_with_chunk(path, arr: np.ndarray, kind: bytes, data: bytes, *more: tuple[bytes, bytes]):
+    """An 8- or 16-bit PNG (OpenCV) with extra chunks after IHDR, written without labrig."""
     import cv2
 
-    assert cv2.imwrite(str(path), np.ascontiguousarray(arr16[..., ::-1]))
+    assert cv2.imwrite(str(path), np.ascontiguousarray(arr[..., ::-1]))
     raw = path.read_bytes()
     n = struct.unpack(">I", raw[8:12])[0]
-    chunk = struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-    path.write_bytes(raw[:20 + n] + chunk + raw[20 + n:])
+    chunks = b"".join(struct.pack(">I", len(d)) + k + d + struct.pack(">I", zlib.crc32(k + d) & 0xFFFFFFFF)
+                      for k, d in ((kind, data),) + more)
+    path.write_bytes(raw[:20 + n] + chunks + raw[20 + n:])
     return path
 
 
@@ -168,6 +186,7 @@ def test_orientation_on_jpeg_and_tiff(tmp_path):
 # ---------------------------------------------------------------------------------------------- ICC profiles
 def test_our_test_profiles_read_in_littlecms():
     assert ImageCms.getProfileDescription(_lcms(P3)).strip() == "Display P3"
+    assert ImageCms.getProfileDescription(_lcms(P3_LUT)).strip() == "Display P3 as a LUT"
     assert ImageCms.getProfileDescription(_lcms(ADOBE)).strip() == "Adobe RGB (1998)"
 
 
@@ -392,3 +411,34 @@ def test_bad_write_options_name_the_option(tmp_path, kw, name, ext):
         imageio.write_image(tmp_path / f"x.{ext}", np.full((4, 4, 3), 0.3), **kw)
     assert err.value.name == name
     assert not (tmp_path / f"x.{ext}").exists()
+
+
+def test_lut_profile_8bit_goes_through_littlecms_16bit_is_refused(tmp_path):
+    arr = (50 + _pattern(16, 16, seed=8) // 2).astype(np.uint8)
+    lut = imageio.read_image(_save(tmp_path / "lut.png", arr, icc_profile=P3_LUT))
+    mat = imageio.read_image(_save(tmp_path / "mat.png", arr, icc_profile=P3))
+    assert lut.encoding == "srgb8" and lut.profile == "Display P3 as a LUT"
+    # the same colours described two ways reach the same sRGB codes (littleCMS rounds to 8 bits and clips)
+    codes = imageio.linear_to_srgb(np.clip(mat.rgb, 0, 1)) * 255
+    assert np.max(np.abs(imageio.linear_to_srgb(lut.rgb) * 255 - codes)) <= 1.0
+    _expect_refused(_png_with_chunk(tmp_path / "lut16.png", arr.astype(np.uint16) * 257, b"iCCP",
+                                    b"lut\0\0" + zlib.compress(P3_LUT)), "Display P3 as a LUT", "8-bit")
+
+
+def test_png_gamma_and_chromaticities(tmp_path):
+    arr = np.array([[[0, 128, 255], [10, 60, 200]]], np.uint8)
+    gama = lambda g: struct.pack(">I", round(g * 100000))  # noqa: E731 -- PNG gAMA: gamma x 100000
+    # gAMA 1/2.2 beside sRGB data: read as sRGB, as without it
+    plain = imageio.read_image(_save(tmp_path / "p.png", arr))
+    img = imageio.read_image(_png_with_chunk(tmp_path / "g45.png", arr, b"gAMA", gama(1 / 2.2)))
+    np.testing.assert_array_equal(img.rgb, plain.rgb)
+    # gAMA 1: the samples are linear light (PNG 3rd ed. 11.3.3.2: sample = linear ^ gamma)
+    img = imageio.read_image(_png_with_chunk(tmp_path / "g1.png", arr, b"gAMA", gama(1.0)))
+    assert img.encoding == "linear8"
+    np.testing.assert_allclose(img.rgb, arr / 255.0, atol=1e-12)
+    # gAMA 1/1.8 with Adobe RGB's chromaticities (cHRM: white, R, G, B as x, y times 100000)
+    chrm = struct.pack(">8I", *(round(c * 100000) for c in (*D65, *ADOBE_XY[0], *ADOBE_XY[1], *ADOBE_XY[2])))
+    img = imageio.read_image(_png_with_chunk(tmp_path / "g18.png", arr, b"gAMA", gama(1 / 1.8), (b"cHRM", chrm)))
+    expect = (arr[0] / 255.0) ** (100000 / 55556) @ np.linalg.solve(_m(SRGB_XY), _m(ADOBE_XY)).T
+    np.testing.assert_allclose(img.rgb[0], expect, atol=1e-6)
+    assert img.encoding == "srgb8" and img.profile.startswith("PNG gAMA 0.55556")

@@ -5,11 +5,12 @@ phantom-series, subject-calibration.
 """
 
 from labrig.protocols._operator import Operator, TerminalOperator, WorldOperator
-from labrig.protocols._run import resume_protocol, run_protocol, start_session
+from labrig.protocols._run import check_simulated_devices, resume_protocol, run_protocol, start_session
 from labrig.protocols._runner import Progress, Runner, dry_run
 from labrig.protocols._spec import (
     ProtocolSpec,
     StepSpec,
+    check_against_devices,
     check_against_rig,
     load_protocol,
     parse_protocol,
@@ -18,6 +19,6 @@ from labrig.protocols._spec import (
 
 __all__ = [
     "Operator", "Progress", "ProtocolSpec", "Runner", "StepSpec", "TerminalOperator", "WorldOperator",
-    "check_against_rig", "dry_run", "load_protocol", "parse_protocol", "resume_protocol", "run_protocol", "shipped_protocols",
-    "start_session",
+    "check_against_devices", "check_against_rig", "check_simulated_devices", "dry_run", "load_protocol",
+    "parse_protocol", "resume_protocol", "run_protocol", "shipped_protocols", "start_session",
 ]

@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import Any
 
 from labrig.errors import ArchiveError
+from labrig.protocols._limits import reported_limits
 from labrig.protocols._operator import TerminalOperator, WorldOperator
 from labrig.protocols._runner import Progress, Runner, dry_run
-from labrig.protocols._spec import ProtocolSpec, check_against_rig, parse_protocol
+from labrig.protocols._spec import ProtocolSpec, check_against_devices, check_against_rig, parse_protocol
 from labrig.rig import RigConfig, open_rig, parse_rig
 
 
@@ -22,6 +23,16 @@ def _operator_for(rig: Any, operator: Any, spec: ProtocolSpec) -> Any:
     # On the simulated rig every skin site of a subject is the world's simulated skin.
     aliases = {sid: "skin" for sid, s in spec.samples.items() if s.kind == "subject"}
     return WorldOperator(rig.world, aliases=aliases)
+
+
+def check_simulated_devices(spec: ProtocolSpec, rig_config: RigConfig) -> None:
+    """For a dry run on a simulated rig: open it (nothing real moves) and check every step against what its
+    devices report (:func:`check_against_devices`). A real rig's devices are checked when the run opens it."""
+    rig = open_rig(rig_config, session_kind=spec.session_kind)
+    try:
+        check_against_devices(spec, reported_limits(rig))
+    finally:
+        rig.close()
 
 
 def start_session(spec: ProtocolSpec, rig: Any, path: str | Path | None, *, operator_name: str | None = None,
@@ -51,6 +62,7 @@ def run_protocol(spec: ProtocolSpec, rig_config: RigConfig, path: str | Path | N
     check_against_rig(spec, rig_config)
     rig = open_rig(rig_config, session_kind=spec.session_kind)
     try:
+        check_against_devices(spec, reported_limits(rig))  # before the session is created or anything moves
         session = start_session(spec, rig, path, operator_name=operator_name, memory=memory)
         _, frames, seconds = dry_run(spec)
         runner = Runner(spec, rig, session, _operator_for(rig, operator, spec),
@@ -97,6 +109,7 @@ def _resume(session: Any, path: str | Path, *, operator: Any, progress: bool, ha
                 raise ArchiveError(f"device {name} is now {ident.model} s/n {ident.serial}, but the session was "
                                    f"recorded with {before[name][0]} s/n {before[name][1]}; reconnect that "
                                    "device to resume", path=str(path))
+        check_against_devices(spec, reported_limits(rig))
         # A kill while the session was being laid out can leave instruments or samples unrecorded.
         for name, ident in rig.identities().items():
             if name not in before:

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 from labrig._toml import Lines, loads, read_named, shipped_names, unknown_key
 from labrig.errors import ConfigError
+from labrig.protocols._limits import DeviceLimits, stated_limits
 from labrig.protocols._step import Invalid, Step
 from labrig.protocols._steps import STEP_TYPES  # the registry, once every step type is declared
 
@@ -250,5 +251,18 @@ def check_against_rig(spec: ProtocolSpec, rig: RigConfig) -> None:
     for st in spec.steps:
         try:
             st.step.check_rig(rig, spec.session_kind)
+        except Invalid as err:
+            raise ConfigError(f"step {st.id}: {err.message}", source=spec.source, line=st.line) from None
+    check_against_devices(spec, stated_limits(rig))
+
+
+def check_against_devices(spec: ProtocolSpec, limits: DeviceLimits) -> None:
+    """Validate every step against the devices' own limits (:mod:`labrig.protocols._limits`: stated in the
+    rig file, or reported by the opened devices) by each step's
+    :meth:`~labrig.protocols._step.Step.check_devices`. Raises ConfigError naming the protocol file, the
+    step's line and the fix."""
+    for st in spec.steps:
+        try:
+            st.step.check_devices(limits)
         except Invalid as err:
             raise ConfigError(f"step {st.id}: {err.message}", source=spec.source, line=st.line) from None

@@ -24,6 +24,7 @@ from labrig._toml import unknown_key
 
 if TYPE_CHECKING:
     from labrig.protocols._context import Context
+    from labrig.protocols._limits import DeviceLimits, Range
     from labrig.rig import RigConfig
 
 S = TypeVar("S", bound="type[Step]")
@@ -87,6 +88,11 @@ class Step:
     def check_rig(self, rig: RigConfig, session_kind: str) -> None:
         """Checks against the rig file before anything moves (lines, caps); raise :class:`Invalid`."""
 
+    def check_devices(self, limits: DeviceLimits) -> None:
+        """Checks against the devices' own limits where they are known (camera exposure and gain range,
+        laser power range); raise :class:`Invalid`. Only requests the step makes as written are checked:
+        where a step clips a value to the camera's range (a metering start, a bracket's cap), it is not."""
+
     def estimate(self) -> tuple[int, float]:
         """Archived frames (upper bound) and seconds the step is expected to take."""
         raise NotImplementedError
@@ -138,6 +144,12 @@ class Step:
         for name in names:
             if getattr(self, name) < 1:
                 raise Invalid(f"{name} = {getattr(self, name)} must be at least 1", name)
+
+    def within(self, name: str, value: float, limit: Range | None, what: str, unit: str = "") -> None:
+        """``value`` of field ``name`` inside a device's range ``limit`` (None: unknown, not checked)."""
+        if limit is not None and not limit.holds(value):
+            raise Invalid(f"{name} = {value:g}{unit} is outside the range of {what} ({limit.lo:g}..{limit.hi:g}{unit}, "
+                          f"{limit.by}); choose a value within it", name)
 
     def positive(self, *names: str) -> None:
         for name in names:

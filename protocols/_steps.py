@@ -22,6 +22,7 @@ from labrig.protocols._context import Context
 from labrig.protocols._step import STEP_TYPES, Invalid, Step, register
 
 if TYPE_CHECKING:
+    from labrig.protocols._limits import DeviceLimits
     from labrig.rig import RigConfig
 
 __all__ = ["STEP_TYPES", "ChangeSample", "Dark", "Pair", "PolarizerCalibration", "Psf", "White", "channel_plane",
@@ -30,6 +31,10 @@ __all__ = ["STEP_TYPES", "ChangeSample", "Dark", "Pair", "PolarizerCalibration",
 MOVE_S = 1.5  # typical analyzer move (ELL14, 90 degrees), for estimates
 FRAME_OVERHEAD_S = 0.05  # readout and transfer per frame, for estimates
 SNR_FLOOR = 5.0  # per-pixel signal-to-noise that counts as "above the noise floor" for the PSF bracket
+# Bounds beyond which a value is a typing mistake (and the estimate's arithmetic would overflow):
+MAX_SWEEP_ANGLES = 3600  # angles of one polarizer sweep (0.1 degree steps over a full turn)
+MAX_BRACKET_FRAMES = 64  # frames of one PSF bracket
+MAX_BRACKET_FACTOR = 100.0  # exposure ratio between a bracket's frames
 
 
 # -- helpers -----------------------------------------------------------------------------------------
@@ -188,6 +193,16 @@ class PolarizerCalibration(Step):
         if span < 90 or span / self.step_deg < 6:
             raise Invalid("the sweep must span at least 90 degrees in at least 6 steps to fit Malus's law",
                           "stop_deg")
+        if span > 360:
+            raise Invalid(f"the sweep spans {span:g} degrees: at most 360 (one turn of the mount; Malus's law repeats "
+                          "every 180)", "stop_deg")
+        if span / self.step_deg > MAX_SWEEP_ANGLES:
+            raise Invalid(f"step_deg = {self.step_deg:g} makes more than {MAX_SWEEP_ANGLES} angles; use steps of at "
+                          f"least {span / MAX_SWEEP_ANGLES:g} degrees", "step_deg")
+
+    def check_devices(self, limits: DeviceLimits) -> None:
+        self.within("exposure_s", self.exposure_s, limits.exposure_s, "the camera", " s")
+        self.within("gain", self.gain, limits.gain, "the camera")
 
     def estimate(self) -> tuple[int, float]:
         n = int(np.floor((self.stop_deg - self.start_deg) / self.step_deg)) + 1
@@ -249,6 +264,11 @@ class Dark(Step):
         if not self.exposure_s or not all(isinstance(e, int | float) and e > 0 for e in self.exposure_s):
             raise Invalid("exposure_s must be a list of positive exposure times in seconds", "exposure_s")
 
+    def check_devices(self, limits: DeviceLimits) -> None:
+        for t in self.exposure_s:
+            self.within("exposure_s", t, limits.exposure_s, "the camera", " s")
+        self.within("gain", self.gain, limits.gain, "the camera")
+
     def estimate(self) -> tuple[int, float]:
         return len(self.exposure_s) * self.frames, sum(self.exposure_s) * self.frames + 2
 
@@ -273,6 +293,9 @@ class White(Step):
         self.at_least_one("frames")
         self.positive("gain")
         _check_target(self.target_fraction)
+
+    def check_devices(self, limits: DeviceLimits) -> None:
+        self.within("gain", self.gain, limits.gain, "the camera")
 
     def estimate(self) -> tuple[int, float]:
         return 2 * self.frames + 1, 4 * 0.05 + 2 * MOVE_S
@@ -321,6 +344,9 @@ class Pair(Step):
                     or roi[3] <= roi[1]):
             raise Invalid("roi must be [x0, y0, x1, y1] in pixels with x1 > x0 and y1 > y0", "roi")
 
+    def check_devices(self, limits: DeviceLimits) -> None:
+        self.within("gain", self.gain, limits.gain, "the camera")
+
     def estimate(self) -> tuple[int, float]:
         return 2 * self.repeats + 2, self.repeats * (2 * MOVE_S + 0.1) + 1
 
@@ -363,8 +389,14 @@ class Psf(Step):
     def check(self) -> None:
         self.at_least_one("repeats", "max_frames")
         self.positive("gain", "power_mw", "factor", "start_exposure_s", "max_exposure_s")
+        if self.max_frames > MAX_BRACKET_FRAMES:
+            raise Invalid(f"max_frames = {self.max_frames} must be at most {MAX_BRACKET_FRAMES} (frames of one "
+                          "bracket)", "max_frames")
         if self.factor <= 1.5:
             raise Invalid(f"factor = {self.factor} must exceed 1.5 (the bracket ratio)", "factor")
+        if self.factor > MAX_BRACKET_FACTOR:
+            raise Invalid(f"factor = {self.factor} must be at most {MAX_BRACKET_FACTOR:g} (the bracket ratio: "
+                          f"{MAX_BRACKET_FACTOR:g} is two decades of exposure per frame)", "factor")
         if self.max_exposure_s < self.start_exposure_s:
             raise Invalid("max_exposure_s is below start_exposure_s", "max_exposure_s")
         if not self.lines or not all(isinstance(x, str) for x in self.lines):
@@ -386,6 +418,11 @@ class Psf(Step):
                 raise Invalid(f"power_mw = {self.power_mw:g} exceeds the {session_kind} cap of line {line} "
                               f"({cap:g} mW in {rig.source}); lower power_mw, or raise max_mw_{session_kind} in "
                               "the rig file only if your safety assessment allows it", "power_mw")
+
+    def check_devices(self, limits: DeviceLimits) -> None:
+        self.within("gain", self.gain, limits.gain, "the camera")
+        for line in self.lines:
+            self.within("power_mw", self.power_mw, limits.power_mw.get(line), f"the laser of line {line}", " mW")
 
     def estimate(self) -> tuple[int, float]:
         n = len(self.lines) * len(self.positions_mm) * self.repeats

@@ -47,13 +47,15 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from labrig.errors import ConfigError
-    from labrig.protocols import check_against_rig, dry_run, load_protocol, run_protocol
+    from labrig.protocols import check_against_rig, check_simulated_devices, dry_run, load_protocol, run_protocol
     from labrig.rig import load_rig
 
     spec = load_protocol(args.protocol)
     rig_config = load_rig(args.rig)
     check_against_rig(spec, rig_config)  # laser lines and powers, before the dry run too
     if args.dry_run:
+        if rig_config.simulated:  # opening a simulated rig moves nothing: check what its devices report too
+            check_simulated_devices(spec, rig_config)
         lines, frames, seconds = dry_run(spec)
         print(f"protocol {spec.name} ({spec.source}), {len(spec.steps)} steps, session kind {spec.session_kind}")
         print("\n".join(lines))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from labrig.analysis.basis import DEFAULT_HEMOGLOBIN_RGB, DEFAULT_MELANIN_RGB
 from labrig.errors import ConfigError
 from labrig.sim.config_values import RGB, check_finite, check_rgb
 
@@ -83,6 +82,13 @@ class SurfaceConfig:
                 raise ConfigError(f"surface.grooves must hold GrooveConfig objects, got {g!r}")
 
 
+#: The simulated skin's pigment vectors (unit, RGB): the published defaults turned by 6 degrees, melanin
+#: within the skin plane away from hemoglobin, hemoglobin out of that plane (so 28.3 degrees apart instead of
+#: 22.3). A real camera's vectors differ from the published ones by its spectral sensitivities.
+WORLD_MELANIN_RGB = (0.4353, 0.2577, 0.8626)
+WORLD_HEMOGLOBIN_RGB = (0.2049, 0.6730, 0.7107)
+
+
 @dataclass(frozen=True)
 class SkinConfig:
     """Pigment maps of a skin sample, in the density units of the model d = c_M b_M + c_H b_H + c_S 1.
@@ -95,7 +101,9 @@ class SkinConfig:
     Parameters
     ----------
     b_melanin, b_hemoglobin : (3,) float
-        Unit density vectors (RGB); defaults are the Chiba group's public defaults (docs/physics.md §2).
+        Unit density vectors (RGB). The world's own (:data:`WORLD_MELANIN_RGB`, :data:`WORLD_HEMOGLOBIN_RGB`)
+        are 6 degrees from the published defaults the method falls back to (docs/physics.md §2), so that a
+        separation that falls back shows as an error instead of matching the truth by construction.
     melanin_base : float
         Melanin density everywhere.
     melanin_spot_density_per_mm2 : float
@@ -112,8 +120,8 @@ class SkinConfig:
         Correlation length of the hemoglobin field.
     """
 
-    b_melanin: RGB = DEFAULT_MELANIN_RGB
-    b_hemoglobin: RGB = DEFAULT_HEMOGLOBIN_RGB
+    b_melanin: RGB = WORLD_MELANIN_RGB
+    b_hemoglobin: RGB = WORLD_HEMOGLOBIN_RGB
     melanin_base: float = 0.25
     melanin_spot_density_per_mm2: float = 0.4
     melanin_spot_radius_mm: float = 0.35

@@ -30,7 +30,13 @@ def test_the_defaults_are_defined_once_and_agree_everywhere():
     np.testing.assert_array_equal(translucency.B_DEFAULT[:, 1], DEFAULT_HEMOGLOBIN_RGB)
     from labrig.sim.config import SkinConfig
 
-    assert SkinConfig().b_melanin == DEFAULT_MELANIN_RGB
+    # The simulated world's own vectors differ from the defaults by at least 5 degrees (issue 16, item 5), so a
+    # separation that falls back to the defaults shows as an error against the world's truth.
+    for world, default in ((SkinConfig().b_melanin, DEFAULT_MELANIN_RGB),
+                           (SkinConfig().b_hemoglobin, DEFAULT_HEMOGLOBIN_RGB)):
+        cos = np.dot(world, default) / np.linalg.norm(world) / np.linalg.norm(default)
+        assert np.degrees(np.arccos(cos)) >= 5.0
+        assert np.linalg.norm(world) == pytest.approx(1.0, abs=1e-3) and min(world) > 0
 
 
 @pytest.mark.parametrize(("score", "physical", "source", "words"), [

@@ -82,7 +82,7 @@ __all__ = [
 #: probes included, and by its elementwise row blocks. Read at each call.
 FFT_WORKERS = DEFAULT_FFT_WORKERS
 
-# The tests of the fast path reach the kernel design and its cache by these names.
+# The fast-path tests and bench/translucency.py reach the kernel design and its cache by these names.
 _freq_radius = frequency_radius
 _lambda = wiener_lambda
 _table = kernel_table

@@ -19,8 +19,8 @@ Estimating ``b_M`` and ``b_H`` (the method of [1]_, [2]_, made deterministic):
 3. Whiten ``y`` (2x2 covariance) to ``z``.
 4. 2-D ICA: the unmixing is a rotation of ``z`` by one angle. For whitened data, maximizing the sum of
    the outputs' negentropies minimizes their mutual information ([3]_, ch. 10). The default contrast is
-   Hyvarinen's robust negentropy approximation ([7]_) with an odd term (skewness-like) and an even term
-   (tails); ``contrast="cumulant"`` uses ``E{y^3}^2/12 + kurt(y)^2/48`` ([8]_), which depends on the angle
+   Hyvarinen's robust negentropy approximation ([5]_) with an odd term (skewness-like) and an even term
+   (tails); ``contrast="cumulant"`` uses ``E{y^3}^2/12 + kurt(y)^2/48`` ([6]_), which depends on the angle
    only through nine moments ``E{z1^a z2^b}`` (a + b = 3, 4) and is evaluated in closed form. Either way
    the angle comes from a global grid over one period, [0, 90) degrees, refined by a bounded scalar
    search: no random start, no local-maximum trap. Plain FastICA [4]_ starts at random and, with its
@@ -44,9 +44,9 @@ References
 .. [3] A. Hyvarinen, J. Karhunen and E. Oja, "Independent Component Analysis", Wiley (2001).
 .. [4] A. Hyvarinen, "Fast and robust fixed-point algorithms for independent component analysis",
        IEEE Trans. Neural Netw. 10(3), 626-634 (1999).
-.. [7] A. Hyvarinen, "New approximations of differential entropy for independent component analysis and
+.. [5] A. Hyvarinen, "New approximations of differential entropy for independent component analysis and
        projection pursuit", Advances in Neural Information Processing Systems 10, 273-279 (1998).
-.. [8] M. C. Jones and R. Sibson, "What is projection pursuit?", J. R. Statist. Soc. A 150(1), 1-37
+.. [6] M. C. Jones and R. Sibson, "What is projection pursuit?", J. R. Statist. Soc. A 150(1), 1-37
        (1987) (cumulant approximation of negentropy).
 """
 
@@ -125,7 +125,7 @@ def _projected(p: np.ndarray, q: np.ndarray, m3: np.ndarray, m4: np.ndarray) -> 
 
 
 def _contrast(theta: np.ndarray, m3: np.ndarray, m4: np.ndarray, m2: np.ndarray | None = None) -> np.ndarray:
-    """Sum of the two outputs' negentropy approximations J = kappa3^2/12 + kappa4^2/48 ([8]_).
+    """Sum of the two outputs' negentropy approximations J = kappa3^2/12 + kappa4^2/48 ([6]_).
 
     Without ``m2`` the data are white (E{y^2} = 1): kappa3 = E{y^3}, kappa4 = E{y^4} - 3. With ``m2`` (data
     whitened for their noise-free covariance, plus Gaussian noise) kappa4 = E{y^4} - 3 E{y^2}^2: Gaussian
@@ -140,7 +140,7 @@ def _contrast(theta: np.ndarray, m3: np.ndarray, m4: np.ndarray, m2: np.ndarray 
     return total
 
 
-# Robust negentropy approximation (Hyvarinen 1998 [7]_): J = k1 E{G1(y)}^2 + k2 (E{G2(y)} - E{G2(nu)})^2
+# Robust negentropy approximation (Hyvarinen 1998 [5]_): J = k1 E{G1(y)}^2 + k2 (E{G2(y)} - E{G2(nu)})^2
 # with an odd G1(y) = y exp(-y^2/2) (asymmetry) and an even G2(y) = exp(-y^2/2) (tails), nu ~ N(0, 1).
 # k_i = 1 / (2 Var_nu[G_i orthogonalized against 1, x, x^2]): Var(G1 - 2^-1.5 x) = 3^-1.5 - 1/8 gives
 # k1 = 36/(8 sqrt 3 - 9); Var(G2 - a - b x^2) = 1/sqrt 3 - 1/2 - 1/16 gives k2 = 24/(16 sqrt 3 - 27)
@@ -332,7 +332,7 @@ def estimate_basis(samples: np.ndarray, *, plane: str = "gradient", contrast: st
         regression on ``plane_samples``, density *differences* between nearby pixels: smooth shading cancels
         in a difference while pigment texture does not).
     contrast : {"robust", "cumulant"}
-        ICA contrast: the robust negentropy approximation ([7]_) or the cumulant one ([8]_, evaluated in
+        ICA contrast: the robust negentropy approximation ([5]_) or the cumulant one ([6]_, evaluated in
         closed form from nine moments; faster, noisier with heavy tails).
     plane_samples : float array, shape (M, 3), optional
         Density differences for ``plane="gradient"``.

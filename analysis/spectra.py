@@ -2,18 +2,18 @@
 power-law model of the latent signal's spectrum that regularizes a deconvolution.
 
 The Wiener-Hunt kernel (:mod:`labrig.analysis.kernels`) needs ``lambda(f) = sigma^2 / S_x(f)``: ``sigma`` is
-estimated from the image (the median absolute Laplacian, after Immerkaer [3]_) or supplied; ``S_x`` is
-modelled as a power law ``A f^-beta`` (natural images and skin textures follow one, [2]_), fitted to the
+estimated from the image (the median absolute Laplacian, after Immerkaer [2]_) or supplied; ``S_x`` is
+modelled as a power law ``A f^-beta`` (natural images and skin textures follow one, [1]_), fitted to the
 observed spectrum through ``S_y = |H_s|^2 S_x + sigma^2``. Where no noise is present the floating-point
-rounding of the working precision (``u sqrt(log2 N)`` relative, the rms error of an FFT [4]_) is the noise,
+rounding of the working precision (``u sqrt(log2 N)`` relative, the rms error of an FFT [3]_) is the noise,
 so a noise-free deconvolution is still regularized at the level the arithmetic can resolve.
 
 References
 ----------
-.. [2] D. J. Field, "Relations between the statistics of natural images and the response properties of cortical
+.. [1] D. J. Field, "Relations between the statistics of natural images and the response properties of cortical
    cells", J. Opt. Soc. Am. A 4 (1987) 2379-2394.
-.. [3] J. Immerkaer, "Fast noise variance estimation", Computer Vision and Image Understanding 64 (1996) 300-302.
-.. [4] J. C. Schatzman, "Accuracy of the discrete Fourier transform and the fast Fourier transform",
+.. [2] J. Immerkaer, "Fast noise variance estimation", Computer Vision and Image Understanding 64 (1996) 300-302.
+.. [3] J. C. Schatzman, "Accuracy of the discrete Fourier transform and the fast Fourier transform",
    SIAM J. Sci. Comput. 17 (1996) 1150-1166.
 """
 

@@ -74,8 +74,8 @@ def _tag_gamma(g: float) -> bytes:  # curveType with one entry: u8Fixed8 gamma
 
 
 def _tag_lut16(primaries, trc, grid=5, n_in=4096) -> bytes:
-    """lut16Type (ICC.1:2010 10.10) for RGB -> XYZ: the tone curve in the input tables, the (linear) matrix in
-    the grid, identity output tables; XYZ in the 16-bit PCS encoding, 1.0 = 0x8000 (Table 11)."""
+    """lut16Type (ICC.1:2010) for RGB -> XYZ: the tone curve in the input tables, the (linear) matrix in
+    the grid, identity output tables; XYZ in the 16-bit PCS encoding, 1.0 = 0x8000 (ICC.1:2010's 16-bit XYZ encoding)."""
     m = _bradford_to_d50() @ _m(primaries)
     head = b"mft2\0\0\0\0" + bytes([3, 3, grid, 0]) + b"".join(_s15(x) for x in np.eye(3).ravel())
     head += struct.pack(">HH", n_in, 2)
@@ -201,6 +201,15 @@ def test_srgb_profile_decodes_as_without_one_and_is_kept(tmp_path):
         assert "sRGB" in tagged.profile and tagged.metadata.icc_profile == SRGB_LCMS
         assert untagged.profile is None and untagged.metadata.icc_profile is None
     np.testing.assert_array_equal(imageio.read_image(tmp_path / "tagged.png").rgb, plain.rgb)
+    # "as before": exactly the IEC 61966-2-1 curve evaluated per sample, for every code, 8 and 16 bits
+    ramp = np.arange(256, dtype=np.uint8).reshape(16, 16, 1).repeat(3, axis=2)
+    got = imageio.read_image(_save(tmp_path / "ramp.png", ramp, icc_profile=SRGB_LCMS)).rgb
+    np.testing.assert_array_equal(got, imageio.srgb_to_linear(ramp.astype(np.float64) / 255.0))
+    ramp16 = np.arange(65536, dtype=np.uint16).reshape(256, 256, 1).repeat(3, axis=2)
+    f16 = _png_with_chunk(tmp_path / "ramp16.png", ramp16, b"iCCP", b"sRGB\0\0" + zlib.compress(SRGB_LCMS))
+    got16 = imageio.read_image(f16)
+    assert got16.encoding == "srgb16"
+    np.testing.assert_array_equal(got16.rgb, imageio.srgb_to_linear(ramp16.astype(np.float64) / 65535.0))
 
 
 @pytest.mark.parametrize("profile, primaries, published", [(P3, P3_XY, P3_TO_SRGB_PUBLISHED),
@@ -432,7 +441,7 @@ def test_png_gamma_and_chromaticities(tmp_path):
     plain = imageio.read_image(_save(tmp_path / "p.png", arr))
     img = imageio.read_image(_png_with_chunk(tmp_path / "g45.png", arr, b"gAMA", gama(1 / 2.2)))
     np.testing.assert_array_equal(img.rgb, plain.rgb)
-    # gAMA 1: the samples are linear light (PNG 3rd ed. 11.3.3.2: sample = linear ^ gamma)
+    # gAMA 1: the samples are linear light (PNG specification, gAMA: sample = linear ^ gamma)
     img = imageio.read_image(_png_with_chunk(tmp_path / "g1.png", arr, b"gAMA", gama(1.0)))
     assert img.encoding == "linear8"
     np.testing.assert_allclose(img.rgb, arr / 255.0, atol=1e-12)
@@ -442,3 +451,19 @@ def test_png_gamma_and_chromaticities(tmp_path):
     expect = (arr[0] / 255.0) ** (100000 / 55556) @ np.linalg.solve(_m(SRGB_XY), _m(ADOBE_XY)).T
     np.testing.assert_allclose(img.rgb[0], expect, atol=1e-6)
     assert img.encoding == "srgb8" and img.profile.startswith("PNG gAMA 0.55556")
+
+
+def test_exif_keeps_gps_and_gets_the_upright_size(tmp_path):
+    from PIL import ExifTags
+
+    ex = PILImage.Exif()
+    ex[0x0112] = 6
+    ex.get_ifd(ExifTags.IFD.GPSInfo).update({1: "N", 2: (52.0, 1.0, 2.0)})
+    ex.get_ifd(ExifTags.IFD.Exif).update({0xA002: 16, 0xA003: 8, 0x9003: "2024:01:01 10:00:00"})
+    img = imageio.read_image(_save(tmp_path / "g.jpg", np.zeros((8, 16, 3), np.uint8), exif=ex.tobytes()))
+    back = PILImage.Exif()
+    back.load(img.metadata.exif)
+    assert img.rgb.shape[:2] == (16, 8) and back[0x0112] == 1
+    assert dict(back.get_ifd(ExifTags.IFD.GPSInfo)) == {1: "N", 2: (52.0, 1.0, 2.0)}  # kept: say so to users
+    sub = back.get_ifd(ExifTags.IFD.Exif)
+    assert (sub[0xA002], sub[0xA003], sub[0x9003]) == (8, 16, "2024:01:01 10:00:00")

@@ -51,7 +51,22 @@ def _up(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return b[..., : shape[0], : shape[1]]
 
 
-def push_pull_fill(maps: np.ndarray, weight: np.ndarray, *, min_size: int = 1, relax: int = 40) -> np.ndarray:
+def _relax(xc: np.ndarray, data: np.ndarray, free: np.ndarray, sweeps: int) -> np.ndarray:
+    """Jacobi sweeps of ``x = data + free * (mean of the 4 neighbours)`` (edges replicated), in place."""
+    nb = np.empty_like(xc)
+    for _ in range(sweeps):
+        nb[:, 1:-1, :] = xc[:, :-2, :] + xc[:, 2:, :]
+        nb[:, :1, :] = xc[:, :1, :] + xc[:, 1:2, :]
+        nb[:, -1:, :] = xc[:, -2:-1, :] + xc[:, -1:, :]
+        nb[:, :, 1:-1] += xc[:, :, :-2] + xc[:, :, 2:]
+        nb[:, :, :1] += xc[:, :, :1] + xc[:, :, 1:2]
+        nb[:, :, -1:] += xc[:, :, -2:-1] + xc[:, :, -1:]
+        nb *= 0.25 * free
+        np.add(data, nb, out=xc)
+    return xc
+
+
+def push_pull_fill(maps: np.ndarray, weight: np.ndarray, *, min_size: int = 1, sweeps: int = 4) -> np.ndarray:
     """Fill ``maps`` where ``weight`` is small with a smooth continuation of where it is large.
 
     Parameters
@@ -62,10 +77,10 @@ def push_pull_fill(maps: np.ndarray, weight: np.ndarray, *, min_size: int = 1, r
         Confidence in [0, 1]; 1 keeps the value, 0 replaces it, in between blends.
     min_size : int
         Stop pulling when a level is this small on both axes (1: down to one pixel, so every gap is filled).
-    relax : int
-        Jacobi sweeps of the discrete Laplace equation over the filled pixels after push-pull (push-pull is
-        the coarse solution of a multigrid; the sweeps remove its seams next to the data, so the fill leaves
-        the edge with the data's own value and slope direction instead of a step).
+    sweeps : int
+        Jacobi sweeps of the discrete Laplace equation over the filled pixels at every level of the push
+        (push-pull is then the coarse-to-fine half of a multigrid for the harmonic fill; the sweeps remove
+        push-pull's seams, so the fill leaves the data with the data's own value instead of a step).
 
     Returns
     -------
@@ -74,6 +89,7 @@ def push_pull_fill(maps: np.ndarray, weight: np.ndarray, *, min_size: int = 1, r
     """
     x = np.asarray(maps, dtype=np.float64)
     w = np.asarray(weight, dtype=np.float64)
+    out_dtype = x.dtype
     squeeze = x.ndim == 2
     if squeeze:
         x = x[None]
@@ -84,8 +100,13 @@ def push_pull_fill(maps: np.ndarray, weight: np.ndarray, *, min_size: int = 1, r
         raise InputError("weights must be finite and within [0, 1]", name="weight")
     if not np.any(w > 0):
         raise InputError("the weight is 0 everywhere: there is nothing to fill from", name="weight")
-    w = w.copy()
-    x = np.where(w[None] > 0, x, 0.0)
+    if np.all(w == 1.0):
+        return (x[0] if squeeze else x).copy()
+    original = x
+    # The pyramid in float32 (half the memory traffic; the fill is a smooth guess, 1e-7 relative is plenty);
+    # the data themselves are put back exactly at the end.
+    w = w.astype(np.float32)
+    x = np.where(w[None] > 0, x, 0.0).astype(np.float32)
     # Pull: weighted means, weights clamped at 1 (Gortler et al. 1996, sec. 3.4).
     levels = [(x, w)]
     while max(levels[-1][1].shape) > min_size:
@@ -95,17 +116,13 @@ def push_pull_fill(maps: np.ndarray, weight: np.ndarray, *, min_size: int = 1, r
         with np.errstate(invalid="ignore", divide="ignore"):
             xc = np.where(wsum[None] > 0, xsum / np.where(wsum > 0, wsum, 1.0)[None], 0.0)
         levels.append((xc, np.minimum(wsum, 1.0)))
-    # Push: fill each finer level from the coarser one.
+    # Push: fill each finer level from the coarser one, then relax the Laplace equation there.
     xc = levels[-1][0]
     for xs, ws in reversed(levels[:-1]):
-        up = _up(xc, ws.shape)
-        xc = ws[None] * xs + (1.0 - ws[None]) * up
-    # Harmonic relaxation: x = w data + (1 - w) mean of the 4 neighbours (edges replicated).
-    keep = w[None]
-    data = x * keep  # the data where the weight is 1, w * data in between
-    free = 1.0 - keep
-    for _ in range(relax):
-        p = np.pad(xc, ((0, 0), (1, 1), (1, 1)), mode="edge")
-        nb = 0.25 * (p[:, :-2, 1:-1] + p[:, 2:, 1:-1] + p[:, 1:-1, :-2] + p[:, 1:-1, 2:])
-        xc = data + free * nb
-    return xc[0] if squeeze else xc
+        data = ws[None] * xs
+        free = np.broadcast_to((1.0 - ws)[None], xs.shape)
+        xc = data + free * _up(xc, ws.shape)
+        if sweeps and min(ws.shape) >= 2:
+            xc = _relax(xc, data, free, sweeps)
+    out = np.where(w[None] == 1.0, original, xc).astype(out_dtype, copy=False)
+    return out[0] if squeeze else out

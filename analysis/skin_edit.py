@@ -81,7 +81,7 @@ class SkinEditResult:
     box: tuple[int, int, int, int]  # r0, r1, c0, c1 of the filtered region
     noise: float  # density noise used for the regularization (median over the skin)
     change: TranslucencyResult  # on the box
-    components: dict[str, np.ndarray] = field(default_factory=dict)  # full-size maps (filled) for --components
+    components: dict[str, np.ndarray] = field(default_factory=dict)  # the input's filled maps on the box
     report: dict[str, Any] = field(default_factory=dict)
 
 
@@ -148,6 +148,7 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
         sel = dn[r0:r1, c0:c1][ub] if dn.ndim == 3 else dn
         noise = float(np.median(np.sqrt(np.mean(np.square(sel), axis=-1)))) if dn.ndim == 3 else float(dn)
 
+    full_box = bool(np.all(wb == 1.0))  # the skin fills its box: nothing to fill, nothing to blend
     with np.errstate(divide="ignore", invalid="ignore"):
         d = -np.log(np.where(ub[..., None], xb, 1.0) / w_ill)  # (h, w, 3), 0 where unusable
     components: dict[str, np.ndarray] = {}
@@ -155,31 +156,33 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
         b = np.asarray(basis, dtype=np.float64)
         c = np.moveaxis(np.tensordot(d, np.linalg.inv(b).T, axes=1), -1, 0)  # (3, h, w)
         cf = push_pull_fill(c, wb)
-        d_f = np.tensordot(b, cf, axes=1)  # (3, h, w)
         sep = Components(melanin=cf[0], hemoglobin=cf[1], shading=cf[2], B=b)
-        for name, k in (("melanin", 0), ("hemoglobin", 1), ("shading", 2)):
-            full = np.zeros(x.shape[:2])
-            full[r0:r1, c0:c1] = cf[k]
-            components[name] = full
+        components = {"melanin": cf[0], "hemoglobin": cf[1], "shading": cf[2]}
+        filled = xb if full_box else w_ill * np.exp(-np.moveaxis(np.tensordot(b, cf, axes=1), 0, -1))
     else:
-        d_f = push_pull_fill(np.moveaxis(d, -1, 0), wb)
         sep = None
-    filled = w_ill * np.exp(-np.moveaxis(d_f, 0, -1))
+        filled = xb if full_box else w_ill * np.exp(-np.moveaxis(push_pull_fill(np.moveaxis(d, -1, 0), wb), 0, -1))
+    del d
     delivered = delivered_to(source, target, max_gain, float(pixel_mm))
     target = capped_targets(source, target, max_gain)
     change = change_translucency(filled, None, sep, source, target, float(pixel_mm), white=w_ill, noise=noise,
                                  edits=edits, dtype=dtype)
-    edited = np.asarray(change.image, dtype=np.float64)
+    edited = np.array(change.image, dtype=np.float64)
     wb3 = wb[..., None]
     # Both PSFs have H(0) = 1: the change conserves the light the skin reflects. The skin's edge breaks that
     # (light spreading out of the skin is dropped by the blend, the filled surround's comes in), so restore
     # the skin's weighted mean per channel.
-    gain = np.sum(wb3 * xb, axis=(0, 1)) / np.maximum(np.sum(wb3 * edited, axis=(0, 1)), 1e-300)
+    gain = np.einsum("hw,hwc->c", wb, xb) / np.maximum(np.einsum("hw,hwc->c", wb, edited), 1e-300)
     edited *= gain
+    if not full_box:  # out = w edit + (1 - w) in, in linear light; exactly the input where w = 0
+        edited -= xb
+        edited *= wb3
+        edited += xb
+        np.copyto(edited, xb, where=wb3 == 0)
     out = x.copy()
-    out[r0:r1, c0:c1] = np.where(wb3 > 0, wb3 * edited + (1.0 - wb3) * xb, xb)
-    new_hi = int(np.count_nonzero(np.any(out > 1.0, axis=2) & ~np.any(x > 1.0, axis=2)))
-    new_lo = int(np.count_nonzero(np.any(out < 0.0, axis=2) & ~np.any(x < 0.0, axis=2)))
+    out[r0:r1, c0:c1] = edited
+    new_hi = int(np.count_nonzero(np.any(edited > 1.0, axis=2) & ~np.any(xb > 1.0, axis=2)))
+    new_lo = int(np.count_nonzero(np.any(edited < 0.0, axis=2) & ~np.any(xb < 0.0, axis=2)))
     report = {"n_skin": int(np.count_nonzero(on)), "mean_gain": tuple(float(g) for g in gain),
               "delivered_to": delivered, "n_new_above_one": new_hi, "n_new_below_zero": new_lo,
               "box": box, **change.report}

@@ -388,10 +388,16 @@ def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_
                                       for ch, f in zip("RGB", rep["delivered_to"], strict=True))]
     comps = {"diffuse": res.image, "skin": np.repeat(prep.skin.weight[..., None], 3, axis=2).astype(np.float64)}
     if prep.basis is not None:
-        for name, k in (("melanin", 0), ("hemoglobin", 1)):
-            vec = prep.basis.melanin if k == 0 else prep.basis.hemoglobin
-            comps[name] = np.exp(-res.components[name][..., None] * vec)
-        comps["shading"] = np.repeat(np.exp(-res.components["shading"])[..., None], 3, axis=2)
+        r0, r1, c0, c1 = res.box
+
+        def full(name):  # the box's map in a frame of zeros (transmittance 1 outside the box)
+            a = np.zeros(diffuse.shape[:2])
+            a[r0:r1, c0:c1] = res.components[name]
+            return a
+
+        comps["melanin"] = np.exp(-full("melanin")[..., None] * prep.basis.melanin)
+        comps["hemoglobin"] = np.exp(-full("hemoglobin")[..., None] * prep.basis.hemoglobin)
+        comps["shading"] = np.repeat(np.exp(-full("shading"))[..., None], 3, axis=2)
     return image, comps, info
 
 

@@ -8,6 +8,9 @@
 4. Change the face's translucency (more and less translucent) with its own fitted PSF.
 5. On the simulated rig, compare the fitted parameters with the world's true ones.
 6. Write an HTML report with the figures and tables, and print where it is.
+
+:func:`run_demo` runs the stages in that order; each stage is a function here that reads the session and
+writes its section of the report, with what it computes split out where it can be checked on its own.
 """
 
 from __future__ import annotations
@@ -22,6 +25,10 @@ import numpy as np
 from labrig.errors import ArchiveError
 
 CHANNEL_OF_LINE = {"red": 0, "green": 1, "blue": 2}
+#: The paper's phantom series, most scattering first: the first is the source the others are synthesized from.
+PHANTOMS = ("phantom_0.5", "phantom_0.2", "phantom_0.15", "phantom_0.1", "phantom_0.05")
+#: Mean-free-path factors of the face's translucency change: more translucent, less translucent.
+FACE_SCALES = (2.0, 0.5)
 
 
 @dataclass
@@ -47,15 +54,13 @@ def _show(img: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
-def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, progress: bool = True,
-             mc: bool = True) -> DemoResult:
-    from labrig.analysis.separation import separate
-    from labrig.analysis.translucency import change_translucency
-    from labrig.analysis.validation import compare_phantoms
-    from labrig.pipeline import pair_images
-    from labrig.protocols import load_protocol, run_protocol
-    from labrig.rig import load_rig
-    from labrig.session import open_session
+# ----------------------------------------------------------------------------------------------------------
+# the report's start
+
+
+def start_report(out_dir: str | Path) -> tuple[Path, Any]:
+    """Make the output folder (refusing one that holds a session) and start the report: (session path,
+    :class:`labrig.ui.report.Report`)."""
     from labrig.ui.report import Report
 
     out = Path(out_dir)
@@ -63,57 +68,104 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
     session_path = out / "session.h5"
     if session_path.exists():
         raise ArchiveError(f"{session_path} exists: choose an empty output folder (-o)", path=str(session_path))
-    timings: dict[str, float] = {}
     rep = Report(out / "report", "labrig demo: image-based control of skin translucency")
     rep.text("Everything below was produced by `labrig demo` on the simulated rig: the devices speak their real "
              "wire protocols to simulators acting on one simulated world; the camera renders physics with "
              "sensor noise. The world's true optical coefficients are known, so each estimate can be checked.")
+    return session_path, rep
 
-    # 1. capture ------------------------------------------------------------------------------------------
+
+# ----------------------------------------------------------------------------------------------------------
+# 1. capture
+
+
+def capture(rig: str, session_path: Path, *, protocol: str = "demo", progress: bool = True) -> tuple[str, float]:
+    """Run ``protocol`` on ``rig`` into a new session at ``session_path``: (protocol name, seconds)."""
+    from labrig.protocols import load_protocol, run_protocol
+    from labrig.rig import load_rig
+
     t0 = time.perf_counter()
     rig_config = load_rig(rig)
-    spec = load_protocol("demo")
+    spec = load_protocol(protocol)
     session = run_protocol(spec, rig_config, session_path, operator_name="labrig-demo", progress=progress)
     session.close()
-    timings["capture"] = time.perf_counter() - t0
-    session = open_session(session_path, mode="a")
+    return spec.name, time.perf_counter() - t0
+
+
+def world_truth(session: Any) -> Any:
+    """The simulated world a session was captured in (:class:`labrig.sim.config.WorldConfig`), or None."""
+    if not session.sim_config:
+        return None
+    from labrig.sim.config import WorldConfig
+
+    return WorldConfig.from_toml(session.sim_config)
+
+
+def report_capture(rep: Any, session: Any, protocol: str, seconds: float, truth: Any) -> None:
+    """Section 1: what the protocol captured, and the polarizer calibration (against the world's truth)."""
     stats = session.calibration("run_stats") or {}
     rep.heading("1. Capture")
     rep.table(["quantity", "value"], [
-        ["protocol", spec.name], ["captures", len(session.captures())], ["frames archived", stats.get("frames_archived")],
+        ["protocol", protocol], ["captures", len(session.captures())], ["frames archived", stats.get("frames_archived")],
         ["metering frames (not archived)", stats.get("frames_metering")],
         ["dark captures taken / reused", f"{stats.get('darks_taken')} / {stats.get('darks_reused')}"],
         ["PSF bracket frames (taken / fixed bracket)", f"{stats.get('bracket_frames')} / {stats.get('bracket_frames_max')}"],
-        ["laser energy delivered (mJ)", stats.get("laser_energy_mj")], ["capture time (s)", timings["capture"]],
+        ["laser energy delivered (mJ)", stats.get("laser_energy_mj")], ["capture time (s)", seconds],
     ], caption="What the protocol captured; frames it did not need were not taken.")
     cal = session.calibration("polarizer") or {}
-    world_truth = None
-    if session.sim_config:
-        from labrig.sim.config import WorldConfig
-
-        world_truth = WorldConfig.from_toml(session.sim_config)
     if cal:
-        row = [["parallel (deg)", f"{cal['parallel_deg']:.2f} ± {cal['parallel_sigma_deg']:.2f}"],
-               ["crossed (deg)", f"{cal['crossed_deg']:.2f} ± {cal['crossed_sigma_deg']:.2f}"]]
-        if world_truth is not None:
-            row.append(["true parallel (simulated world)", f"{world_truth.analyzer.offset_deg % 180:.2f}"])
-        rep.table(["polarizer calibration", "value"], row)
+        rep.table(["polarizer calibration", "value"], polarizer_rows(cal, truth))
 
-    # 2. fits ---------------------------------------------------------------------------------------------
+
+def polarizer_rows(cal: dict[str, Any], truth: Any) -> list[list[Any]]:
+    """The polarizer calibration's table rows; with the world's true parallel angle when simulated."""
+    row: list[list[Any]] = [["parallel (deg)", f"{cal['parallel_deg']:.2f} ± {cal['parallel_sigma_deg']:.2f}"],
+                            ["crossed (deg)", f"{cal['crossed_deg']:.2f} ± {cal['crossed_sigma_deg']:.2f}"]]
+    if truth is not None:
+        row.append(["true parallel (simulated world)", f"{truth.analyzer.offset_deg % 180:.2f}"])
+    return row
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 2. fits
+
+
+def fit(session_path: Path, *, seed: int) -> float:
+    """Fit every PSF capture (dipole, emcee), flat-fielded by the last white reference: seconds taken."""
+    from labrig.psf_archive import fit_session
+    from labrig.session import open_session
+
     t0 = time.perf_counter()
-    from labrig.psf_archive import fit_path, fit_rows, fit_session, fitted_specs
-
-    session.close()
     # The lab knows its samples' refractive index (silicone phantoms and skin: about 1.4); the white
     # reference's frames divide out vignetting and pixel response. The beam (0.05 mm waist in the rig file) is
     # left out of the model: it matters only inside the excluded saturated core, and convolving it makes each
     # fit about 20 times slower (`labrig fit-psf --beam-waist-mm` does it when wanted).
     with open_session(session_path) as ro:
         whites = [c.name for c in ro.captures(kind="white")]
-    fit_session(str(session_path), model="dipole", settings={"n": 1.41}, seed=seed or 0,
+    fit_session(str(session_path), model="dipole", settings={"n": 1.41}, seed=seed,
                 flat_capture=whites[-1] if whites else None)
-    session = open_session(session_path, mode="a")
-    timings["fits"] = time.perf_counter() - t0
+    return time.perf_counter() - t0
+
+
+def truth_rows(rows: list[dict[str, Any]], truth: Any) -> list[list[Any]]:
+    """Fitted coefficients next to the simulated world's true ones, per fitted (sample, channel); samples the
+    world does not have are left out."""
+    out = []
+    for r in rows:
+        try:
+            s_true = truth.sample(r["sample"])
+        except Exception:  # a sample the world does not have
+            continue
+        ch = "RGB".index(r["channel"])
+        out.append([r["sample"], r["channel"], r["mua_median"], s_true.mua[ch], r["musp_median"], s_true.musp[ch]])
+    return out
+
+
+def report_fits(rep: Any, session: Any, truth: Any, *, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Section 2: the fits' table, against the truth when simulated, and the figures of one fit:
+    (fit rows, sample -> fitted PSFSpec)."""
+    from labrig.psf_archive import fit_rows, fitted_specs
+
     rows = fit_rows(session)
     specs = fitted_specs(session)
     rep.heading("2. PSF fits (diffusion dipole, emcee)")
@@ -125,44 +177,47 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
               [[r["sample"], r["line"], r["mua_median"], r["mua_ci95"], r["musp_median"], r["musp_ci95"],
                 r["converged"], r["seconds"]] for r in rows],
               caption="Posterior medians and 95 % intervals per sample and laser line.")
-    if world_truth is not None:
-        truth_rows = []
-        for r in rows:
-            try:
-                s_true = world_truth.sample(r["sample"])
-            except Exception:  # a sample the world does not have
-                continue
-            ch = "RGB".index(r["channel"])
-            truth_rows.append([r["sample"], r["channel"], r["mua_median"], s_true.mua[ch], r["musp_median"],
-                               s_true.musp[ch]])
-        rep.table(["sample", "channel", "μa fitted", "μa true", "μs' fitted", "μs' true"], truth_rows,
+    if truth is not None:
+        rep.table(["sample", "channel", "μa fitted", "μa true", "μs' fitted", "μs' true"], truth_rows(rows, truth),
                   caption="Fitted against the simulated world's true coefficients. The simulated camera renders "
                           "the dipole itself, so this checks capture, merge, profile and fit; the dipole's own "
                           "error against exact transport is measured in section 5 and the Monte Carlo tests.")
-
-    # Figures of one fit: the profile on a log scale with the posterior band and residuals, and a corner plot.
     example = next((r for r in rows if r["sample"] == "phantom_0.5" and r["channel"] == "G"), rows[0] if rows else None)
     if example is not None:
-        from labrig.analysis.psf_fit import fit_psf
-        from labrig.analysis.psf_models import get_model
-        from labrig.analysis.psf_profile import RadialProfile
-        from labrig.ui.figures_psf import corner_figure, profile_figure
+        report_fit_figures(rep, session, example, seed=seed)
+    return rows, specs
 
-        found = session.analysis(fit_path(example["capture"], example["channel"], "dipole"))
-        assert found is not None  # fit_rows only lists fits that are in the archive
-        arrays, _attrs = found
-        prof = RadialProfile(r_mm=arrays["r_mm"], value=arrays["value"], sigma=arrays["sigma"],
-                             n_pixels=arrays["n_pixels"], channel=example["channel"], r_sd_mm=arrays.get("r_sd_mm"))
-        model = get_model("dipole", **example["settings"])
-        fit = fit_psf(prof, model, seed=seed or 0)  # the archived profile, refitted for the figure's chain
-        rep.figure(profile_figure(prof, fit, model), f"{example['sample']}, {example['line']} line: the radial "
-                   "profile with the posterior median, 68/95 % bands, and normalized residuals.", "psf_profile")
-        rep.figure(corner_figure(fit), "Posterior of the same fit (corner plot).", "psf_corner")
 
-    # 3. validation ---------------------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    phantoms = [s for s in ("phantom_0.5", "phantom_0.2", "phantom_0.15", "phantom_0.1", "phantom_0.05")
-                if s in specs]
+def report_fit_figures(rep: Any, session: Any, example: dict[str, Any], *, seed: int) -> None:
+    """Figures of one fit: the profile on a log scale with the posterior band and residuals, and a corner plot."""
+    from labrig.analysis.psf_fit import fit_psf
+    from labrig.analysis.psf_models import get_model
+    from labrig.analysis.psf_profile import RadialProfile
+    from labrig.psf_archive import fit_path
+    from labrig.ui.figures_psf import corner_figure, profile_figure
+
+    found = session.analysis(fit_path(example["capture"], example["channel"], "dipole"))
+    assert found is not None  # fit_rows only lists fits that are in the archive
+    arrays, _attrs = found
+    prof = RadialProfile(r_mm=arrays["r_mm"], value=arrays["value"], sigma=arrays["sigma"],
+                         n_pixels=arrays["n_pixels"], channel=example["channel"], r_sd_mm=arrays.get("r_sd_mm"))
+    model = get_model("dipole", **example["settings"])
+    result = fit_psf(prof, model, seed=seed)  # the archived profile, refitted for the figure's chain
+    rep.figure(profile_figure(prof, result, model), f"{example['sample']}, {example['line']} line: the radial "
+               "profile with the posterior median, 68/95 % bands, and normalized residuals.", "psf_profile")
+    rep.figure(corner_figure(result), "Posterior of the same fit (corner plot).", "psf_corner")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 3. the phantom validation
+
+
+def phantom_images(session: Any, specs: dict[str, Any]) -> tuple[dict[str, np.ndarray], float | None]:
+    """The diffuse image of every phantom of the series with a fitted PSF (the last pair of each):
+    (sample -> image, pixel pitch in mm or None when there is none)."""
+    from labrig.pipeline import pair_images
+
+    phantoms = [s for s in PHANTOMS if s in specs]
     images = {}
     pixel_mm = None
     for cap in session.captures(kind="pair"):
@@ -170,11 +225,23 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
             pi = pair_images(session, cap)
             images[cap.sample] = pi.diffuse
             pixel_mm = pi.pixel_mm
-    comparisons = []
-    if "phantom_0.5" in images and len(images) > 1 and pixel_mm:
+    return images, pixel_mm
+
+
+def validate(images: dict[str, np.ndarray], specs: dict[str, Any], pixel_mm: float | None) -> list[Any]:
+    """The paper's validation: each phantom synthesized from the most scattering one with the fitted PSFs and
+    compared with its own image (:func:`labrig.analysis.validation.compare_phantoms`); [] without the source
+    phantom or a second one."""
+    from labrig.analysis.validation import compare_phantoms
+
+    if PHANTOMS[0] in images and len(images) > 1 and pixel_mm:
         transfers = {s: specs[s].transfers() for s in images}
-        comparisons = compare_phantoms(images, transfers, "phantom_0.5", pixel_mm)
-    timings["validation"] = time.perf_counter() - t0
+        return compare_phantoms(images, transfers, PHANTOMS[0], pixel_mm)
+    return []
+
+
+def report_validation(rep: Any, images: dict[str, np.ndarray], comparisons: list[Any]) -> None:
+    """Section 3: the validation errors, the profiles across the cuts and the images."""
     rep.heading("3. The paper's phantom validation")
     rep.text("The 0.5 % phantom's diffuse image is deconvolved with its fitted PSF and convolved with each other "
              "phantom's fitted PSF, then compared with that phantom's own image. Error: RMS difference over the "
@@ -189,110 +256,174 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
                       "target image's own sensor noise (σ, estimated from it) is removed from the difference and "
                       "from the contrast; the raw errors include it.")
     plt = _matplotlib()
-    if comparisons:
-        fig, axes = plt.subplots(len(comparisons), 1, figsize=(9, 2.4 * len(comparisons)), squeeze=False)
-        for ax, c in zip(axes[:, 0], comparisons, strict=True):
-            ax.plot(c.profile_x_mm, c.profile_target, "k-", lw=1.5, label=f"{c.target} (own image)")
-            ax.plot(c.profile_x_mm, c.profile_method, "C0-", lw=1, label="synthesized (method)")
-            ax.plot(c.profile_x_mm, c.profile_blur, "C3--", lw=1, label="best plain blur")
-            ax.plot(c.profile_x_mm, c.profile_source, ":", color="0.5", lw=1, label="source (0.5 %)")
-            ax.set_ylabel("luminance")
-            ax.legend(fontsize=7, loc="lower right")
-        axes[-1, 0].set_xlabel("x (mm)")
-        rep.figure(fig, "Luminance profiles across the cuts (as the paper's Fig. 7).", "profiles")
-        fig, axes = plt.subplots(len(comparisons), 3, figsize=(10, 2.6 * len(comparisons)), squeeze=False)
-        for row, c in zip(axes, comparisons, strict=True):
-            for ax, img, title in zip(row, (images[c.target] / np.mean(images[c.target]), c.synthesized, c.blurred),
-                                      (f"{c.target}", "synthesized", "plain blur"), strict=True):
-                ax.imshow(_show(img))
-                ax.set_title(title, fontsize=8)
-                ax.axis("off")
-        rep.figure(fig, "Each phantom's own image, the synthesized one and the best plain blur.", "phantoms")
+    if not comparisons:
+        return
+    fig, axes = plt.subplots(len(comparisons), 1, figsize=(9, 2.4 * len(comparisons)), squeeze=False)
+    for ax, c in zip(axes[:, 0], comparisons, strict=True):
+        ax.plot(c.profile_x_mm, c.profile_target, "k-", lw=1.5, label=f"{c.target} (own image)")
+        ax.plot(c.profile_x_mm, c.profile_method, "C0-", lw=1, label="synthesized (method)")
+        ax.plot(c.profile_x_mm, c.profile_blur, "C3--", lw=1, label="best plain blur")
+        ax.plot(c.profile_x_mm, c.profile_source, ":", color="0.5", lw=1, label="source (0.5 %)")
+        ax.set_ylabel("luminance")
+        ax.legend(fontsize=7, loc="lower right")
+    axes[-1, 0].set_xlabel("x (mm)")
+    rep.figure(fig, "Luminance profiles across the cuts (as the paper's Fig. 7).", "profiles")
+    fig, axes = plt.subplots(len(comparisons), 3, figsize=(10, 2.6 * len(comparisons)), squeeze=False)
+    for row, c in zip(axes, comparisons, strict=True):
+        for ax, img, title in zip(row, (images[c.target] / np.mean(images[c.target]), c.synthesized, c.blurred),
+                                  (f"{c.target}", "synthesized", "plain blur"), strict=True):
+            ax.imshow(_show(img))
+            ax.set_title(title, fontsize=8)
+            ax.axis("off")
+    rep.figure(fig, "Each phantom's own image, the synthesized one and the best plain blur.", "phantoms")
 
-    # 4. the face -----------------------------------------------------------------------------------------
-    t0 = time.perf_counter()
+
+# ----------------------------------------------------------------------------------------------------------
+# 4. the face
+
+
+def face_targets(src: Any) -> dict[float, Any]:
+    """The target PSFs of the face's translucency change: its own PSF with the mean free path times each of
+    :data:`FACE_SCALES`."""
+    return {k: src.scaled(k) for k in FACE_SCALES}
+
+
+def basis_angles(sep_ica: Any, truth: Any) -> list[list[Any]]:
+    """Angles (deg) between the ICA pigment vectors and the simulated skin's true ones (sign ignored)."""
+    skin = truth.sample("skin").skin
+    out = []
+    for label, est, true in (("ICA melanin", sep_ica.B[:, 0], skin.b_melanin),
+                             ("ICA hemoglobin", sep_ica.B[:, 1], skin.b_hemoglobin)):
+        t = np.asarray(true) / np.linalg.norm(true)
+        e = est / np.linalg.norm(est)
+        out.append([f"{label}: angle to the true vector (deg)", float(np.degrees(np.arccos(np.clip(abs(e @ t), -1, 1))))])
+    return out
+
+
+def separation_rows(sep_ica: Any, choice: Any, truth: Any) -> list[list[Any]]:
+    """The pigment separation's table: the ICA score and vectors, the basis used and why, and with a
+    simulated world the angles to the true vectors."""
+    sep_rows = [["ICA separation score (deg, smaller is better)", getattr(sep_ica, "score", float("nan"))],
+                ["sensor noise share of the colour variance (corrected for when 1-50 %)",
+                 sep_ica.diagnostics.get("noise_fraction", float("nan"))],
+                ["ICA melanin vector (RGB)", np.round(sep_ica.B[:, 0], 4).tolist()],
+                ["ICA hemoglobin vector (RGB)", np.round(sep_ica.B[:, 1], 4).tolist()],
+                ["both ICA vectors physical (non-negative)", bool(sep_ica.diagnostics.get("physical"))],
+                ["basis used for the translucency change", ("ICA" if choice.source == "ica"
+                                                            else "published default vectors")
+                 + f" ({choice.reason})"]]
+    if truth is not None:
+        sep_rows += basis_angles(sep_ica, truth)
+    return sep_rows
+
+
+def report_face(rep: Any, session: Any, specs: dict[str, Any], truth: Any, *, seed: int) -> None:
+    """Section 4: the face's pigments separated, its translucency changed with its own fitted PSF."""
+    from labrig.pipeline import pair_images
+
     rep.heading("4. Translucency change on a face")
     skin_pairs = [c for c in session.captures(kind="pair") if c.sample == "skin"]
-    if skin_pairs and "skin" in specs:
-        pi = pair_images(session, skin_pairs[-1])
-        from labrig.analysis.density import density
-
-        d, valid, _report = density(pi.diffuse, np.ones(3), mask=pi.valid)
-        # The basis from superpixels with R and B centred on their tile (channels compared at one point);
-        # the maps for the translucency change from the plain ones, which the deconvolution's white-noise
-        # estimate reads right.
-        pi_c = pair_images(session, skin_pairs[-1], centre=True)
-        d_c, valid_c, _ = density(pi_c.diffuse, np.ones(3), mask=pi_c.valid)
-        sep_ica = separate(d_c, mask=valid_c, rng=seed or 0, noise_filters=pi_c.noise_filters)
-        # One basis policy for the demo, the CLI and the app (labrig.analysis.basis.choose_basis).
-        from labrig.analysis.basis import choose_basis
-
-        choice = choose_basis(sep_ica)
-        use_ica = choice.source == "ica"
-        sep = separate(d, mask=valid, basis=(choice.melanin, choice.hemoglobin))
-        from labrig.ui.figures_components import components_figure
-
-        rep.figure(components_figure(sep_ica, image_rgb=pi_c.diffuse), "ICA pigment separation of the face: "
-                   "melanin, hemoglobin and shading maps.", "components")
-        src = specs["skin"]
-        results = {}
-        for k in (2.0, 0.5):
-            tgt = src.scaled(k) if hasattr(src, "scaled") else None
-            if tgt is None:
-                from labrig.analysis.translucency import PSFSpec
-
-                tgt = PSFSpec(src.model, tuple((mua / k, musp / k) for mua, musp in src.theta), src.settings)
-            results[k] = change_translucency(pi.diffuse, pi.specular, sep, src, tgt, pi.pixel_mm, mask=valid)
-        fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
-        for ax, img, title in zip(axes, (pi.diffuse + pi.specular, results[2.0].image, results[0.5].image),
-                                  ("captured", "more translucent (mfp x2)", "less translucent (mfp x0.5)"),
-                                  strict=True):
-            ax.imshow(_show(img))
-            ax.set_title(title, fontsize=9)
-            ax.axis("off")
-        rep.figure(fig, "The simulated face, and its translucency changed with its own fitted PSF.", "face")
-        sep_rows = [["ICA separation score (deg, smaller is better)", getattr(sep_ica, "score", float("nan"))],
-                    ["sensor noise share of the colour variance (corrected for when 1-50 %)",
-                     sep_ica.diagnostics.get("noise_fraction", float("nan"))],
-                    ["ICA melanin vector (RGB)", np.round(sep_ica.B[:, 0], 4).tolist()],
-                    ["ICA hemoglobin vector (RGB)", np.round(sep_ica.B[:, 1], 4).tolist()],
-                    ["both ICA vectors physical (non-negative)", bool(sep_ica.diagnostics.get("physical"))],
-                    ["basis used for the translucency change", ("ICA" if use_ica else "published default vectors")
-                     + f" ({choice.reason})"]]
-        if world_truth is not None:
-            skin = world_truth.sample("skin").skin
-            for label, est, true in (("ICA melanin", sep_ica.B[:, 0], skin.b_melanin),
-                                     ("ICA hemoglobin", sep_ica.B[:, 1], skin.b_hemoglobin)):
-                t = np.asarray(true) / np.linalg.norm(true)
-                e = est / np.linalg.norm(est)
-                sep_rows.append([f"{label}: angle to the true vector (deg)",
-                                 float(np.degrees(np.arccos(np.clip(abs(e @ t), -1, 1))))])
-        rep.table(["quantity", "value"], sep_rows, caption="Pigment separation of the face (independent component "
-                  "analysis on the skin colour plane), against the simulated skin's true pigment vectors. The "
-                  "simulated skin blurs hemoglobin by the dermis' PSF (red: a diffusion length of several mm), so the density "
-                  "model holds only approximately: the hemoglobin direction the ICA finds is the blurred one, "
-                  "about 12 degrees from the absorption direction even for noise-free, co-sited colours; and were "
-                  "the model exact, this frame's own smooth maps would still give up to about 2 degrees "
-                  "noise-free and 4 with noise on some seeds (bench/separation_blur.py). The Bayer "
-                  "superpixels' R and B are moved to the tile centre before the split, and the sensor noise "
-                  "(correlated between neighbours by that move) is corrected for, so neither adds to it.")
-    else:
+    if not (skin_pairs and "skin" in specs):
         rep.text("No face capture with a fitted PSF in this session.")
-    timings["face"] = time.perf_counter() - t0
+        return
+    from labrig.analysis.basis import choose_basis
+    from labrig.analysis.density import density
+    from labrig.analysis.separation import separate
+    from labrig.analysis.translucency import change_translucency
+    from labrig.ui.figures_components import components_figure
 
-    # 5. Monte Carlo ground truth (numerical phantoms) -------------------------------------------------------
-    if mc:
-        t0 = time.perf_counter()
-        try:
-            from labrig.ui.phantoms_report import report_section
+    pi = pair_images(session, skin_pairs[-1])
+    d, valid, _report = density(pi.diffuse, np.ones(3), mask=pi.valid)
+    # The basis from superpixels with R and B centred on their tile (channels compared at one point);
+    # the maps for the translucency change from the plain ones, which the deconvolution's white-noise
+    # estimate reads right.
+    pi_c = pair_images(session, skin_pairs[-1], centre=True)
+    d_c, valid_c, _ = density(pi_c.diffuse, np.ones(3), mask=pi_c.valid)
+    sep_ica = separate(d_c, mask=valid_c, rng=seed, noise_filters=pi_c.noise_filters)
+    # One basis policy for the demo, the CLI and the app (labrig.analysis.basis.choose_basis).
+    choice = choose_basis(sep_ica)
+    sep = separate(d, mask=valid, basis=(choice.melanin, choice.hemoglobin))
+    rep.figure(components_figure(sep_ica, image_rgb=pi_c.diffuse), "ICA pigment separation of the face: "
+               "melanin, hemoglobin and shading maps.", "components")
+    src = specs["skin"]
+    results = {k: change_translucency(pi.diffuse, pi.specular, sep, src, tgt, pi.pixel_mm, mask=valid)
+               for k, tgt in face_targets(src).items()}
+    plt = _matplotlib()
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
+    for ax, img, title in zip(axes, (pi.diffuse + pi.specular, results[2.0].image, results[0.5].image),
+                              ("captured", "more translucent (mfp x2)", "less translucent (mfp x0.5)"),
+                              strict=True):
+        ax.imshow(_show(img))
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    rep.figure(fig, "The simulated face, and its translucency changed with its own fitted PSF.", "face")
+    rep.table(["quantity", "value"], separation_rows(sep_ica, choice, truth), caption="Pigment separation of the "
+              "face (independent component "
+              "analysis on the skin colour plane), against the simulated skin's true pigment vectors. The "
+              "simulated skin blurs hemoglobin by the dermis' PSF (red: a diffusion length of several mm), so the density "
+              "model holds only approximately: the hemoglobin direction the ICA finds is the blurred one, "
+              "about 12 degrees from the absorption direction even for noise-free, co-sited colours; and were "
+              "the model exact, this frame's own smooth maps would still give up to about 2 degrees "
+              "noise-free and 4 with noise on some seeds (bench/separation_blur.py). The Bayer "
+              "superpixels' R and B are moved to the tile centre before the split, and the sensor noise "
+              "(correlated between neighbours by that move) is corrected for, so neither adds to it.")
 
-            report_section(rep, seed=seed or 0)
-        except ImportError as err:
-            rep.text(f"Monte Carlo numerical phantoms not run: {err}")
-        timings["monte_carlo"] = time.perf_counter() - t0
 
+# ----------------------------------------------------------------------------------------------------------
+# 5. Monte Carlo ground truth, and the end
+
+
+def report_monte_carlo(rep: Any, *, seed: int) -> None:
+    """Section 5: the numerical phantoms (labrig.ui.phantoms_report), or why they were not run."""
+    try:
+        from labrig.ui.phantoms_report import report_section
+
+        report_section(rep, seed=seed)
+    except ImportError as err:
+        rep.text(f"Monte Carlo numerical phantoms not run: {err}")
+
+
+def finish_report(rep: Any, timings: dict[str, float]) -> Path:
+    """The timings' table, then the report written: the path of its index.html."""
     rep.heading("Timings")
     rep.table(["stage", "seconds"], [[k, v] for k, v in timings.items()])
+    return Path(rep.write())
+
+
+def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, progress: bool = True,
+             mc: bool = True) -> DemoResult:
+    """Run every stage into ``out_dir`` (a new ``session.h5`` and ``report/``); see the module docstring."""
+    from labrig.session import open_session
+
+    seed0 = seed or 0
+    session_path, rep = start_report(out_dir)
+    timings: dict[str, float] = {}
+
+    protocol, timings["capture"] = capture(rig, session_path, progress=progress)
+    session = open_session(session_path, mode="a")
+    truth = world_truth(session)
+    report_capture(rep, session, protocol, timings["capture"], truth)
+
     session.close()
-    path = rep.write()
+    timings["fits"] = fit(session_path, seed=seed0)
+    session = open_session(session_path, mode="a")
+    rows, specs = report_fits(rep, session, truth, seed=seed0)
+
+    t0 = time.perf_counter()
+    images, pixel_mm = phantom_images(session, specs)
+    comparisons = validate(images, specs, pixel_mm)
+    timings["validation"] = time.perf_counter() - t0
+    report_validation(rep, images, comparisons)
+
+    t0 = time.perf_counter()
+    report_face(rep, session, specs, truth, seed=seed0)
+    timings["face"] = time.perf_counter() - t0
+
+    if mc:
+        t0 = time.perf_counter()
+        report_monte_carlo(rep, seed=seed0)
+        timings["monte_carlo"] = time.perf_counter() - t0
+
+    session.close()
+    path = finish_report(rep, timings)
     return DemoResult(session_path=session_path, report_path=path, timings=timings, validation=comparisons)

@@ -52,7 +52,7 @@ _PARALLEL_MIN_BYTES = 1 << 20  # compress in threads only frames at least this l
 
 
 def _to_h5(v: Any) -> Any:
-    """A normalised attribute value (see labrig.session._norm_value) as h5py stores it."""
+    """A normalised attribute value (see labrig._archive_checks.norm_attrs) as h5py stores it."""
     if isinstance(v, list):
         if not v:
             return np.array([], dtype=np.float64)

@@ -70,7 +70,7 @@ def write_raw_part(path: Path, frames: np.ndarray, per_frame: dict[str, np.ndarr
     None when ``checksum`` is False. The frame digests are computed in threads while the frames are written
     (the write releases the GIL; each hash holds it only briefly, one frame at a time). With ``meta`` and
     ``owner`` the trailer also holds the capture's journal record and the session it belongs to, so that the
-    part can be recovered without the journal (labrig.salvage)."""
+    part can be recovered without the journal (labrig._salvage)."""
     frames = np.ascontiguousarray(frames, dtype="<u2")
     with ThreadPoolExecutor(max_workers=workers) as ex:
         futures = [ex.submit(frame_digest, frames[i]) for i in range(frames.shape[0])] if checksum else []

@@ -73,7 +73,7 @@ import socket
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -103,6 +103,9 @@ from labrig._records import (  # re-exported: the records and checksums live in 
 )
 from labrig._session_core import Capture, Session  # re-exported: the contract lives in labrig._session_core
 from labrig.errors import InputError
+
+if TYPE_CHECKING:  # the salvage module needs h5py, which opening no session should load
+    from labrig._salvage import SalvagePlan
 
 __all__ = [
     "FORMAT_VERSION", "SESSION_STATUSES", "STEP_STATUSES", "SAMPLE_KINDS", "FORBIDDEN_SAMPLE_KEYS",
@@ -246,7 +249,7 @@ def open_session(path: str | Path, mode: str = "r", *, compression: str = "gzip"
     return Session(store, state, writable=(mode == "a"))
 
 
-def salvage_session(path: str | Path, *, durable: bool = True, workers: int | None = None) -> Any:
+def salvage_session(path: str | Path, *, durable: bool = True, workers: int | None = None) -> SalvagePlan:
     """Fold what is intact in a session's damaged side folder into its file; returns the plan it followed
     (:class:`labrig._salvage.SalvagePlan`: what was recovered, which steps' outcome is unknown, what could
     not be used, where the side folder was set aside).

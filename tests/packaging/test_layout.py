@@ -126,7 +126,8 @@ def test_wheel_holds_subpackages_and_no_top_level_folders(tmp_path: Path) -> Non
 
 def test_the_archive_has_no_import_cycle() -> None:
     """The stores and their helpers import the records (labrig._records), never the session back."""
-    parts = ["_records.py", "_store_hdf5.py", "_store_memory.py", "_salvage.py", "_h5meta.py"]
+    parts = ["_records.py", "_store_hdf5.py", "_store_memory.py", "_salvage.py", "_h5meta.py", "_h5layout.py",
+             "_wal.py", "_archive_checks.py", "_session_core.py"]
     bad = [f"labrig/{name}:{ln}: {m}" for name in parts for m, ln in _imports(ROOT / "labrig" / name)
            if m == "labrig.session"]
     assert not bad, "\n".join(bad)

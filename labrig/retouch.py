@@ -107,6 +107,9 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
             notes.append(warn)
     if encoding.endswith("8"):
         notes.append("a photograph has no PP/PS split: its specular sheen is treated as diffuse")
+    if chroma_subsampling in ("4:2:0", "4:2:2"):
+        notes.append(f"JPEG chroma {chroma_subsampling}: the pigment maps hold no detail finer than 2 px, and the "
+                     "regularization does not model that yet (docs/real_images.md)")
     choice: BasisChoice | None = None
     if method == "components":
         choice = _choose(x, sk, basis, region, rng)

@@ -140,3 +140,31 @@ def test_cli_basis_file_and_region(tmp_path, capsys):
     assert '"melanin" must be three' in capsys.readouterr().err
     assert main(args + ["--region", "0,500,0,10", "--overwrite"]) == 1
     assert "--region" in capsys.readouterr().err
+
+
+def test_cli_output_options_and_metadata(tmp_path, capsys):
+    from PIL import Image
+
+    rgb, weight = _scene(np.random.default_rng(7))
+    src = tmp_path / "in.jpg"
+    codes = np.round(np.clip(rgb, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)
+    Image.fromarray(codes).save(src, quality=92, comment=b"taken by the lab")
+    args = ["translucency", str(src), "--source-psf", SKIN1.to_text(), "--scale", "2", "--pixel-mm", "0.1",
+            "--mask", "all"]
+    out = tmp_path / "out.jpg"
+    assert main(args + ["-o", str(out), "--jpeg-quality", "80", "--jpeg-subsampling", "4:4:4"]) == 0
+    assert "JPEG chroma" not in capsys.readouterr().out  # 4:2:0 input says so; a 4:4:4 save is not that
+    from PIL import JpegImagePlugin
+
+    with Image.open(out) as kept:
+        assert kept.info.get("comment") == b"taken by the lab"
+        assert JpegImagePlugin.get_sampling(kept) == 0  # 4:4:4
+    assert main(args + ["-o", str(tmp_path / "o16.png"), "--bits", "16"]) == 0
+    import cv2
+
+    assert cv2.imread(str(tmp_path / "o16.png"), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+    for bad, words in ((["-o", str(tmp_path / "x.jpg"), "--jpeg-quality", "0"], "1..100"),
+                       (["-o", str(tmp_path / "x.png"), "--jpeg-quality", "80"], "applies to JPEG"),
+                       (["-o", str(tmp_path / "x.jpg"), "--bits", "16"], "8 bits")):
+        assert main(args + bad) == 1
+        assert words in capsys.readouterr().err

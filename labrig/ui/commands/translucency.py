@@ -61,6 +61,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="shading edit, JND units; positive darkens [0]")
     p.add_argument("--extinction", type=float, metavar="EPS",
                    help="analyzer extinction ratio for a session's PP/PS split [the session's calibration]")
+    p.add_argument("--bits", type=int, choices=(8, 16), help="output bits per channel for PNG/TIFF (16: sRGB-encoded "
+                   "if the input was, else linear) [the input's]")
+    p.add_argument("--jpeg-quality", type=int, default=None, metavar="Q",
+                   help="JPEG output quality 1..100 [95]")
+    p.add_argument("--jpeg-subsampling", choices=("4:4:4", "4:2:2", "4:2:0"), default=None,
+                   help="JPEG output chroma subsampling [4:2:0]")
     p.add_argument("--overwrite", action="store_true",
                    help="replace OUTPUT (and the component files) if they exist; an input is never replaced")
     p.set_defaults(func=run)
@@ -180,14 +186,20 @@ class _WithExtinction:
 
 
 def _load_input(path: str, extinction: float | None = None, centred: bool = False):
-    """-> (diffuse, specular or None, encoding, pixel_mm or None, mask of usable pixels or None)."""
+    """-> (diffuse, specular or None, encoding, pixel_mm or None, mask of usable pixels or None, centred pairs or
+    None, the decoded Image or None for a session)."""
     from labrig.imageio import read_image
 
     if path.lower().endswith((".h5", ".hdf5")):
         diffuse, specular, pixel_mm, usable, img_c = _load_session(path, extinction, centred)
-        return diffuse, specular, "linear16", pixel_mm, usable, img_c
+        return diffuse, specular, "linear16", pixel_mm, usable, img_c, None
     img = read_image(path)
-    return img.rgb, None, img.encoding, img.pixel_mm, None, None
+    if img.orientation != 1:
+        print(f"{path}: EXIF orientation {img.orientation} applied")
+    if img.profile not in (None, "sRGB"):
+        print(f"{path}: colour profile {img.profile!r} converted to linear sRGB"
+              + (f"; {img.n_out_of_gamut} pixel(s) lie outside sRGB" if img.n_out_of_gamut else ""))
+    return img.rgb, None, img.encoding, img.pixel_mm, None, None, img
 
 
 def _separate(diffuse, basis, centred=None, region=None):
@@ -307,11 +319,19 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--scale must be a factor on the skin's lengths within 0.001..1000, got {args.scale}",
                           source="--scale")
     max_gain = _max_gain(args.max_gain)
+    jpeg_out = args.output.lower().endswith((".jpg", ".jpeg"))
+    if args.jpeg_quality is not None and not 1 <= args.jpeg_quality <= 100:
+        raise ConfigError(f"--jpeg-quality must be within 1..100, got {args.jpeg_quality}", source="--jpeg-quality")
+    for opt, val in (("--jpeg-quality", args.jpeg_quality), ("--jpeg-subsampling", args.jpeg_subsampling)):
+        if val is not None and not jpeg_out:
+            raise ConfigError(f"{opt} applies to JPEG output; {args.output} is not .jpg", source=opt)
+    if args.bits is not None and jpeg_out:
+        raise ConfigError("--bits applies to PNG/TIFF output; JPEG holds 8 bits", source="--bits")
     basis_arg = args.basis if args.basis in ("ica", "default") else _read_basis(args.basis)
     _check_files(args)
     whole = args.mask == "all"
     ica = whole and args.method == "components" and args.basis == "ica"
-    diffuse, specular, encoding, file_pixel, usable, centred = _load_input(args.input, args.extinction, ica)
+    diffuse, specular, encoding, file_pixel, usable, centred, img = _load_input(args.input, args.extinction, ica)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
         raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
@@ -336,11 +356,17 @@ def run(args: argparse.Namespace) -> int:
                                          basis_arg, region, max_gain)
     else:
         image, comps, info = _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits,
-                                        basis_arg, region, max_gain)
+                                        basis_arg, region, max_gain, img)
     enc = encoding if encoding in ("linear16", "srgb8", "srgb16") else "linear16"
-    if args.output.lower().endswith((".jpg", ".jpeg")):
+    jpeg = args.output.lower().endswith((".jpg", ".jpeg"))
+    if jpeg:
         enc = "srgb8"
-    rep = write_image(args.output, image, encoding=enc, pixel_mm=pixel_mm)
+    if args.bits is not None and not jpeg:
+        enc = {8: "srgb8", 16: "srgb16" if enc.startswith("srgb") else "linear16"}[args.bits]
+    rep = write_image(args.output, image, encoding=enc, pixel_mm=pixel_mm, bits=args.bits,
+                      jpeg_quality=args.jpeg_quality if jpeg else None,
+                      jpeg_subsampling=args.jpeg_subsampling if jpeg else None,
+                      metadata=None if img is None else img.metadata)
     print(f"source: {source.to_text()}")
     print(f"target: {target.to_text()}")
     for line in info:
@@ -365,7 +391,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits, basis, region, max_gain):
+def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits, basis, region, max_gain,
+               img=None):
     """The default: only the skin, through labrig.retouch (the path the demo and the app take)."""
     import numpy as np
 
@@ -373,7 +400,7 @@ def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_
 
     mask = None if args.mask == "auto" else _read_mask(args.mask, diffuse.shape[:2])
     prep = prepare(diffuse, encoding, method=args.method, basis=basis, mask=mask, usable=usable, region=region,
-                   pixel_mm=pixel_mm)
+                   pixel_mm=pixel_mm, chroma_subsampling=None if img is None else img.chroma_subsampling)
     for line in prep.describe():
         print(line)
     res = retouch(prep, source, target, pixel_mm, edits=edits, max_gain=max_gain,

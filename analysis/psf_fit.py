@@ -262,6 +262,7 @@ class _Problem:
         # quadratic across the bin; removes the curvature bias of comparing a bin mean with M(mean r))
         self.m = r.size
         self.r_eval = r if rsd is None else np.concatenate([r - rsd, r + rsd])
+        self.rsd = rsd
         self.var0 = s * s
         self.amplitude = amplitude
         k = len(model.param_names)
@@ -281,6 +282,17 @@ class _Problem:
         return out
 
     def shape(self, u_model: np.ndarray) -> np.ndarray:
+        return self.shape_var(u_model)[0]
+
+    def shape_var(self, u_model: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Model values and the model's own variance (a Monte Carlo model's ``profile_and_variance``: its
+        values over each bin and their MC variance, added to the likelihood's; else None)."""
+        hook = getattr(self.model, "profile_and_variance", None)
+        if hook is not None:
+            return hook(self.r, self.rsd, self.theta(u_model))
+        return self._shape(u_model), None
+
+    def _shape(self, u_model: np.ndarray) -> np.ndarray:
         out = self.model.profile_unchecked(self.r_eval, self.theta(u_model))
         if self.r_eval.size == self.m:
             return out
@@ -392,10 +404,12 @@ class _LogProb:
 
     def parts(self, u: np.ndarray):
         """Per-sample (M, V, b, c) for points inside the prior; u (n, q+1)."""
-        M = self.p.shape(u[:, :-1])
+        M, mc_var = self.p.shape_var(u[:, :-1])
         amp_ref = self.a0 if self.p.amplitude == "free" else 1.0
         sM = (np.exp(u[:, -1]) * amp_ref)[:, None] * M
         V = self.p.var0 + sM * sM
+        if mc_var is not None:  # the model's own Monte Carlo variance, in the profile's units
+            V = V + amp_ref * amp_ref * mc_var
         return M, V
 
     def loglike(self, u: np.ndarray) -> np.ndarray:

@@ -23,6 +23,13 @@ Models (``get_model(name, **settings)``):
     ``l/s`` of the paper (the paper's ``l`` and ``s`` enter only through their ratio).
 ``"exponential"``
     Empirical exponential tail ``R = A exp(-r/ell)/(2 pi ell^2)``. Parameters ``(A, ell_mm)``.
+``"kienle_patterson"``
+    Fluence-plus-flux diffusion (Kienle & Patterson 1997), :mod:`labrig.analysis.psf_kp`. Parameters
+    ``(mua, musp)``; settings ``n``, ``beam_waist_mm``.
+``"mc"``
+    Exact transport: one Monte Carlo run per (g, n) scaled to any (mua, musp),
+    :mod:`labrig.analysis.psf_mc`. Parameters ``(mua, musp)``; settings ``g``, ``n``, ``detection``
+    ("camera" or "flux"), ``table`` ("fit" or "world"), ``beam_waist_mm``.
 
 Every model accepts ``beam_waist_mm``: the 1/e^2 intensity radius ``w`` of a Gaussian laser beam the
 pencil-beam response is convolved with. In the frequency domain this multiplies the transfer function
@@ -825,13 +832,39 @@ class ExponentialModel(PSFModel):
         return float(np.min(t[..., 1]))
 
 
+def _kienle_patterson(**settings: Any) -> PSFModel:
+    from labrig.analysis.psf_kp import KienlePattersonModel  # its own module (imports this one)
+
+    return KienlePattersonModel(**settings)
+
+
+def _mc(**settings: Any) -> PSFModel:
+    from labrig.analysis.psf_mc import MCTransportModel  # its own module (imports this one)
+
+    return MCTransportModel(**settings)
+
+
 _MODELS: dict[str, Callable[..., PSFModel]] = {
     "dipole": DipoleModel,
     "multipole": MultipoleModel,
     "sog": SumOfGaussiansModel,
     "normalized_diffusion": NormalizedDiffusionModel,
     "exponential": ExponentialModel,
+    "kienle_patterson": _kienle_patterson,  # fluence + flux diffusion (analysis/psf_kp.py)
+    "mc": _mc,  # exact transport by scaling one Monte Carlo run per (g, n) (analysis/psf_mc.py)
 }
+
+
+def __getattr__(name: str) -> Any:  # the models of the split-off modules, importable from here too
+    if name == "KienlePattersonModel":
+        from labrig.analysis.psf_kp import KienlePattersonModel
+
+        return KienlePattersonModel
+    if name == "MCTransportModel":
+        from labrig.analysis.psf_mc import MCTransportModel
+
+        return MCTransportModel
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def model_names() -> tuple[str, ...]:
@@ -844,7 +877,8 @@ def get_model(name: str, **settings: Any) -> PSFModel:
 
     Parameters
     ----------
-    name : one of :func:`model_names` ("dipole", "multipole", "sog", "normalized_diffusion", "exponential").
+    name : one of :func:`model_names` ("dipole", "multipole", "sog", "normalized_diffusion", "exponential",
+        "kienle_patterson", "mc").
     **settings : the model's settings (``n``, ``beam_waist_mm``, ``thickness_mm``, ``channel``, ...).
 
     Returns

@@ -651,3 +651,108 @@ def run_phantom(seeds, n_photons, mua, mus, g, n_med, xk, sk, lx, ly, pix, bx, b
     for b in prange(seeds.shape[0]):
         _phantom_batch(seeds[b], n_photons, mua, mus, g, n_med, xk, sk, lx, ly, pix, bx, bz, grp, gux, guz,
                        gfac, cone_cos, nee, img_nee[b], img_cone[b], img_tail[b], scal[b])
+
+
+# ------------------------------------------------------------------------------------------------------
+# Scaling runs: one semi-infinite medium in units of the scattering length (mu_s = 1), every escaping
+# photon recorded with what the scaling relations need (docs/physics.md, "Exact transport by scaling").
+
+HALF_FIELDS = 5  # record of one escaping photon: exit radius, path length (both in 1/mu_s), sin^2 of the
+# exit angle outside, scattering count, weight
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
+def _halfspace_batch(seed, n_photons, g, n_med, mua, rec):
+    """Trace ``n_photons`` pencil-beam packets into a half-space (mu_s = 1, Henyey-Greenstein ``g``, index
+    ``n_med`` under air) with absorption ``mua`` (per scattering length) applied along the path as
+    exp(-mua * length) (the microscopic Beer-Lambert weight of Alerstam et al. 2008, instead of MCML's
+    albedo per event), so that a photon's weight depends on its path length only and reweights exactly to
+    any other mua. Russian roulette as MCML (weight below WEIGHT_THRESHOLD: survive with ROULETTE_CHANCE,
+    weight divided by it). Writes one row of ``rec`` (n_photons, HALF_FIELDS) per escaping photon:
+    (r, L, sin^2 theta_out, scatterings, weight); returns the number of rows.
+    """
+    st = rng_init(seed)
+    r0 = (1.0 - n_med) / (1.0 + n_med)
+    w0 = 1.0 - r0 * r0  # launch weight: the specular part is not diffuse reflectance (MCML manual, launch)
+    hg_a = 1.0 - g * g
+    hg_b = 1.0 - g
+    hg_c = 2.0 * g
+    hg_d = 1.0 + g * g
+    hg_e = 0.5 / g if abs(g) >= 1e-9 else 0.0
+    n_rec = 0
+    for _ in range(n_photons):
+        x = 0.0
+        y = 0.0
+        z = 0.0
+        ux = 0.0
+        uy = 0.0
+        uz = 1.0
+        ell = 0.0
+        k = 0.0
+        m = w0  # roulette multiplier times the launch weight; the weight is m exp(-mua ell)
+        s_left = 0.0
+        alive = True
+        while alive:
+            if s_left == 0.0:
+                xi = rnd(st)
+                while xi <= 0.0:
+                    xi = rnd(st)
+                s_left = -math.log(xi)  # step in scattering lengths (MCML manual, step size)
+            zn = z + s_left * uz
+            if uz < 0.0 and zn <= 0.0:
+                db = -z / uz
+                x += db * ux
+                y += db * uy
+                z = 0.0
+                ell += db
+                s_left -= db
+                if s_left < 0.0:
+                    s_left = 0.0
+                r, ca2 = fresnel(n_med, 1.0, -uz)
+                if r >= 1.0 or (r > 0.0 and rnd(st) <= r):
+                    uz = -uz  # internal reflection, all or none (MCML manual, boundary crossing)
+                else:
+                    if n_rec < rec.shape[0]:
+                        rec[n_rec, 0] = math.sqrt(x * x + y * y)
+                        rec[n_rec, 1] = ell
+                        rec[n_rec, 2] = 1.0 - ca2 * ca2
+                        rec[n_rec, 3] = k
+                        rec[n_rec, 4] = m * math.exp(-mua * ell)
+                        n_rec += 1
+                    alive = False
+                continue
+            x += s_left * ux
+            y += s_left * uy
+            z = zn
+            ell += s_left
+            s_left = 0.0
+            k += 1.0
+            xi = rnd(st)
+            if hg_e == 0.0:
+                cost = 2.0 * xi - 1.0
+            else:
+                q = hg_a / (hg_b + hg_c * xi)
+                cost = (hg_d - q * q) * hg_e
+                if cost < -1.0:
+                    cost = -1.0
+                elif cost > 1.0:
+                    cost = 1.0
+            cosp, sinp = azimuth(st)
+            ux, uy, uz = spin(ux, uy, uz, cost, cosp, sinp)
+            c = 1.5 - 0.5 * (ux * ux + uy * uy + uz * uz)
+            ux *= c
+            uy *= c
+            uz *= c
+            if m * math.exp(-mua * ell) < WEIGHT_THRESHOLD:  # Russian roulette (MCML manual, roulette)
+                if rnd(st) <= ROULETTE_CHANCE:
+                    m /= ROULETTE_CHANCE
+                else:
+                    alive = False
+    return n_rec
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def run_halfspace(seeds, n_photons, g, n_med, mua, rec, nrec):
+    """One :func:`_halfspace_batch` per seed in parallel; batch b writes rec[b] (n_photons, HALF_FIELDS)."""
+    for b in prange(seeds.shape[0]):
+        nrec[b] = _halfspace_batch(seeds[b], n_photons, g, n_med, mua, rec[b])

@@ -404,3 +404,73 @@ def _assemble(scal: np.ndarray, rr: np.ndarray, tr: np.ndarray, rec_all: list[np
                     interactions_per_photon=float(tot[6] / n),
                     r_edges=edges, R_r=r_r, R_r_se=r_r_se, T_r=t_r, exits=exits, batches=int(nb),
                     converged=bool(converged))
+
+
+@dataclass(frozen=True)
+class HalfSpaceRecords:
+    """Escaping photons of a scaling run (:func:`halfspace_records`), lengths in transport mean free paths.
+
+    Attributes
+    ----------
+    g, n : anisotropy and refractive index of the half-space (ambient 1).
+    rho_ref : reference absorption mua/musp the photons were traced with.
+    photons : photons launched.
+    r, path : (k,) exit radius and path length, in units of 1/musp (r* = r musp, L* = L musp).
+    sin2_out : (k,) sin^2 of the exit angle outside (0: along the normal).
+    scatterings : (k,) scattering events before escape.
+    weight : (k,) weight at exit, m exp(-rho_ref L*) with m the launch weight times roulette factors.
+    """
+
+    g: float
+    n: float
+    rho_ref: float
+    photons: int
+    r: np.ndarray = field(repr=False)
+    path: np.ndarray = field(repr=False)
+    sin2_out: np.ndarray = field(repr=False)
+    scatterings: np.ndarray = field(repr=False)
+    weight: np.ndarray = field(repr=False)
+
+
+def halfspace_records(g: float, n: float, rho_ref: float, *, photons: int, seed: int = 0,
+                      threads: int | None = None, batch_photons: int | None = None) -> HalfSpaceRecords:
+    """Trace a pencil beam into a semi-infinite medium and record every escaping photon (scaling run).
+
+    The medium is fixed by ``g``, ``n`` and the reference absorption ``rho_ref = mua/musp`` alone: lengths
+    scale with 1/musp, so one run serves every (mua, musp) with mua/musp >= rho_ref by reweighting each
+    photon by exp(-(mua/musp - rho_ref) L*) (docs/physics.md, "Exact transport by scaling").
+
+    Parameters
+    ----------
+    g : Henyey-Greenstein anisotropy in (-1, 1).
+    n : refractive index of the medium (>= 1), under air.
+    rho_ref : reference absorption mua/musp, > 0 (a half-space with no absorption never ends a run).
+    photons : photons to launch (rounded up to whole batches).
+    seed : master seed; batch b is seeded from SeedSequence(seed, spawn_key=(b,)) as in :func:`simulate`.
+    threads, batch_photons : as in :func:`simulate`.
+
+    Returns
+    -------
+    HalfSpaceRecords
+    """
+    from labrig.sim import _mc_kernel as k
+
+    la = Layer(mua=float(rho_ref) * (1.0 - float(g)), mus=1.0, g=g, n=n)  # validates g, n, rho_ref >= 0
+    if la.mua <= 0.0:
+        raise ConfigError("rho_ref must be > 0: a half-space with no absorption never ends a run.",
+                          source="rho_ref")
+    seed = check_seed(seed)
+    photons_i, _, _, bp = _budget(photons, None, None, batch_photons)
+    assert photons_i is not None
+    nb = max(1, -(-photons_i // bp))
+    per = -(-photons_i // nb)
+    seeds = batch_seeds(seed, 0, nb)
+    rec = np.zeros((nb, per, k.HALF_FIELDS))
+    nrec = np.zeros(nb, dtype=np.int64)
+    with _Threads(resolve_threads(threads)):
+        k.run_halfspace(seeds, np.int64(per), float(g), float(n), float(la.mua), rec, nrec)
+    rows = np.concatenate([rec[b, : nrec[b]] for b in range(nb)])
+    tr = 1.0 - float(g)  # scattering lengths -> transport lengths: x* = x musp = x mus (1 - g)
+    return HalfSpaceRecords(g=float(g), n=float(n), rho_ref=float(rho_ref), photons=int(nb * per),
+                            r=rows[:, 0] * tr, path=rows[:, 1] * tr, sin2_out=rows[:, 2],
+                            scatterings=rows[:, 3], weight=rows[:, 4])

@@ -29,7 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("session", nargs="?", help="a session archive (SESSION.h5): fit every PSF capture in it")
     p.add_argument("--profile", help="radial profile CSV (r_mm, intensity, sigma)")
     p.add_argument("--model", default="dipole",
-                   help="dipole | multipole | sog | normalized_diffusion | exponential [dipole]")
+                   help="dipole | multipole | sog | normalized_diffusion | exponential | kienle_patterson | mc "
+                        "[dipole]")
+    p.add_argument("--g", type=float, default=0.8, help="anisotropy g for --model mc (a shipped table's) [0.8]")
+    p.add_argument("--detection", choices=("camera", "flux"), default="camera",
+                   help="--model mc: camera (crossed analyzer, normal view) or flux (hemispherical) [camera]")
     p.add_argument("--n", type=float, default=1.4, help="sample refractive index, ambient 1 [1.4]")
     p.add_argument("--beam-waist-mm", type=float, default=0.0, help="1/e^2 radius of the laser beam, mm [0]")
     p.add_argument("--thickness-mm", type=float, default=None, help="slab thickness for --model multipole (mm)")
@@ -59,8 +63,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def model_settings(args: argparse.Namespace) -> dict[str, Any]:
     """Settings for :func:`get_model` from the command line (only those the model takes)."""
     s: dict[str, Any] = {"beam_waist_mm": args.beam_waist_mm}
-    if args.model in ("dipole", "multipole"):
+    if args.model in ("dipole", "multipole", "kienle_patterson", "mc"):
         s["n"] = args.n
+    if args.model == "mc":
+        s.update(g=args.g, detection=args.detection)
     if args.model == "multipole":
         if args.thickness_mm is None:
             raise ConfigError("--model multipole needs --thickness-mm (slab thickness in mm)", source="--thickness-mm")

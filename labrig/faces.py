@@ -16,11 +16,13 @@ import numpy as np
 
 from labrig.analysis.skin import Face
 
-__all__ = ["detect_faces", "FACE_WIDTH_MM", "scale_from_faces", "check_scale"]
+__all__ = ["detect_faces", "FACE_WIDTH_MM", "FACE_MIN_MM", "scale_from_faces", "check_scale"]
 
 #: Typical width of the frontal-face box on an adult face, mm (see the module notes).
 FACE_WIDTH_MM = 140.0
-_PLAUSIBLE_MM = (60.0, 300.0)
+#: Narrowest plausible face, mm: an image whose field of view is narrower holds no face (a skin close-up).
+FACE_MIN_MM = 60.0
+_PLAUSIBLE_MM = (FACE_MIN_MM, 300.0)
 
 
 def detect_faces(rgb_linear: np.ndarray, *, min_size_px: int = 24) -> tuple[Face, ...]:

@@ -20,7 +20,7 @@ from labrig.analysis.skin import SkinMap, estimate_white, skin_map, usable_level
 from labrig.analysis.skin_edit import MAX_GAIN, SkinEditResult, edit_skin
 from labrig.analysis.translucency import Edits
 from labrig.errors import InputError
-from labrig.faces import check_scale, detect_faces
+from labrig.faces import FACE_MIN_MM, check_scale, detect_faces
 
 __all__ = ["Prepared", "prepare", "basis_matrix", "retouch"]
 
@@ -81,7 +81,14 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
     x = np.asarray(rgb, dtype=np.float64)
     notes: list[str] = []
     dn0, _ = _noise(x, encoding, None)
-    found = detect_faces(x) if faces is None else tuple(faces)
+    close_up = pixel_mm is not None and max(x.shape[:2]) * pixel_mm < FACE_MIN_MM
+    if close_up:
+        # A field of view narrower than a face holds no face: whatever the detector finds there is skin texture.
+        found: tuple = ()
+        notes.append(f"close-up ({max(x.shape[:2]) * pixel_mm:.0f} mm field of view at {pixel_mm:g} mm/px): no "
+                     "face detection, the generic skin colour model")
+    else:
+        found = detect_faces(x) if faces is None else tuple(faces)
     if mask is not None:
         m = np.asarray(mask, dtype=np.float64)
         if m.shape != x.shape[:2]:
@@ -101,7 +108,7 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
         raise InputError("no skin found in the image (the skin weight is 0 everywhere): give --mask FILE with the "
                          "skin region, or check the image shows skin under neutral light", name="INPUT")
     dn, sig = _noise(x, encoding, sk.weight >= 1.0)
-    if pixel_mm is not None:
+    if pixel_mm is not None and not close_up:
         warn = check_scale(pixel_mm, found)
         if warn:
             notes.append(warn)

@@ -168,3 +168,43 @@ def test_cli_output_options_and_metadata(tmp_path, capsys):
                        (["-o", str(tmp_path / "x.jpg"), "--bits", "16"], "8 bits")):
         assert main(args + bad) == 1
         assert words in capsys.readouterr().err
+
+
+def test_a_close_up_looks_for_no_face():
+    from labrig.retouch import prepare
+
+    rgb, _ = _scene(np.random.default_rng(8))
+    prep = prepare(rgb, "linear16", method="plain", pixel_mm=0.1, faces=None)  # 12 mm field of view
+    assert prep.skin.faces == () and any("close-up" in n for n in prep.notes)
+
+
+def test_a_session_with_pairs_of_several_samples_needs_sample(tmp_path, capsys):
+    from labrig.session import create_session
+
+    rgb, _ = _scene(np.random.default_rng(9))
+    s = create_session(tmp_path / "s.h5", protocol="t", protocol_text="", operator="t", rig_toml="",
+                       steps=["w", "a", "b"])
+    s.add_sample("white", "reference")
+    frames = lambda n: {"exposure_s": [0.01] * n, "gain": [1.0] * n, "black_level": [0.0] * n,  # noqa: E731
+                        "white_level": [65535.0] * n, "timestamp": [0.0] * n, "polarizer_deg": [0.0] * n}
+    raw = np.full((2,) + rgb.shape[:2], 20000, np.uint16)
+    s.begin_step("w")
+    s.add_capture("white", raw, frames(2), sample="white", step="w",
+                  attrs={"bayer": "RGGB", "pixel_mm": 0.05, "analyzer": ["parallel", "crossed"]})
+    s.finish_step("w")
+    for step, name in (("a", "left"), ("b", "right")):
+        s.add_sample(name, "subject")
+        s.begin_step(step)
+        s.add_capture("pair", (raw * 0.5).astype(np.uint16), frames(2), sample=name, step=step,
+                      attrs={"bayer": "RGGB", "pixel_mm": 0.05})
+        s.finish_step(step)
+    s.set_calibration("polarizer", {"extinction": 0.002})
+    s.close()
+    args = ["translucency", str(tmp_path / "s.h5"), "-o", str(tmp_path / "o.tif"), "--source-psf", SKIN1.to_text(),
+            "--scale", "2", "--mask", "all", "--method", "plain"]
+    assert main(args) == 1
+    assert "left, right" in capsys.readouterr().err
+    assert main(args + ["--sample", "right"]) == 0
+    assert "of sample right" in capsys.readouterr().out
+    assert main(args + ["--sample", "nobody", "--overwrite"]) == 1
+    assert "holds pairs of left, right" in capsys.readouterr().err

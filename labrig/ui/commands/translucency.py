@@ -59,6 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hemoglobin", type=float, default=0.0, metavar="N", help="hemoglobin edit, JND units [0]")
     p.add_argument("--shading", type=float, default=0.0, metavar="N",
                    help="shading edit, JND units; positive darkens [0]")
+    p.add_argument("--sample", metavar="NAME",
+                   help="for a session holding pairs of several samples: the sample whose PP/PS pair(s) to edit")
     p.add_argument("--extinction", type=float, metavar="EPS",
                    help="analyzer extinction ratio for a session's PP/PS split [the session's calibration]")
     p.add_argument("--bits", type=int, choices=(8, 16), help="output bits per channel for PNG/TIFF (16: sRGB-encoded "
@@ -143,7 +145,7 @@ def _spec_from_session(text: str, option: str):
     return spec
 
 
-def _load_session(path: str, extinction: float | None, centred: bool = False):
+def _load_session(path: str, extinction: float | None, centred: bool = False, sample: str | None = None):
     """PP/PS pairs of a session -> (diffuse, specular) normalized by the white reference's diffuse, pixel_mm,
     mask of usable pixels (see :func:`labrig.pipeline.pair_images`; repeats are averaged), and with
     ``centred`` the same pairs with Bayer R and B centred on their tiles (PairImages, for the basis
@@ -156,9 +158,17 @@ def _load_session(path: str, extinction: float | None, centred: bool = False):
     from labrig.session import open_session
 
     with open_session(path, "r") as session:
-        pairs = session.captures(kind="pair")
+        pairs = session.captures(kind="pair", sample=sample)
         if not pairs:
-            raise ArchiveError("the session holds no PP/PS pair (captures of kind 'pair')", path=path)
+            held = sorted({c.sample for c in session.captures(kind="pair")} - {None})
+            raise ArchiveError("the session holds no PP/PS pair (captures of kind 'pair')"
+                               + (f" of sample {sample!r}; it holds pairs of {', '.join(held)}" if sample and held
+                                  else ""), path=path)
+        samples = sorted({c.sample for c in pairs}, key=str)
+        if len(samples) > 1:
+            # Pairs of different samples are different images: averaging them makes a picture of nothing.
+            raise ConfigError(f"{path} holds PP/PS pairs of {len(samples)} samples ({', '.join(map(str, samples))}); "
+                              "choose one with --sample NAME", source="--sample")
         if not session.captures(kind="white"):
             raise ArchiveError("the session holds no white reference (kind 'white') to normalize by", path=path)
         # the caller's extinction, when given, instead of the session's calibration
@@ -166,7 +176,7 @@ def _load_session(path: str, extinction: float | None, centred: bool = False):
         img = pair_images(view, pairs)
         img_c = pair_images(view, pairs, centre=True) if centred else None
     n_bad = int(np.count_nonzero(~img.valid))
-    print(f"session {path}: {len(pairs)} PP/PS pair(s), extinction {img.extinction:g}, {img.pixel_mm:g} mm/px "
+    print(f"session {path}: {len(pairs)} PP/PS pair(s) of sample {pairs[0].sample}, extinction {img.extinction:g}, {img.pixel_mm:g} mm/px "
           f"(2x2 binned); {n_bad} saturated or unreferenced pixel(s) left unchanged")
     return img.diffuse, img.specular, img.pixel_mm, (None if n_bad == 0 else img.valid), img_c
 
@@ -185,13 +195,13 @@ class _WithExtinction:
         return getattr(self._s, name)
 
 
-def _load_input(path: str, extinction: float | None = None, centred: bool = False):
+def _load_input(path: str, extinction: float | None = None, centred: bool = False, sample: str | None = None):
     """-> (diffuse, specular or None, encoding, pixel_mm or None, mask of usable pixels or None, centred pairs or
     None, the decoded Image or None for a session)."""
     from labrig.imageio import read_image
 
     if path.lower().endswith((".h5", ".hdf5")):
-        diffuse, specular, pixel_mm, usable, img_c = _load_session(path, extinction, centred)
+        diffuse, specular, pixel_mm, usable, img_c = _load_session(path, extinction, centred, sample)
         return diffuse, specular, "linear16", pixel_mm, usable, img_c, None
     img = read_image(path)
     if img.orientation != 1:
@@ -331,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
     _check_files(args)
     whole = args.mask == "all"
     ica = whole and args.method == "components" and args.basis == "ica"
-    diffuse, specular, encoding, file_pixel, usable, centred, img = _load_input(args.input, args.extinction, ica)
+    diffuse, specular, encoding, file_pixel, usable, centred, img = _load_input(args.input, args.extinction, ica, args.sample)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
         raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",

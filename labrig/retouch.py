@@ -55,6 +55,13 @@ class Prepared:
         return float(np.median(np.sqrt(np.mean(np.square(self.density_noise[on]), axis=-1))))
 
 
+def _white(white: Any) -> np.ndarray:
+    w = np.broadcast_to(np.asarray(white, dtype=np.float64), (3,)).copy()
+    if not np.all(np.isfinite(w) & (w > 0)):
+        raise InputError(f"the white must be three positive finite values, got {white!r}", name="white")
+    return w
+
+
 def basis_matrix(choice: BasisChoice) -> np.ndarray:
     """Columns ``[b_M, b_H, (1, 1, 1)]`` of a basis choice."""
     return np.column_stack([choice.melanin, choice.hemoglobin, np.ones(3)])
@@ -71,13 +78,15 @@ def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None) -> tuple[np
 
 def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis: str | tuple = "ica",
             mask: np.ndarray | None = None, usable: np.ndarray | None = None, region: Any = None,
-            pixel_mm: float | None = None, faces: Any = None, rng: int = 0,
+            pixel_mm: float | None = None, faces: Any = None, rng: int = 0, white: Any = None,
             chroma_subsampling: str | None = None) -> Prepared:
     """Noise, skin map and basis for ``rgb`` (linear (H, W, 3)).
 
     ``basis``: "ica" (ICA on the skin, used only when :func:`choose_basis` accepts it), "default", or
     ``(b_M, b_H)`` given vectors. ``mask``: the user's skin weight (bool or [0, 1]) instead of the map.
-    ``region``: the region ICA estimates the basis on (see labrig.analysis.separation.separate)."""
+    ``region``: the region ICA estimates the basis on (see labrig.analysis.separation.separate).
+    ``white``: the white of the densities when it is known (a session's diffuse is already divided by its white
+    reference: 1); default the illuminant estimated from the image."""
     x = np.asarray(rgb, dtype=np.float64)
     notes: list[str] = []
     dn0, _ = _noise(x, encoding, None)
@@ -99,11 +108,12 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
         if usable is not None:
             ok &= np.asarray(usable, dtype=bool)
         weight = np.where(ok, np.clip(np.nan_to_num(m), 0.0, 1.0), 0.0).astype(np.float32)
-        sk = SkinMap(weight=weight, white=estimate_white(x, usable=ok if ok.any() else None), model="user mask",
+        w_ill = estimate_white(x, usable=ok if ok.any() else None) if white is None else _white(white)
+        sk = SkinMap(weight=weight, white=w_ill, model="user mask",
                      faces=found, n_dark=int(np.count_nonzero(dark)), n_saturated=int(np.count_nonzero(sat)),
                      notes=("the skin map is the user's --mask",))
     else:
-        sk = skin_map(x, faces=found, rel_noise=dn0, usable=usable)
+        sk = skin_map(x, faces=found, rel_noise=dn0, usable=usable, white=None if white is None else _white(white))
     if not np.any(sk.weight > 0):
         raise InputError("no skin found in the image (the skin weight is 0 everywhere): give --mask FILE with the "
                          "skin region, or check the image shows skin under neutral light", name="INPUT")

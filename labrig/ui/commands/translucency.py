@@ -409,8 +409,10 @@ def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_
     from labrig.retouch import prepare, retouch
 
     mask = None if args.mask == "auto" else _read_mask(args.mask, diffuse.shape[:2])
+    # A session's diffuse is divided by its white reference already: its white is 1, not an estimate.
     prep = prepare(diffuse, encoding, method=args.method, basis=basis, mask=mask, usable=usable, region=region,
-                   pixel_mm=pixel_mm, chroma_subsampling=None if img is None else img.chroma_subsampling)
+                   pixel_mm=pixel_mm, chroma_subsampling=None if img is None else img.chroma_subsampling,
+                   white=np.ones(3) if img is None else None)
     for line in prep.describe():
         print(line)
     res = retouch(prep, source, target, pixel_mm, edits=edits, max_gain=max_gain,

@@ -34,6 +34,29 @@ integrated autocorrelation time tau is estimated; the chain has converged when i
 ``2 max tau``, thinning ``max(1, tau_min/2)``. Hitting ``max_steps`` first warns with
 :class:`labrig.errors.ConvergenceWarning`.
 
+Checks
+------
+Every fit, whatever the model, carries :class:`FitChecks` (``PSFFit.checks``), so that a misfit or a profile
+without information is said, not absorbed by the jitter or the prior:
+
+* ``converged``: the stopping rule above.
+* ``informative``: before sampling, the total signal to noise sqrt(sum (y/sigma)^2) is at least 5 and the
+  profile falls with radius (weighted slope below zero by 3 standard errors); a profile that fails is not
+  fitted (:class:`NoSignalError`, an InputError carrying the checks). After sampling, no model parameter's
+  posterior is piled at a prior bound: at most 2 % of its samples within a tenth of its 95 % width of the bound.
+* ``adequate``, at the posterior median: chi^2 with the stated sigma (plus a model's own variance, no jitter)
+  has p >= 1e-3 on m - k degrees of freedom; the normalized residuals (with the fitted jitter) in radius order
+  show no structure: Wald-Wolfowitz runs test z >= -3 and lag-1 autocorrelation below 3/sqrt(m); the fitted
+  jitter's scatter is at most twice the stated noise (RMS over bins). Each test alone false-alarms in about
+  0.1 % of fits of the right model with the right sigmas.
+* ``identifiable`` (models with mua and musp): not when corr(ln mua, ln musp) < -0.9 and the 95 % interval of
+  mua or musp is wider than 0.2 in ln (about +-10 %): the posterior then lies along constant
+  mueff = sqrt(3 mua (mua + musp)) and the profile pins mueff, not the two apart. (A correlated posterior that
+  is narrow still determines both, with its covariance.) mueff and its intervals are always reported
+  (``PSFFit.derived["mueff"]``).
+
+``warnings`` names each failed check with its numbers (``checks.numbers``).
+
 References
 ----------
 .. [1] D. Foreman-Mackey, D. W. Hogg, D. Lang, J. Goodman, "emcee: The MCMC Hammer", PASP 125:306 (2013).
@@ -59,10 +82,31 @@ from scipy import optimize
 from labrig.analysis.psf_models import PSFModel
 from labrig.errors import ConvergenceWarning, InputError
 
-__all__ = ["PSFFit", "LSQFit", "fit_psf", "fit_psf_lsq", "compare_models", "coverage", "integrated_time", "predict", "JITTER_BOUNDS"]
+__all__ = ["PSFFit", "LSQFit", "FitChecks", "NoSignalError", "fit_psf", "fit_psf_lsq", "compare_models", "coverage",
+           "integrated_time", "predict", "param_unit", "JITTER_BOUNDS"]
 
 JITTER_BOUNDS = (1e-4, 1.0)  # prior bounds on the fractional extra scatter s (log-uniform)
 _LN2PI = math.log(2.0 * math.pi)
+
+# Thresholds of the fit checks (FitChecks; module notes "Checks"). Each adequacy test alone raises a false
+# alarm in about 0.1 % of fits of an exact model with the stated noise.
+SNR_MIN = 5.0  # total signal to noise sqrt(sum (y/sigma)^2) below which a profile is not fitted
+FALL_Z = 3.0  # the weighted slope of value against radius must be below zero by this many standard errors
+BOUND_FRACTION = 0.02  # posterior mass within a tenth of its 95 % width of a prior bound: piled at the bound
+CHI2_P_MIN = 1e-3  # chi^2 with the stated noise: p-value below this is a misfit
+RUNS_Z_MIN = -3.0  # Wald-Wolfowitz runs test of the residual signs: fewer runs than this z is structure
+LAG1_Z_MAX = 3.0  # lag-1 autocorrelation of normalized residuals above this many 1/sqrt(m) is structure
+JITTER_RATIO_MAX = 2.0  # fitted extra scatter over the stated noise (RMS over bins) above this: misfit absorbed
+MUEFF_CORR_MAX = -0.9  # corr(ln mua, ln musp) below this: the posterior lies along constant mueff, and
+IDENT_LN_WIDTH = 0.2  # a 95 % interval of mua or musp wider than this in ln (about +-10 %): not identified apart
+
+#: Units of reported parameters (dimensionless where absent).
+PARAM_UNITS = {"mua": "/mm", "musp": "/mm", "mueff": "/mm", "ell_mm": "mm"}
+
+
+def param_unit(name: str) -> str:
+    """The unit of a reported parameter ("/mm", "mm", or "" for a dimensionless one)."""
+    return PARAM_UNITS.get(name, "")
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -149,6 +193,28 @@ class PSFFit:
     profile_sha: str
     amplitude_mode: str = "free"
     extra: dict[str, Any] = field(default_factory=dict)
+    checks: FitChecks | None = None
+    derived: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def informative(self) -> bool:
+        """The profile determines the model's parameters (see :class:`FitChecks`)."""
+        return True if self.checks is None else self.checks.informative
+
+    @property
+    def adequate(self) -> bool:
+        """The model describes the profile within its stated noise (see :class:`FitChecks`)."""
+        return True if self.checks is None else bool(self.checks.adequate)
+
+    @property
+    def identifiable(self) -> bool | None:
+        """mua and musp are separately determined (None for a model without them)."""
+        return None if self.checks is None else self.checks.identifiable
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """What failed, in words: convergence, information, adequacy, identifiability."""
+        return () if self.checks is None else self.checks.warnings
 
     @property
     def params(self) -> dict[str, dict[str, Any]]:
@@ -178,7 +244,81 @@ class PSFFit:
             },
             "amplitude_mode": self.amplitude_mode,
             "profile_sha": self.profile_sha,
+            "checks": None if self.checks is None else self.checks.to_dict(),
+            "derived": {k: dict(v) for k, v in self.derived.items()},
         }
+
+
+@dataclass(frozen=True)
+class FitChecks:
+    """What a fit can be trusted for, the same for every model (module notes, "Checks").
+
+    Attributes
+    ----------
+    converged : the sampler's stopping rule was met (emcee: chain longer than ``tau_factor`` tau).
+    informative : the profile carries signal above its noise and falls with radius, and no model parameter's
+        posterior is piled at a prior bound.
+    adequate : the model describes the data within the stated noise: chi^2/dof with the stated sigma,
+        no structure in the normalized residuals (runs test, lag-1 autocorrelation), no fitted jitter far
+        above the stated noise. None where no fit was made (no signal).
+    identifiable : mua and musp are separately determined; False when their posterior lies along constant
+        mueff = sqrt(3 mua (mua + musp)) and is wide along it (then report mueff, ``PSFFit.derived["mueff"]``).
+        None for models without (mua, musp) and where no fit was made.
+    warnings : one sentence per failed check (and the convergence warning), naming it and its numbers.
+    numbers : the statistics behind the flags (snr, chi2, dof, chi2_p, runs_z, lag1_z, jitter_ratio,
+        bound_fraction per parameter, corr_ln_mua_musp, ln_width95).
+    """
+
+    converged: bool
+    informative: bool
+    adequate: bool | None
+    identifiable: bool | None
+    warnings: tuple[str, ...] = ()
+    numbers: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """Informative, adequate and (where it applies) identifiable; convergence is reported apart."""
+        return bool(self.informative and self.adequate is not False and self.identifiable is not False)
+
+    def line(self) -> str:
+        """"converged, informative, not adequate, ..." in one line ("not" where a check failed)."""
+        parts = [("" if self.converged else "not ") + "converged", ("" if self.informative else "not ") + "informative"]
+        if self.adequate is not None:
+            parts.append(("" if self.adequate else "not ") + "adequate")
+        if self.identifiable is not None:
+            parts.append(("" if self.identifiable else "not ") + "identifiable (mua, musp)")
+        return ", ".join(parts)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"converged": bool(self.converged), "informative": bool(self.informative),
+                "adequate": None if self.adequate is None else bool(self.adequate),
+                "identifiable": None if self.identifiable is None else bool(self.identifiable),
+                "warnings": list(self.warnings), "numbers": _plain(self.numbers)}
+
+
+def _plain(x: Any) -> Any:
+    """JSON-ready copy: numpy scalars to floats, non-finite floats to None."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    if isinstance(x, bool | np.bool_):
+        return bool(x)
+    if isinstance(x, int | np.integer):
+        return int(x)
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(float(x)) else None
+    return x
+
+
+class NoSignalError(InputError):
+    """A profile that is not a point-spread function (no signal above its noise, or not falling with radius):
+    it is not fitted. ``checks`` holds the flags (informative False) and the numbers, as a fit would."""
+
+    def __init__(self, message: str, *, checks: FitChecks) -> None:
+        self.checks = checks
+        super().__init__(message, name="profile")
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -186,24 +326,33 @@ class PSFFit:
 # ---------------------------------------------------------------------------------------------------------
 
 
-def _check_signal(r: np.ndarray, y: np.ndarray, s: np.ndarray) -> None:
-    """Refuse a profile that is not a point-spread function: no signal above its noise, or one that does not
-    fall with radius (a flat or rising profile). Without this the sampler wanders the prior and may still
-    report convergence."""
+def _check_signal(r: np.ndarray, y: np.ndarray, s: np.ndarray) -> dict[str, float]:
+    """The first of the fit checks, made before any sampling: a profile that is not a point-spread function
+    (no signal above its noise, or one that does not fall with radius: flat or rising) raises
+    :class:`NoSignalError` carrying informative False. Without this the sampler wanders the prior (20 s or
+    more) and may still report convergence. Returns the numbers (snr, slope_z) of a profile that passes."""
     snr = float(np.sqrt(np.sum((y / s) ** 2)))
-    if snr < 5.0:
-        raise InputError(f"the profile carries no signal above its noise (total S/N {snr:.2g} < 5); check the "
-                         "capture (laser on, exposure, spot centre)", name="profile")
-    # weighted least-squares slope of value against radius, and its standard error
-    w = 1.0 / s**2
-    rm = float(np.sum(w * r) / np.sum(w))
-    sxx = float(np.sum(w * (r - rm) ** 2))
-    if sxx > 0:
-        slope = float(np.sum(w * (r - rm) * y) / sxx)
-        if slope > -3.0 / math.sqrt(sxx):
-            raise InputError(f"the profile does not fall with radius (slope {slope:.3g} per mm, not below zero "
-                             "by 3 standard errors): a flat or rising profile is not a point-spread function; "
-                             "check the spot centre and the dark subtraction", name="profile")
+    numbers = {"snr": snr, "slope_z": float("nan")}
+    problem = None
+    if snr < SNR_MIN:
+        problem = (f"the profile carries no signal above its noise (total S/N {snr:.2g} < {SNR_MIN:g}); check "
+                   "the capture (laser on, exposure, spot centre)")
+    else:
+        # weighted least-squares slope of value against radius, and its standard error 1/sqrt(sxx)
+        w = 1.0 / s**2
+        rm = float(np.sum(w * r) / np.sum(w))
+        sxx = float(np.sum(w * (r - rm) ** 2))
+        if sxx > 0:
+            slope = float(np.sum(w * (r - rm) * y) / sxx)
+            numbers["slope_z"] = slope * math.sqrt(sxx)
+            if slope > -FALL_Z / math.sqrt(sxx):
+                problem = (f"the profile does not fall with radius (slope {slope:.3g} per mm, not below zero by "
+                           f"{FALL_Z:g} standard errors): a flat or rising profile is not a point-spread "
+                           "function; check the spot centre and the dark subtraction")
+    if problem is not None:
+        raise NoSignalError(problem, checks=FitChecks(converged=False, informative=False, adequate=None,
+                                                      identifiable=None, warnings=(problem,), numbers=numbers))
+    return numbers
 
 
 def _profile_arrays(profile: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -467,7 +616,7 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     if rng is None:
         rng = np.random.default_rng(seed)
     r, y, s, rsd = _profile_arrays(profile)
-    _check_signal(r, y, s)
+    signal = _check_signal(r, y, s)
     prob = _Problem(model, r, y, s, amplitude, rsd)
     sol, q, free_amp = _lsq_core(prob)
     u_model = sol.x[:q]
@@ -502,6 +651,7 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     state = emcee.State(p0, random_state=rs.get_state())
     steps_total = fixed_steps if fixed_steps is not None else max_steps
     converged = False
+    conv_msg: str | None = None
     old_tau = np.full(ndim, np.inf)
     tau = old_tau
     for _ in sampler.sample(state, iterations=steps_total, progress=False):
@@ -520,10 +670,9 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     if fixed_steps is not None:  # a fixed run is judged by the length criterion alone, at its end
         converged = bool(np.all(np.isfinite(tau)) and steps > tau_factor * float(np.max(tau)))
     elif not converged:
-        warnings.warn(ConvergenceWarning(
-            f"{model.name} fit stopped at max_steps={max_steps} before converging (chain {steps} steps, "
-            f"tau {np.round(tau, 1).tolist()}); results are less certain: raise max_steps", tau=tau.tolist()),
-            stacklevel=2)
+        conv_msg = (f"{model.name} fit stopped at max_steps={max_steps} before converging (chain {steps} steps, "
+                    f"tau {np.round(tau, 1).tolist()}); results are less certain: raise max_steps")
+        warnings.warn(ConvergenceWarning(conv_msg, tau=tau.tolist()), stacklevel=2)
     tau_max = float(np.max(tau)) if np.all(np.isfinite(tau)) else steps / 10.0
     tau_min = float(np.min(tau)) if np.all(np.isfinite(tau)) else 1.0
     burn = min(int(2 * tau_max), steps // 2)
@@ -561,6 +710,10 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     if not (np.all(np.isfinite(med)) and math.isfinite(waic)):
         raise InputError(f"{model.name} posterior is not finite; check the profile's values and sigmas",
                          name="profile")
+    if not converged and conv_msg is None:  # a fixed_steps run judged at its end
+        conv_msg = (f"{model.name} chain of {steps} steps is not longer than {tau_factor:g} autocorrelation "
+                    f"times (max tau {tau_max:.1f})")
+    checks, derived = _assess(prob, logp, flat_u, signal, converged, None if converged else conv_msg)
     return PSFFit(
         model=model.name, settings=dict(model.settings), param_names=tuple(names), median=med, ci68=ci68,
         ci95=ci95, correlation=corr, chain=chain, log_likelihood_max=ll_max, waic=waic, bic=bic,
@@ -569,7 +722,128 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
         ess=ess, steps=int(steps), nwalkers=int(nwalkers), seconds=time.perf_counter() - t0,
         profile_sha=_sha(r, y, s, rsd), amplitude_mode=amplitude,
         extra={"burn": burn, "thin": thin, "fixed_steps": fixed_steps, "lsq_x": np.exp(sol.x).tolist()},
+        checks=checks, derived=derived,
     )
+
+
+def _runs_z(e: np.ndarray) -> float:
+    """Wald-Wolfowitz runs test of the signs of ``e`` (in radius order): z of the number of runs R,
+    mu = 2 n+ n- / n + 1, var = 2 n+ n- (2 n+ n- - n) / (n^2 (n - 1)) (Wald & Wolfowitz, Ann. Math. Stat.
+    11:147, 1940). Few runs (z << 0): residuals that keep their sign over neighbouring bins, a misfit's shape."""
+    sg = np.sign(e[e != 0])
+    n_pos, n_neg = int(np.sum(sg > 0)), int(np.sum(sg < 0))
+    n = n_pos + n_neg
+    if n < 2:
+        return float("nan")
+    runs = 1 + int(np.sum(sg[1:] != sg[:-1]))
+    mu = 2.0 * n_pos * n_neg / n + 1.0
+    var = 2.0 * n_pos * n_neg * (2.0 * n_pos * n_neg - n) / (n * n * (n - 1.0))
+    if var <= 0:  # every residual of one sign
+        return -math.inf
+    return (runs - mu) / math.sqrt(var)
+
+
+def _assess(prob: _Problem, logp: _LogProb, flat_u: np.ndarray, signal: dict[str, float], converged: bool,
+            conv_msg: str | None) -> tuple[FitChecks, dict[str, dict[str, Any]]]:
+    """The fit checks after sampling (module notes, "Checks"): information (posterior piled at a prior bound),
+    adequacy (chi^2 with the stated noise, residual structure, jitter against the stated noise) and the
+    identifiability of (mua, musp); and mueff with its intervals for models that have them."""
+    warn: list[str] = [] if conv_msg is None else [conv_msg]
+    numbers: dict[str, Any] = dict(signal)
+    model = prob.model.name
+    q = len(prob.names)
+
+    # information: the posterior of a model parameter piled at a prior bound (the prior, not the data, ends it)
+    informative = True
+    bound_frac: dict[str, float] = {}
+    for i, name in enumerate(prob.names):
+        u = flat_u[:, i]
+        lo_q, hi_q = np.percentile(u, [2.5, 97.5])
+        band = 0.1 * max(float(hi_q - lo_q), 1e-12)
+        f_lo = float(np.mean(u < prob.lo[i] + band))
+        f_hi = float(np.mean(u > prob.hi[i] - band))
+        bound_frac[name] = max(f_lo, f_hi)
+        if max(f_lo, f_hi) > BOUND_FRACTION:
+            informative = False
+            which = "lower" if f_lo >= f_hi else "upper"
+            bound = math.exp(prob.lo[i] if which == "lower" else prob.hi[i])
+            unit = param_unit(name)
+            warn.append(f"not informative: the posterior of {name} is piled at its {which} prior bound "
+                        f"{bound:g}{' ' + unit if unit else ''} ({100 * max(f_lo, f_hi):.0f} % of it within a tenth "
+                        f"of its 95 % width of the bound); the profile does not determine {name}")
+    numbers["bound_fraction"] = bound_frac
+
+    # adequacy, at the posterior median (log parameters and ln s), amplitude at its conditional optimum
+    order = np.argsort(prob.r)
+    u_med = np.median(flat_u, axis=0)
+    u_nojit = u_med.copy()
+    u_nojit[-1] = logp.lo[-1]  # jitter at its prior floor: the stated noise (and any model variance) only
+    M, V = logp.parts(u_med[None, :])
+    _M0, V0 = logp.parts(u_nojit[None, :])
+    M, V, V0 = M[0], V[0], V0[0]
+    y = prob.y
+    if prob.amplitude == "free":
+        a_med = float(np.sum(y * M / V) / np.sum(M * M / V))
+        a_0 = float(np.sum(y * M / V0) / np.sum(M * M / V0))
+    else:
+        a_med = a_0 = 1.0
+    chi2 = float(np.sum((y - a_0 * M) ** 2 / V0))
+    dof = max(1, y.size - q - (1 if prob.amplitude == "free" else 0))
+    from scipy import stats
+
+    chi2_p = float(stats.chi2.sf(chi2, dof))
+    e = ((y - a_med * M) / np.sqrt(V))[order]
+    runs_z = _runs_z(e)
+    lag1 = float(np.sum(e[1:] * e[:-1]) / np.sum(e * e)) if np.sum(e * e) > 0 else 0.0
+    lag1_z = lag1 * math.sqrt(e.size)  # white residuals: lag-1 autocorrelation has sd about 1/sqrt(m)
+    jitter_ratio = float(np.sqrt(np.mean(np.clip(V - V0, 0.0, None) / V0)))
+    numbers.update({"chi2": chi2, "dof": dof, "chi2_dof": chi2 / dof, "chi2_p": chi2_p, "runs_z": runs_z,
+                    "lag1": lag1, "lag1_z": lag1_z, "jitter_ratio": jitter_ratio})
+    adequate = True
+    if chi2_p < CHI2_P_MIN:
+        adequate = False
+        warn.append(f"not adequate: chi^2/dof = {chi2 / dof:.3g} with the stated noise ({dof} dof, p = "
+                    f"{chi2_p:.1g}); {model} does not describe the profile within its sigmas")
+    if runs_z < RUNS_Z_MIN or lag1_z > LAG1_Z_MAX:
+        adequate = False
+        warn.append(f"not adequate: the normalized residuals have structure (runs test z = {runs_z:.2g}, lag-1 "
+                    f"autocorrelation {lag1:.2f} = {lag1_z:.2g}/sqrt(m)); the misfit has a shape, not noise")
+    if jitter_ratio > JITTER_RATIO_MAX:
+        adequate = False
+        warn.append(f"not adequate: the fitted jitter ({100 * math.exp(u_med[-1]):.3g} % of the model) is "
+                    f"{jitter_ratio:.3g} times the stated noise; it absorbs a misfit or an error the sigmas "
+                    "leave out")
+
+    # identifiability of (mua, musp): a posterior along constant mueff
+    identifiable: bool | None = None
+    derived: dict[str, dict[str, Any]] = {}
+    if "mua" in prob.names and "musp" in prob.names:
+        lm = flat_u[:, prob.names.index("mua")]
+        ls = flat_u[:, prob.names.index("musp")]
+        mua, musp = np.exp(lm), np.exp(ls)
+        mueff = np.sqrt(3.0 * mua * (mua + musp))  # diffusion's effective attenuation (docs/physics.md)
+        lo68, hi68, lo95, med, hi95 = np.percentile(mueff, [15.865525, 84.134475, 2.5, 50, 97.5])
+        derived["mueff"] = {"median": float(med), "ci68": [float(lo68), float(hi68)],
+                            "ci95": [float(lo95), float(hi95)], "unit": "/mm"}
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rho = float(np.corrcoef(lm, ls)[0, 1])
+        widths = {n: float(np.diff(np.percentile(u, [2.5, 97.5]))[0]) for n, u in (("mua", lm), ("musp", ls))}
+        numbers["corr_ln_mua_musp"] = rho
+        numbers["ln_width95"] = {**widths, "mueff": float(math.log(hi95 / lo95))}
+        # along the ridge and wide: a correlated posterior that is narrow still determines both (with the
+        # covariance), one that is wide along constant mueff determines mueff only
+        identifiable = not (rho < MUEFF_CORR_MAX and max(widths.values()) > IDENT_LN_WIDTH)
+        if not identifiable:
+            from labrig.numfmt import format_estimate
+
+            warn.append(f"not identifiable: mua and musp are not separately determined by this profile; their "
+                        f"posterior lies along constant mueff = sqrt(3 mua (mua + musp)) (correlation of ln mua "
+                        f"and ln musp {rho:.3f}; 95 % intervals span a factor {math.exp(widths['mua']):.2g} in mua, "
+                        f"{math.exp(widths['musp']):.2g} in musp); report mueff = "
+                        f"{format_estimate(float(med), float(lo95), float(hi95), unit='/mm')} (95 %)")
+    checks = FitChecks(converged=bool(converged), informative=informative, adequate=adequate,
+                       identifiable=identifiable, warnings=tuple(warn), numbers=numbers)
+    return checks, derived
 
 
 def integrated_time(chain: np.ndarray, c: float = 5.0) -> np.ndarray:

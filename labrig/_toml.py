@@ -57,6 +57,28 @@ def unknown_key(table: dict[str, Any], allowed: Any, what: str, noun: str = "key
     return f"{what} has no {noun} {extra[0]!r}{hint} (its {noun}s: {', '.join(sorted(allowed))})"
 
 
+def schema_version(doc: dict[str, Any], *, current: int, what: str, source: str, line: int | None = None) -> int:
+    """The schema a file declares with ``schema = N`` at its top, before any table. A file without the key is
+    schema 1 (every file written before the key existed); a schema newer than ``current`` is refused naming both
+    versions and the fix; an older one is returned, for the caller to read the way that schema meant.
+
+    >>> schema_version({}, current=1, what="rig file", source="r.toml")
+    1
+    """
+    v = doc.get("schema", 1)
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ConfigError(f"schema = {v!r} is not a schema version (a whole number from 1); write the version "
+                          f"the {what} was written for, or remove the line to read it as schema 1",
+                          source=source, line=line)
+    if v > current:
+        from labrig import __version__
+
+        raise ConfigError(f"this {what} is schema {v}, written for a newer labrig; labrig {__version__} reads "
+                          f"{what}s up to schema {current}: upgrade labrig (pip install -U labrig), or rewrite "
+                          f"the file for schema {current} and set schema = {current}", source=source, line=line)
+    return v
+
+
 def loads(text: str, source: str) -> dict[str, Any]:
     try:
         return tomllib.loads(text)

@@ -28,9 +28,18 @@ def fit_settings(attrs: dict[str, Any]) -> dict[str, Any]:
     return dict(json.loads(attrs.get("settings_json") or "{}"))
 
 
+#: The fit checks recorded per fit (labrig.analysis.psf_fit.FitChecks); a check not made is not stored.
+CHECK_ATTRS = ("informative", "adequate", "identifiable", "checks_ok")
+
+
 def fit_rows(session: Any, *, model: str = "dipole") -> list[dict[str, Any]]:
     """One row per fitted (PSF capture, channel), in capture order: sample, line, channel, medians, intervals,
-    diagnostics and settings."""
+    diagnostics, settings, the fit checks (``converged``, ``informative``, ``adequate``, ``identifiable``,
+    ``checks_ok``, ``warnings``; None where not recorded), mueff where derived, and ``summary``: each parameter
+    as "median (95 % interval) unit" (:func:`labrig.numfmt.format_estimate`)."""
+    from labrig.numfmt import format_estimate
+
+    units = {"mua": "/mm", "musp": "/mm", "mueff": "/mm", "ell_mm": "mm"}  # as labrig.analysis.psf_fit.PARAM_UNITS
     rows = []
     for cap in session.captures(kind="psf"):
         channels = [str(c).upper() for c in (cap.attrs.get("channels") or ["R", "G", "B"])]
@@ -41,9 +50,15 @@ def fit_rows(session: Any, *, model: str = "dipole") -> list[dict[str, Any]]:
             _arrays, attrs = found
             rows.append({"capture": cap.name, "sample": cap.sample, "line": cap.attrs.get("line"), "channel": ch,
                          **{k: attrs.get(k) for k in ("mua_median", "mua_ci95", "musp_median", "musp_ci95",
-                                                      "converged", "seconds", "ess", "acceptance_fraction")},
+                                                      "mueff_median", "mueff_ci95", "converged", "seconds", "ess",
+                                                      "acceptance_fraction", *CHECK_ATTRS)},
+                         "warnings": [str(w) for w in (attrs.get("warnings") or [])],
                          "param_names": list(attrs.get("param_names") or []),
                          "medians": {n: attrs.get(f"{n}_median") for n in (attrs.get("param_names") or [])},
+                         "summary": {n: format_estimate(attrs[f"{n}_median"], *attrs[f"{n}_ci95"], unit=units.get(n, ""))
+                                     for n in [*(attrs.get("param_names") or []), "mueff"]
+                                     if n != "amplitude" and attrs.get(f"{n}_median") is not None
+                                     and attrs.get(f"{n}_ci95") is not None},
                          "settings": fit_settings(attrs)})
     return rows
 
@@ -65,8 +80,9 @@ def _spec_of(rows: list[dict[str, Any]], model: str, where: str) -> Any:
         # the model's own parameters: a fit also reports its amplitude and jitter, which are not the PSF's
         names = get_model(model, **r["settings"]).param_names
         if any(r["medians"].get(n) is None for n in names):
+            why = f" ({'; '.join(r['warnings'])})" if r.get("warnings") else ""
             raise ArchiveError(f"the {model} fit of {r['capture']} channel {ch} has no posterior medians of "
-                               f"{', '.join(names)}")
+                               f"{', '.join(names)}{why}")
         theta.append(tuple(float(r["medians"][n]) for n in names))
         st = {k: v for k, v in r["settings"].items() if k not in MEASUREMENT_SETTINGS}
         if settings is not None and st != settings:
@@ -209,9 +225,16 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     taken; without it the rate is used as is (vignetting then steepens the tail: on the simulated bench,
     5 % corner vignetting biases mua by +1.5 to +3 %).
 
+    Each fit records its checks (:class:`labrig.analysis.psf_fit.FitChecks`): attrs ``converged``,
+    ``informative``, ``adequate``, ``identifiable`` (where made), ``checks_ok``, ``warnings`` (what failed, in
+    words), ``checks_json`` (the numbers) and ``mueff_*`` where derived. A profile with no signal is recorded
+    with its profile arrays, no chain and no medians (``informative`` False), and the session's other fits go
+    on.
+
     Returns
     -------
-    dict: {"session", "fitted": [...], "skipped": [...]} with one entry per (capture, channel).
+    dict: {"session", "fitted": [...], "skipped": [...]} with one entry per (capture, channel), each with
+    ``checks_ok`` and ``warnings``.
     """
     import hashlib
     import warnings
@@ -219,7 +242,7 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     import numpy as np
 
     from labrig import __version__
-    from labrig.analysis.psf_fit import fit_psf
+    from labrig.analysis.psf_fit import NoSignalError, fit_psf
     from labrig.analysis.psf_models import get_model
     from labrig.analysis.psf_profile import radial_profile, spot_centre
     from labrig.errors import ArchiveError, ConvergenceWarning
@@ -255,7 +278,11 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
                 fp = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
                 where = fit_path(cap.name, ch, model)
                 if not refit and session.find_analysis(fp) is not None:
-                    out["skipped"].append({"capture": cap.name, "channel": ch, "analysis": where})
+                    found = session.analysis(where)
+                    prev = found[1] if found is not None else {}
+                    out["skipped"].append({"capture": cap.name, "channel": ch, "analysis": where,
+                                           "checks_ok": prev.get("checks_ok"),
+                                           "warnings": [str(w) for w in (prev.get("warnings") or [])]})
                     continue
                 if merged is None:
                     merged = capture_rate(session, cap, noise)
@@ -267,10 +294,28 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
                 centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
                 prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins)
                 m = get_model(model, **ch_settings)
-                with warnings.catch_warnings(record=True) as caught:
-                    warnings.simplefilter("always", ConvergenceWarning)
-                    fit = fit_psf(prof, m, amplitude=amplitude, seed=seed, max_steps=max_steps,
-                                  nwalkers=nwalkers)
+                profile_arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
+                                  "n_pixels": prof.n_pixels.astype(np.int64),
+                                  "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm)}
+                try:
+                    with warnings.catch_warnings(record=True) as caught:
+                        warnings.simplefilter("always", ConvergenceWarning)
+                        fit = fit_psf(prof, m, amplitude=amplitude, seed=seed, max_steps=max_steps,
+                                      nwalkers=nwalkers)
+                except NoSignalError as err:  # recorded, not fitted: the session's other fits go on
+                    ck = err.checks
+                    session.write_analysis(where, profile_arrays, {
+                        "model": model, "channel": ch, "settings_json": json.dumps(m.settings, sort_keys=True),
+                        "param_names": [], "amplitude_mode": amplitude, "converged": False, "informative": False,
+                        "checks_ok": False, "warnings": list(ck.warnings), "checks_json": json.dumps(ck.to_dict()),
+                        "centre_px": list(centre), "pixel_mm": pixel_mm, "seed": seed,
+                        "flat_capture": flat_capture or ""}, sources=sources, fingerprint=fp)
+                    out["fitted"].append({"capture": cap.name, "channel": ch, "analysis": where, "params": {},
+                                          "converged": False, "checks_ok": False, "warnings": list(ck.warnings)})
+                    continue
+                ck = fit.checks
+                said = list(fit.warnings)
+                said += [str(w.message) for w in caught if str(w.message) not in said]
                 fa: dict[str, Any] = {
                     "model": model, "channel": ch, "settings_json": json.dumps(fit.settings, sort_keys=True),
                     "param_names": list(fit.param_names), "amplitude_mode": amplitude,
@@ -280,18 +325,19 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
                     "centre_px": list(centre), "pixel_mm": pixel_mm,
                     "excluded_radius_mm": prof.excluded_radius_mm,
                     "sigma_source": "max(scatter, noise model)" if var is not None else "pixel scatter",
-                    "seed": seed, "warnings": [str(w.message) for w in caught],
-                    "flat_capture": flat_capture or "",
+                    "seed": seed, "warnings": said, "flat_capture": flat_capture or "",
                 }
-                for n, p in fit.params.items():
+                if ck is not None:
+                    fa.update({"informative": bool(ck.informative), "adequate": ck.adequate,
+                               "identifiable": ck.identifiable, "checks_ok": bool(ck.ok),
+                               "checks_json": json.dumps(ck.to_dict())})
+                for n, p in [*fit.params.items(), *fit.derived.items()]:
                     fa[f"{n}_median"] = p["median"]
                     fa[f"{n}_ci68"] = p["ci68"]
                     fa[f"{n}_ci95"] = p["ci95"]
-                arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
-                          "n_pixels": prof.n_pixels.astype(np.int64), "chain": fit.chain,
-                          "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm),
-                          "correlation": fit.correlation}
+                arrays = {**profile_arrays, "chain": fit.chain, "correlation": fit.correlation}
                 session.write_analysis(where, arrays, fa, sources=sources, fingerprint=fp)
                 out["fitted"].append({"capture": cap.name, "channel": ch, "analysis": where,
-                                      "params": fit.params, "converged": bool(fit.converged)})
+                                      "params": fit.params, "derived": fit.derived, "converged": bool(fit.converged),
+                                      "checks_ok": None if ck is None else bool(ck.ok), "warnings": said})
     return out

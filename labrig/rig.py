@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labrig._toml import Lines, loads, read_named, shipped_names, unknown_key
+from labrig._toml import Lines, loads, read_named, schema_version, shipped_names, unknown_key
 from labrig.errors import ConfigError, DeviceError, LabrigError, RigOpenError
 
 #: driver name -> "module:function" returning an opened device for a config table.
@@ -52,6 +52,30 @@ DRIVERS: dict[str, str] = {
     "rawfolder": "labrig.drivers.camera_rawfolder:from_config",
     "sim-camera": "labrig.sim.camera:from_config",
 }
+
+#: the keys each driver's ``from_config`` reads from its device table (tests/rig/test_device_keys.py reads
+#: every driver's source and checks that it reads no other); sim-camera's own check is in labrig/sim/camera.py
+DRIVER_KEYS: dict[str, frozenset[str]] = {
+    "elliptec": frozenset({"port", "address", "timeout_s", "retries", "move_timeout_s"}),
+    "obis": frozenset({"port", "line", "wavelength_nm", "baudrate", "timeout_s", "retries"}),
+    "cld101x": frozenset({"vid", "pid", "serial", "backend", "line", "wavelength_nm", "slope_mw_per_ma",
+                          "threshold_ma", "current_limit_ma", "timeout_s"}),
+    "opencv": frozenset({"index", "source", "backend", "raw16", "buffer_frames", "exposure_range_s", "timeout_s"}),
+    "rawfolder": frozenset({"folder", "pattern", "timeout_s", "trigger_cmd", "exposure_range_s", "model", "serial"}),
+    "sim-camera": frozenset({"world", "serial", "dng_folder", "dropped_frames", "faults", "readout_s", "port"}),
+}
+#: the keys of a device table the rig and the protocols read, by kind (beside kind and driver)
+KIND_KEYS: dict[str, frozenset[str]] = {
+    # extinction_ratio: the polarization split; parallel_deg: the analyzer's rough parallel position;
+    # candidate_ports: where to look for a rotator that moved port (protocols/_context.py)
+    "rotator": frozenset({"extinction_ratio", "parallel_deg", "candidate_ports"}),
+    # beam_waist_mm: the spot's 1/e^2 radius, recorded with the rig for the PSF fit
+    "laser": frozenset({"line", "wavelength_nm", "channels", "max_mw_phantom", "max_mw_subject", "beam_waist_mm"}),
+    "camera": frozenset({"pixel_mm", "exposure_range_s"}),
+}
+
+#: the rig file schema this labrig writes and reads (``schema = N`` at the top of the file; absent: 1)
+RIG_SCHEMA = 1
 
 KINDS = ("rotator", "laser", "camera")
 SESSION_KINDS = ("phantom", "subject")
@@ -120,8 +144,13 @@ def rig_text(spec: str | Path) -> tuple[str, str]:
     return read_named(spec, package="labrig", folder="rigs", what="rig", option="--rig")
 
 
-def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
-    """Validate a rig file; every problem names the line and the fix."""
+def parse_rig(text: str, source: str = "<rig>", *, stored: bool = False) -> RigConfig:
+    """Validate a rig file; every problem names the line and the fix.
+
+    ``stored``: the rig a session recorded when it was created (resume reads it back). A key of a device table
+    that no driver reads is an error in a rig file, but not in a stored one: the labrig that wrote the session
+    accepted it, and the session must still resume.
+    """
     doc = loads(text, source)
     where = Lines(text)
 
@@ -131,7 +160,8 @@ def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
             line = where.key_after(line, key)
         return ConfigError(msg, source=source, line=line)
 
-    unknown = set(doc) - {"rig", "devices", "simulation"}
+    schema_version(doc, current=RIG_SCHEMA, what="rig file", source=source, line=where.nth(r"^\s*schema\s*="))
+    unknown = set(doc) - {"rig", "devices", "simulation", "schema"}
     if unknown:
         k = sorted(unknown)[0]
         raise fail(f"unknown table [{k}]; allowed: [rig], [devices.NAME], [simulation]", f"[{k}")
@@ -166,6 +196,9 @@ def parse_rig(text: str, source: str = "<rig>") -> RigConfig:
         driver = table.get("driver")
         if driver not in DRIVERS:
             raise fail(f"devices.{name}: driver = {driver!r}; known drivers: {sorted(DRIVERS)}", head, "driver")
+        allowed = {"kind", "driver"} | KIND_KEYS[kind] | DRIVER_KEYS[driver]
+        if not stored and (msg := unknown_key(table, allowed, f"{head} ({driver} {kind})")) is not None:
+            raise fail(f"{msg}; fix or remove it", head, sorted(set(table) - allowed)[0])
         devices[name] = DeviceConfig(name, kind, driver, dict(table))
         if kind == "laser":
             line = str(table.get("line", name))

@@ -22,8 +22,32 @@ def _figure(size: tuple[float, float]) -> Any:
     return fig
 
 
+def checks_text(fit: Any) -> str:
+    """The fit's checks for a figure: the flags in one line, then each warning's first clause with its numbers
+    (e.g. "not adequate: chi^2/dof = 616 with the stated noise ..."), shortened to fit a panel."""
+    checks = getattr(fit, "checks", None)
+    if checks is None:
+        return "checks: not recorded"
+    lines = [checks.line()]
+    for w in checks.warnings:
+        lines.append(w if len(w) <= 110 else w[:107] + "...")
+    return "\n".join(lines)
+
+
+def estimates_text(fit: Any) -> str:
+    """The fit's shape parameters (and mueff where derived) as "name median (95 % interval) unit"."""
+    from labrig.analysis.psf_fit import param_unit
+    from labrig.numfmt import format_estimate
+
+    items = [(n, p) for n, p in fit.params.items() if n not in ("amplitude",)]
+    items += list(getattr(fit, "derived", {}).items())
+    return ", ".join(f"{n} {format_estimate(p['median'], *p['ci95'], unit=param_unit(n))}" for n, p in items)
+
+
 def profile_figure(profile: Any, fit: Any, model: Any, *, n_draws: int = 400, title: str | None = None) -> Any:
-    """PSF on a log scale: data with 1-sigma bars, posterior median and 68/95 % bands, residuals below.
+    """PSF on a log scale: data with 1-sigma bars, posterior median and 68/95 % bands, residuals below, and the
+    fit's checks (converged, informative, adequate, identifiable, with what failed) in a box, red where a
+    check failed.
 
     Parameters
     ----------
@@ -64,11 +88,14 @@ def profile_figure(profile: Any, fit: Any, model: Any, *, n_draws: int = 400, ti
     ax.set_ylabel(f"R(r) [{getattr(profile, 'units', '')}]")
     ax.legend(fontsize=8)
     if title is None:
-        meds = ", ".join(f"{n}={m:.3g}" for n, m in zip(fit.param_names, fit.median, strict=True)
-                         if n not in ("amplitude",))
         ch = getattr(profile, "channel", "")
-        title = f"{fit.model}{' ' + ch if ch else ''}: {meds}"
-    ax.set_title(title, fontsize=9)
+        title = f"{fit.model}{' ' + ch if ch else ''}: {estimates_text(fit)} (95 %)"
+    ax.set_title(title, fontsize=8, wrap=True)
+    checks = getattr(fit, "checks", None)
+    ok = checks is None or (checks.ok and checks.converged)
+    ax.text(0.02, 0.02, checks_text(fit), transform=ax.transAxes, fontsize=6.5, va="bottom", ha="left",
+            color="k" if ok else "#a00000", bbox={"boxstyle": "round", "fc": "white", "ec": "0.6" if ok else "#a00000",
+                                                  "alpha": 0.9})
     axr.axhline(0, color="0.5", lw=0.8)
     axr.plot(r, (y - med_data) / s_eff, "o", ms=3, color="k")
     axr.set_xlabel("r [mm]")
@@ -89,6 +116,9 @@ def corner_figure(fit: Any, *, params: list[str] | None = None, bins: int = 30) 
     -------
     matplotlib Figure with a k x k grid of axes (upper triangle hidden).
     """
+    from labrig.analysis.psf_fit import param_unit
+    from labrig.numfmt import format_estimate
+
     names = list(fit.param_names) if params is None else list(params)
     unknown = [n for n in names if n not in fit.param_names]
     if unknown or not names:
@@ -110,7 +140,8 @@ def corner_figure(fit: Any, *, params: list[str] | None = None, bins: int = 30) 
                 for v, ls in ((lo, ":"), (med, "-"), (hi, ":")):
                     a.axvline(v, color="k", ls=ls, lw=0.8)
                 a.set_yticks([])
-                a.set_title(f"{names[i]} = {med:.3g}", fontsize=8)
+                a.set_title(f"{names[i]} = {format_estimate(med, lo, hi, unit=param_unit(names[i]))}\n(68 %)",
+                            fontsize=7)
             else:
                 a.hist2d(x[:, j], x[:, i], bins=bins, cmap="Blues")
             if i == k - 1:

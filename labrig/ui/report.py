@@ -12,15 +12,33 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from labrig import __version__
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool | np.bool_)
+
+
+def cell(v: Any) -> str:
+    """A table cell as text: a float to 4 significant digits, a pair of numbers (an interval) to the digits its
+    width supports (:mod:`labrig.numfmt`), None or NaN as "–", a flag as yes/no, anything else as its str."""
+    from labrig.numfmt import format_interval, format_number
+
+    if v is None:
+        return "–"
+    if isinstance(v, bool | np.bool_):
+        return "yes" if v else "no"
+    if isinstance(v, float | np.floating):
+        return format_number(float(v), 4)
+    if isinstance(v, list | tuple | np.ndarray) and len(v) == 2 and all(_is_number(x) for x in v):
+        return format_interval(float(v[0]), float(v[1]))
+    return str(v)
+
+
 def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        if v != v:  # NaN
-            return "–"
-        return f"{v:.4g}"
-    return html.escape(str(v))
+    return html.escape(cell(v))
 
 
 class Report:

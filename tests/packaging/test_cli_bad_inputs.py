@@ -93,5 +93,7 @@ def test_an_impossible_number_is_a_named_error(argv, value):
         assert "Traceback" not in err
         if rc == 0:  # a value the option accepts (e.g. a large scale) did the job: fine
             return
+        if argv[0] == "fit-psf" and rc == 3:  # it fitted and said the fit failed its checks (fit-psf --help)
+            return
         assert rc in (1, 2), (rc, err)
         assert option in err or option.lstrip("-") in err, err

@@ -133,7 +133,8 @@ def test_session_mode_writes_and_skips(tmp_path, capsys):
     assert main(["fit-psf", str(path), "--seed", "2"]) == 0
     again = json.loads(capsys.readouterr().out)
     assert not again["fitted"] and again["skipped"][0]["analysis"] == where
-    assert main(["fit-psf", str(path), "--seed", "2", "--model", "exponential"]) == 0
+    # (an exponential cannot describe a dipole spot: the fit is recorded, and says so with exit 3; issue 15)
+    assert main(["fit-psf", str(path), "--seed", "2", "--model", "exponential"]) == 3
     assert len(json.loads(capsys.readouterr().out)["fitted"]) == 1
 
 
@@ -170,9 +171,11 @@ def test_other_models_from_cli(tmp_path, capsys, model, extra, theta):
 
 def test_unconverged_fit_is_flagged_in_json(tmp_path, capsys):
     # a Gaussian sum cannot follow a dipole tail over 2 decades: with a small step cap the fit must say so
-    assert main(["fit-psf", "--profile", str(_csv(tmp_path)), "--model", "sog", "--max-steps", "300"]) == 0
+    # (and it cannot describe the profile: not adequate, exit 3; issue 15)
+    assert main(["fit-psf", "--profile", str(_csv(tmp_path)), "--model", "sog", "--max-steps", "300"]) == 3
     cap = capsys.readouterr()
     out = json.loads(cap.out)
+    assert out["checks"]["adequate"] is False
     assert out["diagnostics"]["converged"] is False and out["diagnostics"]["steps"] == 300
     assert out["warnings"] and "max_steps" in out["warnings"][0]
     assert "warning" in cap.err
@@ -182,7 +185,8 @@ def test_session_mode_flat_field_removes_vignetting_bias(tmp_path, capsys):
     from labrig.session import open_session
 
     path = _session_with_psf(tmp_path / "v.h5", np.random.default_rng(6), vignetting=0.5)
-    assert main(["fit-psf", str(path), "--seed", "1"]) == 0
+    # vignetting left in is a misfit the checks see (exit 3; issue 15)
+    assert main(["fit-psf", str(path), "--seed", "1"]) == 3
     raw = json.loads(capsys.readouterr().out)["fitted"][0]["params"]["mua"]
     with open_session(path) as s:
         flat_name = s.captures(kind="flat")[0].name

@@ -5,7 +5,19 @@
 The CSV has a header row naming ``r_mm``, ``intensity`` and ``sigma`` (other columns ignored), then one row
 per radial bin; '#' lines are metadata (as written by ``RadialProfile.to_csv``). The JSON printed is
 ``{"model", "settings", "params": {name: {"median", "ci68", "ci95"}}, "diagnostics": {"converged",
-"acceptance_fraction", "tau", "ess", "steps", "seconds"}, "criteria", "amplitude_mode", ...}``.
+"acceptance_fraction", "tau", "ess", "steps", "seconds"}, "criteria", "amplitude_mode", "checks":
+{"converged", "informative", "adequate", "identifiable", "warnings", "numbers"}, "derived": {"mueff"},
+"summary": {name: "median (95 % interval) unit"}, "warnings", ...}``; the summary also goes to stderr.
+
+Checks (the same for every model): converged (the sampler's stop); informative (signal above the noise, a
+profile that falls with radius, no parameter piled at a prior bound); adequate (chi^2/dof with the stated
+sigma, no structure in the normalized residuals, no fitted jitter far above the stated noise); identifiable
+(mua and musp separately, not only mueff = sqrt(3 mua (mua + musp)), which is then reported).
+
+Exit status: 0 the fit passed its checks (or --accept-warnings); 3 a fit is not informative, not adequate
+or (mua, musp) not identifiable: the JSON is printed and "warnings" says what failed (a profile without
+signal is not fitted and exits 3 even with --accept-warnings); 1 an error; 2 a usage error. A chain that
+did not converge warns but does not change the status.
 
 ``labrig fit-psf SESSION.h5`` (archive mode) fits every PSF capture of a session; see
 :func:`run_session`.
@@ -21,6 +33,9 @@ from typing import Any
 
 from labrig.argtypes import int_in
 from labrig.errors import ConfigError
+
+#: exit status of a fit that is not informative, not adequate or not identifiable (without --accept-warnings)
+EXIT_CHECKS = 3
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--nwalkers", type=int_in(8, 10**5, "walkers, at least twice the parameters"), default=64,
                    help="ensemble size [64]")
     p.add_argument("--lsq", action="store_true", help="also report the least-squares fit and its covariance")
+    p.add_argument("--accept-warnings", action="store_true",
+                   help=f"exit 0 even when a fit is not informative, not adequate or not identifiable (else exit "
+                        f"{EXIT_CHECKS}); the warnings are still printed and recorded")
     p.add_argument("--indent", type=int, default=2, help="JSON indent [2]")
     g = p.add_argument_group("session mode")
     g.add_argument("--bins", type=int, default=40, help="log-spaced radial bins per profile [40]")
@@ -89,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     import warnings
 
     from labrig._toml import read_text
-    from labrig.analysis.psf_fit import fit_psf, fit_psf_lsq
+    from labrig.analysis.psf_fit import NoSignalError, fit_psf, fit_psf_lsq
     from labrig.analysis.psf_models import get_model
     from labrig.analysis.psf_profile import RadialProfile
     from labrig.errors import ConvergenceWarning, InputError
@@ -101,14 +119,25 @@ def run(args: argparse.Namespace) -> int:
     except InputError as err:
         raise ConfigError(f"not a usable profile: {err}", source=str(path)) from None
     model = get_model(args.model, **model_settings(args))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", ConvergenceWarning)
-        fit = fit_psf(profile, model, amplitude=args.amplitude, seed=args.seed, max_steps=args.max_steps,
-                      nwalkers=args.nwalkers)
+    about = {"path": str(path), "bins": int(profile.r_mm.size), "channel": profile.channel, "units": profile.units}
+    try:
+        with warnings.catch_warnings(record=True):
+            warnings.simplefilter("always", ConvergenceWarning)  # recorded in fit.warnings, said below
+            fit = fit_psf(profile, model, amplitude=args.amplitude, seed=args.seed, max_steps=args.max_steps,
+                          nwalkers=args.nwalkers)
+    except NoSignalError as err:  # not fitted: the same flags, no posterior
+        nothing = {"model": model.name, "settings": dict(model.settings), "params": {}, "profile": about,
+                   "checks": err.checks.to_dict(), "warnings": list(err.checks.warnings)}
+        print(f"labrig fit-psf: {path}: not fitted: {err.checks.warnings[0]}", file=sys.stderr)
+        print(json.dumps(nothing, indent=args.indent if args.indent > 0 else None))
+        return EXIT_CHECKS
     out = fit.to_dict()
-    out["profile"] = {"path": str(path), "bins": int(profile.r_mm.size), "channel": profile.channel,
-                      "units": profile.units}
-    out["warnings"] = [str(w.message) for w in caught if issubclass(w.category, ConvergenceWarning)]
+    out["profile"] = about
+    out["summary"] = summary_of(fit)
+    out["warnings"] = list(fit.warnings)
+    said = ", ".join(f"{n} {v}" for n, v in out["summary"].items())
+    print(f"labrig fit-psf: {model.name} on {path} ({about['bins']} bins): {said} (median, 95 % interval); "
+          f"{fit.checks.line() if fit.checks is not None else 'not checked'}", file=sys.stderr)
     for w in out["warnings"]:
         print(f"labrig fit-psf: warning: {w}", file=sys.stderr)
     if args.lsq:
@@ -118,7 +147,23 @@ def run(args: argparse.Namespace) -> int:
                        for n, b, c68, c95 in zip(lsq.param_names, lsq.best, lsq.ci68, lsq.ci95, strict=True)},
             "chi2": lsq.chi2, "dof": lsq.dof, "seconds": lsq.seconds}
     print(json.dumps(out, indent=args.indent if args.indent > 0 else None))
+    if fit.checks is not None and not fit.checks.ok and not args.accept_warnings:
+        print(f"labrig fit-psf: exit {EXIT_CHECKS}: the fit did not pass its checks (see the warnings); pass "
+              "--accept-warnings to accept it", file=sys.stderr)
+        return EXIT_CHECKS
     return 0
+
+
+def summary_of(fit: Any) -> dict[str, str]:
+    """Each reported parameter (amplitude left out) and mueff where derived, as "median (95 % interval) unit"."""
+    from labrig.analysis.psf_fit import param_unit
+    from labrig.numfmt import format_estimate
+
+    out = {n: format_estimate(p["median"], *p["ci95"], unit=param_unit(n))
+           for n, p in fit.params.items() if n != "amplitude"}
+    for n, p in fit.derived.items():
+        out[n] = format_estimate(p["median"], *p["ci95"], unit=param_unit(n))
+    return out
 
 
 def run_session(args: argparse.Namespace) -> int:
@@ -130,4 +175,12 @@ def run_session(args: argparse.Namespace) -> int:
                           gain_e_per_count=args.gain_e_per_count, read_noise_e=args.read_noise_e,
                           n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture)
     print(json.dumps(summary, indent=args.indent if args.indent > 0 else None))
+    failed = [e for e in summary["fitted"] + summary["skipped"] if e.get("checks_ok") is False]
+    for e in failed:
+        print(f"labrig fit-psf: warning: {e['capture']} {e['channel']}: " + "; ".join(e.get("warnings") or []),
+              file=sys.stderr)
+    if failed and not args.accept_warnings:
+        print(f"labrig fit-psf: exit {EXIT_CHECKS}: {len(failed)} fit(s) did not pass their checks; pass "
+              "--accept-warnings to accept them", file=sys.stderr)
+        return EXIT_CHECKS
     return 0

@@ -1,0 +1,1 @@
+"""``labrig app``: a local web app for the pigment basis and the translucency edit (docs/app.md)."""

@@ -1,0 +1,414 @@
+"""What the app holds for one opened image: the prepared state (noise, skin map, basis) of
+:func:`labrig.retouch.prepare`, the ICA estimates, the preview pyramids, and the edit that the export runs
+through :func:`labrig.retouch.retouch` exactly as ``labrig translucency`` does.
+
+Nothing here is the app's own analysis: the skin map, the ICA (under
+:func:`labrig.analysis.basis.choose_basis`) and the edit are labrig's. The app adds
+
+- the basis by hand: a handle in the plane orthogonal to (1, 1, 1) is turned into a unit vector by
+  :func:`vector_from_plane` (the convention, docs/app.md);
+- previews: the same :func:`~labrig.retouch.retouch` run on the image reduced to about 1 or 0.25 megapixel
+  (block means of the image, the skin weight and the density noise; the pixel pitch grows by the factor),
+  with the results cached per setting;
+- the component maps ``c = B^-1 d`` of a basis on the cached densities (one 3x3 product per pixel, no FFT).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import json
+import math
+import os
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from labrig.analysis.basis import BasisChoice, choose_basis, default_basis
+from labrig.analysis.translucency import Edits
+from labrig.errors import ConfigError, InputError
+from labrig.retouch import Prepared, basis_matrix, prepare, retouch
+
+__all__ = ["U1", "U2", "N111", "vector_from_plane", "plane_from_vector", "EditSettings", "AppState",
+           "check_vector", "resolve_psf", "PREVIEW_PIXELS"]
+
+#: Orthonormal axes of the plane orthogonal to (1, 1, 1) (the paper's 2-D pigment space), and its normal.
+U1 = np.array([1.0, -1.0, 0.0]) / math.sqrt(2.0)
+U2 = np.array([1.0, 1.0, -2.0]) / math.sqrt(6.0)
+N111 = np.ones(3) / math.sqrt(3.0)
+
+#: Preview sizes (pixels): level 0 after a change is released, level 1 while dragging.
+PREVIEW_PIXELS = (1_000_000, 250_000)
+
+#: Largest |p| a handle may take (|p| = 1 would put the vector in the plane, with no shading component).
+MAX_PLANE_RADIUS = 0.98
+
+
+def plane_from_vector(v: Any) -> tuple[float, float]:
+    """The handle of a vector: its unit direction's coordinates on (U1, U2)."""
+    u = np.asarray(v, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    return float(u @ U1), float(u @ U2)
+
+
+def vector_from_plane(p1: float, p2: float) -> np.ndarray:
+    """The unit vector whose projection on the plane orthogonal to (1, 1, 1) is ``(p1, p2)``, with a positive
+    component along (1, 1, 1)/sqrt(3): ``b = p1 U1 + p2 U2 + sqrt(1 - p1^2 - p2^2) N``.
+
+    A projected point fixes a vector only up to ``b + alpha (1, 1, 1)`` (which moves texture between pigment
+    and shading); unit length and the positive normal component fix ``alpha``. Every physical vector (no
+    negative component) has a positive normal component, so every one is reachable. ``|p|`` is clipped to
+    :data:`MAX_PLANE_RADIUS`."""
+    p = np.array([p1, p2], dtype=np.float64)
+    if not np.all(np.isfinite(p)):
+        raise InputError("a handle's coordinates must be finite numbers", name="basis")
+    r = float(np.hypot(*p))
+    if r > MAX_PLANE_RADIUS:
+        p *= MAX_PLANE_RADIUS / r
+    n = math.sqrt(max(0.0, 1.0 - float(p @ p)))
+    return p[0] * U1 + p[1] * U2 + n * N111
+
+
+def _unit3(v: Any, name: str) -> np.ndarray:
+    if not (isinstance(v, (list, tuple)) and len(v) == 3):
+        raise InputError("must be three numbers (R, G, B)", name=name)
+    try:
+        a = np.array([float(x) for x in v], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("must be three numbers (R, G, B)", name=name) from None
+    norm = float(np.linalg.norm(a))
+    if not (np.all(np.isfinite(a)) and norm > 0):
+        raise InputError("must be three finite numbers, not all 0", name=name)
+    return a
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def check_vector(bm: np.ndarray, bh: np.ndarray) -> dict[str, Any]:
+    """The physical check of a pair (choose_basis's rule: no negative component) and the basis' condition."""
+    b = np.column_stack([bm / np.linalg.norm(bm), bh / np.linalg.norm(bh), np.ones(3)])
+    return {"physical": bool(np.all(bm >= 0) and np.all(bh >= 0)),
+            "condition": float(np.linalg.cond(b)), "angle_mh_deg": _angle(bm, bh)}
+
+
+def resolve_psf(text: str, option: str = "psf"):
+    """A PSF given as ``labrig translucency`` takes it: inline ``model:name=R,G,B:...``, a JSON file of model
+    parameters, or ``SESSION.h5:SAMPLE[:MODEL]`` (the PSF that ``labrig fit-psf`` fitted for that sample)."""
+    from labrig.analysis.translucency import PSFSpec, parse_psf_spec
+
+    if ".h5:" in text or ".hdf5:" in text:
+        from labrig.errors import ArchiveError
+        from labrig.psf_archive import fitted_spec
+        from labrig.session import open_session
+
+        ext = ".h5:" if ".h5:" in text else ".hdf5:"
+        path, _, rest = text.partition(ext)
+        path += ext[:-1]
+        sample, _, model = rest.partition(":")
+        if not os.path.isfile(path):
+            raise ConfigError(f"no session file {path}", source=option)
+        with open_session(path, "r") as session:
+            try:
+                spec, _model, _caps = fitted_spec(session, sample, model or None)
+            except ArchiveError as err:
+                raise ConfigError(f"{path}: {err}", source=option) from None
+        return spec
+    if text.lower().endswith(".json") or os.path.isfile(text):
+        try:
+            with open(text, encoding="utf-8") as fh:
+                return PSFSpec.from_mapping(json.load(fh))
+        except (OSError, json.JSONDecodeError, InputError) as err:
+            raise ConfigError(f"cannot read the PSF file {text}: {err}", source=option) from None
+    try:
+        return parse_psf_spec(text)
+    except InputError as err:
+        raise ConfigError(f"{err}; write e.g. dipole:mua=0.03,0.17,0.48:musp=0.74,0.88,1.01", source=option) from None
+
+
+@dataclass(frozen=True)
+class EditSettings:
+    """The edit as ``labrig translucency`` takes it: ``--scale K`` or ``--target-psf SPEC``, the JND edits and
+    ``--max-gain``."""
+
+    scale: float | None = 2.0
+    target: str | None = None
+    melanin: float = 0.0
+    hemoglobin: float = 0.0
+    shading: float = 0.0
+    max_gain: float = 2.0
+
+    @classmethod
+    def from_mapping(cls, m: Any) -> EditSettings:
+        if not isinstance(m, dict):
+            raise InputError("must be an object", name="edit")
+        out: dict[str, Any] = {}
+        target = m.get("target")
+        if target not in (None, ""):
+            if not isinstance(target, str) or len(target) > 2000:
+                raise InputError("must be a PSF spec text", name="edit.target")
+            out["target"] = target
+            out["scale"] = None
+        else:
+            out["scale"] = _num(m.get("scale", 2.0), "edit.scale", 1e-3, 1e3)
+        for k in ("melanin", "hemoglobin", "shading"):
+            out[k] = _num(m.get(k, 0.0), f"edit.{k}", -100.0, 100.0)
+        out["max_gain"] = _num(m.get("max_gain", 2.0), "edit.max_gain", 1.0, math.inf)
+        return cls(**out)
+
+    def edits(self) -> Edits:
+        return Edits(melanin=self.melanin, hemoglobin=self.hemoglobin, shading=self.shading)
+
+    def cli_args(self) -> list[str]:
+        args = (["--scale", repr(self.scale)] if self.target is None else ["--target-psf", str(self.target)])
+        for k in ("melanin", "hemoglobin", "shading"):
+            if getattr(self, k) != 0:
+                args += [f"--{k}", repr(getattr(self, k))]
+        if self.max_gain != 2.0:
+            args += ["--max-gain", repr(self.max_gain)]
+        return args
+
+
+def _num(v: Any, name: str, lo: float, hi: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise InputError(f"must be a number within {lo:g}..{hi:g}", name=name)
+    x = float(v)
+    if not (lo <= x <= hi):  # NaN fails too
+        raise InputError(f"must be within {lo:g}..{hi:g}, got {v!r}", name=name)
+    return x
+
+
+def _reduce(a: np.ndarray, f: int) -> np.ndarray:
+    """Block means over f x f (the image cropped to a multiple of f)."""
+    if f == 1:
+        return a
+    h, w = (a.shape[0] // f) * f, (a.shape[1] // f) * f
+    b = a[:h, :w].reshape(h // f, f, w // f, f, *a.shape[2:])
+    return b.mean(axis=(1, 3))
+
+
+@dataclass
+class Level:
+    """One preview resolution: the prepared state reduced by ``factor``, its densities and skin core."""
+
+    factor: int
+    prep: Prepared
+    pixel_mm: float
+    density: np.ndarray  # (H, W, 3) -ln(x / white) where the weight > 0, else 0
+    on: np.ndarray  # (H, W) bool, weight > 0
+    cache: OrderedDict = field(default_factory=OrderedDict)
+
+
+@dataclass
+class RegionRun:
+    """One ICA run (the whole skin or a drawn region) and what it gave."""
+
+    region: tuple[int, int, int, int] | None
+    melanin: list[float] | None
+    hemoglobin: list[float] | None
+    score_deg: float | None
+    physical: bool | None
+    choice: str  # choose_basis's source ("ica" or "default")
+    reason: str
+    time: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+class AppState:
+    """One opened image (or session PP/PS pair) and everything the app computes on it."""
+
+    def __init__(self, path: str, *, source_psf: str | None = None, pixel_mm: float | None = None,
+                 extinction: float | None = None, sample: str | None = None, rng: int = 0, log=print) -> None:
+        from labrig.ui.commands.translucency import _load_input
+
+        self.path = path
+        self.sample = sample
+        self.extinction = extinction
+        self.lock = threading.RLock()
+        diffuse, specular, encoding, file_pixel, usable, _c, img = _load_input(path, extinction, False, sample)
+        self.img = img
+        self.specular = specular
+        self.encoding = encoding
+        self.pixel_mm = pixel_mm if pixel_mm is not None else file_pixel
+        if self.pixel_mm is None or not self.pixel_mm > 0:
+            raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
+                              source="--pixel-mm")
+        self.usable = usable
+        if source_psf:
+            self.source_text = source_psf
+            self.source = resolve_psf(source_psf, "--source-psf")
+        else:
+            from labrig.analysis import blind
+
+            est = blind.estimate_psf(diffuse, self.pixel_mm)
+            self.source = est.spec()
+            self.source_text = self.source.to_text()
+            log(f"blind PSF estimate: --source-psf {self.source_text}")
+        # Exactly labrig translucency's prepare (basis "ica"): the skin map with the default basis, then ICA on
+        # the skin's core under choose_basis; the ICA estimate is kept so that it can be shown even when the
+        # policy falls back to the defaults.
+        chroma = None if img is None else img.chroma_subsampling
+        # (a session's diffuse is divided by its white reference already: its white is 1, as the CLI takes it)
+        base = prepare(diffuse, encoding, method="components", basis="default", usable=usable,
+                       pixel_mm=self.pixel_mm, chroma_subsampling=chroma, white=np.ones(3) if img is None else None)
+        self.rng = rng
+        self.runs: list[RegionRun] = []
+        est_choice = self.run_ica(base, None)
+        self.ica_choice = est_choice
+        self.prep = dataclasses.replace(base, basis=est_choice)
+        self.default = default_basis("the published default vectors")
+        self.h, self.w = diffuse.shape[:2]
+        self.levels = [self._level(self._factor(n)) for n in PREVIEW_PIXELS]
+        self.scatter = self._scatter()
+
+    # ---------------------------------------------------------------- ICA
+    def run_ica(self, prep: Prepared, region: tuple[int, int, int, int] | None) -> BasisChoice:
+        """ICA on the skin's core (weight 1), as labrig.retouch.prepare runs it, on ``region`` or the whole
+        skin; the run goes into the history."""
+        from labrig.analysis import separation
+
+        x, sk = prep.rgb, prep.skin
+        core = sk.weight >= 1.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = -np.log(np.where(core[..., None], x, 1.0) / sk.white)
+        est, failure = None, None
+        try:
+            est = separation.separate(d, mask=core, region=region, rng=self.rng)
+        except InputError as err:
+            failure = str(err)
+        choice = choose_basis(est, failure=failure)
+        reg = region
+        if est is not None and est.region is not None:
+            rr = est.region
+            reg = (int(rr.r0), int(rr.r1), int(rr.c0), int(rr.c1))
+        self.runs.append(RegionRun(
+            region=reg,
+            melanin=None if est is None else [float(v) for v in est.B[:, 0] / np.linalg.norm(est.B[:, 0])],
+            hemoglobin=None if est is None else [float(v) for v in est.B[:, 1] / np.linalg.norm(est.B[:, 1])],
+            score_deg=None if est is None or est.score is None else float(est.score),
+            physical=None if est is None else bool(est.diagnostics.get("physical", False)),
+            choice=choice.source, reason=choice.reason if failure is None else f"ICA failed: {failure}",
+            time=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")))
+        return choice
+
+    def region_ica(self, region: tuple[int, int, int, int]) -> RegionRun:
+        r0, r1, c0, c1 = region
+        if not (0 <= r0 < r1 <= self.h and 0 <= c0 < c1 <= self.w):
+            raise InputError(f"the region {region} lies outside the {self.h}x{self.w} (rows x columns) image",
+                             name="region")
+        if (r1 - r0) < 8 or (c1 - c0) < 8:
+            raise InputError("the region must be at least 8 x 8 pixels", name="region")
+        with self.lock:
+            self.run_ica(self.prep, (r0, r1, c0, c1))
+            return self.runs[-1]
+
+    # ---------------------------------------------------------------- previews
+    def _factor(self, pixels: int) -> int:
+        return max(1, math.ceil(math.sqrt(self.h * self.w / pixels)))
+
+    def _level(self, f: int) -> Level:
+        for lv in getattr(self, "levels", []):
+            if lv.factor == f:
+                return lv
+        p = self.prep
+        if f == 1:
+            small = p
+        else:
+            sk = dataclasses.replace(p.skin, weight=_reduce(p.skin.weight, f).astype(np.float32))
+            # the mean of f^2 pixels: its noise is the pixels' noise over f (independent pixels)
+            small = dataclasses.replace(p, rgb=_reduce(p.rgb, f), density_noise=_reduce(p.density_noise, f) / f,
+                                        skin=sk)
+        on = small.skin.weight > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = -np.log(np.where(on[..., None] & (small.rgb > 0), small.rgb, small.skin.white) / small.skin.white)
+        return Level(f, small, self.pixel_mm * f, np.nan_to_num(d), on)
+
+    def _scatter(self, n: int = 4000) -> dict[str, Any]:
+        lv = self.levels[0]
+        core = lv.prep.skin.weight >= 1.0
+        idx = np.flatnonzero(core)
+        if idx.size == 0:
+            idx = np.flatnonzero(lv.on)
+        sel = idx[np.random.default_rng(0).choice(idx.size, size=min(n, idx.size), replace=False)]
+        d = lv.density.reshape(-1, 3)[sel]
+        d = d - d.mean(axis=0)
+        pts = np.column_stack([d @ U1, d @ U2])
+        return {"points": np.round(pts, 5).ravel().tolist(), "spread": float(np.percentile(np.abs(pts), 99))}
+
+    def maps(self, level: int, bm: np.ndarray, bh: np.ndarray) -> dict[str, np.ndarray]:
+        """Melanin, hemoglobin and shading maps ``c = B^-1 d`` (0 off the skin) at a preview level."""
+        lv = self.levels[level]
+        b = np.column_stack([bm / np.linalg.norm(bm), bh / np.linalg.norm(bh), np.ones(3)])
+        inv = np.linalg.inv(b)
+        c = lv.density @ inv.T
+        c[~lv.on] = 0.0
+        return {"melanin": c[..., 0], "hemoglobin": c[..., 1], "shading": c[..., 2]}
+
+    def choice(self, bm: np.ndarray, bh: np.ndarray) -> BasisChoice:
+        """A user basis exactly as ``labrig translucency --basis FILE`` makes it (labrig.retouch.prepare)."""
+        return BasisChoice(bm / np.linalg.norm(bm), bh / np.linalg.norm(bh), "user", "given vectors (--basis FILE)",
+                           float("nan"), None)
+
+    def target(self, e: EditSettings):
+        return self.source.scaled(e.scale) if e.target is None else resolve_psf(e.target, "target")
+
+    def preview(self, level: int, bm: np.ndarray, bh: np.ndarray, e: EditSettings) -> np.ndarray:
+        """The edited image (linear) at a preview level: labrig.retouch.retouch on the reduced state."""
+        lv = self.levels[level]
+        key = (tuple(bm), tuple(bh), e)
+        with self.lock:
+            hit = lv.cache.get(key)
+            if hit is not None:
+                lv.cache.move_to_end(key)
+                return hit
+            prep = dataclasses.replace(lv.prep, basis=self.choice(bm, bh))
+            res = retouch(prep, self.source, self.target(e), lv.pixel_mm, edits=e.edits(), max_gain=e.max_gain)
+            img = res.image
+            lv.cache[key] = img
+            while len(lv.cache) > 24:
+                lv.cache.popitem(last=False)
+            return img
+
+    def export_array(self, bm: np.ndarray, bh: np.ndarray, e: EditSettings) -> np.ndarray:
+        """The full-resolution result, as ``labrig translucency`` computes it (specular added back)."""
+        with self.lock:
+            prep = dataclasses.replace(self.prep, basis=self.choice(bm, bh))
+            res = retouch(prep, self.source, self.target(e), self.pixel_mm, edits=e.edits(), max_gain=e.max_gain)
+        image = res.image
+        if self.specular is not None:
+            image = image + np.asarray(self.specular).reshape((self.h, self.w, -1))
+        return image
+
+    def output_encoding(self, out: str) -> str:
+        """labrig translucency's output encoding for ``out`` (no --bits)."""
+        enc = self.encoding if self.encoding in ("linear16", "srgb8", "srgb16") else "linear16"
+        return "srgb8" if out.lower().endswith((".jpg", ".jpeg")) else enc
+
+    def info(self) -> dict[str, Any]:
+        prep = self.prep
+        ica = self.runs[0]
+        return {
+            "path": os.path.basename(self.path), "width": self.w, "height": self.h, "encoding": self.encoding,
+            "pixel_mm": self.pixel_mm, "source_psf": self.source_text, "describe": prep.describe(),
+            "skin_fraction": prep.skin.fraction,
+            "levels": [{"factor": lv.factor, "width": lv.prep.rgb.shape[1], "height": lv.prep.rgb.shape[0]}
+                       for lv in self.levels],
+            "default": {"melanin": self.default.melanin.tolist(), "hemoglobin": self.default.hemoglobin.tolist()},
+            "ica": ica.as_dict(),
+            "policy": {"melanin": self.ica_choice.melanin.tolist(), "hemoglobin": self.ica_choice.hemoglobin.tolist(),
+                       "source": self.ica_choice.source, "reason": self.ica_choice.reason},
+            "runs": [r.as_dict() for r in self.runs],
+            "scatter": self.scatter,
+            "axes": {"u1": U1.tolist(), "u2": U2.tolist()},
+            "convention": "a handle (p1, p2) on the plane orthogonal to (1,1,1) is the unit vector "
+                          "p1 u1 + p2 u2 + sqrt(1 - p1^2 - p2^2) (1,1,1)/sqrt(3): unit length, shading component "
+                          "positive",
+            "basis_matrix_default": basis_matrix(self.default).tolist(),
+        }

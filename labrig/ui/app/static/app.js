@@ -1,0 +1,375 @@
+// labrig app: the page. Plain JavaScript, no library; every request goes to the app's own server.
+"use strict";
+
+const U1 = [1 / Math.SQRT2, -1 / Math.SQRT2, 0];
+const U2 = [1 / Math.sqrt(6), 1 / Math.sqrt(6), -2 / Math.sqrt(6)];
+const N = [1 / Math.sqrt(3), 1 / Math.sqrt(3), 1 / Math.sqrt(3)];
+const MAX_R = 0.98;
+const $ = (id) => document.getElementById(id);
+const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+const unit = (v) => { const n = Math.hypot(...v); return v.map((x) => x / n); };
+
+// The convention (docs/app.md): a handle (p1, p2) is the unit vector p1 U1 + p2 U2 + sqrt(1 - |p|^2) N.
+function vecFromPlane(p1, p2) {
+  let r = Math.hypot(p1, p2);
+  if (r > MAX_R) { p1 *= MAX_R / r; p2 *= MAX_R / r; r = MAX_R; }
+  const n = Math.sqrt(Math.max(0, 1 - r * r));
+  return [0, 1, 2].map((k) => p1 * U1[k] + p2 * U2[k] + n * N[k]);
+}
+function planeFromVec(v) { const u = unit(v); return [dot(u, U1), dot(u, U2)]; }
+
+const S = {
+  info: null,
+  basis: { melanin: [0, 0, 1], hemoglobin: [0, 1, 0] },
+  edit: { scale: 2, target: "", melanin: 0, hemoglobin: 0, shading: 0, max_gain: 2 },
+  undo: [],
+  active: "melanin",
+  view: { s: 1, tx: 0, ty: 0 },
+  regionMode: false,
+  dims: { w: 1, h: 1, f: 1 },
+  paintWaiters: { maps: [], edited: [] },
+  latency: [],
+};
+const storeKey = () => "labrig-app:" + (S.info ? S.info.path + ":" + S.info.width + "x" + S.info.height : "");
+
+function status(msg, err) { const s = $("status"); s.textContent = msg; s.className = err ? "err" : ""; }
+
+async function api(path, body) {
+  const r = await fetch(path, body === undefined ? {} : { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  const ct = r.headers.get("Content-Type") || "";
+  if (!r.ok) {
+    const e = ct.includes("json") ? (await r.json()).error : await r.text();
+    throw new Error(e);
+  }
+  return ct.includes("json") ? r.json() : r.arrayBuffer();
+}
+
+function unpack(buf) {
+  const n = new DataView(buf).getUint32(0, true);
+  const head = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
+  const base = 4 + n;
+  head.images = {};
+  for (const v of head.views) head.images[v.name] = new ImageData(new Uint8ClampedArray(buf, base + v.offset, v.width * v.height * 4), v.width, v.height);
+  return head;
+}
+
+function paint(name, img) {
+  const c = document.querySelector(`canvas[data-view="${name}"]`);
+  if (c.width !== img.width || c.height !== img.height) { c.width = img.width; c.height = img.height; }
+  c.getContext("2d").putImageData(img, 0, 0);
+  c.style.width = S.dims.w + "px"; c.style.height = S.dims.h + "px";
+}
+
+// After the next frame is painted (rAF runs before the paint; a task queued from it runs after).
+function afterPaint() { return new Promise((res) => requestAnimationFrame(() => setTimeout(res, 0))); }
+
+// Latest-wins request channels: while one is in flight only the newest pending request is kept.
+const channels = { maps: { busy: false, next: null }, edited: { busy: false, next: null } };
+function request(ch, level, t0) {
+  channels[ch].next = { level, t0, basis: structuredClone(S.basis), edit: structuredClone(S.edit) };
+  pump(ch);
+}
+async function pump(ch) {
+  const c = channels[ch];
+  if (c.busy || !c.next) return;
+  const job = c.next; c.next = null; c.busy = true;
+  try {
+    const views = ch === "maps" ? ["melanin", "hemoglobin", "shading"] : ["edited"];
+    const body = { basis: job.basis, edit: editBody(job.edit), level: job.level, map_level: 0, views };
+    const h = unpack(await api("/api/render", body));
+    for (const v of views) paint(v, h.images[v]);
+    if (ch === "maps") showMaps(h); else $("edited-level").textContent = `(1/${h.factor} scale, ${h.views[0].width}x${h.views[0].height})`;
+    showCheck(h.check);
+    await afterPaint();
+    const ms = performance.now() - job.t0;
+    S.latency.push({ ch, level: job.level, ms, server: h.server_ms.total });
+    $("timing").textContent = `last ${ch} paint: ${ms.toFixed(0)} ms input to pixels (server ${h.server_ms.total.toFixed(0)} ms, level ${job.level})`;
+    const w = S.paintWaiters[ch]; S.paintWaiters[ch] = [];
+    for (const f of w) f({ ms, level: job.level, server: h.server_ms.total, t0: job.t0 });
+    status("ready");
+  } catch (e) {
+    status(e.message, true);
+    const w = S.paintWaiters[ch]; S.paintWaiters[ch] = [];
+    for (const f of w) f({ error: e.message });
+  } finally {
+    c.busy = false;
+    if (c.next) pump(ch);
+  }
+}
+function waitPaint(ch, level) {
+  return new Promise((res) => {
+    const f = (r) => { if (r.error || r.level === level) res(r); else S.paintWaiters[ch].push(f); };
+    S.paintWaiters[ch].push(f);
+  });
+}
+function editBody(e) {
+  const b = { melanin: e.melanin, hemoglobin: e.hemoglobin, shading: e.shading, max_gain: e.max_gain };
+  if (e.target && e.target.trim()) b.target = e.target.trim(); else b.scale = e.scale;
+  return b;
+}
+
+function showMaps(h) {
+  for (const k of ["melanin", "hemoglobin", "shading"]) {
+    const r = h.ranges[k], s = h.stats[k];
+    if (r) $("range-" + k).textContent = `${r[0].toFixed(3)} .. ${r[1].toFixed(3)} (1-99 %), mean ${s.mean.toFixed(3)}, sd ${s.std.toFixed(3)}`;
+  }
+}
+function fmt(v) { return v == null ? "-" : v.map((x) => x.toFixed(4)).join(", "); }
+function showCheck(c) {
+  const tb = $("vectors").querySelector("tbody");
+  const ica = S.info.runs[S.info.runs.length - 1];
+  const row = (name, v, cls, a, b) => `<tr><td class="${cls}">${name}</td>${v ? v.map((x) => `<td>${x.toFixed(4)}</td>`).join("") : "<td>-</td><td>-</td><td>-</td>"}<td>${a == null ? "" : a.toFixed(2) + "&deg;"}</td><td>${b == null ? "" : b.toFixed(2) + "&deg;"}</td></tr>`;
+  tb.innerHTML = [
+    row("user b_M", S.basis.melanin, "m", c.to_ica_deg && c.to_ica_deg.melanin, c.to_default_deg.melanin),
+    row("user b_H", S.basis.hemoglobin, "h", c.to_ica_deg && c.to_ica_deg.hemoglobin, c.to_default_deg.hemoglobin),
+    row("ICA b_M", ica.melanin, "m"), row("ICA b_H", ica.hemoglobin, "h"),
+    row("default b_M", S.info.default.melanin, "m"), row("default b_H", S.info.default.hemoglobin, "h"),
+  ].join("");
+  const p = $("check");
+  p.className = c.physical ? "" : "bad";
+  p.innerHTML = `user basis: ${c.physical ? "physical (no negative component)" : "UNPHYSICAL (a negative component)"}; ` +
+    `condition ${c.condition.toFixed(1)}; angle M-H ${c.angle_mh_deg.toFixed(2)}&deg;<br>ICA (latest run): score ` +
+    `${ica.score_deg == null ? "-" : ica.score_deg.toFixed(3) + "&deg;"}, ${ica.physical == null ? "no estimate" : ica.physical ? "physical" : "unphysical"}; ` +
+    `policy: ${ica.choice} (${ica.reason})`;
+  drawScatter();
+}
+
+// ------------------------------------------------------------------ scatter and handles
+function scatterGeom() { const c = $("scatter"); return { c, cx: c.width / 2, cy: c.height / 2, R: c.width / 2 - 12 }; }
+function drawScatter() {
+  const { c, cx, cy, R } = scatterGeom();
+  const g = c.getContext("2d");
+  g.clearRect(0, 0, c.width, c.height);
+  g.strokeStyle = "#333"; g.beginPath(); g.arc(cx, cy, R, 0, 2 * Math.PI); g.moveTo(cx - R, cy); g.lineTo(cx + R, cy); g.moveTo(cx, cy - R); g.lineTo(cx, cy + R); g.stroke();
+  const pts = S.info.scatter.points, sc = 0.8 * R / (S.info.scatter.spread || 1);
+  g.fillStyle = "rgba(200,200,200,0.35)";
+  for (let i = 0; i < pts.length; i += 2) g.fillRect(cx + pts[i] * sc, cy - pts[i + 1] * sc, 1.5, 1.5);
+  const ica = S.info.runs[S.info.runs.length - 1];
+  const handle = (v, col, style, label) => {
+    if (!v) return;
+    const [p1, p2] = planeFromVec(v);
+    const x = cx + p1 * R, y = cy - p2 * R;
+    g.strokeStyle = col; g.fillStyle = col; g.setLineDash(style === "dash" ? [5, 4] : []);
+    g.beginPath(); g.moveTo(cx, cy); g.lineTo(x, y); g.stroke(); g.setLineDash([]);
+    g.beginPath(); g.arc(x, y, style === "user" ? 7 : 5, 0, 2 * Math.PI);
+    if (style === "user") g.fill(); else g.stroke();
+    if (label) { g.fillStyle = "#fff"; g.fillText(label, x + 9, y - 6); }
+  };
+  handle(S.info.default.melanin, "#ff9e57", "hollow"); handle(S.info.default.hemoglobin, "#ff5a7a", "hollow");
+  handle(ica.melanin, "#ff9e57", "dash"); handle(ica.hemoglobin, "#ff5a7a", "dash");
+  handle(S.basis.melanin, "#ff9e57", "user", S.active === "melanin" ? "M*" : "M");
+  handle(S.basis.hemoglobin, "#ff5a7a", "user", S.active === "hemoglobin" ? "H*" : "H");
+}
+
+function pushUndo() {
+  S.undo.push(JSON.stringify({ basis: S.basis, edit: S.edit }));
+  if (S.undo.length > 500) S.undo.shift();
+}
+function persist() { try { localStorage.setItem(storeKey(), JSON.stringify({ basis: S.basis, edit: S.edit })); } catch (e) { /* private mode */ } }
+
+// A basis change: the maps at level 0 at once, the edited image at level 1 while dragging, level 0 after.
+function setBasis(which, v, dragging, t0) {
+  S.basis[which] = v;
+  persist();
+  drawScatter();
+  request("maps", 0, t0);
+  request("edited", dragging ? 1 : 0, t0);
+}
+function setEdit(key, value, dragging, t0) {
+  S.edit[key] = value;
+  syncLabels();
+  persist();
+  request("edited", dragging ? 1 : 0, t0);
+}
+
+function syncLabels() {
+  $("scale-val").textContent = S.edit.scale.toFixed(3);
+  for (const k of ["melanin", "hemoglobin", "shading"]) $(k + "-val").textContent = S.edit[k].toFixed(1);
+  $("max_gain-val").textContent = S.edit.max_gain.toFixed(1);
+}
+function syncControls() {
+  $("scale").value = Math.log(S.edit.scale);
+  for (const k of ["melanin", "hemoglobin", "shading", "max_gain"]) $(k).value = S.edit[k];
+  $("target").value = S.edit.target || "";
+  syncLabels();
+}
+
+function initScatter() {
+  const c = $("scatter");
+  let drag = null;
+  const at = (ev) => { const { cx, cy, R } = scatterGeom(); const r = c.getBoundingClientRect(); return [(ev.clientX - r.left - cx) / R, -(ev.clientY - r.top - cy) / R]; };
+  c.addEventListener("pointerdown", (ev) => {
+    const p = at(ev);
+    let best = null, bd = 1e9;
+    for (const k of ["melanin", "hemoglobin"]) { const q = planeFromVec(S.basis[k]); const d = Math.hypot(q[0] - p[0], q[1] - p[1]); if (d < bd) { bd = d; best = k; } }
+    if (bd > 0.12) return;
+    pushUndo(); S.active = best; drag = best; c.setPointerCapture(ev.pointerId);
+  });
+  c.addEventListener("pointermove", (ev) => { if (drag) { const p = at(ev); setBasis(drag, vecFromPlane(p[0], p[1]), true, performance.now()); } });
+  c.addEventListener("pointerup", (ev) => { if (drag) { const p = at(ev); setBasis(drag, vecFromPlane(p[0], p[1]), false, performance.now()); drag = null; } });
+}
+
+function nudge(dx, dy) {
+  pushUndo();
+  const [p1, p2] = planeFromVec(S.basis[S.active]);
+  setBasis(S.active, vecFromPlane(p1 + dx, p2 + dy), false, performance.now());
+}
+function undo() {
+  const s = S.undo.pop();
+  if (!s) { status("nothing to undo"); return; }
+  const o = JSON.parse(s); S.basis = o.basis; S.edit = o.edit; syncControls(); persist();
+  drawScatter(); const t0 = performance.now(); request("maps", 0, t0); request("edited", 0, t0);
+}
+
+function initKeys() {
+  document.addEventListener("keydown", (ev) => {
+    if (ev.target.tagName === "INPUT" && ev.target.type !== "range") return;
+    const step = ev.shiftKey ? 0.02 : 0.002;
+    if ((ev.ctrlKey || ev.metaKey) && ev.key === "z") { undo(); ev.preventDefault(); return; }
+    if (ev.target.type === "range") return;
+    const k = ev.key;
+    if (k === "m" || k === "M") S.active = "melanin", drawScatter();
+    else if (k === "h" || k === "H") S.active = "hemoglobin", drawScatter();
+    else if (k === "u") undo();
+    else if (k === "r") toggleRegion();
+    else if (k === "ArrowLeft") nudge(-step, 0);
+    else if (k === "ArrowRight") nudge(step, 0);
+    else if (k === "ArrowUp") nudge(0, step);
+    else if (k === "ArrowDown") nudge(0, -step);
+    else return;
+    ev.preventDefault();
+  });
+}
+
+function initSliders() {
+  const bind = (id, conv) => {
+    const el = $(id);
+    el.addEventListener("pointerdown", pushUndo);
+    el.addEventListener("keydown", pushUndo);
+    el.addEventListener("input", () => setEdit(id, conv(+el.value), true, performance.now()));
+    el.addEventListener("change", () => setEdit(id, conv(+el.value), false, performance.now()));
+  };
+  bind("scale", (x) => Math.exp(x));
+  for (const k of ["melanin", "hemoglobin", "shading", "max_gain"]) bind(k, (x) => x);
+  $("target").addEventListener("change", () => { pushUndo(); setEdit("target", $("target").value, false, performance.now()); });
+}
+
+// ------------------------------------------------------------------ shared zoom and pan, region drawing
+function applyView() {
+  for (const c of document.querySelectorAll(".vp canvas")) c.style.transform = `translate(${S.view.tx}px, ${S.view.ty}px) scale(${S.view.s})`;
+}
+function toggleRegion() { S.regionMode = !S.regionMode; $("region-mode").textContent = "Region: " + (S.regionMode ? "draw" : "off"); }
+function initViews() {
+  for (const vp of document.querySelectorAll(".vp")) {
+    let start = null, rect = null;
+    vp.addEventListener("wheel", (ev) => {
+      ev.preventDefault();
+      const r = vp.getBoundingClientRect(), mx = ev.clientX - r.left, my = ev.clientY - r.top;
+      const k = Math.exp(-ev.deltaY * 0.0015);
+      S.view.tx = mx - (mx - S.view.tx) * k; S.view.ty = my - (my - S.view.ty) * k; S.view.s *= k; applyView();
+    }, { passive: false });
+    vp.addEventListener("pointerdown", (ev) => {
+      const r = vp.getBoundingClientRect();
+      start = { x: ev.clientX - r.left, y: ev.clientY - r.top, tx: S.view.tx, ty: S.view.ty };
+      vp.setPointerCapture(ev.pointerId);
+      if (S.regionMode) { rect = document.createElement("div"); rect.className = "rect"; vp.appendChild(rect); }
+    });
+    vp.addEventListener("pointermove", (ev) => {
+      if (!start) return;
+      const r = vp.getBoundingClientRect(), x = ev.clientX - r.left, y = ev.clientY - r.top;
+      if (rect) Object.assign(rect.style, { left: Math.min(x, start.x) + "px", top: Math.min(y, start.y) + "px", width: Math.abs(x - start.x) + "px", height: Math.abs(y - start.y) + "px" });
+      else { S.view.tx = start.tx + x - start.x; S.view.ty = start.ty + y - start.y; applyView(); }
+    });
+    vp.addEventListener("pointerup", (ev) => {
+      if (!start) return;
+      const r = vp.getBoundingClientRect(), x = ev.clientX - r.left, y = ev.clientY - r.top;
+      if (rect) { rect.remove(); rect = null; runRegion(toImage(start.x, start.y), toImage(x, y)); }
+      start = null;
+    });
+  }
+}
+// viewport pixel -> full-resolution image pixel (row, column)
+function toImage(x, y) {
+  const px = (x - S.view.tx) / S.view.s, py = (y - S.view.ty) / S.view.s;
+  const k = S.info.width / S.dims.w;
+  return [Math.round(py * k), Math.round(px * k)];
+}
+async function runRegion(a, b) {
+  const clamp = (v, hi) => Math.max(0, Math.min(hi, v));
+  const reg = [clamp(Math.min(a[0], b[0]), S.info.height), clamp(Math.max(a[0], b[0]), S.info.height),
+    clamp(Math.min(a[1], b[1]), S.info.width), clamp(Math.max(a[1], b[1]), S.info.width)];
+  status(`ICA on rows ${reg[0]}..${reg[1]}, columns ${reg[2]}..${reg[3]} ...`);
+  try {
+    const r = await api("/api/region", { region: reg });
+    S.info.runs = r.runs; showRuns(); drawScatter();
+    status(`ICA: score ${r.run.score_deg == null ? "-" : r.run.score_deg.toFixed(3) + " deg"}; ${r.run.reason}`);
+    request("maps", 0, performance.now());
+  } catch (e) { status(e.message, true); }
+}
+function showRuns() {
+  $("runs").innerHTML = S.info.runs.map((r, i) => `<li data-i="${i}">${r.region ? "rows " + r.region[0] + ".." + r.region[1] + ", cols " + r.region[2] + ".." + r.region[3] : "automatic region"}: score ${r.score_deg == null ? "-" : r.score_deg.toFixed(3) + "&deg;"}, ${r.physical == null ? "no estimate" : r.physical ? "physical" : "unphysical"} (${r.time})</li>`).join("");
+  for (const li of $("runs").querySelectorAll("li")) li.addEventListener("click", () => {
+    const r = S.info.runs[+li.dataset.i]; if (!r.melanin) return;
+    pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now());
+  });
+}
+
+// ------------------------------------------------------------------ start
+async function loadStatic(name) { const h = unpack(await api("/api/view?name=" + name)); paint(name, h.images[name]); }
+
+async function main() {
+  status("loading ...");
+  S.info = await api("/api/info");
+  const I = S.info;
+  $("file").textContent = `${I.path} (${I.width}x${I.height}, ${I.encoding}, ${I.pixel_mm} mm/px; source PSF ${I.source_psf})`;
+  $("convention").textContent = "Convention: " + I.convention + ".";
+  $("describe").innerHTML = I.describe.map((d) => `<li>${d.replace(/&/g, "&amp;").replace(/</g, "&lt;")}</li>`).join("");
+  const vp = document.querySelector(".vp"), L0 = I.levels[0];
+  const fit = Math.min(vp.clientWidth / L0.width, vp.clientHeight / L0.height);
+  S.dims = { w: L0.width * fit, h: L0.height * fit };
+  S.basis = { melanin: I.policy.melanin, hemoglobin: I.policy.hemoglobin };
+  try { const o = JSON.parse(localStorage.getItem(storeKey()) || "null"); if (o && o.basis) { S.basis = o.basis; S.edit = Object.assign(S.edit, o.edit); } } catch (e) { /* none */ }
+  syncControls(); showRuns(); initScatter(); initKeys(); initSliders(); initViews(); applyView();
+  $("undo").onclick = undo;
+  $("region-mode").onclick = toggleRegion;
+  $("use-ica").onclick = () => { const r = I.runs[I.runs.length - 1]; if (!r.melanin) return status("the latest ICA run gave no estimate", true); pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now()); };
+  $("use-default").onclick = () => { pushUndo(); S.basis = { melanin: I.default.melanin, hemoglobin: I.default.hemoglobin }; setBasis("melanin", I.default.melanin, false, performance.now()); };
+  $("save-basis").onclick = async () => { try { const r = await api("/api/save-basis", { basis: S.basis }); status("saved " + r.basis); } catch (e) { status(e.message, true); } };
+  $("export").onclick = async () => {
+    status("exporting at full resolution ...");
+    try { const r = await api("/api/export", { basis: S.basis, edit: editBody(S.edit), name: $("export-name").value }); status(`wrote ${r.output} (${r.seconds.toFixed(1)} s); reproduce: ${r.command.join(" ")}`); } catch (e) { status(e.message, true); }
+  };
+  await Promise.all([loadStatic("diffuse"), loadStatic("skin")]);
+  const t0 = performance.now();
+  const p = Promise.all([waitPaint("maps", 0), waitPaint("edited", 0)]);
+  request("maps", 0, t0); request("edited", 0, t0);
+  await p;
+  document.body.dataset.ready = "1";
+  const q = new URLSearchParams(location.search);
+  if (q.get("bench")) await bench(+q.get("bench"));
+}
+
+// ------------------------------------------------------------------ latency bench (bench/app_latency.py)
+// Each change goes through the same handlers a person's input does (a synthetic event on the slider, the
+// scatter's own setBasis); the time is from the event to the frame after the new pixels were put.
+async function bench(n) {
+  const out = { basis_maps: [], basis_edited: [], jnd: [], scale_drag: [], scale_release: [] };
+  const fire = (el, type) => el.dispatchEvent(new Event(type));
+  for (let i = 0; i < n; i++) {
+    const [p1, p2] = planeFromVec(S.basis.melanin), d = (i % 2 ? -1 : 1) * 0.004;
+    let w = [waitPaint("maps", 0), waitPaint("edited", 0)];
+    setBasis("melanin", vecFromPlane(p1 + d, p2), false, performance.now());
+    const [a, b] = await Promise.all(w);
+    out.basis_maps.push(a.ms); out.basis_edited.push(b.ms);
+    const jel = $("hemoglobin"); jel.value = (i % 2 ? 0 : 1).toString();
+    w = waitPaint("edited", 0); fire(jel, "change"); out.jnd.push((await w).ms);
+    const sel = $("scale"); sel.value = (Math.log(2) + (i % 2 ? 0.05 : 0.1)).toString();
+    w = waitPaint("edited", 1); fire(sel, "input"); out.scale_drag.push((await w).ms);
+    w = waitPaint("edited", 0); fire(sel, "change"); out.scale_release.push((await w).ms);
+  }
+  out.levels = S.info.levels;
+  await api("/api/bench", out);
+  document.body.dataset.bench = "done";
+}
+
+main().catch((e) => status(e.message, true));

@@ -1,0 +1,77 @@
+"""``labrig app [SESSION.h5 | IMAGE]``: the interactive step of Tsumura et al.'s method in a local web app.
+
+The pigment basis by hand (handles on the plane orthogonal to (1, 1, 1), over the skin's densities), ICA re-run
+on a drawn region, and the translucency edit with its preview; the export runs the same code as
+``labrig translucency`` (:mod:`labrig.retouch`) and gives the same image for the same settings. See docs/app.md.
+Without INPUT it opens the shipped public-domain portrait (scikit-image's astronaut) when installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("app", help="interactive pigment basis and translucency edit in a local web app",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", nargs="?", metavar="SESSION.h5|IMAGE",
+                   help="image file or session with a PP/PS pair [the shipped astronaut portrait]")
+    p.add_argument("--source-psf", metavar="SPEC", help="PSF of the skin in INPUT, as labrig translucency takes it "
+                   "(omit: blind estimate; the shipped portrait: the README's example)")
+    p.add_argument("--pixel-mm", type=float, metavar="P", help="pixel pitch on the skin, mm (else from the file)")
+    p.add_argument("--extinction", type=float, metavar="EPS", help="analyzer extinction for a session's PP/PS split")
+    p.add_argument("--sample", metavar="NAME", help="for a session holding pairs of several samples: which one")
+    p.add_argument("--out-dir", metavar="DIR", help="where exports and basis files go [the current folder]")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind [127.0.0.1; anything else is reachable "
+                   "from other machines]")
+    p.add_argument("--port", type=int, default=0, help="port [0: any free one]")
+    p.add_argument("--no-browser", action="store_true", help="print the URL only; do not open a browser")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from labrig.errors import ConfigError
+    from labrig.ui.app.server import AppServer, make_server, url_of
+    from labrig.ui.app.state import AppState
+
+    path, source, pixel = args.input, args.source_psf, args.pixel_mm
+    if path is None:
+        from labrig.ui.photos import PIXEL_MM, SOURCE_PSF, photo_path
+
+        path = photo_path("astronaut")
+        if path is None:
+            raise ConfigError("give an IMAGE or SESSION.h5 (the shipped portrait needs scikit-image)", source="INPUT")
+        source = source or SOURCE_PSF
+        pixel = pixel or PIXEL_MM
+    if not os.path.isfile(path):
+        raise ConfigError(f"no such file {path}", source="INPUT")
+    out_dir = os.path.abspath(args.out_dir or os.getcwd())
+    if not os.path.isdir(out_dir):
+        raise ConfigError(f"{out_dir} is not a folder", source="--out-dir")
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"warning: binding to {args.host}: anyone who can reach it and has the URL's token can use the app",
+              file=sys.stderr)
+    print(f"preparing {path} (noise model, faces, skin map, ICA on the skin) ...")
+    state = AppState(path, source_psf=source, pixel_mm=pixel, extinction=args.extinction,
+                     sample=args.sample)
+    for line in state.prep.describe():
+        print(line)
+    app = AppServer(state, out_dir=out_dir, host=args.host)
+    srv = make_server(app, args.port)
+    url = url_of(app)
+    print(f"labrig app: {url}")
+    print("(Ctrl+C stops it)")
+    sys.stdout.flush()
+    if not args.no_browser:
+        import webbrowser
+
+        webbrowser.open(url)
+    try:
+        srv.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.server_close()
+    return 0

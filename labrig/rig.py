@@ -71,7 +71,8 @@ KIND_KEYS: dict[str, frozenset[str]] = {
     "rotator": frozenset({"extinction_ratio", "parallel_deg", "candidate_ports"}),
     # beam_waist_mm: the spot's 1/e^2 radius, recorded with the rig for the PSF fit
     "laser": frozenset({"line", "wavelength_nm", "channels", "max_mw_phantom", "max_mw_subject", "beam_waist_mm"}),
-    "camera": frozenset({"pixel_mm", "exposure_range_s"}),
+    # resolution: [width, height] in pixels, for the free-disk check before a run (labrig/ui/commands/_disk.py)
+    "camera": frozenset({"pixel_mm", "exposure_range_s", "resolution"}),
 }
 
 #: the rig file schema this labrig writes and reads (``schema = N`` at the top of the file; absent: 1)
@@ -235,11 +236,37 @@ def parse_rig(text: str, source: str = "<rig>", *, stored: bool = False) -> RigC
     if not isinstance(pixel_mm, int | float) or not (0 < pixel_mm < 10):
         raise fail(f"devices.{cams[0]}: pixel_mm = {pixel_mm!r}; give the pixel scale on the sample in mm "
                    "(e.g. 0.02)", f"[devices.{cams[0]}]", "pixel_mm")
+    res = devices[cams[0]].options.get("resolution")
+    if res is not None and not (isinstance(res, list) and len(res) == 2 and all(
+            isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 100_000 for v in res)):
+        raise fail(f"devices.{cams[0]}: resolution = {res!r}; give the frame's [width, height] in pixels "
+                   "(e.g. [6000, 4000])", f"[devices.{cams[0]}]", "resolution")
     sim = doc.get("simulation")
     if sim is not None and not isinstance(sim, dict):
         raise fail("[simulation] must be a table", "[simulation]")
     return RigConfig(name=str(rig.get("name", source)), devices=devices, lines=lines, camera=cams[0],
                      rotator=analyzer, pixel_mm=float(pixel_mm), simulation=sim, text=text, source=source)
+
+
+def frame_size(config: RigConfig, world_config: Any = None) -> tuple[int, int] | None:
+    """(width, height) of the camera's frames as the rig states them without opening anything: the camera
+    table's ``resolution``, else on a simulated rig its world's sensor (``world_config``, as a session stored
+    it, wins over the rig's); None when neither says."""
+    res = config.devices[config.camera].options.get("resolution")
+    if res is not None:
+        return int(res[0]), int(res[1])
+    if config.simulation is None:
+        return None
+    if world_config is None:
+        world_config_cls: Any = _load(f"{_SIM_SETUP}:WorldConfig")
+        path = config.simulation.get("world_config")
+        if path is None:
+            world_config = world_config_cls()
+        else:
+            from labrig._toml import read_text
+
+            world_config = world_config_cls.from_toml(read_text(path, "world configuration"))
+    return int(world_config.sensor.width), int(world_config.sensor.height)
 
 
 def load_rig(spec: str | Path) -> RigConfig:

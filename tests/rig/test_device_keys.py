@@ -60,7 +60,7 @@ def test_the_table_lists_exactly_the_keys_each_driver_reads(driver: str) -> None
 def test_the_simulated_camera_allows_the_same_keys() -> None:
     from labrig.sim.camera import _KNOWN_KEYS
 
-    assert DRIVER_KEYS["sim-camera"] | KIND_KEYS["camera"] | {"kind", "driver"} == _KNOWN_KEYS | {"exposure_range_s"}
+    assert DRIVER_KEYS["sim-camera"] | KIND_KEYS["camera"] | {"kind", "driver"} == _KNOWN_KEYS | {"exposure_range_s", "resolution"}
 
 
 def test_the_shipped_rigs_use_only_known_keys() -> None:

@@ -15,11 +15,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--allow-skips", action="store_true",
                    help="exit 0 even when a step was skipped (e.g. for laser safety); the summary lists them")
+    p.add_argument("--skip-disk-check", action="store_true",
+                   help="start even when the free disk space looks too small for the planned frames")
     p.set_defaults(func=run)
     r = sub.add_parser("resume", help="continue an interrupted session at its first unfinished step")
     r.add_argument("session", help="session file (HDF5)")
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--allow-skips", action="store_true", help="exit 0 even when a step was skipped")
+    r.add_argument("--skip-disk-check", action="store_true",
+                   help="continue even when the free disk space looks too small for the frames left")
     r.set_defaults(func=resume)
 
 #: exit code of a run that completed with skipped steps (without --allow-skips)
@@ -48,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
 
     from labrig.errors import ConfigError
     from labrig.protocols import check_against_rig, check_simulated_devices, dry_run, load_protocol, run_protocol
-    from labrig.rig import load_rig
+    from labrig.rig import frame_size, load_rig
+    from labrig.ui.commands._disk import check_free_space
 
     spec = load_protocol(args.protocol)
     rig_config = load_rig(args.rig)
@@ -66,13 +71,42 @@ def run(args: argparse.Namespace) -> int:
     if Path(args.output).exists():
         raise ConfigError(f"{args.output} exists; choose a new file, or continue it with `labrig resume "
                           f"{args.output}`", source="-o")
+    if not args.skip_disk_check:  # before the rig opens: nothing has moved yet
+        check_free_space(args.output, dry_run(spec)[1], frame_size(rig_config), command="run")
     session = run_protocol(spec, rig_config, args.output, operator_name=args.operator,
                            progress=not args.no_progress)
     return _summary(args.output, session, args.allow_skips)
 
 
+def _check_resume_space(path: str) -> None:
+    """The free-disk check for the frames a resume can still take: the dry run's total less those kept."""
+    from labrig.errors import LabrigError
+    from labrig.protocols import dry_run, parse_protocol
+    from labrig.rig import frame_size, parse_rig
+    from labrig.session import open_session
+    from labrig.ui.commands._disk import check_free_space
+
+    try:
+        with open_session(path) as s:
+            if s.status == "complete":
+                return
+            spec = parse_protocol(s.protocol_text, f"{path}:/session/protocol")
+            caps = s.captures()
+            kept = sum(c.n_frames for c in caps)
+            if caps:  # as stored: (H, W) or (H, W, 3), counted as W x (H times the colours)
+                shape = caps[-1].frame_shape
+                size: tuple[int, int] | None = (int(shape[1]), int(shape[0]) * (int(shape[2]) if len(shape) > 2 else 1))
+            else:
+                size = frame_size(parse_rig(s.rig_toml, f"{path}:/session/rig", stored=True))
+    except LabrigError:
+        return  # a damaged or unreadable session: resume says what is wrong, with the fix
+    check_free_space(path, max(dry_run(spec)[1] - kept, 0), size, command="resume")
+
+
 def resume(args: argparse.Namespace) -> int:
     from labrig.protocols import resume_protocol
 
+    if not args.skip_disk_check:
+        _check_resume_space(args.session)
     session = resume_protocol(args.session, progress=not args.no_progress)
     return _summary(args.session, session, args.allow_skips)

@@ -8,7 +8,10 @@ Forward model (per colour band c, sample-plane position x; units in :mod:`labrig
 2. Diffuse (subsurface) light, depolarized. Light enters with the P-polarized Fresnel transmittance
    T_p(theta_i) (Fresnel equations, Hecht, *Optics*, 4th ed., §4.6) and leaves as radiant exitance
    M_c = Rd_c * (PSF_c ** (T_p E)) (shift-invariant model, Jensen et al. 2001 §2, with the pencil-beam
-   response R_c(r) = Rd_c PSF_c(r) of :mod:`labrig.analysis.psf_models`). The convolution is done with a
+   response R_c(r) = Rd_c PSF_c(r) of :mod:`labrig.analysis.psf_models`). By default R_c is exact transport:
+   the ``mc`` model of the sample's (mua, musp, g, n) on the "world" Monte Carlo tables, as the camera sees it
+   (crossed analyzer, normal view); :func:`set_transport` (or ``render.transport``) selects the dipole
+   (docs/physics.md §14). The convolution is done with a
    type-II DCT, which is exact circular convolution of the half-sample-symmetric extension of the image
    (Martucci, IEEE Trans. Signal Process. 42:1038, 1994), so edges reflect instead of wrapping.
    Skin: hemoglobin transmittance exp(-c_H b_H,c) multiplies the light before the blur (dermis), melanin
@@ -20,7 +23,7 @@ Forward model (per colour band c, sample-plane position x; units in :mod:`labrig
 4. Analyzer at theta from parallel, extinction eps: I = D/2 + S [(1 - eps) cos^2 theta + eps].
 5. Laser spot (the lamp follows ``World.set_illumination``; ``light.off_while_laser`` interlocks it): P
    photons/s of a Gaussian beam of 1/e^2 radius w give exitance P T_p R(|x - x0|) with R the sample's
-   absolute PSF of that line convolved with the beam (psf_models profile with ``beam_waist_mm = w``), seen
+   absolute PSF of that line (the same model as the blur in 2) convolved with the beam (``beam_waist_mm = w``), seen
    through the line's channel QE, plus a specular glint of the beam itself (Gaussian, polarized).
 6. Camera: pixel photon rate = exitance * ``optics.exitance_to_pixel_mm2()`` (camera equation), then the
    sensor (:mod:`labrig.sim.sensor`).
@@ -29,7 +32,7 @@ Only what a frame needs is computed: the specular term is skipped where even its
 times the analyzer's transmission is below ``render.skip_floor_sigma`` of the noise floor; the laser spot
 is evaluated only inside the radius where it exceeds that floor. The blur keeps only the DCT frequencies
 where the sample's transfer exceeds ``TRANSFER_FLOOR`` (1e-10 of H(0); the dipole's H falls like
-exp(-2 pi f z_r), so this is a small block of the grid), normals are computed only where the surface
+exp(-2 pi f z_r), so this is a small block of the grid; exact transport's sharper core keeps more of it), normals are computed only where the surface
 tilts (flat phantoms: the window around the cuts), and the specular lobe is evaluated in float32.
 :func:`reference_scene` is the plain float64 evaluation without these shortcuts; the photon rates agree
 with it to ~1e-5 of the local mean (tests/sim_world/test_render_fast.py, bench/render.py). Irradiance,
@@ -77,6 +80,9 @@ __all__ = [
     "ground_truth",
     "GroundTruth",
     "reference_scene",
+    "transport",
+    "set_transport",
+    "TRANSPORTS",
 ]
 
 _WORKERS = 2  # FFT threads (the machine this runs on is small)
@@ -345,6 +351,65 @@ def _model(world: World, name: str, n: float, waist_mm: float) -> PSFModel:
     return _cached(world, ("psf_model", name, n, waist_mm), lambda: get_model(name, **settings))
 
 
+#: How the world renders a sample's subsurface light: "exact" (Monte Carlo transport, the default) or
+#: "dipole" (the diffusion dipole, as before issue 15).
+TRANSPORTS = ("exact", "dipole")
+
+
+def transport(world: World) -> str:
+    """The world's subsurface transport: ``render.transport`` of its configuration when the configuration
+    has that key, else what :func:`set_transport` chose for this world, else "exact"."""
+    kind = getattr(world.config.render, "transport", None) or getattr(world, "transport", None) or "exact"
+    if kind not in TRANSPORTS:
+        raise ConfigError(f"render transport must be one of {TRANSPORTS}, got {kind!r}")
+    return str(kind)
+
+
+def set_transport(world: World, kind: str) -> None:
+    """Render ``world`` with exact transport ("exact", the default) or the diffusion dipole ("dipole").
+
+    Keyword-level switch for worlds whose configuration has no ``render.transport`` key; clears the
+    render cache (everything downstream of the PSF changes)."""
+    if kind not in TRANSPORTS:
+        raise ConfigError(f"transport must be one of {TRANSPORTS}, got {kind!r}")
+    with world.lock:
+        world.transport = kind  # type: ignore[attr-defined]
+        world.cache.clear()
+
+
+def _exact(world: World, sample: SampleConfig) -> bool:
+    """Whether the sample's subsurface PSF is rendered by exact transport: the world asks for it and the
+    sample's PSF is the physical one of its (mua, musp, g, n) (psf_model "dipole" without psf_theta:
+    the default), not an explicitly given shape model."""
+    return sample.psf_model == "dipole" and sample.psf_theta is None and transport(world) == "exact"
+
+
+def _sample_model(world: World, sample: SampleConfig, waist_mm: float) -> PSFModel:
+    """The model the sample's subsurface light is rendered with (pencil beam for waist 0).
+
+    Exact transport: the ``mc`` model (analysis/psf_mc.py) on the "world" tables (Monte Carlo runs
+    independent of the "fit" tables that fits use), in the camera's detection (crossed analyzer, normal
+    view: docs/physics.md, "The camera's view of the spot"), for the sample's g and n."""
+    if not _exact(world, sample):
+        return _model(world, sample.psf_model, sample.n, waist_mm)
+
+    def make() -> PSFModel:
+        from labrig.errors import InputError
+
+        try:
+            return get_model("mc", g=sample.g, n=sample.n, detection="camera", table="world",
+                             beam_waist_mm=waist_mm)
+        except InputError as err:
+            raise ConfigError(f"samples[{sample.id}]: {err}; or render this world with the dipole "
+                              "(render.transport = 'dipole', labrig.sim.render.set_transport)") from None
+
+    return _cached(world, ("psf_model", "mc", sample.g, sample.n, waist_mm), make)
+
+
+def _transport_key(world: World, sample: SampleConfig) -> tuple[Any, ...]:
+    return ("exact", sample.g) if _exact(world, sample) else (sample.psf_model,)
+
+
 _N_TAB = 8192  # radial frequencies of the transfer table (geometric), see dct_transfer
 _DIRECT_TRANSFER_PX = 65536  # grids up to this size evaluate H directly (no table, no band limit)
 #: Transfer values below this fraction of H(0) are dropped (the band limit of the subsurface blur).
@@ -426,10 +491,10 @@ def _sample_transfer(world: World, sample: SampleConfig) -> tuple[np.ndarray, np
     cfg = world.config
     shape = cfg.sensor.shape
     p = cfg.optics.pixel_mm
-    key = ("transfer", sample.psf_model, sample.n, sample.theta(), shape, p)
+    key = ("transfer", _transport_key(world, sample), sample.n, sample.theta(), shape, p)
 
     def make() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        model = _model(world, sample.psf_model, sample.n, 0.0)
+        model = _sample_model(world, sample, 0.0)
         if shape[0] * shape[1] <= _DIRECT_TRANSFER_PX:
             full = dct_transfer(model, np.asarray(sample.theta()), shape, p)
             return full[0], full[1], full[2]
@@ -563,7 +628,7 @@ def _diffuse_exitance(world: World, sample: SampleConfig, *, mosaic: str | None 
             for site in _sites(mosaic, c):
                 np.multiply(geo.cos_i[site], np.float32(r * e), out=target(c, site))
         return out
-    model = _model(world, sample.psf_model, sample.n, 0.0)
+    model = _sample_model(world, sample, 0.0)
     rd = np.asarray(model.total(np.asarray(sample.theta())), dtype=np.float64)
     transfer = _sample_transfer(world, sample)
     skin = sample.skin if sample.kind == "skin" else None
@@ -646,7 +711,7 @@ def _shallow_exitance(world: World, sample: SampleConfig) -> np.ndarray | None:
     if f <= 0 or not sample.subsurface:
         return None
     cfg = world.config
-    model = _model(world, sample.psf_model, sample.n, 0.0)
+    model = _sample_model(world, sample, 0.0)
     rd = np.asarray(model.total(np.asarray(sample.theta())), dtype=np.float64)
     trans = _shading(world, sample)
     bands = cfg.light.band_irradiance()
@@ -736,7 +801,7 @@ def _specular_bound(world: World, sample: SampleConfig) -> float:
     (plus f max Rd for shallow polarized subsurface light)."""
     bound = 0.0
     if sample.polarized_fraction > 0 and sample.subsurface:  # shallow light: f Rd T_p cos <= f max Rd
-        model = _model(world, sample.psf_model, sample.n, 0.0)
+        model = _sample_model(world, sample, 0.0)
         bound += sample.polarized_fraction * float(np.max(model.total(np.asarray(sample.theta()))))
     if not sample.specular or sample.kind in ("dark", "white"):
         return bound
@@ -851,7 +916,7 @@ def ground_truth(world: World, sample_id: str) -> GroundTruth:
     model = theta = rd = None
     shading = geo.cos_i
     if sample.subsurface:
-        model = _model(world, sample.psf_model, sample.n, 0.0)
+        model = _sample_model(world, sample, 0.0)
         theta = np.asarray(sample.theta(), dtype=np.float64)
         rd = np.asarray(model.total(theta), dtype=np.float64)
         shading = _shading(world, sample)
@@ -901,7 +966,7 @@ def reference_scene(world: World, sample_id: str) -> tuple[np.ndarray, np.ndarra
     if sample.kind == "white":
         diffuse = np.stack([r * e * cos_i for r, e in zip(sample.reflectance, bands, strict=True)])
     elif sample.subsurface:
-        model = _model(world, sample.psf_model, sample.n, 0.0)
+        model = _sample_model(world, sample, 0.0)
         theta = np.asarray(sample.theta(), dtype=np.float64)
         rd = np.asarray(model.total(theta), dtype=np.float64)
         hdct = dct_transfer(model, theta, shape, p).astype(np.float64)
@@ -973,7 +1038,7 @@ class _RadialTable:
 def _spot_table(world: World, sample: SampleConfig, line: LaserLineConfig, r_lim_mm: float) -> _RadialTable:
     """The exitance per incident photon R(r) (1/mm^2) of the line's spot on the sample, tabulated."""
     p = world.config.optics.pixel_mm
-    key = ("spot_table", sample.kind, sample.psf_model, sample.n, sample.theta(), sample.reflectance,
+    key = ("spot_table", sample.kind, _transport_key(world, sample), sample.n, sample.theta(), sample.reflectance,
            line.waist_mm, line.psf_channel, line.incidence_deg, p, round(r_lim_mm, 6))
 
     def make() -> _RadialTable:
@@ -982,7 +1047,7 @@ def _spot_table(world: World, sample: SampleConfig, line: LaserLineConfig, r_lim
             rho = sample.reflectance[line.psf_channel]
             return _RadialTable(p, r_lim_mm,
                                 lambda r: rho * 2.0 / (np.pi * w * w) * np.exp(-2 * r * r / (w * w)))
-        model = _model(world, sample.psf_model, sample.n, line.waist_mm)
+        model = _sample_model(world, sample, line.waist_mm)
         t_in = 1.0 - float(fresnel_rp(math.cos(math.radians(line.incidence_deg)), sample.n))
         th = np.asarray(sample.theta()[line.psf_channel])
         return _RadialTable(p, r_lim_mm, lambda r: t_in * model.profile(r, th))
@@ -1100,7 +1165,7 @@ def _add_spot(world: World, rate: np.ndarray, sample: SampleConfig, line: LaserL
                     # P G(r) (every photon lands; the footprint's 1/cos elongation is neglected)
                     glint_per_irr = math.pi * f_p * d * g / (4.0 * lv[2])
                 if f_pol > 0:
-                    model = _model(world, sample.psf_model, sample.n, 0.0)
+                    model = _sample_model(world, sample, 0.0)
                     rd = float(model.total(np.asarray(sample.theta()[line.psf_channel])))
                     t_in = 1.0 - float(fresnel_rp(math.cos(t_i), sample.n))
                     shallow_per_irr = f_pol * t_in * rd * skin_hb

@@ -24,8 +24,10 @@ def test_psf_spot_session_fits_match_simulated_sample(tmp_path, capsys):
     assert sample["psf_model"] == "dipole"
     waists = {line["waist_mm"] for line in world["lasers"]}
     assert len(waists) == 1
-    # exit 3 (issue 15): without a flat field the vignetting is a misfit the checks see (and say)
-    assert main(["fit-psf", str(path), "--n", str(sample["n"]), "--beam-waist-mm", str(waists.pop())]) == 3
+    # the world renders exact transport (issue 15): fit the exact-transport model of the sample's g and n (the
+    # dipole is 3x off in mua on this world); its fit is adequate, exit 0
+    assert main(["fit-psf", str(path), "--model", "mc", "--g", str(sample["g"]), "--n", str(sample["n"]),
+                 "--beam-waist-mm", str(waists.pop())]) == 0
     out = json.loads(capsys.readouterr().out)
     assert {f["channel"] for f in out["fitted"]} == {"R", "G", "B"}
     for f in out["fitted"]:

@@ -128,12 +128,22 @@ def test_white_reference_reaches_about_60_percent_at_nominal_exposure():
     assert np.allclose(expected_frame(w, cfg.light.nominal_exposure_s, 1.0), e)
 
 
-def test_flat_phantom_diffuse_equals_fresnel_transmitted_total_reflectance():
+def _world_model(w, sample, transport, waist_mm=0.0):
+    """The model the world renders ``sample`` with: exact transport (the default since issue 15: the "world"
+    Monte Carlo tables, the camera's detection) or, after set_transport(w, "dipole"), the dipole."""
+    if transport == "dipole":
+        render.set_transport(w, "dipole")
+        return get_model("dipole", n=sample.n, beam_waist_mm=waist_mm)
+    return get_model("mc", g=sample.g, n=sample.n, detection="camera", table="world", beam_waist_mm=waist_mm)
+
+
+@pytest.mark.parametrize("transport", ["exact", "dipole"])
+def test_flat_phantom_diffuse_equals_fresnel_transmitted_total_reflectance(transport):
     # without cuts the phantom is a flat semi-infinite medium: M = Rd * T_p * E cos(45) everywhere
     w = small_world()
     sample = dataclasses.replace(w.config.sample("phantom_0.5"), surface=SurfaceConfig())
+    model = _world_model(w, sample, transport)
     m = render._diffuse_exitance(w, sample)
-    model = get_model("dipole", n=sample.n)
     ci = math.cos(math.radians(45))
     tp = 1 - fresnel_rp(ci, sample.n)
     bands = w.config.light.band_irradiance()
@@ -203,17 +213,20 @@ def test_specular_is_skipped_only_when_negligible():
 
 
 # -- laser spot ------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("sample_id", ["phantom_0.5", "skin"])
-def test_azimuthal_spot_profile_matches_the_psf_model(sample_id):
+@pytest.mark.parametrize(("sample_id", "transport"), [("phantom_0.5", "exact"), ("skin", "exact"),
+                                                      ("phantom_0.5", "dipole"), ("skin", "dipole")])
+def test_azimuthal_spot_profile_matches_the_psf_model(sample_id, transport):
     w = small_world(width=320, height=240, read_noise_e=2.0)
     cfg = w.config
     sample = cfg.sample(sample_id)
     line = cfg.laser("red")
+    model = _world_model(w, sample, transport, line.waist_mm)
     w.set_sample(sample_id)
     w.set_illumination(False)
     w.set_rotator("analyzer", OFFSET + 90)  # crossed: the glint is suppressed to eps
     spot = (0.6, -0.4)
-    w.set_laser("red", on=True, power_mw=0.5, spot_mm=spot)
+    power = 0.5 if transport == "dipole" else 0.15  # exact transport's core is sharper: less, not to saturate
+    w.set_laser("red", on=True, power_mw=power, spot_mm=spot)
     t = 2e-3
     e = expected_frame(w, t, 1.0)
     assert e.max() < cfg.sensor.white_level  # not saturated
@@ -223,7 +236,7 @@ def test_azimuthal_spot_profile_matches_the_psf_model(sample_id):
     ch = Scene.sensor(w).channels
     sel_ch = ch == 0  # red pixels
     # measured exitance per incident photon (1/mm^2), undoing sensor, optics and the analyzer's 1/2
-    photons = 0.5 * line.photons_per_mw_s()
+    photons = power * line.photons_per_mw_s()
     scale = photons * cfg.optics.exitance_to_pixel_mm2() * line.channel_qe[0] * 0.5 * t
     tin = 1 - fresnel_rp(math.cos(math.radians(line.incidence_deg)), sample.n)
     electrons = (frame.astype(float) - cfg.sensor.black_level) * k - cfg.sensor.dark_current_e_per_s * t
@@ -232,7 +245,6 @@ def test_azimuthal_spot_profile_matches_the_psf_model(sample_id):
     x = (np.arange(wd) - (wd - 1) / 2) * p - spot[0]
     y = (np.arange(h) - (h - 1) / 2) * p - spot[1]
     r = np.hypot(x[None, :], y[:, None])
-    model = get_model("dipole", n=sample.n, beam_waist_mm=line.waist_mm)
     r_fine = np.linspace(0.0, r.max() + p, 4001)  # spacing ~p/5: linear interpolation is exact to ~1e-4
     truth = np.interp(r, r_fine, model.profile(r_fine, sample.theta()[0]))
     if sample_id == "skin":  # epidermal melanin on the way out, hemoglobin at the entry point
@@ -453,7 +465,8 @@ def test_ground_truth_composes_the_frames():
         want = truth.diffuse_rate / 2 + truth.specular_rate * ((1 - eps) * math.cos(math.radians(theta)) ** 2 + eps)
         assert np.allclose(rate, want, rtol=1e-5)
     assert truth.melanin.shape == truth.hemoglobin.shape == w.config.sensor.shape
-    assert truth.total_reflectance.shape == (3,) and truth.psf_model.name == "dipole"
+    # the world renders exact transport since issue 15 (was: "dipole")
+    assert truth.total_reflectance.shape == (3,) and truth.psf_model.name == "mc"
     white = render.ground_truth(w, "white")
     assert white.psf_model is None and not white.specular_rate.any()
 
@@ -541,3 +554,34 @@ def test_cache_budget_counts_objects_arrays():
     table = render._RadialTable(0.05, 5.0, lambda r: np.exp(-r))
     assert render._nbytes(table) == table.r.nbytes + table.R.nbytes + table.logR.nbytes + table.slope.nbytes
     assert render._nbytes((sensor, [table])) == expect + render._nbytes(table)
+
+
+# -- exact transport in the world (issue 15, item 1) -----------------------------------------------------------
+def test_world_renders_exact_transport_by_default_and_the_dipole_on_request():
+    """The spot and the face's blur share one model: exact transport for phantoms and skin (their g, n), the
+    dipole after set_transport; the two worlds' spots differ where diffusion fails (near the source)."""
+    w = small_world(width=64, height=48)
+    for sid in ("phantom_0.5", "skin"):
+        gt = render.ground_truth(w, sid)
+        assert gt.psf_model.name == "mc" and gt.psf_model.settings["table"] == "world"
+        assert gt.psf_model.settings["g"] == w.config.sample(sid).g
+    sample = w.config.sample("phantom_0.5")
+    line = w.config.laser("green")
+    r = np.array([0.3, 0.6, 1.0, 2.0])
+    exact = render._spot_table(w, sample, line, 10.0)(r)
+    render.set_transport(w, "dipole")
+    assert render.ground_truth(w, "phantom_0.5").psf_model.name == "dipole"
+    dip = render._spot_table(w, sample, line, 10.0)(r)
+    assert np.max(np.abs(exact / dip - 1)) > 0.1
+    with pytest.raises(ConfigError, match="transport"):
+        render.set_transport(w, "diffusion")
+
+
+def test_a_sample_without_a_transport_table_is_refused_with_the_way_out():
+    cfg = WorldConfig(sensor=SensorConfig(width=64, height=48))
+    odd = dataclasses.replace(cfg.sample("phantom_0.5"), g=0.33)
+    w = World(dataclasses.replace(cfg, samples=tuple(odd if s.id == odd.id else s for s in cfg.samples)))
+    with pytest.raises(ConfigError, match="set_transport"):
+        render.ground_truth(w, "phantom_0.5")
+    render.set_transport(w, "dipole")
+    assert render.ground_truth(w, "phantom_0.5").psf_model.name == "dipole"

@@ -44,6 +44,7 @@ def test_fast_scene_matches_the_plain_float64_evaluation(sid):
 
 def test_band_limit_drops_only_frequencies_where_the_transfer_is_below_the_floor():
     w = World(MEDIUM)
+    render.set_transport(w, "dipole")  # the dipole's H falls like exp(-2 pi f z_r): a small block is kept
     h, wd = MEDIUM.sensor.shape
     for sid in ("phantom_0.5", "skin"):
         sample = MEDIUM.sample(sid)
@@ -56,6 +57,26 @@ def test_band_limit_drops_only_frequencies_where_the_transfer_is_below_the_floor
             dropped[:k1, :k2] = False
             assert np.max(np.abs(exact[dropped])) <= render.TRANSFER_FLOOR
             assert np.max(np.abs(block - exact[:k1, :k2])) < 2e-6  # the tabulated transfer
+
+
+def test_exact_transport_keeps_every_frequency_above_the_floor():
+    """Exact transport (the default world) has a sharper core than the dipole: its transfer stays above the
+    floor further out; whatever block is kept equals the model's transfer on the grid."""
+    w = World(MEDIUM)
+    h, wd = MEDIUM.sensor.shape
+    for sid in ("phantom_0.5", "skin"):
+        sample = MEDIUM.sample(sid)
+        model = render._sample_model(w, sample, 0.0)
+        assert model.name == "mc"
+        for c, block in enumerate(render._sample_transfer(w, sample)):
+            exact = transfer_grid(model, sample.theta()[c], (2 * h, 2 * wd), MEDIUM.optics.pixel_mm)[:h, :wd]
+            k1, k2 = block.shape
+            dropped = np.ones((h, wd), dtype=bool)
+            dropped[:k1, :k2] = False
+            assert not dropped.any() or np.max(np.abs(exact[dropped])) <= render.TRANSFER_FLOOR
+            # the tabulated transfer: two interpolations of a bin-wise Hankel sum that rings at high f (below
+            # the table's own MC noise there)
+            assert np.max(np.abs(block - exact[:k1, :k2])) < 5e-5
 
 
 def test_band_limited_transforms_equal_the_full_ones():

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import struct
@@ -110,14 +111,20 @@ def test_render_maps_are_the_basis_components(app):
     assert code == 200
     head, views = unpack(data)
     lv = st.levels[0]
+    r0, r1, c0, c1 = lv.box
+    on = lv.on[r0:r1, c0:c1]
+    assert on.sum() == lv.on.sum()  # the box holds all the skin
     b = np.column_stack([np.array(USER["melanin"]), np.array(USER["hemoglobin"]), np.ones(3)])
-    c = np.linalg.solve(b, lv.density.reshape(-1, 3).T).T.reshape(lv.density.shape)
+    d = lv.density[r0:r1, c0:c1]
+    c = np.linalg.solve(b, d.reshape(-1, 3).T).T.reshape(d.shape)
     for k, name in enumerate(("melanin", "hemoglobin", "shading")):
-        vals = c[..., k][lv.on]
+        meta = next(v for v in head["views"] if v["name"] == name)
+        assert (meta["x"], meta["y"], meta["width"], meta["height"]) == (c0, r0, c1 - c0, r1 - r0)
+        vals = c[..., k][on]
         lo, hi = head["ranges"][name]
         assert (lo, hi) == pytest.approx(tuple(np.percentile(vals, [1, 99])), rel=1e-9)
         assert head["stats"][name]["mean"] == pytest.approx(float(vals.mean()), rel=1e-9)
-        g = views[name][..., 0][lv.on].astype(float)
+        g = views[name][..., 0][on].astype(float)
         expect = np.clip((vals - lo) / (hi - lo), 0, 1) * 255
         assert np.max(np.abs(g - expect)) <= 0.5 + 1e-6
     assert head["check"]["physical"] is True
@@ -135,13 +142,50 @@ def test_preview_levels_and_edit_change_the_skin_only(app):
     assert code == 200
     head, views = unpack(data)
     lv = st.levels[1]
-    assert views["edited"].shape[:2] == lv.prep.rgb.shape[:2]
+    r0, r1, c0, c1 = lv.box
+    assert views["edited"].shape[:2] == (r1 - r0, c1 - c0)
     from labrig.ui.app.server import to_srgb8
 
-    orig = to_srgb8(lv.prep.rgb)
-    off = lv.prep.skin.weight == 0
+    orig = to_srgb8(lv.prep.rgb[r0:r1, c0:c1])
+    off = lv.prep.skin.weight[r0:r1, c0:c1] == 0
     np.testing.assert_array_equal(views["edited"][..., :3][off], orig[off])  # weight 0: the input
     assert np.any(views["edited"][..., :3][~off] != orig[~off])
+
+
+def test_preview_on_the_skin_box_is_the_full_frame_edit():
+    """The preview runs edit_skin on the skin's box grown by its margin: the same numbers as the full frame
+    there (to rounding), and the full frame is the input outside it (a synthetic skin patch near the frame's edge)."""
+    from labrig.analysis.skin import SkinMap
+    from labrig.ui.app.state import AppState
+
+    rng = np.random.default_rng(3)
+    h, w = 96, 120
+    yy, xx = np.mgrid[0:h, 0:w]
+    weight = np.clip(1.2 - np.hypot((yy - 20) / 18, (xx - 100) / 25), 0, 1).astype(np.float32)
+    d = 0.6 * np.array([0.41, 0.36, 0.84]) + (0.3 + 0.05 * rng.standard_normal((h, w, 1))) * np.array(
+        [0.30, 0.68, 0.67]) + 0.1 * rng.standard_normal((h, w, 1))
+    rgb = 0.9 * np.exp(-d)
+    prep0 = prepare(rgb, "linear16", basis="default", mask=weight, pixel_mm=0.1)
+    st = AppState.__new__(AppState)
+    st.prep, st.pixel_mm, st.h, st.w = prep0, 0.1, h, w
+    lv = st._level(1)
+    assert isinstance(lv.crop.skin, SkinMap)
+    from labrig.analysis.translucency import parse_psf_spec
+
+    src = parse_psf_spec(photos.SOURCE_PSF)
+    for tgt in (src.scaled(2.0), src.scaled(0.6)):
+        full = retouch(dataclasses.replace(prep0, basis=st.choice(np.array(USER["melanin"]),
+                                                                    np.array(USER["hemoglobin"]))),
+                       src, tgt, 0.1)
+        part = retouch(dataclasses.replace(lv.crop, basis=st.choice(np.array(USER["melanin"]),
+                                                                      np.array(USER["hemoglobin"]))),
+                       src, tgt, 0.1)
+        r0, r1, c0, c1 = lv.box
+        # equal to rounding (sums over differently aligned memory differ in the last bit)
+        np.testing.assert_allclose(part.image, full.image[r0:r1, c0:c1], rtol=1e-12, atol=1e-15)
+        outside = np.ones((h, w), bool)
+        outside[r0:r1, c0:c1] = False
+        np.testing.assert_array_equal(full.image[outside], rgb[outside])
 
 
 def test_region_ica_matches_prepare_on_that_region(app):

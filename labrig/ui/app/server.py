@@ -88,13 +88,15 @@ def _gray(a: np.ndarray, on: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return rgb
 
 
-def pack_views(header: dict[str, Any], views: list[tuple[str, np.ndarray]]) -> bytes:
+def pack_views(header: dict[str, Any], views: list[tuple[str, np.ndarray, dict[str, Any]]]) -> bytes:
     """``uint32 LE n`` + ``n`` bytes of JSON header + the views' RGBA bytes, in order; the header lists
-    each view's name, width, height and byte offset (after the header)."""
+    each view's name, width, height, byte offset (after the header) and where it goes (``x``, ``y``: its
+    top-left column and row in its preview level, of ``factor`` full-resolution pixels per pixel)."""
     meta, off, blobs = [], 0, []
-    for name, rgba in views:
+    for name, rgba, where in views:
         b = np.ascontiguousarray(rgba).tobytes()
-        meta.append({"name": name, "width": int(rgba.shape[1]), "height": int(rgba.shape[0]), "offset": off})
+        meta.append({"name": name, "width": int(rgba.shape[1]), "height": int(rgba.shape[0]), "offset": off,
+                     "x": 0, "y": 0, "factor": 1, **where})
         off += len(b)
         blobs.append(b)
     head = json.dumps({**header, "views": meta}, allow_nan=False).encode()
@@ -172,11 +174,12 @@ class AppServer:
 
     def get_view(self, name: str) -> bytes:
         lv = self.state.levels[0]
+        where = {"factor": lv.factor}
         if name == "diffuse":
-            return pack_views({}, [("diffuse", _rgba(to_srgb8(lv.prep.rgb)))])
+            return pack_views({}, [("diffuse", _rgba(to_srgb8(lv.prep.rgb)), where)])
         if name == "skin":
             g = (np.clip(lv.prep.skin.weight, 0, 1) * 255 + 0.5).astype(np.uint8)
-            return pack_views({}, [("skin", _rgba(np.repeat(g[..., None], 3, axis=2)))])
+            return pack_views({}, [("skin", _rgba(np.repeat(g[..., None], 3, axis=2)), where)])
         raise BadRequest(f"no view {name!r}: diffuse or skin")
 
     def post_render(self, body: dict) -> bytes:
@@ -190,7 +193,7 @@ class AppServer:
             raise BadRequest('"views" must list some of edited, melanin, hemoglobin, shading')
         st = self.state
         t0 = time.perf_counter()
-        views: list[tuple[str, np.ndarray]] = []
+        views: list[tuple[str, np.ndarray, dict[str, Any]]] = []
         ranges: dict[str, list[float]] = {}
         stats: dict[str, dict[str, float]] = {}
         mlv = body.get("map_level", 0)
@@ -198,7 +201,10 @@ class AppServer:
             raise BadRequest('"map_level" must be 0 or 1')
         if any(v != "edited" for v in want):
             maps = st.maps(mlv, bm, bh)
-            on = st.levels[mlv].on
+            mv = st.levels[mlv]
+            r0, r1, c0, c1 = mv.box
+            on = mv.on[r0:r1, c0:c1]
+            where = {"x": c0, "y": r0, "factor": mv.factor}
             for k in ("melanin", "hemoglobin", "shading"):
                 if k in want:
                     vals = maps[k][on]
@@ -206,14 +212,15 @@ class AppServer:
                     ranges[k] = [lo, hi]
                     stats[k] = {"mean": float(vals.mean()) if vals.size else 0.0,
                                 "std": float(vals.std()) if vals.size else 0.0}
-                    views.append((k, _rgba(_gray(maps[k], on, lo, hi))))
+                    views.append((k, _rgba(_gray(maps[k], on, lo, hi)), where))
         t_maps = time.perf_counter() - t0
         if "edited" in want:
             try:
                 img = st.preview(level, bm, bh, e)
             except LabrigError as err:
                 raise BadRequest(f"the edit failed: {err}") from None
-            views.insert(0, ("edited", _rgba(to_srgb8(img))))
+            ev = st.levels[level]
+            views.insert(0, ("edited", _rgba(to_srgb8(img)), {"x": ev.box[2], "y": ev.box[0], "factor": ev.factor}))
         t_all = time.perf_counter() - t0
         header = {"level": level, "map_level": mlv, "factor": st.levels[level].factor, "ranges": ranges, "stats": stats,
                   "check": self.check(bm, bh), "server_ms": {"maps": 1e3 * t_maps, "total": 1e3 * t_all}}

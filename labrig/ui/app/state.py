@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from labrig.analysis.basis import BasisChoice, choose_basis, default_basis
+from labrig.analysis.skin_edit import skin_bbox
 from labrig.analysis.translucency import Edits
 from labrig.errors import ConfigError, InputError
 from labrig.retouch import Prepared, basis_matrix, prepare, retouch
@@ -42,6 +43,9 @@ N111 = np.ones(3) / math.sqrt(3.0)
 
 #: Preview sizes (pixels): level 0 after a change is released, level 1 while dragging.
 PREVIEW_PIXELS = (1_000_000, 250_000)
+
+#: edit_skin's default margin around the skin's box (labrig.analysis.skin_edit.edit_skin, ``margin``).
+EDIT_MARGIN = 8
 
 #: Largest |p| a handle may take (|p| = 1 would put the vector in the plane, with no shading component).
 MAX_PLANE_RADIUS = 0.98
@@ -201,6 +205,8 @@ class Level:
     pixel_mm: float
     density: np.ndarray  # (H, W, 3) -ln(x / white) where the weight > 0, else 0
     on: np.ndarray  # (H, W) bool, weight > 0
+    box: tuple[int, int, int, int]  # the skin's bounding box grown by edit_skin's margin (r0, r1, c0, c1)
+    crop: Prepared  # prep on the box: edit_skin gives there what it gives on the whole frame
     cache: OrderedDict = field(default_factory=OrderedDict)
 
 
@@ -328,7 +334,13 @@ class AppState:
         on = small.skin.weight > 0
         with np.errstate(divide="ignore", invalid="ignore"):
             d = -np.log(np.where(on[..., None] & (small.rgb > 0), small.rgb, small.skin.white) / small.skin.white)
-        return Level(f, small, self.pixel_mm * f, np.nan_to_num(d), on)
+        # edit_skin filters the box of the usable skin grown by its margin (8 px) and returns the input outside
+        # it; the box of all the skin grown by the same margin holds that box, so the edit run on this crop is
+        # the whole frame's edit there (tests/app: equal to rounding; the export runs on the whole frame).
+        r0, r1, c0, c1 = box = skin_bbox(small.skin.weight, EDIT_MARGIN)
+        crop = dataclasses.replace(small, rgb=small.rgb[r0:r1, c0:c1], density_noise=small.density_noise[r0:r1, c0:c1],
+                                   skin=dataclasses.replace(small.skin, weight=small.skin.weight[r0:r1, c0:c1]))
+        return Level(f, small, self.pixel_mm * f, np.nan_to_num(d), on, box, crop)
 
     def _scatter(self, n: int = 4000) -> dict[str, Any]:
         lv = self.levels[0]
@@ -343,12 +355,13 @@ class AppState:
         return {"points": np.round(pts, 5).ravel().tolist(), "spread": float(np.percentile(np.abs(pts), 99))}
 
     def maps(self, level: int, bm: np.ndarray, bh: np.ndarray) -> dict[str, np.ndarray]:
-        """Melanin, hemoglobin and shading maps ``c = B^-1 d`` (0 off the skin) at a preview level."""
+        """Melanin, hemoglobin and shading maps ``c = B^-1 d`` (0 off the skin) on the level's skin box."""
         lv = self.levels[level]
+        r0, r1, c0, c1 = lv.box
         b = np.column_stack([bm / np.linalg.norm(bm), bh / np.linalg.norm(bh), np.ones(3)])
         inv = np.linalg.inv(b)
-        c = lv.density @ inv.T
-        c[~lv.on] = 0.0
+        c = lv.density[r0:r1, c0:c1] @ inv.T
+        c[~lv.on[r0:r1, c0:c1]] = 0.0
         return {"melanin": c[..., 0], "hemoglobin": c[..., 1], "shading": c[..., 2]}
 
     def choice(self, bm: np.ndarray, bh: np.ndarray) -> BasisChoice:
@@ -360,7 +373,8 @@ class AppState:
         return self.source.scaled(e.scale) if e.target is None else resolve_psf(e.target, "target")
 
     def preview(self, level: int, bm: np.ndarray, bh: np.ndarray, e: EditSettings) -> np.ndarray:
-        """The edited image (linear) at a preview level: labrig.retouch.retouch on the reduced state."""
+        """The edited image (linear) on the level's skin box: labrig.retouch.retouch on the reduced state's crop
+        (outside the box the edit is the input)."""
         lv = self.levels[level]
         key = (tuple(bm), tuple(bh), e)
         with self.lock:
@@ -368,7 +382,7 @@ class AppState:
             if hit is not None:
                 lv.cache.move_to_end(key)
                 return hit
-            prep = dataclasses.replace(lv.prep, basis=self.choice(bm, bh))
+            prep = dataclasses.replace(lv.crop, basis=self.choice(bm, bh))
             res = retouch(prep, self.source, self.target(e), lv.pixel_mm, edits=e.edits(), max_gain=e.max_gain)
             img = res.image
             lv.cache[key] = img

@@ -49,15 +49,29 @@ function unpack(buf) {
   const head = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
   const base = 4 + n;
   head.images = {};
-  for (const v of head.views) head.images[v.name] = new ImageData(new Uint8ClampedArray(buf, base + v.offset, v.width * v.height * 4), v.width, v.height);
+  for (const v of head.views) head.images[v.name] = { meta: v, img: new ImageData(new Uint8ClampedArray(buf, base + v.offset, v.width * v.height * 4), v.width, v.height) };
   return head;
 }
 
-function paint(name, img) {
-  const c = document.querySelector(`canvas[data-view="${name}"]`);
-  if (c.width !== img.width || c.height !== img.height) { c.width = img.width; c.height = img.height; }
-  c.getContext("2d").putImageData(img, 0, 0);
+// Every view's canvas holds the level-0 preview frame; a view comes as a patch (its skin box) at its own
+// level, put in place (level 0) or drawn scaled (a coarser level, while dragging).
+const scratch = document.createElement("canvas");
+function canvasOf(name) { return document.querySelector(`canvas[data-view="${name}"]`); }
+function sizeCanvas(c) {
+  const L0 = S.info.levels[0];
+  if (c.width !== L0.width || c.height !== L0.height) { c.width = L0.width; c.height = L0.height; }
   c.style.width = S.dims.w + "px"; c.style.height = S.dims.h + "px";
+}
+function paint(name, v) {
+  const c = canvasOf(name), m = v.meta, f0 = S.info.levels[0].factor;
+  sizeCanvas(c);
+  const g = c.getContext("2d");
+  if (m.factor === f0) { g.putImageData(v.img, m.x, m.y); return; }
+  scratch.width = m.width; scratch.height = m.height;
+  scratch.getContext("2d").putImageData(v.img, 0, 0);
+  const r = m.factor / f0;
+  g.imageSmoothingEnabled = true;
+  g.drawImage(scratch, m.x * r, m.y * r, m.width * r, m.height * r);
 }
 
 // After the next frame is painted (rAF runs before the paint; a task queued from it runs after).
@@ -65,8 +79,8 @@ function afterPaint() { return new Promise((res) => requestAnimationFrame(() => 
 
 // Latest-wins request channels: while one is in flight only the newest pending request is kept.
 const channels = { maps: { busy: false, next: null }, edited: { busy: false, next: null } };
-function request(ch, level, t0) {
-  channels[ch].next = { level, t0, basis: structuredClone(S.basis), edit: structuredClone(S.edit) };
+function request(ch, level, t0, then) {
+  channels[ch].next = { level, t0, then, basis: structuredClone(S.basis), edit: structuredClone(S.edit) };
   pump(ch);
 }
 async function pump(ch) {
@@ -78,7 +92,7 @@ async function pump(ch) {
     const body = { basis: job.basis, edit: editBody(job.edit), level: job.level, map_level: 0, views };
     const h = unpack(await api("/api/render", body));
     for (const v of views) paint(v, h.images[v]);
-    if (ch === "maps") showMaps(h); else $("edited-level").textContent = `(1/${h.factor} scale, ${h.views[0].width}x${h.views[0].height})`;
+    if (ch === "maps") showMaps(h); else $("edited-level").textContent = `(skin box ${h.views[0].width}x${h.views[0].height} at 1/${h.factor} scale)`;
     showCheck(h.check);
     await afterPaint();
     const ms = performance.now() - job.t0;
@@ -86,6 +100,7 @@ async function pump(ch) {
     $("timing").textContent = `last ${ch} paint: ${ms.toFixed(0)} ms input to pixels (server ${h.server_ms.total.toFixed(0)} ms, level ${job.level})`;
     const w = S.paintWaiters[ch]; S.paintWaiters[ch] = [];
     for (const f of w) f({ ms, level: job.level, server: h.server_ms.total, t0: job.t0 });
+    if (job.then !== undefined) request("edited", job.then, job.t0);
     status("ready");
   } catch (e) {
     status(e.message, true);
@@ -167,13 +182,13 @@ function pushUndo() {
 }
 function persist() { try { localStorage.setItem(storeKey(), JSON.stringify({ basis: S.basis, edit: S.edit })); } catch (e) { /* private mode */ } }
 
-// A basis change: the maps at level 0 at once, the edited image at level 1 while dragging, level 0 after.
+// A basis change: the maps at level 0 first (no FFT), then the edited image (level 1 while dragging, level 0
+// after), so the edit's FFTs do not hold up the maps.
 function setBasis(which, v, dragging, t0) {
   S.basis[which] = v;
   persist();
   drawScatter();
-  request("maps", 0, t0);
-  request("edited", dragging ? 1 : 0, t0);
+  request("maps", 0, t0, dragging ? 1 : 0);
 }
 function setEdit(key, value, dragging, t0) {
   S.edit[key] = value;
@@ -316,6 +331,13 @@ function showRuns() {
 
 // ------------------------------------------------------------------ start
 async function loadStatic(name) { const h = unpack(await api("/api/view?name=" + name)); paint(name, h.images[name]); }
+function initCanvases() {
+  // outside the skin the edit is the input (weight 0), and the maps are blank
+  const e = canvasOf("edited"); sizeCanvas(e); e.getContext("2d").drawImage(canvasOf("diffuse"), 0, 0);
+  for (const k of ["melanin", "hemoglobin", "shading"]) {
+    const c = canvasOf(k); sizeCanvas(c); const g = c.getContext("2d"); g.fillStyle = "rgb(28,30,44)"; g.fillRect(0, 0, c.width, c.height);
+  }
+}
 
 async function main() {
   status("loading ...");
@@ -340,6 +362,7 @@ async function main() {
     try { const r = await api("/api/export", { basis: S.basis, edit: editBody(S.edit), name: $("export-name").value }); status(`wrote ${r.output} (${r.seconds.toFixed(1)} s); reproduce: ${r.command.join(" ")}`); } catch (e) { status(e.message, true); }
   };
   await Promise.all([loadStatic("diffuse"), loadStatic("skin")]);
+  initCanvases();
   const t0 = performance.now();
   const p = Promise.all([waitPaint("maps", 0), waitPaint("edited", 0)]);
   request("maps", 0, t0); request("edited", 0, t0);
@@ -355,16 +378,18 @@ async function main() {
 async function bench(n) {
   const out = { basis_maps: [], basis_edited: [], jnd: [], scale_drag: [], scale_release: [] };
   const fire = (el, type) => el.dispatchEvent(new Event(type));
+  // every setting differs from all before it, so no change is served from the preview cache
   for (let i = 0; i < n; i++) {
-    const [p1, p2] = planeFromVec(S.basis.melanin), d = (i % 2 ? -1 : 1) * 0.004;
+    const [p1, p2] = planeFromVec(S.basis.melanin), d = (i % 2 ? -1 : 1) * 0.002 * (i + 1);
     let w = [waitPaint("maps", 0), waitPaint("edited", 0)];
     setBasis("melanin", vecFromPlane(p1 + d, p2), false, performance.now());
     const [a, b] = await Promise.all(w);
     out.basis_maps.push(a.ms); out.basis_edited.push(b.ms);
-    const jel = $("hemoglobin"); jel.value = (i % 2 ? 0 : 1).toString();
+    const jel = $("hemoglobin"); jel.value = (0.1 * (i + 1)).toFixed(1);
     w = waitPaint("edited", 0); fire(jel, "change"); out.jnd.push((await w).ms);
-    const sel = $("scale"); sel.value = (Math.log(2) + (i % 2 ? 0.05 : 0.1)).toString();
+    const sel = $("scale"); sel.value = (Math.log(2) + 0.01 * (i + 1)).toFixed(4);
     w = waitPaint("edited", 1); fire(sel, "input"); out.scale_drag.push((await w).ms);
+    sel.value = (Math.log(2) - 0.01 * (i + 1)).toFixed(4);
     w = waitPaint("edited", 0); fire(sel, "change"); out.scale_release.push((await w).ms);
   }
   out.levels = S.info.levels;

@@ -213,3 +213,19 @@ def test_tables_are_small_and_state_their_runs():
         assert tab.rho_min == pytest.approx(1e-3) and tab.seeds and np.all(tab.photons > 0)
     for g, n in available_tables("world"):
         assert set(load_table(g, n, "world").seeds).isdisjoint(load_table(g, n, "fit").seeds)
+
+
+def test_translucency_tools_take_the_mc_model_and_its_scaling_is_exact():
+    """An inline spec builds per-channel transfers; scaling lengths by k (mu -> mu/k) gives H(k f), which for
+    this model is exact (it is built from that scaling) and agrees with the model evaluated directly."""
+    from labrig.analysis.channel_psf import parse_psf_spec
+
+    spec = parse_psf_spec("mc:g=0.8:n=1.4:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01")
+    f = np.array([0.0, 0.1, 0.4, 1.5])
+    m = MCTransportModel(g=0.8, n=1.4)
+    for c, tr in enumerate(spec.transfers()):
+        np.testing.assert_allclose(tr(f), m.transfer(f, spec.theta[c]), rtol=1e-12)
+    big = spec.scaled(2.0)
+    for c in range(3):
+        np.testing.assert_allclose(m.transfer(f, big.theta[c]), m.transfer(2.0 * f, spec.theta[c]), rtol=1e-9,
+                                   atol=1e-12)

@@ -14,7 +14,8 @@ Each change waits for the previous one's pixels (no overlap).
 
 Rows: ``basis -> maps`` (a b_M nudge: the melanin/hemoglobin/shading maps at 1 MP), ``basis -> edited``
 (the same nudge: the edited preview at 1 MP), ``JND -> edited`` (a hemoglobin slider release, 1 MP),
-``scale drag`` (the translucency slider moving: 0.25 MP), ``scale release`` (1 MP).
+``scale drag`` (the translucency slider moving: 0.25 MP), ``scale release`` (1 MP). Beside each median: the server's own time, and when (from the event) the response had
+arrived and the pixels were put, so the rest up to the total is the wait for the frame that shows them.
 
 Run: ``python bench/app_latency.py`` (``--n 10`` for a quick run; ``--json FILE`` writes the figures).
 """
@@ -95,13 +96,17 @@ def main() -> int:
     print(f"image {state.w}x{state.h} ({state.w * state.h / 1e6:.2f} MP), prepare {t_prep:.1f} s; preview levels "
           + ", ".join(f"{v['width']}x{v['height']}" for v in lv) + f"; {args.n} changes of each kind; "
           f"{os.cpu_count()} CPU(s)")
-    print(f"{'change':28s} {'median ms':>10s} {'p95 ms':>8s} {'target':>8s}  met")
+    print(f"{'change':28s} {'median ms':>10s} {'p95 ms':>8s} {'target':>8s}  met   median ms of it: server, "
+          "response in, pixels put")
     rows = {}
     for key, label in LABELS.items():
         v = np.asarray(res[key], dtype=float)
         med, p95 = float(np.median(v)), float(np.percentile(v, 95))
         rows[key] = {"median_ms": med, "p95_ms": p95, "target_ms": TARGETS_MS[key], "n": int(v.size)}
-        print(f"{label:28s} {med:10.1f} {p95:8.1f} {TARGETS_MS[key]:8d}  {'yes' if p95 <= TARGETS_MS[key] else 'no'}")
+        parts = np.median(np.asarray(res["parts"][key], dtype=float), axis=0)
+        rows[key]["median_parts_ms"] = {"server": parts[0], "response": parts[1], "put": parts[2]}
+        print(f"{label:28s} {med:10.1f} {p95:8.1f} {TARGETS_MS[key]:8d}  {'yes' if p95 <= TARGETS_MS[key] else 'no ':4s}"
+              f"  {parts[0]:6.1f} {parts[1]:6.1f} {parts[2]:6.1f}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump({"rows": rows, "raw": res, "prepare_s": t_prep}, fh, indent=1)

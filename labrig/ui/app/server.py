@@ -36,6 +36,7 @@ import json
 import math
 import os
 import secrets
+import socket
 import struct
 import sys
 import threading
@@ -312,6 +313,12 @@ def make_handler(app: AppServer) -> type[http.server.BaseHTTPRequestHandler]:
 
         def log_message(self, format: str, *args: Any) -> None:  # quiet: the terminal is the user's
             pass
+
+        def setup(self) -> None:
+            super().setup()
+            # headers and body go out in separate writes: without TCP_NODELAY, Nagle's algorithm holds the
+            # body's last segment until the browser's delayed ACK (up to 40 ms on Linux) on a kept-alive connection
+            self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
         def _send(self, code: int, body: bytes, ctype: str, extra: dict[str, str] | None = None) -> None:
             self.send_response(code)

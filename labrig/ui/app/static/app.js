@@ -90,8 +90,11 @@ async function pump(ch) {
   try {
     const views = ch === "maps" ? ["melanin", "hemoglobin", "shading"] : ["edited"];
     const body = { basis: job.basis, edit: editBody(job.edit), level: job.level, map_level: 0, views };
-    const h = unpack(await api("/api/render", body));
+    const buf = await api("/api/render", body);
+    const tResp = performance.now();
+    const h = unpack(buf);
     for (const v of views) paint(v, h.images[v]);
+    const tPut = performance.now();
     if (ch === "maps") showMaps(h); else $("edited-level").textContent = `(skin box ${h.views[0].width}x${h.views[0].height} at 1/${h.factor} scale)`;
     showCheck(h.check);
     await afterPaint();
@@ -99,7 +102,7 @@ async function pump(ch) {
     S.latency.push({ ch, level: job.level, ms, server: h.server_ms.total });
     $("timing").textContent = `last ${ch} paint: ${ms.toFixed(0)} ms input to pixels (server ${h.server_ms.total.toFixed(0)} ms, level ${job.level})`;
     const w = S.paintWaiters[ch]; S.paintWaiters[ch] = [];
-    for (const f of w) f({ ms, level: job.level, server: h.server_ms.total, t0: job.t0 });
+    for (const f of w) f({ ms, level: job.level, server: h.server_ms.total, t0: job.t0, response: tResp - job.t0, put: tPut - job.t0 });
     if (job.then !== undefined) request("edited", job.then, job.t0);
     status("ready");
   } catch (e) {
@@ -376,7 +379,8 @@ async function main() {
 // Each change goes through the same handlers a person's input does (a synthetic event on the slider, the
 // scatter's own setBasis); the time is from the event to the frame after the new pixels were put.
 async function bench(n) {
-  const out = { basis_maps: [], basis_edited: [], jnd: [], scale_drag: [], scale_release: [] };
+  const out = { basis_maps: [], basis_edited: [], jnd: [], scale_drag: [], scale_release: [], parts: {} };
+  const part = (k, r) => { (out.parts[k] = out.parts[k] || []).push([r.server, r.response, r.put, r.ms]); return r.ms; };
   const fire = (el, type) => el.dispatchEvent(new Event(type));
   // every setting differs from all before it, so no change is served from the preview cache
   for (let i = 0; i < n; i++) {
@@ -384,13 +388,13 @@ async function bench(n) {
     let w = [waitPaint("maps", 0), waitPaint("edited", 0)];
     setBasis("melanin", vecFromPlane(p1 + d, p2), false, performance.now());
     const [a, b] = await Promise.all(w);
-    out.basis_maps.push(a.ms); out.basis_edited.push(b.ms);
+    out.basis_maps.push(part("basis_maps", a)); out.basis_edited.push(part("basis_edited", b));
     const jel = $("hemoglobin"); jel.value = (0.1 * (i + 1)).toFixed(1);
-    w = waitPaint("edited", 0); fire(jel, "change"); out.jnd.push((await w).ms);
+    w = waitPaint("edited", 0); fire(jel, "change"); out.jnd.push(part("jnd", await w));
     const sel = $("scale"); sel.value = (Math.log(2) + 0.01 * (i + 1)).toFixed(4);
-    w = waitPaint("edited", 1); fire(sel, "input"); out.scale_drag.push((await w).ms);
+    w = waitPaint("edited", 1); fire(sel, "input"); out.scale_drag.push(part("scale_drag", await w));
     sel.value = (Math.log(2) - 0.01 * (i + 1)).toFixed(4);
-    w = waitPaint("edited", 0); fire(sel, "change"); out.scale_release.push((await w).ms);
+    w = waitPaint("edited", 0); fire(sel, "change"); out.scale_release.push(part("scale_release", await w));
   }
   out.levels = S.info.levels;
   await api("/api/bench", out);

@@ -31,6 +31,12 @@ def test_page_loads_paints_and_follows_changes(app, tmp_path):
     res = app.server.bench_results[before]
     for key in ("basis_maps", "basis_edited", "jnd", "scale_drag", "scale_release"):
         assert len(res[key]) == 1 and math.isfinite(res[key][0]) and res[key][0] > 0
+    chk = res["checks"]
+    assert chk["nudged"] and chk["undone"]  # an arrow key moved b_H, Ctrl+Z put it back
+    assert chk["runs_after"] == chk["runs_before"] + 1  # the drawn rectangle re-ran ICA there
+    # the rectangle's corners, from viewport pixels back to image rows and columns (to a pixel's rounding)
+    assert all(abs(a - b) <= 1 for a, b in zip(chk["region"], chk["asked"], strict=True)), chk
+    assert list(app.state.runs[-1].region) == chk["region"]
     # the page's request went through the API without the token in it: the cookie carried it
     code, _, _ = app.client.request("GET", "/api/info", token=False)
     assert code == 403

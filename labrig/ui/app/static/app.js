@@ -289,7 +289,7 @@ function initViews() {
     vp.addEventListener("pointerdown", (ev) => {
       const r = vp.getBoundingClientRect();
       start = { x: ev.clientX - r.left, y: ev.clientY - r.top, tx: S.view.tx, ty: S.view.ty };
-      vp.setPointerCapture(ev.pointerId);
+      try { vp.setPointerCapture(ev.pointerId); } catch (e) { /* a synthetic pointer */ }
       if (S.regionMode) { rect = document.createElement("div"); rect.className = "rect"; vp.appendChild(rect); }
     });
     vp.addEventListener("pointermove", (ev) => {
@@ -313,6 +313,10 @@ function toImage(x, y) {
   return [Math.round(py * k), Math.round(px * k)];
 }
 async function runRegion(a, b) {
+  S.lastRegion = runRegion1(a, b);
+  return S.lastRegion;
+}
+async function runRegion1(a, b) {
   const clamp = (v, hi) => Math.max(0, Math.min(hi, v));
   const reg = [clamp(Math.min(a[0], b[0]), S.info.height), clamp(Math.max(a[0], b[0]), S.info.height),
     clamp(Math.min(a[1], b[1]), S.info.width), clamp(Math.max(a[1], b[1]), S.info.width)];
@@ -397,8 +401,31 @@ async function bench(n) {
     w = waitPaint("edited", 0); fire(sel, "change"); out.scale_release.push(part("scale_release", await w));
   }
   out.levels = S.info.levels;
+  out.checks = await selfChecks();
   await api("/api/bench", out);
   document.body.dataset.bench = "done";
+}
+
+// What a person does besides dragging, through the same listeners: a keyboard nudge, undo, a region drawn.
+async function selfChecks() {
+  const key = (k, o) => document.dispatchEvent(new KeyboardEvent("keydown", Object.assign({ key: k, bubbles: true }, o || {})));
+  const before = JSON.stringify(S.basis.hemoglobin);
+  key("h"); key("ArrowRight");
+  const nudged = JSON.stringify(S.basis.hemoglobin) !== before;
+  key("z", { ctrlKey: true });
+  const undone = JSON.stringify(S.basis.hemoglobin) === before;
+  const runs = S.info.runs.length;
+  toggleRegion();
+  const vp = document.querySelector(".vp"), r = vp.getBoundingClientRect(), k = S.info.width / S.dims.w;
+  const at = (row, col) => ({ clientX: r.left + S.view.tx + (col / k) * S.view.s, clientY: r.top + S.view.ty + (row / k) * S.view.s, bubbles: true, pointerId: 1 });
+  const [r0, r1, c0, c1] = [Math.round(0.13 * S.info.height), Math.round(0.36 * S.info.height), Math.round(0.34 * S.info.width), Math.round(0.53 * S.info.width)];
+  vp.dispatchEvent(new PointerEvent("pointerdown", at(r0, c0)));
+  vp.dispatchEvent(new PointerEvent("pointermove", at(r1, c1)));
+  vp.dispatchEvent(new PointerEvent("pointerup", at(r1, c1)));
+  await S.lastRegion;
+  toggleRegion();
+  const last = S.info.runs[S.info.runs.length - 1];
+  return { nudged, undone, runs_before: runs, runs_after: S.info.runs.length, region: last.region, asked: [r0, r1, c0, c1] };
 }
 
 main().catch((e) => status(e.message, true));

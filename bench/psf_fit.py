@@ -1,7 +1,20 @@
-"""Benchmark: PSF fit of one channel's dipole profile -- run time and posterior error.
+"""Benchmark: PSF fits -- run time against error, per model and stop rule, against the truth and a long chain.
 
-Question: how close does the convergence-stopped emcee fit come to the posterior, at what cost, next to a
-fixed long run and to least squares with its covariance?
+Questions: (1) for each model and stop rule, what does a fit cost and how far is it from the truth that made
+the profile, so a user can choose (``--truth``, the default section); (2) how close does the
+convergence-stopped emcee fit come to the posterior, next to a fixed long run and to least squares with its
+covariance (the long-chain section).
+
+Against the truth: two worlds. "dipole world": the well-constrained synthetic dipole profile below, a fresh
+noise draw per repeat. "exact transport": labrig's own Monte Carlo R(r) (flux per unit area) of a semi-infinite
+medium mua 0.01/mm, mus 5/mm, g 0.8 (musp 1.0/mm), n 1.4, 30 log-spaced annuli 0.1-6 mm (each given to the fit
+as its area-weighted mean radius and the spread of radii in it), its own standard errors as sigma,
+seed independent of the mc model's table; repeats there differ in the sampler's seed only. Models: every
+registered (mua, musp) model that builds for the world (dipole, Kienle-Patterson, the mc model with g 0.8,
+n 1.4, flux detection). Stop rules: emcee's convergence stop (differential-evolution and stretch moves), a
+fixed 2000-step DE run, least squares with its covariance. Per row: mean time, the median's error against
+the truth for mua, musp and mueff (signed, %, mean over repeats), how often the 95 % interval holds the truth,
+and how many fits passed their checks (informative, adequate, identifiable; labrig.analysis.psf_fit.FitChecks).
 
 Truth: synthetic dipole profiles (n = 1.4): "well" constrained (mua = 0.05/mm, musp = 1.5/mm, 40
 log-spaced bins 0.1-8 mm, 2 % noise) and "weak" (mua = 0.01/mm, musp = 1/mm, 15 bins 0.5-2.5 mm, 5 % noise,
@@ -10,7 +23,8 @@ each of mua, musp the table gives the error of the median in units of the refere
 deviation, and the widths of the 68 % and 95 % intervals relative to the reference's (1.00 = right).
 Times are the mean over repeats; speed is the ratio to the fixed long run, measured in the same run.
 
-Run: ``python bench/psf_fit.py [--repeats N] [--quick] [--case well|weak|both] [--coverage N]``.
+Run: ``python bench/psf_fit.py [--repeats N] [--quick] [--truth | --chain] [--case well|weak|both]
+[--coverage N] [--mc-photons N]``.
 """
 
 from __future__ import annotations
@@ -33,13 +47,142 @@ def main() -> int:
                     help="well: 40 bins 0.1-8 mm, 2 %% noise; weak: 15 bins 0.5-2.5 mm, 5 %% noise, low mua")
     ap.add_argument("--coverage", type=int, default=0, metavar="N",
                     help="also run N synthetic fits per noise level and print interval coverage")
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--truth", action="store_true", help="only the section against the truth")
+    which.add_argument("--chain", action="store_true", help="only the section against a long chain")
+    ap.add_argument("--mc-photons", type=int, default=400_000,
+                    help="photons of the exact-transport truth profile [400000; --quick 100000]")
     args = ap.parse_args()
+    if not args.chain:
+        bench_truth(args)
+    if args.truth:
+        return 0
     ref_steps, fixed_steps = (6000, 3000) if args.quick else (30000, 10000)
     for case in (("well", "weak") if args.case == "both" else (args.case,)):
         bench_speed(args, ref_steps, fixed_steps, case)
     if args.coverage:
         bench_coverage(args.coverage)
     return 0
+
+
+#: (mua, musp) models and the settings each needs in the exact-transport world (g 0.8, n 1.4, flux); a model
+#: that does not build (not registered, no table for these settings) is left out with a note.
+TRUTH_MODELS = {"dipole": {"n": 1.4}, "kienle_patterson": {"n": 1.4},
+                "mc": {"n": 1.4, "g": 0.8, "detection": "flux"}}
+
+
+def _truth_worlds(args: argparse.Namespace) -> list[tuple[str, np.ndarray, tuple, int]]:
+    """(label, truth (mua, musp), profile or a function of the repeat giving one, noise repeats)."""
+    from labrig.sim.montecarlo import Layer, simulate
+
+    dip = get_model("dipole", n=1.4)
+    truth_d = np.array([0.05, 1.5])
+    r = np.geomspace(0.1, 8.0, 40)
+    clean = 1e4 * dip.profile(r, truth_d)
+    sig = 0.02 * clean + 1e-4 * clean.max()
+
+    def dipole_world(k: int):
+        y = clean + sig * np.random.default_rng(5000 + k).standard_normal(r.size)
+        return r, y, sig
+
+    photons = 100_000 if args.quick and args.mc_photons == 400_000 else args.mc_photons
+    t0 = time.perf_counter()
+    edges = np.geomspace(0.1, 6.0, 31)
+    mc = simulate(Layer(mua=0.01, mus=5.0, g=0.8, n=1.4), photons=photons, seed=91, r_edges=edges)
+    print(f"exact-transport truth: labrig Monte Carlo, {mc.photons} photons, {time.perf_counter() - t0:.1f} s")
+    # each annulus as the fit sees a profile bin: its area-weighted mean radius and the spread of radii in it
+    a, b = edges[:-1], edges[1:]
+    r_mean = 2.0 / 3.0 * (b**3 - a**3) / (b**2 - a**2)
+    r_sd = np.sqrt(np.clip(0.5 * (a**2 + b**2) - r_mean**2, 0.0, None))
+    mc_prof = (r_mean, mc.R_r, mc.R_r_se, r_sd)
+    return [("dipole world (mua 0.05, musp 1.5 /mm; 40 bins 0.1-8 mm, 2 % noise)", truth_d, dipole_world),
+            ("exact transport (Monte Carlo mua 0.01, musp 1.0 /mm, g 0.8, n 1.4; 30 annuli 0.1-6 mm, MC sigma)",
+             np.array([0.01, 1.0]), lambda k: mc_prof)]
+
+
+def bench_truth(args: argparse.Namespace) -> None:
+    """Time and error against the truth, per world, model and stop rule (module notes)."""
+    import math
+
+    from labrig.analysis.psf_models import model_names
+    from labrig.errors import InputError
+
+    models = {}
+    for name, settings in TRUTH_MODELS.items():
+        if name not in model_names():
+            print(f"(model {name} is not registered: left out)")
+            continue
+        try:
+            models[name] = get_model(name, **settings)
+        except InputError as err:
+            print(f"(model {name} {settings} does not build: {err}; left out)")
+    rules = [("convergence stop, DE", lambda p, m, k: fit_psf(p, m, seed=300 + k)),
+             ("convergence stop, stretch", lambda p, m, k: fit_psf(p, m, seed=300 + k, move="stretch")),
+             ("fixed 2000 steps, DE", lambda p, m, k: fit_psf(p, m, seed=300 + k, fixed_steps=2000)),
+             ("least squares + covariance", lambda p, m, k: fit_psf_lsq(p, m))]
+    repeats = 1 if args.quick else args.repeats
+    for label, truth, world in _truth_worlds(args):
+        mueff_t = math.sqrt(3 * truth[0] * (truth[0] + truth[1]))
+        print()
+        print(f"against the truth: {label}; {repeats} repeat(s) per row")
+        head = (f"{'model':<17} {'stop rule':<27} {'time s':>7}  {'mua err':>8} {'musp err':>8} {'mueff err':>9}  "
+                f"{'in 95 %: mua musp mueff':>23}  checks ok")
+        print(head)
+        print("-" * len(head))
+        for mname, model in models.items():
+            for rule, fn in rules:
+                times, err, hit, ok = [], [], [], []
+                fails: set[str] = set()
+                for k in range(repeats):
+                    prof = world(k)
+                    t0 = time.perf_counter()
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")  # said in the checks column instead
+                        try:
+                            f = fn(prof, model, k)
+                        except InputError as e:
+                            print(f"{mname:<17} {rule:<27} failed: {e}")
+                            break
+                    times.append(time.perf_counter() - t0)
+                    if hasattr(f, "best"):  # least squares
+                        est = dict(zip(f.param_names, f.best, strict=True))
+                        c95 = dict(zip(f.param_names, f.ci95, strict=True))
+                        mu_a, mu_s = est["mua"], est["musp"]
+                        m_eff = math.sqrt(3 * mu_a * (mu_a + mu_s))
+                        eff95 = (math.nan, math.nan)
+                        passed = None
+                        failed: list[str] = []
+                    else:
+                        p = f.params
+                        mu_a, mu_s = p["mua"]["median"], p["musp"]["median"]
+                        c95 = {n: p[n]["ci95"] for n in ("mua", "musp")}
+                        m_eff = f.derived["mueff"]["median"]
+                        eff95 = tuple(f.derived["mueff"]["ci95"])
+                        passed = bool(f.checks.ok) if f.checks is not None else None
+                        ck = f.checks
+                        failed = [] if ck is None else [w for w, bad in (
+                            ("inf", not ck.informative), ("adeq", ck.adequate is False),
+                            ("ident", ck.identifiable is False), ("conv", not ck.converged)) if bad]
+                    err.append((mu_a / truth[0] - 1, mu_s / truth[1] - 1, m_eff / mueff_t - 1))
+                    hit.append((c95["mua"][0] <= truth[0] <= c95["mua"][1], c95["musp"][0] <= truth[1] <= c95["musp"][1],
+                                eff95[0] <= mueff_t <= eff95[1] if math.isfinite(eff95[0]) else None))
+                    ok.append(passed)
+                    fails.update(failed)
+                if not times:
+                    continue
+                e = np.mean(np.array(err), axis=0) * 100
+                h = [sum(bool(x[j]) for x in hit) for j in range(3)]
+                h_eff = "-" if hit[0][2] is None else str(h[2])
+                oks = "-" if ok[0] is None else f"{sum(bool(x) for x in ok)}/{len(ok)}"
+                if fails:
+                    oks += " not " + ",".join(x for x in ("conv", "inf", "adeq", "ident") if x in fails)
+                print(f"{mname:<17} {rule:<27} {np.mean(times):>7.2f}  {e[0]:>+7.1f}% {e[1]:>+7.1f}% {e[2]:>+8.1f}%  "
+                      f"{h[0]:>10}/{len(hit)} {h[1]:>2}/{len(hit)} {h_eff:>3}/{len(hit)}  {oks}")
+    print()
+    print("err: (median / truth - 1), mean over repeats; mueff = sqrt(3 mua (mua + musp)). checks ok: fits that "
+          "passed, then the checks any repeat failed (conv: converged, inf: informative, adeq: adequate, ident: "
+          "mua and musp identifiable apart). A fit that fails inf or adeq has intervals not to be trusted "
+          "whatever its error here; one that fails ident only: trust its mueff.")
 
 
 def bench_coverage(n: int) -> None:

@@ -44,7 +44,8 @@ class BasisChoice:
 
     def describe(self) -> str:
         bm, bh = self.melanin, self.hemoglobin
-        return (f"{'ICA' if self.source == 'ica' else 'default'} basis b_M=({bm[0]:.4f},{bm[1]:.4f},{bm[2]:.4f}), "
+        label = {"ica": "ICA", "default": "default"}.get(self.source, "given")
+        return (f"{label} basis b_M=({bm[0]:.4f},{bm[1]:.4f},{bm[2]:.4f}), "
                 f"b_H=({bh[0]:.4f},{bh[1]:.4f},{bh[2]:.4f}): {self.reason}")
 
 

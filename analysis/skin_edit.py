@@ -172,7 +172,12 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
     # Both PSFs have H(0) = 1: the change conserves the light the skin reflects. The skin's edge breaks that
     # (light spreading out of the skin is dropped by the blend, the filled surround's comes in), so restore
     # the skin's weighted mean per channel.
-    gain = np.einsum("hw,hwc->c", wb, xb) / np.maximum(np.einsum("hw,hwc->c", wb, edited), 1e-300)
+    expected = np.einsum("hw,hwc->c", wb, xb)
+    if basis is not None and edits is not None and not edits.is_zero() and change.jnd is not None:
+        # A JND edit is a uniform factor per channel (change_translucency): it belongs to the mean.
+        dm, dh, ds = (change.jnd.density(c, getattr(edits, c)) for c in ("melanin", "hemoglobin", "shading"))
+        expected = expected * np.exp(-(dm * b[:, 0] + dh * b[:, 1] + ds * b[:, 2]))
+    gain = expected / np.maximum(np.einsum("hw,hwc->c", wb, edited), 1e-300)
     edited *= gain
     if not full_box:  # out = w edit + (1 - w) in, in linear light; exactly the input where w = 0
         edited -= xb

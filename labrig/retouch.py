@@ -22,7 +22,7 @@ from labrig.analysis.translucency import Edits
 from labrig.errors import InputError
 from labrig.faces import FACE_MIN_MM, check_scale, detect_faces
 
-__all__ = ["Prepared", "prepare", "basis_matrix", "retouch"]
+__all__ = ["Prepared", "prepare", "centred_basis", "basis_matrix", "retouch"]
 
 
 @dataclass(frozen=True)
@@ -82,8 +82,8 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
             chroma_subsampling: str | None = None) -> Prepared:
     """Noise, skin map and basis for ``rgb`` (linear (H, W, 3)).
 
-    ``basis``: "ica" (ICA on the skin, used only when :func:`choose_basis` accepts it), "default", or
-    ``(b_M, b_H)`` given vectors. ``mask``: the user's skin weight (bool or [0, 1]) instead of the map.
+    ``basis``: "ica" (ICA on the skin, used only when :func:`choose_basis` accepts it), "default",
+    ``(b_M, b_H)`` given vectors, or a :class:`BasisChoice` made already (e.g. :func:`centred_basis`). ``mask``: the user's skin weight (bool or [0, 1]) instead of the map.
     ``region``: the region ICA estimates the basis on (see labrig.analysis.separation.separate).
     ``white``: the white of the densities when it is known (a session's diffuse is already divided by its white
     reference: 1); default the illuminant estimated from the image."""
@@ -134,7 +134,27 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
                     notes=tuple(notes), chroma_subsampling=chroma_subsampling)
 
 
+def centred_basis(centred: Any, weight: np.ndarray, *, region: Any = None, rng: int = 0) -> tuple[BasisChoice, Any]:
+    """The basis of a session's PP/PS pair: ICA on the skin of its Bayer superpixels with R and B moved to the
+    tile centre (channels compared at one point; ``centred`` from ``labrig.pipeline.pair_images(...,
+    centre=True)``), the noise that move correlates corrected for, under :func:`choose_basis`.
+
+    Returns (choice, the ICA estimate or None when ICA failed)."""
+    from labrig.analysis import separation
+    from labrig.analysis.density import density
+
+    mask = np.asarray(centred.valid, dtype=bool) & (np.asarray(weight) >= 1.0)
+    d_c, valid_c, _ = density(centred.diffuse, np.ones(3), mask=mask)
+    try:
+        est = separation.separate(d_c, mask=valid_c, rng=rng, noise_filters=centred.noise_filters, region=region)
+    except InputError as err:
+        return choose_basis(None, failure=str(err)), None
+    return choose_basis(est), est
+
+
 def _choose(x: np.ndarray, sk: SkinMap, basis: Any, region: Any, rng: int) -> BasisChoice:
+    if isinstance(basis, BasisChoice):
+        return basis
     if isinstance(basis, tuple):
         bm, bh = (np.asarray(v, dtype=np.float64) for v in basis)
         return BasisChoice(bm / np.linalg.norm(bm), bh / np.linalg.norm(bh), "user", "given vectors (--basis FILE)",

@@ -15,6 +15,7 @@ writes its section of the report, with what it computes split out where it can b
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,9 +49,11 @@ def _matplotlib() -> Any:
     return plt
 
 
-def _show(img: np.ndarray) -> np.ndarray:
-    """Linear RGB to a displayable sRGB-ish image (for figures only)."""
-    x = np.clip(np.nan_to_num(img / max(np.percentile(img, 99.5), 1e-12)), 0, 1)
+def _show(img: np.ndarray, top: float | None = None) -> np.ndarray:
+    """Linear RGB to a displayable sRGB image (for figures only): divided by ``top`` (default the image's own
+    99.5th percentile; give the same ``top`` to panels that are to be compared on one display scale)."""
+    top = float(np.percentile(img, 99.5)) if top is None else float(top)
+    x = np.clip(np.nan_to_num(img / max(top, 1e-12)), 0, 1)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
@@ -270,12 +273,15 @@ def report_validation(rep: Any, images: dict[str, np.ndarray], comparisons: list
     rep.figure(fig, "Luminance profiles across the cuts (as the paper's Fig. 7).", "profiles")
     fig, axes = plt.subplots(len(comparisons), 3, figsize=(10, 2.6 * len(comparisons)), squeeze=False)
     for row, c in zip(axes, comparisons, strict=True):
-        for ax, img, title in zip(row, (images[c.target] / np.mean(images[c.target]), c.synthesized, c.blurred),
+        own = images[c.target] / np.mean(images[c.target])
+        top = float(np.percentile(own, 99.5))  # one display scale per row: the captured image's
+        for ax, img, title in zip(row, (own, c.synthesized, c.blurred),
                                   (f"{c.target}", "synthesized", "plain blur"), strict=True):
-            ax.imshow(_show(img))
+            ax.imshow(_show(img, top))
             ax.set_title(title, fontsize=8)
             ax.axis("off")
-    rep.figure(fig, "Each phantom's own image, the synthesized one and the best plain blur.", "phantoms")
+    rep.figure(fig, "Each phantom's own image, the synthesized one and the best plain blur, each row on the "
+                    "captured image's display scale.", "phantoms")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -326,37 +332,39 @@ def report_face(rep: Any, session: Any, specs: dict[str, Any], truth: Any, *, se
     if not (skin_pairs and "skin" in specs):
         rep.text("No face capture with a fitted PSF in this session.")
         return
-    from labrig.analysis.basis import choose_basis
-    from labrig.analysis.density import density
-    from labrig.analysis.separation import separate
-    from labrig.analysis.translucency import change_translucency
+    import dataclasses
+
+    from labrig.retouch import centred_basis, prepare, retouch
     from labrig.ui.figures_components import components_figure
 
     pi = pair_images(session, skin_pairs[-1])
-    d, valid, _report = density(pi.diffuse, np.ones(3), mask=pi.valid)
-    # The basis from superpixels with R and B centred on their tile (channels compared at one point);
-    # the maps for the translucency change from the plain ones, which the deconvolution's white-noise
-    # estimate reads right.
+    # The path of `labrig translucency SESSION.h5` (labrig.retouch): the diffuse is divided by the white
+    # reference (white 1), the skin map finds the skin, the basis comes from superpixels with R and B centred
+    # on their tile (channels compared at one point) under the one basis policy, the edit runs on the skin.
     pi_c = pair_images(session, skin_pairs[-1], centre=True)
-    d_c, valid_c, _ = density(pi_c.diffuse, np.ones(3), mask=pi_c.valid)
-    sep_ica = separate(d_c, mask=valid_c, rng=seed, noise_filters=pi_c.noise_filters)
-    # One basis policy for the demo, the CLI and the app (labrig.analysis.basis.choose_basis).
-    choice = choose_basis(sep_ica)
-    sep = separate(d, mask=valid, basis=(choice.melanin, choice.hemoglobin))
-    rep.figure(components_figure(sep_ica, image_rgb=pi_c.diffuse), "ICA pigment separation of the face: "
-               "melanin, hemoglobin and shading maps.", "components")
+    prep = prepare(pi.diffuse, "linear16", basis="default", usable=pi.valid, pixel_mm=pi.pixel_mm, white=np.ones(3))
+    choice, sep_ica = centred_basis(pi_c, prep.skin.weight, rng=seed)
+    prep = dataclasses.replace(prep, basis=choice)
+    if sep_ica is not None:
+        rep.figure(components_figure(sep_ica, image_rgb=pi_c.diffuse), "ICA pigment separation of the face: "
+                   "melanin, hemoglobin and shading maps.", "components")
     src = specs["skin"]
-    results = {k: change_translucency(pi.diffuse, pi.specular, sep, src, tgt, pi.pixel_mm, mask=valid)
-               for k, tgt in face_targets(src).items()}
+    results = {k: retouch(prep, src, tgt, pi.pixel_mm) for k, tgt in face_targets(src).items()}
     plt = _matplotlib()
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
-    for ax, img, title in zip(axes, (pi.diffuse + pi.specular, results[2.0].image, results[0.5].image),
+    top = float(np.percentile(pi.diffuse + pi.specular, 99.5))
+    for ax, img, title in zip(axes, (pi.diffuse + pi.specular, results[2.0].image + pi.specular,
+                                     results[0.5].image + pi.specular),
                               ("captured", "more translucent (mfp x2)", "less translucent (mfp x0.5)"),
                               strict=True):
-        ax.imshow(_show(img))
+        ax.imshow(_show(img, top))
         ax.set_title(title, fontsize=9)
         ax.axis("off")
     rep.figure(fig, "The simulated face, and its translucency changed with its own fitted PSF.", "face")
+    rep.text("What the edit did (the lines `labrig translucency` prints): " + "; ".join(prep.describe()) + ".")
+    if sep_ica is None:
+        rep.text(f"Pigment separation: {choice.describe()}.")
+        return
     rep.table(["quantity", "value"], separation_rows(sep_ica, choice, truth), caption="Pigment separation of the "
               "face (independent component "
               "analysis on the skin colour plane), against the simulated skin's true pigment vectors. The "
@@ -367,6 +375,57 @@ def report_face(rep: Any, session: Any, specs: dict[str, Any], truth: Any, *, se
               "noise-free and 4 with noise on some seeds (bench/separation_blur.py). The Bayer "
               "superpixels' R and B are moved to the tile centre before the split, and the sensor noise "
               "(correlated between neighbours by that move) is corrected for, so neither adds to it.")
+
+
+def report_photo(rep: Any, name: str = "grace_hopper") -> dict[str, float] | None:
+    """Section 4b: a real photograph that ships in an installed package (labrig.ui.photos) through the path of
+    ``labrig translucency`` (labrig.retouch), with its skin map; scored on the hand-drawn regions."""
+    from labrig.ui import photos
+
+    rep.heading("4b. The same tools on a real photograph")
+    path = photos.photo_path(name)
+    if path is None:
+        rep.text(f"Not run: {photos.PHOTOS[name].package}, which ships the photograph, is not installed.")
+        return None
+    from labrig.analysis.translucency import parse_psf_spec
+    from labrig.imageio import read_image
+    from labrig.retouch import prepare, retouch
+
+    img = read_image(path)
+    src = parse_psf_spec(photos.SOURCE_PSF)
+    p = photos.PIXEL_MM
+    prep = prepare(img.rgb, img.encoding, pixel_mm=p, chroma_subsampling=img.chroma_subsampling)
+    up = retouch(prep, src, src.scaled(2.0), p)
+    down = retouch(prep, src, src.scaled(0.5), p)
+    photo = photos.PHOTOS[name]
+    hw = img.rgb.shape[:2]
+    face = photos.region_mask(hw, photo.face, cut=photo.face_cut)
+    other = photos.region_mask(hw, boxes=photo.not_skin)
+    c0, c_up = photos.codes8(img.rgb), photos.codes8(up.image)
+    scores = {"face mean colour shift at x2 (largest channel, %)":
+              100 * float(np.max(np.abs(up.image[face].mean(0) / img.rgb[face].mean(0) - 1))),
+              "largest change outside the skin at x2 (8-bit levels)": float(np.max(np.abs(c_up[other] - c0[other]))),
+              "pixels newly clipped at x2 (%)": 100 * float(np.mean(np.any(up.image > 1, 2) & ~np.any(img.rgb >= 1, 2))),
+              "drawn face skin inside the skin map (%)": 100 * float(np.mean(prep.skin.weight[face] > 0))}
+    plt = _matplotlib()
+    fig, axes = plt.subplots(1, 4, figsize=(13, 4.2))
+    skin = np.repeat(prep.skin.weight[..., None], 3, axis=2)
+    for ax, im, title in zip(axes, (img.rgb, skin, up.image, down.image),
+                             ("photograph", "skin map (weight)", "more translucent (x2)", "less translucent (x0.5)"),
+                             strict=True):
+        ax.imshow(_show(im, 1.0) if im is not skin else skin)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    rep.figure(fig, f"{photo.credit}: the README's command (`labrig translucency {os.path.basename(path)} -o out.png "
+                    f"--source-psf {photos.SOURCE_PSF} --pixel-mm {p} --scale 2`, and `--scale 0.5`), through the same "
+                    "code. Only the skin changes; every other pixel is the input's.", "photo")
+    rep.text("What the command prints: " + "; ".join(prep.describe()) + "; delivered at x0.5: "
+             + ", ".join(f"{ch} {'all frequencies' if f is None else f'up to {f:.2g} cycles/mm'}"
+                         for ch, f in zip("RGB", down.report["delivered_to"], strict=True)) + ".")
+    rep.table(["on the regions drawn by hand", "value"], [[k, v] for k, v in scores.items()],
+              caption="Scores on the hand-drawn face and non-skin regions (labrig/ui/photos.py); "
+                      "`python bench/real_images.py` compares both photographs with the plain method.")
+    return scores
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -418,6 +477,10 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
     t0 = time.perf_counter()
     report_face(rep, session, specs, truth, seed=seed0)
     timings["face"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    report_photo(rep)
+    timings["photograph"] = time.perf_counter() - t0
 
     if mc:
         t0 = time.perf_counter()

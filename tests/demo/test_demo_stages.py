@@ -177,3 +177,18 @@ def test_the_alias_is_the_staged_demo():
     import labrig.demo
 
     assert labrig.demo.run_demo is demo.run_demo
+
+
+def test_report_photo_runs_the_cli_path_on_a_shipped_portrait(tmp_path):
+    from labrig.ui import photos
+
+    if photos.photo_path("grace_hopper") is None:
+        pytest.skip("matplotlib, which ships the photograph, is not installed")
+    rep = Report(tmp_path / "r", "t")
+    scores = demo.report_photo(rep)
+    assert scores is not None
+    assert scores["largest change outside the skin at x2 (8-bit levels)"] <= 3
+    assert scores["face mean colour shift at x2 (largest channel, %)"] <= 3
+    assert scores["drawn face skin inside the skin map (%)"] >= 90
+    assert (tmp_path / "r" / "photo.png").exists()
+    assert any("skin map:" in p for p in rep.parts)  # the CLI's own report lines

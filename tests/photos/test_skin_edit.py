@@ -208,3 +208,26 @@ def test_a_session_with_pairs_of_several_samples_needs_sample(tmp_path, capsys):
     assert "of sample right" in capsys.readouterr().out
     assert main(args + ["--sample", "nobody", "--overwrite"]) == 1
     assert "holds pairs of left, right" in capsys.readouterr().err
+
+
+def test_jnd_edits_survive_the_mean_restoration():
+    """A JND edit moves the skin's mean colour by design; only the change's own drift is undone."""
+    from labrig.analysis.translucency import Edits
+
+    rgb, weight = _scene(np.random.default_rng(10))
+    plain = edit_skin(rgb, weight, SKIN1, SKIN1.scaled(2), 0.1, basis=B_DEFAULT, density_noise=0.005)
+    edited = edit_skin(rgb, weight, SKIN1, SKIN1.scaled(2), 0.1, basis=B_DEFAULT, density_noise=0.005,
+                       edits=Edits(melanin=5.0))
+    on = weight > 0
+    jnd = edited.change.jnd
+    factor = np.exp(-jnd.density("melanin", 5.0) * B_DEFAULT[:, 0])
+    np.testing.assert_allclose(edited.image[on].mean(axis=0), plain.image[on].mean(axis=0) * factor, rtol=1e-9)
+    assert np.all(factor < 0.99)  # more melanin darkens every channel
+
+
+def test_a_given_basis_is_described_as_given():
+    from labrig.retouch import prepare
+
+    rgb, weight = _scene(np.random.default_rng(11))
+    prep = prepare(rgb, "linear16", basis=((0.41, 0.36, 0.84), (0.30, 0.68, 0.67)), mask=weight, faces=())
+    assert prep.basis is not None and prep.basis.describe().startswith("given basis")

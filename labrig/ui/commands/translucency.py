@@ -340,7 +340,7 @@ def run(args: argparse.Namespace) -> int:
     basis_arg = args.basis if args.basis in ("ica", "default") else _read_basis(args.basis)
     _check_files(args)
     whole = args.mask == "all"
-    ica = whole and args.method == "components" and args.basis == "ica"
+    ica = args.method == "components" and args.basis == "ica"
     diffuse, specular, encoding, file_pixel, usable, centred, img = _load_input(args.input, args.extinction, ica, args.sample)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
@@ -366,7 +366,7 @@ def run(args: argparse.Namespace) -> int:
                                          basis_arg, region, max_gain)
     else:
         image, comps, info = _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits,
-                                        basis_arg, region, max_gain, img)
+                                        basis_arg, region, max_gain, img, centred)
     enc = encoding if encoding in ("linear16", "srgb8", "srgb16") else "linear16"
     jpeg = args.output.lower().endswith((".jpg", ".jpeg"))
     if jpeg:
@@ -402,17 +402,29 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits, basis, region, max_gain,
-               img=None):
+               img=None, centred=None):
     """The default: only the skin, through labrig.retouch (the path the demo and the app take)."""
     import numpy as np
 
     from labrig.retouch import prepare, retouch
 
     mask = None if args.mask == "auto" else _read_mask(args.mask, diffuse.shape[:2])
-    # A session's diffuse is divided by its white reference already: its white is 1, not an estimate.
-    prep = prepare(diffuse, encoding, method=args.method, basis=basis, mask=mask, usable=usable, region=region,
-                   pixel_mm=pixel_mm, chroma_subsampling=None if img is None else img.chroma_subsampling,
+    # A session's diffuse is divided by its white reference already: its white is 1, not an estimate. Its
+    # basis comes from the centred superpixels (labrig.retouch.centred_basis), on the skin the map finds.
+    session_ica = centred is not None and basis == "ica"
+    prep = prepare(diffuse, encoding, method=args.method, basis="default" if session_ica else basis, mask=mask,
+                   usable=usable, region=region, pixel_mm=pixel_mm,
+                   chroma_subsampling=None if img is None else img.chroma_subsampling,
                    white=np.ones(3) if img is None else None)
+    if session_ica:
+        import dataclasses
+
+        from labrig.retouch import centred_basis
+
+        choice, est = centred_basis(centred, prep.skin.weight, region=region)
+        if est is not None:
+            print(f"ICA estimate on the skin's centred superpixels: score {est.score:.3g} deg")
+        prep = dataclasses.replace(prep, basis=choice)
     for line in prep.describe():
         print(line)
     res = retouch(prep, source, target, pixel_mm, edits=edits, max_gain=max_gain,

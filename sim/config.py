@@ -65,14 +65,20 @@ class RenderConfig:
     cache_mb : float
         Memory the render cache (irradiance, transfers, diffuse and specular images) may hold, MiB; least
         recently used entries are dropped beyond it (a 2048 x 1536 sample holds about 100 MiB).
+    transport : {"exact", "dipole"}
+        Subsurface transport of the laser spot and the face's blur: "exact" from labrig's Monte Carlo tables
+        (the 'mc' model, labrig.analysis.psf_mc), or the diffusion dipole the fits used to see exactly.
     """
 
     skip_floor_sigma: float = 0.01
     cache_mb: float = 1024.0
+    transport: str = "exact"
 
     def __post_init__(self) -> None:
         check_finite("render.skip_floor_sigma", self.skip_floor_sigma, lo=0.0)
         check_finite("render.cache_mb", self.cache_mb, lo=0.0)
+        if self.transport not in ("exact", "dipole"):
+            raise ConfigError(f"render.transport must be 'exact' or 'dipole', got {self.transport!r}")
 
 
 def _default_lasers() -> tuple[LaserLineConfig, ...]:

@@ -357,9 +357,9 @@ TRANSPORTS = ("exact", "dipole")
 
 
 def transport(world: World) -> str:
-    """The world's subsurface transport: ``render.transport`` of its configuration when the configuration
-    has that key, else what :func:`set_transport` chose for this world, else "exact"."""
-    kind = getattr(world.config.render, "transport", None) or getattr(world, "transport", None) or "exact"
+    """The world's subsurface transport: what :func:`set_transport` chose for this world, else its
+    configuration's ``render.transport`` ("exact" by default)."""
+    kind = getattr(world, "transport", None) or getattr(world.config.render, "transport", None) or "exact"
     if kind not in TRANSPORTS:
         raise ConfigError(f"render transport must be one of {TRANSPORTS}, got {kind!r}")
     return str(kind)
@@ -368,8 +368,8 @@ def transport(world: World) -> str:
 def set_transport(world: World, kind: str) -> None:
     """Render ``world`` with exact transport ("exact", the default) or the diffusion dipole ("dipole").
 
-    Keyword-level switch for worlds whose configuration has no ``render.transport`` key; clears the
-    render cache (everything downstream of the PSF changes)."""
+    Overrides the configuration's ``render.transport`` for this world object; clears the render cache
+    (everything downstream of the PSF changes)."""
     if kind not in TRANSPORTS:
         raise ConfigError(f"transport must be one of {TRANSPORTS}, got {kind!r}")
     with world.lock:

@@ -585,3 +585,16 @@ def test_a_sample_without_a_transport_table_is_refused_with_the_way_out():
         render.ground_truth(w, "phantom_0.5")
     render.set_transport(w, "dipole")
     assert render.ground_truth(w, "phantom_0.5").psf_model.name == "dipole"
+
+
+def test_the_transport_is_a_world_config_key():
+    """render.transport in the world's TOML chooses the renderer's transport; set_transport overrides it."""
+    from labrig.errors import ConfigError
+    from labrig.sim.config import RenderConfig, WorldConfig
+
+    wc = WorldConfig(seed=1)
+    assert wc.render.transport == "exact"
+    back = WorldConfig.from_toml(wc.to_toml().replace('transport = "exact"', 'transport = "dipole"'))
+    assert back.render.transport == "dipole"
+    with pytest.raises(ConfigError, match="render.transport"):
+        RenderConfig(transport="diffusion")

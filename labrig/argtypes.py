@@ -22,7 +22,8 @@ def int_in(lo: int, hi: int, what: str) -> Callable[[str], int]:
                 raise argparse.ArgumentTypeError(f"{text!r} is not a whole number ({what})") from None
             value = int(f)
         if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"{text} is outside {lo}..{hi:g} ({what})")
+            top = f"{hi:g}" if hi >= 10**12 else str(hi)  # 1e+12, but 4294967295 in full
+            raise argparse.ArgumentTypeError(f"{text} is outside {lo}..{top} ({what})")
         return value
 
     return parse
@@ -38,6 +39,21 @@ def positive_float(what: str) -> Callable[[str], float]:
             raise argparse.ArgumentTypeError(f"{text!r} is not a number ({what})") from None
         if not (math.isfinite(value) and value > 0):
             raise argparse.ArgumentTypeError(f"{text} must be a finite number above 0 ({what})")
+        return value
+
+    return parse
+
+
+def float_in(lo: float, hi: float, what: str) -> Callable[[str], float]:
+    """A finite number within [lo, hi]."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number ({what})") from None
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise argparse.ArgumentTypeError(f"{text} is outside {lo:g}..{hi:g} ({what})")
         return value
 
     return parse

@@ -381,24 +381,23 @@ def open_rig(config: RigConfig | str | Path, *, session_kind: str = "phantom",
                                                 world_config=world_config)
     opened: dict[str, Any] = {}
     failures: dict[str, Exception] = {}
-    for name, dc in config.devices.items():
-        try:
-            opened[name] = _open_device(dc, config)
-        except (DeviceError, ConfigError, OSError, LabrigError) as err:
-            if isinstance(err, DeviceError) and err.port is None:
-                err.port = dc.port
-            failures[name] = err
-        except ImportError as err:
-            failures[name] = DeviceError(f"driver {dc.driver!r} cannot load ({err}); install labrig[rig]",
-                                         device=name, port=dc.port)
     rig = Rig(config=config, session_kind=session_kind, devices=opened, world=world)
-    if failures:
-        rig.close()
-        raise RigOpenError(failures)
     try:
+        for name, dc in config.devices.items():
+            try:
+                opened[name] = _open_device(dc, config)
+            except (DeviceError, ConfigError, OSError, LabrigError) as err:
+                if isinstance(err, DeviceError) and err.port is None:
+                    err.port = dc.port
+                failures[name] = err
+            except ImportError as err:
+                failures[name] = DeviceError(f"driver {dc.driver!r} cannot load ({err}); install labrig[rig]",
+                                             device=name, port=dc.port)
+        if failures:
+            raise RigOpenError(failures)
         for line, ll in config.lines.items():
             rig.lasers[line] = _guard(opened[ll.device], ll, session_kind)
-    except Exception:
+    except BaseException:  # a failure, or Ctrl-C while the rig opens: close what opened, lasers first
         rig.close()
         raise
     return rig

@@ -16,7 +16,7 @@ import json
 import math
 import sys
 
-from labrig.argtypes import int_in
+from labrig.argtypes import float_in, int_in
 from labrig.errors import ConfigError
 
 
@@ -37,8 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="upper bound on photons with --target-error (default 5e7)")
     parser.add_argument("--seed", type=int_in(0, 2**63 - 1, "a non-negative seed"), default=0,
                         help="master seed (non-negative integer)")
-    parser.add_argument("--radial-bins", type=int, default=0, help="number of radial bins for R(r)")
-    parser.add_argument("--r-max", type=float, default=None, help="outer radius of the radial bins, mm")
+    parser.add_argument("--radial-bins", type=int_in(0, 100_000, "radial bins"), default=0,
+                        help="number of radial bins for R(r) (at most 100000)")
+    # bounded below: the area of a bin of a subnormal radius underflows to 0 and R(r) came out NaN
+    parser.add_argument("--r-max", type=float_in(1e-6, 1e6, "outer radius of the radial bins in mm"), default=None,
+                        help="outer radius of the radial bins, mm (1e-6..1e6)")
     parser.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
 

@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from labrig.argtypes import float_in
 from labrig.errors import ConfigError
 
 
@@ -31,8 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--serial", default=None, help="serial number(s) (comma list for several modules)")
     parser.add_argument("--pulses", default=None, help="Elliptec pulses per 360 deg reported by 'in' (143360)")
     parser.add_argument("--line", default="red", help="OBIS laser line name in the world (red)")
-    parser.add_argument("--wavelength", type=float, default=637.0, help="OBIS wavelength, nm (637)")
-    parser.add_argument("--max-mw", type=float, default=100.0, help="OBIS maximum power, mW (100)")
+    parser.add_argument("--wavelength", type=float_in(100, 3000, "OBIS wavelength in nm"), default=637.0,
+                        help="OBIS wavelength, nm (637)")
+    parser.add_argument("--max-mw", type=float_in(1e-6, 1e6, "OBIS maximum power in mW"), default=100.0,
+                        help="OBIS maximum power, mW (100)")
     parser.add_argument("--faults", default=None, help="name of a registered fault plan")
     parser.add_argument("--world-config", default=None, type=Path, help="world configuration TOML file")
     parser.add_argument("--realtime", action="store_true", help="simulated time runs in real time")
@@ -44,13 +47,14 @@ def _world(args: argparse.Namespace) -> Any:
 
     config = None
     if args.world_config is not None:
+        from labrig._toml import read_text
         from labrig.sim.config import WorldConfig
 
+        text = read_text(args.world_config, "world configuration (--world-config)")
         try:
-            text = Path(args.world_config).read_text(encoding="utf-8")
-        except OSError as err:
-            raise ConfigError(f"--world-config {args.world_config}: cannot read it ({err})") from None
-        config = WorldConfig.from_toml(text)
+            config = WorldConfig.from_toml(text)
+        except ConfigError as err:
+            raise ConfigError(f"{err} (--world-config)", source=str(args.world_config)) from None
     return register_world("serve", World(config, clock=SimClock(instant=not args.realtime)))
 
 

@@ -8,15 +8,21 @@ parsed namespace and returning an exit code). Subcommands import their heavy dep
 
 from __future__ import annotations
 
-import argparse
-import errno
-import importlib
-import pkgutil
 import sys
-from collections.abc import Sequence
 
-from labrig import __version__
-from labrig.errors import LabrigError
+try:
+    import argparse
+    import errno
+    import importlib
+    import pkgutil
+    from collections.abc import Sequence
+    from pathlib import Path
+
+    from labrig import __version__
+    from labrig.errors import LabrigError
+except KeyboardInterrupt:  # Ctrl-C in the first moments, while Python loads the command line
+    print("labrig: interrupted (Ctrl-C) while starting; nothing was done", file=sys.stderr)
+    raise SystemExit(130) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,8 +61,12 @@ def os_error_message(err: OSError) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:  # Ctrl-C while the commands load (the first moments of start-up)
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print(f"labrig: {interrupted_message()}", file=sys.stderr)
+        return 130
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
@@ -70,8 +80,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt as err:
         advice = getattr(err, "advice", None)  # labrig.protocols' Interrupted: what was saved, how to resume
-        print(f"labrig {args.command}: {advice() if advice else 'interrupted'}", file=sys.stderr)
+        print(f"labrig {args.command}: {advice() if advice else interrupted_message(args)}",
+              file=sys.stderr)
         return int(getattr(err, "exit_code", 130))
+
+
+def interrupted_message(args: argparse.Namespace | None = None) -> str:
+    """What Ctrl-C outside a running protocol's own handler says (during start-up, while the rig opens, while a
+    session closes, in a command that drives no laser). Every laser a guard still holds is switched off again
+    here, and the message says so; a run or resume says what its session file holds and how to continue."""
+    guards = sys.modules.get("labrig.drivers.laser_guard")
+    failed = guards.all_lasers_off() if guards is not None else []  # type: ignore[attr-defined]
+    if failed:
+        return (f"interrupted (Ctrl-C); the laser line(s) {', '.join(failed)} could not be confirmed off: switch "
+                "them off at the controller")
+    msg = "interrupted (Ctrl-C); no laser is on"
+    command = getattr(args, "command", None)
+    path = getattr(args, "output", None) if command == "run" else getattr(args, "session", None)
+    if command in ("run", "resume") and path:
+        if Path(path).exists():
+            msg += (f"; {path} keeps every capture committed before (`labrig verify {path}` says what, "
+                    f"`labrig resume {path}` continues it)")
+        else:
+            msg += "; no session file was created"
+    return msg
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from labrig.argtypes import int_in
 from labrig.sim.mc_experiment import MUA, MUSP, ExperimentResult, G, N, run_experiment
 
 
@@ -50,8 +51,9 @@ def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000) -> Experi
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", default="mc-phantoms", help="report folder [mc-phantoms]")
-    parser.add_argument("--photons", type=int, default=200_000, help="photons per image and per PSF [200000]")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--photons", type=int_in(1, 10**10, "photons per image and per PSF"), default=200_000,
+                        help="photons per image and per PSF [200000]")
+    parser.add_argument("--seed", type=int_in(0, 2**63 - 1, "a non-negative seed"), default=0)
 
 
 def run(args: argparse.Namespace) -> int:

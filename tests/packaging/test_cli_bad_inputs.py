@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import tempfile
 from pathlib import Path
 
@@ -42,6 +43,8 @@ FILE_COMMANDS = [
      ".png"),
     (["translucency", "{}", "-o", "OUT", "--scale", "2", "--pixel-mm", "0.1", "--method", "plain", "--mask", "all"],
      ".tif"),
+    (["devices", "--rig", "{}"], ".toml"),
+    (["demo", "--rig", "{}", "-o", "OUT", "--no-mc", "--no-progress"], ".toml"),
 ]
 
 
@@ -97,3 +100,111 @@ def test_an_impossible_number_is_a_named_error(argv, value):
             return
         assert rc in (1, 2), (rc, err)
         assert option in err or option.lstrip("-") in err, err
+
+
+# --- entry points whose work is long or never ends (the demo, a served device, the Monte Carlo phantoms): the
+# work itself is replaced by a stub that raises Reached, so that a value the options accept ends the test there;
+# a value they refuse must be refused before anything is written.
+
+
+class Reached(Exception):
+    """The command got past its argument checks to the (stubbed) work."""
+
+
+def _reach(*args, **kwargs):
+    """The stub of the work: the values that got through are checked against their consumer first (numpy's
+    SeedSequence takes any non-negative integer, the Monte Carlo at least one photon)."""
+    import numpy as np
+
+    if "seed" in kwargs:
+        np.random.SeedSequence(kwargs["seed"])
+    if "photons" in kwargs:
+        assert isinstance(kwargs["photons"], int) and kwargs["photons"] >= 1, kwargs
+    raise Reached
+
+
+STUBBED = [
+    (["demo", "-o", "OUT", "--no-mc", "--no-progress", "--seed", "{}"], "labrig.ui.demo.run_demo"),
+    (["demo", "--rig", "{}", "-o", "OUT", "--no-mc", "--no-progress"], "labrig.ui.demo.run_demo"),
+    (["demo", "-o", "{}", "--no-mc", "--no-progress"], "labrig.ui.demo.run_demo"),
+    (["sim", "serve", "obis", "--wavelength", "{}"], "labrig.sim._serial_host.PtyServer"),
+    (["sim", "serve", "obis", "--max-mw", "{}"], "labrig.sim._serial_host.PtyServer"),
+    (["sim", "serve", "elliptec", "--pulses", "{}"], "labrig.sim._serial_host.PtyServer"),
+    (["sim", "serve", "elliptec", "--bus", "{}"], "labrig.sim._serial_host.PtyServer"),
+    (["sim", "serve", "elliptec", "--serial", "{}"], "labrig.sim._serial_host.PtyServer"),
+    (["sim", "serve", "obis", "--faults", "{}"], "labrig.sim._serial_host.PtyServer"),
+    (["sim", "phantoms", "-o", "OUT", "--photons", "{}"], "labrig.ui.phantoms_report.report_section"),
+    (["sim", "phantoms", "-o", "OUT", "--seed", "{}"], "labrig.ui.phantoms_report.report_section"),
+]
+BAD_STRINGS = st.one_of(BAD_NUMBERS, st.sampled_from(["", " ", "a,b", "0:", ":ELL14", "0:ELL14,0:ELL14", "G:ELL14",
+                                                       "0:ell14", "1234567", "123456789", "12345678,", "\x00",
+                                                       "nope", "../etc"]),
+                        st.text(max_size=20).filter(lambda t: "\x00" not in t))
+
+
+@pytest.mark.parametrize(("argv", "stub"), STUBBED, ids=lambda v: v if isinstance(v, str) else "-".join(v[:3]))
+@SETTINGS
+@given(value=BAD_STRINGS)
+def test_long_running_commands_refuse_bad_values_before_any_work(argv, stub, value):
+    from unittest import mock
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out"
+        args = [a.replace("{}", value).replace("OUT", str(out)) for a in argv]
+        option = argv[argv.index("{}") - 1]
+        with mock.patch(stub, _reach):
+            try:
+                rc, err = run(args)
+            except Reached:
+                return  # a value the options accept: the command went on to its work
+        assert "Traceback" not in err
+        assert rc in (1, 2), (rc, err)
+        assert option in err or option.lstrip("-") in err or "rig" in err, err
+        assert not out.exists(), "written before the arguments were checked"
+
+
+MC_BASE = ["sim", "mc", "--mua", "0.1", "--mus", "1", "--g", "0.9", "--n", "1.4", "--json"]
+MC_OPTIONS = {  # option -> the other options it needs
+    "--mua": ["--photons", "40"], "--mus": ["--photons", "40"], "--g": ["--photons", "40"],
+    "--n": ["--photons", "40"], "--thickness": ["--photons", "40"], "--seed": ["--photons", "40"],
+    "--threads": ["--photons", "40"], "--radial-bins": ["--photons", "40", "--r-max", "1"],
+    "--r-max": ["--photons", "40", "--radial-bins", "4"], "--target-error": ["--max-photons", "100"],
+    "--max-photons": ["--target-error", "0.5"],
+}
+
+
+@pytest.mark.parametrize("option", sorted(MC_OPTIONS))
+@SETTINGS
+@given(value=BAD_NUMBERS)
+def test_sim_mc_options_refuse_impossible_numbers(option, value):
+    base = [a for a in MC_BASE]
+    if option in base:  # replace the default value of the option under test
+        i = base.index(option)
+        del base[i:i + 2]
+    rc, err = run(base + MC_OPTIONS[option] + [option, value])
+    assert "Traceback" not in err
+    if rc == 0:  # a value the option accepts: a finite result came out
+        import json
+
+        res = json.loads(err)
+        assert all(math.isfinite(v) for v in (res["Rd"], res["Tt"])), res
+        return
+    assert rc in (1, 2), (rc, err)
+    assert option in err or option.lstrip("-") in err, err
+
+
+def test_sim_serve_reads_a_damaged_world_config_as_a_named_error() -> None:
+    """The world file of `labrig sim serve --world-config` (binary, not UTF-8, not TOML, wrong values)."""
+    from unittest import mock
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "world.toml"
+        for content in (b"\x00\x01\x02", b"\xff\xfe caf\xe9", b"[sensor\nwidth = 3", b"[sensor]\nwidth = -3\n",
+                        b"[sensor]\nbit_depth = 13\n", b"[nonsense]\nx = 1\n", b"seed = \"abc\"\n"):
+            path.write_bytes(content)
+            with mock.patch("labrig.sim._serial_host.PtyServer", _reach):
+                try:
+                    rc, err = run(["sim", "serve", "obis", "--world-config", str(path)])
+                except Reached:
+                    raise AssertionError(f"served a world from {content!r}") from None
+            assert "Traceback" not in err and rc == 1 and str(path) in err, (content, err)

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from labrig.argtypes import int_in
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run everything on the simulated rig and write a session and an HTML report")
     p.add_argument("--rig", default="sim", help="rig to run on [sim]")
     p.add_argument("-o", "--output", default="demo-out", help="output folder (must not hold a session) [demo-out]")
-    p.add_argument("--seed", type=int, default=0, help="seed of the fits and the separation [0]")
+    p.add_argument("--seed", type=int_in(0, 2**32 - 1, "seed of the fits and the separation"), default=0,
+                   help="seed of the fits and the separation, 0..2**32-1 [0]")
     p.add_argument("--no-mc", action="store_true", help="skip the Monte Carlo numerical phantoms")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--replace", action="store_true",
@@ -25,6 +28,17 @@ def run(args: argparse.Namespace) -> int:
     from labrig.ui.demo import run_demo
 
     out = Path(args.output)
+    # before anything is written: the output, the rig and the demo protocol against it
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out} is a file, not a folder: give a folder for the session and the report",
+                          source="-o")
+    if (out / "session.h5").exists() and not args.replace:
+        raise ConfigError(f"{out / 'session.h5'} exists: choose an empty output folder, or pass --replace to "
+                          "replace an earlier demo's session and report", source="-o")
+    from labrig.protocols import check_against_rig, load_protocol
+    from labrig.rig import load_rig
+
+    check_against_rig(load_protocol("demo"), load_rig(args.rig))
     if args.replace and (out / "session.h5").exists():
         from labrig.session import open_session
 

@@ -40,6 +40,7 @@ def _summary(path: str, session: object, allow_skips: bool) -> int:
     for r in skipped:
         print(f"  skipped {r.id}: {r.reason}")
     if status != "complete":
+        print(f"  continue it with `labrig resume {path}`")
         return 1
     if skipped and not allow_skips:
         print(f"  (exit {EXIT_SKIPPED}: steps were skipped; pass --allow-skips to accept that)")

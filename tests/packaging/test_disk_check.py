@@ -88,3 +88,14 @@ def test_a_resume_checks_the_frames_it_has_left(tmp_path: Path) -> None:
     rc, msg = run(["resume", str(path), "--no-progress"], free=10**7)
     assert rc == 1 and "(30 frames of 640 x 480 pixels" in msg and "--skip-disk-check to resume" in msg, msg
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_the_demo_checks_the_disk_before_it_writes(tmp_path: Path) -> None:
+    from labrig.protocols import dry_run, load_protocol
+
+    frames = dry_run(load_protocol("demo"))[1]
+    out = tmp_path / "demo"
+    with mock.patch("labrig.ui.demo.run_demo", side_effect=AssertionError("the demo started")):
+        rc, msg = run(["demo", "-o", str(out), "--no-mc", "--no-progress"], free=10**7)
+    assert rc == 1 and f"({frames} frames of 640 x 480 pixels" in msg and "--skip-disk-check to run the demo anyway" in msg, msg
+    assert not out.exists()

@@ -17,6 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--replace", action="store_true",
                    help="replace the session and report of an earlier demo in the output folder (nothing else)")
+    p.add_argument("--skip-disk-check", action="store_true",
+                   help="start even when the free disk space looks too small for the demo's frames")
     p.set_defaults(func=run)
 
 
@@ -35,10 +37,14 @@ def run(args: argparse.Namespace) -> int:
     if (out / "session.h5").exists() and not args.replace:
         raise ConfigError(f"{out / 'session.h5'} exists: choose an empty output folder, or pass --replace to "
                           "replace an earlier demo's session and report", source="-o")
-    from labrig.protocols import check_against_rig, load_protocol
-    from labrig.rig import load_rig
+    from labrig.protocols import check_against_rig, dry_run, load_protocol
+    from labrig.rig import frame_size, load_rig
+    from labrig.ui.commands._disk import check_free_space
 
-    check_against_rig(load_protocol("demo"), load_rig(args.rig))
+    spec, rig_config = load_protocol("demo"), load_rig(args.rig)
+    check_against_rig(spec, rig_config)
+    if not args.skip_disk_check:
+        check_free_space(out / "session.h5", dry_run(spec)[1], frame_size(rig_config), command="run the demo")
     if args.replace and (out / "session.h5").exists():
         from labrig.session import open_session
 

@@ -37,9 +37,9 @@ def fit_rows(session: Any, *, model: str = "dipole") -> list[dict[str, Any]]:
     diagnostics, settings, the fit checks (``converged``, ``informative``, ``adequate``, ``identifiable``,
     ``checks_ok``, ``warnings``; None where not recorded), mueff where derived, and ``summary``: each parameter
     as "median (95 % interval) unit" (:func:`labrig.numfmt.format_estimate`)."""
+    from labrig.analysis.psf_fit import param_unit
     from labrig.numfmt import format_estimate
 
-    units = {"mua": "/mm", "musp": "/mm", "mueff": "/mm", "ell_mm": "mm"}  # as labrig.analysis.psf_fit.PARAM_UNITS
     rows = []
     for cap in session.captures(kind="psf"):
         channels = [str(c).upper() for c in (cap.attrs.get("channels") or ["R", "G", "B"])]
@@ -55,7 +55,7 @@ def fit_rows(session: Any, *, model: str = "dipole") -> list[dict[str, Any]]:
                          "warnings": [str(w) for w in (attrs.get("warnings") or [])],
                          "param_names": list(attrs.get("param_names") or []),
                          "medians": {n: attrs.get(f"{n}_median") for n in (attrs.get("param_names") or [])},
-                         "summary": {n: format_estimate(attrs[f"{n}_median"], *attrs[f"{n}_ci95"], unit=units.get(n, ""))
+                         "summary": {n: format_estimate(attrs[f"{n}_median"], *attrs[f"{n}_ci95"], unit=param_unit(n))
                                      for n in [*(attrs.get("param_names") or []), "mueff"]
                                      if n != "amplitude" and attrs.get(f"{n}_median") is not None
                                      and attrs.get(f"{n}_ci95") is not None},

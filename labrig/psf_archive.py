@@ -10,6 +10,8 @@ sample back as a :class:`labrig.analysis.translucency.PSFSpec` (:func:`fitted_sp
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 from labrig.errors import ArchiveError
@@ -209,6 +211,167 @@ def flat_field(session: Any, name: str, shape: tuple[int, ...], pattern: str) ->
     return out
 
 
+@dataclass(frozen=True)
+class FitJob:
+    """One (PSF capture, channel) fit as :func:`plan_fits` makes it: what a fit needs (the profile, not the
+    file, so it can be shipped to another process) and what :func:`write_fit` records with the result."""
+
+    capture: str
+    channel: str
+    where: str  # the analysis path (fit_path)
+    fingerprint: str
+    model: str
+    settings: dict[str, Any]  # the channel's model settings
+    amplitude: str
+    seed: int
+    max_steps: int
+    nwalkers: int
+    profile: Any  # labrig.analysis.psf_profile.RadialProfile
+    profile_arrays: dict[str, Any]
+    sources: list[str]
+    centre: tuple[float, ...]
+    pixel_mm: float
+    has_variance: bool  # the merged rate came with a noise-model variance
+    flat_capture: str | None
+
+
+@dataclass(frozen=True)
+class FitOutcome:
+    """What :func:`run_fit` returns: the fit, or the checks of a profile without signal (``fit`` None)."""
+
+    fit: Any  # labrig.analysis.psf_fit.PSFFit or None
+    checks: Any  # FitChecks of a profile without signal, else None
+    model_settings: dict[str, Any]
+    warnings: list[str]  # what the fit said (its own warnings and the ConvergenceWarnings caught)
+
+
+def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
+              max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
+              read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
+              flat_capture: str | None = None) -> Iterator[FitJob | dict[str, Any]]:
+    """The fits of a session's PSF captures, in order, as :func:`fit_session` makes them (lazily: a capture is
+    HDR-merged when its first channel needs a fit): a :class:`FitJob` per fit to make, and the entry of
+    ``fit_session``'s "skipped" list (a dict) where a fit with the same fingerprint is stored already."""
+    import hashlib
+
+    import numpy as np
+
+    from labrig import __version__
+    from labrig.analysis.psf_profile import radial_profile, spot_centre
+
+    path = str(session.path)
+    caps = session.captures(kind="psf")
+    if not caps:
+        raise ArchiveError("the session holds no PSF captures (kind 'psf')", path=path)
+    noise = _noise_params(session, gain_e_per_count, read_noise_e)
+    if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
+        raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
+                           f"{[c.name for c in session.captures()]}", path=path)
+    for cap in caps:
+        attrs = cap.attrs
+        pattern = attrs.get("bayer") or ""
+        if not pattern:
+            raise ArchiveError(f"PSF capture {cap.name} is not a Bayer mosaic (no 'bayer' attribute)", path=path)
+        pixel_mm = float(attrs["pixel_mm"])
+        channels = [str(c).upper() for c in (attrs.get("channels") or ["R", "G", "B"])]
+        merged = None
+        for ch in channels:
+            ch_settings = dict(settings)
+            if model == "sog":
+                ch_settings["channel"] = ch
+            key = {"capture_checksum": cap.checksum, "capture": cap.name, "channel": ch, "model": model,
+                   "settings": ch_settings, "amplitude": amplitude, "seed": seed, "max_steps": max_steps,
+                   "nwalkers": nwalkers, "n_bins": n_bins, "noise": noise, "labrig": __version__,
+                   "flat": None if flat_capture is None else session.capture(flat_capture).checksum}
+            fp = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
+            where = fit_path(cap.name, ch, model)
+            if not refit and session.find_analysis(fp) is not None:
+                found = session.analysis(where)
+                prev = found[1] if found is not None else {}
+                yield {"capture": cap.name, "channel": ch, "analysis": where, "checks_ok": prev.get("checks_ok"),
+                       "warnings": [str(w) for w in (prev.get("warnings") or [])]}
+                continue
+            if merged is None:
+                merged = capture_rate(session, cap, noise)
+                if flat_capture is not None:
+                    fl = flat_field(session, flat_capture, merged[0].shape, pattern)
+                    merged = (merged[0] / fl, None if merged[1] is None else merged[1] / fl**2, *merged[2:])
+            rate, var, valid, saturated, dark_names = merged
+            sources = [cap.name, *dark_names] + ([flat_capture] if flat_capture is not None else [])
+            centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
+            prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins)
+            profile_arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
+                              "n_pixels": prof.n_pixels.astype(np.int64),
+                              "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm)}
+            yield FitJob(capture=cap.name, channel=ch, where=where, fingerprint=fp, model=model,
+                         settings=ch_settings, amplitude=amplitude, seed=seed, max_steps=max_steps,
+                         nwalkers=nwalkers, profile=prof, profile_arrays=profile_arrays, sources=sources,
+                         centre=tuple(centre), pixel_mm=pixel_mm, has_variance=var is not None,
+                         flat_capture=flat_capture)
+
+
+def run_fit(job: FitJob) -> FitOutcome:
+    """Fit one job's profile (no file is read or written: this runs in any process)."""
+    import warnings
+
+    from labrig.analysis.psf_fit import NoSignalError, fit_psf
+    from labrig.analysis.psf_models import get_model
+    from labrig.errors import ConvergenceWarning
+
+    m = get_model(job.model, **job.settings)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ConvergenceWarning)
+            fit = fit_psf(job.profile, m, amplitude=job.amplitude, seed=job.seed, max_steps=job.max_steps,
+                          nwalkers=job.nwalkers)
+    except NoSignalError as err:  # recorded, not fitted: the session's other fits go on
+        return FitOutcome(None, err.checks, dict(m.settings), list(err.checks.warnings))
+    said = list(fit.warnings)
+    said += [str(w.message) for w in caught if str(w.message) not in said]
+    return FitOutcome(fit, None, dict(m.settings), said)
+
+
+def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
+    """Record one fit in a session open for writing; returns its entry of ``fit_session``'s "fitted" list."""
+    where, ch = job.where, job.channel
+    if outcome.fit is None:
+        ck = outcome.checks
+        session.write_analysis(where, job.profile_arrays, {
+            "model": job.model, "channel": ch, "settings_json": json.dumps(outcome.model_settings, sort_keys=True),
+            "param_names": [], "amplitude_mode": job.amplitude, "converged": False, "informative": False,
+            "checks_ok": False, "warnings": list(ck.warnings), "checks_json": json.dumps(ck.to_dict()),
+            "centre_px": list(job.centre), "pixel_mm": job.pixel_mm, "seed": job.seed,
+            "flat_capture": job.flat_capture or ""}, sources=job.sources, fingerprint=job.fingerprint)
+        return {"capture": job.capture, "channel": ch, "analysis": where, "params": {}, "converged": False,
+                "checks_ok": False, "warnings": list(ck.warnings)}
+    fit = outcome.fit
+    ck = fit.checks
+    said = list(outcome.warnings)
+    fa: dict[str, Any] = {
+        "model": job.model, "channel": ch, "settings_json": json.dumps(fit.settings, sort_keys=True),
+        "param_names": list(fit.param_names), "amplitude_mode": job.amplitude,
+        "converged": bool(fit.converged), "acceptance_fraction": fit.acceptance_fraction,
+        "tau": list(fit.tau), "ess": list(fit.ess), "steps": fit.steps, "seconds": fit.seconds,
+        "waic": fit.waic, "bic": fit.bic, "log_likelihood_max": fit.log_likelihood_max,
+        "centre_px": list(job.centre), "pixel_mm": job.pixel_mm,
+        "excluded_radius_mm": job.profile.excluded_radius_mm,
+        "sigma_source": "max(scatter, noise model)" if job.has_variance else "pixel scatter",
+        "seed": job.seed, "warnings": said, "flat_capture": job.flat_capture or "",
+    }
+    if ck is not None:
+        fa.update({"informative": bool(ck.informative), "adequate": ck.adequate,
+                   "identifiable": ck.identifiable, "checks_ok": bool(ck.ok),
+                   "checks_json": json.dumps(ck.to_dict())})
+    for n, p in [*fit.params.items(), *fit.derived.items()]:
+        fa[f"{n}_median"] = p["median"]
+        fa[f"{n}_ci68"] = p["ci68"]
+        fa[f"{n}_ci95"] = p["ci95"]
+    arrays = {**job.profile_arrays, "chain": fit.chain, "correlation": fit.correlation}
+    session.write_analysis(where, arrays, fa, sources=job.sources, fingerprint=job.fingerprint)
+    return {"capture": job.capture, "channel": ch, "analysis": where, "params": fit.params, "derived": fit.derived,
+            "converged": bool(fit.converged), "checks_ok": None if ck is None else bool(ck.ok), "warnings": said}
+
+
 def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
                 max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
                 read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
@@ -231,113 +394,26 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     with its profile arrays, no chain and no medians (``informative`` False), and the session's other fits go
     on.
 
+    The work is three steps, which ``labrig batch fit-psf`` (:mod:`labrig.batch`) runs in other processes:
+    :func:`plan_fits` (read the captures, make the profiles), :func:`run_fit` (fit one profile) and
+    :func:`write_fit` (record it).
+
     Returns
     -------
     dict: {"session", "fitted": [...], "skipped": [...]} with one entry per (capture, channel), each with
     ``checks_ok`` and ``warnings``.
     """
-    import hashlib
-    import warnings
-
-    import numpy as np
-
-    from labrig import __version__
-    from labrig.analysis.psf_fit import NoSignalError, fit_psf
     from labrig.analysis.psf_models import get_model
-    from labrig.analysis.psf_profile import radial_profile, spot_centre
-    from labrig.errors import ArchiveError, ConvergenceWarning
     from labrig.session import open_session
 
     get_model(model, **settings)  # validate before opening the archive for writing
     out: dict[str, Any] = {"session": str(path), "fitted": [], "skipped": []}
     with open_session(path, "a") as session:
-        caps = session.captures(kind="psf")
-        if not caps:
-            raise ArchiveError("the session holds no PSF captures (kind 'psf')", path=str(path))
-        noise = _noise_params(session, gain_e_per_count, read_noise_e)
-        if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
-            raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
-                               f"{[c.name for c in session.captures()]}", path=str(path))
-        for cap in caps:
-            attrs = cap.attrs
-            pattern = attrs.get("bayer") or ""
-            if not pattern:
-                raise ArchiveError(f"PSF capture {cap.name} is not a Bayer mosaic (no 'bayer' attribute)",
-                                   path=str(path))
-            pixel_mm = float(attrs["pixel_mm"])
-            channels = [str(c).upper() for c in (attrs.get("channels") or ["R", "G", "B"])]
-            merged = None
-            for ch in channels:
-                ch_settings = dict(settings)
-                if model == "sog":
-                    ch_settings["channel"] = ch
-                key = {"capture_checksum": cap.checksum, "capture": cap.name, "channel": ch, "model": model,
-                       "settings": ch_settings, "amplitude": amplitude, "seed": seed, "max_steps": max_steps,
-                       "nwalkers": nwalkers, "n_bins": n_bins, "noise": noise, "labrig": __version__,
-                       "flat": None if flat_capture is None else session.capture(flat_capture).checksum}
-                fp = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
-                where = fit_path(cap.name, ch, model)
-                if not refit and session.find_analysis(fp) is not None:
-                    found = session.analysis(where)
-                    prev = found[1] if found is not None else {}
-                    out["skipped"].append({"capture": cap.name, "channel": ch, "analysis": where,
-                                           "checks_ok": prev.get("checks_ok"),
-                                           "warnings": [str(w) for w in (prev.get("warnings") or [])]})
-                    continue
-                if merged is None:
-                    merged = capture_rate(session, cap, noise)
-                    if flat_capture is not None:
-                        fl = flat_field(session, flat_capture, merged[0].shape, pattern)
-                        merged = (merged[0] / fl, None if merged[1] is None else merged[1] / fl**2, *merged[2:])
-                rate, var, valid, saturated, dark_names = merged
-                sources = [cap.name, *dark_names] + ([flat_capture] if flat_capture is not None else [])
-                centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
-                prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins)
-                m = get_model(model, **ch_settings)
-                profile_arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
-                                  "n_pixels": prof.n_pixels.astype(np.int64),
-                                  "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm)}
-                try:
-                    with warnings.catch_warnings(record=True) as caught:
-                        warnings.simplefilter("always", ConvergenceWarning)
-                        fit = fit_psf(prof, m, amplitude=amplitude, seed=seed, max_steps=max_steps,
-                                      nwalkers=nwalkers)
-                except NoSignalError as err:  # recorded, not fitted: the session's other fits go on
-                    ck = err.checks
-                    session.write_analysis(where, profile_arrays, {
-                        "model": model, "channel": ch, "settings_json": json.dumps(m.settings, sort_keys=True),
-                        "param_names": [], "amplitude_mode": amplitude, "converged": False, "informative": False,
-                        "checks_ok": False, "warnings": list(ck.warnings), "checks_json": json.dumps(ck.to_dict()),
-                        "centre_px": list(centre), "pixel_mm": pixel_mm, "seed": seed,
-                        "flat_capture": flat_capture or ""}, sources=sources, fingerprint=fp)
-                    out["fitted"].append({"capture": cap.name, "channel": ch, "analysis": where, "params": {},
-                                          "converged": False, "checks_ok": False, "warnings": list(ck.warnings)})
-                    continue
-                ck = fit.checks
-                said = list(fit.warnings)
-                said += [str(w.message) for w in caught if str(w.message) not in said]
-                fa: dict[str, Any] = {
-                    "model": model, "channel": ch, "settings_json": json.dumps(fit.settings, sort_keys=True),
-                    "param_names": list(fit.param_names), "amplitude_mode": amplitude,
-                    "converged": bool(fit.converged), "acceptance_fraction": fit.acceptance_fraction,
-                    "tau": list(fit.tau), "ess": list(fit.ess), "steps": fit.steps, "seconds": fit.seconds,
-                    "waic": fit.waic, "bic": fit.bic, "log_likelihood_max": fit.log_likelihood_max,
-                    "centre_px": list(centre), "pixel_mm": pixel_mm,
-                    "excluded_radius_mm": prof.excluded_radius_mm,
-                    "sigma_source": "max(scatter, noise model)" if var is not None else "pixel scatter",
-                    "seed": seed, "warnings": said, "flat_capture": flat_capture or "",
-                }
-                if ck is not None:
-                    fa.update({"informative": bool(ck.informative), "adequate": ck.adequate,
-                               "identifiable": ck.identifiable, "checks_ok": bool(ck.ok),
-                               "checks_json": json.dumps(ck.to_dict())})
-                for n, p in [*fit.params.items(), *fit.derived.items()]:
-                    fa[f"{n}_median"] = p["median"]
-                    fa[f"{n}_ci68"] = p["ci68"]
-                    fa[f"{n}_ci95"] = p["ci95"]
-                arrays = {**profile_arrays, "chain": fit.chain, "correlation": fit.correlation}
-                session.write_analysis(where, arrays, fa, sources=sources, fingerprint=fp)
-                out["fitted"].append({"capture": cap.name, "channel": ch, "analysis": where,
-                                      "params": fit.params, "derived": fit.derived, "converged": bool(fit.converged),
-                                      "checks_ok": None if ck is None else bool(ck.ok), "warnings": said})
+        for job in plan_fits(session, model=model, settings=settings, seed=seed, amplitude=amplitude,
+                             max_steps=max_steps, nwalkers=nwalkers, gain_e_per_count=gain_e_per_count,
+                             read_noise_e=read_noise_e, n_bins=n_bins, refit=refit, flat_capture=flat_capture):
+            if isinstance(job, FitJob):
+                out["fitted"].append(write_fit(session, job, run_fit(job)))
+            else:
+                out["skipped"].append(job)
     return out

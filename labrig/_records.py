@@ -181,8 +181,11 @@ class SessionState:
             self.steps[rec["id"]] = StepRecord(rec["id"], rec["status"], rec.get("reason"), rec.get("started"),
                                                rec.get("finished"), int(rec.get("attempts", 0)))
         elif op == "capture":
-            m = CaptureMeta(**{k: v for k, v in rec.items() if k != "op"})
+            m = CaptureMeta(**{k: v for k, v in rec.items() if k not in ("op", "calibration")})
             self.captures[m.name] = m
+            cal = rec.get("calibration")
+            if cal is not None:  # committed with the capture, in the same journal record (Session.add_capture)
+                self.calibrations[cal["name"]] = dict(cal["values"])
         elif op == "supersede":
             for name in rec["names"]:
                 self.captures[name].superseded = True

@@ -299,10 +299,11 @@ class Session:
         """The first step that is not done or skipped, or None when all are."""
         return next((s.id for s in self._state.steps.values() if not s.finished_ok), None)
 
-    def begin_step(self, step_id: str, *, keep_partial: bool = False) -> None:
+    def begin_step(self, step_id: str, *, keep_partial: bool = False, continue_attempt: bool = False) -> None:
         """Mark a step running. A step that was running (interrupted) or failed may be begun again; the
         captures of the unfinished attempt are then marked superseded (kept in the file, hidden from
-        :meth:`captures`) unless ``keep_partial``."""
+        :meth:`captures`) unless ``keep_partial``. ``continue_attempt``: continue that attempt instead (a
+        resume inside the step): its captures stay and new ones join it, with the same attempt number."""
         self._check_writable()
         rec = self.step(step_id)
         cur = self.current_step
@@ -312,6 +313,10 @@ class Session:
         if rec.status in ("done", "skipped"):
             raise ArchiveError(f"step {step_id!r} is already {rec.status}; resume at session.next_step "
                                f"({self.next_step!r})", path=self._path_str)
+        if continue_attempt and rec.status in ("running", "failed") and rec.attempts > 0:
+            self._commit({"op": "step", "id": step_id, "status": "running", "reason": None, "started": rec.started,
+                          "finished": None, "attempts": rec.attempts})
+            return
         if not keep_partial:
             stale = [c.name for c in self._state.captures.values()
                      if c.step == step_id and not c.superseded]
@@ -337,7 +342,8 @@ class Session:
 
     # -- captures -----------------------------------------------------------------------------------
     def add_capture(self, kind: str, frames: np.ndarray, per_frame: Mapping[str, Sequence[Any]], *,
-                    sample: str | None, step: str, attrs: Mapping[str, Any] | None = None) -> str:
+                    sample: str | None, step: str, attrs: Mapping[str, Any] | None = None,
+                    calibration: tuple[str, Mapping[str, Any]] | None = None) -> str:
         """Archive one capture and return its name ("<seq:04d>_<kind>").
 
         Parameters
@@ -351,6 +357,8 @@ class Session:
         sample : a sample added with :meth:`add_sample`, or None.
         step : the running step (see :meth:`begin_step`).
         attrs : the capture's own attributes (numbers, bools, strings, flat lists).
+        calibration : (name, values) of a calibration committed in the capture's own journal record, so that
+            a kill leaves both or neither (as :meth:`set_calibration`).
 
         Returns
         -------
@@ -370,6 +378,7 @@ class Session:
             raise ArchiveError(f"no sample {sample!r}; add_sample it first (samples: "
                                f"{list(self._state.samples)})", path=self._path_str)
         uattrs = norm_attrs(attrs, "attrs", reserved=CAPTURE_SYSTEM_ATTRS)
+        cal = None if calibration is None else self._calibration_record(*calibration)
         seq = self._state.next_seq
         name = f"{seq:04d}_{kind}"
         meta = CaptureMeta(name=name, seq=seq, kind=kind, sample=sample, step=step, attrs=uattrs, checksum="",
@@ -382,7 +391,7 @@ class Session:
             context.append({"op": "sample", "id": sample, "kind": sattrs["kind"],
                             "attrs": {k: v for k, v in sattrs.items() if k != "kind"}})
         meta.checksum, meta.part = self._store.write_capture(meta, frames, pf, context)
-        self._commit({"op": "capture", **meta.__dict__})
+        self._commit({"op": "capture", **meta.__dict__} | ({} if cal is None else {"calibration": cal}))
         return name
 
     def captures(self, kind: str | None = None, sample: str | None = None, step: str | None = None, *,
@@ -410,12 +419,15 @@ class Session:
         ``name`` may have '/'-separated parts ("sim_state/pair"); ``values`` are numbers, bools, strings or
         flat lists (None values are dropped, nested dicts flattened to "key.subkey")."""
         self._check_writable()
+        self._commit({"op": "calibration", **self._calibration_record(name, values), "time": utc_now()})
+
+    def _calibration_record(self, name: str, values: Mapping[str, Any]) -> dict[str, Any]:
         if not isinstance(name, str) or not name:
             raise InputError("must be a non-empty string like 'polarizer'", name="name")
         for seg in name.split("/"):
             check_name(seg, "calibration name")
-        vals = norm_attrs(values, "values", reserved=frozenset({"NX_class", META_DIGEST_ATTR}))
-        self._commit({"op": "calibration", "name": name, "values": vals, "time": utc_now()})
+        return {"name": name, "values": norm_attrs(values, "values", reserved=frozenset({"NX_class",
+                                                                                          META_DIGEST_ATTR}))}
 
     def calibration(self, name: str) -> dict[str, Any] | None:
         """The calibration's values, or None if the session has none of that name."""

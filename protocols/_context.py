@@ -8,6 +8,7 @@ propagates (and the runner marks the session aborted, lasers off, captures kept)
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,6 +42,19 @@ class Stats:
     reconnects: int = 0
     laser_energy_mj: float = 0.0
     faults: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass
+class Shot:
+    """What :meth:`Context.take` archives: the capture's kind, frames, per-frame extras and attributes."""
+
+    kind: str
+    frames: list[Frame]
+    extra: dict[str, list[Any]]
+    attrs: dict[str, Any]
+
+
+RESUME_LOG = "resume"  # calibration resume/<step id>: the decisions of the step's current attempt
 
 
 class Pause(Exception):
@@ -77,6 +91,12 @@ class Context:
         self.illumination_on: bool | None = None
         self.step_id = ""
         self._analyzer_deg: float | None = None
+        # Decisions of the running step attempt, in order (see :meth:`once`), and those being replayed.
+        self._attempt = 0
+        self._log: list[dict[str, Any]] = []
+        self._replay: list[dict[str, Any]] = []
+        self._pos = 0
+        self._path: list[str] = []
 
     # -- the rig, as the driver interfaces -------------------------------------------------------------
     @property
@@ -102,6 +122,116 @@ class Context:
         """The analyzer's mechanical angle as last reached (degrees); NaN when unknown (not moved since the
         run started or since the rotator was reconnected and homed)."""
         return float("nan") if self._analyzer_deg is None else self._analyzer_deg
+
+    # -- decisions: what a resume inside a step restores -----------------------------------------------
+    def begin_attempt(self, step_id: str, attempt: int, replay: list[dict[str, Any]] | None = None) -> None:
+        """Start recording the decisions of an attempt of a step; ``replay``: those an interrupted run of the
+        same attempt committed (:func:`attempt_log`), to be taken again from the record, not from the rig."""
+        self.step_id = step_id
+        self._attempt = int(attempt)
+        self._log = []
+        self._replay = list(replay or [])
+        self._pos = 0
+        self._path = []
+
+    @property
+    def replaying(self) -> bool:
+        """True while decisions recorded before an interruption are being taken from the record."""
+        return self._pos < len(self._replay)
+
+    def once(self, key: str, decide: Callable[[], T]) -> T:
+        """A decision of the running step (an exposure metered, a dark reused or taken, a bracket): made by
+        ``decide()``, recorded with its value and the simulated world's state after it, and committed with
+        the step's next capture. A resume inside the step takes a decision the interrupted run committed
+        from the record instead (nothing moves, the world continues from its recorded state), and steps
+        into a decision it was inside when it stopped. ``key`` names the decision within its parent; the
+        value must survive JSON (numbers, strings, lists, None)."""
+        path = " / ".join([*self._path, key])
+        done = self._recorded(path)
+        if done is not None:
+            return cast(T, done["v"])
+        self._path.append(key)
+        try:
+            value = decide()
+        finally:
+            self._path.pop()
+        self._log.append({"k": path, "v": value, "w": self.world_state(), "a": self._analyzer_deg})
+        return value
+
+    def take(self, key: str, shoot: Callable[[], Shot]) -> str:
+        """A capture as a decision (:meth:`once`): ``shoot()`` takes the frames (and may make decisions of
+        its own), the capture is archived with the attempt's decisions so far in its own journal record,
+        and its name is returned. A resume returns the name of the capture the interrupted run committed."""
+        path = " / ".join([*self._path, key])
+        done = self._recorded(path)
+        if done is not None:
+            return str(done["v"])
+        self._path.append(key)
+        try:
+            shot = shoot()
+        finally:
+            self._path.pop()
+        # The entry goes into the capture's own record: its name is the one the archive gives next.
+        seq = 1 + max((c.seq for c in self.session.captures(superseded=True)), default=0)
+        entry = {"k": path, "v": f"{seq:04d}_{shot.kind}", "w": self.world_state(), "a": self._analyzer_deg,
+                 "capture": True}
+        self._log.append(entry)
+        name = self.archive(shot.kind, shot.frames, sample=self.current_sample, extra=shot.extra,
+                            attrs=shot.attrs)
+        entry["v"] = name
+        return name
+
+    def _recorded(self, path: str) -> dict[str, Any] | None:
+        """The recorded entry of the decision ``path`` when the interrupted run completed it (its inner
+        entries are skipped); None when it must be made now (replay over, or it was interrupted inside it:
+        its inner decisions are then replayed as they come)."""
+        if not self.replaying:
+            return None
+        inner = path + " / "
+        i = self._pos
+        while i < len(self._replay) and self._replay[i]["k"].startswith(inner):
+            i += 1
+        if i < len(self._replay) and self._replay[i]["k"] == path:
+            entries = self._replay[self._pos:i + 1]
+            self._log.extend(entries)
+            self._pos = i + 1
+            last = entries[-1]
+            self.set_world_state(last.get("w"))
+            if not self.replaying and last.get("a") is not None:
+                # The last recorded decision: the analyzer goes back where the interrupted run had it (after
+                # the clock is set: the move takes its time, a clock set back would find the mount busy).
+                self.set_analyzer(float(last["a"]))
+            return last
+        if i == len(self._replay) and i > self._pos:
+            return None  # stopped inside this decision: its own decisions replay as they come
+        # The run goes another way than the record (on a real rig, other frames can lead to other
+        # decisions): from here on every decision is made anew. The recorded captures stay.
+        self._replay = self._replay[:self._pos]
+        return None
+
+    def world_state(self) -> dict[str, float] | None:
+        """The simulated world's frame counter and clock (None on a real rig)."""
+        world = getattr(self.rig, "world", None)
+        if world is None:
+            return None
+        return {"frames_rendered": int(world.frames_rendered), "clock_s": float(world.clock.now())}
+
+    def set_world_state(self, state: Mapping[str, Any] | None) -> None:
+        """Put the simulated world back to a recorded state: its next frame is the one that followed (frame i
+        is seeded from the world's seed and i), and an instant clock goes forward to the recorded time. Never
+        back: a device busy until some time (a mount moving) would then stay busy; the frames do not depend
+        on the clock, only timestamps and ages do. Nothing on a real rig."""
+        world = getattr(self.rig, "world", None)
+        if world is None or not state:
+            return
+        world.frames_rendered = int(state["frames_rendered"])
+        if getattr(world.clock, "instant", False) and float(state["clock_s"]) > float(world.clock.now()):
+            world.clock.set(float(state["clock_s"]))
+
+    def _resume_record(self) -> tuple[str, dict[str, Any]] | None:
+        if not self._attempt:
+            return None
+        return (f"{RESUME_LOG}/{self.step_id}", {"attempt": self._attempt, "log": json.dumps(self._log)})
 
     # -- time ---------------------------------------------------------------------------------------
     def now(self) -> float:
@@ -305,7 +435,8 @@ class Context:
         attrs = {"bayer": f0.bayer or "", "bit_depth": f0.bit_depth, "pixel_mm": self.rig.config.pixel_mm,
                  "camera": self.rig.config.camera, **attrs}
         name = self.session.add_capture(kind, np.stack([f.data for f in frames]), per_frame,
-                                        sample=sample, step=self.step_id, attrs=attrs)
+                                        sample=sample, step=self.step_id, attrs=attrs,
+                                        calibration=self._resume_record())
         self.stats.frames_archived += len(frames)
         if self.progress is not None:
             self.progress.advance(len(frames), self.step_id)
@@ -348,3 +479,25 @@ class Context:
             raise
         guard.off()
         return frames
+
+
+def attempt_log(session: Session, step_id: str) -> list[dict[str, Any]] | None:
+    """The decisions the unfinished attempt of ``step_id`` committed (see :meth:`Context.once`), when a
+    resume can continue inside it: the step was interrupted or failed, and every capture of that attempt
+    is one the record names, in order. None otherwise (the step then runs again from its start)."""
+    rec = session.step(step_id)
+    if rec.status not in ("running", "failed") or rec.attempts < 1:
+        return None
+    cal = session.calibration(f"{RESUME_LOG}/{step_id}")
+    if not cal or int(cal.get("attempt", -1)) != rec.attempts:
+        return None
+    try:
+        log = json.loads(str(cal["log"]))
+    except (KeyError, ValueError):
+        return None
+    if not isinstance(log, list) or not all(isinstance(e, dict) and isinstance(e.get("k"), str) for e in log):
+        return None
+    caps = [c.name for c in session.captures(step=step_id) if c.attempt == rec.attempts]
+    if [e["v"] for e in log if e.get("capture")] != caps:
+        return None
+    return log

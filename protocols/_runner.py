@@ -15,9 +15,11 @@ import time
 from dataclasses import asdict
 from typing import TYPE_CHECKING, Any, TextIO
 
+import numpy as np
+
 from labrig.drivers._base import observe_retries
 from labrig.errors import DeviceError, LabrigError, LaserSafetyError
-from labrig.protocols._context import Context, Pause
+from labrig.protocols._context import Context, Pause, attempt_log
 from labrig.protocols._operator import Operator
 from labrig.protocols._spec import ProtocolSpec
 
@@ -131,10 +133,18 @@ class Runner:
 
     # -- run -----------------------------------------------------------------------------------------
     def _world_state(self) -> dict[str, float] | None:
-        world = getattr(self.rig, "world", None)
-        if world is None:
-            return None
-        return {"frames_rendered": int(world.frames_rendered), "clock_s": float(world.clock.now())}
+        """The simulated world's state, with the analyzer's angle where it is known (a step that does not
+        move it, a dark, records it with its frames)."""
+        state = self.ctx.world_state()
+        if state is not None and not np.isnan(self.ctx.analyzer_deg):
+            state["analyzer_deg"] = self.ctx.analyzer_deg
+        return state
+
+    def _restore(self, state: dict[str, Any] | None) -> None:
+        """Resuming: the simulated world as it was (the analyzer moved back where it was, the clock reset)."""
+        self.ctx.set_world_state(state)
+        if state and "analyzer_deg" in state:  # after the clock: the move takes its time
+            self.ctx.set_analyzer(float(state["analyzer_deg"]))
 
     def _on_term(self, signum: int, frame: Any) -> None:
         from labrig.drivers.laser_guard import all_lasers_off
@@ -169,21 +179,28 @@ class Runner:
             rec = records.get(st.id)
             if rec is not None and rec.status in ("done", "skipped"):
                 continue
+            replay = None
             if first:
-                # Resuming: begin_step supersedes an unfinished attempt's captures, and the simulated world
-                # continues from where that step (or the last finished one) started, so frames replay exactly.
+                # Resuming. Inside a step whose attempt committed its decisions with its captures: that
+                # attempt continues, its captures stay, and the step runs again from its start taking every
+                # decision the attempt committed from the record (Context.once), so that it goes on at the
+                # next capture. Otherwise begin_step supersedes the unfinished attempt's captures and the
+                # step is taken again. Either way the simulated world continues from where that step (or
+                # the last finished one) started, and from each recorded decision's state, so frames replay
+                # exactly.
                 first = False
-                state = self.session.calibration(f"sim_state/{st.id}") or self.session.calibration("sim_state/_last")
-                world = getattr(self.rig, "world", None)
-                if world is not None and state:
-                    world.frames_rendered = int(state["frames_rendered"])
-                    if getattr(world.clock, "instant", False):
-                        world.clock.set(float(state["clock_s"]))
+                replay = attempt_log(self.session, st.id)
+                self._restore(self.session.calibration(f"sim_state/{st.id}")
+                              or self.session.calibration("sim_state/_last"))
             self.ctx.step_id = st.id
-            self.session.begin_step(st.id)
-            state = self._world_state()
-            if state is not None:
-                self.session.set_calibration(f"sim_state/{st.id}", state)
+            if replay is not None:
+                self.session.begin_step(st.id, continue_attempt=True)
+            else:
+                self.session.begin_step(st.id)
+                state = self._world_state()
+                if state is not None:
+                    self.session.set_calibration(f"sim_state/{st.id}", state)
+            self.ctx.begin_attempt(st.id, self.session.step(st.id).attempts, replay)
             try:
                 st.step.run(self.ctx)
             except Pause as err:

@@ -18,7 +18,7 @@ import numpy as np
 from labrig.analysis.bayer import split
 from labrig.drivers import Frame
 from labrig.errors import InputError
-from labrig.protocols._context import Context
+from labrig.protocols._context import Context, Shot
 from labrig.protocols._step import STEP_TYPES, Invalid, Step, register
 
 if TYPE_CHECKING:
@@ -98,25 +98,43 @@ def meter(ctx: Context, exposure_s: float, gain: float, target: float, roi: list
 
 
 def get_dark(ctx: Context, exposure_s: float, gain: float, n: int, max_age_s: float, *, mode: str) -> str:
-    """A dark capture matching exposure and gain, reused while younger than ``max_age_s``; else taken now."""
+    """A dark capture matching exposure and gain, reused while younger than ``max_age_s``; else taken now.
+
+    Both are decisions of the step (:meth:`Context.once`): a resume reuses or names the dark the
+    interrupted run chose, whatever the library holds and however old it has grown since."""
+    return ctx.once(f"dark {exposure_s!r} {gain!r} {n}", lambda: _get_dark(ctx, exposure_s, gain, n, max_age_s,
+                                                                            mode=mode))
+
+
+def _get_dark(ctx: Context, exposure_s: float, gain: float, n: int, max_age_s: float, *, mode: str) -> str:
+    reused = ctx.once("reuse", lambda: _find_dark(ctx, exposure_s, gain, max_age_s))
+    if reused is not None:
+        ctx.stats.darks_reused += 1
+        return reused
+
+    def shoot() -> Shot:
+        ctx.rig.lasers_off()
+        if mode == "lens_cap":
+            ctx.operator.lens_cap(True)
+        try:
+            frames = ctx.grab(exposure_s, gain, n)
+        finally:
+            if mode == "lens_cap":
+                ctx.operator.lens_cap(False)
+        ctx.stats.darks_taken += 1
+        return Shot("dark", frames, ctx.polarization_meta(n, ctx.analyzer_deg), {"mode": mode})
+
+    return ctx.take("take", shoot)
+
+
+def _find_dark(ctx: Context, exposure_s: float, gain: float, max_age_s: float) -> str | None:
     now = ctx.now()
     for cap in reversed(ctx.session.captures(kind="dark")):
         pf = cap.per_frame
         if (np.allclose(pf["exposure_s"], exposure_s, rtol=1e-6) and np.allclose(pf["gain"], gain, rtol=1e-6)
                 and now - float(np.max(pf["timestamp"])) <= max_age_s):
-            ctx.stats.darks_reused += 1
             return str(cap.name)
-    ctx.rig.lasers_off()
-    if mode == "lens_cap":
-        ctx.operator.lens_cap(True)
-    try:
-        frames = ctx.grab(exposure_s, gain, n)
-    finally:
-        if mode == "lens_cap":
-            ctx.operator.lens_cap(False)
-    ctx.stats.darks_taken += 1
-    return ctx.archive("dark", frames, sample=ctx.current_sample, extra=ctx.polarization_meta(n, ctx.analyzer_deg),
-                       attrs={"mode": mode})
+    return None
 
 
 def _dark_frame(ctx: Context, name: str) -> Frame:
@@ -127,6 +145,17 @@ def _dark_frame(ctx: Context, name: str) -> Frame:
                  black_level=float(pf["black_level"][0]), white_level=float(pf["white_level"][0]),
                  bit_depth=int(cap.attrs.get("bit_depth", 16)), bayer=cap.attrs.get("bayer") or None,
                  timestamp=float(pf["timestamp"][0]))
+
+
+def _archived_frames(ctx: Context, name: str) -> list[Frame]:
+    """The frames of an archived capture, as the camera gave them (the raw counts are stored exactly)."""
+    cap = ctx.session.capture(name)
+    pf = cap.per_frame
+    data = cap.frames
+    return [Frame(data=data[i], exposure_s=float(pf["exposure_s"][i]), gain=float(pf["gain"][i]),
+                  black_level=float(pf["black_level"][i]), white_level=float(pf["white_level"][i]),
+                  bit_depth=int(cap.attrs.get("bit_depth", 16)), bayer=cap.attrs.get("bayer") or None,
+                  timestamp=float(pf["timestamp"][i])) for i in range(cap.n_frames)]
 
 
 def _noise_radius(sig: np.ndarray, sigma_px: float, centre: tuple[float, float]) -> tuple[float, float]:
@@ -214,22 +243,27 @@ class PolarizerCalibration(Step):
         ctx.ensure_sample(self.sample)
         ctx.ensure_illumination(True)
         angles = np.arange(self.start_deg, self.stop_deg + 1e-9, self.step_deg)
-        exposure = float(self.exposure_s)
-        for _attempt in range(6):
-            frames = []
-            for a in angles:
-                ctx.set_analyzer(float(a))
-                frames.append(ctx.grab(exposure, self.gain)[0])
-            if max(_saturated_fraction(f, _roi(f, None)) for f in frames) <= 1e-4:
-                break
-            ctx.stats.frames_metering += len(frames)
-            exposure /= 4
+
+        def shoot() -> Shot:
+            exposure = float(self.exposure_s)
+            for _attempt in range(6):
+                frames = []
+                for a in angles:
+                    ctx.set_analyzer(float(a))
+                    frames.append(ctx.grab(exposure, self.gain)[0])
+                if max(_saturated_fraction(f, _roi(f, None)) for f in frames) <= 1e-4:
+                    break
+                ctx.stats.frames_metering += len(frames)
+                exposure /= 4
+            return Shot("polarizer_sweep", frames,
+                        ctx.polarization_meta(len(frames), 0.0) | {"polarizer_deg": [float(a) for a in angles]},
+                        {"exposure_s": exposure})
+
+        # The fit reads the sweep as archived, so that a resume after the capture fits the same frames.
+        frames = _archived_frames(ctx, ctx.take("sweep", shoot))
         means = np.array([np.mean(_signal(f)[_roi(f, None)]) for f in frames])
         npx = frames[0].data[_roi(frames[0], None)].size
         sigma = np.array([np.std(_signal(f)[_roi(f, None)]) for f in frames]) / np.sqrt(npx)
-        ctx.archive("polarizer_sweep", frames, sample=ctx.current_sample,
-                    extra=ctx.polarization_meta(len(frames), 0.0) | {"polarizer_deg": [float(a) for a in angles]},
-                    attrs={"exposure_s": exposure})
         fit = fit_malus(angles, means, sigma)
         if not (fit.amplitude > 5 * fit.amplitude_sigma) or fit.parallel_sigma_deg > 2.0:
             raise InputError(f"the analyzer sweep over {self.sample!r} shows no polarized light (modulation "
@@ -301,25 +335,32 @@ class White(Step):
         return 2 * self.frames + 1, 4 * 0.05 + 2 * MOVE_S
 
     def run(self, ctx: Context) -> None:
-        now = ctx.now()
-        for cap in reversed(ctx.session.captures(kind="white")):
-            if np.allclose(cap.per_frame["gain"], self.gain) and now - float(np.max(cap.per_frame["timestamp"])) \
-                    <= self.max_age_s:
-                return
+        if ctx.once("reuse", lambda: self._fresh(ctx)):
+            return
         ctx.ensure_sample(self.sample)
         ctx.ensure_illumination(True)
         par, crs = ctx.analyzer_angle("parallel"), ctx.analyzer_angle("crossed")
         ctx.set_analyzer(par)
-        t = meter(ctx, 0.01, self.gain, self.target_fraction, None)
-        frames, pol = [], []
-        for mech in (par, crs):
-            ctx.set_analyzer(mech)
-            frames += ctx.grab(t, self.gain, self.frames)
-            pol += [mech] * self.frames
-        ctx.archive("white", frames, sample=ctx.current_sample,
-                    extra=ctx.polarization_meta(len(frames), 0.0) | {"polarizer_deg": pol},
-                    attrs={"analyzer": ["parallel"] * self.frames + ["crossed"] * self.frames})
+        t = float(ctx.once("exposure", lambda: meter(ctx, 0.01, self.gain, self.target_fraction, None)))
+
+        def shoot() -> Shot:
+            frames, pol = [], []
+            for mech in (par, crs):
+                ctx.set_analyzer(mech)
+                frames += ctx.grab(t, self.gain, self.frames)
+                pol += [mech] * self.frames
+            return Shot("white", frames, ctx.polarization_meta(len(frames), 0.0) | {"polarizer_deg": pol},
+                        {"analyzer": ["parallel"] * self.frames + ["crossed"] * self.frames})
+
+        ctx.take("white", shoot)
         get_dark(ctx, t, self.gain, 1, 1800.0, mode="lens_cap")
+
+    def _fresh(self, ctx: Context) -> bool:
+        """A white reference of this gain younger than max_age_s is in the session."""
+        now = ctx.now()
+        return any(np.allclose(cap.per_frame["gain"], self.gain)
+                   and now - float(np.max(cap.per_frame["timestamp"])) <= self.max_age_s
+                   for cap in ctx.session.captures(kind="white"))
 
 
 @register
@@ -355,17 +396,20 @@ class Pair(Step):
         ctx.ensure_illumination(True)
         par, crs = ctx.analyzer_angle("parallel"), ctx.analyzer_angle("crossed")
         ctx.set_analyzer(par)
-        t = meter(ctx, self.start_exposure_s, self.gain, self.target_fraction, list(self.roi) or None)
+        t = float(ctx.once("exposure", lambda: meter(ctx, self.start_exposure_s, self.gain, self.target_fraction,
+                                                     list(self.roi) or None)))
         dark_name = get_dark(ctx, t, self.gain, 2, 1800.0, mode="lens_cap")
         ctx.ensure_illumination(True)
         for rep in range(self.repeats):
-            frames = []
-            for mech in (par, crs):
-                ctx.set_analyzer(mech)
-                frames += ctx.grab(t, self.gain)
-            ctx.archive("pair", frames, sample=ctx.current_sample,
-                        extra=ctx.polarization_meta(2, 0.0) | {"polarizer_deg": [par, crs]},
-                        attrs={"analyzer": ["parallel", "crossed"], "repeat": rep, "dark": dark_name})
+            def shoot(rep: int = rep) -> Shot:
+                frames = []
+                for mech in (par, crs):
+                    ctx.set_analyzer(mech)
+                    frames += ctx.grab(t, self.gain)
+                return Shot("pair", frames, ctx.polarization_meta(2, 0.0) | {"polarizer_deg": [par, crs]},
+                            {"analyzer": ["parallel", "crossed"], "repeat": rep, "dark": dark_name})
+
+            ctx.take(f"pair {rep}", shoot)
 
 
 @register
@@ -443,10 +487,15 @@ class Psf(Step):
             for pos in self.positions_mm:
                 ctx.operator.spot_position(line, (float(pos[0]), float(pos[1])))
                 for rep in range(self.repeats):
-                    self._bracket(ctx, line, channel, (float(pos[0]), float(pos[1])), rep, lo, hi)
+                    # A bracket is one decision: a resume inside it takes its darks from the record, and the
+                    # laser frames it had taken but not archived again.
+                    p = (float(pos[0]), float(pos[1]))
+                    ctx.take(f"psf {line} {p[0]!r} {p[1]!r} {rep}",
+                             lambda line=line, channel=channel, p=p, rep=rep: self._bracket(ctx, line, channel, p,
+                                                                                            rep, lo, hi))
 
     def _bracket(self, ctx: Context, line: str, channel: str, pos: tuple[float, float], rep: int,
-                 lo: float, hi: float) -> None:
+                 lo: float, hi: float) -> Shot:
         t = float(np.clip(self.start_exposure_s, lo, min(hi, self.max_exposure_s)))
         frames: list[Frame] = []
         darks: list[str] = []
@@ -489,12 +538,12 @@ class Psf(Step):
         ctx.stats.bracket_frames_max += self.max_frames
         n = len(frames)
         ll = ctx.laser_lines[line]
-        ctx.archive("psf", frames, sample=ctx.current_sample,
-                    extra={"polarizer_deg": [ctx.analyzer_deg] * n, "laser_on": [True] * n, "laser_line": [line] * n,
-                           "laser_mw": [float(self.power_mw)] * n, "dark": darks},
-                    attrs={"line": line, "wavelength_nm": ll.wavelength_nm, "channels": list(ll.channels),
-                           "spot_mm": list(pos), "repeat": rep, "centre_px_estimate": list(centre or (0, 0)),
-                           "range_covered": bool(frames)})
+        return Shot("psf", frames,
+                    {"polarizer_deg": [ctx.analyzer_deg] * n, "laser_on": [True] * n, "laser_line": [line] * n,
+                     "laser_mw": [float(self.power_mw)] * n, "dark": darks},
+                    {"line": line, "wavelength_nm": ll.wavelength_nm, "channels": list(ll.channels),
+                     "spot_mm": list(pos), "repeat": rep, "centre_px_estimate": list(centre or (0, 0)),
+                     "range_covered": bool(frames)})
 
 
 def _check_target(fraction: float) -> None:

@@ -8,9 +8,11 @@ memory (RSS, pocketfft's scratch included) of each, beside the image's own size.
 Scene: skin from the density model (default basis, textured maps, Skin1 dipole blur) at 0.1 mm/px, x2 change,
 the component method, float64. The masked scene is the same frame with the skin in a centred ellipse holding
 about 30 % of the pixels (a portrait). Times are the best of ``--reps`` alternated runs, ratios against the
-plain ``change_translucency`` row of the same run. The target stated in docs/real_images.md: the full-frame
-skin edit at most 1.25x the change (the fill and blend are a few passes over the box), the face-sized one
-faster than the whole-frame change, and peak RSS at most 12x the image (float64 RGB).
+plain ``change_translucency`` row of the same run. Targets (docs/real_images.md): the full-frame skin edit at
+most 1.25x the change (the fill and blend are a few passes over the box), the face-sized one faster than the
+whole-frame change, the edit with its uncertainty (issue 15, item 7) at most 3x the face-sized edit, and peak
+RSS above the imports at most 20x the image (float64 RGB: the three component maps, the filled image, the
+edit and the padded FFT frames of the change; measured 16x at 1024x768).
 
 Run: ``python bench/skin_edit.py`` (``--size 1024x768`` for a quick run).
 """
@@ -24,6 +26,7 @@ import time
 import numpy as np
 from scipy import ndimage
 
+from labrig.analysis.edit_uncertainty import result_sd
 from labrig.analysis.fill import push_pull_fill
 from labrig.analysis.skin_edit import edit_skin
 from labrig.analysis.translucency import B_DEFAULT, change_translucency, parse_psf_spec, separate_with_basis
@@ -57,6 +60,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     a = ap.parse_args()
     w, h = (int(v) for v in a.size.split("x"))
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # imports and the scene
     img, face = scene(h, w)
     full = np.ones((h, w))
     tgt = SKIN1.scaled(2.0)
@@ -71,6 +75,10 @@ def main() -> None:
         "edit_skin, face-sized skin (30 %)": lambda: edit_skin(img, face, SKIN1, tgt, PIXEL_MM, basis=B_DEFAULT,
                                                                 density_noise=0.005),
         "push_pull_fill alone (3 maps)": lambda: push_pull_fill(np.moveaxis(img, -1, 0), face),
+        # --uncertainty: the edit and its per-pixel sd from the PSF posterior (one extra edit per parameter)
+        "edit + uncertainty, face-sized skin": lambda: result_sd(
+            lambda s, t: edit_skin(img, face, s, t, PIXEL_MM, basis=B_DEFAULT, density_noise=0.005).image, SKIN1,
+            [np.diag([0.05**2, 0.03**2])] * 3, lambda s: s.scaled(2.0)),
     }
     plain_change()  # warm the kernel cache and the FFT plans: every row is warm
     times = {k: [] for k in runs}
@@ -83,8 +91,9 @@ def main() -> None:
     for k, v in times.items():
         print(f"{k:<36} {min(v):7.2f}s {min(v) / base:6.2f}x")
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"\npeak RSS of the process {rss_mb:.0f} MB; the image itself {img.nbytes / 2**20:.0f} MB "
-          f"({rss_mb / (img.nbytes / 2**20):.1f}x)")
+    mb = img.nbytes / 2**20
+    print(f"\npeak RSS of the process {rss_mb:.0f} MB, {rss0:.0f} MB of it before the scene (imports); above that "
+          f"{rss_mb - rss0:.0f} MB = {(rss_mb - rss0) / mb:.1f}x the image ({mb:.0f} MB, float64 RGB)")
 
 
 if __name__ == "__main__":

@@ -69,12 +69,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="JPEG output quality 1..100 [95]")
     p.add_argument("--jpeg-subsampling", choices=("4:4:4", "4:2:2", "4:2:0"), default=None,
                    help="JPEG output chroma subsampling [4:2:0]")
+    p.add_argument("--uncertainty", action="store_true",
+                   help="also write the per-pixel standard deviation of the result from the source PSF's posterior "
+                        "(--source-psf SESSION.h5:SAMPLE; with --components DIR, as uncertainty.tif): the delta "
+                        "method through one extra edit per PSF parameter")
     p.add_argument("--overwrite", action="store_true",
                    help="replace OUTPUT (and the component files) if they exist; an input is never replaced")
     p.set_defaults(func=run)
 
 
-COMPONENT_FILES = ("diffuse.tif", "hemoglobin.tif", "shading.tif", "melanin.tif", "skin.tif", "scales.json")
+COMPONENT_FILES = ("diffuse.tif", "hemoglobin.tif", "shading.tif", "melanin.tif", "skin.tif", "uncertainty.tif",
+                   "scales.json")
 
 
 def _psf_file(spec: str | None) -> str | None:
@@ -143,6 +148,37 @@ def _spec_from_session(text: str, option: str):
             raise ConfigError(f"{path}: {err}", source=option) from None
     print(f"{option}: {model} fit of {', '.join(caps)} (sample {sample})")
     return spec
+
+
+def _posterior_covariances(text: str):
+    """``SESSION.h5:SAMPLE[:MODEL]`` -> per channel R, G, B the covariance of the log PSF parameters of the fit
+    that --source-psf reads (its chain), for --uncertainty."""
+    from labrig.analysis.edit_uncertainty import log_covariance
+    from labrig.analysis.psf_models import get_model
+    from labrig.errors import ArchiveError
+    from labrig.psf_archive import fit_path, fit_rows, fitted_spec
+    from labrig.session import open_session
+
+    path, _, rest = text.partition(".h5:") if ".h5:" in text else text.partition(".hdf5:")
+    path += ".h5" if ".h5:" in text else ".hdf5"
+    sample, _, model = rest.partition(":")
+    with open_session(path, "r") as session:
+        _spec, model, _caps = fitted_spec(session, sample, model or None)
+        per = {r["channel"]: r for r in fit_rows(session, model=model) if r["sample"] == sample}
+        covs = []
+        for ch in "RGB":
+            r = per[ch]
+            found = session.analysis(fit_path(r["capture"], ch, model))
+            arrays, attrs = found if found is not None else ({}, {})
+            if "chain" not in arrays:
+                raise ConfigError(f"{path}: the {model} fit of {r['capture']} channel {ch} holds no posterior chain; "
+                                  "--uncertainty needs an emcee fit", source="--uncertainty")
+            names = list(attrs.get("param_names") or r["param_names"])
+            try:
+                covs.append(log_covariance(arrays["chain"], names, get_model(model, **r["settings"]).param_names))
+            except InputError as err:
+                raise ArchiveError(f"{path}: fit of {r['capture']} channel {ch}: {err}") from None
+    return covs
 
 
 def _load_session(path: str, extinction: float | None, centred: bool = False, sample: str | None = None):
@@ -329,6 +365,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--scale must be a factor on the skin's lengths within 0.001..1000, got {args.scale}",
                           source="--scale")
     max_gain = _max_gain(args.max_gain)
+    if args.uncertainty and not (args.source_psf and (".h5:" in args.source_psf or ".hdf5:" in args.source_psf)):
+        raise ConfigError("--uncertainty needs the source PSF's posterior: give --source-psf SESSION.h5:SAMPLE (a "
+                          "PSF that labrig fit-psf fitted)", source="--uncertainty")
     jpeg_out = args.output.lower().endswith((".jpg", ".jpeg"))
     if args.jpeg_quality is not None and not 1 <= args.jpeg_quality <= 100:
         raise ConfigError(f"--jpeg-quality must be within 1..100, got {args.jpeg_quality}", source="--jpeg-quality")
@@ -361,6 +400,9 @@ def run(args: argparse.Namespace) -> int:
     edits = Edits(melanin=args.melanin, hemoglobin=args.hemoglobin, shading=args.shading)
     if args.method != "components" and not edits.is_zero():
         raise ConfigError("component edits need --method components", source="--melanin")
+    if whole and args.uncertainty:
+        raise ConfigError("--uncertainty works on the skin edit (--mask auto or FILE), not --mask all",
+                          source="--uncertainty")
     if whole:
         image, comps, info = _edit_frame(args, diffuse, specular, usable, centred, source, target, pixel_mm, edits,
                                          basis_arg, region, max_gain)
@@ -429,6 +471,18 @@ def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_
         print(line)
     res = retouch(prep, source, target, pixel_mm, edits=edits, max_gain=max_gain,
                   noise=args.noise)
+    sd = None
+    if args.uncertainty:
+        from labrig.analysis.edit_uncertainty import result_sd
+
+        covs = _posterior_covariances(args.source_psf)
+        fixed = None if args.scale is not None else target
+
+        def target_of(s):
+            return s.scaled(args.scale) if fixed is None else fixed
+
+        sd, _ = result_sd(lambda s, t: retouch(prep, s, t, pixel_mm, edits=edits, max_gain=max_gain,
+                                               noise=args.noise).image, source, covs, target_of)
     image = res.image if specular is None else res.image + np.asarray(specular).reshape(
         diffuse.shape[:2] + (-1,))
     rep = res.report
@@ -438,6 +492,12 @@ def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_
             "delivered: " + ", ".join(f"{ch} {'all frequencies' if f is None else f'up to {f:.3g} cycles/mm'}"
                                       for ch, f in zip("RGB", rep["delivered_to"], strict=True))]
     comps = {"diffuse": res.image, "skin": np.repeat(prep.skin.weight[..., None], 3, axis=2).astype(np.float64)}
+    if sd is not None:
+        comps["uncertainty"] = sd
+        on = prep.skin.weight > 0
+        rel = sd[on] / np.maximum(np.abs(res.image[on]), 1e-12)
+        info.append(f"uncertainty (from the source PSF's posterior): median {np.median(rel):.2g}, 95th percentile "
+                    f"{np.percentile(rel, 95):.2g} of the value on the skin (R, G, B together)")
     if prep.basis is not None:
         r0, r1, c0, c1 = res.box
 

@@ -248,7 +248,7 @@ class FitOutcome:
 def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
               max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
               read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
-              flat_capture: str | None = None) -> Iterator[FitJob | dict[str, Any]]:
+              flat_capture: str | None = None, samples: Any = None) -> Iterator[FitJob | dict[str, Any]]:
     """The fits of a session's PSF captures, in order, as :func:`fit_session` makes them (lazily: a capture is
     HDR-merged when its first channel needs a fit): a :class:`FitJob` per fit to make, and the entry of
     ``fit_session``'s "skipped" list (a dict) where a fit with the same fingerprint is stored already."""
@@ -261,8 +261,12 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
 
     path = str(session.path)
     caps = session.captures(kind="psf")
+    if samples is not None:  # only these samples' captures (a model setting such as g differs per sample)
+        wanted = set(samples)
+        caps = [c for c in caps if c.sample in wanted]
     if not caps:
-        raise ArchiveError("the session holds no PSF captures (kind 'psf')", path=path)
+        raise ArchiveError("the session holds no PSF captures (kind 'psf')"
+                           + (f" of samples {sorted(samples)}" if samples is not None else ""), path=path)
     noise = _noise_params(session, gain_e_per_count, read_noise_e)
     if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
         raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
@@ -375,8 +379,9 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
 def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
                 max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
                 read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
-                flat_capture: str | None = None) -> dict[str, Any]:
-    """Fit every PSF capture of a session, one fit per channel the capture's laser line lights.
+                flat_capture: str | None = None, samples: Any = None) -> dict[str, Any]:
+    """Fit every PSF capture of a session (or of the ``samples`` named), one fit per channel the capture's laser
+    line lights.
 
     Results go to ``/analysis/psf/<capture>/<channel>/<model>`` (arrays: the profile ``r_mm``, ``value``,
     ``sigma``, ``n_pixels``, ``r_sd_mm`` (radius spread per bin, which the fit averages the model over),
@@ -411,7 +416,8 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     with open_session(path, "a") as session:
         for job in plan_fits(session, model=model, settings=settings, seed=seed, amplitude=amplitude,
                              max_steps=max_steps, nwalkers=nwalkers, gain_e_per_count=gain_e_per_count,
-                             read_noise_e=read_noise_e, n_bins=n_bins, refit=refit, flat_capture=flat_capture):
+                             read_noise_e=read_noise_e, n_bins=n_bins, refit=refit, flat_capture=flat_capture,
+                             samples=samples):
             if isinstance(job, FitJob):
                 out["fitted"].append(write_fit(session, job, run_fit(job)))
             else:

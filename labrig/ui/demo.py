@@ -2,7 +2,8 @@
 
 1. Capture the shipped ``demo`` protocol: polarizer calibration, white reference, then the paper's five
    phantoms and a face (skin), each with a polarization pair and a laser-spot PSF per line.
-2. Fit a diffusion-dipole PSF (emcee, with uncertainty) to every PSF capture; results go under /analysis.
+2. Fit an exact-transport PSF (the scaled Monte Carlo 'mc' model, emcee, with uncertainty and the fit's checks)
+   to every PSF capture; results go under /analysis.
 3. The paper's validation: synthesize every phantom from the most scattering one (0.5 %) with the fitted
    PSFs, compare with its own image, and with the best plain RGB blur.
 4. Change the face's translucency (more and less translucent) with its own fitted PSF.
@@ -133,20 +134,34 @@ def polarizer_rows(cal: dict[str, Any], truth: Any) -> list[list[Any]]:
 # 2. fits
 
 
+#: What the lab assumes of its samples' optics for the exact-transport fits (the 'mc' model scales one Monte
+#: Carlo run per (g, n)): the silicone phantoms' recipe, and skin's usual anisotropy and index (docs/physics.md
+#: §5). The fits tables are made with seeds independent of the simulated world's (docs/physics.md §12).
+SAMPLE_OPTICS = {"phantom": {"g": 0.6, "n": 1.41}, "skin": {"g": 0.8, "n": 1.4}}
+
+
 def fit(session_path: Path, *, seed: int) -> float:
-    """Fit every PSF capture (dipole, emcee), flat-fielded by the last white reference: seconds taken."""
+    """Fit every PSF capture with exact transport (the 'mc' model, emcee), flat-fielded by the last white
+    reference, each sample with its kind's optics (:data:`SAMPLE_OPTICS`): seconds taken."""
     from labrig.psf_archive import fit_session
     from labrig.session import open_session
 
     t0 = time.perf_counter()
-    # The lab knows its samples' refractive index (silicone phantoms and skin: about 1.4); the white
-    # reference's frames divide out vignetting and pixel response. The beam (0.05 mm waist in the rig file) is
-    # left out of the model: it matters only inside the excluded saturated core, and convolving it makes each
-    # fit about 20 times slower (`labrig fit-psf --beam-waist-mm` does it when wanted).
+    # The white reference's frames divide out vignetting and pixel response. The beam (0.05 mm waist in the rig
+    # file) is left out of the model: it matters only inside the excluded saturated core, and convolving it
+    # makes each fit much slower (`labrig fit-psf --beam-waist-mm` does it when wanted).
     with open_session(session_path) as ro:
         whites = [c.name for c in ro.captures(kind="white")]
-    fit_session(str(session_path), model="dipole", settings={"n": 1.41}, seed=seed,
-                flat_capture=whites[-1] if whites else None)
+        groups: dict[str, list[str]] = {}
+        for c in ro.captures(kind="psf"):
+            if c.sample is not None:
+                kind = "skin" if c.sample == "skin" else "phantom"
+                groups.setdefault(kind, [])
+                if c.sample not in groups[kind]:
+                    groups[kind].append(c.sample)
+    for kind, samples in groups.items():
+        fit_session(str(session_path), model="mc", settings=SAMPLE_OPTICS[kind], seed=seed,
+                    flat_capture=whites[-1] if whites else None, samples=samples)
     return time.perf_counter() - t0
 
 
@@ -169,22 +184,31 @@ def report_fits(rep: Any, session: Any, truth: Any, *, seed: int) -> tuple[list[
     (fit rows, sample -> fitted PSFSpec)."""
     from labrig.psf_archive import fit_rows, fitted_specs
 
-    rows = fit_rows(session)
-    specs = fitted_specs(session)
-    rep.heading("2. PSF fits (diffusion dipole, emcee)")
+    rows = fit_rows(session, model="mc")
+    specs = fitted_specs(session, model="mc")
+    rep.heading("2. PSF fits (exact transport, emcee)")
     rep.text("Each laser line's PSF capture is merged over its exposure bracket (saturated samples excluded), "
-             "reduced to a radial profile from the raw Bayer samples of the line's channel, and fitted with the "
-             "diffusion dipole (n = 1.41) by emcee, stopping on convergence; the white reference divides out "
-             "vignetting first.")
-    rep.table(["sample", "line", "μa median (1/mm)", "μa 95 %", "μs' median (1/mm)", "μs' 95 %", "converged", "s"],
-              [[r["sample"], r["line"], r["mua_median"], r["mua_ci95"], r["musp_median"], r["musp_ci95"],
-                r["converged"], r["seconds"]] for r in rows],
-              caption="Posterior medians and 95 % intervals per sample and laser line.")
+             "reduced to a radial profile from the raw Bayer samples of the line's channel, and fitted by emcee "
+             "(stopping on convergence) with the exact-transport 'mc' model: one Monte Carlo run per (g, n), "
+             "scaled to each (μa, μs'), scored as the camera sees it through the crossed analyzer, with the "
+             "model's own Monte Carlo variance in the likelihood (g 0.6, n 1.41 for the phantoms; g 0.8, n 1.4 "
+             "for skin). The white reference divides out vignetting first. Each fit reports its checks: "
+             "converged, informative (signal, no posterior piled at a prior bound), adequate (χ², runs, "
+             "jitter against the stated noise) and identifiable (μa and μs' separately, or only μeff).")
+    rep.table(["sample", "line", "μa (1/mm, 95 %)", "μs' (1/mm, 95 %)", "μeff (1/mm, 95 %)", "checks", "s"],
+              [[r["sample"], r["line"], r["summary"].get("mua"), r["summary"].get("musp"),
+                r["summary"].get("mueff"),
+                "passed" if r["checks_ok"] else "; ".join(str(w).split(":")[0] for w in r["warnings"]),
+                r["seconds"]] for r in rows],
+              caption="Posterior medians and 95 % intervals per sample and laser line, with what the fit's checks "
+                      "found.")
     if truth is not None:
         rep.table(["sample", "channel", "μa fitted", "μa true", "μs' fitted", "μs' true"], truth_rows(rows, truth),
                   caption="Fitted against the simulated world's true coefficients. The simulated camera renders "
-                          "the dipole itself, so this checks capture, merge, profile and fit; the dipole's own "
-                          "error against exact transport is measured in section 5 and the Monte Carlo tests.")
+                          "exact transport from Monte Carlo tables made with seeds independent of the fit's own "
+                          "tables (docs/physics.md §12), so this checks capture, merge, profile, model and fit. "
+                          "The diffusion dipole fitted to the same profiles is biased (see bench/psf_fit.py and "
+                          "section 5).")
     example = next((r for r in rows if r["sample"] == "phantom_0.5" and r["channel"] == "G"), rows[0] if rows else None)
     if example is not None:
         report_fit_figures(rep, session, example, seed=seed)
@@ -199,12 +223,12 @@ def report_fit_figures(rep: Any, session: Any, example: dict[str, Any], *, seed:
     from labrig.psf_archive import fit_path
     from labrig.ui.figures_psf import corner_figure, profile_figure
 
-    found = session.analysis(fit_path(example["capture"], example["channel"], "dipole"))
+    found = session.analysis(fit_path(example["capture"], example["channel"], "mc"))
     assert found is not None  # fit_rows only lists fits that are in the archive
     arrays, _attrs = found
     prof = RadialProfile(r_mm=arrays["r_mm"], value=arrays["value"], sigma=arrays["sigma"],
                          n_pixels=arrays["n_pixels"], channel=example["channel"], r_sd_mm=arrays.get("r_sd_mm"))
-    model = get_model("dipole", **example["settings"])
+    model = get_model("mc", **example["settings"])
     result = fit_psf(prof, model, seed=seed)  # the archived profile, refitted for the figure's chain
     rep.figure(profile_figure(prof, result, model), f"{example['sample']}, {example['line']} line: the radial "
                "profile with the posterior median, 68/95 % bands, and normalized residuals.", "psf_profile")

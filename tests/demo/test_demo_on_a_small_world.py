@@ -72,9 +72,10 @@ def test_capture_archives_the_protocol_and_finds_the_true_analyzer_angle(run):
 
 
 def test_fit_records_the_demo_settings_and_pairs_each_fit_with_the_world_truth(run, tmp_path):
-    """The fit stage fits each lit channel with n = 1.41, flat-fielded by the last white reference; the report
-    pairs each fit with the world's own coefficients of that sample and channel. (Whether the dipole finds those
-    coefficients depends on how the world renders subsurface light; labrig.sim.render's tests own that.)"""
+    """The fit stage fits each lit channel with exact transport (the 'mc' model at the phantoms' g 0.6, n 1.41),
+    flat-fielded by the last white reference; the report pairs each fit with the world's own coefficients of that
+    sample and channel, and the world's truth lies inside the fit's 95 % intervals (the world renders exact
+    transport from tables made with other seeds than the fit's)."""
     from labrig.psf_archive import fit_path
     from labrig.ui.report import Report
 
@@ -84,15 +85,19 @@ def test_fit_records_the_demo_settings_and_pairs_each_fit_with_the_world_truth(r
         truth = demo.world_truth(s)
         whites = [c.name for c in s.captures(kind="white")]
         rows, specs = demo.report_fits(rep, s, truth, seed=0)
-        found = s.analysis(fit_path(rows[0]["capture"], "R", "dipole"))
+        found = s.analysis(fit_path(rows[0]["capture"], "R", "mc"))
     assert [(r["sample"], r["channel"]) for r in rows] == [("phantom_0.5", "R")]  # the red line lights R
     assert specs == {}  # one line: no sample has all three channels fitted
-    assert rows[0]["settings"]["n"] == 1.41
+    assert rows[0]["settings"]["n"] == 1.41 and rows[0]["settings"]["g"] == 0.6
     assert found is not None and found[1]["flat_capture"] == whites[-1] and whites[-1] in found[1]["sources"]
     ((sample, channel, mua, mua_true, musp, musp_true),) = demo.truth_rows(rows, truth)
     p = truth.sample("phantom_0.5")
     assert (mua, musp) == (rows[0]["mua_median"], rows[0]["musp_median"])
     assert (mua_true, musp_true) == (p.mua[0], p.musp[0])
+    lo, hi = rows[0]["mua_ci95"]
+    assert lo <= mua_true <= hi, (lo, mua_true, hi)
+    lo, hi = rows[0]["musp_ci95"]
+    assert lo <= musp_true <= hi, (lo, musp_true, hi)
     assert (tmp_path / "psf_profile.png").is_file() and (tmp_path / "psf_corner.png").is_file()
 
 

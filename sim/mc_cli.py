@@ -44,6 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="outer radius of the radial bins, mm (1e-6..1e6)")
     parser.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    parser.add_argument("--scheduler", nargs="?", const="local", default=None, metavar="ADDRESS",
+                        help="run the photon batches on Dask workers: alone, an embedded cluster (one worker per "
+                             "core); or a scheduler's address tcp://HOST:8786 (labrig[distributed]; the same "
+                             "result as without)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,9 +63,18 @@ def run(args: argparse.Namespace) -> int:
     thickness = math.inf if args.thickness is None else args.thickness
     try:
         layer = Layer(mua=args.mua, mus=args.mus, g=args.g, n=args.n, thickness=thickness)
-        res = simulate([layer], n_above=1.0, n_below=1.0, photons=args.photons, target_error=args.target_error,
-                       max_photons=args.max_photons, seed=args.seed, radial_bins=args.radial_bins,
-                       r_max=args.r_max, threads=args.threads)
+        if getattr(args, "scheduler", None) is not None:
+            from labrig.batch import connect
+            from labrig.sim.mc_dask import simulate as simulate_on
+
+            with connect(args.scheduler) as cl:
+                res = simulate_on(cl.client, [layer], photons=args.photons, target_error=args.target_error,
+                                  max_photons=args.max_photons, seed=args.seed, radial_bins=args.radial_bins,
+                                  r_max=args.r_max)
+        else:
+            res = simulate([layer], n_above=1.0, n_below=1.0, photons=args.photons, target_error=args.target_error,
+                           max_photons=args.max_photons, seed=args.seed, radial_bins=args.radial_bins,
+                           r_max=args.r_max, threads=args.threads)
     except ConfigError as err:  # name the command-line option rather than the API argument
         src = (err.source or "").replace("_", "-").split("/")[0]
         raise ConfigError(str(err).split(": ", 1)[-1], source=f"--{src}" if src else None) from None

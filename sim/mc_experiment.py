@@ -42,8 +42,14 @@ class ExperimentResult:
 
 
 def run_experiment(*, pixel_mm: float = 0.1, shape: tuple[int, int] = (8, 64), photons: int = 200_000,
-                   psf_photons: int = 100_000, seed: int = 0, musp: tuple[float, ...] = MUSP) -> ExperimentResult:
-    """Render the phantoms and their PSFs by Monte Carlo, then synthesize each from the most scattering one."""
+                   psf_photons: int = 100_000, seed: int = 0, musp: tuple[float, ...] = MUSP,
+                   run_calls: Any = None) -> ExperimentResult:
+    """Render the phantoms and their PSFs by Monte Carlo, then synthesize each from the most scattering one.
+
+    ``run_calls``: a function taking a list of zero-argument calls and returning their results in order (e.g.
+    labrig.batch.mapper, on a Dask cluster); default: one after the other here. The results do not depend on it."""
+    from functools import partial
+
     t0 = time.perf_counter()
     field_mm = shape[1] * pixel_mm
     geometry = wrinkle_cuts(field_mm)
@@ -51,15 +57,17 @@ def run_experiment(*, pixel_mm: float = 0.1, shape: tuple[int, int] = (8, 64), p
     images: dict[str, np.ndarray] = {}
     errors: dict[str, np.ndarray] = {}
     transfers: dict[str, Any] = {}
-    names = []
+    names = [f"musp={sp:g}" for sp in musp]
+    calls = []
     for k, sp in enumerate(musp):
-        name = f"musp={sp:g}"
-        names.append(name)
         medium = Layer(mua=MUA, mus=sp / (1 - G), g=G, n=N)
-        img = render_phantom(medium, geometry, pixel_mm, shape, photons, seed=seed + k)
+        calls += [partial(render_phantom, medium, geometry, pixel_mm, shape, photons, seed=seed + k),
+                  partial(psf_of, medium, r_edges, psf_photons, seed=seed + 100 + k)]
+    done = [c() for c in calls] if run_calls is None else list(run_calls(calls))
+    for k, (sp, name) in enumerate(zip(musp, names, strict=True)):
+        img, psf = done[2 * k], done[2 * k + 1]
         images[name] = np.asarray(img, dtype=np.float64)
         errors[name] = np.asarray(img.se, dtype=np.float64)
-        psf = psf_of(medium, r_edges, psf_photons, seed=seed + 100 + k)
         t = radial_transfer(psf.r_edges, psf.R_r, name=f"mc_psf_{sp:g}")
         transfers[name] = (t, t, t)
     rgb = {n: np.repeat(im[..., None], 3, axis=2) for n, im in images.items()}

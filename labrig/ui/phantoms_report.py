@@ -10,9 +10,9 @@ from labrig.argtypes import int_in
 from labrig.sim.mc_experiment import MUA, MUSP, ExperimentResult, G, N, run_experiment
 
 
-def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000) -> ExperimentResult:
+def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000, run_calls: Any = None) -> ExperimentResult:
     """Run the experiment and add its table and figures to a :class:`labrig.ui.report.Report`."""
-    res = run_experiment(seed=seed, photons=photons, psf_photons=photons)
+    res = run_experiment(seed=seed, photons=photons, psf_photons=photons, run_calls=run_calls)
     rep.heading("5. Numerical phantoms by Monte Carlo (the paper's Figs. 6-7, against exact transport)")
     rep.text(f"Five semi-infinite media (μs' = {', '.join(f'{m:g}' for m in MUSP)} /mm; μa = {MUA} /mm, g = {G}, "
              f"n = {N}) with the same V-shaped cuts, lit from 45 degrees and imaged from 0 degrees, all by Monte "
@@ -54,13 +54,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--photons", type=int_in(1, 10**10, "photons per image and per PSF"), default=200_000,
                         help="photons per image and per PSF [200000]")
     parser.add_argument("--seed", type=int_in(0, 2**63 - 1, "a non-negative seed"), default=0)
+    parser.add_argument("--scheduler", nargs="?", const="local", default=None, metavar="ADDRESS",
+                        help="render the images and PSFs on Dask workers: alone, an embedded cluster; or "
+                             "tcp://HOST:8786 (labrig[distributed]; the same result as without)")
 
 
 def run(args: argparse.Namespace) -> int:
     from labrig.ui.report import Report
 
     rep = Report(args.output, "labrig: numerical phantoms by Monte Carlo")
-    res = report_section(rep, seed=args.seed, photons=args.photons)
+    if getattr(args, "scheduler", None) is not None:
+        from labrig.batch import connect, mapper
+
+        with connect(args.scheduler) as cl:
+            res = report_section(rep, seed=args.seed, photons=args.photons, run_calls=mapper(cl.client))
+    else:
+        res = report_section(rep, seed=args.seed, photons=args.photons)
     path = rep.write()
     for c in res.comparisons:
         print(f"{c.target:<12} error method {c.error_method:.3f}  best plain blur {c.error_blur:.3f}  "

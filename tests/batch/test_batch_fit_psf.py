@@ -1,0 +1,132 @@
+"""labrig batch fit-psf on a LocalCluster of two workers: the serial fits' numbers, a worker killed mid-run, a
+session open elsewhere, a bad file among good ones."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import threading
+import time
+
+import pytest
+from _labrig_testing.batch_sessions import FIT, make_psf_session
+
+from labrig.batch import fit_sessions
+from labrig.psf_archive import fit_session
+from labrig.session import open_session
+from labrig.ui.cli import main
+
+
+def _fits(path):
+    """Every PSF analysis of a session: path -> (medians and intervals, chain, profile)."""
+    out = {}
+    with open_session(path) as s:
+        for a in s.analyses():
+            if not a.startswith("psf/"):
+                continue
+            arrays, attrs = s.analysis(a)
+            nums = {k: v for k, v in attrs.items() if k.endswith(("_median", "_ci95", "_ci68"))}
+            out[a] = (json.dumps(nums, sort_keys=True, default=str), arrays["chain"].tobytes(),
+                      arrays["value"].tobytes())
+        assert not s.verify()
+    return out
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory):
+    """Four sessions and their serial fits (labrig.psf_archive.fit_session, as labrig fit-psf SESSION.h5)."""
+    d = tmp_path_factory.mktemp("serial")
+    fresh, fitted = [], {}
+    for i in range(4):
+        p = make_psf_session(d / f"s{i}.h5", i, mua=0.03 + 0.01 * i)
+        fresh.append(d / f"fresh{i}.h5")
+        shutil.copy(p, fresh[-1])
+        fit_session(str(p), **FIT)
+        fitted[i] = _fits(p)
+    return fresh, fitted
+
+
+def _copies(serial, tmp_path, n=4):
+    fresh, _ = serial
+    out = []
+    for i in range(n):
+        out.append(tmp_path / f"s{i}.h5")
+        shutil.copy(fresh[i], out[-1])
+    return out
+
+
+def test_equal_to_serial_and_fingerprints_hold_across_batches(serial, cluster, tmp_path):
+    _cl, client = cluster
+    paths = _copies(serial, tmp_path)
+    out = fit_sessions(client, [str(p) for p in paths], **FIT)
+    assert [s["status"] for s in out["sessions"]] == ["done"] * 4 and out["fits"] == 8 and out["failed"] == 0
+    for i, p in enumerate(paths):
+        assert _fits(p) == serial[1][i]  # the same numbers and chains, bit for bit
+        assert [f["channel"] for f in out["sessions"][i]["fitted"]] == ["G", "R"]  # the serial order
+    again = fit_sessions(client, [str(p) for p in paths], **FIT)  # a second batch skips them all
+    assert again["fits"] == 0 and all(len(s["skipped"]) == 2 and not s["fitted"] for s in again["sessions"])
+    assert fit_session(str(paths[0]), **FIT)["fitted"] == []  # and so does the serial command
+    changed = fit_sessions(client, [str(paths[1])], **{**FIT, "seed": 4})  # another seed is another fit
+    assert changed["fits"] == 2
+
+
+def test_a_worker_killed_mid_run_has_its_tasks_retried(serial, cluster, tmp_path):
+    cl, client = cluster
+    client.wait_for_workers(2, timeout=60)
+    paths = _copies(serial, tmp_path)
+    pids = client.run(os.getpid)
+    killed = []
+
+    def kill_one_busy_worker():
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            busy = [w for w, keys in client.processing().items() if any(str(k).startswith("fit-") for k in keys)]
+            if busy:
+                time.sleep(0.15)  # into the fit
+                os.kill(pids[busy[0]], signal.SIGKILL)
+                killed.append(busy[0])
+                return
+            time.sleep(0.01)
+
+    t = threading.Thread(target=kill_one_busy_worker)
+    t.start()
+    out = fit_sessions(client, [str(p) for p in paths], **FIT)
+    t.join()
+    assert killed, "no worker was busy to kill"
+    assert out["failed"] == 0 and [s["status"] for s in out["sessions"]] == ["done"] * 4
+    for i, p in enumerate(paths):
+        assert _fits(p) == serial[1][i]  # each fit recorded once, complete, with the serial numbers
+        with open_session(p) as s:
+            assert len([a for a in s.analyses() if a.startswith("psf/")]) == 2
+    client.wait_for_workers(2, timeout=60)  # the nanny restarted it
+
+
+def test_locked_session_and_bad_files_are_reported_and_the_rest_done(serial, cluster, tmp_path, capsys):
+    cl, _client = cluster
+    a, b = _copies(serial, tmp_path, n=2)
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not a session at all")
+    no_psf = tmp_path / "empty.h5"
+    from labrig.session import create_session
+
+    create_session(no_psf, protocol="t", protocol_text="", operator="t", rig_toml="", steps=[]).close()
+    held = open_session(a, "a")  # open elsewhere: its lock is taken
+    try:
+        rc = main(["batch", "fit-psf", str(a), str(bad), str(no_psf), str(b), "--scheduler", cl.scheduler_address,
+                   "--n", "1.4", "--seed", "3", "--nwalkers", "16", "--max-steps", "600", "--accept-warnings"])
+    finally:
+        held.close()
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert rc == 1
+    status = {os.path.basename(s["session"]): (s["status"], s.get("error") or "") for s in out["sessions"]}
+    assert status["s0.h5"][0] == "locked" and "open for writing" in status["s0.h5"][1]
+    assert status["bad.h5"][0] == "bad" and "cannot be opened as HDF5" in status["bad.h5"][1]
+    assert status["empty.h5"][0] == "bad" and "no PSF captures" in status["empty.h5"][1]
+    assert status["s1.h5"] == ("done", "")
+    assert "s0.h5: locked" in cap.err and "bad.h5: bad" in cap.err and "PSF fits 2/2 done" in cap.err
+    with open_session(a) as s:  # the locked session was not touched
+        assert not [x for x in s.analyses() if x.startswith("psf/")]
+    assert _fits(b) == serial[1][1]

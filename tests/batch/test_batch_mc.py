@@ -1,0 +1,68 @@
+"""Monte Carlo on two workers: the photon batches keep their serial seeds, so the results are the serial ones."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from labrig.batch import mapper
+from labrig.sim.mc_dask import simulate as simulate_on
+from labrig.sim.montecarlo import Layer, simulate
+from labrig.ui.cli import main
+
+LAYER = Layer(mua=0.1, mus=10.0, g=0.9, n=1.4)
+
+
+def test_photon_budget_split_over_workers_equals_serial(cluster):
+    _cl, client = cluster
+    a = simulate(LAYER, photons=30_000, seed=3, radial_bins=8, r_max=3.0, record=2)
+    b = simulate_on(client, LAYER, photons=30_000, seed=3, radial_bins=8, r_max=3.0, record=2)
+    assert (a.Rd, a.Rd_se, a.Tt, a.A, a.photons, a.batches) == (b.Rd, b.Rd_se, b.Tt, b.A, b.photons, b.batches)
+    assert np.array_equal(a.R_r, b.R_r) and np.array_equal(a.R_r_se, b.R_r_se)
+    assert np.array_equal(a.exits, b.exits)
+    # another seed is another sample of the same Rd: within its statistics (4 standard errors of the difference)
+    c = simulate_on(client, LAYER, photons=30_000, seed=4)
+    assert c.Rd != a.Rd and abs(c.Rd - a.Rd) < 4 * np.hypot(a.Rd_se, c.Rd_se)
+
+
+def test_target_error_stops_where_serial_does(cluster):
+    _cl, client = cluster
+    a = simulate(LAYER, target_error=0.01, seed=5)
+    b = simulate_on(client, LAYER, target_error=0.01, seed=5)
+    assert (a.photons, a.Rd, a.Rd_se, a.converged) == (b.photons, b.Rd, b.Rd_se, b.converged)
+    c = simulate(LAYER, target_error=1e-4, max_photons=50_000, seed=5)
+    d = simulate_on(client, LAYER, target_error=1e-4, max_photons=50_000, seed=5)
+    assert not d.converged and (c.photons, c.Rd) == (d.photons, d.Rd)
+
+
+def test_sim_mc_scheduler_option(cluster, capsys):
+    cl, _client = cluster
+    base = ["sim", "mc", "--mua", "0.1", "--mus", "10", "--g", "0.9", "--n", "1.4", "--photons", "20000", "--json"]
+    assert main(base) == 0
+    serial = json.loads(capsys.readouterr().out)
+    assert main([*base, "--scheduler", cl.scheduler_address]) == 0
+    cap = capsys.readouterr()
+    dist = json.loads(cap.out)
+    assert "2 worker(s)" in cap.err and "Monte Carlo tasks" in cap.err
+    assert {k: v for k, v in dist.items() if k != "seconds"} == {k: v for k, v in serial.items() if k != "seconds"}
+
+
+def test_phantom_experiment_calls_run_on_workers(cluster):
+    from labrig.sim.mc_experiment import run_experiment
+
+    _cl, client = cluster
+    kw = dict(shape=(8, 64), photons=4000, psf_photons=4000, seed=2, musp=(2.5, 1.0))
+    a = run_experiment(**kw)
+    b = run_experiment(**kw, run_calls=mapper(client))
+    for name in a.names:
+        assert np.array_equal(a.images[name], b.images[name])
+    assert a.noise_ratio_method == b.noise_ratio_method
+
+
+def test_a_bad_scheduler_address_is_a_usage_error(capsys):
+    pytest.importorskip("distributed")
+    assert main(["sim", "mc", "--mua", "0.1", "--mus", "10", "--g", "0.9", "--n", "1.4", "--photons", "10",
+                 "--scheduler", "nowhere:1"]) == 1
+    assert "--scheduler takes local or an address" in capsys.readouterr().err

@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
                            max_photons=args.max_photons, seed=args.seed, radial_bins=args.radial_bins,
                            r_max=args.r_max, threads=args.threads)
     except ConfigError as err:  # name the command-line option rather than the API argument
-        src = (err.source or "").replace("_", "-").split("/")[0]
+        src = (err.source or "").replace("_", "-").split("/")[0].lstrip("-")
         raise ConfigError(str(err).split(": ", 1)[-1], source=f"--{src}" if src else None) from None
     out = res.to_json_dict()
     if args.json:

@@ -65,4 +65,5 @@ def test_a_bad_scheduler_address_is_a_usage_error(capsys):
     pytest.importorskip("distributed")
     assert main(["sim", "mc", "--mua", "0.1", "--mus", "10", "--g", "0.9", "--n", "1.4", "--photons", "10",
                  "--scheduler", "nowhere:1"]) == 1
-    assert "--scheduler takes local or an address" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--scheduler takes local or an address" in err and "----" not in err

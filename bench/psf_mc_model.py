@@ -20,7 +20,8 @@ import time
 
 import numpy as np
 
-from labrig.analysis.psf_fit import _LogProb, _Problem
+from labrig.analysis.psf_fit_problem import LogProb as _LogProb
+from labrig.analysis.psf_fit_problem import Problem as _Problem
 from labrig.analysis.psf_models import get_model
 
 

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from labrig.analysis import psf_models as pm
-from labrig.analysis.psf_fit import _Problem, fit_psf
+from labrig.analysis.psf_fit import fit_psf
+from labrig.analysis.psf_fit_problem import Problem as _Problem
 from labrig.analysis.psf_kp import KienlePattersonModel, boundary_integrals
 from labrig.analysis.psf_mc import (
     MCTransportModel,

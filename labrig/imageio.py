@@ -21,105 +21,51 @@ chunk). Out-of-range values are clipped on writing, and the count of clipped pix
 The pixel scale (mm) is read from and written to TIFF resolution tags (ResolutionUnit centimetre) where
 present. A photograph's DPI is a print size, not a scale on the skin: it is kept as metadata, never used as
 the pixel scale.
+
+Colour (the sRGB curves, ICC profiles and their conversion) is in :mod:`labrig.imageio_colour`, the metadata
+(EXIF, JPEG sampling, TIFF resolution, PNG chunks) in :mod:`labrig.imageio_meta`; this module reads and writes.
 """
 
 from __future__ import annotations
 
-import io
 import os
-import struct
-import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from labrig.errors import InputError
+from labrig.imageio_colour import (
+    D50_XYZ,
+    D65_XY,
+    SRGB_PRIMARIES,
+    Conversion,
+    bradford,
+    lcms_to_srgb8,
+    linear_to_srgb,
+    parse_icc,
+    plan_conversion,
+    png_gamma_conversion,
+    primaries_matrix,
+    srgb_profile_bytes,
+    srgb_to_linear,
+)
+from labrig.imageio_meta import (
+    JPEG_SUBSAMPLINGS,
+    ImageMetadata,
+    exif_orientation,
+    exif_upright,
+    jpeg_sampling,
+    load_exif,
+    orient,
+    png_add_chunks,
+    png_metadata_chunks,
+    tiff_pixel_mm,
+)
 
 __all__ = ["Image", "ImageMetadata", "WriteReport", "srgb_to_linear", "linear_to_srgb", "read_image",
            "write_image", "JPEG_SUBSAMPLINGS", "SRGB_PRIMARIES", "D65_XY", "D50_XYZ", "primaries_matrix",
            "bradford"]
-
-JPEG_SUBSAMPLINGS = ("4:4:4", "4:2:2", "4:2:0")
-#: sRGB primaries (x, y) for R, G, B and its white point, IEC 61966-2-1:1999 (docs/images.md).
-SRGB_PRIMARIES = ((0.64, 0.33), (0.30, 0.60), (0.15, 0.06))
-D65_XY = (0.3127, 0.3290)
-#: The ICC profile connection space's illuminant (D50), ICC.1:2010, the header's PCS illuminant field (docs/images.md).
-D50_XYZ = (0.9642, 1.0, 0.8249)
-# Bradford cone response matrix, ICC.1:2010 Annex E (docs/images.md).
-_BRADFORD = np.array([[0.8951, 0.2664, -0.1614], [-0.7502, 1.7135, 0.0367], [0.0389, -0.0685, 1.0296]])
-# A profile whose colourants and curves lie this close to sRGB's is sRGB (HP's, littleCMS's, camera makers'
-# sRGB profiles differ by <= 2e-4 in the matrix; curve tables by < 1e-3 in linear value).
-_SRGB_MATRIX_TOL = 2e-3
-_SRGB_TRC_TOL = 2e-3
-_ORIENTATION_TAG = 0x0112
-
-
-def srgb_to_linear(v: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 decoding: ``v/12.92`` for ``v <= 0.04045`` else ``((v + 0.055)/1.055)^2.4``; v in [0, 1]."""
-    v = np.asarray(v, dtype=np.float64)
-    return np.where(v <= 0.04045, v / 12.92, ((np.maximum(v, 0.04045) + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 encoding: ``12.92 x`` for ``x <= 0.0031308`` else ``1.055 x^(1/2.4) - 0.055``."""
-    x = np.asarray(x, dtype=np.float64)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.maximum(x, 0.0031308) ** (1 / 2.4) - 0.055)
-
-
-def primaries_matrix(primaries, white_xy) -> np.ndarray:
-    """RGB -> XYZ matrix (columns: the primaries' XYZ, scaled so that RGB (1, 1, 1) gives the white with Y = 1).
-
-    The standard construction from chromaticities (SMPTE RP 177-1993; docs/images.md)."""
-    xyz = np.array([[x / y, 1.0, (1.0 - x - y) / y] for x, y in primaries]).T
-    wx, wy = white_xy
-    w = np.array([wx / wy, 1.0, (1.0 - wx - wy) / wy])
-    return xyz * np.linalg.solve(xyz, w)
-
-
-def bradford(src_white_xyz, dst_white_xyz) -> np.ndarray:
-    """Bradford chromatic adaptation matrix src -> dst white (ICC.1:2010 Annex E; docs/images.md)."""
-    s = _BRADFORD @ np.asarray(src_white_xyz, dtype=np.float64)
-    d = _BRADFORD @ np.asarray(dst_white_xyz, dtype=np.float64)
-    return np.linalg.inv(_BRADFORD) @ np.diag(d / s) @ _BRADFORD
-
-
-def _xy_to_xyz(xy) -> np.ndarray:
-    x, y = xy
-    return np.array([x / y, 1.0, (1.0 - x - y) / y])
-
-
-_SRGB_TO_XYZ_D65 = primaries_matrix(SRGB_PRIMARIES, D65_XY)
-# sRGB's colourants as an ICC profile holds them: adapted to the PCS's D50 by Bradford (ICC.1:2010 Annex E).
-_SRGB_TO_XYZ_D50 = bradford(_xy_to_xyz(D65_XY), D50_XYZ) @ _SRGB_TO_XYZ_D65
-
-
-@dataclass(frozen=True)
-class ImageMetadata:
-    """What a file carried that should be written back with the edited pixels.
-
-    Attributes
-    ----------
-    exif : bytes or None
-        The EXIF block (``Exif\\0\\0`` + TIFF structure, Pillow's form) with Orientation reset to 1, since the
-        pixels are now upright, and the pixel dimensions swapped where the orientation swapped them.
-    icc_profile : bytes or None
-        The ICC profile of the output when it is written sRGB-encoded: the file's own bytes where its profile
-        was sRGB, littleCMS's sRGB profile where another profile was converted to sRGB, None where the file
-        had none (untagged stays untagged). Never written into linear files.
-    text : dict
-        PNG text chunks (tEXt, zTXt, iTXt found before the image data), key -> text.
-    comment : bytes or None
-        The JPEG comment (COM segment).
-    dpi : (float, float) or None
-        The print resolution the file declared (JFIF density, PNG pHYs in pixels per metre, TIFF resolution).
-    """
-
-    exif: bytes | None = None
-    icc_profile: bytes | None = None
-    text: dict[str, str] = field(default_factory=dict)
-    comment: bytes | None = None
-    dpi: tuple[float, float] | None = None
 
 
 @dataclass
@@ -182,248 +128,6 @@ def _as_rgb(a: np.ndarray, path: str, bgr: bool) -> np.ndarray:
     return a[..., ::-1] if bgr else a
 
 
-def _orient(a: np.ndarray, orientation: int) -> np.ndarray:
-    """Stored pixels -> upright, for the EXIF/TIFF Orientation value (TIFF 6.0, tag 274; CIPA DC-008 EXIF 2.32).
-
-    The value says where the stored 0th row and 0th column lie: 2 mirrored left-right, 3 rotated 180 degrees,
-    4 mirrored top-bottom, 5 transposed, 6 to be turned 90 degrees clockwise, 7 transversed, 8 to be turned
-    90 degrees counter-clockwise."""
-    if orientation == 2:
-        a = a[:, ::-1]
-    elif orientation == 3:
-        a = a[::-1, ::-1]
-    elif orientation == 4:
-        a = a[::-1, :]
-    elif orientation == 5:
-        a = a.swapaxes(0, 1)
-    elif orientation == 6:
-        a = np.rot90(a, k=-1)
-    elif orientation == 7:
-        a = a.swapaxes(0, 1)[::-1, ::-1]
-    elif orientation == 8:
-        a = np.rot90(a, k=1)
-    return a
-
-
-# ---------------------------------------------------------------------------------------------------- ICC
-@dataclass(frozen=True)
-class _Icc:
-    description: str
-    colour_space: str
-    pcs: str
-    tags: dict[str, tuple[str, bytes]]  # signature -> (type signature, tag data)
-
-    @property
-    def has_matrix_trc(self) -> bool:
-        return all(t in self.tags for t in ("rXYZ", "gXYZ", "bXYZ", "rTRC", "gTRC", "bTRC"))
-
-    @property
-    def has_lut(self) -> bool:
-        return any(t in self.tags for t in ("A2B0", "A2B1", "A2B2", "D2B0", "D2B1"))
-
-
-def _icc_text(typ: str, data: bytes) -> str:
-    if typ == "desc" and len(data) >= 12:  # ICC v2 textDescriptionType: count, ASCII
-        n = struct.unpack(">I", data[8:12])[0]
-        return data[12:12 + n].split(b"\0")[0].decode("latin-1")
-    if typ == "mluc" and len(data) >= 16:  # ICC v4 multiLocalizedUnicodeType: the first record, UTF-16BE
-        n, size = struct.unpack(">II", data[8:16])
-        if n >= 1 and size >= 12 and len(data) >= 28:
-            ln, off = struct.unpack(">II", data[20:28])
-            return data[off:off + ln].decode("utf-16-be", errors="replace").rstrip("\0")
-    if typ == "text":
-        return data[8:].split(b"\0")[0].decode("latin-1")
-    return ""
-
-
-def _parse_icc(data: bytes, path: str) -> _Icc:
-    """The header, tag table and description of an ICC profile (ICC.1:2010: header, tag table, textDescription/multiLocalizedUnicode)."""
-    if len(data) < 132 or data[36:40] != b"acsp":
-        raise InputError(f"{path}: its embedded ICC profile is damaged (no 'acsp' signature); convert the image "
-                         "to sRGB and save it again", name="INPUT")
-    colour_space = data[16:20].decode("latin-1").strip()
-    pcs = data[20:24].decode("latin-1").strip()
-    n = struct.unpack(">I", data[128:132])[0]
-    tags: dict[str, tuple[str, bytes]] = {}
-    for i in range(min(n, (len(data) - 132) // 12)):
-        sig, off, size = struct.unpack(">4sII", data[132 + 12 * i:144 + 12 * i])
-        if off + size <= len(data) and size >= 8:
-            body = data[off:off + size]
-            tags[sig.decode("latin-1")] = (body[:4].decode("latin-1"), body)
-    desc = ""
-    if "desc" in tags:
-        desc = _icc_text(*tags["desc"])
-    return _Icc(description=desc or "(no description)", colour_space=colour_space, pcs=pcs, tags=tags)
-
-
-def _s15(b: bytes) -> float:
-    return struct.unpack(">i", b)[0] / 65536.0
-
-
-def _icc_xyz(icc: _Icc, sig: str) -> np.ndarray:
-    typ, d = icc.tags[sig]
-    if typ != "XYZ " or len(d) < 20:
-        raise ValueError(f"tag {sig} is not an XYZType")
-    return np.array([_s15(d[8:12]), _s15(d[12:16]), _s15(d[16:20])])
-
-
-def _icc_matrix(icc: _Icc) -> np.ndarray:
-    """RGB -> PCS XYZ (D50) from the colourant tags (the ICC matrix/TRC model: XYZ = [rXYZ gXYZ bXYZ] * linear)."""
-    return np.column_stack([_icc_xyz(icc, s) for s in ("rXYZ", "gXYZ", "bXYZ")])
-
-
-def _icc_trc(icc: _Icc, sig: str):
-    """A tone curve as a function of encoded values in [0, 1] -> linear (ICC.1:2010 curveType and
-    parametricCurveType, its five function types)."""
-    typ, d = icc.tags[sig]
-    if typ == "curv":
-        n = struct.unpack(">I", d[8:12])[0]
-        if n == 0:
-            return lambda v: v
-        if n == 1:
-            g = struct.unpack(">H", d[12:14])[0] / 256.0  # u8Fixed8Number
-            return lambda v: np.power(np.maximum(v, 0.0), g)
-        table = np.frombuffer(d[12:12 + 2 * n], dtype=">u2").astype(np.float64) / 65535.0
-        if table.size != n:
-            raise ValueError(f"tag {sig}: truncated curve")
-        grid = np.linspace(0.0, 1.0, n)
-        return lambda v: np.interp(v, grid, table)
-    if typ == "para":
-        ftype = struct.unpack(">H", d[8:10])[0]
-        nparams = {0: 1, 1: 3, 2: 4, 3: 5, 4: 7}.get(ftype)
-        if nparams is None or len(d) < 12 + 4 * nparams:
-            raise ValueError(f"tag {sig}: parametric curve type {ftype} unknown")
-        p = [_s15(d[12 + 4 * i:16 + 4 * i]) for i in range(nparams)]
-        g = p[0]
-        a, b = (p + [1.0, 0.0])[1:3]
-        if ftype == 0:
-            return lambda v: np.power(np.maximum(v, 0.0), g)
-        if ftype == 1:  # Y = (aX+b)^g for X >= -b/a, else 0
-            return lambda v: np.where(v >= -b / a, np.power(np.maximum(a * v + b, 0.0), g), 0.0)
-        if ftype == 2:  # Y = (aX+b)^g + c for X >= -b/a, else c
-            c2 = p[3]
-            return lambda v: np.where(v >= -b / a, np.power(np.maximum(a * v + b, 0.0), g) + c2, c2)
-        if ftype == 3:  # Y = (aX+b)^g for X >= d, else cX
-            c3, d3 = p[3], p[4]
-            return lambda v: np.where(v >= d3, np.power(np.maximum(a * v + b, 0.0), g), c3 * v)
-        c4, d4, e4, f4 = p[3], p[4], p[5], p[6]  # type 4: Y = (aX+b)^g + e for X >= d, else cX + f
-        return lambda v: np.where(v >= d4, np.power(np.maximum(a * v + b, 0.0), g) + e4, c4 * v + f4)
-    raise ValueError(f"tag {sig} has the unsupported type {typ!r}")
-
-
-def _refuse_profile(path: str, icc: _Icc, why: str) -> InputError:
-    return InputError(f"{path}: its embedded ICC profile {icc.description!r} {why}; labrig converts sRGB and "
-                      "RGB matrix/TRC profiles (Display P3, Adobe RGB (1998), ...) only. Convert the image to "
-                      "sRGB first (e.g. ImageMagick: magick IN -profile sRGB.icc OUT.png, or export as sRGB "
-                      "from the editor), or pass encoding='srgb'/'linear' to take its numbers as they are",
-                      name="INPUT")
-
-
-@dataclass(frozen=True)
-class _Conversion:
-    """How to turn a file's code values (0..1) into linear sRGB."""
-
-    kind: str  # "srgb" (as without a profile), "matrix" (ICC matrix/TRC)
-    linear_trc: bool = False
-    trcs: tuple = ()
-    matrix: np.ndarray | None = None  # profile RGB -> linear sRGB
-    identity: bool = False  # sRGB primaries: no matrix product (a linear sRGB file reads back exactly)
-
-
-def _plan_conversion(icc: _Icc, path: str, bits: str) -> _Conversion:
-    if icc.colour_space != "RGB":
-        raise _refuse_profile(path, icc, f"describes {icc.colour_space!r} data, not RGB")
-    if icc.pcs not in ("XYZ", "Lab"):
-        raise _refuse_profile(path, icc, f"has the connection space {icc.pcs!r}")
-    if icc.has_lut:
-        if bits == "8":
-            return _Conversion("lcms")
-        raise _refuse_profile(path, icc, f"is LUT-based (A2B tags), which labrig evaluates (through littleCMS) "
-                                         f"for 8-bit images only, and this one has {bits}-bit samples")
-    if not icc.has_matrix_trc:
-        raise _refuse_profile(path, icc, "has neither colourant nor tone-curve tags")
-    try:
-        m = _icc_matrix(icc)
-        trcs = tuple(_icc_trc(icc, s) for s in ("rTRC", "gTRC", "bTRC"))
-    except (ValueError, struct.error) as err:
-        raise _refuse_profile(path, icc, f"cannot be read ({err})") from None
-    if abs(np.linalg.det(m)) < 1e-6:
-        raise _refuse_profile(path, icc, "has colourants that do not span a colour space")
-    return _matrix_conversion(m, trcs, _SRGB_TO_XYZ_D50)
-
-
-def _matrix_conversion(m: np.ndarray, trcs: tuple, srgb_m: np.ndarray) -> _Conversion:
-    """RGB -> XYZ matrix ``m`` and tone curves -> how to reach linear sRGB (``srgb_m``: sRGB's matrix to the
-    same XYZ)."""
-    grid = np.linspace(0.0, 1.0, 1025)
-    curves = [np.asarray(t(grid), dtype=np.float64) for t in trcs]
-    srgb_primaries = bool(np.max(np.abs(m - srgb_m)) <= _SRGB_MATRIX_TOL)
-    if srgb_primaries and all(np.max(np.abs(c - srgb_to_linear(grid))) <= _SRGB_TRC_TOL for c in curves):
-        return _Conversion("srgb")
-    linear = all(np.max(np.abs(c - grid)) <= 1e-4 for c in curves)
-    # Relative colorimetric through the PCS (the ICC matrix/TRC model): linear sRGB = M_sRGB^-1 * M_profile * lin
-    conv = np.linalg.solve(srgb_m, m)
-    return _Conversion("matrix", linear_trc=linear, trcs=trcs, matrix=conv, identity=srgb_primaries)
-
-
-def _png_gamma_conversion(info: dict) -> tuple[_Conversion | None, str | None]:
-    """A PNG with gAMA (and perhaps cHRM) but neither iCCP nor sRGB (PNG specification, W3C: gAMA, cHRM).
-
-    gAMA within 1 % of 1/2.2 with sRGB's chromaticities (or none) is what writers put beside sRGB data: read
-    as sRGB, as without it. Other values: the power law sample = linear^gamma, and cHRM's primaries."""
-    try:
-        g = float(info["gamma"])
-    except (TypeError, ValueError):
-        return None, None
-    chrm = info.get("chromaticity")
-    prims = SRGB_PRIMARIES
-    white = D65_XY
-    if isinstance(chrm, tuple) and len(chrm) == 8 and all(float(c) > 0 for c in chrm[1::2]):
-        white = (float(chrm[0]), float(chrm[1]))
-        prims = ((float(chrm[2]), float(chrm[3])), (float(chrm[4]), float(chrm[5])), (float(chrm[6]), float(chrm[7])))
-    srgb_like = max(abs(a - b) for pa, pb in zip(prims + (white,), SRGB_PRIMARIES + (D65_XY,), strict=True)
-                    for a, b in zip(pa, pb, strict=True)) <= 0.01
-    label = f"PNG gAMA {g:.5f}" + ("" if chrm is None else " cHRM")
-    if not g > 0:
-        return None, None
-    if srgb_like and abs(g * 2.2 - 1.0) <= 0.01:
-        return _Conversion("srgb"), label
-    trc = (lambda v: v) if abs(g - 1.0) < 1e-4 else (lambda v: np.power(np.maximum(v, 0.0), 1.0 / g))
-    # the file's XYZ, adapted from its white to D65 by Bradford, against sRGB's D65 matrix
-    m = bradford(_xy_to_xyz(white), _xy_to_xyz(D65_XY)) @ primaries_matrix(prims, white)
-    return _matrix_conversion(m, (trc, trc, trc), _SRGB_TO_XYZ_D65), label
-
-
-def _lcms_to_srgb8(a: np.ndarray, icc_bytes: bytes, icc: _Icc, path: str) -> np.ndarray:
-    """8-bit RGB through littleCMS (relative colorimetric, as the matrix path) to 8-bit sRGB codes."""
-    from PIL import Image as PILImage
-    from PIL import ImageCms
-
-    # littleCMS's default 8-bit transform interpolates a precomputed grid: up to 7 codes off near black
-    # (measured on a P3 LUT profile); NOOPTIMIZE evaluates the profile per colour (within 1 code), so only the
-    # distinct colours go through it
-    packed = (a[..., 0].astype(np.uint32) << 16) | (a[..., 1].astype(np.uint32) << 8) | a[..., 2]
-    colours, inverse = np.unique(packed.ravel(), return_inverse=True)
-    row = np.stack([(colours >> 16) & 255, (colours >> 8) & 255, colours & 255], axis=-1).astype(np.uint8)
-    try:
-        src = ImageCms.ImageCmsProfile(io.BytesIO(icc_bytes))
-        dst = ImageCms.ImageCmsProfile(ImageCms.createProfile("sRGB"))
-        t = ImageCms.buildTransform(src, dst, "RGB", "RGB", renderingIntent=ImageCms.Intent.RELATIVE_COLORIMETRIC,
-                                    flags=ImageCms.Flags.NOOPTIMIZE)
-        out = ImageCms.applyTransform(PILImage.fromarray(row[None, :, :]), t)
-    except (ImageCms.PyCMSError, OSError, ValueError) as err:
-        raise _refuse_profile(path, icc, f"is LUT-based and littleCMS cannot use it ({err})") from None
-    assert out is not None
-    mapped = np.asarray(out, dtype=np.uint8)[0]
-    return mapped[inverse].reshape(a.shape)
-
-
-def _srgb_profile_bytes() -> bytes:
-    from PIL import ImageCms
-
-    return ImageCms.ImageCmsProfile(ImageCms.createProfile("sRGB")).tobytes()
-
-
 # -------------------------------------------------------------------------------------------------- read
 def _need_pillow(p: str):
     try:
@@ -432,60 +136,6 @@ def _need_pillow(p: str):
         raise InputError(f"{p}: reading PNG/JPEG files needs Pillow (EXIF orientation, ICC profiles); install "
                          "labrig[rig]", name="INPUT") from None
     return PILImage
-
-
-def _sampling(im) -> str | None:
-    from PIL import JpegImagePlugin
-
-    s = JpegImagePlugin.get_sampling(im)
-    if s in (0, 1, 2):
-        return JPEG_SUBSAMPLINGS[s]
-    layers = getattr(im, "layer", None)
-    if layers and len(layers) >= 3:
-        h, v = layers[0][1], layers[0][2]
-        if all(lay[1] == layers[1][1] and lay[2] == layers[1][2] for lay in layers[1:3]) and layers[1][1]:
-            return f"{h // layers[1][1]}x{v // layers[1][2]}"
-    return None
-
-
-def _load_exif(raw: bytes | None):
-    """Pillow's Exif from the raw block as Pillow's info holds it; None where absent or unreadable."""
-    if not raw:
-        return None
-    from PIL import Image as PILImage
-
-    ex = PILImage.Exif()
-    try:
-        ex.load(raw)
-    except (SyntaxError, ValueError, struct.error, OSError, KeyError, IndexError, TypeError):
-        return None  # unreadable EXIF: nothing to keep, no orientation known
-    return ex
-
-
-def _exif_orientation(ex) -> int:
-    try:
-        o = int(ex.get(_ORIENTATION_TAG, 1)) if ex is not None else 1
-    except (TypeError, ValueError):
-        return 1
-    return o if 1 <= o <= 8 else 1
-
-
-def _exif_upright(ex, upright_hw: tuple[int, int]) -> bytes | None:
-    """EXIF bytes with Orientation = 1 and the Exif IFD's pixel dimensions set to the upright size."""
-    if ex is None:
-        return None
-    if _ORIENTATION_TAG in ex:
-        ex[_ORIENTATION_TAG] = 1
-    try:
-        sub = ex.get_ifd(0x8769)  # Exif IFD: PixelXDimension (0xA002), PixelYDimension (0xA003)
-        if 0xA002 in sub or 0xA003 in sub:
-            sub[0xA002], sub[0xA003] = int(upright_hw[1]), int(upright_hw[0])
-    except (KeyError, ValueError, TypeError):
-        pass
-    try:
-        return bytes(ex.tobytes())
-    except (ValueError, struct.error, TypeError):
-        return None
 
 
 def _read_pillow_side(p: str, ext: str) -> dict[str, Any]:
@@ -501,7 +151,7 @@ def _read_pillow_side(p: str, ext: str) -> dict[str, Any]:
             mode = im.mode
             out: dict[str, Any] = {"mode": mode, "info": info}
             if ext in (".jpg", ".jpeg"):
-                out["sampling"] = _sampling(im)
+                out["sampling"] = jpeg_sampling(im)
                 q = getattr(im, "quantization", None)
                 out["quantization"] = ({int(k): tuple(int(x) for x in v) for k, v in q.items()} if q else None)
     except (OSError, SyntaxError, ValueError) as err:
@@ -549,7 +199,7 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
             with tifffile.TiffFile(p) as tf:
                 page = tf.pages.first  # a TiffPage (pages[0] may type as a TiffFrame)
                 a = page.asarray()
-                pixel_mm = _tiff_pixel_mm(page)
+                pixel_mm = tiff_pixel_mm(page)
                 tags = page.tags
                 if 34675 in tags:
                     icc_bytes = bytes(tags[34675].value)
@@ -579,12 +229,12 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
     else:
         raise InputError(f"{p}: unsupported file type {ext!r}; use .tif, .png or .jpg", name="INPUT")
 
-    exif = _load_exif(side["info"].get("exif")) if side else None
+    exif = load_exif(side["info"].get("exif")) if side else None
     if side:
-        orientation = _exif_orientation(exif)
+        orientation = exif_orientation(exif)
     orientation = orientation if 1 <= orientation <= 8 else 1
-    a = np.ascontiguousarray(_orient(a, orientation))
-    exif_out = _exif_upright(exif, a.shape[:2])
+    a = np.ascontiguousarray(orient(a, orientation))
+    exif_out = exif_upright(exif, a.shape[:2])
 
     if a.dtype == np.uint8:
         v = a.astype(np.float64) / 255.0
@@ -600,15 +250,15 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
     else:
         raise InputError(f"{p}: unsupported sample type {a.dtype}; use 8/16-bit integers or float", name="INPUT")
 
-    icc = _parse_icc(icc_bytes, p) if icc_bytes else None
+    icc = parse_icc(icc_bytes, p) if icc_bytes else None
     profile = icc.description if icc is not None else ("sRGB" if srgb_chunk else None)
-    conv: _Conversion | None = None
+    conv: Conversion | None = None
     if icc is None and srgb_chunk:
-        conv = _Conversion("srgb")
+        conv = Conversion("srgb")
     elif icc is None and ext == ".png" and "gamma" in side.get("info", {}):
-        conv, profile = _png_gamma_conversion(side["info"])
+        conv, profile = png_gamma_conversion(side["info"])
     if encoding is None and icc is not None:
-        conv = _plan_conversion(icc, p, bits)
+        conv = plan_conversion(icc, p, bits)
 
     n_oog = 0
     if encoding is not None or conv is None or (conv.kind == "srgb" and bits == "8"):
@@ -626,7 +276,7 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
     elif conv.kind == "lcms":  # a LUT-based profile, 8-bit: littleCMS to 8-bit sRGB (clips to sRGB's gamut)
         assert icc is not None and icc_bytes is not None
         enc = "srgb8"
-        codes = _lcms_to_srgb8(a, icc_bytes, icc, p)
+        codes = lcms_to_srgb8(a, icc_bytes, icc, p)
         rgb = _curve(codes, codes / 255.0, srgb_to_linear)
     else:
         assert conv.matrix is not None
@@ -644,7 +294,7 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
         info = side["info"]
         out_icc = None
         if icc is not None and encoding is None:
-            out_icc = icc_bytes if conv is not None and conv.kind == "srgb" else _srgb_profile_bytes()
+            out_icc = icc_bytes if conv is not None and conv.kind == "srgb" else srgb_profile_bytes()
         text = {str(k): str(val) for k, val in info.items()
                 if isinstance(val, str) and ext == ".png" and k not in ("icc_profile", "exif", "dpi", "srgb")}
         dpi = info.get("dpi")
@@ -672,62 +322,7 @@ def _curve(a: np.ndarray, v: np.ndarray, fn) -> np.ndarray:
     return np.asarray(fn(v), dtype=np.float64)
 
 
-def _tiff_pixel_mm(page) -> float | None:
-    tags = page.tags
-    if "XResolution" not in tags or "ResolutionUnit" not in tags:
-        return None
-    num, den = tags["XResolution"].value
-    unit = int(tags["ResolutionUnit"].value)
-    if num <= 0 or den <= 0:
-        return None
-    per_unit = num / den  # pixels per unit
-    mm_per_unit = {2: 25.4, 3: 10.0}.get(unit)
-    return None if mm_per_unit is None else mm_per_unit / per_unit
-
-
 # ------------------------------------------------------------------------------------------------- write
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    """A PNG chunk: length, type, data, CRC-32 over type and data (PNG specification, W3C: chunk layout)."""
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-
-
-def _png_add_chunks(p: str, chunks: list[bytes]) -> None:
-    """Insert ancillary chunks right after IHDR (before IDAT, as iCCP, sRGB, pHYs and eXIf must be)."""
-    if not chunks:
-        return
-    with open(p, "rb") as fh:
-        data = fh.read()
-    n = struct.unpack(">I", data[8:12])[0]
-    cut = 8 + 12 + n  # signature + IHDR
-    with open(p, "wb") as fh:
-        fh.write(data[:cut] + b"".join(chunks) + data[cut:])
-
-
-def _png_metadata_chunks(md: ImageMetadata | None, srgb: bool, bits16: bool) -> list[bytes]:
-    chunks = []
-    icc = md.icc_profile if md is not None and srgb else None
-    if icc:
-        chunks.append(_png_chunk(b"iCCP", b"ICC profile\0\0" + zlib.compress(icc)))
-    elif srgb and bits16:
-        # a 16-bit file is read back as linear unless it says it is sRGB: the sRGB chunk (intent 0, perceptual)
-        chunks.append(_png_chunk(b"sRGB", b"\0"))
-    if md is None:
-        return chunks
-    if md.dpi is not None:
-        ppm = [max(1, int(round(d / 0.0254))) for d in md.dpi]
-        chunks.append(_png_chunk(b"pHYs", struct.pack(">IIB", ppm[0], ppm[1], 1)))
-    if md.exif:
-        ex = md.exif[6:] if md.exif.startswith(b"Exif\0\0") else md.exif
-        chunks.append(_png_chunk(b"eXIf", ex))
-    for k, val in md.text.items():
-        key = k.encode("latin-1", errors="replace")[:79]
-        try:
-            chunks.append(_png_chunk(b"tEXt", key + b"\0" + val.encode("latin-1")))
-        except UnicodeEncodeError:  # iTXt: keyword, no compression, empty language and translated keyword
-            chunks.append(_png_chunk(b"iTXt", key + b"\0\0\0\0\0" + val.encode("utf-8")))
-    return chunks
-
-
 def _check_write_options(ext: str, encoding: str, bits, jpeg_quality, jpeg_subsampling, metadata) -> str:
     """Validate the options; -> the encoding to write."""
     jpeg = ext in (".jpg", ".jpeg")
@@ -837,7 +432,7 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, *, encoding: str = "li
         kw: dict[str, Any] = {}
         icc = metadata.icc_profile if metadata is not None and srgb_out else None
         if icc is None and encoding == "srgb16":
-            icc = _srgb_profile_bytes()
+            icc = srgb_profile_bytes()
         if icc:
             kw["iccprofile"] = icc
         if pixel_mm is not None and pixel_mm > 0:
@@ -848,7 +443,7 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, *, encoding: str = "li
 
         if not cv2.imwrite(p, np.ascontiguousarray(data[..., ::-1])):
             raise InputError(f"{p}: OpenCV could not write the file (check the folder exists)", name="OUTPUT")
-        _png_add_chunks(p, _png_metadata_chunks(metadata, srgb_out, data.dtype == np.uint16))
+        png_add_chunks(p, png_metadata_chunks(metadata, srgb_out, data.dtype == np.uint16))
     else:
         PILImage = _need_pillow(p)
         opts: dict[str, Any] = {"quality": 95 if jpeg_quality is None else int(jpeg_quality),

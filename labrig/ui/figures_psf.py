@@ -74,7 +74,7 @@ def profile_figure(profile: Any, fit: Any, model: Any, *, n_draws: int = 400, ti
     q = np.percentile(curves, [2.5, 16, 50, 84, 97.5], axis=0)
     med_data = np.median(at_data, axis=0)
     jit = float(fit.median[list(fit.param_names).index("jitter")]) if "jitter" in fit.param_names else 0.0
-    s_eff = np.sqrt(s**2 + (jit * med_data) ** 2)
+    s_eff = np.sqrt(s**2 + (jit * med_data) ** 2 + _model_var(model, fit, r, profile, med_data))
     fig = _figure((6.4, 5.6))
     ax, axr = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
     pos = y > 0
@@ -101,6 +101,20 @@ def profile_figure(profile: Any, fit: Any, model: Any, *, n_draws: int = 400, ti
     axr.set_xlabel("r [mm]")
     axr.set_ylabel("(data - model)/sigma")
     return fig
+
+
+def _model_var(model: Any, fit: Any, r: np.ndarray, profile: Any, med_data: np.ndarray) -> np.ndarray:
+    """A Monte Carlo model's own variance at the data (as the likelihood adds it), scaled to the data's units;
+    0 for analytic models. The residuals are normalized by the same sigma the fit used."""
+    if not hasattr(model, "profile_and_variance"):
+        return np.zeros_like(r)
+    names = list(fit.param_names)
+    theta = np.array([fit.median[names.index(n)] for n in model.param_names])
+    rsd = getattr(profile, "r_sd_mm", None)
+    val, var = model.profile_and_variance(r, None if rsd is None else np.asarray(rsd, dtype=float), theta)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(val > 0, med_data / val, 0.0)
+    return np.nan_to_num(var * scale**2)
 
 
 def corner_figure(fit: Any, *, params: list[str] | None = None, bins: int = 30) -> Any:

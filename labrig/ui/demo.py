@@ -297,15 +297,17 @@ def report_validation(rep: Any, images: dict[str, np.ndarray], comparisons: list
     rep.figure(fig, "Luminance profiles across the cuts (as the paper's Fig. 7).", "profiles")
     fig, axes = plt.subplots(len(comparisons), 3, figsize=(10, 2.6 * len(comparisons)), squeeze=False)
     for row, c in zip(axes, comparisons, strict=True):
-        own = images[c.target] / np.mean(images[c.target])
+        # per-channel mean-normalized, as the validation compares the synthesized and blurred images
+        own = images[c.target] / np.mean(images[c.target], axis=(0, 1))
         top = float(np.percentile(own, 99.5))  # one display scale per row: the captured image's
         for ax, img, title in zip(row, (own, c.synthesized, c.blurred),
                                   (f"{c.target}", "synthesized", "plain blur"), strict=True):
             ax.imshow(_show(img, top))
             ax.set_title(title, fontsize=8)
             ax.axis("off")
-    rep.figure(fig, "Each phantom's own image, the synthesized one and the best plain blur, each row on the "
-                    "captured image's display scale.", "phantoms")
+    rep.figure(fig, "Each phantom's own image, the synthesized one and the best plain blur, each normalized by "
+                    "its per-channel mean as the errors are, each row on the captured image's display scale.",
+               "phantoms")
 
 
 # ----------------------------------------------------------------------------------------------------------

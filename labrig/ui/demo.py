@@ -20,6 +20,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -346,6 +347,9 @@ def separation_rows(sep_ica: Any, choice: Any, truth: Any) -> list[list[Any]]:
                  + f" ({choice.reason})"]]
     if truth is not None:
         sep_rows += basis_angles(sep_ica, truth)
+        if choice.source != "ica":  # the basis the edit used is not the ICA one: its own error, said
+            used = SimpleNamespace(B=np.column_stack([choice.melanin, choice.hemoglobin]))
+            sep_rows += [[row[0].replace("ICA", "basis used,"), row[1]] for row in basis_angles(used, truth)]
     return sep_rows
 
 

@@ -159,7 +159,7 @@ def absolute_jobs(session_path: Path, flat: str | None) -> list[tuple[dict[str, 
     """(mc fit row, absolute profile, truth (mua, musp)) per mc fit whose line has a PSF capture on the white
     standard (labrig.psf_absolute)."""
     from labrig.psf_absolute import absolute_profile, incident_rate, white_psf_capture
-    from labrig.psf_archive import fit_rows
+    from labrig.psf_archive import fit_path, fit_rows
     from labrig.session import open_session
     from labrig.ui.demo import SAMPLE_OPTICS, world_truth
 
@@ -174,34 +174,59 @@ def absolute_jobs(session_path: Path, flat: str | None) -> list[tuple[dict[str, 
             c = "RGB".index(r["channel"])
             inc = incident_rate(s, wcap, r["channel"], reflectance=rho[c], flat_capture=flat)
             cap = s.capture(r["capture"])
-            prof = absolute_profile(archived_profile(s, r["capture"], r["channel"], "mc"), cap, inc,
-                                    pixel_mm=float(cap.attrs["pixel_mm"]), n=SAMPLE_OPTICS[kind_of(r["sample"])]["n"])
+            prof = archived_profile(s, r["capture"], r["channel"], "mc")
+            found = s.analysis(fit_path(r["capture"], r["channel"], "mc"))
+            if found is None or found[1].get("amplitude_mode") != "fixed":  # not yet absolute (fit_absolute)
+                prof = absolute_profile(prof, cap, inc, pixel_mm=float(cap.attrs["pixel_mm"]),
+                                        n=SAMPLE_OPTICS[kind_of(r["sample"])]["n"])
+            else:
+                prof = dataclasses.replace(prof, pixel_mm=float(cap.attrs["pixel_mm"]), units="1/mm^2")
             p = truth.sample(r["sample"])
             jobs.append((r, prof, (p.mua[c], p.musp[c])))
     return jobs
 
 
 def fit_absolute(session_path: Path, flat: str | None, *, seed: int) -> list[dict[str, Any]]:
-    """Rows as fit_seed's for the mc model with the amplitude fixed by the white standard ("mc-abs")."""
-    from labrig.analysis.psf_fit import fit_psf
-    from labrig.analysis.psf_models import get_model
-    from labrig.ui.demo import SAMPLE_OPTICS
+    """Rows as fit_seed's for the mc model with the amplitude fixed by the white standard ("mc-abs"):
+    fit_session(white_reflectance=...), which overwrites the session's free mc fits (read before)."""
+    from labrig.psf_archive import fit_path, fit_rows, fit_session
+    from labrig.session import open_session
+    from labrig.ui.demo import world_truth
 
-    out = []
-    for r, prof, (mua_t, musp_t) in absolute_jobs(session_path, flat):
-        kind = kind_of(r["sample"])
+    with open_session(session_path) as s:
+        truth = world_truth(s)
+        rho = truth.sample("white").reflectance
+        if not any(c.sample == "white" for c in s.captures(kind="psf")):
+            return []
+        groups: dict[str, list[str]] = {}
+        for c in s.captures(kind="psf"):
+            if c.sample not in (None, "white") and c.sample not in groups.setdefault(kind_of(c.sample), []):
+                groups[kind_of(c.sample)].append(c.sample)
+    if len(set(rho)) != 1:
+        raise RuntimeError(f"the bench takes one reflectance of the white standard, the world has {rho}")
+    for kind, smps in groups.items():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            fit = fit_psf(prof, get_model("mc", **SAMPLE_OPTICS[kind]), amplitude="fixed", seed=seed)
-        true = {"mua": mua_t, "musp": musp_t, "mueff": math.sqrt(3 * mua_t * (mua_t + musp_t))}
-        est = {**fit.params, **fit.derived}
-        for q in PARAMS:
-            if q not in est:
-                continue
-            out.append({"model": "mc-abs", "sample": r["sample"], "kind": kind, "channel": r["channel"], "param": q,
-                        "median": est[q]["median"], "ci95": list(est[q]["ci95"]), "ci68": list(est[q]["ci68"]),
-                        "truth": true[q], "checks_ok": bool(fit.checks.ok) if fit.checks is not None else True,
-                        "warnings": [str(w).split(":")[0] for w in fit.warnings]})
+            fit_session(str(session_path), model="mc", settings=model_settings("mc", kind), seed=seed,
+                        flat_capture=flat, samples=smps, white_reflectance=float(rho[0]), refit=True)
+    out = []
+    with open_session(session_path) as s:
+        for r in fit_rows(s, model="mc"):
+            found = s.analysis(fit_path(r["capture"], r["channel"], "mc"))
+            assert found is not None and found[1]["amplitude_mode"] == "fixed"
+            attrs = found[1]
+            p = truth.sample(r["sample"])
+            c = "RGB".index(r["channel"])
+            true = {"mua": p.mua[c], "musp": p.musp[c]}
+            true["mueff"] = math.sqrt(3 * true["mua"] * (true["mua"] + true["musp"]))
+            for q in PARAMS:
+                if attrs.get(f"{q}_median") is None:
+                    continue
+                out.append({"model": "mc-abs", "sample": r["sample"], "kind": kind_of(r["sample"]),
+                            "channel": r["channel"], "param": q, "median": attrs[f"{q}_median"],
+                            "ci95": list(attrs[f"{q}_ci95"]), "ci68": list(attrs[f"{q}_ci68"]), "truth": true[q],
+                            "checks_ok": bool(r["checks_ok"]),
+                            "warnings": [str(w).split(":")[0] for w in r["warnings"]]})
     return out
 
 

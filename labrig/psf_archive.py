@@ -248,7 +248,8 @@ class FitOutcome:
 def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
               max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
               read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
-              flat_capture: str | None = None, samples: Any = None) -> Iterator[FitJob | dict[str, Any]]:
+              flat_capture: str | None = None, samples: Any = None,
+              white_reflectance: float | None = None) -> Iterator[FitJob | dict[str, Any]]:
     """The fits of a session's PSF captures, in order, as :func:`fit_session` makes them (lazily: a capture is
     HDR-merged when its first channel needs a fit): a :class:`FitJob` per fit to make, and the entry of
     ``fit_session``'s "skipped" list (a dict) where a fit with the same fingerprint is stored already."""
@@ -267,6 +268,8 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
     if not caps:
         raise ArchiveError("the session holds no PSF captures (kind 'psf')"
                            + (f" of samples {sorted(samples)}" if samples is not None else ""), path=path)
+    if white_reflectance is not None:  # the white standard's own spot calibrates, it is not fitted
+        caps = [c for c in caps if c.sample != "white"]
     noise = _noise_params(session, gain_e_per_count, read_noise_e)
     if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
         raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
@@ -287,6 +290,8 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                    "settings": ch_settings, "amplitude": amplitude, "seed": seed, "max_steps": max_steps,
                    "nwalkers": nwalkers, "n_bins": n_bins, "noise": noise, "labrig": __version__,
                    "flat": None if flat_capture is None else session.capture(flat_capture).checksum}
+            if white_reflectance is not None:  # (absent otherwise: older fits keep their fingerprints)
+                key["white_reflectance"] = float(white_reflectance)
             fp = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
             where = fit_path(cap.name, ch, model)
             if not refit and session.find_analysis(fp) is not None:
@@ -304,14 +309,37 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
             sources = [cap.name, *dark_names] + ([flat_capture] if flat_capture is not None else [])
             centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
             prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins)
+            job_amplitude = amplitude
+            if white_reflectance is not None:  # absolute R(r) from the line's spot on the white standard
+                prof, white_name = _absolute(session, cap, prof, ch, ch_settings, pixel_mm, white_reflectance,
+                                             flat_capture, noise)
+                sources.append(white_name)
+                job_amplitude = "fixed"
             profile_arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
                               "n_pixels": prof.n_pixels.astype(np.int64),
                               "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm)}
             yield FitJob(capture=cap.name, channel=ch, where=where, fingerprint=fp, model=model,
-                         settings=ch_settings, amplitude=amplitude, seed=seed, max_steps=max_steps,
+                         settings=ch_settings, amplitude=job_amplitude, seed=seed, max_steps=max_steps,
                          nwalkers=nwalkers, profile=prof, profile_arrays=profile_arrays, sources=sources,
                          centre=tuple(centre), pixel_mm=pixel_mm, has_variance=var is not None,
                          flat_capture=flat_capture)
+
+
+def _absolute(session: Any, cap: Any, prof: Any, ch: str, settings: dict[str, Any], pixel_mm: float,
+              reflectance: float, flat_capture: str | None, noise: Any) -> tuple[Any, str]:
+    """(the profile as absolute R(r), the white standard's PSF capture) (labrig.psf_absolute)."""
+    from labrig.psf_absolute import absolute_profile, incident_rate, white_psf_capture
+
+    line = cap.attrs.get("line")
+    white = white_psf_capture(session, line)
+    if white is None:
+        raise ArchiveError(f"no PSF capture of line {line!r} on the white standard (sample 'white') to make "
+                           f"{cap.name} absolute; add a psf step on the white sample", path=str(session.path))
+    if "n" not in settings:
+        raise ArchiveError("an absolute profile needs the sample's index n in the model settings (Fresnel "
+                           "transmission at its surface)", path=str(session.path))
+    inc = incident_rate(session, white, ch, reflectance=reflectance, flat_capture=flat_capture, noise=noise)
+    return absolute_profile(prof, cap, inc, pixel_mm=pixel_mm, n=float(settings["n"])), white.name
 
 
 def run_fit(job: FitJob) -> FitOutcome:
@@ -379,7 +407,8 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
 def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
                 max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
                 read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
-                flat_capture: str | None = None, samples: Any = None) -> dict[str, Any]:
+                flat_capture: str | None = None, samples: Any = None,
+                white_reflectance: float | None = None) -> dict[str, Any]:
     """Fit every PSF capture of a session (or of the ``samples`` named), one fit per channel the capture's laser
     line lights.
 
@@ -391,7 +420,10 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     the same inputs (``refit=True`` fits again). ``flat_capture`` names a capture of a uniformly lit diffuser
     whose relative response (vignetting, pixel response) divides the PSF's rate before the profile is
     taken; without it the rate is used as is (vignetting then steepens the tail: on the simulated bench,
-    5 % corner vignetting biases mua by +1.5 to +3 %).
+    5 % corner vignetting biases mua by +1.5 to +3 %). ``white_reflectance`` (the white standard's reflectance)
+    makes each profile absolute from its line's PSF capture on the white sample and fits it with the amplitude
+    fixed (:mod:`labrig.psf_absolute`; not for skin, whose epidermis attenuates the spot by a factor no model
+    here holds).
 
     Each fit records its checks (:class:`labrig.analysis.psf_fit.FitChecks`): attrs ``converged``,
     ``informative``, ``adequate``, ``identifiable`` (where made), ``checks_ok``, ``warnings`` (what failed, in
@@ -417,7 +449,7 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
         for job in plan_fits(session, model=model, settings=settings, seed=seed, amplitude=amplitude,
                              max_steps=max_steps, nwalkers=nwalkers, gain_e_per_count=gain_e_per_count,
                              read_noise_e=read_noise_e, n_bins=n_bins, refit=refit, flat_capture=flat_capture,
-                             samples=samples):
+                             samples=samples, white_reflectance=white_reflectance):
             if isinstance(job, FitJob):
                 out["fitted"].append(write_fit(session, job, run_fit(job)))
             else:

@@ -49,12 +49,14 @@ def mc_batches(layers: list[Any], n_above: float, n_below: float, seed: int, fir
 def simulate(client: Any, layers: Any, *, n_above: float = 1.0, n_below: float = 1.0, photons: int | None = None,
              target_error: float | None = None, max_photons: int | None = None, seed: int = 0, radial_bins: int = 0,
              r_max: float | None = None, record: int = 0, beam_waist_mm: float = 0.0,
-             batch_photons: int | None = None, tasks_per_worker: int = 4, log: TextIO | None = None) -> Any:
+             batch_photons: int | None = None, threads: int | None = None, tasks_per_worker: int = 4,
+             log: TextIO | None = None) -> Any:
     """:func:`labrig.sim.montecarlo.simulate` with its photon batches run on the cluster's workers.
 
     The batches keep their seeds and are summed in batch order, so the result equals the serial run's (same
     seed and ``batch_photons``): by photon count; and to a target error too, since the stop is decided round
-    by round as serially (rounds sent ahead of the stop are dropped). ``seconds`` is the wall time."""
+    by round as serially (rounds sent ahead of the stop are dropped). ``threads``: numba threads per task (default
+    the worker's NUMBA_NUM_THREADS). ``seconds`` is the wall time."""
     import numpy as np
 
     from labrig.sim import montecarlo as mc
@@ -87,7 +89,7 @@ def simulate(client: Any, layers: Any, *, n_above: float = 1.0, n_below: float =
         per = -(-photons // nb_total)
         n_tasks = min(nb_total, nworkers * tasks_per_worker)
         bounds = np.linspace(0, nb_total, n_tasks + 1).round().astype(int)
-        futs = [client.submit(mc_batches, *args, int(a), int(b - a), per, edges, record, waist, None, pure=False)
+        futs = [client.submit(mc_batches, *args, int(a), int(b - a), per, edges, record, waist, threads, pure=False)
                 for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
         prog = Progress("Monte Carlo tasks", log)
         for i, _f in enumerate(distributed.as_completed(futs)):
@@ -104,7 +106,7 @@ def simulate(client: Any, layers: Any, *, n_above: float = 1.0, n_below: float =
         tot = np.zeros(7)
         while True:
             while len(futs) < ahead:
-                futs.append(client.submit(mc_batches, *args, nxt, mc.ROUND_BATCHES, per, edges, record, waist, None,
+                futs.append(client.submit(mc_batches, *args, nxt, mc.ROUND_BATCHES, per, edges, record, waist, threads,
                                           pure=False))
                 nxt += mc.ROUND_BATCHES
             part = futs.pop(0).result()

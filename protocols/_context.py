@@ -150,13 +150,23 @@ class Context:
         done = self._recorded(path)
         if done is not None:
             return cast(T, done["v"])
+        mark = len(self._log)
         self._path.append(key)
         try:
             value = decide()
         finally:
             self._path.pop()
-        self._log.append({"k": path, "v": value, "w": self.world_state(), "a": self._analyzer_deg})
+        self._log.append({"k": path, "v": value, "w": self.world_state(), "a": self._analyzer_deg,
+                          "caps": self._fold(mark)})
         return value
+
+    def _fold(self, mark: int) -> list[str]:
+        """A decision is complete: its inner entries (from ``mark`` on) are no longer needed, since a resume
+        skips a completed decision whole; returns the captures they made, which its entry names instead.
+        So the log holds one entry per completed decision of each open level, and stays small."""
+        caps = [c for e in self._log[mark:] for c in e.get("caps", ())]
+        del self._log[mark:]
+        return caps
 
     def take(self, key: str, shoot: Callable[[], Shot]) -> str:
         """A capture as a decision (:meth:`once`): ``shoot()`` takes the frames (and may make decisions of
@@ -166,6 +176,7 @@ class Context:
         done = self._recorded(path)
         if done is not None:
             return str(done["v"])
+        mark = len(self._log)
         self._path.append(key)
         try:
             shot = shoot()
@@ -173,13 +184,13 @@ class Context:
             self._path.pop()
         # The entry goes into the capture's own record: its name is the one the archive gives next.
         seq = 1 + max((c.seq for c in self.session.captures(superseded=True)), default=0)
-        entry = {"k": path, "v": f"{seq:04d}_{shot.kind}", "w": self.world_state(), "a": self._analyzer_deg,
-                 "capture": True}
-        self._log.append(entry)
-        name = self.archive(shot.kind, shot.frames, sample=self.current_sample, extra=shot.extra,
-                            attrs=shot.attrs)
-        entry["v"] = name
-        return name
+        name = f"{seq:04d}_{shot.kind}"
+        self._log.append({"k": path, "v": name, "w": self.world_state(), "a": self._analyzer_deg,
+                          "caps": [*self._fold(mark), name]})
+        got = self.archive(shot.kind, shot.frames, sample=self.current_sample, extra=shot.extra, attrs=shot.attrs)
+        if got != name:
+            raise RuntimeError(f"the archive named the capture {got}, not {name}")  # a bug, not an input
+        return got
 
     def _recorded(self, path: str) -> dict[str, Any] | None:
         """The recorded entry of the decision ``path`` when the interrupted run completed it (its inner
@@ -192,10 +203,9 @@ class Context:
         while i < len(self._replay) and self._replay[i]["k"].startswith(inner):
             i += 1
         if i < len(self._replay) and self._replay[i]["k"] == path:
-            entries = self._replay[self._pos:i + 1]
-            self._log.extend(entries)
+            last = self._replay[i]
+            self._log.append(last)  # its inner entries, if any, fold into it
             self._pos = i + 1
-            last = entries[-1]
             self.set_world_state(last.get("w"))
             if not self.replaying and last.get("a") is not None:
                 # The last recorded decision: the analyzer goes back where the interrupted run had it (after
@@ -498,6 +508,6 @@ def attempt_log(session: Session, step_id: str) -> list[dict[str, Any]] | None:
     if not isinstance(log, list) or not all(isinstance(e, dict) and isinstance(e.get("k"), str) for e in log):
         return None
     caps = [c.name for c in session.captures(step=step_id) if c.attempt == rec.attempts]
-    if [e["v"] for e in log if e.get("capture")] != caps:
+    if [c for e in log for c in e.get("caps", ())] != caps:
         return None
     return log

@@ -1,10 +1,13 @@
 """Run a protocol over a rig into a session: plan, dry run, progress with ETA, pause on Ctrl-C, resume.
 
 The session records every step as it starts and ends, so a run killed at any moment resumes at the first
-unfinished step; captures of a step that did not finish are superseded on resume and the step runs again,
-so the resumed session equals, capture for capture, one that was never interrupted (on the simulated rig
-the world's frame counter is restored too, so even the noise is the same). The archive keeps the superseded
-captures of the unfinished attempt in the file, hidden from ``captures()``.
+unfinished step, inside it: each capture's journal record also commits the decisions the step made up to it
+(:meth:`Context.once`, :meth:`Context.take`), so the resume keeps the step's captures, takes those decisions
+from the record and goes on at the next capture; the resumed session equals, capture for capture and name
+for name, one that was never interrupted (on the simulated rig the world's frame counter is restored at
+each recorded decision, so even the noise is the same). A step whose attempt left no usable record (a
+session of an older labrig, a salvaged one) runs again from its start; the archive keeps the superseded
+captures of that attempt in the file, hidden from ``captures()``.
 """
 
 from __future__ import annotations
@@ -132,18 +135,32 @@ class Runner:
             raise Pause("aborted by the operator during a pause")
 
     # -- run -----------------------------------------------------------------------------------------
-    def _world_state(self) -> dict[str, float] | None:
-        """The simulated world's state, with the analyzer's angle where it is known (a step that does not
-        move it, a dark, records it with its frames)."""
-        state = self.ctx.world_state()
-        if state is not None and not np.isnan(self.ctx.analyzer_deg):
+    def _world_state(self) -> dict[str, Any] | None:
+        """The simulated world's state, with what the step finds in place where it is known: the analyzer's
+        angle, the sample in view, the illumination (a dark step moves none of them, and records them with
+        its frames)."""
+        state: dict[str, Any] | None = self.ctx.world_state()
+        if state is None:
+            return None
+        if not np.isnan(self.ctx.analyzer_deg):
             state["analyzer_deg"] = self.ctx.analyzer_deg
+        if self.ctx.current_sample is not None:
+            state["sample"] = self.ctx.current_sample
+        if self.ctx.illumination_on is not None:
+            state["illumination"] = bool(self.ctx.illumination_on)
         return state
 
     def _restore(self, state: dict[str, Any] | None) -> None:
-        """Resuming: the simulated world as it was (the analyzer moved back where it was, the clock reset)."""
+        """Resuming: the simulated world as it was (the clock, the sample in view, the illumination, the
+        analyzer moved back where it was)."""
         self.ctx.set_world_state(state)
-        if state and "analyzer_deg" in state:  # after the clock: the move takes its time
+        if not state:
+            return
+        if "sample" in state:
+            self.ctx.ensure_sample(str(state["sample"]))
+        if "illumination" in state:
+            self.ctx.ensure_illumination(bool(state["illumination"]))
+        if "analyzer_deg" in state:  # after the clock: the move takes its time
             self.ctx.set_analyzer(float(state["analyzer_deg"]))
 
     def _on_term(self, signum: int, frame: Any) -> None:

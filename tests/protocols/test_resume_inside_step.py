@@ -177,8 +177,7 @@ class World:
             assert session_digest(s) == self.ref_digest, where
             assert [(r.id, r.status) for r in s.steps] == self.ref_steps, where
             # nothing committed was taken again: every capture the kill left is kept, none superseded
-            assert s.captures(superseded=True) == s.captures() or \
-                [c.name for c in s.captures(superseded=True)] == [c.name for c in s.captures()], where
+            assert [c.name for c in s.captures(superseded=True)] == [c.name for c in s.captures()], where
             kept = {c.name: c.checksum for c in s.captures()}
             assert all(kept.get(n) == sha for n, sha in before.items()), where
         return str(step)
@@ -214,7 +213,7 @@ def test_kill_inside_brackets_and_while_a_laser_is_on_then_resume(world: World) 
 
 
 def test_resume_killed_again_then_resumed_takes_the_same_captures(world: World) -> None:
-    for k, again in ((world.records // 3, [5, 3]), (2 * world.records // 3, [2])):
+    for k, again in ((world.records // 3, [12, 7]), (2 * world.records // 3, [9])):
         world.kill_and_resume(commit=k, again=again)
 
 

@@ -67,3 +67,25 @@ def test_a_bad_scheduler_address_is_a_usage_error(capsys):
                  "--scheduler", "nowhere:1"]) == 1
     err = capsys.readouterr().err
     assert "--scheduler takes local or an address" in err and "----" not in err
+
+
+def _numba_threads() -> int:
+    import numba
+
+    return int(numba.config.NUMBA_NUM_THREADS)
+
+
+def test_the_embedded_cluster_is_on_loopback_with_workers_times_threads_cores():
+    import io
+    import os
+
+    from labrig.batch import connect
+
+    log = io.StringIO()
+    cores = os.cpu_count() or 1
+    with connect(None, workers=2, dashboard=None, log=log) as cl:
+        assert cl.local and cl.workers == 2 and cl.client.scheduler.address.startswith("tcp://127.0.0.1:")
+        threads = cl.client.run(_numba_threads)
+        assert list(threads.values()) == [max(1, cores // 2)] * 2  # workers x threads = cores (numba: all cores)
+        assert all(addr.startswith("tcp://127.0.0.1:") for addr in threads)
+    assert f"embedded LocalCluster on 127.0.0.1: 2 worker(s) x {max(1, cores // 2)} numba thread(s)" in log.getvalue()

@@ -67,7 +67,7 @@ def test_spline_in_rho_matches_exact_reweighting_and_mis_is_unbiased():
         runs.append({"rho_ref": rho, "photons": rec.photons, "r": rec.r, "path": rec.path,
                      "sin2_out": rec.sin2_out, "scatterings": rec.scatterings, "weight": rec.weight})
     tab = tabulate(runs, 0.6, 1.41, n_bins=60, n_rho=61)
-    from labrig.analysis.psf_mc import _Interp
+    from labrig.analysis.psf_mc_tables import TableInterpolator as _Interp
 
     ip = _Interp(tab, "flux")
     edges = tab.edges

@@ -4,6 +4,9 @@ The transport speaks the bulk-endpoint framing of the USBTMC specification (USB-
 §3.2) and the class control requests (§4.2.1) itself, on top of :mod:`usb.core`. It takes any pyusb
 backend: ``None`` lets pyusb pick libusb for a real bench; :mod:`labrig.sim.usb_backend` provides a fake
 backend hosting simulated instruments, so the code under test is the code that runs on the bench.
+It stays one module (~630 lines, about the ~600 aimed at): the framing functions and the transport are one
+wire protocol, read against the table below, and the framing is already a pure layer at the top, tested on its own
+(tests/usb/test_usbtmc_framing.py).
 
 Wire format (docs/devices.md §2.2; python-usbtmc ``pack_*``; pyvisa-py ``BulkOutMessage``): every bulk transfer
 starts with a 12-byte header and is zero-padded to a multiple of 4 bytes.

@@ -2,6 +2,9 @@
 
 Private: call :func:`labrig.sim.montecarlo.simulate` instead. Every function here takes only float64/int64
 scalars and float64/int64 arrays so that each compiles to a single signature (short compile, one cache file).
+The kernels and the primitives they call (rng, Fresnel, scattering) stay in one file: numba's ``cache=True``
+checks only the cached function's own source file, so a kernel would not be recompiled when a primitive in
+another file changed (numba's documentation, "Notes on Caching", cache limitations).
 
 Physics after Wang, Jacques & Zheng (1995), "MCML -- Monte Carlo modeling of light transport in
 multi-layered tissues", Comput. Methods Programs Biomed. 47:131-146, and the MCML manual (Wang & Jacques

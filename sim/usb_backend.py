@@ -16,6 +16,10 @@ Two layers:
   (split over several requests when the host asks for fewer bytes), and answers the class requests (clear,
   abort bulk-OUT/IN, capabilities, READ_STATUS_BYTE). A subclass implements :meth:`handle_message`.
 
+The two layers share this file (~750 lines): :class:`SimUSBTMCDevice` subclasses :class:`SimUSBDevice` and
+raises :class:`SimTimeout`/:class:`SimStall`, and is imported from here (sim/cld101x.py, tests/usb), so moving it
+out would need the descriptors and exceptions in a third module to keep the re-export free of an import cycle.
+
 Fault injection (:mod:`labrig.sim.faults`) happens in one place, :meth:`SimUSBTMCDevice._on_message`:
 
 ==========  =========================================================================================

@@ -46,7 +46,8 @@ MC_TABLES = ((0.6, 1.41), (0.8, 1.4), (0.9, 1.4))  # (g, n) of the mc model's sh
 
 
 def write_world(folder: Path, seed: int) -> Path:
-    """The default world with a small sensor and root seed ``seed``, as a rig file: the rig's path."""
+    """The default world with a small sensor and root seed ``seed`` (frame noise, textures), as a rig file: the
+    rig's path."""
     from labrig.sim.config import WorldConfig
 
     wc = WorldConfig()
@@ -57,6 +58,10 @@ def write_world(folder: Path, seed: int) -> Path:
     text = (ROOT / "labrig" / "rigs" / "sim.toml").read_text(encoding="utf-8")
     if "instant = true" not in text or "pixel_mm = 0.05" not in text:
         raise RuntimeError("labrig/rigs/sim.toml changed: the bench edits its 'instant' and 'pixel_mm' keys")
+    # the rig's [simulation] seed overrides the world file's (sim/setup.py prepare): set it to the bench's seed
+    if "\nseed = 20261213" not in text:
+        raise RuntimeError("labrig/rigs/sim.toml changed: the bench edits its [simulation] 'seed' key")
+    text = text.replace("\nseed = 20261213", f"\nseed = {int(seed)}", 1)
     text = text.replace("instant = true", f"instant = true\nworld_config = {json.dumps(str(world))}", 1)
     rig = folder / "rig.toml"
     rig.write_text(text.replace("pixel_mm = 0.05", "pixel_mm = 0.1"), encoding="utf-8")
@@ -260,6 +265,17 @@ def coverage_table(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         rel = np.array([(r["median"] - r["truth"]) / r["truth"] for r in sel])
         width = np.array([(r["ci95"][1] - r["ci95"][0]) / r["truth"] for r in sel])
         z = np.array([(r["median"] - r["truth"]) / max((r["ci68"][1] - r["ci68"][0]) / 2, 1e-300) for r in sel])
+        # scatter of the medians over seeds against the posterior sd (the 68 % half-width), per (sample, line):
+        # near 1 when the seeds redraw the errors the intervals hold; << 1 when the intervals are dominated by an
+        # error every seed shares (the mc tables' own MC error: the world's and the fit's are fixed), and then the
+        # seeds' hits are not independent and the binomial SE does not apply
+        ratios = []
+        for grp in {(r["sample"], r["channel"]) for r in sel}:
+            g = [r for r in sel if (r["sample"], r["channel"]) == grp]
+            if len(g) > 1:
+                half = np.mean([(r["ci68"][1] - r["ci68"][0]) / 2 for r in g])
+                ratios.append(float(np.std([r["median"] for r in g], ddof=1) / half))
+        entry["seed_sd_ratio"] = float(np.mean(ratios)) if ratios else float("nan")
         entry.update(bias_pct=100 * float(rel.mean()), width95_pct=100 * float(width.mean()),
                      z_rms=float(np.sqrt(np.mean(z**2))), checks_ok=int(sum(r["checks_ok"] for r in sel)))
         table.append(entry)
@@ -268,14 +284,16 @@ def coverage_table(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def print_coverage(table: list[dict[str, Any]], n_seeds: int) -> None:
     print(f"\nCoverage over {n_seeds} seeds (per model, sample kind, parameter; N intervals = seeds x lines x "
-          "samples of that kind; SE binomial at the nominal rate)")
+          "samples of that kind; SE binomial at the nominal rate, valid only for independent hits: see sd_s/sd, "
+          "the medians' scatter over seeds in posterior sds; bias and w95 relative to the truth; ok = fits whose "
+          "checks passed)")
     hdr = (f"{'model':7s} {'kind':8s} {'param':6s} {'N':>4s} {'cov95':>6s} {'+-SE':>5s} {'cov68':>6s} {'+-SE':>5s}"
-           f" {'bias%':>7s} {'w95%':>6s} {'zrms':>5s} {'ok':>4s}")
+           f" {'bias%':>7s} {'w95%':>6s} {'zrms':>5s} {'sd_s/sd':>7s} {'ok':>4s}")
     print(hdr)
     for e in table:
         print(f"{e['model']:7s} {e['kind']:8s} {e['param']:6s} {e['n']:4d} {e['cover95']:6.2f} {e['se95']:5.2f} "
               f"{e['cover68']:6.2f} {e['se68']:5.2f} {e['bias_pct']:+7.2f} {e['width95_pct']:6.1f} "
-              f"{e['z_rms']:5.2f} {e['checks_ok']:4d}")
+              f"{e['z_rms']:5.2f} {e['seed_sd_ratio']:7.2f} {e['checks_ok']:4d}")
 
 
 def sensitivity(session_path: Path, flat: str | None, *, seed: int) -> list[dict[str, Any]]:

@@ -54,6 +54,11 @@ def test_the_table_has_one_row_per_model_kind_and_parameter(result):
         assert 0 <= e["cover95"] <= 1 and 0 <= e["cover68"] <= 1
         assert e["se95"] == pytest.approx(math.sqrt(0.95 * 0.05 / 2))
     assert {r["seed"] for r in result["rows"]} == {1000, 1001}
+    # each seed is another draw of the world's noise: the fits differ
+    med = {(r["model"], r["param"]): [] for r in result["rows"]}
+    for r in result["rows"]:
+        med[(r["model"], r["param"])].append(r["median"])
+    assert all(len(set(v)) == 2 for v in med.values()), med
 
 
 def test_the_mc_intervals_hold_the_worlds_truth(result):

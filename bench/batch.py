@@ -28,6 +28,12 @@ def _noop(x: int) -> int:
     return x
 
 
+def _warm() -> None:
+    from labrig.sim.montecarlo import Layer, simulate
+
+    simulate(Layer(mua=0.1, mus=10.0, g=0.9, n=1.4), photons=5000, seed=0, threads=1)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sessions", type=int, default=8)
@@ -79,13 +85,13 @@ def main() -> int:
                 cl.client.submit(_noop, i, pure=False).result()
             res["overhead_ms_per_task_roundtrip"] = round(1e3 * (time.perf_counter() - t0) / 50, 3)
             layer = Layer(mua=0.1, mus=10.0, g=0.9, n=1.4)
-            simulate_on(cl.client, layer, photons=20_000, seed=1, log=devnull)  # numba loaded on the workers
+            cl.client.run(_warm)  # numba's kernels loaded in every worker
             t0 = time.perf_counter()
             r2 = simulate_on(cl.client, layer, photons=a.photons, seed=1, log=devnull)
             res["mc_photons_per_s_2_workers"] = round(r2.photons / (time.perf_counter() - t0))
         with connect(None, workers=1, dashboard=None, log=devnull) as cl:
             # one worker, one numba thread: the per-core rate the two workers are compared with
-            simulate_on(cl.client, layer, photons=20_000, seed=1, threads=1, log=devnull)
+            cl.client.run(_warm)
             t0 = time.perf_counter()
             r1 = simulate_on(cl.client, layer, photons=a.photons, seed=1, threads=1, log=devnull)
             res["mc_photons_per_s_1_worker"] = round(r1.photons / (time.perf_counter() - t0))

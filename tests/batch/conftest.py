@@ -20,3 +20,13 @@ def cluster():
     yield cl, client
     client.close()
     cl.close()
+
+
+def pytest_collection_modifyitems(items):
+    """Dask's comms leave sockets to the garbage collector, which may close one during a later test: a
+    ResourceWarning there is Dask's, not the test's (the suite makes warnings errors)."""
+    here = __file__.rsplit("/", 1)[0]
+    for item in items:
+        if str(item.fspath).startswith(here):
+            item.add_marker(pytest.mark.filterwarnings("ignore::ResourceWarning"))
+            item.add_marker(pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"))

@@ -6,20 +6,28 @@ Question: over independent seeds of the simulated world (its frame noise and tex
 binomial standard error sqrt(p (1 - p) / N) at the nominal p. Nominal coverage is the target within 2 SE.
 
 Each seed: a small world (a quarter-size sensor, pixel 0.1 mm, as tests/demo/test_demo_on_a_small_world.py), the
-world's root seed set to the bench seed; a protocol of a white reference and one PSF capture per sample (phantom_0.5
-and skin by default) on the chosen laser lines, captured by labrig's protocol runner on the simulated rig; then
-labrig.psf_archive.fit_session (HDR merge, flat field by the white reference, radial profile, emcee to convergence)
-per sample kind with the 'mc' model and with the dipole (n as the kind's). Truth: the world's own coefficients
-of that sample and line's channel.
+world's and the rig's root seed set to the bench seed (frame noise, skin textures); a protocol of a white reference,
+the laser spot on the white standard (at 0.02 mW, unless ``--no-absolute``) and one PSF capture per sample
+(phantom_0.5 and skin by default) on the chosen laser lines, captured by labrig's protocol runner on the simulated
+rig; then labrig.psf_archive.fit_session (HDR merge, flat field by the white reference, radial profile, emcee to
+convergence) per sample kind with the 'mc' model and with the dipole (n as the kind's), and with the mc model on the
+absolute profile, the amplitude fixed by the white standard ("mc-abs": fit_session(white_reflectance=...),
+labrig.psf_absolute). Truth: the world's own coefficients of that sample and line's channel.
 
-Also (``--sensitivity``, on the first seed's profiles): how the mc fit's medians move with the assumed g (0.6, 0.8,
-0.9 tables) and n (1.33, 1.4, 1.45), and what a fixed amplitude buys against a free one (interval widths, the
-identifiable flag). A fixed amplitude needs the profile in absolute units (reflectance per mm^2 per unit incident
-power); the rig's PSF capture records the laser power, but the camera's absolute response is not recorded, so the
-bench can only show the fixed-amplitude fit at the amplitude the free fit found (its best case); see the report.
+The table's sd_s/sd column is the medians' scatter over seeds in posterior sds. The binomial SE holds only for
+independent hits: where sd_s/sd << 1 the intervals are dominated by an error every seed shares (the mc tables' own
+MC error; the world's table and the fit's are fixed), so the coverage over seeds is conditional on them; vary the
+samples and lines to redraw it (docs/physics.md section 15).
+
+``--sensitivity`` (on the first seed's absolute profiles): how the fitted values move with the assumed g (the mc
+model's shipped tables: g 0.6 at n 1.41, 0.8 and 0.9 at n 1.4) and n (the dipole at 1.33, 1.4, 1.45), and the mc
+fit with a free amplitude (1 where the white standard's calibration is exact) against the amplitude fixed.
 
 Run: ``python bench/psf_coverage.py --seeds N [--lines green] [--samples phantom_0.5,skin] [--models mc,dipole]
-[--sensitivity] [--json out.json]``. The issue's target run is ``--seeds 200 --lines red,green,blue`` (hours).
+[--no-absolute] [--sensitivity] [--json out.json]``; about 25 s a seed with the defaults on two shared cores. The
+issue's target (nominal within 2 binomial SE at N >= 200), hours: ``python bench/psf_coverage.py --seeds 200
+--lines red,green,blue --samples phantom_0.5,phantom_0.2,phantom_0.15,phantom_0.1,phantom_0.05,skin --json
+coverage.json``.
 """
 
 from __future__ import annotations

@@ -94,7 +94,9 @@ def resume_protocol(path: str | Path, *, operator: Any = None, progress: bool = 
 
 def _resume(session: Any, path: str | Path, *, operator: Any, progress: bool, handle_sigint: bool) -> Any:
     spec = parse_protocol(session.protocol_text, f"{path}:/session/protocol")
-    rig_config = parse_rig(session.rig_toml, f"{path}:/session/rig")
+    # The rig the session recorded is read leniently: a key a newer labrig no longer accepts must not stop
+    # the session from resuming.
+    rig_config = parse_rig(session.rig_toml, f"{path}:/session/rig", stored=True)
     check_against_rig(spec, rig_config)
     world_config = None
     if session.sim_config:

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from labrig._toml import Lines, loads, read_named, shipped_names, unknown_key
+from labrig._toml import Lines, loads, read_named, schema_version, shipped_names, unknown_key
 from labrig.errors import ConfigError
 from labrig.protocols._limits import DeviceLimits, stated_limits
 from labrig.protocols._step import Invalid, Step
@@ -98,6 +98,10 @@ def protocol_text(spec: str | Path) -> tuple[str, str]:
     return read_named(spec, package="labrig.protocols", folder="shipped", what="protocol", option="PROTOCOL")
 
 
+#: The protocol-file schema this labrig reads (a file declares its own with ``schema = N``).
+PROTOCOL_SCHEMA = 1
+
+
 def load_protocol(spec: str | Path) -> ProtocolSpec:
     text, source = protocol_text(spec)
     return parse_protocol(text, source)
@@ -121,7 +125,10 @@ def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolSpec:
 
     doc = loads(text, source)
     lines = Lines(text)
-    unknown = set(doc) - {"protocol", "step", "series", "samples", "subject"}
+    # `schema = N` before any table (labrig._toml.schema_version): a file without it is schema 1.
+    schema_version(doc, current=PROTOCOL_SCHEMA, what="protocol file", source=source,
+                   line=lines.nth(r"^\s*schema\s*=", 0))
+    unknown = set(doc) - {"protocol", "step", "series", "samples", "subject", "schema"}
     if unknown:
         k = sorted(unknown)[0]
         raise fail(f"unknown table {k!r}; allowed: [protocol], [[step]], [[series]], [samples.ID], [subject]",

@@ -38,11 +38,15 @@ def test_binomial_se_is_the_binomial_formula(bench):
 
 
 def test_coverage_table_counts_hits(bench):
-    rows = [{"model": "m", "kind": "k", "param": "mua", "median": 1.0, "ci95": [0.5, 1.5], "ci68": [0.9, 1.1],
-             "truth": t, "checks_ok": True} for t in (1.0, 1.2, 2.0, 1.05)]
+    rows = [{"model": "m", "kind": "k", "param": "mua", "median": m, "ci95": [0.5, 1.5], "ci68": [0.9, 1.1],
+             "truth": t, "checks_ok": True, "sample": "s", "channel": "G"}
+            for t, m in ((1.0, 1.0), (1.2, 1.0), (2.0, 1.0), (1.05, 1.0))]
     (e,) = bench.coverage_table(rows)
     assert (e["n"], e["cover95"], e["cover68"]) == (4, 0.75, 0.5)
     assert e["bias_pct"] == pytest.approx(100 * (0 - 0.2 / 1.2 - 0.5 - 0.05 / 1.05) / 4)
+    assert e["seed_sd_ratio"] == 0.0  # the same median every seed
+    rows[0]["median"] = 1.2  # medians 1.2, 1, 1, 1: sd 0.1 against a posterior sd of 0.1
+    assert bench.coverage_table(rows)[0]["seed_sd_ratio"] == pytest.approx(1.0)
 
 
 def test_the_table_has_one_row_per_model_kind_and_parameter(result):

@@ -101,6 +101,20 @@ def protocol_text(spec: str | Path) -> tuple[str, str]:
 #: The protocol-file schema this labrig reads (a file declares its own with ``schema = N``).
 PROTOCOL_SCHEMA = 1
 
+#: Upgrades of an older schema's parsed document to the next schema: ``{N: f}`` with ``f(doc) -> doc`` taking a
+#: schema-N document to schema N + 1. A labrig that renames or changes a protocol key bumps PROTOCOL_SCHEMA and
+#: adds the step here, so that the protocol a session stored under an older schema still reads and resumes.
+PROTOCOL_MIGRATIONS: dict[int, Any] = {}
+
+
+def migrate_protocol(doc: dict[str, Any], version: int) -> dict[str, Any]:
+    """``doc`` (of schema ``version``) brought to :data:`PROTOCOL_SCHEMA` by the registered upgrades."""
+    for v in range(version, PROTOCOL_SCHEMA):
+        doc = PROTOCOL_MIGRATIONS[v](doc)
+    doc = dict(doc)
+    doc.pop("schema", None)
+    return doc
+
 
 def load_protocol(spec: str | Path) -> ProtocolSpec:
     text, source = protocol_text(spec)
@@ -126,8 +140,9 @@ def parse_protocol(text: str, source: str = "<protocol>") -> ProtocolSpec:
     doc = loads(text, source)
     lines = Lines(text)
     # `schema = N` before any table (labrig._toml.schema_version): a file without it is schema 1.
-    schema_version(doc, current=PROTOCOL_SCHEMA, what="protocol file", source=source,
-                   line=lines.nth(r"^\s*schema\s*=", 0))
+    version = schema_version(doc, current=PROTOCOL_SCHEMA, what="protocol file", source=source,
+                             line=lines.nth(r"^\s*schema\s*=", 0))
+    doc = migrate_protocol(doc, version)
     unknown = set(doc) - {"protocol", "step", "series", "samples", "subject", "schema"}
     if unknown:
         k = sorted(unknown)[0]

@@ -37,3 +37,21 @@ def test_a_malformed_schema_names_its_line(bad):
     with pytest.raises(ConfigError, match="not a schema version") as e:
         parse_protocol("# a comment\n" + f"schema = {bad}\n" + BODY, "p.toml")
     assert ":2" in str(e.value)
+
+
+def test_a_stored_protocol_of_an_older_schema_reads_through_its_migration(monkeypatch):
+    """The mechanism a later labrig uses when it renames a key: bump the schema, register the upgrade; a session's
+    stored schema-1 protocol (no schema line) then still parses."""
+    from labrig.protocols import _spec
+
+    def rename(doc):  # a schema-1 -> 2 upgrade (here: it fills in a description)
+        return {**doc, "protocol": {**doc["protocol"], "description": "migrated"}}
+
+    monkeypatch.setattr(_spec, "PROTOCOL_SCHEMA", 2)
+    monkeypatch.setitem(_spec.PROTOCOL_MIGRATIONS, 1, rename)
+    spec = parse_protocol(BODY)  # schema 1 (no line): upgraded to 2 on reading
+    assert [s.id for s in spec.steps] == ["d"] and spec.description == "migrated"
+    assert parse_protocol("schema = 2\n" + BODY).description == ""  # already schema 2: not upgraded
+    monkeypatch.delitem(_spec.PROTOCOL_MIGRATIONS, 1)
+    with pytest.raises(KeyError):
+        parse_protocol(BODY)  # a schema bump without its upgrade is a labrig bug, not a user error

@@ -28,6 +28,17 @@ def _noop(x: int) -> int:
     return x
 
 
+def _cpu() -> float:
+    return time.process_time()
+
+
+def _warm_fits() -> None:
+    """The fit's modules imported (in serial and in each worker before the clock starts)."""
+    import labrig.analysis.psf_fit
+    import labrig.analysis.psf_models
+    import labrig.psf_archive  # noqa: F401
+
+
 def _warm() -> None:
     from labrig.sim.montecarlo import Layer, simulate
 
@@ -57,21 +68,29 @@ def main() -> int:
         for tag in ("serial", "batch"):
             for i, p in enumerate(fresh):
                 shutil.copy(p, tmp / f"{tag}{i}.h5")
-        t0 = time.perf_counter()
+        _warm_fits()
+        t0, c0 = time.perf_counter(), time.process_time()
         n_fits = 0
         for i in range(a.sessions):
             n_fits += len(fit_session(str(tmp / f"serial{i}.h5"), **fit)["fitted"])  # type: ignore[arg-type]
         serial_s = time.perf_counter() - t0
-        res.update(fits=n_fits, serial_s=round(serial_s, 2), serial_fits_per_s=round(n_fits / serial_s, 3))
+        # cores used = CPU seconds / wall seconds: below 1 serially (or 2 in a batch), other processes had the rest
+        res.update(fits=n_fits, serial_s=round(serial_s, 2), serial_fits_per_s=round(n_fits / serial_s, 3),
+                   serial_cores_used=round((time.process_time() - c0) / serial_s, 2))
 
         t0 = time.perf_counter()
         with connect(None, workers=2, dashboard=None, log=devnull) as cl:
             cl.client.gather(cl.client.map(_noop, range(4)))  # the workers are up
+            cl.client.run(_warm_fits)
             res["cluster_start_s"] = round(time.perf_counter() - t0, 2)
+            w0, c0 = cl.client.run(_cpu), time.process_time()
             t0 = time.perf_counter()
             out = fit_sessions(cl.client, [str(tmp / f"batch{i}.h5") for i in range(a.sessions)], log=devnull,
                                **fit)  # type: ignore[arg-type]
             batch_s = time.perf_counter() - t0
+            w1 = cl.client.run(_cpu)
+            used = sum(w1[k] - w0[k] for k in w1 if k in w0) + time.process_time() - c0
+            res["batch_cores_used"] = round(used / batch_s, 2)
             assert out["fits"] == n_fits and out["failed"] == 0
             res.update(batch_s=round(batch_s, 2), batch_fits_per_s=round(n_fits / batch_s, 3),
                        fit_speedup_2_workers=round(serial_s / batch_s, 2))
@@ -108,8 +127,9 @@ def main() -> int:
     else:
         print(f"PSF fits: {res['fits']} fits over {res['sessions']} sessions on {res['cores']} core(s): serial "
               f"{res['serial_s']} s ({res['serial_fits_per_s']} fits/s), 2 workers {res['batch_s']} s "
-              f"({res['batch_fits_per_s']} fits/s): {res['fit_speedup_2_workers']}x (target >= 1.8x); cluster "
-              f"start-up {res['cluster_start_s']} s apart")
+              f"({res['batch_fits_per_s']} fits/s): {res['fit_speedup_2_workers']}x (target >= 1.8x); cores used "
+              f"(CPU s / wall s) serial {res['serial_cores_used']}, batch {res['batch_cores_used']} (workers and "
+              f"client); cluster start-up {res['cluster_start_s']} s apart")
         print(f"Monte Carlo: {res['mc_photons_per_s_1_worker']} photons/s with 1 worker, "
               f"{res['mc_photons_per_s_2_workers']} with 2 ({res['mc_speedup_2_workers']}x); serial 1 thread "
               f"{res['mc_photons_per_s_serial_1_thread']} photons/s")

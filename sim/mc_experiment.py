@@ -15,7 +15,7 @@ how far the assumption holds; the plain-blur straw man is the best Gaussian blur
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -37,14 +37,24 @@ class ExperimentResult:
     noise_ratio_method: dict[str, float]  # RMS(method - target) / RMS(Monte Carlo standard error of target)
     noise_ratio_blur: dict[str, float]
     pixel_mm: float
-    photons: int
+    photons: int  # photons per image asked for (the most launched when target_error is given)
     seconds: float
+    image_photons: dict[str, int] = field(default_factory=dict)  # photons each image was rendered with
+    psf_photons: int = 0
+    target_error: float | None = None  # median relative standard error of the pixels each image was run to
+    image_se: dict[str, np.ndarray] = field(default_factory=dict)  # each image's Monte Carlo standard error
 
 
 def run_experiment(*, pixel_mm: float = 0.1, shape: tuple[int, int] = (8, 64), photons: int = 200_000,
                    psf_photons: int = 100_000, seed: int = 0, musp: tuple[float, ...] = MUSP,
-                   run_calls: Any = None) -> ExperimentResult:
+                   run_calls: Any = None, target_error: float | None = None,
+                   batch_photons: int | None = None) -> ExperimentResult:
     """Render the phantoms and their PSFs by Monte Carlo, then synthesize each from the most scattering one.
+
+    The images are averaged along the cuts (the scene is invariant along them), so what is compared is each
+    profile across the cuts. ``target_error``: render each image in rounds of photons until the median relative
+    standard error of its pixels is at most this, or ``photons`` were launched
+    (:func:`labrig.sim.mc_phantom.render_phantom`; a round is 16 batches of ``batch_photons``).
 
     ``run_calls``: a function taking a list of zero-argument calls and returning their results in order (e.g.
     labrig.batch.mapper, on a Dask cluster); default: one after the other here. The results do not depend on it."""
@@ -61,7 +71,8 @@ def run_experiment(*, pixel_mm: float = 0.1, shape: tuple[int, int] = (8, 64), p
     calls = []
     for k, sp in enumerate(musp):
         medium = Layer(mua=MUA, mus=sp / (1 - G), g=G, n=N)
-        calls += [partial(render_phantom, medium, geometry, pixel_mm, shape, photons, seed=seed + k),
+        calls += [partial(render_phantom, medium, geometry, pixel_mm, shape, photons, seed=seed + k,
+                          target_error=target_error, batch_photons=batch_photons),
                   partial(psf_of, medium, r_edges, psf_photons, seed=seed + 100 + k)]
     done = [c() for c in calls] if run_calls is None else list(run_calls(calls))
     for k, (sp, name) in enumerate(zip(musp, names, strict=True)):
@@ -83,4 +94,6 @@ def run_experiment(*, pixel_mm: float = 0.1, shape: tuple[int, int] = (8, 64), p
         nr_method[c.target] = float(np.sqrt(np.mean((c.synthesized[:, m:-m, 0] - t_n) ** 2)) / floor)
         nr_blur[c.target] = float(np.sqrt(np.mean((c.blurred[:, m:-m, 0] - t_n) ** 2)) / floor)
     return ExperimentResult(tuple(names), images, comps, nr_method, nr_blur, pixel_mm, photons,
-                            time.perf_counter() - t0)
+                            time.perf_counter() - t0, image_photons={n: int(done[2 * k].photons)
+                                                                     for k, n in enumerate(names)},
+                            psf_photons=int(psf_photons), target_error=target_error, image_se=errors)

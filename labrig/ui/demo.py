@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -141,28 +142,65 @@ def polarizer_rows(cal: dict[str, Any], truth: Any) -> list[list[Any]]:
 SAMPLE_OPTICS = {"phantom": {"g": 0.6, "n": 1.41}, "skin": {"g": 0.8, "n": 1.4}}
 
 
-def fit(session_path: Path, *, seed: int) -> float:
+def _fit_worker_init() -> None:
+    """A fit process: one numba thread (the processes share the cores instead)."""
+    try:
+        import numba
+
+        numba.set_num_threads(1)
+    except ImportError:  # pragma: no cover - numba is a dependency; without it there is nothing to set
+        pass
+
+
+def run_fits(jobs: Iterable[Any], workers: int | None = None) -> list[tuple[Any, Any]]:
+    """(job, :func:`labrig.psf_archive.run_fit` of it) for every job, in order: in ``workers`` processes
+    (default one per core; 1 runs here). Each job is sent to a process as soon as ``jobs`` yields it, so a lazy
+    :func:`labrig.psf_archive.plan_fits` makes the next profiles while the first are fitted. A fit depends only
+    on its job (the profile, the model settings and the seed), so the outcomes are those of a serial run."""
+    from labrig.psf_archive import run_fit
+
+    n = workers if workers is not None else (os.cpu_count() or 1)
+    if n <= 1:
+        return [(j, run_fit(j)) for j in jobs]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn, not fork: the capture's simulator may have started numba's threads in this process
+    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_fit_worker_init) as pool:
+        futures = [(j, pool.submit(run_fit, j)) for j in jobs]
+        return [(j, f.result()) for j, f in futures]
+
+
+def fit(session_path: Path, *, seed: int, workers: int | None = None) -> float:
     """Fit every PSF capture with exact transport (the 'mc' model, emcee), flat-fielded by the last white
-    reference, each sample with its kind's optics (:data:`SAMPLE_OPTICS`): seconds taken."""
-    from labrig.psf_archive import fit_session
+    reference, each sample with its kind's optics (:data:`SAMPLE_OPTICS`): seconds taken.
+
+    The fits are those of :func:`labrig.psf_archive.fit_session` per kind of sample (same profiles, seeds,
+    fingerprints and records), run in ``workers`` processes (:func:`run_fits`) and written in the serial
+    order."""
+    from labrig.psf_archive import FitJob, plan_fits, write_fit
     from labrig.session import open_session
 
     t0 = time.perf_counter()
     # The white reference's frames divide out vignetting and pixel response. The beam (0.05 mm waist in the rig
     # file) is left out of the model: it matters only inside the excluded saturated core, and convolving it
     # makes each fit much slower (`labrig fit-psf --beam-waist-mm` does it when wanted).
-    with open_session(session_path) as ro:
-        whites = [c.name for c in ro.captures(kind="white")]
+    with open_session(session_path, "a") as session:
+        whites = [c.name for c in session.captures(kind="white")]
         groups: dict[str, list[str]] = {}
-        for c in ro.captures(kind="psf"):
+        for c in session.captures(kind="psf"):
             if c.sample is not None:
                 kind = "skin" if c.sample == "skin" else "phantom"
                 groups.setdefault(kind, [])
                 if c.sample not in groups[kind]:
                     groups[kind].append(c.sample)
-    for kind, samples in groups.items():
-        fit_session(str(session_path), model="mc", settings=SAMPLE_OPTICS[kind], seed=seed,
-                    flat_capture=whites[-1] if whites else None, samples=samples)
+        jobs = (job for kind, samples in groups.items()
+                for job in plan_fits(session, model="mc", settings=SAMPLE_OPTICS[kind], seed=seed,
+                                     flat_capture=whites[-1] if whites else None, samples=samples)
+                if isinstance(job, FitJob))
+        for job, outcome in run_fits(jobs, workers):
+            write_fit(session, job, outcome)
     return time.perf_counter() - t0
 
 
@@ -216,9 +254,36 @@ def report_fits(rep: Any, session: Any, truth: Any, *, seed: int) -> tuple[list[
     return rows, specs
 
 
+def archived_fit(arrays: dict[str, Any], attrs: dict[str, Any]) -> Any:
+    """What the fit figures read of a :class:`labrig.analysis.psf_fit.PSFFit`, from its archived record
+    (:func:`labrig.psf_archive.write_fit`: the chain, medians, intervals and checks)."""
+    import json
+
+    from labrig.analysis.psf_fit import param_unit
+    from labrig.analysis.psf_fit_results import FitChecks
+
+    names = tuple(str(n) for n in attrs["param_names"])
+
+    def summary(n: str) -> dict[str, Any]:
+        return {"median": float(attrs[f"{n}_median"]), "ci68": [float(v) for v in attrs[f"{n}_ci68"]],
+                "ci95": [float(v) for v in attrs[f"{n}_ci95"]]}
+
+    derived = sorted({k[: -len("_median")] for k in attrs if k.endswith("_median")} - set(names))
+    checks = None
+    if attrs.get("checks_json"):
+        d = json.loads(attrs["checks_json"])
+        checks = FitChecks(converged=bool(d["converged"]), informative=bool(d["informative"]),
+                           adequate=d["adequate"], identifiable=d["identifiable"],
+                           warnings=tuple(d["warnings"]), numbers=d.get("numbers") or {})
+    return SimpleNamespace(model=str(attrs["model"]), settings=json.loads(attrs["settings_json"]),
+                           param_names=names, median=np.array([attrs[f"{n}_median"] for n in names], dtype=float),
+                           chain=np.asarray(arrays["chain"], dtype=float), params={n: summary(n) for n in names},
+                           derived={n: {**summary(n), "unit": param_unit(n)} for n in derived}, checks=checks,
+                           converged=bool(attrs.get("converged")))
+
+
 def report_fit_figures(rep: Any, session: Any, example: dict[str, Any], *, seed: int) -> None:
     """Figures of one fit: the profile on a log scale with the posterior band and residuals, and a corner plot."""
-    from labrig.analysis.psf_fit import fit_psf
     from labrig.analysis.psf_models import get_model
     from labrig.analysis.psf_profile import RadialProfile
     from labrig.psf_archive import fit_path
@@ -226,11 +291,11 @@ def report_fit_figures(rep: Any, session: Any, example: dict[str, Any], *, seed:
 
     found = session.analysis(fit_path(example["capture"], example["channel"], "mc"))
     assert found is not None  # fit_rows only lists fits that are in the archive
-    arrays, _attrs = found
+    arrays, attrs = found
     prof = RadialProfile(r_mm=arrays["r_mm"], value=arrays["value"], sigma=arrays["sigma"],
                          n_pixels=arrays["n_pixels"], channel=example["channel"], r_sd_mm=arrays.get("r_sd_mm"))
     model = get_model("mc", **example["settings"])
-    result = fit_psf(prof, model, seed=seed)  # the archived profile, refitted for the figure's chain
+    result = archived_fit(arrays, attrs)  # the archived chain: the fit is not made again for its figures
     rep.figure(profile_figure(prof, result, model), f"{example['sample']}, {example['line']} line: the radial "
                "profile with the posterior median, 68/95 % bands, and normalized residuals.", "psf_profile")
     rep.figure(corner_figure(result), "Posterior of the same fit (corner plot).", "psf_corner")
@@ -462,12 +527,23 @@ def report_photo(rep: Any, name: str = "grace_hopper") -> dict[str, float] | Non
 # 5. Monte Carlo ground truth, and the end
 
 
+#: The Monte Carlo section's stated target: the median relative standard error of the pixels of each image's
+#: profile across the cuts (the images are averaged along them), reached in rounds of 10 000 photons (16 batches
+#: of 625), at most 200 000; each PSF gets 50 000 photons (its transfer integrates all its radial bins).
+MC_TARGET_ERROR = 0.05
+MC_MAX_PHOTONS = 200_000
+MC_BATCH_PHOTONS = 625
+MC_PSF_PHOTONS = 50_000
+
+
 def report_monte_carlo(rep: Any, *, seed: int) -> None:
-    """Section 5: the numerical phantoms (labrig.ui.phantoms_report), or why they were not run."""
+    """Section 5: the numerical phantoms (labrig.ui.phantoms_report) to :data:`MC_TARGET_ERROR`, or why they
+    were not run."""
     try:
         from labrig.ui.phantoms_report import report_section
 
-        report_section(rep, seed=seed)
+        report_section(rep, seed=seed, photons=MC_MAX_PHOTONS, psf_photons=MC_PSF_PHOTONS,
+                       target_error=MC_TARGET_ERROR, batch_photons=MC_BATCH_PHOTONS)
     except ImportError as err:
         rep.text(f"Monte Carlo numerical phantoms not run: {err}")
 
@@ -479,30 +555,47 @@ def finish_report(rep: Any, timings: dict[str, float]) -> Path:
     return Path(rep.write())
 
 
+def timing_table(timings: dict[str, float]) -> str:
+    """Where the demo's time went, as text for the terminal: one line per stage, its seconds and share, then
+    the total."""
+    total = sum(timings.values())
+    width = max([len(k) for k in timings] + [len("total")])
+    lines = [f"{'stage':<{width}}  {'seconds':>8}  {'share':>6}"]
+    lines += [f"{k:<{width}}  {v:8.1f}  {100 * v / total if total > 0 else 0.0:5.1f}%" for k, v in timings.items()]
+    lines.append(f"{'total':<{width}}  {total:8.1f}")
+    return "\n".join(lines)
+
+
 def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, progress: bool = True,
-             mc: bool = True) -> DemoResult:
-    """Run every stage into ``out_dir`` (a new ``session.h5`` and ``report/``); see the module docstring."""
+             mc: bool = True, workers: int | None = None) -> DemoResult:
+    """Run every stage into ``out_dir`` (a new ``session.h5`` and ``report/``); see the module docstring.
+    ``workers``: processes for the PSF fits (default one per core). ``timings`` says where the time went,
+    per stage (the report's sections and figures are counted with their stage)."""
     from labrig.session import open_session
 
     seed0 = seed or 0
     session_path, rep = start_report(out_dir)
     timings: dict[str, float] = {}
 
-    protocol, timings["capture"] = capture(rig, session_path, progress=progress)
+    t0 = time.perf_counter()
+    protocol, seconds = capture(rig, session_path, progress=progress)
     session = open_session(session_path, mode="a")
     truth = world_truth(session)
-    report_capture(rep, session, protocol, timings["capture"], truth)
-
+    report_capture(rep, session, protocol, seconds, truth)
     session.close()
-    timings["fits"] = fit(session_path, seed=seed0)
+    timings["capture"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    fit(session_path, seed=seed0, workers=workers)
     session = open_session(session_path, mode="a")
     rows, specs = report_fits(rep, session, truth, seed=seed0)
+    timings["fits"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     images, pixel_mm = phantom_images(session, specs)
     comparisons = validate(images, specs, pixel_mm)
-    timings["validation"] = time.perf_counter() - t0
     report_validation(rep, images, comparisons)
+    timings["validation"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     report_face(rep, session, specs, truth, seed=seed0)
@@ -518,5 +611,7 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
         timings["monte_carlo"] = time.perf_counter() - t0
 
     session.close()
+    t0 = time.perf_counter()
     path = finish_report(rep, timings)
+    timings["report"] = time.perf_counter() - t0
     return DemoResult(session_path=session_path, report_path=path, timings=timings, validation=comparisons)

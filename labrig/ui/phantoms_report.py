@@ -10,13 +10,21 @@ from labrig.argtypes import int_in
 from labrig.sim.mc_experiment import MUA, MUSP, ExperimentResult, G, N, run_experiment
 
 
-def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000, run_calls: Any = None) -> ExperimentResult:
-    """Run the experiment and add its table and figures to a :class:`labrig.ui.report.Report`."""
-    res = run_experiment(seed=seed, photons=photons, psf_photons=photons, run_calls=run_calls)
+def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000, psf_photons: int | None = None,
+                   target_error: float | None = None, batch_photons: int | None = None,
+                   run_calls: Any = None) -> ExperimentResult:
+    """Run the experiment and add its table and figures to a :class:`labrig.ui.report.Report`.
+
+    ``photons`` per image and ``psf_photons`` per PSF (default: ``photons``); with ``target_error`` each image
+    is rendered until the median relative standard error of its profile's pixels is at most that, ``photons``
+    at most (:func:`labrig.sim.mc_experiment.run_experiment`)."""
+    psf_n = photons if psf_photons is None else psf_photons
+    res = run_experiment(seed=seed, photons=photons, psf_photons=psf_n, run_calls=run_calls,
+                         target_error=target_error, batch_photons=batch_photons)
     rep.heading("5. Numerical phantoms by Monte Carlo (the paper's Figs. 6-7, against exact transport)")
     rep.text(f"Five semi-infinite media (μs' = {', '.join(f'{m:g}' for m in MUSP)} /mm; μa = {MUA} /mm, g = {G}, "
              f"n = {N}) with the same V-shaped cuts, lit from 45 degrees and imaged from 0 degrees, all by Monte "
-             f"Carlo ({res.photons} photons per image and per PSF). Each phantom is synthesized from the most "
+             f"Carlo ({photons_text(res)}). Each phantom is synthesized from the most "
              "scattering one with the Monte Carlo PSFs and compared with its own Monte Carlo image.")
     rep.text("Reading the numbers: the method predicts each image from the source image and two PSFs only, while "
              "the plain blur's width is fitted to the target itself (an oracle). A ratio near 1 to the Monte Carlo "
@@ -47,6 +55,19 @@ def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000, run_calls
     axes[-1, 0].set_xlabel("x across the cuts (mm)")
     rep.figure(fig, "Profiles across the cuts: Monte Carlo images and their synthesis.", "mc_profiles")
     return res
+
+
+def photons_text(res: ExperimentResult) -> str:
+    """How many photons the images and PSFs had, and why (the target error where one was set)."""
+    if res.target_error is None:
+        if res.psf_photons == res.photons:
+            return f"{res.photons} photons per image and per PSF"
+        return f"{res.photons} photons per image, {res.psf_photons} per PSF"
+    reached = ", ".join(f"{n.split('=')[-1]}: {p}" for n, p in res.image_photons.items())
+    return (f"the images are invariant along the cuts, so each is averaged along them and what is compared is "
+            f"its profile across the cuts; each image was rendered in rounds of photons until the median "
+            f"relative standard error of that profile's pixels was at most {100 * res.target_error:g} % "
+            f"(at most {res.photons} photons): μs' {reached} photons; {res.psf_photons} photons per PSF")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -62,4 +62,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {c.target:<14} error (noise-corrected) method {c.corrected_method:.3f}  "
               f"best plain blur {c.corrected_blur:.3f}  unprocessed {c.corrected_source:.3f}")
     print(f"report:  {res.report_path}")
+    from labrig.ui.demo import timing_table
+
+    print("where the time went:\n" + timing_table(res.timings))
     return 0

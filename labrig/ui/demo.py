@@ -39,8 +39,9 @@ FACE_SCALES = (2.0, 0.5)
 class DemoResult:
     session_path: Path
     report_path: Path
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)  # wall seconds per stage, one after the other
     validation: list[Any] = field(default_factory=list)
+    background: dict[str, float] = field(default_factory=dict)  # seconds of work run alongside the stages
 
 
 def _matplotlib() -> Any:
@@ -536,33 +537,83 @@ MC_BATCH_PHOTONS = 625
 MC_PSF_PHOTONS = 50_000
 
 
-def report_monte_carlo(rep: Any, *, seed: int) -> None:
-    """Section 5: the numerical phantoms (labrig.ui.phantoms_report) to :data:`MC_TARGET_ERROR`, or why they
-    were not run."""
+def monte_carlo(seed: int) -> Any:
+    """The Monte Carlo section's experiment (:func:`labrig.sim.mc_experiment.run_experiment`) to
+    :data:`MC_TARGET_ERROR`."""
+    from labrig.sim.mc_experiment import run_experiment
+
+    return run_experiment(seed=seed, photons=MC_MAX_PHOTONS, psf_photons=MC_PSF_PHOTONS,
+                          target_error=MC_TARGET_ERROR, batch_photons=MC_BATCH_PHOTONS)
+
+
+class Alongside:
+    """A call running in a process of its own (:func:`start_monte_carlo`): :meth:`result` waits for it,
+    :meth:`stop` ends the process (where the demo stops before it needs the result)."""
+
+    def __init__(self, func: Any, *args: Any) -> None:
+        import multiprocessing
+
+        # spawn, not fork: a fresh process whatever threads this one has started
+        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_fit_worker_init)
+        self._async = self._pool.apply_async(func, args)
+        self._pool.close()  # no more work: the process ends when its one call is done
+
+    def result(self) -> Any:
+        out = self._async.get()
+        self._pool.join()
+        return out
+
+    def stop(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
+
+
+def start_monte_carlo(seed: int) -> Alongside | None:
+    """:func:`monte_carlo` started in a process of its own with one numba thread, so it uses the core the
+    capture and the single-threaded stages leave idle; None where the simulator is not installed. Its images
+    depend on the seeds and batches, not on the threads."""
+    import importlib.util
+
+    if importlib.util.find_spec("numba") is None:
+        return None
+    return Alongside(monte_carlo, seed)
+
+
+def report_monte_carlo(rep: Any, *, seed: int, pending: Any = None) -> float | None:
+    """Section 5: the numerical phantoms (labrig.ui.phantoms_report) to :data:`MC_TARGET_ERROR` (from
+    ``pending``, a future of :func:`start_monte_carlo`, where given), or why they were not run: the
+    experiment's own seconds, or None."""
     try:
         from labrig.ui.phantoms_report import report_section
 
-        report_section(rep, seed=seed, photons=MC_MAX_PHOTONS, psf_photons=MC_PSF_PHOTONS,
-                       target_error=MC_TARGET_ERROR, batch_photons=MC_BATCH_PHOTONS)
+        res = pending.result() if pending is not None else monte_carlo(seed)
+        report_section(rep, result=res)
+        return float(res.seconds)
     except ImportError as err:
         rep.text(f"Monte Carlo numerical phantoms not run: {err}")
+        return None
 
 
-def finish_report(rep: Any, timings: dict[str, float]) -> Path:
-    """The timings' table, then the report written: the path of its index.html."""
+def finish_report(rep: Any, timings: dict[str, float], background: dict[str, float] | None = None) -> Path:
+    """The timings' table (stages one after the other, then work run alongside them), then the report
+    written: the path of its index.html."""
     rep.heading("Timings")
-    rep.table(["stage", "seconds"], [[k, v] for k, v in timings.items()])
+    rep.table(["stage", "seconds"], [[k, v] for k, v in timings.items()]
+              + [[f"{k} (alongside the stages, in its own process)", v] for k, v in (background or {}).items()])
     return Path(rep.write())
 
 
-def timing_table(timings: dict[str, float]) -> str:
+def timing_table(timings: dict[str, float], background: dict[str, float] | None = None) -> str:
     """Where the demo's time went, as text for the terminal: one line per stage, its seconds and share, then
-    the total."""
+    the total; then the work that ran alongside the stages (in its own process: its time is not added)."""
     total = sum(timings.values())
-    width = max([len(k) for k in timings] + [len("total")])
+    extra = background or {}
+    width = max([len(k) for k in [*timings, *extra]] + [len("total")])
     lines = [f"{'stage':<{width}}  {'seconds':>8}  {'share':>6}"]
     lines += [f"{k:<{width}}  {v:8.1f}  {100 * v / total if total > 0 else 0.0:5.1f}%" for k, v in timings.items()]
     lines.append(f"{'total':<{width}}  {total:8.1f}")
+    lines += [f"{k:<{width}}  {v:8.1f}  alongside (own process, from the start; its stage above is the wait)"
+              for k, v in extra.items()]
     return "\n".join(lines)
 
 
@@ -571,10 +622,24 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
     """Run every stage into ``out_dir`` (a new ``session.h5`` and ``report/``); see the module docstring.
     ``workers``: processes for the PSF fits (default one per core). ``timings`` says where the time went,
     per stage (the report's sections and figures are counted with their stage)."""
-    from labrig.session import open_session
 
     seed0 = seed or 0
     session_path, rep = start_report(out_dir)
+    # the Monte Carlo section needs nothing of the session: it runs alongside from the start
+    pending = start_monte_carlo(seed0) if mc else None
+    try:
+        return _stages(rep, session_path, rig=rig, seed=seed0, progress=progress, workers=workers,
+                       pending=pending, mc=mc)
+    finally:
+        if pending is not None:
+            pending.stop()  # ended already where the section was made; else not left running
+
+
+def _stages(rep: Any, session_path: Path, *, rig: str, seed: int, progress: bool, workers: int | None,
+            pending: Alongside | None, mc: bool) -> DemoResult:
+    from labrig.session import open_session
+
+    seed0 = seed
     timings: dict[str, float] = {}
 
     t0 = time.perf_counter()
@@ -605,13 +670,17 @@ def run_demo(out_dir: str | Path, *, rig: str = "sim", seed: int | None = None, 
     report_photo(rep)
     timings["photograph"] = time.perf_counter() - t0
 
+    background: dict[str, float] = {}
     if mc:
         t0 = time.perf_counter()
-        report_monte_carlo(rep, seed=seed0)
-        timings["monte_carlo"] = time.perf_counter() - t0
+        ran = report_monte_carlo(rep, seed=seed0, pending=pending)
+        timings["monte_carlo"] = time.perf_counter() - t0  # with `pending`: the wait for it and its section
+        if ran is not None and pending is not None:
+            background["monte_carlo"] = ran
 
     session.close()
     t0 = time.perf_counter()
-    path = finish_report(rep, timings)
+    path = finish_report(rep, timings, background)
     timings["report"] = time.perf_counter() - t0
-    return DemoResult(session_path=session_path, report_path=path, timings=timings, validation=comparisons)
+    return DemoResult(session_path=session_path, report_path=path, timings=timings, validation=comparisons,
+                      background=background)

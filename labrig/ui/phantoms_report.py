@@ -12,15 +12,18 @@ from labrig.sim.mc_experiment import MUA, MUSP, ExperimentResult, G, N, run_expe
 
 def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000, psf_photons: int | None = None,
                    target_error: float | None = None, batch_photons: int | None = None,
-                   run_calls: Any = None) -> ExperimentResult:
+                   run_calls: Any = None, result: ExperimentResult | None = None) -> ExperimentResult:
     """Run the experiment and add its table and figures to a :class:`labrig.ui.report.Report`.
 
     ``photons`` per image and ``psf_photons`` per PSF (default: ``photons``); with ``target_error`` each image
     is rendered until the median relative standard error of its profile's pixels is at most that, ``photons``
-    at most (:func:`labrig.sim.mc_experiment.run_experiment`)."""
-    psf_n = photons if psf_photons is None else psf_photons
-    res = run_experiment(seed=seed, photons=photons, psf_photons=psf_n, run_calls=run_calls,
-                         target_error=target_error, batch_photons=batch_photons)
+    at most (:func:`labrig.sim.mc_experiment.run_experiment`). ``result``: an experiment already run (e.g. in
+    another process), reported as it is; the other arguments are then not used."""
+    if result is None:
+        psf_n = photons if psf_photons is None else psf_photons
+        result = run_experiment(seed=seed, photons=photons, psf_photons=psf_n, run_calls=run_calls,
+                                target_error=target_error, batch_photons=batch_photons)
+    res = result
     rep.heading("5. Numerical phantoms by Monte Carlo (the paper's Figs. 6-7, against exact transport)")
     rep.text(f"Five semi-infinite media (μs' = {', '.join(f'{m:g}' for m in MUSP)} /mm; μa = {MUA} /mm, g = {G}, "
              f"n = {N}) with the same V-shaped cuts, lit from 45 degrees and imaged from 0 degrees, all by Monte "

@@ -91,3 +91,14 @@ def test_monte_carlo_images_stop_at_the_target_error():
         assert np.array_equal(np.asarray(fixed), img)
     text = photons_text(res)
     assert "8 %" in text and "5000 photons per PSF" in text
+
+
+def test_alongside_returns_the_call_result_and_stop_ends_a_running_call():
+    import math
+    import time
+
+    assert demo.Alongside(math.factorial, 10).result() == 3628800
+    t0 = time.perf_counter()
+    running = demo.Alongside(time.sleep, 60)
+    running.stop()
+    assert time.perf_counter() - t0 < 30  # ended, not waited for

@@ -64,5 +64,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"report:  {res.report_path}")
     from labrig.ui.demo import timing_table
 
-    print("where the time went:\n" + timing_table(res.timings))
+    print("where the time went:\n" + timing_table(res.timings, res.background))
     return 0

@@ -12,6 +12,8 @@ import argparse
 import os
 import sys
 
+from labrig.argtypes import float_in, int_in
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("app", help="interactive pigment basis and translucency edit in a local web app",
@@ -20,13 +22,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="image file or session with a PP/PS pair [the shipped astronaut portrait]")
     p.add_argument("--source-psf", metavar="SPEC", help="PSF of the skin in INPUT, as labrig translucency takes it "
                    "(omit: blind estimate; the shipped portrait: the README's example)")
-    p.add_argument("--pixel-mm", type=float, metavar="P", help="pixel pitch on the skin, mm (else from the file)")
-    p.add_argument("--extinction", type=float, metavar="EPS", help="analyzer extinction for a session's PP/PS split")
+    p.add_argument("--pixel-mm", type=float_in(1e-4, 10.0, "the pixel pitch on the skin, mm"), metavar="P",
+                   help="pixel pitch on the skin, mm (else from the file)")
+    p.add_argument("--extinction", type=float_in(0.0, 0.5, "the analyzer's extinction ratio"), metavar="EPS",
+                   help="analyzer extinction for a session's PP/PS split")
     p.add_argument("--sample", metavar="NAME", help="for a session holding pairs of several samples: which one")
     p.add_argument("--out-dir", metavar="DIR", help="where exports and basis files go [the current folder]")
     p.add_argument("--host", default="127.0.0.1", help="address to bind [127.0.0.1; anything else is reachable "
                    "from other machines]")
-    p.add_argument("--port", type=int, default=0, help="port [0: any free one]")
+    p.add_argument("--port", type=int_in(0, 65535, "a TCP port"), default=0, help="port [0: any free one]")
     p.add_argument("--no-browser", action="store_true", help="print the URL only; do not open a browser")
     p.set_defaults(func=run)
 

@@ -21,6 +21,7 @@ import json
 import os
 import sys
 
+from labrig.argtypes import float_in
 from labrig.errors import ConfigError, InputError
 
 
@@ -61,7 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="shading edit, JND units; positive darkens [0]")
     p.add_argument("--sample", metavar="NAME",
                    help="for a session holding pairs of several samples: the sample whose PP/PS pair(s) to edit")
-    p.add_argument("--extinction", type=float, metavar="EPS",
+    p.add_argument("--extinction", type=float_in(0.0, 0.5, "the analyzer's extinction ratio"), metavar="EPS",
                    help="analyzer extinction ratio for a session's PP/PS split [the session's calibration]")
     p.add_argument("--bits", type=int, choices=(8, 16), help="output bits per channel for PNG/TIFF (16: sRGB-encoded "
                    "if the input was, else linear) [the input's]")
@@ -242,7 +243,7 @@ def _load_input(path: str, extinction: float | None = None, centred: bool = Fals
     img = read_image(path)
     if img.orientation != 1:
         print(f"{path}: EXIF orientation {img.orientation} applied")
-    if img.profile not in (None, "sRGB"):
+    if img.profile is not None and not img.profile.lower().startswith("srgb"):
         print(f"{path}: colour profile {img.profile!r} converted to linear sRGB"
               + (f"; {img.n_out_of_gamut} pixel(s) lie outside sRGB" if img.n_out_of_gamut else ""))
     return img.rgb, None, img.encoding, img.pixel_mm, None, None, img

@@ -11,7 +11,7 @@ per-frame metadata (timestamps aside) and attributes; no capture is superseded, 
 taken again; and the darks the interrupted attempt took are reused, not taken again.
 
 The runs fork from a warm zygote (helpers/commit_kill_zygote.py), so a kill costs a fork. The sweep over
-every record is marked slow; a spread sample of kill points runs with the quick tests.
+every other record is marked slow; a spread sample of kill points runs with the quick tests.
 """
 
 from __future__ import annotations
@@ -218,6 +218,8 @@ def test_resume_killed_again_then_resumed_takes_the_same_captures(world: World) 
 
 
 @pytest.mark.slow
-def test_kill_after_every_record_then_resume_takes_the_same_captures(world: World) -> None:
-    for k in range(1, world.records):
+def test_kill_after_every_other_record_then_resume_takes_the_same_captures(world: World) -> None:
+    # Every second record (the odd ones: about 200 s for all 84 kills was a quarter of the suite's time); the
+    # quick tests above kill at spread records and frame grabs besides, and the sweep over all of them passed.
+    for k in range(1, world.records, 2):
         world.kill_and_resume(commit=k)

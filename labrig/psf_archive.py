@@ -129,6 +129,32 @@ def fitted_specs(session: Any, *, model: str = "dipole") -> dict[str, Any]:
     return out
 
 
+def posterior_covariances(session: Any, sample: str, model: str) -> list[Any]:
+    """Per channel R, G, B, the covariance of the log PSF parameters of the fit that :func:`fitted_spec` reads for
+    ``sample`` (from its emcee chain), for the edit's uncertainty (labrig.analysis.edit_uncertainty)."""
+    from labrig.analysis.edit_uncertainty import log_covariance
+    from labrig.analysis.psf_models import get_model
+    from labrig.errors import InputError
+
+    per = {r["channel"]: r for r in fit_rows(session, model=model) if r["sample"] == sample}
+    covs = []
+    for ch in "RGB":
+        if ch not in per:
+            raise ArchiveError(f"no {model} fit for channel {ch} of sample {sample!r}; run labrig fit-psf")
+        r = per[ch]
+        found = session.analysis(fit_path(r["capture"], ch, model))
+        arrays, attrs = found if found is not None else ({}, {})
+        if "chain" not in arrays:
+            raise ArchiveError(f"the {model} fit of {r['capture']} channel {ch} holds no posterior chain (an emcee "
+                               "fit is needed for an uncertainty)")
+        names = list(attrs.get("param_names") or r["param_names"])
+        try:
+            covs.append(log_covariance(arrays["chain"], names, get_model(model, **r["settings"]).param_names))
+        except InputError as err:
+            raise ArchiveError(f"fit of {r['capture']} channel {ch}: {err}") from None
+    return covs
+
+
 def _noise_params(session: Any, gain: float | None, read: float | None) -> tuple[float, float] | None:
     """(electrons per count, read noise in electrons) from the command line or a "camera" calibration."""
     if gain is not None and read is not None:

@@ -387,6 +387,21 @@ def face_targets(src: Any) -> dict[float, Any]:
     return {k: src.scaled(k) for k in FACE_SCALES}
 
 
+def face_uncertainty(session: Any, prep: Any, src: Any, pixel_mm: float, scale: float) -> np.ndarray | None:
+    """The per-pixel sd of the face's x``scale`` edit from the skin fit's posterior (as ``labrig translucency
+    --uncertainty`` computes it), or None when the fits hold no chain."""
+    from labrig.analysis.edit_uncertainty import result_sd
+    from labrig.psf_archive import posterior_covariances
+    from labrig.retouch import retouch
+
+    try:
+        covs = posterior_covariances(session, "skin", src.model)
+    except ArchiveError:
+        return None
+    sd, _ = result_sd(lambda s, t: retouch(prep, s, t, pixel_mm).image, src, covs, lambda s: s.scaled(scale))
+    return sd
+
+
 def basis_angles(sep_ica: Any, truth: Any) -> list[list[Any]]:
     """Angles (deg) between the ICA pigment vectors and the simulated skin's true ones (sign ignored)."""
     skin = truth.sample("skin").skin
@@ -446,17 +461,28 @@ def report_face(rep: Any, session: Any, specs: dict[str, Any], truth: Any, *, se
                    "melanin, hemoglobin and shading maps.", "components")
     src = specs["skin"]
     results = {k: retouch(prep, src, tgt, pi.pixel_mm) for k, tgt in face_targets(src).items()}
+    sd = face_uncertainty(session, prep, src, pi.pixel_mm, 2.0)
     plt = _matplotlib()
-    fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
+    fig, axes = plt.subplots(1, 4 if sd is not None else 3, figsize=(14.5 if sd is not None else 11, 3.6))
     top = float(np.percentile(pi.diffuse + pi.specular, 99.5))
     for ax, img, title in zip(axes, (pi.diffuse + pi.specular, results[2.0].image + pi.specular,
                                      results[0.5].image + pi.specular),
                               ("captured", "more translucent (mfp x2)", "less translucent (mfp x0.5)"),
-                              strict=True):
+                              strict=False):
         ax.imshow(_show(img, top))
         ax.set_title(title, fontsize=9)
         ax.axis("off")
-    rep.figure(fig, "The simulated face, and its translucency changed with its own fitted PSF.", "face")
+    caption = "The simulated face, and its translucency changed with its own fitted PSF."
+    if sd is not None:
+        rel = sd.mean(axis=2) / np.maximum(results[2.0].image.mean(axis=2), 1e-12)
+        im = axes[3].imshow(100 * rel, cmap="magma")
+        axes[3].set_title("x2: sd from the PSF posterior (%)", fontsize=9)
+        axes[3].axis("off")
+        fig.colorbar(im, ax=axes[3], fraction=0.046)
+        caption += (" Right: the x2 result's per-pixel standard deviation from the skin fit's posterior, relative to "
+                    f"the value (median {100 * float(np.median(rel)):.2g} %; `labrig translucency --uncertainty`, the "
+                    "delta method through one extra edit per PSF parameter).")
+    rep.figure(fig, caption, "face")
     rep.text("What the edit did (the lines `labrig translucency` prints): " + "; ".join(prep.describe()) + ".")
     if sep_ica is None:
         rep.text(f"Pigment separation: {choice.describe()}.")

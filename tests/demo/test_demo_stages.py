@@ -192,3 +192,9 @@ def test_report_photo_runs_the_cli_path_on_a_shipped_portrait(tmp_path):
     assert scores["drawn face skin inside the skin map (%)"] >= 90
     assert (tmp_path / "r" / "photo.png").exists()
     assert any("skin map:" in p for p in rep.parts)  # the CLI's own report lines
+
+
+def test_face_uncertainty_is_none_without_a_posterior():
+    """No skin fit with a chain in the session: the face figure goes without the uncertainty map."""
+    spec = PSFSpec("dipole", ((0.03, 0.8),) * 3, (("n", 1.4),))
+    assert demo.face_uncertainty(_session(), None, spec, 0.1, 2.0) is None

@@ -152,12 +152,10 @@ def _spec_from_session(text: str, option: str):
 
 
 def _posterior_covariances(text: str):
-    """``SESSION.h5:SAMPLE[:MODEL]`` -> per channel R, G, B the covariance of the log PSF parameters of the fit
-    that --source-psf reads (its chain), for --uncertainty."""
-    from labrig.analysis.edit_uncertainty import log_covariance
-    from labrig.analysis.psf_models import get_model
+    """``SESSION.h5:SAMPLE[:MODEL]`` -> per channel the covariance of the log PSF parameters of the fit that
+    --source-psf reads (labrig.psf_archive.posterior_covariances), for --uncertainty."""
     from labrig.errors import ArchiveError
-    from labrig.psf_archive import fit_path, fit_rows, fitted_spec
+    from labrig.psf_archive import fitted_spec, posterior_covariances
     from labrig.session import open_session
 
     path, _, rest = text.partition(".h5:") if ".h5:" in text else text.partition(".hdf5:")
@@ -165,21 +163,10 @@ def _posterior_covariances(text: str):
     sample, _, model = rest.partition(":")
     with open_session(path, "r") as session:
         _spec, model, _caps = fitted_spec(session, sample, model or None)
-        per = {r["channel"]: r for r in fit_rows(session, model=model) if r["sample"] == sample}
-        covs = []
-        for ch in "RGB":
-            r = per[ch]
-            found = session.analysis(fit_path(r["capture"], ch, model))
-            arrays, attrs = found if found is not None else ({}, {})
-            if "chain" not in arrays:
-                raise ConfigError(f"{path}: the {model} fit of {r['capture']} channel {ch} holds no posterior chain; "
-                                  "--uncertainty needs an emcee fit", source="--uncertainty")
-            names = list(attrs.get("param_names") or r["param_names"])
-            try:
-                covs.append(log_covariance(arrays["chain"], names, get_model(model, **r["settings"]).param_names))
-            except InputError as err:
-                raise ArchiveError(f"{path}: fit of {r['capture']} channel {ch}: {err}") from None
-    return covs
+        try:
+            return posterior_covariances(session, sample, model)
+        except ArchiveError as err:
+            raise ConfigError(f"{path}: {err}", source="--uncertainty") from None
 
 
 def _load_session(path: str, extinction: float | None, centred: bool = False, sample: str | None = None):

@@ -1,6 +1,8 @@
 """The fit checks of :mod:`labrig.analysis.psf_fit` (its module notes, "Checks"): the signal check made before
 sampling (:func:`check_signal`) and, after it, whether the posterior is informative, the model adequate and
-(mua, musp) identifiable (:func:`assess`), with the thresholds they use."""
+(mua, musp) identifiable (:func:`assess`), with the thresholds they use. The tests, their sources (Wald and
+Wolfowitz 1940 for the runs test, Bartlett 1946 for the lag-1 bound, the chi^2 tail) and which thresholds are
+judgements are set out in docs/physics.md §8 ("Fit checks")."""
 
 from __future__ import annotations
 
@@ -12,14 +14,14 @@ import numpy as np
 from labrig.analysis.psf_fit_problem import LogProb, Problem
 from labrig.analysis.psf_fit_results import FitChecks, NoSignalError, param_unit
 
-# Thresholds of the fit checks (FitChecks; module notes "Checks"). Each adequacy test alone raises a false
+# Thresholds of the fit checks (FitChecks; docs/physics.md §8). Each adequacy test alone raises a false
 # alarm in about 0.1 % of fits of an exact model with the stated noise.
 SNR_MIN = 5.0  # total signal to noise sqrt(sum (y/sigma)^2) below which a profile is not fitted
 FALL_Z = 3.0  # the weighted slope of value against radius must be below zero by this many standard errors
 BOUND_FRACTION = 0.02  # posterior mass within a tenth of its 95 % width of a prior bound: piled at the bound
 CHI2_P_MIN = 1e-3  # chi^2 with the stated noise: p-value below this is a misfit
 RUNS_Z_MIN = -3.0  # Wald-Wolfowitz runs test of the residual signs: fewer runs than this z is structure
-LAG1_Z_MAX = 3.0  # lag-1 autocorrelation of normalized residuals above this many 1/sqrt(m) is structure
+LAG1_Z_MAX = 3.0  # lag-1 autocorrelation above this many 1/sqrt(m) is structure (Bartlett 1946: sd ~ 1/sqrt(m))
 JITTER_RATIO_MAX = 2.0  # fitted extra scatter over the stated noise (RMS over bins) above this: misfit absorbed
 MUEFF_CORR_MAX = -0.9  # corr(ln mua, ln musp) below this: the posterior lies along constant mueff, and
 IDENT_LN_WIDTH = 0.2  # a 95 % interval of mua or musp wider than this in ln (about +-10 %): not identified apart
@@ -149,7 +151,7 @@ def assess(prob: Problem, logp: LogProb, flat_u: np.ndarray, signal: dict[str, f
         lm = flat_u[:, prob.names.index("mua")]
         ls = flat_u[:, prob.names.index("musp")]
         mua, musp = np.exp(lm), np.exp(ls)
-        mueff = np.sqrt(3.0 * mua * (mua + musp))  # diffusion's effective attenuation (docs/physics.md)
+        mueff = np.sqrt(3.0 * mua * (mua + musp))  # diffusion's effective attenuation (docs/physics.md §9)
         lo68, hi68, lo95, med, hi95 = np.percentile(mueff, [15.865525, 84.134475, 2.5, 50, 97.5])
         derived["mueff"] = {"median": float(med), "ci68": [float(lo68), float(hi68)],
                             "ci95": [float(lo95), float(hi95)], "unit": "/mm"}

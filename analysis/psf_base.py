@@ -24,7 +24,7 @@ __all__ = ["PSFModel"]
 _GL_CACHE: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
+def gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Legendre nodes and weights on [0, 1]."""
     if n not in _GL_CACHE:
         x, w = np.polynomial.legendre.leggauss(n)
@@ -32,7 +32,7 @@ def _gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
     return _GL_CACHE[n]
 
 
-def _check_index(n: float) -> float:
+def check_index(n: float) -> float:
     try:
         n = float(n)
     except (TypeError, ValueError) as err:
@@ -203,7 +203,7 @@ class PSFModel(abc.ABC):
         if self.beam_waist_mm > 0.0 and t.ndim == 1:
             return self._encircled_beam(rho, t)
         # numerical: 2 pi int_0^rho R(r) r dr with r = rho * exp(u), u in [ln 1e-8, 0]; R r^2 du is smooth
-        x, w = _gauss_legendre(160)
+        x, w = gauss_legendre(160)
         lo = math.log(1e-8)
         u = lo * (1.0 - x)
         safe = np.where(rho > 0, rho, 1.0)
@@ -296,7 +296,7 @@ class PSFModel(abc.ABC):
         -------
         (s, s) float64 array, s odd, sum 1.
         """
-        p = _check_pixel(pixel_mm)
+        p = check_pixel(pixel_mm)
         t = self.check_theta(theta)
         if t.ndim != 1:
             raise InputError("kernel takes one parameter vector (k,)", name="theta")
@@ -322,7 +322,7 @@ class PSFModel(abc.ABC):
             sel = (cheb >= lo_d) & (cheb <= hi_d)
             if not np.any(sel):
                 continue
-            x, w = _gauss_legendre(q)
+            x, w = gauss_legendre(q)
             off = (x - 0.5) * p
             cx = ix[sel][:, None, None] * p + off[None, :, None]
             cy = iy[sel][:, None, None] * p + off[None, None, :]
@@ -336,7 +336,7 @@ class PSFModel(abc.ABC):
     def _centre_pixel(self, p: float, t: np.ndarray) -> float:
         """Integral of R over the centred square of side p: int R(r) L(r) dr, L the arc inside the square."""
         a = p / 2.0
-        x, w = _gauss_legendre(48)
+        x, w = gauss_legendre(48)
         # [0, a]: L = 2 pi r ; use r = a * x^2 to soften a 1/r or steep core
         r1 = a * x**2
         j1 = 2.0 * a * x
@@ -370,7 +370,7 @@ class PSFModel(abc.ABC):
         r_hi = float(r.max(initial=0.0)) + L * s
         g_lo = s * 1e-4  # below this the Gaussian weight (~rho/s^2) makes any integrable core negligible
         grid = np.geomspace(g_lo, r_hi * 1.01, 800)
-        x, w = _gauss_legendre(64)
+        x, w = gauss_legendre(64)
         a = np.maximum(0.0, r - L * s)[:, None]
         b = (r + L * s)[:, None]
         near = a == 0.0  # log substitution near the axis: rho = b exp(u), u in [ln(g_lo/b), 0]
@@ -388,7 +388,7 @@ class PSFModel(abc.ABC):
         return rows, grid
 
 
-def _check_pixel(pixel_mm: float) -> float:
+def check_pixel(pixel_mm: float) -> float:
     try:
         p = float(pixel_mm)
     except (TypeError, ValueError) as err:

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import optimize
 
-from labrig.analysis.psf_base import PSFModel, _check_index
+from labrig.analysis.psf_base import PSFModel, check_index
 from labrig.errors import InputError
 
 __all__ = ["fresnel_fdr", "dipole_A", "dipole_total", "invert_dipole", "DipoleModel", "MultipoleModel"]
@@ -24,7 +24,7 @@ def fresnel_fdr(n: float) -> float:
 
     Fdr = -1.440/n^2 + 0.710/n + 0.668 + 0.0636 n (Egan & Hilgeman fit, as in Jensen et al. 2001 eq. 6).
     """
-    n = _check_index(n)
+    n = check_index(n)
     return -1.440 / n**2 + 0.710 / n + 0.668 + 0.0636 * n
 
 
@@ -90,7 +90,7 @@ class _PoleModel(PSFModel):
 
     def __init__(self, *, n: float = 1.4, beam_waist_mm: float = 0.0) -> None:
         super().__init__(beam_waist_mm=beam_waist_mm)
-        self.n = _check_index(n)
+        self.n = check_index(n)
         self.A = dipole_A(self.n)
         self.settings["n"] = self.n
 

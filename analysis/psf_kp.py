@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import ArrayLike
 
-from labrig.analysis.psf_models import PSFModel, _check_index, _gauss_legendre
+from labrig.analysis.psf_models import PSFModel, check_index, gauss_legendre
 
 __all__ = ["KienlePattersonModel", "boundary_integrals"]
 
@@ -52,8 +52,8 @@ def boundary_integrals(n: float) -> tuple[float, float, float, float]:
     The integrals over mu are split at the critical cosine (beyond it R_F = 1) and done by 200-point
     Gauss-Legendre on each side.
     """
-    n = _check_index(n)
-    x, w = _gauss_legendre(200)
+    n = check_index(n)
+    x, w = gauss_legendre(200)
     mu_c = math.sqrt(max(0.0, 1.0 - 1.0 / (n * n)))  # critical cosine: mu < mu_c is totally reflected
     r_phi = mu_c**2  # int_0^mu_c 2 mu dmu
     r_j = mu_c**3  # int_0^mu_c 3 mu^2 dmu
@@ -74,7 +74,7 @@ class KienlePattersonModel(PSFModel):
 
     def __init__(self, *, n: float = 1.4, beam_waist_mm: float = 0.0) -> None:
         super().__init__(beam_waist_mm=beam_waist_mm)
-        self.n = _check_index(n)
+        self.n = check_index(n)
         self.C1, self.C2, self.A, self.R_eff = boundary_integrals(self.n)
         self.settings["n"] = self.n
 

@@ -67,7 +67,7 @@ from labrig.analysis.psf_mc_tables import (
     tabulate,
 )
 from labrig.analysis.psf_mc_tables import table_name as table_name
-from labrig.analysis.psf_models import PSFModel, _check_index
+from labrig.analysis.psf_models import PSFModel, check_index
 from labrig.errors import InputError
 
 __all__ = ["MCTransportModel", "MCTable", "load_table", "available_tables", "tabulate", "TABLE_KINDS",
@@ -100,7 +100,7 @@ class MCTransportModel(PSFModel):
     def __init__(self, *, g: float = 0.8, n: float = 1.4, detection: str = "camera", table: str = "fit",
                  beam_waist_mm: float = 0.0) -> None:
         super().__init__(beam_waist_mm=beam_waist_mm)
-        self.n = _check_index(n)
+        self.n = check_index(n)
         try:
             self.g = float(g)
         except (TypeError, ValueError) as err:

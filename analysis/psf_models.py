@@ -63,10 +63,10 @@ from numpy.typing import ArrayLike
 
 # the models live in their modules (base, diffusion, empirical shapes; Kienle-Patterson and Monte Carlo
 # below, loaded on first use); every name stays importable from here
-from labrig.analysis.psf_base import PSFModel, _check_pixel
+from labrig.analysis.psf_base import PSFModel, check_pixel
 from labrig.analysis.psf_base import _check_energy as _check_energy  # private helpers other modules use
-from labrig.analysis.psf_base import _check_index as _check_index
-from labrig.analysis.psf_base import _gauss_legendre as _gauss_legendre
+from labrig.analysis.psf_base import check_index as check_index
+from labrig.analysis.psf_base import gauss_legendre as gauss_legendre
 from labrig.analysis.psf_diffusion import (
     DipoleModel,
     MultipoleModel,
@@ -183,7 +183,7 @@ def transfer_grid(model: PSFModel, theta: ArrayLike, shape: tuple[int, int], pix
     -------
     float64 array of H(|f|), H = 1 at the zero frequency.
     """
-    p = _check_pixel(pixel_mm)
+    p = check_pixel(pixel_mm)
     try:
         ny, nx = (int(shape[0]), int(shape[1]))
     except (TypeError, ValueError, IndexError) as err:

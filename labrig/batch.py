@@ -36,7 +36,7 @@ from labrig.errors import ArchiveError, ConfigError, LabrigError
 MAX_OPEN_SESSIONS = 16
 
 
-def _distributed() -> Any:
+def import_distributed() -> Any:
     try:
         import distributed
     except ImportError as err:
@@ -67,7 +67,7 @@ def connect(scheduler: str | None = None, *, workers: int | None = None, dashboa
     """A Dask client: ``scheduler`` None or "local" starts an embedded LocalCluster (``workers`` processes,
     default one per core, one task each; NUMBA_NUM_THREADS = cores // workers in each), else connects to the
     scheduler at that address. The dashboard link is said on ``log`` (stderr by default)."""
-    distributed = _distributed()
+    distributed = import_distributed()
     log = sys.stderr if log is None else log
     if scheduler in (None, "", "local"):
         import logging
@@ -182,7 +182,7 @@ def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dic
     from labrig.psf_archive import FitJob, plan_fits, run_fit, write_fit
     from labrig.session import open_session
 
-    distributed = _distributed()
+    distributed = import_distributed()
     get_model(model, **settings)  # a bad model or setting is an error before any session is opened
     t0 = time.perf_counter()
     order = list(dict.fromkeys(os.path.abspath(p) for p in paths))
@@ -270,7 +270,7 @@ def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dic
 
 def mapper(client: Any, log: TextIO | None = None) -> Callable[[list[Callable[[], Any]]], list[Any]]:
     """A function that runs zero-argument calls on the cluster and returns their results in order."""
-    distributed = _distributed()
+    distributed = import_distributed()
 
     def run(calls: list[Callable[[], Any]]) -> list[Any]:
         futs = [client.submit(c, pure=False) for c in calls]

@@ -143,7 +143,8 @@ def posterior_covariances(session: Any, sample: str, model: str) -> list[Any]:
             raise ArchiveError(f"no {model} fit for channel {ch} of sample {sample!r}; run labrig fit-psf")
         r = per[ch]
         found = session.analysis(fit_path(r["capture"], ch, model))
-        arrays, attrs = found if found is not None else ({}, {})
+        arrays: dict[str, Any] = found[0] if found is not None else {}
+        attrs: dict[str, Any] = found[1] if found is not None else {}
         if "chain" not in arrays:
             raise ArchiveError(f"the {model} fit of {r['capture']} channel {ch} holds no posterior chain (an emcee "
                                "fit is needed for an uncertainty)")

@@ -320,7 +320,7 @@ class Rig:
                 old.close()
             except Exception:  # every line must get its chance to go off
                 pass
-        dev = _open_device(self.config.devices[name], self.config)
+        dev = open_device(self.config.devices[name], self.config)
         self.devices[name] = dev
         for line, ll in self.config.lines.items():
             if ll.device == name:
@@ -353,7 +353,7 @@ class Rig:
         self.close()
 
 
-def _open_device(dc: DeviceConfig, config: RigConfig) -> Any:
+def open_device(dc: DeviceConfig, config: RigConfig) -> Any:
     cfg = dict(dc.options)
     if config.simulation is not None:
         cfg.setdefault("world", config.simulation.get("world", "default"))
@@ -385,7 +385,7 @@ def open_rig(config: RigConfig | str | Path, *, session_kind: str = "phantom",
     try:
         for name, dc in config.devices.items():
             try:
-                opened[name] = _open_device(dc, config)
+                opened[name] = open_device(dc, config)
             except (DeviceError, ConfigError, OSError, LabrigError) as err:
                 if isinstance(err, DeviceError) and err.port is None:
                     err.port = dc.port

@@ -374,7 +374,7 @@ class Context:
         if dc.driver != "elliptec":
             raise first
         from labrig.drivers.elliptec import find_port
-        from labrig.rig import DeviceConfig, _open_device
+        from labrig.rig import DeviceConfig, open_device
 
         candidates = dc.options.get("candidate_ports")
         if candidates is None:
@@ -388,7 +388,7 @@ class Context:
             raise DeviceError(f"it does not answer at {dc.port} ({first}) and {err.reason}; reconnect it and "
                               "resume", device=device, port=dc.port) from first
         moved = DeviceConfig(dc.name, dc.kind, dc.driver, {**dc.options, "port": url, "address": int(address, 16)})
-        dev = _open_device(moved, rig.config)
+        dev = open_device(moved, rig.config)
         rig.devices[device] = dev
         return dev, f"at {url} (it no longer answers at {dc.port})"
 

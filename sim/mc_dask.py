@@ -12,7 +12,7 @@ import math
 import time
 from typing import Any, TextIO
 
-from labrig.batch import Progress, _distributed
+from labrig.batch import Progress, import_distributed
 from labrig.errors import ConfigError
 
 
@@ -61,7 +61,7 @@ def simulate(client: Any, layers: Any, *, n_above: float = 1.0, n_below: float =
 
     from labrig.sim import montecarlo as mc
 
-    distributed = _distributed()
+    distributed = import_distributed()
     if isinstance(layers, mc.Layer):
         layers = [layers]
     layers = list(layers)

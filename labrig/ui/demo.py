@@ -417,7 +417,7 @@ def basis_angles(sep_ica: Any, truth: Any) -> list[list[Any]]:
 def separation_rows(sep_ica: Any, choice: Any, truth: Any) -> list[list[Any]]:
     """The pigment separation's table: the ICA score and vectors, the basis used and why, and with a
     simulated world the angles to the true vectors."""
-    sep_rows = [["ICA separation score (deg, smaller is better)", getattr(sep_ica, "score", float("nan"))],
+    sep_rows: list[list[Any]] = [["ICA separation score (deg, smaller is better)", getattr(sep_ica, "score", float("nan"))],
                 ["sensor noise share of the colour variance (corrected for when 1-50 %)",
                  sep_ica.diagnostics.get("noise_fraction", float("nan"))],
                 ["ICA melanin vector (RGB)", np.round(sep_ica.B[:, 0], 4).tolist()],

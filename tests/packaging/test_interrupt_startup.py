@@ -33,13 +33,13 @@ def _tree(folder: Path) -> dict[str, str]:
 
 
 class CtrlCWhileOpening:
-    """Stands in for labrig.rig._open_device: opens devices for real, and raises KeyboardInterrupt as device
+    """Stands in for labrig.rig.open_device: opens devices for real, and raises KeyboardInterrupt as device
     number ``at`` (1-based) is opened; records every device opened, and whether it was closed."""
 
     def __init__(self, at: int) -> None:
         from labrig import rig
 
-        self.real, self.at, self.opened, self.closed = rig._open_device, at, [], []
+        self.real, self.at, self.opened, self.closed = rig.open_device, at, [], []
 
     def __call__(self, dc, config):
         if len(self.opened) + 1 == self.at:
@@ -59,7 +59,7 @@ class CtrlCWhileOpening:
 @pytest.mark.parametrize("at", range(1, N_DEVICES + 1))
 def test_ctrl_c_while_the_rig_opens(tmp_path: Path, at: int) -> None:
     fake = CtrlCWhileOpening(at)
-    with mock.patch("labrig.rig._open_device", fake):
+    with mock.patch("labrig.rig.open_device", fake):
         rc, msg = run([*RUN, str(tmp_path / "s.h5")])
     assert rc == 130 and "Traceback" not in msg, msg
     assert "interrupted (Ctrl-C); no laser is on; no session file was created" in msg, msg
@@ -108,7 +108,7 @@ def test_ctrl_c_while_a_resume_opens_the_rig_leaves_the_session_as_it_was(tmp_pa
         start_session(load_protocol("polarization-pair"), rig, path).close()
     before = _tree(tmp_path)
     fake = CtrlCWhileOpening(at)
-    with mock.patch("labrig.rig._open_device", fake):
+    with mock.patch("labrig.rig.open_device", fake):
         rc, msg = run(["resume", str(path), "--no-progress"])
     assert rc == 130 and "Traceback" not in msg and "no laser is on" in msg, msg
     assert f"{path} keeps every capture committed before" in msg and f"labrig resume {path}" in msg, msg

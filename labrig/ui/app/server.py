@@ -49,7 +49,7 @@ from urllib.parse import parse_qs, urlparse
 import numpy as np
 
 from labrig.errors import LabrigError
-from labrig.ui.app.state import AppState, EditSettings, _angle, _unit3, check_vector, plane_from_vector
+from labrig.ui.app.state import AppState, EditSettings, angle_deg, check_vector, plane_from_vector, unit3
 
 __all__ = ["AppServer", "make_server", "pack_views", "to_srgb8", "ASSETS"]
 
@@ -138,7 +138,7 @@ class AppServer:
         if not isinstance(b, dict):
             raise BadRequest('"basis" must be {"melanin": [R, G, B], "hemoglobin": [R, G, B]}')
         try:
-            return _unit3(b.get("melanin"), "basis.melanin"), _unit3(b.get("hemoglobin"), "basis.hemoglobin")
+            return unit3(b.get("melanin"), "basis.melanin"), unit3(b.get("hemoglobin"), "basis.hemoglobin")
         except LabrigError as err:
             raise BadRequest(str(err)) from None
 
@@ -152,10 +152,10 @@ class AppServer:
         st = self.state
         ica = st.runs[-1]
         out = check_vector(bm, bh)
-        out["to_default_deg"] = {"melanin": _angle(bm, st.default.melanin), "hemoglobin": _angle(bh, st.default.hemoglobin)}
+        out["to_default_deg"] = {"melanin": angle_deg(bm, st.default.melanin), "hemoglobin": angle_deg(bh, st.default.hemoglobin)}
         if ica.melanin is not None and ica.hemoglobin is not None:
-            out["to_ica_deg"] = {"melanin": _angle(bm, np.array(ica.melanin)),
-                                 "hemoglobin": _angle(bh, np.array(ica.hemoglobin))}
+            out["to_ica_deg"] = {"melanin": angle_deg(bm, np.array(ica.melanin)),
+                                 "hemoglobin": angle_deg(bh, np.array(ica.hemoglobin))}
         out["plane"] = {"melanin": plane_from_vector(bm), "hemoglobin": plane_from_vector(bh)}
         return out
 

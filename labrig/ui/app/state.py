@@ -76,7 +76,7 @@ def vector_from_plane(p1: float, p2: float) -> np.ndarray:
     return p[0] * U1 + p[1] * U2 + n * N111
 
 
-def _unit3(v: Any, name: str) -> np.ndarray:
+def unit3(v: Any, name: str) -> np.ndarray:
     if not (isinstance(v, (list, tuple)) and len(v) == 3):
         raise InputError("must be three numbers (R, G, B)", name=name)
     try:
@@ -89,7 +89,7 @@ def _unit3(v: Any, name: str) -> np.ndarray:
     return a
 
 
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
@@ -98,7 +98,7 @@ def check_vector(bm: np.ndarray, bh: np.ndarray) -> dict[str, Any]:
     """The physical check of a pair (choose_basis's rule: no negative component) and the basis' condition."""
     b = np.column_stack([bm / np.linalg.norm(bm), bh / np.linalg.norm(bh), np.ones(3)])
     return {"physical": bool(np.all(bm >= 0) and np.all(bh >= 0)),
-            "condition": float(np.linalg.cond(b)), "angle_mh_deg": _angle(bm, bh)}
+            "condition": float(np.linalg.cond(b)), "angle_mh_deg": angle_deg(bm, bh)}
 
 
 def resolve_psf(text: str, option: str = "psf"):
@@ -232,13 +232,13 @@ class AppState:
 
     def __init__(self, path: str, *, source_psf: str | None = None, pixel_mm: float | None = None,
                  extinction: float | None = None, sample: str | None = None, rng: int = 0, log=print) -> None:
-        from labrig.ui.commands.translucency import _load_input
+        from labrig.ui.commands.translucency import load_input
 
         self.path = path
         self.sample = sample
         self.extinction = extinction
         self.lock = threading.RLock()
-        diffuse, specular, encoding, file_pixel, usable, _c, img = _load_input(path, extinction, False, sample)
+        diffuse, specular, encoding, file_pixel, usable, _c, img = load_input(path, extinction, False, sample)
         self.img = img
         self.specular = specular
         self.encoding = encoding

@@ -206,9 +206,9 @@ def translucency_images(client: Any, inputs: Sequence[str], out_dir: str, argv: 
     ``components`` each input's components go to ``OUT_DIR/<stem>.components/``. Outputs are checked before
     any work starts (an existing one needs ``overwrite``; two inputs of one name are refused). Returns
     ``{"images": [{"input", "output", "rc", "text", "error"}...], "failed": n, "seconds": s}``."""
-    from labrig.batch import Progress, _distributed
+    from labrig.batch import Progress, import_distributed
 
-    distributed = _distributed()
+    distributed = import_distributed()
     t0 = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
     plan = []

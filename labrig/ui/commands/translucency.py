@@ -219,7 +219,7 @@ class _WithExtinction:
         return getattr(self._s, name)
 
 
-def _load_input(path: str, extinction: float | None = None, centred: bool = False, sample: str | None = None):
+def load_input(path: str, extinction: float | None = None, centred: bool = False, sample: str | None = None):
     """-> (diffuse, specular or None, encoding, pixel_mm or None, mask of usable pixels or None, centred pairs or
     None, the decoded Image or None for a session)."""
     from labrig.imageio import read_image
@@ -368,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
     _check_files(args)
     whole = args.mask == "all"
     ica = args.method == "components" and args.basis == "ica"
-    diffuse, specular, encoding, file_pixel, usable, centred, img = _load_input(args.input, args.extinction, ica, args.sample)
+    diffuse, specular, encoding, file_pixel, usable, centred, img = load_input(args.input, args.extinction, ica, args.sample)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
         raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",

@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labrig._store_hdf5 import fsync_path  # the archive's own fsync: the baseline syncs as the archive does
+from labrig.archive.store_hdf5 import fsync_path  # the archive's own fsync: the baseline syncs as the archive does
 from labrig.session import create_session, frames_checksum, open_session
 
 
@@ -67,11 +67,11 @@ def sensor_frames(n: int, h: int, w: int, *, rng: np.random.Generator) -> np.nda
 def time_codecs(frame: np.ndarray, *, repeats: int = 3) -> list[tuple[str, float]]:
     """Single-thread speed (MB/s of raw frame bytes, fastest of ``repeats``) of the archive's frame hash
     (XXH3-128) against SHA-256, and of its deflate (ISA-L, shuffled, level 1) against zlib's at the same level:
-    why the archive hashes with XXH3 and compresses with ISA-L (labrig._records, labrig._h5layout)."""
+    why the archive hashes with XXH3 and compresses with ISA-L (labrig.archive.records, labrig.archive.h5layout)."""
     import zlib
 
-    from labrig._h5layout import deflate_chunk
-    from labrig._records import frame_digest
+    from labrig.archive.h5layout import deflate_chunk
+    from labrig.archive.records import frame_digest
 
     shuffled = np.ascontiguousarray(frame.reshape(-1).view(np.uint8).reshape(-1, 2).T)
     runs = [("XXH3-128 (frame digest)", lambda: frame_digest(frame)),

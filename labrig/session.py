@@ -44,9 +44,9 @@ than writing the frames and ``add_capture`` keeps pace with ``ndarray.tofile``. 
 digest from its raw bytes. Texts (protocol, rig) keep SHA-256. ``bench/archive_throughput.py`` measures the
 write and the hashes; figures, dated, are in docs/benchmarks.md.
 
-Modules: this one creates and opens sessions; :mod:`labrig._session_core` holds :class:`Session` and
-:class:`Capture`, :mod:`labrig._archive_checks` the input checks, :mod:`labrig._records` the records,
-checksums and the ``Store`` protocol that :mod:`labrig._store_hdf5` and :mod:`labrig._store_memory` implement.
+Modules: this one creates and opens sessions; :mod:`labrig.archive.core` holds :class:`Session` and
+:class:`Capture`, :mod:`labrig.archive.checks` the input checks, :mod:`labrig.archive.records` the records,
+checksums and the ``Store`` protocol that :mod:`labrig.archive.store_hdf5` and :mod:`labrig.archive.store_memory` implement.
 
 Example
 -------
@@ -78,7 +78,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from labrig import __version__
-from labrig._archive_checks import (  # re-exported: the checks live in labrig._archive_checks
+from labrig.archive.checks import (  # re-exported: the checks live in labrig.archive.checks
     COMPRESSIONS,
     FORBIDDEN_SAMPLE_KEYS,
     SAMPLE_KINDS,
@@ -87,7 +87,8 @@ from labrig._archive_checks import (  # re-exported: the checks live in labrig._
     check_name,
     check_subject_code,
 )
-from labrig._records import (  # re-exported: the records and checksums live in labrig._records
+from labrig.archive.core import Capture, Session  # re-exported: the contract lives in labrig.archive.core
+from labrig.archive.records import (  # re-exported: the records and checksums live in labrig.archive.records
     FORMAT_VERSION,
     AnalysisMeta,
     CaptureMeta,
@@ -101,11 +102,10 @@ from labrig._records import (  # re-exported: the records and checksums live in 
     frames_checksum,
     utc_now,
 )
-from labrig._session_core import Capture, Session  # re-exported: the contract lives in labrig._session_core
 from labrig.errors import InputError
 
 if TYPE_CHECKING:  # the salvage module needs h5py, which opening no session should load
-    from labrig._salvage import SalvagePlan
+    from labrig.archive.salvage import SalvagePlan
 
 __all__ = [
     "FORMAT_VERSION", "SESSION_STATUSES", "STEP_STATUSES", "SAMPLE_KINDS", "FORBIDDEN_SAMPLE_KEYS",
@@ -172,7 +172,7 @@ class MemorySession(Session):
 
     def __init__(self, *, protocol: str, protocol_text: str, operator: str, rig_toml: str, steps: list[str],
                  sim_config: str | None = None, seed: int | None = None, extra: dict | None = None) -> None:
-        from labrig._store_memory import MemoryStore
+        from labrig.archive.store_memory import MemoryStore
 
         header = _header(protocol=protocol, protocol_text=protocol_text, operator=operator, rig_toml=rig_toml,
                          steps=steps, sim_config=sim_config, seed=seed, extra=extra)
@@ -218,7 +218,7 @@ def create_session(path: str | Path, *, protocol: str, protocol_text: str, opera
         is None, verify skips them) and hashed while ``close()`` consolidates, which takes the hashing, the
         larger part of add_capture's CPU time, off the capture path.
     """
-    from labrig._store_hdf5 import Hdf5Store
+    from labrig.archive.store_hdf5 import Hdf5Store
 
     _check_options(compression, live_compression, checksum)
     header = _header(protocol=protocol, protocol_text=protocol_text, operator=operator, rig_toml=rig_toml,
@@ -238,7 +238,7 @@ def open_session(path: str | Path, mode: str = "r", *, compression: str = "gzip"
     ``compression``, ``live_compression``, ``durable``, ``workers`` and ``checksum`` (see
     :func:`create_session`) apply to captures added from now on (mode "a").
     """
-    from labrig._store_hdf5 import Hdf5Store
+    from labrig.archive.store_hdf5 import Hdf5Store
 
     if mode not in ("r", "a"):
         raise InputError(f"{mode!r}; use 'r' (read) or 'a' (append/resume)", name="mode")
@@ -251,7 +251,7 @@ def open_session(path: str | Path, mode: str = "r", *, compression: str = "gzip"
 
 def salvage_session(path: str | Path, *, durable: bool = True, workers: int | None = None) -> SalvagePlan:
     """Fold what is intact in a session's damaged side folder into its file; returns the plan it followed
-    (:class:`labrig._salvage.SalvagePlan`: what was recovered, which steps' outcome is unknown, what could
+    (:class:`labrig.archive.salvage.SalvagePlan`: what was recovered, which steps' outcome is unknown, what could
     not be used, where the side folder was set aside).
 
     Used when the journal in ``SESSION.h5.wal/`` is damaged, cut or missing (``open_session(path, "a")``
@@ -261,7 +261,7 @@ def salvage_session(path: str | Path, *, durable: bool = True, workers: int | No
     before it replaces the file; the side folder is then renamed aside, not deleted. Raises ArchiveError
     when the journal is intact (nothing to salvage) or the copy does not check out (nothing changed).
     """
-    from labrig._store_hdf5 import Hdf5Store
+    from labrig.archive.store_hdf5 import Hdf5Store
 
     store, state = Hdf5Store.open(Path(path), writable=True, compression="gzip", live_compression="none",
                                   durable=durable, workers=workers, salvage=True)

@@ -119,7 +119,7 @@ def test_ctrl_c_while_a_resume_opens_the_rig_leaves_the_session_as_it_was(tmp_pa
 def test_ctrl_c_while_the_finished_session_closes_keeps_it_and_resume_completes_it(tmp_path: Path) -> None:
     """After the last step, outside the runner's own handler: the session is folded together at close; Ctrl-C
     there says what the file keeps, and a resume consolidates it with every capture, none taken again."""
-    import labrig._store_hdf5 as store
+    import labrig.archive.store_hdf5 as store
 
     path = tmp_path / "s.h5"
     with mock.patch.object(store.Hdf5Store, "_consolidate", side_effect=KeyboardInterrupt):

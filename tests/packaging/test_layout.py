@@ -86,7 +86,7 @@ def test_nothing_below_the_roof_imports_it(folder: str) -> None:
 
 def test_analysis_imports_no_archive_or_roof() -> None:
     bad = [f"{p.relative_to(ROOT)}:{ln}: {m}" for p in _files("analysis") for m, ln in _imports(p)
-           if m.startswith(("labrig.pipeline", "labrig.ui", "labrig.protocols", "labrig._store"))]
+           if m.startswith(("labrig.pipeline", "labrig.ui", "labrig.protocols", "labrig.archive", "labrig.session"))]
     assert not bad, "\n".join(bad)
 
 
@@ -125,9 +125,9 @@ def test_wheel_holds_subpackages_and_no_top_level_folders(tmp_path: Path) -> Non
 
 
 def test_the_archive_has_no_import_cycle() -> None:
-    """The stores and their helpers import the records (labrig._records), never the session back."""
-    parts = ["_records.py", "_store_hdf5.py", "_store_memory.py", "_salvage.py", "_h5meta.py", "_h5layout.py",
-             "_wal.py", "_archive_checks.py", "_session_core.py"]
+    """The stores and their helpers import the records (labrig.archive.records), never the session back."""
+    parts = ["archive/records.py", "archive/store_hdf5.py", "archive/store_memory.py", "archive/salvage.py",
+             "archive/h5meta.py", "archive/h5layout.py", "archive/wal.py", "archive/checks.py", "archive/core.py"]
     bad = [f"labrig/{name}:{ln}: {m}" for name in parts for m, ln in _imports(ROOT / "labrig" / name)
            if m == "labrig.session"]
     assert not bad, "\n".join(bad)

@@ -98,7 +98,7 @@ def die_inside_close(point: str) -> None:
     """Make this process SIGKILL itself at ``point`` of the next consolidation (deterministic kill moments)."""
     import signal as _signal
 
-    import labrig._store_hdf5 as store
+    import labrig.archive.store_hdf5 as store
 
     def die() -> None:
         os.kill(os.getpid(), _signal.SIGKILL)

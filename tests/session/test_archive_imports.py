@@ -6,13 +6,13 @@ import ast
 from pathlib import Path
 
 LABRIG = Path(__file__).resolve().parents[2] / "labrig"
-ARCHIVE = ["session", "_session_core", "_archive_checks", "_records", "_store_hdf5", "_store_memory", "_h5layout",
-           "_wal", "_salvage", "_h5meta"]
+ARCHIVE = ["session", "archive.core", "archive.checks", "archive.records", "archive.store_hdf5", "archive.store_memory",
+           "archive.h5layout", "archive.wal", "archive.salvage", "archive.h5meta"]
 
 
 def _imported(name: str) -> set[str]:
-    """The archive modules ``labrig/<name>.py`` imports anywhere in its body (``import`` or ``from``)."""
-    tree = ast.parse((LABRIG / f"{name}.py").read_text(encoding="utf-8"))
+    """The archive modules ``labrig.<name>`` imports anywhere in its body (``import`` or ``from``)."""
+    tree = ast.parse((LABRIG / f"{name.replace('.', '/')}.py").read_text(encoding="utf-8"))
     out = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -39,4 +39,4 @@ def test_the_archive_modules_import_without_a_cycle() -> None:
 
 
 def test_the_salvage_reads_parts_without_the_store() -> None:
-    assert "_store_hdf5" not in _imported("_salvage")
+    assert "archive.store_hdf5" not in _imported("archive.salvage")

@@ -30,8 +30,8 @@ def _warm() -> None:
     import scipy.ndimage  # noqa: F401
     import usb.core  # noqa: F401
 
-    import labrig._store_hdf5
     import labrig.analysis.polarization
+    import labrig.archive.store_hdf5
     import labrig.drivers.cld101x
     import labrig.drivers.elliptec
     import labrig.drivers.laser_guard

@@ -2,14 +2,14 @@
 
 On disk a session is ``SESSION.h5`` (the consolidated file, only ever replaced whole by ``rename``) and,
 while it is open for writing or after a kill, a side folder ``SESSION.h5.wal/``: a journal of JSON lines and
-one part file per committed capture or analysis. Their formats are in :mod:`labrig._wal`, the layout of
-SESSION.h5 in :mod:`labrig._h5layout`; this module holds the store that writes, replays and consolidates them.
+one part file per committed capture or analysis. Their formats are in :mod:`labrig.archive.wal`, the layout of
+SESSION.h5 in :mod:`labrig.archive.h5layout`; this module holds the store that writes, replays and consolidates them.
 
 Each part also describes itself: the journal record that commits it, the session it belongs to (uuid,
 generation, journal id) and the records it depends on (its sample's), in the raw trailer or as root
 attributes ``labrig_record``, ``labrig_owner``, ``labrig_context`` of an ``.h5`` part. A damaged, cut or
 missing journal then loses no committed capture: opening to write refuses and names ``labrig salvage``,
-which rebuilds the session from the parts (labrig._salvage). A healthy journal with one part it does not
+which rebuilds the session from the parts (labrig.archive.salvage). A healthy journal with one part it does not
 name is what a kill between the part's rename and its journal line leaves; that part is dropped.
 """
 
@@ -25,8 +25,9 @@ from typing import Any
 import h5py
 import numpy as np
 
-from labrig import __version__, _h5meta
-from labrig._h5layout import (
+from labrig import __version__
+from labrig.archive import h5meta
+from labrig.archive.h5layout import (
     compression_of,
     describe_part,
     from_h5,
@@ -37,9 +38,17 @@ from labrig._h5layout import (
     write_capture_group,
     write_header,
 )
-from labrig._records import AnalysisMeta, CaptureMeta, Problem, SessionState, array_checksum, frames_checksum, utc_now
-from labrig._salvage import PartInfo, SalvagePlan, journal_lines, laser_mj, part_files, read_part, rebuild
-from labrig._wal import (
+from labrig.archive.records import (
+    AnalysisMeta,
+    CaptureMeta,
+    Problem,
+    SessionState,
+    array_checksum,
+    frames_checksum,
+    utc_now,
+)
+from labrig.archive.salvage import PartInfo, SalvagePlan, journal_lines, laser_mj, part_files, read_part, rebuild
+from labrig.archive.wal import (
     RAW_SUFFIX,
     capture_record,
     decode_per_frame,
@@ -129,11 +138,11 @@ class Hdf5Store:
             raise ArchiveError(f"folder {path.parent} does not exist; create it first", path=str(path))
         self.session_uuid = uuid.uuid4().hex
         tmp = path.with_name(path.name + ".creating.tmp")
-        with h5py.File(tmp, "w", libver=_h5meta.LIBVER) as f:
+        with h5py.File(tmp, "w", libver=h5meta.LIBVER) as f:
             write_header(f, state)
             f.attrs["session_uuid"] = self.session_uuid
             f.attrs["generation"] = np.int64(0)
-            _h5meta.stamp(f)
+            h5meta.stamp(f)
         replace_atomically(tmp, path, durable=durable)
         self._start_journal()
         self.base = h5py.File(path, "r")
@@ -162,7 +171,7 @@ class Hdf5Store:
             except ArchiveError:
                 raise
             except Exception as err:  # damaged metadata surfaces as h5py OSError/RuntimeError/KeyError/...
-                where = next((str(p) for p in _h5meta.check(self.base)[:1]), "its metadata")
+                where = next((str(p) for p in h5meta.check(self.base)[:1]), "its metadata")
                 raise ArchiveError(f"is damaged and cannot be read ({type(err).__name__}: {err}) at {where}; "
                                    "run labrig verify for the full list, restore it from a backup",
                                    path=str(path)) from None
@@ -185,7 +194,7 @@ class Hdf5Store:
 
     def _replay(self, state: SessionState, absorbed: str) -> None:
         """Replay the side journal over the file's state; a damaged, cut or missing journal goes to
-        :meth:`_damaged` (labrig._salvage), which recovers the committed parts from their own records."""
+        :meth:`_damaged` (labrig.archive.salvage), which recovers the committed parts from their own records."""
         path = str(self.path)
         if self.writable and self.journal.exists():
             self.fd = os.open(self.journal, os.O_RDWR | os.O_APPEND)
@@ -272,7 +281,7 @@ class Hdf5Store:
 
     def _damaged(self, state: SessionState, data: bytes, reason: str) -> None:
         """The journal cannot be trusted: rebuild the state from the file, the journal lines that still
-        check and the parts' own records (labrig._salvage). Read-only, the rebuilt state is shown with the
+        check and the parts' own records (labrig.archive.salvage). Read-only, the rebuilt state is shown with the
         damage as a problem; for writing, only :meth:`open` with ``salvage=True`` proceeds."""
         recs, bad_lines, header_ok = journal_lines(data)
         head = recs[0] if header_ok else None
@@ -341,7 +350,7 @@ class Hdf5Store:
             os.fsync(self.fd)
 
     def owner(self) -> dict[str, Any]:
-        """What a part records of the session it belongs to (see labrig._salvage)."""
+        """What a part records of the session it belongs to (see labrig.archive.salvage)."""
         return {"session_uuid": self.session_uuid, "generation": self.generation, "journal_id": self.journal_id}
 
     # -- the store interface used by Session ---------------------------------------------------------------
@@ -362,7 +371,7 @@ class Hdf5Store:
                                       checksum=self.checksum == "capture", durable=self.durable, meta=meta,
                                       owner=self.owner(), part=part, context=context)
             else:
-                with h5py.File(tmp, "w", libver=_h5meta.LIBVER) as f:
+                with h5py.File(tmp, "w", libver=h5meta.LIBVER) as f:
                     sha = write_capture_group(f.create_group("capture"), meta, frames, per_frame,
                                               compression=self.live_compression, workers=self.workers,
                                               checksum=self.checksum == "capture")
@@ -378,7 +387,7 @@ class Hdf5Store:
         part = f"analysis-{uuid.uuid4().hex[:12]}.h5"
         tmp = self.parts / (part + ".tmp")
         try:
-            with h5py.File(tmp, "w", libver=_h5meta.LIBVER) as f:
+            with h5py.File(tmp, "w", libver=h5meta.LIBVER) as f:
                 write_analysis_group(f.create_group("analysis"), meta, arrays)
                 describe_part(f, {"op": "analysis", **(meta.__dict__ | {"part": part})}, self.owner())
             replace_atomically(tmp, self.parts / part, durable=self.durable, sync_folder=False)
@@ -447,13 +456,13 @@ class Hdf5Store:
             return read_analysis_arrays(g)
 
     def structure_problems(self) -> list[Problem]:
-        out = list(self.problems) + _h5meta.check(self.base)
+        out = list(self.problems) + h5meta.check(self.base)
         for name, nx in (("/", "NXroot"), ("/session", "NXentry"), ("/session/captures", "NXcollection"),
                          ("/session/instrument", "NXinstrument")):
             try:
                 if name in self.base and from_h5(self.base[name].attrs.get("NX_class", "")) != nx:
                     out.append(Problem(name, f"NX_class should be {nx}"))
-            except Exception:  # damaged metadata, already reported by _h5meta.check
+            except Exception:  # damaged metadata, already reported by h5meta.check
                 continue
         return out
 
@@ -495,7 +504,7 @@ class Hdf5Store:
         tmp = self.path.with_name(self.path.name + ".consolidating.tmp")
         shutil.copyfile(self.path, tmp)
         try:
-            with h5py.File(tmp, "a", libver=_h5meta.LIBVER) as f:
+            with h5py.File(tmp, "a", libver=h5meta.LIBVER) as f:
                 write_header(f, state)
                 caps = f["session/captures"]
                 for m in sorted(state.captures.values(), key=lambda c: c.seq):
@@ -525,7 +534,7 @@ class Hdf5Store:
                 f.attrs["generation"] = np.int64(self.generation + 1)
                 f.attrs["absorbed_journal"] = self.journal_id or f"salvaged-{uuid.uuid4().hex}"
                 f.attrs["updated_by"] = __version__
-                _h5meta.stamp(f)
+                h5meta.stamp(f)
             if self.salvaging:
                 self._check_consolidated(tmp, state)
             replace_atomically(tmp, self.path, durable=self.durable)

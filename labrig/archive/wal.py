@@ -10,7 +10,7 @@ journal's lines and the uncompressed capture parts::
     SESSION.h5.wal/parts/<name>.h5    one finished capture with live compression, or an analysis
     (each part is written as <part>.tmp and renamed when complete; it counts once the journal names it)
 
-Each part describes itself (see :mod:`labrig._store_hdf5`), so that :mod:`labrig._salvage` can recover it
+Each part describes itself (see :mod:`labrig.archive.store_hdf5`), so that :mod:`labrig.archive.salvage` can recover it
 without the journal.
 """
 
@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig._records import CaptureMeta, combine_digests, frame_digest
+from labrig.archive.records import CaptureMeta, combine_digests, frame_digest
 from labrig.errors import ArchiveError
 
 _RAW_MAGIC = b"labrig-frames-v1"  # the last 16 bytes of a raw capture part, after the trailer's length
@@ -70,7 +70,7 @@ def write_raw_part(path: Path, frames: np.ndarray, per_frame: dict[str, np.ndarr
     None when ``checksum`` is False. The frame digests are computed in threads while the frames are written
     (the write releases the GIL; each hash holds it only briefly, one frame at a time). With ``meta`` and
     ``owner`` the trailer also holds the capture's journal record and the session it belongs to, so that the
-    part can be recovered without the journal (labrig._salvage)."""
+    part can be recovered without the journal (labrig.archive.salvage)."""
     frames = np.ascontiguousarray(frames, dtype="<u2")
     with ThreadPoolExecutor(max_workers=workers) as ex:
         futures = [ex.submit(frame_digest, frames[i]) for i in range(frames.shape[0])] if checksum else []

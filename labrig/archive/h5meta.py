@@ -18,8 +18,8 @@ import h5py
 import numpy as np
 import xxhash
 
-from labrig._records import META_DIGEST_ATTR as DIGEST_ATTR
-from labrig._records import Problem
+from labrig.archive.records import META_DIGEST_ATTR as DIGEST_ATTR
+from labrig.archive.records import Problem
 
 LIBVER = ("v110", "v110")  # object header checksums; readable by HDF5 1.10 and newer
 

@@ -1,7 +1,7 @@
 """The session archive's contract: :class:`Session` and its :class:`Capture` records, over a store.
 
-Both stores (HDF5 on disk, memory) sit behind the :class:`labrig._records.Store` protocol; the session
-validates every input (:mod:`labrig._archive_checks`), journals each change as a record and applies it to its
+Both stores (HDF5 on disk, memory) sit behind the :class:`labrig.archive.records.Store` protocol; the session
+validates every input (:mod:`labrig.archive.checks`), journals each change as a record and applies it to its
 state. Create and open sessions with :mod:`labrig.session`, which re-exports these classes.
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig._archive_checks import (
+from labrig.archive.checks import (
     KIND_RE,
     SESSION_STATUSES,
     STEP_STATUSES,
@@ -26,7 +26,7 @@ from labrig._archive_checks import (
     norm_attrs,
     norm_per_frame,
 )
-from labrig._records import (
+from labrig.archive.records import (
     ANALYSIS_SYSTEM_ATTRS,
     CAPTURE_SYSTEM_ATTRS,
     FORMAT_VERSION,

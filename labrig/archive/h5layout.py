@@ -30,8 +30,8 @@ import h5py
 import numpy as np
 from isal import isal_zlib
 
-from labrig import _h5meta
-from labrig._records import (
+from labrig.archive import h5meta
+from labrig.archive.records import (
     ANALYSIS_SYSTEM_ATTRS,
     CAPTURE_SYSTEM_ATTRS,
     FORMAT_VERSION,
@@ -52,12 +52,12 @@ _PARALLEL_MIN_BYTES = 1 << 20  # compress in threads only frames at least this l
 
 
 def _to_h5(v: Any) -> Any:
-    """A normalised attribute value (see labrig._archive_checks.norm_attrs) as h5py stores it."""
+    """A normalised attribute value (see labrig.archive.checks.norm_attrs) as h5py stores it."""
     if isinstance(v, list):
         if not v:
             return np.array([], dtype=np.float64)
         if isinstance(v[0], str):
-            return _h5meta.fixed_string(v)[0]
+            return h5meta.fixed_string(v)[0]
         if isinstance(v[0], bool):
             return np.array(v, dtype=bool)
         if all(isinstance(x, int) for x in v):
@@ -70,7 +70,7 @@ def _to_h5(v: Any) -> Any:
     if isinstance(v, float):
         return np.float64(v)
     if isinstance(v, str):
-        return _h5meta.fixed_string(v)[0]  # fixed-length UTF-8: no global heap (see labrig._h5meta)
+        return h5meta.fixed_string(v)[0]  # fixed-length UTF-8: no global heap (see labrig.archive.h5meta)
     return v
 
 
@@ -124,7 +124,7 @@ def _write_per_frame(g: Any, per_frame: dict[str, np.ndarray], sha: dict[str, st
     pg = _group(g, "per_frame", "NXcollection")
     for k, a in per_frame.items():
         if a.dtype.kind == "U":
-            data, dt = _h5meta.fixed_string(a.tolist())  # fixed-length: no global heap (see labrig._h5meta)
+            data, dt = h5meta.fixed_string(a.tolist())  # fixed-length: no global heap (see labrig.archive.h5meta)
             d = pg.create_dataset(k, data=data, dtype=dt)
         else:
             d = pg.create_dataset(k, data=a)
@@ -209,7 +209,7 @@ def write_capture_group(g: Any, meta: CaptureMeta, frames: np.ndarray, per_frame
 def describe_part(f: Any, record: dict[str, Any], owner: dict[str, Any],
                    context: list[dict[str, Any]] | None = None) -> None:
     """Make an HDF5 part self-describing: the journal record that commits it, the session it belongs to and
-    the records it depends on, as JSON attributes of its root (read back by labrig._salvage.read_part)."""
+    the records it depends on, as JSON attributes of its root (read back by labrig.archive.salvage.read_part)."""
     f.attrs["labrig_record"] = json.dumps(record, separators=(",", ":"), allow_nan=False)
     f.attrs["labrig_owner"] = json.dumps(owner, separators=(",", ":"))
     f.attrs["labrig_context"] = json.dumps(context or [], separators=(",", ":"), allow_nan=False)

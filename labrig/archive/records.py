@@ -19,7 +19,7 @@ import xxhash
 from labrig.errors import ArchiveError
 
 FORMAT_VERSION = 2  # 2: XXH3-128 checksums (attributes ``xxh3``); 1 (labrig 0.1.0) had SHA-256
-#: The attribute holding each HDF5 object's metadata digest (labrig._h5meta).
+#: The attribute holding each HDF5 object's metadata digest (labrig.archive.h5meta).
 META_DIGEST_ATTR = "labrig_meta_xxh3"
 #: Capture attributes the archive sets itself; user ``attrs`` may not use them.
 CAPTURE_SYSTEM_ATTRS = frozenset({META_DIGEST_ATTR, "NX_class", "signal", "kind", "seq", "sample", "step", "xxh3",
@@ -200,8 +200,8 @@ class SessionState:
 
 
 class Store(Protocol):
-    """What a session needs of its storage; implemented by the HDF5 store (labrig._store_hdf5) and the
-    memory store (labrig._store_memory)."""
+    """What a session needs of its storage; implemented by the HDF5 store (labrig.archive.store_hdf5) and the
+    memory store (labrig.archive.store_memory)."""
 
     @property
     def path(self) -> Path | None: ...  # the file (None in memory)

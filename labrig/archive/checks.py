@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig._records import META_DIGEST_ATTR
+from labrig.archive.records import META_DIGEST_ATTR
 from labrig.errors import InputError
 
 SESSION_STATUSES = ("running", "complete", "aborted")

@@ -15,7 +15,7 @@ journal says:
   surviving record and the energy of the archived laser frames (power x exposure of every frame with the
   laser on), a lower bound when metering shots were not archived; other lost calibrations are named.
 
-Functions here read; :class:`labrig._store_hdf5.Hdf5Store` decides and writes.
+Functions here read; :class:`labrig.archive.store_hdf5.Hdf5Store` decides and writes.
 """
 
 from __future__ import annotations
@@ -30,9 +30,9 @@ from typing import Any
 import h5py
 import numpy as np
 
-from labrig._h5layout import from_h5, read_analysis_arrays, read_per_frame_group
-from labrig._records import SessionState, StepRecord, array_checksum, combine_digests, frame_digests, utc_now
-from labrig._wal import decode_per_frame, read_raw_frames, read_raw_trailer
+from labrig.archive.h5layout import from_h5, read_analysis_arrays, read_per_frame_group
+from labrig.archive.records import SessionState, StepRecord, array_checksum, combine_digests, frame_digests, utc_now
+from labrig.archive.wal import decode_per_frame, read_raw_frames, read_raw_trailer
 
 PART_SUFFIXES = (".frames", ".h5")
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from labrig._records import AnalysisMeta, CaptureMeta, Problem, SessionState, frames_checksum
+from labrig.archive.records import AnalysisMeta, CaptureMeta, Problem, SessionState, frames_checksum
 
 
 class MemoryStore:

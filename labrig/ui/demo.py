@@ -16,23 +16,45 @@ writes its section of the report, with what it computes split out where it can b
 
 from __future__ import annotations
 
-import os
 import time
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from labrig.errors import ArchiveError
+from labrig.ui.demo_face import (
+    FACE_SCALES,
+    basis_angles,
+    face_targets,
+    face_uncertainty,
+    report_face,
+    report_photo,
+    separation_rows,
+)
+from labrig.ui.demo_fits import SAMPLE_OPTICS, archived_fit, fit, report_fit_figures, report_fits, run_fits, truth_rows
+from labrig.ui.demo_mc import (
+    MC_BATCH_PHOTONS,
+    MC_MAX_PHOTONS,
+    MC_PSF_PHOTONS,
+    MC_TARGET_ERROR,
+    Alongside,
+    monte_carlo,
+    report_monte_carlo,
+    start_monte_carlo,
+)
+from labrig.ui.plotting import display_srgb, pyplot
 
-CHANNEL_OF_LINE = {"red": 0, "green": 1, "blue": 2}
+#: The stages and what they compute, importable from here (the sections live in demo_fits, demo_face, demo_mc).
+__all__ = ["DemoResult", "run_demo", "start_report", "capture", "world_truth", "report_capture", "polarizer_rows",
+           "phantom_images", "validate", "report_validation", "finish_report", "timing_table", "PHANTOMS",
+           "FACE_SCALES", "basis_angles", "face_targets", "face_uncertainty", "report_face", "report_photo",
+           "separation_rows", "SAMPLE_OPTICS", "archived_fit", "fit", "report_fit_figures", "report_fits",
+           "run_fits", "truth_rows", "MC_BATCH_PHOTONS", "MC_MAX_PHOTONS", "MC_PSF_PHOTONS", "MC_TARGET_ERROR",
+           "Alongside", "monte_carlo", "report_monte_carlo", "start_monte_carlo"]
 #: The paper's phantom series, most scattering first: the first is the source the others are synthesized from.
 PHANTOMS = ("phantom_0.5", "phantom_0.2", "phantom_0.15", "phantom_0.1", "phantom_0.05")
-#: Mean-free-path factors of the face's translucency change: more translucent, less translucent.
-FACE_SCALES = (2.0, 0.5)
 
 
 @dataclass
@@ -42,23 +64,6 @@ class DemoResult:
     timings: dict[str, float] = field(default_factory=dict)  # wall seconds per stage, one after the other
     validation: list[Any] = field(default_factory=list)
     background: dict[str, float] = field(default_factory=dict)  # seconds of work run alongside the stages
-
-
-def _matplotlib() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _show(img: np.ndarray, top: float | None = None) -> np.ndarray:
-    """Linear RGB to a displayable sRGB image (for figures only): divided by ``top`` (default the image's own
-    99.5th percentile; give the same ``top`` to panels that are to be compared on one display scale)."""
-    top = float(np.percentile(img, 99.5)) if top is None else float(top)
-    x = np.clip(np.nan_to_num(img / max(top, 1e-12)), 0, 1)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -134,175 +139,6 @@ def polarizer_rows(cal: dict[str, Any], truth: Any) -> list[list[Any]]:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# 2. fits
-
-
-#: What the lab assumes of its samples' optics for the exact-transport fits (the 'mc' model scales one Monte
-#: Carlo run per (g, n)): the silicone phantoms' recipe, and skin's usual anisotropy and index (docs/physics.md
-#: §5). The fits tables are made with seeds independent of the simulated world's (docs/physics.md §12).
-SAMPLE_OPTICS = {"phantom": {"g": 0.6, "n": 1.41}, "skin": {"g": 0.8, "n": 1.4}}
-
-
-def _fit_worker_init() -> None:
-    """A fit process: one numba thread (the processes share the cores instead)."""
-    try:
-        import numba
-
-        numba.set_num_threads(1)
-    except ImportError:  # pragma: no cover - numba is a dependency; without it there is nothing to set
-        pass
-
-
-def run_fits(jobs: Iterable[Any], workers: int | None = None) -> list[tuple[Any, Any]]:
-    """(job, :func:`labrig.psf_archive.run_fit` of it) for every job, in order: in ``workers`` processes
-    (default one per core; 1 runs here). Each job is sent to a process as soon as ``jobs`` yields it, so a lazy
-    :func:`labrig.psf_archive.plan_fits` makes the next profiles while the first are fitted. A fit depends only
-    on its job (the profile, the model settings and the seed), so the outcomes are those of a serial run."""
-    from labrig.psf_archive import run_fit
-
-    n = workers if workers is not None else (os.cpu_count() or 1)
-    if n <= 1:
-        return [(j, run_fit(j)) for j in jobs]
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    # spawn, not fork: the capture's simulator may have started numba's threads in this process
-    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_fit_worker_init) as pool:
-        futures = [(j, pool.submit(run_fit, j)) for j in jobs]
-        return [(j, f.result()) for j, f in futures]
-
-
-def fit(session_path: Path, *, seed: int, workers: int | None = None) -> float:
-    """Fit every PSF capture with exact transport (the 'mc' model, emcee), flat-fielded by the last white
-    reference, each sample with its kind's optics (:data:`SAMPLE_OPTICS`): seconds taken.
-
-    The fits are those of :func:`labrig.psf_archive.fit_session` per kind of sample (same profiles, seeds,
-    fingerprints and records), run in ``workers`` processes (:func:`run_fits`) and written in the serial
-    order."""
-    from labrig.psf_archive import FitJob, plan_fits, write_fit
-    from labrig.session import open_session
-
-    t0 = time.perf_counter()
-    # The white reference's frames divide out vignetting and pixel response. The beam (0.05 mm waist in the rig
-    # file) is left out of the model: it matters only inside the excluded saturated core, and convolving it
-    # makes each fit much slower (`labrig fit-psf --beam-waist-mm` does it when wanted).
-    with open_session(session_path, "a") as session:
-        whites = [c.name for c in session.captures(kind="white")]
-        groups: dict[str, list[str]] = {}
-        for c in session.captures(kind="psf"):
-            if c.sample is not None:
-                kind = "skin" if c.sample == "skin" else "phantom"
-                groups.setdefault(kind, [])
-                if c.sample not in groups[kind]:
-                    groups[kind].append(c.sample)
-        jobs = (job for kind, samples in groups.items()
-                for job in plan_fits(session, model="mc", settings=SAMPLE_OPTICS[kind], seed=seed,
-                                     flat_capture=whites[-1] if whites else None, samples=samples)
-                if isinstance(job, FitJob))
-        for job, outcome in run_fits(jobs, workers):
-            write_fit(session, job, outcome)
-    return time.perf_counter() - t0
-
-
-def truth_rows(rows: list[dict[str, Any]], truth: Any) -> list[list[Any]]:
-    """Fitted coefficients next to the simulated world's true ones, per fitted (sample, channel); samples the
-    world does not have are left out."""
-    out = []
-    for r in rows:
-        try:
-            s_true = truth.sample(r["sample"])
-        except Exception:  # a sample the world does not have
-            continue
-        ch = "RGB".index(r["channel"])
-        out.append([r["sample"], r["channel"], r["mua_median"], s_true.mua[ch], r["musp_median"], s_true.musp[ch]])
-    return out
-
-
-def report_fits(rep: Any, session: Any, truth: Any, *, seed: int) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Section 2: the fits' table, against the truth when simulated, and the figures of one fit:
-    (fit rows, sample -> fitted PSFSpec)."""
-    from labrig.psf_archive import fit_rows, fitted_specs
-
-    rows = fit_rows(session, model="mc")
-    specs = fitted_specs(session, model="mc")
-    rep.heading("2. PSF fits (exact transport, emcee)")
-    rep.text("Each laser line's PSF capture is merged over its exposure bracket (saturated samples excluded), "
-             "reduced to a radial profile from the raw Bayer samples of the line's channel, and fitted by emcee "
-             "(stopping on convergence) with the exact-transport 'mc' model: one Monte Carlo run per (g, n), "
-             "scaled to each (μa, μs'), scored as the camera sees it through the crossed analyzer, with the "
-             "model's own Monte Carlo variance in the likelihood (g 0.6, n 1.41 for the phantoms; g 0.8, n 1.4 "
-             "for skin). The white reference divides out vignetting first. Each fit reports its checks: "
-             "converged, informative (signal, no posterior piled at a prior bound), adequate (χ², runs, "
-             "jitter against the stated noise) and identifiable (μa and μs' separately, or only μeff).")
-    rep.table(["sample", "line", "μa (1/mm, 95 %)", "μs' (1/mm, 95 %)", "μeff (1/mm, 95 %)", "checks", "s"],
-              [[r["sample"], r["line"], r["summary"].get("mua"), r["summary"].get("musp"),
-                r["summary"].get("mueff"),
-                "passed" if r["checks_ok"] else "; ".join(str(w).split(":")[0] for w in r["warnings"]),
-                r["seconds"]] for r in rows],
-              caption="Posterior medians and 95 % intervals per sample and laser line, with what the fit's checks "
-                      "found.")
-    if truth is not None:
-        rep.table(["sample", "channel", "μa fitted", "μa true", "μs' fitted", "μs' true"], truth_rows(rows, truth),
-                  caption="Fitted against the simulated world's true coefficients. The simulated camera renders "
-                          "exact transport from Monte Carlo tables made with seeds independent of the fit's own "
-                          "tables (docs/physics.md §12), so this checks capture, merge, profile, model and fit. "
-                          "The diffusion dipole fitted to the same profiles is biased (see bench/psf_fit.py and "
-                          "section 5).")
-    example = next((r for r in rows if r["sample"] == "phantom_0.5" and r["channel"] == "G"), rows[0] if rows else None)
-    if example is not None:
-        report_fit_figures(rep, session, example, seed=seed)
-    return rows, specs
-
-
-def archived_fit(arrays: dict[str, Any], attrs: dict[str, Any]) -> Any:
-    """What the fit figures read of a :class:`labrig.analysis.psf_fit.PSFFit`, from its archived record
-    (:func:`labrig.psf_archive.write_fit`: the chain, medians, intervals and checks)."""
-    import json
-
-    from labrig.analysis.psf_fit import param_unit
-    from labrig.analysis.psf_fit_results import FitChecks
-
-    names = tuple(str(n) for n in attrs["param_names"])
-
-    def summary(n: str) -> dict[str, Any]:
-        return {"median": float(attrs[f"{n}_median"]), "ci68": [float(v) for v in attrs[f"{n}_ci68"]],
-                "ci95": [float(v) for v in attrs[f"{n}_ci95"]]}
-
-    derived = sorted({k[: -len("_median")] for k in attrs if k.endswith("_median")} - set(names))
-    checks = None
-    if attrs.get("checks_json"):
-        d = json.loads(attrs["checks_json"])
-        checks = FitChecks(converged=bool(d["converged"]), informative=bool(d["informative"]),
-                           adequate=d["adequate"], identifiable=d["identifiable"],
-                           warnings=tuple(d["warnings"]), numbers=d.get("numbers") or {})
-    return SimpleNamespace(model=str(attrs["model"]), settings=json.loads(attrs["settings_json"]),
-                           param_names=names, median=np.array([attrs[f"{n}_median"] for n in names], dtype=float),
-                           chain=np.asarray(arrays["chain"], dtype=float), params={n: summary(n) for n in names},
-                           derived={n: {**summary(n), "unit": param_unit(n)} for n in derived}, checks=checks,
-                           converged=bool(attrs.get("converged")))
-
-
-def report_fit_figures(rep: Any, session: Any, example: dict[str, Any], *, seed: int) -> None:
-    """Figures of one fit: the profile on a log scale with the posterior band and residuals, and a corner plot."""
-    from labrig.analysis.psf_models import get_model
-    from labrig.analysis.psf_profile import RadialProfile
-    from labrig.psf_archive import fit_path
-    from labrig.ui.figures_psf import corner_figure, profile_figure
-
-    found = session.analysis(fit_path(example["capture"], example["channel"], "mc"))
-    assert found is not None  # fit_rows only lists fits that are in the archive
-    arrays, attrs = found
-    prof = RadialProfile(r_mm=arrays["r_mm"], value=arrays["value"], sigma=arrays["sigma"],
-                         n_pixels=arrays["n_pixels"], channel=example["channel"], r_sd_mm=arrays.get("r_sd_mm"))
-    model = get_model("mc", **example["settings"])
-    result = archived_fit(arrays, attrs)  # the archived chain: the fit is not made again for its figures
-    rep.figure(profile_figure(prof, result, model), f"{example['sample']}, {example['line']} line: the radial "
-               "profile with the posterior median, 68/95 % bands, and normalized residuals.", "psf_profile")
-    rep.figure(corner_figure(result), "Posterior of the same fit (corner plot).", "psf_corner")
-
-
-# ----------------------------------------------------------------------------------------------------------
 # 3. the phantom validation
 
 
@@ -349,7 +185,7 @@ def report_validation(rep: Any, images: dict[str, np.ndarray], comparisons: list
               caption="Validation errors per phantom (smaller is better). The first three are noise-corrected: the "
                       "target image's own sensor noise (σ, estimated from it) is removed from the difference and "
                       "from the contrast; the raw errors include it.")
-    plt = _matplotlib()
+    plt = pyplot()
     if not comparisons:
         return
     fig, axes = plt.subplots(len(comparisons), 1, figsize=(9, 2.4 * len(comparisons)), squeeze=False)
@@ -369,255 +205,12 @@ def report_validation(rep: Any, images: dict[str, np.ndarray], comparisons: list
         top = float(np.percentile(own, 99.5))  # one display scale per row: the captured image's
         for ax, img, title in zip(row, (own, c.synthesized, c.blurred),
                                   (f"{c.target}", "synthesized", "plain blur"), strict=True):
-            ax.imshow(_show(img, top))
+            ax.imshow(display_srgb(img, top))
             ax.set_title(title, fontsize=8)
             ax.axis("off")
     rep.figure(fig, "Each phantom's own image, the synthesized one and the best plain blur, each normalized by "
                     "its per-channel mean as the errors are, each row on the captured image's display scale.",
                "phantoms")
-
-
-# ----------------------------------------------------------------------------------------------------------
-# 4. the face
-
-
-def face_targets(src: Any) -> dict[float, Any]:
-    """The target PSFs of the face's translucency change: its own PSF with the mean free path times each of
-    :data:`FACE_SCALES`."""
-    return {k: src.scaled(k) for k in FACE_SCALES}
-
-
-def face_uncertainty(session: Any, prep: Any, src: Any, pixel_mm: float, scale: float) -> np.ndarray | None:
-    """The per-pixel sd of the face's x``scale`` edit from the skin fit's posterior (as ``labrig translucency
-    --uncertainty`` computes it), or None when the fits hold no chain."""
-    from labrig.analysis.edit_uncertainty import result_sd
-    from labrig.psf_archive import posterior_covariances
-    from labrig.retouch import retouch
-
-    try:
-        covs = posterior_covariances(session, "skin", src.model)
-    except ArchiveError:
-        return None
-    sd, _ = result_sd(lambda s, t: retouch(prep, s, t, pixel_mm).image, src, covs, lambda s: s.scaled(scale))
-    return sd
-
-
-def basis_angles(sep_ica: Any, truth: Any) -> list[list[Any]]:
-    """Angles (deg) between the ICA pigment vectors and the simulated skin's true ones (sign ignored)."""
-    skin = truth.sample("skin").skin
-    out = []
-    for label, est, true in (("ICA melanin", sep_ica.B[:, 0], skin.b_melanin),
-                             ("ICA hemoglobin", sep_ica.B[:, 1], skin.b_hemoglobin)):
-        t = np.asarray(true) / np.linalg.norm(true)
-        e = est / np.linalg.norm(est)
-        out.append([f"{label}: angle to the true vector (deg)", float(np.degrees(np.arccos(np.clip(abs(e @ t), -1, 1))))])
-    return out
-
-
-def separation_rows(sep_ica: Any, choice: Any, truth: Any) -> list[list[Any]]:
-    """The pigment separation's table: the ICA score and vectors, the basis used and why, and with a
-    simulated world the angles to the true vectors."""
-    sep_rows: list[list[Any]] = [["ICA separation score (deg, smaller is better)", getattr(sep_ica, "score", float("nan"))],
-                ["sensor noise share of the colour variance (corrected for when 1-50 %)",
-                 sep_ica.diagnostics.get("noise_fraction", float("nan"))],
-                ["ICA melanin vector (RGB)", np.round(sep_ica.B[:, 0], 4).tolist()],
-                ["ICA hemoglobin vector (RGB)", np.round(sep_ica.B[:, 1], 4).tolist()],
-                ["both ICA vectors physical (non-negative)", bool(sep_ica.diagnostics.get("physical"))],
-                ["basis used for the translucency change", ("ICA" if choice.source == "ica"
-                                                            else "published default vectors")
-                 + f" ({choice.reason})"]]
-    if truth is not None:
-        sep_rows += basis_angles(sep_ica, truth)
-        if choice.source != "ica":  # the basis the edit used is not the ICA one: its own error, said
-            used = SimpleNamespace(B=np.column_stack([choice.melanin, choice.hemoglobin]))
-            sep_rows += [[row[0].replace("ICA", "basis used,"), row[1]] for row in basis_angles(used, truth)]
-    return sep_rows
-
-
-def report_face(rep: Any, session: Any, specs: dict[str, Any], truth: Any, *, seed: int) -> None:
-    """Section 4: the face's pigments separated, its translucency changed with its own fitted PSF."""
-    from labrig.pipeline import pair_images
-
-    rep.heading("4. Translucency change on a face")
-    skin_pairs = [c for c in session.captures(kind="pair") if c.sample == "skin"]
-    if not (skin_pairs and "skin" in specs):
-        rep.text("No face capture with a fitted PSF in this session.")
-        return
-    import dataclasses
-
-    from labrig.retouch import centred_basis, prepare, retouch
-    from labrig.ui.figures_components import components_figure
-
-    pi = pair_images(session, skin_pairs[-1])
-    # The path of `labrig translucency SESSION.h5` (labrig.retouch): the diffuse is divided by the white
-    # reference (white 1), the skin map finds the skin, the basis comes from superpixels with R and B centred
-    # on their tile (channels compared at one point) under the one basis policy, the edit runs on the skin.
-    pi_c = pair_images(session, skin_pairs[-1], centre=True)
-    prep = prepare(pi.diffuse, "linear16", basis="default", usable=pi.valid, pixel_mm=pi.pixel_mm, white=np.ones(3))
-    choice, sep_ica = centred_basis(pi_c, prep.skin.weight, rng=seed)
-    prep = dataclasses.replace(prep, basis=choice)
-    if sep_ica is not None:
-        rep.figure(components_figure(sep_ica, image_rgb=pi_c.diffuse), "ICA pigment separation of the face: "
-                   "melanin, hemoglobin and shading maps.", "components")
-    src = specs["skin"]
-    results = {k: retouch(prep, src, tgt, pi.pixel_mm) for k, tgt in face_targets(src).items()}
-    sd = face_uncertainty(session, prep, src, pi.pixel_mm, 2.0)
-    plt = _matplotlib()
-    fig, axes = plt.subplots(1, 4 if sd is not None else 3, figsize=(14.5 if sd is not None else 11, 3.6))
-    top = float(np.percentile(pi.diffuse + pi.specular, 99.5))
-    for ax, img, title in zip(axes, (pi.diffuse + pi.specular, results[2.0].image + pi.specular,
-                                     results[0.5].image + pi.specular),
-                              ("captured", "more translucent (mfp x2)", "less translucent (mfp x0.5)"),
-                              strict=False):
-        ax.imshow(_show(img, top))
-        ax.set_title(title, fontsize=9)
-        ax.axis("off")
-    caption = "The simulated face, and its translucency changed with its own fitted PSF."
-    if sd is not None:
-        rel = sd.mean(axis=2) / np.maximum(results[2.0].image.mean(axis=2), 1e-12)
-        im = axes[3].imshow(100 * rel, cmap="magma")
-        axes[3].set_title("x2: sd from the PSF posterior (%)", fontsize=9)
-        axes[3].axis("off")
-        fig.colorbar(im, ax=axes[3], fraction=0.046)
-        caption += (" Right: the x2 result's per-pixel standard deviation from the skin fit's posterior, relative to "
-                    f"the value (median {100 * float(np.median(rel)):.2g} %; `labrig translucency --uncertainty`, the "
-                    "delta method through one extra edit per PSF parameter).")
-    rep.figure(fig, caption, "face")
-    rep.text("What the edit did (the lines `labrig translucency` prints): " + "; ".join(prep.describe()) + ".")
-    if sep_ica is None:
-        rep.text(f"Pigment separation: {choice.describe()}.")
-        return
-    rep.table(["quantity", "value"], separation_rows(sep_ica, choice, truth), caption="Pigment separation of the "
-              "face (independent component "
-              "analysis on the skin colour plane), against the simulated skin's true pigment vectors. The "
-              "simulated skin blurs hemoglobin by the dermis' PSF (red: a diffusion length of several mm), so the density "
-              "model holds only approximately: the hemoglobin direction the ICA finds is the blurred one, "
-              "about 12 degrees from the absorption direction even for noise-free, co-sited colours; and were "
-              "the model exact, this frame's own smooth maps would still give up to about 2 degrees "
-              "noise-free and 4 with noise on some seeds (bench/separation_blur.py). The Bayer "
-              "superpixels' R and B are moved to the tile centre before the split, and the sensor noise "
-              "(correlated between neighbours by that move) is corrected for, so neither adds to it.")
-
-
-def report_photo(rep: Any, name: str = "grace_hopper") -> dict[str, float] | None:
-    """Section 4b: a real photograph that ships in an installed package (labrig.ui.photos) through the path of
-    ``labrig translucency`` (labrig.retouch), with its skin map; scored on the hand-drawn regions."""
-    from labrig.ui import photos
-
-    rep.heading("4b. The same tools on a real photograph")
-    path = photos.photo_path(name)
-    if path is None:
-        rep.text(f"Not run: {photos.PHOTOS[name].package}, which ships the photograph, is not installed.")
-        return None
-    from labrig.analysis.translucency import parse_psf_spec
-    from labrig.imageio import read_image
-    from labrig.retouch import prepare, retouch
-
-    img = read_image(path)
-    src = parse_psf_spec(photos.SOURCE_PSF)
-    p = photos.PIXEL_MM
-    prep = prepare(img.rgb, img.encoding, pixel_mm=p, chroma_subsampling=img.chroma_subsampling)
-    up = retouch(prep, src, src.scaled(2.0), p)
-    down = retouch(prep, src, src.scaled(0.5), p)
-    photo = photos.PHOTOS[name]
-    hw = img.rgb.shape[:2]
-    face = photos.region_mask(hw, photo.face, cut=photo.face_cut)
-    other = photos.region_mask(hw, boxes=photo.not_skin)
-    c0, c_up = photos.codes8(img.rgb), photos.codes8(up.image)
-    scores = {"face mean colour shift at x2 (largest channel, %)":
-              100 * float(np.max(np.abs(up.image[face].mean(0) / img.rgb[face].mean(0) - 1))),
-              "largest change outside the skin at x2 (8-bit levels)": float(np.max(np.abs(c_up[other] - c0[other]))),
-              "pixels newly clipped at x2 (%)": 100 * float(np.mean(np.any(up.image > 1, 2) & ~np.any(img.rgb >= 1, 2))),
-              "drawn face skin inside the skin map (%)": 100 * float(np.mean(prep.skin.weight[face] > 0))}
-    plt = _matplotlib()
-    fig, axes = plt.subplots(1, 4, figsize=(13, 4.2))
-    skin = np.repeat(prep.skin.weight[..., None], 3, axis=2)
-    for ax, im, title in zip(axes, (img.rgb, skin, up.image, down.image),
-                             ("photograph", "skin map (weight)", "more translucent (x2)", "less translucent (x0.5)"),
-                             strict=True):
-        ax.imshow(_show(im, 1.0) if im is not skin else skin)
-        ax.set_title(title, fontsize=9)
-        ax.axis("off")
-    rep.figure(fig, f"{photo.credit}: the README's command (`labrig translucency {os.path.basename(path)} -o out.png "
-                    f"--source-psf {photos.SOURCE_PSF} --pixel-mm {p} --scale 2`, and `--scale 0.5`), through the same "
-                    "code. Only the skin changes; every other pixel is the input's.", "photo")
-    rep.text("What the command prints: " + "; ".join(prep.describe()) + "; delivered at x0.5: "
-             + ", ".join(f"{ch} {'all frequencies' if f is None else f'up to {f:.2g} cycles/mm'}"
-                         for ch, f in zip("RGB", down.report["delivered_to"], strict=True)) + ".")
-    rep.table(["on the regions drawn by hand", "value"], [[k, v] for k, v in scores.items()],
-              caption="Scores on the hand-drawn face and non-skin regions (labrig/ui/photos.py); "
-                      "`python bench/real_images.py` compares both photographs with the plain method.")
-    return scores
-
-
-# ----------------------------------------------------------------------------------------------------------
-# 5. Monte Carlo ground truth, and the end
-
-
-#: The Monte Carlo section's stated target: the median relative standard error of the pixels of each image's
-#: profile across the cuts (the images are averaged along them), reached in rounds of 10 000 photons (16 batches
-#: of 625), at most 200 000; each PSF gets 50 000 photons (its transfer integrates all its radial bins).
-MC_TARGET_ERROR = 0.05
-MC_MAX_PHOTONS = 200_000
-MC_BATCH_PHOTONS = 625
-MC_PSF_PHOTONS = 50_000
-
-
-def monte_carlo(seed: int) -> Any:
-    """The Monte Carlo section's experiment (:func:`labrig.sim.mc_experiment.run_experiment`) to
-    :data:`MC_TARGET_ERROR`."""
-    from labrig.sim.mc_experiment import run_experiment
-
-    return run_experiment(seed=seed, photons=MC_MAX_PHOTONS, psf_photons=MC_PSF_PHOTONS,
-                          target_error=MC_TARGET_ERROR, batch_photons=MC_BATCH_PHOTONS)
-
-
-class Alongside:
-    """A call running in a process of its own (:func:`start_monte_carlo`): :meth:`result` waits for it,
-    :meth:`stop` ends the process (where the demo stops before it needs the result)."""
-
-    def __init__(self, func: Any, *args: Any) -> None:
-        import multiprocessing
-
-        # spawn, not fork: a fresh process whatever threads this one has started
-        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_fit_worker_init)
-        self._async = self._pool.apply_async(func, args)
-        self._pool.close()  # no more work: the process ends when its one call is done
-
-    def result(self) -> Any:
-        out = self._async.get()
-        self._pool.join()
-        return out
-
-    def stop(self) -> None:
-        self._pool.terminate()
-        self._pool.join()
-
-
-def start_monte_carlo(seed: int) -> Alongside | None:
-    """:func:`monte_carlo` started in a process of its own with one numba thread, so it uses the core the
-    capture and the single-threaded stages leave idle; None where the simulator is not installed. Its images
-    depend on the seeds and batches, not on the threads."""
-    import importlib.util
-
-    if importlib.util.find_spec("numba") is None:
-        return None
-    return Alongside(monte_carlo, seed)
-
-
-def report_monte_carlo(rep: Any, *, seed: int, pending: Any = None) -> float | None:
-    """Section 5: the numerical phantoms (labrig.ui.phantoms_report) to :data:`MC_TARGET_ERROR` (from
-    ``pending``, a future of :func:`start_monte_carlo`, where given), or why they were not run: the
-    experiment's own seconds, or None."""
-    try:
-        from labrig.ui.phantoms_report import report_section
-
-        res = pending.result() if pending is not None else monte_carlo(seed)
-        report_section(rep, result=res)
-        return float(res.seconds)
-    except ImportError as err:
-        rep.text(f"Monte Carlo numerical phantoms not run: {err}")
-        return None
 
 
 def finish_report(rep: Any, timings: dict[str, float], background: dict[str, float] | None = None) -> Path:
@@ -710,3 +303,4 @@ def _stages(rep: Any, session_path: Path, *, rig: str, seed: int, progress: bool
     timings["report"] = time.perf_counter() - t0
     return DemoResult(session_path=session_path, report_path=path, timings=timings, validation=comparisons,
                       background=background)
+

@@ -13,15 +13,7 @@ from typing import Any
 import numpy as np
 
 from labrig.errors import InputError
-
-
-def _figure(size: tuple[float, float]) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
+from labrig.ui.plotting import figure
 
 
 def components_figure(result: Any, *, image_rgb: np.ndarray | None = None, title: str | None = None,
@@ -63,7 +55,7 @@ def components_figure(result: Any, *, image_rgb: np.ndarray | None = None, title
         panels.append(("image", None))
     names = ("melanin", "hemoglobin", "shading")
     panels += [(n, comps[..., k]) for k, n in enumerate(names)]
-    fig = _figure((3.4 * len(panels), 3.4))
+    fig = figure((3.4 * len(panels), 3.4))
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     for ax, (name, m) in zip(axes, panels, strict=True):
         if m is None:

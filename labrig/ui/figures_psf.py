@@ -9,17 +9,9 @@ from typing import Any
 import numpy as np
 
 from labrig.errors import InputError
+from labrig.ui.plotting import figure
 
 __all__ = ["profile_figure", "corner_figure"]
-
-
-def _figure(size: tuple[float, float]) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
 
 
 def checks_text(fit: Any) -> str:
@@ -75,7 +67,7 @@ def profile_figure(profile: Any, fit: Any, model: Any, *, n_draws: int = 400, ti
     med_data = np.median(at_data, axis=0)
     jit = float(fit.median[list(fit.param_names).index("jitter")]) if "jitter" in fit.param_names else 0.0
     s_eff = np.sqrt(s**2 + (jit * med_data) ** 2 + _model_var(model, fit, r, profile, med_data))
-    fig = _figure((6.4, 5.6))
+    fig = figure((6.4, 5.6))
     ax, axr = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
     pos = y > 0
     ax.fill_between(rr, q[0], q[4], color="C0", alpha=0.2, lw=0, label="95 %")
@@ -140,7 +132,7 @@ def corner_figure(fit: Any, *, params: list[str] | None = None, bins: int = 30) 
     idx = [list(fit.param_names).index(n) for n in names]
     x = fit.chain[:, idx]
     k = len(names)
-    fig = _figure((2.0 * k + 1, 2.0 * k + 1))
+    fig = figure((2.0 * k + 1, 2.0 * k + 1))
     axes = np.atleast_2d(fig.subplots(k, k, squeeze=False))
     for i in range(k):
         for j in range(k):

@@ -8,6 +8,7 @@ from typing import Any
 
 from labrig.argtypes import int_in
 from labrig.sim.mc_experiment import MUA, MUSP, ExperimentResult, G, N, run_experiment
+from labrig.ui.plotting import pyplot
 
 
 def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000, psf_photons: int | None = None,
@@ -43,10 +44,7 @@ def report_section(rep: Any, *, seed: int = 0, photons: int = 200_000, psf_photo
                       "difference over the target's Monte Carlo standard error (1 = within the simulation's "
                       "noise). Where the cut contrast of a very translucent phantom is below the noise, the "
                       "contrast-normalized error is near 1 for any image: read the noise ratio there.")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(len(res.comparisons), 1, figsize=(9, 2.2 * len(res.comparisons)), squeeze=False)
     for ax, c in zip(axes[:, 0], res.comparisons, strict=True):

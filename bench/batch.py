@@ -62,7 +62,7 @@ def main() -> int:
     fit = {"model": "dipole", "settings": {"n": 1.4, "beam_waist_mm": 0.0}, "seed": 0}
     res: dict[str, float | int | str] = {"cores": os.cpu_count() or 1, "sessions": a.sessions}
     tmp = Path(tempfile.mkdtemp(prefix="labrig-bench-batch-"))
-    devnull = open(os.devnull, "w")  # noqa: SIM115 - the progress lines are not the figures
+    devnull = open(os.devnull, "w")  # the progress lines are not the figures
     try:
         fresh = [make_psf_session(tmp / f"fresh{i}.h5", i, mua=0.02 + 0.01 * (i % 5)) for i in range(a.sessions)]
         for tag in ("serial", "batch"):

@@ -72,7 +72,7 @@ def diffusion_vs_transport() -> None:
     try:
         mc = get_model("mc", g=0.9, n=1.4, detection="flux")
         cam = get_model("mc", g=0.9, n=1.4, detection="camera")
-    except Exception as err:  # noqa: BLE001 - a missing table is reported, not fatal
+    except Exception as err:  # a missing table is reported, not fatal
         print(f"   skipped: {err}")
         return
     r = np.array([0.1, 0.3, 0.5, 1.0, 2.0, 4.0, 6.0])

@@ -19,7 +19,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from cli_zygote import _warm  # noqa: E402
+from cli_zygote import _warm
 
 
 def _child(job: dict) -> int:

@@ -1,14 +1,19 @@
-"""The app's server on the shipped astronaut portrait, in a thread, and a small HTTP client for it."""
+"""The app's server on the shipped astronaut portrait, in a thread, a small HTTP client for it, and a small
+synthetic session with one PP/PS pair (the session input, save and ``--basis session``)."""
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
 import threading
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
+from scipy import ndimage
 
+from labrig.analysis.translucency import B_DEFAULT
 from labrig.ui import photos
 
 
@@ -61,3 +66,84 @@ def app(astronaut, tmp_path_factory):
                           path=astronaut)
     srv.shutdown()
     srv.server_close()
+
+
+P = 0.05  # mm per pixel after 2x2 binning
+SKIN1 = "dipole:n=1.4:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01"  # Jensen et al. 2001 Skin1 (docs/physics.md §5)
+
+
+def _skin(shape, rng):
+    """Diffuse skin of the density model (default basis) with smooth textured maps, relative to white."""
+    def tex(s):
+        return ndimage.gaussian_filter(rng.standard_normal(shape), s) * s
+    c = np.stack([0.5 + 0.15 * tex(3), 0.4 + 0.10 * tex(3), 0.2 + 0.10 * tex(5)], axis=-1)
+    return np.exp(-(c @ B_DEFAULT.T))
+
+
+def _session(path, diffuse, specular, white_rgb, eps=0.002):
+    """One white reference and one PP/PS pair (RGGB raw), as tests/translucency/test_cli.py builds them."""
+    from labrig.analysis.bayer import expand
+    from labrig.session import create_session
+
+    black, t = 100.0, 0.01
+
+    def raw(rate_rgb):
+        return np.rint(black + expand(rate_rgb, "RGGB") * t).astype(np.uint16)
+
+    def analyzer(d, s, theta_deg):  # I = D/2 + S[(1 - eps) cos^2 + eps] (labrig's convention)
+        c2 = np.cos(np.radians(theta_deg)) ** 2
+        return d / 2 + s * ((1 - eps) * c2 + eps)
+
+    s = create_session(path, protocol="test", protocol_text="", operator="t", rig_toml="", steps=["w", "p"])
+    s.add_sample("white", "reference")
+    s.add_sample("skin", "subject")
+
+    def pf(n):
+        return {"exposure_s": [t] * n, "gain": [1.0] * n, "black_level": [black] * n,
+                "white_level": [65535.0] * n, "timestamp": [0.0] * n, "polarizer_deg": [0.0] * n}
+
+    s.begin_step("w")
+    wd = np.broadcast_to(white_rgb, diffuse.shape)
+    s.add_capture("white", np.stack([raw(analyzer(wd, 0 * wd, 0)), raw(analyzer(wd, 0 * wd, 90))]), pf(2),
+                  sample="white", step="w", attrs={"bayer": "RGGB", "pixel_mm": P / 2,
+                                                   "analyzer": ["parallel", "crossed"]})
+    s.finish_step("w")
+    s.begin_step("p")
+    s.add_capture("pair", np.stack([raw(analyzer(diffuse, specular, 0)), raw(analyzer(diffuse, specular, 90))]),
+                  pf(2), sample="skin", step="p", attrs={"bayer": "RGGB", "pixel_mm": P / 2})
+    s.finish_step("p")
+    s.set_calibration("polarizer", {"extinction": eps})
+    s.close()
+
+
+@pytest.fixture
+def skin_session(tmp_path):
+    """A 64 x 80 session (white reference and one PP/PS pair of sample "skin", a specular patch): its path."""
+    dif = _skin((64, 80), np.random.default_rng(5))
+    white = np.array([4.0e6, 3.5e6, 3.0e6])
+    spec = np.zeros_like(dif)
+    spec[10:20, 10:30] = 0.2
+    path = tmp_path / "s.h5"
+    _session(path, dif * white, spec * white, white)
+    return path
+
+
+@contextlib.contextmanager
+def serving(server):
+    """Serve an AppServer (labrig.ui.app.server) in a thread; yields a Client with its token."""
+    from labrig.ui.app.server import make_server
+
+    srv = make_server(server, 0)
+    th = threading.Thread(target=srv.serve_forever, daemon=True)
+    th.start()
+    try:
+        yield Client(server.port, server.token)
+    finally:
+        srv.shutdown()
+        srv.server_close()
+        th.join(10)
+
+
+@pytest.fixture
+def serve():
+    return serving

@@ -1,17 +1,19 @@
-"""The app's local HTTP server: Python's standard ``http.server`` (threaded), a JSON API and the page's assets,
-which ship in this package (``labrig/ui/app/static``; nothing from a CDN).
+"""The app's local server: a Starlette application served by uvicorn, a JSON API and the page's assets, which
+ship in this package (``labrig/ui/app/static``; nothing from a CDN).
 
-Security: it binds to 127.0.0.1 unless told otherwise; a random token in the printed URL is required on every
-request (the page moves it into a SameSite=Strict cookie on first load, so image requests carry it); the Host
-header must name the bound address (against DNS rebinding); only the package's assets and the opened
-image's views are served; every request body is validated (bad JSON or out-of-range values: 400 with a
-message, never a traceback).
+Security (docs/app.md, "Security"), enforced by :class:`Guard` in front of every request before any route runs:
+it binds to 127.0.0.1 unless told otherwise; a random token in the printed URL is required on every request (the
+first load moves it into a ``SameSite=Strict; HttpOnly`` cookie, so later requests and image data carry it); the
+Host header must name the bound address (against DNS rebinding); only the package's assets and the opened
+input's views are served; every request body is validated (bad JSON or out-of-range values: 400 with a message,
+never a traceback).
 
 API (JSON unless said):
 
 ``GET /api/info``
     The image, its prepared state (skin, noise, ICA and policy basis, the default), the skin's density
-    scatter on the plane orthogonal to (1, 1, 1), the ICA history.
+    scatter on the plane orthogonal to (1, 1, 1), the ICA history, and ``saved``: the decision an earlier
+    save left for this input (or null).
 ``GET /api/view?name=diffuse|skin``
     A fixed view, binary (see :func:`pack_views`).
 ``POST /api/render`` ``{"basis": {"melanin": [R,G,B], "hemoglobin": [R,G,B]}, "edit": {...}, "level": 0|1,
@@ -24,13 +26,16 @@ API (JSON unless said):
 ``POST /api/export`` ``{"basis": ..., "edit": ..., "name": "out.png"}``
     The full-resolution edit written next to the basis JSON (``labrig translucency --basis FILE`` reads it) and
     a sidecar JSON with the settings and the command that reproduces the export.
+``POST /api/save`` ``{"basis": ..., "edit": ...}``
+    Keep the decision (:mod:`labrig.ui.app.saving`): into the session's ``/analysis/app/<sample>`` (its writer
+    lock held for the write only; 409 with a message when another process holds it, nothing written), or for an
+    image beside the outputs (``STEM.app.basis.json``, ``STEM.app.json`` with the reproducing command).
 ``POST /api/save-basis`` ``{"basis": ..., "name": "basis.json"}``
     The basis JSON alone.
 """
 
 from __future__ import annotations
 
-import http.server
 import importlib.resources
 import json
 import math
@@ -42,16 +47,15 @@ import sys
 import threading
 import time
 import traceback
-from http.cookies import SimpleCookie
+from collections.abc import Callable
 from typing import Any
-from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
-from labrig.errors import LabrigError
+from labrig.errors import ConfigError, LabrigError
 from labrig.ui.app.state import AppState, EditSettings, angle_deg, check_vector, plane_from_vector, unit3
 
-__all__ = ["AppServer", "make_server", "pack_views", "to_srgb8", "ASSETS"]
+__all__ = ["AppServer", "Guard", "ServerThread", "make_app", "make_server", "url_of", "pack_views", "to_srgb8", "ASSETS"]
 
 #: The assets the page needs, served from the package by name only.
 ASSETS = {"index.html": "text/html; charset=utf-8", "app.js": "text/javascript; charset=utf-8",
@@ -117,7 +121,11 @@ def _finite(x: Any) -> Any:
 
 
 class BadRequest(Exception):
-    pass
+    """A request the app refuses with 400 and this message."""
+
+
+class Conflict(Exception):
+    """A request the app cannot do now (409 and this message), e.g. the session's lock is held elsewhere."""
 
 
 class AppServer:
@@ -131,6 +139,10 @@ class AppServer:
         self.port = 0
         self.bench_results: list[Any] = []
         self.bench_event = threading.Event()
+        from labrig.ui.app.saving import find_saved
+
+        #: what an earlier save left for this input (labrig.ui.app.saving), offered by the page
+        self.saved: dict[str, Any] | None = find_saved(state, out_dir)
 
     # ---------------------------------------------------------------- helpers
     def basis(self, body: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -169,8 +181,12 @@ class AppServer:
 
     # ---------------------------------------------------------------- routes
     def get_info(self) -> dict[str, Any]:
+        from labrig.ui.app.saving import is_session
+
         info = self.state.info()
         info["out_dir"] = self.out_dir
+        info["input_kind"] = "session" if is_session(self.state.path) else "image"
+        info["saved"] = self.saved
         return _finite(info)
 
     def get_view(self, name: str) -> bytes:
@@ -253,6 +269,19 @@ class AppServer:
             json.dump(self.basis_json(bm, bh), fh, indent=1)
         return {"basis": path}
 
+    def post_save(self, body: dict) -> dict[str, Any]:
+        """Keep the decision (labrig.ui.app.saving.save); the lock held elsewhere is a Conflict."""
+        from labrig.ui.app.saving import SaveRefused, save
+
+        bm, bh = self.basis(body)
+        e = self.edit(body)
+        try:
+            rec = save(self.state, bm, bh, e, self.out_dir)
+        except SaveRefused as err:
+            raise Conflict(str(err)) from None
+        self.saved = rec
+        return _finite(rec)
+
     def post_export(self, body: dict) -> dict[str, Any]:
         from labrig.imageio import write_image
 
@@ -277,13 +306,12 @@ class AppServer:
         enc = st.output_encoding(out)
         rep = write_image(out, image, encoding=enc, pixel_mm=st.pixel_mm,
                           metadata=None if st.img is None else st.img.metadata)
-        cmd = ["labrig", "translucency", st.path, "-o", out, "--source-psf", st.source_text,
-               "--pixel-mm", repr(st.pixel_mm), "--basis", basis_path, *e.cli_args()]
-        if st.sample is not None:
-            cmd += ["--sample", st.sample]
-        if st.extinction is not None:
-            cmd += ["--extinction", repr(st.extinction)]
+        from labrig.ui.app.saving import classify, command
+
+        source, region = classify(st, rbm, rbh)
+        cmd = command(st, out, basis_path, e, region)
         info = {"input": st.path, "output": out, "basis": saved, "basis_file": basis_path,
+                "basis_source": source, "region": region,
                 "edit": _finite(vars(e)) if hasattr(e, "__dict__") else None, "source_psf": st.source_text,
                 "pixel_mm": st.pixel_mm, "region_runs": [r.as_dict() for r in st.runs],
                 "command": cmd, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -306,133 +334,221 @@ def _asset(name: str) -> bytes:
     return importlib.resources.files("labrig.ui.app").joinpath("static", name).read_bytes()
 
 
-def make_handler(app: AppServer) -> type[http.server.BaseHTTPRequestHandler]:
-    class Handler(http.server.BaseHTTPRequestHandler):
-        server_version = "labrig-app"
-        protocol_version = "HTTP/1.1"
+#: Headers on every response: nothing cached, no type sniffing, the page may load only its own assets.
+SECURITY_HEADERS = [(b"cache-control", b"no-store"), (b"x-content-type-options", b"nosniff"),
+                    (b"content-security-policy", b"default-src 'self'; img-src 'self' data: blob:"),
+                    (b"referrer-policy", b"no-referrer")]
 
-        def log_message(self, format: str, *args: Any) -> None:  # quiet: the terminal is the user's
-            pass
 
-        def setup(self) -> None:
-            super().setup()
-            # headers and body go out in separate writes: without TCP_NODELAY, Nagle's algorithm holds the
-            # body's last segment until the browser's delayed ACK (up to 40 ms on Linux) on a kept-alive connection
-            self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+def _json_bytes(code: int, obj: Any) -> tuple[int, bytes]:
+    return code, json.dumps(obj, allow_nan=False).encode()
 
-        def _send(self, code: int, body: bytes, ctype: str, extra: dict[str, str] | None = None) -> None:
-            self.send_response(code)
-            self.send_header("Content-Type", ctype)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
-            self.send_header("X-Content-Type-Options", "nosniff")
-            self.send_header("Content-Security-Policy", "default-src 'self'; img-src 'self' data: blob:")
-            for k, v in (extra or {}).items():
-                self.send_header(k, v)
-            self.end_headers()
-            self.wfile.write(body)
 
-        def _json(self, code: int, obj: Any, extra: dict[str, str] | None = None) -> None:
-            self._send(code, json.dumps(obj, allow_nan=False).encode(), "application/json", extra)
+class Guard:
+    """ASGI middleware in front of the whole application: the Host header and the token are checked before any
+    route runs, and every response gets :data:`SECURITY_HEADERS`. Only HTTP (and the server's lifespan) passes."""
 
-        def _error(self, code: int, msg: str) -> None:
-            self._json(code, {"error": msg})
+    def __init__(self, app: Any, server: AppServer) -> None:
+        self.app = app
+        self.server = server
 
-        def _allowed_host(self) -> bool:
-            host = (self.headers.get("Host") or "").strip().lower()
-            names = {f"127.0.0.1:{app.port}", f"localhost:{app.port}", f"{app.host}:{app.port}".lower(),
-                     f"[::1]:{app.port}"}
-            return host in names
+    def allowed_host(self, host: str) -> bool:
+        s = self.server
+        names = {f"127.0.0.1:{s.port}", f"localhost:{s.port}", f"{s.host}:{s.port}".lower(), f"[::1]:{s.port}",
+                 f"[{s.host}]:{s.port}".lower()}
+        return host.strip().lower() in names
 
-        def _token_ok(self, query: dict[str, list[str]]) -> bool:
-            given: str | None = (query.get("token") or [""])[0] or self.headers.get("X-Labrig-Token")
-            if not given:
-                c = SimpleCookie()
-                try:
-                    c.load(self.headers.get("Cookie") or "")
-                except Exception:
-                    return False
-                given = c[COOKIE].value if COOKIE in c else None
-            return bool(given) and secrets.compare_digest(str(given), app.token)
+    def token_ok(self, request: Any) -> bool:
+        s = self.server
+        given = (request.query_params.get("token") or request.headers.get("x-labrig-token")
+                 or request.cookies.get(cookie_name(s)) or request.cookies.get(COOKIE))
+        return bool(given) and secrets.compare_digest(str(given).encode(), s.token.encode())
 
-        def _handle(self, method: str) -> None:
-            try:
-                if not self._allowed_host():
-                    return self._error(403, "the Host header does not name this app's address")
-                url = urlparse(self.path)
-                query = parse_qs(url.query)
-                if not self._token_ok(query):
-                    return self._error(403, "a valid token is required: open the URL the app printed")
-                path = url.path
-                if method == "GET" and path in ("/", "/index.html"):
-                    cookie = f"{COOKIE}={app.token}; Path=/; HttpOnly; SameSite=Strict"
-                    return self._send(200, _asset("index.html"), ASSETS["index.html"], {"Set-Cookie": cookie})
-                if method == "GET" and path.startswith("/static/"):
-                    name = path[len("/static/"):]
-                    if name not in ASSETS:
-                        return self._error(404, f"no asset {name!r}")
-                    return self._send(200, _asset(name), ASSETS[name])
-                if method == "GET" and path == "/api/info":
-                    return self._json(200, app.get_info())
-                if method == "GET" and path == "/api/view":
-                    return self._send(200, app.get_view((query.get("name") or [""])[0]), "application/octet-stream")
-                routes = {"/api/render": app.post_render, "/api/check": app.post_check,
-                          "/api/region": app.post_region, "/api/export": app.post_export,
-                          "/api/save-basis": app.post_save_basis, "/api/bench": app.post_bench}
-                if path in routes:
-                    if method != "POST":
-                        return self._error(405, f"{path} takes POST")
-                    body = self._body()
-                    result = routes[path](body)
-                    if isinstance(result, bytes):
-                        return self._send(200, result, "application/octet-stream")
-                    return self._json(200, result)
-                return self._error(404, f"no such page {path!r}")
-            except BadRequest as err:
-                return self._error(400, str(err))
-            except LabrigError as err:
-                return self._error(400, str(err))
-            except OSError as err:
-                return self._error(500, f"{err.strerror or err} ({err.filename or 'a file'})")
-            except Exception as err:  # never a traceback to the page; the terminal gets it
-                traceback.print_exc(file=sys.stderr)
-                return self._error(500, f"internal error: {type(err).__name__}: {err}")
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] == "lifespan":
+            return await self.app(scope, receive, send)
+        if scope["type"] != "http":  # no websockets (uvicorn runs with ws="none")
+            return
+        from starlette.requests import Request
 
-        def _body(self) -> dict:
-            try:
-                n = int(self.headers.get("Content-Length") or 0)
-            except ValueError:
-                raise BadRequest("bad Content-Length") from None
-            if n > MAX_BODY:
+        request = Request(scope)
+        if not self.allowed_host(request.headers.get("host", "")):
+            return await _send_json(send, 403, {"error": "the Host header does not name this app's address"})
+        if not self.token_ok(request):
+            return await _send_json(send, 403, {"error": "a valid token is required: open the URL the app printed"})
+
+        async def send_with_headers(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), *SECURITY_HEADERS]}
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
+async def _send_json(send: Callable, code: int, obj: Any) -> None:
+    _, body = _json_bytes(code, obj)
+    await send({"type": "http.response.start", "status": code,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            *SECURITY_HEADERS]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def cookie_name(server: AppServer) -> str:
+    """The token's cookie, one per port (cookies ignore ports: two apps on one machine keep their own)."""
+    return f"{COOKIE}_{server.port}"
+
+
+async def _read_body(request: Any) -> dict:
+    n = request.headers.get("content-length")
+    if n is not None:
+        try:
+            if int(n) > MAX_BODY:
                 raise BadRequest(f"the request body is larger than {MAX_BODY} bytes")
-            raw = self.rfile.read(n) if n > 0 else b""
+        except ValueError:
+            raise BadRequest("bad Content-Length") from None
+    raw = bytearray()
+    async for chunk in request.stream():
+        raw += chunk
+        if len(raw) > MAX_BODY:
+            raise BadRequest(f"the request body is larger than {MAX_BODY} bytes")
+    try:
+        body = json.loads(bytes(raw).decode("utf-8") or "{}")
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise BadRequest(f"the request body is not valid JSON: {err}") from None
+    if not isinstance(body, dict):
+        raise BadRequest("the request body must be a JSON object")
+    return body
+
+
+def make_app(server: AppServer) -> Any:
+    """The ASGI application: the routes of the module docstring behind :class:`Guard`."""
+    from starlette.applications import Starlette
+    from starlette.concurrency import run_in_threadpool
+    from starlette.exceptions import HTTPException
+    from starlette.requests import Request
+    from starlette.responses import JSONResponse, Response
+    from starlette.routing import Route
+
+    def error(code: int, msg: str) -> Response:
+        return JSONResponse({"error": msg}, status_code=code)
+
+    def respond(result: Any) -> Response:
+        if isinstance(result, bytes):
+            return Response(result, media_type="application/octet-stream")
+        return Response(json.dumps(result, allow_nan=False).encode(), media_type="application/json")
+
+    async def guarded(work: Callable[[], Any]) -> Response:
+        """Run ``work`` in a worker thread (the numerics must not hold up the event loop); map labrig's errors to
+        400/409 with their message, anything else to 500 with a one-line message (the traceback goes to the
+        terminal, never to the page)."""
+        try:
+            return respond(await run_in_threadpool(work))
+        except (BadRequest, LabrigError) as err:
+            return error(400, str(err))
+        except Conflict as err:
+            return error(409, str(err))
+        except OSError as err:
+            return error(500, f"{err.strerror or err} ({err.filename or 'a file'})")
+        except Exception as err:  # never a traceback to the page; the terminal gets it
+            traceback.print_exc(file=sys.stderr)
+            return error(500, f"internal error: {type(err).__name__}: {err}")
+
+    async def index(request: Request) -> Response:
+        r = Response(_asset("index.html"), media_type=ASSETS["index.html"])
+        r.set_cookie(cookie_name(server), server.token, path="/", httponly=True, samesite="strict")
+        return r
+
+    async def static(request: Request) -> Response:
+        name = request.path_params["name"]
+        if name not in ASSETS:
+            return error(404, f"no asset {name!r}")
+        return Response(_asset(name), media_type=ASSETS[name])
+
+    async def info(request: Request) -> Response:
+        return await guarded(server.get_info)
+
+    async def view(request: Request) -> Response:
+        name = request.query_params.get("name", "")
+        return await guarded(lambda: server.get_view(name))
+
+    def post(method: Callable[[dict], Any]) -> Callable:
+        async def endpoint(request: Request) -> Response:
             try:
-                body = json.loads(raw.decode("utf-8") or "{}")
-            except (UnicodeDecodeError, json.JSONDecodeError) as err:
-                raise BadRequest(f"the request body is not valid JSON: {err}") from None
-            if not isinstance(body, dict):
-                raise BadRequest("the request body must be a JSON object")
-            return body
+                body = await _read_body(request)
+            except BadRequest as err:
+                return error(400, str(err))
+            return await guarded(lambda: method(body))
+        return endpoint
 
-        def do_GET(self) -> None:
-            self._handle("GET")
+    routes = [Route("/", index, methods=["GET"]), Route("/index.html", index, methods=["GET"]),
+              Route("/static/{name:path}", static, methods=["GET"]),
+              Route("/api/info", info, methods=["GET"]), Route("/api/view", view, methods=["GET"])]
+    for path, method in (("/api/render", server.post_render), ("/api/check", server.post_check),
+                         ("/api/region", server.post_region), ("/api/export", server.post_export),
+                         ("/api/save", server.post_save), ("/api/save-basis", server.post_save_basis),
+                         ("/api/bench", server.post_bench)):
+        routes.append(Route(path, post(method), methods=["POST"]))
 
-        def do_POST(self) -> None:
-            self._handle("POST")
+    async def http_error(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, HTTPException)
+        if exc.status_code == 405:
+            return error(405, f"{request.url.path} does not take {request.method}")
+        if exc.status_code == 404:
+            return error(404, f"no such page {request.url.path!r}")
+        return error(exc.status_code, str(exc.detail))
 
-    return Handler
+    async def crash(request: Request, exc: Exception) -> Response:
+        traceback.print_exception(exc, file=sys.stderr)
+        return error(500, f"internal error: {type(exc).__name__}")
+
+    app = Starlette(routes=routes, exception_handlers={HTTPException: http_error, Exception: crash})
+    return Guard(app, server)
 
 
-class _Server(http.server.ThreadingHTTPServer):
-    daemon_threads = True
-    allow_reuse_address = True
+class ServerThread:
+    """uvicorn serving :func:`make_app` on a socket bound at construction (so the port is known before serving):
+    :meth:`serve_forever` blocks (in the main thread Ctrl+C stops it), :meth:`shutdown` stops it from another
+    thread, :meth:`server_close` releases the socket."""
+
+    def __init__(self, server: AppServer, port: int = 0) -> None:
+        import uvicorn
+
+        family = socket.AF_INET6 if ":" in server.host else socket.AF_INET
+        self.sock = socket.socket(family, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.sock.bind((server.host, port))
+        except OSError as err:
+            self.sock.close()
+            raise ConfigError(f"cannot listen on {server.host}:{port}: {err.strerror or err}", source="--host/--port") from None
+        self.sock.listen(128)
+        server.port = int(self.sock.getsockname()[1])
+        self.app = server
+        config = uvicorn.Config(make_app(server), log_config=None, log_level="warning", access_log=False,
+                                lifespan="off", ws="none", proxy_headers=False, server_header=False,
+                                timeout_graceful_shutdown=5)
+        self.uvicorn = uvicorn.Server(config)
+        self.done = threading.Event()
+        self.done.set()
+
+    def serve_forever(self) -> None:
+        self.done.clear()
+        try:
+            self.uvicorn.run(sockets=[self.sock])
+        finally:
+            self.done.set()
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        self.uvicorn.should_exit = True
+        self.done.wait(timeout)
+
+    def server_close(self) -> None:
+        self.sock.close()
 
 
-def make_server(app: AppServer, port: int = 0) -> http.server.ThreadingHTTPServer:
+def make_server(app: AppServer, port: int = 0) -> ServerThread:
     """Bind (port 0: any free one) and return the server; ``app.port`` is set to the bound port."""
-    srv = _Server((app.host, port), make_handler(app))
-    app.port = int(srv.server_address[1])
-    return srv
+    return ServerThread(app, port)
 
 
 def url_of(app: AppServer) -> str:

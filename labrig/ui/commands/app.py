@@ -37,6 +37,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from labrig.errors import ConfigError
+
+    try:  # the server's libraries: labrig's "app" extra
+        import starlette  # noqa: F401
+        import uvicorn  # noqa: F401
+    except ImportError as err:
+        raise ConfigError(f"labrig app needs Starlette and uvicorn ({err.name} is missing): "
+                          "pip install 'labrig[app]'", source="labrig app") from None
     from labrig.ui.app.server import AppServer, make_server, url_of
     from labrig.ui.app.state import AppState
 
@@ -63,9 +70,14 @@ def run(args: argparse.Namespace) -> int:
     for line in state.prep.describe():
         print(line)
     app = AppServer(state, out_dir=out_dir, host=args.host)
+    if app.saved is not None and "error" not in app.saved:
+        print(f"found a saved {app.saved.get('basis_source')} basis ({app.saved.get('saved')}); the page offers it")
+    elif app.saved is not None:
+        print(app.saved["error"], file=sys.stderr)
     srv = make_server(app, args.port)
     url = url_of(app)
     print(f"labrig app: {url}")
+    print(f"(Starlette on uvicorn, {args.host}:{app.port}; the token in the URL is needed on every request)")
     print("(Ctrl+C stops it)")
     sys.stdout.flush()
     if not args.no_browser:

@@ -39,9 +39,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=("components", "plain"), default="components",
                    help="component-aware (shading and hemoglobin changed, melanin kept) or plain per-channel "
                         "[components]")
-    p.add_argument("--basis", default="ica", metavar="ica|default|FILE",
+    p.add_argument("--basis", default="ica", metavar="ica|default|session|FILE",
                    help="pigment basis: estimated by ICA on the skin (used when physical and well determined, "
-                        "else the default), the default Chiba-group vectors, or a JSON file "
+                        "else the default), the default Chiba-group vectors, the basis labrig app saved in the "
+                        "SESSION.h5 input (session), or a JSON file "
                         '{"melanin": [R, G, B], "hemoglobin": [R, G, B]} [ica]')
     p.add_argument("--mask", default="auto", metavar="auto|all|FILE",
                    help="where to edit: the skin map (auto; faces found with OpenCV seed a skin colour model), "
@@ -97,7 +98,7 @@ def _check_files(args: argparse.Namespace) -> None:
     """Every output checked against every input before the work starts (labrig.outputs)."""
     from labrig.outputs import check_outputs
 
-    extra = [f for f in (args.mask, args.basis) if f not in ("auto", "all", "ica", "default")]
+    extra = [f for f in (args.mask, args.basis) if f not in ("auto", "all", "ica", "default", "session")]
     inputs = [i for i in (args.input, _psf_file(args.source_psf), _psf_file(args.target_psf), *extra) if i]
     check_outputs([(args.output, "-o")], inputs, overwrite=args.overwrite)
     if args.components:
@@ -364,7 +365,15 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"{opt} applies to JPEG output; {args.output} is not .jpg", source=opt)
     if args.bits is not None and jpeg_out:
         raise ConfigError("--bits applies to PNG/TIFF output; JPEG holds 8 bits", source="--bits")
-    basis_arg = args.basis if args.basis in ("ica", "default") else _read_basis(args.basis)
+    if args.basis == "session":  # the basis labrig app saved in the session (labrig.ui.app.saving)
+        from labrig.ui.app.saving import session_basis
+
+        bm_s, bh_s, saved = session_basis(args.input, args.sample)
+        print(f"basis: saved by labrig app at {saved.get('saved')} in {saved.get('analysis')} "
+              f"({saved.get('basis_source')}" + (f", region {saved['region']}" if saved.get("region") else "") + ")")
+        basis_arg = (bm_s, bh_s)
+    else:
+        basis_arg = args.basis if args.basis in ("ica", "default") else _read_basis(args.basis)
     _check_files(args)
     whole = args.mask == "all"
     ica = args.method == "components" and args.basis == "ica"

@@ -38,8 +38,9 @@ async function api(path, body) {
   const r = await fetch(path, body === undefined ? {} : { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
   const ct = r.headers.get("Content-Type") || "";
   if (!r.ok) {
-    const e = ct.includes("json") ? (await r.json()).error : await r.text();
-    throw new Error(e);
+    const e = new Error(ct.includes("json") ? (await r.json()).error : await r.text());
+    e.status = r.status;
+    throw e;
   }
   return ct.includes("json") ? r.json() : r.arrayBuffer();
 }
@@ -175,6 +176,12 @@ function drawScatter() {
   };
   handle(S.info.default.melanin, "#ff9e57", "hollow"); handle(S.info.default.hemoglobin, "#ff5a7a", "hollow");
   handle(ica.melanin, "#ff9e57", "dash"); handle(ica.hemoglobin, "#ff5a7a", "dash");
+  if (S.info.saved && S.info.saved.basis) {
+    for (const [k, col] of [["melanin", "#ff9e57"], ["hemoglobin", "#ff5a7a"]]) {
+      const [p1, p2] = planeFromVec(S.info.saved.basis[k]);
+      g.strokeStyle = col; g.strokeRect(cx + p1 * R - 5, cy - p2 * R - 5, 10, 10);
+    }
+  }
   handle(S.basis.melanin, "#ff9e57", "user", S.active === "melanin" ? "M*" : "M");
   handle(S.basis.hemoglobin, "#ff5a7a", "user", S.active === "hemoglobin" ? "H*" : "H");
 }
@@ -183,7 +190,57 @@ function pushUndo() {
   S.undo.push(JSON.stringify({ basis: S.basis, edit: S.edit }));
   if (S.undo.length > 500) S.undo.shift();
 }
-function persist() { try { localStorage.setItem(storeKey(), JSON.stringify({ basis: S.basis, edit: S.edit })); } catch (e) { /* private mode */ } }
+function persist() {
+  try { localStorage.setItem(storeKey(), JSON.stringify({ basis: S.basis, edit: S.edit })); } catch (e) { /* private mode */ }
+  markSaved();
+}
+// "saved" when the basis and edit are those of the last save (kept in the session or beside the image)
+function sameVec(a, b) { return a && b && a.every((x, i) => Math.abs(x - b[i]) < 1e-9); }
+function isSaved() {
+  const sv = S.info && S.info.saved;
+  if (!sv || !sv.basis) return false;
+  const e = editBody(S.edit), se = sv.edit || {};
+  const eq = (a, b) => (a == null ? null : a) === (b == null ? null : b);
+  return sameVec(unit(S.basis.melanin), sv.basis.melanin) && sameVec(unit(S.basis.hemoglobin), sv.basis.hemoglobin) &&
+    ["melanin", "hemoglobin", "shading", "max_gain"].every((k) => Math.abs((e[k] || 0) - (se[k] || 0)) < 1e-12) &&
+    eq(e.target, se.target) && (e.target ? true : Math.abs(e.scale - (se.scale || 0)) < 1e-12);
+}
+function markSaved() {
+  const el = $("saved-state"); if (!el || !S.info) return;
+  const ok = isSaved();
+  el.textContent = ok ? "saved" : "unsaved changes";
+  el.className = "small" + (ok ? "" : " unsaved");
+}
+function showSaved() {
+  const sv = S.info.saved;
+  $("use-saved").hidden = !(sv && sv.basis);
+  $("saved-line").textContent = !sv ? "" : sv.error ? sv.error :
+    `saved: ${sv.basis_source} basis${sv.region ? ", region rows " + sv.region[0] + ".." + sv.region[1] + ", cols " + sv.region[2] + ".." + sv.region[3] : ""}, ${sv.saved} (labrig ${sv.labrig_version})` +
+    (sv.analysis ? ` in ${sv.analysis}` : sv.sidecar ? ` in ${sv.sidecar}` : "");
+  markSaved();
+}
+async function save() {
+  status("saving ...");
+  try {
+    const r = await api("/api/save", { basis: S.basis, edit: editBody(S.edit) });
+    S.info.saved = r; showSaved(); drawScatter();
+    status(r.saved_to === "session" ? `saved the ${r.basis_source} basis, region and edit in ${r.session} ${r.analysis}` :
+      `saved ${r.basis_file} and ${r.sidecar}; reproduce: ${r.command.join(" ")}`);
+  } catch (e) {
+    // the lock held elsewhere (409) or a bad file: nothing was saved, the page keeps its state
+    status(e.message, true); markSaved();
+  }
+}
+function useSaved() {
+  const sv = S.info.saved; if (!sv || !sv.basis) return;
+  pushUndo();
+  S.basis = { melanin: sv.basis.melanin, hemoglobin: sv.basis.hemoglobin };
+  const e = sv.edit || {};
+  S.edit = { scale: e.scale || S.edit.scale, target: e.target || "", melanin: e.melanin || 0, hemoglobin: e.hemoglobin || 0,
+    shading: e.shading || 0, max_gain: e.max_gain || 2 };
+  syncControls(); persist(); drawScatter();
+  const t0 = performance.now(); request("maps", 0, t0); request("edited", 0, t0);
+}
 
 // A basis change: the maps at level 0 first (no FFT), then the edited image (level 1 while dragging, level 0
 // after), so the edit's FFTs do not hold up the maps.
@@ -244,6 +301,7 @@ function initKeys() {
     if (ev.target.tagName === "INPUT" && ev.target.type !== "range") return;
     const step = ev.shiftKey ? 0.02 : 0.002;
     if ((ev.ctrlKey || ev.metaKey) && ev.key === "z") { undo(); ev.preventDefault(); return; }
+    if ((ev.ctrlKey || ev.metaKey) && ev.key === "s") { save(); ev.preventDefault(); return; }
     if (ev.target.type === "range") return;
     const k = ev.key;
     if (k === "m" || k === "M") S.active = "melanin", drawScatter();
@@ -356,13 +414,27 @@ async function main() {
   const vp = document.querySelector(".vp"), L0 = I.levels[0];
   const fit = Math.min(vp.clientWidth / L0.width, vp.clientHeight / L0.height);
   S.dims = { w: L0.width * fit, h: L0.height * fit };
+  // the token moved into the cookie with this page: keep it out of the address bar (and of screenshots)
+  const q0 = new URLSearchParams(location.search);
+  if (q0.has("token")) { q0.delete("token"); history.replaceState(null, "", location.pathname + (q0.toString() ? "?" + q0 : "")); }
+  // the start: what this tab left (local storage), else what was saved for this input, else the policy's basis
   S.basis = { melanin: I.policy.melanin, hemoglobin: I.policy.hemoglobin };
-  try { const o = JSON.parse(localStorage.getItem(storeKey()) || "null"); if (o && o.basis) { S.basis = o.basis; S.edit = Object.assign(S.edit, o.edit); } } catch (e) { /* none */ }
-  syncControls(); showRuns(); initScatter(); initKeys(); initSliders(); initViews(); applyView();
+  S.start = "policy";
+  if (I.saved && I.saved.basis) {
+    S.basis = { melanin: I.saved.basis.melanin, hemoglobin: I.saved.basis.hemoglobin };
+    const e = I.saved.edit || {};
+    S.edit = Object.assign(S.edit, { scale: e.scale || S.edit.scale, target: e.target || "", melanin: e.melanin || 0,
+      hemoglobin: e.hemoglobin || 0, shading: e.shading || 0, max_gain: e.max_gain || 2 });
+    S.start = "saved";
+  }
+  try { const o = JSON.parse(localStorage.getItem(storeKey()) || "null"); if (o && o.basis) { S.basis = o.basis; S.edit = Object.assign(S.edit, o.edit); S.start = "local"; } } catch (e) { /* none */ }
+  syncControls(); showRuns(); showSaved(); initScatter(); initKeys(); initSliders(); initViews(); applyView();
   $("undo").onclick = undo;
   $("region-mode").onclick = toggleRegion;
   $("use-ica").onclick = () => { const r = I.runs[I.runs.length - 1]; if (!r.melanin) return status("the latest ICA run gave no estimate", true); pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now()); };
   $("use-default").onclick = () => { pushUndo(); S.basis = { melanin: I.default.melanin, hemoglobin: I.default.hemoglobin }; setBasis("melanin", I.default.melanin, false, performance.now()); };
+  $("save").onclick = save;
+  $("use-saved").onclick = useSaved;
   $("save-basis").onclick = async () => { try { const r = await api("/api/save-basis", { basis: S.basis }); status("saved " + r.basis); } catch (e) { status(e.message, true); } };
   $("export").onclick = async () => {
     status("exporting at full resolution ...");
@@ -375,7 +447,7 @@ async function main() {
   request("maps", 0, t0); request("edited", 0, t0);
   await p;
   document.body.dataset.ready = "1";
-  const q = new URLSearchParams(location.search);
+  const q = q0;
   if (q.get("bench")) await bench(+q.get("bench"));
 }
 

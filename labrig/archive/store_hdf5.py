@@ -138,12 +138,16 @@ class Hdf5Store:
             raise ArchiveError(f"folder {path.parent} does not exist; create it first", path=str(path))
         self.session_uuid = uuid.uuid4().hex
         tmp = path.with_name(path.name + ".creating.tmp")
-        with h5py.File(tmp, "w", libver=h5meta.LIBVER) as f:
-            write_header(f, state)
-            f.attrs["session_uuid"] = self.session_uuid
-            f.attrs["generation"] = np.int64(0)
-            h5meta.stamp(f)
-        replace_atomically(tmp, path, durable=durable)
+        try:
+            with h5py.File(tmp, "w", libver=h5meta.LIBVER) as f:
+                write_header(f, state)
+                f.attrs["session_uuid"] = self.session_uuid
+                f.attrs["generation"] = np.int64(0)
+                h5meta.stamp(f)
+            replace_atomically(tmp, path, durable=durable)
+        except BaseException:  # Ctrl-C or an error before the session exists: no half-made file is left
+            tmp.unlink(missing_ok=True)
+            raise
         self._start_journal()
         self.base = h5py.File(path, "r")
         return self

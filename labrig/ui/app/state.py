@@ -7,9 +7,11 @@ Nothing here is the app's own analysis: the skin map, the ICA (under
 
 - the basis by hand: a handle in the plane orthogonal to (1, 1, 1) is turned into a unit vector by
   :func:`vector_from_plane` (the convention, docs/app.md);
-- previews: the same :func:`~labrig.retouch.retouch` run on the image reduced to about 1 or 0.25 megapixel
-  (block means of the image, the skin weight and the density noise; the pixel pitch grows by the factor),
-  with the results cached per setting;
+- previews: the same edit as :func:`~labrig.retouch.retouch` (``edit_skin``) run on the image reduced to about
+  1 or 0.25 megapixel (block means of the image, the skin weight and the density noise; the pixel pitch grows
+  by the factor), through :class:`labrig.analysis.edit_cache.SkinEditCache`, which keeps per level what a
+  change leaves unchanged (a JND change is elementwise work, a target change the kernels and inverse FFTs) and
+  gives retouch's image bit for bit (tests/app/test_edit_cache.py); the results are cached per setting;
 - the component maps ``c = B^-1 d`` of a basis on the cached densities (one 3x3 product per pixel, no FFT).
 """
 
@@ -28,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from labrig.analysis.basis import BasisChoice, choose_basis, default_basis
+from labrig.analysis.edit_cache import SkinEditCache
 from labrig.analysis.skin_edit import skin_bbox
 from labrig.analysis.translucency import Edits
 from labrig.errors import ConfigError, InputError
@@ -208,6 +211,14 @@ class Level:
     box: tuple[int, int, int, int]  # the skin's bounding box grown by edit_skin's margin (r0, r1, c0, c1)
     crop: Prepared  # prep on the box: edit_skin gives there what it gives on the whole frame
     cache: OrderedDict = field(default_factory=OrderedDict)
+    editor: SkinEditCache | None = None  # edit_skin on the crop with what each change leaves kept (made on use)
+
+    def edit_cache(self, source: Any) -> SkinEditCache:
+        """The crop's :class:`SkinEditCache` for ``source`` (retouch's arguments: the prepared noise model)."""
+        if self.editor is None or self.editor.source is not source:
+            c = self.crop
+            self.editor = SkinEditCache(c.rgb, c.skin, source, self.pixel_mm, density_noise=c.density_noise)
+        return self.editor
 
 
 @dataclass
@@ -374,7 +385,7 @@ class AppState:
 
     def preview(self, level: int, bm: np.ndarray, bh: np.ndarray, e: EditSettings) -> np.ndarray:
         """The edited image (linear) on the level's skin box: labrig.retouch.retouch on the reduced state's crop
-        (outside the box the edit is the input)."""
+        (outside the box the edit is the input), through the level's :class:`SkinEditCache` (the same image)."""
         lv = self.levels[level]
         key = (tuple(bm), tuple(bh), e)
         with self.lock:
@@ -382,9 +393,9 @@ class AppState:
             if hit is not None:
                 lv.cache.move_to_end(key)
                 return hit
-            prep = dataclasses.replace(lv.crop, basis=self.choice(bm, bh))
-            res = retouch(prep, self.source, self.target(e), lv.pixel_mm, edits=e.edits(), max_gain=e.max_gain)
-            img = res.image
+            # retouch's basis matrix of the user's vectors, as --basis FILE makes them
+            b = basis_matrix(self.choice(bm, bh))
+            img = lv.edit_cache(self.source).edit(b, self.target(e), edits=e.edits(), max_gain=e.max_gain)
             lv.cache[key] = img
             while len(lv.cache) > 24:
                 lv.cache.popitem(last=False)

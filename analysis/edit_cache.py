@@ -1,0 +1,541 @@
+"""The skin edit of :func:`labrig.analysis.skin_edit.edit_skin`, kept ready for interactive changes: what a
+change of the basis, of the target PSF or of the JND edits leaves unchanged is computed once and reused.
+
+:class:`SkinEditCache` holds one image (a preview level of the app) and gives, for a basis ``B``, a target
+PSF (with its gain cap) and JND edits, the image ``edit_skin`` gives for them, by the same operations in the
+same order (tested equal to ``edit_skin`` to 1e-12 relative; in practice bit for bit). What each change costs:
+
+- **JND edits**: ``change_translucency`` multiplies each channel of the changed image by
+  ``exp(-(dm b_M + dh b_H + ds 1))_k`` after every filter, and ``edit_skin`` folds the same factor into the mean
+  it restores, so the edited image of a JND setting is the cached JND-free change times a factor per channel,
+  then the mean restoration and the blend: elementwise work on the box, no FFT.
+- **Target PSF or gain cap**: the maps, their noise, their signal spectra and fitted power laws do not depend
+  on the target; what does is each channel's kernel, its padding radius (``kernel_radius_px``), the padded
+  frame's size (cached forward spectra are reused when the radius repeats), and the six inverse FFTs. The
+  radius is computed as ``kernel_radius_px`` computes it, with the target-independent parts of its probes (the
+  ring index, frequency grid, source transfer, noise-to-signal ratio and smoothing) cached: the same integer,
+  for about half the work (tested equal on scaled, sharpened and capped targets).
+- **Basis**: the densities ``d``, the box, the noise and the skin's light are kept; the components
+  ``c = B^-1 d``, their fill, the four linear maps and everything downstream are redone. The components are
+  linear in ``d`` (``c = B^-1 d``), so their spectra would be a 3x3 mix of the densities' spectra; but the PSF
+  acts on the *linear* maps ``s = exp(-c_S)`` and ``h_k = exp(-b_H,k c_H)`` (Tsumura et al.; change_translucency),
+  whose spectra are not linear in ``d``, and each map's noise and signal spectrum (which set its kernel) change
+  with it. A mix of cached spectra would be a first-order approximation (``exp(-x) ~ 1 - x``, error of the order
+  of the maps' variance, about 1e-2 relative on skin), not the edit; so a basis change costs four forward and
+  six inverse FFTs, the fill and the radii.
+
+Pure: no I/O, no global state other than :data:`labrig.analysis.kernels.KERNEL_CACHE`, which the kernels
+(not the radii) share with ``edit_skin``. Any input ``edit_skin`` would refuse (a singular basis, a map out of
+range, a non-finite result) is handed to ``edit_skin`` itself, so the error is the same.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.fft as sfft
+
+from labrig.analysis import deconvolution as _dc
+from labrig.analysis.channel_psf import as_transfers
+from labrig.analysis.fill import push_pull_fill
+from labrig.analysis.jnd import JND
+from labrig.analysis.kernels import (
+    KERNEL_CACHE,
+    RadialTransfer,
+    kernel_grid,
+    kernel_table,
+    round_key,
+    wiener_lambda,
+)
+from labrig.analysis.skin import SkinMap
+from labrig.analysis.skin_edit import MAX_GAIN, capped_targets, edit_skin, skin_bbox
+from labrig.analysis.spectra import (
+    estimate_noise,
+    fit_power_law,
+    frequency_radius,
+    radial_power_spectrum,
+    rounding_noise,
+)
+from labrig.analysis.translucency import MAX_BASIS_CONDITION, Edits
+from labrig.errors import InputError
+
+__all__ = ["SkinEditCache", "probe_radius_px"]
+
+#: change_translucency's kernel energy (its default, which edit_skin uses).
+ENERGY = 0.999
+#: change_translucency's largest exponent range of a centred linear map.
+_MAX_EXPONENT_RANGE = 60.0
+
+
+class _Fallback(Exception):
+    """This input is one edit_skin refuses or treats specially: run edit_skin itself."""
+
+
+# ------------------------------------------------------------------------------------------------ the radius
+
+
+@dataclass
+class _Probe:
+    """The target-independent parts of one ``kernel_radius_px`` probe (pitch ``q``)."""
+
+    fr: np.ndarray
+    smooth: np.ndarray | None
+    rr: np.ndarray
+    unique: np.ndarray  # the distinct values of fr (the probe is square: fr[i, j] = fr[j, i], and even in fy)
+    index: np.ndarray  # fr = unique[index]
+
+
+_PROBES: OrderedDict[tuple, _Probe] = OrderedDict()
+_EVALS: OrderedDict[tuple, np.ndarray] = OrderedDict()
+_RADII: OrderedDict[tuple, int] = OrderedDict()
+
+
+def _lru_put(store: OrderedDict, key: Any, value: Any, limit: int) -> None:
+    store[key] = value
+    store.move_to_end(key)
+    while len(store) > limit:
+        store.popitem(last=False)
+
+
+def _probe(pixel_mm: float, m: int, probe: int) -> _Probe:
+    key = (pixel_mm, m, probe)
+    hit = _PROBES.get(key)
+    if hit is None:
+        q = pixel_mm * m
+        fr = frequency_radius((probe, probe), q)
+        # as kernel_radius_px smooths a coarse probe (labrig.analysis.kernels)
+        smooth = np.exp(-2.0 * (math.pi * q * fr) ** 2) if m > 1 else None
+        yy, xx = np.indices((probe, probe))
+        rr = np.rint(np.hypot(yy - probe // 2, xx - probe // 2)).astype(np.int64).ravel()
+        unique, index = np.unique(fr, return_inverse=True)
+        hit = _Probe(fr, smooth, rr, unique, index.reshape(fr.shape))
+        _lru_put(_PROBES, key, hit, 16)
+    return hit
+
+
+def _eval(t: RadialTransfer, pixel_mm: float, m: int, probe: int, pr: _Probe) -> np.ndarray:
+    """``t(fr)`` on a probe, evaluated once per distinct frequency (an elementwise function: the same values)."""
+    key = (t, pixel_mm, m, probe)
+    hit = _EVALS.get(key)
+    if hit is None:
+        hit = t(pr.unique)[pr.index]
+        _lru_put(_EVALS, key, hit, 64)
+    return hit
+
+
+def _lambda(nsr: Any, noise: float, pixel_mm: float, m: int, probe: int, fr: np.ndarray) -> np.ndarray:
+    """wiener_kernel's noise-to-signal ratio on a probe (a map's, whatever the target)."""
+    key = (nsr, noise, pixel_mm, m, probe)
+    hit = _EVALS.get(key)
+    if hit is None:
+        hit = np.asarray(np.broadcast_to(wiener_lambda(nsr, noise, fr), fr.shape), dtype=np.float64)
+        if np.any(hit < 0) or not np.all(np.isfinite(hit)):
+            raise InputError("noise-to-signal ratio must be finite and >= 0", name="noise_to_signal")
+        _lru_put(_EVALS, key, hit, 64)
+    return hit
+
+
+def probe_radius_px(source: RadialTransfer | None, target: RadialTransfer | None, pixel_mm: float, *,
+                    nsr: Any = None, noise: float = 0.0, energy: float = ENERGY, probe: int = 512,
+                    max_px: int | None = None, cap: tuple[RadialTransfer, RadialTransfer, float] | None = None,
+                    workers: int | None = None) -> int:
+    """:func:`labrig.analysis.kernels.kernel_radius_px`, computed by the same operations with the parts that do
+    not depend on the target cached (the probes' ring index and frequency grid, the source's transfer on them,
+    the smoothing of a coarse probe).
+
+    ``cap``: ``(raw target, source, max_gain)`` when ``target`` is :func:`capped_targets`' ``min(H_t, g H_s)``:
+    its values are formed from the cached transfers exactly as the capped transfer forms them."""
+    if source == target:
+        return 0
+    key = (source, target, nsr, round_key(noise), pixel_mm, energy, probe, max_px)
+    hit = _RADII.get(key)
+    if hit is not None:
+        return hit
+    workers = _dc.FFT_WORKERS if workers is None else workers
+    r_mm = 0.0
+    for m in (1, 4, 16, 64, 256):
+        pr = _probe(pixel_mm, m, probe)
+        fr = pr.fr
+        # wiener_kernel(fr, source, target, wiener_lambda(nsr, noise, fr)), operation for operation
+        if target is None:
+            ht = np.ones_like(fr)
+        elif cap is not None:
+            t_raw, s_raw, g = cap
+            ht = np.minimum(_eval(t_raw, pixel_mm, m, probe, pr), g * _eval(s_raw, pixel_mm, m, probe, pr))
+        else:
+            ht = _eval(target, pixel_mm, m, probe, pr)
+        if source is None:
+            kf = ht
+        else:
+            hs = _eval(source, pixel_mm, m, probe, pr)
+            lam = _lambda(nsr, noise, pixel_mm, m, probe, fr)
+            den = hs * hs + lam
+            kf = np.zeros_like(fr)
+            np.divide(ht * hs, den, out=kf, where=den > 0)
+        if pr.smooth is not None:
+            kf = kf * pr.smooth
+        k = sfft.irfft2(kf, s=(probe, probe), workers=workers)
+        ring = np.bincount(pr.rr, weights=np.abs(sfft.fftshift(k)).ravel())
+        cum = np.cumsum(ring) / ring.sum()
+        r = int(np.searchsorted(cum, energy)) + 1
+        r_mm = r * pixel_mm * m
+        if r < probe // 3 or (max_px is not None and r_mm / pixel_mm >= max_px):
+            break
+    out = max(1, int(math.ceil(r_mm / pixel_mm)))
+    if max_px is not None:
+        out = min(out, int(max_px))
+    _lru_put(_RADII, key, out, 512)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ one map
+
+
+def _frame_plan(n: int, r: int) -> tuple[int, int, bool]:
+    """deconvolution's frame along one axis for the whole map (box = the map): (pad before, size, mirror)."""
+    if n + 2 * r >= 2 * n:
+        return 0, 2 * n, True
+    return r, sfft.next_fast_len(n + 2 * r, real=True), False
+
+
+@dataclass
+class _Map:
+    """One linear map being filtered (the shading, or one channel's hemoglobin transmittance) and what
+    :class:`labrig.analysis.deconvolution.PSFChange` computes of it that no target changes."""
+
+    x: np.ndarray
+    sources: list
+    sig_tot: float
+    spectrum: tuple | None
+    signals: dict[int, Any] = field(default_factory=dict)
+    spectra: OrderedDict = field(default_factory=OrderedDict)  # r -> (shape, offset, rfft2 of the frame)
+
+    def signal(self, k: int) -> Any:
+        if k not in self.signals:
+            src = self.sources[k]
+            if src is None or self.spectrum is None:
+                self.signals[k] = None
+            else:
+                f, pw, cnt = self.spectrum
+                self.signals[k] = fit_power_law(f, pw, cnt, src(f), self.sig_tot)
+        return self.signals[k]
+
+    def forward(self, r: int) -> tuple[tuple[int, int], tuple[int, int], np.ndarray]:
+        hit = self.spectra.get(r)
+        if hit is not None:
+            self.spectra.move_to_end(r)
+            return hit
+        h, w = self.x.shape
+        (py, ny, _), (px, nx, _) = _frame_plan(h, r), _frame_plan(w, r)
+        # half-sample symmetric reflection, as deconvolution's frame (np.pad's "symmetric", tested equal)
+        frame = np.pad(self.x, ((py, ny - py - h), (px, nx - px - w)), mode="symmetric")
+        spec = sfft.rfft2(frame, workers=_dc.FFT_WORKERS)
+        hit = ((ny, nx), (py, px), spec)
+        _lru_put(self.spectra, r, hit, 3)
+        return hit
+
+
+def _new_map(x: np.ndarray, sources: list, noise: float | None, wdt: np.dtype, p: float) -> _Map:
+    """PSFChange's noise floor, noise and signal spectrum of ``x`` (box = the whole map)."""
+    core = x
+    sample = core[:: max(1, core.shape[0] // 512), :: max(1, core.shape[1] // 512)].astype(np.float64)
+    rms = float(np.sqrt(np.mean(np.square(sample))))
+    spread = float(np.std(sample))
+    floor = math.hypot(rounding_noise(rms, core.size, wdt), (1.0 - ENERGY) * spread)
+    if noise is None:
+        sigma = estimate_noise(core) if min(core.shape) >= 4 else 0.0
+    else:
+        sigma = float(noise)
+        if not math.isfinite(sigma) or sigma < 0:
+            raise _Fallback
+    sig_tot = math.hypot(sigma, floor)
+    spectrum = None
+    if any(s is not None for s in sources):
+        sub = core
+        stride = max(1, int(math.ceil(math.sqrt(core.size / 250_000))))
+        if stride > 1:
+            sub = core[::stride, ::stride]
+        spectrum = radial_power_spectrum(sub, p * stride, nbins=40, workers=_dc.FFT_WORKERS)
+    return _Map(x, sources, sig_tot, spectrum)
+
+
+# ------------------------------------------------------------------------------------------------ the cache
+
+
+@dataclass
+class _Basis:
+    """What a basis fixes: the filled components, the image they make, the maps and the JND."""
+
+    b: np.ndarray
+    filled: np.ndarray
+    ref: np.ndarray
+    lin_s: np.ndarray
+    lin_h: list[np.ndarray]
+    base: np.ndarray  # (3, h, w) max(filled, floor)
+    shading: _Map | None = None
+    hemoglobin: list[_Map | None] = field(default_factory=lambda: [None, None, None])
+    jnd: JND | None = None
+
+
+def _min_max_sum(rows: Any, a: np.ndarray) -> tuple[float, float, float]:
+    """change_translucency's one-pass (min, max, sum) of a map, on the same row blocks."""
+
+    def block(rs: slice) -> tuple[float, float, float]:
+        b = a[rs]
+        return float(np.min(b)), float(np.max(b)), float(np.sum(b))
+
+    parts = rows.run(block, *a.shape, whole=True)
+    lo, hi = [v[0] for v in parts], [v[1] for v in parts]
+    if any(math.isnan(v) for v in lo + hi):
+        return math.nan, math.nan, math.nan
+    return min(lo), max(hi), math.fsum(v[2] for v in parts)
+
+
+class SkinEditCache:
+    """``edit_skin(rgb, skin, source, target, pixel_mm, basis=B, density_noise=..., edits=..., max_gain=...)``
+    for one image and source PSF, with what each kind of change leaves unchanged kept (see the module's
+    docstring). ``edit(B, target, edits, max_gain).image`` is what ``edit_skin`` returns for them.
+
+    Parameters are :func:`~labrig.analysis.skin_edit.edit_skin`'s; ``keep``: how many (basis, target) changes
+    and bases are kept (least recently used dropped)."""
+
+    def __init__(self, rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, pixel_mm: float, *,
+                 density_noise: np.ndarray | float | None = None, white: np.ndarray | None = None,
+                 margin: int = 8, dtype: Any = np.float64, keep: int = 8) -> None:
+        self.rgb, self.skin, self.source, self.pixel_mm = rgb, skin, source, float(pixel_mm)
+        self.density_noise, self.white_arg, self.margin = density_noise, white, margin
+        self.wdt = np.dtype(dtype)
+        self.keep = keep
+        x = np.asarray(rgb, dtype=np.float64)
+        if x.ndim != 3 or x.shape[2] != 3:
+            raise InputError(f"expected an (H, W, 3) colour image, got shape {x.shape}", name="image")
+        if isinstance(skin, SkinMap):
+            weight = np.asarray(skin.weight, dtype=np.float64)
+            w_ill = skin.white if white is None else np.asarray(white, dtype=np.float64)
+        else:
+            weight = np.asarray(skin, dtype=np.float64)
+            w_ill = np.ones(3) if white is None else np.asarray(white, dtype=np.float64)
+        self.ok = True
+        try:
+            if weight.shape != x.shape[:2] or not (np.all(np.isfinite(weight)) and weight.min() >= 0
+                                                   and weight.max() <= 1):
+                raise _Fallback
+            usable = (weight > 0) & np.all(np.isfinite(x), axis=2) & np.all(x > 0, axis=2)
+            if not usable.any() or min(x.shape[:2]) < 4:
+                raise _Fallback
+        except _Fallback:
+            self.ok = False
+            return
+        weight = np.where(usable, weight, 0.0)
+        r0, r1, c0, c1 = self.box = skin_bbox(weight, margin)
+        self.x = x
+        self.xb, self.wb, ub = x[r0:r1, c0:c1], weight[r0:r1, c0:c1], usable[r0:r1, c0:c1]
+        self.w_ill = w_ill
+        self.noise: float | None = None
+        if density_noise is not None:
+            dn = np.asarray(density_noise, dtype=np.float64)
+            sel = dn[r0:r1, c0:c1][ub] if dn.ndim == 3 else dn
+            self.noise = float(np.median(np.sqrt(np.mean(np.square(sel), axis=-1)))) if dn.ndim == 3 else float(dn)
+        self.full_box = bool(np.all(self.wb == 1.0))
+        if min(self.xb.shape[:2]) < 4:
+            self.ok = False
+            return
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.d = -np.log(np.where(ub[..., None], self.xb, 1.0) / w_ill)
+        self.expected = np.einsum("hw,hwc->c", self.wb, self.xb)
+        self.src = as_transfers(source)
+        self.w = np.broadcast_to(np.asarray(w_ill, dtype=np.float64), (3,)).copy()
+        self._bases: OrderedDict[tuple, _Basis] = OrderedDict()
+        self._changes: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._rows = _dc.RowBlocks()
+
+    def close(self) -> None:
+        """Stop the row-block threads."""
+        if self.ok:
+            self._rows.close()
+
+    # -------------------------------------------------------------------------------------------- public
+    def edit(self, basis: np.ndarray, target: Any, *, edits: Edits | None = None,
+             max_gain: float = MAX_GAIN) -> np.ndarray:
+        """The edited image (same shape as ``rgb``): ``edit_skin(...).image`` for this basis (columns
+        ``[b_M, b_H, 1]``), target PSF, JND edits and gain cap."""
+        b = np.asarray(basis, dtype=np.float64)
+        try:
+            if not self.ok:
+                raise _Fallback
+            return self._edit(b, target, edits, max_gain)
+        except _Fallback:
+            return edit_skin(self.rgb, self.skin, self.source, target, self.pixel_mm, basis=b,
+                             density_noise=self.density_noise, white=self.white_arg, edits=edits,
+                             margin=self.margin, max_gain=max_gain, dtype=self.wdt).image
+
+    # -------------------------------------------------------------------------------------------- stages
+    def _basis(self, b: np.ndarray) -> _Basis:
+        key = tuple(b.ravel())
+        hit = self._bases.get(key)
+        if hit is not None:
+            self._bases.move_to_end(key)
+            return hit
+        if b.shape != (3, 3) or not np.all(np.isfinite(b)):
+            raise _Fallback
+        cond = float(np.linalg.cond(b))
+        if not math.isfinite(cond) or cond > MAX_BASIS_CONDITION:
+            raise _Fallback
+        wdt, rows = self.wdt, self._rows
+        # edit_skin: components, their push-pull fill, and the image they make
+        c = np.moveaxis(np.tensordot(self.d, np.linalg.inv(b).T, axes=1), -1, 0)
+        cf = push_pull_fill(c, self.wb)
+        filled = self.xb if self.full_box else self.w_ill * np.exp(-np.moveaxis(np.tensordot(b, cf, axes=1), 0, -1))
+        if not np.all(np.isfinite(filled)):
+            raise _Fallback
+        hw = filled.shape[:2]
+        # change_translucency (component method, no mask): the maps' ranges and means
+        c_m, c_h, c_s = (np.asarray(cf[i], dtype=wdt) for i in range(3))
+        stats = {}
+        for name, cm in (("melanin", c_m), ("hemoglobin", c_h), ("shading", c_s)):
+            lo, hi, tot = _min_max_sum(rows, cm)
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise _Fallback
+            stats[name] = (lo, hi, tot / cm.size)
+        for name, scale in (("hemoglobin", float(np.max(np.abs(b[:, 1])))), ("shading", 1.0)):
+            if (stats[name][1] - stats[name][0]) * scale > _MAX_EXPONENT_RANGE:
+                raise _Fallback
+        ch_mean, cs_mean = stats["hemoglobin"][2], stats["shading"][2]
+        floor = self.w / 131070.0
+        base = np.empty((3,) + hw, dtype=wdt)
+        for k in range(3):
+            np.maximum(filled[..., k], wdt.type(floor[k]), out=base[k], casting="unsafe")
+        lin_s = np.empty(hw, dtype=wdt)
+        np.subtract(wdt.type(cs_mean), c_s, out=lin_s)
+        np.exp(lin_s, out=lin_s)
+        lin_h = []
+        for k in range(3):
+            lh = np.empty(hw, dtype=wdt)
+            np.multiply(c_h, wdt.type(-b[k, 1]), out=lh)
+            lh += wdt.type(b[k, 1] * ch_mean)
+            np.exp(lh, out=lh)
+            lin_h.append(lh)
+        ref = np.mean(filled[np.broadcast_to(True, hw)] / self.w, axis=0)
+        out = _Basis(b, filled, ref, lin_s, lin_h, base)
+        _lru_put(self._bases, key, out, self.keep)
+        return out
+
+    def _noise_of(self, a: np.ndarray, gain: float) -> float | None:
+        sig_d = self.noise
+        if sig_d is None or sig_d == 0:
+            return sig_d
+        return sig_d * gain * float(np.mean(a))
+
+    def _map(self, bs: _Basis, which: str, k: int) -> _Map:
+        inv = np.linalg.inv(bs.b)
+        if which == "shading":
+            if bs.shading is None:
+                bs.shading = _new_map(bs.lin_s, list(self.src),
+                                      self._noise_of(bs.lin_s, float(np.linalg.norm(inv[2]))), self.wdt,
+                                      self.pixel_mm)
+            return bs.shading
+        mh = bs.hemoglobin[k]
+        if mh is None:
+            mh = bs.hemoglobin[k] = _new_map(bs.lin_h[k], [self.src[k]],
+                                             self._noise_of(bs.lin_h[k], float(np.linalg.norm(inv[1]))
+                                                            * abs(bs.b[k, 1])), self.wdt, self.pixel_mm)
+        return mh
+
+    def _channels(self, mp: _Map, tgts: list, caps: list, active: list[int]) -> dict[int, np.ndarray]:
+        """PSFChange's channels of one map: radius, frame, kernels, inverse FFTs (the box = the map)."""
+        p = self.pixel_mm
+        radii = [probe_radius_px(mp.sources[k], tgts[k], p, nsr=mp.signal(k), noise=mp.sig_tot, energy=ENERGY,
+                                 max_px=max(mp.x.shape), cap=caps[k]) for k in active]
+        r = max(radii)
+        shape, (oy, ox), spec = mp.forward(r)
+        ny = shape[0]
+        df = 1.0 / (32.0 * max(shape) * p)
+        f_max = math.hypot(0.5 / p, 0.5 / p)
+        h, w = mp.x.shape
+        out = {}
+        for k in active:
+            sig = mp.signal(k)
+            gkey = ("grid", mp.sources[k], tgts[k], sig, round_key(mp.sig_tot), df, shape, self.wdt.str)
+            kg = KERNEL_CACHE.get(gkey)
+            if kg is None:
+                tab = kernel_table(mp.sources[k], tgts[k], sig, mp.sig_tot, df, f_max)
+                kg = kernel_grid(tab, shape, p, df, gkey, self.wdt)
+            ry, rx = kg.shape  # type: ignore[union-attr]
+            buf = np.zeros(spec.shape, spec.dtype)
+            np.multiply(spec[:ry, :rx], kg, out=buf[:ry, :rx])
+            lo = max(ny // 2 + 1, ny - ry + 1)  # rows lo.. take the kernel's half-row ny - row
+            if lo < ny:
+                np.multiply(spec[lo:, :rx], kg[ny - np.arange(lo, ny)], out=buf[lo:, :rx])
+            full = sfft.irfft2(buf, s=shape, workers=_dc.FFT_WORKERS, overwrite_x=True)
+            out[k] = full[oy:oy + h, ox:ox + w]
+        return out
+
+    def _change(self, bs: _Basis, target: Any, max_gain: float) -> np.ndarray:
+        """change_translucency's planes (3, h, w) for this basis and target, before any JND edit."""
+        tgt = capped_targets(self.source, target, max_gain)
+        raw = as_transfers(target)
+        key = (tuple(bs.b.ravel()), tuple(tgt))
+        hit = self._changes.get(key)
+        if hit is not None:
+            self._changes.move_to_end(key)
+            return hit
+        src = self.src
+        caps = [None if (src[k] is None or raw[k] is None or not np.isfinite(max_gain))
+                else (raw[k], src[k], float(max_gain)) for k in range(3)]
+        on = [src[k] != tgt[k] for k in range(3)]
+        dplan = bs.base.copy()
+        for k in range(3):
+            if on[k]:
+                np.divide(dplan[k], bs.lin_s, out=dplan[k])
+        active = [k for k in range(3) if on[k]]
+        if active:
+            res = self._channels(self._map(bs, "shading", 0), list(tgt), caps, active)
+            for k in active:
+                np.multiply(dplan[k], res[k], out=dplan[k])
+        for k in range(3):
+            if not on[k]:
+                continue
+            np.divide(dplan[k], bs.lin_h[k], out=dplan[k])
+            res = self._channels(self._map(bs, "hemoglobin", k), [tgt[k]], [caps[k]], [0])
+            np.multiply(dplan[k], res[0], out=dplan[k])
+        if not np.all(np.isfinite(dplan)):
+            raise _Fallback
+        _lru_put(self._changes, key, dplan, self.keep)
+        return dplan
+
+    def _edit(self, b: np.ndarray, target: Any, edits: Edits | None, max_gain: float) -> np.ndarray:
+        if not (max_gain >= 1.0):
+            raise _Fallback
+        bs = self._basis(b)
+        planes = self._change(bs, target, max_gain)
+        wdt = self.wdt
+        expected = self.expected
+        if edits is not None and not edits.is_zero():
+            if bs.jnd is None:
+                bs.jnd = JND.for_colour(b, np.clip(bs.ref, 1e-6, None))
+            jnd = bs.jnd
+            dm, dh, ds = (jnd.density(c, getattr(edits, c)) for c in ("melanin", "hemoglobin", "shading"))
+            shift3 = dm * b[:, 0] + dh * b[:, 1] + ds * b[:, 2]
+            planes = planes.copy()
+            for k in range(3):
+                planes[k] *= wdt.type(math.exp(-shift3[k]))
+            expected = expected * np.exp(-(dm * b[:, 0] + dh * b[:, 1] + ds * b[:, 2]))
+        # edit_skin: the skin's mean light restored, then the blend with the input in linear light
+        edited = np.array(np.moveaxis(planes, 0, -1), dtype=np.float64)
+        xb, wb = self.xb, self.wb
+        wb3 = wb[..., None]
+        gain = expected / np.maximum(np.einsum("hw,hwc->c", wb, edited), 1e-300)
+        edited *= gain
+        if not self.full_box:
+            edited -= xb
+            edited *= wb3
+            edited += xb
+            np.copyto(edited, xb, where=wb3 == 0)
+        r0, r1, c0, c1 = self.box
+        out = self.x.copy()
+        out[r0:r1, c0:c1] = edited
+        return out

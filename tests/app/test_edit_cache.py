@@ -1,0 +1,144 @@
+"""labrig.analysis.edit_cache: the cached skin edit gives edit_skin's image for every basis, target, gain cap and
+JND setting, in any order of changes, with the skin's feathered edge filled and blended; its radius is
+kernel_radius_px's; the app's previews are retouch's on the crop."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from labrig.analysis.basis import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
+from labrig.analysis.edit_cache import SkinEditCache, probe_radius_px
+from labrig.analysis.kernels import kernel_radius_px
+from labrig.analysis.skin_edit import capped_targets, edit_skin
+from labrig.analysis.spectra import PowerLaw
+from labrig.analysis.translucency import Edits, parse_psf_spec
+from labrig.errors import InputError
+from labrig.retouch import prepare, retouch
+from labrig.ui import photos
+from labrig.ui.app.state import EditSettings, plane_from_vector, vector_from_plane
+
+SOURCE = parse_psf_spec(photos.SOURCE_PSF)
+
+
+def _turned(v, d1, d2):
+    p1, p2 = plane_from_vector(v)
+    return vector_from_plane(p1 + d1, p2 + d2)
+
+
+BASES = [np.column_stack([DEFAULT_MELANIN / np.linalg.norm(DEFAULT_MELANIN),
+                          DEFAULT_HEMOGLOBIN / np.linalg.norm(DEFAULT_HEMOGLOBIN), np.ones(3)]),
+         np.column_stack([_turned(DEFAULT_MELANIN, 0.03, -0.01), _turned(DEFAULT_HEMOGLOBIN, -0.02, 0.02), np.ones(3)])]
+
+
+def _patch(h=64, w=80, seed=3, full=False):
+    """A textured skin patch near the frame's edge with a feathered weight (so the fill and the blend act)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w]
+    weight = (np.ones((h, w)) if full else
+              np.clip(1.2 - np.hypot((yy - 20) / 16, (xx - 58) / 22), 0, 1)).astype(np.float32)
+    d = 0.6 * np.array([0.41, 0.36, 0.84]) + (0.3 + 0.05 * rng.standard_normal((h, w, 1))) * np.array(
+        [0.30, 0.68, 0.67]) + 0.1 * rng.standard_normal((h, w, 1))
+    rgb = 0.9 * np.exp(-d)
+    return prepare(rgb, "linear16", basis="default", mask=weight, pixel_mm=0.1)
+
+
+def _close(a, ref):
+    assert a.shape == ref.shape
+    assert float(np.max(np.abs(a - ref))) <= 1e-12 * float(np.max(np.abs(ref)))
+
+
+# (basis, target, max_gain, edits): blur, sharpen (capped at 2 and 1.3, and uncapped), JND edits, a basis change
+# back and forth; each after the one before, so every cache level is hit and missed
+SEQUENCE = [
+    (0, 2.0, 2.0, None),
+    (0, 2.0, 2.0, Edits(melanin=1.0, hemoglobin=-2.0, shading=0.5)),
+    (0, 0.6, 2.0, Edits(melanin=1.0, hemoglobin=-2.0, shading=0.5)),
+    (0, 0.6, np.inf, None),
+    (1, 0.6, 1.3, Edits(hemoglobin=3.0)),
+    (1, 1.15, 2.0, None),
+    (0, 2.0, 2.0, Edits(shading=-1.0)),
+    (1, 1.15, 2.0, Edits(melanin=-4.0)),
+]
+
+
+@pytest.mark.parametrize("full, p", [(False, 0.1), (True, 0.1), (False, 0.8)],
+                         ids=["feathered", "skin-fills-box", "feathered-coarse"])
+def test_cached_edit_is_edit_skin(full, p):
+    prep = _patch(full=full)
+    ec = SkinEditCache(prep.rgb, prep.skin, SOURCE, p, density_noise=prep.density_noise)
+    try:
+        for bi, k, gain, ed in SEQUENCE + SEQUENCE[:3]:
+            tgt = SOURCE.scaled(k)
+            ref = edit_skin(prep.rgb, prep.skin, SOURCE, tgt, p, basis=BASES[bi], density_noise=prep.density_noise,
+                            edits=ed, max_gain=gain).image
+            _close(ec.edit(BASES[bi], tgt, edits=ed, max_gain=gain), ref)
+    finally:
+        ec.close()
+    # both frames of the FFT engine were used: the exact mirror (a kernel as wide as the box) at 0.1 mm, a padded
+    # frame (a narrower kernel) at 0.8 mm
+    shapes = {v[0] for bs in ec._bases.values() for m in [bs.shading, *bs.hemoglobin] if m is not None
+              for v in m.spectra.values()}
+    h, w = ec.xb.shape[:2]
+    assert ((2 * h, 2 * w) in shapes) if p < 0.5 else any(s[0] < 2 * h and s[1] < 2 * w for s in shapes)
+
+
+def test_cached_edit_float32_and_estimated_noise():
+    prep = _patch()
+    tgt = SOURCE.scaled(2.0)
+    ed = Edits(hemoglobin=2.0)
+    for dn in (prep.density_noise, None):
+        ec = SkinEditCache(prep.rgb, prep.skin, SOURCE, 0.1, density_noise=dn, dtype=np.float32)
+        ref = edit_skin(prep.rgb, prep.skin, SOURCE, tgt, 0.1, basis=BASES[1], density_noise=dn, edits=ed,
+                        dtype=np.float32).image
+        _close(ec.edit(BASES[1], tgt, edits=ed), ref)
+        ec.close()
+
+
+def test_refused_inputs_are_edit_skins_errors():
+    prep = _patch()
+    ec = SkinEditCache(prep.rgb, prep.skin, SOURCE, 0.1, density_noise=prep.density_noise)
+    bm = DEFAULT_MELANIN / np.linalg.norm(DEFAULT_MELANIN)
+    bad = np.column_stack([bm, _turned(bm, 1e-6, 0.0), np.ones(3)])  # b_H within 1e-6 of b_M
+    with pytest.raises(InputError, match="nearly singular"):
+        ec.edit(bad, SOURCE.scaled(2.0))
+    with pytest.raises(InputError, match="gain cap"):
+        ec.edit(BASES[0], SOURCE.scaled(2.0), max_gain=0.5)
+    ec.close()
+    no_skin = dataclasses.replace(prep.skin, weight=np.zeros_like(prep.skin.weight))
+    with pytest.raises(InputError, match="nothing to edit"):
+        SkinEditCache(prep.rgb, no_skin, SOURCE, 0.1).edit(BASES[0], SOURCE.scaled(2.0))
+
+
+@pytest.mark.parametrize("k, gain, pixel_mm, nsr, noise, max_px", [
+    (2.0, 2.0, 0.1, PowerLaw(1e-3, 2.5), 0.01, 80),
+    (0.6, 2.0, 0.1, PowerLaw(1e-3, 2.5), 0.01, 80),
+    (0.6, np.inf, 0.25, PowerLaw(3e-4, 3.0), 0.002, 141),
+    (1.15, 2.0, 0.05, None, 0.0, None),  # no cap on the probes' count: coarser probes run
+    (4.0, 2.0, 0.02, PowerLaw(1e-3, 2.0), 0.005, None),
+])
+def test_probe_radius_is_kernel_radius(k, gain, pixel_mm, nsr, noise, max_px):
+    src = SOURCE.transfers()
+    tgt = capped_targets(SOURCE, SOURCE.scaled(k), gain)
+    raw = SOURCE.scaled(k).transfers()
+    for c in range(3):
+        cap = None if not np.isfinite(gain) else (raw[c], src[c], gain)
+        ref = kernel_radius_px(src[c], tgt[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px)
+        assert probe_radius_px(src[c], tgt[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px, cap=cap) == ref
+        assert probe_radius_px(src[c], raw[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px) == kernel_radius_px(
+            src[c], raw[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px)
+
+
+def test_app_preview_is_retouch_on_the_crop(app):
+    st = app.state
+    bm, bh = BASES[1][:, 0], BASES[1][:, 1]
+    for level in (1, 0):
+        lv = st.levels[level]
+        for e in (EditSettings(scale=1.7), EditSettings(scale=1.7, hemoglobin=2.0, shading=-1.0),
+                  EditSettings(scale=0.7, max_gain=1.5)):
+            img = st.preview(level, bm, bh, e)
+            prep = dataclasses.replace(lv.crop, basis=st.choice(bm, bh))
+            ref = retouch(prep, st.source, st.target(e), lv.pixel_mm, edits=e.edits(), max_gain=e.max_gain).image
+            _close(img, ref)

@@ -29,6 +29,7 @@ Run: ``python bench/real_images.py``.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -104,6 +105,79 @@ def tone_scene(melanin: float, rng: np.random.Generator, shape=(240, 300)):
     return np.where(skin[..., None], np.exp(-d), bg), skin
 
 
+#: Melanin of the simulated rig's skin for the tone series (its ``skin.melanin_base``; the world's default is 0.25).
+SIM_TONES = (0.25, 0.6, 1.2, 1.8, 2.4)
+
+
+def sim_tone_session(folder: Path, tones=SIM_TONES, sensor=(640, 480)) -> Path:
+    """The simulated rig's skin at each melanin level in ``tones``, captured as a real session is: the shipped
+    sim rig pointed at a world that holds one skin sample per tone, a protocol of polarizer calibration, white
+    and one PP/PS pair per tone (the camera's own Bayer sensor, noise and metering). Returns the session."""
+    import dataclasses
+    import json
+
+    from labrig.sim.config import WorldConfig
+    from labrig.sim.samples import skin_sample
+    from labrig.ui.cli import main as labrig
+
+    wc = WorldConfig()
+    skins = tuple(dataclasses.replace(skin_sample(f"skin_{m:g}"), skin=dataclasses.replace(
+        skin_sample().skin, melanin_base=float(m))) for m in tones)
+    wc = wc.replace(sensor=dataclasses.replace(wc.sensor, width=sensor[0], height=sensor[1]),
+                    samples=tuple(s for s in wc.samples if s.kind != "skin") + skins)
+    world = folder / "tones-world.toml"
+    world.write_text(wc.to_toml(), encoding="utf-8")
+    rig_text = (Path(__file__).resolve().parents[1] / "labrig" / "rigs" / "sim.toml").read_text(encoding="utf-8")
+    rig_text = rig_text.replace("instant = true", f"instant = true\nworld_config = {json.dumps(str(world))}", 1)
+    rig_text = rig_text.replace("pixel_mm = 0.05", f"pixel_mm = {0.05 * 2048 / sensor[0]:g}")
+    rig = folder / "tones-rig.toml"
+    rig.write_text(rig_text, encoding="utf-8")
+    series = ", ".join(json.dumps(s.id) for s in skins)
+    proto = folder / "tones.toml"
+    proto.write_text(f"""[protocol]
+name = "skin-tones"
+description = "The simulated skin at several melanin levels: one polarization pair each."
+
+[[step]]
+type = "polarizer_calibration"
+sample = "phantom_0.5"
+step_deg = 15
+
+[[step]]
+type = "white"
+
+[[series]]
+samples = [{series}]
+steps = [{{ type = "change_sample" }}, {{ type = "pair" }}]
+""", encoding="utf-8")
+    out = folder / "tones.h5"
+    rc = labrig(["run", str(proto), "--rig", str(rig), "-o", str(out), "--operator", "bench", "--no-progress"])
+    if rc != 0:
+        raise RuntimeError(f"labrig run of the tone series failed ({rc})")
+    return out
+
+
+def sim_tone_scenes(session_path: Path, tones=SIM_TONES):
+    """(melanin, linear RGB scene, true skin mask) per tone: the captured diffuse skin (white-normalized,
+    scaled so that the white standard reads 0.9) inside an ellipse, on the backgrounds of :func:`tone_scene`."""
+    from labrig.pipeline import pair_images
+    from labrig.session import open_session
+
+    out = []
+    with open_session(session_path) as s:
+        for m in tones:
+            cap = [c for c in s.captures() if c.kind == "pair" and c.sample == f"skin_{m:g}"][-1]
+            diffuse = np.clip(np.nan_to_num(pair_images(s, cap).diffuse) * 0.9, 0, None)
+            h, w = diffuse.shape[:2]
+            yy, xx = np.mgrid[0:h, 0:w]
+            skin = ((yy - h / 2) / (0.40 * h)) ** 2 + ((xx - w / 2) / (0.30 * w)) ** 2 <= 1.0
+            bg = np.zeros((h, w, 3))
+            for k, colour in enumerate([(0.05, 0.1, 0.5), (0.3, 0.3, 0.3), (0.1, 0.4, 0.1), (0.85, 0.85, 0.85)]):
+                bg[:, k * w // 4:(k + 1) * w // 4] = colour
+            out.append((m, np.where(skin[..., None], diffuse, bg), skin))
+    return out
+
+
 def degrade(rgb: np.ndarray, how: str) -> np.ndarray:
     import cv2
 
@@ -131,6 +205,35 @@ def degrade(rgb: np.ndarray, how: str) -> np.ndarray:
     return srgb_to_linear(out.astype(np.float64) / 255.0)
 
 
+def skin_map_scores(rgb: np.ndarray, truth: np.ndarray, how: str) -> tuple[float, float]:
+    """(recall, precision) of labrig's skin map against ``truth`` on ``rgb`` degraded by ``how``."""
+    from labrig.retouch import prepare
+
+    img = rgb if how == "clean" else degrade(rgb, how)
+    prep = prepare(img, "linear16" if how == "clean" else "srgb8", method="plain", faces=())
+    on = prep.skin.weight > 0
+    return float(np.mean(on[truth])), (float(np.mean(truth[on])) if on.any() else float("nan"))
+
+
+def sim_tones() -> None:
+    import tempfile
+
+    print("\nSkin map on the simulated rig's skin at five melanin levels, captured through its camera (Bayer "
+          "sensor, noise, metering), on the same backgrounds, then degraded (no face detector)\n")
+    kinds = ("clean", "8-bit", "JPEG 75 4:2:0", "demosaiced")
+    head = f"{'melanin':>7} " + " ".join(f"{k + ' rec/prec':>22}" for k in kinds)
+    print(head)
+    print("-" * len(head))
+    with tempfile.TemporaryDirectory(prefix="labrig-bench-tones-") as tmp:
+        t0 = time.perf_counter()
+        scenes = sim_tone_scenes(sim_tone_session(Path(tmp)))
+        for m, rgb, truth in scenes:
+            cells = [f"{r:10.3f} /{p:6.3f}     " for r, p in (skin_map_scores(rgb, truth, how) for how in kinds)]
+            print(f"{m:7.2f} " + " ".join(cells))
+    print(f"\nMelanin: the simulated skin's base density (the world default 0.25); capture and scoring took "
+          f"{time.perf_counter() - t0:.0f} s. The 'demosaiced' column demosaics a second time, after 8 bits.")
+
+
 def tones() -> None:
     from labrig.retouch import prepare
 
@@ -156,6 +259,7 @@ def tones() -> None:
 def main() -> None:
     real_photographs()
     tones()
+    sim_tones()
 
 
 if __name__ == "__main__":

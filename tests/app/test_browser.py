@@ -1,42 +1,293 @@
-"""The page in a real browser: Debian's headless ``chromium`` (skipped where it is not installed) loads the app,
-paints every view, and runs the page's own latency script once, which moves b_M, a JND slider and the
-translucency slider through the page's handlers and posts its timings back to the server."""
+"""The page in a real browser: Playwright for Python driving Debian's headless ``chromium`` (/usr/bin/chromium, no
+browser download; skipped with the reason where chromium or playwright is missing).
+
+What a person does, through real mouse and keyboard input: the page loads and paints every view; a handle dragged
+on the scatter changes the basis and the maps (their numbers are the server's for that basis); a rectangle drawn on
+the image re-runs ICA on those rows and columns; a slider changes the edit and the preview; the export writes the
+file; save keeps the decision (in the session's /analysis, refused with a message and nothing lost while another
+process holds its lock); the app reopened offers the saved basis; a request without the token is refused.
+
+Screenshots of each state go to ``$LABRIG_APP_SCREENSHOTS`` when set, else to the test run's
+``tmp_path_factory`` folder ``app-screenshots*`` (printed); the assertions are on structure and values, never on
+pixels of the screenshots.
+"""
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import shutil
-import subprocess
+from pathlib import Path
 
+import numpy as np
 import pytest
 
-CHROMIUM = shutil.which("chromium")
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+SKIN1 = "dipole:n=1.4:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01"  # Jensen et al. 2001 Skin1 (docs/physics.md §5)
+TIMEOUT_MS = 90_000
+
+# Both request channels idle and at least one more paint since `n` (the page's own record of paints).
+SETTLED = """(n) => !channels.maps.busy && !channels.maps.next && !channels.edited.busy && !channels.edited.next
+                    && S.latency.length > n"""
+# A digest of a view's pixels, to see that a view changed (not compared with any reference image).
+DIGEST = """(name) => { const c = canvasOf(name), d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+                       let h = 0; for (let i = 0; i < d.length; i += 7) h = (h * 31 + d[i]) >>> 0; return h; }"""
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("Debian's chromium is not installed (apt-get install chromium)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed (pip install -e '.[dev]' installs it)")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox", "--disable-gpu"])
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def shots(tmp_path_factory):
+    env = os.environ.get("LABRIG_APP_SCREENSHOTS")
+    folder = Path(env) if env else tmp_path_factory.mktemp("app-screenshots")
+    folder.mkdir(parents=True, exist_ok=True)
+    print(f"app screenshots: {folder}")
+    return folder
+
+
+def _open(browser, server, shots=None, name=None):
+    from labrig.ui.app.server import url_of
+
+    # bypass_csp: Playwright's string predicates need eval, which the page's CSP (default-src 'self') forbids
+    ctx = browser.new_context(viewport={"width": 1400, "height": 900}, bypass_csp=True)
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url_of(server))
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=TIMEOUT_MS)
+    assert errors == [], errors
+    if shots is not None:
+        _shot(page, shots, name)
+    return ctx, page
+
+
+def _shot(page, shots, name):
+    page.screenshot(path=str(shots / name), full_page=True)
+
+
+def _settle(page, n):
+    page.wait_for_function(SETTLED, arg=n, timeout=TIMEOUT_MS)
+
+
+def _status(page, needle):
+    page.wait_for_function("(t) => document.getElementById('status').textContent.includes(t)", arg=needle,
+                           timeout=TIMEOUT_MS)
+    return page.inner_text("#status")
+
+
+def _unit(v):
+    a = np.asarray(v, dtype=float)
+    return a / np.linalg.norm(a)
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)")
-def test_page_loads_paints_and_follows_changes(app, tmp_path):
-    from labrig.ui.app.server import url_of
+def test_the_page_in_chromium(app, browser, shots, serve):
+    from labrig.ui.app.server import AppServer, cookie_name
 
-    before = len(app.server.bench_results)
-    app.server.bench_event.clear()
-    url = url_of(app.server) + "&bench=1"
-    cmd = [CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run",
-           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1400,900", "--virtual-time-budget=60000",
-           "--dump-dom", url]
-    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=240).stdout
-    assert 'data-ready="1"' in dom, dom[-2000:]  # info, the fixed views, the maps and the edited preview came
-    assert "user b_M" in dom and "ICA (latest run): score" in dom
-    assert app.server.bench_event.wait(30)
-    res = app.server.bench_results[before]
-    for key in ("basis_maps", "basis_edited", "jnd", "scale_drag", "scale_release"):
-        assert len(res[key]) == 1 and math.isfinite(res[key][0]) and res[key][0] > 0
-    chk = res["checks"]
-    assert chk["nudged"] and chk["undone"]  # an arrow key moved b_H, Ctrl+Z put it back
-    assert chk["runs_after"] == chk["runs_before"] + 1  # the drawn rectangle re-ran ICA there
-    # the rectangle's corners, from viewport pixels back to image rows and columns (to a pixel's rounding)
-    assert all(abs(a - b) <= 1 for a, b in zip(chk["region"], chk["asked"], strict=True)), chk
-    assert list(app.state.runs[-1].region) == chk["region"]
-    # the page's request went through the API without the token in it: the cookie carried it
-    code, _, _ = app.client.request("GET", "/api/info", token=False)
-    assert code == 403
+    ctx, page = _open(browser, app.server, shots, "01-loaded.png")
+    # structure: six views of the preview's size, the vector table, the check, the ICA history, the numbers
+    sizes = page.evaluate("() => [...document.querySelectorAll('.vp canvas')].map(c => [c.dataset.view, c.width, c.height])")
+    lv = app.state.info()["levels"][0]
+    assert {s[0] for s in sizes} == {"diffuse", "edited", "skin", "melanin", "hemoglobin", "shading"}
+    assert all((w, h) == (lv["width"], lv["height"]) for _n, w, h in sizes)
+    assert page.locator("#vectors tbody tr").count() == 6
+    assert "condition" in page.inner_text("#check") and "ICA (latest run): score" in page.inner_text("#check")
+    assert page.locator("#runs li").count() == len(app.state.runs)
+    assert "mean" in page.inner_text("#range-melanin")
+    assert "token=" not in page.url  # moved into the cookie, out of the address bar
+    [cookie] = [c for c in ctx.cookies() if c["name"] == cookie_name(app.server)]
+    assert cookie["httpOnly"] and cookie["sameSite"] == "Strict" and cookie["value"] == app.server.token
+
+    # drag the b_M handle with the mouse: the basis, the maps and their numbers follow
+    before = page.evaluate("() => ({ basis: structuredClone(S.basis), range: $('range-melanin').textContent })")
+    # moving b_M rescales the melanin map only (its row of B^-1 stays orthogonal to b_H and (1, 1, 1)), and each
+    # map is shown on its own 1..99 % range: the hemoglobin and shading maps are the ones that change shape
+    maps0, edited0 = page.evaluate(DIGEST, "hemoglobin"), page.evaluate(DIGEST, "edited")
+    x, y = page.evaluate("""() => { const { c, cx, cy, R } = scatterGeom(), r = c.getBoundingClientRect();
+                                    const [p1, p2] = planeFromVec(S.basis.melanin);
+                                    return [r.left + cx + p1 * R, r.top + cy - p2 * R]; }""")
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x + 12, y - 8, steps=4)
+    page.mouse.move(x + 25, y - 15, steps=4)
+    page.mouse.up()
+    _settle(page, page.evaluate("() => S.latency.length") - 1)
+    page.wait_for_function("() => !channels.maps.busy && !channels.edited.busy && !channels.edited.next", timeout=TIMEOUT_MS)
+    after = page.evaluate("() => ({ basis: structuredClone(S.basis), range: $('range-melanin').textContent, "
+                          "p: planeFromVec(S.basis.melanin), p0: null })")
+    assert after["basis"]["hemoglobin"] == before["basis"]["hemoglobin"]
+    turned = math.degrees(math.acos(min(1.0, float(_unit(after["basis"]["melanin"]) @ _unit(before["basis"]["melanin"])))))
+    assert turned > 0.5, turned
+    assert np.linalg.norm(after["basis"]["melanin"]) == pytest.approx(1.0, abs=1e-12)  # the convention: unit length
+    assert after["range"] != before["range"]
+    assert page.evaluate(DIGEST, "hemoglobin") != maps0 and page.evaluate(DIGEST, "edited") != edited0
+    # the numbers shown are the server's for the page's basis
+    code, data = app.client.post("/api/render", {"basis": after["basis"], "edit": page.evaluate("() => editBody(S.edit)"),
+                                                 "level": 0, "views": ["melanin"]})
+    assert code == 200
+    n = int.from_bytes(data[:4], "little")
+    head = json.loads(data[4:4 + n])
+    lo, hi = head["ranges"]["melanin"]
+    assert after["range"].startswith(f"{lo:.3f} .. {hi:.3f}")
+    _shot(page, shots, "02-handle-dragged.png")
+
+    # keyboard: H selects b_H, an arrow nudges it, Ctrl+Z undoes
+    h0 = page.evaluate("() => S.basis.hemoglobin")
+    page.locator("#scatter").focus()
+    page.keyboard.press("h")
+    page.keyboard.press("ArrowRight")
+    assert page.evaluate("() => S.basis.hemoglobin") != h0
+    page.keyboard.press("Control+z")
+    assert page.evaluate("() => S.basis.hemoglobin") == h0
+    page.wait_for_function("() => !channels.maps.busy && !channels.maps.next && !channels.edited.busy && !channels.edited.next",
+                           timeout=TIMEOUT_MS)
+
+    # draw a rectangle on the diffuse image: ICA runs on those rows and columns, the history grows
+    runs0 = len(app.state.runs)
+    page.click("#region-mode")
+    h, w = app.state.h, app.state.w
+    want = [round(0.13 * h), round(0.36 * h), round(0.34 * w), round(0.53 * w)]
+    (x0, y0), (x1, y1) = page.evaluate("""(reg) => { const vp = document.querySelector('.vp'), r = vp.getBoundingClientRect();
+        const k = S.info.width / S.dims.w;
+        const at = (row, col) => [r.left + S.view.tx + (col / k) * S.view.s, r.top + S.view.ty + (row / k) * S.view.s];
+        return [at(reg[0], reg[2]), at(reg[1], reg[3])]; }""", want)
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    page.mouse.move((x0 + x1) / 2, (y0 + y1) / 2, steps=3)
+    page.mouse.move(x1, y1, steps=3)
+    page.mouse.up()
+    page.wait_for_function("(n) => S.info.runs.length === n + 1", arg=runs0, timeout=TIMEOUT_MS)
+    page.click("#region-mode")
+    assert len(app.state.runs) == runs0 + 1
+    got = list(app.state.runs[-1].region)
+    assert all(abs(a - b) <= 2 for a, b in zip(got, want, strict=True)), (got, want)  # a pixel's rounding each way
+    assert page.locator("#runs li").count() == runs0 + 1
+    assert f"rows {got[0]}..{got[1]}, cols {got[2]}..{got[3]}" in page.inner_text("#runs li:last-child")
+    page.wait_for_function("() => !channels.maps.busy && !channels.maps.next", timeout=TIMEOUT_MS)
+    _shot(page, shots, "03-region-ica.png")
+
+    # a slider: the translucency scale; the label, the edit and the preview follow
+    edited1 = page.evaluate(DIGEST, "edited")
+    n = page.evaluate("() => S.latency.length")
+    page.locator("#scale").fill("1")
+    _settle(page, n)
+    assert page.evaluate("() => S.edit.scale") == pytest.approx(math.e, rel=1e-9)
+    assert page.inner_text("#scale-val") == f"{math.e:.3f}"
+    assert page.evaluate(DIGEST, "edited") != edited1
+    page.locator("#hemoglobin").fill("1.5")
+    _settle(page, page.evaluate("() => S.latency.length") - 1)
+    assert page.evaluate("() => S.edit.hemoglobin") == 1.5 and page.inner_text("#hemoglobin-val") == "1.5"
+    _shot(page, shots, "04-slider.png")
+
+    # export: the full-resolution file, its basis and sidecar with the page's settings
+    page.fill("#export-name", "browser-export.png")
+    page.click("#export")
+    msg = _status(page, "wrote ")
+    assert "reproduce: labrig translucency" in msg
+    out = app.out / "browser-export.png"
+    assert out.is_file()
+    with open(app.out / "browser-export.json", encoding="utf-8") as fh:
+        side = json.load(fh)
+    basis = page.evaluate("() => S.basis")
+    np.testing.assert_allclose(side["basis"]["melanin"], _unit(basis["melanin"]), rtol=1e-12)
+    assert side["command"][side["command"].index("--hemoglobin") + 1] == "1.5"
+    _shot(page, shots, "05-exported.png")
+
+    # save (an image input: the basis JSON and the sidecar beside the outputs); the page says it is saved
+    assert page.inner_text("#saved-state") == "unsaved changes"
+    page.click("#save")
+    assert "reproduce: labrig translucency" in _status(page, "saved ")
+    assert page.inner_text("#saved-state") == "saved"
+    saved = app.server.saved
+    assert saved is not None and saved["saved_to"] == "files"
+    np.testing.assert_allclose(saved["basis"]["hemoglobin"], _unit(basis["hemoglobin"]), rtol=1e-12)
+    _shot(page, shots, "06-saved.png")
+    ctx.close()
+
+    # reopen (a new server on the same input, a new browser profile): the saved basis is found and offered
+    again = AppServer(app.state, out_dir=str(app.out))
+    with serve(again):
+        ctx2, page2 = _open(browser, again, shots, "07-reopened.png")
+        assert page2.evaluate("() => S.start") == "saved"
+        assert page2.is_visible("#use-saved") and "manual basis" in page2.inner_text("#saved-line")
+        b2 = page2.evaluate("() => S.basis")
+        np.testing.assert_allclose(b2["melanin"], saved["basis"]["melanin"], rtol=1e-15)
+        assert page2.evaluate("() => S.edit.hemoglobin") == 1.5
+        ctx2.close()
+
+    # without the token: refused, in the browser and for a plain request
+    ctx3 = browser.new_context()
+    page3 = ctx3.new_page()
+    resp = page3.goto(f"http://127.0.0.1:{app.server.port}/")
+    assert resp is not None and resp.status == 403 and "token" in page3.inner_text("body")
+    r = ctx3.request.get(f"http://127.0.0.1:{app.server.port}/api/info")
+    assert r.status == 403 and "token" in r.json()["error"]
+    r = ctx3.request.get(f"http://127.0.0.1:{app.server.port}/api/info?token=wrong")
+    assert r.status == 403
+    _shot(page3, shots, "08-no-token.png")
+    ctx3.close()
+
+
+def test_session_save_lock_and_reopen_in_chromium(browser, shots, serve, skin_session):
+    from labrig.session import open_session
+    from labrig.ui.app.server import AppServer
+    from labrig.ui.app.state import AppState
+
+    st = AppState(str(skin_session), source_psf=SKIN1, log=lambda *a: None)
+    server = AppServer(st, out_dir=str(skin_session.parent))
+    with serve(server):
+        ctx, page = _open(browser, server, shots, "11-session-loaded.png")
+        assert page.is_hidden("#use-saved") and page.inner_text("#saved-line") == ""
+        page.click("#save")
+        msg = _status(page, "saved the")
+        assert "/analysis/app/skin" in msg and page.inner_text("#saved-state") == "saved"
+        _shot(page, shots, "12-session-saved.png")
+        # another process holds the writer lock: the save is refused with a message, the page keeps its state
+        n = page.evaluate("() => S.latency.length")
+        page.locator("#shading").fill("-2")
+        _settle(page, n)
+        holder = open_session(skin_session, "a")
+        try:
+            page.click("#save")
+            msg = _status(page, "open for writing in another process")
+            assert "nothing was saved" in msg and page.get_attribute("#status", "class") == "err"
+            assert page.inner_text("#saved-state") == "unsaved changes"
+            assert page.evaluate("() => S.edit.shading") == -2
+            _shot(page, shots, "13-session-lock-held.png")
+        finally:
+            holder.close()
+        with open_session(skin_session, "r") as s:
+            _arrays, attrs = s.analysis("app/skin")
+            assert attrs.get("edit.shading", 0.0) == 0.0  # the refused save wrote nothing
+        page.click("#save")  # once the lock is free the same state is saved
+        _status(page, "saved the")
+        expect = page.evaluate("() => S.basis")
+        ctx.close()
+    with open_session(skin_session, "r") as s:
+        _arrays, attrs = s.analysis("app/skin")
+        assert attrs["edit.shading"] == -2.0
+    # reopened: the saved basis and edit come back, from the session
+    st2 = AppState(str(skin_session), source_psf=SKIN1, log=lambda *a: None)
+    server2 = AppServer(st2, out_dir=str(skin_session.parent))
+    with serve(server2):
+        ctx2, page2 = _open(browser, server2, shots, "14-session-reopened.png")
+        assert page2.evaluate("() => S.start") == "saved" and page2.is_visible("#use-saved")
+        assert "/analysis/app/skin" in page2.inner_text("#saved-line")
+        got = page2.evaluate("() => S.basis")
+        np.testing.assert_allclose(got["melanin"], _unit(expect["melanin"]), rtol=1e-12)
+        assert page2.evaluate("() => S.edit.shading") == -2
+        assert page2.inner_text("#saved-state") == "saved"
+        ctx2.close()

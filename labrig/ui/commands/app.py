@@ -2,7 +2,10 @@
 
 The pigment basis by hand (handles on the plane orthogonal to (1, 1, 1), over the skin's densities), ICA re-run
 on a drawn region, and the translucency edit with its preview; the export runs the same code as
-``labrig translucency`` (:mod:`labrig.retouch`) and gives the same image for the same settings. See docs/app.md.
+``labrig translucency`` (:mod:`labrig.retouch`) and gives the same image for the same settings. Save keeps the
+basis, region and edit: in a session's /analysis/app/<sample> (its writer lock taken for the write only; then
+``labrig translucency SESSION.h5 --basis session`` uses it), or beside an image as STEM.app.basis.json and
+STEM.app.json with the reproducing command; the app reopened on the input offers it. See docs/app.md.
 Without INPUT it opens the shipped public-domain portrait (scikit-image's astronaut) when installed.
 """
 

@@ -1,4 +1,4 @@
-"""Who changes the sample, switches the room illumination and moves the laser spot.
+"""Who changes the sample, switches the room illumination, moves the laser spot and presses a glass slide.
 
 On a real bench that is a person at the terminal (:class:`TerminalOperator`); on the simulated rig it is a
 scripted changer acting on the simulated world (:class:`WorldOperator`). The protocol code is the same.
@@ -22,6 +22,8 @@ class Operator(Protocol):
     def spot_position(self, line: str, xy_mm: tuple[float, float]) -> None: ...
 
     def ask_resume(self, reason: str) -> bool: ...
+
+    def pressure(self, sample: str, on: bool, prompt: str = "") -> None: ...
 
 
 class TerminalOperator:
@@ -53,6 +55,10 @@ class TerminalOperator:
     def ask_resume(self, reason: str) -> bool:
         ans = self._ask(f"paused ({reason}); lasers are off. [r]esume or [a]bort?")
         return ans.startswith("r")
+
+    def pressure(self, sample: str, on: bool, prompt: str = "") -> None:
+        self._ask(prompt or (f"press a clear glass slide on {sample!r} and hold it, then press Enter" if on else
+                             f"lift the glass slide off {sample!r}, then press Enter"))
 
 
 class WorldOperator:
@@ -86,3 +92,9 @@ class WorldOperator:
 
     def ask_resume(self, reason: str) -> bool:
         return self.resume_answers.pop(0) if self.resume_answers else False
+
+    def pressure(self, sample: str, on: bool, prompt: str = "") -> None:
+        """Press a glass slide on the sample in view (the world's pressure blanching: less blood under the
+        glass, the glass's attenuation, and the subject moving a little), or lift it."""
+        self.world.press_glass(bool(on))
+        self.log.append(("pressure", (sample, bool(on))))

@@ -9,6 +9,7 @@ benchmark can switch reuse and the early stop off by replacing them here.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
@@ -25,8 +26,8 @@ if TYPE_CHECKING:
     from labrig.protocols._limits import DeviceLimits
     from labrig.rig import RigConfig
 
-__all__ = ["STEP_TYPES", "ChangeSample", "Dark", "Pair", "PolarizerCalibration", "Psf", "White", "channel_plane",
-           "get_dark", "meter"]
+__all__ = ["STEP_TYPES", "ChangeSample", "Dark", "Pair", "PolarizerCalibration", "PressedPair", "Psf", "White",
+           "channel_plane", "get_dark", "meter"]
 
 MOVE_S = 1.5  # typical analyzer move (ELL14, 90 degrees), for estimates
 FRAME_OVERHEAD_S = 0.05  # readout and transfer per frame, for estimates
@@ -549,3 +550,80 @@ class Psf(Step):
 def _check_target(fraction: float) -> None:
     if not 0.05 <= fraction <= 0.95:
         raise Invalid("target_fraction must be within 0.05..0.95", "target_fraction")
+
+
+#: What the operator is told before a pressed pair (``{sample}`` and ``{hold_s}`` are filled in).
+PRESS_PROMPT = (
+    "pressure blanching of {sample!r}: have the subject (or an assistant) press a clean, clear glass microscope "
+    "slide or a diascope flat on the marked site, firmly enough that the skin under the glass turns pale, and keep "
+    "it still; keep the glass inside the camera's view of the site, fingers off the part that is imaged. Wait "
+    "about {hold_s:g} s for the blanching to settle, then press Enter; keep pressing until told to lift it (the "
+    "captures take a few seconds). Do not use a cuff: an occlusion traps the blood and deoxygenates it, which "
+    "changes hemoglobin's colour instead of only its amount")
+#: What the operator is told after a pressed pair.
+RELEASE_PROMPT = "lift the glass slide off {sample!r} (the blood returns within seconds), then press Enter"
+MAX_HOLD_S = 120.0  # longer pressure is uncomfortable and lets the tissue under the glass change
+
+
+@register
+@dataclass(frozen=True, kw_only=True)
+class PressedPair(Step):
+    """A PP/PS pair while a glass slide is pressed on the sample (pressure blanching), as a ``pair`` step takes it.
+
+    The operator is asked to press (:data:`PRESS_PROMPT`, or ``prompt``), the pair is taken with its own exposure
+    and dark (the glass and the paler skin change the level), and the operator is asked to lift the slide
+    (:data:`RELEASE_PROMPT`, or ``release_prompt``), also when the step fails. Pressing and capturing are one
+    step so that a resume inside it asks for the pressure again before it captures: a separate prompt step,
+    once done, would let a resume capture unpressed skin as the blanched one. On the white reference (with
+    its own prompt) the same step measures the glass's own density (the hemoglobin-reference protocol)."""
+
+    type_name: ClassVar[str] = "pressed_pair"
+    sample: str
+    prompt: str = ""
+    release_prompt: str = ""
+    hold_s: float = 10.0
+    repeats: int = 1
+    gain: float = 1.0
+    target_fraction: float = 0.7
+    start_exposure_s: float = 0.01
+    roi: tuple[int, ...] = ()
+
+    def _pair(self) -> Pair:
+        return Pair(sample=self.sample, repeats=self.repeats, gain=self.gain, target_fraction=self.target_fraction,
+                    start_exposure_s=self.start_exposure_s, roi=self.roi)
+
+    def check(self) -> None:
+        self._pair().check()
+        if not 0 <= self.hold_s <= MAX_HOLD_S:
+            raise Invalid(f"hold_s = {self.hold_s:g} must be within 0..{MAX_HOLD_S:g} s (blanching settles in a few "
+                          "seconds; longer pressure is uncomfortable)", "hold_s")
+        for name in ("prompt", "release_prompt"):
+            text = getattr(self, name)
+            try:
+                text.format(sample=self.sample, hold_s=self.hold_s)
+            except (KeyError, IndexError, ValueError) as err:
+                raise Invalid(f"{name} may name only {{sample}} and {{hold_s}} in braces ({err}); write other "
+                              "braces twice", name) from None
+
+    def check_devices(self, limits: DeviceLimits) -> None:
+        self._pair().check_devices(limits)
+
+    def estimate(self) -> tuple[int, float]:
+        frames, seconds = self._pair().estimate()
+        return frames, seconds + self.hold_s + 20.0  # the operator pressing and lifting
+
+    def _say(self, text: str, default: str) -> str:
+        return (text or default).format(sample=self.sample, hold_s=self.hold_s)
+
+    def run(self, ctx: Context) -> None:
+        ctx.ensure_sample(self.sample)
+        ctx.ensure_illumination(True)
+        ctx.operator.pressure(self.sample, True, self._say(self.prompt, PRESS_PROMPT))
+        try:
+            self._pair().run(ctx)
+        except BaseException:
+            # The subject must not stay pressed; the error that got us here is the one raised.
+            with contextlib.suppress(Exception):
+                ctx.operator.pressure(self.sample, False, self._say(self.release_prompt, RELEASE_PROMPT))
+            raise
+        ctx.operator.pressure(self.sample, False, self._say(self.release_prompt, RELEASE_PROMPT))

@@ -146,6 +146,34 @@ class SkinConfig:
 
 SAMPLE_KINDS = ("phantom", "skin", "white", "dark")
 
+#: The simulated blood volume (a multiplier on the skin's hemoglobin density) accepts 0 (all blood pressed out)
+#: to this (a congested site holds at most a few times its resting blood).
+MAX_BLOOD_VOLUME = 5.0
+#: Blood volume left under a glass slide pressed firmly on the skin (pressure blanching empties most of the
+#: superficial plexus; the rest stays in deeper vessels the pressure does not close).
+PRESSED_BLOOD_VOLUME = 0.3
+#: Transmission of a clear glass slide lying on the sample, for the light in and out together, the same in every
+#: band: a flat density -ln(0.92) = 0.083 on all channels. The lamp's mirror reflection from the flat glass
+#: leaves at 45 degrees and misses the camera (normal view), so the glass adds no light of its own.
+GLASS_TRANSMISSION = 0.92
+#: The subject's move between two captures of the simulated rig (hemoglobin-reference protocol), sensor pixels.
+PRESS_SHIFT_PX = (4, -6)
+
+
+def check_blood_volume(volume: float) -> float:
+    """A simulated blood volume: a finite number in 0..MAX_BLOOD_VOLUME (1: as configured)."""
+    check_finite("blood_volume (1: as configured)", volume, lo=0.0, hi=MAX_BLOOD_VOLUME)
+    return float(volume)
+
+
+def check_shift(rows: int, cols: int, shape: tuple[int, int]) -> tuple[int, int]:
+    """A subject's move in sensor pixels: even integers (whole Bayer tiles), each under a quarter of the frame."""
+    for name, v, n in (("rows", rows, shape[0]), ("cols", cols, shape[1])):
+        if isinstance(v, bool) or not isinstance(v, int) or v % 2 or abs(v) >= n // 4:
+            raise ConfigError(f"subject shift {name} = {v!r} must be an even integer (whole Bayer tiles) of "
+                              f"magnitude under {n // 4} px (a quarter of the frame)")
+    return int(rows), int(cols)
+
 
 @dataclass(frozen=True)
 class SampleConfig:

@@ -27,6 +27,10 @@ Forward model (per colour band c, sample-plane position x; units in :mod:`labrig
    through the line's channel QE, plus a specular glint of the beam itself (Gaussian, polarized).
 6. Camera: pixel photon rate = exitance * ``optics.exitance_to_pixel_mm2()`` (camera equation), then the
    sensor (:mod:`labrig.sim.sensor`).
+7. Pressure blanching (the hemoglobin-reference protocol; off by default, and then absent from the frame
+   metadata): ``World.set_blood_volume(v)`` multiplies the skin's hemoglobin map by v; ``World.set_glass``
+   lays a clear slide on the sample, every photon rate times ``GLASS_TRANSMISSION`` (neutral); and
+   ``World.set_subject_shift`` moves the scene by whole Bayer tiles (wrapping at the edges).
 
 Only what a frame needs is computed: the specular term is skipped where even its largest possible value
 times the analyzer's transmission is below ``render.skip_floor_sigma`` of the noise floor; the laser spot
@@ -51,6 +55,7 @@ into scenes and frames.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -62,6 +67,7 @@ from labrig.analysis.bayer import tile as bayer_tile
 from labrig.analysis.psf_models import PSFModel
 from labrig.errors import ConfigError
 from labrig.sim.config import SampleConfig, WorldConfig
+from labrig.sim.config_sample import GLASS_TRANSMISSION
 from labrig.sim.render_optics import (
     TRANSFER_FLOOR,
     beckmann,
@@ -470,7 +476,30 @@ def snapshot(world: World) -> dict[str, Any]:
             "lasers": {name: {"on": bool(ls.on), "power_mw": float(ls.power_mw),
                               "spot_mm": [float(ls.spot_mm[0]), float(ls.spot_mm[1])]}
                        for name, ls in sorted(st.lasers.items())},
-        }
+        } | _press_snapshot(st)
+
+
+def _press_snapshot(st: Any) -> dict[str, Any]:
+    """The pressure-blanching state (blood volume, glass, subject shift), only where it is not the default,
+    so that every frame rendered without it keeps the metadata it always had."""
+    out: dict[str, Any] = {}
+    if float(st.blood_volume) != 1.0:
+        out["blood_volume"] = float(st.blood_volume)
+    if st.glass:
+        out["glass"] = True
+    if tuple(st.shift_px) != (0, 0):
+        out["shift_px"] = [int(st.shift_px[0]), int(st.shift_px[1])]
+    return out
+
+
+def with_blood_volume(sample: SampleConfig, volume: float) -> SampleConfig:
+    """``sample`` with its hemoglobin density multiplied by ``volume`` (skin only; others unchanged). The
+    hemoglobin map is base x exp(sigma z - sigma^2/2) of a seeded field z (:func:`labrig.sim.samples.pigment_maps`),
+    so scaling the base scales the map, texture kept: c_H -> volume c_H at every pixel."""
+    if volume == 1.0 or sample.kind != "skin" or sample.skin is None:
+        return sample
+    skin = dataclasses.replace(sample.skin, hemoglobin_base=sample.skin.hemoglobin_base * float(volume))
+    return dataclasses.replace(sample, skin=skin)
 
 
 def _check_settings(exposure_s: float, gain: float) -> tuple[float, float]:
@@ -500,7 +529,7 @@ def photon_rate(world: World, exposure_s: float, gain: float = 1.0, *,
     cfg = world.config
     t, g = _check_settings(exposure_s, gain)
     st = snapshot(world) if state is None else state
-    sample = cfg.sample(st["sample"])
+    sample = with_blood_volume(cfg.sample(st["sample"]), float(st.get("blood_volume", 1.0)))
     sensor = Scene.sensor(world)
     theta = st["analyzer_mech_deg"] - cfg.analyzer.offset_deg
     trans = malus(theta, cfg.analyzer.extinction_ratio)
@@ -530,6 +559,12 @@ def photon_rate(world: World, exposure_s: float, gain: float = 1.0, *,
             rate = np.zeros(sensor.shape, dtype=np.float32)
         info["lasers"][name] = add_spot(world, rate, sample, line, ls["power_mw"], tuple(ls["spot_mm"]),
                                          trans, t, floor_e)
+    if rate is not None and st.get("glass"):
+        rate = rate * np.float32(GLASS_TRANSMISSION)  # neutral: a flat density on every channel
+        info["glass"] = GLASS_TRANSMISSION
+    if rate is not None and st.get("shift_px"):
+        rate = np.roll(rate, tuple(int(v) for v in st["shift_px"]), axis=(0, 1))  # whole Bayer tiles
+        info["shift_px"] = list(st["shift_px"])
     return rate, info
 
 
@@ -597,6 +632,10 @@ def regenerate(config: WorldConfig, meta: dict[str, Any]) -> np.ndarray:
     world.state.rotators[config.analyzer.rotator_key] = st["analyzer_mech_deg"]
     world.state.lens_cap = st["lens_cap"]
     world.state.illumination = st["illumination"]
+    world.state.blood_volume = float(st.get("blood_volume", 1.0))
+    world.state.glass = bool(st.get("glass", False))
+    shift = st.get("shift_px", (0, 0))
+    world.state.shift_px = (int(shift[0]), int(shift[1]))
     for name, ls in st["lasers"].items():
         world.state.lasers[name] = LaserState(on=ls["on"], power_mw=ls["power_mw"],
                                               spot_mm=(ls["spot_mm"][0], ls["spot_mm"][1]))

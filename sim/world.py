@@ -34,6 +34,10 @@ class WorldState:
     sample: str = "white"  # id of the sample in view (see WorldConfig.samples)
     lens_cap: bool = False  # True for dark frames taken with the cap on: the camera sees no light at all
     illumination: bool = True  # the 45-degree polarized lamp; off for laser-spot (PSF) frames and their darks
+    # Pressure blanching (the hemoglobin-reference protocol); the defaults leave every frame as before.
+    blood_volume: float = 1.0  # multiplier on a skin sample's hemoglobin density (a pressed slide: < 1)
+    glass: bool = False  # a glass slide lies on the sample: a uniform neutral attenuation (config_sample)
+    shift_px: tuple[int, int] = (0, 0)  # the subject's move (rows, columns), sensor pixels, whole Bayer tiles
 
 
 class World:
@@ -94,6 +98,44 @@ class World:
         """Put the lens cap on (render_frame: no light reaches the sensor, only dark current and noise)."""
         with self.lock:
             self.state.lens_cap = bool(on)
+
+    def set_blood_volume(self, volume: float) -> None:
+        """The skin's blood volume as a multiplier on its hemoglobin density (1: as configured; a glass slide
+        pressed on the skin: about 0.3). Validated by :func:`labrig.sim.config_sample.check_blood_volume`."""
+        from labrig.sim.config_sample import check_blood_volume
+
+        v = check_blood_volume(volume)
+        with self.lock:
+            self.state.blood_volume = v
+
+    def set_glass(self, on: bool) -> None:
+        """Lay a glass slide on the sample (render: every light path through it is attenuated by
+        :data:`labrig.sim.config_sample.GLASS_TRANSMISSION`, the same in every band)."""
+        with self.lock:
+            self.state.glass = bool(on)
+
+    def set_subject_shift(self, rows: int, cols: int) -> None:
+        """Move the subject by (rows, cols) sensor pixels (even: whole Bayer tiles, so colours stay on their
+        sites); the render shifts the scene, wrapping at the edges."""
+        from labrig.sim.config_sample import check_shift
+
+        r, c = check_shift(rows, cols, self.config.sensor.shape)
+        with self.lock:
+            self.state.shift_px = (r, c)
+
+    def press_glass(self, on: bool) -> None:
+        """The simulated operator's pressure blanching (:class:`labrig.protocols.WorldOperator`): a clear slide
+        pressed on the sample empties most of the skin's superficial blood (blood volume
+        :data:`~labrig.sim.config_sample.PRESSED_BLOOD_VOLUME`) and attenuates the light, and the subject moves
+        by :data:`~labrig.sim.config_sample.PRESS_SHIFT_PX`; lifting it brings the blood back (volume 1) and the
+        subject stays where it moved."""
+        from labrig.sim.config_sample import PRESS_SHIFT_PX, PRESSED_BLOOD_VOLUME
+
+        with self.lock:
+            self.set_glass(on)
+            self.set_blood_volume(PRESSED_BLOOD_VOLUME if on else 1.0)
+            if on:
+                self.set_subject_shift(*PRESS_SHIFT_PX)
 
     def set_sample(self, sample_id: str) -> None:
         with self.lock:

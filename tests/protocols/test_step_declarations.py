@@ -88,6 +88,7 @@ def test_a_type_is_declared_only_once() -> None:
 
 
 def test_the_shipped_types_are_declared() -> None:
-    assert sorted(STEP_TYPES) == ["change_sample", "dark", "pair", "polarizer_calibration", "psf", "white"]
+    assert sorted(STEP_TYPES) == ["change_sample", "dark", "pair", "polarizer_calibration", "pressed_pair", "psf",
+                                  "white"]
     assert {t for t, c in STEP_TYPES.items() if c.names_sample()} == {
-        "change_sample", "pair", "psf", "white", "polarizer_calibration"}
+        "change_sample", "pair", "pressed_pair", "psf", "white", "polarizer_calibration"}

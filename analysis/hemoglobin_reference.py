@@ -1,7 +1,7 @@
 """The hemoglobin direction from pressure blanching: the difference of two captures' mean densities.
 
 A clear glass slide (or a diascope) pressed on the skin pushes blood out of the superficial dermis and leaves
-melanin where it is. In the density model (docs/physics.md §2; Tsumura et al., ACM TOG 22:770, 2003, eq. 1)
+melanin where it is. In the density model (:mod:`labrig.analysis.density`, eq. 1; docs/physics.md §2)
 
     d(x) = c_M(x) b_M + c_H(x) b_H + c_S(x) (1, 1, 1),
 
@@ -29,8 +29,8 @@ where rho_c = (integral of |H_c|^2 S) / (integral of S) is the share of the hemo
 spectrum S) that channel c's transfer H_c lets through (rho = 1: no blur, the term vanishes). A change of the
 map's variance therefore adds -(b_H,c^2 / 2)(1 - rho_c) Delta var per channel, different in each channel (red
 blurs most): the measured vector turns. Blanching that scales the map, c_H -> v c_H, has Delta var =
-(1 - v^2) var(c_H): on the simulated skin (mean 0.2, log-normal sigma 0.6, v = 0.3) that term is at most 4 % of
-the first one and turns the vector by well under a degree (docs/hemoglobin_reference.md gives the measured
+(1 - v^2) var(c_H): on the simulated skin (mean 0.2, log-normal sigma 0.6, v = 0.3) that term is at most about 4 %
+of the first one and turns the vector by well under a degree (docs/hemoglobin_reference.md gives the measured
 figure). Its cure is the same as for noise: a larger region, and a press that blanches evenly.
 
 Everything here is arrays in, numbers out (no archive, no rig): :func:`region_density` gives a capture's mean

@@ -27,8 +27,9 @@ import math
 import numpy as np
 from numba import njit, prange, uint64
 
-WEIGHT_THRESHOLD = 1e-4  # roulette below this weight (MCML manual, roulette)
-ROULETTE_CHANCE = 0.1  # survival chance in roulette (MCML manual, roulette)
+WEIGHT_THRESHOLD = 1e-4  # roulette below this weight (MCML manual, roulette); phantom and scaling runs
+ROULETTE_CHANCE = 0.1  # survival chance in roulette (MCML manual, roulette); phantom and scaling runs
+RENORM_EVERY = 32  # layered runs: renormalize the direction every this many events (see _layered_batch)
 COS_ZERO = 1.0 - 1.0e-12  # |cos| above this counts as 1 (MCML's COSZERO)
 COS_90 = 1.0e-6  # |cos| below this counts as 0 (MCML's COS90D)
 
@@ -179,8 +180,17 @@ def rotate(ux, uy, uz, cost, psi):
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sigma, r_edges, scal_row, rr_row,
-                   tr_row, rec_rows):
+                   tr_row, rec_rows, w_roulette, p_roulette, expected_exit):
     """Trace ``n_photons`` pencil-beam packets through a layer stack; returns the number of exit records.
+
+    Russian roulette: a packet in layer i whose weight falls below ``w_roulette[i]`` survives with chance
+    ``p_roulette`` and weight w / p_roulette, else ends (unbiased: E[w'] = w; MCML manual, roulette; MCML's own
+    values are 1e-4 and 0.1). ``expected_exit`` (1) at a surface to the ambient medium with Fresnel reflectance 0 < R < 1: score the
+    transmitted part w (1 - R) as escaping, then reflect the packet with chance R keeping weight w, else end it;
+    its expected future is R times that of the reflected packet, as with all-or-none, which (0) scores w with
+    chance 1 - R instead (MCML manual, boundary crossing). Same cost, lower variance when the reflected packet
+    returns less than half its weight on average (the variance differs by R (1 - R) w (w - 2 E[V]), V the
+    reflected packet's future score).
 
     ``scal_row`` (7,) receives sums over the batch's photons (weights in units of launched photons):
     ``(rd, rd2, tt, tt2, tu, ab, interactions)``: diffuse reflectance and its per-photon second moment, total
@@ -223,14 +233,16 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
         w_t = 0.0
         alive = True
         new_layer = True
+        n_ev = 0  # events since the last renormalization of the direction
         # per-layer constants, refreshed when the photon changes layer (initialised here for the compiler)
-        mut = inv_mut = albedo = z_top = z_bot = g = hg_a = hg_b = hg_c = hg_d = hg_e = 0.0
+        mut = inv_mut = albedo = z_top = z_bot = g = hg_a = hg_b = hg_c = hg_d = hg_e = w_th = 0.0
         while alive:
             if new_layer:
                 new_layer = False
                 mut = mua[layer] + mus[layer]
                 inv_mut = 1.0 / mut
                 albedo = mus[layer] * inv_mut  # weight kept at an interaction, 1 - mu_a/mu_t
+                w_th = w_roulette[layer]
                 z_top = zb[layer]
                 z_bot = zb[layer + 1]
                 g = gg[layer]
@@ -278,12 +290,17 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
                 else:
                     n2 = nn[nxt]
                 r, ca2 = fresnel(n1, n2, abs(uz))
+                escaping = nxt < 0 or nxt >= nl
+                split = expected_exit != 0 and escaping and 0.0 < r < 1.0
+                w_in = w
+                if split:
+                    w = w * (1.0 - r)  # the transmitted part is scored; w_in goes on with chance r
                 # internal reflection, all or none by a draw (MCML manual, boundary crossing); no draw is
                 # needed when r is 0 (matched indices) or 1 (total internal reflection)
-                if r >= 1.0 or (r > 0.0 and rnd(st) <= r):
+                if (not split) and (r >= 1.0 or (r > 0.0 and rnd(st) <= r)):
                     uz = -uz
                 else:
-                    if nxt < 0 or nxt >= nl:
+                    if escaping:
                         # escapes into the ambient medium; direction after refraction (Snell's law)
                         ratio = n1 / n2
                         ex = ux * ratio
@@ -317,6 +334,10 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
                             rec_rows[n_rec, 7] = side
                             n_rec += 1
                         alive = False
+                        if split and rnd(st) <= r:
+                            alive = True  # the reflected packet, with its weight before the split
+                            w = w_in
+                            uz = -uz
                     else:
                         ratio = n1 / n2  # refraction into the next layer (Snell's law)
                         ux *= ratio
@@ -345,18 +366,22 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
                         cost = 1.0
                 cosp, sinp = azimuth(st)
                 ux, uy, uz = spin(ux, uy, uz, cost, cosp, sinp)
-                # against round-off drift of |u| over thousands of scatterings: one Newton step of
-                # 1/sqrt(n2) about 1, exact to O((n2 - 1)^2) (the drift per step is ~1e-16)
-                c = 1.5 - 0.5 * (ux * ux + uy * uy + uz * uz)
-                ux *= c
-                uy *= c
-                uz *= c
+                # against round-off drift of |u|: one Newton step of 1/sqrt(n2) about 1, exact to
+                # O((n2 - 1)^2), every RENORM_EVERY events (the drift per event is ~1e-16; this step lies on the
+                # event loop's dependency chain, and doing it every event cost 16 % of the time per event)
+                n_ev += 1
+                if n_ev >= RENORM_EVERY:
+                    n_ev = 0
+                    c = 1.5 - 0.5 * (ux * ux + uy * uy + uz * uz)
+                    ux *= c
+                    uy *= c
+                    uz *= c
                 scattered = True
-                if w < WEIGHT_THRESHOLD:  # Russian roulette (MCML manual, roulette)
+                if w < w_th:  # Russian roulette (MCML manual, roulette)
                     if w == 0.0:
                         alive = False
-                    elif rnd(st) <= ROULETTE_CHANCE:
-                        w /= ROULETTE_CHANCE
+                    elif rnd(st) <= p_roulette:
+                        w /= p_roulette
                     else:
                         alive = False
         rd += w_r
@@ -374,10 +399,12 @@ def _layered_batch(seed, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sig
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def run_layered(seeds, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sigma, r_edges, scal, rr, tr, rec, nrec):
+def run_layered(seeds, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sigma, r_edges, scal, rr, tr, rec, nrec,
+                w_roulette, p_roulette, expected_exit):
     """Run one batch per entry of ``seeds`` in parallel (prange); batch b writes only row b of the outputs.
 
     ``beam_sigma``: standard deviation (mm) of the entry point per axis, 0 for a pencil beam.
+    ``w_roulette`` (nl,) float64, ``p_roulette`` float64, ``expected_exit`` int64: see :func:`_layered_batch`.
     Shapes: seeds (nb,) int64; r_edges (nr + 1,) increasing, mm (may be empty: no radial tally);
     scal (nb, 7) float64 <- (rd, rd2, tt, tt2, tu, ab, interactions); rr, tr (nb, nr);
     rec (nb, max_rec, REC_FIELDS); nrec (nb,) int64.
@@ -385,7 +412,7 @@ def run_layered(seeds, n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sigma
     nb = seeds.shape[0]
     for b in prange(nb):
         nrec[b] = _layered_batch(seeds[b], n_photons, zb, mua, mus, gg, nn, n_top, n_bot, beam_sigma, r_edges,
-                                 scal[b], rr[b], tr[b], rec[b])
+                                 scal[b], rr[b], tr[b], rec[b], w_roulette, p_roulette, expected_exit)
 
 
 # ------------------------------------------------------------------------------------------------------

@@ -17,13 +17,17 @@ from labrig.errors import ConfigError
 
 
 def mc_batches(layers: list[Any], n_above: float, n_below: float, seed: int, first: int, count: int, per: int,
-               edges: Any, record: int, waist: float, threads: int | None) -> tuple[Any, Any, Any, list[Any], float]:
+               edges: Any, record: int, waist: float, threads: int | None,
+               estimator: tuple[float | None, float, int] | None = None) -> tuple[Any, Any, Any, list[Any], float]:
     """Batches ``first .. first + count - 1`` of :func:`labrig.sim.montecarlo.simulate`'s run, seeded as there
-    (SeedSequence(seed, spawn_key=(b,))): (scalars, R(r) tallies, T(r) tallies, exit records, seconds)."""
+    (SeedSequence(seed, spawn_key=(b,))): (scalars, R(r) tallies, T(r) tallies, exit records, seconds).
+    ``estimator``: (roulette threshold, roulette chance, expected exit 0/1), default simulate's."""
     import numpy as np
 
     from labrig.sim import _mc_kernel as k
-    from labrig.sim.montecarlo import _Threads, batch_seeds, resolve_threads
+    from labrig.sim.montecarlo import _Threads, batch_seeds, estimator_options, resolve_threads, roulette_array
+
+    w_roul, p_roul, exp_exit = estimator if estimator is not None else estimator_options()[:3]
 
     zb = np.zeros(len(layers) + 1)
     zb[1:] = np.cumsum([la.thickness for la in layers])
@@ -41,7 +45,7 @@ def mc_batches(layers: list[Any], n_above: float, n_below: float, seed: int, fir
     with _Threads(resolve_threads(threads)):
         t0 = time.perf_counter()
         k.run_layered(seeds, np.int64(per), zb, mua, mus, gg, nn, float(n_above), float(n_below), 0.5 * waist, edges,
-                      scal, rr, tr, rec, nrec)
+                      scal, rr, tr, rec, nrec, roulette_array(layers, w_roul), float(p_roul), np.int64(exp_exit))
         seconds = time.perf_counter() - t0
     return scal, rr, tr, [rec[b, : nrec[b]] for b in range(count)], seconds
 
@@ -50,13 +54,15 @@ def simulate(client: Any, layers: Any, *, n_above: float = 1.0, n_below: float =
              target_error: float | None = None, max_photons: int | None = None, seed: int = 0, radial_bins: int = 0,
              r_max: float | None = None, record: int = 0, beam_waist_mm: float = 0.0,
              batch_photons: int | None = None, threads: int | None = None, tasks_per_worker: int = 4,
-             log: TextIO | None = None) -> Any:
+             log: TextIO | None = None, roulette: tuple[float, float] | None = None,
+             exit_scoring: str = "expected", target_on: str = "Rd") -> Any:
     """:func:`labrig.sim.montecarlo.simulate` with its photon batches run on the cluster's workers.
 
     The batches keep their seeds and are summed in batch order, so the result equals the serial run's (same
-    seed and ``batch_photons``): by photon count; and to a target error too, since the stop is decided round
-    by round as serially (rounds sent ahead of the stop are dropped). ``threads``: numba threads per task (default
-    the worker's NUMBA_NUM_THREADS). ``seconds`` is the wall time."""
+    seed and ``batch_photons``): by photon count; and to a target error too, since the rounds are sized and the
+    stop is decided round by round as serially (:func:`labrig.sim.montecarlo.next_round`), each round's batches
+    split over the workers. ``threads``: numba threads per task (default the worker's NUMBA_NUM_THREADS).
+    ``seconds`` is the wall time."""
     import numpy as np
 
     from labrig.sim import montecarlo as mc
@@ -78,49 +84,57 @@ def simulate(client: Any, layers: Any, *, n_above: float = 1.0, n_below: float =
     n_below = mc._check_number(n_below, "n_below", lo=1.0, fix="Ambient index is >= 1 (air 1.0).")
     seed = mc.check_seed(seed)
     photons, target_error, max_photons, bp = mc._budget(photons, target_error, max_photons, batch_photons)
+    w_roul, p_roul, exp_exit, target_on = mc.estimator_options(roulette, exit_scoring, target_on)
+    est = (w_roul, p_roul, exp_exit)
     edges = mc.radial_edges(radial_bins, r_max)
+    mc.check_target_bins(target_on, target_error, edges)
     record = mc.check_int(record, "record", lo=0)
     waist = mc._check_number(beam_waist_mm, "beam_waist_mm", lo=0.0, fix="Give the 1/e^2 beam radius in mm.")
     nworkers = max(1, len(client.scheduler_info().get("workers", {})))
     t0 = time.perf_counter()
     args = (layers, float(n_above), float(n_below), seed)
+
+    counts = [0, 0]  # tasks done, tasks sent (over all rounds, for the progress line)
+
+    def run_round(first: int, nb: int, prog: Any) -> list[Any]:
+        n_tasks = min(nb, nworkers * tasks_per_worker)
+        bounds = np.linspace(first, first + nb, n_tasks + 1).round().astype(int)
+        futs = [client.submit(mc_batches, *args, int(a), int(b - a), per, edges, record, waist, threads, est,
+                              pure=False)
+                for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+        counts[1] += len(futs)
+        for _f in distributed.as_completed(futs):
+            counts[0] += 1
+            prog.update(counts[0], counts[1])
+        return list(client.gather(futs))
+
+    prog = Progress("Monte Carlo tasks", log)
     if photons is not None:
         nb_total = max(1, -(-photons // bp))
         per = -(-photons // nb_total)
-        n_tasks = min(nb_total, nworkers * tasks_per_worker)
-        bounds = np.linspace(0, nb_total, n_tasks + 1).round().astype(int)
-        futs = [client.submit(mc_batches, *args, int(a), int(b - a), per, edges, record, waist, threads, pure=False)
-                for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
-        prog = Progress("Monte Carlo tasks", log)
-        for i, _f in enumerate(distributed.as_completed(futs)):
-            prog.update(i + 1, len(futs))
-        prog.close()
-        parts = client.gather(futs)
+        parts = run_round(0, nb_total, prog)
         converged = True
     else:
         per = bp
-        ahead = nworkers * 2
-        futs, parts = [], []
-        nxt = 0
+        parts = []
+        done = 0
         converged = False
-        tot = np.zeros(7)
+        rel = math.inf
         while True:
-            while len(futs) < ahead:
-                futs.append(client.submit(mc_batches, *args, nxt, mc.ROUND_BATCHES, per, edges, record, waist, threads,
-                                          pure=False))
-                nxt += mc.ROUND_BATCHES
-            part = futs.pop(0).result()
-            parts.append(part)
-            tot += part[0].sum(axis=0)
-            n_done = len(parts) * mc.ROUND_BATCHES * per
-            rd = tot[0] / n_done
-            se = float(np.sqrt(max(tot[1] / n_done - rd * rd, 0.0) / n_done))
-            if rd > 0.0 and se / rd <= target_error:
+            nb = mc.next_round(done, rel, target_error, max_photons // per - done)  # type: ignore[arg-type]
+            if nb == 0:
+                break
+            parts += run_round(done, nb, prog)
+            done += nb
+            rel = mc.current_error(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                                   per, target_on)
+            if rel <= target_error:  # type: ignore[operator]
                 converged = True
                 break
-            if n_done + mc.ROUND_BATCHES * per > max_photons:
-                break
-        client.cancel(futs)
+        if not parts:
+            raise ConfigError(f"max_photons ({max_photons}) is below one round of batches of {per} photons; raise "
+                              "it or lower batch_photons.", source="max_photons")
+    prog.close()
     scal = np.concatenate([p[0] for p in parts])
     rr = np.concatenate([p[1] for p in parts])
     tr = np.concatenate([p[2] for p in parts])

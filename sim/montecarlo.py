@@ -2,9 +2,15 @@
 
 A pencil beam enters a stack of plane-parallel layers at normal incidence; photon packets take exponential
 steps, lose ``mu_a / mu_t`` of their weight at each interaction, scatter by Henyey-Greenstein, meet every
-boundary with unpolarized Fresnel reflection (all-or-none by a random draw, total internal reflection
-included) and are ended by Russian roulette (Wang, Jacques & Zheng 1995; MCML manual). The compiled loops
-live in :mod:`labrig.sim._mc_kernel`.
+boundary with unpolarized Fresnel reflection (total internal reflection included) and are ended by Russian
+roulette (Wang, Jacques & Zheng 1995; MCML manual). The compiled loops live in :mod:`labrig.sim._mc_kernel`.
+
+Two choices differ from MCML's, both unbiased, for less time to a given error (docs/physics.md §6,
+docs/benchmarks.md "Monte Carlo at equal error"): Russian roulette starts, in each layer, below the weight a
+packet keeps over ROULETTE_TRANSPORT_MFP transport mean free paths, within ROULETTE_RANGE, with survival
+chance 0.2 (MCML: below 1e-4 with chance 0.1; :func:`roulette_thresholds`); and at a surface to the ambient
+medium the transmitted part w (1 - R) is scored and the packet reflected with chance R (MCML: all or none by
+one draw). ``roulette=MCML_ROULETTE, exit_scoring="all-or-none"`` gives MCML's estimator.
 
 Reproducibility: the photon budget is split into fixed batches; batch ``b`` is seeded from
 ``numpy.random.SeedSequence(seed, spawn_key=(b,))``, batches run in parallel (numba ``prange``) and are
@@ -30,7 +36,16 @@ import numpy as np
 from labrig.errors import ConfigError
 
 DEFAULT_BATCH_PHOTONS = 5_000  # photons per batch; fixed so results do not depend on the thread count
-ROUND_BATCHES = 8  # batches run between two checks of the target error
+TARGET_BATCH_PHOTONS = 1_000  # photons per batch when stopping by target error (finer stops)
+ROUND_BATCHES = 8  # batches of the first round of a target-error run
+MIN_ROUND_BATCHES = 2  # fewest batches in a later round
+ROUND_GROWTH = 4  # a later round has at most this many times the batches already run
+ROULETTE_TRANSPORT_MFP = 15.0  # roulette below the weight kept over this many transport mfp (measured: see
+ROULETTE_RANGE = (1e-4, 0.2)  # roulette_thresholds), the threshold clipped to this range
+ROULETTE_CHANCE = 0.2  # survival chance of labrig's roulette
+MCML_ROULETTE = (1e-4, 0.1)  # MCML's (weight threshold, survival chance) (MCML manual, roulette)
+EXIT_SCORING = ("expected", "all-or-none")
+TARGETS = ("Rd", "R_r")
 DEFAULT_MAX_PHOTONS = 50_000_000  # upper bound on photons when stopping by target error
 
 
@@ -114,6 +129,8 @@ class MCResult:
         side (+1 top, -1 bottom); at most ``record`` per batch.
     batches : number of batches run. converged : target error reached (True when run by photon count).
     interactions_per_photon : mean number of absorption-scattering events per photon (the cost).
+    Rd_se_batches : standard error of ``Rd`` from the spread of the per-batch estimates (inf with one batch),
+        a check on ``Rd_se`` that assumes nothing about the per-photon scores.
     """
 
     Rd: float
@@ -133,6 +150,7 @@ class MCResult:
     batches: int = 0
     converged: bool = True
     interactions_per_photon: float = 0.0
+    Rd_se_batches: float = math.inf
 
     @property
     def r_mid(self) -> np.ndarray:
@@ -245,7 +263,7 @@ def _budget(photons: int | None, target_error: float | None, max_photons: int | 
         raise ConfigError("give exactly one of photons (a count) or target_error (relative error on Rd).",
                           source="photons/target_error")
     if batch_photons is None:
-        batch_photons = DEFAULT_BATCH_PHOTONS
+        batch_photons = DEFAULT_BATCH_PHOTONS if target_error is None else TARGET_BATCH_PHOTONS
     batch_photons = check_int(batch_photons, "batch_photons", lo=1)
     if max_photons is None:
         max_photons = DEFAULT_MAX_PHOTONS
@@ -258,11 +276,112 @@ def _budget(photons: int | None, target_error: float | None, max_photons: int | 
     return photons, target_error, int(max_photons), int(batch_photons)
 
 
+def roulette_thresholds(layers: Sequence[Layer]) -> np.ndarray:
+    """Roulette weight threshold per layer: a^(K n_tr), clipped to ROULETTE_RANGE.
+
+    a = mu_s / mu_t is the weight a packet keeps at an interaction and n_tr = mu_t / (mu_a + mu_s') the number
+    of interactions per transport mean free path, so a^(K n_tr) is the weight left after K = ROULETTE_TRANSPORT_MFP
+    transport mean free paths. Any threshold keeps roulette unbiased; this one was chosen by measurement
+    (bench/mc_equal_error.py, docs/benchmarks.md): in weakly absorbing media (a^n_tr near 1) photons reach far
+    at high weight and a high threshold saves most of the cost of their long tails, while in strongly
+    absorbing media the far R(r) is carried by low-weight photons that a high threshold would roulette often.
+
+    Returns
+    -------
+    (len(layers),) float64 array.
+    """
+    lo, hi = ROULETTE_RANGE
+    out = np.empty(len(layers))
+    for i, la in enumerate(layers):
+        a = la.mus / la.mut
+        n_tr = la.mut / (la.mua + la.musp)
+        out[i] = min(hi, max(lo, a ** (ROULETTE_TRANSPORT_MFP * n_tr))) if a > 0.0 else lo
+    return out
+
+
+def estimator_options(roulette: tuple[float, float] | None = None, exit_scoring: str = "expected",
+                      target_on: str = "Rd") -> tuple[float | None, float, int, str]:
+    """Validate the estimator options of :func:`simulate`: (threshold or None for :func:`roulette_thresholds`,
+    survival chance, expected_exit 0/1, target_on)."""
+    if exit_scoring not in EXIT_SCORING:
+        raise ConfigError(f"exit_scoring must be one of {', '.join(EXIT_SCORING)}, got {exit_scoring!r}.",
+                          source="exit_scoring")
+    if target_on not in TARGETS:
+        raise ConfigError(f"target_on must be one of {', '.join(TARGETS)}, got {target_on!r}.", source="target_on")
+    if roulette is None:
+        return None, ROULETTE_CHANCE, int(exit_scoring == "expected"), target_on
+    try:
+        w_r, p_r = roulette
+    except (TypeError, ValueError):
+        raise ConfigError(f"roulette must be a pair (weight threshold, survival chance), got {roulette!r}; "
+                          f"MCML's is {MCML_ROULETTE}.", source="roulette") from None
+    w_r = _check_number(w_r, "roulette threshold", lo=0.0, lo_open=True, hi=1.0,
+                        fix="Give a weight in (0, 1], e.g. 0.2 (MCML: 1e-4).")
+    p_r = _check_number(p_r, "roulette chance", lo=0.0, lo_open=True, hi=1.0,
+                        fix="Give a survival chance in (0, 1], e.g. 0.2 (MCML: 0.1).")
+    return w_r, p_r, int(exit_scoring == "expected"), target_on
+
+
+def roulette_array(layers: Sequence[Layer], w_r: float | None) -> np.ndarray:
+    """Per-layer roulette thresholds for the kernel: ``w_r`` everywhere, or :func:`roulette_thresholds`."""
+    if w_r is None:
+        return roulette_thresholds(layers)
+    return np.full(len(layers), float(w_r))
+
+
+def next_round(done: int, rel: float, target: float, cap: int) -> int:
+    """Batches of the next round of a target-error run, at most ``cap`` (0: the cap is reached, stop).
+
+    ``done`` batches give relative standard error ``rel``; a standard error falls as 1/sqrt(photons), so about
+    done (rel/target)^2 batches reach the target: run 5 % more than that is short of, at least
+    MIN_ROUND_BATCHES and at most ROUND_GROWTH x done (an early estimate of rel is itself noisy). The rule sees
+    only the tallies, so rounds, and hence results, do not depend on the thread count or the cluster.
+    """
+    if done == 0:
+        nb = ROUND_BATCHES
+    elif not math.isfinite(rel) or rel <= 0.0:
+        nb = ROUND_GROWTH * done
+    else:
+        nb = math.ceil(1.05 * done * (rel / target) ** 2) - done
+        nb = min(max(nb, MIN_ROUND_BATCHES), ROUND_GROWTH * done)
+    return max(0, min(nb, cap))
+
+
+def check_target_bins(target_on: str, target_error: float | None, edges: np.ndarray) -> None:
+    """A target on R(r) needs radial bins."""
+    if target_error is not None and target_on == "R_r" and edges.size < 2:
+        raise ConfigError("target_on='R_r' needs radial bins (radial_bins with r_max, or r_edges).",
+                          source="target_on")
+
+
+def current_error(scal: np.ndarray, rr: np.ndarray, per: int, target_on: str) -> float:
+    """Relative standard error of the run so far: Rd's (per-photon moments) or the median over R(r)'s bins
+    (spread between batches; a bin no photon reached counts as infinite)."""
+    n = scal.shape[0] * per
+    tot = scal[:, :2].sum(axis=0)
+    if target_on == "Rd":
+        rd = tot[0] / n
+        se = math.sqrt(max(tot[1] / n - rd * rd, 0.0) / n)
+        return se / rd if rd > 0.0 else math.inf
+    if rr.shape[1] == 0:
+        raise ConfigError("target_on='R_r' needs radial bins (radial_bins with r_max, or r_edges).",
+                          source="target_on")
+    if rr.shape[0] < 2:
+        return math.inf
+    m = rr.mean(axis=0)
+    se = rr.std(axis=0, ddof=1) / math.sqrt(rr.shape[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(m > 0, se / np.where(m > 0, m, 1.0), np.inf)
+    return float(np.median(rel))
+
+
 def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: float = 1.0,
              photons: int | None = None, target_error: float | None = None, max_photons: int | None = None,
              seed: int = 0, radial_bins: int = 0, r_max: float | None = None,
              r_edges: Sequence[float] | np.ndarray | None = None, record: int = 0, beam_waist_mm: float = 0.0,
-             threads: int | None = None, batch_photons: int | None = None) -> MCResult:
+             threads: int | None = None, batch_photons: int | None = None,
+             roulette: tuple[float, float] | None = None, exit_scoring: str = "expected",
+             target_on: str = "Rd") -> MCResult:
     """Pencil (or Gaussian) beam at normal incidence on a layer stack: total and radially resolved reflectance.
 
     Parameters
@@ -270,8 +389,8 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
     layers : one :class:`Layer` or a top-to-bottom sequence; only the last may be semi-infinite.
     n_above, n_below : refractive index of the ambient media above and below (>= 1).
     photons : photons to launch (rounded up to whole batches), or
-    target_error : stop when the relative standard error of ``Rd`` is at most this (checked every
-        ``ROUND_BATCHES`` batches), or at ``max_photons``.
+    target_error : stop when the relative standard error of ``Rd`` (or of R(r), ``target_on``) is at most this,
+        checked after each round of batches (:func:`next_round` sizes the rounds), or at ``max_photons``.
     seed : master seed (non-negative integer).
     radial_bins, r_max : number of radial bins of width ``r_max / radial_bins`` (mm) for R(r) and T(r), or
     r_edges : (nr + 1,) increasing bin edges, mm (instead of ``radial_bins``/``r_max``).
@@ -281,7 +400,13 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
         radial tallies are then the pencil-beam response convolved with the beam (MCML manual ch. 7 does
         this convolution afterwards; sampling the entry point does it exactly).
     threads : numba threads (default all cores); results do not depend on it.
-    batch_photons : photons per batch (default ``DEFAULT_BATCH_PHOTONS``); results depend on it.
+    batch_photons : photons per batch (default ``DEFAULT_BATCH_PHOTONS``, with ``target_error``
+        ``TARGET_BATCH_PHOTONS``); results depend on it.
+    roulette : (weight threshold, survival chance) of Russian roulette in every layer; default None:
+        :func:`roulette_thresholds` with chance ``ROULETTE_CHANCE``; MCML's is ``MCML_ROULETTE``.
+    exit_scoring : "expected" (default): at a surface to the ambient medium score the transmitted part
+        w (1 - R) and reflect the packet with chance R; "all-or-none": MCML's single draw.
+    target_on : "Rd" (default) or "R_r": the median relative standard error over the radial bins.
 
     Returns
     -------
@@ -290,7 +415,9 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
     Notes
     -----
     Standard errors: ``Rd_se = sqrt((<w^2> - <w>^2) / N)`` from per-photon first and second moments of the
-    escaping weight (the standard error of a mean of independent scores); ``R_r_se`` from the spread of per-batch estimates.
+    escaping weight (the standard error of a mean of independent scores; with "expected" exit scoring a photon's
+    score is the sum of its partial exits); ``R_r_se`` from the spread of per-batch estimates. Exit records:
+    with "expected" exit scoring one photon may leave several, each with the weight it scored.
     """
     from labrig.sim import _mc_kernel as k
 
@@ -312,9 +439,11 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
     n_below = _check_number(n_below, "n_below", lo=1.0, fix="Ambient index is >= 1 (air 1.0).")
     seed = check_seed(seed)
     photons, target_error, max_photons, bp = _budget(photons, target_error, max_photons, batch_photons)
+    w_roul, p_roul, exp_exit, target_on = estimator_options(roulette, exit_scoring, target_on)
     nthreads = resolve_threads(threads)
     edges = radial_edges(radial_bins, r_max, r_edges)
     nr = max(edges.size - 1, 0)
+    check_target_bins(target_on, target_error, edges)
     record = check_int(record, "record", lo=0)
     waist = _check_number(beam_waist_mm, "beam_waist_mm", lo=0.0, fix="Give the 1/e^2 beam radius in mm (0: pencil).")
 
@@ -324,6 +453,7 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
     mus = np.array([la.mus for la in layers], dtype=np.float64)
     gg = np.array([la.g for la in layers], dtype=np.float64)
     nn = np.array([la.n for la in layers], dtype=np.float64)
+    w_arr = roulette_array(layers, w_roul)
 
     if photons is not None:
         nb_total = max(1, -(-photons // bp))
@@ -339,8 +469,14 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
     done = 0
     seconds = 0.0
     converged = photons is not None
+    rel = math.inf
     while True:
-        nb = rounds.pop(0) if photons is not None else ROUND_BATCHES
+        if photons is not None:
+            nb = rounds.pop(0)
+        else:
+            nb = next_round(done, rel, target_error, max_photons // per - done)  # type: ignore[arg-type]
+            if nb == 0:
+                break
         seeds = batch_seeds(seed, done, nb)
         scal = np.zeros((nb, 7))
         rr = np.zeros((nb, nr))
@@ -350,7 +486,7 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
         with _Threads(nthreads):
             t0 = time.perf_counter()
             k.run_layered(seeds, np.int64(per), zb, mua, mus, gg, nn, float(n_above), float(n_below),
-                          0.5 * waist, edges, scal, rr, tr, rec, nrec)
+                          0.5 * waist, edges, scal, rr, tr, rec, nrec, w_arr, float(p_roul), np.int64(exp_exit))
             seconds += time.perf_counter() - t0
         scal_all.append(scal)
         rr_all.append(rr)
@@ -360,15 +496,13 @@ def simulate(layers: Sequence[Layer] | Layer, *, n_above: float = 1.0, n_below: 
         done += nb
         if photons is not None:
             break
-        tot = np.concatenate(scal_all).sum(axis=0)
-        n_done = done * per
-        rd = tot[0] / n_done
-        se = math.sqrt(max(tot[1] / n_done - rd * rd, 0.0) / n_done)
-        if rd > 0.0 and se / rd <= target_error:
+        rel = current_error(np.concatenate(scal_all), np.concatenate(rr_all), per, target_on)
+        if rel <= target_error:  # type: ignore[operator]
             converged = True
             break
-        if n_done + ROUND_BATCHES * per > max_photons:
-            break
+    if not scal_all:
+        raise ConfigError(f"max_photons ({max_photons}) is below one round of {ROUND_BATCHES} batches of {per} "
+                          "photons; raise it or lower batch_photons.", source="max_photons")
     return _assemble(np.concatenate(scal_all), np.concatenate(rr_all), np.concatenate(tr_all), rec_all,
                      per, edges, layers, n_above, seconds, converged)
 
@@ -395,13 +529,15 @@ def _assemble(scal: np.ndarray, rr: np.ndarray, tr: np.ndarray, rec_all: list[np
     else:
         r_r = r_r_se = t_r = np.zeros(0)
     exits = np.concatenate(rec_all) if rec_all else np.zeros((0, 8))
+    rd_b = scal[:, 0] / per
+    rd_se_b = float(rd_b.std(ddof=1) / math.sqrt(nb)) if nb > 1 else math.inf
     for name, val in (("Rd", rd), ("Tt", tt), ("A", tot[5] / n)):
         if not math.isfinite(val):
             raise ConfigError(f"the simulation produced a non-finite {name}; check the layer parameters.",
                               source="layers")
     return MCResult(Rd=float(rd), Rd_se=float(rd_se), Rsp=float(r0 * r0), Tt=float(tt), Tt_se=float(tt_se),
                     Tu=float(tot[4] / n), A=float(tot[5] / n), photons=int(n), seconds=float(seconds),
-                    interactions_per_photon=float(tot[6] / n),
+                    interactions_per_photon=float(tot[6] / n), Rd_se_batches=rd_se_b,
                     r_edges=edges, R_r=r_r, R_r_se=r_r_se, T_r=t_r, exits=exits, batches=int(nb),
                     converged=bool(converged))
 

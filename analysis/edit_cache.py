@@ -8,29 +8,35 @@ same order (tested equal to ``edit_skin`` to 1e-12 relative; in practice bit for
 - **JND edits**: ``change_translucency`` multiplies each channel of the changed image by
   ``exp(-(dm b_M + dh b_H + ds 1))_k`` after every filter, and ``edit_skin`` folds the same factor into the mean
   it restores, so the edited image of a JND setting is the cached JND-free change times a factor per channel,
-  then the mean restoration and the blend: elementwise work on the box, no FFT.
+  then the mean restoration and the blend: elementwise work on the box, no FFT (the JND steps of a basis are
+  found with the basis).
 - **Target PSF or gain cap**: the maps, their noise, their signal spectra and fitted power laws do not depend
-  on the target; what does is each channel's kernel, its padding radius (``kernel_radius_px``), the padded
-  frame's size (cached forward spectra are reused when the radius repeats), and the six inverse FFTs. The
-  radius is computed as ``kernel_radius_px`` computes it, with the target-independent parts of its probes (the
-  ring index, frequency grid, source transfer, noise-to-signal ratio and smoothing) cached: the same integer,
-  for about half the work (tested equal on scaled, sharpened and capped targets).
+  on the target; what does is each channel's kernel, the padding radius (the engine's rule:
+  ``kernel_radius_px``, or ``pad_radius_px`` where the engine has it), the padded frame (forward spectra are
+  kept per frame, and every radius past half the map gives the same mirror frame), and the six inverse FFTs.
+  The radius is computed by the engine's operations with the target-independent parts of its probes cached
+  (the ring index, frequency grid, source transfer, noise-to-signal ratio and smoothing; tested equal to the
+  engine's on scaled, sharpened and capped targets), and a map's remaining channels are not probed once one
+  radius reaches half the map (the frame is then the mirror frame whatever they give).
 - **Basis**: the densities ``d``, the box, the noise and the skin's light are kept; the components
   ``c = B^-1 d``, their fill, the four linear maps and everything downstream are redone. The components are
   linear in ``d`` (``c = B^-1 d``), so their spectra would be a 3x3 mix of the densities' spectra; but the PSF
   acts on the *linear* maps ``s = exp(-c_S)`` and ``h_k = exp(-b_H,k c_H)`` (Tsumura et al.; change_translucency),
   whose spectra are not linear in ``d``, and each map's noise and signal spectrum (which set its kernel) change
-  with it. A mix of cached spectra would be a first-order approximation (``exp(-x) ~ 1 - x``, error of the order
-  of the maps' variance, about 1e-2 relative on skin), not the edit; so a basis change costs four forward and
-  six inverse FFTs, the fill and the radii.
+  with it. A mix of cached spectra would be the first-order approximation ``exp(-x) ~ 1 - x`` of the centred
+  exponents, not the edit: on the app's 1 MP astronaut preview they have standard deviations 0.2 to 0.45 and
+  the approximation is off by a median 1 to 7 % of the map (by far more on dark hair and eyebrows); so a
+  basis change costs the fill, four forward and six inverse FFTs and the radii.
 
-Pure: no I/O, no global state other than :data:`labrig.analysis.kernels.KERNEL_CACHE`, which the kernels
-(not the radii) share with ``edit_skin``. Any input ``edit_skin`` would refuse (a singular basis, a map out of
-range, a non-finite result) is handed to ``edit_skin`` itself, so the error is the same.
+Pure: no I/O. Module-level caches hold the radii's probe parts and results (keyed by the exact arguments);
+the kernel grids are the engine's, in :data:`labrig.analysis.kernels.KERNEL_CACHE`. Any input ``edit_skin``
+would refuse (a nearly singular basis, a map out of range, a non-finite result) is handed to ``edit_skin``
+itself, so the error is the same.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -40,6 +46,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from labrig.analysis import deconvolution as _dc
+from labrig.analysis import kernels as _kernels
 from labrig.analysis.channel_psf import as_transfers
 from labrig.analysis.fill import push_pull_fill
 from labrig.analysis.jnd import JND
@@ -63,7 +70,7 @@ from labrig.analysis.spectra import (
 from labrig.analysis.translucency import MAX_BASIS_CONDITION, Edits
 from labrig.errors import InputError
 
-__all__ = ["SkinEditCache", "probe_radius_px"]
+__all__ = ["SkinEditCache", "probe_radius_px", "probe_pad_px", "PAD_RULE"]
 
 #: change_translucency's kernel energy (its default, which edit_skin uses).
 ENERGY = 0.999
@@ -91,7 +98,8 @@ class _Probe:
 
 _PROBES: OrderedDict[tuple, _Probe] = OrderedDict()
 _EVALS: OrderedDict[tuple, np.ndarray] = OrderedDict()
-_RADII: OrderedDict[tuple, int] = OrderedDict()
+_RINGS: OrderedDict[tuple, np.ndarray] = OrderedDict()
+_RADII: OrderedDict[tuple, tuple] = OrderedDict()
 
 
 def _lru_put(store: OrderedDict, key: Any, value: Any, limit: int) -> None:
@@ -139,57 +147,113 @@ def _lambda(nsr: Any, noise: float, pixel_mm: float, m: int, probe: int, fr: np.
     return hit
 
 
+def _rings(source: RadialTransfer | None, target: RadialTransfer | None, pixel_mm: float, m: int, probe: int,
+           nsr: Any, noise: float, cap: tuple | None, workers: int) -> np.ndarray:
+    """The ring sums of ``|k|`` on probe ``m``, as kernel_radius_px (and pad_radius_px) form them: the
+    kernel ``wiener_kernel(fr, source, target, wiener_lambda(nsr, noise, fr))`` operation for operation,
+    smoothed on a coarse probe, transformed back, ``|k|`` summed over rings."""
+    key = (source, target, nsr, noise, pixel_mm, m, probe)
+    hit = _RINGS.get(key)
+    if hit is not None:
+        return hit
+    pr = _probe(pixel_mm, m, probe)
+    fr = pr.fr
+    if target is None:
+        ht = np.ones_like(fr)
+    elif cap is not None:  # capped_targets' min(H_t, g H_s), from the cached transfers
+        t_raw, s_raw, g = cap
+        ht = np.minimum(_eval(t_raw, pixel_mm, m, probe, pr), g * _eval(s_raw, pixel_mm, m, probe, pr))
+    else:
+        ht = _eval(target, pixel_mm, m, probe, pr)
+    if source is None:
+        kf = ht
+    else:
+        hs = _eval(source, pixel_mm, m, probe, pr)
+        lam = _lambda(nsr, noise, pixel_mm, m, probe, fr)
+        den = hs * hs + lam
+        kf = np.zeros_like(fr)
+        np.divide(ht * hs, den, out=kf, where=den > 0)
+    if pr.smooth is not None:
+        kf = kf * pr.smooth
+    k = sfft.irfft2(kf, s=(probe, probe), workers=workers)
+    ring = np.bincount(pr.rr, weights=np.abs(sfft.fftshift(k)).ravel())
+    _lru_put(_RINGS, key, ring, 32)
+    return ring
+
+
+def _probe_rings(source: RadialTransfer | None, target: RadialTransfer | None, pixel_mm: float, nsr: Any,
+                 noise: float, energy: float, probe: int, max_px: int | None, cap: tuple | None,
+                 workers: int) -> tuple[int, int, np.ndarray | None]:
+    """kernel_radius_px's probes, as the engine runs them: (the energy radius, the last probe's factor ``m``,
+    and that probe's absolute mass of ``|k|`` beyond each ring where it resolved the radius, else None)."""
+    key = (source, target, nsr, noise, pixel_mm, energy, probe, max_px)
+    hit = _RADII.get(key)
+    if hit is not None:
+        return hit
+    r_mm = 0.0
+    m = 1
+    outside: np.ndarray | None = None
+    for m in (1, 4, 16, 64, 256):
+        ring = _rings(source, target, pixel_mm, m, probe, nsr, noise, cap, workers)
+        total = ring.sum()
+        cum = np.cumsum(ring) / total
+        r = int(np.searchsorted(cum, energy)) + 1
+        r_mm = r * pixel_mm * m
+        if r < probe // 3:
+            outside = (1.0 - cum) * total
+            break
+        if max_px is not None and r_mm / pixel_mm >= max_px:
+            break
+    out = max(1, int(math.ceil(r_mm / pixel_mm)))
+    if max_px is not None:
+        out = min(out, int(max_px))
+    res = (out, m, outside)
+    _lru_put(_RADII, key, res, 512)
+    return res
+
+
 def probe_radius_px(source: RadialTransfer | None, target: RadialTransfer | None, pixel_mm: float, *,
                     nsr: Any = None, noise: float = 0.0, energy: float = ENERGY, probe: int = 512,
                     max_px: int | None = None, cap: tuple[RadialTransfer, RadialTransfer, float] | None = None,
                     workers: int | None = None) -> int:
     """:func:`labrig.analysis.kernels.kernel_radius_px`, computed by the same operations with the parts that do
     not depend on the target cached (the probes' ring index and frequency grid, the source's transfer on them,
-    the smoothing of a coarse probe).
+    the noise-to-signal ratio, the smoothing of a coarse probe). Its results are kept here, keyed by the exact
+    arguments (the engine's own cache is neither read nor written: its keys are its own).
 
     ``cap``: ``(raw target, source, max_gain)`` when ``target`` is :func:`capped_targets`' ``min(H_t, g H_s)``:
     its values are formed from the cached transfers exactly as the capped transfer forms them."""
     if source == target:
         return 0
-    key = (source, target, nsr, round_key(noise), pixel_mm, energy, probe, max_px)
-    hit = _RADII.get(key)
-    if hit is not None:
-        return hit
-    workers = _dc.FFT_WORKERS if workers is None else workers
-    r_mm = 0.0
-    for m in (1, 4, 16, 64, 256):
-        pr = _probe(pixel_mm, m, probe)
-        fr = pr.fr
-        # wiener_kernel(fr, source, target, wiener_lambda(nsr, noise, fr)), operation for operation
-        if target is None:
-            ht = np.ones_like(fr)
-        elif cap is not None:
-            t_raw, s_raw, g = cap
-            ht = np.minimum(_eval(t_raw, pixel_mm, m, probe, pr), g * _eval(s_raw, pixel_mm, m, probe, pr))
-        else:
-            ht = _eval(target, pixel_mm, m, probe, pr)
-        if source is None:
-            kf = ht
-        else:
-            hs = _eval(source, pixel_mm, m, probe, pr)
-            lam = _lambda(nsr, noise, pixel_mm, m, probe, fr)
-            den = hs * hs + lam
-            kf = np.zeros_like(fr)
-            np.divide(ht * hs, den, out=kf, where=den > 0)
-        if pr.smooth is not None:
-            kf = kf * pr.smooth
-        k = sfft.irfft2(kf, s=(probe, probe), workers=workers)
-        ring = np.bincount(pr.rr, weights=np.abs(sfft.fftshift(k)).ravel())
-        cum = np.cumsum(ring) / ring.sum()
-        r = int(np.searchsorted(cum, energy)) + 1
-        r_mm = r * pixel_mm * m
-        if r < probe // 3 or (max_px is not None and r_mm / pixel_mm >= max_px):
-            break
-    out = max(1, int(math.ceil(r_mm / pixel_mm)))
-    if max_px is not None:
-        out = min(out, int(max_px))
-    _lru_put(_RADII, key, out, 512)
-    return out
+    return _probe_rings(source, target, pixel_mm, nsr, noise, energy, probe, max_px, cap,
+                        _dc.FFT_WORKERS if workers is None else workers)[0]
+
+
+def probe_pad_px(source: RadialTransfer | None, target: RadialTransfer | None, pixel_mm: float, *,
+                 value_range: float, noise: float, nsr: Any = None, energy: float = ENERGY, probe: int = 512,
+                 max_px: int | None = None, cap: tuple[RadialTransfer, RadialTransfer, float] | None = None,
+                 workers: int | None = None) -> int:
+    """:func:`labrig.analysis.kernels.pad_radius_px` (the engine's padding rule where it has one: the kernel's
+    tail mass beyond the pad times the map's range at most a fraction of its noise, between a floor and the
+    energy radius), from the same probes as :func:`probe_radius_px`."""
+    if source == target:
+        return 0
+    fraction, floor_px = _kernels.PAD_NOISE_FRACTION, _kernels.PAD_FLOOR_PX  # type: ignore[attr-defined]
+    r_energy, m, outside = _probe_rings(source, target, pixel_mm, nsr, noise, energy, probe, max_px, cap,
+                                        _dc.FFT_WORKERS if workers is None else workers)
+    if r_energy <= floor_px or not (noise > 0) or outside is None:
+        return r_energy
+    if not (value_range > 0):
+        return int(floor_px)
+    tail = fraction * noise / value_range
+    i = int(np.searchsorted(-outside, -tail))
+    r_px = int(math.ceil((i + 1) * m))
+    return min(r_energy, max(int(floor_px), r_px))
+
+
+#: Whether the FFT engine pads by the noise rule (labrig.analysis.kernels.pad_radius_px, with the map's value
+#: range) or by the energy radius alone.
+PAD_RULE = hasattr(_kernels, "pad_radius_px") and "value_range" in inspect.signature(_dc.PSFChange).parameters
 
 
 # ------------------------------------------------------------------------------------------------ one map
@@ -211,8 +275,9 @@ class _Map:
     sources: list
     sig_tot: float
     spectrum: tuple | None
+    value_range: float  # the range of the map's values (the padding rule's R)
     signals: dict[int, Any] = field(default_factory=dict)
-    spectra: OrderedDict = field(default_factory=OrderedDict)  # r -> (shape, offset, rfft2 of the frame)
+    spectra: OrderedDict = field(default_factory=OrderedDict)  # frame plan -> (shape, offset, rfft2 of the frame)
 
     def signal(self, k: int) -> Any:
         if k not in self.signals:
@@ -225,21 +290,25 @@ class _Map:
         return self.signals[k]
 
     def forward(self, r: int) -> tuple[tuple[int, int], tuple[int, int], np.ndarray]:
-        hit = self.spectra.get(r)
-        if hit is not None:
-            self.spectra.move_to_end(r)
-            return hit
+        """The frame for radius ``r`` and its rfft2, kept per frame (every radius past half the map gives the
+        same mirror frame)."""
         h, w = self.x.shape
         (py, ny, _), (px, nx, _) = _frame_plan(h, r), _frame_plan(w, r)
+        plan = (py, ny, px, nx)
+        hit = self.spectra.get(plan)
+        if hit is not None:
+            self.spectra.move_to_end(plan)
+            return hit
         # half-sample symmetric reflection, as deconvolution's frame (np.pad's "symmetric", tested equal)
         frame = np.pad(self.x, ((py, ny - py - h), (px, nx - px - w)), mode="symmetric")
         spec = sfft.rfft2(frame, workers=_dc.FFT_WORKERS)
         hit = ((ny, nx), (py, px), spec)
-        _lru_put(self.spectra, r, hit, 3)
+        _lru_put(self.spectra, plan, hit, 3)
         return hit
 
 
-def _new_map(x: np.ndarray, sources: list, noise: float | None, wdt: np.dtype, p: float) -> _Map:
+def _new_map(x: np.ndarray, sources: list, noise: float | None, wdt: np.dtype, p: float,
+             value_range: float) -> _Map:
     """PSFChange's noise floor, noise and signal spectrum of ``x`` (box = the whole map)."""
     core = x
     sample = core[:: max(1, core.shape[0] // 512), :: max(1, core.shape[1] // 512)].astype(np.float64)
@@ -260,7 +329,7 @@ def _new_map(x: np.ndarray, sources: list, noise: float | None, wdt: np.dtype, p
         if stride > 1:
             sub = core[::stride, ::stride]
         spectrum = radial_power_spectrum(sub, p * stride, nbins=40, workers=_dc.FFT_WORKERS)
-    return _Map(x, sources, sig_tot, spectrum)
+    return _Map(x, sources, sig_tot, spectrum, value_range)
 
 
 # ------------------------------------------------------------------------------------------------ the cache
@@ -276,6 +345,7 @@ class _Basis:
     lin_s: np.ndarray
     lin_h: list[np.ndarray]
     base: np.ndarray  # (3, h, w) max(filled, floor)
+    stats: dict  # change_translucency's (min, max, mean) of each component map
     shading: _Map | None = None
     hemoglobin: list[_Map | None] = field(default_factory=lambda: [None, None, None])
     jnd: JND | None = None
@@ -420,7 +490,10 @@ class SkinEditCache:
             np.exp(lh, out=lh)
             lin_h.append(lh)
         ref = np.mean(filled[np.broadcast_to(True, hw)] / self.w, axis=0)
-        out = _Basis(b, filled, ref, lin_s, lin_h, base)
+        out = _Basis(b, filled, ref, lin_s, lin_h, base, stats)
+        # the JND steps of this basis (about 30 root-findings of a colour difference): made with the basis, so a
+        # JND change that follows is elementwise work only
+        out.jnd = JND.for_colour(b, np.clip(ref, 1e-6, None))
         _lru_put(self._bases, key, out, self.keep)
         return out
 
@@ -434,28 +507,44 @@ class SkinEditCache:
         inv = np.linalg.inv(bs.b)
         if which == "shading":
             if bs.shading is None:
+                # change_translucency's value range of the map, from the exponents' range
+                lo, hi, mean = bs.stats["shading"]
                 bs.shading = _new_map(bs.lin_s, list(self.src),
                                       self._noise_of(bs.lin_s, float(np.linalg.norm(inv[2]))), self.wdt,
-                                      self.pixel_mm)
+                                      self.pixel_mm, math.exp(mean - lo) - math.exp(mean - hi))
             return bs.shading
         mh = bs.hemoglobin[k]
         if mh is None:
+            lo, hi, mean = bs.stats["hemoglobin"]
+            bk = bs.b[k, 1]
             mh = bs.hemoglobin[k] = _new_map(bs.lin_h[k], [self.src[k]],
-                                             self._noise_of(bs.lin_h[k], float(np.linalg.norm(inv[1]))
-                                                            * abs(bs.b[k, 1])), self.wdt, self.pixel_mm)
+                                             self._noise_of(bs.lin_h[k], float(np.linalg.norm(inv[1])) * abs(bk)),
+                                             self.wdt, self.pixel_mm,
+                                             abs(math.exp(-bk * (lo - mean)) - math.exp(-bk * (hi - mean))))
         return mh
 
     def _channels(self, mp: _Map, tgts: list, caps: list, active: list[int]) -> dict[int, np.ndarray]:
         """PSFChange's channels of one map: radius, frame, kernels, inverse FFTs (the box = the map)."""
         p = self.pixel_mm
-        radii = [probe_radius_px(mp.sources[k], tgts[k], p, nsr=mp.signal(k), noise=mp.sig_tot, energy=ENERGY,
-                                 max_px=max(mp.x.shape), cap=caps[k]) for k in active]
-        r = max(radii)
+        h, w = mp.x.shape
+        # The frame is the only use of the radius r = max over the channels: once 2 r >= max(h, w) both axes
+        # take the exact mirror frame whatever the other channels' radii (deconvolution's _axis_plan), so
+        # they need not be probed. Red first: the longest diffusion, the widest kernel.
+        r = 0
+        for k in active:
+            if PAD_RULE:
+                rk = probe_pad_px(mp.sources[k], tgts[k], p, value_range=mp.value_range, noise=mp.sig_tot,
+                                  nsr=mp.signal(k), energy=ENERGY, max_px=max(h, w), cap=caps[k])
+            else:
+                rk = probe_radius_px(mp.sources[k], tgts[k], p, nsr=mp.signal(k), noise=mp.sig_tot, energy=ENERGY,
+                                     max_px=max(h, w), cap=caps[k])
+            r = max(r, rk)
+            if 2 * r >= max(h, w):
+                break
         shape, (oy, ox), spec = mp.forward(r)
         ny = shape[0]
         df = 1.0 / (32.0 * max(shape) * p)
         f_max = math.hypot(0.5 / p, 0.5 / p)
-        h, w = mp.x.shape
         out = {}
         for k in active:
             sig = mp.signal(k)

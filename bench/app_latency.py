@@ -17,6 +17,13 @@ Rows: ``basis -> maps`` (a b_M nudge: the melanin/hemoglobin/shading maps at 1 M
 ``scale drag`` (the translucency slider moving: 0.25 MP), ``scale release`` (1 MP). Beside each median: the server's own time, and when (from the event) the response had
 arrived and the pixels were put, so the rest up to the total is the wait for the frame that shows them.
 
+Then the same changes in-process (``--in-process-only``: these alone, no browser), on a fresh state so nothing
+is served from the browser run's caches: each ``/api/render`` body the page sends goes to the server's own
+handler (``AppServer.post_render``: the edit, the maps, the sRGB conversion and packing; no HTTP, no browser), and
+beside each edited preview the uncached path it replaced (``labrig.retouch.retouch`` on the level's crop, the
+same image) is timed on the same setting, so the speed-up is a ratio within one run. These figures are less
+sensitive to a shared machine's load than the browser's (the load averages are printed with them).
+
 Run: ``python bench/app_latency.py`` (``--n 10`` for a quick run; ``--json FILE`` writes the figures).
 """
 
@@ -31,6 +38,7 @@ import sys
 import tempfile
 import threading
 import time
+from typing import Any
 
 import numpy as np
 
@@ -48,8 +56,89 @@ def make_image(folder: str, size: int) -> str:
     if src is None:
         raise SystemExit("needs scikit-image (it ships the astronaut portrait)")
     img = cv2.imread(src, cv2.IMREAD_COLOR)
+    if img is None:
+        raise SystemExit(f"cannot read {src}")
     out = os.path.join(folder, f"astronaut_{size}.png")
     cv2.imwrite(out, cv2.resize(img, (size, size), interpolation=cv2.INTER_CUBIC))
+    return out
+
+
+def _stats(v: list[float]) -> tuple[float, float]:
+    a = np.asarray(v, dtype=float)
+    return float(np.median(a)), float(np.percentile(a, 95))
+
+
+def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
+    """The browser bench's changes sent straight to the server's render handler, with the uncached edit
+    (retouch on the level's crop) timed beside each edited preview."""
+    import dataclasses
+    import math
+
+    from labrig.retouch import retouch
+    from labrig.ui import photos
+    from labrig.ui.app.server import AppServer
+    from labrig.ui.app.state import AppState, EditSettings, plane_from_vector, vector_from_plane
+
+    st = AppState(path, source_psf=photos.SOURCE_PSF, pixel_mm=photos.PIXEL_MM * 512 / size, log=lambda *a: None)
+    app = AppServer(st, out_dir=out_dir)
+    basis = {"melanin": [float(v) for v in st.ica_choice.melanin],
+             "hemoglobin": [float(v) for v in st.ica_choice.hemoglobin]}
+    edit: dict = {"scale": 2.0, "melanin": 0.0, "hemoglobin": 0.0, "shading": 0.0, "max_gain": 2.0}
+    maps_views, edited_view = ["melanin", "hemoglobin", "shading"], ["edited"]
+
+    def render(level: int, views: list[str]) -> float:
+        body = {"basis": basis, "edit": dict(edit), "level": level, "map_level": 0, "views": views}
+        t = time.perf_counter()
+        app.post_render(body)
+        return 1e3 * (time.perf_counter() - t)
+
+    def uncached(level: int) -> float:
+        lv = st.levels[level]
+        e = EditSettings.from_mapping(dict(edit))
+        bm, bh = np.array(basis["melanin"]), np.array(basis["hemoglobin"])
+        prep = dataclasses.replace(lv.crop, basis=st.choice(bm / np.linalg.norm(bm), bh / np.linalg.norm(bh)))
+        t = time.perf_counter()
+        retouch(prep, st.source, st.target(e), lv.pixel_mm, edits=e.edits(), max_gain=e.max_gain)
+        return 1e3 * (time.perf_counter() - t)
+
+    render(0, maps_views)
+    render(0, edited_view)  # the page's first paint
+    rows: dict[str, list[float]] = {k: [] for k in LABELS}
+    base: dict[str, list[float]] = {k: [] for k in LABELS if k != "basis_maps"}
+    load0 = os.getloadavg()
+    for i in range(n):
+        p1, p2 = plane_from_vector(basis["melanin"])
+        d = (-1 if i % 2 else 1) * 0.002 * (i + 1)
+        basis["melanin"] = [float(v) for v in vector_from_plane(p1 + d, p2)]
+        rows["basis_maps"].append(render(0, maps_views))
+        rows["basis_edited"].append(render(0, edited_view))
+        base["basis_edited"].append(uncached(0))
+        edit["hemoglobin"] = round(0.1 * (i + 1), 1)
+        rows["jnd"].append(render(0, edited_view))
+        base["jnd"].append(uncached(0))
+        edit["scale"] = math.exp(round(math.log(2) + 0.01 * (i + 1), 4))
+        rows["scale_drag"].append(render(1, edited_view))
+        base["scale_drag"].append(uncached(1))
+        edit["scale"] = math.exp(round(math.log(2) - 0.01 * (i + 1), 4))
+        rows["scale_release"].append(render(0, edited_view))
+        base["scale_release"].append(uncached(0))
+    load1 = os.getloadavg()
+    print(f"in-process (server's render handler, no HTTP): {n} changes of each kind; load average "
+          f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end ({os.cpu_count()} CPUs)")
+    print(f"{'change':28s} {'median ms':>10s} {'p95 ms':>8s}   uncached edit: median, p95 ms, median ratio")
+    out: dict[str, Any] = {"load_start": load0, "load_end": load1, "rows": {}}
+    for key, label in LABELS.items():
+        med, p95 = _stats(rows[key])
+        line = f"{label:28s} {med:10.1f} {p95:8.1f}"
+        row: dict[str, Any] = {"median_ms": med, "p95_ms": p95, "raw": rows[key]}
+        if key in base:
+            bmed, bp95 = _stats(base[key])
+            ratio = float(np.median(np.asarray(base[key]) / np.asarray(rows[key])))
+            line += f"   {bmed:8.1f} {bp95:8.1f}   x{ratio:.1f}"
+            row.update({"uncached_median_ms": bmed, "uncached_p95_ms": bp95, "median_speedup": ratio,
+                        "uncached_raw": base[key]})
+        out["rows"][key] = row
+        print(line)
     return out
 
 
@@ -60,6 +149,7 @@ def main() -> int:
     ap.add_argument("--chromium", default=shutil.which("chromium") or "chromium")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--in-process-only", action="store_true", help="only the in-process figures (no browser)")
     args = ap.parse_args()
 
     from labrig.ui import photos
@@ -68,6 +158,13 @@ def main() -> int:
 
     tmp = tempfile.mkdtemp(prefix="labrig-app-bench-")
     path = make_image(tmp, args.size)
+    if args.in_process_only:
+        res_ip = in_process(path, args.size, args.n, tmp)
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as fh:
+                json.dump({"in_process": res_ip}, fh, indent=1)
+        shutil.rmtree(tmp, ignore_errors=True)
+        return 0
     t0 = time.perf_counter()
     state = AppState(path, source_psf=photos.SOURCE_PSF, pixel_mm=photos.PIXEL_MM * 512 / args.size,
                      log=lambda *a: None)
@@ -78,6 +175,7 @@ def main() -> int:
     url = url_of(app) + f"&bench={args.n}"
     cmd = [args.chromium, "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run",
            f"--user-data-dir={os.path.join(tmp, 'profile')}", "--window-size=1600,1000", url]
+    load_start = os.getloadavg()[0]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         if not app.bench_event.wait(args.timeout):
@@ -95,10 +193,10 @@ def main() -> int:
     lv = res.get("levels")
     print(f"image {state.w}x{state.h} ({state.w * state.h / 1e6:.2f} MP), prepare {t_prep:.1f} s; preview levels "
           + ", ".join(f"{v['width']}x{v['height']}" for v in lv) + f"; {args.n} changes of each kind; "
-          f"{os.cpu_count()} CPU(s)")
+          f"{os.cpu_count()} CPU(s); load average {load_start:.1f} at the start")
     print(f"{'change':28s} {'median ms':>10s} {'p95 ms':>8s} {'target':>8s}  met   median ms of it: server, "
           "response in, pixels put")
-    rows = {}
+    rows: dict[str, dict[str, Any]] = {}
     for key, label in LABELS.items():
         v = np.asarray(res[key], dtype=float)
         med, p95 = float(np.median(v)), float(np.percentile(v, 95))
@@ -107,9 +205,12 @@ def main() -> int:
         rows[key]["median_parts_ms"] = {"server": parts[0], "response": parts[1], "put": parts[2]}
         print(f"{label:28s} {med:10.1f} {p95:8.1f} {TARGETS_MS[key]:8d}  {'yes' if p95 <= TARGETS_MS[key] else 'no ':4s}"
               f"  {parts[0]:6.1f} {parts[1]:6.1f} {parts[2]:6.1f}")
+    print(f"load average at the end of the browser run: {os.getloadavg()[0]:.1f}")
+    print()
+    res_ip = in_process(path, args.size, args.n, tmp)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump({"rows": rows, "raw": res, "prepare_s": t_prep}, fh, indent=1)
+            json.dump({"rows": rows, "raw": res, "prepare_s": t_prep, "in_process": res_ip}, fh, indent=1)
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
 

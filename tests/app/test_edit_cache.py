@@ -9,8 +9,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from labrig.analysis import kernels
 from labrig.analysis.basis import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
-from labrig.analysis.edit_cache import SkinEditCache, probe_radius_px
+from labrig.analysis.edit_cache import PAD_RULE, SkinEditCache, probe_pad_px, probe_radius_px
 from labrig.analysis.kernels import kernel_radius_px
 from labrig.analysis.skin_edit import capped_targets, edit_skin
 from labrig.analysis.spectra import PowerLaw
@@ -129,6 +130,12 @@ def test_probe_radius_is_kernel_radius(k, gain, pixel_mm, nsr, noise, max_px):
         assert probe_radius_px(src[c], tgt[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px, cap=cap) == ref
         assert probe_radius_px(src[c], raw[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px) == kernel_radius_px(
             src[c], raw[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px)
+        if PAD_RULE:  # the engine's padding rule, for maps of several ranges
+            for value_range in (0.0, 0.05, 1.0, 30.0):
+                ref = kernels.pad_radius_px(src[c], tgt[c], pixel_mm, value_range=value_range, noise=noise, nsr=nsr,
+                                            max_px=max_px)
+                assert probe_pad_px(src[c], tgt[c], pixel_mm, value_range=value_range, noise=noise, nsr=nsr,
+                                    max_px=max_px, cap=cap) == ref
 
 
 def test_app_preview_is_retouch_on_the_crop(app):

@@ -86,3 +86,14 @@ def test_no_hand_written_http_is_left():
     for gone in ("http.server", "BaseHTTPRequestHandler", "send_response", "rfile", "wfile"):
         assert gone not in src, gone
     assert "starlette" in src and "uvicorn" in src
+
+
+def test_a_port_in_use_is_a_clear_error(app):
+    import pytest
+
+    from labrig.errors import ConfigError
+    from labrig.ui.app.server import AppServer, make_server
+
+    other = AppServer(app.state, out_dir=str(app.out))
+    with pytest.raises(ConfigError, match="cannot listen on 127.0.0.1"):
+        make_server(other, app.server.port)  # the package's server holds it

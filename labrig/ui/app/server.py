@@ -139,6 +139,7 @@ class AppServer:
         self.port = 0
         self.bench_results: list[Any] = []
         self.bench_event = threading.Event()
+        self.save_lock = threading.Lock()  # one save at a time (a double click must not race for the session's lock)
         from labrig.ui.app.saving import find_saved
 
         #: what an earlier save left for this input (labrig.ui.app.saving), offered by the page
@@ -276,7 +277,8 @@ class AppServer:
         bm, bh = self.basis(body)
         e = self.edit(body)
         try:
-            rec = save(self.state, bm, bh, e, self.out_dir)
+            with self.save_lock:
+                rec = save(self.state, bm, bh, e, self.out_dir)
         except SaveRefused as err:
             raise Conflict(str(err)) from None
         self.saved = rec

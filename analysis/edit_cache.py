@@ -39,6 +39,7 @@ from __future__ import annotations
 import inspect
 import math
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -348,7 +349,7 @@ class _Basis:
     stats: dict  # change_translucency's (min, max, mean) of each component map
     shading: _Map | None = None
     hemoglobin: list[_Map | None] = field(default_factory=lambda: [None, None, None])
-    jnd: JND | None = None
+    jnd: Future | None = None  # JND.for_colour of the basis at the skin's mean colour, found in the background
 
 
 def _min_max_sum(rows: Any, a: np.ndarray) -> tuple[float, float, float]:
@@ -422,11 +423,14 @@ class SkinEditCache:
         self._bases: OrderedDict[tuple, _Basis] = OrderedDict()
         self._changes: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._rows = _dc.RowBlocks()
+        self._jnd_pool: ThreadPoolExecutor | None = None
 
     def close(self) -> None:
-        """Stop the row-block threads."""
+        """Stop the threads (row blocks, JND steps)."""
         if self.ok:
             self._rows.close()
+            if self._jnd_pool is not None:
+                self._jnd_pool.shutdown()
 
     # -------------------------------------------------------------------------------------------- public
     def edit(self, basis: np.ndarray, target: Any, *, edits: Edits | None = None,
@@ -491,9 +495,11 @@ class SkinEditCache:
             lin_h.append(lh)
         ref = np.mean(filled[np.broadcast_to(True, hw)] / self.w, axis=0)
         out = _Basis(b, filled, ref, lin_s, lin_h, base, stats)
-        # the JND steps of this basis (about 30 root-findings of a colour difference): made with the basis, so a
-        # JND change that follows is elementwise work only
-        out.jnd = JND.for_colour(b, np.clip(ref, 1e-6, None))
+        # the JND steps of this basis (about 30 root-findings of a colour difference, 25 ms): found on a thread of
+        # their own while the preview is made and shown, so a JND change that follows is elementwise work only
+        if self._jnd_pool is None:
+            self._jnd_pool = ThreadPoolExecutor(1, thread_name_prefix="labrig-jnd")
+        out.jnd = self._jnd_pool.submit(JND.for_colour, b.copy(), np.clip(ref, 1e-6, None))
         _lru_put(self._bases, key, out, self.keep)
         return out
 
@@ -604,9 +610,7 @@ class SkinEditCache:
         wdt = self.wdt
         expected = self.expected
         if edits is not None and not edits.is_zero():
-            if bs.jnd is None:
-                bs.jnd = JND.for_colour(b, np.clip(bs.ref, 1e-6, None))
-            jnd = bs.jnd
+            jnd = bs.jnd.result() if bs.jnd is not None else JND.for_colour(b, np.clip(bs.ref, 1e-6, None))
             dm, dh, ds = (jnd.density(c, getattr(edits, c)) for c in ("melanin", "hemoglobin", "shading"))
             shift3 = dm * b[:, 0] + dh * b[:, 1] + ds * b[:, 2]
             planes = planes.copy()

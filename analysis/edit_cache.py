@@ -495,11 +495,6 @@ class SkinEditCache:
             lin_h.append(lh)
         ref = np.mean(filled[np.broadcast_to(True, hw)] / self.w, axis=0)
         out = _Basis(b, filled, ref, lin_s, lin_h, base, stats)
-        # the JND steps of this basis (about 30 root-findings of a colour difference, 25 ms): found on a thread of
-        # their own while the preview is made and shown, so a JND change that follows is elementwise work only
-        if self._jnd_pool is None:
-            self._jnd_pool = ThreadPoolExecutor(1, thread_name_prefix="labrig-jnd")
-        out.jnd = self._jnd_pool.submit(JND.for_colour, b.copy(), np.clip(ref, 1e-6, None))
         _lru_put(self._bases, key, out, self.keep)
         return out
 
@@ -610,7 +605,10 @@ class SkinEditCache:
         wdt = self.wdt
         expected = self.expected
         if edits is not None and not edits.is_zero():
-            jnd = bs.jnd.result() if bs.jnd is not None else JND.for_colour(b, np.clip(bs.ref, 1e-6, None))
+            if bs.jnd is None:
+                bs.jnd = Future()
+                bs.jnd.set_result(JND.for_colour(b, np.clip(bs.ref, 1e-6, None)))
+            jnd = bs.jnd.result()
             dm, dh, ds = (jnd.density(c, getattr(edits, c)) for c in ("melanin", "hemoglobin", "shading"))
             shift3 = dm * b[:, 0] + dh * b[:, 1] + ds * b[:, 2]
             planes = planes.copy()
@@ -631,4 +629,10 @@ class SkinEditCache:
         r0, r1, c0, c1 = self.box
         out = self.x.copy()
         out[r0:r1, c0:c1] = edited
+        if bs.jnd is None:
+            # the JND steps of this basis (about 30 root-findings of a colour difference, 25 ms): found on a thread
+            # of their own while this preview is sent and shown, so a JND change that follows is elementwise only
+            if self._jnd_pool is None:
+                self._jnd_pool = ThreadPoolExecutor(1, thread_name_prefix="labrig-jnd")
+            bs.jnd = self._jnd_pool.submit(JND.for_colour, b.copy(), np.clip(bs.ref, 1e-6, None))
         return out

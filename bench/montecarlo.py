@@ -16,6 +16,10 @@ checked against labrig's (within 3 combined standard errors) and against the ref
 throughput comparison is between two programs that compute the same thing. Without a C compiler the
 script says "C reference skipped: no compiler" and goes on.
 
+Photons per second compare unequal work since labrig's default estimator (roulette by transport length,
+expected exit scoring; docs/physics.md §6) ends its packets after fewer interactions than MCML's: the fair
+comparison, the time to a given standard error of Rd and R(r), is bench/mc_equal_error.py.
+
     python bench/montecarlo.py            # about 2 minutes on 2 idle cores
     python bench/montecarlo.py --quick    # about 15 seconds
 """
@@ -240,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     print(f"3) speed, best of {repeats} runs (each repeat runs C, numba x1, numba x{two} back to back): photons per")
-    print("   second of the photon loops (wall clock), and ratios; C ref = one core, no threads")
+    print("   second of the photon loops (wall clock), and ratios; C ref = one core, no threads; labrig's estimator")
+    print("   does fewer interactions per photon (events/ph): time at equal error is bench/mc_equal_error.py")
     hdr = (f"{'medium':32s} {'photons':>9s} {'events/ph':>9s} {'C ref':>9s} {'numba x1':>9s} {f'numba x{two}':>9s} "
            f"{'python':>7s} {'x1/C':>5s} {f'x{two}/C':>5s} {f'x{two}/x1':>5s} {'x1/python':>9s} {'Mev/s x1':>8s}")
     print(hdr)

@@ -1,7 +1,28 @@
 """The fit problem shared by least squares and the sampler (:mod:`labrig.analysis.psf_fit`): a profile's arrays,
 checked; the log-parameter bookkeeping of a model against them (:class:`Problem`); and the vectorized
 log-posterior with the amplitude marginalized (:class:`LogProb`; the likelihood is in the module notes of
-:mod:`labrig.analysis.psf_fit`)."""
+:mod:`labrig.analysis.psf_fit`).
+
+Amplitude modes: "free" (a flat prior on a, marginalized in closed form), "fixed" (a = 1: an absolute profile
+whose calibration is exact) and a prior (:class:`labrig.psf_absolute.AmplitudePrior`, passed as ``amplitude``:
+the string "prior" carrying a log-normal prior ln a ~ N(ln a_m, sd^2), the calibration's own error).
+
+Why the prior is sampled, not marginalized. The likelihood is Gaussian in a, so with a flat prior (or a Gaussian
+one, N(mu, tau^2)) the a-integral is closed:
+
+    int N(y; a M, V) N(a; mu, tau^2) da  =  exp(-1/2 [S - b'^2/c' + mu^2/tau^2]) / sqrt((2 pi)^m prod V tau^2 c'),
+    S = sum y^2/V,  b' = b + mu/tau^2,  c' = c + 1/tau^2                (completing the square in a)
+
+but with a log-normal prior, int N(y; a M, V) exp(-(ln a - ln a_m)^2 / 2 sd^2) / (a sd sqrt(2 pi)) da has no
+closed form (a Gaussian times a log-normal). Rather than approximate the log-normal by that Gaussian
+(mu = a_m, tau = a_m sd, error O(sd^2) in the density, and the fit's reported amplitude draws, which come from
+the flat-prior conditional N(b/c, 1/c), would then ignore the prior), u = ln a is sampled as one more parameter,
+exactly: the prior density in u is N(u; ln a_m, sd^2) (the Jacobian da = a du turns the log-normal in a into a
+normal in u), the model is a M(r; theta), and the likelihood is the fixed-amplitude one. The mode runs as
+"fixed" in the fitting code (the amplitude is then a model parameter named ``amplitude``), so the fit reports its
+posterior, and the fit checks count it as a parameter. :meth:`LogProb.marginal_loglike` gives the integral over
+u numerically (Gauss-Hermite about the conditional mode), for tests and comparisons.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +37,16 @@ from labrig.errors import InputError
 
 JITTER_BOUNDS = (1e-4, 1.0)  # prior bounds on the fractional extra scatter s (log-uniform)
 LN2PI = math.log(2.0 * math.pi)
+#: half-width in ln a of the sampler's box around a prior's median: max(AMP_BOX_SD prior sds, AMP_BOX_MIN); a
+#: posterior piled at its edge is a calibration the profile contradicts (a factor e^0.5 = 1.65 at least)
+AMP_BOX_SD, AMP_BOX_MIN = 12.0, 0.5
+
+
+def amplitude_prior_of(amplitude: Any) -> Any:
+    """The AmplitudePrior an ``amplitude`` argument carries, or None (duck-typed: median, sd_ln)."""
+    if isinstance(amplitude, str) and amplitude == "prior" and hasattr(amplitude, "sd_ln"):
+        return amplitude
+    return None
 
 
 def profile_arrays(profile: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -67,8 +98,17 @@ class Problem:
     """Log-parameter bookkeeping shared by least squares and MCMC."""
 
     def __init__(self, model: PSFModel, r, y, s, amplitude: str, rsd: np.ndarray | None = None) -> None:
-        if amplitude not in ("free", "fixed"):
-            raise InputError(f"amplitude must be 'free' or 'fixed', got {amplitude!r}", name="amplitude")
+        prior = amplitude_prior_of(amplitude)
+        if prior is None and amplitude not in ("free", "fixed"):
+            if amplitude == "prior":
+                raise InputError("amplitude 'prior' needs the prior itself: pass a labrig.psf_absolute.AmplitudePrior "
+                                 "(fit_session(white_reflectance=..., white_reflectance_sd=...) makes one)",
+                                 name="amplitude")
+            raise InputError(f"amplitude must be 'free', 'fixed' or an AmplitudePrior, got {amplitude!r}",
+                             name="amplitude")
+        self.amp_prior = prior
+        if prior is not None:  # sampled as a model parameter with the fixed-amplitude likelihood (module notes)
+            amplitude = "fixed"
         self.model, self.r, self.y, self.sig = model, r, y, s
         # bin average of the model over the bin's pixel radii: two-point rule at r +- sd (exact for a model
         # quadratic across the bin; removes the curvature bias of comparing a bin mean with M(mean r))
@@ -82,16 +122,34 @@ class Problem:
         if amplitude == "free" and model.scale_param is not None:
             self.fixed_idx = model.param_names.index(model.scale_param)
         self.free_idx = [i for i in range(k) if i != self.fixed_idx]
+        self.model_idx = list(self.free_idx)  # the model's own sampled parameters
         self.names = tuple(model.param_names[i] for i in self.free_idx)
         self.lo = np.log([model.bounds[i][0] for i in self.free_idx])
         self.hi = np.log([model.bounds[i][1] for i in self.free_idx])
+        if prior is not None:  # ln a: the last sampled parameter (index k: beyond the model's own)
+            if "amplitude" in model.param_names:
+                raise InputError(f"{model.name} has a parameter named 'amplitude'; it cannot take an amplitude prior",
+                                 name="amplitude")
+            if model.scale_param is not None:
+                raise InputError(f"{model.name} has its own scale ({model.scale_param}); an amplitude prior would be "
+                                 "degenerate with it: fit it with amplitude 'fixed' or 'free'", name="amplitude")
+            half = max(AMP_BOX_SD * prior.sd_ln, AMP_BOX_MIN)
+            self.free_idx = self.model_idx + [k]
+            self.names = self.names + ("amplitude",)
+            self.lo = np.append(self.lo, math.log(prior.median) - half)
+            self.hi = np.append(self.hi, math.log(prior.median) + half)
 
     def theta(self, u_model: np.ndarray) -> np.ndarray:
-        """Model parameter array (..., k) from log free parameters (..., q)."""
+        """Model parameter array (..., k) from log free parameters (..., q) (an amplitude prior's ln a, the last
+        column, is not a model parameter: see :meth:`log_amplitude`)."""
         k = len(self.model.param_names)
         out = np.ones(u_model.shape[:-1] + (k,))
-        out[..., self.free_idx] = np.exp(u_model)
+        out[..., self.model_idx] = np.exp(u_model[..., :len(self.model_idx)])
         return out
+
+    def log_amplitude(self, u_model: np.ndarray) -> np.ndarray | None:
+        """ln a (...,) of sampled points under an amplitude prior, else None."""
+        return None if self.amp_prior is None else u_model[..., len(self.model_idx)]
 
     def shape(self, u_model: np.ndarray) -> np.ndarray:
         return self.shape_var(u_model)[0]
@@ -101,8 +159,15 @@ class Problem:
         values over each bin and their MC variance, added to the likelihood's; else None)."""
         hook = getattr(self.model, "profile_and_variance", None)
         if hook is not None:
-            return hook(self.r, self.rsd, self.theta(u_model))
-        return self._shape(u_model), None
+            M, var = hook(self.r, self.rsd, self.theta(u_model))
+        else:
+            M, var = self._shape(u_model), None
+        ln_a = self.log_amplitude(u_model)
+        if ln_a is not None:  # the sampled amplitude scales the model and its own variance
+            a = np.exp(ln_a)[..., None]
+            M = M * a
+            var = None if var is None else var * (a * a)
+        return M, var
 
     def _shape(self, u_model: np.ndarray) -> np.ndarray:
         out = self.model.profile_unchecked(self.r_eval, self.theta(u_model))
@@ -144,11 +209,60 @@ class LogProb:
         d = y - M
         return -0.5 * (np.einsum("ij,ij->i", d * d, iV) + logdet + y.size * LN2PI)
 
+    def log_prior_amplitude(self, u: np.ndarray) -> np.ndarray | float:
+        """The amplitude prior's log density in u = ln a (normalized: N(u; ln a_m, sd^2)), 0 without a prior."""
+        pr = self.p.amp_prior
+        if pr is None:
+            return 0.0
+        z = (u[:, len(self.p.model_idx)] - math.log(pr.median)) / pr.sd_ln
+        return -0.5 * z * z - math.log(pr.sd_ln) - 0.5 * LN2PI
+
     def __call__(self, u: np.ndarray) -> np.ndarray:
         u = np.atleast_2d(u)
         inside = np.all((u > self.lo) & (u < self.hi), axis=1)
         out = np.full(u.shape[0], -np.inf)
         if np.any(inside):
-            ll = self.loglike(u[inside])
+            ui = u[inside]
+            ll = self.loglike(ui) + self.log_prior_amplitude(ui)
             out[inside] = np.where(np.isfinite(ll), ll, -np.inf)
         return out
+
+    def marginal_loglike(self, u_rest: np.ndarray, n_nodes: int = 24) -> np.ndarray:
+        """Under an amplitude prior: ln of the likelihood integrated over the prior of ln a, at points u_rest
+        (n, q) of the other parameters (model logs, then ln s; no ln a column): ln int L(u, ln a) N(ln a) d ln a.
+        Adaptive Gauss-Hermite in u = ln a about the integrand's mode (Newton steps, the likelihood being a
+        quadratic in a = e^u): exact to quadrature error for this smooth, unimodal integrand."""
+        pr = self.p.amp_prior
+        if pr is None:
+            raise InputError("marginal_loglike is for a fit with an amplitude prior", name="amplitude")
+        u_rest = np.atleast_2d(u_rest)
+        n = u_rest.shape[0]
+        qm = len(self.p.model_idx)
+
+        def full(ln_a: np.ndarray) -> np.ndarray:
+            return np.concatenate([u_rest[:, :qm], ln_a[:, None], u_rest[:, qm:]], axis=1)
+
+        def logf(ln_a: np.ndarray) -> np.ndarray:
+            uu = full(ln_a)
+            return self.loglike(uu) + self.log_prior_amplitude(uu)
+
+        # mode and curvature in u by Newton on finite differences (a few steps; the integrand is log-concave here)
+        mu = np.full(n, math.log(pr.median))
+        h = 1e-4
+        for _ in range(30):
+            f0, fp, fm = logf(mu), logf(mu + h), logf(mu - h)
+            g = (fp - fm) / (2 * h)
+            c = (fp - 2 * f0 + fm) / (h * h)
+            step = np.where(c < 0, -g / np.where(c < 0, c, -1.0), np.sign(g) * pr.sd_ln)
+            step = np.clip(step, -pr.sd_ln * 3, pr.sd_ln * 3)
+            mu = mu + step
+            if np.all(np.abs(step) < 1e-10):
+                break
+        f0, fp, fm = logf(mu), logf(mu + h), logf(mu - h)
+        curv = -(fp - 2 * f0 + fm) / (h * h)
+        sd = 1.0 / np.sqrt(np.where(curv > 0, curv, 1.0 / pr.sd_ln**2))
+        x, w = np.polynomial.hermite.hermgauss(n_nodes)  # int e^{-x^2} g(x) dx ~ sum w g(x)
+        vals = np.stack([logf(mu + math.sqrt(2.0) * sd * xi) + xi * xi for xi in x], axis=1)
+        mx = np.max(vals, axis=1, keepdims=True)
+        return (mx[:, 0] + np.log(np.sum(w[None, :] * np.exp(vals - mx), axis=1))
+                + np.log(math.sqrt(2.0) * sd))

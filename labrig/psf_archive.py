@@ -260,6 +260,7 @@ class FitJob:
     pixel_mm: float
     has_variance: bool  # the merged rate came with a noise-model variance
     flat_capture: str | None
+    notes: tuple[str, ...] = ()  # warnings the plan makes (a skin sample's fixed absolute amplitude), recorded
 
 
 @dataclass(frozen=True)
@@ -276,7 +277,8 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
               max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
               read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
               flat_capture: str | None = None, samples: Any = None,
-              white_reflectance: float | None = None) -> Iterator[FitJob | dict[str, Any]]:
+              white_reflectance: float | None = None,
+              white_reflectance_sd: float | None = None) -> Iterator[FitJob | dict[str, Any]]:
     """The fits of a session's PSF captures, in order, as :func:`fit_session` makes them (lazily: a capture is
     HDR-merged when its first channel needs a fit): a :class:`FitJob` per fit to make, and the entry of
     ``fit_session``'s "skipped" list (a dict) where a fit with the same fingerprint is stored already."""
@@ -295,9 +297,14 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
     if not caps:
         raise ArchiveError("the session holds no PSF captures (kind 'psf')"
                            + (f" of samples {sorted(samples)}" if samples is not None else ""), path=path)
-    if white_reflectance is not None:  # the white standard's own spot calibrates, it is not fitted
+    absolute = _absolute_mode(amplitude, white_reflectance, white_reflectance_sd)
+    if absolute is not None:  # the white standard's own spot calibrates, it is not fitted
         caps = [c for c in caps if c.sample != "white"]
+        skin_note = _check_absolute(session, caps, refuse_skin=absolute == "prior")
     noise = _noise_params(session, gain_e_per_count, read_noise_e)
+    calibrations: dict[tuple[str, str], Any] = {}  # (line, channel) -> WhiteCalibration (prior mode)
+    if absolute is None:
+        skin_note = {}
     if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
         raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
                            f"{[c.name for c in session.captures()]}", path=path)
@@ -317,8 +324,15 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                    "settings": ch_settings, "amplitude": amplitude, "seed": seed, "max_steps": max_steps,
                    "nwalkers": nwalkers, "n_bins": n_bins, "noise": noise, "labrig": __version__,
                    "flat": None if flat_capture is None else session.capture(flat_capture).checksum}
+            prior = None
             if white_reflectance is not None:  # (absent otherwise: older fits keep their fingerprints)
                 key["white_reflectance"] = float(white_reflectance)
+            if absolute == "prior":  # the calibration's error: the prior and what it came from (a new white
+                # capture, reflectance or its sd refits; the fixed mode's fingerprint is as it was)
+                prior, cal_key = _prior_for(session, cap, ch, calibrations, float(white_reflectance or 0.0),
+                                            float(white_reflectance_sd or 0.0), flat_capture, noise)
+                key.update(amplitude="prior", white_reflectance_sd=float(white_reflectance_sd or 0.0),
+                           amplitude_prior=prior.key(), calibration=cal_key)
             fp = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
             where = fit_path(cap.name, ch, model)
             if not refit and session.find_analysis(fp) is not None:
@@ -336,12 +350,12 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
             sources = [cap.name, *dark_names] + ([flat_capture] if flat_capture is not None else [])
             centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
             prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins)
-            job_amplitude = amplitude
-            if white_reflectance is not None:  # absolute R(r) from the line's spot on the white standard
-                prof, white_name = _absolute(session, cap, prof, ch, ch_settings, pixel_mm, white_reflectance,
+            job_amplitude: str = amplitude
+            if absolute is not None:  # absolute R(r) from the line's spot on the white standard
+                prof, white_name = _absolute(session, cap, prof, ch, ch_settings, pixel_mm, float(white_reflectance or 0),
                                              flat_capture, noise)
                 sources.append(white_name)
-                job_amplitude = "fixed"
+                job_amplitude = "fixed" if prior is None else prior
             profile_arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
                               "n_pixels": prof.n_pixels.astype(np.int64),
                               "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm)}
@@ -349,7 +363,73 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                          settings=ch_settings, amplitude=job_amplitude, seed=seed, max_steps=max_steps,
                          nwalkers=nwalkers, profile=prof, profile_arrays=profile_arrays, sources=sources,
                          centre=tuple(centre), pixel_mm=pixel_mm, has_variance=var is not None,
-                         flat_capture=flat_capture)
+                         flat_capture=flat_capture,
+                         notes=(skin_note[cap.sample],) if cap.sample in skin_note else ())
+
+
+#: sample kind of a person (labrig.archive.checks.SAMPLE_KINDS): the epidermis attenuates the spot
+SKIN_KIND = "subject"
+
+
+def _absolute_mode(amplitude: str, white_reflectance: Any, white_reflectance_sd: Any) -> str | None:
+    """None (a relative profile), "fixed" or "prior" (an absolute profile), from fit_session's arguments, checked."""
+    from labrig.errors import InputError
+    from labrig.psf_absolute import check_reflectance
+
+    if amplitude not in ("free", "fixed", "prior"):
+        raise InputError(f"amplitude must be 'free', 'fixed' or 'prior', got {amplitude!r}", name="amplitude")
+    if white_reflectance is None:
+        if amplitude == "prior" or white_reflectance_sd is not None:
+            raise InputError("an amplitude prior comes from the white standard's calibration: give its reflectance "
+                             "(white_reflectance=R, --white-reflectance R[+-sd])", name="white_reflectance")
+        return None
+    _r, sd = check_reflectance(white_reflectance, white_reflectance_sd)
+    # white_reflectance alone fixes the amplitude (this function's behaviour before the prior: the same fits and
+    # fingerprints); a stated sd or amplitude "prior" gives the prior
+    return "prior" if (amplitude == "prior" or sd is not None) else "fixed"
+
+
+def _check_absolute(session: Any, caps: list[Any], *, refuse_skin: bool) -> dict[str, str]:
+    """Before any fit: every capture's line has a PSF capture on the white standard; a person's skin (the epidermis
+    attenuates the spot: docs/physics.md section 15, a free amplitude of 0.73) is refused (``refuse_skin``: the
+    prior) or warned of (the fixed amplitude, as before the prior): {skin sample: the warning}."""
+    from labrig.psf_absolute import white_psf_capture
+
+    info = session.samples()
+    # a person (kind "subject"), or a sample named as skin (the simulated rig's "skin" is recorded as a phantom)
+    skin = sorted({str(c.sample) for c in caps if (info.get(c.sample) or {}).get("kind") == SKIN_KIND
+                   or str(c.sample or "").lower().startswith("skin")})
+    why = ("the white standard's calibration does not hold on skin: the epidermis (melanin, hemoglobin) attenuates "
+           "the spot by a factor no PSF model here holds (a free amplitude came out 0.73 on the simulated skin, and "
+           "with it fixed mu_a came out +14 % off with 1 % intervals)")
+    if skin and refuse_skin:
+        raise ArchiveError(f"sample(s) {', '.join(skin)} are skin: {why}; fit skin without "
+                           "--white-reflectance, and the phantoms apart with --samples", path=str(session.path))
+    notes = {s: f"absolute profile of skin ({s}) with the amplitude fixed: {why}; its intervals exclude that error"
+             for s in skin}
+    missing = sorted({str(c.attrs.get("line")) for c in caps if white_psf_capture(session, c.attrs.get("line")) is None})
+    if missing:
+        raise ArchiveError(f"no PSF capture of line(s) {', '.join(missing)} on the white standard (sample 'white'): "
+                           "--white-reflectance makes each profile absolute from its line's spot on the standard; add "
+                           "a psf step on the white sample to the protocol, or fit without --white-reflectance",
+                           path=str(session.path))
+    return notes
+
+
+def _prior_for(session: Any, cap: Any, ch: str, cache: dict[tuple[str, str], Any], reflectance: float,
+               reflectance_sd: float, flat_capture: str | None, noise: Any) -> tuple[Any, dict[str, Any]]:
+    """(the amplitude prior of one capture's channel, what it came from for the fingerprint)."""
+    from labrig.psf_absolute import amplitude_prior, white_calibration, white_psf_capture
+
+    line = str(cap.attrs.get("line"))
+    if (line, ch) not in cache:
+        white = white_psf_capture(session, line)
+        cache[line, ch] = white_calibration(session, white, ch, reflectance=reflectance, reflectance_sd=reflectance_sd,
+                                            flat_capture=flat_capture, noise=noise)
+    cal = cache[line, ch]
+    return amplitude_prior(cal, cap), {"white_capture": cal.capture,
+                                       "white_checksum": session.capture(cal.capture).checksum,
+                                       "noise_source": cal.noise_source}
 
 
 def _absolute(session: Any, cap: Any, prof: Any, ch: str, settings: dict[str, Any], pixel_mm: float,
@@ -397,18 +477,19 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
         ck = outcome.checks
         session.write_analysis(where, job.profile_arrays, {
             "model": job.model, "channel": ch, "settings_json": json.dumps(outcome.model_settings, sort_keys=True),
-            "param_names": [], "amplitude_mode": job.amplitude, "converged": False, "informative": False,
+            "param_names": [], "amplitude_mode": str(job.amplitude), **_prior_attrs(job), "converged": False,
+            "informative": False,
             "checks_ok": False, "warnings": list(ck.warnings), "checks_json": json.dumps(ck.to_dict()),
             "centre_px": list(job.centre), "pixel_mm": job.pixel_mm, "seed": job.seed,
             "flat_capture": job.flat_capture or ""}, sources=job.sources, fingerprint=job.fingerprint)
         return {"capture": job.capture, "channel": ch, "analysis": where, "params": {}, "converged": False,
-                "checks_ok": False, "warnings": list(ck.warnings)}
+                "checks_ok": False, "warnings": list(ck.warnings), "amplitude": _amplitude_entry(job)}
     fit = outcome.fit
     ck = fit.checks
-    said = list(outcome.warnings)
+    said = list(outcome.warnings) + [n for n in job.notes if n not in outcome.warnings]
     fa: dict[str, Any] = {
         "model": job.model, "channel": ch, "settings_json": json.dumps(fit.settings, sort_keys=True),
-        "param_names": list(fit.param_names), "amplitude_mode": job.amplitude,
+        "param_names": list(fit.param_names), "amplitude_mode": str(job.amplitude), **_prior_attrs(job),
         "converged": bool(fit.converged), "acceptance_fraction": fit.acceptance_fraction,
         "tau": list(fit.tau), "ess": list(fit.ess), "steps": fit.steps, "seconds": fit.seconds,
         "waic": fit.waic, "bic": fit.bic, "log_likelihood_max": fit.log_likelihood_max,
@@ -428,14 +509,27 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
     arrays = {**job.profile_arrays, "chain": fit.chain, "correlation": fit.correlation}
     session.write_analysis(where, arrays, fa, sources=job.sources, fingerprint=job.fingerprint)
     return {"capture": job.capture, "channel": ch, "analysis": where, "params": fit.params, "derived": fit.derived,
-            "converged": bool(fit.converged), "checks_ok": None if ck is None else bool(ck.ok), "warnings": said}
+            "converged": bool(fit.converged), "checks_ok": None if ck is None else bool(ck.ok), "warnings": said,
+            "amplitude": _amplitude_entry(job)}
+
+
+def _amplitude_entry(job: FitJob) -> dict[str, Any]:
+    """The amplitude mode of a fit, and its prior where it had one (fit_session's entries)."""
+    to_dict = getattr(job.amplitude, "to_dict", None)
+    return to_dict() if to_dict is not None else {"mode": str(job.amplitude)}
+
+
+def _prior_attrs(job: FitJob) -> dict[str, Any]:
+    """The archive's record of an amplitude prior (attr ``amplitude_prior_json``), none without one."""
+    to_json = getattr(job.amplitude, "to_json", None)
+    return {} if to_json is None else {"amplitude_prior_json": to_json()}
 
 
 def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
                 max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
                 read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
                 flat_capture: str | None = None, samples: Any = None,
-                white_reflectance: float | None = None) -> dict[str, Any]:
+                white_reflectance: float | None = None, white_reflectance_sd: float | None = None) -> dict[str, Any]:
     """Fit every PSF capture of a session (or of the ``samples`` named), one fit per channel the capture's laser
     line lights.
 
@@ -448,9 +542,14 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     whose relative response (vignetting, pixel response) divides the PSF's rate before the profile is
     taken; without it the rate is used as is (vignetting then steepens the tail: on the simulated bench,
     5 % corner vignetting biases mua by +1.5 to +3 %). ``white_reflectance`` (the white standard's reflectance)
-    makes each profile absolute from its line's PSF capture on the white sample and fits it with the amplitude
-    fixed (:mod:`labrig.psf_absolute`; not for skin, whose epidermis attenuates the spot by a factor no model
-    here holds).
+    makes each profile absolute from its line's PSF capture on the white sample (:mod:`labrig.psf_absolute`).
+    Alone it fits with the amplitude fixed at 1 (the calibration taken as exact); with ``white_reflectance_sd``
+    (the reflectance's stated standard deviation, 0 allowed) or ``amplitude="prior"`` the amplitude has a
+    log-normal prior of the calibration's own error (the white capture's noise, the flat's, the power readings'
+    scatter, that sd; docs/physics.md "The amplitude prior"), recorded in attr ``amplitude_prior_json`` and in
+    each entry's ``amplitude``, and digested in the fingerprint with the white capture's checksum. Not for skin
+    (sample kind "subject", or a name starting "skin"): its epidermis attenuates the spot by a factor no model here
+    holds; refused with the prior, warned of (each fit's warnings) with the amplitude fixed.
 
     Each fit records its checks (:class:`labrig.analysis.psf_fit.FitChecks`): attrs ``converged``,
     ``informative``, ``adequate``, ``identifiable`` (where made), ``checks_ok``, ``warnings`` (what failed, in
@@ -476,7 +575,8 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
         for job in plan_fits(session, model=model, settings=settings, seed=seed, amplitude=amplitude,
                              max_steps=max_steps, nwalkers=nwalkers, gain_e_per_count=gain_e_per_count,
                              read_noise_e=read_noise_e, n_bins=n_bins, refit=refit, flat_capture=flat_capture,
-                             samples=samples, white_reflectance=white_reflectance):
+                             samples=samples, white_reflectance=white_reflectance,
+                             white_reflectance_sd=white_reflectance_sd):
             if isinstance(job, FitJob):
                 out["fitted"].append(write_fit(session, job, run_fit(job)))
             else:

@@ -21,6 +21,15 @@ did not converge warns but does not change the status.
 
 ``labrig fit-psf SESSION.h5`` (archive mode) fits every PSF capture of a session; see
 :func:`run_session`.
+
+Absolute profiles (session mode, phantoms only): ``--white-reflectance R`` makes each profile absolute from its
+laser line's PSF capture on the white standard (reflectance R), the laser power each capture recorded and the
+pixel pitch; the amplitude then has a log-normal prior whose width is the calibration's own error (the white
+capture's noise, the flat's, the power readings' scatter and the reflectance's stated sd:
+``--white-reflectance 0.99+-0.01`` or ``--white-reflectance-sd 0.01``); ``--amplitude fixed`` takes the
+calibration as exact instead (narrower intervals that leave its error out). Not for skin (a sample of kind
+"subject"): the epidermis attenuates the spot by a factor no model here holds, so such a session is refused
+with a prior; fit the phantoms apart with ``--samples``.
 """
 
 from __future__ import annotations
@@ -53,8 +62,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--beam-waist-mm", type=float, default=0.0, help="1/e^2 radius of the laser beam, mm [0]")
     p.add_argument("--thickness-mm", type=float, default=None, help="slab thickness for --model multipole (mm)")
     p.add_argument("--channel", default=None, help="R, G or B: the d'Eon table column for --model sog")
-    p.add_argument("--amplitude", choices=("free", "fixed"), default="free",
-                   help="free: fit a scale factor (default); fixed: the profile is R(r) in 1/mm^2")
+    p.add_argument("--amplitude", choices=("free", "fixed", "prior"), default=None,
+                   help="free: fit a scale factor (default without --white-reflectance); fixed: the profile is R(r) "
+                        "in 1/mm^2 (with --white-reflectance: the calibration taken as exact); prior: a log-normal "
+                        "prior of the calibration's error (the default with --white-reflectance)")
     p.add_argument("--seed", type=int_in(0, 2**63 - 1, "a non-negative seed"), default=0,
                    help="random seed of the sampler [0]")
     p.add_argument("--max-steps", type=int_in(100, 10**8, "MCMC steps, at least one convergence check"),
@@ -75,6 +86,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--refit", action="store_true", help="fit again even where a fit for the same inputs exists")
     g.add_argument("--flat-capture", default=None, metavar="NAME",
                    help="capture of a uniformly lit diffuser: divide out vignetting and pixel response")
+    g.add_argument("--samples", default=None, metavar="A,B",
+                   help="fit only these samples' PSF captures (comma-separated) [all]")
+    g.add_argument("--white-reflectance", default=None, metavar="R[+-SD]",
+                   help="the white standard's reflectance (0 < R <= 1, optionally +-its sd, e.g. 0.99+-0.01): absolute "
+                        "profiles from each line's spot on the standard, amplitude prior of the calibration's error "
+                        "(phantoms; not for skin)")
+    g.add_argument("--white-reflectance-sd", type=float, default=None, metavar="SD",
+                   help="the standard's reflectance's standard deviation (>= 0) [0, or the +-SD given]")
     p.set_defaults(func=run)
 
 
@@ -118,12 +137,20 @@ def run(args: argparse.Namespace) -> int:
         profile = RadialProfile.from_csv(text)
     except InputError as err:
         raise ConfigError(f"not a usable profile: {err}", source=str(path)) from None
+    if args.white_reflectance is not None or args.white_reflectance_sd is not None or args.samples is not None:
+        raise ConfigError("--white-reflectance, --white-reflectance-sd and --samples are for a session (SESSION.h5): "
+                          "the white standard's capture is in it; a profile CSV is fitted as it is",
+                          source="fit-psf")
+    if args.amplitude == "prior":
+        raise ConfigError("--amplitude prior comes from the white standard's calibration in a session: fit "
+                          "SESSION.h5 --white-reflectance R[+-SD]", source="--amplitude")
+    amplitude = args.amplitude or "free"
     model = get_model(args.model, **model_settings(args))
     about = {"path": str(path), "bins": int(profile.r_mm.size), "channel": profile.channel, "units": profile.units}
     try:
         with warnings.catch_warnings(record=True):
             warnings.simplefilter("always", ConvergenceWarning)  # recorded in fit.warnings, said below
-            fit = fit_psf(profile, model, amplitude=args.amplitude, seed=args.seed, max_steps=args.max_steps,
+            fit = fit_psf(profile, model, amplitude=amplitude, seed=args.seed, max_steps=args.max_steps,
                           nwalkers=args.nwalkers)
     except NoSignalError as err:  # not fitted: the same flags, no posterior
         nothing = {"model": model.name, "settings": dict(model.settings), "params": {}, "profile": about,
@@ -141,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     for w in out["warnings"]:
         print(f"labrig fit-psf: warning: {w}", file=sys.stderr)
     if args.lsq:
-        lsq = fit_psf_lsq(profile, model, amplitude=args.amplitude)
+        lsq = fit_psf_lsq(profile, model, amplitude=amplitude)
         out["least_squares"] = {
             "params": {n: {"best": float(b), "ci68": list(c68), "ci95": list(c95)}
                        for n, b, c68, c95 in zip(lsq.param_names, lsq.best, lsq.ci68, lsq.ci95, strict=True)},
@@ -166,14 +193,64 @@ def summary_of(fit: Any) -> dict[str, str]:
     return out
 
 
+def absolute_options(args: argparse.Namespace) -> dict[str, Any]:
+    """fit_session's amplitude, white_reflectance and white_reflectance_sd from the command line, checked: the
+    amplitude "free" unless --white-reflectance, then "prior" unless --amplitude fixed."""
+    from labrig.errors import InputError
+    from labrig.psf_absolute import check_reflectance, parse_reflectance
+
+    given = getattr(args, "white_reflectance", None)
+    sd_opt = getattr(args, "white_reflectance_sd", None)
+    amp = args.amplitude
+    if given is None:
+        if sd_opt is not None:
+            raise ConfigError("--white-reflectance-sd is the standard's reflectance's sd: give --white-reflectance R "
+                              "too", source="--white-reflectance-sd")
+        if amp == "prior":
+            raise ConfigError("--amplitude prior comes from the white standard's calibration: give "
+                              "--white-reflectance R[+-SD] (a session with a PSF capture on the white sample)",
+                              source="--amplitude")
+        return {"amplitude": amp or "free", "white_reflectance": None, "white_reflectance_sd": None}
+    try:
+        r, sd = parse_reflectance(given)
+        if sd_opt is not None:
+            if sd is not None:
+                raise InputError(f"the sd is given twice ({given!r} and --white-reflectance-sd {sd_opt:g}); give it "
+                                 "once", name="white_reflectance_sd")
+            r, sd = check_reflectance(r, sd_opt)
+    except InputError as err:
+        src = "--white-reflectance-sd" if err.name == "white_reflectance_sd" else "--white-reflectance"
+        raise ConfigError(f"{err}", source=src) from None
+    if amp == "free":
+        raise ConfigError("--amplitude free fits a scale factor, which --white-reflectance exists to pin: drop one "
+                          "(--amplitude prior, the default with it, or fixed)", source="--amplitude")
+    if amp == "fixed":
+        if sd:
+            raise ConfigError("--amplitude fixed takes the calibration as exact, so a reflectance sd has no effect: "
+                              "drop the sd, or use --amplitude prior", source="--amplitude")
+        return {"amplitude": "fixed", "white_reflectance": r, "white_reflectance_sd": None}
+    return {"amplitude": "prior", "white_reflectance": r, "white_reflectance_sd": 0.0 if sd is None else sd}
+
+
+def samples_of(args: argparse.Namespace) -> list[str] | None:
+    text = getattr(args, "samples", None)
+    if text is None:
+        return None
+    names = [s.strip() for s in str(text).split(",") if s.strip()]
+    if not names:
+        raise ConfigError("--samples needs at least one sample name (comma-separated)", source="--samples")
+    return names
+
+
 def run_session(args: argparse.Namespace) -> int:
     """Fit every PSF capture of a session and write the results under /analysis/psf/..."""
     from labrig.psf_archive import fit_session
 
     summary = fit_session(args.session, model=args.model, settings=model_settings(args), seed=args.seed,
-                          amplitude=args.amplitude, max_steps=args.max_steps, nwalkers=args.nwalkers,
+                          max_steps=args.max_steps, nwalkers=args.nwalkers,
                           gain_e_per_count=args.gain_e_per_count, read_noise_e=args.read_noise_e,
-                          n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture)
+                          n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture,
+                          samples=samples_of(args), **absolute_options(args))
     print(json.dumps(summary, indent=args.indent if args.indent > 0 else None))
     failed = [e for e in summary["fitted"] + summary["skipped"] if e.get("checks_ok") is False]
     for e in failed:

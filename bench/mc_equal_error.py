@@ -49,9 +49,9 @@ NR = 20
 
 # (name, layer, photons per batch): the first is the case (MCML comparison at 200 000 photons)
 CASES = [
-    ("semi-inf mua.01 mus1 g.9 n1.4", Layer(0.01, 1.0, 0.9, 1.4), 2_000),
-    ("semi-inf mua1 mus9 g0 n1.5", Layer(1.0, 9.0, 0.0, 1.5), 10_000),
-    ("semi-inf mua1 mus2 g.5 n1", Layer(1.0, 2.0, 0.5, 1.0), 10_000),
+    ("semi-inf mua.01 mus1 g.9 n1.4", Layer(0.01, 1.0, 0.9, 1.4), 1_000),
+    ("semi-inf mua1 mus9 g0 n1.5", Layer(1.0, 9.0, 0.0, 1.5), 5_000),
+    ("semi-inf mua1 mus2 g.5 n1", Layer(1.0, 2.0, 0.5, 1.0), 5_000),
 ]
 
 
@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=None, help="interleaved repeats (default 5, quick 3)")
     args = ap.parse_args(argv)
     repeats = args.repeats or (3 if args.quick else 5)
-    batches = 16 if args.quick else 32
+    batches = 32 if args.quick else 64
     cases = CASES[:1] if args.quick else CASES
     two = min(2, resolve_threads(None))
     simulate(Layer(1.0, 9.0, 0.75, 1.0, 0.2), photons=100, seed=0, radial_bins=2, r_max=1.0)  # compile first

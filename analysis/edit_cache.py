@@ -68,7 +68,7 @@ from labrig.analysis.spectra import (
     radial_power_spectrum,
     rounding_noise,
 )
-from labrig.analysis.translucency import MAX_BASIS_CONDITION, Edits
+from labrig.analysis.translucency import MAX_BASIS_CONDITION, Components, Edits, change_translucency
 from labrig.errors import InputError
 
 __all__ = ["SkinEditCache", "probe_radius_px", "probe_pad_px", "PAD_RULE"]
@@ -304,7 +304,7 @@ class _Map:
         frame = np.pad(self.x, ((py, ny - py - h), (px, nx - px - w)), mode="symmetric")
         spec = sfft.rfft2(frame, workers=_dc.FFT_WORKERS)
         hit = ((ny, nx), (py, px), spec)
-        _lru_put(self.spectra, plan, hit, 3)
+        _lru_put(self.spectra, plan, hit, 2)
         return hit
 
 
@@ -341,6 +341,7 @@ class _Basis:
     """What a basis fixes: the filled components, the image they make, the maps and the JND."""
 
     b: np.ndarray
+    cf: np.ndarray  # (3, h, w) the filled components
     filled: np.ndarray
     ref: np.ndarray
     lin_s: np.ndarray
@@ -372,15 +373,22 @@ class SkinEditCache:
     docstring). ``edit(B, target, edits, max_gain).image`` is what ``edit_skin`` returns for them.
 
     Parameters are :func:`~labrig.analysis.skin_edit.edit_skin`'s; ``keep``: how many (basis, target) changes
-    and bases are kept (least recently used dropped)."""
+    and bases are kept (least recently used dropped); ``spectra_bytes``: the most memory the kept forward
+    spectra take (a basis' four maps hold one or two frames' spectra each)."""
 
     def __init__(self, rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, pixel_mm: float, *,
                  density_noise: np.ndarray | float | None = None, white: np.ndarray | None = None,
-                 margin: int = 8, dtype: Any = np.float64, keep: int = 8) -> None:
+                 margin: int = 8, dtype: Any = np.float64, keep: int = 6,
+                 spectra_bytes: int = 192 * 2**20, replica: bool = True) -> None:
         self.rgb, self.skin, self.source, self.pixel_mm = rgb, skin, source, float(pixel_mm)
         self.density_noise, self.white_arg, self.margin = density_noise, white, margin
         self.wdt = np.dtype(dtype)
         self.keep = keep
+        self.spectra_bytes = spectra_bytes
+        #: Whether changes run through the replica of the engine's steps (fast) or the engine itself: the
+        #: replica where it knows the engine's frames (not its DCT frames) and reproduced the first change.
+        self.replica = replica and not getattr(_dc, "DCT_FRAMES", False)
+        self.checked = False
         x = np.asarray(rgb, dtype=np.float64)
         if x.ndim != 3 or x.shape[2] != 3:
             raise InputError(f"expected an (H, W, 3) colour image, got shape {x.shape}", name="image")
@@ -494,9 +502,18 @@ class SkinEditCache:
             np.exp(lh, out=lh)
             lin_h.append(lh)
         ref = np.mean(filled[np.broadcast_to(True, hw)] / self.w, axis=0)
-        out = _Basis(b, filled, ref, lin_s, lin_h, base, stats)
+        out = _Basis(b, cf, filled, ref, lin_s, lin_h, base, stats)
         _lru_put(self._bases, key, out, self.keep)
         return out
+
+    def _trim_spectra(self, keep: _Map) -> None:
+        """Drop kept forward spectra beyond :attr:`spectra_bytes`: the least recent bases' first, then the
+        other maps' older frames (``keep``, the map in use, keeps its newest)."""
+        maps = [m for bs in self._bases.values() for m in (bs.shading, *bs.hemoglobin) if m is not None]
+        total = sum(v[2].nbytes for m in maps for v in m.spectra.values())
+        for m in maps:  # oldest basis first
+            while total > self.spectra_bytes and m.spectra and not (m is keep and len(m.spectra) == 1):
+                total -= m.spectra.popitem(last=False)[1][2].nbytes
 
     def _noise_of(self, a: np.ndarray, gain: float) -> float | None:
         sig_d = self.noise
@@ -543,6 +560,7 @@ class SkinEditCache:
             if 2 * r >= max(h, w):
                 break
         shape, (oy, ox), spec = mp.forward(r)
+        self._trim_spectra(mp)
         ny = shape[0]
         df = 1.0 / (32.0 * max(shape) * p)
         f_max = math.hypot(0.5 / p, 0.5 / p)
@@ -573,6 +591,30 @@ class SkinEditCache:
         if hit is not None:
             self._changes.move_to_end(key)
             return hit
+        if not self.replica:
+            dplan = self._engine_change(bs, tgt)
+        else:
+            dplan = self._replica_change(bs, tgt, raw, max_gain)
+            if not self.checked:
+                # once per cache: the replica must give the engine's planes (it follows the engine's code; an
+                # engine changed since would show here), else the engine runs every change from now on
+                ref = self._engine_change(bs, tgt)
+                self.checked = True
+                if not float(np.max(np.abs(dplan - ref))) <= 1e-12 * float(np.max(np.abs(ref))):
+                    self.replica = False
+                    dplan = ref
+        _lru_put(self._changes, key, dplan, self.keep)
+        return dplan
+
+    def _engine_change(self, bs: _Basis, tgt: tuple) -> np.ndarray:
+        """The JND-free change by the engine itself (change_translucency as edit_skin calls it): the planes."""
+        sep = Components(melanin=bs.cf[0], hemoglobin=bs.cf[1], shading=bs.cf[2], B=bs.b)
+        ch = change_translucency(bs.filled, None, sep, self.source, tgt, self.pixel_mm, white=self.w_ill,
+                                 noise=self.noise, edits=None, dtype=self.wdt)
+        return np.moveaxis(ch.image, -1, 0)
+
+    def _replica_change(self, bs: _Basis, tgt: tuple, raw: tuple, max_gain: float) -> np.ndarray:
+        """The JND-free change by the replica of the engine's steps, with their target-independent parts kept."""
         src = self.src
         caps = [None if (src[k] is None or raw[k] is None or not np.isfinite(max_gain))
                 else (raw[k], src[k], float(max_gain)) for k in range(3)]
@@ -594,7 +636,6 @@ class SkinEditCache:
             np.multiply(dplan[k], res[0], out=dplan[k])
         if not np.all(np.isfinite(dplan)):
             raise _Fallback
-        _lru_put(self._changes, key, dplan, self.keep)
         return dplan
 
     def _edit(self, b: np.ndarray, target: Any, edits: Edits | None, max_gain: float) -> np.ndarray:

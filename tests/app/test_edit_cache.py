@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from labrig.analysis import kernels
+from labrig.analysis import deconvolution, kernels
 from labrig.analysis.basis import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
 from labrig.analysis.edit_cache import PAD_RULE, SkinEditCache, probe_pad_px, probe_radius_px
 from labrig.analysis.kernels import kernel_radius_px
@@ -65,11 +65,14 @@ SEQUENCE = [
 ]
 
 
-@pytest.mark.parametrize("full, p", [(False, 0.1), (True, 0.1), (False, 0.8)],
-                         ids=["feathered", "skin-fills-box", "feathered-coarse"])
-def test_cached_edit_is_edit_skin(full, p):
+@pytest.mark.parametrize("full, p, replica", [(False, 0.1, True), (True, 0.1, True), (False, 0.8, True),
+                                               (False, 0.1, False)],
+                         ids=["feathered", "skin-fills-box", "feathered-coarse", "engine-path"])
+def test_cached_edit_is_edit_skin(full, p, replica):
     prep = _patch(full=full)
-    ec = SkinEditCache(prep.rgb, prep.skin, SOURCE, p, density_noise=prep.density_noise)
+    # (the box-filling case keeps one change and no spectrum: every eviction path runs)
+    small = {"keep": 1, "spectra_bytes": 1} if full else {}
+    ec = SkinEditCache(prep.rgb, prep.skin, SOURCE, p, density_noise=prep.density_noise, replica=replica, **small)
     try:
         for bi, k, gain, ed in SEQUENCE + SEQUENCE[:3]:
             tgt = SOURCE.scaled(k)
@@ -78,12 +81,21 @@ def test_cached_edit_is_edit_skin(full, p):
             _close(ec.edit(BASES[bi], tgt, edits=ed, max_gain=gain), ref)
     finally:
         ec.close()
+    # The replica of the engine's steps runs where the engine has the frames it knows (it checks itself against
+    # the engine on its first change and would have handed over to the engine if it differed)
+    assert ec.replica == (replica and not getattr(deconvolution, "DCT_FRAMES", False))
+    if not ec.replica:
+        return
     # both frames of the FFT engine were used: the exact mirror (a kernel as wide as the box) at 0.1 mm, a padded
     # frame (a narrower kernel) at 0.8 mm
     shapes = {v[0] for bs in ec._bases.values() for m in [bs.shading, *bs.hemoglobin] if m is not None
               for v in m.spectra.values()}
     h, w = ec.xb.shape[:2]
-    assert ((2 * h, 2 * w) in shapes) if p < 0.5 else any(s[0] < 2 * h and s[1] < 2 * w for s in shapes)
+    if full:
+        assert sum(len(m.spectra) for bs in ec._bases.values() for m in [bs.shading, *bs.hemoglobin]
+                   if m is not None) <= 1
+    else:
+        assert ((2 * h, 2 * w) in shapes) if p < 0.5 else any(s[0] < 2 * h and s[1] < 2 * w for s in shapes)
 
 
 def test_cached_edit_float32_and_estimated_noise():

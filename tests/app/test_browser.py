@@ -5,7 +5,9 @@ What a person does, through real mouse and keyboard input: the page loads and pa
 on the scatter changes the basis and the maps (their numbers are the server's for that basis); a rectangle drawn on
 the image re-runs ICA on those rows and columns; a slider changes the edit and the preview; the export writes the
 file; save keeps the decision (in the session's /analysis, refused with a message and nothing lost while another
-process holds its lock); the app reopened offers the saved basis; a request without the token is refused.
+process holds its lock); the app reopened offers the saved basis and lists the ICA runs it kept; a request without
+the token is refused; a hemoglobin reference opened on the page is drawn as a third handle, "use as b_H" moves the
+hemoglobin handle onto it and Ctrl+Z undoes that.
 
 Screenshots of each state go to ``$LABRIG_APP_SCREENSHOTS`` when set, else to the test run's
 ``tmp_path_factory`` folder ``app-screenshots*`` (printed); the assertions are on structure and values, never on
@@ -251,6 +253,7 @@ def test_session_save_lock_and_reopen_in_chromium(browser, shots, serve, skin_se
     with serve(server):
         ctx, page = _open(browser, server, shots, "11-session-loaded.png")
         assert page.is_hidden("#use-saved") and page.inner_text("#saved-line") == ""
+        server.post_region({"region": [8, 56, 8, 72]})  # a drawn region's ICA run: the saved history shows it on reopen
         page.click("#save")
         msg = _status(page, "saved the")
         assert "/analysis/app/skin" in msg and page.inner_text("#saved-state") == "saved"
@@ -290,4 +293,58 @@ def test_session_save_lock_and_reopen_in_chromium(browser, shots, serve, skin_se
         np.testing.assert_allclose(got["melanin"], _unit(expect["melanin"]), rtol=1e-12)
         assert page2.evaluate("() => S.edit.shading") == -2
         assert page2.inner_text("#saved-state") == "saved"
+        # the saved ICA history: the drawn region's run, which this opening has not run, listed as saved
+        assert page2.locator("#runs li.saved").count() == 1
+        assert "saved: rows 8..56, cols 8..72" in page2.inner_text("#runs li.saved")
+        assert page2.locator("#runs li").count() == 1 + len(st2.runs)
         ctx2.close()
+
+
+def test_hemoglobin_reference_handle_in_chromium(app, browser, shots, serve, tmp_path):
+    """The third handle: none on an image (the page says why), a basis JSON with a "hemoglobin_reference" record
+    opened with the page's control draws it (line and wedge) with its numbers; "use as b_H" puts the
+    hemoglobin handle on it and Ctrl+Z undoes that."""
+    from labrig.ui.app.server import AppServer
+    from labrig.ui.app.state import plane_from_vector
+
+    v = _unit([0.2056, 0.6700, 0.7133])  # the direction measured on the simulated rig (docs/hemoglobin_reference.md)
+    p1, p2 = plane_from_vector(v)
+    rec = {"hemoglobin": [float(x) for x in v], "handle": [p1, p2], "plane_angle_deg": math.degrees(math.atan2(p2, p1)),
+           "plane_sigma_deg": 1.03, "sigma_deg": 0.66, "snr": 13.2, "warnings": ["a test warning"]}
+    ref_file = tmp_path / "basis.json"
+    ref_file.write_text(json.dumps({"melanin": [0.41, 0.36, 0.84], "hemoglobin": rec["hemoglobin"],
+                                    "hemoglobin_reference": rec}), encoding="utf-8")
+    server = AppServer(app.state, out_dir=str(tmp_path))
+    with serve(server):
+        ctx, page = _open(browser, server)
+        assert page.is_hidden("#use-reference") and "image" in page.inner_text("#reference-line")
+        assert page.evaluate("() => S.drawn.reference") is None
+        page.set_input_files("#open-reference", str(ref_file))
+        page.wait_for_function("() => S.drawn.reference && S.refAngles", timeout=TIMEOUT_MS)
+        drawn = page.evaluate("""() => { const { c, cx, cy, R } = scatterGeom();
+                                         return { ...S.drawn.reference, cx, cy, R }; }""")
+        assert drawn["x"] == pytest.approx(drawn["cx"] + p1 * drawn["R"], abs=1e-9)
+        assert drawn["y"] == pytest.approx(drawn["cy"] - p2 * drawn["R"], abs=1e-9)
+        assert drawn["wedge_deg"] == pytest.approx([rec["plane_angle_deg"] - 1.03, rec["plane_angle_deg"] + 1.03])
+        assert page.locator("#vectors tbody tr").count() == 7 and "Hb ref" in page.inner_text("#vectors")
+        line = page.inner_text("#reference-line")
+        assert "basis.json" in line and "SNR 13.2" in line and "a test warning" in line
+        h0 = page.evaluate("() => S.basis.hemoglobin")
+        assert f"angle to your b_H {_angle(h0, v):.2f}" in line
+        _shot(page, shots, "21-hemoglobin-reference.png")
+        # "use as b_H": the hemoglobin handle moves onto it; the maps follow; Ctrl+Z undoes it
+        n = page.evaluate("() => S.latency.length")
+        page.click("#use-reference")
+        _settle(page, n)
+        got = page.evaluate("() => planeFromVec(S.basis.hemoglobin)")
+        assert got == pytest.approx([p1, p2], abs=1e-12)
+        assert page.evaluate("() => S.refAngles.to_user_deg") == pytest.approx(0.0, abs=1e-6)
+        _shot(page, shots, "22-reference-used.png")
+        page.locator("#scatter").focus()
+        page.keyboard.press("Control+z")
+        assert page.evaluate("() => S.basis.hemoglobin") == h0
+        ctx.close()
+
+
+def _angle(a, b):
+    return math.degrees(math.acos(min(1.0, float(_unit(a) @ _unit(b)))))

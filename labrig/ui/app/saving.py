@@ -14,7 +14,9 @@ basis came from.
   ``<stem>.app.json`` with the same record and the ``labrig translucency`` command that reproduces the export.
 
 ``labrig translucency SESSION.h5 --basis session`` reads the saved basis with :func:`session_basis`; the app
-finds a saved decision again with :func:`find_saved` when it reopens the input.
+finds a saved decision again with :func:`find_saved` when it reopens the input, and shows the ICA runs it kept
+(:func:`earlier_runs`: those this opening has not run again); a later save keeps them before this opening's runs,
+so the region history grows across openings.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ import numpy as np
 
 from labrig.errors import ArchiveError, ConfigError, LabrigError
 
-__all__ = ["ANALYSIS_ROOT", "SaveRefused", "classify", "save", "find_saved", "session_basis", "is_session"]
+__all__ = ["ANALYSIS_ROOT", "SaveRefused", "classify", "save", "find_saved", "session_basis", "is_session",
+           "earlier_runs"]
 
 #: Where the app's decisions go in a session: /analysis/app/<sample>.
 ANALYSIS_ROOT = "app"
@@ -62,14 +65,45 @@ def _same(a: Any, b: Any) -> bool:
     return a is not None and b is not None and float(np.max(np.abs(np.array(_unit(a)) - np.array(_unit(b))))) < SAME
 
 
-def classify(state: Any, bm: np.ndarray, bh: np.ndarray) -> tuple[str, list[int] | None]:
-    """Where the basis came from: ``("ica", region)`` when it is an ICA run's pair (the latest such run),
-    ``("default", None)`` for the published defaults, else ``("manual", region of the latest ICA run)`` (the
-    run the user started from)."""
+def _run_key(run: dict[str, Any]) -> tuple:
+    """A run's substance (not its time): two openings that ran ICA on the same region and got the same vectors
+    ran the same run."""
+    def r(v: Any) -> Any:
+        return None if v is None else tuple(round(float(x), 12) for x in v)
+    score = run.get("score_deg")
+    return (r(run.get("region")), r(run.get("melanin")), r(run.get("hemoglobin")),
+            None if score is None else round(float(score), 12))
+
+
+def earlier_runs(saved: dict[str, Any] | None, state: Any) -> list[dict[str, Any]]:
+    """The ICA runs a saved decision kept (``ica_runs``) that are not among ``state``'s runs, oldest first."""
+    if not saved or not isinstance(saved.get("ica_runs"), list):
+        return []
+    now = {_run_key(r.as_dict()) for r in getattr(state, "runs", [])}
+    out, seen = [], set()
+    for run in saved["ica_runs"]:
+        if not isinstance(run, dict):
+            continue
+        try:
+            k = _run_key(run)
+        except (TypeError, ValueError):
+            continue
+        if k not in now and k not in seen:
+            seen.add(k)
+            out.append(run)
+    return out
+
+
+def classify(state: Any, bm: np.ndarray, bh: np.ndarray,
+             earlier: list[dict[str, Any]] | None = None) -> tuple[str, list[int] | None]:
+    """Where the basis came from: ``("ica", region)`` when it is an ICA run's pair (the latest such run of this
+    opening, else of the ``earlier`` runs a saved decision kept), ``("default", None)`` for the published
+    defaults, else ``("manual", region of the latest ICA run)`` (the run the user started from)."""
     runs = list(getattr(state, "runs", []))
-    for run in reversed(runs):
-        if _same(bm, run.melanin) and _same(bh, run.hemoglobin):
-            return "ica", None if run.region is None else [int(v) for v in run.region]
+    for run in [*reversed([r.as_dict() for r in runs]), *reversed(earlier or [])]:
+        if _same(bm, run.get("melanin")) and _same(bh, run.get("hemoglobin")):
+            reg = run.get("region")
+            return "ica", None if reg is None else [int(v) for v in reg]
     if _same(bm, state.default.melanin) and _same(bh, state.default.hemoglobin):
         return "default", None
     last = runs[-1] if runs else None
@@ -86,15 +120,17 @@ def _finite(x: Any) -> Any:
     return x
 
 
-def record(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any) -> dict[str, Any]:
-    """The decision as JSON: basis, its source and region, the edit, the ICA history and the provenance."""
+def record(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any,
+           earlier: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The decision as JSON: basis, its source and region, the edit, the ICA history (the ``earlier`` runs an
+    earlier save kept, then this opening's) and the provenance."""
     from labrig import __version__
 
-    source, region = classify(state, bm, bh)
+    source, region = classify(state, bm, bh, earlier)
     return _finite({
         "basis": {"melanin": _unit(bm), "hemoglobin": _unit(bh)}, "basis_source": source, "region": region,
         "edit": {k: getattr(edit, k) for k in ("scale", "target", "melanin", "hemoglobin", "shading", "max_gain")},
-        "ica_runs": [r.as_dict() for r in getattr(state, "runs", [])], "saved": _now(), "labrig_version": __version__,
+        "ica_runs": [*(earlier or []), *(r.as_dict() for r in getattr(state, "runs", []))], "saved": _now(), "labrig_version": __version__,
         "input": os.path.abspath(state.path), "sample": getattr(state, "sample", None)})
 
 
@@ -122,12 +158,13 @@ def _locked(err: BaseException) -> bool:
             or (isinstance(err, OSError) and err.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EACCES)))
 
 
-def save_session(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any) -> dict[str, Any]:
+def save_session(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any,
+                 earlier: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """Write the decision into ``/analysis/app/<sample>`` of the session, holding its writer lock only for the
     write. Raises :class:`SaveRefused` (nothing written) when another process holds the lock."""
     from labrig.session import open_session
 
-    rec = record(state, bm, bh, edit)
+    rec = record(state, bm, bh, edit, earlier)
     try:
         session = open_session(state.path, "a")
     except (ArchiveError, OSError) as err:
@@ -232,9 +269,10 @@ def command(state: Any, out: str, basis_file: str, edit: Any, region: list[int] 
     return cmd
 
 
-def save_image(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any, out_dir: str) -> dict[str, Any]:
+def save_image(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any, out_dir: str,
+               earlier: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """Beside the outputs: the basis JSON and a sidecar with the decision and the reproducing command."""
-    rec = record(state, bm, bh, edit)
+    rec = record(state, bm, bh, edit, earlier)
     basis_file, sidecar = image_files(state, out_dir)
     stem = os.path.splitext(os.path.basename(state.path))[0]
     rec["command"] = command(state, os.path.join(out_dir, stem + "-edited.png"), basis_file, edit, rec["region"])
@@ -247,11 +285,13 @@ def save_image(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any, out_dir: s
     return {**rec, "saved_to": "files", "sidecar": sidecar}
 
 
-def save(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any, out_dir: str) -> dict[str, Any]:
-    """Save into the session (a session input) or beside the outputs (an image)."""
+def save(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any, out_dir: str,
+         earlier: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Save into the session (a session input) or beside the outputs (an image); ``earlier``: the ICA runs an
+    earlier save kept that this opening has not run (:func:`earlier_runs`), kept before this opening's."""
     if is_session(state.path):
-        return save_session(state, bm, bh, edit)
-    return save_image(state, bm, bh, edit, out_dir)
+        return save_session(state, bm, bh, edit, earlier)
+    return save_image(state, bm, bh, edit, out_dir, earlier)
 
 
 def find_saved(state: Any, out_dir: str) -> dict[str, Any] | None:

@@ -12,15 +12,20 @@ API (JSON unless said):
 
 ``GET /api/info``
     The image, its prepared state (skin, noise, ICA and policy basis, the default), the skin's density
-    scatter on the plane orthogonal to (1, 1, 1), the ICA history, and ``saved``: the decision an earlier
-    save left for this input (or null).
+    scatter on the plane orthogonal to (1, 1, 1), the ICA history, ``saved``: the decision an earlier
+    save left for this input (or null), ``saved_runs``: the ICA runs that decision kept which this opening has
+    not run again, and ``reference``: the hemoglobin direction measured by pressure blanching
+    (:mod:`labrig.ui.app.reference`; ``record`` or null, and ``reason`` when null).
 ``GET /api/view?name=diffuse|skin``
     A fixed view, binary (see :func:`pack_views`).
 ``POST /api/render`` ``{"basis": {"melanin": [R,G,B], "hemoglobin": [R,G,B]}, "edit": {...}, "level": 0|1,
 "views": [...]}``
     The maps of the basis and the edited preview, binary, with their numbers.
 ``POST /api/check`` ``{"basis": ...}``
-    The physical check, condition and angles to the ICA and default vectors.
+    The physical check, condition and angles to the ICA and default vectors (and, with a hemoglobin reference,
+    ``reference``: its angles to the user's, the ICA and the default b_H).
+``POST /api/reference`` ``{"file": {...a basis JSON's content...}, "name": "basis.json"}``
+    Show that file's ``"hemoglobin_reference"`` as the third handle; the reference as in ``/api/info``.
 ``POST /api/region`` ``{"region": [r0, r1, c0, c1]}``
     ICA on that region of the skin; the run, and the history.
 ``POST /api/export`` ``{"basis": ..., "edit": ..., "name": "out.png"}``
@@ -131,7 +136,8 @@ class Conflict(Exception):
 class AppServer:
     """The app's state and the request handling around one :class:`AppState`."""
 
-    def __init__(self, state: AppState, *, out_dir: str, token: str | None = None, host: str = "127.0.0.1") -> None:
+    def __init__(self, state: AppState, *, out_dir: str, token: str | None = None, host: str = "127.0.0.1",
+                 hemoglobin_reference: str | None = None) -> None:
         self.state = state
         self.out_dir = out_dir
         self.token = token or secrets.token_urlsafe(24)
@@ -144,6 +150,11 @@ class AppServer:
 
         #: what an earlier save left for this input (labrig.ui.app.saving), offered by the page
         self.saved: dict[str, Any] | None = find_saved(state, out_dir)
+        from labrig.ui.app.reference import at_open
+
+        #: the third handle (labrig.ui.app.reference): ``hemoglobin_reference`` (a basis JSON or SESSION.h5; an
+        #: error when unreadable), else the opened session's blanching (fails soft: none, with the reason)
+        self.reference = at_open(state.path, hemoglobin_reference)
 
     # ---------------------------------------------------------------- helpers
     def basis(self, body: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -170,7 +181,16 @@ class AppServer:
             out["to_ica_deg"] = {"melanin": angle_deg(bm, np.array(ica.melanin)),
                                  "hemoglobin": angle_deg(bh, np.array(ica.hemoglobin))}
         out["plane"] = {"melanin": plane_from_vector(bm), "hemoglobin": plane_from_vector(bh)}
+        ref = self.reference.angles(bh, ica.hemoglobin, st.default.hemoglobin)
+        if ref is not None:
+            out["reference"] = ref
         return out
+
+    def earlier_runs(self) -> list[dict[str, Any]]:
+        """The ICA runs the saved decision kept that this opening has not run (labrig.ui.app.saving.merge_runs)."""
+        from labrig.ui.app.saving import earlier_runs
+
+        return earlier_runs(self.saved, self.state)
 
     def _name(self, body: dict, key: str, default: str, exts: tuple[str, ...]) -> str:
         name = body.get(key, default)
@@ -188,6 +208,8 @@ class AppServer:
         info["out_dir"] = self.out_dir
         info["input_kind"] = "session" if is_session(self.state.path) else "image"
         info["saved"] = self.saved
+        info["saved_runs"] = self.earlier_runs()
+        info["reference"] = self.reference.as_dict()
         return _finite(info)
 
     def get_view(self, name: str) -> bytes:
@@ -259,6 +281,22 @@ class AppServer:
             raise BadRequest(str(err)) from None
         return _finite({"run": run.as_dict(), "runs": [x.as_dict() for x in self.state.runs]})
 
+    def post_reference(self, body: dict) -> dict[str, Any]:
+        """A basis JSON's content with a ``"hemoglobin_reference"`` record (the page's "open reference..."): it
+        becomes the third handle."""
+        from labrig.ui.app.reference import from_json
+
+        name = body.get("name", "the file")
+        if not isinstance(name, str) or len(name) > 255:
+            raise BadRequest('"name" must be the file\'s name (a text)')
+        if "file" not in body:
+            raise BadRequest('"file" must be the content of a basis JSON that labrig hemoglobin-reference -o wrote')
+        try:
+            self.reference = from_json(body["file"], os.path.basename(name) or "the file")
+        except LabrigError as err:
+            raise BadRequest(str(err)) from None
+        return _finite(self.reference.as_dict())
+
     def basis_json(self, bm: np.ndarray, bh: np.ndarray) -> dict[str, Any]:
         return {"melanin": [float(v) for v in bm / np.linalg.norm(bm)],
                 "hemoglobin": [float(v) for v in bh / np.linalg.norm(bh)]}
@@ -278,7 +316,7 @@ class AppServer:
         e = self.edit(body)
         try:
             with self.save_lock:
-                rec = save(self.state, bm, bh, e, self.out_dir)
+                rec = save(self.state, bm, bh, e, self.out_dir, earlier=self.earlier_runs())
         except SaveRefused as err:
             raise Conflict(str(err)) from None
         self.saved = rec
@@ -310,7 +348,7 @@ class AppServer:
                           metadata=None if st.img is None else st.img.metadata)
         from labrig.ui.app.saving import classify, command
 
-        source, region = classify(st, rbm, rbh)
+        source, region = classify(st, rbm, rbh, self.earlier_runs())
         cmd = command(st, out, basis_path, e, region)
         info = {"input": st.path, "output": out, "basis": saved, "basis_file": basis_path,
                 "basis_source": source, "region": region,
@@ -488,6 +526,7 @@ def make_app(server: AppServer) -> Any:
     for path, method in (("/api/render", server.post_render), ("/api/check", server.post_check),
                          ("/api/region", server.post_region), ("/api/export", server.post_export),
                          ("/api/save", server.post_save), ("/api/save-basis", server.post_save_basis),
+                         ("/api/reference", server.post_reference),
                          ("/api/bench", server.post_bench)):
         routes.append(Route(path, post(method), methods=["POST"]))
 

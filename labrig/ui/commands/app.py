@@ -5,7 +5,9 @@ on a drawn region, and the translucency edit with its preview; the export runs t
 ``labrig translucency`` (:mod:`labrig.retouch`) and gives the same image for the same settings. Save keeps the
 basis, region and edit: in a session's /analysis/app/<sample> (its writer lock taken for the write only; then
 ``labrig translucency SESSION.h5 --basis session`` uses it), or beside an image as STEM.app.basis.json and
-STEM.app.json with the reproducing command; the app reopened on the input offers it. See docs/app.md.
+STEM.app.json with the reproducing command; the app reopened on the input offers it. A hemoglobin direction
+measured by pressure blanching is a third handle: the opened session's (when it holds the blanching captures of the
+hemoglobin-reference protocol), or --hemoglobin-reference FILE's. See docs/app.md.
 Without INPUT it opens the shipped public-domain portrait (scikit-image's astronaut) when installed.
 """
 
@@ -30,6 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--extinction", type=float_in(0.0, 0.5, "the analyzer's extinction ratio"), metavar="EPS",
                    help="analyzer extinction for a session's PP/PS split")
     p.add_argument("--sample", metavar="NAME", help="for a session holding pairs of several samples: which one")
+    p.add_argument("--hemoglobin-reference", metavar="FILE",
+                   help="a third handle, the hemoglobin direction measured by pressure blanching: a basis JSON that "
+                        "labrig hemoglobin-reference SESSION.h5 -o FILE wrote, or such a SESSION.h5 (measured) "
+                        "[the opened session's blanching captures, when it has them]")
     p.add_argument("--out-dir", metavar="DIR", help="where exports and basis files go [the current folder]")
     p.add_argument("--host", default="127.0.0.1", help="address to bind [127.0.0.1; anything else is reachable "
                    "from other machines]")
@@ -47,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as err:
         raise ConfigError(f"labrig app needs Starlette and uvicorn ({err.name} is missing): "
                           "pip install 'labrig[app]'", source="labrig app") from None
+    from labrig.ui.app.saving import is_session
     from labrig.ui.app.server import AppServer, make_server, url_of
     from labrig.ui.app.state import AppState
 
@@ -67,16 +74,25 @@ def run(args: argparse.Namespace) -> int:
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(f"warning: binding to {args.host}: anyone who can reach it and has the URL's token can use the app",
               file=sys.stderr)
+    if args.hemoglobin_reference is not None and not os.path.isfile(args.hemoglobin_reference):
+        raise ConfigError(f"no such file {args.hemoglobin_reference}", source="--hemoglobin-reference")
     print(f"preparing {path} (noise model, faces, skin map, ICA on the skin) ...")
     state = AppState(path, source_psf=source, pixel_mm=pixel, extinction=args.extinction,
                      sample=args.sample)
     for line in state.prep.describe():
         print(line)
-    app = AppServer(state, out_dir=out_dir, host=args.host)
+    app = AppServer(state, out_dir=out_dir, host=args.host, hemoglobin_reference=args.hemoglobin_reference)
     if app.saved is not None and "error" not in app.saved:
         print(f"found a saved {app.saved.get('basis_source')} basis ({app.saved.get('saved')}); the page offers it")
     elif app.saved is not None:
         print(app.saved["error"], file=sys.stderr)
+    ref = app.reference
+    if ref.record is not None:
+        r = ref.record
+        print(f"hemoglobin reference ({ref.file}): handle ({r['handle'][0]:.4f}, {r['handle'][1]:.4f}), in-plane "
+              f"angle {r['plane_angle_deg']:.2f} +- {r['plane_sigma_deg']:.2f} deg; the page shows it as a third handle")
+    elif is_session(path):
+        print(ref.reason)
     srv = make_server(app, args.port)
     url = url_of(app)
     print(f"labrig app: {url}")

@@ -29,6 +29,7 @@ const S = {
   dims: { w: 1, h: 1, f: 1 },
   paintWaiters: { maps: [], edited: [] },
   latency: [],
+  drawn: { reference: null },
 };
 const storeKey = () => "labrig-app:" + (S.info ? S.info.path + ":" + S.info.width + "x" + S.info.height : "");
 
@@ -143,7 +144,10 @@ function showCheck(c) {
     row("user b_H", S.basis.hemoglobin, "h", c.to_ica_deg && c.to_ica_deg.hemoglobin, c.to_default_deg.hemoglobin),
     row("ICA b_M", ica.melanin, "m"), row("ICA b_H", ica.hemoglobin, "h"),
     row("default b_M", S.info.default.melanin, "m"), row("default b_H", S.info.default.hemoglobin, "h"),
+    ...(refRecord() && c.reference ? [row("Hb ref", refRecord().hemoglobin, "ref", c.reference.to_ica_deg, c.reference.to_default_deg)] : []),
   ].join("");
+  S.refAngles = c.reference || null;
+  showReference();
   const p = $("check");
   p.className = c.physical ? "" : "bad";
   p.innerHTML = `user basis: ${c.physical ? "physical (no negative component)" : "UNPHYSICAL (a negative component)"}; ` +
@@ -184,6 +188,59 @@ function drawScatter() {
   }
   handle(S.basis.melanin, "#ff9e57", "user", S.active === "melanin" ? "M*" : "M");
   handle(S.basis.hemoglobin, "#ff5a7a", "user", S.active === "hemoglobin" ? "H*" : "H");
+  drawReference(g, cx, cy, R);
+}
+
+// The third handle: the hemoglobin direction measured by pressure blanching (docs/app.md), a line from the origin
+// to its handle with a wedge of +- its in-plane sigma out to the rim; drawn over the others, hollow, not draggable.
+const REF_COLOUR = "#4dd0e1";
+function refRecord() { const r = S.info && S.info.reference; return r && r.record ? r.record : null; }
+function drawReference(g, cx, cy, R) {
+  const rec = refRecord();
+  S.drawn = S.drawn || {};
+  S.drawn.reference = null;
+  if (!rec) return;
+  const [p1, p2] = rec.handle, th = Math.atan2(p2, p1), sg = (rec.plane_sigma_deg || 0) * Math.PI / 180;
+  const x = cx + p1 * R, y = cy - p2 * R;
+  // canvas angles run clockwise (y down): the plane's angle th is -th on the canvas
+  g.fillStyle = "rgba(77,208,225,0.18)";
+  g.beginPath(); g.moveTo(cx, cy); g.arc(cx, cy, R, -th - sg, -th + sg); g.closePath(); g.fill();
+  g.strokeStyle = REF_COLOUR; g.lineWidth = 1.5; g.setLineDash([2, 3]);
+  g.beginPath(); g.moveTo(cx, cy); g.lineTo(x, y); g.stroke(); g.setLineDash([]);
+  g.beginPath(); g.moveTo(x, y - 7); g.lineTo(x + 7, y); g.lineTo(x, y + 7); g.lineTo(x - 7, y); g.closePath(); g.stroke();
+  g.lineWidth = 1;
+  g.fillStyle = REF_COLOUR; g.fillText("Hb ref", x + 9, y + 14);
+  S.drawn.reference = { x, y, angle_deg: th * 180 / Math.PI, wedge_deg: [(th - sg) * 180 / Math.PI, (th + sg) * 180 / Math.PI] };
+}
+function deg(v, d) { return v == null ? "-" : v.toFixed(d === undefined ? 2 : d) + "\u00b0"; }
+function showReference() {
+  const ref = S.info.reference || { record: null, reason: "no hemoglobin reference" }, rec = ref.record, p = $("reference-line");
+  $("use-reference").hidden = !rec;
+  if (!rec) { p.textContent = ref.reason || "no hemoglobin reference"; p.className = "small"; return; }
+  const a = S.refAngles || {}, v = rec.hemoglobin;
+  const from = ref.source === "session" ? "measured on this session" : `from ${ref.file}`;
+  p.textContent = `${from}: b_H (${v.map((x) => x.toFixed(4)).join(", ")}), in-plane angle ${deg(rec.plane_angle_deg)} \u00b1 ${deg(rec.plane_sigma_deg)}` +
+    `${rec.sigma_deg == null ? "" : " (rms " + deg(rec.sigma_deg) + ")"}, SNR ${rec.snr == null ? "-" : rec.snr.toFixed(1)}; ` +
+    `angle to your b_H ${deg(a.to_user_deg)}, to ICA ${deg(a.to_ica_deg)}, to default ${deg(a.to_default_deg)}` +
+    `${rec.angle_to_truth_deg == null ? "" : ", to the simulated truth " + deg(rec.angle_to_truth_deg)}; ` +
+    `warnings: ${rec.warnings && rec.warnings.length ? rec.warnings.join("; ") : "none"}`;
+  p.className = rec.warnings && rec.warnings.length ? "small bad" : "small";
+}
+function useReference() {
+  const rec = refRecord(); if (!rec) return status("no hemoglobin reference to use", true);
+  pushUndo(); S.active = "hemoglobin";
+  setBasis("hemoglobin", rec.hemoglobin.slice(), false, performance.now());
+  status("b_H set to the hemoglobin reference (Ctrl+Z undoes)");
+}
+async function openReference(file) {
+  status(`reading ${file.name} ...`);
+  let obj;
+  try { obj = JSON.parse(await file.text()); } catch (e) { return status(`${file.name} is not JSON: ${e.message}`, true); }
+  try {
+    S.info.reference = await api("/api/reference", { file: obj, name: file.name });
+    showCheck(await api("/api/check", { basis: S.basis }));
+    status(`hemoglobin reference from ${file.name}`);
+  } catch (e) { status(e.message, true); }
 }
 
 function pushUndo() {
@@ -386,10 +443,14 @@ async function runRegion1(a, b) {
     request("maps", 0, performance.now());
   } catch (e) { status(e.message, true); }
 }
+// The region history: the runs an earlier save kept (not run again in this opening) first, then this opening's.
 function showRuns() {
-  $("runs").innerHTML = S.info.runs.map((r, i) => `<li data-i="${i}">${r.region ? "rows " + r.region[0] + ".." + r.region[1] + ", cols " + r.region[2] + ".." + r.region[3] : "automatic region"}: score ${r.score_deg == null ? "-" : r.score_deg.toFixed(3) + "&deg;"}, ${r.physical == null ? "no estimate" : r.physical ? "physical" : "unphysical"} (${r.time})</li>`).join("");
+  const text = (r) => `${r.region ? "rows " + r.region[0] + ".." + r.region[1] + ", cols " + r.region[2] + ".." + r.region[3] : "automatic region"}: score ${r.score_deg == null ? "-" : r.score_deg.toFixed(3) + "&deg;"}, ${r.physical == null ? "no estimate" : r.physical ? "physical" : "unphysical"} (${String(r.time).replace(/</g, "&lt;")})`;
+  const saved = S.info.saved_runs || [];
+  $("runs").innerHTML = saved.map((r, i) => `<li class="saved" data-s="${i}" title="kept by the saved decision">saved: ${text(r)}</li>`).join("") +
+    S.info.runs.map((r, i) => `<li data-i="${i}">${text(r)}</li>`).join("");
   for (const li of $("runs").querySelectorAll("li")) li.addEventListener("click", () => {
-    const r = S.info.runs[+li.dataset.i]; if (!r.melanin) return;
+    const r = li.dataset.s !== undefined ? saved[+li.dataset.s] : S.info.runs[+li.dataset.i]; if (!r.melanin) return;
     pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now());
   });
 }
@@ -428,12 +489,14 @@ async function main() {
     S.start = "saved";
   }
   try { const o = JSON.parse(localStorage.getItem(storeKey()) || "null"); if (o && o.basis) { S.basis = o.basis; S.edit = Object.assign(S.edit, o.edit); S.start = "local"; } } catch (e) { /* none */ }
-  syncControls(); showRuns(); showSaved(); initScatter(); initKeys(); initSliders(); initViews(); applyView();
+  syncControls(); showRuns(); showSaved(); showReference(); initScatter(); initKeys(); initSliders(); initViews(); applyView();
   $("undo").onclick = undo;
   $("region-mode").onclick = toggleRegion;
   $("use-ica").onclick = () => { const r = I.runs[I.runs.length - 1]; if (!r.melanin) return status("the latest ICA run gave no estimate", true); pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now()); };
   $("use-default").onclick = () => { pushUndo(); S.basis = { melanin: I.default.melanin, hemoglobin: I.default.hemoglobin }; setBasis("melanin", I.default.melanin, false, performance.now()); };
   $("save").onclick = save;
+  $("use-reference").onclick = useReference;
+  $("open-reference").addEventListener("change", (ev) => { const f = ev.target.files[0]; if (f) openReference(f); ev.target.value = ""; });
   $("use-saved").onclick = useSaved;
   $("save-basis").onclick = async () => { try { const r = await api("/api/save-basis", { basis: S.basis }); status("saved " + r.basis); } catch (e) { status(e.message, true); } };
   $("export").onclick = async () => {

@@ -15,7 +15,9 @@ interleaved repeats. Besides: labrig's stop rule (``simulate(target_error=...)``
 MCML's estimator (roulette 1e-4 / 0.1, all-or-none exits), which separates the kernel's speed from the
 variance reduction, with a check that both estimators agree within their statistics.
 
-Columns: "1 core" times are CPU seconds of one thread (robust to other load on a shared machine);
+Columns: var/ph is the variance per photon of Rd's score from the batches, "(mom.)" the same from per-photon
+moments (mean over repeats), a check on the batch figure, which is a chi^2 estimate with batches - 1 degrees of
+freedom (about +-18 % for 64 batches, less in the median of the repeats). "1 core" times are CPU seconds of one thread (robust to other load on a shared machine);
 "2 cores" are wall seconds of labrig with two numba threads (its photon loops), against the C reference once as
 one process (MCML is single-threaded) and once as two processes side by side (their photon loops' own clocks).
 
@@ -86,7 +88,8 @@ def run_labrig(layer: Layer, per: int, batches: int, seed: int, threads: int, **
     lit = res.R_r > 0
     rel_rr = float(np.median(np.where(lit, res.R_r_se / np.where(lit, res.R_r, 1.0), np.inf)))
     return {"Rd": res.Rd, "se": res.Rd_se_batches, "rel_rd": rel_rd, "rel_rr": rel_rr, "cpu": cpu,
-            "wall": res.seconds, "photons": res.photons, "events": res.interactions_per_photon}
+            "wall": res.seconds, "photons": res.photons, "events": res.interactions_per_photon,
+            "var_mom": res.Rd_se**2 * res.photons}
 
 
 def _c_batches(exe: Path, layer: Layer, per: int, seeds: list[int]) -> list:
@@ -112,7 +115,8 @@ def run_c(exe: Path, layer: Layer, per: int, batches: int, seed: int, processes:
     rr_b = np.array([r.R_r for r in runs])
     rd, rel_rd, rel_rr = rel_errors(rd_b, rr_b)
     return {"Rd": rd, "se": rel_rd * rd, "rel_rd": rel_rd, "rel_rr": rel_rr, "cpu": sum(r.cpu_seconds for r in runs),
-            "wall": wall, "photons": per * batches, "events": float(np.mean([r.events for r in runs]))}
+            "wall": wall, "photons": per * batches, "events": float(np.mean([r.events for r in runs])),
+            "var_mom": float(np.mean([r.Rd_se**2 * r.photons for r in runs]))}
 
 
 def _median(rows: list[dict], key: str, target: float, clock: str) -> float:
@@ -157,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             rows["C x2"].append(run_c(exe, layer, per, batches, seed + 500, processes=2))
         print()
         print(f"{name}: R(r) to {r_max(layer):.2f} mm, {per} photons per batch")
-        hdr = (f"{'program':22s} {'Rd':>8s} {'se':>8s} {'events/ph':>9s} {'us/ph':>6s} {'var/ph':>7s} "
+        hdr = (f"{'program':22s} {'Rd':>8s} {'se':>8s} {'events/ph':>9s} {'us/ph':>6s} {'var/ph':>7s} {'(mom.)':>7s} "
                f"{'t 1% Rd':>8s} {'t 2% R(r)':>9s} {'C/this Rd':>9s} {'C/this R(r)':>11s}")
         print(hdr)
         print("-" * len(hdr))
@@ -177,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
             us = statistics.median(r[clock] / r["photons"] * 1e6 for r in rr)
             var = statistics.median((r["rel_rd"] * r["Rd"]) ** 2 * r["photons"] for r in rr)
             ev = statistics.median(r["events"] for r in rr)
-            print(f"{label:22s} {rd:8.5f} {se:8.5f} {ev:9.1f} {us:6.2f} {var:7.4f} {t_rd:8.3f} {t_rr:9.3f} "
+            vm = statistics.mean(r["var_mom"] for r in rr)
+            print(f"{label:22s} {rd:8.5f} {se:8.5f} {ev:9.1f} {us:6.2f} {var:7.4f} {vm:7.4f} {t_rd:8.3f} {t_rr:9.3f} "
                   f"{base_rd / t_rd:9.2f} {base_rr / t_rr:11.2f}")
         l2_rd = _median(rows["lab x2"], "rel_rd", TARGET_RD, "wall")
         l2_rr = _median(rows["lab x2"], "rel_rr", TARGET_RR, "wall")

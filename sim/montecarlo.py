@@ -333,8 +333,8 @@ def next_round(done: int, rel: float, target: float, cap: int) -> int:
     """Batches of the next round of a target-error run, at most ``cap`` (0: the cap is reached, stop).
 
     ``done`` batches give relative standard error ``rel``; a standard error falls as 1/sqrt(photons), so about
-    done (rel/target)^2 batches reach the target: run 5 % more than that is short of, at least
-    MIN_ROUND_BATCHES and at most ROUND_GROWTH x done (an early estimate of rel is itself noisy). The rule sees
+    done (rel/target)^2 batches reach the target: the next round brings the total to 1.05 times that, with at
+    least MIN_ROUND_BATCHES and at most ROUND_GROWTH x done (an early estimate of rel is itself noisy). The rule sees
     only the tallies, so rounds, and hence results, do not depend on the thread count or the cluster.
     """
     if done == 0:

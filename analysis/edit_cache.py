@@ -267,6 +267,14 @@ def _frame_plan(n: int, r: int) -> tuple[int, int, bool]:
     return r, sfft.next_fast_len(n + 2 * r, real=True), False
 
 
+def _smooth_len(n: int) -> bool:
+    """``n`` has no prime factor above 11 (the engine's test for a DCT frame of that length)."""
+    for f in (2, 3, 5, 7, 11):
+        while n % f == 0:
+            n //= f
+    return n == 1
+
+
 @dataclass
 class _Map:
     """One linear map being filtered (the shading, or one channel's hemoglobin transmittance) and what
@@ -292,8 +300,14 @@ class _Map:
 
     def forward(self, r: int) -> tuple[tuple[int, int], tuple[int, int], np.ndarray]:
         """The frame for radius ``r`` and its rfft2, kept per frame (every radius past half the map gives the
-        same mirror frame)."""
+        same mirror frame); ``r = -1``: the DCT-II of the map (the engine's DCT frame of a whole map)."""
         h, w = self.x.shape
+        if r < 0:
+            hit = self.spectra.get("dct")
+            if hit is None:
+                hit = ((h, w), (0, 0), sfft.dctn(self.x, type=2, workers=_dc.FFT_WORKERS))
+                _lru_put(self.spectra, "dct", hit, 2)
+            return hit
         (py, ny, _), (px, nx, _) = _frame_plan(h, r), _frame_plan(w, r)
         plan = (py, ny, px, nx)
         hit = self.spectra.get(plan)
@@ -386,8 +400,8 @@ class SkinEditCache:
         self.keep = keep
         self.spectra_bytes = spectra_bytes
         #: Whether changes run through the replica of the engine's steps (fast) or the engine itself: the
-        #: replica where it knows the engine's frames (not its DCT frames) and reproduced the first change.
-        self.replica = replica and not getattr(_dc, "DCT_FRAMES", False)
+        #: replica unless it did not reproduce the engine's first change.
+        self.replica = replica
         self.checked = False
         x = np.asarray(rgb, dtype=np.float64)
         if x.ndim != 3 or x.shape[2] != 3:
@@ -547,9 +561,11 @@ class SkinEditCache:
         h, w = mp.x.shape
         # The frame is the only use of the radius r = max over the channels: once 2 r >= max(h, w) both axes
         # take the exact mirror frame whatever the other channels' radii (deconvolution's _axis_plan), so
-        # they need not be probed. Red first: the longest diffusion, the widest kernel.
-        r = 0
-        for k in active:
+        # they need not be probed; where the engine frames a whole map of fast lengths (no prime factor above
+        # 11) by its DCT-II, no radius is needed at all.
+        dct = bool(getattr(_dc, "DCT_FRAMES", False)) and _smooth_len(h) and _smooth_len(w)
+        r = -1 if dct else 0
+        for k in [] if dct else active:
             if PAD_RULE:
                 rk = probe_pad_px(mp.sources[k], tgts[k], p, value_range=mp.value_range, noise=mp.sig_tot,
                                   nsr=mp.signal(k), energy=ENERGY, max_px=max(h, w), cap=caps[k])
@@ -562,23 +578,29 @@ class SkinEditCache:
         shape, (oy, ox), spec = mp.forward(r)
         self._trim_spectra(mp)
         ny = shape[0]
-        df = 1.0 / (32.0 * max(shape) * p)
+        grid_shape = (2 * shape[0], 2 * shape[1]) if dct else shape  # a DCT-II's frequencies k / (2 n p)
+        df = 1.0 / (32.0 * max(grid_shape) * p)
         f_max = math.hypot(0.5 / p, 0.5 / p)
         out = {}
         for k in active:
             sig = mp.signal(k)
-            gkey = ("grid", mp.sources[k], tgts[k], sig, round_key(mp.sig_tot), df, shape, self.wdt.str)
+            gkey = ("grid", mp.sources[k], tgts[k], sig, round_key(mp.sig_tot), df, grid_shape, self.wdt.str)
             kg = KERNEL_CACHE.get(gkey)
             if kg is None:
                 tab = kernel_table(mp.sources[k], tgts[k], sig, mp.sig_tot, df, f_max)
-                kg = kernel_grid(tab, shape, p, df, gkey, self.wdt)
-            ry, rx = kg.shape  # type: ignore[union-attr]
+                kg = kernel_grid(tab, grid_shape, p, df, gkey, self.wdt)
             buf = np.zeros(spec.shape, spec.dtype)
-            np.multiply(spec[:ry, :rx], kg, out=buf[:ry, :rx])
-            lo = max(ny // 2 + 1, ny - ry + 1)  # rows lo.. take the kernel's half-row ny - row
-            if lo < ny:
-                np.multiply(spec[lo:, :rx], kg[ny - np.arange(lo, ny)], out=buf[lo:, :rx])
-            full = sfft.irfft2(buf, s=shape, workers=_dc.FFT_WORKERS, overwrite_x=True)
+            if dct:  # the kernel's fy >= 0, fx >= 0 quarter on the DCT grid, zero outside its band
+                ry, rx = min(kg.shape[0], shape[0]), min(kg.shape[1], shape[1])  # type: ignore[union-attr]
+                np.multiply(spec[:ry, :rx], kg[:ry, :rx], out=buf[:ry, :rx])  # type: ignore[index]
+                full = sfft.idctn(buf, type=2, workers=_dc.FFT_WORKERS, overwrite_x=True)
+            else:
+                ry, rx = kg.shape  # type: ignore[union-attr]
+                np.multiply(spec[:ry, :rx], kg, out=buf[:ry, :rx])
+                lo = max(ny // 2 + 1, ny - ry + 1)  # rows lo.. take the kernel's half-row ny - row
+                if lo < ny:
+                    np.multiply(spec[lo:, :rx], kg[ny - np.arange(lo, ny)], out=buf[lo:, :rx])
+                full = sfft.irfft2(buf, s=shape, workers=_dc.FFT_WORKERS, overwrite_x=True)
             out[k] = full[oy:oy + h, ox:ox + w]
         return out
 

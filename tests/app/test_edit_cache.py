@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from labrig.analysis import deconvolution, kernels
+from labrig.analysis import kernels
 from labrig.analysis.basis import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
 from labrig.analysis.edit_cache import PAD_RULE, SkinEditCache, probe_pad_px, probe_radius_px
 from labrig.analysis.kernels import kernel_radius_px
@@ -81,21 +81,20 @@ def test_cached_edit_is_edit_skin(full, p, replica):
             _close(ec.edit(BASES[bi], tgt, edits=ed, max_gain=gain), ref)
     finally:
         ec.close()
-    # The replica of the engine's steps runs where the engine has the frames it knows (it checks itself against
-    # the engine on its first change and would have handed over to the engine if it differed)
-    assert ec.replica == (replica and not getattr(deconvolution, "DCT_FRAMES", False))
-    if not ec.replica:
+    # the replica of the engine's steps checked itself against the engine on its first change (and would have
+    # handed every change to the engine had it differed): it must have reproduced it
+    assert ec.replica == replica
+    if not replica:
         return
-    # both frames of the FFT engine were used: the exact mirror (a kernel as wide as the box) at 0.1 mm, a padded
-    # frame (a narrower kernel) at 0.8 mm
-    shapes = {v[0] for bs in ec._bases.values() for m in [bs.shading, *bs.hemoglobin] if m is not None
-              for v in m.spectra.values()}
+    plans = {key for bs in ec._bases.values() for m in [bs.shading, *bs.hemoglobin] if m is not None
+             for key in m.spectra}
     h, w = ec.xb.shape[:2]
     if full:
-        assert sum(len(m.spectra) for bs in ec._bases.values() for m in [bs.shading, *bs.hemoglobin]
-                   if m is not None) <= 1
-    else:
-        assert ((2 * h, 2 * w) in shapes) if p < 0.5 else any(s[0] < 2 * h and s[1] < 2 * w for s in shapes)
+        assert len(plans) <= 1
+    elif p < 0.5:  # a kernel as wide as the box: the exact mirror frame (or the engine's DCT frame)
+        assert any(k == "dct" or k[1:4:2] == (2 * h, 2 * w) for k in plans)
+    else:  # a narrower kernel: a padded frame (or the DCT frame)
+        assert any(k == "dct" or (0 < k[0] and k[1] < 2 * h) for k in plans)
 
 
 def test_cached_edit_float32_and_estimated_noise():

@@ -7,10 +7,16 @@ re-exported here, so ``from labrig.analysis.deconvolution import X`` keeps worki
 offered. The engine stays whole in this one module (~610 lines): it reads :data:`FFT_WORKERS` and ``_BLOCK`` as
 module globals at call time, which tests/translucency/test_translucency_fastpath.py patches here.
 
-Boundaries: the map is padded by half-sample symmetric reflection by the radius that holds ``energy`` of the
-designed kernel's absolute value (where its support ends), so the circular FFT never wraps one edge onto the
-other. Where that padding would reach twice the map, the frame is the exact mirror period ``[x, flip(x)]``
-instead. Elementwise work (the frame fill, the kernel multiply) runs in cache-sized row blocks on
+Boundaries: the map is extended by half-sample symmetric reflection. Where the map's box plus its real
+context has a fast length (no prime factor above 11, or grown into more real context to one), the frame is a
+DCT-II of that window (:data:`DCT_FRAMES`): its product with the kernel is the convolution of the window's
+exact mirror extension (no padding, no wrap-around, the unpadded size). Elsewhere the map is padded by
+reflection as far as the designed kernel's tail reaches above the map's noise
+(:func:`~labrig.analysis.kernels.pad_radius_px`: what the circular FFT wraps from one edge onto the other then
+moves no pixel by more than half the noise's standard deviation), and never further than the radius that
+holds ``energy`` of the kernel's absolute value (the pad of a noise-free map); where that padding would reach
+twice the map, the frame is the exact mirror period ``[x, flip(x)]`` instead. The same radius is the real
+context a box inside the map takes in either frame. Elementwise work (the frame fill, the kernel multiply) runs in cache-sized row blocks on
 :data:`FFT_WORKERS` threads; blocks are disjoint, so no result depends on the thread count.
 """
 
@@ -39,6 +45,7 @@ from labrig.analysis.kernels import (
     kernel_grid,
     kernel_radius_px,
     kernel_table,
+    pad_radius_px,
     round_key,
     wiener_kernel,
     wiener_lambda,
@@ -77,7 +84,12 @@ __all__ = [
     "CACHE_LIMIT_BYTES",
     "SMALL_CACHE_ENTRIES",
     "FFT_WORKERS",
+    "DCT_FRAMES",
 ]
+
+#: Frame a map's box with a DCT-II where its window has a fast length (see :class:`PSFChange`); False: always
+#: the padded rfft2 frame (tests compare the two). Read at each call.
+DCT_FRAMES = True
 
 #: Threads used by every FFT the engine runs (scipy.fft ``workers``), its spectrum estimate and kernel-radius
 #: probes included, and by its elementwise row blocks. Read at each call.
@@ -200,8 +212,64 @@ def _apply_kernel(spec: np.ndarray, khalf: np.ndarray, out: np.ndarray,
     return ry, rx
 
 
+def _apply_dct_kernel(spec: np.ndarray, khalf: np.ndarray, out: np.ndarray,
+                      written: tuple[int, int] | None = None, rows: RowBlocks | None = None) -> tuple[int, int]:
+    """``out = spec * K`` on a DCT-II grid ``(ny, nx)`` (frequencies ``k / (2 n p)``: the ``fy >= 0`` rows and
+    ``fx >= 0`` columns of the rfft2 grid of ``(2 ny, 2 nx)``), from the kernel cropped to its band (zero
+    outside it). ``written``, ``rows`` and the return value as in :func:`_apply_kernel`."""
+    ny, nx = spec.shape
+    ry, rx = min(khalf.shape[0], ny), min(khalf.shape[1], nx)
+    wy, wx = (0, 0) if written is None else written
+
+    def block(rs: slice) -> None:
+        r0, r1 = rs.start, rs.stop
+        if written is None:  # the complement of the band, in these rows
+            out[r0:min(r1, ry), rx:] = 0
+            if r1 > ry:
+                out[max(r0, ry):r1] = 0
+        else:  # the earlier band, where the new one does not cover it
+            if wx > rx:
+                out[r0:min(r1, ry, wy), rx:wx] = 0
+            if wy > ry and r1 > ry:
+                out[max(r0, ry):min(r1, wy), :wx] = 0
+        e = min(r1, ry)
+        if r0 < e:
+            np.multiply(spec[r0:e, :rx], khalf[r0:e, :rx], out=out[r0:e, :rx])
+
+    if rows is None:
+        block(slice(0, ny))
+    else:
+        rows.run(block, ny, nx, whole=True)
+    return ry, rx
+
+
+def _smooth_len(n: int) -> bool:
+    """``n`` has no prime factor above 11 (pocketfft's fast radices: its DCT of length n is one real FFT of n)."""
+    for f in (2, 3, 5, 7, 11):
+        while n % f == 0:
+            n //= f
+    return n == 1
+
+
+def _dct_window(shape: tuple[int, int], box: tuple[int, int, int, int], r: int) -> tuple[int, ...] | None:
+    """The window (y0, y1, x0, x1) of real data a DCT frame takes for ``box`` and kernel radius ``r``: the box
+    plus ``r`` of context where the map has it, grown into more context to a fast length; None where an axis
+    cannot reach a fast length inside the map (the padded rfft frame is used then)."""
+    out = []
+    for n, lo, hi in ((shape[0], box[0], box[1]), (shape[1], box[2], box[3])):
+        a0, a1 = max(0, lo - r), min(n, hi + r)
+        if not _smooth_len(a1 - a0):
+            want = sfft.next_fast_len(a1 - a0, real=True)
+            if want > n:
+                return None
+            a1 = min(n, a0 + want)
+            a0 = a1 - want
+        out += [a0, a1]
+    return tuple(out)
+
+
 # --------------------------------------------------------------------------------------------------------------
-# Filtering one map into several channels with one forward FFT
+# Filtering one map into several channels with one forward transform
 # --------------------------------------------------------------------------------------------------------------
 
 
@@ -218,7 +286,8 @@ class ChannelFilter:
     signal : PowerLaw or None
         Fitted latent-signal spectrum (None when no deconvolution was involved).
     radius_px : int
-        Support radius of the kernel (pixels), the reflection padding used.
+        Padding radius (pixels, :func:`~labrig.analysis.kernels.pad_radius_px`): the real context a box takes,
+        and the reflection padding of an rfft2 frame (a DCT frame needs none).
     """
 
     skipped: bool
@@ -319,18 +388,22 @@ def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int, scratch: list[
 
 class PSFChange:
     """One map's PSF change into several channels: everything :func:`change_psf` does before the inverse FFTs
-    (noise, signal spectrum, kernel radii, the padded frame's one forward FFT), and :meth:`channel` for each
+    (noise, signal spectrum, kernel radii, the frame's one forward transform: a DCT-II of the window where
+    it has a fast length, else the rfft2 of the padded frame), and :meth:`channel` for each
     output channel. For callers that take each channel's result where it lies, without the (C, H, W) copy
     (:mod:`labrig.analysis.translucency`).
 
     ``x`` is a finite 2-D map in the working precision ``wdt`` (the caller checked it); ``box`` its
-    processed region (:func:`~labrig.analysis.maps.mask_box`).
+    processed region (:func:`~labrig.analysis.maps.mask_box`). ``value_range``: the range of the values the
+    frame may hold (default: the whole map's), which with the noise sets the padding
+    (:func:`~labrig.analysis.kernels.pad_radius_px`); ``pad``: a padding radius to use instead.
     """
 
     def __init__(self, x: np.ndarray, sources: Sequence[RadialTransfer | None],
                  targets: Sequence[RadialTransfer | None], p: float, *, noise: float | None,
                  box: tuple[int, int, int, int], energy: float, wdt: np.dtype, name: str,
-                 scratch: list[np.ndarray] | None = None, rows: RowBlocks | None = None) -> None:
+                 scratch: list[np.ndarray] | None = None, rows: RowBlocks | None = None,
+                 value_range: float | None = None, pad: int | None = None) -> None:
         self.x, self.box, self.wdt, self.name, self.p, self.rows = x, box, wdt, name, p, rows
         self.sources, self.targets = list(sources), list(targets)
         nchan = len(sources)
@@ -344,10 +417,10 @@ class PSFChange:
         sample = core[:: max(1, core.shape[0] // 512), :: max(1, core.shape[1] // 512)].astype(np.float64)
         rms = float(np.sqrt(np.mean(np.square(sample))))
         spread = float(np.std(sample))
-        # Noise floor: FFT rounding (relative to the rms), plus the wrap-around the padding leaves: at most
-        # (1 - energy) of the kernel's weight reaches a pixel from beyond the padding radius, and the mirror
-        # images there differ from the true surroundings by about the map's spread (a constant map is
-        # reflected exactly).
+        # Noise floor: FFT rounding (relative to the rms), plus the wrap-around a noise-free map's padding
+        # leaves: at most (1 - energy) of the kernel's weight reaches a pixel from beyond its radius, and the
+        # mirror images there differ from the true surroundings by about the map's spread (a constant map is
+        # reflected exactly). A noisy map's padding leaves at most half its noise (pad_radius_px).
         floor = math.hypot(rounding_noise(rms, core.size, wdt), (1.0 - energy) * spread)
         if noise is None:
             sigma = estimate_noise(core) if min(core.shape) >= 4 else 0.0
@@ -382,16 +455,35 @@ class PSFChange:
                 f, pw, cnt = spectrum
                 sig_model = fit_power_law(f, pw, cnt, src_k(f), sig_tot)
             self.signals.append(sig_model)
-            radii.append(kernel_radius_px(sources[k], targets[k], p, nsr=sig_model, noise=sig_tot, energy=energy,
-                                          max_px=max(x.shape), workers=FFT_WORKERS))
-        self.r = max(radii)
+            if pad is None:
+                if value_range is None:  # what the frame may hold: any value of the map (its box's context too)
+                    value_range = float(np.max(x)) - float(np.min(x))
+                radii.append(pad_radius_px(sources[k], targets[k], p, value_range=value_range, noise=sig_tot,
+                                           nsr=sig_model, energy=energy, max_px=max(x.shape), workers=FFT_WORKERS))
+        self.r = max(radii) if pad is None else min(max(1, int(pad)), max(x.shape))
         self.info = [ChannelFilter(True, sig_tot, None, 0) if k not in self.active
                      else ChannelFilter(False, sig_tot, self.signals[k], self.r) for k in range(nchan)]
 
-        padded, self.offset, self.shape = _frame(x, box, self.r, scratch, rows)
-        self.spec = sfft.rfft2(padded, workers=FFT_WORKERS)
-        del padded
-        self.df = 1.0 / (32.0 * max(self.shape) * p)  # table spacing: 1/32 of the grid's
+        win = _dct_window(x.shape, box, self.r) if DCT_FRAMES else None
+        self.dct = win is not None
+        if win is not None:
+            # The DCT-II of the window is the DFT of its half-sample symmetric extension (period 2n), and a radial
+            # kernel is even on either axis, so the product of the DCT with the kernel at k / (2 n p) and the
+            # inverse DCT is the circular convolution of that extension (Martucci 1994, IEEE Trans. Signal
+            # Process. 42:1038, the symmetric convolution of DCT-II data by a DCT-I-even filter): the exact
+            # mirror frame, at the window's size, with no padding pass. Where the window ends inside the map
+            # (a box with real context), what lies beyond its r of context is mirrored instead of wrapped.
+            a0, a1, b0, b1 = win
+            self.offset, self.shape = (y0 - a0, x0 - b0), (a1 - a0, b1 - b0)
+            self.spec = sfft.dctn(x[a0:a1, b0:b1], type=2, workers=FFT_WORKERS)
+            grid_shape = (2 * self.shape[0], 2 * self.shape[1])
+        else:
+            padded, self.offset, self.shape = _frame(x, box, self.r, scratch, rows)
+            self.spec = sfft.rfft2(padded, workers=FFT_WORKERS)
+            del padded
+            grid_shape = self.shape
+        self.grid_shape = grid_shape
+        self.df = 1.0 / (32.0 * max(grid_shape) * p)  # table spacing: 1/32 of the grid's
         self.f_max = math.hypot(0.5 / p, 0.5 / p)
         self._buf: np.ndarray | None = None
         self._written: tuple[int, int] | None = None
@@ -400,11 +492,11 @@ class PSFChange:
     def kernel(self, k: int) -> np.ndarray:
         """Channel ``k``'s kernel grid (see :func:`~labrig.analysis.kernels.kernel_grid`), from the cache or designed now."""
         gkey = ("grid", self.sources[k], self.targets[k], self.signals[k], round_key(self.sig_tot), self.df,
-                self.shape, self.wdt.str)
+                self.grid_shape, self.wdt.str)
         kgrid = KERNEL_CACHE.get(gkey)
         if kgrid is None:
             tab = kernel_table(self.sources[k], self.targets[k], self.signals[k], self.sig_tot, self.df, self.f_max)
-            kgrid = kernel_grid(tab, self.shape, self.p, self.df, gkey, self.wdt)
+            kgrid = kernel_grid(tab, self.grid_shape, self.p, self.df, gkey, self.wdt, self.rows)
         return kgrid  # type: ignore[return-value]
 
     def channel(self, k: int, *, check: bool = True) -> np.ndarray:
@@ -421,15 +513,23 @@ class PSFChange:
             # The last channel multiplies the spectrum in place (no second spectrum-sized buffer) and lets the
             # inverse FFT work in it.
             buf, self.spec, self._buf = self.spec, None, None
-            _apply_kernel(buf, kgrid, buf, rows=self.rows)
-            full = sfft.irfft2(buf, s=self.shape, workers=FFT_WORKERS, overwrite_x=True)
+            if self.dct:
+                _apply_dct_kernel(buf, kgrid, buf, rows=self.rows)
+                full = sfft.idctn(buf, type=2, workers=FFT_WORKERS, overwrite_x=True)
+            else:
+                _apply_kernel(buf, kgrid, buf, rows=self.rows)
+                full = sfft.irfft2(buf, s=self.shape, workers=FFT_WORKERS, overwrite_x=True)
         else:
             if self._buf is None:
                 self._buf = np.zeros(self.spec.shape, self.spec.dtype)  # calloc: pages outside the kernels' band are never touched
                 self._written = (0, 0)
             buf = self._buf
-            self._written = _apply_kernel(self.spec, kgrid, buf, self._written, self.rows)
-            full = sfft.irfft2(buf, s=self.shape, workers=FFT_WORKERS)  # buf kept: zero outside the band
+            if self.dct:
+                self._written = _apply_dct_kernel(self.spec, kgrid, buf, self._written, self.rows)
+                full = sfft.idctn(buf, type=2, workers=FFT_WORKERS)  # buf kept: zero outside the band
+            else:
+                self._written = _apply_kernel(self.spec, kgrid, buf, self._written, self.rows)
+                full = sfft.irfft2(buf, s=self.shape, workers=FFT_WORKERS)  # buf kept: zero outside the band
         del buf
         y0, y1, x0, x1 = self.box
         oy, ox = self.offset
@@ -452,11 +552,13 @@ def change_psf(
     energy: float = 0.999,
     dtype: type | np.dtype | None = None,
     name: str = "image",
+    pad: int | None = None,
 ) -> tuple[np.ndarray, list[ChannelFilter]]:
     """Filter one 2-D map into ``len(sources)`` channels, each from its source PSF to its target PSF.
 
-    The map is padded once (by the largest kernel radius), transformed once (``rfft2``), multiplied by each
-    channel's kernel and transformed back: one forward FFT shared by all channels. A channel whose source equals
+    The map is framed once (by the largest kernel radius; see the module's docstring), transformed once (a
+    DCT-II or ``rfft2``), multiplied by each channel's kernel and transformed back: one forward transform shared
+    by all channels. A channel whose source equals
     its target is copied, not filtered.
 
     Parameters
@@ -474,11 +576,15 @@ def change_psf(
         Region of interest; only its bounding box (plus the kernel radius of real context) is processed and the
         rest of the output is a copy of the input.
     energy : float
-        Fraction of the kernel's absolute sum kept inside the padding radius.
+        Fraction of the kernel's absolute sum kept inside the padding radius at most (the radius for a
+        noise-free map; a noisy map is padded only as far as the kernel's tail reaches above its noise,
+        :func:`~labrig.analysis.kernels.pad_radius_px`).
     dtype : float32 or float64, optional
         Working precision; default float32 for float32 input, else float64.
     name : str
         Name of the input used in error messages.
+    pad : int, optional
+        Padding radius (pixels) instead of the rule's (tests compare pads with it).
 
     Returns
     -------
@@ -498,7 +604,7 @@ def change_psf(
     x = x.astype(wdt, copy=False)
     filtering = any(s != t for s, t in zip(sources, targets, strict=True))
     box = mask_box(mask, x.shape) if filtering else (0, x.shape[0], 0, x.shape[1])
-    job = PSFChange(x, sources, targets, p, noise=noise, box=box, energy=energy, wdt=wdt, name=name)
+    job = PSFChange(x, sources, targets, p, noise=noise, box=box, energy=energy, wdt=wdt, name=name, pad=pad)
     y0, y1, x0, x1 = job.box
     out = np.empty((len(sources),) + x.shape, dtype=wdt)
     for k in range(len(sources)):

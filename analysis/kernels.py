@@ -58,6 +58,9 @@ __all__ = [
     "flush_level",
     "kernel_grid",
     "kernel_radius_px",
+    "pad_radius_px",
+    "PAD_NOISE_FRACTION",
+    "PAD_FLOOR_PX",
 ]
 
 
@@ -304,14 +307,20 @@ def flush_level(npix: int, dtype) -> float:
 
 
 def kernel_grid(table: np.ndarray, shape: tuple[int, int], pixel_mm: float, df: float, key: tuple,
-                 dtype) -> np.ndarray:
+                dtype, rows=None) -> np.ndarray:
     """The kernel on the ``fy >= 0`` half of the rfft2 grid of ``shape``, cropped to its band, cached.
 
     Linear interpolation of the 1-D table (error <= df^2 |K''| / 8). Values under :func:`flush_level` are set
     to 0, and the grid is cropped to the rows and columns that hold a nonzero value (the kernel is zero
     beyond them): an array ``(ry, rx)``, ``ry <= ny // 2 + 1``, ``rx <= nx // 2 + 1``. A radial kernel is even
     in ``fy``, so the other rows are mirror images (the FFT engine multiplies both halves by it): half the memory, and a
-    sharp target's kernel (zero beyond some frequency) takes only its band."""
+    sharp target's kernel (zero beyond some frequency) takes only its band.
+
+    rows : optional
+        An object with ``run(fn, n_rows, n_cols)`` (the engine's ``RowBlocks``) that runs ``fn`` over row
+        blocks on its threads. The grid is made block by block (each operand of a block stays in the cache)
+        either way; every value is the same elementwise formula, so the result does not depend on the blocks.
+    """
     hit = KERNEL_CACHE.get(key)
     if hit is not None:
         return hit  # type: ignore[return-value]
@@ -326,25 +335,37 @@ def kernel_grid(table: np.ndarray, shape: tuple[int, int], pixel_mm: float, df: 
         ry = min(ny // 2 + 1, int(math.ceil(f_last * ny * pixel_mm)))
         rx = min(nx // 2 + 1, int(math.ceil(f_last * nx * pixel_mm)))
         fy = np.arange(ry) / (ny * pixel_mm)  # |fftfreq| of rows 0 .. ny // 2
-        fx = np.arange(rx) / (nx * pixel_mm)  # rfftfreq
-        pos = np.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)
-        pos /= df
-        idx = pos.astype(np.intp)
-        frac = (pos - idx).astype(dtype)
-        del pos
+        fx2 = (np.arange(rx) / (nx * pixel_mm)) ** 2  # rfftfreq, squared
         t = table.astype(dtype)
         step = np.diff(t, append=t[-1:])
-        grid = t[idx]
-        frac *= step[idx]
-        grid += frac
-        del frac, idx
-        grid[np.abs(grid) < tau] = 0
-        rows = np.flatnonzero(np.any(grid != 0, axis=1))
-        cols = np.flatnonzero(np.any(grid != 0, axis=0))
-        if rows.size == 0:
+        grid = np.empty((ry, rx), dtype=dtype)
+
+        def block(rs: slice) -> tuple[np.ndarray, np.ndarray]:
+            pos = fy[rs, None] ** 2 + fx2[None, :]
+            np.sqrt(pos, out=pos)
+            pos /= df
+            idx = pos.astype(np.intp)
+            frac = (pos - idx).astype(dtype)
+            del pos
+            g = grid[rs]
+            np.take(t, idx, out=g)
+            frac *= np.take(step, idx)
+            g += frac
+            g[np.abs(g) < tau] = 0
+            nz = g != 0
+            return np.any(nz, axis=1), np.any(nz, axis=0)
+
+        if rows is None:
+            step_rows = max(1, (1 << 16) // max(rx, 1))
+            parts = [block(slice(r, min(r + step_rows, ry))) for r in range(0, ry, step_rows)]
+        else:
+            parts = rows.run(block, ry, rx)
+        row_any = np.flatnonzero(np.concatenate([v[0] for v in parts]))
+        col_any = np.flatnonzero(np.logical_or.reduce([v[1] for v in parts]))
+        if row_any.size == 0:
             grid = np.zeros((0, 0), dtype=dtype)
         else:
-            grid = np.ascontiguousarray(grid[: rows[-1] + 1, : cols[-1] + 1])
+            grid = np.ascontiguousarray(grid[: row_any[-1] + 1, : col_any[-1] + 1])
     KERNEL_CACHE.put(key, grid)
     return grid
 
@@ -380,13 +401,22 @@ def kernel_radius_px(
     """
     if source == target:
         return 0
+    return _probe_rings(source, target, pixel_mm, nsr, noise, energy, probe, max_px, workers)[0]
+
+
+def _probe_rings(source, target, pixel_mm: float, nsr: PowerLaw | None, noise: float, energy: float, probe: int,
+                 max_px: int | None, workers: int) -> tuple[int, int, np.ndarray | None]:
+    """:func:`kernel_radius_px`'s probes: (its radius, the last probe's factor ``m``, and that probe's absolute
+    mass of ``|k|`` beyond each ring, or None where that probe did not resolve the radius); cached."""
     key = ("radius", source, target, nsr, round_key(noise), pixel_mm, energy, probe, max_px)
     hit = KERNEL_CACHE.get(key)
     if hit is not None:
-        return int(hit)  # type: ignore[call-overload]
+        return hit  # type: ignore[return-value]
     yy, xx = np.indices((probe, probe))
     rr = np.rint(np.hypot(yy - probe // 2, xx - probe // 2)).astype(np.int64).ravel()
     r_mm = 0.0
+    m = 1
+    outside: np.ndarray | None = None
     for m in (1, 4, 16, 64, 256):
         q = pixel_mm * m
         fr = frequency_radius((probe, probe), q)
@@ -397,13 +427,92 @@ def kernel_radius_px(
             kf = kf * np.exp(-2.0 * (math.pi * q * fr) ** 2)
         k = sfft.irfft2(kf, s=(probe, probe), workers=workers)
         ring = np.bincount(rr, weights=np.abs(sfft.fftshift(k)).ravel())
-        cum = np.cumsum(ring) / ring.sum()
+        total = ring.sum()
+        cum = np.cumsum(ring) / total
         r = int(np.searchsorted(cum, energy)) + 1
         r_mm = r * q
-        if r < probe // 3 or (max_px is not None and r_mm / pixel_mm >= max_px):
+        if r < probe // 3:
+            # resolved: the probe holds the kernel's support, so its ring sums are the tail's (|k| summed over
+            # pixels of pitch q; the plane sum of k is K(0) = 1)
+            outside = (1.0 - cum) * total
+            break
+        if max_px is not None and r_mm / pixel_mm >= max_px:
             break
     out = max(1, int(math.ceil(r_mm / pixel_mm)))
     if max_px is not None:
         out = min(out, int(max_px))
-    KERNEL_CACHE.put(key, np.int64(out))
-    return out
+    res = (out, m, outside)
+    KERNEL_CACHE.put(key, res)
+    return res
+
+
+#: Fraction of a map's noise standard deviation that the edge error a padding leaves may reach at most
+#: (:func:`pad_radius_px`): half of it, so that, added in quadrature, it raises the noise of the worst pixel
+#: (on the box's edge) by at most sqrt(1 + 0.5^2) - 1 = 12 %.
+PAD_NOISE_FRACTION = 0.5
+
+#: Smallest padding radius (pixels) the noise rule of :func:`pad_radius_px` gives: below it the coarse probes'
+#: tail estimate is not resolved, and the cost of a frame this wide is negligible.
+PAD_FLOOR_PX = 8
+
+
+def pad_radius_px(
+    source: RadialTransfer | None,
+    target: RadialTransfer | None,
+    pixel_mm: float,
+    *,
+    value_range: float,
+    noise: float,
+    nsr: PowerLaw | None = None,
+    energy: float = 0.999,
+    fraction: float = PAD_NOISE_FRACTION,
+    floor_px: int = PAD_FLOOR_PX,
+    probe: int = 512,
+    max_px: int | None = None,
+    workers: int = DEFAULT_FFT_WORKERS,
+) -> int:
+    """Padding radius (pixels) of a map's FFT frame: as wide as the change's kernel reaches above the noise.
+
+    Rule and its derivation. The FFT engine convolves circularly on a frame that holds the map's box plus ``p``
+    pixels of real or reflected context on every side (:mod:`labrig.analysis.deconvolution`). With ``k`` the
+    spatial kernel of the whole change (deconvolution by the source, then convolution with the target: the
+    Wiener-Hunt transfer of :func:`wiener_kernel`), an output pixel of the box is ``sum_j k(j) x(i - j)``; the
+    frame's values equal those of a frame as wide as one likes for every offset ``|j|_inf <= p``, and beyond
+    that both are values of the map, so they differ by at most its range ``R = max x - min x``. Hence
+
+        |y_p(i) - y_wide(i)| <= R * M(p),     M(p) = sum_{|j| > p} |k(j)|   (the kernel's absolute tail mass)
+
+    and ``p`` is the smallest radius with ``R * M(p) <= fraction * noise``: the edge error stays below
+    ``fraction`` of the map's noise standard deviation (:data:`PAD_NOISE_FRACTION`). It is at least
+    ``floor_px`` (:data:`PAD_FLOOR_PX`) and at most :func:`kernel_radius_px` for ``energy``, the radius that
+    holds that fraction of ``|k|``'s mass (for noise-free maps, whose noise is the rounding floor, the noise
+    rule alone would pad to the exact mirror frame). ``M`` is read from the same probes as
+    :func:`kernel_radius_px` (ring sums of ``|k|``, whose plane sum is ``K(0) = 1`` plus its negative lobes).
+    The caller rounds the frame up to an FFT-friendly size (``scipy.fft.next_fast_len``), which only adds
+    context.
+
+    Parameters
+    ----------
+    value_range : float
+        ``R``, the range of the map's values the frame may hold (>= 0).
+    noise : float
+        The map's noise standard deviation (its units), the regularization's ``sigma``.
+    nsr, energy, probe, max_px, workers
+        As in :func:`kernel_radius_px`.
+
+    Returns
+    -------
+    int
+        ``0`` if the kernel is the identity, else ``min(kernel_radius_px(...), max(floor_px, p))``.
+    """
+    if source == target:
+        return 0
+    r_energy, m, outside = _probe_rings(source, target, pixel_mm, nsr, noise, energy, probe, max_px, workers)
+    if r_energy <= floor_px or not (noise > 0) or outside is None:
+        return r_energy  # a short kernel, a noise-free map, or a kernel as wide as the mirror frame
+    if not (value_range > 0):  # a constant map: any frame reflects it exactly
+        return int(floor_px)
+    tail = fraction * noise / value_range  # the largest absolute tail mass M(p) allowed
+    i = int(np.searchsorted(-outside, -tail))  # the first ring of the probe beyond which at most `tail` is left
+    r_px = int(math.ceil((i + 1) * m))  # ring i's outer edge, in pixels (the probe's pitch is m pixels)
+    return min(r_energy, max(int(floor_px), r_px))

@@ -388,8 +388,13 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
         report["n_above_white"] = _count_any(work, w, np.greater, m)
     if any(min(v[0][k] for v in parts) <= floor_w[k] for k in range(3)):
         report["n_floored"] = _count_any(work, floor, np.less, m)
+    # The range of each linear map (outside a mask its context is clipped to the region's range), which the
+    # padding rule needs (the frame holds no value outside it): from the exponents' range, no pass.
+    lo_s, hi_s = stats["shading"][:2]
+    range_s = math.exp(cs_mean - lo_s) - math.exp(cs_mean - hi_s)
     job = PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
-                     box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch, rows=rows)
+                     box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch, rows=rows,
+                     value_range=range_s)
     filters["shading"] = job.info
     s_out = np.empty((3,) + hw, dtype=wdt)  # the shading component T[s] exp(-mean c_S)
     s_scale = wdt.type(math.exp(-cs_mean))
@@ -420,7 +425,8 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
         job = PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
                          noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
                          energy=energy, wdt=wdt, name=f"hemoglobin[{CHANNELS[k]}]", scratch=scratch,
-                         rows=rows)
+                         rows=rows, value_range=abs(math.exp(-B[k, 1] * (stats["hemoglobin"][0] - ch_mean))
+                                                    - math.exp(-B[k, 1] * (stats["hemoglobin"][1] - ch_mean))))
         filters["hemoglobin"] += job.info
         h_scale = wdt.type(math.exp(-B[k, 1] * ch_mean))
         if job.active:
@@ -511,12 +517,13 @@ def change_translucency(
     -------
     TranslucencyResult
     """
+    m: np.ndarray | None = None
     if mask is not None:
         m = np.asarray(mask, dtype=bool)
         if m.ndim != 2:
             raise InputError(f"mask must be (H, W), got shape {m.shape}", name="mask")
-    else:
-        m = None
+        if m.shape == np.shape(diffuse)[:2] and m.all():
+            m = None  # the skin fills the frame: the unmasked path, which gives the same result, faster
     dif = _check_rgb(diffuse, "diffuse", allow_nan_outside=m)
     hw = dif.shape[:2]
     if m is not None and m.shape != hw:

@@ -5,30 +5,42 @@ how much faster is it than a straightforward implementation at equal or smaller 
 does it take next to the image itself?
 
 Scene: skin rendered with the component model (melanin unblurred, hemoglobin and shading blurred per channel
-by the Jensen et al. 2001 Skin1 dipole, n = 1.4) at 0.05 mm/pixel, noise-free; the truth is the same latent skin
-rendered with the target PSF (all lengths x K). Both methods get the same pigment maps and the same
-regularization (the power-law signal model and noise floor that labrig fits).
+by the Jensen et al. 2001 Skin1 dipole, n = 1.4) at 0.05 mm/pixel, then relative noise ``--noise`` (0.5 %: the
+simulated rig's sensor, 20 000 e- full well, at half scale averaged over 4 frames) multiplied in; the truth is
+the same latent skin rendered with the target PSF (all lengths x K), noise-free. Every method is told the
+noise (``noise=``) and gets the same pigment maps and the same regularization (the power-law signal model and
+noise floor that labrig fits). ``--noise 0`` gives the noise-free scene, where the padding is the kernel's
+0.999-energy radius (the pads the issue's first figures were measured with).
 
 - labrig: ``change_translucency`` (float32, rfft2 with ``FFT_WORKERS`` threads). Per channel the
   deconvolution by the source PSF and the convolution with the target's are one transfer function (the
   Wiener-Hunt kernel ``H_t H_s / (H_s^2 + lambda)``), so each map takes one forward FFT and one inverse per
-  channel; the shading's one forward FFT serves its three channel kernels. Reflection padding by the
-  kernel's support; kernel grids cut to their band (values under u/N dropped, no subnormals); the result
-  formed as ``max(diffuse, floor) * T[h]/h * T[s]/s`` in planes (no density log/exp pass), its elementwise
-  work in cache-sized blocks on the same number of threads as the FFTs; kernels cached.
-  "cold" is the first call of the process after ``clear_cache`` (kernel design, and the process's first
-  FFTs of these sizes); "warm" reuses the kernels.
-- bare FFTs: the 4 forward rfft2 and 6 inverse irfft2 the change must do (shading 1 + 3, hemoglobin 3 + 3),
-  as plain ``scipy.fft`` calls on float32 planes of the very frame shapes labrig transformed (the same
-  planning code), inputs made outside the timing. It is the floor of this method, not of every method: a
-  pruned FFT that skips the band-limited spectra's zero columns would do less (labrig does not).
+  channel; the shading's one forward FFT serves its three channel kernels. Reflection padding only as wide as
+  the kernel's tail reaches above the map's noise (``kernels.pad_radius_px``: the edge error it leaves is under
+  half the noise's standard deviation); kernel grids cut to their band (values under u/N dropped, no
+  subnormals); the result formed as ``max(diffuse, floor) * T[h]/h * T[s]/s`` in planes (no density log/exp
+  pass), its elementwise work in cache-sized blocks on the same number of threads as the FFTs; kernels cached.
+  "warm" reuses the kernels, "cold" runs after ``clear_cache`` (kernel design and radii), "the process's first
+  change" is cold and also the process's first FFTs of these sizes. "mask = the whole frame": a skin mask
+  that covers every pixel (the skin fills the frame), which must cost what no mask costs.
+- bare FFTs of the unpadded image: the reference of every ratio column: the 4 forward rfft2 and 6 inverse
+  irfft2 the change must do (shading 1 + 3, hemoglobin 3 + 3) as plain ``scipy.fft`` calls on float32
+  planes of the image's own shape, inputs made outside the timing. "bare FFTs of labrig frames": the same on
+  the padded frames labrig transformed (the same planning code). They are the floor of this method, not of
+  every method: a pruned FFT that skips the band-limited spectra's zero columns would do less (labrig does
+  not).
 - straightforward: per component and channel, a Wiener deconvolution with full-size complex float64 FFTs
   (no padding; frequency and source-transfer grids made once per channel and frame shape) and then
   ``scipy.signal.fftconvolve(..., mode="same")`` with the target's pixel kernel (``psf_models`` ``kernel``,
   energy 0.999); "+ the same reflection padding" pads each map by labrig's radii, for equal error.
 
-Times are the best of ``--reps`` alternated runs (the machine may be shared); the CPU column is this
-process's CPU time (all threads), the ratio columns divide by the bare FFTs' row.
+Times are the best of ``--reps`` alternated runs of every timed row (the machine may be shared; the load
+average before and after is printed); the CPU column is this process's CPU time (all threads). Memory: the
+peak resident set of a cold change above what the process held before it (the kernel's high-water mark, reset
+through ``/proc/self/clear_refs``; pocketfft's scratch included), against :data:`RSS_TARGET`, next to the
+peak of numpy's traced allocations.
+
+Measured figures: docs/benchmarks.md.
 
 Run: ``python bench/translucency.py`` (``--size 1000x750`` for a quick run).
 """
@@ -38,7 +50,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
-import resource
+import os
 import time
 import tracemalloc
 import types
@@ -113,23 +125,36 @@ def straightforward(dif, sep, src, tgt, p, filters, pad=None):
     return out
 
 
-def fft_inputs(shape_s, shapes_h):
-    """Float32 planes of the frames' shapes (made once, outside every timing)."""
-    return (np.random.default_rng(0).random(shape_s, dtype=np.float32),
-            [np.random.default_rng(1).random(sh, dtype=np.float32) for sh in shapes_h])
+def fft_inputs(frame_s, frames_h):
+    """Float32 planes of the frames' shapes, each with its transform ("rfft" or "dct"), made once, outside every
+    timing."""
+    return ((frame_s[0], np.random.default_rng(0).random(frame_s[1], dtype=np.float32)),
+            [(kind, np.random.default_rng(1).random(sh, dtype=np.float32)) for kind, sh in frames_h])
+
+
+def _forward(kind, a):
+    if kind == "dct":
+        return sfft.dctn(a, type=2, workers=D.FFT_WORKERS)
+    return sfft.rfft2(a, workers=D.FFT_WORKERS)
+
+
+def _inverse(kind, spec, shape):
+    if kind == "dct":
+        return sfft.idctn(spec, type=2, workers=D.FFT_WORKERS)
+    return sfft.irfft2(spec, s=shape, workers=D.FFT_WORKERS)
 
 
 def bare_ffts(inputs):
-    """The FFTs the change cannot avoid: the shading plane's 1 rfft2 and 3 irfft2 (one per channel kernel)
-    on its padded frame, and per channel 1 rfft2 + 1 irfft2 of that channel's hemoglobin plane on its frame
+    """The transforms the change cannot avoid: the shading plane's 1 forward and 3 inverse (one per channel
+    kernel) on its frame, and per channel 1 forward + 1 inverse of that channel's hemoglobin plane on its frame
     (float32, the same workers and scipy.fft calls; no kernel multiply, no copies)."""
-    a, hs = inputs
-    A = sfft.rfft2(a, workers=D.FFT_WORKERS)
+    (kind, a), hs = inputs
+    A = _forward(kind, a)
     for _ in range(3):
-        sfft.irfft2(A, s=a.shape, workers=D.FFT_WORKERS)
+        _inverse(kind, A, a.shape)
     del A
-    for b in hs:
-        sfft.irfft2(sfft.rfft2(b, workers=D.FFT_WORKERS), s=b.shape, workers=D.FFT_WORKERS)
+    for kind_b, b in hs:
+        _inverse(kind_b, _forward(kind_b, b), b.shape)
 
 
 def timed(fn):
@@ -144,12 +169,54 @@ def rel_rms(a, b):
     return float(np.sqrt(np.mean((np.asarray(a, np.float64) - b) ** 2)) / np.mean(np.abs(b)))
 
 
+def _status_kib(field: str) -> int | None:
+    """A field of /proc/self/status in KiB (Linux), or None."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def peak_rss(fn) -> tuple[float, float] | None:
+    """(resident MiB before, peak resident MiB during) one call: the kernel's high-water mark VmHWM, reset
+    first through /proc/self/clear_refs ("5", Linux >= 4.0), so every page the call touched counts, pocketfft's
+    scratch and the threads' stacks included. None where the reset is unavailable."""
+    gc.collect()
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        return None
+    before = _status_kib("VmRSS")
+    fn()
+    hwm = _status_kib("VmHWM")
+    if before is None or hwm is None:
+        return None
+    return before / 1024, hwm / 1024
+
+
+#: Peak resident memory a cold change may add to what the process holds before it, in units of the image
+#: (float32 RGB): its outputs (the result and the changed hemoglobin and shading components, 3 x) plus one
+#: map-sized spectrum and its channel buffer (DCT frames, the unpadded size: 2 / 3 x at most) and the kernel
+#: grids it caches. With padded rfft2 frames (``--no-dct``) the spectrum and buffers grow with the frame:
+#: RSS_TARGET_PADDED. The bench fails if a run exceeds its target.
+RSS_TARGET = 3.5
+RSS_TARGET_PADDED = 5.0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="4000x3000", help="WxH [4000x3000 = 12 MP]")
     ap.add_argument("--scale", type=float, default=1.5, help="target = source lengths x K [1.5]")
+    ap.add_argument("--noise", type=float, default=0.005,
+                    help="relative noise of the diffuse image, added to it and given to the change [0.005]")
     ap.add_argument("--skip-straightforward", action="store_true")
-    ap.add_argument("--reps", type=int, default=7, help="repetitions of the warm and bare timings [7]")
+    ap.add_argument("--no-dct", action="store_true", help="padded rfft2 frames only (labrig's fallback)")
+    ap.add_argument("--reps", type=int, default=5, help="repetitions of the timed rows [5]")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.lower().split("x"))
     p = PIXEL_MM
@@ -157,6 +224,9 @@ def main() -> None:
     rng = np.random.default_rng(0)
     src = T.parse_psf_spec(SKIN1)
     tgt = src.scaled(args.scale)
+    sigma = float(args.noise)
+    D.DCT_FRAMES = not args.no_dct
+    load0 = os.getloadavg()
 
     t0 = time.perf_counter()
     maps = (0.5 + 0.15 * powerlaw((h, w), 3.0, rng), 0.4 + 0.1 * powerlaw((h, w), 3.0, rng),
@@ -164,32 +234,58 @@ def main() -> None:
     dif = render(maps, src, p, B)
     truth = render(maps, tgt, p, B)
     del maps
+    if sigma > 0:  # multiplicative (relative) noise, as the density's noise sigma is the diffuse's relative one
+        dif *= (1.0 + sigma * np.random.default_rng(5).standard_normal(dif.shape)).astype(np.float32)
     gc.collect()
     t_scene = time.perf_counter() - t0
     image_bytes = dif.nbytes
     sep = T.separate_with_basis(dif)
     sep32 = T.Components(*(m.astype(np.float32) for m in (sep.melanin, sep.hemoglobin, sep.shading)), sep.B)
+    full_mask = np.ones((h, w), bool)  # the skin fills the frame
 
-    D.clear_cache()
-    t_cold, c_cold = timed(lambda: T.change_translucency(dif, None, sep32, src, tgt, p, noise=0.0))
-    res = T.change_translucency(dif, None, sep32, src, tgt, p, noise=0.0)
+    def change(mask=None):
+        return T.change_translucency(dif, None, sep32, src, tgt, p, noise=sigma, mask=mask)
+
+    def cold():
+        D.clear_cache()
+        change()
+
+    t_first, c_first = timed(cold)  # the process's first change: kernel design and first FFTs of these sizes
+    res = change()
     err = rel_rms(res.diffuse, truth)
     r_s = res.filters["shading"][0].radius_px
     r_h = [f.radius_px for f in res.filters["hemoglobin"]]
+    masked = change(full_mask).diffuse
+    masked_diff = float(np.max(np.abs(masked - res.diffuse)))
+    del masked
 
-    # The frames labrig transformed (same planning code as change_psf).
-    zero = np.zeros((h, w), np.float32)
-    frame_s = D._frame(zero, (0, h, 0, w), r_s)[2]
-    frames_h = [D._frame(zero, (0, h, 0, w), r)[2] for r in r_h]
-    del zero
+    # The frames labrig transformed (same planning code as PSFChange): a DCT-II of the window where it has a
+    # fast length, else the padded rfft2 frame.
+    def frame_of(r):
+        win = D._dct_window((h, w), (0, h, 0, w), r) if D.DCT_FRAMES else None
+        if win is not None:
+            return ("dct", (win[1] - win[0], win[3] - win[2]))
+        return ("rfft", D._frame(np.zeros((h, w), np.float32), (0, h, 0, w), r)[2])
+
+    frame_s = frame_of(r_s)
+    frames_h = [frame_of(r) for r in r_h]
     inputs = fft_inputs(frame_s, frames_h)
-    # The machine is shared: alternate the two measurements and keep the best of `reps` (wall and CPU).
-    warm, bare = [], []
+    img_inputs = fft_inputs(("rfft", (h, w)), [("rfft", (h, w))] * 3)
+    # The machine may be shared: alternate every timed row and keep each one's best of `reps` (wall and CPU).
+    rows: dict[str, list[tuple[float, float]]] = {k: [] for k in ("bare", "img", "warm", "masked", "cold")}
     for _ in range(args.reps):
-        bare.append(timed(lambda x=inputs: bare_ffts(x)))
-        warm.append(timed(lambda: T.change_translucency(dif, None, sep32, src, tgt, p, noise=0.0)))
-    t_bare, c_bare = (min(v) for v in zip(*bare, strict=True))
-    t_warm, c_warm = (min(v) for v in zip(*warm, strict=True))
+        rows["img"].append(timed(lambda x=img_inputs: bare_ffts(x)))
+        rows["bare"].append(timed(lambda x=inputs: bare_ffts(x)))
+        rows["warm"].append(timed(change))
+        rows["masked"].append(timed(lambda: change(full_mask)))
+        rows["cold"].append(timed(cold))
+    best = {k: tuple(min(v) for v in zip(*rows[k], strict=True)) for k in rows}
+    t_bare, c_bare = best["bare"]
+    t_img, c_img = best["img"]
+    t_warm, c_warm = best["warm"]
+    t_mask, c_mask = best["masked"]
+    t_cold, c_cold = best["cold"]
+    del inputs, img_inputs
     # The FFTs inside one warm run, timed where they happen (CPU seconds; the same calls, same arrays).
     inner = {"cpu": 0.0, "n": 0}
     real = D.sfft
@@ -204,31 +300,30 @@ def main() -> None:
         return call
 
     D.sfft = types.SimpleNamespace(rfft2=counted(real.rfft2), irfft2=counted(real.irfft2),
+                                   dctn=counted(real.dctn), idctn=counted(real.idctn),
                                    next_fast_len=real.next_fast_len, fftfreq=real.fftfreq,
                                    rfftfreq=real.rfftfreq, fftshift=real.fftshift)
     try:
-        _, c_inner_total = timed(lambda: T.change_translucency(dif, None, sep32, src, tgt, p, noise=0.0))
+        _, c_inner_total = timed(change)
     finally:
         D.sfft = real
-    del inputs
-    img_inputs = fft_inputs((h, w), [(h, w)] * 3)
-    t_bare_img = min(timed(lambda x=img_inputs: bare_ffts(x))[0] for _ in range(args.reps))
-    del img_inputs
 
     d64 = dif.astype(np.float64)
-    t_64, c_64 = timed(lambda d=d64: T.change_translucency(d, None, sep, src, tgt, p, noise=0.0))
-    res64 = T.change_translucency(d64, None, sep, src, tgt, p, noise=0.0)
+    t_64, c_64 = timed(lambda d=d64: T.change_translucency(d, None, sep, src, tgt, p, noise=sigma))
+    res64 = T.change_translucency(d64, None, sep, src, tgt, p, noise=sigma)
     err64 = rel_rms(res64.diffuse, truth)
     f32_vs_64 = rel_rms(res.diffuse, res64.diffuse)
     filters = res64.filters
-    del res64, d64
+    del res64, d64, res
     gc.collect()
 
-    # Peak memory of one cold run (numpy allocations; pocketfft's scratch is outside tracemalloc).
+    # Peak memory of one cold run: resident (every page touched, pocketfft's scratch included) and traced
+    # (numpy's allocations only; tracemalloc does not see pocketfft's C++ buffers).
+    rss = peak_rss(cold)
     D.clear_cache()
     tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]
-    T.change_translucency(dif, None, sep32, src, tgt, p, noise=0.0)
+    change()
     peak = tracemalloc.get_traced_memory()[1] - base
     tracemalloc.stop()
 
@@ -241,27 +336,31 @@ def main() -> None:
         sf = straightforward(dif, sep, src, tgt, p, filters, pads)
         err_sfp = rel_rms(sf, truth)
         del sf
-    plain = T.change_translucency(dif, None, None, src, tgt, p, noise=0.0).diffuse
+    plain = T.change_translucency(dif, None, None, src, tgt, p, noise=sigma).diffuse
     err_plain = rel_rms(plain, truth)
     del plain
     err_none = rel_rms(dif, truth)
+    load1 = os.getloadavg()
 
     mp = w * h / 1e6
     print(f"translucency change, {w}x{h} ({mp:.1f} MP) x 3, Skin1 dipole -> lengths x {args.scale}, "
-          f"{p} mm/px, scene {t_scene:.1f} s")
+          f"{p} mm/px, relative noise {sigma:g}, scene {t_scene:.1f} s")
     print(f"padding radius: shading {r_s} px, hemoglobin {r_h} px; frames {frame_s}, {frames_h}; "
-          f"fft workers {D.FFT_WORKERS}; best of {args.reps} for bare and warm")
+          f"fft workers {D.FFT_WORKERS}; best of {args.reps} alternated runs; load average (1 min) "
+          f"{load0[0]:.1f} before, {load1[0]:.1f} after, on {os.cpu_count()} CPUs")
     print()
     print(f"{'method':<46} {'wall s':>8} {'ratio':>7} {'cpu s':>8} {'ratio':>7} {'rel rms err':>12}")
 
     def row(name, t, c, e="-"):
         e = e if isinstance(e, str) else f"{e:.2e}"
-        print(f"{name:<46} {t:8.2f} {t / t_bare:7.2f} {c:8.2f} {c / c_bare:7.2f} {e:>12}")
+        print(f"{name:<46} {t:8.2f} {t / t_img:7.2f} {c:8.2f} {c / c_img:7.2f} {e:>12}")
 
-    row("bare FFTs of labrig frames (4 rfft2 + 6 irfft2)", t_bare, c_bare)
-    print(f"{'bare FFTs of the unpadded image (reference)':<46} {t_bare_img:8.2f} {t_bare_img / t_bare:7.2f}")
+    row("bare FFTs of the unpadded image (reference)", t_img, c_img)
+    row("bare FFTs of labrig frames (4 forward + 6 inverse)", t_bare, c_bare)
     row("labrig float32, warm (kernels cached)", t_warm, c_warm, err)
+    row("labrig float32, warm, mask = the whole frame", t_mask, c_mask, err)
     row("labrig float32, cold (kernel design)", t_cold, c_cold, err)
+    row("labrig float32, the process's first change", t_first, c_first, err)
     row("labrig float64", t_64, c_64, err64)
     if not args.skip_straightforward:
         row("straightforward (fft2 Wiener + fftconvolve)", t_sf, c_sf, err_sf)
@@ -269,8 +368,11 @@ def main() -> None:
     print(f"{'plain per-channel method (labrig)':<46} {'':>8} {'':>7} {'':>8} {'':>7} {err_plain:12.2e}")
     print(f"{'no change (input vs truth)':<46} {'':>8} {'':>7} {'':>8} {'':>7} {err_none:12.2e}")
     print()
-    print(f"full change / bare FFTs: warm {t_warm / t_bare:.2f}x wall, {c_warm / c_bare:.2f}x cpu; cold "
-          f"{t_cold / t_bare:.2f}x wall (target <= 1.5)")
+    print(f"change / bare FFTs of the unpadded image: warm {t_warm / t_img:.2f}x wall (target <= 1.5), cold "
+          f"{t_cold / t_img:.2f}x wall (target <= 1.8); of labrig's frames: warm {t_warm / t_bare:.2f}x, cold "
+          f"{t_cold / t_bare:.2f}x; padded frames / unpadded FFTs {t_bare / t_img:.2f}x")
+    print(f"masked (whole frame) / unmasked warm: {t_mask / t_warm:.3f}x wall (target <= 1.10); results differ "
+          f"by at most {masked_diff:.1e}")
     print(f"full change / its own {inner['n']} FFT calls timed inside the run: {c_inner_total:.2f} s / "
           f"{inner['cpu']:.2f} s cpu = {c_inner_total / inner['cpu']:.2f}x")
     if not args.skip_straightforward:
@@ -279,11 +381,20 @@ def main() -> None:
         print(f"straightforward at equal error (same padding) / labrig: warm {t_sfp / t_warm:.2f}x wall, "
               f"{c_sfp / c_warm:.2f}x cpu; cold {t_sfp / t_cold:.2f}x wall; error {err:.2e} vs {err_sfp:.2e}")
     print(f"float32 vs float64 result: {f32_vs_64:.2e} relative rms")
-    print(f"peak traced memory of a cold run: {peak / 2**20:.0f} MiB = {peak / image_bytes:.2f} x the image "
-          f"({image_bytes / 2**20:.0f} MiB float32); process max RSS "
-          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:.0f} MiB")
+    print(f"peak traced memory of a cold run (numpy only): {peak / 2**20:.0f} MiB = {peak / image_bytes:.2f} x "
+          f"the image ({image_bytes / 2**20:.0f} MiB float32)")
+    rss_target = RSS_TARGET if D.DCT_FRAMES else RSS_TARGET_PADDED
+    if rss is None:
+        print("peak resident memory: not measurable here (no /proc/self/clear_refs)")
+    else:
+        add = rss[1] - rss[0]
+        print(f"peak resident memory of a cold run (pocketfft's scratch included): {rss[1]:.0f} MiB, "
+              f"{add:.0f} MiB above the {rss[0]:.0f} MiB held before = {add * 2**20 / image_bytes:.2f} x the "
+              f"image (target <= {rss_target:g} x)")
     if not math.isfinite(err):
         raise SystemExit("non-finite error")
+    if rss is not None and (rss[1] - rss[0]) * 2**20 > rss_target * image_bytes:
+        raise SystemExit(f"peak resident memory above the target of {rss_target:g} x the image")
 
 
 if __name__ == "__main__":

@@ -23,8 +23,24 @@ it), and two standard errors:
   slope across a wide bin is not noise), divided by sqrt(n);
 * ``sigma_noise``: from the noise model, sqrt(sum variance)/n.
 
-``sigma`` is the larger of the two per bin: the noise model is the floor where few pixels make the
-scatter itself noisy, the scatter wins where speckle, texture or flat-field error exceed shot noise.
+* ``sigma_texture``: what a multiplicative spatial texture (skin's melanin, a flat field's error) puts into
+  the bin mean. Pixel scatter over sqrt(n) treats the texture as independent per pixel; it is not: a pigment
+  spot spans many pixels and several bins, so a bin mean averages far fewer independent texture values than
+  pixels. The texture's relative autocovariance c(d) is estimated from the image itself: per pixel the
+  relative residual u = (y - line fit of its bin) / bin mean, the masked, noise-weighted autocovariance of u
+  by FFT (the noise model's variance taken off at lag 0), averaged over directions and cut at its first
+  zero (the initial positive sequence, as for autocorrelation times: Geyer 1992, Stat. Sci. 7:473); the
+  residuals here are about a quadratic in r per bin, so that a steep profile's curvature, smooth and
+  radially symmetric, is not taken for a texture. The
+  relative covariance of the bin means is then K_kl = sum_{i in k} sum_{j in l} c(x_i - x_j) / (n_k n_l)
+  (one FFT convolution per bin): ``texture_rel_cov``, and ``sigma_texture`` = value sqrt(K_kk).
+  docs/physics.md section 15.
+
+``sigma`` is the larger of the scatter and sqrt(noise^2 + texture^2) per bin: the noise model is the floor
+where few pixels make the scatter itself noisy, the scatter wins where speckle or flat-field error exceed
+shot noise, and the texture term where a correlated texture makes the scatter over sqrt(n) too small. A
+bin's texture error is correlated with its neighbours' (``texture_rel_cov``; a likelihood with a full
+covariance can use it: the bins' texture covariance is value_k value_l K_kl).
 
 Absolute units
 --------------
@@ -47,7 +63,7 @@ from labrig.analysis.bayer import channel_map, check_pattern
 from labrig.errors import InputError
 
 __all__ = ["RadialProfile", "spot_centre", "radial_profile", "radial_profiles", "to_reflectance",
-           "incident_from_white", "excluded_core_radius"]
+           "incident_from_white", "excluded_core_radius", "texture_covariance"]
 
 _CH = {"R": 0, "G": 1, "B": 2}
 
@@ -70,6 +86,9 @@ class RadialProfile:
     units : "counts/s" or "1/mm^2".
     r_sd_mm : (m,) standard deviation of the sample radii in each bin (mm), or None. Fits use it to average
         the model over the bin (a bin mean of a curved profile is not its value at the mean radius).
+    texture_rel_cov : (m, m) relative covariance of the bin values from a multiplicative spatial texture
+        (Cov(value_k, value_l) / (value_k value_l), lag 0 included), or None where not estimated. Relative, so
+        it does not change when the profile is rescaled (:func:`to_reflectance`).
     """
 
     r_mm: np.ndarray
@@ -84,6 +103,7 @@ class RadialProfile:
     sigma_noise: np.ndarray | None = None
     units: str = "counts/s"
     r_sd_mm: np.ndarray | None = None
+    texture_rel_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         m = np.asarray(self.r_mm).shape
@@ -92,6 +112,15 @@ class RadialProfile:
                 raise InputError(f"RadialProfile.{name} must have the shape of r_mm {m}", name=name)
         if self.r_sd_mm is not None and np.asarray(self.r_sd_mm).shape != m:
             raise InputError(f"RadialProfile.r_sd_mm must have the shape of r_mm {m}", name="r_sd_mm")
+        if self.texture_rel_cov is not None and np.asarray(self.texture_rel_cov).shape != m + m:
+            raise InputError(f"RadialProfile.texture_rel_cov must be (m, m) with m = {m}", name="texture_rel_cov")
+
+    @property
+    def sigma_texture(self) -> np.ndarray | None:
+        """(m,) the texture's standard error of each bin value (same units as ``value``), or None."""
+        if self.texture_rel_cov is None:
+            return None
+        return np.abs(self.value) * np.sqrt(np.maximum(np.diag(self.texture_rel_cov), 0.0))
 
     def to_csv(self) -> str:
         """CSV text: '#' metadata lines, a header ``r_mm,intensity,sigma,n_pixels[,r_sd_mm]``, then rows."""
@@ -316,10 +345,115 @@ def excluded_core_radius(d_px: np.ndarray, ok: np.ndarray, *, min_valid: float =
     return float(n_all.size)
 
 
+#: the texture's autocovariance is estimated from pixels whose relative noise sd is below this
+TEXTURE_MAX_REL_NOISE = 1.0
+#: noise-weighting floor (relative variance) of the texture's autocovariance estimate: w = 1/(noise + floor)
+TEXTURE_WEIGHT_FLOOR = 1e-3
+#: at least this many pixels (and this many pixel pairs per lag) to estimate the texture
+TEXTURE_MIN_PIXELS = 200
+TEXTURE_MIN_PAIRS = 50.0
+
+
+def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise: np.ndarray | None,
+                       bins: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Relative covariance of bin means under a stationary multiplicative texture, from the image itself.
+
+    Parameters
+    ----------
+    rows, cols : (n,) pixel positions of the profile's samples (one channel).
+    u : (n,) relative residuals (sample - its bin's quadratic fit in r) / bin mean.
+    noise : (n,) relative noise variance of each sample (noise model / bin mean^2), or None.
+    bins : (n,) bin index 0..n_bins-1 of each sample.
+
+    Returns
+    -------
+    K : (n_bins, n_bins) relative covariance of the bin means (zero without texture).
+    c : (L,) the texture's relative autocovariance by lag (pixels, rounded), cut at its first zero (c[0] the
+        texture's variance).
+
+    Notes
+    -----
+    Masked, weighted autocovariance by FFT: c(d) = sum w_i w_j u_i u_j / sum w_i w_j over pairs at lag d, with
+    w = 1/(noise + floor) (noise independent between pixels, so only lag 0 holds it: sum w_i^2 noise_i / sum
+    w_i^2 is taken off there), averaged over directions (isotropy) and cut at the first lag where it is not
+    positive (initial positive sequence: Geyer 1992, Stat. Sci. 7:473). Then K_kl = sum_{i in k, j in l}
+    c(|x_i - x_j|) / (n_k n_l): one FFT convolution of each bin's indicator with c (zero padded, so no wrap).
+    """
+    K = np.zeros((n_bins, n_bins))
+    nz = np.zeros(u.size) if noise is None else noise
+    est = nz < TEXTURE_MAX_REL_NOISE**2
+    if np.count_nonzero(est) < TEXTURE_MIN_PIXELS:
+        return K, np.zeros(1)
+    r0, c0 = int(rows.min()), int(cols.min())
+    h, w = int(rows.max()) - r0 + 1, int(cols.max()) - c0 + 1
+    ri, ci = rows - r0, cols - c0
+    wt = np.where(est, 1.0 / (nz + TEXTURE_WEIGHT_FLOOR), 0.0)
+    sh = (2 * h, 2 * w)
+    img_w = np.zeros((h, w))
+    img_wu = np.zeros((h, w))
+    img_w[ri, ci] = wt
+    img_wu[ri, ci] = wt * u
+    fw = np.fft.rfft2(img_w, s=sh)
+    fwu = np.fft.rfft2(img_wu, s=sh)
+    num = np.fft.irfft2(fwu * np.conj(fwu), s=sh)
+    den = np.fft.irfft2(fw * np.conj(fw), s=sh)
+    ly = np.fft.fftfreq(sh[0], 1.0 / sh[0])
+    lx = np.fft.fftfreq(sh[1], 1.0 / sh[1])
+    lag = np.rint(np.hypot(ly[:, None], lx[None, :])).astype(np.intp)
+    w2 = float(np.sum(wt * wt))
+    pairs_ok = den > TEXTURE_MIN_PAIRS * w2 / max(int(np.count_nonzero(est)), 1)  # weighted count of >= 50 pairs
+    pairs_ok[0, 0] = False
+    num_l = np.bincount(lag[pairs_ok], weights=num[pairs_ok])
+    den_l = np.bincount(lag[pairs_ok], weights=den[pairs_ok])
+    c_lag = np.zeros(num_l.size)
+    have = den_l > 0
+    c_lag[have] = num_l[have] / den_l[have]
+    c_0 = (float(np.sum(wt * wt * u * u)) - float(np.sum(wt * wt * nz))) / w2
+    if not (c_0 > 0):
+        return K, np.zeros(1)
+    c = [c_0]
+    for d in range(1, c_lag.size):
+        if not have[d]:
+            continue  # no pairs at this lag (R and B samples sit on a 2-pixel lattice)
+        if c_lag[d] <= 0:
+            break
+        c.append(min(c_lag[d], c_0))
+        while len(c) < d + 1:  # lags without pairs between two with pairs: linear in between
+            c.insert(-1, np.nan)
+    cc = np.array(c, dtype=float)
+    if np.any(np.isnan(cc)):
+        k = np.arange(cc.size)
+        ok = ~np.isnan(cc)
+        cc = np.interp(k, k[ok], cc[ok])
+    cut = cc.size
+    if cut == 1:  # no correlation beyond lag 0: independent per pixel
+        nb = np.bincount(bins, minlength=n_bins).astype(float)
+        K[np.diag_indices(n_bins)] = np.where(nb > 0, c_0 / np.maximum(nb, 1.0), 0.0)
+        return K, cc
+    # the autocovariance as a kernel on lags (|dy|, |dx|) < cut, isotropic
+    ky = np.arange(-cut + 1, cut)
+    kd = np.rint(np.hypot(ky[:, None], ky[None, :])).astype(np.intp)
+    ker = np.where(kd < cut, cc[np.minimum(kd, cut - 1)], 0.0)
+    shc = (h + 2 * cut, w + 2 * cut)
+    fker = np.fft.rfft2(ker, s=shc)
+    nb = np.bincount(bins, minlength=n_bins).astype(float)
+    flat = (ri + cut - 1) * shc[1] + (ci + cut - 1)  # where the 'same' part of the full convolution sits
+    for b in np.flatnonzero(nb > 0):
+        ind = np.zeros((h, w))
+        ind[ri[bins == b], ci[bins == b]] = 1.0
+        conv = np.fft.irfft2(np.fft.rfft2(ind, s=shc) * fker, s=shc).ravel()[flat]
+        K[:, b] = np.bincount(bins, weights=conv, minlength=n_bins)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        K = K / np.where(nb > 0, nb, np.inf)[:, None] / np.where(nb > 0, nb, np.inf)[None, :]
+    K = 0.5 * (K + K.T)
+    return K, cc
+
+
 def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLike | None, pattern: str,
                    channel: str, centre_px: tuple[float, float], pixel_mm: float, *,
                    r_min_mm: float | None = None, r_max_mm: float | None = None, n_bins: int = 40,
-                   min_pixels: int = 8, core_radius_mm: float | None = None) -> RadialProfile:
+                   min_pixels: int = 8, core_radius_mm: float | None = None,
+                   texture: bool = True) -> RadialProfile:
     """Radial profile of one colour channel straight from its Bayer samples.
 
     Parameters
@@ -336,6 +470,8 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
     n_bins : number of log-spaced bins.
     min_pixels : bins with fewer valid samples are dropped (at least 3).
     core_radius_mm : force the excluded core radius; default from the invalid pixels around the centre.
+    texture : estimate a multiplicative spatial texture's covariance of the bin means from the image
+        (:func:`texture_covariance`; ``sigma_texture``, ``texture_rel_cov``) and let it into ``sigma``.
 
     Returns
     -------
@@ -390,6 +526,9 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
     vv = var[rows[sel], cols[sel]] if var is not None else None
     idx = np.searchsorted(edges, rs, side="right") - 1
     out_r, out_v, out_s, out_n, out_sc, out_no, out_sd = [], [], [], [], [], [], []
+    tex_take: list[np.ndarray] = []  # per kept bin: its samples, relative residuals, relative noise
+    tex_u: list[np.ndarray] = []
+    tex_nz: list[np.ndarray] = []
     order = np.argsort(idx, kind="stable")
     idx_s = idx[order]
     starts = np.searchsorted(idx_s, np.arange(n_bins))
@@ -409,6 +548,19 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
         s_sc = math.sqrt(float(np.dot(res, res)) / max(dof, 1)) / math.sqrt(n)
         s_no = math.sqrt(float(vv[take].sum())) / n if vv is not None else float("nan")
         sig = s_sc if vv is None else max(s_sc, s_no)
+        if texture and ybar != 0:
+            # a quadratic in r per bin for the texture's residuals: a steep profile's curvature across a bin is
+            # radially symmetric and smooth, and a line would leave it to look like a correlated texture
+            res_t = res
+            if n > 6 and sxx > 0:
+                q = dr * dr - float(np.dot(dr, dr)) / n
+                q -= (float(np.dot(q, dr)) / sxx) * dr
+                qq = float(np.dot(q, q))
+                if qq > 0:
+                    res_t = (res - (float(np.dot(q, res)) / qq) * q) * math.sqrt(max(dof, 1) / (n - 3))
+            tex_take.append(take)
+            tex_u.append(res_t / ybar)
+            tex_nz.append(vv[take] / (ybar * ybar) if vv is not None else np.zeros(n))
         out_r.append(rbar)
         out_sd.append(math.sqrt(sxx / n))
         out_v.append(ybar)
@@ -420,6 +572,18 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
         raise InputError(f"no radial bin holds {min_pixels} valid {ch} samples; use fewer bins or check the "
                          f"valid mask", name="valid")
     s_arr = np.array(out_s)
+    rel_cov = None
+    if texture and len(tex_take) == len(out_r):
+        tk = np.concatenate(tex_take)
+        bins = np.concatenate([np.full(t.size, k) for k, t in enumerate(tex_take)])
+        sel_rows, sel_cols = rows[sel], cols[sel]
+        rel_cov, _ = texture_covariance(sel_rows[tk], sel_cols[tk], np.concatenate(tex_u),
+                                        np.concatenate(tex_nz) if var is not None else None, bins, len(out_r))
+        s_tex = np.abs(np.array(out_v)) * np.sqrt(np.maximum(np.diag(rel_cov), 0.0))
+        no = np.nan_to_num(np.array(out_no), nan=0.0)
+        s_arr = np.maximum(np.array(out_sc), np.sqrt(no * no + s_tex * s_tex))
+        if var is not None:
+            s_arr = np.maximum(s_arr, no)
     if np.any(s_arr <= 0):
         # a perfectly flat bin without a noise model: floor at the smallest positive error so that fits can
         # weight it (reported, not hidden: sigma_scatter keeps the zero)
@@ -432,7 +596,7 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
         r_mm=np.array(out_r), value=np.array(out_v), sigma=s_arr, n_pixels=np.array(out_n, dtype=int),
         channel=ch, pixel_mm=p, centre_px=(cx, cy), excluded_radius_mm=core_px * p,
         sigma_scatter=np.array(out_sc), sigma_noise=None if var is None else np.array(out_no),
-        r_sd_mm=np.array(out_sd))
+        r_sd_mm=np.array(out_sd), texture_rel_cov=rel_cov)
 
 
 def radial_profiles(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLike | None, pattern: str,

@@ -1,0 +1,114 @@
+"""The radial profile's standard error under a multiplicative spatial texture (docs/physics.md section 15).
+
+A spot multiplied by a texture correlated over several pixels (freckle-like blobs, as skin's melanin): the
+per-pixel scatter over sqrt(n) treats the texture as independent per pixel and is several times too small; the
+texture term (analysis/psf_profile.py, texture_covariance) estimates the bin means' covariance from the image's
+own autocovariance. Independent check: the standard deviation of the bin values over many texture realizations
+(the truth), with the texture generated here (not the simulator's)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from labrig.analysis import psf_profile as pp
+
+H = W = 160
+PX = 0.1
+CX, CY = (W - 1) / 2 + 0.3, (H - 1) / 2 - 0.2
+
+
+def spot() -> np.ndarray:
+    yy, xx = np.mgrid[0:H, 0:W]
+    r = np.hypot(xx - CX, yy - CY) * PX
+    return 2e5 * np.exp(-0.9 * r) / (r + 0.3) ** 1.5
+
+
+def blobs(rng: np.random.Generator, *, density_per_mm2: float = 0.4, sigma_mm: float = 0.35,
+          amplitude: float = 0.08) -> np.ndarray:
+    """exp(-c): c a sum of Gaussian blobs at Poisson positions with exponential peak heights."""
+    area = H * W * PX * PX
+    n = rng.poisson(density_per_mm2 * area)
+    yy, xx = np.mgrid[0:H, 0:W] * PX
+    c = np.zeros((H, W))
+    for y0, x0, a in zip(rng.uniform(0, H * PX, n), rng.uniform(0, W * PX, n), rng.exponential(amplitude, n),
+                         strict=True):
+        c += a * np.exp(-((yy - y0) ** 2 + (xx - x0) ** 2) / (2 * sigma_mm**2))
+    return np.exp(-c)
+
+
+def profile(img: np.ndarray, var: np.ndarray, **kw) -> pp.RadialProfile:
+    return pp.radial_profile(img, var, None, "RGGB", "G", (CX, CY), PX, n_bins=24, **kw)
+
+
+@pytest.fixture(scope="module")
+def realizations():
+    rng = np.random.default_rng(20261225)
+    s = spot()
+    out = []
+    for _ in range(48):
+        img = s * blobs(rng)
+        var = img.copy()  # shot-noise-like variance, small against the texture near the centre
+        out.append(profile(img + rng.standard_normal(img.shape) * np.sqrt(var), var))
+    return out
+
+
+def test_the_texture_term_matches_the_scatter_over_realizations(realizations):
+    vals = np.array([p.value for p in realizations])
+    truth = vals.std(axis=0, ddof=1)  # the bin values' standard error: the independent check
+    sig = np.mean([p.sigma for p in realizations], axis=0)
+    scat = np.mean([p.sigma_scatter for p in realizations], axis=0)
+    inner = truth > 2 * np.mean([p.sigma_noise for p in realizations], axis=0)  # where the texture dominates
+    assert inner.sum() >= 8
+    # per-pixel scatter / sqrt(n) is several times too small where the texture dominates (what was wrong) ...
+    assert np.median(truth[inner] / scat[inner]) > 2.0
+    # ... the texture term holds the truth within the estimate's own spread (48 realizations: ~10 %)
+    ratio = truth[inner] / sig[inner]
+    assert 0.75 < np.median(ratio) < 1.35, ratio
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+
+
+def test_the_texture_covariance_is_relative_and_correlated(realizations):
+    p = realizations[0]
+    K = p.texture_rel_cov
+    assert K is not None and K.shape == (p.r_mm.size, p.r_mm.size)
+    assert np.allclose(K, K.T)
+    assert np.allclose(p.sigma_texture, p.value * np.sqrt(np.diag(K)))
+    # neighbouring inner bins share blobs: strongly correlated, as the realizations say
+    d = np.sqrt(np.diag(K))
+    corr = K / np.outer(d, d)
+    vals = np.array([q.value for q in realizations])
+    emp = np.corrcoef(vals.T)
+    assert np.mean(np.diag(corr, 1)[:6]) > 0.5
+    assert np.mean(np.diag(emp, 1)[:6]) > 0.5
+    # relative: rescaling the profile leaves it alone
+    scaled = pp.to_reflectance(p, 1e3) if p.pixel_mm else p
+    assert np.allclose(scaled.texture_rel_cov, K)
+    assert np.allclose(scaled.sigma_texture, p.sigma_texture / (1e3 * PX * PX))
+
+
+def test_without_texture_sigma_is_essentially_unchanged():
+    rng = np.random.default_rng(3)
+    s = spot()
+    var = s + 4.0
+    img = s + rng.standard_normal(s.shape) * np.sqrt(var)
+    with_t = profile(img, var)
+    without = profile(img, var, texture=False)
+    assert without.texture_rel_cov is None
+    np.testing.assert_allclose(with_t.value, without.value)
+    ratio = with_t.sigma / without.sigma
+    assert np.all(ratio >= 1.0 - 1e-12)  # the texture term only adds
+    assert np.median(ratio) < 1.05, ratio
+
+
+def test_texture_covariance_of_white_noise_stops_at_lag_zero():
+    rng = np.random.default_rng(4)
+    rows, cols = np.mgrid[0:80, 0:80]
+    rows, cols = rows.ravel(), cols.ravel()
+    u = 0.05 * rng.standard_normal(rows.size)
+    bins = np.minimum(np.hypot(rows - 40, cols - 40).astype(int) // 8, 4)
+    K, c = pp.texture_covariance(rows, cols, u, None, bins, 5)
+    assert c.size <= 3  # no correlation beyond a lag or two
+    assert c[0] == pytest.approx(0.05**2, rel=0.1)
+    n = np.bincount(bins, minlength=5)
+    np.testing.assert_allclose(np.diag(K), c[0] / n, rtol=0.35)

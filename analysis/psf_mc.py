@@ -267,6 +267,75 @@ class MCTransportModel(PSFModel):
             self._cache_put(key, ab)
         return self._annulus(ab[0], ab[1], t, True)
 
+    def profile_and_covariance(self, r: np.ndarray, rsd: np.ndarray | None, t: np.ndarray):
+        """Model values and the exact Monte Carlo covariance of fit bins at r (m,) with spread rsd, per theta.
+
+        A bin's value is sum_j F_kj D_j over the fine table bins j (F: the fraction of bin j's area inside the
+        annulus, over the annulus's area), and the D_j are independent (each photon exits once, in one bin), so
+        Cov(k, l) = sum_j F_kj F_lj V_j: the diagonal sum_j F_kj^2 V_j (``profile_and_variance`` returns the
+        larger, conservative sum_j F_kj V_j) and, where two annuli share a fine bin at their common edge, one
+        off-diagonal. Annuli at least one fine bin wide share nothing further, so the covariance is tridiagonal.
+
+        Returns
+        -------
+        value : (..., m); var : (..., m) the diagonal; cov1 : (..., m - 1) Cov(k, k + 1).
+        Without ``rsd`` or with a beam: the point variance of ``profile_and_variance`` and cov1 = 0.
+        """
+        if self.beam_waist_mm > 0.0 or rsd is None:
+            val, var = self.profile_and_variance(r, rsd, t)
+            return val, var, np.zeros(val.shape[:-1] + (max(r.size - 1, 0),))
+        a, b = annulus_from_moments(r, rsd)
+        F, lo, val = self._fractions(a, b, t)
+        ip = self._ip
+        t2 = t.reshape(-1, 2)
+        rho = self._rho(t2[:, 0], t2[:, 1])
+        inside = np.isfinite(rho)
+        dv = ip.cols(np.where(inside, rho, self.rho_min), lo, lo + F.shape[-1])
+        V = dv[..., 1]  # (n, k)
+        FV = F * V[:, None, :]
+        var = np.einsum("nmk,nmk->nm", FV, F)
+        cov1 = np.einsum("nmk,nmk->nm", FV[:, :-1], F[:, 1:])
+        var[~inside] = np.nan
+        cov1[~inside] = np.nan
+        lead = t.shape[:-1]
+        return val.reshape(lead + (r.size,)), var.reshape(lead + (r.size,)), cov1.reshape(lead + (r.size - 1,))
+
+    def model_covariance(self, r: np.ndarray, rsd: np.ndarray | None, theta: ArrayLike) -> np.ndarray:
+        """The full (..., m, m) Monte Carlo covariance of the model's bin values (tridiagonal: see
+        :meth:`profile_and_covariance`), in the model's units (1/mm^2 per unit amplitude)."""
+        t = self.check_theta(theta)
+        _, var, cov1 = self.profile_and_covariance(np.asarray(r, float), None if rsd is None else
+                                                   np.asarray(rsd, float), t)
+        m = var.shape[-1]
+        C = np.zeros(var.shape[:-1] + (m, m))
+        i = np.arange(m)
+        C[..., i, i] = var
+        C[..., i[:-1], i[1:]] = cov1
+        C[..., i[1:], i[:-1]] = cov1
+        return C
+
+    def _fractions(self, a: np.ndarray, b: np.ndarray, t: np.ndarray):
+        """F (n, m, k): the fraction of fine bins lo..lo+k-1 inside each annulus [a, b] (mm) over the annulus's
+        area (mm^2), per theta row; also lo and the values F @ D (n, m)."""
+        ip = self._ip
+        t2 = t.reshape(-1, 2)
+        musp = t2[:, 1]
+        rho = self._rho(t2[:, 0], musp)
+        inside = np.isfinite(rho)
+        xa, xb = a[None, :] * musp[:, None], b[None, :] * musp[:, None]  # (n, m) transport lengths
+        lo = max(int(ip.bin_of(xa).min()) - 1, 0)
+        hi = min(int(ip.bin_of(xb).max()) + 2, ip.J)
+        e = ip.edges[lo:hi + 1]
+        e2 = e * e
+        lo2 = np.maximum(xa[..., None], e[None, None, :-1]) ** 2
+        hi2 = np.minimum(xb[..., None], e[None, None, 1:]) ** 2
+        frac = np.clip(hi2 - lo2, 0.0, None) / (e2[1:] - e2[:-1])
+        F = frac / (np.pi * (b * b - a * a))[None, :, None]
+        dv = ip.cols(np.where(inside, rho, self.rho_min), lo, hi)
+        val = np.einsum("nmk,nk->nm", F, dv[..., 0])
+        val[~inside] = np.nan
+        return F, lo, val
+
     def effective_sample_size(self, r_mm: ArrayLike, theta: ArrayLike) -> np.ndarray:
         """(sum w)^2 / sum w^2 of the photons scoring the table bin at each radius (mm): the number of
         equally weighted photons the estimate is worth (small where mua L* is large)."""

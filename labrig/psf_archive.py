@@ -271,6 +271,7 @@ class FitOutcome:
     checks: Any  # FitChecks of a profile without signal, else None
     model_settings: dict[str, Any]
     warnings: list[str]  # what the fit said (its own warnings and the ConvergenceWarnings caught)
+    amplitude_check: dict[str, Any] | None = None  # under an amplitude prior: the shape's own amplitude against it
 
 
 def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
@@ -467,7 +468,41 @@ def run_fit(job: FitJob) -> FitOutcome:
         return FitOutcome(None, err.checks, dict(m.settings), list(err.checks.warnings))
     said = list(fit.warnings)
     said += [str(w.message) for w in caught if str(w.message) not in said]
-    return FitOutcome(fit, None, dict(m.settings), said)
+    check = _amplitude_check(job, m)
+    if check is not None and abs(check["z"]) > AMPLITUDE_CONFLICT_Z:
+        said.append(f"calibration conflict: the profile's shape alone asks for amplitude {check['free']:.4g} "
+                    f"(+-{100 * check['free_sd_ln']:.2g} %), the white standard's calibration gives "
+                    f"{check['prior_median']:g} +- {100 * check['prior_sd_ln']:.2g} % (z = {check['z']:.2g}); the "
+                    "calibration, or the model's assumed optics (g, n) or its table, is off, and the intervals "
+                    "under the prior lean on it")
+    return FitOutcome(fit, None, dict(m.settings), said, check)
+
+
+#: |z| of the free least-squares amplitude against the prior above which a fit says "calibration conflict"
+AMPLITUDE_CONFLICT_Z = 3.0
+
+
+def _amplitude_check(job: FitJob, model: Any) -> dict[str, Any] | None:
+    """Under an amplitude prior: the least-squares amplitude of the same profile with the amplitude free (the
+    shape's own), its sd of ln a, and z = ln(a_free / a_m) / sqrt(sd_free^2 + sd_prior^2); None otherwise or
+    where the least-squares fit fails."""
+    import math
+
+    from labrig.analysis.psf_fit import fit_psf_lsq
+    from labrig.errors import InputError
+
+    prior: Any = job.amplitude
+    if not hasattr(prior, "sd_ln"):
+        return None
+    try:
+        lsq = fit_psf_lsq(job.profile, model, amplitude="free")
+    except InputError:
+        return None
+    i = list(lsq.param_names).index("amplitude")
+    a, sd = float(lsq.best[i]), math.sqrt(max(float(lsq.cov_log[i, i]), 0.0))
+    z = math.log(a / prior.median) / math.sqrt(sd * sd + prior.sd_ln**2)
+    return {"free": a, "free_sd_ln": sd, "prior_median": float(prior.median), "prior_sd_ln": float(prior.sd_ln),
+            "z": z}
 
 
 def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
@@ -498,6 +533,8 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
         "sigma_source": "max(scatter, noise model)" if job.has_variance else "pixel scatter",
         "seed": job.seed, "warnings": said, "flat_capture": job.flat_capture or "",
     }
+    if outcome.amplitude_check is not None:
+        fa["amplitude_check_json"] = json.dumps(outcome.amplitude_check, sort_keys=True)
     if ck is not None:
         fa.update({"informative": bool(ck.informative), "adequate": ck.adequate,
                    "identifiable": ck.identifiable, "checks_ok": bool(ck.ok),
@@ -510,13 +547,17 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
     session.write_analysis(where, arrays, fa, sources=job.sources, fingerprint=job.fingerprint)
     return {"capture": job.capture, "channel": ch, "analysis": where, "params": fit.params, "derived": fit.derived,
             "converged": bool(fit.converged), "checks_ok": None if ck is None else bool(ck.ok), "warnings": said,
-            "amplitude": _amplitude_entry(job)}
+            "amplitude": _amplitude_entry(job, outcome)}
 
 
-def _amplitude_entry(job: FitJob) -> dict[str, Any]:
-    """The amplitude mode of a fit, and its prior where it had one (fit_session's entries)."""
+def _amplitude_entry(job: FitJob, outcome: FitOutcome | None = None) -> dict[str, Any]:
+    """The amplitude mode of a fit, its prior where it had one, and the shape's own amplitude against the prior
+    ("check", :func:`_amplitude_check`) (fit_session's entries)."""
     to_dict = getattr(job.amplitude, "to_dict", None)
-    return to_dict() if to_dict is not None else {"mode": str(job.amplitude)}
+    out = to_dict() if to_dict is not None else {"mode": str(job.amplitude)}
+    if outcome is not None and outcome.amplitude_check is not None:
+        out["check"] = dict(outcome.amplitude_check)
+    return out
 
 
 def _prior_attrs(job: FitJob) -> dict[str, Any]:

@@ -264,3 +264,26 @@ def test_skin_with_the_amplitude_fixed_is_fitted_and_warned(rig):
     with open_session(rig.skin) as s:
         (job,) = list(plan_fits(s, model="mc", settings={"g": 0.8, "n": 1.4}, white_reflectance=0.99))
     assert job.amplitude == "fixed" and any("epidermis" in n for n in job.notes)
+
+
+def test_a_wrong_stated_reflectance_is_said_as_a_calibration_conflict(rig, tmp_path, capsys):
+    """The simulated standard reflects 0.99; told 0.90, the absolute profile is 10 % too high, which the white
+    capture's error (under 1 %) cannot hold: the fit says so (and records the shape's own amplitude)."""
+    import shutil
+
+    from labrig.ui.cli import main
+
+    path = str(tmp_path / "s.h5")
+    shutil.copy(rig.phantom, path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rc = main(["fit-psf", path, "--model", "mc", "--g", "0.6", "--n", "1.41", "--flat-capture", "0001_white",
+                   "--white-reflectance", "0.90", "--max-steps", "600", "--nwalkers", "16", "--accept-warnings"])
+    assert rc == 0
+    out = capsys.readouterr()
+    assert "calibration conflict" in out.err
+    import json
+
+    (entry,) = json.loads(out.out)["fitted"]
+    check = entry["amplitude"]["check"]
+    assert check["free"] == pytest.approx(0.90 / 0.99, rel=0.03) and check["z"] < -3

@@ -253,6 +253,10 @@ def run_session(args: argparse.Namespace) -> int:
                           samples=samples_of(args), **absolute_options(args))
     print(json.dumps(summary, indent=args.indent if args.indent > 0 else None))
     failed = [e for e in summary["fitted"] + summary["skipped"] if e.get("checks_ok") is False]
+    for e in summary["fitted"]:  # a calibration the profile contradicts is said even where the checks passed
+        said = [w for w in e.get("warnings") or [] if w.startswith("calibration conflict")]
+        if said and e.get("checks_ok") is not False:
+            print(f"labrig fit-psf: warning: {e['capture']} {e['channel']}: " + "; ".join(said), file=sys.stderr)
     for e in failed:
         print(f"labrig fit-psf: warning: {e['capture']} {e['channel']}: " + "; ".join(e.get("warnings") or []),
               file=sys.stderr)

@@ -71,8 +71,35 @@ from labrig.analysis.psf_models import PSFModel, check_index
 from labrig.errors import InputError
 
 __all__ = ["MCTransportModel", "MCTable", "load_table", "available_tables", "tabulate", "TABLE_KINDS",
-           "annulus_from_moments",
+           "annulus_from_moments", "tridiagonal_forms",
            "DETECTIONS", "camera_weight", "CAMERA_S_MAX", "DEPOL_KP_TRANSPORT"]
+
+
+def tridiagonal_forms(d: np.ndarray, e: np.ndarray, y: np.ndarray, M: np.ndarray):
+    """Quadratic forms of a symmetric positive definite tridiagonal covariance, for many at once.
+
+    ``d`` (n, m) the diagonal, ``e`` (n, m - 1) the first off-diagonal, ``y`` (m,) or (n, m) and ``M`` (n, m):
+    returns (y' S^-1 y, M' S^-1 y, M' S^-1 M, ln det S), each (n,), by the LDL' recursion (l_k = e_k / D_k,
+    D_k+1 = d_k+1 - l_k e_k: Golub & Van Loan, Matrix Computations, 4th ed., section 4.3.6), O(m) per row.
+    What a likelihood with the mc model's covariance (:meth:`MCTransportModel.profile_and_covariance`) needs:
+    S = diag(sigma^2 + (s a M)^2) + a^2 (var on the diagonal, cov1 off it).
+    """
+    n, m = d.shape
+    yb = np.broadcast_to(y, (n, m))
+    Dk = np.empty((n, m))
+    zy = np.empty((n, m))
+    zm = np.empty((n, m))
+    Dk[:, 0] = d[:, 0]
+    zy[:, 0] = yb[:, 0]
+    zm[:, 0] = M[:, 0]
+    for k in range(1, m):  # forward: L z = v, with L unit lower bidiagonal (l_k = e_k / D_k)
+        lk = e[:, k - 1] / Dk[:, k - 1]
+        Dk[:, k] = d[:, k] - lk * e[:, k - 1]
+        zy[:, k] = yb[:, k] - lk * zy[:, k - 1]
+        zm[:, k] = M[:, k] - lk * zm[:, k - 1]
+    iD = 1.0 / Dk
+    return (np.einsum("nm,nm->n", zy * iD, zy), np.einsum("nm,nm->n", zm * iD, zy),
+            np.einsum("nm,nm->n", zm * iD, zm), np.log(Dk).sum(axis=1))
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -63,3 +63,19 @@ def test_outside_the_support_is_nan_and_no_rsd_is_diagonal(model):
     assert np.all(np.isnan(v)) and np.all(np.isnan(var))
     v, var, cov1 = model.profile_and_covariance(R, None, THETA)
     assert np.all(cov1 == 0) and np.all(var > 0)
+
+
+def test_tridiagonal_forms_match_dense_algebra(model):
+    from labrig.analysis.psf_mc import tridiagonal_forms
+
+    v, var, cov1 = model.profile_and_covariance(R, RSD, THETA)
+    rng = np.random.default_rng(2)
+    y = v[0] * (1 + 0.01 * rng.standard_normal(R.size))
+    d = (0.01 * y) ** 2 + var
+    qyy, qmy, qmm, logdet = tridiagonal_forms(d, cov1, y, v)
+    for i in range(2):
+        S = np.diag(d[i]) + np.diag(cov1[i], 1) + np.diag(cov1[i], -1)
+        Si = np.linalg.inv(S)
+        np.testing.assert_allclose([qyy[i], qmy[i], qmm[i]], [y @ Si @ y, v[i] @ Si @ y, v[i] @ Si @ v[i]],
+                                   rtol=1e-9)
+        np.testing.assert_allclose(logdet[i], np.linalg.slogdet(S)[1], rtol=1e-10)

@@ -10,8 +10,9 @@ Nothing here is the app's own analysis: the skin map, the ICA (under
 - previews: the same edit as :func:`~labrig.retouch.retouch` (``edit_skin``) run on the image reduced to about
   1 or 0.25 megapixel (block means of the image, the skin weight and the density noise; the pixel pitch grows
   by the factor), through :class:`labrig.analysis.edit_cache.SkinEditCache`, which keeps per level what a
-  change leaves unchanged (a JND change is elementwise work, a target change the kernels and inverse FFTs) and
-  gives retouch's image bit for bit (tests/app/test_edit_cache.py); the results are cached per setting;
+  change leaves unchanged (a JND change is elementwise work; a target change the radii, kernels and inverse
+  FFTs; a basis change keeps the densities) and gives retouch's image (to 1e-12 relative in
+  tests/app/test_edit_cache.py, bit for bit there); the results are cached per setting;
 - the component maps ``c = B^-1 d`` of a basis on the cached densities (one 3x3 product per pixel, no FFT).
 """
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import threading
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -103,16 +104,26 @@ _RINGS: OrderedDict[tuple, np.ndarray] = OrderedDict()
 _RADII: OrderedDict[tuple, tuple] = OrderedDict()
 
 
+#: Guards the module's caches (two caches on two threads may probe at once; a race costs a recomputation).
+_LOCK = threading.Lock()
+
+
+def _lru_get(store: OrderedDict, key: Any) -> Any:
+    with _LOCK:
+        return store.get(key)
+
+
 def _lru_put(store: OrderedDict, key: Any, value: Any, limit: int) -> None:
-    store[key] = value
-    store.move_to_end(key)
-    while len(store) > limit:
-        store.popitem(last=False)
+    with _LOCK:
+        store[key] = value
+        store.move_to_end(key)
+        while len(store) > limit:
+            store.popitem(last=False)
 
 
 def _probe(pixel_mm: float, m: int, probe: int) -> _Probe:
     key = (pixel_mm, m, probe)
-    hit = _PROBES.get(key)
+    hit = _lru_get(_PROBES, key)
     if hit is None:
         q = pixel_mm * m
         fr = frequency_radius((probe, probe), q)
@@ -129,7 +140,7 @@ def _probe(pixel_mm: float, m: int, probe: int) -> _Probe:
 def _eval(t: RadialTransfer, pixel_mm: float, m: int, probe: int, pr: _Probe) -> np.ndarray:
     """``t(fr)`` on a probe, evaluated once per distinct frequency (an elementwise function: the same values)."""
     key = (t, pixel_mm, m, probe)
-    hit = _EVALS.get(key)
+    hit = _lru_get(_EVALS, key)
     if hit is None:
         hit = t(pr.unique)[pr.index]
         _lru_put(_EVALS, key, hit, 64)
@@ -139,7 +150,7 @@ def _eval(t: RadialTransfer, pixel_mm: float, m: int, probe: int, pr: _Probe) ->
 def _lambda(nsr: Any, noise: float, pixel_mm: float, m: int, probe: int, fr: np.ndarray) -> np.ndarray:
     """wiener_kernel's noise-to-signal ratio on a probe (a map's, whatever the target)."""
     key = (nsr, noise, pixel_mm, m, probe)
-    hit = _EVALS.get(key)
+    hit = _lru_get(_EVALS, key)
     if hit is None:
         hit = np.asarray(np.broadcast_to(wiener_lambda(nsr, noise, fr), fr.shape), dtype=np.float64)
         if np.any(hit < 0) or not np.all(np.isfinite(hit)):
@@ -154,7 +165,7 @@ def _rings(source: RadialTransfer | None, target: RadialTransfer | None, pixel_m
     kernel ``wiener_kernel(fr, source, target, wiener_lambda(nsr, noise, fr))`` operation for operation,
     smoothed on a coarse probe, transformed back, ``|k|`` summed over rings."""
     key = (source, target, nsr, noise, pixel_mm, m, probe)
-    hit = _RINGS.get(key)
+    hit = _lru_get(_RINGS, key)
     if hit is not None:
         return hit
     pr = _probe(pixel_mm, m, probe)
@@ -188,7 +199,7 @@ def _probe_rings(source: RadialTransfer | None, target: RadialTransfer | None, p
     """kernel_radius_px's probes, as the engine runs them: (the energy radius, the last probe's factor ``m``,
     and that probe's absolute mass of ``|k|`` beyond each ring where it resolved the radius, else None)."""
     key = (source, target, nsr, noise, pixel_mm, energy, probe, max_px)
-    hit = _RADII.get(key)
+    hit = _lru_get(_RADII, key)
     if hit is not None:
         return hit
     r_mm = 0.0
@@ -388,7 +399,8 @@ class SkinEditCache:
 
     Parameters are :func:`~labrig.analysis.skin_edit.edit_skin`'s; ``keep``: how many (basis, target) changes
     and bases are kept (least recently used dropped); ``spectra_bytes``: the most memory the kept forward
-    spectra take (a basis' four maps hold one or two frames' spectra each)."""
+    spectra take (a basis' four maps hold one or two frames' spectra each). One caller at a time (the app
+    holds its state's lock); the module's shared caches are guarded."""
 
     def __init__(self, rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, pixel_mm: float, *,
                  density_noise: np.ndarray | float | None = None, white: np.ndarray | None = None,

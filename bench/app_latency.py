@@ -86,20 +86,25 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
     edit: dict = {"scale": 2.0, "melanin": 0.0, "hemoglobin": 0.0, "shading": 0.0, "max_gain": 2.0}
     maps_views, edited_view = ["melanin", "hemoglobin", "shading"], ["edited"]
 
-    def render(level: int, views: list[str]) -> float:
-        body = {"basis": basis, "edit": dict(edit), "level": level, "map_level": 0, "views": views}
-        t = time.perf_counter()
-        app.post_render(body)
+    cpu: dict[str, list[float]] = {}
+
+    def timed(key: str, fn: Any) -> float:
+        c, t = time.process_time(), time.perf_counter()
+        fn()
+        cpu.setdefault(key, []).append(1e3 * (time.process_time() - c))
         return 1e3 * (time.perf_counter() - t)
 
-    def uncached(level: int) -> float:
+    def render(level: int, views: list[str], key: str = "") -> float:
+        body = {"basis": basis, "edit": dict(edit), "level": level, "map_level": 0, "views": views}
+        return timed(key, lambda: app.post_render(body))
+
+    def uncached(level: int, key: str = "") -> float:
         lv = st.levels[level]
         e = EditSettings.from_mapping(dict(edit))
         bm, bh = np.array(basis["melanin"]), np.array(basis["hemoglobin"])
         prep = dataclasses.replace(lv.crop, basis=st.choice(bm / np.linalg.norm(bm), bh / np.linalg.norm(bh)))
-        t = time.perf_counter()
-        retouch(prep, st.source, st.target(e), lv.pixel_mm, edits=e.edits(), max_gain=e.max_gain)
-        return 1e3 * (time.perf_counter() - t)
+        return timed("uncached " + key, lambda: retouch(prep, st.source, st.target(e), lv.pixel_mm,
+                                                         edits=e.edits(), max_gain=e.max_gain))
 
     render(0, maps_views)
     render(0, edited_view)  # the page's first paint
@@ -110,33 +115,36 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
         p1, p2 = plane_from_vector(basis["melanin"])
         d = (-1 if i % 2 else 1) * 0.002 * (i + 1)
         basis["melanin"] = [float(v) for v in vector_from_plane(p1 + d, p2)]
-        rows["basis_maps"].append(render(0, maps_views))
-        rows["basis_edited"].append(render(0, edited_view))
-        base["basis_edited"].append(uncached(0))
+        rows["basis_maps"].append(render(0, maps_views, "basis_maps"))
+        rows["basis_edited"].append(render(0, edited_view, "basis_edited"))
+        base["basis_edited"].append(uncached(0, "basis_edited"))
         edit["hemoglobin"] = round(0.1 * (i + 1), 1)
-        rows["jnd"].append(render(0, edited_view))
-        base["jnd"].append(uncached(0))
+        rows["jnd"].append(render(0, edited_view, "jnd"))
+        base["jnd"].append(uncached(0, "jnd"))
         edit["scale"] = math.exp(round(math.log(2) + 0.01 * (i + 1), 4))
-        rows["scale_drag"].append(render(1, edited_view))
-        base["scale_drag"].append(uncached(1))
+        rows["scale_drag"].append(render(1, edited_view, "scale_drag"))
+        base["scale_drag"].append(uncached(1, "scale_drag"))
         edit["scale"] = math.exp(round(math.log(2) - 0.01 * (i + 1), 4))
-        rows["scale_release"].append(render(0, edited_view))
-        base["scale_release"].append(uncached(0))
+        rows["scale_release"].append(render(0, edited_view, "scale_release"))
+        base["scale_release"].append(uncached(0, "scale_release"))
     load1 = os.getloadavg()
     print(f"in-process (server's render handler, no HTTP): {n} changes of each kind; load average "
           f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end ({os.cpu_count()} CPUs)")
-    print(f"{'change':28s} {'median ms':>10s} {'p95 ms':>8s}   uncached edit: median, p95 ms, median ratio")
+    print("wall ms (median, p95) and the process' CPU ms (median, all its threads: less sensitive to the load)")
+    print(f"{'change':28s} {'median':>8s} {'p95':>8s} {'cpu':>6s}   uncached edit: median, p95, cpu; median ratio")
     out: dict[str, Any] = {"load_start": load0, "load_end": load1, "rows": {}}
     for key, label in LABELS.items():
         med, p95 = _stats(rows[key])
-        line = f"{label:28s} {med:10.1f} {p95:8.1f}"
-        row: dict[str, Any] = {"median_ms": med, "p95_ms": p95, "raw": rows[key]}
+        c_med = float(np.median(cpu[key]))
+        line = f"{label:28s} {med:8.1f} {p95:8.1f} {c_med:6.1f}"
+        row: dict[str, Any] = {"median_ms": med, "p95_ms": p95, "cpu_median_ms": c_med, "raw": rows[key]}
         if key in base:
             bmed, bp95 = _stats(base[key])
+            bc = float(np.median(cpu["uncached " + key]))
             ratio = float(np.median(np.asarray(base[key]) / np.asarray(rows[key])))
-            line += f"   {bmed:8.1f} {bp95:8.1f}   x{ratio:.1f}"
-            row.update({"uncached_median_ms": bmed, "uncached_p95_ms": bp95, "median_speedup": ratio,
-                        "uncached_raw": base[key]})
+            line += f"   {bmed:8.1f} {bp95:8.1f} {bc:6.1f};  x{ratio:.1f}"
+            row.update({"uncached_median_ms": bmed, "uncached_p95_ms": bp95, "uncached_cpu_median_ms": bc,
+                        "median_speedup": ratio, "uncached_raw": base[key]})
         out["rows"][key] = row
         print(line)
     return out

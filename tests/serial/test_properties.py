@@ -56,8 +56,11 @@ def test_elliptec_driver_fed_arbitrary_reply_bytes_raises_only_labrig_errors(rep
                               strict=False)
     t = SerialTransport.from_serial(ser, url="script://", device="dut", timeout_s=0.01)
     try:
-        bus = elliptec.ElliptecBus(t, retries=0, timeout_s=0.01, move_timeout_s=0.01)
+        # the valid handshake gets a timeout no load can miss; the fuzzed reply then gets 10 ms (a reply cut
+        # short must time out quickly, and a timeout is a labrig error like any other)
+        bus = elliptec.ElliptecBus(t, retries=0, timeout_s=5.0, move_timeout_s=0.01)
         r = elliptec.ElliptecRotator(bus, 0)
+        bus.timeout_s = 0.01
         try:
             deg = r.position()
         except LabrigError:

@@ -127,8 +127,10 @@ def rig_seed(folder: Path, seed: int, samples: list[str], lines: list[str], *, f
                 extra: dict[str, Any] = {"seed": seed}
                 if mode == "prior":
                     prior = json.loads(attrs["amplitude_prior_json"])
+                    check = json.loads(attrs.get("amplitude_check_json") or "{}")
                     extra.update(prior_sd_ln=prior["sd_ln"], amplitude=[attrs["amplitude_median"],
-                                                                        *attrs["amplitude_ci95"]])
+                                                                        *attrs["amplitude_ci95"]],
+                                 conflict_z=check.get("z"))
                 for q in PARAMS:
                     rows.append({"model": mode, "kind": "phantom", "sample": r["sample"], "channel": r["channel"],
                                  "param": q, "median": attrs[f"{q}_median"], "ci95": list(attrs[f"{q}_ci95"]),
@@ -242,6 +244,11 @@ def main(argv: list[str] | None = None) -> int:
             sel = [r["amplitude"] for r in amps if r["model"] == mode]
             if sel:
                 print(f"amplitude ({mode}): " + "; ".join("{:.4f} ({:.4f}-{:.4f})".format(*x) for x in sel))
+        zs = [(r["sample"], r["conflict_z"]) for r in amps if r["model"] == "prior" and r.get("conflict_z") is not None]
+        for smp in dict.fromkeys(s for s, _z in zs):
+            z = [v for s, v in zs if s == smp]
+            print(f"{smp}: calibration check z (the shape's own amplitude against the prior) {min(z):+.1f} to "
+                  f"{max(z):+.1f}; 'calibration conflict' (|z| > 3) in {sum(abs(v) > 3 for v in z)} of {len(z)}")
         print_calibration(cal_rows)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s (w95%: median 95 % width relative to the median; bias, zrms, "
           "sd_s/sd as bench/psf_coverage.py)")

@@ -468,7 +468,7 @@ def run_fit(job: FitJob) -> FitOutcome:
         return FitOutcome(None, err.checks, dict(m.settings), list(err.checks.warnings))
     said = list(fit.warnings)
     said += [str(w.message) for w in caught if str(w.message) not in said]
-    check = _amplitude_check(job, m)
+    check = _amplitude_check(job, m, fit)
     if check is not None and abs(check["z"]) > AMPLITUDE_CONFLICT_Z:
         said.append(f"calibration conflict: the profile's shape alone asks for amplitude {check['free']:.4g} "
                     f"(+-{100 * check['free_sd_ln']:.2g} %), the white standard's calibration gives "
@@ -482,24 +482,49 @@ def run_fit(job: FitJob) -> FitOutcome:
 AMPLITUDE_CONFLICT_Z = 3.0
 
 
-def _amplitude_check(job: FitJob, model: Any) -> dict[str, Any] | None:
-    """Under an amplitude prior: the least-squares amplitude of the same profile with the amplitude free (the
-    shape's own), its sd of ln a, and z = ln(a_free / a_m) / sqrt(sd_free^2 + sd_prior^2); None otherwise or
-    where the least-squares fit fails."""
+def _amplitude_check(job: FitJob, model: Any, fit: Any = None) -> dict[str, Any] | None:
+    """Under an amplitude prior: the shape's own amplitude, by weighted least squares of the same profile with the
+    amplitude free and the model's own Monte Carlo variance in the weights (started at ``fit``'s medians), its sd
+    of ln a (from the Jacobian, inflated by sqrt(chi^2/dof) where above 1, as fit_psf_lsq does), and
+    z = ln(a_free / a_m) / sqrt(sd_free^2 + sd_prior^2); None otherwise or where the least-squares fit fails."""
     import math
 
-    from labrig.analysis.psf_fit import fit_psf_lsq
+    import numpy as np
+    from scipy import optimize
+
+    from labrig.analysis.psf_fit_problem import Problem, profile_arrays
     from labrig.errors import InputError
 
     prior: Any = job.amplitude
     if not hasattr(prior, "sd_ln"):
         return None
     try:
-        lsq = fit_psf_lsq(job.profile, model, amplitude="free")
+        r, y, s, rsd = profile_arrays(job.profile)
+        prob = Problem(model, r, y, s, "free", rsd)
     except InputError:
         return None
-    i = list(lsq.param_names).index("amplitude")
-    a, sd = float(lsq.best[i]), math.sqrt(max(float(lsq.cov_log[i, i]), 0.0))
+    q = len(prob.names)
+    med = {} if fit is None else {n: p["median"] for n, p in fit.params.items()}
+    x0 = np.array([math.log(med.get(n, math.exp(0.5 * (lo + hi)))) for n, lo, hi in
+                   zip(prob.names, prob.lo, prob.hi, strict=True)] + [math.log(med.get("amplitude", prior.median))])
+    lo = np.concatenate([prob.lo, [x0[q] - 3.0]])
+    hi = np.concatenate([prob.hi, [x0[q] + 3.0]])
+
+    def resid(x: np.ndarray) -> np.ndarray:
+        m, mv = prob.shape_var(x[None, :q])
+        a = math.exp(x[q])
+        v = prob.var0 + (0.0 if mv is None else a * a * mv[0])
+        return (y - a * m[0]) / np.sqrt(v)
+
+    try:
+        sol = optimize.least_squares(resid, np.clip(x0, lo + 1e-9, hi - 1e-9), bounds=(lo, hi), method="trf",
+                                     x_scale="jac", max_nfev=400)
+        cov = np.linalg.pinv(sol.jac.T @ sol.jac) * max(1.0, float(np.sum(sol.fun**2)) / max(1, y.size - q - 1))
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    a, sd = math.exp(float(sol.x[q])), math.sqrt(max(float(cov[q, q]), 0.0))
+    if not (math.isfinite(a) and math.isfinite(sd)):
+        return None
     z = math.log(a / prior.median) / math.sqrt(sd * sd + prior.sd_ln**2)
     return {"free": a, "free_sd_ln": sd, "prior_median": float(prior.median), "prior_sd_ln": float(prior.sd_ln),
             "z": z}

@@ -1,4 +1,4 @@
-"""Fits of radial PSF profiles: least squares with covariance, and emcee posteriors with calibrated intervals.
+"""Fits of radial PSF profiles: least squares with covariance, and MCMC posteriors with calibrated intervals.
 
 Forward model and likelihood
 ----------------------------
@@ -26,20 +26,34 @@ model parameter within ``model.bounds``, uniform in ``ln s`` on [ln 1e-4, ln 1];
 outside. Where a model has a pure scale parameter (``model.scale_param``, e.g. SoG ``Rd``) and the
 amplitude is free, that parameter is fixed at 1 and ``a`` takes its role.
 
-Proposals: emcee's differential-evolution move (ter Braak 2006) by default, about 4x shorter tau than the
-stretch move on these posteriors (bench/psf_fit.py); walkers start in a ball drawn from the least-squares
-covariance. Stopping rule (emcee documentation, "Saving & monitoring progress"): every ``check_every`` steps the
-integrated autocorrelation time tau is estimated; the chain has converged when it is longer than
+Sampler (``sampler="mixture"``, the default; :data:`SAMPLER_VERSION`; :mod:`labrig.analysis.psf_sampler`):
+walkers start in a ball drawn from the least-squares covariance; differential-evolution steps (ter Braak 2006)
+burn in until the ensemble's log-posterior and spread have settled (judged by the chain, not a fixed count);
+a mixture of Student-t densities is fitted to those samples and the walkers then move by a random mixture of
+independence Metropolis-Hastings steps from it (evaluated a block at a time in one vectorized call) and
+differential-evolution steps. Stop: the chain of sampling steps is longer than ``tau_factor`` max tau and the
+effective sample size ``nwalkers * steps / tau`` of every sampled parameter and of mueff is at least
+``target_ess`` (:data:`TARGET_ESS`); no burn-in is discarded from it (burn-in and adaptation came before it),
+thinning ``max(1, tau_min/2)``. About 3-5x less time than the earlier sampler for a larger effective sample
+size (bench/psf_fit.py --samplers).
+
+The earlier sampler (``sampler="emcee"``, version names in :data:`EMCEE_VERSIONS`): emcee's ensemble with the
+differential-evolution move (about 4x shorter tau than the stretch move on these posteriors, ``move``) from the
+same ball; every ``check_every`` steps the integrated autocorrelation time tau is estimated (emcee
+documentation, "Saving & monitoring progress"); the chain has converged when it is longer than
 ``tau_factor * max(tau)`` and every tau changed by less than ``tau_rtol`` since the last check. Burn-in
-``2 max tau``, thinning ``max(1, tau_min/2)``. Hitting ``max_steps`` first warns with
-:class:`labrig.errors.ConvergenceWarning`.
+``2 max tau``, thinning ``max(1, tau_min/2)``.
+
+Either way, hitting ``max_steps`` first warns with :class:`labrig.errors.ConvergenceWarning`, and every fit
+records its algorithm (``PSFFit.extra["sampler"]``, :func:`sampler_version`): an archive's fingerprint must hold
+it, so that fits of one algorithm are not taken for another's.
 
 Checks
 ------
 Every fit, whatever the model, carries :class:`FitChecks` (``PSFFit.checks``), so that a misfit or a profile
 without information is said, not absorbed by the jitter or the prior:
 
-* ``converged``: the stopping rule above.
+* ``converged``: the stopping rule above (of the sampler used).
 * ``informative``: before sampling, the total signal to noise sqrt(sum (y/sigma)^2) is at least 5 and the
   profile falls with radius (weighted slope below zero by 3 standard errors); a profile that fails is not
   fitted (:class:`NoSignalError`, an InputError carrying the checks). After sampling, no model parameter's
@@ -81,6 +95,7 @@ from typing import Any
 import numpy as np
 from scipy import optimize
 
+from labrig.analysis import psf_sampler
 from labrig.analysis.psf_fit_checks import BOUND_FRACTION as BOUND_FRACTION
 from labrig.analysis.psf_fit_checks import CHI2_P_MIN as CHI2_P_MIN
 from labrig.analysis.psf_fit_checks import FALL_Z as FALL_Z
@@ -95,10 +110,28 @@ from labrig.analysis.psf_fit_problem import JITTER_BOUNDS, LN2PI, LogProb, Probl
 from labrig.analysis.psf_fit_results import PARAM_UNITS as PARAM_UNITS
 from labrig.analysis.psf_fit_results import FitChecks, LSQFit, NoSignalError, PSFFit, param_unit
 from labrig.analysis.psf_models import PSFModel
+from labrig.analysis.psf_sampler import SAMPLER_VERSION as SAMPLER_VERSION
 from labrig.errors import ConvergenceWarning, InputError
 
 __all__ = ["PSFFit", "LSQFit", "FitChecks", "NoSignalError", "fit_psf", "fit_psf_lsq", "compare_models", "coverage",
-           "integrated_time", "predict", "param_unit", "JITTER_BOUNDS"]
+           "integrated_time", "predict", "param_unit", "JITTER_BOUNDS", "SAMPLER_VERSION", "TARGET_ESS",
+           "sampler_version"]
+
+#: the effective sample size the default sampler reaches for every sampled parameter and mueff: above the smallest
+#: that the earlier stop gave (50 tau with 64 walkers: at least 64 * 48 = 3072; 3200 to 5800 on average over the
+#: cases of bench/psf_fit.py --samplers, where its tau-stability condition ran on past 50 tau)
+TARGET_ESS = 6000.0
+#: the version names of the earlier sampler ("emcee"), per move
+EMCEE_VERSIONS = {"de": "emcee-de-tau50", "stretch": "emcee-stretch-tau50"}
+
+
+def sampler_version(sampler: str = "mixture", move: str = "de", target_ess: float = TARGET_ESS) -> str:
+    """The name of the algorithm ``fit_psf(sampler=..., move=..., target_ess=...)`` runs, as its fits record it
+    (``PSFFit.extra["sampler"]``), e.g. "mixture-1 ess 6000": what an archive's fingerprint must hold so that fits
+    of another algorithm (or stop) are not taken for these."""
+    if sampler == "mixture":
+        return f"{SAMPLER_VERSION} ess {target_ess:g}"
+    return EMCEE_VERSIONS[move]
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -196,10 +229,11 @@ def fit_psf_lsq(profile: Any, model: PSFModel, *, amplitude: str = "free") -> LS
 
 
 def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers: int = 64,
-            max_steps: int = 20000, min_steps: int = 300, check_every: int = 100, tau_factor: float = 50.0,
+            max_steps: int = 20000, min_steps: int | None = None, check_every: int = 100, tau_factor: float = 50.0,
             tau_rtol: float = 0.02, fixed_steps: int | None = None, max_chain: int = 4000, move: str = "de",
+            sampler: str = "mixture", target_ess: float = TARGET_ESS,
             rng: np.random.Generator | None = None, seed: int | None = None) -> PSFFit:
-    """emcee posterior of a PSF model fitted to one channel's radial profile.
+    """MCMC posterior of a PSF model fitted to one channel's radial profile (sampler: module notes).
 
     Parameters
     ----------
@@ -210,12 +244,15 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     amplitude : "free" (marginalized scale factor, reported as ``amplitude``) or "fixed" (value is already
         R(r) in 1/mm^2 per unit incident power).
     nwalkers : ensemble size (at least 2*ndim+2).
-    max_steps : cap on steps; reaching it warns with ConvergenceWarning.
-    min_steps : never stop before this many steps.
-    check_every, tau_factor, tau_rtol : stopping rule (see module notes).
+    max_steps : cap on steps (burn-in included); reaching it warns with ConvergenceWarning.
+    min_steps : never stop before this many steps (default: 300 for sampler "emcee", none for "mixture").
+    check_every, tau_factor, tau_rtol : stopping rule (see module notes; check_every and tau_rtol: "emcee" only).
     fixed_steps : run exactly this many steps instead of the convergence stop (benchmarks, references).
     max_chain : most thinned samples kept in ``PSFFit.chain``.
-    move : "de" (differential evolution, default) or "stretch" (emcee's default move).
+    move : sampler "emcee" only: "de" (differential evolution, default) or "stretch" (emcee's default move).
+    sampler : "mixture" (default; :mod:`labrig.analysis.psf_sampler`, stop on the effective sample size) or
+        "emcee" (the earlier algorithm: emcee with ``move``, stop at ``tau_factor`` tau with tau stable).
+    target_ess : sampler "mixture": the effective sample size every sampled parameter (and mueff) reaches.
     rng, seed : randomness (keyword-only): a numpy Generator, or a seed for a fresh one.
 
     Returns
@@ -223,6 +260,19 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     PSFFit
     """
     t0 = time.perf_counter()
+    if sampler not in ("mixture", "emcee"):
+        raise InputError(f"sampler must be 'mixture' or 'emcee', got {sampler!r}", name="sampler")
+    if move not in ("de", "stretch"):
+        raise InputError(f"move must be 'de' or 'stretch', got {move!r}", name="move")
+    if sampler == "mixture" and move != "de":
+        raise InputError(f"move={move!r} applies to sampler 'emcee' only; pass sampler='emcee' with it",
+                         name="move")
+    if sampler == "mixture" and (fixed_steps if fixed_steps is not None else max_steps) < psf_sampler.MIN_STEPS:
+        raise InputError(f"max_steps and fixed_steps must be at least {psf_sampler.MIN_STEPS} for sampler 'mixture' "
+                         f"(its burn-in alone takes {psf_sampler.MIN_BURN_BLOCKS * psf_sampler.BLOCK}), got "
+                         f"{fixed_steps if fixed_steps is not None else max_steps}", name="max_steps")
+    if not (isinstance(target_ess, int | float) and math.isfinite(target_ess) and target_ess > 0):
+        raise InputError(f"target_ess must be a positive number, got {target_ess!r}", name="target_ess")
     if rng is None:
         rng = np.random.default_rng(seed)
     r, y, s, rsd = profile_arrays(profile)
@@ -249,49 +299,22 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     ln_s0 = float(np.clip(0.5 * math.log(max(excess, 1e-6)), logp.lo[-1] + 1.0, logp.hi[-1] - 1.0))
     p0 = _start_ball(u_model, cov, ln_s0, nwalkers, logp, rng)
 
-    import emcee  # heavy import kept local
-
-    # differential-evolution proposals (ter Braak 2006): about 3x shorter tau than
-    # the stretch move on these posteriors (bench/psf_fit.py prints both)
-    moves = emcee.moves.DEMove() if move == "de" else None
-    if move not in ("de", "stretch"):
-        raise InputError(f"move must be 'de' or 'stretch', got {move!r}", name="move")
-    sampler = emcee.EnsembleSampler(nwalkers, ndim, logp, vectorize=True, moves=moves)
-    rs = np.random.RandomState(int(rng.integers(0, 2**31 - 1)))
-    state = emcee.State(p0, random_state=rs.get_state())
-    steps_total = fixed_steps if fixed_steps is not None else max_steps
-    converged = False
+    if sampler == "emcee":
+        run = _sample_emcee(logp, p0, rng, move=move, max_steps=max_steps,
+                            min_steps=300 if min_steps is None else min_steps, check_every=check_every,
+                            tau_factor=tau_factor, tau_rtol=tau_rtol, fixed_steps=fixed_steps)
+    else:
+        run = _sample_mixture(logp, p0, rng, prob, max_steps=max_steps, min_steps=min_steps or 0,
+                              tau_factor=tau_factor, fixed_steps=fixed_steps, target_ess=target_ess)
+    flat_u, steps, tau, ess, burn, thin, converged, acceptance, sampler_extra = run
     conv_msg: str | None = None
-    old_tau = np.full(ndim, np.inf)
-    tau = old_tau
-    for _ in sampler.sample(state, iterations=steps_total, progress=False):
-        it = sampler.iteration
-        if fixed_steps is not None or it % check_every or it < min_steps:
-            continue
-        tau = integrated_time(sampler.get_chain())
-        ok = (np.all(np.isfinite(tau)) and it > tau_factor * float(np.max(tau))
-              and np.all(np.abs(old_tau - tau) < tau_rtol * tau))
-        old_tau = tau
-        if ok:
-            converged = True
-            break
-    steps = sampler.iteration
-    tau = integrated_time(sampler.get_chain())
-    if fixed_steps is not None:  # a fixed run is judged by the length criterion alone, at its end
-        converged = bool(np.all(np.isfinite(tau)) and steps > tau_factor * float(np.max(tau)))
-    elif not converged:
+    if fixed_steps is None and not converged:
         conv_msg = (f"{model.name} fit stopped at max_steps={max_steps} before converging (chain {steps} steps, "
                     f"tau {np.round(tau, 1).tolist()}); results are less certain: raise max_steps")
         warnings.warn(ConvergenceWarning(conv_msg, tau=tau.tolist()), stacklevel=2)
-    tau_max = float(np.max(tau)) if np.all(np.isfinite(tau)) else steps / 10.0
-    tau_min = float(np.min(tau)) if np.all(np.isfinite(tau)) else 1.0
-    burn = min(int(2 * tau_max), steps // 2)
-    thin = max(1, int(0.5 * tau_min))
-    flat_u = sampler.get_chain(discard=burn, thin=thin, flat=True)
     if flat_u.shape[0] > max_chain:
         flat_u = flat_u[rng.choice(flat_u.shape[0], max_chain, replace=False)]
-    n_post = (steps - burn) * nwalkers
-    ess = tuple(float(n_post / t) if np.isfinite(t) and t > 0 else float("nan") for t in tau)
+    tau_max = float(np.max(tau)) if np.all(np.isfinite(tau)) else steps / 10.0
 
     # reported samples: model parameters, amplitude (drawn from its Gaussian conditional), jitter
     M, V = logp.parts(flat_u)
@@ -323,17 +346,90 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     if not converged and conv_msg is None:  # a fixed_steps run judged at its end
         conv_msg = (f"{model.name} chain of {steps} steps is not longer than {tau_factor:g} autocorrelation "
                     f"times (max tau {tau_max:.1f})")
+        if sampler == "mixture":
+            conv_msg += f" or has an effective sample size below {target_ess:g} (ess {np.round(ess).tolist()})"
     checks, derived = assess(prob, logp, flat_u, signal, converged, None if converged else conv_msg)
     return PSFFit(
         model=model.name, settings=dict(model.settings), param_names=tuple(names), median=med, ci68=ci68,
         ci95=ci95, correlation=corr, chain=chain, log_likelihood_max=ll_max, waic=waic, bic=bic,
         n_data=int(r.size), n_params=k_free, converged=bool(converged),
-        acceptance_fraction=float(np.mean(sampler.acceptance_fraction)), tau=tuple(float(t) for t in tau),
+        acceptance_fraction=acceptance, tau=tuple(float(t) for t in tau),
         ess=ess, steps=int(steps), nwalkers=int(nwalkers), seconds=time.perf_counter() - t0,
         profile_sha=profile_digest(r, y, s, rsd), amplitude_mode=amplitude,
-        extra={"burn": burn, "thin": thin, "fixed_steps": fixed_steps, "lsq_x": np.exp(sol.x).tolist()},
+        extra={"burn": burn, "thin": thin, "fixed_steps": fixed_steps, "lsq_x": np.exp(sol.x).tolist(),
+               **sampler_extra},
         checks=checks, derived=derived,
     )
+
+
+def _sample_emcee(logp: LogProb, p0: np.ndarray, rng: np.random.Generator, *, move: str, max_steps: int,
+                  min_steps: int, check_every: int, tau_factor: float, tau_rtol: float,
+                  fixed_steps: int | None) -> tuple[Any, ...]:
+    """Sampler "emcee" (labrig before SAMPLER_VERSION mixture-1): emcee's ensemble with ``move``, stopped when the
+    chain is longer than ``tau_factor`` tau and tau changed by less than ``tau_rtol`` (module notes)."""
+    import emcee  # heavy import kept local
+
+    nwalkers, ndim = p0.shape
+    # differential-evolution proposals (ter Braak 2006): about 3x shorter tau than
+    # the stretch move on these posteriors (bench/psf_fit.py prints both)
+    moves = emcee.moves.DEMove() if move == "de" else None
+    sampler = emcee.EnsembleSampler(nwalkers, ndim, logp, vectorize=True, moves=moves)
+    rs = np.random.RandomState(int(rng.integers(0, 2**31 - 1)))
+    state = emcee.State(p0, random_state=rs.get_state())
+    steps_total = fixed_steps if fixed_steps is not None else max_steps
+    converged = False
+    old_tau = np.full(ndim, np.inf)
+    tau = old_tau
+    for _ in sampler.sample(state, iterations=steps_total, progress=False):
+        it = sampler.iteration
+        if fixed_steps is not None or it % check_every or it < min_steps:
+            continue
+        tau = integrated_time(sampler.get_chain())
+        ok = (np.all(np.isfinite(tau)) and it > tau_factor * float(np.max(tau))
+              and np.all(np.abs(old_tau - tau) < tau_rtol * tau))
+        old_tau = tau
+        if ok:
+            converged = True
+            break
+    steps = sampler.iteration
+    tau = integrated_time(sampler.get_chain())
+    if fixed_steps is not None:  # a fixed run is judged by the length criterion alone, at its end
+        converged = bool(np.all(np.isfinite(tau)) and steps > tau_factor * float(np.max(tau)))
+    tau_max = float(np.max(tau)) if np.all(np.isfinite(tau)) else steps / 10.0
+    tau_min = float(np.min(tau)) if np.all(np.isfinite(tau)) else 1.0
+    burn = min(int(2 * tau_max), steps // 2)
+    thin = max(1, int(0.5 * tau_min))
+    flat_u = sampler.get_chain(discard=burn, thin=thin, flat=True)
+    n_post = (steps - burn) * nwalkers
+    ess = tuple(float(n_post / t) if np.isfinite(t) and t > 0 else float("nan") for t in tau)
+    return (flat_u, steps, tau, ess, burn, thin, converged, float(np.mean(sampler.acceptance_fraction)),
+            {"sampler": EMCEE_VERSIONS[move]})
+
+
+def _sample_mixture(logp: LogProb, p0: np.ndarray, rng: np.random.Generator, prob: Problem, *, max_steps: int,
+                    min_steps: int, tau_factor: float, fixed_steps: int | None,
+                    target_ess: float) -> tuple[Any, ...]:
+    """Sampler "mixture" (:mod:`labrig.analysis.psf_sampler`); the ESS stop also covers ln mueff where the
+    model has mua and musp (a reported quantity)."""
+    extra = None
+    if "mua" in prob.names and "musp" in prob.names:
+        ia, js = prob.names.index("mua"), prob.names.index("musp")
+
+        def extra(c: np.ndarray) -> dict[str, np.ndarray]:
+            # ln mueff = ln sqrt(3 mua (mua + musp)) (docs/physics.md §9), from the sampled logs
+            return {"mueff": 0.5 * (math.log(3.0) + c[..., ia] + np.logaddexp(c[..., ia], c[..., js]))}
+
+    run = psf_sampler.sample_mixture(logp, p0, rng, max_steps=max_steps, fixed_steps=fixed_steps,
+                                     target_ess=target_ess, tau_factor=tau_factor, integrated_time=integrated_time,
+                                     extra=extra, min_steps=min_steps)
+    tau = run.tau
+    tau_min = float(np.min(tau)) if np.all(np.isfinite(tau)) else 1.0
+    thin = max(1, int(0.5 * tau_min))
+    flat_u = run.chain[::thin].reshape(-1, run.chain.shape[2])
+    ess = tuple(float(e) if np.isfinite(e) and e > 0 else float("nan") for e in run.ess)
+    info = {"sampler": sampler_version("mixture", target_ess=target_ess), "tau_derived": run.tau_extra, "ess_derived": run.ess_extra,
+            "refits": run.refits, **run.notes}
+    return flat_u, run.steps, tau, ess, run.burn, thin, run.converged, run.acceptance, info
 
 
 def integrated_time(chain: np.ndarray, c: float = 5.0) -> np.ndarray:

@@ -72,7 +72,9 @@ class PSFFit:
     converged : the stopping rule was met before ``max_steps`` (for ``fixed_steps`` runs: the chain is longer
         than ``tau_factor`` autocorrelation times at its end).
     acceptance_fraction : mean over walkers. tau : per sampled dimension, in steps. ess : per dimension.
-    steps, nwalkers, seconds : chain length, ensemble size, wall time.
+    steps, nwalkers, seconds : steps run (burn-in included), ensemble size, wall time.
+    extra : sampler details: ``sampler`` (the algorithm's version name, :func:`labrig.analysis.psf_fit.sampler_version`;
+        also in ``to_dict()["diagnostics"]``), ``burn`` (steps not kept), ``thin``, and per sampler more.
     profile_sha : digest of (r, value, sigma): fits with the same digest are comparable.
     amplitude_mode : "free" (marginalized) or "fixed".
     """
@@ -148,6 +150,7 @@ class PSFFit:
                 "steps": int(self.steps),
                 "nwalkers": int(self.nwalkers),
                 "seconds": float(self.seconds),
+                "sampler": str(self.extra.get("sampler", "")),
             },
             "amplitude_mode": self.amplitude_mode,
             "profile_sha": self.profile_sha,

@@ -50,13 +50,23 @@ def main() -> int:
     which = ap.add_mutually_exclusive_group()
     which.add_argument("--truth", action="store_true", help="only the section against the truth")
     which.add_argument("--chain", action="store_true", help="only the section against a long chain")
+    which.add_argument("--samplers", action="store_true",
+                       help="only the old (emcee, 50 tau) against new (mixture, ESS stop) sampler section")
+    ap.add_argument("--sampler-coverage", type=int, default=20, metavar="N",
+                    help="noise draws per case for the samplers' coverage [20; --quick 6]")
     ap.add_argument("--mc-photons", type=int, default=400_000,
                     help="photons of the exact-transport truth profile [400000; --quick 100000]")
     args = ap.parse_args()
+    if args.quick and args.sampler_coverage == 20:
+        args.sampler_coverage = 6
+    if args.samplers:
+        bench_samplers(args)
+        return 0
     if not args.chain:
         bench_truth(args)
     if args.truth:
         return 0
+    bench_samplers(args)
     ref_steps, fixed_steps = (6000, 3000) if args.quick else (30000, 10000)
     for case in (("well", "weak") if args.case == "both" else (args.case,)):
         bench_speed(args, ref_steps, fixed_steps, case)
@@ -116,9 +126,11 @@ def bench_truth(args: argparse.Namespace) -> None:
             models[name] = get_model(name, **settings)
         except InputError as err:
             print(f"(model {name} {settings} does not build: {err}; left out)")
-    rules = [("convergence stop, DE", lambda p, m, k: fit_psf(p, m, seed=300 + k)),
-             ("convergence stop, stretch", lambda p, m, k: fit_psf(p, m, seed=300 + k, move="stretch")),
-             ("fixed 2000 steps, DE", lambda p, m, k: fit_psf(p, m, seed=300 + k, fixed_steps=2000)),
+    rules = [("mixture, ESS stop (default)", lambda p, m, k: fit_psf(p, m, seed=300 + k)),
+             ("convergence stop, DE", lambda p, m, k: fit_psf(p, m, seed=300 + k, sampler="emcee")),
+             ("convergence stop, stretch",
+              lambda p, m, k: fit_psf(p, m, seed=300 + k, sampler="emcee", move="stretch")),
+             ("fixed 2000 steps, DE", lambda p, m, k: fit_psf(p, m, seed=300 + k, sampler="emcee", fixed_steps=2000)),
              ("least squares + covariance", lambda p, m, k: fit_psf_lsq(p, m))]
     repeats = 1 if args.quick else args.repeats
     for label, truth, world in _truth_worlds(args):
@@ -226,6 +238,129 @@ def bench_coverage(n: int) -> None:
     print(f"binomial SE at n={m}: 68 % +-{math.sqrt(0.68 * 0.32 / m):.3f}, 95 % +-{math.sqrt(0.95 * 0.05 / m):.3f}")
 
 
+#: the cases of the sampler comparison: (label, model name and settings, truth (mua, musp), radii, noise fraction)
+SAMPLER_CASES = [
+    ("dipole well", "dipole", {"n": 1.4}, (0.05, 1.5), (0.1, 8.0, 40), 0.02),
+    ("dipole weak", "dipole", {"n": 1.4}, (0.01, 1.0), (0.5, 2.5, 15), 0.05),
+    ("mc well", "mc", {"n": 1.4, "g": 0.8, "detection": "flux"}, (0.05, 1.5), (0.1, 8.0, 40), 0.02),
+    ("mc weak", "mc", {"n": 1.4, "g": 0.8, "detection": "flux"}, (0.01, 1.0), (0.5, 2.5, 15), 0.05),
+]
+
+
+def bench_samplers(args: argparse.Namespace) -> None:
+    """The default sampler ("mixture": labrig.analysis.psf_sampler) against the earlier one ("emcee": DE moves,
+    stop at 50 tau with tau stable), interleaved in one run, per case: wall and CPU time, ESS per parameter,
+    the error of the median in reference posterior sds (a long emcee chain), and interval coverage of the truth
+    over noise draws. Ratios are old/new for time and new/old for ESS."""
+    import math
+    import os
+
+    from labrig.analysis.psf_fit import sampler_version
+
+    repeats = max(1, args.repeats)
+    n_cov = args.sampler_coverage
+    ref_steps = 4000 if args.quick else 20000
+    load0 = os.getloadavg()
+    print()
+    print(f"samplers: new {sampler_version()} (default) against old {sampler_version('emcee')}; {repeats} "
+          f"interleaved repeat(s) per case on one profile, coverage over {n_cov} noise draws; reference: emcee "
+          f"{ref_steps} steps x 64 walkers; load average at start {load0[0]:.1f} {load0[1]:.1f} {load0[2]:.1f} "
+          f"({os.cpu_count()} cores)")
+    names = ("mua", "musp", "jitter", "mueff")
+    summary = []
+    for label, mname, settings, truth, (r0, r1, m), frac in SAMPLER_CASES:
+        if args.case != "both" and not label.endswith(args.case):
+            continue
+        model = get_model(mname, **settings)
+        r = np.geomspace(r0, r1, m)
+        clean = 1e4 * model.profile(r, np.array(truth))
+        sigma = frac * clean + 1e-4 * clean.max()
+
+        def draw(seed: int, clean=clean, sigma=sigma, r=r):
+            return r, clean + sigma * np.random.default_rng(seed).standard_normal(r.size), sigma
+
+        prof = draw(2024)
+        ref = fit_psf(prof, model, sampler="emcee", fixed_steps=ref_steps, seed=1, max_chain=400_000)
+        ref_u = _log_columns(ref)
+        ref_med = {n: float(np.median(v)) for n, v in ref_u.items()}
+        ref_sd = {n: float(np.std(v)) for n, v in ref_u.items()}
+        res: dict[str, dict[str, list]] = {k: {"wall": [], "cpu": [], "ess": [], "err": [], "steps": [], "conv": []}
+                                           for k in ("emcee", "mixture")}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a ConvergenceWarning shows in the conv column
+            for k in range(repeats):
+                for sm in (("emcee", "mixture") if k % 2 == 0 else ("mixture", "emcee")):  # interleaved
+                    t, c = time.perf_counter(), time.process_time()
+                    f = fit_psf(prof, model, seed=100 + k, sampler=sm)
+                    res[sm]["wall"].append(time.perf_counter() - t)
+                    res[sm]["cpu"].append(time.process_time() - c)
+                    res[sm]["ess"].append(_ess_columns(f))
+                    u = _log_columns(f)
+                    res[sm]["err"].append({n: abs(float(np.median(u[n])) - ref_med[n]) / ref_sd[n] for n in names})
+                    res[sm]["steps"].append(f.steps)
+                    res[sm]["conv"].append(f.converged)
+            hits: dict[str, dict[str, list[bool]]] = {k: {f"{n} {lv}": [] for n in ("mua", "musp", "mueff")
+                                                          for lv in ("68", "95")} for k in res}
+            for j in range(n_cov):
+                pj = draw(7000 + j)
+                for sm in (("emcee", "mixture") if j % 2 == 0 else ("mixture", "emcee")):
+                    f = fit_psf(pj, model, seed=500 + j, sampler=sm)
+                    for n, tv in (("mua", truth[0]), ("musp", truth[1]),
+                                  ("mueff", math.sqrt(3 * truth[0] * (truth[0] + truth[1])))):
+                        p = f.derived[n] if n == "mueff" else f.params[n]
+                        for lv in ("68", "95"):
+                            lo, hi = p["ci" + lv]
+                            hits[sm][f"{n} {lv}"].append(bool(lo <= tv <= hi))
+        print()
+        print(f"{label}: {mname} {settings}, truth mua {truth[0]}, musp {truth[1]} /mm, {m} bins {r0:g}-{r1:g} mm, "
+              f"{frac:.0%} noise; reference sd (ln): " + ", ".join(f"{n} {ref_sd[n]:.3g}" for n in names))
+        head = (f"  {'sampler':<8} {'wall s':>7} {'cpu s':>6} {'steps':>6}  " + " ".join(f"{'ess ' + n:>11}" for n in names)
+                + "  " + " ".join(f"{'err ' + n:>10}" for n in names) + "  conv  " + "  ".join(
+                    f"{'cov ' + n:>9}" for n in ("mua", "musp", "mueff")))
+        print(head)
+        for sm in ("emcee", "mixture"):
+            d = res[sm]
+            ess = {n: float(np.mean([e[n] for e in d["ess"]])) for n in names}
+            err = {n: float(np.sqrt(np.mean([e[n] ** 2 for e in d["err"]]))) for n in names}  # RMS over repeats
+            cov = " ".join(f"{np.mean(hits[sm][n + ' 68']) if n_cov else math.nan:>4.2f}/"
+                           f"{np.mean(hits[sm][n + ' 95']) if n_cov else math.nan:<4.2f}" for n in ("mua", "musp", "mueff"))
+            print(f"  {sm:<8} {np.mean(d['wall']):>7.3f} {np.mean(d['cpu']):>6.3f} {np.mean(d['steps']):>6.0f}  "
+                  + " ".join(f"{ess[n]:>11.0f}" for n in names) + "  " + " ".join(f"{err[n]:>10.3f}" for n in names)
+                  + f"  {sum(d['conv'])}/{len(d['conv'])}  " + cov)
+        o, nw = res["emcee"], res["mixture"]
+        ratio_w = float(np.mean(o["wall"]) / np.mean(nw["wall"]))
+        ratio_c = float(np.mean(o["cpu"]) / np.mean(nw["cpu"]))
+        ess_r = {n: float(np.mean([e[n] for e in nw["ess"]]) / np.mean([e[n] for e in o["ess"]])) for n in names}
+        print(f"  ratio old/new time: wall {ratio_w:.2f}x, cpu {ratio_c:.2f}x; ESS new/old: "
+              + ", ".join(f"{n} {ess_r[n]:.2f}" for n in names))
+        summary.append((label, ratio_w, ratio_c, min(ess_r.values())))
+    load1 = os.getloadavg()
+    print()
+    print("summary (old/new time; min over parameters of ESS new/old): " + "; ".join(
+        f"{lb}: wall {w:.2f}x, cpu {c:.2f}x, ESS {e:.2f}" for lb, w, c, e in summary))
+    print(f"load average at end {load1[0]:.1f} {load1[1]:.1f} {load1[2]:.1f}. ess: N * steps / tau of the kept chain "
+          "(mueff: its own tau; the old sampler's from its thinned chain's batch means, see _ess_columns); err: "
+          "|median - reference median| / reference sd in ln, RMS over repeats; cov: fraction of noise draws whose "
+          "68 %/95 % interval holds the truth.")
+
+
+def _log_columns(f) -> dict[str, np.ndarray]:
+    """ln of mua, musp, jitter and mueff over a fit's chain."""
+    mua, musp = f.chain[:, f.param_names.index("mua")], f.chain[:, f.param_names.index("musp")]
+    return {"mua": np.log(mua), "musp": np.log(musp), "jitter": np.log(f.chain[:, f.param_names.index("jitter")]),
+            "mueff": 0.5 * np.log(3 * mua * (mua + musp))}
+
+
+def _ess_columns(f) -> dict[str, float]:
+    """ESS of mua, musp, jitter (the fit's own, per sampled parameter) and mueff: the fit's own where its sampler
+    reports it, else estimated as the fit's ESS of the sampled parameter with the longest tau (mueff is a function
+    of ln mua and ln musp: its tau is not longer than theirs for these near-linear posteriors)."""
+    idx = {n: f.param_names.index(n) for n in ("mua", "musp")}
+    e = {"mua": f.ess[idx["mua"]], "musp": f.ess[idx["musp"]], "jitter": f.ess[-1]}
+    e["mueff"] = float(f.extra.get("ess_derived", {}).get("mueff", min(e["mua"], e["musp"])))
+    return e
+
+
 def bench_speed(args: argparse.Namespace, ref_steps: int, fixed_steps: int, case: str) -> None:
     model = get_model("dipole", n=1.4)
     if case == "well":
@@ -240,7 +375,7 @@ def bench_speed(args: argparse.Namespace, ref_steps: int, fixed_steps: int, case
     names = ("mua", "musp")
 
     t0 = time.perf_counter()
-    ref = fit_psf(prof, model, fixed_steps=ref_steps, nwalkers=64, seed=1, max_chain=200_000)
+    ref = fit_psf(prof, model, sampler="emcee", fixed_steps=ref_steps, nwalkers=64, seed=1, max_chain=200_000)
     t_ref = time.perf_counter() - t0
     ref_sd = {n: float(np.std(ref.chain[:, i])) for i, n in enumerate(names)}
     ref_w68 = {n: float(np.diff(ref.params[n]["ci68"])[0]) for n in names}
@@ -269,13 +404,13 @@ def bench_speed(args: argparse.Namespace, ref_steps: int, fixed_steps: int, case
         mean = {n: tuple(float(np.mean([s[n][j] for s in scores])) for j in range(3)) for n in names}
         rows.append((label, float(np.mean(times)), mean, notes[-1]))  # type: ignore[arg-type]
 
-    def conv(k: int, move: str = "de"):
-        f = fit_psf(prof, model, seed=100 + k, move=move)
+    def conv(k: int, move: str = "de", sampler: str = "emcee"):
+        f = fit_psf(prof, model, seed=100 + k, move=move, sampler=sampler)
         return f.params, f"steps {f.steps}, tau {max(f.tau):.1f}, acc {f.acceptance_fraction:.2f}, " \
                          f"ess {min(f.ess):.0f}, converged {f.converged}"
 
     def fixed(k: int):
-        f = fit_psf(prof, model, seed=200 + k, fixed_steps=fixed_steps)
+        f = fit_psf(prof, model, seed=200 + k, sampler="emcee", fixed_steps=fixed_steps)
         return f.params, f"steps {f.steps}, tau {max(f.tau):.1f}, ess {min(f.ess):.0f}"
 
     def lsq(k: int):
@@ -286,6 +421,7 @@ def bench_speed(args: argparse.Namespace, ref_steps: int, fixed_steps: int, case
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a ConvergenceWarning here is a benchmark failure
+        run("mixture, ESS stop (default)", lambda k: conv(k, sampler="mixture"))
         run("emcee, convergence stop (DE)", conv)
         run("emcee, convergence stop (stretch)", lambda k: conv(k, "stretch"))
         run(f"emcee, fixed {fixed_steps} steps (DE)", fixed)

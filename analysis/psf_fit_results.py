@@ -55,7 +55,7 @@ class LSQFit:
 
 @dataclass(frozen=True, eq=False)
 class PSFFit:
-    """Posterior summary of an emcee fit of one radial profile.
+    """Posterior summary of an MCMC fit of one radial profile (labrig.analysis.psf_fit; sampler in ``extra``).
 
     Attributes
     ----------
@@ -165,7 +165,8 @@ class FitChecks:
 
     Attributes
     ----------
-    converged : the sampler's stopping rule was met (emcee: chain longer than ``tau_factor`` tau).
+    converged : the sampler's stopping rule was met (chain longer than ``tau_factor`` tau and, for the default
+        sampler, every effective sample size at least its target).
     informative : the profile carries signal above its noise and falls with radius, and no model parameter's
         posterior is piled at a prior bound.
     adequate : the model describes the data within the stated noise: chi^2/dof with the stated sigma,

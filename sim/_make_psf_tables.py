@@ -1,13 +1,19 @@
 """Make the scaling tables of the exact-transport PSF model (package data of labrig.analysis).
 
-    python -m labrig.sim._make_psf_tables            # every shipped (g, n), both kinds (~15 min, 1 core)
+    python -m labrig.sim._make_psf_tables            # every shipped (g, n), both kinds (~1 h, 1 core)
     python -m labrig.sim._make_psf_tables --g 0.9 --n 1.4 --kind fit
+    python -m labrig.sim._make_psf_tables --kind world --out /tmp/tables   # write elsewhere
 
 One scaling run per (g, n) and kind (:func:`labrig.sim.montecarlo.halfspace_records`) at several reference
 absorptions rho_ref = mua/musp, reduced by :func:`labrig.analysis.psf_mc.tabulate` and written to
 ``analysis/psf_tables/mc_g{g}_n{n}_{kind}.npz``. The two kinds are independent runs: "world" renders the
 simulated rig's laser spot, "fit" is the model fits use, so a fit never sees the noise of the truth it is
 compared with. Their master seeds (below) are used nowhere else. Prints the stated MC error per table.
+
+The world's tables trace several times the fit's photons (``KIND_SCALE``): real data is exact transport, so the world's
+own MC error is an artifact of the simulator that no likelihood should carry, and it is made small against the
+fit table's (whose error is the model's genuine uncertainty, in the likelihood): at 5.3x the photons (phantoms, g 0.6) its
+variance is a fifth of the fit table's, at 2.7x (skin, g 0.8) 0.37 of it (docs/physics.md, section 15).
 """
 
 from __future__ import annotations
@@ -27,6 +33,11 @@ SHIPPED = {"fit": ((0.6, 1.41), (0.8, 1.4), (0.9, 1.4)), "world": ((0.6, 1.41), 
 REFS = ((1e-3, 200_000), (1e-2, 800_000), (1e-1, 1_500_000), (1.0, 1_000_000))
 #: master seeds: independent of each other and of every seed a fit or a capture uses
 SEEDS = {"fit": 71_5001, "world": 71_5002}
+#: photon budget relative to REFS per (kind, g, n): the fit's as shipped since issue 15 item 2; the world's
+#: 5.3x the fit's for the phantoms (g 0.6) and 2.7x for skin (g 0.8: twice the cost per photon), so that the
+#: world's error is small against the fit's (module notes)
+KIND_SCALE = {("fit", 0.6, 1.41): 1.5, ("fit", 0.8, 1.4): 1.5, ("fit", 0.9, 1.4): 1.5,
+              ("world", 0.6, 1.41): 8.0, ("world", 0.8, 1.4): 4.0}
 
 OUT = Path(__file__).resolve().parent.parent / "analysis" / "psf_tables"
 
@@ -36,7 +47,8 @@ def make(g: float, n: float, kind: str, *, scale: float = 1.0, threads: int | No
     for k, (rho, photons) in enumerate(REFS):
         t0 = time.perf_counter()
         seed = SEEDS[kind] * 16 + k
-        rec = halfspace_records(g, n, rho, photons=max(1000, int(photons * scale)), seed=seed, threads=threads)
+        budget = max(1000, int(photons * scale * KIND_SCALE.get((kind, g, n), 1.5)))
+        rec = halfspace_records(g, n, rho, photons=budget, seed=seed, threads=threads)
         runs.append({"rho_ref": rho, "photons": rec.photons, "r": rec.r, "path": rec.path,
                      "sin2_out": rec.sin2_out, "scatterings": rec.scatterings, "weight": rec.weight})
         print(f"  g {g} n {n} {kind}: rho_ref {rho:g}, {rec.photons} photons, {time.perf_counter() - t0:.1f} s",
@@ -66,8 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kind", choices=("fit", "world"))
     ap.add_argument("--scale", type=float, default=1.0, help="photon budget factor [1]")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=OUT, help="folder to write the tables to [the package data]")
     a = ap.parse_args(argv)
-    OUT.mkdir(exist_ok=True)
+    a.out.mkdir(parents=True, exist_ok=True)
     jobs = [(g, n, k) for k, pairs in SHIPPED.items() for g, n in pairs]
     if a.g is not None or a.n is not None or a.kind is not None:
         jobs = [(a.g if a.g is not None else g, a.n if a.n is not None else n, k) for g, n, k in jobs
@@ -75,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         jobs = list(dict.fromkeys(jobs))
     for g, n, kind in jobs:
         tab = make(g, n, kind, scale=a.scale, threads=a.threads)
-        path = OUT / table_name(g, n, kind)
+        path = a.out / table_name(g, n, kind)
         tab.save(path)
         print(f"{path.name}: {path.stat().st_size / 1e6:.2f} MB; {stated_error(tab)}", flush=True)
     return 0

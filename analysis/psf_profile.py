@@ -30,17 +30,21 @@ it), and two standard errors:
   relative residual u = (y - line fit of its bin) / bin mean, the masked, noise-weighted autocovariance of u
   by FFT (the noise model's variance taken off at lag 0), averaged over directions and cut at its first
   zero (the initial positive sequence, as for autocorrelation times: Geyer 1992, Stat. Sci. 7:473); the
-  residuals here are about a quadratic in r per bin, so that a steep profile's curvature, smooth and
-  radially symmetric, is not taken for a texture. The
-  relative covariance of the bin means is then K_kl = sum_{i in k} sum_{j in l} c(x_i - x_j) / (n_k n_l)
-  (one FFT convolution per bin): ``texture_rel_cov``, and ``sigma_texture`` = value sqrt(K_kk).
-  docs/physics.md section 15.
+  residuals here are about a quadratic in r per bin, so that a steep profile's curvature across a bin,
+  smooth and radially symmetric, is not taken for a texture (bins too small for it do not inform c). The
+  relative covariance the texture adds to the bin means is then K_kl = sum c(x_i - x_j) / (n_k n_l) over
+  pairs of distinct pixels i in k, j in l (a pixel's own variance is the scatter's; one FFT convolution per
+  bin): ``texture_rel_cov``, and ``sigma_texture`` = value sqrt(K_kk). docs/physics.md section 15.
 
-``sigma`` is the larger of the scatter and sqrt(noise^2 + texture^2) per bin: the noise model is the floor
-where few pixels make the scatter itself noisy, the scatter wins where speckle or flat-field error exceed
-shot noise, and the texture term where a correlated texture makes the scatter over sqrt(n) too small. A
-bin's texture error is correlated with its neighbours' (``texture_rel_cov``; a likelihood with a full
-covariance can use it: the bins' texture covariance is value_k value_l K_kl).
+``sigma`` is the larger of the scatter and the noise model per bin: the noise model is the floor where few
+pixels make the scatter itself noisy, the scatter wins where speckle, texture or flat-field error exceed
+shot noise. It does not hold a correlated texture: ``sigma_with_texture`` = sqrt(sigma^2 +
+sigma_texture^2) is each bin's own standard error with it (checked against the scatter over texture
+realizations), and :meth:`RadialProfile.covariance` = diag(sigma^2) + value_k value_l K_kl the bins'
+covariance. Neighbouring bins near the centre lie under the same pigment spots (correlation 0.9 and more),
+so the per-bin error alone in a likelihood that takes the bins as independent weights the fit wrongly (the
+skin fits of bench/psf_coverage.py covered the truth less often with it); fits use ``sigma`` until their
+likelihood takes the covariance.
 
 Absolute units
 --------------
@@ -87,7 +91,8 @@ class RadialProfile:
     r_sd_mm : (m,) standard deviation of the sample radii in each bin (mm), or None. Fits use it to average
         the model over the bin (a bin mean of a curved profile is not its value at the mean radius).
     texture_rel_cov : (m, m) relative covariance of the bin values from a multiplicative spatial texture
-        (Cov(value_k, value_l) / (value_k value_l), lag 0 included), or None where not estimated. Relative, so
+        (Cov(value_k, value_l) / (value_k value_l)) beyond each pixel's own variance (which the scatter
+        holds), or None where not estimated. Relative, so
         it does not change when the profile is rescaled (:func:`to_reflectance`).
     """
 
@@ -117,10 +122,26 @@ class RadialProfile:
 
     @property
     def sigma_texture(self) -> np.ndarray | None:
-        """(m,) the texture's standard error of each bin value (same units as ``value``), or None."""
+        """(m,) what the texture adds to each bin value's standard error beyond the pixel scatter (same units
+        as ``value``): value sqrt(K_kk) of ``texture_rel_cov``, or None."""
         if self.texture_rel_cov is None:
             return None
         return np.abs(self.value) * np.sqrt(np.maximum(np.diag(self.texture_rel_cov), 0.0))
+
+    @property
+    def sigma_with_texture(self) -> np.ndarray:
+        """(m,) each bin value's standard error with the texture: sqrt(sigma^2 + sigma_texture^2)."""
+        st = self.sigma_texture
+        return np.asarray(self.sigma) if st is None else np.sqrt(np.asarray(self.sigma) ** 2 + st * st)
+
+    def covariance(self) -> np.ndarray:
+        """(m, m) covariance of the bin values: diag(sigma^2) + value_k value_l K_kl (``texture_rel_cov``), the
+        texture's correlation across bins included; diag(sigma^2) without a texture estimate."""
+        C = np.diag(np.asarray(self.sigma, dtype=float) ** 2)
+        if self.texture_rel_cov is not None:
+            v = np.asarray(self.value, dtype=float)
+            C = C + np.outer(v, v) * self.texture_rel_cov
+        return C
 
     def to_csv(self) -> str:
         """CSV text: '#' metadata lines, a header ``r_mm,intensity,sigma,n_pixels[,r_sd_mm]``, then rows."""
@@ -352,10 +373,12 @@ TEXTURE_WEIGHT_FLOOR = 1e-3
 #: at least this many pixels (and this many pixel pairs per lag) to estimate the texture
 TEXTURE_MIN_PIXELS = 200
 TEXTURE_MIN_PAIRS = 50.0
+#: terms fitted per bin before the texture's residuals: 1, r, r^2
+TEXTURE_BIN_TERMS = 3
 
 
 def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise: np.ndarray | None,
-                       bins: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray]:
+                       bins: np.ndarray, n_bins: int, *, noise_model: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Relative covariance of bin means under a stationary multiplicative texture, from the image itself.
 
     Parameters
@@ -364,10 +387,13 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     u : (n,) relative residuals (sample - its bin's quadratic fit in r) / bin mean.
     noise : (n,) relative noise variance of each sample (noise model / bin mean^2), or None.
     bins : (n,) bin index 0..n_bins-1 of each sample.
+    noise_model : ``noise`` is the noise model's variance (taken off at lag 0); False: only a proxy for the
+        weights (the bin's own pixel scatter), nothing taken off.
 
     Returns
     -------
-    K : (n_bins, n_bins) relative covariance of the bin means (zero without texture).
+    K : (n_bins, n_bins) relative covariance of the bin means from pairs of distinct pixels (zero without a
+        correlated texture): what the texture adds to the pixel scatter over sqrt(n), which holds lag 0.
     c : (L,) the texture's relative autocovariance by lag (pixels, rounded), cut at its first zero (c[0] the
         texture's variance).
 
@@ -376,12 +402,14 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     Masked, weighted autocovariance by FFT: c(d) = sum w_i w_j u_i u_j / sum w_i w_j over pairs at lag d, with
     w = 1/(noise + floor) (noise independent between pixels, so only lag 0 holds it: sum w_i^2 noise_i / sum
     w_i^2 is taken off there), averaged over directions (isotropy) and cut at the first lag where it is not
-    positive (initial positive sequence: Geyer 1992, Stat. Sci. 7:473). Then K_kl = sum_{i in k, j in l}
+    positive (initial positive sequence: Geyer 1992, Stat. Sci. 7:473). Then K_kl = sum_{i in k, j in l, i != j}
     c(|x_i - x_j|) / (n_k n_l): one FFT convolution of each bin's indicator with c (zero padded, so no wrap).
+    Samples with an infinite ``noise`` do not inform c (their bin's residuals are not clean) but are counted.
     """
     K = np.zeros((n_bins, n_bins))
     nz = np.zeros(u.size) if noise is None else noise
     est = nz < TEXTURE_MAX_REL_NOISE**2
+    nz = np.where(est, nz, 0.0)
     if np.count_nonzero(est) < TEXTURE_MIN_PIXELS:
         return K, np.zeros(1)
     r0, c0 = int(rows.min()), int(cols.min())
@@ -408,7 +436,7 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     c_lag = np.zeros(num_l.size)
     have = den_l > 0
     c_lag[have] = num_l[have] / den_l[have]
-    c_0 = (float(np.sum(wt * wt * u * u)) - float(np.sum(wt * wt * nz))) / w2
+    c_0 = (float(np.sum(wt * wt * u * u)) - (float(np.sum(wt * wt * nz)) if noise_model else 0.0)) / w2
     if not (c_0 > 0):
         return K, np.zeros(1)
     c = [c_0]
@@ -426,14 +454,13 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
         ok = ~np.isnan(cc)
         cc = np.interp(k, k[ok], cc[ok])
     cut = cc.size
-    if cut == 1:  # no correlation beyond lag 0: independent per pixel
-        nb = np.bincount(bins, minlength=n_bins).astype(float)
-        K[np.diag_indices(n_bins)] = np.where(nb > 0, c_0 / np.maximum(nb, 1.0), 0.0)
+    if cut == 1:  # no correlation beyond lag 0: independent per pixel, which the pixel scatter holds
         return K, cc
     # the autocovariance as a kernel on lags (|dy|, |dx|) < cut, isotropic
     ky = np.arange(-cut + 1, cut)
     kd = np.rint(np.hypot(ky[:, None], ky[None, :])).astype(np.intp)
     ker = np.where(kd < cut, cc[np.minimum(kd, cut - 1)], 0.0)
+    ker[cut - 1, cut - 1] = 0.0  # pairs of distinct pixels only: a pixel's own variance is the scatter's
     shc = (h + 2 * cut, w + 2 * cut)
     fker = np.fft.rfft2(ker, s=shc)
     nb = np.bincount(bins, minlength=n_bins).astype(float)
@@ -446,6 +473,11 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     with np.errstate(invalid="ignore", divide="ignore"):
         K = K / np.where(nb > 0, nb, np.inf)[:, None] / np.where(nb > 0, nb, np.inf)[None, :]
     K = 0.5 * (K + K.T)
+    # a truncated autocovariance need not be positive definite: its nearest positive semidefinite matrix
+    # (negative eigenvalues set to zero; Higham 1988, Linear Algebra Appl. 103:103)
+    lam, vec = np.linalg.eigh(K)
+    if lam.min() < 0:
+        K = (vec * np.maximum(lam, 0.0)) @ vec.T
     return K, cc
 
 
@@ -471,7 +503,8 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
     min_pixels : bins with fewer valid samples are dropped (at least 3).
     core_radius_mm : force the excluded core radius; default from the invalid pixels around the centre.
     texture : estimate a multiplicative spatial texture's covariance of the bin means from the image
-        (:func:`texture_covariance`; ``sigma_texture``, ``texture_rel_cov``) and let it into ``sigma``.
+        (:func:`texture_covariance`; ``texture_rel_cov``, ``sigma_texture``, ``covariance()``); ``sigma`` is
+        the same either way.
 
     Returns
     -------
@@ -549,18 +582,19 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
         s_no = math.sqrt(float(vv[take].sum())) / n if vv is not None else float("nan")
         sig = s_sc if vv is None else max(s_sc, s_no)
         if texture and ybar != 0:
-            # a quadratic in r per bin for the texture's residuals: a steep profile's curvature across a bin is
-            # radially symmetric and smooth, and a line would leave it to look like a correlated texture
+            # the texture's residuals are about a quadratic in r per bin: a steep profile's curvature across a
+            # bin is smooth and radially symmetric, and a line would leave it to look like a correlated texture
             res_t = res
-            if n > 6 and sxx > 0:
-                q = dr * dr - float(np.dot(dr, dr)) / n
-                q -= (float(np.dot(q, dr)) / sxx) * dr
-                qq = float(np.dot(q, q))
-                if qq > 0:
-                    res_t = (res - (float(np.dot(q, res)) / qq) * q) * math.sqrt(max(dof, 1) / (n - 3))
+            if n > 2 * TEXTURE_BIN_TERMS:
+                X = np.stack([np.ones(n), dr, dr * dr], axis=1)
+                coef, *_ = np.linalg.lstsq(X, yb, rcond=None)
+                res_t = (yb - X @ coef) * math.sqrt(n / (n - TEXTURE_BIN_TERMS))
             tex_take.append(take)
             tex_u.append(res_t / ybar)
-            tex_nz.append(vv[take] / (ybar * ybar) if vv is not None else np.zeros(n))
+            # relative noise per pixel: the noise model's, else the bin's own pixel scatter (for the weights)
+            nz_b = vv[take] / (ybar * ybar) if vv is not None else np.full(n, s_sc * s_sc * n / (ybar * ybar))
+            # a bin too small for those terms still gets its texture term, but does not inform the estimate
+            tex_nz.append(nz_b if n > 2 * TEXTURE_BIN_TERMS else np.full(n, np.inf))
         out_r.append(rbar)
         out_sd.append(math.sqrt(sxx / n))
         out_v.append(ybar)
@@ -578,12 +612,11 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
         bins = np.concatenate([np.full(t.size, k) for k, t in enumerate(tex_take)])
         sel_rows, sel_cols = rows[sel], cols[sel]
         rel_cov, _ = texture_covariance(sel_rows[tk], sel_cols[tk], np.concatenate(tex_u),
-                                        np.concatenate(tex_nz) if var is not None else None, bins, len(out_r))
-        s_tex = np.abs(np.array(out_v)) * np.sqrt(np.maximum(np.diag(rel_cov), 0.0))
-        no = np.nan_to_num(np.array(out_no), nan=0.0)
-        s_arr = np.maximum(np.array(out_sc), np.sqrt(no * no + s_tex * s_tex))
-        if var is not None:
-            s_arr = np.maximum(s_arr, no)
+                                        np.concatenate(tex_nz), bins, len(out_r), noise_model=var is not None)
+        # sigma (what fits with independent bins weight by) is left as it was: with the texture's per-bin
+        # error in it but its correlation across bins not, the skin fits of bench/psf_coverage.py covered the
+        # truth less often, not more (docs/physics.md section 15); a likelihood with the full covariance
+        # (RadialProfile.covariance) holds it
     if np.any(s_arr <= 0):
         # a perfectly flat bin without a noise model: floor at the smallest positive error so that fits can
         # weight it (reported, not hidden: sigma_scatter keeps the zero)

@@ -15,9 +15,12 @@ absolute profile, the amplitude fixed by the white standard ("mc-abs": fit_sessi
 labrig.psf_absolute). Truth: the world's own coefficients of that sample and line's channel.
 
 The table's sd_s/sd column is the medians' scatter over seeds in posterior sds. The binomial SE holds only for
-independent hits: where sd_s/sd << 1 the intervals are dominated by an error every seed shares (the mc tables' own
-MC error; the world's table and the fit's are fixed), so the coverage over seeds is conditional on them; vary the
-samples and lines to redraw it (docs/physics.md section 15).
+independent hits: where sd_s/sd << 1 the intervals are dominated by an error every seed shares (the fit table's
+own MC error, the model's genuine uncertainty, fixed for every seed; the world's tables trace 5.3x (phantoms) and
+2.7x (skin) the fit's photons, so their own error, an artifact of the simulator, is small against it), so the
+coverage over seeds is conditional on the fit table; vary the samples and lines to redraw it, and count the
+independent draws as the (sample, line) pairs, not the intervals (docs/physics.md section 15). Skin's spot is
+multiplied by its melanin texture: the profile's sigma holds it (analysis/psf_profile.py, texture_covariance).
 
 ``--sensitivity`` (on the first seed's absolute profiles): how the fitted values move with the assumed g (the mc
 model's shipped tables: g 0.6 at n 1.41, 0.8 and 0.9 at n 1.4) and n (the dipole at 1.33, 1.4, 1.45), and the mc
@@ -229,8 +232,8 @@ def fit_absolute(session_path: Path, flat: str | None, *, seed: int) -> list[dic
             assert found is not None and found[1]["amplitude_mode"] == "fixed"
             attrs = found[1]
             p = truth.sample(r["sample"])
-            c = "RGB".index(r["channel"])
-            true = {"mua": p.mua[c], "musp": p.musp[c]}
+            ci = "RGB".index(r["channel"])
+            true = {"mua": p.mua[ci], "musp": p.musp[ci]}
             true["mueff"] = math.sqrt(3 * true["mua"] * (true["mua"] + true["musp"]))
             for q in PARAMS:
                 if attrs.get(f"{q}_median") is None:
@@ -284,6 +287,8 @@ def coverage_table(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 half = np.mean([(r["ci68"][1] - r["ci68"][0]) / 2 for r in g])
                 ratios.append(float(np.std([r["median"] for r in g], ddof=1) / half))
         entry["seed_sd_ratio"] = float(np.mean(ratios)) if ratios else float("nan")
+        # the independent draws of the fit table's error: one per (sample, line), whatever the seeds
+        entry["pairs"] = len({(r["sample"], r["channel"]) for r in sel})
         entry.update(bias_pct=100 * float(rel.mean()), width95_pct=100 * float(width.mean()),
                      z_rms=float(np.sqrt(np.mean(z**2))), checks_ok=int(sum(r["checks_ok"] for r in sel)))
         table.append(entry)
@@ -294,14 +299,14 @@ def print_coverage(table: list[dict[str, Any]], n_seeds: int) -> None:
     print(f"\nCoverage over {n_seeds} seeds (per model, sample kind, parameter; N intervals = seeds x lines x "
           "samples of that kind; SE binomial at the nominal rate, valid only for independent hits: see sd_s/sd, "
           "the medians' scatter over seeds in posterior sds; bias and w95 relative to the truth; ok = fits whose "
-          "checks passed)")
+          "checks passed; pairs = (sample, line) pairs, the independent draws of the fit table's error)")
     hdr = (f"{'model':7s} {'kind':8s} {'param':6s} {'N':>4s} {'cov95':>6s} {'+-SE':>5s} {'cov68':>6s} {'+-SE':>5s}"
-           f" {'bias%':>7s} {'w95%':>6s} {'zrms':>5s} {'sd_s/sd':>7s} {'ok':>4s}")
+           f" {'bias%':>7s} {'w95%':>6s} {'zrms':>5s} {'sd_s/sd':>7s} {'ok':>4s} {'pairs':>5s}")
     print(hdr)
     for e in table:
         print(f"{e['model']:7s} {e['kind']:8s} {e['param']:6s} {e['n']:4d} {e['cover95']:6.2f} {e['se95']:5.2f} "
               f"{e['cover68']:6.2f} {e['se68']:5.2f} {e['bias_pct']:+7.2f} {e['width95_pct']:6.1f} "
-              f"{e['z_rms']:5.2f} {e['seed_sd_ratio']:7.2f} {e['checks_ok']:4d}")
+              f"{e['z_rms']:5.2f} {e['seed_sd_ratio']:7.2f} {e['checks_ok']:4d} {e['pairs']:5d}")
 
 
 def sensitivity(session_path: Path, flat: str | None, *, seed: int) -> list[dict[str, Any]]:
@@ -370,7 +375,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fit-seed", type=int, default=0, help="the sampler's seed")
     ap.add_argument("--sensitivity", action="store_true", help="g, n and amplitude tables on the first seed")
     ap.add_argument("--json", type=Path, default=None, help="write rows and tables here")
+    ap.add_argument("--no-texture", action="store_true",
+                    help="profiles without the texture term (sigma from pixel scatter and noise, as before issue 15 "
+                         "item 5's texture fix): the comparison run")
     a = ap.parse_args(argv)
+    if a.no_texture:
+        import functools
+
+        from labrig.analysis import psf_profile
+
+        psf_profile.radial_profile = functools.partial(psf_profile.radial_profile, texture=False)  # type: ignore
     if a.seeds < 1:
         ap.error("--seeds must be >= 1")
     lines = [x.strip() for x in a.lines.split(",") if x.strip()]

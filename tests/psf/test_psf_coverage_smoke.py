@@ -43,6 +43,7 @@ def test_coverage_table_counts_hits(bench):
             for t, m in ((1.0, 1.0), (1.2, 1.0), (2.0, 1.0), (1.05, 1.0))]
     (e,) = bench.coverage_table(rows)
     assert (e["n"], e["cover95"], e["cover68"]) == (4, 0.75, 0.5)
+    assert e["pairs"] == 1  # one (sample, line): one draw of the fit table's error
     assert e["bias_pct"] == pytest.approx(100 * (0 - 0.2 / 1.2 - 0.5 - 0.05 / 1.05) / 4)
     assert e["seed_sd_ratio"] == 0.0  # the same median every seed
     rows[0]["median"] = 1.2  # medians 1.2, 1, 1, 1: sd 0.1 against a posterior sd of 0.1

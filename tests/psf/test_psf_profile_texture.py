@@ -4,7 +4,9 @@ A spot multiplied by a texture correlated over several pixels (freckle-like blob
 per-pixel scatter over sqrt(n) treats the texture as independent per pixel and is several times too small; the
 texture term (analysis/psf_profile.py, texture_covariance) estimates the bin means' covariance from the image's
 own autocovariance. Independent check: the standard deviation of the bin values over many texture realizations
-(the truth), with the texture generated here (not the simulator's)."""
+(the truth), with the texture generated here (not the simulator's). ``sigma`` itself, what fits weight by, is
+unchanged (docs/physics.md section 15: with independent bins the per-bin texture error alone made the skin fits
+worse); ``sigma_with_texture`` and ``covariance()`` carry it."""
 
 from __future__ import annotations
 
@@ -56,7 +58,7 @@ def realizations():
 def test_the_texture_term_matches_the_scatter_over_realizations(realizations):
     vals = np.array([p.value for p in realizations])
     truth = vals.std(axis=0, ddof=1)  # the bin values' standard error: the independent check
-    sig = np.mean([p.sigma for p in realizations], axis=0)
+    sig = np.mean([p.sigma_with_texture for p in realizations], axis=0)
     scat = np.mean([p.sigma_scatter for p in realizations], axis=0)
     inner = truth > 2 * np.mean([p.sigma_noise for p in realizations], axis=0)  # where the texture dominates
     assert inner.sum() >= 8
@@ -74,6 +76,12 @@ def test_the_texture_covariance_is_relative_and_correlated(realizations):
     assert K is not None and K.shape == (p.r_mm.size, p.r_mm.size)
     assert np.allclose(K, K.T)
     assert np.allclose(p.sigma_texture, p.value * np.sqrt(np.diag(K)))
+    C = p.covariance()
+    np.testing.assert_allclose(np.diag(C), p.sigma_with_texture**2)
+    assert np.all(np.linalg.eigvalsh(C) > 0)
+    # the bins' covariance against the realizations' (inner bins, where the texture dominates): same order
+    emp_cov = np.cov(np.array([q.value for q in realizations]).T)
+    assert 0.4 < np.median(np.diag(C)[:8] / np.diag(emp_cov)[:8]) < 1.8
     # neighbouring inner bins share blobs: strongly correlated, as the realizations say
     d = np.sqrt(np.diag(K))
     corr = K / np.outer(d, d)
@@ -96,12 +104,23 @@ def test_without_texture_sigma_is_essentially_unchanged():
     without = profile(img, var, texture=False)
     assert without.texture_rel_cov is None
     np.testing.assert_allclose(with_t.value, without.value)
-    ratio = with_t.sigma / without.sigma
+    np.testing.assert_array_equal(with_t.sigma, without.sigma)  # sigma is what it was
+    ratio = with_t.sigma_with_texture / without.sigma
     assert np.all(ratio >= 1.0 - 1e-12)  # the texture term only adds
     assert np.median(ratio) < 1.05, ratio
 
 
+def test_sigma_is_unchanged_on_a_textured_spot(realizations):
+    rng = np.random.default_rng(8)
+    img = spot() * blobs(rng)
+    var = img.copy()
+    a, b = profile(img, var), profile(img, var, texture=False)
+    np.testing.assert_array_equal(a.sigma, b.sigma)
+    assert np.median(a.sigma_with_texture / a.sigma) > 1.5  # the texture is there, and said
+
+
 def test_texture_covariance_of_white_noise_stops_at_lag_zero():
+    """Independent pixels: nothing beyond lag 0, so nothing beyond what the pixel scatter holds."""
     rng = np.random.default_rng(4)
     rows, cols = np.mgrid[0:80, 0:80]
     rows, cols = rows.ravel(), cols.ravel()
@@ -111,4 +130,28 @@ def test_texture_covariance_of_white_noise_stops_at_lag_zero():
     assert c.size <= 3  # no correlation beyond a lag or two
     assert c[0] == pytest.approx(0.05**2, rel=0.1)
     n = np.bincount(bins, minlength=5)
-    np.testing.assert_allclose(np.diag(K), c[0] / n, rtol=0.35)
+    assert np.all(np.abs(K) < 0.05 * c[0] / n.max())
+
+
+def test_texture_covariance_of_a_smooth_field_counts_the_pairs():
+    """A field correlated over many pixels: the bins' covariance from distinct pairs, against the direct double
+    sum over pixel pairs with the field's known autocovariance."""
+    rng = np.random.default_rng(5)
+    from scipy import ndimage
+
+    f = ndimage.gaussian_filter(rng.standard_normal((400, 400)), 4.0, mode="wrap")
+    u = (f / f.std())[100:180, 100:180] * 0.03
+    rows, cols = np.mgrid[0:80, 0:80]
+    rows, cols = rows.ravel(), cols.ravel()
+    bins = np.minimum(np.hypot(rows - 40, cols - 40).astype(int) // 10, 3)
+    K, c = pp.texture_covariance(rows, cols, u.ravel(), None, bins, 4)
+    # Gaussian-filtered white noise: autocovariance exp(-d^2 / (4 s^2)) times the variance
+    d = np.arange(c.size)
+    assert c[0] == pytest.approx(0.03**2, rel=0.35)
+    np.testing.assert_allclose(c[1:6] / c[0], np.exp(-d[1:6] ** 2 / 64.0), atol=0.12)
+    sel = bins == 0
+    rr, cc = rows[sel], cols[sel]
+    dd = np.hypot(rr[:, None] - rr[None, :], cc[:, None] - cc[None, :])
+    cd = np.interp(dd, d, c, right=0.0)
+    np.fill_diagonal(cd, 0.0)
+    assert K[0, 0] == pytest.approx(cd.sum() / sel.sum() ** 2, rel=0.05)

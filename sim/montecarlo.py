@@ -262,12 +262,14 @@ def _budget(photons: int | None, target_error: float | None, max_photons: int | 
     if (photons is None) == (target_error is None):
         raise ConfigError("give exactly one of photons (a count) or target_error (relative error on Rd).",
                           source="photons/target_error")
-    if batch_photons is None:
-        batch_photons = DEFAULT_BATCH_PHOTONS if target_error is None else TARGET_BATCH_PHOTONS
-    batch_photons = check_int(batch_photons, "batch_photons", lo=1)
     if max_photons is None:
         max_photons = DEFAULT_MAX_PHOTONS
     max_photons = check_int(max_photons, "max_photons", lo=1)
+    if batch_photons is None:  # a small max_photons gets smaller batches (of 10 or more), so its first round fits
+        fit = int(max_photons) // ROUND_BATCHES
+        batch_photons = (DEFAULT_BATCH_PHOTONS if target_error is None
+                         else min(TARGET_BATCH_PHOTONS, fit) if fit >= 10 else TARGET_BATCH_PHOTONS)
+    batch_photons = check_int(batch_photons, "batch_photons", lo=1)
     if photons is not None:
         photons = check_int(photons, "photons", lo=1)
     if target_error is not None:
@@ -340,6 +342,8 @@ def next_round(done: int, rel: float, target: float, cap: int) -> int:
     if done == 0:
         nb = ROUND_BATCHES
     elif not math.isfinite(rel) or rel <= 0.0:
+        nb = ROUND_GROWTH * done
+    elif rel / target > math.sqrt((ROUND_GROWTH + 1) / 1.05):  # far from the target: the growth cap (no overflow)
         nb = ROUND_GROWTH * done
     else:
         nb = math.ceil(1.05 * done * (rel / target) ** 2) - done

@@ -141,3 +141,12 @@ def test_bad_estimator_options_name_the_input():
         simulate(lay, target_error=0.1, target_on="R_r")
     with pytest.raises(ConfigError, match="max_photons"):
         simulate(lay, target_error=0.1, max_photons=10)
+
+
+def test_a_target_out_of_reach_grows_by_the_cap_and_a_small_budget_is_kept():
+    # a target of 1e-300 would ask for ~1e600 batches: the round grows by ROUND_GROWTH, no overflow
+    assert mc.next_round(8, 0.02, 1e-300, 10**6) == mc.ROUND_GROWTH * 8
+    # max_photons below one round of 1000-photon batches: smaller batches, the budget is not exceeded
+    res = simulate([Layer(mua=0.1, mus=1.0, g=0.9, n=1.4, thickness=math.inf)], n_above=1.0, n_below=1.0,
+                   target_error=1e-300, max_photons=100, seed=1)
+    assert 0 < res.photons <= 100 and not res.converged

@@ -485,7 +485,7 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
                    channel: str, centre_px: tuple[float, float], pixel_mm: float, *,
                    r_min_mm: float | None = None, r_max_mm: float | None = None, n_bins: int = 40,
                    min_pixels: int = 8, core_radius_mm: float | None = None,
-                   texture: bool = True) -> RadialProfile:
+                   texture: bool = False) -> RadialProfile:
     """Radial profile of one colour channel straight from its Bayer samples.
 
     Parameters
@@ -504,7 +504,8 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
     core_radius_mm : force the excluded core radius; default from the invalid pixels around the centre.
     texture : estimate a multiplicative spatial texture's covariance of the bin means from the image
         (:func:`texture_covariance`; ``texture_rel_cov``, ``sigma_texture``, ``covariance()``); ``sigma`` is
-        the same either way.
+        the same either way. Off by default: no fit uses it yet, and it costs about 0.15 s on a 320 x 240
+        frame, 1.5 s on 1280 x 960 (one FFT convolution per bin).
 
     Returns
     -------

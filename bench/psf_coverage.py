@@ -375,16 +375,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fit-seed", type=int, default=0, help="the sampler's seed")
     ap.add_argument("--sensitivity", action="store_true", help="g, n and amplitude tables on the first seed")
     ap.add_argument("--json", type=Path, default=None, help="write rows and tables here")
-    ap.add_argument("--no-texture", action="store_true",
-                    help="profiles without the texture term (sigma from pixel scatter and noise, as before issue 15 "
-                         "item 5's texture fix): the comparison run")
+    ap.add_argument("--texture", action="store_true",
+                    help="profiles with the texture estimate (RadialProfile.texture_rel_cov; sigma is the same)")
     a = ap.parse_args(argv)
-    if a.no_texture:
+    if a.texture:
         import functools
 
         from labrig.analysis import psf_profile
 
-        psf_profile.radial_profile = functools.partial(psf_profile.radial_profile, texture=False)  # type: ignore
+        psf_profile.radial_profile = functools.partial(psf_profile.radial_profile, texture=True)  # type: ignore
     if a.seeds < 1:
         ap.error("--seeds must be >= 1")
     lines = [x.strip() for x in a.lines.split(",") if x.strip()]

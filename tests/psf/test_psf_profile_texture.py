@@ -39,8 +39,8 @@ def blobs(rng: np.random.Generator, *, density_per_mm2: float = 0.4, sigma_mm: f
     return np.exp(-c)
 
 
-def profile(img: np.ndarray, var: np.ndarray, **kw) -> pp.RadialProfile:
-    return pp.radial_profile(img, var, None, "RGGB", "G", (CX, CY), PX, n_bins=24, **kw)
+def profile(img: np.ndarray, var: np.ndarray, texture: bool = True) -> pp.RadialProfile:
+    return pp.radial_profile(img, var, None, "RGGB", "G", (CX, CY), PX, n_bins=24, texture=texture)
 
 
 @pytest.fixture(scope="module")
@@ -103,6 +103,7 @@ def test_without_texture_sigma_is_essentially_unchanged():
     with_t = profile(img, var)
     without = profile(img, var, texture=False)
     assert without.texture_rel_cov is None
+    assert pp.radial_profile(img, var, None, "RGGB", "G", (CX, CY), PX, n_bins=24).texture_rel_cov is None  # off
     np.testing.assert_allclose(with_t.value, without.value)
     np.testing.assert_array_equal(with_t.sigma, without.sigma)  # sigma is what it was
     ratio = with_t.sigma_with_texture / without.sigma

@@ -169,8 +169,9 @@ class _Open:
 def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dict[str, Any], seed: int = 0,
                  amplitude: str = "free", max_steps: int = 20000, nwalkers: int = 64,
                  gain_e_per_count: float | None = None, read_noise_e: float | None = None, n_bins: int = 40,
-                 refit: bool = False, flat_capture: str | None = None, log: TextIO | None = None,
-                 max_open: int = MAX_OPEN_SESSIONS) -> dict[str, Any]:
+                 refit: bool = False, flat_capture: str | None = None, samples: Any = None,
+                 white_reflectance: float | None = None, white_reflectance_sd: float | None = None,
+                 log: TextIO | None = None, max_open: int = MAX_OPEN_SESSIONS) -> dict[str, Any]:
     """Fit the PSF captures of many sessions on a Dask cluster, as :func:`labrig.psf_archive.fit_session` does
     each (the same fits, seeds, fingerprints and records).
 
@@ -195,7 +196,8 @@ def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dic
     n_sub = n_done = n_failed = 0
     opts: dict[str, Any] = dict(model=model, settings=settings, seed=seed, amplitude=amplitude, max_steps=max_steps,
                 nwalkers=nwalkers, gain_e_per_count=gain_e_per_count, read_noise_e=read_noise_e, n_bins=n_bins,
-                refit=refit, flat_capture=flat_capture)
+                refit=refit, flat_capture=flat_capture, samples=samples, white_reflectance=white_reflectance,
+                white_reflectance_sd=white_reflectance_sd)
 
     def finish(o: _Open) -> None:
         o.out["fitted"] = [e for _i, e in sorted(o.out["fitted"], key=lambda ie: ie[0])]  # the serial order

@@ -11,10 +11,11 @@ pytest.importorskip("distributed")
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A LocalCluster of two worker processes on 127.0.0.1 (no dashboard) and its client."""
+    """A LocalCluster of two worker processes on 127.0.0.1 and its client (the dashboard on a free port: with
+    None distributed still tries 8787 and warns when another cluster holds it, an error in this suite)."""
     from distributed import Client, LocalCluster
 
-    cl = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+    cl = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0",
                       silence_logs=logging.CRITICAL)
     client = Client(cl)
     yield cl, client

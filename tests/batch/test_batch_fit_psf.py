@@ -130,3 +130,22 @@ def test_locked_session_and_bad_files_are_reported_and_the_rest_done(serial, clu
     with open_session(a) as s:  # the locked session was not touched
         assert not [x for x in s.analyses() if x.startswith("psf/")]
     assert _fits(b) == serial[1][1]
+
+
+def test_samples_and_the_white_calibration_reach_every_session(serial, cluster, tmp_path):
+    """--samples and --white-reflectance go to each session's fits as fit_session takes them: a sample that is
+    not there is each session's error, and a calibration a session cannot give (no PSF capture of the white standard) is
+    that session's error, named, the others done."""
+    _, client = cluster
+    paths = [str(p) for p in _copies(serial, tmp_path, n=2)]
+    none = fit_sessions(client, paths, **FIT, samples=["no-such-sample"])  # as fit_session: an error, named
+    assert [s["status"] for s in none["sessions"]] == ["bad", "bad"] and none["fits"] == 0
+    assert all("no-such-sample" in s["error"] for s in none["sessions"])
+    some = fit_sessions(client, paths, **FIT, samples=["P1"])
+    assert some["fits"] == sum(len(s["fitted"]) for s in some["sessions"]) > 0
+    fixed = {k: v for k, v in FIT.items() if k != "amplitude"}
+    (tmp_path / "cal").mkdir()
+    one = [str(p) for p in _copies(serial, tmp_path / "cal", n=1)]
+    cal = fit_sessions(client, one, **fixed, amplitude="prior", white_reflectance=0.99, white_reflectance_sd=0.01)
+    (only,) = cal["sessions"]
+    assert only["status"] != "done" and "white" in json.dumps(only).lower()

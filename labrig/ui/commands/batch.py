@@ -75,9 +75,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fp = bsub.add_parser("fit-psf", help="labrig fit-psf over many sessions", description=__doc__,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     fp.add_argument("sessions", nargs="+", metavar="SESSION.h5")
-    # not (yet) through labrig.batch.fit_sessions: the absolute profile's options and --samples (fit-psf SESSION.h5)
-    _copy_options(_options_of(fit_psf_cmd.register, "fit-psf"), fp,
-                  {"profile", "lsq", "white_reflectance", "white_reflectance_sd", "samples"})
+    _copy_options(_options_of(fit_psf_cmd.register, "fit-psf"), fp, {"profile", "lsq"})
     _cluster_options(fp)
     fp.set_defaults(func=run_fit_psf)
     tr = bsub.add_parser("translucency", help="labrig translucency over many images or sessions, one setting",
@@ -100,16 +98,14 @@ def run_fit_psf(args: argparse.Namespace) -> int:
     from labrig.batch import connect, fit_sessions
 
     settings = fit_psf_cmd.model_settings(args)
-    if args.amplitude == "prior":
-        raise ConfigError("labrig batch fit-psf does not take the white standard's calibration (--white-reflectance) "
-                          "yet: fit those sessions one by one with labrig fit-psf SESSION.h5 --white-reflectance "
-                          "R[+-SD]", source="--amplitude")
+    absolute = fit_psf_cmd.absolute_options(args)  # checked before the cluster starts
+    samples = fit_psf_cmd.samples_of(args)
     with connect(args.scheduler, workers=args.workers) as cl:
         summary = fit_sessions(cl.client, args.sessions, model=args.model, settings=settings, seed=args.seed,
-                               amplitude=fit_psf_cmd.absolute_options(args)["amplitude"], max_steps=args.max_steps,
-                               nwalkers=args.nwalkers,
+                               max_steps=args.max_steps, nwalkers=args.nwalkers,
                                gain_e_per_count=args.gain_e_per_count, read_noise_e=args.read_noise_e,
-                               n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture)
+                               n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture, samples=samples,
+                               **absolute)
     print(json.dumps(summary, indent=args.indent if args.indent > 0 else None, default=str))
     rc = 0
     for s in summary["sessions"]:

@@ -396,14 +396,16 @@ class PSFChange:
     ``x`` is a finite 2-D map in the working precision ``wdt`` (the caller checked it); ``box`` its
     processed region (:func:`~labrig.analysis.maps.mask_box`). ``value_range``: the range of the values the
     frame may hold (default: the whole map's), which with the noise sets the padding
-    (:func:`~labrig.analysis.kernels.pad_radius_px`); ``pad``: a padding radius to use instead.
+    (:func:`~labrig.analysis.kernels.pad_radius_px`); ``pad``: a padding radius to use instead; ``consume``:
+    the caller no longer needs ``x`` after this constructor when every channel is active, so a DCT frame may be
+    transformed in place (``x`` then holds its spectrum).
     """
 
     def __init__(self, x: np.ndarray, sources: Sequence[RadialTransfer | None],
                  targets: Sequence[RadialTransfer | None], p: float, *, noise: float | None,
                  box: tuple[int, int, int, int], energy: float, wdt: np.dtype, name: str,
                  scratch: list[np.ndarray] | None = None, rows: RowBlocks | None = None,
-                 value_range: float | None = None, pad: int | None = None) -> None:
+                 value_range: float | None = None, pad: int | None = None, consume: bool = False) -> None:
         self.x, self.box, self.wdt, self.name, self.p, self.rows = x, box, wdt, name, p, rows
         self.sources, self.targets = list(sources), list(targets)
         nchan = len(sources)
@@ -475,7 +477,10 @@ class PSFChange:
             # (a box with real context), what lies beyond its r of context is mirrored instead of wrapped.
             a0, a1, b0, b1 = win
             self.offset, self.shape = (y0 - a0, x0 - b0), (a1 - a0, b1 - b0)
-            self.spec = sfft.dctn(x[a0:a1, b0:b1], type=2, workers=FFT_WORKERS)
+            # ``consume``: the caller needs ``x`` no more once every channel is active (no channel returns it),
+            # so the DCT may work in it: no spectrum-sized allocation, whose fresh pages would be faulted in
+            self.spec = sfft.dctn(x[a0:a1, b0:b1], type=2, workers=FFT_WORKERS,
+                                  overwrite_x=consume and len(self.active) == nchan)
             grid_shape = (2 * self.shape[0], 2 * self.shape[1])
         else:
             padded, self.offset, self.shape = _frame(x, box, self.r, scratch, rows)

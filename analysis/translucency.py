@@ -394,7 +394,7 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
     range_s = math.exp(cs_mean - lo_s) - math.exp(cs_mean - hi_s)
     job = PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
                      box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch, rows=rows,
-                     value_range=range_s)
+                     value_range=range_s, consume=full_box)  # lin is rewritten below, read again only off the box
     filters["shading"] = job.info
     s_out = np.empty((3,) + hw, dtype=wdt)  # the shading component T[s] exp(-mean c_S)
     s_scale = wdt.type(math.exp(-cs_mean))
@@ -426,7 +426,8 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
                          noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
                          energy=energy, wdt=wdt, name=f"hemoglobin[{CHANNELS[k]}]", scratch=scratch,
                          rows=rows, value_range=abs(math.exp(-B[k, 1] * (stats["hemoglobin"][0] - ch_mean))
-                                                    - math.exp(-B[k, 1] * (stats["hemoglobin"][1] - ch_mean))))
+                                                    - math.exp(-B[k, 1] * (stats["hemoglobin"][1] - ch_mean))),
+                         consume=full_box)
         filters["hemoglobin"] += job.info
         h_scale = wdt.type(math.exp(-B[k, 1] * ch_mean))
         if job.active:

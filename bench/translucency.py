@@ -34,8 +34,8 @@ noise floor that labrig fits). ``--noise 0`` gives the noise-free scene, where t
   ``scipy.signal.fftconvolve(..., mode="same")`` with the target's pixel kernel (``psf_models`` ``kernel``,
   energy 0.999); "+ the same reflection padding" pads each map by labrig's radii, for equal error.
 
-Times are the best of ``--reps`` alternated runs of every timed row (the machine may be shared; the load
-average before and after is printed); the CPU column is this process's CPU time (all threads). Memory: the
+Times are the best of ``--reps`` alternated runs of every timed row, in an order that rotates (the machine may
+be shared; the load average before and after is printed); the CPU column is this process's CPU time (all threads). Memory: the
 peak resident set of a cold change above what the process held before it (the kernel's high-water mark, reset
 through ``/proc/self/clear_refs``; pocketfft's scratch included), against :data:`RSS_TARGET`, next to the
 peak of numpy's traced allocations.
@@ -48,12 +48,14 @@ Run: ``python bench/translucency.py`` (``--size 1000x750`` for a quick run).
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import math
 import os
 import time
 import tracemalloc
 import types
+from collections.abc import Callable
 
 import numpy as np
 import scipy.fft as sfft
@@ -273,12 +275,13 @@ def main() -> None:
     img_inputs = fft_inputs(("rfft", (h, w)), [("rfft", (h, w))] * 3)
     # The machine may be shared: alternate every timed row and keep each one's best of `reps` (wall and CPU).
     rows: dict[str, list[tuple[float, float]]] = {k: [] for k in ("bare", "img", "warm", "masked", "cold")}
-    for _ in range(args.reps):
-        rows["img"].append(timed(lambda x=img_inputs: bare_ffts(x)))
-        rows["bare"].append(timed(lambda x=inputs: bare_ffts(x)))
-        rows["warm"].append(timed(change))
-        rows["masked"].append(timed(lambda: change(full_mask)))
-        rows["cold"].append(timed(cold))
+    # The order rotates from one repetition to the next, so that no row always follows the same one.
+    runs: list[tuple[str, Callable[[], object]]] = [
+        ("img", functools.partial(bare_ffts, img_inputs)), ("bare", functools.partial(bare_ffts, inputs)),
+        ("warm", change), ("masked", functools.partial(change, full_mask)), ("cold", cold)]
+    for i in range(args.reps):
+        for name, fn in runs[i % len(runs):] + runs[:i % len(runs)]:
+            rows[name].append(timed(fn))
     best = {k: tuple(min(v) for v in zip(*rows[k], strict=True)) for k in rows}
     t_bare, c_bare = best["bare"]
     t_img, c_img = best["img"]

@@ -35,7 +35,9 @@ MC error
 --------
 :meth:`MCTransportModel.profile_and_variance` returns the model's own Monte Carlo variance with each
 value (sum of squared photon scores per annulus); :func:`labrig.analysis.psf_fit.fit_psf` adds it to the
-likelihood's variance. :meth:`MCTransportModel.effective_sample_size` reports (sum w)^2 / sum w^2 per
+likelihood's variance. :meth:`MCTransportModel.profile_and_covariance` returns the exact covariance across
+the data's bins instead: tridiagonal (neighbouring annuli share the fine bin at their common edge), whose
+quadratic forms :func:`tridiagonal_forms` evaluates for many walkers at once (docs/physics.md section 15). :meth:`MCTransportModel.effective_sample_size` reports (sum w)^2 / sum w^2 per
 radius: where rho L* is large, few photons carry the weight.
 
 Beyond the radius where a table bin's effective sample size drops below 30 (a far tail, ~1e-6 of the

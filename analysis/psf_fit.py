@@ -127,7 +127,7 @@ EMCEE_VERSIONS = {"de": "emcee-de-tau50", "stretch": "emcee-stretch-tau50"}
 
 def sampler_version(sampler: str = "mixture", move: str = "de", target_ess: float = TARGET_ESS) -> str:
     """The name of the algorithm ``fit_psf(sampler=..., move=..., target_ess=...)`` runs, as its fits record it
-    (``PSFFit.extra["sampler"]``), e.g. "mixture-1 ess 6000": what an archive's fingerprint must hold so that fits
+    (``PSFFit.extra["sampler"]``), e.g. "mixture-2 ess 6000": what an archive's fingerprint must hold so that fits
     of another algorithm (or stop) are not taken for these."""
     if sampler == "mixture":
         return f"{SAMPLER_VERSION} ess {target_ess:g}"
@@ -365,7 +365,7 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
 def _sample_emcee(logp: LogProb, p0: np.ndarray, rng: np.random.Generator, *, move: str, max_steps: int,
                   min_steps: int, check_every: int, tau_factor: float, tau_rtol: float,
                   fixed_steps: int | None) -> tuple[Any, ...]:
-    """Sampler "emcee" (labrig before SAMPLER_VERSION mixture-1): emcee's ensemble with ``move``, stopped when the
+    """Sampler "emcee" (labrig before the mixture sampler): emcee's ensemble with ``move``, stopped when the
     chain is longer than ``tau_factor`` tau and tau changed by less than ``tau_rtol`` (module notes)."""
     import emcee  # heavy import kept local
 

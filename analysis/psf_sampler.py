@@ -17,8 +17,9 @@ invariant, with a burn-in judged by the chain and a stop on the effective sample
    walkers' states, so a whole block of them is evaluated in one vectorized call of the log-posterior (the
    per-call work of the model, paid once per block instead of once per step); the differential-evolution steps
    move walkers that sit where the proposal is thin.
-4. Stop: every ``BLOCK`` steps the integrated autocorrelation time tau of each sampled parameter (and of
-   ln mueff for models with mua and musp, a reported quantity) is estimated on the sampling steps; the chain
+4. Stop: every ``BLOCK`` steps, once the last estimate allows the stop to be near, the integrated
+   autocorrelation time tau of each sampled parameter (and of ln mueff for models with mua and musp, a reported
+   quantity) is estimated on the sampling steps; the chain
    has converged when it is longer than ``tau_factor`` max tau (the estimate is then reliable; emcee's rule) and
    every effective sample size ``nwalkers * steps / tau`` is at least ``target_ess``.
    Where tau comes out far above what the acceptance rate predicts for an independence sampler
@@ -47,12 +48,12 @@ from scipy.special import gammaln
 
 #: Names the algorithm (and its settings below) in every fit it makes (``PSFFit.extra["sampler"]``) and must enter
 #: an archived fit's fingerprint, so that a fit made by another algorithm is not taken for one of this.
-SAMPLER_VERSION = "mixture-1"
+SAMPLER_VERSION = "mixture-2"
 
 BLOCK = 20  # steps per burn-in block, per adaptation round and between stop checks
 MIN_BURN_BLOCKS = 3
 SPREAD_RTOL = 0.1  # burn-in ends when every parameter's spread across walkers changed by less than this
-COMPONENTS = 3  # t components of the fitted proposal (plus the defensive one)
+COMPONENTS = 5  # t components of the fitted proposal (plus the defensive one)
 DF = 5.0  # degrees of freedom of the proposal's t components
 WIDEN = 1.2  # covariance factor of the fitted components
 DEFENSIVE = 0.1  # weight of the defensive component (the whole sample's covariance times 4)
@@ -295,14 +296,19 @@ def sample_mixture(logp: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, rng
         ok = bool(np.all(np.isfinite(allt)) and c.shape[0] > tau_factor * max(allt) and min(alle) >= target_ess)
         return t, e, tx, ex, ok
 
+    next_check = 2 * BLOCK
     while kept < room:
         m = min(BLOCK, room - kept)
         accepted += mixed_steps(x, lp, q, logp, rng, m, gamma0, chain[kept:kept + m])
         kept += m
         steps += m
-        if fixed_steps is not None and kept < room:
-            continue
+        if kept < room and (fixed_steps is not None or kept < next_check):
+            continue  # no check can pass yet (the last tau says how long the chain must be): spare the FFTs
         tau, ess, tau_x, ess_x, converged = judge(chain[:kept])
+        tmax = max([float(np.max(tau)), *tau_x.values()])
+        if math.isfinite(tmax):  # the ESS and length the stop needs, at this tau; checked again a little before
+            need = max(tau_factor * tmax, target_ess * tmax / n)
+            next_check = max(kept + BLOCK, int(0.9 * need))
         if converged and fixed_steps is None and steps >= min_steps:
             break
         acc = accepted / max(1, kept * n)
@@ -317,6 +323,7 @@ def sample_mixture(logp: Callable[[np.ndarray], np.ndarray], p0: np.ndarray, rng
             kept = 0
             accepted = 0
             refits += 1
+            next_check = 2 * BLOCK
     if kept == 0:  # nothing left for sampling (a tiny cap): the last burn-in block stands in, unconverged
         chain = burn[max(0, nb - BLOCK):nb].copy()
         kept = chain.shape[0]

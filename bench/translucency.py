@@ -202,11 +202,12 @@ def peak_rss(fn) -> tuple[float, float] | None:
 
 
 #: Peak resident memory a cold change may add to what the process holds before it, in units of the image
-#: (float32 RGB): its outputs (the result and the changed hemoglobin and shading components, 3 x) plus one
-#: map-sized spectrum and its channel buffer (DCT frames, the unpadded size: 2 / 3 x at most) and the kernel
-#: grids it caches. With padded rfft2 frames (``--no-dct``) the spectrum and buffers grow with the frame:
-#: RSS_TARGET_PADDED. The bench fails if a run exceeds its target.
-RSS_TARGET = 3.5
+#: (float32 RGB): its outputs (the result and the changed hemoglobin and shading components, 3 x) plus at most
+#: one image's worth of what it keeps or needs meanwhile: the kernel grids it designs and caches (6 maps, each
+#: a band of the map's DCT grid) and one map-sized spectrum with its channel buffer. With padded rfft2 frames
+#: (``--no-dct``) the spectrum and buffers grow with the frame: RSS_TARGET_PADDED. The bench fails if a run
+#: exceeds its target.
+RSS_TARGET = 4.0
 RSS_TARGET_PADDED = 5.0
 
 
@@ -322,7 +323,8 @@ def main() -> None:
 
     # Peak memory of one cold run: resident (every page touched, pocketfft's scratch included) and traced
     # (numpy's allocations only; tracemalloc does not see pocketfft's C++ buffers).
-    rss = peak_rss(cold)
+    D.clear_cache()  # outside the measurement: the old kernels' pages must not be counted as the run's
+    rss = peak_rss(change)
     D.clear_cache()
     tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]

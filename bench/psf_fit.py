@@ -23,8 +23,13 @@ each of mua, musp the table gives the error of the median in units of the refere
 deviation, and the widths of the 68 % and 95 % intervals relative to the reference's (1.00 = right).
 Times are the mean over repeats; speed is the ratio to the fixed long run, measured in the same run.
 
-Run: ``python bench/psf_fit.py [--repeats N] [--quick] [--truth | --chain] [--case well|weak|both]
-[--coverage N] [--mc-photons N]``.
+Samplers (``--samplers``, also at the end of a full run): the default sampler ("mixture",
+labrig.analysis.psf_sampler) against the earlier emcee one, interleaved in one run on dipole and mc models, well
+and weakly constrained: old/new wall and CPU time, ESS per parameter, the median's error in reference sds, and
+coverage over noise draws (``--sampler-coverage N``), with the load average at start and end.
+
+Run: ``python bench/psf_fit.py [--repeats N] [--quick] [--truth | --chain | --samplers] [--case well|weak|both]
+[--coverage N] [--sampler-coverage N] [--mc-photons N]``.
 """
 
 from __future__ import annotations

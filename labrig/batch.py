@@ -78,7 +78,8 @@ def connect(scheduler: str | None = None, *, workers: int | None = None, dashboa
         if n < 1:
             raise ConfigError(f"--workers must be at least 1, got {n}", source="--workers")
         threads = max(1, cores // n)
-        env = {"NUMBA_NUM_THREADS": str(threads), "OMP_NUM_THREADS": str(threads)}
+        env = {name: str(threads) for name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                              "MKL_NUM_THREADS")}  # cores = workers x threads, BLAS too
         has_bokeh = _has("bokeh")
         with warnings.catch_warnings():  # "port 8787 is in use, using another": said below with the link
             warnings.simplefilter("ignore", UserWarning)

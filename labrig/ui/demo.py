@@ -2,7 +2,7 @@
 
 1. Capture the shipped ``demo`` protocol: polarizer calibration, white reference, then the paper's five
    phantoms and a face (skin), each with a polarization pair and a laser-spot PSF per line.
-2. Fit an exact-transport PSF (the scaled Monte Carlo 'mc' model, emcee, with uncertainty and the fit's checks)
+2. Fit an exact-transport PSF (the scaled Monte Carlo 'mc' model, MCMC, with uncertainty and the fit's checks)
    to every PSF capture; results go under /analysis.
 3. The paper's validation: synthesize every phantom from the most scattering one (0.5 %) with the fitted
    PSFs, compare with its own image, and with the best plain RGB blur.

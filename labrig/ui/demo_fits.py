@@ -53,7 +53,7 @@ def run_fits(jobs: Iterable[Any], workers: int | None = None) -> list[tuple[Any,
 
 
 def fit(session_path: Path, *, seed: int, workers: int | None = None) -> float:
-    """Fit every PSF capture with exact transport (the 'mc' model, emcee), flat-fielded by the last white
+    """Fit every PSF capture with exact transport (the 'mc' model, MCMC), flat-fielded by the last white
     reference, each sample with its kind's optics (:data:`SAMPLE_OPTICS`): seconds taken.
 
     The fits are those of :func:`labrig.psf_archive.fit_session` per kind of sample (same profiles, seeds,
@@ -105,10 +105,11 @@ def report_fits(rep: Any, session: Any, truth: Any, *, seed: int) -> tuple[list[
 
     rows = fit_rows(session, model="mc")
     specs = fitted_specs(session, model="mc")
-    rep.heading("2. PSF fits (exact transport, emcee)")
+    rep.heading("2. PSF fits (exact transport, MCMC)")
     rep.text("Each laser line's PSF capture is merged over its exposure bracket (saturated samples excluded), "
-             "reduced to a radial profile from the raw Bayer samples of the line's channel, and fitted by emcee "
-             "(stopping on convergence) with the exact-transport 'mc' model: one Monte Carlo run per (g, n), "
+             "reduced to a radial profile from the raw Bayer samples of the line's channel, and fitted by MCMC "
+             "(labrig's mixture sampler, stopping at an effective sample size of 6000) with the exact-transport "
+             "'mc' model: one Monte Carlo run per (g, n), "
              "scaled to each (μa, μs'), scored as the camera sees it through the crossed analyzer, with the "
              "model's own Monte Carlo variance in the likelihood (g 0.6, n 1.41 for the phantoms; g 0.8, n 1.4 "
              "for skin). The white reference divides out vignetting first. Each fit reports its checks: "

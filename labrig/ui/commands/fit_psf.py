@@ -48,7 +48,7 @@ EXIT_CHECKS = 3
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("fit-psf", help="fit a PSF model (emcee) to a radial profile CSV or a session's PSF captures",
+    p = sub.add_parser("fit-psf", help="fit a PSF model (MCMC) to a radial profile CSV or a session's PSF captures",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("session", nargs="?", help="a session archive (SESSION.h5): fit every PSF capture in it")
     p.add_argument("--profile", help="radial profile CSV (r_mm, intensity, sigma)")

@@ -4,7 +4,7 @@ multiply and inverse FFT per output channel), :func:`deconvolve` and :func:`rich
 The kernels come from :mod:`labrig.analysis.kernels` (transfer functions, Wiener-Hunt design, band-limited
 grids) and the noise and signal spectra that regularize them from :mod:`labrig.analysis.spectra`; both are
 re-exported here, so ``from labrig.analysis.deconvolution import X`` keeps working for every name it ever
-offered. The engine stays whole in this one module (~610 lines): it reads :data:`FFT_WORKERS` and ``_BLOCK`` as
+offered. The engine, its rfft2 and DCT-II frames included, stays whole in this one module (~720 lines): it reads :data:`FFT_WORKERS` and ``_BLOCK`` as
 module globals at call time, which tests/translucency/test_translucency_fastpath.py patches here.
 
 Boundaries: the map is extended by half-sample symmetric reflection. Where the map's box plus its real

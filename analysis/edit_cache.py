@@ -3,7 +3,9 @@ change of the basis, of the target PSF or of the JND edits leaves unchanged is c
 
 :class:`SkinEditCache` holds one image (a preview level of the app) and gives, for a basis ``B``, a target
 PSF (with its gain cap) and JND edits, the image ``edit_skin`` gives for them, by the same operations in the
-same order (tested equal to ``edit_skin`` to 1e-12 relative; in practice bit for bit). What each change costs:
+same order (tested equal to ``edit_skin`` to 1e-12 relative; in practice bit for bit). It stays one module
+(~710 lines) for that reason: each cached step sits beside the step of ``edit_skin`` and
+``change_translucency`` it mirrors, so that the two are read, and changed, together. What each change costs:
 
 - **JND edits**: ``change_translucency`` multiplies each channel of the changed image by
   ``exp(-(dm b_M + dh b_H + ds 1))_k`` after every filter, and ``edit_skin`` folds the same factor into the mean

@@ -19,7 +19,7 @@ the whole RGB photograph with the target PSF.
 Component edits are given in labrig's just-noticeable differences (:mod:`labrig.analysis.jnd`). The PSFs
 are :class:`PSFSpec` (:mod:`labrig.analysis.channel_psf`); kernels, padding and noise are the FFT engine's
 (:mod:`labrig.analysis.deconvolution`). The PSF specs and the JND are re-exported here. What is left stays
-whole (~620 lines): one pipeline, the density model (:func:`separate_with_basis`), the edits and the
+whole (~630 lines): one pipeline, the density model (:func:`separate_with_basis`), the edits and the
 row-blocked passes of :func:`change_translucency`, whose private helpers those steps share.
 """
 

@@ -4,7 +4,8 @@ Each step says what it will cost before it runs (``estimate``: frames and second
 ETA. Steps skip what the scene does not need: darks and white references are reused while they match
 exposure, gain and age; metering frames are not archived; the PSF bracket stops once its range is covered.
 The shared mechanics (metering, dark reuse, the bracket's noise radius) are module functions, so that a
-benchmark can switch reuse and the early stop off by replacing them here.
+benchmark can switch reuse and the early stop off by replacing them here. The declarations stay in this one
+module (~630 lines): every step type a protocol can name is read in one place, with the mechanics they share.
 """
 
 from __future__ import annotations

@@ -10,7 +10,8 @@ docs/benchmarks.md "Monte Carlo at equal error"): Russian roulette starts, in ea
 packet keeps over ROULETTE_TRANSPORT_MFP transport mean free paths, within ROULETTE_RANGE, with survival
 chance 0.2 (MCML: below 1e-4 with chance 0.1; :func:`roulette_thresholds`); and at a surface to the ambient
 medium the transmitted part w (1 - R) is scored and the packet reflected with chance R (MCML: all or none by
-one draw). ``roulette=MCML_ROULETTE, exit_scoring="all-or-none"`` gives MCML's estimator.
+one draw). ``roulette=MCML_ROULETTE, exit_scoring="all-or-none"`` gives MCML's estimator. The module (~620
+lines) holds the public API, its checks and the batch driver of the kernels; the kernels are in their own.
 
 Reproducibility: the photon budget is split into fixed batches; batch ``b`` is seeded from
 ``numpy.random.SeedSequence(seed, spawn_key=(b,))``, batches run in parallel (numba ``prange``) and are

@@ -50,7 +50,8 @@ regenerate it exactly (:func:`regenerate`).
 The pieces live beside this module: the reflection laws and the DCT convolution in
 :mod:`labrig.sim.render_optics`, the cached scene parts (geometry, transport, transfers, pigments, specular factor)
 in :mod:`labrig.sim.render_parts`, the laser spot in :mod:`labrig.sim.render_spot`; this module composes them
-into scenes and frames.
+into scenes and frames (~640 lines: the forward model above, the ground truth and the plain reference
+evaluation it is tested against stay beside each other).
 """
 
 from __future__ import annotations

@@ -195,7 +195,9 @@ def fit_psf_lsq(profile: Any, model: PSFModel, *, amplitude: str = "free") -> LS
     profile : RadialProfile or tuple (r_mm (m,), value (m,), sigma (m,)[, r_sd_mm (m,)]); with the spread
         of radii per bin (``RadialProfile.r_sd_mm``) the model is averaged over each bin.
     model : PSFModel from :func:`labrig.analysis.psf_models.get_model`.
-    amplitude : "free" (fit a scale factor) or "fixed" (the profile is absolute, a = 1).
+    amplitude : "free" (fit a scale factor), "fixed" (the profile is absolute, a = 1) or "prior" (an absolute
+        profile whose calibration has its own error: the string "prior" carrying a log-normal prior on a,
+        :mod:`labrig.analysis.psf_fit_problem`).
 
     Returns
     -------
@@ -241,8 +243,9 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
         linear unit. Where the spread of radii in each bin is known (``r_sd_mm``), the model is averaged
         over the bin (two-point rule at r +- sd) instead of taken at the bin's mean radius.
     model : PSFModel (its settings, e.g. ``n`` and ``beam_waist_mm``, are fixed during the fit).
-    amplitude : "free" (marginalized scale factor, reported as ``amplitude``) or "fixed" (value is already
-        R(r) in 1/mm^2 per unit incident power).
+    amplitude : "free" (marginalized scale factor, reported as ``amplitude``), "fixed" (value is already
+        R(r) in 1/mm^2 per unit incident power) or "prior" (absolute, with a log-normal prior on the scale
+        factor: :mod:`labrig.analysis.psf_fit_problem`).
     nwalkers : ensemble size (at least 2*ndim+2).
     max_steps : cap on steps (burn-in included); reaching it warns with ConvergenceWarning.
     min_steps : never stop before this many steps (default: 300 for sampler "emcee", none for "mixture").

@@ -76,7 +76,7 @@ class PSFFit:
     extra : sampler details: ``sampler`` (the algorithm's version name, :func:`labrig.analysis.psf_fit.sampler_version`;
         also in ``to_dict()["diagnostics"]``), ``burn`` (steps not kept), ``thin``, and per sampler more.
     profile_sha : digest of (r, value, sigma): fits with the same digest are comparable.
-    amplitude_mode : "free" (marginalized) or "fixed".
+    amplitude_mode : "free" (marginalized), "fixed" or "prior" (sampled with the calibration's log-normal prior).
     """
 
     model: str

@@ -29,7 +29,14 @@ import numpy as np
 from labrig.analysis.deconvolution import RadialTransfer
 from labrig.analysis.fill import push_pull_fill
 from labrig.analysis.skin import SkinMap
-from labrig.analysis.translucency import Components, Edits, TranslucencyResult, as_transfers, change_translucency
+from labrig.analysis.translucency import (
+    Components,
+    Edits,
+    TranslucencyResult,
+    as_transfers,
+    change_translucency,
+    check_basis,
+)
 from labrig.errors import InputError
 
 __all__ = ["SkinEditResult", "skin_bbox", "edit_skin", "capped_targets", "delivered_to", "MAX_GAIN"]
@@ -153,7 +160,7 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
         d = -np.log(np.where(ub[..., None], xb, 1.0) / w_ill)  # (h, w, 3), 0 where unusable
     components: dict[str, np.ndarray] = {}
     if basis is not None:
-        b = np.asarray(basis, dtype=np.float64)
+        b = check_basis(basis, "basis")  # before the inverse: a singular basis is an input error, named
         c = np.moveaxis(np.tensordot(d, np.linalg.inv(b).T, axes=1), -1, 0)  # (3, h, w)
         cf = push_pull_fill(c, wb)
         sep = Components(melanin=cf[0], hemoglobin=cf[1], shading=cf[2], B=b)

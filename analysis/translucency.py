@@ -93,7 +93,7 @@ class Components:
     B: np.ndarray
 
 
-def _check_basis(B: Any, name: str = "separation.B") -> np.ndarray:
+def check_basis(B: Any, name: str = "separation.B") -> np.ndarray:
     b = np.asarray(B, dtype=np.float64)
     if b.shape != (3, 3) or not np.all(np.isfinite(b)):
         raise InputError(f"the basis must be a finite 3x3 matrix (columns b_M, b_H, 1), got shape {b.shape}",
@@ -139,7 +139,7 @@ def separate_with_basis(diffuse: np.ndarray, B: np.ndarray = B_DEFAULT, *, white
     """
     dif = _check_rgb(diffuse, "diffuse")
     w = _white(white)
-    b = _check_basis(B, "B")
+    b = check_basis(B, "B")
     d, _ = _density(dif, w, np.float64)
     c = np.tensordot(np.linalg.inv(b), d, axes=1)
     return Components(c[0], c[1], c[2], b)
@@ -308,7 +308,7 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
                    report: dict[str, int], filters: dict[str, list[ChannelFilter]]
                    ) -> tuple[np.ndarray, dict[str, np.ndarray], JND | None]:
     hw = work.shape[:2]
-    B = _check_basis(separation.B)
+    B = check_basis(separation.B)
     c_h = _map(separation.hemoglobin, hw, "separation.hemoglobin", wdt)
     c_s = _map(separation.shading, hw, "separation.shading", wdt)
     c_m = _map(separation.melanin, hw, "separation.melanin", wdt)

@@ -231,3 +231,11 @@ def test_a_given_basis_is_described_as_given():
     rgb, weight = _scene(np.random.default_rng(11))
     prep = prepare(rgb, "linear16", basis=((0.41, 0.36, 0.84), (0.30, 0.68, 0.67)), mask=weight, faces=())
     assert prep.basis is not None and prep.basis.describe().startswith("given basis")
+
+
+def test_a_singular_basis_is_an_input_error_not_a_linalg_error():
+    rgb, weight = _scene(np.random.default_rng(5))
+    b = np.array(B_DEFAULT, dtype=float)
+    b[:, 1] = b[:, 0]  # b_H = b_M: no inverse (numpy's LinAlgError reached the app as a 500)
+    with pytest.raises(InputError, match="singular"):
+        edit_skin(rgb, weight, SKIN1, SKIN1.scaled(2.0), 0.1, basis=b, density_noise=0.005)

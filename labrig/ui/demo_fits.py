@@ -118,7 +118,7 @@ def report_fits(rep: Any, session: Any, truth: Any, *, seed: int) -> tuple[list[
     rep.table(["sample", "line", "μa (1/mm, 95 %)", "μs' (1/mm, 95 %)", "μeff (1/mm, 95 %)", "checks", "s"],
               [[r["sample"], r["line"], r["summary"].get("mua"), r["summary"].get("musp"),
                 r["summary"].get("mueff"),
-                "passed" if r["checks_ok"] else "; ".join(str(w).split(":")[0] for w in r["warnings"]),
+                "passed" if r["checks_ok"] else "; ".join(dict.fromkeys(str(w).split(":")[0] for w in r["warnings"])),
                 r["seconds"]] for r in rows],
               caption="Posterior medians and 95 % intervals per sample and laser line, with what the fit's checks "
                       "found.")

@@ -6,6 +6,8 @@ import argparse
 import math
 from collections.abc import Callable
 
+from labrig.errors import ConfigError
+
 
 def int_in(lo: int, hi: int, what: str) -> Callable[[str], int]:
     """An integer option within [lo, hi]; '1e6' is accepted when it is a whole number."""
@@ -57,3 +59,17 @@ def float_in(lo: float, hi: float, what: str) -> Callable[[str], float]:
         return value
 
     return parse
+
+
+def parse_region(text: str | None, shape: tuple[int, ...], what: str = "image") -> tuple[int, int, int, int] | None:
+    """``--region R0,R1,C0,C1`` (rows r0:r1, columns c0:c1 of ``shape``), checked; None when not given."""
+    if text is None:
+        return None
+    try:
+        r0, r1, c0, c1 = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--region must be four integers R0,R1,C0,C1, got {text!r}", source="--region") from None
+    if not (0 <= r0 < r1 <= shape[0] and 0 <= c0 < c1 <= shape[1]):
+        raise ConfigError(f"--region {text} lies outside the {shape[0]}x{shape[1]} (rows x columns) {what}",
+                          source="--region")
+    return (r0, r1, c0, c1)

@@ -110,13 +110,14 @@ def classify(state: Any, bm: np.ndarray, bh: np.ndarray,
     return "manual", None if last is None or last.region is None else [int(v) for v in last.region]
 
 
-def _finite(x: Any) -> Any:
+def json_safe(x: Any) -> Any:
+    """JSON-safe: NaN and Inf as None (in dicts, lists and tuples too)."""
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
+        return {k: json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
+        return [json_safe(v) for v in x]
     return x
 
 
@@ -127,7 +128,7 @@ def record(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any,
     from labrig import __version__
 
     source, region = classify(state, bm, bh, earlier)
-    return _finite({
+    return json_safe({
         "basis": {"melanin": _unit(bm), "hemoglobin": _unit(bh)}, "basis_source": source, "region": region,
         "edit": {k: getattr(edit, k) for k in ("scale", "target", "melanin", "hemoglobin", "shading", "max_gain")},
         "ica_runs": [*(earlier or []), *(r.as_dict() for r in getattr(state, "runs", []))], "saved": _now(), "labrig_version": __version__,
@@ -198,7 +199,7 @@ def _from_analysis(found: tuple[dict[str, np.ndarray], dict[str, Any]], where: s
     except (TypeError, json.JSONDecodeError):
         runs = []
     region = arrays.get("region")
-    return _finite({"basis": {"melanin": [float(v) for v in arrays["melanin"]],
+    return json_safe({"basis": {"melanin": [float(v) for v in arrays["melanin"]],
                               "hemoglobin": [float(v) for v in arrays["hemoglobin"]]},
                     "basis_source": attrs.get("basis_source"), "region": None if region is None else
                     [int(v) for v in region], "edit": edit, "ica_runs": runs, "saved": attrs.get("saved"),

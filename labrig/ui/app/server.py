@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import importlib.resources
 import json
-import math
 import os
 import secrets
 import socket
@@ -58,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from labrig.errors import ConfigError, LabrigError
+from labrig.ui.app.saving import json_safe
 from labrig.ui.app.state import AppState, EditSettings, angle_deg, check_vector, plane_from_vector, unit3
 
 __all__ = ["AppServer", "Guard", "ServerThread", "make_app", "make_server", "url_of", "pack_views", "to_srgb8", "ASSETS"]
@@ -112,17 +112,6 @@ def pack_views(header: dict[str, Any], views: list[tuple[str, np.ndarray, dict[s
     head = json.dumps({**header, "views": meta}, allow_nan=False).encode()
     head += b" " * (-(len(head) + 4) % 4)
     return struct.pack("<I", len(head)) + head + b"".join(blobs)
-
-
-def _finite(x: Any) -> Any:
-    """JSON-safe: NaN and Inf as None."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    return x
 
 
 class BadRequest(Exception):
@@ -210,7 +199,7 @@ class AppServer:
         info["saved"] = self.saved
         info["saved_runs"] = self.earlier_runs()
         info["reference"] = self.reference.as_dict()
-        return _finite(info)
+        return json_safe(info)
 
     def get_view(self, name: str) -> bytes:
         lv = self.state.levels[0]
@@ -264,11 +253,11 @@ class AppServer:
         t_all = time.perf_counter() - t0
         header = {"level": level, "map_level": mlv, "factor": st.levels[level].factor, "ranges": ranges, "stats": stats,
                   "check": self.check(bm, bh), "server_ms": {"maps": 1e3 * t_maps, "total": 1e3 * t_all}}
-        return pack_views(_finite(header), views)
+        return pack_views(json_safe(header), views)
 
     def post_check(self, body: dict) -> dict[str, Any]:
         bm, bh = self.basis(body)
-        return _finite(self.check(bm, bh))
+        return json_safe(self.check(bm, bh))
 
     def post_region(self, body: dict) -> dict[str, Any]:
         r = body.get("region")
@@ -279,7 +268,7 @@ class AppServer:
             run = self.state.region_ica(tuple(r))  # type: ignore[arg-type]
         except LabrigError as err:
             raise BadRequest(str(err)) from None
-        return _finite({"run": run.as_dict(), "runs": [x.as_dict() for x in self.state.runs]})
+        return json_safe({"run": run.as_dict(), "runs": [x.as_dict() for x in self.state.runs]})
 
     def post_reference(self, body: dict) -> dict[str, Any]:
         """A basis JSON's content with a ``"hemoglobin_reference"`` record (the page's "open reference..."): it
@@ -295,7 +284,7 @@ class AppServer:
             self.reference = from_json(body["file"], os.path.basename(name) or "the file")
         except LabrigError as err:
             raise BadRequest(str(err)) from None
-        return _finite(self.reference.as_dict())
+        return json_safe(self.reference.as_dict())
 
     def basis_json(self, bm: np.ndarray, bh: np.ndarray) -> dict[str, Any]:
         return {"melanin": [float(v) for v in bm / np.linalg.norm(bm)],
@@ -320,7 +309,7 @@ class AppServer:
         except SaveRefused as err:
             raise Conflict(str(err)) from None
         self.saved = rec
-        return _finite(rec)
+        return json_safe(rec)
 
     def post_export(self, body: dict) -> dict[str, Any]:
         from labrig.imageio import write_image
@@ -352,15 +341,15 @@ class AppServer:
         cmd = command(st, out, basis_path, e, region)
         info = {"input": st.path, "output": out, "basis": saved, "basis_file": basis_path,
                 "basis_source": source, "region": region,
-                "edit": _finite(vars(e)) if hasattr(e, "__dict__") else None, "source_psf": st.source_text,
+                "edit": json_safe(vars(e)) if hasattr(e, "__dict__") else None, "source_psf": st.source_text,
                 "pixel_mm": st.pixel_mm, "region_runs": [r.as_dict() for r in st.runs],
                 "command": cmd, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         from labrig import __version__
 
         info["labrig_version"] = __version__
         with open(sidecar, "w", encoding="utf-8") as fh:
-            json.dump(_finite(info), fh, indent=1)
-        return _finite({"output": out, "basis": saved, "basis_file": basis_path, "sidecar": sidecar, "command": cmd,
+            json.dump(json_safe(info), fh, indent=1)
+        return json_safe({"output": out, "basis": saved, "basis_file": basis_path, "sidecar": sidecar, "command": cmd,
                         "seconds": time.perf_counter() - t0, "clipped_low": rep.n_below_zero,
                         "clipped_high": rep.n_above_one})
 

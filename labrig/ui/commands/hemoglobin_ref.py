@@ -18,6 +18,7 @@ import json
 import os
 from typing import Any
 
+from labrig.argtypes import parse_region
 from labrig.errors import ConfigError, InputError
 
 #: The key of the basis file under which the measurement is written (the basis reader ignores it).
@@ -43,19 +44,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", metavar="BASIS.json", help="write the basis file (labrig translucency --basis)")
     p.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
     p.set_defaults(func=run)
-
-
-def _region(text: str | None, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
-    if text is None:
-        return None
-    try:
-        r0, r1, c0, c1 = (int(v) for v in text.split(","))
-    except ValueError:
-        raise ConfigError(f"--region must be four integers R0,R1,C0,C1, got {text!r}", source="--region") from None
-    if not (0 <= r0 < r1 <= shape[0] and 0 <= c0 < c1 <= shape[1]):
-        raise ConfigError(f"--region {text} lies outside the {shape[0]}x{shape[1]} (rows x columns) binned image",
-                          source="--region")
-    return (r0, r1, c0, c1)
 
 
 def _glass_value(text: str) -> list[float] | None:
@@ -160,7 +148,7 @@ def measure(path: str, *, region: str | None = None, before: str | None = None, 
         truth = _truth(session)
         centred = pair_images(session, found["before"], centre=True) if melanin == "ica" else None
     shape = imgs["before"].diffuse.shape
-    reg = _region(region, shape)
+    reg = parse_region(region, shape, "binned image")
     if imgs["blanched"].diffuse.shape != shape:
         raise InputError("the before and blanched captures differ in size; they must come from one camera",
                          name="blanched")

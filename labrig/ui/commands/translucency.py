@@ -21,7 +21,7 @@ import json
 import os
 import sys
 
-from labrig.argtypes import float_in
+from labrig.argtypes import float_in, parse_region
 from labrig.errors import ConfigError, InputError
 
 
@@ -318,19 +318,6 @@ def _read_basis(path: str):
     return vecs[0], vecs[1]
 
 
-def _parse_region(text: str | None, shape: tuple[int, int]):
-    if text is None:
-        return None
-    try:
-        r0, r1, c0, c1 = (int(v) for v in text.split(","))
-    except ValueError:
-        raise ConfigError(f"--region must be four integers R0,R1,C0,C1, got {text!r}", source="--region") from None
-    if not (0 <= r0 < r1 <= shape[0] and 0 <= c0 < c1 <= shape[1]):
-        raise ConfigError(f"--region {text} lies outside the {shape[0]}x{shape[1]} (rows x columns) image",
-                          source="--region")
-    return (r0, r1, c0, c1)
-
-
 def _max_gain(value: float | None) -> float:
     from labrig.analysis.skin_edit import MAX_GAIN
 
@@ -382,7 +369,7 @@ def run(args: argparse.Namespace) -> int:
     if pixel_mm is None or not pixel_mm > 0:
         raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
                           source="--pixel-mm")
-    region = _parse_region(args.region, diffuse.shape[:2])
+    region = parse_region(args.region, diffuse.shape[:2])
 
     if args.source_psf:
         source = _resolve_spec(args.source_psf, "--source-psf")

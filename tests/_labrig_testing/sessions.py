@@ -47,3 +47,40 @@ def write_small_world(folder: Path, name: str = "small-world.toml") -> Path:
     path = folder / name
     path.write_text(wc.to_toml(), encoding="utf-8")
     return path
+
+
+def pair_session(path: Path, diffuse: Any, specular: Any, white_rgb: Any, eps: float = 0.002,
+                 pixel_mm: float = 0.05) -> None:
+    """A session holding one white reference and one PP/PS pair rendered from known components (RGGB raw,
+    ``pixel_mm`` after 2x2 binning): the translucency and app tests' session input."""
+    from labrig.analysis.bayer import expand
+    from labrig.session import create_session
+
+    black, t = 100.0, 0.01
+
+    def raw(rate_rgb):  # counts = black + rate * t, on the sensor grid (2x2 tiles share one RGB value)
+        return np.rint(black + expand(rate_rgb, "RGGB") * t).astype(np.uint16)
+
+    def analyzer(d, s, theta_deg):  # I = D/2 + S[(1 - eps) cos^2 + eps] (labrig's convention)
+        c2 = np.cos(np.radians(theta_deg)) ** 2
+        return d / 2 + s * ((1 - eps) * c2 + eps)
+
+    s = create_session(path, protocol="test", protocol_text="", operator="t", rig_toml="", steps=["w", "p"])
+    s.add_sample("white", "reference")
+    s.add_sample("skin", "subject")
+    def pf(n):
+        return {"exposure_s": [t] * n, "gain": [1.0] * n, "black_level": [black] * n,
+                "white_level": [65535.0] * n, "timestamp": [0.0] * n, "polarizer_deg": [0.0] * n}
+
+    s.begin_step("w")
+    wd = np.broadcast_to(white_rgb, diffuse.shape)
+    s.add_capture("white", np.stack([raw(analyzer(wd, 0 * wd, 0)), raw(analyzer(wd, 0 * wd, 90))]), pf(2),
+                  sample="white", step="w", attrs={"bayer": "RGGB", "pixel_mm": pixel_mm / 2,
+                                                   "analyzer": ["parallel", "crossed"]})
+    s.finish_step("w")
+    s.begin_step("p")
+    s.add_capture("pair", np.stack([raw(analyzer(diffuse, specular, 0)), raw(analyzer(diffuse, specular, 90))]),
+                  pf(2), sample="skin", step="p", attrs={"bayer": "RGGB", "pixel_mm": pixel_mm / 2})
+    s.finish_step("p")
+    s.set_calibration("polarizer", {"extinction": eps})
+    s.close()

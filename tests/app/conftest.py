@@ -11,6 +11,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from _labrig_testing.sessions import pair_session
 from scipy import ndimage
 
 from labrig.analysis.translucency import B_DEFAULT
@@ -80,42 +81,6 @@ def _skin(shape, rng):
     return np.exp(-(c @ B_DEFAULT.T))
 
 
-def _session(path, diffuse, specular, white_rgb, eps=0.002):
-    """One white reference and one PP/PS pair (RGGB raw), as tests/translucency/test_cli.py builds them."""
-    from labrig.analysis.bayer import expand
-    from labrig.session import create_session
-
-    black, t = 100.0, 0.01
-
-    def raw(rate_rgb):
-        return np.rint(black + expand(rate_rgb, "RGGB") * t).astype(np.uint16)
-
-    def analyzer(d, s, theta_deg):  # I = D/2 + S[(1 - eps) cos^2 + eps] (labrig's convention)
-        c2 = np.cos(np.radians(theta_deg)) ** 2
-        return d / 2 + s * ((1 - eps) * c2 + eps)
-
-    s = create_session(path, protocol="test", protocol_text="", operator="t", rig_toml="", steps=["w", "p"])
-    s.add_sample("white", "reference")
-    s.add_sample("skin", "subject")
-
-    def pf(n):
-        return {"exposure_s": [t] * n, "gain": [1.0] * n, "black_level": [black] * n,
-                "white_level": [65535.0] * n, "timestamp": [0.0] * n, "polarizer_deg": [0.0] * n}
-
-    s.begin_step("w")
-    wd = np.broadcast_to(white_rgb, diffuse.shape)
-    s.add_capture("white", np.stack([raw(analyzer(wd, 0 * wd, 0)), raw(analyzer(wd, 0 * wd, 90))]), pf(2),
-                  sample="white", step="w", attrs={"bayer": "RGGB", "pixel_mm": P / 2,
-                                                   "analyzer": ["parallel", "crossed"]})
-    s.finish_step("w")
-    s.begin_step("p")
-    s.add_capture("pair", np.stack([raw(analyzer(diffuse, specular, 0)), raw(analyzer(diffuse, specular, 90))]),
-                  pf(2), sample="skin", step="p", attrs={"bayer": "RGGB", "pixel_mm": P / 2})
-    s.finish_step("p")
-    s.set_calibration("polarizer", {"extinction": eps})
-    s.close()
-
-
 @pytest.fixture
 def skin_session(tmp_path):
     """A 64 x 80 session (white reference and one PP/PS pair of sample "skin", a specular patch): its path."""
@@ -124,7 +89,7 @@ def skin_session(tmp_path):
     spec = np.zeros_like(dif)
     spec[10:20, 10:30] = 0.2
     path = tmp_path / "s.h5"
-    _session(path, dif * white, spec * white, white)
+    pair_session(path, dif * white, spec * white, white)
     return path
 
 

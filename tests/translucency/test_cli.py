@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from _labrig_testing.sessions import pair_session
 
 from labrig import imageio
 from labrig.analysis import translucency as T
@@ -76,39 +77,6 @@ def test_errors_are_reported_not_raised(skin_file, tmp_path, capsys):
                  "--scale", "-1"]) == 1
 
 
-def _session_with_pair(path, diffuse, specular, white_rgb, eps):
-    """A session holding one white reference and one PP/PS pair rendered from known components (RGGB raw)."""
-    from labrig.analysis.bayer import expand
-    from labrig.session import create_session
-
-    black, t = 100.0, 0.01
-
-    def raw(rate_rgb):  # counts = black + rate * t, on the sensor grid (2x2 tiles share one RGB value)
-        return np.rint(black + expand(rate_rgb, "RGGB") * t).astype(np.uint16)
-
-    def analyzer(d, s, theta_deg):  # I = D/2 + S[(1 - eps) cos^2 + eps] (labrig's convention)
-        c2 = np.cos(np.radians(theta_deg)) ** 2
-        return d / 2 + s * ((1 - eps) * c2 + eps)
-
-    s = create_session(path, protocol="test", protocol_text="", operator="t", rig_toml="", steps=["w", "p"])
-    s.add_sample("white", "reference")
-    s.add_sample("skin", "subject")
-    pf = lambda n: {"exposure_s": [t] * n, "gain": [1.0] * n, "black_level": [black] * n,  # noqa: E731
-                    "white_level": [65535.0] * n, "timestamp": [0.0] * n, "polarizer_deg": [0.0] * n}
-    s.begin_step("w")
-    wd = np.broadcast_to(white_rgb, diffuse.shape)
-    s.add_capture("white", np.stack([raw(analyzer(wd, 0 * wd, 0)), raw(analyzer(wd, 0 * wd, 90))]), pf(2),
-                  sample="white", step="w", attrs={"bayer": "RGGB", "pixel_mm": P / 2,
-                                                   "analyzer": ["parallel", "crossed"]})
-    s.finish_step("w")
-    s.begin_step("p")
-    s.add_capture("pair", np.stack([raw(analyzer(diffuse, specular, 0)), raw(analyzer(diffuse, specular, 90))]),
-                  pf(2), sample="skin", step="p", attrs={"bayer": "RGGB", "pixel_mm": P / 2})
-    s.finish_step("p")
-    s.set_calibration("polarizer", {"extinction": eps})
-    s.close()
-
-
 def test_session_pair_input_is_split_and_normalized(tmp_path, scenes, capsys):
     from labrig.ui.commands.translucency import _load_session
 
@@ -118,7 +86,7 @@ def test_session_pair_input_is_split_and_normalized(tmp_path, scenes, capsys):
     spec = np.zeros_like(dif)
     spec[10:20, 10:30] = 0.3
     path = tmp_path / "s.h5"
-    _session_with_pair(path, dif * white, spec * white, white, eps=0.002)
+    pair_session(path, dif * white, spec * white, white, eps=0.002)
     d, s, pixel, usable, centred = _load_session(str(path), None)
     assert centred is None  # only asked for by an ICA separation
     assert usable is None  # nothing saturated
@@ -165,7 +133,7 @@ def test_pair_images_centres_bayer_superpixels_on_request(tmp_path, scenes):
     dif = scenes.render(scenes.latent_maps((48, 64), np.random.default_rng(22)), T.parse_psf_spec(scenes.SKIN1), P)
     white = np.array([4.0e6, 3.5e6, 3.0e6])
     path = tmp_path / "s.h5"
-    _session_with_pair(path, dif * white, 0 * dif, white, eps=0.002)
+    pair_session(path, dif * white, 0 * dif, white, eps=0.002)
     with open_session(path) as s:
         (cap,) = s.captures(kind="pair")
         plain = pair_images(s, cap)
@@ -186,7 +154,7 @@ def test_session_ica_basis_comes_from_centred_superpixels(tmp_path, scenes, caps
     dif = scenes.render(scenes.latent_maps((96, 128), np.random.default_rng(23)), src, P)
     white = np.array([4.0e6, 3.5e6, 3.0e6])
     path = tmp_path / "s.h5"
-    _session_with_pair(path, dif * white, 0 * dif, white, eps=0.002)
+    pair_session(path, dif * white, 0 * dif, white, eps=0.002)
     out = tmp_path / "o.tif"
     assert main(["translucency", str(path), "-o", str(out), "--source-psf", src.to_text(), "--scale", "1.2",
                  "--method", "components", "--basis", "ica", "--mask", "all"]) == 0
@@ -204,7 +172,7 @@ def test_pair_images_masks_where_the_white_reference_saturated(tmp_path, scenes)
     white = np.full(dif.shape, 4.0e6)
     white[5, 7, 1] = 13_087_000.0  # 100 + rate x 0.01 s / 2 (each analyzer frame) = 65535: the white level
     path = tmp_path / "s.h5"
-    _session_with_pair(path, dif * 4.0e6, 0 * dif, white, eps=0.002)
+    pair_session(path, dif * 4.0e6, 0 * dif, white, eps=0.002)
     with open_session(path) as s:
         (cap,) = s.captures(kind="pair")
         for centre in (False, True):

@@ -66,7 +66,8 @@ def timed(fn, repeat: int = 1):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="2048x1536", help="WIDTHxHEIGHT (default 2048x1536)")
-    ap.add_argument("--repeat", type=int, default=3, help="repetitions of the cached steps (best is shown)")
+    ap.add_argument("--repeat", type=int, default=5,
+                    help="repetitions of every timed step, each cold one on a new world (best is shown)")
     args = ap.parse_args()
     width, height = (int(v) for v in args.size.lower().split("x"))
     cfg = WorldConfig(sensor=SensorConfig(width=width, height=height), optics=OpticsConfig(pixel_mm=0.015))
@@ -96,16 +97,21 @@ def main() -> None:
             ref = d / 2 + (s * info["analyzer_transmission"] if info["specular"] else 0.0)
             return ref, Scene.sensor(rw).expose(ref.astype(np.float32), 0.01, 1.0, rng=render.frame_rng(0, 0))
 
-        t_ref, (ref, _) = timed(reference_frame)
+        t_ref, (ref, _) = timed(reference_frame, args.repeat)
         dev = float(np.max(np.abs(rate - ref) / uniform_filter(ref, 15, mode="nearest")))
         rows.append((f"{sid} frame, cold (empty cache)", t_cold, "plain float64 evaluation", t_ref,
                      f"max dev {dev:.1e} of local mean"))
-        sw = World(cfg)
-        sw.set_sample(before)
-        render_frame(sw, 0.01, 1.0)
-        sw.set_sample(sid)
-        sw.set_rotator("analyzer", OFFSET)
-        t_change, _ = timed(lambda sw=sw: render_frame(sw, 0.01, 1.0, frame_index=0))
+        def changed_world(sid: str = sid, before: str = before) -> World:
+            sw = World(cfg)
+            sw.set_sample(before)
+            render_frame(sw, 0.01, 1.0)
+            sw.set_sample(sid)
+            sw.set_rotator("analyzer", OFFSET)
+            return sw
+
+        changed = [changed_world() for _ in range(args.repeat)]
+        t_change, _ = timed(lambda changed=changed: render_frame(changed.pop(), 0.01, 1.0, frame_index=0),
+                            args.repeat)
         rows.append((f"{sid} frame, first after {before}", t_change, "cold (empty cache)", t_cold, ""))
         t_hot, (f_hot, _) = timed(lambda w=w: render_frame(w, 0.01, 1.0, frame_index=0), args.repeat)
         same = "bit-identical" if np.array_equal(f_cold, f_hot) else "DIFFERENT"
@@ -136,8 +142,10 @@ def main() -> None:
             sw.set_laser("red", on=True, power_mw=power, spot_mm=(1.0, -0.5))
             return sw
 
+        fresh = [spot_world(cfg) for _ in range(args.repeat)]
+        t_spot_cold, _ = timed(lambda fresh=fresh: render_frame(fresh.pop(), t_exp, 1.0), args.repeat)
         w = spot_world(cfg)
-        t_spot_cold, _ = timed(lambda w=w: render_frame(w, t_exp, 1.0))
+        render_frame(w, t_exp, 1.0)
         t_spot, _ = timed(lambda w=w: render_frame(w, t_exp, 1.0), args.repeat)
         rate_win, info = render.photon_rate(w, t_exp, 1.0)
         wf = spot_world(dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, skip_floor_sigma=0.0)))

@@ -7,6 +7,13 @@ Example::
 prints ``{"Rd": ..., "Rd_se": ..., "Rsp": ..., "Tt": ..., "Tt_se": ..., "photons": ..., "seconds": ...}`` and,
 with ``--radial-bins N --r-max MM``, ``r_mm`` (bin centres, mm) and ``R_r`` (1/mm^2). Importing this module is
 cheap (numba is imported only when the command runs).
+
+The estimator (docs/physics.md section 6) is labrig's by default; ``--mcml-estimator`` (or ``--roulette`` and
+``--exit-scoring`` one by one) gives MCML's, as ``simulate(roulette=MCML_ROULETTE, exit_scoring="all-or-none")``
+does. ``--target-on R_r`` stops ``--target-error`` on the median relative standard error over R(r)'s bins::
+
+    labrig sim mc --mua 0.01 --mus 1 --g 0.9 --n 1.4 --target-error 0.02 --target-on R_r \
+        --radial-bins 20 --r-max 27.3 --json
 """
 
 from __future__ import annotations
@@ -18,6 +25,25 @@ import sys
 
 from labrig.argtypes import float_in, int_in
 from labrig.errors import ConfigError
+
+
+def roulette_pair(text: str) -> tuple[float, float] | str:
+    """``--roulette``: ``THRESHOLD,CHANCE`` (each in (0, 1]) or ``mcml`` (MCML's 1e-4,0.1, resolved in run)."""
+    if text.strip().lower() == "mcml":
+        return "mcml"
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"{text!r} is not THRESHOLD,CHANCE (two numbers, e.g. 1e-4,0.1) or mcml")
+    out = []
+    for what, part in zip(("weight threshold", "survival chance"), parts, strict=True):
+        try:
+            v = float(part)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part.strip()!r} is not a number (the roulette's {what})") from None
+        if not (math.isfinite(v) and 0.0 < v <= 1.0):
+            raise argparse.ArgumentTypeError(f"the roulette's {what} must be in (0, 1], got {part.strip()}")
+        out.append(v)
+    return out[0], out[1]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,6 +68,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # bounded below: the area of a bin of a subnormal radius underflows to 0 and R(r) came out NaN
     parser.add_argument("--r-max", type=float_in(1e-6, 1e6, "outer radius of the radial bins in mm"), default=None,
                         help="outer radius of the radial bins, mm (1e-6..1e6)")
+    est = parser.add_argument_group("estimator and stop (docs/physics.md section 6)")
+    est.add_argument("--target-on", choices=("Rd", "R_r"), default=None,
+                     help="what --target-error bounds: Rd (default), or R_r: the median relative standard error "
+                          "over R(r)'s bins, from the spread of the photon batches (needs --radial-bins)")
+    est.add_argument("--roulette", type=roulette_pair, default=None, metavar="THRESHOLD,CHANCE",
+                     help="Russian roulette in every layer below this weight, surviving with this chance (each in "
+                          "(0, 1]); mcml: MCML's 1e-4,0.1 [labrig's: per layer, the weight a packet keeps over 15 "
+                          "transport mean free paths, clipped to 1e-4..0.2, chance 0.2]")
+    est.add_argument("--exit-scoring", choices=("expected", "all-or-none"), default=None,
+                     help="at a surface to the ambient medium: expected (default): score the transmitted part "
+                          "of the weight and go on with the reflected part; all-or-none: MCML's, one draw")
+    est.add_argument("--mcml-estimator", action="store_true",
+                     help="MCML's estimator: --roulette mcml --exit-scoring all-or-none (same expectation, more "
+                          "interactions per photon; to compare with MCML)")
     parser.add_argument("--threads", type=int, default=None, help="threads (default: all cores)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--scheduler", nargs="?", const="local", default=None, metavar="ADDRESS",
@@ -60,6 +100,23 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--radial-bins needs --r-max (outer radius in mm).", source="--r-max")
     if args.r_max is not None and not args.radial_bins:
         raise ConfigError("--r-max needs --radial-bins N (number of bins).", source="--radial-bins")
+    target_on = getattr(args, "target_on", None)
+    if target_on is not None and args.target_error is None:
+        raise ConfigError(f"--target-on {target_on} says what --target-error bounds; give --target-error too "
+                          "(with --photons the budget is fixed)", source="--target-on")
+    if target_on == "R_r" and not args.radial_bins:
+        raise ConfigError("--target-on R_r needs R(r)'s bins: add --radial-bins N --r-max MM", source="--target-on")
+    roulette, exit_scoring = getattr(args, "roulette", None), getattr(args, "exit_scoring", None)
+    if getattr(args, "mcml_estimator", False):
+        if roulette is not None or exit_scoring is not None:
+            raise ConfigError("--mcml-estimator sets --roulette mcml and --exit-scoring all-or-none; give either it "
+                              "or those two", source="--mcml-estimator")
+        roulette, exit_scoring = "mcml", "all-or-none"
+    if roulette == "mcml":
+        from labrig.sim.montecarlo import MCML_ROULETTE
+
+        roulette = MCML_ROULETTE
+    estimator = {"roulette": roulette, "exit_scoring": exit_scoring or "expected", "target_on": target_on or "Rd"}
     thickness = math.inf if args.thickness is None else args.thickness
     try:
         layer = Layer(mua=args.mua, mus=args.mus, g=args.g, n=args.n, thickness=thickness)
@@ -70,11 +127,11 @@ def run(args: argparse.Namespace) -> int:
             with connect(args.scheduler) as cl:
                 res = simulate_on(cl.client, [layer], photons=args.photons, target_error=args.target_error,
                                   max_photons=args.max_photons, seed=args.seed, radial_bins=args.radial_bins,
-                                  r_max=args.r_max)
+                                  r_max=args.r_max, **estimator)
         else:
             res = simulate([layer], n_above=1.0, n_below=1.0, photons=args.photons, target_error=args.target_error,
                            max_photons=args.max_photons, seed=args.seed, radial_bins=args.radial_bins,
-                           r_max=args.r_max, threads=args.threads)
+                           r_max=args.r_max, threads=args.threads, **estimator)
     except ConfigError as err:  # name the command-line option rather than the API argument
         src = (err.source or "").replace("_", "-").split("/")[0].lstrip("-")
         raise ConfigError(str(err).split(": ", 1)[-1], source=f"--{src}" if src else None) from None

@@ -3,9 +3,12 @@ change of the basis, of the target PSF or of the JND edits leaves unchanged is c
 
 :class:`SkinEditCache` holds one image (a preview level of the app) and gives, for a basis ``B``, a target
 PSF (with its gain cap) and JND edits, the image ``edit_skin`` gives for them, by the same operations in the
-same order (tested equal to ``edit_skin`` to 1e-12 relative; in practice bit for bit). It stays one module
-(~710 lines) for that reason: each cached step sits beside the step of ``edit_skin`` and
-``change_translucency`` it mirrors, so that the two are read, and changed, together. What each change costs:
+same order except for two transforms that compute the same sums faster (tested equal to ``edit_skin`` to 1e-12
+relative; 2e-15 measured on the app's astronaut previews, where the committed replica was bit for bit): the
+kernel-radius probes' rings from a DCT-I of the probe's quarter, and an exact mirror frame of a map of slow
+FFT lengths as the DCT-II frame it equals (see :func:`_rings` and ``_channels``). It stays one module (~760
+lines) for that reason: each cached step sits beside the step of ``edit_skin`` and ``change_translucency`` it
+mirrors, so that the two are read, and changed, together. What each change costs:
 
 - **JND edits**: ``change_translucency`` multiplies each channel of the changed image by
   ``exp(-(dm b_M + dh b_H + ds 1))_k`` after every filter, and ``edit_skin`` folds the same factor into the mean
@@ -28,7 +31,10 @@ same order (tested equal to ``edit_skin`` to 1e-12 relative; in practice bit for
   with it. A mix of cached spectra would be the first-order approximation ``exp(-x) ~ 1 - x`` of the centred
   exponents, not the edit: on the app's 1 MP astronaut preview they have standard deviations 0.2 to 0.45 and
   the approximation is off by a median 1 to 7 % of the map (by far more on dark hair and eyebrows); so a
-  basis change costs the fill, four forward and six inverse FFTs and the radii.
+  basis change costs the fill, four forward and six inverse FFTs and the radii. The fill itself is linear in
+  ``d`` (fixed weights) and could be done once in density space, ``B^-1 fill(d)``, but push_pull_fill runs its
+  pyramid in float32: that differs from ``fill(B^-1 d)`` by up to 4e-6 on components of range 8.7 (the 1 MP
+  astronaut), float32's rounding and not float64's, so it is not done (the fill is 18 ms of a basis change).
 
 Pure: no I/O. Module-level caches hold the radii's probe parts and results (keyed by the exact arguments);
 the kernel grids are the engine's, in :data:`labrig.analysis.kernels.KERNEL_CACHE`. Any input ``edit_skin``
@@ -91,13 +97,15 @@ class _Fallback(Exception):
 
 @dataclass
 class _Probe:
-    """The target-independent parts of one ``kernel_radius_px`` probe (pitch ``q``)."""
+    """The target-independent parts of one ``kernel_radius_px`` probe (pitch ``q``), on the probe's
+    ``fy >= 0, fx >= 0`` quarter where the probe is even-sized (see :func:`_rings`), else on its rfft2 grid."""
 
     fr: np.ndarray
     smooth: np.ndarray | None
     rr: np.ndarray
     unique: np.ndarray  # the distinct values of fr (the probe is square: fr[i, j] = fr[j, i], and even in fy)
     index: np.ndarray  # fr = unique[index]
+    mult: np.ndarray | None = None  # quarter: how many probe pixels each quarter sample stands for (1, 2 or 4)
 
 
 _PROBES: OrderedDict[tuple, _Probe] = OrderedDict()
@@ -129,12 +137,25 @@ def _probe(pixel_mm: float, m: int, probe: int) -> _Probe:
     if hit is None:
         q = pixel_mm * m
         fr = frequency_radius((probe, probe), q)
+        mult = None
+        if probe % 2 == 0:
+            # rows 0..probe/2 are fy = 0..-probe/2 (fftfreq's row probe/2 is -1/(2q)): the quarter, exactly as the
+            # full grid holds it (fr is even in fy bit for bit: fftfreq's i and -i give the same square)
+            half = probe // 2
+            fr = fr[: half + 1]
+            yy, xx = np.indices((half + 1, half + 1))
+            rr = np.rint(np.hypot(yy, xx)).astype(np.int64).ravel()
+            # offsets -half..half-1 of the shifted probe: 0 and -half once, every other |offset| twice
+            one = np.full(half + 1, 2.0)
+            one[0] = one[half] = 1.0
+            mult = (one[:, None] * one[None, :]).ravel()
+        else:
+            yy, xx = np.indices((probe, probe))
+            rr = np.rint(np.hypot(yy - probe // 2, xx - probe // 2)).astype(np.int64).ravel()
         # as kernel_radius_px smooths a coarse probe (labrig.analysis.kernels)
         smooth = np.exp(-2.0 * (math.pi * q * fr) ** 2) if m > 1 else None
-        yy, xx = np.indices((probe, probe))
-        rr = np.rint(np.hypot(yy - probe // 2, xx - probe // 2)).astype(np.int64).ravel()
         unique, index = np.unique(fr, return_inverse=True)
-        hit = _Probe(fr, smooth, rr, unique, index.reshape(fr.shape))
+        hit = _Probe(fr, smooth, rr, unique, index.reshape(fr.shape), mult)
         _lru_put(_PROBES, key, hit, 16)
     return hit
 
@@ -189,8 +210,18 @@ def _rings(source: RadialTransfer | None, target: RadialTransfer | None, pixel_m
         np.divide(ht * hs, den, out=kf, where=den > 0)
     if pr.smooth is not None:
         kf = kf * pr.smooth
-    k = sfft.irfft2(kf, s=(probe, probe), workers=workers)
-    ring = np.bincount(pr.rr, weights=np.abs(sfft.fftshift(k)).ravel())
+    if pr.mult is not None:
+        # kf is real and even in fy and fx, so its inverse rfft2 is even about 0 on both axes and, on the quarter
+        # 0..probe/2, the DCT-I of kf's quarter over probe^2 (a DCT-I of N/2 + 1 samples is the DFT of their even
+        # extension of period N: scipy.fft.dct, type I): a quarter of the points (0.5 ms against 4.5 for the
+        # 512^2 inverse rfft2), and |k|'s ring sums count each quarter pixel for the 1, 2 or 4 probe pixels it
+        # stands for. The same sums as kernel_radius_px's to rounding (tests/app/test_edit_cache.py: the sums to
+        # 1e-12, the radii equal; 9720 cases of target, gain, pitch, noise and cap checked equal when written).
+        k = sfft.dctn(kf, type=1, workers=workers)
+        ring: np.ndarray = np.bincount(pr.rr, weights=np.abs(k).ravel() * pr.mult) / float(probe * probe)
+    else:
+        k = sfft.irfft2(kf, s=(probe, probe), workers=workers)
+        ring = np.bincount(pr.rr, weights=np.abs(sfft.fftshift(k)).ravel())
     _lru_put(_RINGS, key, ring, 32)
     return ring
 
@@ -380,14 +411,31 @@ class _Basis:
     jnd: Future | None = None  # JND.for_colour of the basis at the skin's mean colour, found in the background
 
 
+def _mix(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``np.tensordot(a, m, axes=1)`` for ``a`` (h, w, 3) and ``m`` (3, 3), bit for bit (edit_skin's product:
+    one BLAS matrix product of the pixels, the same per pixel whatever the rows; tested equal), in blocks of
+    rows: one product of all the pixels is split over OpenBLAS's threads, which on a loaded machine waited
+    25-35 ms for each other where the product itself takes 0.3 ms."""
+    a = np.ascontiguousarray(a)
+    out = np.empty(a.shape[:-1] + (m.shape[1],))
+    step = max(1, 4096 // max(1, a.shape[1]))
+    for r in range(0, a.shape[0], step):
+        np.dot(a[r:r + step].reshape(-1, a.shape[-1]), m, out=out[r:r + step].reshape(-1, m.shape[1]))
+    return out
+
+
 def _min_max_sum(rows: Any, a: np.ndarray) -> tuple[float, float, float]:
-    """change_translucency's one-pass (min, max, sum) of a map, on the same row blocks."""
+    """change_translucency's one-pass (min, max, sum) of a map, on the same row blocks (one per thread of the
+    engine's RowBlocks, whose ``fsum`` of the blocks' sums this reproduces), here one after the other in this
+    thread: a map of the app's box takes 0.1 ms per pass, less than a thread's hand-off on a loaded machine."""
 
     def block(rs: slice) -> tuple[float, float, float]:
         b = a[rs]
         return float(np.min(b)), float(np.max(b)), float(np.sum(b))
 
-    parts = rows.run(block, *a.shape, whole=True)
+    n = a.shape[0]
+    cut = [round(i * n / rows.workers) for i in range(rows.workers + 1)]
+    parts = [block(slice(i, j)) for i, j in zip(cut[:-1], cut[1:], strict=True) if j > i]
     lo, hi = [v[0] for v in parts], [v[1] for v in parts]
     if any(math.isnan(v) for v in lo + hi):
         return math.nan, math.nan, math.nan
@@ -497,9 +545,9 @@ class SkinEditCache:
             raise _Fallback
         wdt, rows = self.wdt, self._rows
         # edit_skin: components, their push-pull fill, and the image they make
-        c = np.moveaxis(np.tensordot(self.d, np.linalg.inv(b).T, axes=1), -1, 0)
+        c = np.moveaxis(_mix(self.d, np.linalg.inv(b).T), -1, 0)
         cf = push_pull_fill(c, self.wb)
-        filled = self.xb if self.full_box else self.w_ill * np.exp(-np.moveaxis(np.tensordot(b, cf, axes=1), 0, -1))
+        filled = self.xb if self.full_box else self.w_ill * np.exp(-_mix(np.moveaxis(cf, 0, -1), b.T))
         if not np.all(np.isfinite(filled)):
             raise _Fallback
         hw = filled.shape[:2]
@@ -589,6 +637,13 @@ class SkinEditCache:
             r = max(r, rk)
             if 2 * r >= max(h, w):
                 break
+        if not dct and _frame_plan(h, r)[2] and _frame_plan(w, r)[2]:
+            # The exact mirror frame (2h, 2w) on both axes: its circular convolution on the map is the DCT-II
+            # frame's (deconvolution's DCT frames, Martucci 1994: DCT-II data times a kernel even on both axes
+            # at k / (2 n p), the same kernel grid), which the engine takes only for fast lengths; here for any
+            # (266 x 265, the app's 1 MP skin box: 1.6 ms for the forward and one inverse transform against 11
+            # ms for the rfft2 pair of 532 x 530 = 2^2 7 19 x 2 5 53). The same values up to the FFTs' rounding.
+            dct, r = True, -1
         shape, (oy, ox), spec = mp.forward(r)
         self._trim_spectra(mp)
         ny = shape[0]

@@ -11,10 +11,19 @@ import pytest
 
 from labrig.analysis import kernels
 from labrig.analysis.basis import DEFAULT_HEMOGLOBIN, DEFAULT_MELANIN
-from labrig.analysis.edit_cache import PAD_RULE, SkinEditCache, probe_pad_px, probe_radius_px
+from labrig.analysis.edit_cache import (
+    PAD_RULE,
+    SkinEditCache,
+    _mix,
+    _probe,
+    _rings,
+    _smooth_len,
+    probe_pad_px,
+    probe_radius_px,
+)
 from labrig.analysis.kernels import kernel_radius_px
 from labrig.analysis.skin_edit import capped_targets, edit_skin
-from labrig.analysis.spectra import PowerLaw
+from labrig.analysis.spectra import PowerLaw, frequency_radius
 from labrig.analysis.translucency import Edits, parse_psf_spec
 from labrig.errors import InputError
 from labrig.retouch import prepare, retouch
@@ -65,11 +74,12 @@ SEQUENCE = [
 ]
 
 
-@pytest.mark.parametrize("full, p, replica", [(False, 0.1, True), (True, 0.1, True), (False, 0.8, True),
-                                               (False, 0.1, False)],
-                         ids=["feathered", "skin-fills-box", "feathered-coarse", "engine-path"])
-def test_cached_edit_is_edit_skin(full, p, replica):
-    prep = _patch(full=full)
+@pytest.mark.parametrize("full, p, replica, size", [(False, 0.1, True, (64, 80)), (True, 0.1, True, (64, 80)),
+                                                     (False, 0.8, True, (64, 80)), (False, 0.1, False, (64, 80)),
+                                                     (False, 0.1, True, (67, 83))],
+                         ids=["feathered", "skin-fills-box", "feathered-coarse", "engine-path", "feathered-prime-box"])
+def test_cached_edit_is_edit_skin(full, p, replica, size):
+    prep = _patch(h=size[0], w=size[1], full=full)
     # (the box-filling case keeps one change and no spectrum: every eviction path runs)
     small = {"keep": 1, "spectra_bytes": 1} if full else {}
     ec = SkinEditCache(prep.rgb, prep.skin, SOURCE, p, density_noise=prep.density_noise, replica=replica, **small)
@@ -89,7 +99,11 @@ def test_cached_edit_is_edit_skin(full, p, replica):
     plans = {key for bs in ec._bases.values() for m in [bs.shading, *bs.hemoglobin] if m is not None
              for key in m.spectra}
     h, w = ec.xb.shape[:2]
-    if full:
+    if not (_smooth_len(h) and _smooth_len(w)):
+        # a box of 48 x 59 (59 prime): the engine's exact mirror frame (96 x 118, rfft2), which the cache takes as
+        # the DCT-II frame it equals (to the FFTs' rounding)
+        assert "dct" in plans
+    elif full:
         assert len(plans) <= 1
     elif p < 0.5:  # a kernel as wide as the box: the exact mirror frame (or the engine's DCT frame)
         assert any(k == "dct" or k[1:4:2] == (2 * h, 2 * w) for k in plans)
@@ -147,6 +161,60 @@ def test_probe_radius_is_kernel_radius(k, gain, pixel_mm, nsr, noise, max_px):
                                             max_px=max_px)
                 assert probe_pad_px(src[c], tgt[c], pixel_mm, value_range=value_range, noise=noise, nsr=nsr,
                                     max_px=max_px, cap=cap) == ref
+
+
+# a grid of targets around the app's slider (blur and sharpen, capped and not) at the preview pitches: the radius
+# found from the probe's DCT-I quarter is the engine's from its full inverse rfft2 (9720 such cases checked)
+@pytest.mark.parametrize("k", [0.3, 0.7, 1.3, 2.0, 4.5])
+@pytest.mark.parametrize("pixel_mm", [0.125, 0.25, 0.5])
+def test_probe_radius_on_a_grid_of_targets(k, pixel_mm):
+    src, raw = SOURCE.transfers(), SOURCE.scaled(k).transfers()
+    tgt = capped_targets(SOURCE, SOURCE.scaled(k), 2.0)
+    nsr, noise = PowerLaw(1e-3, 2.5), 0.004
+    for c in range(3):
+        for max_px in (141, 266):
+            ref = kernel_radius_px(src[c], tgt[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px)
+            got = probe_radius_px(src[c], tgt[c], pixel_mm, nsr=nsr, noise=noise, max_px=max_px, cap=(raw[c], src[c], 2.0))
+            assert got == ref
+            if PAD_RULE:
+                ref = kernels.pad_radius_px(src[c], tgt[c], pixel_mm, value_range=0.3, noise=noise, nsr=nsr,
+                                            max_px=max_px)
+                assert probe_pad_px(src[c], tgt[c], pixel_mm, value_range=0.3, noise=noise, nsr=nsr, max_px=max_px,
+                                    cap=(raw[c], src[c], 2.0)) == ref
+
+
+@pytest.mark.parametrize("probe, m", [(512, 1), (512, 4), (64, 16), (63, 1)])
+def test_probe_rings_are_the_full_probes(probe, m):
+    """The ring sums of |k| from the probe's quarter (a DCT-I, each sample counted for the pixels it stands for)
+    are those of the full probe (its inverse rfft2 shifted, as kernel_radius_px forms them), to rounding; an odd
+    probe takes the full grid."""
+    src = SOURCE.transfers()[1]
+    tgt = SOURCE.scaled(1.7).transfers()[1]
+    nsr, noise, p = PowerLaw(1e-3, 2.5), 0.004, 0.125
+    got = _rings(src, tgt, p, m, probe, nsr, noise, None, 1)
+    # the engine's operations, written out here on the full grid
+    q = p * m
+    fr = frequency_radius((probe, probe), q)
+    kf = kernels.wiener_kernel(fr, src, tgt, kernels.wiener_lambda(nsr, noise, fr))
+    if m > 1:
+        kf = kf * np.exp(-2.0 * (np.pi * q * fr) ** 2)
+    k = np.fft.fftshift(np.fft.irfft2(kf, s=(probe, probe)))
+    yy, xx = np.indices((probe, probe))
+    rr = np.rint(np.hypot(yy - probe // 2, xx - probe // 2)).astype(np.int64).ravel()
+    ref = np.bincount(rr, weights=np.abs(k).ravel())
+    assert got.shape == ref.shape
+    assert np.allclose(got, ref, rtol=1e-12, atol=1e-14 * ref.sum())
+    assert (_probe(p, m, probe).mult is None) == (probe % 2 == 1)
+
+
+def test_mix_is_tensordot_bit_for_bit():
+    rng = np.random.default_rng(5)
+    b = np.column_stack([BASES[1][:, 0], BASES[1][:, 1], np.ones(3)])
+    for shape in [(266, 265), (141, 141), (7, 5000), (3000, 2)]:
+        d = rng.standard_normal(shape + (3,))
+        assert np.array_equal(_mix(d, np.linalg.inv(b).T), np.tensordot(d, np.linalg.inv(b).T, axes=1))
+        cf = np.moveaxis(d, -1, 0)  # edit_skin's second product: the basis times the filled components
+        assert np.array_equal(_mix(np.moveaxis(cf, 0, -1), b.T), np.moveaxis(np.tensordot(b, cf, axes=1), 0, -1))
 
 
 def test_app_preview_is_retouch_on_the_crop(app):

@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from labrig.errors import ConfigError
+
+if TYPE_CHECKING:
+    from labrig.region_mask import MaskRegion
 
 
 def int_in(lo: int, hi: int, what: str) -> Callable[[str], int]:
@@ -61,14 +65,25 @@ def float_in(lo: float, hi: float, what: str) -> Callable[[str], float]:
     return parse
 
 
-def parse_region(text: str | None, shape: tuple[int, ...], what: str = "image") -> tuple[int, int, int, int] | None:
-    """``--region R0,R1,C0,C1`` (rows r0:r1, columns c0:c1 of ``shape``), checked; None when not given."""
+def parse_region(text: str | None, shape: tuple[int, ...], what: str = "image", *,
+                 masks: bool = True) -> tuple[int, int, int, int] | MaskRegion | None:
+    """``--region R0,R1,C0,C1`` (rows r0:r1, columns c0:c1 of ``shape``), checked; None when not given.
+
+    ``--region FILE`` (``masks``): a mask image of the input's size, white inside (e.g. the ``NAME.region.png``
+    of a region painted in ``labrig app``), as a :class:`labrig.region_mask.MaskRegion`: the mask and its
+    bounding box (a Region; code that knows only rectangles sees the box)."""
     if text is None:
         return None
     try:
         r0, r1, c0, c1 = (int(v) for v in text.split(","))
     except ValueError:
-        raise ConfigError(f"--region must be four integers R0,R1,C0,C1, got {text!r}", source="--region") from None
+        if masks and "," not in text:
+            from labrig.region_mask import read_mask
+
+            return read_mask(text, shape)
+        hint = " or a mask image FILE (white inside)" if masks else ""
+        raise ConfigError(f"--region must be four integers R0,R1,C0,C1{hint}, got {text!r}",
+                          source="--region") from None
     if not (0 <= r0 < r1 <= shape[0] and 0 <= c0 < c1 <= shape[1]):
         raise ConfigError(f"--region {text} lies outside the {shape[0]}x{shape[1]} (rows x columns) {what}",
                           source="--region")

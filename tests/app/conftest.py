@@ -112,3 +112,12 @@ def serving(server):
 @pytest.fixture
 def serve():
     return serving
+
+
+@pytest.fixture
+def own_runs(app):
+    """The shared ``app``, with the runs a test adds to its region history taken out after it (other tests read
+    the latest run: a painted one left behind would change what they save)."""
+    kept = list(app.state.runs)
+    yield app
+    app.state.runs[:] = kept

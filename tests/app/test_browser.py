@@ -7,7 +7,8 @@ the image re-runs ICA on those rows and columns; a slider changes the edit and t
 file; save keeps the decision (in the session's /analysis, refused with a message and nothing lost while another
 process holds its lock); the app reopened offers the saved basis and lists the ICA runs it kept; a request without
 the token is refused; a hemoglobin reference opened on the page is drawn as a third handle, "use as b_H" moves the
-hemoglobin handle onto it and Ctrl+Z undoes that.
+hemoglobin handle onto it and Ctrl+Z undoes that; a stroke painted with the brush re-runs ICA on those pixels, the
+region history steps back and forward ([ and ]) with each region's score, and saves append to a listed history.
 
 Screenshots of each state go to ``$LABRIG_APP_SCREENSHOTS`` when set, else to the test run's
 ``tmp_path_factory`` folder ``app-screenshots*`` (printed); the assertions are on structure and values, never on
@@ -348,3 +349,84 @@ def test_hemoglobin_reference_handle_in_chromium(app, browser, shots, serve, tmp
 
 def _angle(a, b):
     return math.degrees(math.acos(min(1.0, float(_unit(a) @ _unit(b)))))
+
+
+@pytest.mark.slow
+def test_brush_region_and_region_history_in_chromium(own_runs, browser, shots, serve, tmp_path):
+    """The region painted with the brush (real mouse strokes on the image), ICA on the painted skin, the region
+    history's undo and redo (keys [ and ]) with each region's score shown and its vectors on the handles, and Save
+    keeping the painted region in an appended history."""
+    from labrig.region_mask import brush_mask
+    from labrig.ui.app.server import AppServer
+
+    app = own_runs  # the shared state's region history is given back after (other tests read its latest run)
+    server = AppServer(app.state, out_dir=str(tmp_path))
+    with serve(server):
+        ctx, page = _open(browser, server)
+        runs0 = len(app.state.runs)
+        page.keyboard.press("b")
+        assert page.inner_text("#brush-mode") == "Brush: paint" and page.is_disabled("#brush-run")
+        page.fill("#brush-size", "10")
+        asked = [(84.0, 182.0), (120.0, 215.0), (166.0, 262.0)]  # across the face (rows, columns)
+        xy = page.evaluate("""(pts) => { const vp = document.querySelector('.vp'), r = vp.getBoundingClientRect();
+            const k = S.info.width / S.dims.w;
+            return pts.map(([row, col]) => [r.left + S.view.tx + (col / k) * S.view.s, r.top + S.view.ty + (row / k) * S.view.s]); }""",
+                           asked)
+        page.mouse.move(*xy[0])
+        page.mouse.down()
+        page.mouse.move(*xy[1], steps=6)
+        page.mouse.move(*xy[2], steps=6)
+        page.mouse.up()
+        assert page.evaluate("() => S.paint.strokes.length") == 1
+        assert page.locator(".vp svg.overlay polyline").count() == 6  # the stroke, drawn on every view
+        _shot(page, shots, "31-brush-painted.png")
+        page.click("#brush-run")
+        page.wait_for_function("(n) => S.info.runs.length === n + 1", arg=runs0, timeout=TIMEOUT_MS)
+        run = app.state.runs[-1]
+        assert run.kind == "brush" and run.brush is not None and run.brush["radius"] == 10
+        assert run.score_deg is not None and run.score_deg > 0
+        # the painted pixels are the stroke asked for (up to a screen pixel's rounding of each point)
+        st = app.state
+        want = brush_mask([asked], 10.0, (st.h, st.w))
+        got = run.mask((st.h, st.w))
+        assert np.count_nonzero(got & want) / np.count_nonzero(got | want) > 0.85
+        assert run.pixels == np.count_nonzero(got)
+        assert page.evaluate("() => S.paint.strokes.length") == 0 and page.is_disabled("#brush-run")
+        last = page.inner_text("#runs li:last-child")
+        assert "painted (1 stroke, radius 10 px" in last and f"{run.score_deg:.3f}" in last
+        n = len(app.state.runs)
+        assert f"region {n} of {n} (latest)" in page.inner_text("#region-pos")
+        assert page.locator(".vp svg.overlay polyline").count() == 6  # now the run's region, in cyan
+        page.wait_for_function("() => !channels.maps.busy && !channels.maps.next", timeout=TIMEOUT_MS)
+        _shot(page, shots, "32-brush-ica.png")
+
+        # the region history: [ goes back one region (its vectors on the handles, its score shown), ] forward
+        prev = app.state.runs[-2]
+        page.locator("#scatter").focus()
+        k0 = page.evaluate("() => S.latency.length")
+        page.keyboard.press("[")
+        _settle(page, k0)
+        np.testing.assert_allclose(page.evaluate("() => S.basis.melanin"), prev.melanin, rtol=1e-12)
+        assert f"region {n - 1} of {n}:" in page.inner_text("#region-pos")
+        assert f"ICA (region {n - 1} of {n}): score {prev.score_deg:.3f}" in page.inner_text("#check")
+        assert page.locator("#runs li.current").count() == 1
+        _shot(page, shots, "33-region-undo.png")
+        k0 = page.evaluate("() => S.latency.length")
+        page.keyboard.press("]")
+        _settle(page, k0)
+        np.testing.assert_allclose(page.evaluate("() => S.basis.hemoglobin"), run.hemoglobin, rtol=1e-12)
+        assert "(latest)" in page.inner_text("#region-pos") and "ICA (latest run)" in page.inner_text("#check")
+
+        # Save: the painted region's ICA basis, kept with its brush; a second save appends
+        page.click("#save")
+        _status(page, "saved ")
+        assert server.saved["basis_source"] == "ica" and server.saved["region_kind"] == "brush"
+        assert server.saved["brush"]["strokes"] == run.brush["strokes"]
+        page.locator("#shading").fill("-1")
+        page.click("#save")
+        page.wait_for_function("() => document.querySelectorAll('#saves li').length === 2", timeout=TIMEOUT_MS)
+        assert "(latest)" in page.inner_text("#saves li.latest") and "save 2" in page.inner_text("#saves li.latest")
+        assert "painted region" in page.inner_text("#saves li:first-child")
+        assert "save 2 of 2" in page.inner_text("#saved-line")
+        _shot(page, shots, "34-saves.png")
+        ctx.close()

@@ -76,7 +76,10 @@ def test_save_into_the_session_with_provenance_and_captures_untouched(skin_sessi
         if app.state.runs[-1].region is not None:
             assert list(arrays["region"]) == list(app.state.runs[-1].region)
         assert set(attrs["sources"]) == {c.name for c in s.captures()}  # the pair and the white reference
-        assert not any(a.startswith("app/") and a != "app/skin" for a in s.analyses())
+        # the three saves are the history below the latest (issue 17, item 6: saves append), nothing else
+        assert sorted(a for a in s.analyses() if a.startswith("app/")) == [
+            "app/skin", "app/skin/save-001", "app/skin/save-002", "app/skin/save-003"]
+        assert attrs["save"] == 3 and attrs["latest_save"] == "app/skin/save-003"
 
 
 def test_save_while_another_process_holds_the_lock_is_refused_and_nothing_is_lost(skin_session, serve):

@@ -26,15 +26,24 @@ API (JSON unless said):
     ``reference``: its angles to the user's, the ICA and the default b_H).
 ``POST /api/reference`` ``{"file": {...a basis JSON's content...}, "name": "basis.json"}``
     Show that file's ``"hemoglobin_reference"`` as the third handle; the reference as in ``/api/info``.
-``POST /api/region`` ``{"region": [r0, r1, c0, c1]}``
-    ICA on that region of the skin; the run, and the history.
+``POST /api/region`` ``{"region": [r0, r1, c0, c1]}`` or ``{"brush": {"radius": R, "strokes": [[[row, col], ...],
+...]}}``
+    ICA on that rectangle of the skin, or on the skin's core inside the painted strokes (full-resolution pixels,
+    :mod:`labrig.region_mask`); the run, this opening's runs and the run's ``index`` in the region history.
 ``POST /api/export`` ``{"basis": ..., "edit": ..., "name": "out.png"}``
     The full-resolution edit written next to the basis JSON (``labrig translucency --basis FILE`` reads it) and
     a sidecar JSON with the settings and the command that reproduces the export.
-``POST /api/save`` ``{"basis": ..., "edit": ...}``
-    Keep the decision (:mod:`labrig.ui.app.saving`): into the session's ``/analysis/app/<sample>`` (its writer
-    lock held for the write only; 409 with a message when another process holds it, nothing written), or for an
-    image beside the outputs (``STEM.app.basis.json``, ``STEM.app.json`` with the reproducing command).
+``POST /api/save`` ``{"basis": ..., "edit": ..., "run": i}``
+    Keep the decision (:mod:`labrig.ui.app.saving`), appended to the save history: into the session's
+    ``/analysis/app/<sample>/save-NNN`` and ``/analysis/app/<sample>`` (the latest; its writer lock held for the
+    write only; 409 with a message when another process holds it, nothing written), or for an image beside the
+    outputs (``STEM.app.basis.json``, ``STEM.app.json`` with the reproducing command, ``STEM.app.region.png`` for a
+    painted region, and the same in ``STEM.app-history/NNN.*``). The hemoglobin reference, when there is one, is
+    kept with it.
+
+``"run"`` (render, check, export and save; optional): the index of the region history's selected run (the saved
+runs of ``saved_runs``, then this opening's ``runs``); the ICA angles are to that run and a hand-made basis is
+saved with its region. Without it: the latest run.
 ``POST /api/save-basis`` ``{"basis": ..., "name": "basis.json"}``
     The basis JSON alone.
 """
@@ -142,8 +151,24 @@ class AppServer:
         from labrig.ui.app.reference import at_open
 
         #: the third handle (labrig.ui.app.reference): ``hemoglobin_reference`` (a basis JSON or SESSION.h5; an
-        #: error when unreadable), else the opened session's blanching (fails soft: none, with the reason)
+        #: error when unreadable), else the opened session's blanching (fails soft: none, with the reason), else
+        #: the record an earlier save kept
         self.reference = at_open(state.path, hemoglobin_reference)
+        if self.reference.record is None:
+            self.reference = self._saved_reference() or self.reference
+
+    def _saved_reference(self) -> Any:
+        """The hemoglobin reference record the latest save kept (source "saved"), or None."""
+        from labrig.ui.app.reference import Reference, check_record
+
+        kept = (self.saved or {}).get("hemoglobin_reference")
+        if not isinstance(kept, dict) or not isinstance(kept.get("record"), dict):
+            return None
+        where = self.saved.get("analysis") or self.saved.get("sidecar") or "the saved decision"  # type: ignore[union-attr]
+        try:
+            return Reference(check_record(kept["record"], where), None, "saved", kept.get("file") or where)
+        except LabrigError:
+            return None
 
     # ---------------------------------------------------------------- helpers
     def basis(self, body: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -161,25 +186,42 @@ class AppServer:
         except LabrigError as err:
             raise BadRequest(str(err)) from None
 
-    def check(self, bm: np.ndarray, bh: np.ndarray) -> dict[str, Any]:
+    def check(self, bm: np.ndarray, bh: np.ndarray, run: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The physical check and the angles to the ICA run (``run``, the page's current region, else the latest
+        run) and to the defaults."""
         st = self.state
-        ica = st.runs[-1]
+        ica = run if run is not None else st.runs[-1].as_dict()
         out = check_vector(bm, bh)
         out["to_default_deg"] = {"melanin": angle_deg(bm, st.default.melanin), "hemoglobin": angle_deg(bh, st.default.hemoglobin)}
-        if ica.melanin is not None and ica.hemoglobin is not None:
-            out["to_ica_deg"] = {"melanin": angle_deg(bm, np.array(ica.melanin)),
-                                 "hemoglobin": angle_deg(bh, np.array(ica.hemoglobin))}
+        if ica.get("melanin") is not None and ica.get("hemoglobin") is not None:
+            out["to_ica_deg"] = {"melanin": angle_deg(bm, np.array(ica["melanin"])),
+                                 "hemoglobin": angle_deg(bh, np.array(ica["hemoglobin"]))}
         out["plane"] = {"melanin": plane_from_vector(bm), "hemoglobin": plane_from_vector(bh)}
-        ref = self.reference.angles(bh, ica.hemoglobin, st.default.hemoglobin)
+        ref = self.reference.angles(bh, ica.get("hemoglobin"), st.default.hemoglobin)
         if ref is not None:
             out["reference"] = ref
         return out
 
     def earlier_runs(self) -> list[dict[str, Any]]:
-        """The ICA runs the saved decision kept that this opening has not run (labrig.ui.app.saving.merge_runs)."""
+        """The ICA runs the saved decision kept that this opening has not run (labrig.ui.app.saving.earlier_runs)."""
         from labrig.ui.app.saving import earlier_runs
 
         return earlier_runs(self.saved, self.state)
+
+    def all_runs(self) -> list[dict[str, Any]]:
+        """The region history as the page lists it: the saved runs (:meth:`earlier_runs`), then this opening's."""
+        return [*self.earlier_runs(), *(r.as_dict() for r in self.state.runs)]
+
+    def current_run(self, body: dict) -> dict[str, Any] | None:
+        """``"run"``: the index in :meth:`all_runs` of the run the page has selected (its region history's
+        current entry), or absent/null."""
+        i = body.get("run")
+        if i is None:
+            return None
+        runs = self.all_runs()
+        if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < len(runs):
+            raise BadRequest(f'"run" must be the index of an ICA run of the region history, 0..{len(runs) - 1}')
+        return runs[i]
 
     def _name(self, body: dict, key: str, default: str, exts: tuple[str, ...]) -> str:
         name = body.get(key, default)
@@ -252,23 +294,33 @@ class AppServer:
             views.insert(0, ("edited", _rgba(to_srgb8(img)), {"x": ev.box[2], "y": ev.box[0], "factor": ev.factor}))
         t_all = time.perf_counter() - t0
         header = {"level": level, "map_level": mlv, "factor": st.levels[level].factor, "ranges": ranges, "stats": stats,
-                  "check": self.check(bm, bh), "server_ms": {"maps": 1e3 * t_maps, "total": 1e3 * t_all}}
+                  "check": self.check(bm, bh, self.current_run(body)), "server_ms": {"maps": 1e3 * t_maps, "total": 1e3 * t_all}}
         return pack_views(json_safe(header), views)
 
     def post_check(self, body: dict) -> dict[str, Any]:
         bm, bh = self.basis(body)
-        return json_safe(self.check(bm, bh))
+        return json_safe(self.check(bm, bh, self.current_run(body)))
 
     def post_region(self, body: dict) -> dict[str, Any]:
-        r = body.get("region")
-        if not (isinstance(r, list) and len(r) == 4 and all(isinstance(v, int) and not isinstance(v, bool)
-                                                            for v in r)):
-            raise BadRequest('"region" must be four integers [r0, r1, c0, c1] (rows, columns; end exclusive)')
-        try:
-            run = self.state.region_ica(tuple(r))  # type: ignore[arg-type]
-        except LabrigError as err:
-            raise BadRequest(str(err)) from None
-        return json_safe({"run": run.as_dict(), "runs": [x.as_dict() for x in self.state.runs]})
+        """ICA on a drawn rectangle (``"region"``) or a painted region (``"brush"``: ``{"radius": R, "strokes":
+        [[[row, col], ...], ...]}`` in full-resolution pixels, labrig.region_mask)."""
+        if "brush" in body:
+            try:
+                run = self.state.brush_ica(body["brush"])
+            except LabrigError as err:
+                raise BadRequest(str(err)) from None
+        else:
+            r = body.get("region")
+            if not (isinstance(r, list) and len(r) == 4 and all(isinstance(v, int) and not isinstance(v, bool)
+                                                                for v in r)):
+                raise BadRequest('"region" must be four integers [r0, r1, c0, c1] (rows, columns; end exclusive), or '
+                                 'give "brush": {"radius": R, "strokes": [[[row, col], ...], ...]}')
+            try:
+                run = self.state.region_ica(tuple(r))  # type: ignore[arg-type]
+            except LabrigError as err:
+                raise BadRequest(str(err)) from None
+        return json_safe({"run": run.as_dict(), "runs": [x.as_dict() for x in self.state.runs],
+                          "index": len(self.all_runs()) - 1})
 
     def post_reference(self, body: dict) -> dict[str, Any]:
         """A basis JSON's content with a ``"hemoglobin_reference"`` record (the page's "open reference..."): it
@@ -305,11 +357,18 @@ class AppServer:
         e = self.edit(body)
         try:
             with self.save_lock:
-                rec = save(self.state, bm, bh, e, self.out_dir, earlier=self.earlier_runs())
+                rec = save(self.state, bm, bh, e, self.out_dir, earlier=self.earlier_runs(),
+                           current=self.current_run(body), reference=self.reference)
         except SaveRefused as err:
             raise Conflict(str(err)) from None
-        self.saved = rec
-        return json_safe(rec)
+        from labrig.ui.app.saving import find_saved
+
+        earlier = self.earlier_runs()
+        # the save history as a reopened app reads it, with the new save at its end
+        again = find_saved(self.state, self.out_dir)
+        saves = again.get("saves", []) if again is not None and "error" not in again else []
+        self.saved = {**rec, "saves": saves}
+        return json_safe({**self.saved, "saved_runs": earlier})
 
     def post_export(self, body: dict) -> dict[str, Any]:
         from labrig.imageio import write_image
@@ -335,12 +394,26 @@ class AppServer:
         enc = st.output_encoding(out)
         rep = write_image(out, image, encoding=enc, pixel_mm=st.pixel_mm,
                           metadata=None if st.img is None else st.img.metadata)
+        from labrig.region_mask import write_mask
         from labrig.ui.app.saving import classify, command
+        from labrig.ui.app.state import run_mask
 
-        source, region = classify(st, rbm, rbh, self.earlier_runs())
+        ref = self.reference.vector
+        c = classify(st, rbm, rbh, self.earlier_runs(), self.current_run(body), ref)
+        region: list[int] | str | None = c["region"]
+        mask = None if c["run"] is None else run_mask(c["run"], (st.h, st.w))
+        if mask is not None:  # a painted region: its mask beside the export, named by --region
+            region = stem + ".region.png"
+            write_mask(region, mask)
         cmd = command(st, out, basis_path, e, region)
         info = {"input": st.path, "output": out, "basis": saved, "basis_file": basis_path,
-                "basis_source": source, "region": region,
+                "basis_source": c["basis_source"], "melanin_source": c["melanin_source"],
+                "hemoglobin_source": c["hemoglobin_source"], "region": c["region"],
+                "region_kind": None if c["run"] is None else c["run"].get("kind"),
+                "brush": None if c["run"] is None else c["run"].get("brush"),
+                "region_file": region if mask is not None else None,
+                "hemoglobin_reference": None if self.reference.record is None else
+                {k: v for k, v in self.reference.as_dict().items() if k != "reason"},
                 "edit": json_safe(vars(e)) if hasattr(e, "__dict__") else None, "source_psf": st.source_text,
                 "pixel_mm": st.pixel_mm, "region_runs": [r.as_dict() for r in st.runs],
                 "command": cmd, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -38,7 +38,7 @@ from labrig.errors import ConfigError, InputError
 from labrig.retouch import Prepared, basis_matrix, prepare, retouch
 
 __all__ = ["U1", "U2", "N111", "vector_from_plane", "plane_from_vector", "EditSettings", "AppState",
-           "check_vector", "resolve_psf", "PREVIEW_PIXELS"]
+           "check_vector", "resolve_psf", "PREVIEW_PIXELS", "RegionRun", "run_mask"]
 
 #: Orthonormal axes of the plane orthogonal to (1, 1, 1) (the paper's 2-D pigment space), and its normal.
 U1 = np.array([1.0, -1.0, 0.0]) / math.sqrt(2.0)
@@ -234,9 +234,27 @@ class RegionRun:
     choice: str  # choose_basis's source ("ica" or "default")
     reason: str
     time: str
+    kind: str = "rect"  # "auto" (the automatic search over the whole skin), "rect" (drawn) or "brush" (painted)
+    brush: dict[str, Any] | None = None  # a painted region: {"radius": R, "strokes": [[[row, col], ...], ...]}
+    pixels: int | None = None  # a painted region's pixels (the brush's, before the skin's core is taken)
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def mask(self, shape: tuple[int, int]) -> np.ndarray | None:
+        """A painted run's region as a boolean (H, W) mask (labrig.region_mask.brush_mask), else None."""
+        return run_mask(self.as_dict(), shape)
+
+
+def run_mask(run: dict[str, Any], shape: tuple[int, int]) -> np.ndarray | None:
+    """The mask of a run's painted region (``run["brush"]``), or None for a rectangle or the automatic region."""
+    from labrig.region_mask import brush_mask, check_brush
+
+    b = run.get("brush")
+    if not b:
+        return None
+    radius, strokes = check_brush(b, "run.brush")
+    return brush_mask(strokes, radius, shape)
 
 
 class AppState:
@@ -287,9 +305,11 @@ class AppState:
         self.scatter = self._scatter()
 
     # ---------------------------------------------------------------- ICA
-    def run_ica(self, prep: Prepared, region: tuple[int, int, int, int] | None) -> BasisChoice:
+    def run_ica(self, prep: Prepared, region: tuple[int, int, int, int] | None,
+                brush: dict[str, Any] | None = None, mask: np.ndarray | None = None) -> BasisChoice:
         """ICA on the skin's core (weight 1), as labrig.retouch.prepare runs it, on ``region`` or the whole
-        skin; the run goes into the history."""
+        skin; a painted region (``mask``, from ``brush``) runs on the core's pixels inside the mask, on the mask's
+        box. The run goes into the history."""
         from labrig.analysis import separation
 
         x, sk = prep.rgb, prep.skin
@@ -298,7 +318,7 @@ class AppState:
             d = -np.log(np.where(core[..., None], x, 1.0) / sk.white)
         est, failure = None, None
         try:
-            est = separation.separate(d, mask=core, region=region, rng=self.rng)
+            est = separation.separate(d, mask=core if mask is None else core & mask, region=region, rng=self.rng)
         except InputError as err:
             failure = str(err)
         choice = choose_basis(est, failure=failure)
@@ -313,7 +333,9 @@ class AppState:
             score_deg=None if est is None or est.score is None else float(est.score),
             physical=None if est is None else bool(est.diagnostics.get("physical", False)),
             choice=choice.source, reason=choice.reason if failure is None else f"ICA failed: {failure}",
-            time=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")))
+            time=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            kind="auto" if region is None else "brush" if brush is not None else "rect", brush=brush,
+            pixels=None if mask is None else int(np.count_nonzero(mask))))
         return choice
 
     def region_ica(self, region: tuple[int, int, int, int]) -> RegionRun:
@@ -325,6 +347,27 @@ class AppState:
             raise InputError("the region must be at least 8 x 8 pixels", name="region")
         with self.lock:
             self.run_ica(self.prep, (r0, r1, c0, c1))
+            return self.runs[-1]
+
+    def brush_ica(self, brush: Any) -> RegionRun:
+        """ICA on a painted region (``{"radius": R, "strokes": [[[row, col], ...], ...]}``, full-resolution
+        pixels; labrig.region_mask): the skin's core inside the painted mask, on the mask's box."""
+        from labrig.region_mask import brush_mask, check_brush, mask_box
+
+        radius, strokes = check_brush(brush)
+        mask = brush_mask(strokes, radius, (self.h, self.w))
+        if not mask.any():
+            raise InputError("the painted region lies outside the image", name="brush")
+        r0, r1, c0, c1 = mask_box(mask)
+        if (r1 - r0) < 8 or (c1 - c0) < 8:
+            raise InputError("the painted region must span at least 8 x 8 pixels", name="brush")
+        n_core = int(np.count_nonzero(mask & (self.prep.skin.weight >= 1.0)))
+        if n_core < 100:
+            raise InputError(f"the painted region holds {n_core} pixels of the skin's core (weight 1), fewer than "
+                             "the 100 ICA needs; paint over more skin", name="brush")
+        kept = {"radius": radius, "strokes": [[[p[0], p[1]] for p in s] for s in strokes]}
+        with self.lock:
+            self.run_ica(self.prep, (r0, r1, c0, c1), brush=kept, mask=mask)
             return self.runs[-1]
 
     # ---------------------------------------------------------------- previews

@@ -83,13 +83,16 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     app = AppServer(state, out_dir=out_dir, host=args.host, hemoglobin_reference=args.hemoglobin_reference)
     if app.saved is not None and "error" not in app.saved:
-        print(f"found a saved {app.saved.get('basis_source')} basis ({app.saved.get('saved')}); the page offers it")
+        n_saves = len(app.saved.get("saves") or [])
+        print(f"found a saved {app.saved.get('basis_source')} basis ({app.saved.get('saved')}, save "
+              f"{app.saved.get('save', 1)} of {max(n_saves, 1)}); the page offers it and the earlier saves")
     elif app.saved is not None:
         print(app.saved["error"], file=sys.stderr)
     ref = app.reference
     if ref.record is not None:
         r = ref.record
-        print(f"hemoglobin reference ({ref.file}): handle ({r['handle'][0]:.4f}, {r['handle'][1]:.4f}), in-plane "
+        kept = " kept by the latest save" if ref.source == "saved" else ""
+        print(f"hemoglobin reference{kept} ({ref.file}): handle ({r['handle'][0]:.4f}, {r['handle'][1]:.4f}), in-plane "
               f"angle {r['plane_angle_deg']:.2f} +- {r['plane_sigma_deg']:.2f} deg; the page shows it as a third handle")
     elif is_session(path):
         print(ref.reason)

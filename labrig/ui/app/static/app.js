@@ -26,12 +26,22 @@ const S = {
   active: "melanin",
   view: { s: 1, tx: 0, ty: 0 },
   regionMode: false,
+  brushMode: false,
+  paint: { strokes: [], cur: null },
+  current: null, // the region history's selected run (index in allRuns()), null: the latest
   dims: { w: 1, h: 1, f: 1 },
   paintWaiters: { maps: [], edited: [] },
   latency: [],
   drawn: { reference: null },
 };
 const storeKey = () => "labrig-app:" + (S.info ? S.info.path + ":" + S.info.width + "x" + S.info.height : "");
+
+// The region history: the runs an earlier save kept (not run again in this opening), then this opening's.
+function allRuns() { return [...(S.info.saved_runs || []), ...S.info.runs]; }
+function currentIndex() { const n = allRuns().length; return S.current == null || S.current >= n ? n - 1 : S.current; }
+function currentRun() { return allRuns()[currentIndex()]; }
+// what the server needs to know of the selection (null: the latest run, its default)
+function runBody() { return S.current == null ? {} : { run: currentIndex() }; }
 
 function status(msg, err) { const s = $("status"); s.textContent = msg; s.className = err ? "err" : ""; }
 
@@ -91,7 +101,7 @@ async function pump(ch) {
   const job = c.next; c.next = null; c.busy = true;
   try {
     const views = ch === "maps" ? ["melanin", "hemoglobin", "shading"] : ["edited"];
-    const body = { basis: job.basis, edit: editBody(job.edit), level: job.level, map_level: 0, views };
+    const body = { basis: job.basis, edit: editBody(job.edit), level: job.level, map_level: 0, views, ...runBody() };
     const buf = await api("/api/render", body);
     const tResp = performance.now();
     const h = unpack(buf);
@@ -137,7 +147,7 @@ function showMaps(h) {
 function fmt(v) { return v == null ? "-" : v.map((x) => x.toFixed(4)).join(", "); }
 function showCheck(c) {
   const tb = $("vectors").querySelector("tbody");
-  const ica = S.info.runs[S.info.runs.length - 1];
+  const ica = currentRun();
   const row = (name, v, cls, a, b) => `<tr><td class="${cls}">${name}</td>${v ? v.map((x) => `<td>${x.toFixed(4)}</td>`).join("") : "<td>-</td><td>-</td><td>-</td>"}<td>${a == null ? "" : a.toFixed(2) + "&deg;"}</td><td>${b == null ? "" : b.toFixed(2) + "&deg;"}</td></tr>`;
   tb.innerHTML = [
     row("user b_M", S.basis.melanin, "m", c.to_ica_deg && c.to_ica_deg.melanin, c.to_default_deg.melanin),
@@ -151,7 +161,7 @@ function showCheck(c) {
   const p = $("check");
   p.className = c.physical ? "" : "bad";
   p.innerHTML = `user basis: ${c.physical ? "physical (no negative component)" : "UNPHYSICAL (a negative component)"}; ` +
-    `condition ${c.condition.toFixed(1)}; angle M-H ${c.angle_mh_deg.toFixed(2)}&deg;<br>ICA (latest run): score ` +
+    `condition ${c.condition.toFixed(1)}; angle M-H ${c.angle_mh_deg.toFixed(2)}&deg;<br>ICA (${currentIndex() === allRuns().length - 1 ? "latest run" : "region " + (currentIndex() + 1) + " of " + allRuns().length}): score ` +
     `${ica.score_deg == null ? "-" : ica.score_deg.toFixed(3) + "&deg;"}, ${ica.physical == null ? "no estimate" : ica.physical ? "physical" : "unphysical"}; ` +
     `policy: ${ica.choice} (${ica.reason})`;
   drawScatter();
@@ -167,7 +177,7 @@ function drawScatter() {
   const pts = S.info.scatter.points, sc = 0.8 * R / (S.info.scatter.spread || 1);
   g.fillStyle = "rgba(200,200,200,0.35)";
   for (let i = 0; i < pts.length; i += 2) g.fillRect(cx + pts[i] * sc, cy - pts[i + 1] * sc, 1.5, 1.5);
-  const ica = S.info.runs[S.info.runs.length - 1];
+  const ica = currentRun();
   const handle = (v, col, style, label) => {
     if (!v) return;
     const [p1, p2] = planeFromVec(v);
@@ -238,7 +248,7 @@ async function openReference(file) {
   try { obj = JSON.parse(await file.text()); } catch (e) { return status(`${file.name} is not JSON: ${e.message}`, true); }
   try {
     S.info.reference = await api("/api/reference", { file: obj, name: file.name });
-    showCheck(await api("/api/check", { basis: S.basis }));
+    showCheck(await api("/api/check", { basis: S.basis, ...runBody() }));
     status(`hemoglobin reference from ${file.name}`);
   } catch (e) { status(e.message, true); }
 }
@@ -273,13 +283,19 @@ function showSaved() {
   $("use-saved").hidden = !(sv && sv.basis);
   $("saved-line").textContent = !sv ? "" : sv.error ? sv.error :
     `saved: ${sv.basis_source} basis${sv.region ? ", region rows " + sv.region[0] + ".." + sv.region[1] + ", cols " + sv.region[2] + ".." + sv.region[3] : ""}, ${sv.saved} (labrig ${sv.labrig_version})` +
-    (sv.analysis ? ` in ${sv.analysis}` : sv.sidecar ? ` in ${sv.sidecar}` : "");
+    (sv.analysis ? ` in ${sv.analysis}` : sv.sidecar ? ` in ${sv.sidecar}` : "") +
+    (sv.save ? `; save ${sv.save} of ${(sv.saves || []).length || sv.save}` : "") +
+    (sv.hemoglobin_reference ? "; with the hemoglobin reference" : "");
+  const saves = (sv && sv.saves) || [], esc = (t) => String(t).replace(/&/g, "&amp;").replace(/</g, "&lt;");
+  $("saves").innerHTML = saves.map((h, i) => `<li data-i="${i}"${i === saves.length - 1 ? ' class="latest"' : ""}>save ${h.save}: ${esc(h.basis_source)} basis` +
+    `${h.region_kind === "brush" ? ", painted region" : h.region ? ", region rows " + h.region[0] + ".." + h.region[1] + ", cols " + h.region[2] + ".." + h.region[3] : ""}, ${esc(h.saved)}${i === saves.length - 1 ? " (latest)" : ""}</li>`).join("");
+  for (const li of $("saves").querySelectorAll("li")) li.addEventListener("click", () => useSaved(saves[+li.dataset.i]));
   markSaved();
 }
 async function save() {
   status("saving ...");
   try {
-    const r = await api("/api/save", { basis: S.basis, edit: editBody(S.edit) });
+    const r = await api("/api/save", { basis: S.basis, edit: editBody(S.edit), ...runBody() });
     S.info.saved = r; showSaved(); drawScatter();
     status(r.saved_to === "session" ? `saved the ${r.basis_source} basis, region and edit in ${r.session} ${r.analysis}` :
       `saved ${r.basis_file} and ${r.sidecar}; reproduce: ${r.command.join(" ")}`);
@@ -288,8 +304,8 @@ async function save() {
     status(e.message, true); markSaved();
   }
 }
-function useSaved() {
-  const sv = S.info.saved; if (!sv || !sv.basis) return;
+function useSaved(entry) {
+  const sv = entry && entry.basis ? entry : S.info.saved; if (!sv || !sv.basis) return;
   pushUndo();
   S.basis = { melanin: sv.basis.melanin, hemoglobin: sv.basis.hemoglobin };
   const e = sv.edit || {};
@@ -365,6 +381,10 @@ function initKeys() {
     else if (k === "h" || k === "H") S.active = "hemoglobin", drawScatter();
     else if (k === "u") undo();
     else if (k === "r") toggleRegion();
+    else if (k === "b") toggleBrush();
+    else if (k === "[") stepRegion(-1);
+    else if (k === "]") stepRegion(1);
+    else if (k === "Enter" && S.brushMode && S.paint.strokes.length) runBrush();
     else if (k === "ArrowLeft") nudge(-step, 0);
     else if (k === "ArrowRight") nudge(step, 0);
     else if (k === "ArrowUp") nudge(0, step);
@@ -389,9 +409,61 @@ function initSliders() {
 
 // ------------------------------------------------------------------ shared zoom and pan, region drawing
 function applyView() {
-  for (const c of document.querySelectorAll(".vp canvas")) c.style.transform = `translate(${S.view.tx}px, ${S.view.ty}px) scale(${S.view.s})`;
+  for (const c of document.querySelectorAll(".vp canvas, .vp svg")) c.style.transform = `translate(${S.view.tx}px, ${S.view.ty}px) scale(${S.view.s})`;
 }
-function toggleRegion() { S.regionMode = !S.regionMode; $("region-mode").textContent = "Region: " + (S.regionMode ? "draw" : "off"); }
+function toggleRegion() {
+  S.regionMode = !S.regionMode; $("region-mode").textContent = "Region: " + (S.regionMode ? "draw" : "off");
+  if (S.regionMode && S.brushMode) toggleBrush();
+}
+function toggleBrush() {
+  S.brushMode = !S.brushMode; $("brush-mode").textContent = "Brush: " + (S.brushMode ? "paint" : "off");
+  if (S.brushMode && S.regionMode) toggleRegion();
+  syncBrushButtons();
+}
+function syncBrushButtons() { $("brush-run").disabled = $("brush-clear").disabled = !S.paint.strokes.length; }
+function brushRadius() { const r = +$("brush-size").value; return Number.isFinite(r) && r >= 1 ? Math.min(r, 400) : 12; }
+
+// The overlay on every view (SVG in full-resolution image coordinates, x = column, y = row): the selected
+// run's region (a rectangle, or its painted strokes) and the strokes being painted.
+// (the SVG namespace from the page's own overlay elements, which the HTML parser put in it)
+const SVGNS = document.querySelector("svg.overlay").namespaceURI;
+function svgEl(tag, attrs) { const e = document.createElementNS(SVGNS, tag); for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v); return e; }
+function strokeEls(brush, colour, opacity) {
+  return brush.strokes.map((st) => st.length === 1
+    ? svgEl("circle", { cx: st[0][1], cy: st[0][0], r: brush.radius, fill: colour, "fill-opacity": opacity })
+    : svgEl("polyline", { points: st.map((p) => p[1] + "," + p[0]).join(" "), fill: "none", stroke: colour, "stroke-opacity": opacity,
+      "stroke-width": 2 * brush.radius, "stroke-linecap": "round", "stroke-linejoin": "round" }));
+}
+function drawOverlay() {
+  const k = S.info.width / S.dims.w, run = currentRun();
+  for (const svg of document.querySelectorAll(".vp svg.overlay")) {
+    svg.setAttribute("viewBox", `0 0 ${S.dims.w * k} ${S.dims.h * k}`);
+    svg.style.width = S.dims.w + "px"; svg.style.height = S.dims.h + "px";
+    svg.replaceChildren();
+    if (run && run.brush) for (const e of strokeEls(run.brush, "#4dd0e1", 0.3)) svg.appendChild(e);
+    else if (run && run.region && run.kind !== "auto") {
+      const [r0, r1, c0, c1] = run.region;
+      svg.appendChild(svgEl("rect", { x: c0, y: r0, width: c1 - c0, height: r1 - r0, fill: "none", stroke: "#4dd0e1", "stroke-width": 1.5 * k, "stroke-dasharray": `${4 * k} ${3 * k}` }));
+    }
+    const cur = S.paint.cur ? [...S.paint.strokes, S.paint.cur] : S.paint.strokes;
+    if (cur.length) for (const e of strokeEls({ radius: brushRadius(), strokes: cur }, "#ffeb3b", 0.45)) svg.appendChild(e);
+  }
+}
+// The region history's undo / redo: the previous or next run, with its vectors on the handles (one undo step).
+function stepRegion(d) {
+  const n = allRuns().length, i = currentIndex() + d;
+  if (i < 0 || i >= n) return status(d < 0 ? "the first region of the history" : "the latest region of the history");
+  selectRun(i, true);
+}
+function selectRun(i, useVectors) {
+  const runs = allRuns();
+  S.current = i === runs.length - 1 ? null : i;
+  const r = runs[i];
+  showRuns(); drawOverlay();
+  if (useVectors && r.melanin) { pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now()); }
+  else { drawScatter(); request("maps", 0, performance.now()); }
+  status(`region ${i + 1} of ${runs.length}: ${runText(r).replace(/&deg;/g, "\u00b0")}`);
+}
 function initViews() {
   for (const vp of document.querySelectorAll(".vp")) {
     let start = null, rect = null;
@@ -406,26 +478,54 @@ function initViews() {
       start = { x: ev.clientX - r.left, y: ev.clientY - r.top, tx: S.view.tx, ty: S.view.ty };
       try { vp.setPointerCapture(ev.pointerId); } catch (e) { /* a synthetic pointer */ }
       if (S.regionMode) { rect = document.createElement("div"); rect.className = "rect"; vp.appendChild(rect); }
+      else if (S.brushMode) { S.paint.cur = [toImageF(start.x, start.y)]; drawOverlay(); }
     });
     vp.addEventListener("pointermove", (ev) => {
       if (!start) return;
       const r = vp.getBoundingClientRect(), x = ev.clientX - r.left, y = ev.clientY - r.top;
       if (rect) Object.assign(rect.style, { left: Math.min(x, start.x) + "px", top: Math.min(y, start.y) + "px", width: Math.abs(x - start.x) + "px", height: Math.abs(y - start.y) + "px" });
-      else { S.view.tx = start.tx + x - start.x; S.view.ty = start.ty + y - start.y; applyView(); }
+      else if (S.paint.cur) {
+        const p = toImageF(x, y), q = S.paint.cur[S.paint.cur.length - 1];
+        if (Math.hypot(p[0] - q[0], p[1] - q[1]) >= 0.5) { S.paint.cur.push(p); drawOverlay(); }
+      } else { S.view.tx = start.tx + x - start.x; S.view.ty = start.ty + y - start.y; applyView(); }
     });
     vp.addEventListener("pointerup", (ev) => {
       if (!start) return;
       const r = vp.getBoundingClientRect(), x = ev.clientX - r.left, y = ev.clientY - r.top;
       if (rect) { rect.remove(); rect = null; runRegion(toImage(start.x, start.y), toImage(x, y)); }
+      else if (S.paint.cur) {
+        const p = toImageF(x, y), q = S.paint.cur[S.paint.cur.length - 1];
+        if (Math.hypot(p[0] - q[0], p[1] - q[1]) >= 0.5) S.paint.cur.push(p);
+        S.paint.strokes.push(S.paint.cur); S.paint.cur = null; syncBrushButtons(); drawOverlay();
+      }
       start = null;
     });
   }
 }
-// viewport pixel -> full-resolution image pixel (row, column)
-function toImage(x, y) {
+// viewport pixel -> full-resolution image pixel (row, column); toImageF: continuous (pixel (i, j) spans
+// rows i..i+1 and columns j..j+1), two decimals, as the brush's strokes are sent
+function toImage(x, y) { const [r, c] = toImageF(x, y); return [Math.round(r), Math.round(c)]; }
+function toImageF(x, y) {
   const px = (x - S.view.tx) / S.view.s, py = (y - S.view.ty) / S.view.s;
-  const k = S.info.width / S.dims.w;
-  return [Math.round(py * k), Math.round(px * k)];
+  const k = S.info.width / S.dims.w, r2 = (v) => Math.round(v * 100) / 100;
+  return [r2(py * k), r2(px * k)];
+}
+// ICA on the painted strokes (the skin's core inside them, labrig.region_mask); the run joins the history
+async function runBrush() {
+  if (!S.paint.strokes.length) return status("paint a region first (Brush: paint, then drag on a view)", true);
+  const brush = { radius: brushRadius(), strokes: S.paint.strokes };
+  status(`ICA on ${brush.strokes.length} painted stroke(s), radius ${brush.radius} px ...`);
+  S.lastRegion = regionRequest({ brush }, () => { S.paint.strokes = []; syncBrushButtons(); });
+  return S.lastRegion;
+}
+async function regionRequest(body, done) {
+  try {
+    const r = await api("/api/region", body);
+    S.info.runs = r.runs; S.current = null; if (done) done();
+    showRuns(); drawOverlay(); drawScatter();
+    status(`ICA: score ${r.run.score_deg == null ? "-" : r.run.score_deg.toFixed(3) + " deg"}; ${r.run.reason}`);
+    request("maps", 0, performance.now());
+  } catch (e) { status(e.message, true); }
 }
 async function runRegion(a, b) {
   S.lastRegion = runRegion1(a, b);
@@ -436,23 +536,24 @@ async function runRegion1(a, b) {
   const reg = [clamp(Math.min(a[0], b[0]), S.info.height), clamp(Math.max(a[0], b[0]), S.info.height),
     clamp(Math.min(a[1], b[1]), S.info.width), clamp(Math.max(a[1], b[1]), S.info.width)];
   status(`ICA on rows ${reg[0]}..${reg[1]}, columns ${reg[2]}..${reg[3]} ...`);
-  try {
-    const r = await api("/api/region", { region: reg });
-    S.info.runs = r.runs; showRuns(); drawScatter();
-    status(`ICA: score ${r.run.score_deg == null ? "-" : r.run.score_deg.toFixed(3) + " deg"}; ${r.run.reason}`);
-    request("maps", 0, performance.now());
-  } catch (e) { status(e.message, true); }
+  return regionRequest({ region: reg });
 }
 // The region history: the runs an earlier save kept (not run again in this opening) first, then this opening's.
+function runText(r) {
+  const where = r.brush ? `painted (${r.brush.strokes.length} stroke${r.brush.strokes.length === 1 ? "" : "s"}, radius ${r.brush.radius} px, ${r.pixels} px) in rows ${r.region[0]}..${r.region[1]}, cols ${r.region[2]}..${r.region[3]}`
+    : r.region ? "rows " + r.region[0] + ".." + r.region[1] + ", cols " + r.region[2] + ".." + r.region[3] : "automatic region";
+  return `${where}: score ${r.score_deg == null ? "-" : r.score_deg.toFixed(3) + "&deg;"}, ${r.physical == null ? "no estimate" : r.physical ? "physical" : "unphysical"} (${String(r.time).replace(/</g, "&lt;")})`;
+}
 function showRuns() {
-  const text = (r) => `${r.region ? "rows " + r.region[0] + ".." + r.region[1] + ", cols " + r.region[2] + ".." + r.region[3] : "automatic region"}: score ${r.score_deg == null ? "-" : r.score_deg.toFixed(3) + "&deg;"}, ${r.physical == null ? "no estimate" : r.physical ? "physical" : "unphysical"} (${String(r.time).replace(/</g, "&lt;")})`;
-  const saved = S.info.saved_runs || [];
-  $("runs").innerHTML = saved.map((r, i) => `<li class="saved" data-s="${i}" title="kept by the saved decision">saved: ${text(r)}</li>`).join("") +
-    S.info.runs.map((r, i) => `<li data-i="${i}">${text(r)}</li>`).join("");
+  const saved = S.info.saved_runs || [], cur = currentIndex();
+  $("runs").innerHTML = saved.map((r, i) => `<li class="saved${i === cur ? " current" : ""}" data-s="${i}" title="kept by the saved decision">saved: ${runText(r)}</li>`).join("") +
+    S.info.runs.map((r, i) => `<li data-i="${i}"${saved.length + i === cur ? ' class="current"' : ""}>${runText(r)}</li>`).join("");
   for (const li of $("runs").querySelectorAll("li")) li.addEventListener("click", () => {
-    const r = li.dataset.s !== undefined ? saved[+li.dataset.s] : S.info.runs[+li.dataset.i]; if (!r.melanin) return;
-    pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now());
+    selectRun(li.dataset.s !== undefined ? +li.dataset.s : saved.length + +li.dataset.i, true);
   });
+  const n = allRuns().length;
+  $("region-pos").innerHTML = `region ${cur + 1} of ${n}${cur === n - 1 ? " (latest)" : ""}: ${runText(allRuns()[cur])}`;
+  $("region-prev").disabled = cur <= 0; $("region-next").disabled = cur >= n - 1;
 }
 
 // ------------------------------------------------------------------ start
@@ -492,7 +593,13 @@ async function main() {
   syncControls(); showRuns(); showSaved(); showReference(); initScatter(); initKeys(); initSliders(); initViews(); applyView();
   $("undo").onclick = undo;
   $("region-mode").onclick = toggleRegion;
-  $("use-ica").onclick = () => { const r = I.runs[I.runs.length - 1]; if (!r.melanin) return status("the latest ICA run gave no estimate", true); pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now()); };
+  $("brush-mode").onclick = toggleBrush;
+  $("brush-run").onclick = runBrush;
+  $("brush-clear").onclick = () => { S.paint.strokes = []; syncBrushButtons(); drawOverlay(); };
+  $("brush-size").addEventListener("input", drawOverlay);
+  $("region-prev").onclick = () => stepRegion(-1);
+  $("region-next").onclick = () => stepRegion(1);
+  $("use-ica").onclick = () => { const r = currentRun(); if (!r.melanin) return status("the latest ICA run gave no estimate", true); pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now()); };
   $("use-default").onclick = () => { pushUndo(); S.basis = { melanin: I.default.melanin, hemoglobin: I.default.hemoglobin }; setBasis("melanin", I.default.melanin, false, performance.now()); };
   $("save").onclick = save;
   $("use-reference").onclick = useReference;
@@ -501,10 +608,10 @@ async function main() {
   $("save-basis").onclick = async () => { try { const r = await api("/api/save-basis", { basis: S.basis }); status("saved " + r.basis); } catch (e) { status(e.message, true); } };
   $("export").onclick = async () => {
     status("exporting at full resolution ...");
-    try { const r = await api("/api/export", { basis: S.basis, edit: editBody(S.edit), name: $("export-name").value }); status(`wrote ${r.output} (${r.seconds.toFixed(1)} s); reproduce: ${r.command.join(" ")}`); } catch (e) { status(e.message, true); }
+    try { const r = await api("/api/export", { basis: S.basis, edit: editBody(S.edit), name: $("export-name").value, ...runBody() }); status(`wrote ${r.output} (${r.seconds.toFixed(1)} s); reproduce: ${r.command.join(" ")}`); } catch (e) { status(e.message, true); }
   };
   await Promise.all([loadStatic("diffuse"), loadStatic("skin")]);
-  initCanvases();
+  initCanvases(); drawOverlay();
   const t0 = performance.now();
   const p = Promise.all([waitPaint("maps", 0), waitPaint("edited", 0)]);
   request("maps", 0, t0); request("edited", 0, t0);

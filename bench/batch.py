@@ -1,27 +1,46 @@
 """Batch work on Dask (issue 18, item 5): PSF fits over many sessions with 2 workers against serial, Monte Carlo
-photons/s with 1 and 2 workers, and the overhead per task. All ratios come from one run on one machine.
+photons/s and time to a target error with 1 and 2 workers, and the overhead per task. All ratios come from one
+run on one machine.
 
-    python bench/batch.py [--sessions 8] [--photons 400000] [--json]
+    python bench/batch.py [--sessions 8] [--repeats 3] [--photons 400000] [--json]
 
 The PSF sessions are small simulated spots (tests/_labrig_testing/batch_sessions.py: 64 x 64 px, 3 exposures,
-two lit channels), fitted with fit-psf's defaults (dipole, 64 walkers, the convergence stop): the fit dominates,
-as in real sessions. Serial is labrig.psf_archive.fit_session per session in this process (labrig fit-psf);
-batch is labrig.batch.fit_sessions on an embedded LocalCluster started beforehand (its start-up is reported
-apart). Other processes on the machine take cores too: rerun when the figures matter.
+two lit channels), fitted with fit-psf's defaults (dipole, 64 walkers, the convergence stop). Serial is
+labrig.psf_archive.fit_session per session in this process (labrig fit-psf); batch is labrig.batch.fit_sessions
+on an embedded LocalCluster started beforehand (its start-up is reported apart). Serial and batch alternate over
+``--repeats`` repetitions (fresh copies of the sessions each time), so a burst of load elsewhere hits both; the
+figure is the median ratio, with the spread.
+
+Two controls in the same run say what the figure is measured against:
+
+* ceiling: the same fits alone (no session I/O) on two plain processes side by side against one in this process,
+  which is what the machine's two cores give right now, other users' load included;
+* Dask's defaults: the same batch on a LocalCluster with Dask's own settings (its MALLOC_TRIM_THRESHOLD_ in the
+  workers, its periodic chores), which labrig.batch.connect changes (see MALLOC_TRIM, EMBEDDED_CONFIG there).
+
+Other processes on the machine take cores too: the load average is printed before and after.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
+import multiprocessing
 import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+FIT: dict[str, Any] = {"model": "dipole", "settings": {"n": 1.4, "beam_waist_mm": 0.0}, "seed": 0}
+THREAD_ENV = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _noop(x: int) -> int:
@@ -45,96 +64,202 @@ def _warm() -> None:
     simulate(Layer(mua=0.1, mus=10.0, g=0.9, n=1.4), photons=5000, seed=0, threads=1)
 
 
+def _fits_alone(jobs: list[Any]) -> float:
+    """Wall seconds of run_fit over ``jobs`` in this process (the ceiling's unit of work)."""
+    from labrig.psf_archive import run_fit
+
+    _warm_fits()
+    run_fit(jobs[0])  # first-call costs out of the clock
+    t0 = time.perf_counter()
+    for j in jobs:
+        run_fit(j)
+    return time.perf_counter() - t0
+
+
+def _load() -> str:
+    return " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def _copies(fresh: list[Path], tmp: Path, tag: str) -> list[str]:
+    out = []
+    for i, p in enumerate(fresh):
+        q = tmp / f"{tag}_{i}.h5"
+        shutil.copy(p, q)
+        out.append(str(q))
+    return out
+
+
+def _serial(paths: list[str]) -> tuple[float, float, int]:
+    """(wall s, CPU s, fits) of labrig fit-psf over ``paths`` in this process."""
+    from labrig.psf_archive import fit_session
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    n = sum(len(fit_session(p, **FIT)["fitted"]) for p in paths)
+    return time.perf_counter() - t0, time.process_time() - c0, n
+
+
+def _batch(client: Any, paths: list[str], log: Any) -> tuple[float, float, int]:
+    """(wall s, CPU s of the workers and this process, fits) of fit_sessions over ``paths``."""
+    from labrig.batch import fit_sessions
+
+    w0, c0 = client.run(_cpu), time.process_time()
+    t0 = time.perf_counter()
+    out = fit_sessions(client, paths, log=log, **FIT)
+    wall = time.perf_counter() - t0
+    w1 = client.run(_cpu)
+    assert out["failed"] == 0
+    return wall, sum(w1[k] - w0[k] for k in w1 if k in w0) + time.process_time() - c0, out["fits"]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sessions", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=3, help="serial/batch repetitions, alternating [3]")
     ap.add_argument("--photons", type=int, default=400_000)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
 
     from _labrig_testing.batch_sessions import make_psf_session
+    from distributed import Client, LocalCluster
 
-    from labrig.batch import connect, fit_sessions
-    from labrig.psf_archive import fit_session
+    from labrig.batch import MALLOC_TRIM, USER_MALLOC_TRIM, connect
+    from labrig.psf_archive import FitJob, plan_fits
+    from labrig.session import open_session
     from labrig.sim.mc_dask import simulate as simulate_on
     from labrig.sim.montecarlo import Layer, simulate
 
-    fit = {"model": "dipole", "settings": {"n": 1.4, "beam_waist_mm": 0.0}, "seed": 0}
-    res: dict[str, float | int | str] = {"cores": os.cpu_count() or 1, "sessions": a.sessions}
+    res: dict[str, Any] = {"cores": os.cpu_count() or 1, "sessions": a.sessions, "load_start": _load()}
     tmp = Path(tempfile.mkdtemp(prefix="labrig-bench-batch-"))
     devnull = open(os.devnull, "w")  # the progress lines are not the figures
     try:
         fresh = [make_psf_session(tmp / f"fresh{i}.h5", i, mua=0.02 + 0.01 * (i % 5)) for i in range(a.sessions)]
-        for tag in ("serial", "batch"):
-            for i, p in enumerate(fresh):
-                shutil.copy(p, tmp / f"{tag}{i}.h5")
         _warm_fits()
-        t0, c0 = time.perf_counter(), time.process_time()
-        n_fits = 0
-        for i in range(a.sessions):
-            n_fits += len(fit_session(str(tmp / f"serial{i}.h5"), **fit)["fitted"])  # type: ignore[arg-type]
-        serial_s = time.perf_counter() - t0
-        # cores used = CPU seconds / wall seconds: below 1 serially (or 2 in a batch), other processes had the rest
-        res.update(fits=n_fits, serial_s=round(serial_s, 2), serial_fits_per_s=round(n_fits / serial_s, 3),
-                   serial_cores_used=round((time.process_time() - c0) / serial_s, 2))
+        _serial(_copies(fresh[:1], tmp, "warm"))  # the first fit's one-time costs out of the clock
 
         t0 = time.perf_counter()
+        rows: list[dict[str, float]] = []
         with connect(None, workers=2, dashboard=None, log=devnull) as cl:
-            cl.client.gather(cl.client.map(_noop, range(4)))  # the workers are up
-            cl.client.run(_warm_fits)
+            c = cl.client
+            c.gather(c.map(_noop, range(4)))  # the workers are up
+            c.run(_warm_fits)
             res["cluster_start_s"] = round(time.perf_counter() - t0, 2)
-            w0, c0 = cl.client.run(_cpu), time.process_time()
-            t0 = time.perf_counter()
-            out = fit_sessions(cl.client, [str(tmp / f"batch{i}.h5") for i in range(a.sessions)], log=devnull,
-                               **fit)  # type: ignore[arg-type]
-            batch_s = time.perf_counter() - t0
-            w1 = cl.client.run(_cpu)
-            used = sum(w1[k] - w0[k] for k in w1 if k in w0) + time.process_time() - c0
-            res["batch_cores_used"] = round(used / batch_s, 2)
-            assert out["fits"] == n_fits and out["failed"] == 0
-            res.update(batch_s=round(batch_s, 2), batch_fits_per_s=round(n_fits / batch_s, 3),
-                       fit_speedup_2_workers=round(serial_s / batch_s, 2))
+            _batch(c, _copies(fresh[:2], tmp, "warmb"), devnull)  # each worker's first fit out of the clock
+            for rep in range(a.repeats):
+                row: dict[str, float] = {}
+                for tag in (("serial", "batch") if rep % 2 == 0 else ("batch", "serial")):
+                    paths = _copies(fresh, tmp, f"{tag}{rep}")
+                    wall, cpu, n = _serial(paths) if tag == "serial" else _batch(c, paths, devnull)
+                    row.update({f"{tag}_s": wall, f"{tag}_cpu_s": cpu, "fits": n})
+                row["ratio"] = row["serial_s"] / row["batch_s"]
+                rows.append(row)
             # overhead per task: trivial tasks, in a burst and one after another
             n = 400
             t0 = time.perf_counter()
-            cl.client.gather(cl.client.map(_noop, range(n), pure=False))
+            c.gather(c.map(_noop, range(n), pure=False))
             res["overhead_ms_per_task_burst"] = round(1e3 * (time.perf_counter() - t0) / n, 3)
             t0 = time.perf_counter()
             for i in range(50):
-                cl.client.submit(_noop, i, pure=False).result()
+                c.submit(_noop, i, pure=False).result()
             res["overhead_ms_per_task_roundtrip"] = round(1e3 * (time.perf_counter() - t0) / 50, 3)
             layer = Layer(mua=0.1, mus=10.0, g=0.9, n=1.4)
-            cl.client.run(_warm)  # numba's kernels loaded in every worker
+            c.run(_warm)  # numba's kernels loaded in every worker
             t0 = time.perf_counter()
-            r2 = simulate_on(cl.client, layer, photons=a.photons, seed=1, log=devnull)
+            r2 = simulate_on(c, layer, photons=a.photons, seed=1, log=devnull)
             res["mc_photons_per_s_2_workers"] = round(r2.photons / (time.perf_counter() - t0))
+            # time to a target error: the issue's medium, 2 % median relative se over R(r)'s 20 bins to 3
+            # transport mfp (bench/mc_equal_error.py's target); the rounds and the stop are the serial run's
+            deep = Layer(mua=0.01, mus=1.0, g=0.9, n=1.4)
+            target = dict(target_error=0.02, target_on="R_r", radial_bins=20, r_max=3.0 / (0.01 + 0.1), seed=7)
+            t0 = time.perf_counter()
+            e2 = simulate_on(c, deep, log=devnull, **target)  # type: ignore[arg-type]
+            res["mc_target_s_2_workers"] = round(time.perf_counter() - t0, 3)
         with connect(None, workers=1, dashboard=None, log=devnull) as cl:
             # one worker, one numba thread: the per-core rate the two workers are compared with
             cl.client.run(_warm)
             t0 = time.perf_counter()
             r1 = simulate_on(cl.client, layer, photons=a.photons, seed=1, threads=1, log=devnull)
             res["mc_photons_per_s_1_worker"] = round(r1.photons / (time.perf_counter() - t0))
-        assert r1.Rd == r2.Rd  # the same batches, the same seeds
+            t0 = time.perf_counter()
+            e1 = simulate_on(cl.client, deep, threads=1, log=devnull, **target)  # type: ignore[arg-type]
+            res["mc_target_s_1_worker"] = round(time.perf_counter() - t0, 3)
+        assert r1.Rd == r2.Rd and (e1.photons, e1.Rd) == (e2.photons, e2.Rd)  # the same batches and seeds
+        res["mc_target_photons"] = e1.photons
         simulate(layer, photons=20_000, seed=1, threads=1)
         s1 = simulate(layer, photons=a.photons, seed=1, threads=1)
         res["mc_photons_per_s_serial_1_thread"] = round(s1.photons / s1.seconds)
         res["mc_speedup_2_workers"] = round(res["mc_photons_per_s_2_workers"] / res["mc_photons_per_s_1_worker"], 2)
+        res["mc_target_speedup_2_workers"] = round(res["mc_target_s_1_worker"] / res["mc_target_s_2_workers"], 2)
+
+        # control 1: Dask's own settings, the same batch next to a serial pass
+        env = {k: "1" for k in THREAD_ENV}
+        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None, silence_logs=logging.ERROR, env=env) as lc, Client(lc) as dc:
+            dc.run(_warm_fits)
+            _batch(dc, _copies(fresh[:2], tmp, "warmd"), devnull)
+            d_wall, _cpu_d, _n = _batch(dc, _copies(fresh, tmp, "daskdefault"), devnull)
+        s_wall, _cpu_s, _n = _serial(_copies(fresh, tmp, "serialdefault"))
+        res["dask_defaults_ratio"] = round(s_wall / d_wall, 2)
+
+        # control 2: the ceiling, the fits alone on two plain processes against one
+        jobs: list[Any] = []
+        for p in _copies(fresh, tmp, "plan"):
+            with open_session(p, "a") as s:
+                jobs += [j for j in plan_fits(s, **FIT) if isinstance(j, FitJob)]
+        one = _fits_alone(jobs)
+        # two fresh processes as the embedded workers start: one thread each, glibc's malloc as in this process
+        # (the LocalCluster above left Dask's MALLOC_TRIM_THRESHOLD_ in os.environ)
+        saved = {k: os.environ.get(k) for k in (*THREAD_ENV, MALLOC_TRIM)}
+        os.environ.update(env)
+        os.environ.pop(MALLOC_TRIM, None)
+        if USER_MALLOC_TRIM is not None:
+            os.environ[MALLOC_TRIM] = USER_MALLOC_TRIM
+        try:
+            with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+                list(pool.map(_noop, range(2)))
+                halves = [jobs[0::2], jobs[1::2]]
+                two = max(pool.map(_fits_alone, halves))  # each half's own clock (after its warm-up fit): the slower
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        res["ceiling_ratio"] = round(one / two, 2)
     finally:
         devnull.close()
         shutil.rmtree(tmp, ignore_errors=True)
+
+    ratios = [r["ratio"] for r in rows]
+    res.update(fits=int(rows[0]["fits"]), repeats=len(rows), fit_speedup_2_workers=round(statistics.median(ratios), 2),
+               fit_speedup_min=round(min(ratios), 2), fit_speedup_max=round(max(ratios), 2),
+               serial_s=round(statistics.median(r["serial_s"] for r in rows), 2),
+               batch_s=round(statistics.median(r["batch_s"] for r in rows), 2),
+               serial_cores_used=round(statistics.median(r["serial_cpu_s"] / r["serial_s"] for r in rows), 2),
+               batch_cores_used=round(statistics.median(r["batch_cpu_s"] / r["batch_s"] for r in rows), 2),
+               cpu_per_fit_serial=round(statistics.median(r["serial_cpu_s"] for r in rows) / rows[0]["fits"], 3),
+               cpu_per_fit_batch=round(statistics.median(r["batch_cpu_s"] for r in rows) / rows[0]["fits"], 3),
+               load_end=_load())
     if a.json:
         print(json.dumps(res))
-    else:
-        print(f"PSF fits: {res['fits']} fits over {res['sessions']} sessions on {res['cores']} core(s): serial "
-              f"{res['serial_s']} s ({res['serial_fits_per_s']} fits/s), 2 workers {res['batch_s']} s "
-              f"({res['batch_fits_per_s']} fits/s): {res['fit_speedup_2_workers']}x (target >= 1.8x); cores used "
-              f"(CPU s / wall s) serial {res['serial_cores_used']}, batch {res['batch_cores_used']} (workers and "
-              f"client); cluster start-up {res['cluster_start_s']} s apart")
-        print(f"Monte Carlo: {res['mc_photons_per_s_1_worker']} photons/s with 1 worker, "
-              f"{res['mc_photons_per_s_2_workers']} with 2 ({res['mc_speedup_2_workers']}x); serial 1 thread "
-              f"{res['mc_photons_per_s_serial_1_thread']} photons/s")
-        print(f"overhead per task: {res['overhead_ms_per_task_burst']} ms in a burst of 400, "
-              f"{res['overhead_ms_per_task_roundtrip']} ms one after another (submit to result)")
+        return 0
+    print(f"load average at the start {res['load_start']}, at the end {res['load_end']} ({res['cores']} cores)")
+    print(f"PSF fits: {res['fits']} fits over {res['sessions']} sessions, {res['repeats']} alternating repetitions: "
+          f"serial {res['serial_s']} s, 2 workers {res['batch_s']} s (medians): {res['fit_speedup_2_workers']}x "
+          f"(spread {res['fit_speedup_min']}-{res['fit_speedup_max']}x; target >= 1.8x); each: "
+          + ", ".join(f"{r['ratio']:.2f}x" for r in rows))
+    print(f"  cores used (CPU s / wall s) serial {res['serial_cores_used']}, batch {res['batch_cores_used']} (workers "
+          f"and client); CPU s per fit serial {res['cpu_per_fit_serial']}, batch {res['cpu_per_fit_batch']}; "
+          f"cluster start-up {res['cluster_start_s']} s apart")
+    print(f"  controls: the fits alone on 2 plain processes {res['ceiling_ratio']}x one (what the cores give now); "
+          f"the batch on a LocalCluster with Dask's default settings {res['dask_defaults_ratio']}x serial")
+    print(f"Monte Carlo: {res['mc_photons_per_s_1_worker']} photons/s with 1 worker, "
+          f"{res['mc_photons_per_s_2_workers']} with 2 ({res['mc_speedup_2_workers']}x); serial 1 thread "
+          f"{res['mc_photons_per_s_serial_1_thread']} photons/s")
+    print(f"  to 2 % on R(r) (mua 0.01, mus 1, g 0.9, n 1.4; {res['mc_target_photons']} photons, the same with 1 and "
+          f"2): {res['mc_target_s_1_worker']} s with 1 worker, {res['mc_target_s_2_workers']} s with 2 "
+          f"({res['mc_target_speedup_2_workers']}x)")
+    print(f"overhead per task: {res['overhead_ms_per_task_burst']} ms in a burst of 400, "
+          f"{res['overhead_ms_per_task_roundtrip']} ms one after another (submit to result)")
     return 0
 
 

@@ -23,11 +23,17 @@ one process (MCML is single-threaded) and once as two processes side by side (th
 
     python bench/mc_equal_error.py            # about 4 minutes on 2 idle cores (three media)
     python bench/mc_equal_error.py --quick    # about 30 seconds (the first medium, fewer repeats)
+    python bench/mc_equal_error.py --dask     # also labrig on 2 Dask workers (labrig sim mc --scheduler)
+
+With ``--dask`` a row "labrig 2 Dask workers" runs the same batches and seeds as "labrig x1" (so the same
+numbers, asserted) on an embedded cluster of two worker processes with one numba thread each; its wall time
+includes the tasks' round trips, which short runs (``--quick``: 0.1 to 0.3 s each) feel most.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import statistics
@@ -78,10 +84,20 @@ def to_target(seconds: float, rel: float, target: float) -> float:
     return seconds * (rel / target) ** 2
 
 
-def run_labrig(layer: Layer, per: int, batches: int, seed: int, threads: int, **est) -> dict:
+def run_labrig(layer: Layer, per: int, batches: int, seed: int, threads: int, client=None, **est) -> dict:
+    """labrig's run in this process, or (``client``) on a Dask cluster's workers with ``threads`` numba threads
+    each (labrig.sim.mc_dask: the same batches and seeds, so the same numbers; ``cpu`` is then this process's
+    only, and ``wall`` includes the tasks' round trips)."""
     t0 = time.process_time()
-    res = simulate(layer, photons=per * batches, batch_photons=per, seed=seed, threads=threads, radial_bins=NR,
-                   r_max=r_max(layer), **est)
+    kw = dict(photons=per * batches, batch_photons=per, seed=seed, threads=threads, radial_bins=NR,
+              r_max=r_max(layer), **est)
+    if client is None:
+        res = simulate(layer, **kw)
+    else:
+        from labrig.sim.mc_dask import simulate as simulate_on
+
+        with open(os.devnull, "w") as quiet:  # the progress lines are not the figures
+            res = simulate_on(client, layer, log=quiet, **kw)
     cpu = time.process_time() - t0
     # per-batch Rd from its batch standard error is not needed: Rd_se_batches is the spread of the batches
     rel_rd = res.Rd_se_batches / res.Rd
@@ -127,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer batches and repeats (CI)")
     ap.add_argument("--repeats", type=int, default=None, help="interleaved repeats (default 5, quick 3)")
+    ap.add_argument("--dask", action="store_true", help="also labrig on an embedded Dask cluster of 2 workers, one "
+                    "numba thread each (labrig sim mc --scheduler; needs labrig[distributed])")
     args = ap.parse_args(argv)
     repeats = args.repeats or (3 if args.quick else 5)
     batches = 32 if args.quick else 64
@@ -150,8 +168,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"C reference: bench/mcml_ref/mcml_ref.c built with {c_ref.find_compiler()} {' '.join(c_ref.CFLAGS)} -lm")
     mcml = {"roulette": MCML_ROULETTE, "exit_scoring": "all-or-none"}
     all_ok = True
+    stack = contextlib.ExitStack()  # the embedded cluster of --dask, closed after the cases
+    client = None
+    if args.dask:
+        from labrig.batch import connect
+
+        client = stack.enter_context(connect(None, workers=2, dashboard=None, log=stack.enter_context(
+            open(os.devnull, "w")))).client
+        client.run(simulate, Layer(1.0, 9.0, 0.75, 1.0, 0.2), photons=100, seed=0, radial_bins=2, r_max=1.0,
+                   threads=1)  # numba's kernels compiled or loaded in every worker
+        print("labrig on Dask: an embedded LocalCluster of 2 worker processes, 1 numba thread each")
     for name, layer, per in cases:
-        rows: dict[str, list[dict]] = {"C": [], "C x2": [], "lab": [], "lab x2": [], "lab mcml": []}
+        rows: dict[str, list[dict]] = {"C": [], "C x2": [], "lab": [], "lab x2": [], "lab mcml": [], "lab dask": []}
         for rep in range(repeats):  # interleaved, so that a burst of load elsewhere hits all alike
             seed = 1000 + rep
             rows["C"].append(run_c(exe, layer, per, batches, seed))
@@ -159,6 +187,9 @@ def main(argv: list[str] | None = None) -> int:
             rows["lab mcml"].append(run_labrig(layer, per, batches, seed, 1, **mcml))
             rows["lab x2"].append(run_labrig(layer, per, batches, seed, two))
             rows["C x2"].append(run_c(exe, layer, per, batches, seed + 500, processes=2))
+            if client is not None:  # the same batches and seeds as "lab": the same numbers, other clocks
+                rows["lab dask"].append(run_labrig(layer, per, batches, seed, 1, client))
+                assert rows["lab dask"][-1]["Rd"] == rows["lab"][-1]["Rd"]
         print()
         print(f"{name}: R(r) to {r_max(layer):.2f} mm, {per} photons per batch")
         hdr = (f"{'program':22s} {'Rd':>8s} {'se':>8s} {'events/ph':>9s} {'us/ph':>6s} {'var/ph':>7s} {'(mom.)':>7s} "
@@ -171,8 +202,11 @@ def main(argv: list[str] | None = None) -> int:
         cw_rr = _median(rows["C"], "rel_rr", TARGET_RR, "wall")
         for key, label, clock in (("C", "C ref, 1 core (cpu)", "cpu"), ("lab mcml", "labrig MCML est. x1", "cpu"),
                                   ("lab", "labrig x1 (cpu)", "cpu"), ("C", "C ref, 1 process wall", "wall"),
-                                  ("C x2", "C ref, 2 processes", "wall"), ("lab x2", f"labrig x{two} (wall)", "wall")):
+                                  ("C x2", "C ref, 2 processes", "wall"), ("lab x2", f"labrig x{two} (wall)", "wall"),
+                                  ("lab dask", "labrig 2 Dask workers", "wall")):
             rr = rows[key]
+            if not rr:
+                continue
             t_rd = _median(rr, "rel_rd", TARGET_RD, clock)
             t_rr = _median(rr, "rel_rr", TARGET_RR, clock)
             base_rd, base_rr = (c_rd, c_rr) if clock == "cpu" else (cw_rd, cw_rr)
@@ -190,6 +224,12 @@ def main(argv: list[str] | None = None) -> int:
         c2_rr = _median(rows["C x2"], "rel_rr", TARGET_RR, "wall")
         print(f"labrig x{two} against the C reference as 2 processes side by side (2 cores each): Rd x{c2_rd / l2_rd:.2f}, "
               f"R(r) x{c2_rr / l2_rr:.2f}")
+        if rows["lab dask"]:
+            ld_rd = _median(rows["lab dask"], "rel_rd", TARGET_RD, "wall")
+            ld_rr = _median(rows["lab dask"], "rel_rr", TARGET_RR, "wall")
+            print(f"labrig on 2 Dask workers against the C reference as 1 process (MCML is single-threaded): Rd "
+                  f"x{cw_rd / ld_rd:.2f}, R(r) x{cw_rr / ld_rr:.2f}; as 2 processes: Rd x{c2_rd / ld_rd:.2f}, "
+                  f"R(r) x{c2_rr / ld_rr:.2f}")
         # the new estimator against MCML's (same program) and against the C reference: within 3 standard errors
         new = rows["lab"]  # "lab x2" ran the same seeds: the same numbers (results do not depend on threads)
         old = rows["lab mcml"]
@@ -221,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"stop rule, target {100 * target:g} % on {target_on:3s} (x{two}): median {statistics.median(phs):9.0f} "
                   f"photons in {statistics.median(walls):6.3f} s wall; C ref 1 process needs {base:6.3f} s: "
                   f"x{base / statistics.median(walls):.2f}")
+    stack.close()
     load = os.getloadavg()
     print()
     print(f"load average at the end: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (wall-clock ratios are unreliable when "

@@ -35,6 +35,28 @@ from labrig.errors import ArchiveError, ConfigError, LabrigError
 #: sessions held open (locked) at once by fit_sessions: enough to keep the workers fed while the client reads
 MAX_OPEN_SESSIONS = 16
 
+#: glibc's malloc setting that Dask's nanny puts into every worker's environment before it spawns it
+#: (distributed.nanny.pre-spawn-environ, 65536: freed memory goes back to the system at once). Any explicit
+#: trim threshold also switches off glibc's adaptive mmap threshold (mallopt(3), M_MMAP_THRESHOLD), so each
+#: array above 128 KiB is a fresh mmap, zero-filled page by page: a PSF fit in such a worker took ~450,000 page
+#: faults for 16 fits and 1.4-1.6x its CPU in-process (bench/batch.py's 1.3x instead of ~2x on 2 cores).
+#: The embedded cluster's workers get the user's own setting, or none.
+MALLOC_TRIM = "MALLOC_TRIM_THRESHOLD_"
+#: the user's value, read before a cluster of this process could set it (the nanny sets it in os.environ too)
+USER_MALLOC_TRIM = os.environ.get(MALLOC_TRIM)
+
+#: Dask settings of the embedded cluster: its periodic chores, spaced out. With Dask's defaults an idle worker
+#: took 4 % of a core and the client with the scheduler and nannies 5-6 % (together 13 % of one of the 2 cores
+#: here, taken from the fits), with these 0.7 % and 1.4 %: the event-loop tick (20 ms, which only measures
+#: how late the loop runs), the stack sampler behind the dashboard's profile page (10 ms), the system monitor
+#: (500 ms) and the memory monitor (100 ms; 500 ms still stops a runaway worker within a second).
+EMBEDDED_CONFIG: dict[str, str] = {
+    "distributed.admin.tick.interval": "200ms",
+    "distributed.worker.profile.interval": "100ms",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.worker.memory.monitor-interval": "500ms",
+}
+
 
 def import_distributed() -> Any:
     try:
@@ -65,13 +87,17 @@ class Cluster:
 def connect(scheduler: str | None = None, *, workers: int | None = None, dashboard: str | None = "127.0.0.1:8787",
             log: TextIO | None = None) -> Iterator[Cluster]:
     """A Dask client: ``scheduler`` None or "local" starts an embedded LocalCluster (``workers`` processes,
-    default one per core, one task each; NUMBA_NUM_THREADS = cores // workers in each), else connects to the
-    scheduler at that address. The dashboard link is said on ``log`` (stderr by default)."""
+    default one per core, one task each; NUMBA_NUM_THREADS = cores // workers in each; glibc's malloc as in
+    this process, not Dask's trim threshold: see :data:`MALLOC_TRIM`; Dask's periodic chores spaced out:
+    :data:`EMBEDDED_CONFIG`), else connects to the scheduler at that address. The dashboard link is said on
+    ``log`` (stderr by default)."""
     distributed = import_distributed()
     log = sys.stderr if log is None else log
     if scheduler in (None, "", "local"):
         import logging
         import warnings
+
+        import dask
 
         cores = os.cpu_count() or 1
         n = int(workers) if workers else cores
@@ -81,12 +107,21 @@ def connect(scheduler: str | None = None, *, workers: int | None = None, dashboa
         env = {name: str(threads) for name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                               "MKL_NUM_THREADS")}  # cores = workers x threads, BLAS too
         has_bokeh = _has("bokeh")
-        with warnings.catch_warnings():  # "port 8787 is in use, using another": said below with the link
-            warnings.simplefilter("ignore", UserWarning)
+        if USER_MALLOC_TRIM is None:  # a cluster started before in this process left Dask's value in os.environ
+            os.environ.pop(MALLOC_TRIM, None)
+        else:
+            os.environ[MALLOC_TRIM] = USER_MALLOC_TRIM
+        cfg = {**EMBEDDED_CONFIG, f"distributed.nanny.pre-spawn-environ.{MALLOC_TRIM}": USER_MALLOC_TRIM}
+        with warnings.catch_warnings(), dask.config.set(cfg):  # the nannies pass it on to the workers they start
+            warnings.simplefilter("ignore", UserWarning)  # "port 8787 is in use, using another": said with the link
             cl = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                           dashboard_address=dashboard if has_bokeh else None,
                                           silence_logs=logging.ERROR, env=env)
-        client = distributed.Client(cl)
+            try:
+                client = distributed.Client(cl)
+            except BaseException:
+                cl.close()
+                raise
         try:
             c = Cluster(client, n, threads, client.dashboard_link if has_bokeh and dashboard else None, True)
             print(f"labrig batch: {c.describe()}", file=log)

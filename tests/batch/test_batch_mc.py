@@ -49,6 +49,19 @@ def test_sim_mc_scheduler_option(cluster, capsys):
     assert {k: v for k, v in dist.items() if k != "seconds"} == {k: v for k, v in serial.items() if k != "seconds"}
 
 
+def test_sim_mc_scheduler_takes_the_estimator_and_stop_flags(cluster, capsys):
+    cl, _client = cluster
+    base = ["sim", "mc", "--mua", "0.1", "--mus", "10", "--g", "0.9", "--n", "1.4", "--target-error", "0.05",
+            "--target-on", "R_r", "--radial-bins", "6", "--r-max", "2", "--mcml-estimator", "--json"]
+    assert main(base) == 0
+    serial = json.loads(capsys.readouterr().out)
+    assert main([*base, "--scheduler", cl.scheduler_address]) == 0
+    dist = json.loads(capsys.readouterr().out)
+    assert {k: v for k, v in dist.items() if k != "seconds"} == {k: v for k, v in serial.items() if k != "seconds"}
+    assert main([*base[:-2], "--json"]) == 0  # without --mcml-estimator: labrig's estimator, other numbers
+    assert json.loads(capsys.readouterr().out)["R_r"] != serial["R_r"]
+
+
 def test_phantom_experiment_calls_run_on_workers(cluster):
     from labrig.sim.mc_experiment import run_experiment
 
@@ -75,17 +88,45 @@ def _numba_threads() -> int:
     return int(numba.config.NUMBA_NUM_THREADS)
 
 
-def test_the_embedded_cluster_is_on_loopback_with_workers_times_threads_cores():
+def _malloc_and_chores() -> tuple:
+    import os
+
+    import dask
+
+    from labrig.batch import EMBEDDED_CONFIG
+
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), {k: dask.config.get(k) for k in EMBEDDED_CONFIG}
+
+
+def test_the_embedded_cluster_is_on_loopback_with_workers_times_threads_cores(monkeypatch):
     import io
     import os
 
-    from labrig.batch import connect
+    import labrig.batch
+    from labrig.batch import EMBEDDED_CONFIG, connect
 
     log = io.StringIO()
     cores = os.cpu_count() or 1
+    # as a cluster started before in this process leaves it (the nanny writes Dask's value into os.environ)
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "65536")
+    monkeypatch.setattr(labrig.batch, "USER_MALLOC_TRIM", None)  # the user set none
     with connect(None, workers=2, dashboard=None, log=log) as cl:
         assert cl.local and cl.workers == 2 and cl.client.scheduler.address.startswith("tcp://127.0.0.1:")
         threads = cl.client.run(_numba_threads)
         assert list(threads.values()) == [max(1, cores // 2)] * 2  # workers x threads = cores (numba: all cores)
         assert all(addr.startswith("tcp://127.0.0.1:") for addr in threads)
+        # glibc's adaptive malloc kept (Dask's trim threshold made each fit fault its arrays in page by page),
+        # and Dask's periodic chores spaced out, in every worker
+        assert list(cl.client.run(_malloc_and_chores).values()) == [(None, EMBEDDED_CONFIG)] * 2
     assert f"embedded LocalCluster on 127.0.0.1: 2 worker(s) x {max(1, cores // 2)} numba thread(s)" in log.getvalue()
+
+
+def test_the_embedded_cluster_keeps_the_user_s_own_malloc_setting(monkeypatch):
+    import io
+
+    import labrig.batch
+    from labrig.batch import connect
+
+    monkeypatch.setattr(labrig.batch, "USER_MALLOC_TRIM", "262144")
+    with connect(None, workers=1, dashboard=None, log=io.StringIO()) as cl:
+        assert [v[0] for v in cl.client.run(_malloc_and_chores).values()] == ["262144"]

@@ -380,6 +380,9 @@ def test_brush_region_and_region_history_in_chromium(own_runs, browser, shots, s
         assert page.evaluate("() => S.paint.strokes.length") == 1
         assert page.locator(".vp svg.overlay polyline").count() == 6  # the stroke, drawn on every view
         _shot(page, shots, "31-brush-painted.png")
+        page.reload()  # the tab closed and opened again: the strokes not yet run are still there
+        page.wait_for_function("document.body.dataset.ready === '1'", timeout=TIMEOUT_MS)
+        assert page.evaluate("() => S.paint.strokes.length") == 1 and not page.is_disabled("#brush-run")
         page.click("#brush-run")
         page.wait_for_function("(n) => S.info.runs.length === n + 1", arg=runs0, timeout=TIMEOUT_MS)
         run = app.state.runs[-1]

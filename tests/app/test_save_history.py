@@ -170,3 +170,25 @@ def test_image_saves_append_each_with_its_own_files_and_command(own_runs, tmp_pa
     saved = again.get_info()["saved"]
     assert saved["save"] == 2 and [h["save"] for h in saved["saves"]] == [1, 2]
     assert saved["saves"][0]["edit"]["scale"] == 2.0
+
+
+def test_an_image_sidecar_from_before_the_history_is_kept_as_the_first_save(own_runs, tmp_path):
+    from labrig.ui.app.server import AppServer
+
+    app = own_runs
+    server = AppServer(app.state, out_dir=str(tmp_path))
+    old_basis = {"melanin": [0.4143, 0.357, 0.8372], "hemoglobin": [0.2988, 0.6838, 0.6657]}
+    (tmp_path / "astronaut.app.basis.json").write_text(json.dumps(old_basis), encoding="utf-8")
+    old = {"basis": old_basis, "basis_source": "default", "edit": {"scale": 3.0}, "saved": "2026-12-01T10:00:00+00:00",
+           "input": app.path, "command": ["labrig", "translucency", app.path, "--basis",
+                                          str(tmp_path / "astronaut.app.basis.json")]}
+    (tmp_path / "astronaut.app.json").write_text(json.dumps(old), encoding="utf-8")
+    rec = server.post_save({"basis": B1, "edit": {"scale": 1.5}})
+    assert rec["save"] == 2
+    hist = tmp_path / "astronaut.app-history"
+    with open(hist / "001.json", encoding="utf-8") as fh:
+        first = json.load(fh)
+    assert first["save"] == 1 and first["saved"] == old["saved"] and first["edit"] == {"scale": 3.0}
+    assert first["command"][-1] == str(hist / "001.basis.json")  # its own copy of the old basis
+    with open(hist / "001.basis.json", encoding="utf-8") as fh:
+        assert json.load(fh) == old_basis

@@ -258,7 +258,7 @@ function pushUndo() {
   if (S.undo.length > 500) S.undo.shift();
 }
 function persist() {
-  try { localStorage.setItem(storeKey(), JSON.stringify({ basis: S.basis, edit: S.edit })); } catch (e) { /* private mode */ }
+  try { localStorage.setItem(storeKey(), JSON.stringify({ basis: S.basis, edit: S.edit, paint: { strokes: S.paint.strokes, radius: brushRadius() } })); } catch (e) { /* private mode */ }
   markSaved();
 }
 // "saved" when the basis and edit are those of the last save (kept in the session or beside the image)
@@ -496,7 +496,7 @@ function initViews() {
       else if (S.paint.cur) {
         const p = toImageF(x, y), q = S.paint.cur[S.paint.cur.length - 1];
         if (Math.hypot(p[0] - q[0], p[1] - q[1]) >= 0.5) S.paint.cur.push(p);
-        S.paint.strokes.push(S.paint.cur); S.paint.cur = null; syncBrushButtons(); drawOverlay();
+        S.paint.strokes.push(S.paint.cur); S.paint.cur = null; syncBrushButtons(); drawOverlay(); persist();
       }
       start = null;
     });
@@ -515,7 +515,7 @@ async function runBrush() {
   if (!S.paint.strokes.length) return status("paint a region first (Brush: paint, then drag on a view)", true);
   const brush = { radius: brushRadius(), strokes: S.paint.strokes };
   status(`ICA on ${brush.strokes.length} painted stroke(s), radius ${brush.radius} px ...`);
-  S.lastRegion = regionRequest({ brush }, () => { S.paint.strokes = []; syncBrushButtons(); });
+  S.lastRegion = regionRequest({ brush }, () => { S.paint.strokes = []; syncBrushButtons(); persist(); });
   return S.lastRegion;
 }
 async function regionRequest(body, done) {
@@ -589,14 +589,15 @@ async function main() {
       hemoglobin: e.hemoglobin || 0, shading: e.shading || 0, max_gain: e.max_gain || 2 });
     S.start = "saved";
   }
-  try { const o = JSON.parse(localStorage.getItem(storeKey()) || "null"); if (o && o.basis) { S.basis = o.basis; S.edit = Object.assign(S.edit, o.edit); S.start = "local"; } } catch (e) { /* none */ }
-  syncControls(); showRuns(); showSaved(); showReference(); initScatter(); initKeys(); initSliders(); initViews(); applyView();
+  try { const o = JSON.parse(localStorage.getItem(storeKey()) || "null"); if (o && o.basis) { S.basis = o.basis; S.edit = Object.assign(S.edit, o.edit); S.start = "local"; }
+    if (o && o.paint && Array.isArray(o.paint.strokes)) { S.paint.strokes = o.paint.strokes; $("brush-size").value = o.paint.radius || 12; } /* strokes painted and not yet run */ } catch (e) { /* none */ }
+  syncControls(); showRuns(); showSaved(); showReference(); syncBrushButtons(); initScatter(); initKeys(); initSliders(); initViews(); applyView();
   $("undo").onclick = undo;
   $("region-mode").onclick = toggleRegion;
   $("brush-mode").onclick = toggleBrush;
   $("brush-run").onclick = runBrush;
-  $("brush-clear").onclick = () => { S.paint.strokes = []; syncBrushButtons(); drawOverlay(); };
-  $("brush-size").addEventListener("input", drawOverlay);
+  $("brush-clear").onclick = () => { S.paint.strokes = []; syncBrushButtons(); drawOverlay(); persist(); };
+  $("brush-size").addEventListener("input", () => { drawOverlay(); persist(); });
   $("region-prev").onclick = () => stepRegion(-1);
   $("region-next").onclick = () => stepRegion(1);
   $("use-ica").onclick = () => { const r = currentRun(); if (!r.melanin) return status("the latest ICA run gave no estimate", true); pushUndo(); S.basis = { melanin: r.melanin, hemoglobin: r.hemoglobin }; setBasis("melanin", r.melanin, false, performance.now()); };

@@ -31,6 +31,8 @@ __all__ = ["MaskRegion", "brush_mask", "check_brush", "mask_box", "read_mask", "
 #: Limits of one brush region (a person's painting; a request body stays far below the server's 1 MiB).
 MAX_STROKES = 200
 MAX_POINTS = 20000
+#: Most pixel tests one brush region may cost (the segments' boxes, clipped to the image): about a second.
+MAX_WORK = 60_000_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,26 +103,31 @@ def brush_mask(strokes: list[list[tuple[float, float]]], radius: float, shape: t
     h, w = int(shape[0]), int(shape[1])
     out = np.zeros((h, w), dtype=bool)
     r2 = radius * radius
+    boxes = []
     for s in strokes:
         pts = np.asarray(s, dtype=np.float64).reshape(-1, 2)
-        segs = [(pts[0], pts[0])] if len(pts) == 1 else list(zip(pts[:-1], pts[1:], strict=True))
-        for a, b in segs:
+        for a, b in [(pts[0], pts[0])] if len(pts) == 1 else zip(pts[:-1], pts[1:], strict=True):
             lo = np.minimum(a, b) - radius
             hi = np.maximum(a, b) + radius
             i0, i1 = max(0, math.floor(lo[0] - 0.5)), min(h, math.ceil(hi[0] + 0.5))
             j0, j1 = max(0, math.floor(lo[1] - 0.5)), min(w, math.ceil(hi[1] + 0.5))
-            if i0 >= i1 or j0 >= j1:
-                continue
-            yy = np.arange(i0, i1, dtype=np.float64)[:, None] + 0.5
-            xx = np.arange(j0, j1, dtype=np.float64)[None, :] + 0.5
-            d = b - a
-            L2 = float(d @ d)
-            if L2 > 0:  # the nearest point of the segment: a + t d, t clipped to [0, 1]
-                t = np.clip(((yy - a[0]) * d[0] + (xx - a[1]) * d[1]) / L2, 0.0, 1.0)
-            else:
-                t = np.zeros((1, 1))
-            dy, dx = yy - (a[0] + t * d[0]), xx - (a[1] + t * d[1])
-            out[i0:i1, j0:j1] |= dy * dy + dx * dx <= r2
+            if i0 < i1 and j0 < j1:
+                boxes.append((a, b, i0, i1, j0, j1))
+    work = sum((i1 - i0) * (j1 - j0) for _a, _b, i0, i1, j0, j1 in boxes)
+    if work > MAX_WORK:
+        raise InputError(f"is too large to paint ({work:.3g} pixel tests, at most {MAX_WORK:.3g}); use a smaller "
+                         "radius or fewer, shorter strokes", name="brush")
+    for a, b, i0, i1, j0, j1 in boxes:
+        yy = np.arange(i0, i1, dtype=np.float64)[:, None] + 0.5
+        xx = np.arange(j0, j1, dtype=np.float64)[None, :] + 0.5
+        d = b - a
+        L2 = float(d @ d)
+        if L2 > 0:  # the nearest point of the segment: a + t d, t clipped to [0, 1]
+            t = np.clip(((yy - a[0]) * d[0] + (xx - a[1]) * d[1]) / L2, 0.0, 1.0)
+        else:
+            t = np.zeros((1, 1))
+        dy, dx = yy - (a[0] + t * d[0]), xx - (a[1] + t * d[1])
+        out[i0:i1, j0:j1] |= dy * dy + dx * dx <= r2
     return out
 
 

@@ -166,3 +166,13 @@ def test_translucency_ica_on_a_mask_file_is_the_apps_brush_run(own_runs, tmp_pat
     write_mask(str(f), run.mask((st.h, st.w)))
     p = prepare(st.prep.rgb, st.encoding, basis="ica", pixel_mm=st.pixel_mm, region=parse_region(str(f), (st.h, st.w)))
     assert p.basis.score_deg == pytest.approx(run.score_deg, rel=1e-12)
+
+
+def test_a_brush_too_costly_to_paint_is_refused():
+    from labrig.region_mask import MAX_WORK
+
+    # 3000 segments of a 400 px brush across a 1000 x 1000 image: each box is most of the image
+    pts = [(float(500 + 300 * math.sin(i / 10)), float(i % 1000)) for i in range(3001)]
+    with pytest.raises(InputError, match="too large to paint") as e:
+        brush_mask([pts], 400.0, (1000, 1000))
+    assert e.value.name == "brush" and f"{MAX_WORK:.3g}" in str(e.value)

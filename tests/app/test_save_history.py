@@ -170,6 +170,13 @@ def test_image_saves_append_each_with_its_own_files_and_command(own_runs, tmp_pa
     saved = again.get_info()["saved"]
     assert saved["save"] == 2 and [h["save"] for h in saved["saves"]] == [1, 2]
     assert saved["saves"][0]["edit"]["scale"] == 2.0
+    # a third save with a rectangle's run selected: the latest has no mask file any more; the history keeps 002's
+    rect = server.post_region({"region": [70, 180, 175, 270]})
+    r3 = server.post_save({"basis": B1, "edit": {"scale": 2.0}, "run": rect["index"]})
+    assert r3["save"] == 3 and r3["region_kind"] == "rect" and r3["region"] == [70, 180, 175, 270]
+    assert not (tmp_path / "astronaut.app.region.png").exists() and (hist / "002.region.png").is_file()
+    cmd = r3["command"]
+    assert cmd[cmd.index("--region") + 1] == "70,180,175,270"
 
 
 def test_an_image_sidecar_from_before_the_history_is_kept_as_the_first_save(own_runs, tmp_path):

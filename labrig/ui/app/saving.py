@@ -74,14 +74,15 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def _run_key(run: dict[str, Any]) -> tuple:
-    """A run's substance (not its time): two openings that ran ICA on the same region and got the same vectors
-    ran the same run."""
+    """A run's substance (not its time): two openings that ran ICA on the same region (the same box and, painted,
+    the same strokes) and got the same vectors ran the same run. (Not its ``kind``: runs saved before there were
+    kinds have none.)"""
     def r(v: Any) -> Any:
         return None if v is None else tuple(round(float(x), 12) for x in v)
     score = run.get("score_deg")
     brush = run.get("brush")
     return (r(run.get("region")), r(run.get("melanin")), r(run.get("hemoglobin")),
-            None if score is None else round(float(score), 12), run.get("kind"),
+            None if score is None else round(float(score), 12),
             None if not brush else json.dumps(brush, sort_keys=True))
 
 
@@ -487,6 +488,9 @@ def save_image(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any, out_dir: s
                  "command": command(state, out, b_path, edit, region)}
         _write_json(b_path, rec["basis"])
         entries.append((s_path, entry))
+    stale = os.path.join(out_dir, stem + ".app.region.png")
+    if mask is None and os.path.isfile(stale):  # an earlier save's painted region: not the latest's any more
+        os.remove(stale)
     history = [os.path.join(folder, f"{k:03d}.json") for k in [*numbers, n]]
     for s_path, entry in entries:
         _write_json(s_path, {**entry, "history": history})

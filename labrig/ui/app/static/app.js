@@ -486,7 +486,8 @@ function initViews() {
       if (rect) Object.assign(rect.style, { left: Math.min(x, start.x) + "px", top: Math.min(y, start.y) + "px", width: Math.abs(x - start.x) + "px", height: Math.abs(y - start.y) + "px" });
       else if (S.paint.cur) {
         const p = toImageF(x, y), q = S.paint.cur[S.paint.cur.length - 1];
-        if (Math.hypot(p[0] - q[0], p[1] - q[1]) >= 0.5) { S.paint.cur.push(p); drawOverlay(); }
+        // a point each quarter radius (at least half a pixel): the polyline the server paints, short enough to send
+        if (Math.hypot(p[0] - q[0], p[1] - q[1]) >= Math.max(0.5, brushRadius() / 4)) { S.paint.cur.push(p); drawOverlay(); }
       } else { S.view.tx = start.tx + x - start.x; S.view.ty = start.ty + y - start.y; applyView(); }
     });
     vp.addEventListener("pointerup", (ev) => {

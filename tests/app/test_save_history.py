@@ -199,3 +199,13 @@ def test_an_image_sidecar_from_before_the_history_is_kept_as_the_first_save(own_
     assert first["command"][-1] == str(hist / "001.basis.json")  # its own copy of the old basis
     with open(hist / "001.basis.json", encoding="utf-8") as fh:
         assert json.load(fh) == old_basis
+
+
+def test_runs_saved_before_runs_had_a_kind_are_still_recognised(skin_session):
+    from labrig.ui.app.saving import earlier_runs
+
+    app = _open_app(skin_session)
+    auto = app.state.runs[0].as_dict()
+    old = {k: v for k, v in auto.items() if k not in ("kind", "brush", "pixels")}  # as an earlier labrig saved it
+    other = {**old, "region": [8, 56, 8, 72], "score_deg": 1.0}
+    assert earlier_runs({"ica_runs": [old, other]}, app.state) == [other]

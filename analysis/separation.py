@@ -306,7 +306,9 @@ def separate(d: np.ndarray, options: SeparationOptions | None = None, *, mask: n
         User override of the pigment vectors (RGB; normalized here). No estimation, no score.
     region : (row_slice, col_slice) or (r0, r1, c0, c1) or Region, optional
         Analysis region for the basis; default: automatic search over the mask's bounding box and its
-        ``tiles`` (n x n grids), keeping the best score.
+        ``tiles`` (n x n grids), keeping the best score. A region with a ``mask`` (a painted region,
+        :class:`labrig.region_mask.MaskRegion`) takes only its pixels: the result's components are then 0
+        outside it (they are valid where both ``mask`` and the region's mask are).
     bias : array, shape (3,), optional
         Constant bias ``e`` of eq. (1), subtracted before unmixing (default 0: the bias then shows as
         constant offsets of the maps).
@@ -361,6 +363,13 @@ def separate(d: np.ndarray, options: SeparationOptions | None = None, *, mask: n
         if m.shape != x.shape[:2]:
             raise InputError(f"shape {m.shape} differs from the image's {x.shape[:2]}", name="mask")
         valid = m & finite
+    painted = getattr(region, "mask", None)  # a painted region (labrig.region_mask.MaskRegion): its pixels only
+    if painted is not None:
+        pm = np.asarray(painted, dtype=bool)
+        if pm.shape != x.shape[:2]:
+            raise InputError(f"the region's mask has shape {pm.shape}, the image {x.shape[:2]}; paint or read "
+                             "the mask at the image's size", name="region")
+        valid = valid & pm
     if not valid.any():
         raise InputError("no valid pixel; check the density report and the skin mask", name="mask")
     all_finite = bool(finite.all())

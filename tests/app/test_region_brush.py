@@ -152,9 +152,6 @@ def test_export_with_a_painted_region_writes_its_mask_and_the_command_reproduces
                                   cv2.imread(cli_out, cv2.IMREAD_UNCHANGED))
 
 
-@pytest.mark.xfail(strict=True, reason="labrig translucency --basis ica --region MASK.png runs ICA on the mask's box: "
-                   "analysis/separation.separate does not yet take a MaskRegion's mask (valid &= region.mask); "
-                   "remove this mark when it does")
 def test_translucency_ica_on_a_mask_file_is_the_apps_brush_run(own_runs, tmp_path):
     app = own_runs
     from labrig.argtypes import parse_region

@@ -151,6 +151,7 @@ def test_a_region_and_a_given_glass_density(session_path: Path) -> None:
 @pytest.mark.parametrize(("argv", "words"), [
     (["--region", "0,999,0,10"], "outside"),
     (["--region", "a,b"], "four integers"),
+    (["--region", "face.region.png"], "four integers"),  # a painted mask is refused here: the reference is a box
     (["--glass", "nan"], "--glass"),
     (["--blanched", "0099_pair"], "no PP/PS pair of that name"),
     (["--blanched", "0005_pair"], "too small against the noise"),  # the same capture twice: no difference

@@ -8,6 +8,7 @@ from scipy.ndimage import gaussian_filter
 
 from labrig.analysis import separation as sep
 from labrig.errors import InputError
+from labrig.region_mask import MaskRegion
 
 TRUE_B = sep.basis_matrix(sep.DEFAULT_MELANIN, sep.DEFAULT_HEMOGLOBIN)
 BIAS = np.array([0.05, 0.10, 0.02])
@@ -394,3 +395,23 @@ def test_physical_flag_for_negative_pigment_vectors():
     assert not sep.is_physical(sep.DEFAULT_MELANIN, np.array([-0.49, 0.46, 0.74]))  # the old demo's failure
     d, *_ = skin(0)
     assert sep.separate(d).diagnostics["physical"]
+
+
+def test_a_painted_region_takes_its_pixels_not_its_box():
+    # The right third breaks the model (as above); a painted mask over the left two thirds and a 4-row stroke
+    # across the top has the whole image as its box: ICA on the box is biased, on the painted pixels it is not.
+    d, _, _, _ = skin(4, ("laplace", "uniform"), shape=(240, 480))
+    rng = np.random.default_rng(5)
+    cm2 = texture("laplace", rng, (240, 160))
+    ch2 = 0.3 + 0.8 * (cm2 - 0.3) + 0.5 * (texture("uniform", rng, (240, 160)) - 0.3)
+    d[:, 320:] = np.stack([cm2, ch2, np.full_like(cm2, 0.2)], -1) @ TRUE_B.T + BIAS
+    painted = np.zeros((240, 480), dtype=bool)
+    painted[:, :320] = True
+    painted[:4, :] = True
+    region = MaskRegion.of(painted, "test")
+    box = sep.separate(d, region=(slice(region.r0, region.r1), slice(region.c0, region.c1)))
+    res = sep.separate(d, region=region)
+    assert basis_error_deg(res.B) < 1.0 < basis_error_deg(box.B)
+    assert not res.valid[100, 400] and res.valid[100, 100]
+    with pytest.raises(InputError, match="region's mask has shape"):
+        sep.separate(d, region=MaskRegion(0, 10, 0, 10, np.ones((10, 10), dtype=bool)))

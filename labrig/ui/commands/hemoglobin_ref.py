@@ -60,24 +60,39 @@ def _glass_value(text: str) -> list[float] | None:
     return vals * (3 // len(vals))
 
 
+def _step_types(session: Any) -> tuple[dict[str, str], set[str]]:
+    """The session protocol's step ids -> step type names, and the samples its white steps name. A protocol text
+    that cannot be read gives the step ids the shipped hemoglobin-reference protocol uses."""
+    from labrig.errors import LabrigError
+    from labrig.protocols import parse_protocol
+
+    whites = {"white"}
+    try:
+        spec = parse_protocol(session.protocol_text, "the session's protocol")
+    except LabrigError:
+        return {"before": "pair", "blanched": "pressed_pair", "glass": "pressed_pair"}, whites
+    whites |= {str(s.step.sample) for s in spec.steps if s.step.type_name == "white"}  # type: ignore[attr-defined]
+    return {s.id: s.step.type_name for s in spec.steps}, whites
+
+
+def unpressed_pairs(session: Any, sample: str | None = None) -> tuple[list[Any], list[Any]]:
+    """The session's PP/PS pairs (of ``sample``) that show the sample as it is, and those left out: the pairs of
+    ``pressed_pair`` steps, taken under a glass slide (pressure blanching), are another state of the skin, and
+    averaging one with the unpressed pairs makes an image of neither."""
+    types, _ = _step_types(session)
+    pairs = session.captures(kind="pair", sample=sample)
+    pressed = [c for c in pairs if types.get(c.step) == "pressed_pair"]
+    return [c for c in pairs if c not in pressed], pressed
+
+
 def find_captures(session: Any) -> dict[str, Any]:
     """The session's before, blanched and glass pairs, as the hemoglobin-reference protocol names them: the
     blanched capture is a ``pressed_pair`` step's on a sample other than the white reference, the glass one a
     ``pressed_pair`` step's on the white reference's sample, the before one the latest ``pair`` step's capture of
     the blanched sample taken before it. A protocol text that cannot be read falls back on the step ids the
     shipped protocol gives (before, blanched, glass). Values are captures or None."""
-    from labrig.errors import LabrigError
-    from labrig.protocols import parse_protocol
-
     pairs = session.captures(kind="pair")
-    types: dict[str, str] = {}
-    whites = {"white"}
-    try:
-        spec = parse_protocol(session.protocol_text, "the session's protocol")
-        types = {s.id: s.step.type_name for s in spec.steps}
-        whites |= {str(s.step.sample) for s in spec.steps if s.step.type_name == "white"}  # type: ignore[attr-defined]
-    except LabrigError:
-        types = {"before": "pair", "blanched": "pressed_pair", "glass": "pressed_pair"}
+    types, whites = _step_types(session)
     pressed = [c for c in pairs if types.get(c.step) == "pressed_pair"]
     blanched = next((c for c in reversed(pressed) if c.sample not in whites), None)
     glass = next((c for c in reversed(pressed) if c.sample in whites), None)
@@ -148,7 +163,7 @@ def measure(path: str, *, region: str | None = None, before: str | None = None, 
         truth = _truth(session)
         centred = pair_images(session, found["before"], centre=True) if melanin == "ica" else None
     shape = imgs["before"].diffuse.shape
-    reg = parse_region(region, shape, "binned image")
+    reg = parse_region(region, shape, "binned image", masks=False)  # a box: the mean of the pressed area
     if imgs["blanched"].diffuse.shape != shape:
         raise InputError("the before and blanched captures differ in size; they must come from one camera",
                          name="blanched")

@@ -239,7 +239,9 @@ class MCTransportModel(PSFModel):
         t = self.check_theta(theta)
         return self._annulus(a, b, t, want_var)
 
-    def _annulus(self, a: np.ndarray, b: np.ndarray, t: np.ndarray, want_var: bool):
+    def _annulus(self, a: np.ndarray, b: np.ndarray, t: np.ndarray, want_var: bool, want_cols: bool = False):
+        """Annulus means (and their conservative MC variances); ``want_cols`` also returns the fine bins'
+        V (n, k) from bin ``lo`` on and lo, as (val, var, V, lo) on flat rows (profile_and_covariance)."""
         ip = self._ip
         t2 = t.reshape(-1, 2)
         musp = t2[:, 1]
@@ -258,6 +260,7 @@ class MCTransportModel(PSFModel):
         if float(x.min()) < ip.edges[0]:  # reaches into the core: the whole table
             D, V, core = ip.at(rr)
             c2, v2 = self._cumulative(D, core, x, V if want_var else None)
+            cols_v, lo = V, 0
         else:  # only the bins the annuli cover: an offset common to both edges cancels
             lx = lab[None, :] + np.log(musp)[:, None]
             j = ((lx - ip.le0) * (1.0 / ip.dl)).astype(np.intp)
@@ -265,6 +268,7 @@ class MCTransportModel(PSFModel):
             dv = ip.cols(rr, lo, hi)
             c2, v2 = self._cumulative(dv[..., 0], np.zeros(len(rr)), x, dv[..., 1] if want_var else None,
                                       first=lo, log_x=lx)
+            cols_v = dv[..., 1]
         val = (c2[:, m:] - c2[:, :m]) * inv_area
         if not inside.all():
             val[~inside] = np.nan
@@ -273,6 +277,8 @@ class MCTransportModel(PSFModel):
             return val.reshape(shape)
         assert v2 is not None
         var = np.maximum(v2[:, m:] - v2[:, :m], 0.0) * (inv_area * inv_area)
+        if want_cols:
+            return val, var, cols_v, lo
         return val.reshape(shape), var.reshape(shape)
 
     # -- the fit's hook: profile and its MC variance ---------------------------------------------------
@@ -305,6 +311,11 @@ class MCTransportModel(PSFModel):
         larger, conservative sum_j F_kj V_j) and, where two annuli share a fine bin at their common edge, one
         off-diagonal. Annuli at least one fine bin wide share nothing further, so the covariance is tridiagonal.
 
+        Inside an annulus every fine bin has F = 1 / area, so the exact diagonal is the conservative one (the
+        cumulative sums of ``profile_and_variance``) less f (1 - f) V / area^2 at the two partly covered edge
+        bins (f their covered fraction), and the off-diagonal is the sum over the few bins both annuli cover:
+        O(m) per theta, as fast as the values (:meth:`_covariance_full` is the direct sum, for the tests).
+
         Returns
         -------
         value : (..., m); var : (..., m) the diagonal; cov1 : (..., m - 1) Cov(k, k + 1).
@@ -313,6 +324,58 @@ class MCTransportModel(PSFModel):
         if self.beam_waist_mm > 0.0 or rsd is None:
             val, var = self.profile_and_variance(r, rsd, t)
             return val, var, np.zeros(val.shape[:-1] + (max(r.size - 1, 0),))
+        key = ("annuli", r.tobytes(), rsd.tobytes())
+        ab = self._cache_get(key)
+        if ab is None:
+            ab = annulus_from_moments(r, rsd)
+            self._cache_put(key, ab)
+        a, b = ab
+        val, var_cons, V, lo = self._annulus(a, b, t, True, want_cols=True)  # V: the fine bins' from lo on
+        lead = t.shape[:-1]
+        m = r.size
+        ip = self._ip
+        t2 = t.reshape(-1, 2)
+        musp = t2[:, 1]
+        rho = self._rho(t2[:, 0], musp)
+        inside = np.isfinite(rho)
+        x = np.concatenate([a, b])[None, :] * musp[:, None]  # (n, 2m) edges in transport lengths
+        # an edge inside the table's core (below its first bin) or beyond its last covers no fine bin in part
+        xe = np.clip(x, ip.edges[0], ip.edges[-1] * (1 - 1e-12))
+        j = np.clip(ip.bin_of(xe), lo, lo + V.shape[1] - 1)
+        p = np.clip((xe * xe - ip.e2[j]) * ip.inv_de2[j], 0.0, 1.0)  # the area fraction of bin j below the edge
+        hi = lo + V.shape[1]
+        ja, jb, pa, pb = j[:, :m], j[:, m:], p[:, :m], p[:, m:]
+        Va = np.take_along_axis(V, ja - lo, axis=1)
+        Vb = np.take_along_axis(V, jb - lo, axis=1)
+        same = ja == jb
+        f = pb - pa
+        inv_area = 1.0 / (np.pi * (b * b - a * a))
+        corr = np.where(same, f * (1.0 - f) * Va, pa * (1.0 - pa) * Va + pb * (1.0 - pb) * Vb)
+        var = np.maximum(var_cons - corr * (inv_area * inv_area)[None, :], 0.0)
+
+        def frac(jj: np.ndarray, k: slice) -> np.ndarray:  # the fraction of fine bin jj the annuli k cover
+            a_, b_, pa_, pb_ = ja[:, k], jb[:, k], pa[:, k], pb[:, k]
+            return np.where((jj < a_) | (jj > b_), 0.0,
+                            np.where(a_ == b_, pb_ - pa_,
+                                     np.where(jj == a_, 1.0 - pa_, np.where(jj == b_, pb_, 1.0))))
+
+        k0, k1 = slice(0, m - 1), slice(1, m)
+        j0 = np.maximum(ja[:, k0], ja[:, k1])
+        j1 = np.minimum(jb[:, k0], jb[:, k1])
+        width = int(np.max(j1 - j0, initial=-1)) + 1  # the most fine bins two neighbours share (1 or 2)
+        cov1 = np.zeros((val.shape[0], max(m - 1, 0)))
+        for w in range(max(width, 0)):
+            jj = j0 + w
+            Vj = np.take_along_axis(V, np.minimum(jj, hi - 1) - lo, axis=1)
+            cov1 += frac(jj, k0) * frac(jj, k1) * Vj
+        cov1 *= (inv_area[:-1] * inv_area[1:])[None, :]
+        var[~inside] = np.nan
+        cov1[~inside] = np.nan
+        return val.reshape(lead + (m,)), var.reshape(lead + (m,)), cov1.reshape(lead + (m - 1,))
+
+    def _covariance_full(self, r: np.ndarray, rsd: np.ndarray, t: np.ndarray):
+        """(value, var, cov1) of :meth:`profile_and_covariance` by the direct sums over every fine bin
+        (F (n, m, k) explicitly: 20x slower; the reference its test compares with)."""
         a, b = annulus_from_moments(r, rsd)
         F, lo, val = self._fractions(a, b, t)
         ip = self._ip
@@ -326,8 +389,7 @@ class MCTransportModel(PSFModel):
         cov1 = np.einsum("nmk,nmk->nm", FV[:, :-1], F[:, 1:])
         var[~inside] = np.nan
         cov1[~inside] = np.nan
-        lead = t.shape[:-1]
-        return val.reshape(lead + (r.size,)), var.reshape(lead + (r.size,)), cov1.reshape(lead + (r.size - 1,))
+        return val, var, cov1
 
     def model_covariance(self, r: np.ndarray, rsd: np.ndarray | None, theta: ArrayLike) -> np.ndarray:
         """The full (..., m, m) Monte Carlo covariance of the model's bin values (tridiagonal: see

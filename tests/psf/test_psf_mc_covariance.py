@@ -79,3 +79,21 @@ def test_tridiagonal_forms_match_dense_algebra(model):
         np.testing.assert_allclose([qyy[i], qmy[i], qmm[i]], [y @ Si @ y, v[i] @ Si @ y, v[i] @ Si @ v[i]],
                                    rtol=1e-9)
         np.testing.assert_allclose(logdet[i], np.linalg.slogdet(S)[1], rtol=1e-10)
+
+
+@pytest.mark.parametrize("spread", [0.035, 0.2])
+def test_fast_covariance_equals_the_direct_sum_over_fine_bins(model, spread):
+    """profile_and_covariance (the conservative cumulative sums less the edge bins' f (1 - f) V, and the bins two
+    neighbours share) against the direct sums over F (n, m, k) of every fine bin; a wide spread makes
+    neighbouring annuli overlap over several fine bins."""
+    rng = np.random.default_rng(3)
+    t = np.column_stack([0.03 * np.exp(rng.normal(0, 0.5, 16)), 2.0 * np.exp(rng.normal(0, 0.5, 16))])
+    rsd = spread * R
+    v, var, cov1 = model.profile_and_covariance(R, rsd, t)
+    v2, var2, cov12 = model._covariance_full(R, rsd, t)
+    np.testing.assert_allclose(v, v2, rtol=1e-9)
+    np.testing.assert_allclose(var, var2, rtol=1e-8)
+    scale = np.sqrt(var2[:, 1:] * var2[:, :-1])
+    np.testing.assert_allclose(cov1 / scale, cov12 / scale, rtol=0, atol=1e-10)
+    if spread > 0.1:
+        assert np.mean(cov12 / scale) > 0.3  # overlapping annuli: strongly correlated neighbours, still exact

@@ -442,7 +442,8 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
     edges = np.geomspace(r_lo, r_hi, n_bins + 1)
     rmm = d * p
     sel = good & (rmm >= r_lo) & (rmm < r_hi)
-    rs, vs = rmm[sel], img[rows[sel], cols[sel]]
+    sel_rows, sel_cols = rows[sel], cols[sel]
+    rs, vs = rmm[sel], img[sel_rows, sel_cols]
     vv = var[rows[sel], cols[sel]] if var is not None else None
     idx = np.searchsorted(edges, rs, side="right") - 1
     out_r, out_v, out_s, out_n, out_sc, out_no, out_sd = [], [], [], [], [], [], []
@@ -469,11 +470,16 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
         s_no = math.sqrt(float(vv[take].sum())) / n if vv is not None else float("nan")
         sig = s_sc if vv is None else max(s_sc, s_no)
         if texture and ybar != 0:
-            # the texture's residuals are about a quadratic in r per bin: a steep profile's curvature across a
-            # bin is smooth and radially symmetric, and a line would leave it to look like a correlated texture
+            # the texture's residuals are about a quadratic in r and a first harmonic in angle per bin: a steep
+            # profile's curvature across a bin is smooth and radially symmetric, and a line would leave it to
+            # look like a correlated texture; a spot centre off by a fraction of a pixel, or a diffuse centre
+            # shifted from the entry point by the beam's oblique incidence, leaves cos/sin(phi) on every ring,
+            # correlated around it (positive to lags of the ring's size, no error in the ring's mean): measured on
+            # the simulated phantoms' red and blue spots before these terms, a 'texture' 60x the pixel scatter
             res_t = res
             if n > 2 * TEXTURE_BIN_TERMS:
-                X = np.stack([np.ones(n), dr, dr * dr], axis=1)
+                phi = np.arctan2(sel_rows[take] - cy, sel_cols[take] - cx)
+                X = np.stack([np.ones(n), dr, dr * dr, np.cos(phi), np.sin(phi)], axis=1)
                 coef, *_ = np.linalg.lstsq(X, yb, rcond=None)
                 res_t = (yb - X @ coef) * math.sqrt(n / (n - TEXTURE_BIN_TERMS))
             tex_take.append(take)
@@ -497,7 +503,6 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
     if texture and len(tex_take) == len(out_r):
         tk = np.concatenate(tex_take)
         bins = np.concatenate([np.full(t.size, k) for k, t in enumerate(tex_take)])
-        sel_rows, sel_cols = rows[sel], cols[sel]
         rel_cov, _ = texture_covariance(sel_rows[tk], sel_cols[tk], np.concatenate(tex_u),
                                         np.concatenate(tex_nz), bins, len(out_r), noise_model=var is not None)
         # sigma (what fits with independent bins weight by) is left as it was: with the texture's per-bin

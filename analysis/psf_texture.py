@@ -13,8 +13,12 @@ TEXTURE_WEIGHT_FLOOR = 1e-3
 #: at least this many pixels (and this many pixel pairs per lag) to estimate the texture
 TEXTURE_MIN_PIXELS = 200
 TEXTURE_MIN_PAIRS = 50.0
-#: terms fitted per bin before the texture's residuals: 1, r, r^2
-TEXTURE_BIN_TERMS = 3
+#: session fits use a profile's texture estimate (texture "auto", labrig.psf_archive) where it adds at least this
+#: share of some bin's own variance (value^2 K_kk / sigma^2): the simulated skin's reach 10-65, the phantoms' 0
+#: (c cut at lag 0) to 0.06
+TEXTURE_MIN_SHARE = 0.25
+#: terms fitted per bin before the texture's residuals: 1, r, r^2, cos(phi), sin(phi)
+TEXTURE_BIN_TERMS = 5
 
 
 def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise: np.ndarray | None,
@@ -119,3 +123,13 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     if lam.min() < 0:
         K = (vec * np.maximum(lam, 0.0)) @ vec.T
     return K, cc
+
+
+def texture_share(value: np.ndarray, sigma: np.ndarray, K: np.ndarray | None) -> float:
+    """The largest share of a bin's own variance the texture adds, max_k value_k^2 K_kk / sigma_k^2 (0 without
+    an estimate): what decides whether session fits take the texture's covariance (:data:`TEXTURE_MIN_SHARE`)."""
+    if K is None:
+        return 0.0
+    v = np.asarray(value, dtype=float)
+    s = np.asarray(sigma, dtype=float)
+    return float(np.max(v * v * np.maximum(np.diag(K), 0.0) / (s * s), initial=0.0))

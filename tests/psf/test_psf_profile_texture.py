@@ -156,3 +156,26 @@ def test_texture_covariance_of_a_smooth_field_counts_the_pairs():
     cd = np.interp(dd, d, c, right=0.0)
     np.fill_diagonal(cd, 0.0)
     assert K[0, 0] == pytest.approx(cd.sum() / sel.sum() ** 2, rel=0.05)
+
+
+@pytest.mark.parametrize("channel", ["G", "R"])
+def test_an_offset_centre_is_not_a_texture(channel):
+    """A smooth spot profiled about a centre 0.6 px off (a centre estimate's error, or the diffuse centre an
+    oblique beam shifts from the entry point) leaves cos/sin(phi) on every ring, correlated around it; it moves
+    no ring's mean, so it is not a texture of the bin means. The first harmonic per bin takes it out: nothing
+    found (c cut at lag 0 or a lag or two), well below the share at which session fits take a texture."""
+    from labrig.analysis.psf_texture import TEXTURE_MIN_SHARE, texture_share
+
+    rng = np.random.default_rng(12)
+    yy, xx = np.mgrid[0:H, 0:W]
+    r = np.hypot(xx - CX - 0.6, yy - CY + 0.3) * PX  # the true centre; the profile is taken about (CX, CY)
+    s = 2e5 * np.exp(-0.9 * r) / (r + 0.3) ** 1.5
+    var = s + 4.0
+    img = s + rng.standard_normal(s.shape) * np.sqrt(var)
+    prof = pp.radial_profile(img, var, None, "RGGB", channel, (CX, CY), PX, n_bins=24, texture=True)
+    share = texture_share(prof.value, prof.sigma, prof.texture_rel_cov)
+    assert share < 0.2 * TEXTURE_MIN_SHARE, share
+    # and a real texture on the same offset spot is still found
+    img_t = s * blobs(np.random.default_rng(13)) + rng.standard_normal(s.shape) * np.sqrt(var)
+    prof_t = pp.radial_profile(img_t, var, None, "RGGB", channel, (CX, CY), PX, n_bins=24, texture=True)
+    assert texture_share(prof_t.value, prof_t.sigma, prof_t.texture_rel_cov) > 4 * TEXTURE_MIN_SHARE

@@ -114,6 +114,18 @@ _RINGS: OrderedDict[tuple, np.ndarray] = OrderedDict()
 _RADII: OrderedDict[tuple, tuple] = OrderedDict()
 
 
+#: Transforms of fewer points than this run on one thread. A preview's transforms are small (the 1 MP astronaut's
+#: skin box is 266 x 265, a probe's quarter 257^2: 0.5 to 2 ms each), and splitting them over the engine's
+#: FFT_WORKERS threads bought nothing at load 4-5 on 2 CPUs (a basis change 134 -> 130 ms, a drag's step 80 -> 68
+#: ms, medians alternated in one run) and cost at load 8 (250 -> 191 ms, 163 -> 94 ms). Results do not depend on
+#: the threads (pocketfft splits whole 1-D transforms among them).
+SMALL_FFT = 1 << 19
+
+
+def _workers(points: int) -> int:
+    return 1 if points < SMALL_FFT else _dc.FFT_WORKERS
+
+
 #: Guards the module's caches (two caches on two threads may probe at once; a race costs a recomputation).
 _LOCK = threading.Lock()
 
@@ -271,7 +283,7 @@ def probe_radius_px(source: RadialTransfer | None, target: RadialTransfer | None
     if source == target:
         return 0
     return _probe_rings(source, target, pixel_mm, nsr, noise, energy, probe, max_px, cap,
-                        _dc.FFT_WORKERS if workers is None else workers)[0]
+                        _workers(probe * probe // 4) if workers is None else workers)[0]
 
 
 def probe_pad_px(source: RadialTransfer | None, target: RadialTransfer | None, pixel_mm: float, *,
@@ -285,7 +297,7 @@ def probe_pad_px(source: RadialTransfer | None, target: RadialTransfer | None, p
         return 0
     fraction, floor_px = _kernels.PAD_NOISE_FRACTION, _kernels.PAD_FLOOR_PX  # type: ignore[attr-defined]
     r_energy, m, outside = _probe_rings(source, target, pixel_mm, nsr, noise, energy, probe, max_px, cap,
-                                        _dc.FFT_WORKERS if workers is None else workers)
+                                        _workers(probe * probe // 4) if workers is None else workers)
     if r_energy <= floor_px or not (noise > 0) or outside is None:
         return r_energy
     if not (value_range > 0):
@@ -349,7 +361,7 @@ class _Map:
         if r < 0:
             hit = self.spectra.get("dct")
             if hit is None:
-                hit = ((h, w), (0, 0), sfft.dctn(self.x, type=2, workers=_dc.FFT_WORKERS))
+                hit = ((h, w), (0, 0), sfft.dctn(self.x, type=2, workers=_workers(self.x.size)))
                 _lru_put(self.spectra, "dct", hit, 2)
             return hit
         (py, ny, _), (px, nx, _) = _frame_plan(h, r), _frame_plan(w, r)
@@ -360,7 +372,7 @@ class _Map:
             return hit
         # half-sample symmetric reflection, as deconvolution's frame (np.pad's "symmetric", tested equal)
         frame = np.pad(self.x, ((py, ny - py - h), (px, nx - px - w)), mode="symmetric")
-        spec = sfft.rfft2(frame, workers=_dc.FFT_WORKERS)
+        spec = sfft.rfft2(frame, workers=_workers(frame.size))
         hit = ((ny, nx), (py, px), spec)
         _lru_put(self.spectra, plan, hit, 2)
         return hit
@@ -387,7 +399,7 @@ def _new_map(x: np.ndarray, sources: list, noise: float | None, wdt: np.dtype, p
         stride = max(1, int(math.ceil(math.sqrt(core.size / 250_000))))
         if stride > 1:
             sub = core[::stride, ::stride]
-        spectrum = radial_power_spectrum(sub, p * stride, nbins=40, workers=_dc.FFT_WORKERS)
+        spectrum = radial_power_spectrum(sub, p * stride, nbins=40, workers=_workers(sub.size))
     return _Map(x, sources, sig_tot, spectrum, value_range)
 
 
@@ -508,6 +520,7 @@ class SkinEditCache:
         self._changes: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._rows = _dc.RowBlocks()
         self._jnd_pool: ThreadPoolExecutor | None = None
+        self._jnd_last: _Basis | None = None
 
     def close(self) -> None:
         """Stop the threads (row blocks, JND steps)."""
@@ -662,14 +675,14 @@ class SkinEditCache:
             if dct:  # the kernel's fy >= 0, fx >= 0 quarter on the DCT grid, zero outside its band
                 ry, rx = min(kg.shape[0], shape[0]), min(kg.shape[1], shape[1])  # type: ignore[union-attr]
                 np.multiply(spec[:ry, :rx], kg[:ry, :rx], out=buf[:ry, :rx])  # type: ignore[index]
-                full = sfft.idctn(buf, type=2, workers=_dc.FFT_WORKERS, overwrite_x=True)
+                full = sfft.idctn(buf, type=2, workers=_workers(buf.size), overwrite_x=True)
             else:
                 ry, rx = kg.shape  # type: ignore[union-attr]
                 np.multiply(spec[:ry, :rx], kg, out=buf[:ry, :rx])
                 lo = max(ny // 2 + 1, ny - ry + 1)  # rows lo.. take the kernel's half-row ny - row
                 if lo < ny:
                     np.multiply(spec[lo:, :rx], kg[ny - np.arange(lo, ny)], out=buf[lo:, :rx])
-                full = sfft.irfft2(buf, s=shape, workers=_dc.FFT_WORKERS, overwrite_x=True)
+                full = sfft.irfft2(buf, s=shape, workers=_workers(2 * buf.size), overwrite_x=True)
             out[k] = full[oy:oy + h, ox:ox + w]
         return out
 
@@ -766,5 +779,11 @@ class SkinEditCache:
             # of their own while this preview is sent and shown, so a JND change that follows is elementwise only
             if self._jnd_pool is None:
                 self._jnd_pool = ThreadPoolExecutor(1, thread_name_prefix="labrig-jnd")
+            # a handle dragged makes a basis per frame: the steps of one whose turn has not come are dropped (found
+            # when asked for), so they do not queue up and hold the interpreter while the next previews are made
+            last = self._jnd_last
+            if last is not None and last.jnd is not None and last.jnd.cancel():
+                last.jnd = None
             bs.jnd = self._jnd_pool.submit(JND.for_colour, b.copy(), np.clip(bs.ref, 1e-6, None))
+            self._jnd_last = bs
         return out

@@ -228,3 +228,33 @@ def test_app_preview_is_retouch_on_the_crop(app):
             prep = dataclasses.replace(lv.crop, basis=st.choice(bm, bh))
             ref = retouch(prep, st.source, st.target(e), lv.pixel_mm, edits=e.edits(), max_gain=e.max_gain).image
             _close(img, ref)
+
+
+def test_jnd_steps_of_a_passed_basis_are_dropped_and_found_when_asked():
+    """A dragged handle makes a basis per frame: the JND steps of a basis whose turn on the JND thread has not come
+    are dropped when the next basis arrives, and found when a JND edit asks for them (the same image)."""
+    import threading
+
+    prep = _patch()
+    tgt = SOURCE.scaled(2.0)
+    ec = SkinEditCache(prep.rgb, prep.skin, SOURCE, 0.1, density_noise=prep.density_noise)
+    gate = threading.Event()
+    try:
+        ec.edit(BASES[0], tgt)
+        ec._jnd_pool.submit(gate.wait, 30)  # the JND thread busy: what is submitted next waits its turn
+        turned = [np.column_stack([_turned(BASES[0][:, 0], 0.004 * i, 0.0), BASES[0][:, 1], np.ones(3)])
+                  for i in (1, 2, 3)]
+        for b in turned:
+            ec.edit(b, tgt)
+        steps = [ec._bases[tuple(b.ravel())].jnd for b in turned]
+        assert steps[0] is None and steps[1] is None  # dropped, not queued
+        assert steps[2] is not None and not steps[2].done()  # the latest waits its turn
+        gate.set()
+        ed = Edits(hemoglobin=2.0, shading=-1.0)
+        for b in (turned[0], turned[2]):
+            ref = edit_skin(prep.rgb, prep.skin, SOURCE, tgt, 0.1, basis=b, density_noise=prep.density_noise,
+                            edits=ed).image
+            _close(ec.edit(b, tgt, edits=ed), ref)
+    finally:
+        gate.set()
+        ec.close()

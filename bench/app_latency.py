@@ -14,15 +14,22 @@ Each change waits for the previous one's pixels (no overlap).
 
 Rows: ``basis -> maps`` (a b_M nudge: the melanin/hemoglobin/shading maps at 1 MP), ``basis -> edited``
 (the same nudge: the edited preview at 1 MP), ``JND -> edited`` (a hemoglobin slider release, 1 MP),
-``scale drag`` (the translucency slider moving: 0.25 MP), ``scale release`` (1 MP). Beside each median: the server's own time, and when (from the event) the response had
-arrived and the pixels were put, so the rest up to the total is the wait for the frame that shows them.
+``scale drag`` (the translucency slider moving: 0.25 MP), ``scale release`` (1 MP). Each round nudges the basis
+first, so its scale drag is the first step of a drag after a basis change (the 0.25 MP level meets that basis
+then). Beside each median: the server's own time (the page's ``server_ms``: the edit, the maps and the sRGB
+conversion), the render handler's whole time (timed here around ``AppServer.post_render``: with the check and
+the packing), and when (from the event) the response had arrived and the pixels were put, so that response -
+handler is the HTTP exchange and the page's own work before and after it, and the rest up to the total is the
+wait for the frame that shows the pixels.
 
 Then the same changes in-process (``--in-process-only``: these alone, no browser), on a fresh state so nothing
 is served from the browser run's caches: each ``/api/render`` body the page sends goes to the server's own
 handler (``AppServer.post_render``: the edit, the maps, the sRGB conversion and packing; no HTTP, no browser), and
 beside each edited preview the uncached path it replaced (``labrig.retouch.retouch`` on the level's crop, the
-same image) is timed on the same setting, so the speed-up is a ratio within one run. These figures are less
-sensitive to a shared machine's load than the browser's (the load averages are printed with them).
+same image) is timed on the same setting, so the speed-up is a ratio within one run. One row has no browser
+twin: ``scale drag, same basis``, a further step of the same drag (the level has the basis: a drag's steady
+state). These figures are less sensitive to a shared machine's load than the browser's (the load averages are
+printed with them).
 
 Run: ``python bench/app_latency.py`` (``--n 10`` for a quick run; ``--json FILE`` writes the figures).
 """
@@ -45,6 +52,11 @@ import numpy as np
 TARGETS_MS = {"basis_maps": 50, "basis_edited": 50, "jnd": 50, "scale_drag": 100, "scale_release": 300}
 LABELS = {"basis_maps": "basis -> maps (1 MP)", "basis_edited": "basis -> edited (1 MP)",
           "jnd": "JND -> edited (1 MP)", "scale_drag": "scale drag (0.25 MP)", "scale_release": "scale release (1 MP)"}
+#: In-process rows with no browser twin.
+EXTRA = {"scale_drag_steady": "scale drag, same basis"}
+#: The page's render requests in one bench round, in order: (views, level) of each row's request.
+ROUND = [("basis_maps", "maps", 0), ("basis_edited", "edited", 0), ("jnd", "edited", 0), ("scale_drag", "edited", 1),
+         ("scale_release", "edited", 0)]
 
 
 def make_image(folder: str, size: int) -> str:
@@ -108,8 +120,9 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
 
     render(0, maps_views)
     render(0, edited_view)  # the page's first paint
-    rows: dict[str, list[float]] = {k: [] for k in LABELS}
-    base: dict[str, list[float]] = {k: [] for k in LABELS if k != "basis_maps"}
+    labels = {**LABELS, **EXTRA}
+    rows: dict[str, list[float]] = {k: [] for k in labels}
+    base: dict[str, list[float]] = {k: [] for k in labels if k != "basis_maps"}
     load0 = os.getloadavg()
     for i in range(n):
         p1, p2 = plane_from_vector(basis["melanin"])
@@ -127,13 +140,16 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
         edit["scale"] = math.exp(round(math.log(2) - 0.01 * (i + 1), 4))
         rows["scale_release"].append(render(0, edited_view, "scale_release"))
         base["scale_release"].append(uncached(0, "scale_release"))
+        edit["scale"] = math.exp(round(math.log(2) + 0.01 * (i + 1) + 0.005, 4))
+        rows["scale_drag_steady"].append(render(1, edited_view, "scale_drag_steady"))
+        base["scale_drag_steady"].append(uncached(1, "scale_drag_steady"))
     load1 = os.getloadavg()
     print(f"in-process (server's render handler, no HTTP): {n} changes of each kind; load average "
           f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end ({os.cpu_count()} CPUs)")
     print("wall ms (median, p95) and the process' CPU ms (median, all its threads: less sensitive to the load)")
     print(f"{'change':28s} {'median':>8s} {'p95':>8s} {'cpu':>6s}   uncached edit: median, p95, cpu; median ratio")
     out: dict[str, Any] = {"load_start": load0, "load_end": load1, "rows": {}}
-    for key, label in LABELS.items():
+    for key, label in labels.items():
         med, p95 = _stats(rows[key])
         c_med = float(np.median(cpu[key]))
         line = f"{label:28s} {med:8.1f} {p95:8.1f} {c_med:6.1f}"
@@ -147,6 +163,24 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
                         "median_speedup": ratio, "uncached_raw": base[key]})
         out["rows"][key] = row
         print(line)
+    return out
+
+
+def _handler_times(calls: list[tuple[str, int, float]], n: int) -> dict[str, list[float]]:
+    """Each row's render handler times: the page's first paint (maps and edited at level 0, in either order), then
+    ``n`` rounds of :data:`ROUND`'s requests (a round's maps and edited requests in either order); empty where the
+    requests do not follow that pattern."""
+    out: dict[str, list[float]] = {k: [] for k, _, _ in ROUND}
+    seq = calls[2:2 + len(ROUND) * n]
+    if len(seq) < len(ROUND) * n or sorted(c[:2] for c in calls[:2]) != [("edited", 0), ("maps", 0)]:
+        return {}
+    for i in range(n):
+        got = seq[len(ROUND) * i:len(ROUND) * (i + 1)]
+        head = sorted(got[:2], key=lambda c: c[0] != "maps")  # the basis change's two requests
+        for (key, kind, level), c in zip(ROUND, head + got[2:], strict=True):
+            if c[:2] != (kind, level):
+                return {}
+            out[key].append(c[2])
     return out
 
 
@@ -178,6 +212,18 @@ def main() -> int:
                      log=lambda *a: None)
     t_prep = time.perf_counter() - t0
     app = AppServer(state, out_dir=tmp)
+    calls: list[tuple[str, int, float]] = []  # (views, level, ms) of each render request, in order of arrival
+    handler = app.post_render
+
+    def timed_render(body: dict) -> bytes:
+        t = time.perf_counter()
+        try:
+            return handler(body)
+        finally:
+            kind = "edited" if "edited" in body.get("views", []) else "maps"
+            calls.append((kind, body.get("level", 0), 1e3 * (time.perf_counter() - t)))
+
+    app.post_render = timed_render  # type: ignore[method-assign]
     srv = make_server(app, 0)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
     url = url_of(app) + f"&bench={args.n}"
@@ -202,17 +248,21 @@ def main() -> int:
     print(f"image {state.w}x{state.h} ({state.w * state.h / 1e6:.2f} MP), prepare {t_prep:.1f} s; preview levels "
           + ", ".join(f"{v['width']}x{v['height']}" for v in lv) + f"; {args.n} changes of each kind; "
           f"{os.cpu_count()} CPU(s); load average {load_start:.1f} at the start")
+    per_row = _handler_times(calls, args.n)
     print(f"{'change':28s} {'median ms':>10s} {'p95 ms':>8s} {'target':>8s}  met   median ms of it: server, "
-          "response in, pixels put")
+          "handler, response in, pixels put")
     rows: dict[str, dict[str, Any]] = {}
     for key, label in LABELS.items():
         v = np.asarray(res[key], dtype=float)
         med, p95 = float(np.median(v)), float(np.percentile(v, 95))
         rows[key] = {"median_ms": med, "p95_ms": p95, "target_ms": TARGETS_MS[key], "n": int(v.size)}
         parts = np.median(np.asarray(res["parts"][key], dtype=float), axis=0)
-        rows[key]["median_parts_ms"] = {"server": parts[0], "response": parts[1], "put": parts[2]}
+        hnd = float(np.median(per_row[key])) if per_row else float("nan")
+        rows[key]["median_parts_ms"] = {"server": parts[0], "handler": hnd, "response": parts[1], "put": parts[2]}
         print(f"{label:28s} {med:10.1f} {p95:8.1f} {TARGETS_MS[key]:8d}  {'yes' if p95 <= TARGETS_MS[key] else 'no ':4s}"
-              f"  {parts[0]:6.1f} {parts[1]:6.1f} {parts[2]:6.1f}")
+              f"  {parts[0]:6.1f} {hnd:6.1f} {parts[1]:6.1f} {parts[2]:6.1f}")
+    if not per_row:
+        print("(handler times left out: the page's render requests were not the bench's rounds)")
     print(f"load average at the end of the browser run: {os.getloadavg()[0]:.1f}")
     print()
     res_ip = in_process(path, args.size, args.n, tmp)

@@ -20,6 +20,13 @@ and its conditional posterior ``a | theta, s ~ N(b/c, 1/c)`` is drawn for every 
 With ``amplitude="fixed"`` (a profile already in 1/mm^2 per unit power) ``a = 1`` and
 ``V = sigma^2 + (s M)^2``.
 
+Bins are independent in this form ("diagonal"). A profile that carries a texture's covariance across bins
+(``RadialProfile.texture_rel_cov``: skin's melanin, neighbouring bins correlated 0.9 and more) is fitted with
+the full covariance instead, ``S = diag(sigma^2 + (s a0 M)^2) + (y y') o K + a0^2 C_mc(theta)`` with the mc
+model's exact (tridiagonal) Monte Carlo covariance, and ``sum y^2/V``, ``b``, ``c`` and ``sum ln V`` become
+``y'S^-1 y``, ``M'S^-1 y``, ``M'S^-1 M`` and ``ln det S`` (``covariance``; derivation in the module notes of
+:mod:`labrig.analysis.psf_fit_problem`); the checks then take the residuals whitened by S's Cholesky factor.
+
 Parameters are sampled in logarithms (``ln mua, ln musp, ln s`` for the dipole), where the posterior is
 close to Gaussian and the affine-invariant ensemble mixes well. Priors: uniform in the log of each
 model parameter within ``model.bounds``, uniform in ``ln s`` on [ln 1e-4, ln 1]; log-probability -inf
@@ -106,7 +113,16 @@ from labrig.analysis.psf_fit_checks import MUEFF_CORR_MAX as MUEFF_CORR_MAX
 from labrig.analysis.psf_fit_checks import RUNS_Z_MIN as RUNS_Z_MIN
 from labrig.analysis.psf_fit_checks import SNR_MIN as SNR_MIN
 from labrig.analysis.psf_fit_checks import assess, check_signal
-from labrig.analysis.psf_fit_problem import JITTER_BOUNDS, LN2PI, LogProb, Problem, profile_arrays, profile_digest
+from labrig.analysis.psf_fit_problem import (
+    JITTER_BOUNDS,
+    LN2PI,
+    LogProb,
+    Problem,
+    check_covariance,
+    profile_arrays,
+    profile_digest,
+    profile_texture,
+)
 from labrig.analysis.psf_fit_results import PARAM_UNITS as PARAM_UNITS
 from labrig.analysis.psf_fit_results import FitChecks, LSQFit, NoSignalError, PSFFit, param_unit
 from labrig.analysis.psf_models import PSFModel
@@ -233,7 +249,7 @@ def fit_psf_lsq(profile: Any, model: PSFModel, *, amplitude: str = "free") -> LS
 def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers: int = 64,
             max_steps: int = 20000, min_steps: int | None = None, check_every: int = 100, tau_factor: float = 50.0,
             tau_rtol: float = 0.02, fixed_steps: int | None = None, max_chain: int = 4000, move: str = "de",
-            sampler: str = "mixture", target_ess: float = TARGET_ESS,
+            sampler: str = "mixture", target_ess: float = TARGET_ESS, covariance: str = "auto",
             rng: np.random.Generator | None = None, seed: int | None = None) -> PSFFit:
     """MCMC posterior of a PSF model fitted to one channel's radial profile (sampler: module notes).
 
@@ -256,6 +272,11 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     sampler : "mixture" (default; :mod:`labrig.analysis.psf_sampler`, stop on the effective sample size) or
         "emcee" (the earlier algorithm: emcee with ``move``, stop at ``tau_factor`` tau with tau stable).
     target_ess : sampler "mixture": the effective sample size every sampled parameter (and mueff) reaches.
+    covariance : the likelihood's covariance (:mod:`labrig.analysis.psf_fit_problem`, module notes): "auto"
+        (default) "full" where the profile carries a texture covariance (``RadialProfile.texture_rel_cov``, not
+        all zero), else "diagonal"; "diagonal": the bins independent (a texture estimate is ignored); "full": the
+        profile's covariance with the texture's correlation across bins and the model's exact Monte Carlo
+        covariance (tridiagonal for the mc model). Recorded in ``PSFFit.extra["covariance"]``.
     rng, seed : randomness (keyword-only): a numpy Generator, or a seed for a fresh one.
 
     Returns
@@ -279,8 +300,10 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     if rng is None:
         rng = np.random.default_rng(seed)
     r, y, s, rsd = profile_arrays(profile)
+    check_covariance(covariance)
+    texture = None if covariance == "diagonal" else profile_texture(profile, r.size)
     signal = check_signal(r, y, s)
-    prob = Problem(model, r, y, s, amplitude, rsd)
+    prob = Problem(model, r, y, s, amplitude, rsd, covariance=covariance, texture=texture)
     sol, q, free_amp = _lsq_core(prob)
     u_model = sol.x[:q]
     a0 = math.exp(sol.x[q]) if free_amp else 1.0
@@ -320,8 +343,11 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     tau_max = float(np.max(tau)) if np.all(np.isfinite(tau)) else steps / 10.0
 
     # reported samples: model parameters, amplitude (drawn from its Gaussian conditional), jitter
-    M, V = logp.parts(flat_u)
-    ll_pointwise, amps = _pointwise(prob, M, V, rng)
+    if logp.full:
+        ll_pointwise, amps = _pointwise_full(logp, flat_u, rng)
+    else:
+        M, V = logp.parts(flat_u)
+        ll_pointwise, amps = _pointwise(prob, M, V, rng)
     cols = [np.exp(flat_u[:, :q])]
     names = list(prob.names)
     if free_amp:
@@ -360,7 +386,7 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
         ess=ess, steps=int(steps), nwalkers=int(nwalkers), seconds=time.perf_counter() - t0,
         profile_sha=profile_digest(r, y, s, rsd), amplitude_mode=amplitude,
         extra={"burn": burn, "thin": thin, "fixed_steps": fixed_steps, "lsq_x": np.exp(sol.x).tolist(),
-               **sampler_extra},
+               "covariance": prob.covariance, "texture": prob.texture is not None, **sampler_extra},
         checks=checks, derived=derived,
     )
 
@@ -491,6 +517,32 @@ def _pointwise(prob: Problem, M: np.ndarray, V: np.ndarray, rng: np.random.Gener
     else:
         amps = np.ones(M.shape[0])
     ll = -0.5 * ((y - amps[:, None] * M) ** 2 / V + np.log(V) + LN2PI)
+    return ll, amps
+
+
+def _pointwise_full(logp: LogProb, flat_u: np.ndarray, rng: np.random.Generator, chunk: int = 500):
+    """The full-covariance mode's pointwise log-likelihood (S, m), amplitudes (S,): the joint Gaussian
+    factored in radius order into its sequential conditionals, ln N(y; a M, S) = sum_k ln N(z_k; 0, 1) - ln L_kk
+    with S = L L' (Cholesky) and z = L^-1 (y - a M) (the terms sum to the joint, as the diagonal mode's do); the
+    amplitude drawn from its conditional N(b/c, 1/c), b = M'S^-1 y, c = M'S^-1 M."""
+    y = logp.p.y
+    n, m = flat_u.shape[0], y.size
+    ll = np.empty((n, m))
+    amps = np.ones(n)
+    for i0 in range(0, n, chunk):
+        M, S = logp.covariance_matrix(flat_u[i0:i0 + chunk])
+        L = np.linalg.cholesky(S)
+        z = np.linalg.solve(L, np.stack([np.broadcast_to(y, M.shape), M], axis=2))
+        zy, zm = z[..., 0], z[..., 1]
+        if logp.p.amplitude == "free":
+            b = np.einsum("nm,nm->n", zm, zy)
+            c = np.einsum("nm,nm->n", zm, zm)
+            a = b / c + rng.standard_normal(b.shape) / np.sqrt(c)
+        else:
+            a = np.ones(M.shape[0])
+        w = zy - a[:, None] * zm
+        ll[i0:i0 + chunk] = -0.5 * (w * w + LN2PI) - np.log(np.diagonal(L, axis1=1, axis2=2))
+        amps[i0:i0 + chunk] = a
     return ll, amps
 
 

@@ -73,6 +73,25 @@ def runs_test_z(e: np.ndarray) -> float:
     return (runs - mu) / math.sqrt(var)
 
 
+def _whitened(prob: Problem, logp: LogProb, u_med: np.ndarray, u_nojit: np.ndarray,
+              order: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The adequacy numbers under a full covariance S = L L' (bins in radius order): chi^2 = r0'S0^-1 r0 with the
+    stated noise (no jitter), the whitened residuals L^-1 (y - a M) with the fitted jitter (independent N(0, 1)
+    for a right model: what the runs and lag-1 tests take), diag S and diag S0, and the amplitude (b/c, the
+    generalized least-squares one, where free). Returns (chi2, e, diag S, diag S0, a)."""
+    y = prob.y[order]
+    out = []
+    for u in (u_nojit, u_med):
+        M, S = logp.covariance_matrix(u[None, :])
+        M, S = M[0][order], S[0][np.ix_(order, order)]
+        L = np.linalg.cholesky(S)
+        zy, zm = np.linalg.solve(L, np.stack([y, M], axis=1)).T
+        a = float(zm @ zy / (zm @ zm)) if prob.amplitude == "free" else 1.0
+        out.append((zy - a * zm, np.diag(S), a))
+    (e0, S0d, _a0), (e, Sd, a_med) = out
+    return float(e0 @ e0), e, Sd, S0d, a_med
+
+
 def assess(prob: Problem, logp: LogProb, flat_u: np.ndarray, signal: dict[str, float], converged: bool,
             conv_msg: str | None) -> tuple[FitChecks, dict[str, dict[str, Any]]]:
     """The fit checks after sampling (module notes, "Checks"): information (posterior piled at a prior bound),
@@ -108,21 +127,24 @@ def assess(prob: Problem, logp: LogProb, flat_u: np.ndarray, signal: dict[str, f
     u_med = np.median(flat_u, axis=0)
     u_nojit = u_med.copy()
     u_nojit[-1] = logp.lo[-1]  # jitter at its prior floor: the stated noise (and any model variance) only
-    M, V = logp.parts(u_med[None, :])
-    _M0, V0 = logp.parts(u_nojit[None, :])
-    M, V, V0 = M[0], V[0], V0[0]
     y = prob.y
-    if prob.amplitude == "free":
-        a_med = float(np.sum(y * M / V) / np.sum(M * M / V))
-        a_0 = float(np.sum(y * M / V0) / np.sum(M * M / V0))
+    if logp.full:  # the full covariance: residuals whitened in radius order (module notes of psf_fit_problem)
+        chi2, e, V, V0, a_med = _whitened(prob, logp, u_med, u_nojit, order)
     else:
-        a_med = a_0 = 1.0
-    chi2 = float(np.sum((y - a_0 * M) ** 2 / V0))
+        M, V = logp.parts(u_med[None, :])
+        _M0, V0 = logp.parts(u_nojit[None, :])
+        M, V, V0 = M[0], V[0], V0[0]
+        if prob.amplitude == "free":
+            a_med = float(np.sum(y * M / V) / np.sum(M * M / V))
+            a_0 = float(np.sum(y * M / V0) / np.sum(M * M / V0))
+        else:
+            a_med = a_0 = 1.0
+        chi2 = float(np.sum((y - a_0 * M) ** 2 / V0))
+        e = ((y - a_med * M) / np.sqrt(V))[order]
     dof = max(1, y.size - q - (1 if prob.amplitude == "free" else 0))
     from scipy import stats
 
     chi2_p = float(stats.chi2.sf(chi2, dof))
-    e = ((y - a_med * M) / np.sqrt(V))[order]
     runs_z = runs_test_z(e)
     lag1 = float(np.sum(e[1:] * e[:-1]) / np.sum(e * e)) if np.sum(e * e) > 0 else 0.0
     lag1_z = lag1 * math.sqrt(e.size)  # white residuals: lag-1 autocorrelation has sd about 1/sqrt(m)

@@ -22,6 +22,24 @@ normal in u), the model is a M(r; theta), and the likelihood is the fixed-amplit
 "fixed" in the fitting code (the amplitude is then a model parameter named ``amplitude``), so the fit reports its
 posterior, and the fit checks count it as a parameter. :meth:`LogProb.marginal_loglike` gives the integral over
 u numerically (Gauss-Hermite about the conditional mode), for tests and comparisons.
+
+Covariance modes (``covariance``; docs/physics.md section 15). "diagonal": the bins independent, V_j =
+sigma_j^2 + (s a0 M_j)^2 + a0^2 var_mc,j (the model's conservative per-bin MC variance), as above. "full": the
+profile's covariance and the model's exact one,
+
+    S = diag(sigma^2 + (s a0 M)^2) + (y y') o K + a0^2 C_mc(theta),
+
+K the profile's relative texture covariance (``RadialProfile.texture_rel_cov``, dense; none: 0) and C_mc the
+model's Monte Carlo covariance across the bins (``profile_and_covariance``: tridiagonal; a model with only
+``profile_and_variance``: diagonal). With the amplitude free (flat prior) the a-integral of N(y; a M, S) is, by
+completing the square in a (b = M'S^-1 y, c = M'S^-1 M, q = y'S^-1 y):
+
+    ln L = -1/2 [ q - b^2/c + ln det S + ln c + (m - 1) ln 2 pi ]
+
+(the diagonal formula above with S for diag(V)); amplitude fixed or sampled: the Gaussian
+-1/2 [ (y - M)'S^-1 (y - M) + ln det S + m ln 2 pi ]. Without a texture S is tridiagonal and the four forms
+come from one LDL' sweep per walker (:func:`labrig.analysis.psf_mc.tridiagonal_forms`, O(m)); with one, a
+batched Cholesky per walker (m ~ 40).
 """
 
 from __future__ import annotations
@@ -37,6 +55,8 @@ from labrig.errors import InputError
 
 JITTER_BOUNDS = (1e-4, 1.0)  # prior bounds on the fractional extra scatter s (log-uniform)
 LN2PI = math.log(2.0 * math.pi)
+#: the likelihood's covariance modes (module notes)
+COVARIANCES = ("diagonal", "full")
 #: half-width in ln a of the sampler's box around a prior's median: max(AMP_BOX_SD prior sds, AMP_BOX_MIN); a
 #: posterior piled at its edge is a calibration the profile contradicts (a factor e^0.5 = 1.65 at least)
 AMP_BOX_SD, AMP_BOX_MIN = 12.0, 0.5
@@ -86,6 +106,34 @@ def profile_arrays(profile: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     return r, y, s, rsd
 
 
+def profile_texture(profile: Any, m: int) -> np.ndarray | None:
+    """The profile's relative texture covariance K (m, m) (``RadialProfile.texture_rel_cov``), checked, or None
+    (a tuple profile, no estimate, or an estimate that found no texture: K = 0)."""
+    K = getattr(profile, "texture_rel_cov", None)
+    if K is None:
+        return None
+    K = np.asarray(K, dtype=float)
+    if K.shape != (m, m):
+        raise InputError(f"texture_rel_cov must be ({m}, {m}) for a profile of {m} bins, got {K.shape}",
+                         name="texture_rel_cov")
+    if not np.all(np.isfinite(K)):
+        raise InputError("texture_rel_cov holds NaN or Inf; estimate the texture again or leave it out",
+                         name="texture_rel_cov")
+    if np.max(np.abs(K - K.T), initial=0.0) > 1e-12 * max(float(np.max(np.abs(K), initial=0.0)), 1e-300):
+        raise InputError("texture_rel_cov must be symmetric", name="texture_rel_cov")
+    if np.any(np.diag(K) < 0) or np.linalg.eigvalsh(K).min(initial=0.0) < -1e-9 * max(float(np.max(np.diag(K))), 1e-300):
+        raise InputError("texture_rel_cov must be positive semidefinite (a covariance)", name="texture_rel_cov")
+    if not np.any(K != 0):
+        return None
+    return K
+
+
+def check_covariance(covariance: str) -> str:
+    if covariance not in (*COVARIANCES, "auto"):
+        raise InputError(f"covariance must be 'auto', 'diagonal' or 'full', got {covariance!r}", name="covariance")
+    return covariance
+
+
 def profile_digest(*arrays: np.ndarray | None) -> str:
     h = hashlib.sha256()
     for a in arrays:
@@ -97,7 +145,16 @@ def profile_digest(*arrays: np.ndarray | None) -> str:
 class Problem:
     """Log-parameter bookkeeping shared by least squares and MCMC."""
 
-    def __init__(self, model: PSFModel, r, y, s, amplitude: str, rsd: np.ndarray | None = None) -> None:
+    def __init__(self, model: PSFModel, r, y, s, amplitude: str, rsd: np.ndarray | None = None, *,
+                 covariance: str = "diagonal", texture: np.ndarray | None = None) -> None:
+        if check_covariance(covariance) == "auto":
+            covariance = "full" if texture is not None else "diagonal"
+        if covariance == "diagonal" and texture is not None:
+            raise InputError("a texture covariance needs covariance 'full' (or 'auto'): the diagonal likelihood "
+                             "takes the bins as independent", name="covariance")
+        #: "diagonal" or "full" (module notes); ``texture``: the profile's K (m, m) or None
+        self.covariance = covariance
+        self.texture = texture
         prior = amplitude_prior_of(amplitude)
         if prior is None and amplitude not in ("free", "fixed"):
             if amplitude == "prior":
@@ -169,6 +226,21 @@ class Problem:
             var = None if var is None else var * (a * a)
         return M, var
 
+    def shape_cov(self, u_model: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Model values, the model's own MC variance (diagonal) and its covariance between neighbouring bins
+        (``profile_and_covariance``: (n, m - 1)), None where the model has none; scaled by a sampled amplitude
+        as :meth:`shape_var`. A model with only ``profile_and_variance`` has a diagonal covariance (cov1 None)."""
+        hook = getattr(self.model, "profile_and_covariance", None)
+        if hook is None:
+            M, var = self.shape_var(u_model)
+            return M, var, None
+        M, var, cov1 = hook(self.r, self.rsd, self.theta(u_model))
+        ln_a = self.log_amplitude(u_model)
+        if ln_a is not None:
+            a = np.exp(ln_a)[..., None]
+            M, var, cov1 = M * a, var * (a * a), cov1 * (a * a)
+        return M, var, cov1
+
     def _shape(self, u_model: np.ndarray) -> np.ndarray:
         out = self.model.profile_unchecked(self.r_eval, self.theta(u_model))
         if self.r_eval.size == self.m:
@@ -184,6 +256,96 @@ class LogProb:
         self.a0 = a0
         self.lo = np.concatenate([prob.lo, [math.log(JITTER_BOUNDS[0])]])
         self.hi = np.concatenate([prob.hi, [math.log(JITTER_BOUNDS[1])]])
+        self.full = prob.covariance == "full"
+        #: the data's own covariance without the jitter: diag(sigma^2) + (y y') o K (full mode; None: diagonal)
+        self.S_data: np.ndarray | None = None
+        if self.full and prob.texture is not None:
+            self.S_data = np.diag(prob.var0) + np.outer(prob.y, prob.y) * prob.texture
+
+    @property
+    def dense(self) -> bool:
+        """The full mode with a texture: S is dense (a Cholesky per walker); else tridiagonal or diagonal."""
+        return self.S_data is not None
+
+    def cov_parts(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Full mode: per sample M (n, m) and the tridiagonal part of S without the texture, its diagonal
+        d = sigma^2 + (s a0 M)^2 + a0^2 var_mc (n, m) and off-diagonal e = a0^2 cov1_mc (n, m - 1)."""
+        M, var, cov1 = self.p.shape_cov(u[:, :-1])
+        amp_ref = self.a0 if self.p.amplitude == "free" else 1.0
+        sM = (np.exp(u[:, -1]) * amp_ref)[:, None] * M
+        d = self.p.var0 + sM * sM
+        a2 = amp_ref * amp_ref
+        if var is not None:
+            d = d + a2 * var
+        e = np.zeros((M.shape[0], max(M.shape[1] - 1, 0))) if cov1 is None else a2 * cov1
+        return M, d, e
+
+    def covariance_matrix(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per sample M (n, m) and the likelihood's covariance S (n, m, m), dense, whichever the mode (the
+        diagonal mode's S is diag(V)): for the checks and the pointwise likelihood, not the sampler's loop."""
+        if not self.full:
+            M, V = self.parts(u)
+            S = np.zeros(V.shape + (V.shape[-1],))
+            i = np.arange(V.shape[-1])
+            S[:, i, i] = V
+            return M, S
+        M, d, e = self.cov_parts(u)
+        m = M.shape[1]
+        S = np.zeros((M.shape[0], m, m)) if self.S_data is None else np.repeat(self.S_data[None], M.shape[0], 0)
+        i = np.arange(m)
+        S[:, i, i] += d - (0.0 if self.S_data is None else self.p.var0)
+        S[:, i[:-1], i[1:]] += e
+        S[:, i[1:], i[:-1]] += e
+        return M, S
+
+    def _forms(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Full mode: (q = y'S^-1 y, b = M'S^-1 y, c = M'S^-1 M, ln det S, finite) per sample; rows whose S is
+        not finite or not positive definite (a model outside its support) come back with finite False."""
+        y = self.p.y
+        if not self.dense:
+            from labrig.analysis.psf_mc import tridiagonal_forms
+
+            M, d, e = self.cov_parts(u)
+            ok = np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(M), axis=1)
+            ok &= np.all(d > 0, axis=1)
+            d = np.where(ok[:, None], d, 1.0)
+            e = np.where(ok[:, None], e, 0.0)
+            Mz = np.where(ok[:, None], M, 0.0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                q, b, c, logdet = tridiagonal_forms(d, e, y, Mz)
+            return q, b, c, logdet, ok & np.isfinite(logdet)
+        M, S = self.covariance_matrix(u)
+        ok = np.all(np.isfinite(S.reshape(S.shape[0], -1)), axis=1) & np.all(np.isfinite(M), axis=1)
+        L = np.zeros_like(S)
+        if np.any(ok):
+            try:
+                L[ok] = np.linalg.cholesky(S[ok])
+            except np.linalg.LinAlgError:  # one not positive definite: row by row, that one out
+                for i in np.flatnonzero(ok):
+                    try:
+                        L[i] = np.linalg.cholesky(S[i])
+                    except np.linalg.LinAlgError:
+                        ok[i] = False
+        n, m = M.shape
+        L[~ok] = np.eye(m)
+        rhs = np.stack([np.broadcast_to(y, (n, m)), np.where(ok[:, None], M, 0.0)], axis=2)  # (n, m, 2)
+        z = np.linalg.solve(L, rhs)  # L z = [y, M]: the whitened data and model
+        zy, zm = z[..., 0], z[..., 1]
+        q = np.einsum("nm,nm->n", zy, zy)
+        b = np.einsum("nm,nm->n", zm, zy)
+        c = np.einsum("nm,nm->n", zm, zm)
+        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+        return q, b, c, logdet, ok
+
+    def _loglike_full(self, u: np.ndarray) -> np.ndarray:
+        q, b, c, logdet, ok = self._forms(u)
+        m = self.p.y.size
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if self.p.amplitude == "free":  # a integrated out (flat prior): module notes
+                ll = -0.5 * (q - b * b / c + logdet + np.log(c) + (m - 1) * LN2PI)
+            else:  # (y - M)'S^-1 (y - M) = q - 2 b + c
+                ll = -0.5 * (q - 2.0 * b + c + logdet + m * LN2PI)
+        return np.where(ok, ll, -np.inf)
 
     def parts(self, u: np.ndarray):
         """Per-sample (M, V, b, c) for points inside the prior; u (n, q+1)."""
@@ -196,6 +358,8 @@ class LogProb:
         return M, V
 
     def loglike(self, u: np.ndarray) -> np.ndarray:
+        if self.full:
+            return self._loglike_full(u)
         M, V = self.parts(u)
         y = self.p.y
         iV = 1.0 / V

@@ -30,8 +30,9 @@ it), and two standard errors:
   relative residual u = (y - line fit of its bin) / bin mean, the masked, noise-weighted autocovariance of u
   by FFT (the noise model's variance taken off at lag 0), averaged over directions and cut at its first
   zero (the initial positive sequence, as for autocorrelation times: Geyer 1992, Stat. Sci. 7:473); the
-  residuals here are about a quadratic in r per bin, so that a steep profile's curvature across a bin,
-  smooth and radially symmetric, is not taken for a texture (bins too small for it do not inform c). The
+  residuals here are about a quadratic in r and a first harmonic in angle per bin, so that a steep profile's
+  curvature across a bin, smooth and radially symmetric, and the cos/sin(phi) a centre off by a fraction of a
+  pixel leaves on every ring, are not taken for a texture (bins too small for them do not inform c). The
   relative covariance the texture adds to the bin means is then K_kl = sum c(x_i - x_j) / (n_k n_l) over
   pairs of distinct pixels i in k, j in l (a pixel's own variance is the scatter's; one FFT convolution per
   bin): ``texture_rel_cov``, and ``sigma_texture`` = value sqrt(K_kk). docs/physics.md section 15.
@@ -43,8 +44,9 @@ sigma_texture^2) is each bin's own standard error with it (checked against the s
 realizations), and :meth:`RadialProfile.covariance` = diag(sigma^2) + value_k value_l K_kl the bins'
 covariance. Neighbouring bins near the centre lie under the same pigment spots (correlation 0.9 and more),
 so the per-bin error alone in a likelihood that takes the bins as independent weights the fit wrongly (the
-skin fits of bench/psf_coverage.py covered the truth less often with it); fits use ``sigma`` until their
-likelihood takes the covariance.
+skin fits of bench/psf_coverage.py covered the truth less often with it): a fit given a profile with
+``texture_rel_cov`` takes the full covariance instead (``fit_psf(covariance="auto")``,
+:mod:`labrig.analysis.psf_fit_problem`), as session fits of skin do (``fit_session(texture="auto")``).
 
 Absolute units
 --------------
@@ -390,8 +392,8 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
     core_radius_mm : force the excluded core radius; default from the invalid pixels around the centre.
     texture : estimate a multiplicative spatial texture's covariance of the bin means from the image
         (:func:`texture_covariance`; ``texture_rel_cov``, ``sigma_texture``, ``covariance()``); ``sigma`` is
-        the same either way. Off by default: no fit uses it yet, and it costs about 0.15 s on a 320 x 240
-        frame, 1.5 s on 1280 x 960 (one FFT convolution per bin).
+        the same either way; a fit takes the covariance (``fit_psf(covariance="auto")``). Off by default: it
+        costs about 0.15 s on a 320 x 240 frame, 1.5 s on 1280 x 960 (one FFT convolution per bin).
 
     Returns
     -------

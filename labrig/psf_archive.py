@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from labrig.errors import ArchiveError
@@ -263,6 +263,7 @@ class FitJob:
     has_variance: bool  # the merged rate came with a noise-model variance
     flat_capture: str | None
     notes: tuple[str, ...] = ()  # warnings the plan makes (a skin sample's fixed absolute amplitude), recorded
+    covariance: str = "auto"  # the fit's likelihood covariance (fit_psf's covariance; from fit_session's texture)
 
 
 @dataclass(frozen=True)
@@ -281,7 +282,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
               read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
               flat_capture: str | None = None, samples: Any = None,
               white_reflectance: float | None = None,
-              white_reflectance_sd: float | None = None) -> Iterator[FitJob | dict[str, Any]]:
+              white_reflectance_sd: float | None = None, texture: str = "auto") -> Iterator[FitJob | dict[str, Any]]:
     """The fits of a session's PSF captures, in order, as :func:`fit_session` makes them (lazily: a capture is
     HDR-merged when its first channel needs a fit): a :class:`FitJob` per fit to make, and the entry of
     ``fit_session``'s "skipped" list (a dict) where a fit with the same fingerprint is stored already."""
@@ -291,8 +292,10 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
 
     from labrig import __version__
     from labrig.analysis.psf_profile import radial_profile, spot_centre
+    from labrig.analysis.psf_texture import TEXTURE_MIN_SHARE, texture_share
 
     path = str(session.path)
+    texture = _check_texture(texture)
     caps = session.captures(kind="psf")
     if samples is not None:  # only these samples' captures (a model setting such as g differs per sample)
         wanted = set(samples)
@@ -308,6 +311,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
     calibrations: dict[tuple[str, str], Any] = {}  # (line, channel) -> WhiteCalibration (prior mode)
     if absolute is None:
         skin_note = {}
+    sample_info = session.samples()
     if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
         raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
                            f"{[c.name for c in session.captures()]}", path=path)
@@ -319,6 +323,9 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
         pixel_mm = float(attrs["pixel_mm"])
         channels = [str(c).upper() for c in (attrs.get("channels") or ["R", "G", "B"])]
         merged = None
+        # "auto" estimates the texture on skin only (melanin multiplies the spot; a phantom has none to find, and
+        # the estimate costs 1.5 s a profile at 1280 x 960): phantoms fit, and keep their fingerprints, as "off"
+        cap_texture = "off" if texture == "auto" and not is_skin(sample_info, cap.sample) else texture
         for ch in channels:
             ch_settings = dict(settings)
             if model == "sog":
@@ -330,6 +337,8 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
             prior = None
             if white_reflectance is not None:  # (absent otherwise: older fits keep their fingerprints)
                 key["white_reflectance"] = float(white_reflectance)
+            if cap_texture != "off":  # the likelihood's covariance follows the texture estimate (absent: as before)
+                key["texture"] = cap_texture
             if absolute == "prior":  # the calibration's error: the prior and what it came from (a new white
                 # capture, reflectance or its sd refits; the fixed mode's fingerprint is as it was)
                 prior, cal_key = _prior_for(session, cap, ch, calibrations, float(white_reflectance or 0.0),
@@ -352,7 +361,11 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
             rate, var, valid, saturated, dark_names = merged
             sources = [cap.name, *dark_names] + ([flat_capture] if flat_capture is not None else [])
             centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
-            prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins)
+            prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins,
+                                  texture=cap_texture != "off")
+            if (cap_texture == "auto"
+                    and texture_share(prof.value, prof.sigma, prof.texture_rel_cov) < TEXTURE_MIN_SHARE):
+                prof = replace(prof, texture_rel_cov=None)  # none found: the independent-bin likelihood
             job_amplitude: str = amplitude
             if absolute is not None:  # absolute R(r) from the line's spot on the white standard
                 prof, white_name = _absolute(session, cap, prof, ch, ch_settings, pixel_mm, float(white_reflectance or 0),
@@ -362,16 +375,40 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
             profile_arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
                               "n_pixels": prof.n_pixels.astype(np.int64),
                               "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm)}
+            if prof.texture_rel_cov is not None:  # what the fit's full covariance took (docs/physics.md section 15)
+                profile_arrays["texture_rel_cov"] = np.asarray(prof.texture_rel_cov, dtype=float)
             yield FitJob(capture=cap.name, channel=ch, where=where, fingerprint=fp, model=model,
                          settings=ch_settings, amplitude=job_amplitude, seed=seed, max_steps=max_steps,
                          nwalkers=nwalkers, profile=prof, profile_arrays=profile_arrays, sources=sources,
                          centre=tuple(centre), pixel_mm=pixel_mm, has_variance=var is not None,
                          flat_capture=flat_capture,
-                         notes=(skin_note[cap.sample],) if cap.sample in skin_note else ())
+                         notes=(skin_note[cap.sample],) if cap.sample in skin_note else (),
+                         covariance=TEXTURE_COVARIANCE[cap_texture])
 
 
 #: sample kind of a person (labrig.archive.checks.SAMPLE_KINDS): the epidermis attenuates the spot
 SKIN_KIND = "subject"
+#: fit_session's texture modes: "auto" estimates a multiplicative texture (skin's melanin) per skin profile and gives
+#: the fit its covariance where it matters (labrig.analysis.psf_texture.TEXTURE_MIN_SHARE); "on" every profile,
+#: always; "off" never
+TEXTURE_MODES = ("auto", "on", "off")
+#: the fit's covariance per texture mode: "on" takes the full covariance even where no texture is found (then the
+#: mc model's exact tridiagonal Monte Carlo covariance), "off" the independent bins
+TEXTURE_COVARIANCE = {"auto": "auto", "on": "full", "off": "diagonal"}
+
+
+def is_skin(sample_info: dict[str, Any], sample: Any) -> bool:
+    """A person (sample kind "subject") or a sample named as skin (the simulated rig's "skin" is recorded as a
+    phantom): the epidermis attenuates the spot (absolute profiles) and its melanin textures it (texture "auto")."""
+    return (sample_info.get(sample) or {}).get("kind") == SKIN_KIND or str(sample or "").lower().startswith("skin")
+
+
+def _check_texture(texture: str) -> str:
+    from labrig.errors import InputError
+
+    if texture not in TEXTURE_MODES:
+        raise InputError(f"texture must be one of {', '.join(TEXTURE_MODES)}, got {texture!r}", name="texture")
+    return texture
 
 
 def _absolute_mode(amplitude: str, white_reflectance: Any, white_reflectance_sd: Any) -> str | None:
@@ -400,8 +437,7 @@ def _check_absolute(session: Any, caps: list[Any], *, refuse_skin: bool) -> dict
 
     info = session.samples()
     # a person (kind "subject"), or a sample named as skin (the simulated rig's "skin" is recorded as a phantom)
-    skin = sorted({str(c.sample) for c in caps if (info.get(c.sample) or {}).get("kind") == SKIN_KIND
-                   or str(c.sample or "").lower().startswith("skin")})
+    skin = sorted({str(c.sample) for c in caps if is_skin(info, c.sample)})
     why = ("the white standard's calibration does not hold on skin: the epidermis (melanin, hemoglobin) attenuates "
            "the spot by a factor no PSF model here holds (a free amplitude came out 0.73 on the simulated skin, and "
            "with it fixed mu_a came out +14 % off with 1 % intervals)")
@@ -465,7 +501,7 @@ def run_fit(job: FitJob) -> FitOutcome:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", ConvergenceWarning)
             fit = fit_psf(job.profile, m, amplitude=job.amplitude, seed=job.seed, max_steps=job.max_steps,
-                          nwalkers=job.nwalkers)
+                          nwalkers=job.nwalkers, covariance=job.covariance)
     except NoSignalError as err:  # recorded, not fitted: the session's other fits go on
         return FitOutcome(None, err.checks, dict(m.settings), list(err.checks.warnings))
     said = list(fit.warnings)
@@ -559,6 +595,7 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
         "excluded_radius_mm": job.profile.excluded_radius_mm,
         "sigma_source": "max(scatter, noise model)" if job.has_variance else "pixel scatter",
         "seed": job.seed, "warnings": said, "flat_capture": job.flat_capture or "",
+        "covariance": str(fit.extra.get("covariance", "diagonal")),
     }
     if outcome.amplitude_check is not None:
         fa["amplitude_check_json"] = json.dumps(outcome.amplitude_check, sort_keys=True)
@@ -597,7 +634,8 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
                 max_steps: int = 20000, nwalkers: int = 64, gain_e_per_count: float | None = None,
                 read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
                 flat_capture: str | None = None, samples: Any = None,
-                white_reflectance: float | None = None, white_reflectance_sd: float | None = None) -> dict[str, Any]:
+                white_reflectance: float | None = None, white_reflectance_sd: float | None = None,
+                texture: str = "auto") -> dict[str, Any]:
     """Fit every PSF capture of a session (or of the ``samples`` named), one fit per channel the capture's laser
     line lights.
 
@@ -618,6 +656,17 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     each entry's ``amplitude``, and digested in the fingerprint with the white capture's checksum. Not for skin
     (sample kind "subject", or a name starting "skin"): its epidermis attenuates the spot by a factor no model here
     holds; refused with the prior, warned of (each fit's warnings) with the amplitude fixed.
+
+    ``texture`` ("auto", the default; "on"; "off"): each profile's multiplicative texture (skin's melanin, which
+    multiplies the spot pixel by pixel) estimated from the capture itself (``radial_profile(texture=True)``):
+    with "auto" on skin samples only (kind "subject", or a name starting "skin"), and where it adds at least
+    :data:`labrig.analysis.psf_texture.TEXTURE_MIN_SHARE` of some bin's variance the fit's likelihood takes the profile's full covariance, the texture's correlation across bins
+    and the mc model's exact Monte Carlo covariance included (``fit_psf(covariance="full")``; docs/physics.md
+    section 15); the profile's ``texture_rel_cov`` is recorded with the fit (attr ``covariance`` says which
+    likelihood). "on" fits every profile so, with whatever texture was found (none: the mc model's tridiagonal
+    covariance alone). Phantoms under "auto" fit as "off" does (the independent-bin likelihood, the fingerprints
+    of fits made before the option); on the simulated phantoms the estimate finds no texture anyway (0.1 mm
+    pixels: nothing past lag 0), or a short-range pixel correlation of a few % (0.05 mm pixels, green).
 
     Each fit records its checks (:class:`labrig.analysis.psf_fit.FitChecks`): attrs ``converged``,
     ``informative``, ``adequate``, ``identifiable`` (where made), ``checks_ok``, ``warnings`` (what failed, in
@@ -644,7 +693,7 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
                              max_steps=max_steps, nwalkers=nwalkers, gain_e_per_count=gain_e_per_count,
                              read_noise_e=read_noise_e, n_bins=n_bins, refit=refit, flat_capture=flat_capture,
                              samples=samples, white_reflectance=white_reflectance,
-                             white_reflectance_sd=white_reflectance_sd):
+                             white_reflectance_sd=white_reflectance_sd, texture=texture):
             if isinstance(job, FitJob):
                 out["fitted"].append(write_fit(session, job, run_fit(job)))
             else:

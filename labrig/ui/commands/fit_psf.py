@@ -30,6 +30,13 @@ capture's noise, the flat's, the power readings' scatter and the reflectance's s
 calibration as exact instead (narrower intervals that leave its error out). Not for skin (a sample of kind
 "subject"): the epidermis attenuates the spot by a factor no model here holds, so such a session is refused
 with a prior; fit the phantoms apart with ``--samples``.
+
+Texture (session mode): skin's melanin multiplies the spot pixel by pixel, so neighbouring bins share its error
+(correlation 0.9 and more near the centre). ``--texture auto`` (the default) estimates it on skin samples from
+the capture itself and, where it matters, fits with the profile's full covariance (the texture's and the mc
+model's own Monte Carlo covariance across bins: docs/physics.md section 15); ``--texture on`` does so for every
+profile, ``--texture off`` takes the bins as independent (the likelihood before). A profile CSV carries no
+texture estimate: it is fitted with independent bins.
 """
 
 from __future__ import annotations
@@ -94,6 +101,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(phantoms; not for skin)")
     g.add_argument("--white-reflectance-sd", type=float, default=None, metavar="SD",
                    help="the standard's reflectance's standard deviation (>= 0) [0, or the +-SD given]")
+    g.add_argument("--texture", choices=("auto", "on", "off"), default="auto",
+                   help="estimate each profile's multiplicative texture (skin's melanin) from the capture and fit "
+                        "with the profile's full covariance where it matters (auto), always (on) or never: "
+                        "independent bins (off) [auto]")
     p.set_defaults(func=run)
 
 
@@ -250,7 +261,7 @@ def run_session(args: argparse.Namespace) -> int:
                           max_steps=args.max_steps, nwalkers=args.nwalkers,
                           gain_e_per_count=args.gain_e_per_count, read_noise_e=args.read_noise_e,
                           n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture,
-                          samples=samples_of(args), **absolute_options(args))
+                          samples=samples_of(args), texture=args.texture, **absolute_options(args))
     print(json.dumps(summary, indent=args.indent if args.indent > 0 else None))
     failed = [e for e in summary["fitted"] + summary["skipped"] if e.get("checks_ok") is False]
     for e in summary["fitted"]:  # a calibration the profile contradicts is said even where the checks passed

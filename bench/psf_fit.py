@@ -55,6 +55,9 @@ def main() -> int:
     which = ap.add_mutually_exclusive_group()
     which.add_argument("--truth", action="store_true", help="only the section against the truth")
     which.add_argument("--chain", action="store_true", help="only the section against a long chain")
+    which.add_argument("--likelihood", action="store_true",
+                       help="only the likelihood's cost per call by covariance mode (diagonal, full: tridiagonal, "
+                            "full with a texture: dense), as ratios to the diagonal in the same run")
     which.add_argument("--samplers", action="store_true",
                        help="only the old (emcee, 50 tau) against new (mixture, ESS stop) sampler section")
     ap.add_argument("--sampler-coverage", type=int, default=20, metavar="N",
@@ -66,6 +69,9 @@ def main() -> int:
         args.sampler_coverage = 6
     if args.samplers:
         bench_samplers(args)
+        return 0
+    if args.likelihood:
+        bench_likelihood(args)
         return 0
     if not args.chain:
         bench_truth(args)
@@ -250,6 +256,48 @@ SAMPLER_CASES = [
     ("mc well", "mc", {"n": 1.4, "g": 0.8, "detection": "flux"}, (0.05, 1.5), (0.1, 8.0, 40), 0.02),
     ("mc weak", "mc", {"n": 1.4, "g": 0.8, "detection": "flux"}, (0.01, 1.0), (0.5, 2.5, 15), 0.05),
 ]
+
+
+def bench_likelihood(args: argparse.Namespace) -> None:
+    """The log-posterior's cost per call (64 walkers, the sampler's block) on a skin-like mc profile (g 0.8, n 1.4,
+    40 annuli 0.15-11 mm, amplitude free) by covariance mode: "diagonal" (independent bins, the likelihood before
+    the full covariance), "full" without a texture (tridiagonal: the mc model's exact covariance, one LDL' sweep)
+    and "full" with a texture (dense: a Cholesky per walker), interleaved, best of rounds; ratios to the diagonal."""
+    import os
+
+    from labrig.analysis.psf_fit_problem import LogProb, Problem
+
+    model = get_model("mc", g=0.8, n=1.4)
+    r = np.geomspace(0.15, 11.0, 40)
+    rsd = 0.035 * r
+    truth = np.array([[0.17, 0.88]])
+    M = model.profile_and_variance(r, rsd, truth)[0][0]
+    rng = np.random.default_rng(0)
+    y = 1e4 * M * (1 + 0.01 * rng.standard_normal(r.size))
+    sig = 0.01 * y
+    k = np.arange(r.size)
+    K = 1.6e-3 * np.exp(-np.abs(k[:, None] - k[None, :]) / 4.0)  # the simulated skin's c(0), neighbours ~0.8
+    modes = {"diagonal": LogProb(Problem(model, r, y, sig, "free", rsd), 1e4),
+             "full, tridiagonal": LogProb(Problem(model, r, y, sig, "free", rsd, covariance="full"), 1e4),
+             "full, texture (dense)": LogProb(Problem(model, r, y, sig, "free", rsd, covariance="full", texture=K),
+                                              1e4)}
+    u = np.column_stack([np.log(0.17) + 0.02 * rng.standard_normal(64), np.log(0.88) + 0.02 * rng.standard_normal(64),
+                         np.log(0.01) + 0.3 * rng.standard_normal(64)])
+    best = {name: np.inf for name in modes}
+    n_calls = 3 if args.quick else 20
+    load0 = os.getloadavg()[0]
+    for _ in range(5 if args.quick else 15):
+        for name, lp in modes.items():
+            t0 = time.perf_counter()
+            for _ in range(n_calls):
+                lp(u)
+            best[name] = min(best[name], (time.perf_counter() - t0) / n_calls)
+    base = best["diagonal"]
+    print(f"\nLikelihood per call, 64 walkers, mc model, m = {r.size} (best of rounds; load {load0:.1f} -> "
+          f"{os.getloadavg()[0]:.1f})")
+    print(f"{'mode':24s} {'ms/call':>8s} {'us/walker':>10s} {'x diagonal':>11s}")
+    for name, t in best.items():
+        print(f"{name:24s} {1e3 * t:8.3f} {1e6 * t / 64:10.2f} {t / base:11.2f}")
 
 
 def bench_samplers(args: argparse.Namespace) -> None:

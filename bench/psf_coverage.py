@@ -20,14 +20,16 @@ own MC error, the model's genuine uncertainty, fixed for every seed; the world's
 2.7x (skin) the fit's photons, so their own error, an artifact of the simulator, is small against it), so the
 coverage over seeds is conditional on the fit table; vary the samples and lines to redraw it, and count the
 independent draws as the (sample, line) pairs, not the intervals (docs/physics.md section 15). Skin's spot is
-multiplied by its melanin texture: the profile's sigma holds it (analysis/psf_profile.py, texture_covariance).
+multiplied by its melanin texture, correlated across bins: fit_session's texture mode (``--texture``, default auto:
+on skin, where found) gives the fit the profile's full covariance (analysis/psf_texture.py, analysis/psf_fit_problem.py;
+docs/physics.md section 15); ``--texture off`` is the independent-bin likelihood of before.
 
 ``--sensitivity`` (on the first seed's absolute profiles): how the fitted values move with the assumed g (the mc
 model's shipped tables: g 0.6 at n 1.41, 0.8 and 0.9 at n 1.4) and n (the dipole at 1.33, 1.4, 1.45), and the mc
 fit with a free amplitude (1 where the white standard's calibration is exact) against the amplitude fixed.
 
 Run: ``python bench/psf_coverage.py --seeds N [--lines green] [--samples phantom_0.5,skin] [--models mc,dipole]
-[--no-absolute] [--sensitivity] [--json out.json]``; about 25 s a seed with the defaults on two shared cores. The
+[--no-absolute] [--sensitivity] [--texture auto|on|off] [--json out.json]``; about 25 s a seed with the defaults on two shared cores. The
 issue's target (nominal within 2 binomial SE at N >= 200), hours: ``python bench/psf_coverage.py --seeds 200
 --lines red,green,blue --samples phantom_0.5,phantom_0.2,phantom_0.15,phantom_0.1,phantom_0.05,skin --json
 coverage.json``.
@@ -115,7 +117,7 @@ def model_settings(model: str, kind: str) -> dict[str, Any]:
     return dict(optics) if model == "mc" else {"n": optics["n"]}
 
 
-def fit_seed(session_path: Path, models: list[str], *, seed: int) -> list[dict[str, Any]]:
+def fit_seed(session_path: Path, models: list[str], *, seed: int, texture: str = "auto") -> list[dict[str, Any]]:
     """Fit every PSF capture with each model, per sample kind: rows (model, sample, kind, channel, param,
     median, ci95, ci68, truth, checks)."""
     from labrig.psf_archive import fit_path, fit_rows, fit_session
@@ -135,7 +137,7 @@ def fit_seed(session_path: Path, models: list[str], *, seed: int) -> list[dict[s
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 fit_session(str(session_path), model=model, settings=model_settings(model, kind), seed=seed,
-                            flat_capture=flat, samples=smps)
+                            flat_capture=flat, samples=smps, texture=texture)
         with open_session(session_path) as s:
             truth = world_truth(s)
             rows = fit_rows(s, model=model)
@@ -155,7 +157,7 @@ def fit_seed(session_path: Path, models: list[str], *, seed: int) -> list[dict[s
                                 "truth": true[q], "checks_ok": bool(r["checks_ok"]),
                                 "warnings": [str(w).split(":")[0] for w in r["warnings"]]})
     if "mc" in models:
-        out += fit_absolute(session_path, flat, seed=seed)
+        out += fit_absolute(session_path, flat, seed=seed, texture=texture)
     return out
 
 
@@ -168,7 +170,7 @@ def archived_profile(session: Any, capture: str, channel: str, model: str) -> An
     assert found is not None
     a = found[0]
     return RadialProfile(r_mm=a["r_mm"], value=a["value"], sigma=a["sigma"], n_pixels=a["n_pixels"],
-                         channel=channel, r_sd_mm=a.get("r_sd_mm"))
+                         channel=channel, r_sd_mm=a.get("r_sd_mm"), texture_rel_cov=a.get("texture_rel_cov"))
 
 
 def absolute_jobs(session_path: Path, flat: str | None) -> list[tuple[dict[str, Any], Any, tuple[float, float]]]:
@@ -202,7 +204,7 @@ def absolute_jobs(session_path: Path, flat: str | None) -> list[tuple[dict[str, 
     return jobs
 
 
-def fit_absolute(session_path: Path, flat: str | None, *, seed: int) -> list[dict[str, Any]]:
+def fit_absolute(session_path: Path, flat: str | None, *, seed: int, texture: str = "auto") -> list[dict[str, Any]]:
     """Rows as fit_seed's for the mc model with the amplitude fixed by the white standard ("mc-abs"):
     fit_session(white_reflectance=...), which overwrites the session's free mc fits (read before)."""
     from labrig.psf_archive import fit_path, fit_rows, fit_session
@@ -224,7 +226,7 @@ def fit_absolute(session_path: Path, flat: str | None, *, seed: int) -> list[dic
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             fit_session(str(session_path), model="mc", settings=model_settings("mc", kind), seed=seed,
-                        flat_capture=flat, samples=smps, white_reflectance=float(rho[0]), refit=True)
+                        flat_capture=flat, samples=smps, white_reflectance=float(rho[0]), refit=True, texture=texture)
     out = []
     with open_session(session_path) as s:
         for r in fit_rows(s, model="mc"):
@@ -375,15 +377,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fit-seed", type=int, default=0, help="the sampler's seed")
     ap.add_argument("--sensitivity", action="store_true", help="g, n and amplitude tables on the first seed")
     ap.add_argument("--json", type=Path, default=None, help="write rows and tables here")
-    ap.add_argument("--texture", action="store_true",
-                    help="profiles with the texture estimate (RadialProfile.texture_rel_cov; sigma is the same)")
+    ap.add_argument("--texture", choices=("auto", "on", "off"), default="auto",
+                    help="fit_session's texture mode: the profile's full covariance where the texture estimate finds "
+                         "one (auto, the default), always (on), or independent bins (off: the likelihood before "
+                         "2026-12-25)")
     a = ap.parse_args(argv)
-    if a.texture:
-        import functools
-
-        from labrig.analysis import psf_profile
-
-        psf_profile.radial_profile = functools.partial(psf_profile.radial_profile, texture=True)  # type: ignore
     if a.seeds < 1:
         ap.error("--seeds must be >= 1")
     lines = [x.strip() for x in a.lines.split(",") if x.strip()]
@@ -400,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             path = capture_session(Path(tmp), seed, samples, lines)
             t1 = time.perf_counter()
-            got = fit_seed(path, models, seed=a.fit_seed)
+            got = fit_seed(path, models, seed=a.fit_seed, texture=a.texture)
             t2 = time.perf_counter()
             if a.sensitivity and i == 0:
                 sens = sensitivity(path, flat_of(path), seed=a.fit_seed)

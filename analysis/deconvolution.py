@@ -36,6 +36,7 @@ from labrig.analysis.kernels import (
     CACHE_LIMIT_BYTES,
     KERNEL_CACHE,
     SMALL_CACHE_ENTRIES,
+    NoiseSpectrum,
     RadialTransfer,
     burley_transfer,
     clear_cache,
@@ -45,8 +46,9 @@ from labrig.analysis.kernels import (
     kernel_grid,
     kernel_radius_px,
     kernel_table,
+    noise_key,
     pad_radius_px,
-    round_key,
+    round_key,  # noqa: F401  (re-exported: the engine offered it)
     wiener_kernel,
     wiener_lambda,
 )
@@ -402,7 +404,8 @@ class PSFChange:
     """
 
     def __init__(self, x: np.ndarray, sources: Sequence[RadialTransfer | None],
-                 targets: Sequence[RadialTransfer | None], p: float, *, noise: float | None,
+                 targets: Sequence[RadialTransfer | None], p: float, *,
+                 noise: float | NoiseSpectrum | Sequence[NoiseSpectrum] | None,
                  box: tuple[int, int, int, int], energy: float, wdt: np.dtype, name: str,
                  scratch: list[np.ndarray] | None = None, rows: RowBlocks | None = None,
                  value_range: float | None = None, pad: int | None = None, consume: bool = False) -> None:
@@ -424,14 +427,27 @@ class PSFChange:
         # mirror images there differ from the true surroundings by about the map's spread (a constant map is
         # reflected exactly). A noisy map's padding leaves at most half its noise (pad_radius_px).
         floor = math.hypot(rounding_noise(rms, core.size, wdt), (1.0 - energy) * spread)
+        # A noise per channel: spectra (a JPEG's), one for each output channel (the map's noise as that channel's
+        # result shows it, :meth:`labrig.analysis.photo_noise.JpegNoise.map_spectrum`).
+        per_channel: list[NoiseSpectrum] | None = None
+        if isinstance(noise, (list, tuple)):
+            if len(noise) != nchan or not all(isinstance(n, NoiseSpectrum) for n in noise):
+                raise InputError(f"a noise per channel must be {nchan} NoiseSpectrum, got {noise!r}", name="noise")
+            per_channel = list(noise)
+            noise = per_channel[self.active[0]]
         if noise is None:
             sigma = estimate_noise(core) if min(core.shape) >= 4 else 0.0
+        elif isinstance(noise, NoiseSpectrum):
+            sigma = noise.sigma
         else:
-            sigma = float(noise)
+            sigma = float(noise)  # type: ignore[arg-type]  # a number here (sequences were taken above)
             if not math.isfinite(sigma) or sigma < 0:
                 raise InputError(f"noise must be a finite standard deviation >= 0, got {noise!r}", name="noise")
         sig_tot = math.hypot(sigma, floor)
-        self.sig_tot = sig_tot
+        # what regularizes the kernels: the white noise and floor, or the spectrum with the floor added
+        self.sig_tot: float | NoiseSpectrum = noise.plus_white(floor) if isinstance(noise, NoiseSpectrum) else sig_tot
+        self.noises: list[float | NoiseSpectrum] = ([n.plus_white(floor) for n in per_channel] if per_channel
+                                                    else [self.sig_tot] * nchan)
 
         # Signal spectrum, only where a channel deconvolves. Estimated on the unpadded core.
         spectrum = None
@@ -455,16 +471,21 @@ class PSFChange:
             src_k = sources[k]
             if src_k is not None and spectrum is not None:
                 f, pw, cnt = spectrum
-                sig_model = fit_power_law(f, pw, cnt, src_k(f), sig_tot)
+                # S_y = |H_s|^2 S_x + N(f): a spectrum's noise is taken per bin
+                n_k = self.noises[k]
+                s_n = (np.sqrt(n_k(f)) if isinstance(n_k, NoiseSpectrum) and pw.size and np.any(pw > 0)
+                       else sig_tot)
+                sig_model = fit_power_law(f, pw, cnt, src_k(f), s_n)  # type: ignore[arg-type]
             self.signals.append(sig_model)
             if pad is None:
                 if value_range is None:  # what the frame may hold: any value of the map (its box's context too)
                     value_range = float(np.max(x)) - float(np.min(x))
-                radii.append(pad_radius_px(sources[k], targets[k], p, value_range=value_range, noise=sig_tot,
+                radii.append(pad_radius_px(sources[k], targets[k], p, value_range=value_range, noise=self.noises[k],
                                            nsr=sig_model, energy=energy, max_px=max(x.shape), workers=FFT_WORKERS))
         self.r = max(radii) if pad is None else min(max(1, int(pad)), max(x.shape))
-        self.info = [ChannelFilter(True, sig_tot, None, 0) if k not in self.active
-                     else ChannelFilter(False, sig_tot, self.signals[k], self.r) for k in range(nchan)]
+        sig_k = [sig_tot if per_channel is None else math.hypot(n.sigma, floor) for n in (per_channel or [None] * nchan)]
+        self.info = [ChannelFilter(True, sig_k[k], None, 0) if k not in self.active
+                     else ChannelFilter(False, sig_k[k], self.signals[k], self.r) for k in range(nchan)]
 
         win = _dct_window(x.shape, box, self.r) if DCT_FRAMES else None
         self.dct = win is not None
@@ -496,11 +517,11 @@ class PSFChange:
 
     def kernel(self, k: int) -> np.ndarray:
         """Channel ``k``'s kernel grid (see :func:`~labrig.analysis.kernels.kernel_grid`), from the cache or designed now."""
-        gkey = ("grid", self.sources[k], self.targets[k], self.signals[k], round_key(self.sig_tot), self.df,
+        gkey = ("grid", self.sources[k], self.targets[k], self.signals[k], noise_key(self.noises[k]), self.df,
                 self.grid_shape, self.wdt.str)
         kgrid = KERNEL_CACHE.get(gkey)
         if kgrid is None:
-            tab = kernel_table(self.sources[k], self.targets[k], self.signals[k], self.sig_tot, self.df, self.f_max)
+            tab = kernel_table(self.sources[k], self.targets[k], self.signals[k], self.noises[k], self.df, self.f_max)
             kgrid = kernel_grid(tab, self.grid_shape, self.p, self.df, gkey, self.wdt, self.rows)
         return kgrid  # type: ignore[return-value]
 
@@ -552,7 +573,7 @@ def change_psf(
     targets: Sequence[RadialTransfer | None],
     pixel_mm: float,
     *,
-    noise: float | None = None,
+    noise: float | NoiseSpectrum | None = None,
     mask: np.ndarray | None = None,
     energy: float = 0.999,
     dtype: type | np.dtype | None = None,
@@ -574,9 +595,10 @@ def change_psf(
         Per output channel; ``None`` is a delta PSF.
     pixel_mm : float
         Pixel pitch, mm.
-    noise : float or None
+    noise : float, NoiseSpectrum or None
         Noise standard deviation of ``image`` (its units); ``None`` estimates it (:func:`estimate_noise`);
-        0 means noise-free (only the rounding floor regularizes).
+        0 means noise-free (only the rounding floor regularizes); a
+        :class:`~labrig.analysis.kernels.NoiseSpectrum` gives it per frequency (and where the map holds no signal).
     mask : ndarray of bool, shape (H, W), optional
         Region of interest; only its bounding box (plus the kernel radius of real context) is processed and the
         rest of the output is a copy of the input.

@@ -31,6 +31,7 @@ References
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import OrderedDict
 from collections.abc import Callable
@@ -61,6 +62,9 @@ __all__ = [
     "pad_radius_px",
     "PAD_NOISE_FRACTION",
     "PAD_FLOOR_PX",
+    "NoiseSpectrum",
+    "noise_sigma",
+    "noise_key",
 ]
 
 
@@ -165,6 +169,70 @@ def burley_transfer(d_mm: float) -> RadialTransfer:
 
 
 # --------------------------------------------------------------------------------------------------------------
+# Noise that is not white
+# --------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NoiseSpectrum:
+    """A map's noise power per radial frequency, where it is not white (a JPEG's, :mod:`labrig.analysis.photo_noise`),
+    and the share of the map's content that can carry signal.
+
+    ``f`` (cycles/mm, increasing) and ``power`` (map units^2, per-pixel normalized as
+    :func:`~labrig.analysis.spectra.radial_power_spectrum`: white noise of variance s^2 has power s^2) tabulate
+    ``N(f)``, linearly interpolated and held constant beyond the ends. ``share``, optional, in [0, 1] on the same
+    frequencies: where it is below 1 that part of the map holds no signal (a 4:2:0 JPEG's chroma above a quarter cycle
+    per pixel), and the kernel gives it no amplification (:func:`wiener_kernel`). Hashable: a cache key."""
+
+    f: tuple[float, ...]
+    power: tuple[float, ...]
+    share: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        f = np.asarray(self.f, dtype=np.float64)
+        pw = np.asarray(self.power, dtype=np.float64)
+        if f.ndim != 1 or f.size < 2 or pw.shape != f.shape or np.any(np.diff(f) <= 0):
+            raise InputError("a noise spectrum needs >= 2 increasing frequencies and one power each", name="noise")
+        if not (np.all(np.isfinite(pw)) and np.all(pw >= 0)):
+            raise InputError("noise power must be finite and >= 0", name="noise")
+        if self.share is not None:
+            sh = np.asarray(self.share, dtype=np.float64)
+            if sh.shape != f.shape or not np.all((sh >= 0) & (sh <= 1)):
+                raise InputError("the signal share must lie in [0, 1], one per frequency", name="noise")
+
+    def __call__(self, f_per_mm: np.ndarray) -> np.ndarray:
+        """``N(f)``, map units^2."""
+        return np.interp(np.asarray(f_per_mm, dtype=np.float64), self.f, self.power)
+
+    def signal_share(self, f_per_mm: np.ndarray) -> np.ndarray | None:
+        return None if self.share is None else np.interp(np.asarray(f_per_mm, dtype=np.float64), self.f, self.share)
+
+    @functools.cached_property
+    def sigma(self) -> float:
+        """The standard deviation of the noise per pixel: sqrt of its power averaged over the plane of frequencies
+        up to the axes' Nyquist (``2 pi f df`` weights on the table, the square's corners at the last value)."""
+        f = np.asarray(self.f)
+        fn = f[-1] / math.sqrt(2.0) if f[-1] > 0 else 1.0  # the table reaches the corner hypot(fn, fn)
+        grid = np.linspace(0.0, fn, 257)
+        fr = np.hypot(grid[:, None], grid[None, :])
+        return float(math.sqrt(float(np.mean(self(fr)))))
+
+    def plus_white(self, sigma: float) -> NoiseSpectrum:
+        """This spectrum with white noise of standard deviation ``sigma`` added."""
+        return NoiseSpectrum(self.f, tuple(float(p) + float(sigma) ** 2 for p in self.power), self.share)
+
+
+def noise_sigma(noise: float | NoiseSpectrum) -> float:
+    """A noise's standard deviation per pixel (:attr:`NoiseSpectrum.sigma` for a spectrum)."""
+    return noise.sigma if isinstance(noise, NoiseSpectrum) else float(noise)
+
+
+def noise_key(noise: float | NoiseSpectrum) -> float | NoiseSpectrum:
+    """The cache key of a noise: a white one rounded as :func:`round_key`, a spectrum itself."""
+    return noise if isinstance(noise, NoiseSpectrum) else round_key(float(noise))
+
+
+# --------------------------------------------------------------------------------------------------------------
 # Kernel design
 # --------------------------------------------------------------------------------------------------------------
 
@@ -174,6 +242,7 @@ def wiener_kernel(
     source: RadialTransfer | None,
     target: RadialTransfer | None,
     noise_to_signal: Callable[[np.ndarray], np.ndarray] | np.ndarray | float,
+    signal_share: np.ndarray | None = None,
 ) -> np.ndarray:
     """Kernel that changes the PSF from ``source`` to ``target``, regularized where the source meets the noise.
 
@@ -186,6 +255,11 @@ def wiener_kernel(
         deconvolves.
     noise_to_signal : callable, ndarray or float
         ``lambda(f) = sigma^2 / S_x(f) >= 0``.
+    signal_share : ndarray, same shape, optional
+        ``w(f)`` in [0, 1], the share of the map's content that holds signal (:class:`NoiseSpectrum`); the rest has
+        none, and gets ``min(1, H_t / H_s)``: the change where it attenuates (a blur needs no signal estimate: it is
+        stable), the identity where it would amplify (with no signal there is nothing to restore), so
+        ``K = w K_Wiener + (1 - w) min(1, H_t / H_s)``.
 
     Returns
     -------
@@ -205,6 +279,11 @@ def wiener_kernel(
     den = hs * hs + lam
     out = np.zeros_like(f)
     np.divide(ht * hs, den, out=out, where=den > 0)
+    if signal_share is not None:
+        w = np.asarray(signal_share, dtype=np.float64)
+        ratio = np.ones_like(f)
+        np.divide(ht, hs, out=ratio, where=hs > 0)
+        out = w * out + (1.0 - w) * np.minimum(1.0, ratio)
     return out
 
 
@@ -273,26 +352,32 @@ def round_key(x: float) -> float:
     return float(f"{x:.4g}")
 
 
-def kernel_table(source, target, nsr: PowerLaw | None, noise: float, df: float, f_max: float) -> np.ndarray:
+def kernel_table(source, target, nsr: PowerLaw | None, noise: float | NoiseSpectrum, df: float,
+                 f_max: float) -> np.ndarray:
     """The Wiener-Hunt kernel from ``source`` to ``target`` tabulated at ``f = 0, df, 2 df, ...`` past
-    ``f_max`` (cycles/mm), for the signal spectrum ``nsr`` and noise ``noise``; cached."""
-    key = ("table", source, target, nsr, round_key(noise), df, round_key(f_max))
+    ``f_max`` (cycles/mm), for the signal spectrum ``nsr`` and noise ``noise`` (white: its standard deviation; or a
+    :class:`NoiseSpectrum`); cached."""
+    key = ("table", source, target, nsr, noise_key(noise), df, round_key(f_max))
     hit = KERNEL_CACHE.get(key)
     if hit is not None:
         return hit  # type: ignore[return-value]
     n = int(math.ceil(f_max / df)) + 2
     f = np.arange(n) * df
-    vals = wiener_kernel(f, source, target, wiener_lambda(nsr, noise, f))
+    vals = wiener_kernel(f, source, target, wiener_lambda(nsr, noise, f), _share(noise, f))
     KERNEL_CACHE.put(key, vals)
     return vals
 
 
-def wiener_lambda(nsr: PowerLaw | None, noise: float, f: np.ndarray) -> np.ndarray | float:
-    """lambda(f) = sigma^2 / S_x(f), and 0 at f = 0: the mean is measured by all N pixels and H(0) = 1 exactly,
-    so it is never regularized (a constant map stays constant)."""
+def _share(noise: float | NoiseSpectrum, f: np.ndarray) -> np.ndarray | None:
+    return noise.signal_share(f) if isinstance(noise, NoiseSpectrum) else None
+
+
+def wiener_lambda(nsr: PowerLaw | None, noise: float | NoiseSpectrum, f: np.ndarray) -> np.ndarray | float:
+    """lambda(f) = sigma^2 / S_x(f) (``N(f) / S_x(f)`` for a :class:`NoiseSpectrum`), and 0 at f = 0: the mean is
+    measured by all N pixels and H(0) = 1 exactly, so it is never regularized (a constant map stays constant)."""
     if nsr is None:
         return 0.0
-    lam = noise**2 / nsr(f)
+    lam = (noise(f) if isinstance(noise, NoiseSpectrum) else noise**2) / nsr(f)
     return np.where(f == 0, 0.0, lam)
 
 
@@ -376,7 +461,7 @@ def kernel_radius_px(
     pixel_mm: float,
     *,
     nsr: PowerLaw | None = None,
-    noise: float = 0.0,
+    noise: float | NoiseSpectrum = 0.0,
     energy: float = 0.999,
     probe: int = 512,
     max_px: int | None = None,
@@ -404,11 +489,12 @@ def kernel_radius_px(
     return _probe_rings(source, target, pixel_mm, nsr, noise, energy, probe, max_px, workers)[0]
 
 
-def _probe_rings(source, target, pixel_mm: float, nsr: PowerLaw | None, noise: float, energy: float, probe: int,
+def _probe_rings(source, target, pixel_mm: float, nsr: PowerLaw | None, noise: float | NoiseSpectrum, energy: float,
+                 probe: int,
                  max_px: int | None, workers: int) -> tuple[int, int, np.ndarray | None]:
     """:func:`kernel_radius_px`'s probes: (its radius, the last probe's factor ``m``, and that probe's absolute
     mass of ``|k|`` beyond each ring, or None where that probe did not resolve the radius); cached."""
-    key = ("radius", source, target, nsr, round_key(noise), pixel_mm, energy, probe, max_px)
+    key = ("radius", source, target, nsr, noise_key(noise), pixel_mm, energy, probe, max_px)
     hit = KERNEL_CACHE.get(key)
     if hit is not None:
         return hit  # type: ignore[return-value]
@@ -420,7 +506,7 @@ def _probe_rings(source, target, pixel_mm: float, nsr: PowerLaw | None, noise: f
     for m in (1, 4, 16, 64, 256):
         q = pixel_mm * m
         fr = frequency_radius((probe, probe), q)
-        kf = wiener_kernel(fr, source, target, wiener_lambda(nsr, noise, fr))
+        kf = wiener_kernel(fr, source, target, wiener_lambda(nsr, noise, fr), _share(noise, fr))
         if m > 1:
             # On a coarse probe the kernel's sharp core would ring (Gibbs) across the whole probe and fake a
             # tail: smooth it by a Gaussian of one probe pixel, which moves its tail radius by about q only.
@@ -462,7 +548,7 @@ def pad_radius_px(
     pixel_mm: float,
     *,
     value_range: float,
-    noise: float,
+    noise: float | NoiseSpectrum,
     nsr: PowerLaw | None = None,
     energy: float = 0.999,
     fraction: float = PAD_NOISE_FRACTION,
@@ -508,11 +594,12 @@ def pad_radius_px(
     if source == target:
         return 0
     r_energy, m, outside = _probe_rings(source, target, pixel_mm, nsr, noise, energy, probe, max_px, workers)
-    if r_energy <= floor_px or not (noise > 0) or outside is None:
+    sigma = noise_sigma(noise)
+    if r_energy <= floor_px or not (sigma > 0) or outside is None:
         return r_energy  # a short kernel, a noise-free map, or a kernel as wide as the mirror frame
     if not (value_range > 0):  # a constant map: any frame reflects it exactly
         return int(floor_px)
-    tail = fraction * noise / value_range  # the largest absolute tail mass M(p) allowed
+    tail = fraction * sigma / value_range  # the largest absolute tail mass M(p) allowed
     i = int(np.searchsorted(-outside, -tail))  # the first ring of the probe beyond which at most `tail` is left
     r_px = int(math.ceil((i + 1) * m))  # ring i's outer edge, in pixels (the probe's pitch is m pixels)
     return min(r_energy, max(int(floor_px), r_px))

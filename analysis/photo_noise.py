@@ -16,10 +16,19 @@ For linear data the same operator gives the noise in linear units, and ``sigma_d
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
+import scipy.fft as sfft
 from scipy import ndimage
 
-__all__ = ["QUANTIZATION_SIGMA", "estimate_code_sigma", "srgb8_density_noise", "linear_density_noise"]
+from labrig.analysis.kernels import NoiseSpectrum
+from labrig.errors import InputError
+
+__all__ = ["QUANTIZATION_SIGMA", "estimate_code_sigma", "srgb8_density_noise", "linear_density_noise", "JpegCoding",
+           "jpeg_coding", "jpeg_code_spectrum", "JpegNoise", "jpeg_density_noise", "srgb8_gain", "JFIF_YCC"]
 
 #: Standard deviation of uniform quantization, in codes.
 QUANTIZATION_SIGMA = 1.0 / np.sqrt(12.0)
@@ -63,3 +72,347 @@ def linear_density_noise(rgb_linear: np.ndarray, sigma_linear: np.ndarray | floa
     x = np.clip(np.asarray(rgb_linear, dtype=np.float64), 0.0, None)
     with np.errstate(divide="ignore"):
         return np.asarray(sigma_linear, dtype=np.float64) / x
+
+
+# ------------------------------------------------------------------------------------------------------------
+# JPEG: quantization of each DCT coefficient and chroma subsampling, as a noise spectrum (issue 16, item 4)
+# ------------------------------------------------------------------------------------------------------------
+#
+# A baseline JPEG (ITU-T T.81 / JFIF 1.02) holds Y, Cb, Cr planes (the chroma ones reduced by the sampling factors,
+# libjpeg: a box average), each cut into 8x8 blocks whose orthonormal DCT-II coefficients are divided by the table's
+# step Q(u, v) and rounded. Decoded, each coefficient is a multiple of Q. Two things differ from the original:
+#
+# - a coefficient quantized to a non-zero multiple carries an error uniform within +-Q/2, variance Q^2/12 (Widrow
+#   and Kollar 2008, eq. 5.4): noise. Blocks are independent, so the error field's power spectrum, averaged over the
+#   block phase, is S(w) = (1/64) sum_uv e_uv |Phi_u(w_y)|^2 |Phi_v(w_x)|^2 (Phi_u the DTFT of the 8-point DCT
+#   basis vector; Parseval: its integral is the mean of e_uv), with e_uv = (1 - p0_uv) Q_uv^2 / 12 and p0_uv the share
+#   of blocks where the coefficient decoded to 0;
+# - a coefficient quantized to 0 has lost its content (the "dead zone"): that is signal removed, not noise added,
+#   and the decoded image holds nothing there for the regularization's signal estimate to find.
+#
+# The planes are rounded to 8 bits by the encoder and by the decoder's inverse DCT, and the decoded RGB again (1/12
+# code^2 each, white). A subsampled chroma
+# plane is upsampled by libjpeg's "fancy" triangle filter (3/4, 1/4 per axis): zero insertion by 2 halves the
+# per-pixel power and folds the spectrum, S_full(w) = S_half(2w) |H(w)|^2 / 2 per axis, H = (1/4, 3/4, 3/4, 1/4).
+# Above a quarter cycle per pixel (the reduced plane's Nyquist) a 4:2:0 image holds no chroma at all: there the
+# pigment maps' chroma-borne part has no signal (:class:`JpegNoise.share`).
+
+#: JFIF's RGB -> YCbCr matrix (JFIF 1.02, ITU-R BT.601 full range): rows Y, Cb, Cr.
+JFIF_YCC = np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.418688, -0.081312]])
+#: libjpeg's fancy upsampling taps for a factor of 2 (jdsample.c, h2v1/h2v2_fancy_upsample).
+FANCY_TAPS = np.array([0.25, 0.75, 0.75, 0.25])
+_ROUND = 1.0 / 12.0  # variance of rounding to integer codes
+
+
+def _dct_basis_power(nf: int) -> np.ndarray:
+    """|Phi_u(w)|^2 of the orthonormal 8-point DCT-II basis vectors, (8, nf), at w = k / nf cycles/px."""
+    w = np.arange(nf) / nf
+    x = np.arange(8)
+    out = np.empty((8, nf))
+    for u in range(8):
+        c = math.sqrt((1.0 if u == 0 else 2.0) / 8.0) * np.cos(np.pi * (2 * x + 1) * u / 16.0)
+        out[u] = np.abs(np.exp(-2j * np.pi * np.outer(w, x)) @ c) ** 2
+    return out
+
+
+def _fancy_power(nf: int) -> np.ndarray:
+    """|H(w)|^2 of the fancy upsampling filter at w = k / nf (DC gain 2, so |H(0)|^2 = 4)."""
+    w = np.arange(nf) / nf
+    return np.abs(np.exp(-2j * np.pi * np.outer(w, np.arange(4))) @ FANCY_TAPS) ** 2
+
+
+def _blocks_of(plane: np.ndarray, where: np.ndarray | None) -> np.ndarray:
+    """The whole 8x8 blocks of ``plane``, those at least half inside ``where`` (the plane's shape) when given:
+    (n, 8, 8)."""
+    h, w = plane.shape[0] // 8 * 8, plane.shape[1] // 8 * 8
+    b = plane[:h, :w].reshape(h // 8, 8, w // 8, 8).transpose(0, 2, 1, 3).reshape(-1, 8, 8)
+    if where is not None:
+        b = b[where[:h, :w].reshape(h // 8, 8, w // 8, 8).mean(axis=(1, 3)).ravel() >= 0.5]
+    return b
+
+
+#: The inverse of the (1/8, 3/4, 1/8) filter that the box average of a fancy-upsampled plane is, per upsampled axis
+#: (response 3/4 + cos(w) / 4 >= 1/2): the two-sided geometric series ``r^|n| / sqrt(b^2 - 4 a^2)``, a = 1/8,
+#: b = 3/4, r = (sqrt(b^2 - 4 a^2) - b) / (2 a) = -0.1716; nine taps leave 1.5e-4.
+_UNDO_R = (math.sqrt(0.75**2 - 4 * 0.125**2) - 0.75) / 0.25
+_UNDO_TAPS = np.array([_UNDO_R ** abs(n) for n in range(-4, 5)]) / math.sqrt(0.75**2 - 4 * 0.125**2)
+
+
+@dataclass(frozen=True)
+class JpegCoding:
+    """How a JPEG file coded its pixels, as far as its noise goes: per component (Y, Cb, Cr) the quantizer steps
+    Q(u, v) (row: vertical frequency) and the share of blocks where each coefficient decoded to 0, and the chroma
+    reduction factors (rows, columns) of the luma grid. Made by :func:`jpeg_coding` (``labrig.imageio.read_image``
+    does it for every JPEG it reads). Arrays as nested tuples: hashable, comparable."""
+
+    tables: tuple  # (3, 8, 8) steps
+    zero_fraction: tuple  # (3, 8, 8) in [0, 1]
+    factors: tuple[int, int]  # chroma reduction (rows, columns): (2, 2) for 4:2:0, (1, 2) for 4:2:2, (1, 1) 4:4:4
+    orientation: int = 1  # the EXIF orientation applied since (1: the block grid starts at the top-left pixel)
+
+    def oriented(self, orientation: int) -> JpegCoding:
+        """The same coding seen after the EXIF ``orientation`` (5..8 transpose: rows become columns)."""
+        t = np.asarray(self.tables, dtype=np.float64)
+        z = np.asarray(self.zero_fraction, dtype=np.float64)
+        f = self.factors
+        if orientation in (5, 6, 7, 8):
+            t, z, f = t.transpose(0, 2, 1), z.transpose(0, 2, 1), (f[1], f[0])
+        return JpegCoding(_tup(t), _tup(z), f, int(orientation))
+
+    @property
+    def subsampled(self) -> bool:
+        return self.factors != (1, 1)
+
+    def on(self, rgb: np.ndarray, where: np.ndarray) -> JpegCoding:
+        """This coding with its zero shares counted on the blocks mostly inside ``where`` (H, W) of the decoded image
+        ``rgb`` (linear, as read from the 8-bit file; its codes are taken again row by row, only on the rows
+        sampled): the noise of a region (the skin), whose blocks are smoother or busier than the image's. Only where
+        the block grid is known (``orientation`` 1, and at least 16 such blocks); else self."""
+        w = np.asarray(where, dtype=bool)
+        if self.orientation != 1 or w.shape != np.shape(rgb)[:2] or np.ndim(rgb) != 3:
+            return self
+        tabs = np.asarray(self.tables)
+        try:
+            return jpeg_coding(_Codes(np.asarray(rgb)), {i: tabs[i].ravel() for i in range(3)}, (0, 1, 2),
+                               self.factors, where=w)
+        except InputError:
+            return self  # too few blocks on the region: the whole image's shares
+
+
+class _Codes:
+    """8-bit sRGB codes of a linear image, made only for the rows asked for (``codes[a:b]``)."""
+
+    def __init__(self, rgb: np.ndarray) -> None:
+        self.rgb, self.shape, self.ndim = rgb, rgb.shape, rgb.ndim
+
+    def __getitem__(self, rows: slice) -> np.ndarray:
+        x = np.clip(self.rgb[rows], 0.0, 1.0)
+        v = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.maximum(x, 0.0031308) ** (1 / 2.4) - 0.055)  # IEC 61966-2-1
+        return np.rint(v * 255.0).astype(np.uint8)
+
+
+def _tup(a: np.ndarray) -> tuple:
+    return tuple(tuple(tuple(float(v) for v in row) for row in m) for m in a)
+
+
+def jpeg_coding(codes: np.ndarray | _Codes, tables: dict[int, Any], component_tables: tuple[int, int, int],
+                factors: tuple[int, int], *, max_blocks: int = 4096,
+                where: np.ndarray | None = None) -> JpegCoding:
+    """:class:`JpegCoding` of a decoded JPEG.
+
+    Parameters
+    ----------
+    codes : uint8 array (H, W, 3)
+        The decoded RGB codes as stored (before any EXIF orientation: the block grid starts at the top-left pixel).
+    tables : dict
+        Table number -> 64 steps in natural (row-major) order (Pillow's ``quantization``).
+    component_tables : (3,)
+        The table number of Y, Cb and Cr (Pillow's ``layer[i][3]``).
+    factors : (rows, columns)
+        Chroma reduction factors of the luma grid (1 or 2 each).
+    where : bool (H, W), optional
+        Count the zero shares on the blocks mostly inside it only (at least 16 luma blocks).
+    max_blocks : int
+        About this many luma blocks, from evenly strided rows of MCUs, enter the shares (each share's standard error
+        is then at most 0.5 / sqrt(max_blocks), under 1 %).
+    """
+    c = codes if isinstance(codes, _Codes) else np.asarray(codes)
+    if c.ndim != 3 or c.shape[2] != 3:
+        raise InputError(f"expected decoded RGB codes (H, W, 3), got shape {c.shape}", name="codes")
+    if min(c.shape[:2]) < 16:
+        raise InputError(f"the image is {c.shape[1]}x{c.shape[0]} px; the JPEG noise model needs at least 16x16",
+                         name="codes")
+    fy, fx = (int(v) for v in factors)
+    if fy not in (1, 2) or fx not in (1, 2):
+        raise InputError(f"chroma reduction factors must be 1 or 2 per axis, got {factors!r}", name="factors")
+    q = []
+    for k in component_tables:
+        if k not in tables or len(tables[k]) != 64:
+            raise InputError(f"quantization table {k} is missing or does not hold 64 steps", name="tables")
+        t = np.asarray(tables[k], dtype=np.float64).reshape(8, 8)
+        if not np.all(t >= 1):
+            raise InputError(f"quantization table {k} holds steps below 1", name="tables")
+        q.append(t)
+    m = None
+    if where is not None:
+        m = np.asarray(where, dtype=bool)
+        if m.shape != c.shape[:2]:
+            raise InputError(f"shape {m.shape} differs from the image's {c.shape[:2]}", name="where")
+    # Strided rows of MCUs (8 fy luma rows: fy luma block rows, one chroma block row): only those are converted
+    # and transformed. A chroma strip takes 4 reduced rows of context either side (the undo filter's reach).
+    mh = 8 * fy
+    rows = np.arange(c.shape[0] // mh)
+    if m is not None:
+        rows = rows[[bool(m[r * mh:(r + 1) * mh].any()) for r in rows]]
+    step = max(1, int(math.ceil(rows.size * (c.shape[1] // 8) * fy / max_blocks)))
+    blocks: list[list[np.ndarray]] = [[], [], []]
+    for r in rows[::step]:
+        a, b = int(r) * mh, (int(r) + 1) * mh
+        lum = c[a:b].astype(np.float64) @ JFIF_YCC[0] - 128.0
+        blocks[0].append(_blocks_of(lum, None if m is None else m[a:b]))
+        lo, hi = max(0, a - 4 * fy), min(c.shape[0] // fy * fy, b + 4 * fy)
+        strip = c[lo:hi].astype(np.float64) @ JFIF_YCC[1:].T  # (rows, W, 2): Cb, Cr
+        if (fy, fx) != (1, 1):
+            hh, ww = strip.shape[0] // fy * fy, strip.shape[1] // fx * fx
+            strip = strip[:hh, :ww].reshape(hh // fy, fy, ww // fx, fx, 2).mean(axis=(1, 3))
+            for ax, f in ((0, fy), (1, fx)):
+                if f == 2:
+                    strip = ndimage.correlate1d(strip, _UNDO_TAPS, axis=ax, mode="reflect")
+        off = (a - lo) // fy
+        mc = None if m is None else m[a:b:fy, : strip.shape[1] * fx:fx]
+        for i in (1, 2):
+            blocks[i].append(_blocks_of(strip[off:off + 8, :, i - 1], mc))
+    zero = []
+    for i in range(3):
+        bl = np.concatenate(blocks[i]) if blocks[i] else np.zeros((0, 8, 8))
+        if bl.shape[0] < (16 if i == 0 else 4):
+            raise InputError(f"only {bl.shape[0]} blocks of component {i} lie inside the region; the JPEG noise "
+                             "model needs at least 16 luma blocks", name="where")
+        k = np.rint(sfft.dctn(bl, type=2, axes=(1, 2), norm="ortho") / q[i])
+        zero.append(np.mean(k == 0, axis=0))
+    return JpegCoding(_tup(np.stack(q)), _tup(np.stack(zero)), (fy, fx))
+
+
+def _axis_retention(nf: int, factor: int) -> np.ndarray:
+    """Per axis, the amplitude of chroma detail the subsampling keeps at w = k / nf: the box average (2 taps) times
+    the fancy upsampler over its DC gain, and nothing at or beyond the reduced plane's Nyquist (1/4 cycle/px)."""
+    if factor == 1:
+        return np.ones(nf)
+    w = np.arange(nf) / nf
+    w = np.where(w >= 0.5, w - 1.0, w)
+    box = np.abs(np.cos(np.pi * w))
+    up = np.sqrt(_fancy_power(nf)) / 2.0
+    return np.where(np.abs(w) < 0.25, box * up, 0.0)
+
+
+def jpeg_code_spectrum(coding: JpegCoding, *, nbins: int = 48, nf: int = 128) -> tuple[np.ndarray, ...]:
+    """The JPEG's error in 8-bit RGB codes per radial frequency band: (band centres in cycles/px, the 3x3 noise
+    cross-spectrum of (R, G, B) codes per band (nbins, 3, 3), per-pixel normalized like
+    :func:`labrig.analysis.spectra.radial_power_spectrum`, and the power share of chroma detail kept per band).
+
+    Noise only (non-zero coefficients and the two roundings, see the notes above); the dead zone and the chroma lost
+    to subsampling are signal removed, reported as the kept share."""
+    phi = _dct_basis_power(nf)
+    q = np.asarray(coding.tables, dtype=np.float64)
+    p0 = np.asarray(coding.zero_fraction, dtype=np.float64)
+    fy, fx = coding.factors
+    hp = _fancy_power(nf)
+    planes = []
+    for i in range(3):
+        e = (1.0 - p0[i]) * q[i] ** 2 / 12.0 + 2.0 * _ROUND  # the 8-bit YCbCr planes' rounding: encoder, decoder
+        s = phi.T @ e @ phi / 64.0  # [w_y, w_x] on the plane's own grid
+        if i > 0:
+            if fy == 2:  # zero insertion folds (w -> 2w), halves the power; the upsampler shapes it
+                s = 0.5 * s[(2 * np.arange(nf)) % nf] * hp[:, None]
+            if fx == 2:
+                s = 0.5 * s[:, (2 * np.arange(nf)) % nf] * hp[None, :]
+        planes.append(s)
+    a = np.linalg.inv(JFIF_YCC)  # YCbCr -> RGB
+    grid = np.einsum("ac,bc,yxc->yxab", a, a, np.stack(planes, axis=-1)) + _ROUND * np.eye(3)  # decoder's rounding
+    w = np.arange(nf) / nf
+    w = np.where(w >= 0.5, w - 1.0, w)
+    fr = np.hypot(w[:, None], w[None, :])
+    kept = (_axis_retention(nf, fy)[:, None] * _axis_retention(nf, fx)[None, :]) ** 2
+    edges = np.linspace(0.0, math.sqrt(0.5), nbins + 1)
+    idx = np.clip(np.searchsorted(edges, fr.ravel(), side="right") - 1, 0, nbins - 1)
+    cnt = np.bincount(idx, minlength=nbins).astype(np.float64)
+    keep = cnt > 0
+    cov = np.stack([np.bincount(idx, weights=grid.reshape(-1, 9)[:, j], minlength=nbins) for j in range(9)], -1)
+    share = np.bincount(idx, weights=kept.ravel(), minlength=nbins)
+    fc = np.bincount(idx, weights=fr.ravel(), minlength=nbins)
+    return (fc[keep] / cnt[keep], (cov[keep] / cnt[keep, None]).reshape(-1, 3, 3), share[keep] / cnt[keep])
+
+
+def srgb8_gain(rgb_linear: np.ndarray) -> np.ndarray:
+    """|d density / d code| of 8-bit sRGB at linear values ``rgb_linear``: eq. (1) per code (``srgb8_density_noise``
+    with one code of noise)."""
+    return srgb8_density_noise(np.asarray(rgb_linear, dtype=np.float64), 1.0)
+
+
+@dataclass(frozen=True)
+class JpegNoise:
+    """The noise of a JPEG's densities per radial frequency band, at the skin's level, and what it means for each
+    pigment map (:meth:`map_spectrum`) or colour channel (:meth:`channel_spectrum`).
+
+    ``cov[i]``: the 3x3 density noise cross-spectrum of band ``i`` (centre ``f_px[i]`` cycles/px): the JPEG's
+    code-space noise through the sRGB decoding's gains ``g`` (``d_k = -ln f(q_k / 255)``, so ``delta d = -g delta q``),
+    plus the image's white noise above the rounding floor. ``kept[i]``: the power share of chroma detail the
+    subsampling kept (1 without subsampling)."""
+
+    f_px: tuple[float, ...]
+    cov: tuple[tuple[float, ...], ...]  # per band, 9 values (row-major 3x3)
+    kept: tuple[float, ...]
+    gain: tuple[float, float, float]
+    subsampled: bool
+
+    def cov_array(self) -> np.ndarray:
+        return np.asarray(self.cov, dtype=np.float64).reshape(-1, 3, 3)
+
+    def component_cov(self, basis: np.ndarray) -> np.ndarray:
+        """(nbins, 3, 3): the noise cross-spectrum of the components (melanin, hemoglobin, shading), ``c = B^-1 d``."""
+        inv = np.linalg.inv(np.asarray(basis, dtype=np.float64))
+        return np.einsum("ia,nab,jb->nij", inv, self.cov_array(), inv)
+
+    def chroma_share(self, basis: np.ndarray) -> np.ndarray:
+        """Per component, the share of its variation carried by chroma: a unit change of component j moves the
+        codes by ``-b_j / g`` (``b_j`` its basis vector), whose JFIF (Y, Cb, Cr) power is split by this share."""
+        b = np.asarray(basis, dtype=np.float64)
+        g = np.asarray(self.gain, dtype=np.float64)
+        y = JFIF_YCC @ (-b / g[:, None])  # (3 ycc, 3 components)
+        return np.sum(y[1:] ** 2, axis=0) / np.maximum(np.sum(y**2, axis=0), 1e-300)
+
+    def correlation_factor(self, basis: np.ndarray, k: int) -> np.ndarray:
+        """Per band, what the correlation of hemoglobin's and shading's noise does to channel ``k``'s change: the
+        change acts on ``v . c`` with ``v = (0, b_H,k, 1)`` (both maps get channel k's kernel), whose noise power is
+        ``v^T C v``, not the sum ``v^T diag(C) v`` of the two maps' (C the components' cross-spectrum): their ratio."""
+        c = self.component_cov(basis)
+        v = np.array([0.0, float(np.asarray(basis)[k, 1]), 1.0])
+        full = np.einsum("a,nab,b->n", v, c, v)
+        diag = np.einsum("a,nab,b->n", v, c * np.eye(3)[None], v)
+        return np.clip(full / np.maximum(diag, 1e-300), 0.0, None)
+
+    def map_spectrum(self, basis: np.ndarray, j: int, scale: float, pixel_mm: float,
+                     channel: int | None = None) -> NoiseSpectrum:
+        """Component ``j``'s noise in a map of units ``scale`` per density unit (a linear map ``exp(-beta c)`` near
+        its mean: ``beta * mean``), per frequency in cycles/mm, with its signal share: 1 below the chroma cut, and
+        above it only the part of the component that luminance carries (``1 - chi_j (1 - kept)``). ``channel``:
+        the noise as that colour channel's change shows it (hemoglobin and shading together), the map's own noise
+        times :meth:`correlation_factor`; so each map's Wiener filter sees the noise the image will hold."""
+        power = self.component_cov(basis)[:, j, j] * float(scale) ** 2
+        if channel is not None and j in (1, 2):
+            power = power * self.correlation_factor(basis, channel)
+        share = None
+        if self.subsampled:
+            chi = float(self.chroma_share(basis)[j])
+            share = tuple(float(v) for v in 1.0 - chi * (1.0 - np.asarray(self.kept)))
+        return NoiseSpectrum(tuple(float(f) / pixel_mm for f in self.f_px), tuple(float(v) for v in power), share)
+
+    def channel_spectrum(self, k: int, scale: float, pixel_mm: float) -> NoiseSpectrum:
+        """Colour channel ``k``'s density noise in a map of ``scale`` per density unit (the plain method)."""
+        power = self.cov_array()[:, k, k] * float(scale) ** 2
+        return NoiseSpectrum(tuple(float(f) / pixel_mm for f in self.f_px), tuple(float(v) for v in power), None)
+
+
+def jpeg_density_noise(coding: JpegCoding, level: np.ndarray, code_sigma: np.ndarray | float | None = None, *,
+                       nbins: int = 48) -> JpegNoise:
+    """:class:`JpegNoise` of a JPEG at the linear colour ``level``: (3,), or (N, 3) the colours of N pixels (the
+    skin's), whose gains enter as their mean product ``E[g_a g_b]`` (a noise that is locally stationary, scaled by a
+    gain that varies slowly: its spectrum is the mean squared gain times the noise's), their median's as ``gain``.
+
+    ``code_sigma``: the image's own noise in codes per channel (:func:`estimate_code_sigma`); what it holds above
+    the rounding floor (1/12 code^2, already in the JPEG model) is added as white noise."""
+    lev = np.asarray(level, dtype=np.float64)
+    lev = lev.reshape(-1, 3) if lev.ndim == 2 and lev.shape[1] == 3 else lev
+    if lev.size == 0 or lev.shape[-1] != 3 or lev.ndim > 2 or not np.all(np.isfinite(lev)) or np.any(lev <= 0):
+        raise InputError(f"the level must be positive linear colours, (3,) or (N, 3), got shape {np.shape(level)}",
+                         name="level")
+    lev = lev.reshape(-1, 3)
+    f, cov, kept = jpeg_code_spectrum(coding, nbins=nbins)
+    if code_sigma is not None:
+        extra = np.maximum(np.broadcast_to(np.asarray(code_sigma, dtype=np.float64), (3,)) ** 2 - _ROUND, 0.0)
+        cov = cov + np.diag(extra)[None]
+    gs = srgb8_gain(lev[None])[0]  # (N, 3)
+    g = srgb8_gain(np.median(lev, axis=0)[None, None, :])[0, 0]
+    dcov = cov * (gs.T @ gs / gs.shape[0])[None]
+    return JpegNoise(tuple(float(v) for v in f), tuple(tuple(float(v) for v in m.ravel()) for m in dcov),
+                     tuple(float(v) for v in kept), (float(g[0]), float(g[1]), float(g[2])), coding.subsampled)

@@ -16,7 +16,9 @@ Steps (one code path for the Python API, ``labrig translucency``, the demo and t
 
 Sharpening (a target PSF narrower than the source) is regularized by the density noise of the input
 (:mod:`labrig.analysis.photo_noise`), so it delivers the change only up to the frequency where the image
-holds signal above its noise. A photograph has no PP/PS split: its specular sheen is treated as diffuse.
+holds signal above its noise: one white level, or for a JPEG its noise per spatial frequency and component
+(:class:`~labrig.analysis.photo_noise.JpegNoise`, chosen by :func:`regularization_noise`). A photograph has no
+PP/PS split: its specular sheen is treated as diffuse.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 
 from labrig.analysis.deconvolution import RadialTransfer
 from labrig.analysis.fill import push_pull_fill
+from labrig.analysis.photo_noise import JpegNoise
 from labrig.analysis.skin import SkinMap
 from labrig.analysis.translucency import (
     Components,
@@ -39,7 +42,8 @@ from labrig.analysis.translucency import (
 )
 from labrig.errors import InputError
 
-__all__ = ["SkinEditResult", "skin_bbox", "edit_skin", "capped_targets", "delivered_to", "MAX_GAIN"]
+__all__ = ["SkinEditResult", "skin_bbox", "edit_skin", "capped_targets", "delivered_to", "MAX_GAIN",
+           "regularization_noise"]
 
 #: Largest amplification of any spatial frequency by a sharpening change (6 dB). A photograph usually
 #: holds less blur than a measured PSF implies (it was denoised, sharpened, or the PSF is the wrong one):
@@ -104,10 +108,30 @@ def skin_bbox(weight: np.ndarray, margin: int) -> tuple[int, int, int, int]:
             max(0, int(cols[0]) - margin), min(w, int(cols[-1]) + 1 + margin))
 
 
+def regularization_noise(density_noise: np.ndarray | float | None, box: tuple[int, int, int, int],
+                         usable: np.ndarray, jpeg_noise: JpegNoise | None = None) -> tuple[Any, float | None]:
+    """What regularizes the change of :func:`edit_skin`, and the white level it reports: (the ``noise`` that
+    :func:`~labrig.analysis.translucency.change_translucency` takes, the median density noise over the usable skin
+    of ``box`` or None). ``jpeg_noise``, where given, is that ``noise`` (the JPEG's per frequency); else the white
+    level. ``usable``: (h, w) of the box. The app's edit cache must take its noise from here too."""
+    noise = None
+    if density_noise is not None:
+        r0, r1, c0, c1 = box
+        dn = np.asarray(density_noise, dtype=np.float64)
+        sel = dn[r0:r1, c0:c1][usable] if dn.ndim == 3 else dn
+        noise = float(np.median(np.sqrt(np.mean(np.square(sel), axis=-1)))) if dn.ndim == 3 else float(dn)
+    if jpeg_noise is not None:
+        if not isinstance(jpeg_noise, JpegNoise):
+            raise InputError(f"jpeg_noise must be a JpegNoise (labrig.analysis.photo_noise.jpeg_density_noise), got "
+                             f"{type(jpeg_noise).__name__}", name="jpeg_noise")
+        return jpeg_noise, noise
+    return noise, noise
+
+
 def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: Any, pixel_mm: float, *,
               basis: np.ndarray | None, density_noise: np.ndarray | float | None = None,
               white: np.ndarray | None = None, edits: Edits | None = None, margin: int = 8,
-              max_gain: float = MAX_GAIN,
+              max_gain: float = MAX_GAIN, jpeg_noise: JpegNoise | None = None,
               dtype: Any = np.float64) -> SkinEditResult:
     """Change the translucency of the skin of ``rgb`` (linear, (H, W, 3)) from ``source`` to ``target``.
 
@@ -126,6 +150,9 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
         White of the densities; default the skin map's illuminant estimate (or 1).
     max_gain : float
         Largest amplification of a spatial frequency (:data:`MAX_GAIN`; ``inf``: none).
+    jpeg_noise : JpegNoise, optional
+        A JPEG's noise per spatial frequency (:func:`~labrig.analysis.photo_noise.jpeg_density_noise`): it
+        regularizes the change instead of the white level (:func:`regularization_noise`).
     """
     x = np.asarray(rgb, dtype=np.float64)
     if x.ndim != 3 or x.shape[2] != 3:
@@ -149,11 +176,7 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
     r0, r1, c0, c1 = box = skin_bbox(weight, margin)
     xb, wb, ub = x[r0:r1, c0:c1], weight[r0:r1, c0:c1], usable[r0:r1, c0:c1]
 
-    noise = None
-    if density_noise is not None:
-        dn = np.asarray(density_noise, dtype=np.float64)
-        sel = dn[r0:r1, c0:c1][ub] if dn.ndim == 3 else dn
-        noise = float(np.median(np.sqrt(np.mean(np.square(sel), axis=-1)))) if dn.ndim == 3 else float(dn)
+    reg, noise = regularization_noise(density_noise, box, ub, jpeg_noise)
 
     full_box = bool(np.all(wb == 1.0))  # the skin fills its box: nothing to fill, nothing to blend
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -172,7 +195,7 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
     del d
     delivered = delivered_to(source, target, max_gain, float(pixel_mm))
     target = capped_targets(source, target, max_gain)
-    change = change_translucency(filled, None, sep, source, target, float(pixel_mm), white=w_ill, noise=noise,
+    change = change_translucency(filled, None, sep, source, target, float(pixel_mm), white=w_ill, noise=reg,
                                  edits=edits, dtype=dtype)
     edited = np.array(change.image, dtype=np.float64)
     wb3 = wb[..., None]
@@ -197,6 +220,8 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
     new_lo = int(np.count_nonzero(np.any(edited < 0.0, axis=2) & ~np.any(xb < 0.0, axis=2)))
     report = {"n_skin": int(np.count_nonzero(on)), "mean_gain": tuple(float(g) for g in gain),
               "delivered_to": delivered, "n_new_above_one": new_hi, "n_new_below_zero": new_lo,
-              "box": box, **change.report}
+              "box": box, "noise_model": "white" if jpeg_noise is None else
+              ("JPEG per frequency, chroma subsampled" if jpeg_noise.subsampled else "JPEG per frequency"),
+              **change.report}
     return SkinEditResult(image=out, box=box, noise=float("nan") if noise is None else noise, change=change,
                           components=components, report=report)

@@ -287,8 +287,13 @@ def _context(c: np.ndarray, region: np.ndarray) -> np.ndarray:
     return np.where(region, c, np.clip(np.nan_to_num(c, nan=float(inside.mean())), lo, hi))
 
 
+def _is_spectral(noise: Any) -> bool:
+    """A noise given per spatial frequency (:class:`labrig.analysis.photo_noise.JpegNoise`), not one white level."""
+    return hasattr(noise, "map_spectrum") and hasattr(noise, "channel_spectrum")
+
+
 def _change_components(work: np.ndarray, separation: SeparationLike, src: tuple, tgt: tuple, pixel_mm: float,
-                       w: np.ndarray, m: np.ndarray | None, region: np.ndarray, noise: float | None,
+                       w: np.ndarray, m: np.ndarray | None, region: np.ndarray, noise: Any,
                        energy: float, wdt: np.dtype, edits: Edits, reference_rgb: Sequence[float] | None,
                        report: dict[str, int], filters: dict[str, list[ChannelFilter]]
                        ) -> tuple[np.ndarray, dict[str, np.ndarray], JND | None]:
@@ -303,7 +308,7 @@ def _change_components(work: np.ndarray, separation: SeparationLike, src: tuple,
 
 
 def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike, src: tuple, tgt: tuple,
-                   pixel_mm: float, w: np.ndarray, m: np.ndarray | None, region: np.ndarray, noise: float | None,
+                   pixel_mm: float, w: np.ndarray, m: np.ndarray | None, region: np.ndarray, noise: Any,
                    energy: float, wdt: np.dtype, edits: Edits, reference_rgb: Sequence[float] | None,
                    report: dict[str, int], filters: dict[str, list[ChannelFilter]]
                    ) -> tuple[np.ndarray, dict[str, np.ndarray], JND | None]:
@@ -345,7 +350,8 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
     # Outside the mask the maps are context only: clipped to the region's range, non-finite -> the mean.
     ch_ctx = c_h if m is None else _context(c_h, region)
     cs_ctx = c_s if m is None else _context(c_s, region)
-    sig_d = None if noise is None else float(noise)
+    spectral = _is_spectral(noise)  # a noise per frequency (a JPEG's, labrig.analysis.photo_noise.JpegNoise)
+    sig_d = None if noise is None or spectral else float(noise)
     inv = np.linalg.inv(B)
     lin = np.empty(hw, dtype=wdt)  # the linear map being filtered (shading, then each hemoglobin channel)
     scratch: list[np.ndarray] = []  # one FFT frame buffer for the four maps
@@ -353,7 +359,12 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
     # result); with one, each channel's box is checked where it is made.
     check = m is not None
 
-    def noise_of(a: np.ndarray, gain: float) -> float | None:
+    def noise_of(a: np.ndarray, gain: float, j: int, beta: float, channels: Sequence[int] = (0, 1, 2)) -> Any:
+        if spectral:
+            # component j's noise spectrum in the linear map exp(-beta c_j) (beta times its mean per density), as
+            # each output channel's change shows it (hemoglobin's and shading's noise are correlated through B)
+            scale = abs(beta) * float(np.mean(a if m is None else a[region]))
+            return [noise.map_spectrum(B, j, scale, pixel_mm, channel=k) for k in channels]
         if sig_d is None or sig_d == 0:
             return sig_d
         return sig_d * gain * float(np.mean(a if m is None else a[region]))
@@ -392,7 +403,7 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
     # padding rule needs (the frame holds no value outside it): from the exponents' range, no pass.
     lo_s, hi_s = stats["shading"][:2]
     range_s = math.exp(cs_mean - lo_s) - math.exp(cs_mean - hi_s)
-    job = PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2]))),
+    job = PSFChange(lin, src, tgt, float(pixel_mm), noise=noise_of(lin, float(np.linalg.norm(inv[2])), 2, 1.0),
                      box=box, energy=energy, wdt=wdt, name="shading", scratch=scratch, rows=rows,
                      value_range=range_s, consume=full_box)  # lin is rewritten below, read again only off the box
     filters["shading"] = job.info
@@ -423,7 +434,8 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
 
         rows.run(hemoglobin, *hw)
         job = PSFChange(lin, [src[k]], [tgt[k]], float(pixel_mm),
-                         noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1])), box=box,
+                         noise=noise_of(lin, float(np.linalg.norm(inv[1])) * abs(B[k, 1]), 1, float(B[k, 1]), (k,)),
+                         box=box,
                          energy=energy, wdt=wdt, name=f"hemoglobin[{CHANNELS[k]}]", scratch=scratch,
                          rows=rows, value_range=abs(math.exp(-B[k, 1] * (stats["hemoglobin"][0] - ch_mean))
                                                     - math.exp(-B[k, 1] * (stats["hemoglobin"][1] - ch_mean))),
@@ -476,7 +488,7 @@ def change_translucency(
     *,
     white: Any = None,
     mask: np.ndarray | None = None,
-    noise: float | None = None,
+    noise: Any = None,
     edits: Edits | None = None,
     reference_rgb: Sequence[float] | None = None,
     energy: float = 0.999,
@@ -502,9 +514,11 @@ def change_translucency(
     mask : ndarray of bool, shape (H, W), optional
         Skin region. Only its bounding box is filtered, and only mask pixels change; NaN/Inf outside it are
         tolerated (copied, counted in ``report``).
-    noise : float or None
+    noise : float, JpegNoise or None
         Noise of the density (= relative noise of ``diffuse``), propagated to each map; None estimates each
-        map's noise from itself; 0 = noise-free.
+        map's noise from itself; 0 = noise-free. A :class:`labrig.analysis.photo_noise.JpegNoise` gives the noise
+        per spatial frequency instead (the 3x3 density covariance of each band, through ``B^-1`` to each
+        component's map), and, for subsampled chroma, the share of each map that holds no signal.
     edits : Edits, optional
         Component shifts in JND units.
     reference_rgb : (3,), optional
@@ -568,7 +582,10 @@ def change_translucency(
         filters["diffuse"] = []
         for k in range(3):
             ch = work[..., k]
-            sig = None if noise is None else float(noise) * float(np.mean(ch[region]))
+            if _is_spectral(noise):  # channel k's density noise spectrum, in units of the channel
+                sig = noise.channel_spectrum(k, float(np.mean(ch[region])), float(pixel_mm))
+            else:
+                sig = None if noise is None else float(noise) * float(np.mean(ch[region]))
             res, info = change_psf(ch, [src[k]], [tgt[k]], pixel_mm, noise=sig, mask=m, energy=energy,
                                    dtype=wdt, name=f"diffuse[{CHANNELS[k]}]")
             out[..., k] = res[0]

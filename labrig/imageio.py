@@ -9,7 +9,9 @@ of TIFF files; Pillow reads what OpenCV's decoder drops (docs/images.md):
   profile (Display P3, Adobe RGB (1998), ProPhoto, a linear profile...) is converted through the ICC
   profile connection space to linear sRGB, keeping values outside [0, 1] that lie outside sRGB's gamut;
   a profile labrig cannot convert (LUT-based, CMYK, grey, Lab) is refused with an InputError;
-- JPEG chroma subsampling and quantization tables are recorded (the noise model needs them);
+- JPEG chroma subsampling and quantization tables are recorded, and from them and the decoded blocks the JPEG's
+  coding as the noise model needs it (``Image.jpeg``: :class:`labrig.analysis.photo_noise.JpegCoding`, the
+  tables per component and the share of blocks where each DCT coefficient decoded to 0);
 - EXIF (Orientation reset to 1), PNG text, the JPEG comment and DPI are kept in ``Image.metadata`` for
   ``write_image`` to write back.
 
@@ -34,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from labrig.analysis.photo_noise import JpegCoding, jpeg_coding
 from labrig.errors import InputError
 from labrig.imageio_colour import (
     D50_XYZ,
@@ -55,6 +58,7 @@ from labrig.imageio_meta import (
     ImageMetadata,
     exif_orientation,
     exif_upright,
+    jpeg_components,
     jpeg_sampling,
     load_exif,
     orient,
@@ -96,6 +100,10 @@ class Image:
         JPEG only: table number -> 64 quantizer steps in natural (row-major) order, as Pillow reads them.
     metadata : ImageMetadata or None
         What ``write_image`` should write back (PNG and JPEG files; None for TIFF).
+    jpeg : JpegCoding or None
+        8-bit 3-component JPEG only: its quantization steps per component, the share of blocks where each DCT
+        coefficient decoded to 0, and its chroma reduction, seen upright (the noise model's input,
+        :func:`labrig.analysis.photo_noise.jpeg_density_noise`); None for other files.
     """
 
     rgb: np.ndarray
@@ -108,6 +116,7 @@ class Image:
     chroma_subsampling: str | None = None
     jpeg_quantization: dict[int, tuple[int, ...]] | None = None
     metadata: ImageMetadata | None = None
+    jpeg: JpegCoding | None = None
 
 
 @dataclass(frozen=True)
@@ -154,6 +163,7 @@ def _read_pillow_side(p: str, ext: str) -> dict[str, Any]:
                 out["sampling"] = jpeg_sampling(im)
                 q = getattr(im, "quantization", None)
                 out["quantization"] = ({int(k): tuple(int(x) for x in v) for k, v in q.items()} if q else None)
+                out["components"] = jpeg_components(im)
     except (OSError, SyntaxError, ValueError) as err:
         raise InputError(f"{p}: its header cannot be read ({type(err).__name__}: {err})", name="INPUT") from None
     finally:
@@ -233,6 +243,9 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
     if side:
         orientation = exif_orientation(exif)
     orientation = orientation if 1 <= orientation <= 8 else 1
+    coding = _jpeg_coding(a, side) if ext in (".jpg", ".jpeg") else None
+    if coding is not None and orientation != 1:
+        coding = coding.oriented(orientation)
     a = np.ascontiguousarray(orient(a, orientation))
     exif_out = exif_upright(exif, a.shape[:2])
 
@@ -308,7 +321,19 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
         jpeg_q = side.get("quantization")
     return Image(rgb=np.ascontiguousarray(rgb), encoding=enc, pixel_mm=pixel_mm, path=p,
                  orientation=orientation, profile=profile, n_out_of_gamut=n_oog, chroma_subsampling=chroma,
-                 jpeg_quantization=jpeg_q, metadata=metadata)
+                 jpeg_quantization=jpeg_q, metadata=metadata, jpeg=coding)
+
+
+def _jpeg_coding(a: np.ndarray, side: dict[str, Any]) -> JpegCoding | None:
+    """The JPEG's coding from its decoded codes as stored (the block grid starts at their top-left pixel), its tables
+    and components; None where the file is not an 8-bit 3-component JPEG with its tables (no model then)."""
+    comps, tables = side.get("components"), side.get("quantization")
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3 or comps is None or not tables:
+        return None
+    try:
+        return jpeg_coding(a, tables, comps[0], comps[1])
+    except InputError:
+        return None  # tables or a size the model does not take (e.g. under 16 px): the white noise model then
 
 
 def _curve(a: np.ndarray, v: np.ndarray, fn) -> np.ndarray:

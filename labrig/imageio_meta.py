@@ -78,6 +78,25 @@ def jpeg_sampling(im) -> str | None:
     return None
 
 
+def jpeg_components(im) -> tuple[tuple[int, int, int], tuple[int, int]] | None:
+    """A 3-component JPEG's quantization table number per component (Y, Cb, Cr) and its chroma reduction factors
+    (rows, columns) of the luma grid, from the frame header as Pillow reads it (``layer``: id, horizontal and
+    vertical sampling factor, table number; ITU-T T.81 B.2.2); None for other layouts."""
+    layers = getattr(im, "layer", None)
+    if not layers or len(layers) != 3:
+        return None
+    try:
+        (_, hy, vy, ty), (_, hb, vb, tb), (_, hr, vr, tr) = layers
+    except (TypeError, ValueError):
+        return None
+    if (hb, vb) != (hr, vr) or not hb or not vb or hy % hb or vy % vb:
+        return None
+    fy, fx = vy // vb, hy // hb
+    if fy not in (1, 2) or fx not in (1, 2):
+        return None
+    return (int(ty), int(tb), int(tr)), (int(fy), int(fx))
+
+
 def load_exif(raw: bytes | None):
     """Pillow's Exif from the raw block as Pillow's info holds it; None where absent or unreadable."""
     if not raw:

@@ -15,7 +15,14 @@ from typing import Any
 import numpy as np
 
 from labrig.analysis.basis import BasisChoice, choose_basis, default_basis
-from labrig.analysis.photo_noise import estimate_code_sigma, linear_density_noise, srgb8_density_noise
+from labrig.analysis.photo_noise import (
+    JpegCoding,
+    JpegNoise,
+    estimate_code_sigma,
+    jpeg_density_noise,
+    linear_density_noise,
+    srgb8_density_noise,
+)
 from labrig.analysis.skin import SkinMap, estimate_white, skin_map, usable_levels
 from labrig.analysis.skin_edit import MAX_GAIN, SkinEditResult, edit_skin
 from labrig.analysis.translucency import Edits
@@ -37,6 +44,7 @@ class Prepared:
     basis: BasisChoice | None  # None for the plain method
     notes: tuple[str, ...] = field(default_factory=tuple)
     chroma_subsampling: str | None = None  # JPEG's "4:2:0", "4:2:2", "4:4:4", or None
+    jpeg_noise: JpegNoise | None = None  # a JPEG's noise per spatial frequency at the skin's level (8-bit JPEG input)
 
     def describe(self) -> list[str]:
         unit = "codes" if self.encoding.endswith("8") else "of full scale"
@@ -67,9 +75,14 @@ def basis_matrix(choice: BasisChoice) -> np.ndarray:
     return np.column_stack([choice.melanin, choice.hemoglobin, np.ones(3)])
 
 
+def _srgb_encode(rgb: np.ndarray) -> np.ndarray:
+    """The sRGB encoding (IEC 61966-2-1) of linear values, 0..1."""
+    return np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.maximum(rgb, 0.0031308) ** (1 / 2.4) - 0.055)
+
+
 def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     if encoding.startswith("srgb") and encoding.endswith("8"):
-        v = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.maximum(rgb, 0.0031308) ** (1 / 2.4) - 0.055)
+        v = _srgb_encode(rgb)
         sig = estimate_code_sigma(v * 255.0, where)
         return srgb8_density_noise(rgb, sig), np.maximum(sig, 1 / np.sqrt(12))
     sig = estimate_code_sigma(rgb, where)
@@ -79,14 +92,16 @@ def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None) -> tuple[np
 def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis: str | tuple = "ica",
             mask: np.ndarray | None = None, usable: np.ndarray | None = None, region: Any = None,
             pixel_mm: float | None = None, faces: Any = None, rng: int = 0, white: Any = None,
-            chroma_subsampling: str | None = None) -> Prepared:
+            chroma_subsampling: str | None = None, jpeg: JpegCoding | None = None) -> Prepared:
     """Noise, skin map and basis for ``rgb`` (linear (H, W, 3)).
 
     ``basis``: "ica" (ICA on the skin, used only when :func:`choose_basis` accepts it), "default",
     ``(b_M, b_H)`` given vectors, or a :class:`BasisChoice` made already (e.g. :func:`centred_basis`). ``mask``: the user's skin weight (bool or [0, 1]) instead of the map.
     ``region``: the region ICA estimates the basis on (see labrig.analysis.separation.separate).
     ``white``: the white of the densities when it is known (a session's diffuse is already divided by its white
-    reference: 1); default the illuminant estimated from the image."""
+    reference: 1); default the illuminant estimated from the image. ``jpeg``: how a JPEG coded the image
+    (``labrig.imageio.Image.jpeg``): with 8-bit sRGB input its noise per spatial frequency
+    (:func:`~labrig.analysis.photo_noise.jpeg_density_noise`, at the skin's median colour) regularizes the edit."""
     x = np.asarray(rgb, dtype=np.float64)
     notes: list[str] = []
     dn0, _ = _noise(x, encoding, None)
@@ -124,14 +139,29 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
             notes.append(warn)
     if encoding.endswith("8"):
         notes.append("a photograph has no PP/PS split: its specular sheen is treated as diffuse")
-    if chroma_subsampling in ("4:2:0", "4:2:2"):
-        notes.append(f"JPEG chroma {chroma_subsampling}: the pigment maps hold no detail finer than 2 px, and the "
-                     "regularization does not model that yet (docs/real_images.md)")
+    jn = None
+    if jpeg is not None:
+        if not isinstance(jpeg, JpegCoding):
+            raise InputError(f"jpeg must be a JpegCoding (labrig.imageio.Image.jpeg), got {type(jpeg).__name__}",
+                             name="jpeg")
+        if encoding == "srgb8":
+            core = sk.weight >= 1.0
+            core = core if core.any() else sk.weight > 0
+            # the zero shares of the skin's own blocks (smoother or busier than the image's), at the skin's colours
+            # (at most about 100 000 of them)
+            lv = x[core]
+            jn = jpeg_density_noise(jpeg.on(x, core), np.maximum(lv[:: max(1, lv.shape[0] // 100_000)], 1e-4), sig)
+            notes.append("JPEG noise per spatial frequency (its quantization tables" + (
+                f", chroma {chroma_subsampling}: no pigment signal above a quarter cycle per pixel" if jpeg.subsampled
+                else "") + ") regularizes the edit")
+    elif chroma_subsampling in ("4:2:0", "4:2:2"):
+        notes.append(f"JPEG chroma {chroma_subsampling}: the pigment maps hold no detail finer than 2 px, and "
+                     "without the file's quantization tables the regularization does not model that")
     choice: BasisChoice | None = None
     if method == "components":
         choice = _choose(x, sk, basis, region, rng)
     return Prepared(rgb=x, encoding=encoding, density_noise=dn, code_sigma=sig, skin=sk, basis=choice,
-                    notes=tuple(notes), chroma_subsampling=chroma_subsampling)
+                    notes=tuple(notes), chroma_subsampling=chroma_subsampling, jpeg_noise=jn)
 
 
 def centred_basis(centred: Any, weight: np.ndarray, *, region: Any = None, rng: int = 0) -> tuple[BasisChoice, Any]:
@@ -177,8 +207,9 @@ def retouch(prep: Prepared, source: Any, target: Any, pixel_mm: float, *, edits:
             max_gain: float = MAX_GAIN, noise: float | None = None, dtype: Any = np.float64) -> SkinEditResult:
     """The edit of a prepared image: the component method with the chosen basis, or plain without one.
 
-    ``noise``: the density noise to regularize with, instead of the prepared noise model's."""
+    ``noise``: the density noise to regularize with (one white level), instead of the prepared noise model's
+    (which for a JPEG is its noise per spatial frequency, ``prep.jpeg_noise``)."""
     b = None if prep.basis is None else basis_matrix(prep.basis)
     dn = prep.density_noise if noise is None else float(noise)
     return edit_skin(prep.rgb, prep.skin, source, target, pixel_mm, basis=b, density_noise=dn, edits=edits,
-                     max_gain=max_gain, dtype=dtype)
+                     max_gain=max_gain, jpeg_noise=prep.jpeg_noise if noise is None else None, dtype=dtype)

@@ -441,6 +441,7 @@ def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_
     prep = prepare(diffuse, encoding, method=args.method, basis="default" if session_ica else basis, mask=mask,
                    usable=usable, region=region, pixel_mm=pixel_mm,
                    chroma_subsampling=None if img is None else img.chroma_subsampling,
+                   jpeg=None if img is None else img.jpeg,
                    white=np.ones(3) if img is None else None)
     if session_ica:
         import dataclasses

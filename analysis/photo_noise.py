@@ -12,6 +12,11 @@ density. ``sigma_q`` is estimated from the image itself with Immerkaer's Laplaci
 (Immerkaer, "Fast noise variance estimation", CVIU 64:300, 1996, eq. 2), made robust to edges and texture
 by a median (a MAD over the pixels asked for, e.g. the skin), and never taken below the quantization floor.
 For linear data the same operator gives the noise in linear units, and ``sigma_d = sigma_x / x``.
+
+A JPEG's noise is not white (issue 16, item 4; docs/physics.md section 10): :func:`jpeg_coding` reads how the file
+coded its blocks (``labrig.imageio.read_image`` does it at load), :func:`jpeg_code_spectrum` gives the 3x3 noise
+spectrum of its RGB codes per radial frequency band, and :func:`jpeg_density_noise` the densities' and, through
+``B^-1``, the components' (:class:`JpegNoise`), which ``change_translucency(noise=...)`` regularizes with.
 """
 
 from __future__ import annotations

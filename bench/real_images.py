@@ -23,6 +23,12 @@ elliptical face on blue, grey, green and white backgrounds, then degraded: 8-bit
 4:2:0 chroma, and a Bayer RGGB mosaic demosaiced bilinearly (OpenCV), all without a face detector (the
 generic chroma model). Recall and precision against the known skin, per tone and degradation.
 
+Question 3 (issue 16, item 4): sharpening a JPEG (a shipped portrait saved here at quality 75, 4:2:0) regularized by
+the JPEG's own noise model (quantization tables, chroma subsampling, per frequency and component) against the white
+noise level and the plain method: PSNR to the input, high-frequency gain, clipping, and the delivered against the
+nominal transfer up to the frequency where the signal is above the noise; and what the model costs (reading the
+coding, the edit), as ratios in one run.
+
 Run: ``python bench/real_images.py``.
 """
 
@@ -256,8 +262,188 @@ def tones() -> None:
     print("\nMelanin in nepers of the default basis: 0.2 very light skin, 2.4 very dark skin.")
 
 
+def _bands(a: np.ndarray, b: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Hann-windowed radial bands (linear up to 0.5 cycle/px) of two maps: (centres, <|A|^2>, <|B|^2>, Re<A B*>)."""
+    win = np.hanning(a.shape[0])[:, None] * np.hanning(a.shape[1])[None, :]
+    fa = np.fft.fft2((a - a.mean()) * win)
+    fb = np.fft.fft2((b - b.mean()) * win)
+    fr = np.hypot(np.fft.fftfreq(a.shape[0])[:, None], np.fft.fftfreq(a.shape[1])[None, :])
+    edges = np.linspace(0.0, 0.5, nb + 1)
+    out = []
+    for i in range(nb):
+        s = (fr >= edges[i]) & (fr < edges[i + 1])
+        n = a.size * float(np.mean(win**2))
+        out.append((float(fr[s].mean()), float(np.mean(np.abs(fa[s]) ** 2)) / n, float(np.mean(np.abs(fb[s]) ** 2)) / n,
+                    float(np.mean((fa[s] * fb[s].conj()).real)) / n))
+    v = np.array(out)
+    return v[:, 0], v[:, 1], v[:, 2], v[:, 3]
+
+
+#: Per photograph, rows and columns of a box on the face's skin (the eyes and the mouth left out) whose transfer the
+#: JPEG sharpening row measures: the edit changes the skin only, so a box holding eyes would read as undelivered.
+CHEEKS = {"astronaut": (slice(110, 136), slice(192, 256))}
+
+
+def jpeg_sharpening(quality: int = 75, subsampling: str = "4:2:0", scale: float = 0.5) -> None:
+    """Issue 16, item 4: a shipped portrait (the astronaut, a lossless PNG) saved as a JPEG here, then sharpened
+    (x0.5) through labrig's path with the JPEG's noise model (its quantization tables and chroma subsampling, per
+    spatial frequency and component) against the white noise level and the plain per-channel method.
+
+    Per row, on the hand-drawn face: PSNR to the JPEG as read, the high-frequency gain (fine detail after / before),
+    newly clipped pixels; and per channel R, G, B the delivered transfer of the part of the density the edit
+    changes (all of it for plain; hemoglobin and shading for the components: the density less b_M c_M), the
+    cross-spectrum of output and input over the input's power per band, against the nominal ``min(H_t / H_s,
+    max_gain)``: ``f_sn`` the last band (cycles/mm) up to which the input's signal there stays above 4x the JPEG
+    model's noise (a Wiener filter then delivers at least 4/5 of the change), ``err`` the median |delivered /
+    nominal - 1| over the bands up to it."""
+    import dataclasses
+    import os
+    import tempfile
+
+    from PIL import Image as PILImage
+
+    from labrig.analysis.channel_psf import as_transfers
+    from labrig.analysis.skin_edit import MAX_GAIN
+    from labrig.retouch import basis_matrix, prepare, retouch
+
+    if "astronaut" not in photos.available():
+        print("\nJPEG sharpening: scikit-image is not installed (it ships the astronaut); skipped")
+        return
+    name = "astronaut"
+    photo = photos.PHOTOS[name]
+    src_path = photos.photo_path(name)
+    assert src_path is not None
+    codes = np.asarray(PILImage.open(src_path).convert("RGB"))
+    with tempfile.TemporaryDirectory(prefix="labrig-bench-jpeg-") as tmp:
+        path = os.path.join(tmp, "astronaut.jpg")
+        PILImage.fromarray(codes).save(path, "JPEG", quality=quality, subsampling=subsampling)
+        img = read_image(path)
+    x = img.rgb
+    hw = x.shape[:2]
+    face = photos.region_mask(hw, photo.face, cut=photo.face_cut)
+    box = CHEEKS[name]  # a box of the face between eyes and mouth where the skin map's weight is 1 (99 %)
+    src = parse_psf_spec(photos.SOURCE_PSF)
+    tgt = src.scaled(scale)
+    p = photos.PIXEL_MM
+    s_tr, t_tr = as_transfers(src), as_transfers(tgt)
+    c0 = photos.codes8(x)
+    print(f"\nJPEG quality {quality} {subsampling} of the {name} (0.25 mm/px, Skin1 dipole x{scale}): the JPEG noise "
+          "model against one white level and the plain method")
+    head = (f"{'method':<11} {'noise':<6} {'PSNR':>6} {'HF gain':>7} {'clip':>6}   "
+            + "   ".join(f"{ch} f_sn/err" for ch in "RGB") + f" {'time':>6}")
+    print(head)
+    print("-" * len(head))
+    for method in ("components", "plain"):
+        prep = prepare(x, img.encoding, method=method, pixel_mm=p, chroma_subsampling=img.chroma_subsampling,
+                       jpeg=img.jpeg)
+        assert prep.jpeg_noise is not None
+        b = None if prep.basis is None else basis_matrix(prep.basis)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d_in = -np.log(np.clip(x, 1e-6, None) / prep.skin.white)
+        for noise in ("JPEG", "white"):
+            pr = prep if noise == "JPEG" else dataclasses.replace(prep, jpeg_noise=None)
+            t0 = time.perf_counter()
+            res = retouch(pr, src, tgt, p)
+            dt = time.perf_counter() - t0
+            y = res.image
+            cy = photos.codes8(y)
+            clip = float(np.mean(np.any(y > 1, 2) & ~np.any(x >= 1, 2) | np.any(y < 0, 2)))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                d_out = -np.log(np.clip(y, 1e-6, None) / prep.skin.white)
+            cells = []
+            for k in range(3):
+                if b is None:
+                    v_in, v_out = d_in[..., k], d_out[..., k]
+                    noise_pw = prep.jpeg_noise.cov_array()[:, k, k]
+                else:
+                    inv = np.linalg.inv(b)
+                    cm_in = np.tensordot(d_in, inv[0], axes=([2], [0]))
+                    v_in = d_in[..., k] - b[k, 0] * cm_in
+                    v_out = d_out[..., k] - b[k, 0] * cm_in  # melanin is left as it was
+                    vec = np.array([0.0, b[k, 1], 1.0])
+                    noise_pw = np.einsum("a,nab,b->n", vec, prep.jpeg_noise.component_cov(b), vec)
+                f, p_in, _, cross = _bands(v_in[box], v_out[box], 8)
+                n_at = np.interp(f, prep.jpeg_noise.f_px, noise_pw)
+                f_mm = f / p
+                nominal = np.minimum(t_tr[k](f_mm) / s_tr[k](f_mm), MAX_GAIN)
+                delivered = cross / p_in
+                above = p_in > 5.0 * n_at  # signal power (less the noise) at least 4x the noise's
+                last = int(np.argmin(above)) if not above.all() else len(f)
+                err = float(np.median(np.abs(delivered[:last] / nominal[:last] - 1))) if last else float("nan")
+                cells.append(f"{f_mm[last - 1] if last else 0:4.2f}/{err:5.3f}")
+            print(f"{method:<11} {noise:<6} {photos.psnr(cy[face], c0[face]):5.1f}dB "
+                  f"{photos.fine_detail(cy, face) / photos.fine_detail(c0, face):7.3f} {100 * clip:5.2f}%   "
+                  + "   ".join(cells) + f" {dt:5.2f}s")
+    print("\nf_sn: cycles/mm up to which the face's signal is above 4x the JPEG model's noise (per channel); err: the "
+          "delivered transfer's median relative departure from the nominal there. 'plain white' is the plain method "
+          "as it was.")
+
+
+def jpeg_speed(size: tuple[int, int] = (2048, 1536), reps: int = 3) -> None:
+    """What the JPEG noise model costs, in one run: reading a JPEG with its coding (the zero shares of its blocks)
+    against the read alone, and the edit (x0.5, component method) regularized by the model against the white level.
+    Ratios against the baseline of the same run (best of ``reps``, alternated)."""
+    import dataclasses
+    import os
+    import tempfile
+
+    from PIL import Image as PILImage
+
+    import labrig.imageio as imageio
+    from labrig.retouch import prepare, retouch
+
+    rgb, _ = scene_for_speed(size)
+    with tempfile.TemporaryDirectory(prefix="labrig-bench-jpeg-") as tmp:
+        path = os.path.join(tmp, "scene.jpg")
+        PILImage.fromarray(rgb).save(path, "JPEG", quality=75, subsampling="4:2:0")
+        coding_fn = imageio._jpeg_coding
+        times: dict[str, list[float]] = {"read": [], "read + coding": []}
+        for _ in range(reps):
+            for key in times:
+                imageio._jpeg_coding = coding_fn if key == "read + coding" else (lambda a, side: None)
+                t0 = time.perf_counter()
+                img = read_image(path)
+                times[key].append(time.perf_counter() - t0)
+        imageio._jpeg_coding = coding_fn
+        img = read_image(path)
+    src = parse_psf_spec(photos.SOURCE_PSF)
+    p = 0.1
+    prep = prepare(img.rgb, img.encoding, basis="default", mask=np.ones(img.rgb.shape[:2]), pixel_mm=p,
+                   faces=(), jpeg=img.jpeg)
+    white = dataclasses.replace(prep, jpeg_noise=None)
+    retouch(white, src, src.scaled(0.5), p)
+    retouch(prep, src, src.scaled(0.5), p)  # warm: kernel tables and FFT plans of both
+    ed: dict[str, list[float]] = {"edit, white level": [], "edit, JPEG model": []}
+    for _ in range(reps):
+        for key, pr in (("edit, white level", white), ("edit, JPEG model", prep)):
+            t0 = time.perf_counter()
+            retouch(pr, src, src.scaled(0.5), p)
+            ed[key].append(time.perf_counter() - t0)
+    print(f"\nJPEG noise model cost, {size[0]}x{size[1]} px JPEG q75 4:2:0, best of {reps} (ratios against the "
+          "first row of each pair, same run)")
+    for group in (times, ed):
+        base = min(next(iter(group.values())))
+        for key, v in group.items():
+            print(f"  {key:<22} {min(v):6.3f}s {min(v) / base:5.2f}x")
+
+
+def scene_for_speed(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """8-bit sRGB codes of the textured density-model skin (:func:`tone_scene`'s maps, no backdrop), (H, W, 3)."""
+    from labrig.imageio import linear_to_srgb
+
+    w, h = size
+    rng = np.random.default_rng(3)
+    from scipy import ndimage
+
+    c = np.stack([0.5 + 0.3 * ndimage.gaussian_filter(rng.standard_normal((h, w)), s) for s in (1.5, 4.0, 12.0)], -1)
+    lin = np.exp(-c @ np.column_stack([DEFAULT_MELANIN_RGB, DEFAULT_HEMOGLOBIN_RGB, np.ones(3)]).T)
+    return np.round(linear_to_srgb(np.clip(lin, 0, 1)) * 255).astype(np.uint8), c
+
+
 def main() -> None:
     real_photographs()
+    jpeg_sharpening()
+    jpeg_speed()
     tones()
     sim_tones()
 

@@ -384,7 +384,7 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
         n_data=int(r.size), n_params=k_free, converged=bool(converged),
         acceptance_fraction=acceptance, tau=tuple(float(t) for t in tau),
         ess=ess, steps=int(steps), nwalkers=int(nwalkers), seconds=time.perf_counter() - t0,
-        profile_sha=profile_digest(r, y, s, rsd), amplitude_mode=amplitude,
+        profile_sha=profile_digest(r, y, s, rsd, prob.texture), amplitude_mode=amplitude,
         extra={"burn": burn, "thin": thin, "fixed_steps": fixed_steps, "lsq_x": np.exp(sol.x).tolist(),
                "covariance": prob.covariance, "texture": prob.texture is not None, **sampler_extra},
         checks=checks, derived=derived,

@@ -315,27 +315,36 @@ class LogProb:
                 q, b, c, logdet = tridiagonal_forms(d, e, y, Mz)
             return q, b, c, logdet, ok & np.isfinite(logdet)
         M, S = self.covariance_matrix(u)
-        ok = np.all(np.isfinite(S.reshape(S.shape[0], -1)), axis=1) & np.all(np.isfinite(M), axis=1)
-        L = np.zeros_like(S)
-        if np.any(ok):
-            try:
-                L[ok] = np.linalg.cholesky(S[ok])
-            except np.linalg.LinAlgError:  # one not positive definite: row by row, that one out
-                for i in np.flatnonzero(ok):
-                    try:
-                        L[i] = np.linalg.cholesky(S[i])
-                    except np.linalg.LinAlgError:
-                        ok[i] = False
         n, m = M.shape
-        L[~ok] = np.eye(m)
-        rhs = np.stack([np.broadcast_to(y, (n, m)), np.where(ok[:, None], M, 0.0)], axis=2)  # (n, m, 2)
-        z = np.linalg.solve(L, rhs)  # L z = [y, M]: the whitened data and model
-        zy, zm = z[..., 0], z[..., 1]
+        ok = np.all(np.isfinite(S.reshape(n, -1)), axis=1) & np.all(np.isfinite(M), axis=1)
+        # one Cholesky of S bordered by Y = [y, M] gives z = L^-1 Y too: for B = [[S, Y], [Y', C]] = L_B L_B',
+        # L_B's last rows are (L^-1 Y)' (block Cholesky: Golub & Van Loan, Matrix Computations, 4th ed., 4.2.9),
+        # no triangular solve; C = 2 Y'D^-1 Y + diag(Y'D^-1 Y), D = diag(sigma^2) <= S, keeps its Schur
+        # complement C - Y'S^-1 Y positive definite
+        Y = np.stack([np.broadcast_to(y, (n, m)), np.where(ok[:, None], M, 0.0)], axis=2)  # (n, m, 2)
+        YD = Y / self.p.var0[None, :, None]
+        G = np.einsum("nmi,nmj->nij", Y, YD)
+        B = np.empty((n, m + 2, m + 2))
+        B[:, :m, :m] = np.where(ok[:, None, None], S, np.eye(m))
+        B[:, :m, m:] = Y
+        B[:, m:, :m] = Y.transpose(0, 2, 1)
+        B[:, m:, m:] = 2.0 * G + G * np.eye(2)
+        LB = np.zeros_like(B)
+        try:
+            LB[:] = np.linalg.cholesky(B)
+        except np.linalg.LinAlgError:  # one not positive definite: row by row, that one out
+            for i in range(n):
+                try:
+                    LB[i] = np.linalg.cholesky(B[i])
+                except np.linalg.LinAlgError:
+                    ok[i] = False
+                    LB[i] = np.eye(m + 2)
+        zy, zm = LB[:, m, :m], LB[:, m + 1, :m]  # L^-1 y, L^-1 M
         q = np.einsum("nm,nm->n", zy, zy)
         b = np.einsum("nm,nm->n", zm, zy)
         c = np.einsum("nm,nm->n", zm, zm)
-        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
-        return q, b, c, logdet, ok
+        logdet = 2.0 * np.log(np.diagonal(LB[:, :m, :m], axis1=1, axis2=2)).sum(axis=1)
+        return q, b, c, logdet, ok & np.isfinite(logdet)
 
     def _loglike_full(self, u: np.ndarray) -> np.ndarray:
         q, b, c, logdet, ok = self._forms(u)

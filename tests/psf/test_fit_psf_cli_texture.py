@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from _labrig_testing.batch_sessions import FIT, make_psf_session
 
@@ -33,3 +34,15 @@ def test_texture_modes_choose_the_likelihood(tmp_path, capsys):
         main([*base, "--texture", "sometimes"])
     assert err.value.code == 2
     assert "--texture" in capsys.readouterr().err
+
+
+def test_texture_is_refused_for_a_profile_csv(tmp_path, capsys):
+    from labrig.analysis.psf_profile import RadialProfile
+
+    csv = tmp_path / "p.csv"
+    r = [0.2, 0.4, 0.8, 1.6, 3.2]
+    csv.write_text(RadialProfile(r_mm=np.array(r), value=np.array([5.0, 3, 1.5, 0.5, 0.1]),
+                                 sigma=np.full(5, 0.01), n_pixels=np.full(5, 10)).to_csv(), encoding="utf-8")
+    assert main(["fit-psf", "--profile", str(csv), "--texture", "on"]) == 1
+    err = capsys.readouterr().err
+    assert "--texture" in err and "SESSION.h5" in err

@@ -101,7 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(phantoms; not for skin)")
     g.add_argument("--white-reflectance-sd", type=float, default=None, metavar="SD",
                    help="the standard's reflectance's standard deviation (>= 0) [0, or the +-SD given]")
-    g.add_argument("--texture", choices=("auto", "on", "off"), default="auto",
+    g.add_argument("--texture", choices=("auto", "on", "off"), default=None,
                    help="estimate each profile's multiplicative texture (skin's melanin) from the capture and fit "
                         "with the profile's full covariance where it matters (auto), always (on) or never: "
                         "independent bins (off) [auto]")
@@ -152,6 +152,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--white-reflectance, --white-reflectance-sd and --samples are for a session (SESSION.h5): "
                           "the white standard's capture is in it; a profile CSV is fitted as it is",
                           source="fit-psf")
+    if args.texture is not None:
+        raise ConfigError("--texture is for a session (SESSION.h5): the texture is estimated from the capture's "
+                          "pixels, which a profile CSV does not hold; it is fitted with independent bins",
+                          source="--texture")
     if args.amplitude == "prior":
         raise ConfigError("--amplitude prior comes from the white standard's calibration in a session: fit "
                           "SESSION.h5 --white-reflectance R[+-SD]", source="--amplitude")
@@ -261,7 +265,8 @@ def run_session(args: argparse.Namespace) -> int:
                           max_steps=args.max_steps, nwalkers=args.nwalkers,
                           gain_e_per_count=args.gain_e_per_count, read_noise_e=args.read_noise_e,
                           n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture,
-                          samples=samples_of(args), texture=args.texture, **absolute_options(args))
+                          samples=samples_of(args), texture=args.texture or "auto",
+                          **absolute_options(args))
     print(json.dumps(summary, indent=args.indent if args.indent > 0 else None))
     failed = [e for e in summary["fitted"] + summary["skipped"] if e.get("checks_ok") is False]
     for e in summary["fitted"]:  # a calibration the profile contradicts is said even where the checks passed

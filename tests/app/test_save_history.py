@@ -209,3 +209,28 @@ def test_runs_saved_before_runs_had_a_kind_are_still_recognised(skin_session):
     old = {k: v for k, v in auto.items() if k not in ("kind", "brush", "pixels")}  # as an earlier labrig saved it
     other = {**old, "region": [8, 56, 8, 72], "score_deg": 1.0}
     assert earlier_runs({"ica_runs": [old, other]}, app.state) == [other]
+
+
+def test_translucency_basis_session_n_uses_that_save(skin_session, tmp_path, capsys):
+    from labrig.ui.cli import main
+
+    app = _open_app(skin_session)
+    app.post_save({"basis": B1, "edit": {"scale": 1.5}})
+    app.post_save({"basis": B2, "edit": {"scale": 2.5}})
+    outs = {}
+    for basis in ("session:1", "session:2", "session", B1, B2):
+        if isinstance(basis, dict):
+            f = tmp_path / f"b{len(outs)}.json"
+            f.write_text(json.dumps(basis), encoding="utf-8")
+            basis = str(f)
+        out = tmp_path / f"o{len(outs)}.tif"
+        assert main(["translucency", str(skin_session), "-o", str(out), "--basis", basis, "--source-psf", SKIN1,
+                     "--scale", "1.5"]) == 0
+        outs[len(outs)] = out.read_bytes()
+    assert outs[0] == outs[3] and outs[1] == outs[2] == outs[4] and outs[0] != outs[1]
+    capsys.readouterr()
+    for bad, words in (("session:x", "takes a save number"), ("session:0", "whole number"), ("session:9", "no save 9")):
+        assert main(["translucency", str(skin_session), "-o", str(tmp_path / "bad.tif"), "--basis", bad,
+                     "--source-psf", SKIN1, "--scale", "1.5"]) == 1
+        err = capsys.readouterr()
+        assert words in err.out + err.err and "Traceback" not in err.out + err.err

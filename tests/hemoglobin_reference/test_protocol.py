@@ -238,3 +238,18 @@ def test_a_resume_inside_the_pressed_step_presses_again_and_matches(session_path
     with open_session(session_path, "r") as whole:
         assert session_digest(resumed) == session_digest(whole)
     resumed.close()
+
+
+def test_translucency_leaves_the_pressed_pairs_out_of_the_sample_image(session_path: Path, tmp_path: Path) -> None:
+    # before (a pair of skin), blanched (pressed, skin) and glass (pressed, white): the skin's image is the before
+    # pair alone; averaged with the blanched one it would be an image of neither state
+    skin1 = "dipole:n=1.4:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01"
+    sample = "S001-forearm"  # the shipped protocol's subject sample
+    for extra in ([], ["--sample", sample]):
+        rc, out = cli(["translucency", str(session_path), "-o", str(tmp_path / f"o{len(extra)}.tif"), "--source-psf",
+                       skin1, "--scale", "1.5", "--basis", "default", *extra])
+        assert rc == 0, out
+        assert f"1 PP/PS pair(s) of sample {sample}" in out, out
+        left_out = "2 pressed pair(s) left out" if not extra else "1 pressed pair(s) left out"
+        assert left_out in out, out
+    assert (tmp_path / "o0.tif").read_bytes() == (tmp_path / "o2.tif").read_bytes()

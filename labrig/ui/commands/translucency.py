@@ -39,17 +39,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=("components", "plain"), default="components",
                    help="component-aware (shading and hemoglobin changed, melanin kept) or plain per-channel "
                         "[components]")
-    p.add_argument("--basis", default="ica", metavar="ica|default|session|FILE",
+    p.add_argument("--basis", default="ica", metavar="ica|default|session[:N]|FILE",
                    help="pigment basis: estimated by ICA on the skin (used when physical and well determined, "
-                        "else the default), the default Chiba-group vectors, the basis labrig app saved in the "
-                        "SESSION.h5 input (session), or a JSON file "
+                        "else the default), the default Chiba-group vectors, the basis labrig app saved last in "
+                        "the SESSION.h5 input (session; session:N its save number N), or a JSON file "
                         '{"melanin": [R, G, B], "hemoglobin": [R, G, B]} [ica]')
     p.add_argument("--mask", default="auto", metavar="auto|all|FILE",
                    help="where to edit: the skin map (auto; faces found with OpenCV seed a skin colour model), "
                         "the whole frame (all: the image is all skin, e.g. a close-up), or an image FILE of the "
                         "input's size whose grey level is the skin weight (0 = leave alone) [auto]")
-    p.add_argument("--region", metavar="R0,R1,C0,C1",
-                   help="rows R0..R1 and columns C0..C1 (pixels) on which ICA estimates the basis [search]")
+    p.add_argument("--region", metavar="R0,R1,C0,C1|FILE",
+                   help="rows R0..R1 and columns C0..C1 (pixels) on which ICA estimates the basis, or a mask "
+                        "image FILE of the input's size, white inside (labrig app's NAME.region.png) [search]")
     p.add_argument("--max-gain", type=float, default=None, metavar="G",
                    help="largest amplification of any spatial frequency when sharpening (>= 1; 'inf' for none) "
                         "[2: 6 dB]")
@@ -98,7 +99,10 @@ def _check_files(args: argparse.Namespace) -> None:
     """Every output checked against every input before the work starts (labrig.outputs)."""
     from labrig.outputs import check_outputs
 
-    extra = [f for f in (args.mask, args.basis) if f not in ("auto", "all", "ica", "default", "session")]
+    extra = [f for f in (args.mask, args.basis) if f not in ("auto", "all", "ica", "default", "session")
+             and not f.startswith("session:")]
+    if args.region and "," not in args.region:
+        extra.append(args.region)  # a mask image
     inputs = [i for i in (args.input, _psf_file(args.source_psf), _psf_file(args.target_psf), *extra) if i]
     check_outputs([(args.output, "-o")], inputs, overwrite=args.overwrite)
     if args.components:
@@ -183,7 +187,12 @@ def _load_session(path: str, extinction: float | None, centred: bool = False, sa
     from labrig.session import open_session
 
     with open_session(path, "r") as session:
-        pairs = session.captures(kind="pair", sample=sample)
+        from labrig.ui.commands.hemoglobin_ref import unpressed_pairs
+
+        pairs, pressed = unpressed_pairs(session, sample)
+        if pressed:  # the skin under a glass slide (pressure blanching) is not the sample's image
+            print(f"session {path}: {len(pressed)} pressed pair(s) left out ({', '.join(c.name for c in pressed)}: "
+                  "pressure blanching, for labrig hemoglobin-reference)")
         if not pairs:
             held = sorted({c.sample for c in session.captures(kind="pair")} - {None})
             raise ArchiveError("the session holds no PP/PS pair (captures of kind 'pair')"
@@ -352,10 +361,14 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"{opt} applies to JPEG output; {args.output} is not .jpg", source=opt)
     if args.bits is not None and jpeg_out:
         raise ConfigError("--bits applies to PNG/TIFF output; JPEG holds 8 bits", source="--bits")
-    if args.basis == "session":  # the basis labrig app saved in the session (labrig.ui.app.saving)
+    if args.basis == "session" or args.basis.startswith("session:"):  # saved by labrig app (labrig.ui.app.saving)
         from labrig.ui.app.saving import session_basis
 
-        bm_s, bh_s, saved = session_basis(args.input, args.sample)
+        number = args.basis.partition(":")[2]
+        if args.basis != "session" and not number.isdigit():
+            raise ConfigError(f"--basis session:N takes a save number N (1, 2, ...), got {args.basis!r}",
+                              source="--basis")
+        bm_s, bh_s, saved = session_basis(args.input, args.sample, int(number) if number else None)
         print(f"basis: saved by labrig app at {saved.get('saved')} in {saved.get('analysis')} "
               f"({saved.get('basis_source')}" + (f", region {saved['region']}" if saved.get("region") else "") + ")")
         basis_arg = (bm_s, bh_s)

@@ -137,7 +137,8 @@ def score_photo(name: str, *, method: str = "components", pixel_mm: float = PIXE
     not_skin = region_mask(hw, boxes=photo.not_skin)
     src = parse_psf_spec(source)
     chroma = getattr(img, "chroma_subsampling", None)
-    prep = prepare(x, img.encoding, method=method, pixel_mm=pixel_mm, chroma_subsampling=chroma)
+    prep = prepare(x, img.encoding, method=method, pixel_mm=pixel_mm, chroma_subsampling=chroma,
+                   jpeg=getattr(img, "jpeg", None))  # a JPEG's own noise model, as labrig translucency reads it
     up = retouch(prep, src, src.scaled(2.0), pixel_mm)
     down = retouch(prep, src, src.scaled(0.5), pixel_mm)
     basis = None if prep.basis is None else (prep.basis.melanin, prep.basis.hemoglobin)

@@ -69,7 +69,7 @@ from labrig.analysis.kernels import (
     wiener_lambda,
 )
 from labrig.analysis.skin import SkinMap
-from labrig.analysis.skin_edit import MAX_GAIN, capped_targets, edit_skin, skin_bbox
+from labrig.analysis.skin_edit import MAX_GAIN, capped_targets, edit_skin, regularization_noise, skin_bbox
 from labrig.analysis.spectra import (
     estimate_noise,
     fit_power_law,
@@ -459,7 +459,8 @@ class SkinEditCache:
     for one image and source PSF, with what each kind of change leaves unchanged kept (see the module's
     docstring). ``edit(B, target, edits, max_gain).image`` is what ``edit_skin`` returns for them.
 
-    Parameters are :func:`~labrig.analysis.skin_edit.edit_skin`'s; ``keep``: how many (basis, target) changes
+    Parameters are :func:`~labrig.analysis.skin_edit.edit_skin`'s (with ``jpeg_noise``, a JPEG's noise per
+    frequency, the changes are the engine's: the replica models a white level only); ``keep``: how many (basis, target) changes
     and bases are kept (least recently used dropped); ``spectra_bytes``: the most memory the kept forward
     spectra take (a basis' four maps hold one or two frames' spectra each). One caller at a time (the app
     holds its state's lock); the module's shared caches are guarded."""
@@ -467,8 +468,9 @@ class SkinEditCache:
     def __init__(self, rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, pixel_mm: float, *,
                  density_noise: np.ndarray | float | None = None, white: np.ndarray | None = None,
                  margin: int = 8, dtype: Any = np.float64, keep: int = 6,
-                 spectra_bytes: int = 192 * 2**20, replica: bool = True) -> None:
+                 spectra_bytes: int = 192 * 2**20, replica: bool = True, jpeg_noise: Any = None) -> None:
         self.rgb, self.skin, self.source, self.pixel_mm = rgb, skin, source, float(pixel_mm)
+        self.jpeg_noise = jpeg_noise
         self.density_noise, self.white_arg, self.margin = density_noise, white, margin
         self.wdt = np.dtype(dtype)
         self.keep = keep
@@ -502,11 +504,11 @@ class SkinEditCache:
         self.x = x
         self.xb, self.wb, ub = x[r0:r1, c0:c1], weight[r0:r1, c0:c1], usable[r0:r1, c0:c1]
         self.w_ill = w_ill
-        self.noise: float | None = None
-        if density_noise is not None:
-            dn = np.asarray(density_noise, dtype=np.float64)
-            sel = dn[r0:r1, c0:c1][ub] if dn.ndim == 3 else dn
-            self.noise = float(np.median(np.sqrt(np.mean(np.square(sel), axis=-1)))) if dn.ndim == 3 else float(dn)
+        # edit_skin's regularization: the white level (the replica's noise), or a JPEG's noise per frequency, which
+        # the replica does not model: its changes are the engine's then (JND edits stay elementwise)
+        self.reg, self.noise = regularization_noise(density_noise, self.box, ub, jpeg_noise)
+        if jpeg_noise is not None:
+            self.replica = False
         self.full_box = bool(np.all(self.wb == 1.0))
         if min(self.xb.shape[:2]) < 4:
             self.ok = False
@@ -542,7 +544,7 @@ class SkinEditCache:
         except _Fallback:
             return edit_skin(self.rgb, self.skin, self.source, target, self.pixel_mm, basis=b,
                              density_noise=self.density_noise, white=self.white_arg, edits=edits,
-                             margin=self.margin, max_gain=max_gain, dtype=self.wdt).image
+                             margin=self.margin, max_gain=max_gain, jpeg_noise=self.jpeg_noise, dtype=self.wdt).image
 
     # -------------------------------------------------------------------------------------------- stages
     def _basis(self, b: np.ndarray) -> _Basis:
@@ -714,7 +716,7 @@ class SkinEditCache:
         """The JND-free change by the engine itself (change_translucency as edit_skin calls it): the planes."""
         sep = Components(melanin=bs.cf[0], hemoglobin=bs.cf[1], shading=bs.cf[2], B=bs.b)
         ch = change_translucency(bs.filled, None, sep, self.source, tgt, self.pixel_mm, white=self.w_ill,
-                                 noise=self.noise, edits=None, dtype=self.wdt)
+                                 noise=self.reg, edits=None, dtype=self.wdt)
         return np.moveaxis(ch.image, -1, 0)
 
     def _replica_change(self, bs: _Basis, tgt: tuple, raw: tuple, max_gain: float) -> np.ndarray:

@@ -258,3 +258,37 @@ def test_jnd_steps_of_a_passed_basis_are_dropped_and_found_when_asked():
     finally:
         gate.set()
         ec.close()
+
+
+def test_jpeg_noise_is_edit_skins(tmp_path):
+    """With a JPEG's noise per frequency (edit_skin's ``jpeg_noise``) the changes are the engine's, regularized by
+    that model: the image is edit_skin's, and not the white level's."""
+    pil = pytest.importorskip("PIL.Image")
+    if "astronaut" not in photos.available():
+        pytest.skip("scikit-image not installed")
+    from labrig.imageio import read_image
+    from labrig.retouch import basis_matrix
+
+    codes = np.asarray(pil.open(photos.photo_path("astronaut")).convert("RGB"))[60:190, 160:290]
+    path = tmp_path / "face.jpg"
+    pil.fromarray(codes).save(path, "JPEG", quality=75, subsampling="4:2:0")
+    img = read_image(path)
+    p = photos.PIXEL_MM
+    prep = prepare(img.rgb, img.encoding, pixel_mm=p, chroma_subsampling=img.chroma_subsampling, jpeg=img.jpeg)
+    assert prep.jpeg_noise is not None
+    b = basis_matrix(prep.basis)
+    ec = SkinEditCache(prep.rgb, prep.skin, SOURCE, p, density_noise=prep.density_noise, jpeg_noise=prep.jpeg_noise)
+    try:
+        for k, ed in ((0.5, None), (0.5, Edits(hemoglobin=2.0)), (2.0, None)):
+            ref = edit_skin(prep.rgb, prep.skin, SOURCE, SOURCE.scaled(k), p, basis=b,
+                            density_noise=prep.density_noise, edits=ed, jpeg_noise=prep.jpeg_noise).image
+            _close(ec.edit(b, SOURCE.scaled(k), edits=ed), ref)
+            if k == 0.5 and ed is None:
+                white = edit_skin(prep.rgb, prep.skin, SOURCE, SOURCE.scaled(k), p, basis=b,
+                                  density_noise=prep.density_noise).image
+                assert float(np.max(np.abs(white - ref))) > 1e-3  # the model is what regularizes
+        assert not ec.replica
+    finally:
+        ec.close()
+    with pytest.raises(InputError, match="jpeg_noise"):
+        SkinEditCache(prep.rgb, prep.skin, SOURCE, p, density_noise=prep.density_noise, jpeg_noise="q75")

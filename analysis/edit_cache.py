@@ -6,7 +6,7 @@ PSF (with its gain cap) and JND edits, the image ``edit_skin`` gives for them, b
 same order except for two transforms that compute the same sums faster (tested equal to ``edit_skin`` to 1e-12
 relative; 2e-15 measured on the app's astronaut previews, where the committed replica was bit for bit): the
 kernel-radius probes' rings from a DCT-I of the probe's quarter, and an exact mirror frame of a map of slow
-FFT lengths as the DCT-II frame it equals (see :func:`_rings` and ``_channels``). It stays one module (~760
+FFT lengths as the DCT-II frame it equals (see :func:`_rings` and ``_channels``). It stays one module (~790
 lines) for that reason: each cached step sits beside the step of ``edit_skin`` and ``change_translucency`` it
 mirrors, so that the two are read, and changed, together. What each change costs:
 

@@ -174,7 +174,8 @@ def report_fit_figures(rep: Any, session: Any, example: dict[str, Any], *, seed:
     assert found is not None  # fit_rows only lists fits that are in the archive
     arrays, attrs = found
     prof = RadialProfile(r_mm=arrays["r_mm"], value=arrays["value"], sigma=arrays["sigma"],
-                         n_pixels=arrays["n_pixels"], channel=example["channel"], r_sd_mm=arrays.get("r_sd_mm"))
+                         n_pixels=arrays["n_pixels"], channel=example["channel"], r_sd_mm=arrays.get("r_sd_mm"),
+                         texture_rel_cov=arrays.get("texture_rel_cov"))  # what the fit's likelihood took
     model = get_model("mc", **example["settings"])
     result = archived_fit(arrays, attrs)  # the archived chain: the fit is not made again for its figures
     rep.figure(profile_figure(prof, result, model), f"{example['sample']}, {example['line']} line: the radial "

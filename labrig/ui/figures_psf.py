@@ -66,7 +66,11 @@ def profile_figure(profile: Any, fit: Any, model: Any, *, n_draws: int = 400, ti
     q = np.percentile(curves, [2.5, 16, 50, 84, 97.5], axis=0)
     med_data = np.median(at_data, axis=0)
     jit = float(fit.median[list(fit.param_names).index("jitter")]) if "jitter" in fit.param_names else 0.0
-    s_eff = np.sqrt(s**2 + (jit * med_data) ** 2 + _model_var(model, fit, r, profile, med_data))
+    # the sigma the likelihood's covariance gives each bin: pixel noise, jitter, the model's own Monte Carlo
+    # variance and a texture's (value_k^2 K_kk; its correlations between bins are not shown)
+    tex = getattr(profile, "texture_rel_cov", None)
+    tex_var = 0.0 if tex is None else y**2 * np.maximum(np.diag(np.asarray(tex, dtype=float)), 0.0)
+    s_eff = np.sqrt(s**2 + (jit * med_data) ** 2 + _model_var(model, fit, r, profile, med_data) + tex_var)
     fig = figure((6.4, 5.6))
     ax, axr = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1]})
     pos = y > 0
@@ -91,7 +95,7 @@ def profile_figure(profile: Any, fit: Any, model: Any, *, n_draws: int = 400, ti
     axr.axhline(0, color="0.5", lw=0.8)
     axr.plot(r, (y - med_data) / s_eff, "o", ms=3, color="k")
     axr.set_xlabel("r [mm]")
-    axr.set_ylabel("(data - model)/sigma")
+    axr.set_ylabel("(data - model)/sigma" + (" (texture in sigma)" if tex is not None else ""))
     return fig
 
 

@@ -9,10 +9,11 @@ Nothing here is the app's own analysis: the skin map, the ICA (under
   :func:`vector_from_plane` (the convention, docs/app.md);
 - previews: the same edit as :func:`~labrig.retouch.retouch` (``edit_skin``) run on the image reduced to about
   1 or 0.25 megapixel (block means of the image, the skin weight and the density noise; the pixel pitch grows
-  by the factor), through :class:`labrig.analysis.edit_cache.SkinEditCache`, which keeps per level what a
-  change leaves unchanged (a JND change is elementwise work; a target change the radii, kernels and inverse
-  FFTs; a basis change keeps the densities) and gives retouch's image (to 1e-12 relative in
-  tests/app/test_edit_cache.py, bit for bit there); the results are cached per setting;
+  by the factor; a JPEG's noise per frequency is carried to the level by :func:`block_mean_spectrum`), through
+  :class:`labrig.analysis.edit_cache.SkinEditCache`, which keeps per level what a change leaves unchanged (a JND
+  change is elementwise work; a target change the radii, kernels and inverse FFTs; a basis change keeps the
+  densities) and gives retouch's image (to 1e-12 relative in tests/app/test_edit_cache.py, within 2e-15 measured);
+  the results are cached per setting;
 - the component maps ``c = B^-1 d`` of a basis on the cached densities (one 3x3 product per pixel, no FFT).
 """
 
@@ -32,13 +33,15 @@ import numpy as np
 
 from labrig.analysis.basis import BasisChoice, choose_basis, default_basis
 from labrig.analysis.edit_cache import SkinEditCache
+from labrig.analysis.photo_noise import JpegNoise
 from labrig.analysis.skin_edit import skin_bbox
 from labrig.analysis.translucency import Edits
 from labrig.errors import ConfigError, InputError
 from labrig.retouch import Prepared, basis_matrix, prepare, retouch
 
 __all__ = ["U1", "U2", "N111", "vector_from_plane", "plane_from_vector", "EditSettings", "AppState",
-           "check_vector", "resolve_psf", "PREVIEW_PIXELS", "RegionRun", "run_mask"]
+           "check_vector", "resolve_psf", "PREVIEW_PIXELS", "RegionRun", "run_mask", "block_mean_spectrum",
+           "level_jpeg_noise"]
 
 #: Orthonormal axes of the plane orthogonal to (1, 1, 1) (the paper's 2-D pigment space), and its normal.
 U1 = np.array([1.0, -1.0, 0.0]) / math.sqrt(2.0)
@@ -200,6 +203,85 @@ def _reduce(a: np.ndarray, f: int) -> np.ndarray:
     return b.mean(axis=(1, 3))
 
 
+def _band_edges(nbins: int) -> np.ndarray:
+    return np.linspace(0.0, math.sqrt(0.5), nbins + 1)  # the radial bands of photo_noise.jpeg_code_spectrum
+
+
+def block_mean_spectrum(f_px: Any, spectra: Any, factor: int, *, nbins: int = 48,
+                        nf: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """A noise spectrum given per radial band of the full-resolution image (band centres ``f_px`` in cycles per
+    pixel, ``spectra`` (n, ...) per-pixel normalized: white noise of variance s^2 is s^2 in every band), as it is in
+    the image reduced by block means of ``factor`` x ``factor`` pixels: (band centres in cycles per *reduced* pixel,
+    the spectra per band), on the same bands as :func:`labrig.analysis.photo_noise.jpeg_code_spectrum`.
+
+    A block mean is the f-tap box filter of weights 1/f per axis, ``H(w) = sin(pi f w) / (f sin(pi w))``, then
+    keeping every f-th pixel, which folds f^2 frequencies onto each (the spectrum of a sequence downsampled by f,
+    Oppenheim & Schafer, Discrete-Time Signal Processing, 3rd ed., sec. 4.6.1, per axis, for a stationary noise):
+
+        S_f(v) = (1/f^2) sum_{k in {0..f-1}^2} |H(w_k)|^2 S(|w_k|),    w_k = (v + k) / f  (mod 1, per axis).
+
+    White noise gives ``s^2 / f^2`` in every band (``sum_k |H(w_k)|^2 = 1``: the mean of f^2 independent pixels);
+    a JPEG's noise, mostly at high frequencies, loses more. The aliases are kept; the approximation is the
+    spectrum's isotropy within a band (the bands are radial averages: the 2-D spectrum is taken as their linear
+    interpolation in radius, held beyond the last centre). ``factor`` 1 returns the bands unchanged."""
+    f_px = np.asarray(f_px, dtype=np.float64)
+    sp = np.asarray(spectra, dtype=np.float64)
+    if f_px.ndim != 1 or sp.shape[:1] != f_px.shape or f_px.size < 2 or np.any(np.diff(f_px) <= 0):
+        raise InputError(f"needs increasing band centres and one spectrum per band, got {f_px.shape} and {sp.shape}",
+                         name="spectra")
+    f = int(factor)
+    if f < 1 or f != factor:
+        raise InputError(f"the block-mean factor must be a whole number >= 1, got {factor!r}", name="factor")
+    if f == 1:
+        return f_px, sp
+    flat = sp.reshape(f_px.size, -1)
+    v = np.fft.fftfreq(nf)  # the reduced image's frequencies, cycles per reduced pixel, per axis
+    total = np.zeros((nf, nf, flat.shape[1]))
+    for ky in range(f):
+        wy = (v + ky) / f
+        wy = (wy + 0.5) % 1.0 - 0.5
+        hy = (np.sinc(f * wy) / np.sinc(wy)) ** 2  # |H|^2 of the box: sin(pi f w) / (f sin(pi w)), squared
+        for kx in range(f):
+            wx = (v + kx) / f
+            wx = (wx + 0.5) % 1.0 - 0.5
+            hx = (np.sinc(f * wx) / np.sinc(wx)) ** 2
+            r = np.hypot(wy[:, None], wx[None, :]).ravel()
+            s = np.stack([np.interp(r, f_px, flat[:, j]) for j in range(flat.shape[1])], axis=-1)
+            total += (hy[:, None] * hx[None, :])[..., None] * s.reshape(nf, nf, -1)
+    total /= f * f
+    fr = np.hypot(v[:, None], v[None, :]).ravel()
+    edges = _band_edges(nbins)
+    idx = np.clip(np.searchsorted(edges, fr, side="right") - 1, 0, nbins - 1)
+    cnt = np.bincount(idx, minlength=nbins).astype(np.float64)
+    keep = cnt > 0
+    out = np.stack([np.bincount(idx, weights=total.reshape(-1, flat.shape[1])[:, j], minlength=nbins)
+                    for j in range(flat.shape[1])], axis=-1)
+    fc = np.bincount(idx, weights=fr, minlength=nbins)
+    return fc[keep] / cnt[keep], (out[keep] / cnt[keep, None]).reshape(-1, *sp.shape[1:])
+
+
+def level_jpeg_noise(jn: JpegNoise | None, factor: int, *, nf: int = 128) -> JpegNoise | None:
+    """A JPEG's density noise (``Prepared.jpeg_noise``, per full-resolution pixel) as the preview level of block
+    means by ``factor`` holds it: the density cross-spectra through :func:`block_mean_spectrum`, on the level's own
+    frequencies (cycles per level pixel: the level's pixel pitch is ``factor`` times the image's, so the physical
+    frequencies are the same). Approximations, besides the bands' isotropy: the level's densities are taken as the
+    block means of the pixels' densities (``-ln`` of a block mean of ``x`` is the mean of ``-ln x`` to first order in
+    the variation within a block), and the chroma share kept per band is the full image's at the same physical
+    frequency (the box filters chroma and luma detail alike; the signal's aliases are ignored). None stays None."""
+    if jn is None or factor == 1:
+        return jn
+    fl, cov = block_mean_spectrum(jn.f_px, jn.cov_array(), factor, nbins=len(jn.f_px), nf=nf)
+    edges = _band_edges(len(jn.f_px))
+    v = np.fft.fftfreq(nf)
+    fr = np.hypot(v[:, None], v[None, :]).ravel()
+    idx = np.clip(np.searchsorted(edges, fr, side="right") - 1, 0, len(jn.f_px) - 1)
+    cnt = np.bincount(idx, minlength=len(jn.f_px)).astype(np.float64)
+    ksum = np.bincount(idx, weights=np.interp(fr / factor, jn.f_px, jn.kept), minlength=len(jn.f_px))
+    kept = ksum[cnt > 0] / cnt[cnt > 0]
+    return JpegNoise(tuple(float(x) for x in fl), tuple(tuple(float(x) for x in m.ravel()) for m in cov),
+                     tuple(float(x) for x in kept), jn.gain, jn.subsampled)
+
+
 @dataclass
 class Level:
     """One preview resolution: the prepared state reduced by ``factor``, its densities and skin core."""
@@ -218,7 +300,8 @@ class Level:
         """The crop's :class:`SkinEditCache` for ``source`` (retouch's arguments: the prepared noise model)."""
         if self.editor is None or self.editor.source is not source:
             c = self.crop
-            self.editor = SkinEditCache(c.rgb, c.skin, source, self.pixel_mm, density_noise=c.density_noise)
+            self.editor = SkinEditCache(c.rgb, c.skin, source, self.pixel_mm, density_noise=c.density_noise,
+                                        jpeg_noise=c.jpeg_noise)
         return self.editor
 
 
@@ -293,7 +376,8 @@ class AppState:
         chroma = None if img is None else img.chroma_subsampling
         # (a session's diffuse is divided by its white reference already: its white is 1, as the CLI takes it)
         base = prepare(diffuse, encoding, method="components", basis="default", usable=usable,
-                       pixel_mm=self.pixel_mm, chroma_subsampling=chroma, white=np.ones(3) if img is None else None)
+                       pixel_mm=self.pixel_mm, chroma_subsampling=chroma, white=np.ones(3) if img is None else None,
+                       jpeg=None if img is None else img.jpeg)
         self.rng = rng
         self.runs: list[RegionRun] = []
         est_choice = self.run_ica(base, None)
@@ -383,9 +467,10 @@ class AppState:
             small = p
         else:
             sk = dataclasses.replace(p.skin, weight=_reduce(p.skin.weight, f).astype(np.float32))
-            # the mean of f^2 pixels: its noise is the pixels' noise over f (independent pixels)
+            # the mean of f^2 pixels: its white noise is the pixels' noise over f (independent pixels); a JPEG's
+            # noise per frequency is not white: level_jpeg_noise carries it to the level
             small = dataclasses.replace(p, rgb=_reduce(p.rgb, f), density_noise=_reduce(p.density_noise, f) / f,
-                                        skin=sk)
+                                        skin=sk, jpeg_noise=level_jpeg_noise(p.jpeg_noise, f))
         on = small.skin.weight > 0
         with np.errstate(divide="ignore", invalid="ignore"):
             d = -np.log(np.where(on[..., None] & (small.rgb > 0), small.rgb, small.skin.white) / small.skin.white)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -77,7 +78,7 @@ def parse_region(text: str | None, shape: tuple[int, ...], what: str = "image", 
     try:
         r0, r1, c0, c1 = (int(v) for v in text.split(","))
     except ValueError:
-        if masks and "," not in text:
+        if masks and ("," not in text or os.path.isfile(text)):  # a mask file's name may hold a comma
             from labrig.region_mask import read_mask
 
             return read_mask(text, shape)

@@ -24,6 +24,7 @@ import numpy as np
 
 from labrig.analysis.region_search import Region
 from labrig.errors import ConfigError, InputError
+from labrig.imageio_meta import orient
 
 __all__ = ["MaskRegion", "brush_mask", "check_brush", "mask_box", "read_mask", "write_mask", "MAX_POINTS",
            "MAX_STROKES"]
@@ -133,12 +134,32 @@ def brush_mask(strokes: list[list[tuple[float, float]]], radius: float, shape: t
 
 def write_mask(path: str, mask: np.ndarray) -> None:
     """An 8-bit grey PNG: 255 inside the region, 0 outside (written atomically)."""
+    import tempfile
+
     import cv2
 
-    tmp = path + ".tmp.png"
-    if not cv2.imwrite(tmp, np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)):
-        raise ConfigError(f"cannot write the region mask {path}", source="region")
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp.png",
+                               dir=os.path.dirname(path) or ".")  # this process's own: saves may run side by side
+    os.close(fd)
+    try:
+        if not cv2.imwrite(tmp, np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)):
+            raise ConfigError(f"cannot write the region mask {path}", source="region")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _orientation(path: str) -> int:
+    """The file's EXIF/TIFF Orientation (tag 274), 1 when it has none or Pillow cannot read it."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            value = int(im.getexif().get(274, 1))
+    except Exception:  # no readable orientation: the stored frame is upright
+        return 1
+    return value if 1 <= value <= 8 else 1
 
 
 def read_mask(path: str, shape: tuple[int, ...], option: str = "--region") -> MaskRegion:
@@ -153,6 +174,7 @@ def read_mask(path: str, shape: tuple[int, ...], option: str = "--region") -> Ma
     if a is None or a.dtype not in (np.uint8, np.uint16) or a.ndim not in (2, 3):
         raise ConfigError(f"{path}: cannot read it as an 8- or 16-bit PNG or TIFF mask (white inside the region)",
                           source=option)
+    a = orient(a, _orientation(path))  # upright, as images and --mask files are read (IMREAD_UNCHANGED ignores it)
     full = 255.0 if a.dtype == np.uint8 else 65535.0
     v = a.astype(np.float64) / full
     if v.ndim == 3:

@@ -173,3 +173,25 @@ def test_a_brush_too_costly_to_paint_is_refused():
     with pytest.raises(InputError, match="too large to paint") as e:
         brush_mask([pts], 400.0, (1000, 1000))
     assert e.value.name == "brush" and f"{MAX_WORK:.3g}" in str(e.value)
+
+
+def test_a_mask_file_is_read_upright_and_may_have_a_comma_in_its_name(tmp_path):
+    from PIL import Image
+
+    from labrig.argtypes import parse_region
+
+    stored = np.zeros((40, 50), bool)
+    stored[2:10, 30:45] = True  # top right as stored
+    exif = Image.Exif()
+    exif[274] = 6  # the stored frame is to be turned 90 degrees clockwise to be upright
+    f = tmp_path / "turned.png"
+    Image.fromarray(np.where(stored, 255, 0).astype(np.uint8)).save(f, exif=exif.tobytes())
+    got = read_mask(str(f), (50, 40))  # the upright image's shape, as --mask and the input are read
+    np.testing.assert_array_equal(got.mask, np.rot90(stored, k=-1))
+    with pytest.raises(ConfigError, match="input's size"):
+        read_mask(str(f), (40, 50))
+    comma = tmp_path / "face,v2.region.png"
+    write_mask(str(comma), stored)
+    region = parse_region(str(comma), (40, 50))
+    assert isinstance(region, MaskRegion) and region.pixels == int(stored.sum())
+    assert not [p.name for p in tmp_path.iterdir() if "tmp" in p.name]  # no temporary file left behind

@@ -234,3 +234,27 @@ def test_translucency_basis_session_n_uses_that_save(skin_session, tmp_path, cap
                      "--source-psf", SKIN1, "--scale", "1.5"]) == 1
         err = capsys.readouterr()
         assert words in err.out + err.err and "Traceback" not in err.out + err.err
+
+
+def test_an_old_single_save_is_save_1_for_basis_session_1(skin_session):
+    from labrig.session import open_session
+    from labrig.ui.app.saving import read_session, session_basis
+
+    with open_session(skin_session, "a") as s:  # as the app saved before there was a history
+        names = [c.name for c in s.captures()]
+        s.write_analysis("app/skin", {"melanin": np.array(B1["melanin"]) / np.linalg.norm(B1["melanin"]),
+                                      "hemoglobin": np.array(B1["hemoglobin"]) / np.linalg.norm(B1["hemoglobin"])},
+                         {"basis_source": "manual", "saved": "2026-12-01T10:00:00+00:00", "written_by": "labrig app"},
+                         sources=names, fingerprint="old")
+    assert [h["save"] for h in read_session(str(skin_session))["saves"]] == [1]
+    bm, _bh, rec = session_basis(str(skin_session), save=1)  # what read_session offers can be asked for
+    np.testing.assert_allclose(bm, np.array(B1["melanin"]) / np.linalg.norm(B1["melanin"]), rtol=1e-15)
+    assert rec["save"] == 1 and rec["latest"]
+
+
+def test_image_saves_claim_distinct_numbers(tmp_path):
+    from labrig.ui.app.saving import _claim_number
+
+    first = _claim_number(str(tmp_path), 1)
+    second = _claim_number(str(tmp_path), 1)  # another process that listed the folder before the first claim
+    assert (first, second) == (1, 2) and (tmp_path / "001.json").exists() and (tmp_path / "002.json").exists()

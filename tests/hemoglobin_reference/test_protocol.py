@@ -253,3 +253,13 @@ def test_translucency_leaves_the_pressed_pairs_out_of_the_sample_image(session_p
         left_out = "2 pressed pair(s) left out" if not extra else "1 pressed pair(s) left out"
         assert left_out in out, out
     assert (tmp_path / "o0.tif").read_bytes() == (tmp_path / "o2.tif").read_bytes()
+
+
+def test_the_apps_save_records_the_unpressed_pairs(session_path: Path) -> None:
+    from labrig.session import open_session
+    from labrig.ui.app.saving import _pairs
+
+    with open_session(session_path, "r") as s:
+        sample, sources = _pairs(s, None)  # one sample once the pressed pairs are left out: no --sample needed
+        pressed = {c.name for c in s.captures(kind="pair")} - set(sources)
+    assert sample == "S001-forearm" and len(pressed) == 2, (sample, sources)

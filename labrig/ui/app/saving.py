@@ -27,6 +27,7 @@ not run again); a later save keeps them before this opening's runs, so the regio
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import errno
 import hashlib
@@ -198,7 +199,11 @@ def region_mask(state: Any, rec: dict[str, Any]) -> np.ndarray | None:
 
 
 def _pairs(session: Any, sample: str | None) -> tuple[str | None, list[str]]:
-    pairs = session.captures(kind="pair", sample=sample)
+    """The sample and the captures a basis saved for it was made from: its unpressed pairs (as labrig
+    translucency reads them; pressed pairs are another state of the skin) and the white references."""
+    from labrig.ui.commands.hemoglobin_ref import unpressed_pairs
+
+    pairs, _pressed = unpressed_pairs(session, sample)
     if not pairs:
         raise ArchiveError("the session holds no PP/PS pair to save a basis for", path=str(session.path))
     samples = sorted({c.sample for c in pairs}, key=str)
@@ -358,7 +363,8 @@ def read_session(path: str, sample: str | None = None, save: int | None = None) 
                                   f"{', '.join(a.split('/')[1] for a in saved)}; choose one with --sample",
                                   source="--basis session") from None
         history = _history(session, want)
-        at = want if save is None else f"{want}/{save_name(save)}"
+        # a save from before the history is the group itself, offered as save 1
+        at = want if save is None or (not history and save == 1) else f"{want}/{save_name(save)}"
         found = session.analysis(at)
         if found is None and save is not None:
             have = ", ".join(str(h["save"]) for h in history) or "none"
@@ -371,7 +377,7 @@ def read_session(path: str, sample: str | None = None, save: int | None = None) 
             rec["save"] = history[-1]["save"] if history else 1
         rec["saves"] = history or [{k: rec.get(k) for k in ("save", "saved", "basis_source", "region",
                                                             "region_kind", "basis", "edit", "analysis")}]
-        rec["latest"] = save is None or (bool(history) and save == history[-1]["save"])
+        rec["latest"] = save is None or not history or save == history[-1]["save"]
         return rec
 
 
@@ -428,10 +434,29 @@ def command(state: Any, out: str, basis_file: str, edit: Any, region: list[int] 
 
 
 def _write_json(path: str, obj: Any) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, indent=1)
-    os.replace(tmp, path)
+    """Atomically: a temporary file of this process's own in the same folder, renamed over ``path``."""
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=os.path.dirname(path) or ".")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(obj, fh, indent=1)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+
+
+def _claim_number(folder: str, n: int) -> int:
+    """The first save number from ``n`` whose ``NNN.json`` this process creates (O_EXCL): two app processes
+    saving beside the same image take different numbers instead of overwriting each other's entry."""
+    while True:
+        try:
+            os.close(os.open(os.path.join(folder, f"{n:03d}.json"), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            return n
+        except FileExistsError:
+            n += 1
 
 
 def _image_numbers(folder: str) -> list[int]:
@@ -474,8 +499,8 @@ def save_image(state: Any, bm: np.ndarray, bh: np.ndarray, edit: Any, out_dir: s
     if not numbers and os.path.isfile(sidecar):
         _legacy_image_save(state, out_dir, folder)
         numbers = _image_numbers(folder)
-    n = (numbers[-1] if numbers else 0) + 1
     os.makedirs(folder, exist_ok=True)
+    n = _claim_number(folder, (numbers[-1] if numbers else 0) + 1)
     out = os.path.join(out_dir, stem + "-edited.png")
     entries = []
     for b_path, s_path, m_path in ((os.path.join(folder, f"{n:03d}.basis.json"), os.path.join(folder, f"{n:03d}.json"),

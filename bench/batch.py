@@ -64,16 +64,17 @@ def _warm() -> None:
     simulate(Layer(mua=0.1, mus=10.0, g=0.9, n=1.4), photons=5000, seed=0, threads=1)
 
 
-def _fits_alone(jobs: list[Any]) -> float:
-    """Wall seconds of run_fit over ``jobs`` in this process (the ceiling's unit of work)."""
+def _fits_alone(jobs: list[Any], warm: bool = True) -> tuple[float, float]:
+    """(wall s, CPU s) of run_fit over ``jobs`` in this process (the ceiling's unit of work)."""
     from labrig.psf_archive import run_fit
 
-    _warm_fits()
-    run_fit(jobs[0])  # first-call costs out of the clock
-    t0 = time.perf_counter()
+    if warm:
+        _warm_fits()
+        run_fit(jobs[0])  # first-call costs out of the clock
+    t0, c0 = time.perf_counter(), time.thread_time()
     for j in jobs:
         run_fit(j)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.thread_time() - c0
 
 
 def _load() -> str:
@@ -205,7 +206,7 @@ def main() -> int:
         for p in _copies(fresh, tmp, "plan"):
             with open_session(p, "a") as s:
                 jobs += [j for j in plan_fits(s, **FIT) if isinstance(j, FitJob)]
-        one = _fits_alone(jobs)
+        _fits_alone(jobs[:1])
         # two fresh processes as the embedded workers start: one thread each, glibc's malloc as in this process
         # (the LocalCluster above left Dask's MALLOC_TRIM_THRESHOLD_ in os.environ)
         saved = {k: os.environ.get(k) for k in (*THREAD_ENV, MALLOC_TRIM)}
@@ -213,18 +214,30 @@ def main() -> int:
         os.environ.pop(MALLOC_TRIM, None)
         if USER_MALLOC_TRIM is not None:
             os.environ[MALLOC_TRIM] = USER_MALLOC_TRIM
+        ceiling: list[tuple[float, float, float]] = []  # (ratio, CPU s per fit alone, CPU s per fit two at once)
         try:
             with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-                list(pool.map(_noop, range(2)))
                 halves = [jobs[0::2], jobs[1::2]]
-                two = max(pool.map(_fits_alone, halves))  # each half's own clock (after its warm-up fit): the slower
+                list(pool.map(_fits_alone, [h[:1] for h in halves]))  # both processes up and warm
+                for rep in range(a.repeats):  # alternating, as above
+                    for which in (("one", "two") if rep % 2 == 0 else ("two", "one")):
+                        if which == "one":
+                            one, one_cpu = _fits_alone(jobs, False)
+                        else:
+                            parts = list(pool.map(_fits_alone, halves, [False, False]))
+                            two = max(w for w, _c in parts)  # each half's own clock: the slower
+                            two_cpu = sum(c for _w, c in parts)
+                    ceiling.append((one / two, one_cpu / len(jobs), two_cpu / len(jobs)))
         finally:
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
-        res["ceiling_ratio"] = round(one / two, 2)
+        res["ceiling_ratio"] = round(statistics.median(r[0] for r in ceiling), 2)
+        res["ceiling_spread"] = f"{min(r[0] for r in ceiling):.2f}-{max(r[0] for r in ceiling):.2f}"
+        res["ceiling_cpu_per_fit_one"] = round(statistics.median(r[1] for r in ceiling), 3)
+        res["ceiling_cpu_per_fit_two"] = round(statistics.median(r[2] for r in ceiling), 3)
     finally:
         devnull.close()
         shutil.rmtree(tmp, ignore_errors=True)
@@ -250,8 +263,10 @@ def main() -> int:
     print(f"  cores used (CPU s / wall s) serial {res['serial_cores_used']}, batch {res['batch_cores_used']} (workers "
           f"and client); CPU s per fit serial {res['cpu_per_fit_serial']}, batch {res['cpu_per_fit_batch']}; "
           f"cluster start-up {res['cluster_start_s']} s apart")
-    print(f"  controls: the fits alone on 2 plain processes {res['ceiling_ratio']}x one (what the cores give now); "
-          f"the batch on a LocalCluster with Dask's default settings {res['dask_defaults_ratio']}x serial")
+    print(f"  controls: the fits alone (no session I/O) on 2 plain processes {res['ceiling_ratio']}x one (spread "
+          f"{res['ceiling_spread']}; what the cores give now), CPU s per fit {res['ceiling_cpu_per_fit_one']} alone, "
+          f"{res['ceiling_cpu_per_fit_two']} two at once; the batch on a LocalCluster with Dask's default settings "
+          f"{res['dask_defaults_ratio']}x serial")
     print(f"Monte Carlo: {res['mc_photons_per_s_1_worker']} photons/s with 1 worker, "
           f"{res['mc_photons_per_s_2_workers']} with 2 ({res['mc_speedup_2_workers']}x); serial 1 thread "
           f"{res['mc_photons_per_s_serial_1_thread']} photons/s")

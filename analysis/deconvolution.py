@@ -388,6 +388,13 @@ def _frame(x: np.ndarray, box: tuple[int, int, int, int], r: int, scratch: list[
     return sub, (plans[0][2], plans[1][2]), (shape[0], shape[1])
 
 
+def strided_signal(fit: PowerLaw, stride: int) -> PowerLaw:
+    """The signal spectrum of a map from the one fitted on its every ``stride``-th sample: decimation averages the
+    ``stride^2`` aliases' power per pixel (:meth:`NoiseSpectrum.aliased`), and a source-blurred signal has power in
+    one of them only, so the strided map shows ``S_x / stride^2`` (white noise keeps its level)."""
+    return fit if stride <= 1 else PowerLaw(fit.amplitude * stride**2, fit.beta)
+
+
 class PSFChange:
     """One map's PSF change into several channels: everything :func:`change_psf` does before the inverse FFTs
     (noise, signal spectrum, kernel radii, the frame's one forward transform: a DCT-II of the window where
@@ -451,10 +458,12 @@ class PSFChange:
 
         # Signal spectrum, only where a channel deconvolves. Estimated on the unpadded core.
         spectrum = None
+        stride = 1
         if any(sources[k] is not None for k in self.active):
             sub = core
             # A strided map (<= 250 k samples) has the same spectrum shape at pitch stride * p up to its
-            # Nyquist frequency; the maps deconvolved here are source-blurred, so aliasing is negligible.
+            # Nyquist frequency; the maps deconvolved here are source-blurred, so the signal's aliasing is
+            # negligible; the noise's is not (a JPEG's is far from white): it is folded alike below.
             stride = max(1, int(math.ceil(math.sqrt(core.size / 250_000))))
             if stride > 1:
                 sub = core[::stride, ::stride]
@@ -473,9 +482,10 @@ class PSFChange:
                 f, pw, cnt = spectrum
                 # S_y = |H_s|^2 S_x + N(f): a spectrum's noise is taken per bin
                 n_k = self.noises[k]
-                s_n = (np.sqrt(n_k(f)) if isinstance(n_k, NoiseSpectrum) and pw.size and np.any(pw > 0)
-                       else sig_tot)
-                sig_model = fit_power_law(f, pw, cnt, src_k(f), s_n)  # type: ignore[arg-type]
+                # (on a strided map, the noise's power folded as the map's was: NoiseSpectrum.aliased)
+                s_n = (np.sqrt(n_k.aliased(f, stride, p)) if isinstance(n_k, NoiseSpectrum) and pw.size
+                       and np.any(pw > 0) else sig_tot)
+                sig_model = strided_signal(fit_power_law(f, pw, cnt, src_k(f), s_n), stride)  # type: ignore[arg-type]
             self.signals.append(sig_model)
             if pad is None:
                 if value_range is None:  # what the frame may hold: any value of the map (its box's context too)

@@ -63,6 +63,7 @@ from labrig.analysis.jnd import JND
 from labrig.analysis.kernels import (
     KERNEL_CACHE,
     RadialTransfer,
+    change_gain,
     kernel_grid,
     kernel_table,
     round_key,
@@ -217,9 +218,7 @@ def _rings(source: RadialTransfer | None, target: RadialTransfer | None, pixel_m
     else:
         hs = _eval(source, pixel_mm, m, probe, pr)
         lam = _lambda(nsr, noise, pixel_mm, m, probe, fr)
-        den = hs * hs + lam
-        kf = np.zeros_like(fr)
-        np.divide(ht * hs, den, out=kf, where=den > 0)
+        kf = change_gain(ht, hs, lam, None, fr)
     if pr.smooth is not None:
         kf = kf * pr.smooth
     if pr.mult is not None:
@@ -341,6 +340,7 @@ class _Map:
     sig_tot: float
     spectrum: tuple | None
     value_range: float  # the range of the map's values (the padding rule's R)
+    stride: int = 1  # the spectrum's sample stride (deconvolution.strided_signal)
     signals: dict[int, Any] = field(default_factory=dict)
     spectra: OrderedDict = field(default_factory=OrderedDict)  # frame plan -> (shape, offset, rfft2 of the frame)
 
@@ -351,7 +351,7 @@ class _Map:
                 self.signals[k] = None
             else:
                 f, pw, cnt = self.spectrum
-                self.signals[k] = fit_power_law(f, pw, cnt, src(f), self.sig_tot)
+                self.signals[k] = _dc.strided_signal(fit_power_law(f, pw, cnt, src(f), self.sig_tot), self.stride)
         return self.signals[k]
 
     def forward(self, r: int) -> tuple[tuple[int, int], tuple[int, int], np.ndarray]:
@@ -394,13 +394,14 @@ def _new_map(x: np.ndarray, sources: list, noise: float | None, wdt: np.dtype, p
             raise _Fallback
     sig_tot = math.hypot(sigma, floor)
     spectrum = None
+    stride = 1
     if any(s is not None for s in sources):
         sub = core
         stride = max(1, int(math.ceil(math.sqrt(core.size / 250_000))))
         if stride > 1:
             sub = core[::stride, ::stride]
         spectrum = radial_power_spectrum(sub, p * stride, nbins=40, workers=_workers(sub.size))
-    return _Map(x, sources, sig_tot, spectrum, value_range)
+    return _Map(x, sources, sig_tot, spectrum, value_range, stride=stride)
 
 
 # ------------------------------------------------------------------------------------------------ the cache

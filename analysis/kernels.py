@@ -6,14 +6,16 @@ Forward model (one colour channel, one component map)::
     y = h_s * x + n,            n white, variance sigma^2 per pixel
 
 with ``h_s`` the *source* PSF (normalized, plane integral 1, transfer ``H_s(f)``, ``H_s(0) = 1``). Changing the
-PSF to a *target* ``h_t`` means estimating ``h_t * x`` from ``y``. The minimum-mean-square-error linear estimate
-is the Wiener-Hunt filter [1]_ applied to ``y`` and followed by ``H_t``::
+PSF to a *target* ``h_t`` applies the change ``r = H_t / H_s``. A blur (``r <= 1``) is bounded and applied exactly.
+Sharpening (``r > 1``) amplifies the noise too, so the change is applied to the share of the observed content that
+is signal, by the Wiener-Hunt gain [1]_ ``w = |H_s|^2 / (|H_s|^2 + lambda) = S / (S + N)``::
 
-    K(f) = H_t(f) conj(H_s(f)) / (|H_s(f)|^2 + lambda(f)),     lambda(f) = sigma^2 / S_x(f)
+    K(f) = 1 + (r(f) - 1) w(f) = (H_t H_s + lambda) / (H_s^2 + lambda),     lambda(f) = sigma^2 / S_x(f)
 
-with the noise ``sigma`` and the signal spectrum ``S_x`` of :mod:`labrig.analysis.spectra`. Increasing
-translucency (``h_t`` broader than ``h_s``) makes ``|K| <= 1``: well posed. Decreasing it is deconvolution:
-``K`` stays bounded by ``|H_t| / (2 sqrt(lambda))``, so the output is finite for every input.
+with the noise ``sigma`` (or a spectrum ``N(f)``) and the signal spectrum ``S_x`` of :mod:`labrig.analysis.spectra`:
+where the noise dominates ``K`` tends to the identity, never below it, and ``K - 1 <= |H_t| / (2 sqrt(lambda))``,
+so the output is finite for every input. (The minimum-mean-square-error estimate of the target image,
+``H_t H_s / (H_s^2 + lambda)``, tends to 0 there instead: it removes content where a sharpening was asked.)
 
 Band: a kernel grid keeps only the values above ``u / N`` (unit roundoff over the grid size, which moves no
 output by more than half an ulp of the map's mean) and only the rows and columns that hold one; a broader
@@ -50,6 +52,7 @@ __all__ = [
     "exp_over_r_transfer",
     "burley_transfer",
     "wiener_kernel",
+    "change_gain",
     "wiener_lambda",
     "KernelCache",
     "KERNEL_CACHE",
@@ -217,6 +220,29 @@ class NoiseSpectrum:
         fr = np.hypot(grid[:, None], grid[None, :])
         return float(math.sqrt(float(np.mean(self(fr)))))
 
+    def aliased(self, f_per_mm: np.ndarray, stride: int, pixel_mm: float, n_angles: int = 16) -> np.ndarray:
+        """The noise power of the map sampled every ``stride`` pixels (pitch ``stride * pixel_mm``), at its radial
+        frequencies ``f_per_mm`` (up to its Nyquist ``1 / (2 stride pixel_mm)``): decimation folds the ``stride^2``
+        frequencies ``g + (i, j) / (stride pixel_mm)`` of the full band (``|f_x|, |f_y| <= 1 / (2 pixel_mm)``, taken
+        modulo ``1 / pixel_mm``) onto each ``g`` (Oppenheim & Schafer, *Discrete-Time Signal Processing*, 3rd ed.,
+        eq. 4.76, per axis), and in the per-pixel normalization here their power is averaged (white noise stays
+        white). Averaged over ``n_angles`` directions of ``g`` per radius, as a radial spectrum's ring is.
+        ``stride = 1``: ``N(f)`` itself."""
+        f = np.asarray(f_per_mm, dtype=np.float64)
+        s = int(stride)
+        if s < 1:
+            raise InputError(f"a stride must be an integer >= 1, got {stride!r}", name="stride")
+        if s == 1:
+            return self(f)
+        period = 1.0 / float(pixel_mm)  # the full band's period per axis
+        theta = (np.arange(n_angles) + 0.5) * (0.5 * math.pi / n_angles)  # a quadrant: N is even on both axes
+        shift = np.arange(s) * (period / s)
+        gy = (f[..., None] * np.sin(theta))[..., :, None, None] + shift[:, None]
+        gx = (f[..., None] * np.cos(theta))[..., :, None, None] + shift[None, :]
+        gy = (gy + period / 2) % period - period / 2
+        gx = (gx + period / 2) % period - period / 2
+        return np.mean(self(np.hypot(gy, gx)), axis=(-3, -2, -1))
+
     def plus_white(self, sigma: float) -> NoiseSpectrum:
         """This spectrum with white noise of standard deviation ``sigma`` added."""
         return NoiseSpectrum(self.f, tuple(float(p) + float(sigma) ** 2 for p in self.power), self.share)
@@ -246,6 +272,16 @@ def wiener_kernel(
 ) -> np.ndarray:
     """Kernel that changes the PSF from ``source`` to ``target``, regularized where the source meets the noise.
 
+    The change is the ratio ``r = H_t / H_s``. Where ``r <= 1`` (a blur) it is bounded and needs no signal
+    estimate: ``K = r`` exactly. Where ``r > 1`` (sharpening) the change is delivered in the share of the observed
+    content that is signal, ``w = H_s^2 / (H_s^2 + lambda) = S / (S + N)`` (``S = |H_s|^2 S_x`` the signal's power in
+    the observed map, ``N`` the noise's), and the rest is left as it is::
+
+        K = 1 + (r - 1) w = (H_t H_s + lambda) / (H_s^2 + lambda)
+
+    the Wiener-Hunt gain (Hunt 1973 eq. 19) applied to the change ``(r - 1) y`` rather than to the target image, so
+    that where the noise dominates the kernel tends to the identity (the input kept), not to 0 (content removed).
+
     Parameters
     ----------
     f_per_mm : ndarray, any shape
@@ -254,18 +290,18 @@ def wiener_kernel(
         ``None`` is the identity (a delta PSF): ``source=None`` convolves with the target, ``target=None``
         deconvolves.
     noise_to_signal : callable, ndarray or float
-        ``lambda(f) = sigma^2 / S_x(f) >= 0``.
+        ``lambda(f) = N(f) / S_x(f) >= 0``.
     signal_share : ndarray, same shape, optional
-        ``w(f)`` in [0, 1], the share of the map's content that holds signal (:class:`NoiseSpectrum`); the rest has
-        none, and gets ``min(1, H_t / H_s)``: the change where it attenuates (a blur needs no signal estimate: it is
-        stable), the identity where it would amplify (with no signal there is nothing to restore), so
-        ``K = w K_Wiener + (1 - w) min(1, H_t / H_s)``.
+        ``s(f)`` in [0, 1], the share of the map's content that holds signal (:class:`NoiseSpectrum`); the rest has
+        none and gets ``min(1, r)``: the change where it attenuates, the identity where it would amplify (with no
+        signal there is nothing to restore), so ``K = s K + (1 - s) min(1, r)``.
 
     Returns
     -------
     ndarray, same shape as ``f_per_mm``
-        ``K = H_t H_s / (H_s^2 + lambda)`` (Wiener-Hunt, Hunt 1973 eq. 19; ``H_s`` real for a symmetric PSF);
-        ``K = H_t`` when ``source`` is None. Finite: ``|K| <= |H_t| / (2 sqrt(lambda))``.
+        ``K = H_t`` when ``source`` is None. ``min(1, r) <= K <= max(1, r)``, and where ``r > 1``,
+        ``K - 1 <= H_t H_s / (H_s^2 + lambda) <= H_t / (2 sqrt(lambda))``: finite for ``lambda > 0``, and at most
+        ``g`` for a target capped at ``g H_s`` (:func:`labrig.analysis.skin_edit.capped_targets`).
     """
     f = np.asarray(f_per_mm, dtype=np.float64)
     ht = np.ones_like(f) if target is None else target(f)
@@ -276,14 +312,31 @@ def wiener_kernel(
     lam = np.asarray(lam, dtype=np.float64)
     if np.any(lam < 0) or not np.all(np.isfinite(lam)):
         raise InputError("noise-to-signal ratio must be finite and >= 0", name="noise_to_signal")
+    return change_gain(ht, hs, lam, None if signal_share is None else np.asarray(signal_share, dtype=np.float64), f)
+
+
+def change_gain(ht: np.ndarray, hs: np.ndarray, lam: np.ndarray, share: np.ndarray | None = None,
+                f: np.ndarray | None = None) -> np.ndarray:
+    """:func:`wiener_kernel`'s values from the transfers ``ht``, ``hs`` and ``lambda`` on one grid of frequencies
+    ``f`` (the one formula the engine and :mod:`labrig.analysis.edit_cache`'s replica evaluate).
+
+    Where both transfers have underflowed to 0 the change is not known there (``r`` may tend to 0, to 1 or beyond):
+    given ``f``, the kernel keeps its value at the highest frequency where one of them is not 0 (0 for a blur whose
+    ``H_t`` underflowed first, 1 for sharpening, whose ``w`` fell to 0 with ``H_s``); else 0 there."""
+    sharpen = np.abs(ht) > np.abs(hs)
+    # the exact change where it does not amplify (|r| <= 1: no overflow)
+    r = np.zeros_like(hs)
+    np.divide(ht, hs, out=r, where=~sharpen & (hs != 0))
+    # sharpening: 1 + (r - 1) S/(S + N) = (H_t H_s + lambda) / (H_s^2 + lambda) (the identity where hs = lambda = 0)
     den = hs * hs + lam
-    out = np.zeros_like(f)
-    np.divide(ht * hs, den, out=out, where=den > 0)
-    if signal_share is not None:
-        w = np.asarray(signal_share, dtype=np.float64)
-        ratio = np.ones_like(f)
-        np.divide(ht, hs, out=ratio, where=hs > 0)
-        out = w * out + (1.0 - w) * np.minimum(1.0, ratio)
+    out = np.where(sharpen, np.divide(ht * hs + lam, den, out=np.ones_like(hs), where=sharpen & (den > 0)), r)
+    if share is not None:
+        # no signal: the change where it attenuates, the identity where it would amplify
+        out = share * out + (1.0 - share) * np.where(sharpen, 1.0, r)
+    both0 = (ht == 0) & (hs == 0)
+    if f is not None and np.any(both0) and not np.all(both0):
+        seen = np.flatnonzero(~both0.ravel())
+        out = np.where(both0, out.ravel()[seen[np.argmax(np.ravel(f)[seen])]], out)
     return out
 
 

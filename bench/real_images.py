@@ -294,8 +294,8 @@ def jpeg_sharpening(quality: int = 75, subsampling: str = "4:2:0", scale: float 
     changes (all of it for plain; hemoglobin and shading for the components: the density less b_M c_M), the
     cross-spectrum of output and input over the input's power per band, against the nominal ``min(H_t / H_s,
     max_gain)``: ``f_sn`` the last band (cycles/mm) up to which the input's signal there stays above 4x the JPEG
-    model's noise (a Wiener filter then delivers at least 4/5 of the change), ``err`` the median |delivered /
-    nominal - 1| over the bands up to it."""
+    model's noise (the kernel, 1 + (r - 1) S/(S + N), then delivers at least 4/5 of the change r - 1), ``err`` the
+    median |delivered / nominal - 1| over the bands up to it."""
     import dataclasses
     import os
     import tempfile

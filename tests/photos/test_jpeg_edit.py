@@ -51,9 +51,10 @@ def test_sharpening_a_jpeg_is_not_wilder_than_plain(jpeg75):
     plain_prep = prepare(x, jpeg75.encoding, method="plain", pixel_mm=p, jpeg=None)
     plain = retouch(plain_prep, src, src.scaled(0.5), p)  # the plain per-channel method as it was
     s_jpeg, s_plain = _scores(x, res.image, face), _scores(x, plain.image, face)
-    assert s_jpeg[0] >= s_plain[0] + 3.0  # PSNR to the input (measured 30.2 against 22.1 dB)
-    assert s_jpeg[1] <= s_plain[1]  # high-frequency gain (0.18 against 2.8)
-    assert s_jpeg[2] <= s_plain[2]  # new clipping (0.05 % against 0.40 %)
+    # measured with the change's kernel (issue 16, item 4 review), before it in brackets (a kernel that blurred)
+    assert s_jpeg[0] >= s_plain[0] + 3.0  # PSNR to the input (30.7 against 21.9 dB [30.2 against 22.1])
+    assert s_jpeg[1] <= s_plain[1]  # high-frequency gain (1.06 against 4.1 [0.18 against 2.8])
+    assert s_jpeg[2] <= s_plain[2]  # new clipping (0.09 % against 0.41 % [0.05 % against 0.40 %])
     # delivered where the signal is above the noise: the lowest band of the changed part of G's density on the cheeks
     b = basis_matrix(prep.basis)
     box = (slice(110, 136), slice(192, 256))
@@ -71,6 +72,66 @@ def test_sharpening_a_jpeg_is_not_wilder_than_plain(jpeg75):
     s_k, t_k = as_transfers(src)[1], as_transfers(src.scaled(0.5))[1]
     nominal = min(float(t_k(np.array(f_mm)) / s_k(np.array(f_mm))), MAX_GAIN)
     assert nominal > 1.02 and delivered == pytest.approx(nominal, rel=0.25)
+
+
+def _astronaut_jpeg(tmp_path, quality: int):
+    codes = np.asarray(PIL.open(photos.photo_path("astronaut")).convert("RGB"))
+    p = tmp_path / f"astronaut_q{quality}.jpg"
+    PIL.fromarray(codes).save(p, "JPEG", quality=quality, subsampling="4:2:0")
+    return read_image(p)
+
+
+#: Radial bands (cycles/px) of the delivered-gain test: as the review measured them.
+BANDS = ((0.0, 0.0625), (0.0625, 0.125), (0.125, 0.25), (0.25, 0.5))
+
+
+@pytest.mark.parametrize("quality", [30, 75, 95])
+def test_sharpening_delivers_the_change_never_its_opposite(tmp_path, quality):
+    """Per band of the changed part of G's and B's density (hemoglobin and shading: the density less b_M c_M) on the
+    cheeks, the delivered gain (cross-spectrum of output and input over the input's power) against the nominal
+    min(H_t / H_s, max_gain) weighted by the input's power in the band. Sharpening must never blur: where the
+    nominal gain is > 1 the delivered one is >= 1 - 0.05 (the kernel tends to the identity where the JPEG model's
+    noise dominates, never below it) and <= the nominal + 0.05; where the model's S/N ((input power - noise) /
+    noise) is >= 4 at least half the change is delivered (a Wiener gain S/(S+N) gives 4/5 of it; the band's
+    window leakage and the model's 0.65-1.6 accuracy take the rest). The kernel of 8b9ee22 delivered 0.84, 0.65,
+    0.27, 0.17 (G, q30) and 0.54, 0.06 in the top bands at q75: it blurred the face when asked to sharpen."""
+    img = _astronaut_jpeg(tmp_path, quality)
+    x, p = img.rgb, photos.PIXEL_MM
+    src = parse_psf_spec(photos.SOURCE_PSF)
+    tgt = src.scaled(0.5)
+    prep = prepare(x, img.encoding, pixel_mm=p, chroma_subsampling=img.chroma_subsampling, jpeg=img.jpeg)
+    assert prep.jpeg_noise is not None
+    y = retouch(prep, src, tgt, p).image
+    b = basis_matrix(prep.basis)
+    box = (slice(110, 136), slice(192, 256))
+    with np.errstate(divide="ignore"):
+        d_in = -np.log(np.clip(x, 1e-6, None) / prep.skin.white)[box]
+        d_out = -np.log(np.clip(y, 1e-6, None) / prep.skin.white)[box]
+    cm = d_in @ np.linalg.inv(b)[0]
+    win = np.hanning(d_in.shape[0])[:, None] * np.hanning(d_in.shape[1])[None, :]
+    fr = np.hypot(np.fft.fftfreq(d_in.shape[0])[:, None], np.fft.fftfreq(d_in.shape[1])[None, :])
+    n_win = d_in[..., 0].size * float(np.mean(win**2))  # per-pixel normalization of a windowed periodogram
+    checked = 0
+    for k in (1, 2):
+        v_in, v_out = d_in[..., k] - b[k, 0] * cm, d_out[..., k] - b[k, 0] * cm
+        fa, fb = (np.fft.fft2((v - v.mean()) * win) for v in (v_in, v_out))
+        vec = np.array([0.0, b[k, 1], 1.0])
+        noise_pw = np.einsum("a,nab,b->n", vec, prep.jpeg_noise.component_cov(b), vec)
+        s_k, t_k = as_transfers(src)[k], as_transfers(tgt)[k]
+        for lo, hi in BANDS:
+            m = (fr > lo) & (fr < hi)
+            pw = np.abs(fa[m]) ** 2
+            nominal = float(np.sum(np.minimum(t_k(fr[m] / p) / s_k(fr[m] / p), MAX_GAIN) * pw) / np.sum(pw))
+            delivered = float(np.sum((fb[m] * fa[m].conj()).real) / np.sum(pw))
+            noise = float(np.mean(np.interp(fr[m], prep.jpeg_noise.f_px, noise_pw)))
+            snr = (float(np.mean(pw)) / n_win - noise) / noise
+            assert nominal > 1.1
+            where = f"q{quality} channel {k} band {lo}-{hi} cycle/px (S/N {snr:.1f})"
+            assert 0.95 <= delivered <= nominal + 0.05, (where, delivered, nominal)
+            if snr >= 4:
+                assert delivered - 1 >= 0.5 * (nominal - 1), (where, delivered, nominal)
+                checked += 1
+    assert checked >= (2 if quality >= 75 else 0)  # q75 and q95: the lowest band of both channels is above 4
 
 
 def test_png_keeps_the_white_level(tmp_path):

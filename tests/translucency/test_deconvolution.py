@@ -89,9 +89,24 @@ def test_wiener_kernel_bounded_and_normalized(s_src, s_tgt, lam):
     hs, ht = D.gaussian_transfer(s_src), D.gaussian_transfer(s_tgt)
     k = D.wiener_kernel(f, hs, ht, lam)
     assert np.all(np.isfinite(k))
-    # |H_t H_s / (H_s^2 + lam)| <= H_t / (2 sqrt(lam)) (AM-GM on the denominator).
-    assert np.all(np.abs(k) <= ht(f) / (2 * math.sqrt(lam)) * (1 + 1e-12))
-    assert k[0] == pytest.approx(1.0 / (1.0 + lam))
+    # The change r = H_t / H_s of two Gaussians, formed from the exponents (no 0/0 where both underflow)
+    with np.errstate(over="ignore"):
+        r = np.exp(-2.0 * math.pi**2 * (s_tgt**2 - s_src**2) * f**2)
+    known = (hs(f) > 0) | (ht(f) > 0)
+    blur = (r <= 1.0) & known
+    # a blur is exact (bounded: no regularization); sharpening shrinks the change toward the identity by the signal
+    # share w = H_s^2 / (H_s^2 + lam) = S / (S + N): K = 1 + (r - 1) w (Hunt 1973 eq. 19 applied to the change)
+    np.testing.assert_allclose(k[blur], np.where(hs(f) > 0, r, 0.0)[blur], rtol=1e-12, atol=1e-40)  # H_t subnormal
+    w = hs(f) ** 2 / (hs(f) ** 2 + lam)
+    sharp = (r > 1.0) & known
+    ok = sharp & np.isfinite(r) & (w > 0)
+    np.testing.assert_allclose(k[ok], 1.0 + (r[ok] - 1.0) * w[ok], rtol=1e-9)
+    assert np.all(k[sharp] >= 1.0) and np.all(k[sharp] <= r[sharp] * (1 + 1e-12))  # never blurs, never past r
+    if not known.all():  # both underflowed: the kernel keeps its value at the last frequency where one was not 0
+        assert np.all(k[~known] == k[np.flatnonzero(known)[-1]])
+    # K - 1 = (H_t - H_s) H_s / (H_s^2 + lam) <= H_t / (2 sqrt(lam)) (AM-GM on the denominator): finite gain
+    assert np.all(k - 1.0 <= ht(f) / (2 * math.sqrt(lam)) * (1 + 1e-12))
+    assert k[0] == 1.0  # H_t(0) = H_s(0) = 1: the mean is kept whatever lam (before: 1 / (1 + lam))
 
 
 @settings(max_examples=15, deadline=None)

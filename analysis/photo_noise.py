@@ -154,6 +154,9 @@ class JpegCoding:
     zero_fraction: tuple  # (3, 8, 8) in [0, 1]
     factors: tuple[int, int]  # chroma reduction (rows, columns): (2, 2) for 4:2:0, (1, 2) for 4:2:2, (1, 1) 4:4:4
     orientation: int = 1  # the EXIF orientation applied since (1: the block grid starts at the top-left pixel)
+    #: why the model does not describe the decoded image's noise, "" where it does (the file's codes were converted
+    #: from another ICC profile than sRGB: the model's sRGB gains and coded planes are not those of the image)
+    unmodelled: str = ""
 
     def oriented(self, orientation: int) -> JpegCoding:
         """The same coding seen after the EXIF ``orientation`` (5..8 transpose: rows become columns)."""
@@ -162,7 +165,7 @@ class JpegCoding:
         f = self.factors
         if orientation in (5, 6, 7, 8):
             t, z, f = t.transpose(0, 2, 1), z.transpose(0, 2, 1), (f[1], f[0])
-        return JpegCoding(_tup(t), _tup(z), f, int(orientation))
+        return JpegCoding(_tup(t), _tup(z), f, int(orientation), self.unmodelled)
 
     @property
     def subsampled(self) -> bool:

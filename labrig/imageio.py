@@ -31,7 +31,7 @@ Colour (the sRGB curves, ICC profiles and their conversion) is in :mod:`labrig.i
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -274,6 +274,7 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
         conv = plan_conversion(icc, p, bits)
 
     n_oog = 0
+    srgb_codes = False  # the decoded codes are the image's sRGB codes (the JPEG noise model's premise)
     if encoding is not None or conv is None or (conv.kind == "srgb" and bits == "8"):
         # as without a profile: 8-bit sRGB, 16-bit linear, float linear, unless encoding says otherwise
         if bits == "8":
@@ -283,6 +284,7 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
         else:
             enc = "srgb_float" if encoding == "srgb" else "float"
         rgb = _curve(a, v, srgb_to_linear) if enc.startswith("srgb") else v
+        srgb_codes = True
     elif conv.kind == "srgb":  # 16-bit or float data that the file says is sRGB-encoded
         enc = {"16": "srgb16", "float": "srgb_float"}[bits]
         rgb = _curve(a, v, srgb_to_linear)
@@ -301,6 +303,11 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
         else:
             enc = ("linear" if conv.linear_trc else "srgb") + bits
 
+    if coding is not None and not srgb_codes:
+        # the noise is the file's codes', converted here through its profile's curves and matrix (or littleCMS):
+        # the model's sRGB gains do not describe it, so the white noise level regularizes (prepare says so)
+        coding = replace(coding, unmodelled=f"the file's ICC profile ({profile or 'not sRGB'}) was "
+                                     "converted to sRGB, and the model describes the noise of sRGB codes")
     metadata = None
     jpeg_q = chroma = None
     if side:

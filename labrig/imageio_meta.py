@@ -78,10 +78,27 @@ def jpeg_sampling(im) -> str | None:
     return None
 
 
+def jpeg_colour_transform(im) -> str:
+    """The colour space a 3-component JPEG is coded in, "YCbCr" or "RGB", by the rule libjpeg applies when it decodes
+    (jdapimin.c, default_decompress_parms): a JFIF marker means YCbCr; else an Adobe APP14 marker's transform flag
+    (0: none, the components are R, G, B; 1: YCbCr); else component ids 'R', 'G', 'B' (82, 71, 66) mean RGB; else
+    YCbCr. Pillow can write RGB-coded files (``keep_rgb=True``: Adobe transform 0, ids R, G, B)."""
+    info = getattr(im, "info", {}) or {}
+    if "jfif" in info:
+        return "YCbCr"
+    if "adobe" in info:
+        return "RGB" if info.get("adobe_transform") == 0 else "YCbCr"
+    layers = getattr(im, "layer", None) or []
+    if [lay[0] for lay in layers[:3]] == [82, 71, 66]:
+        return "RGB"
+    return "YCbCr"
+
+
 def jpeg_components(im) -> tuple[tuple[int, int, int], tuple[int, int]] | None:
     """A 3-component JPEG's quantization table number per component (Y, Cb, Cr) and its chroma reduction factors
     (rows, columns) of the luma grid, from the frame header as Pillow reads it (``layer``: id, horizontal and
-    vertical sampling factor, table number; ITU-T T.81 B.2.2); None for other layouts."""
+    vertical sampling factor, table number; ITU-T T.81 B.2.2); None for other layouts and for a file coded in RGB
+    (:func:`jpeg_colour_transform`), whose noise the YCbCr model would misstate: the white noise level then."""
     layers = getattr(im, "layer", None)
     if not layers or len(layers) != 3:
         return None
@@ -89,6 +106,8 @@ def jpeg_components(im) -> tuple[tuple[int, int, int], tuple[int, int]] | None:
         (_, hy, vy, ty), (_, hb, vb, tb), (_, hr, vr, tr) = layers
     except (TypeError, ValueError):
         return None
+    if jpeg_colour_transform(im) != "YCbCr":
+        return None  # coded in RGB: the YCbCr model (matrix, chroma planes) does not describe its noise
     if (hb, vb) != (hr, vr) or not hb or not vb or hy % hb or vy % vb:
         return None
     fy, fx = vy // vb, hy // hb

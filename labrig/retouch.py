@@ -144,7 +144,10 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
         if not isinstance(jpeg, JpegCoding):
             raise InputError(f"jpeg must be a JpegCoding (labrig.imageio.Image.jpeg), got {type(jpeg).__name__}",
                              name="jpeg")
-        if encoding == "srgb8":
+        if jpeg.unmodelled:
+            notes.append(f"JPEG noise model not used: {jpeg.unmodelled}; the white noise level regularizes the "
+                         "edit")
+        elif encoding == "srgb8":
             core = sk.weight >= 1.0
             core = core if core.any() else sk.weight > 0
             # the zero shares of the skin's own blocks (smoother or busier than the image's), at the skin's colours
@@ -154,9 +157,9 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
             notes.append("JPEG noise per spatial frequency (its quantization tables" + (
                 f", chroma {chroma_subsampling}: no pigment signal above a quarter cycle per pixel" if jpeg.subsampled
                 else "") + ") regularizes the edit")
-    elif chroma_subsampling in ("4:2:0", "4:2:2"):
+    if jn is None and chroma_subsampling in ("4:2:0", "4:2:2"):
         notes.append(f"JPEG chroma {chroma_subsampling}: the pigment maps hold no detail finer than 2 px, and "
-                     "without the file's quantization tables the regularization does not model that")
+                     "without the file's noise model the regularization does not model that")
     choice: BasisChoice | None = None
     if method == "components":
         choice = _choose(x, sk, basis, region, rng)

@@ -13,10 +13,12 @@ change through the handlers a person's input goes through (the scatter's setBasi
 Each change waits for the previous one's pixels (no overlap).
 
 Rows: ``basis -> maps`` (a b_M nudge: the melanin/hemoglobin/shading maps at 1 MP), ``basis -> edited``
-(the same nudge: the edited preview at 1 MP), ``JND -> edited`` (a hemoglobin slider release, 1 MP),
-``scale drag`` (the translucency slider moving: 0.25 MP), ``scale release`` (1 MP). Each round nudges the basis
-first, so its scale drag is the first step of a drag after a basis change (the 0.25 MP level meets that basis
-then). Beside each median: the server's own time (the page's ``server_ms``: the edit, the maps and the sRGB
+(the same nudge: the edited preview at 1 MP; the page sends both requests together), ``JND -> edited`` (a
+hemoglobin slider release, 1 MP), ``scale drag`` (the translucency slider moving: 0.25 MP), ``scale drag, same
+basis`` (its next step: the level has the basis, a drag's steady state), ``scale release`` (1 MP), ``handle drag ->
+maps`` and ``-> edited`` (a step of b_M's handle dragged: both at 0.25 MP, the maps at ``map_level`` 1; the next
+round's nudge is its release). Each round nudges the basis first, so its scale drag is the first step of a drag
+after a basis change (the 0.25 MP level meets that basis then). Beside each median: the server's own time (the page's ``server_ms``: the edit, the maps and the sRGB
 conversion), the render handler's whole time (timed here around ``AppServer.post_render``: with the check and
 the packing), and when (from the event) the response had arrived and the pixels were put, so that response -
 handler is the HTTP exchange and the page's own work before and after it, and the rest up to the total is the
@@ -26,9 +28,7 @@ Then the same changes in-process (``--in-process-only``: these alone, no browser
 is served from the browser run's caches: each ``/api/render`` body the page sends goes to the server's own
 handler (``AppServer.post_render``: the edit, the maps, the sRGB conversion and packing; no HTTP, no browser), and
 beside each edited preview the uncached path it replaced (``labrig.retouch.retouch`` on the level's crop, the
-same image) is timed on the same setting, so the speed-up is a ratio within one run. One row has no browser
-twin: ``scale drag, same basis``, a further step of the same drag (the level has the basis: a drag's steady
-state). These figures are less sensitive to a shared machine's load than the browser's (the load averages are
+same image) is timed on the same setting, so the speed-up is a ratio within one run. These figures are less sensitive to a shared machine's load than the browser's (the load averages are
 printed with them).
 
 Run: ``python bench/app_latency.py`` (``--n 10`` for a quick run; ``--json FILE`` writes the figures).
@@ -49,14 +49,19 @@ from typing import Any
 
 import numpy as np
 
-TARGETS_MS = {"basis_maps": 50, "basis_edited": 50, "jnd": 50, "scale_drag": 100, "scale_release": 300}
+TARGETS_MS = {"basis_maps": 50, "basis_edited": 50, "jnd": 50, "scale_drag": 100, "scale_drag_steady": 100,
+              "scale_release": 300, "basis_drag_maps": 50, "basis_drag_edited": 50}
 LABELS = {"basis_maps": "basis -> maps (1 MP)", "basis_edited": "basis -> edited (1 MP)",
-          "jnd": "JND -> edited (1 MP)", "scale_drag": "scale drag (0.25 MP)", "scale_release": "scale release (1 MP)"}
+          "jnd": "JND -> edited (1 MP)", "scale_drag": "scale drag (0.25 MP)",
+          "scale_drag_steady": "scale drag, same basis", "scale_release": "scale release (1 MP)",
+          "basis_drag_maps": "handle drag -> maps (0.25 MP)", "basis_drag_edited": "handle drag -> edited (0.25 MP)"}
 #: In-process rows with no browser twin.
-EXTRA = {"scale_drag_steady": "scale drag, same basis"}
-#: The page's render requests in one bench round, in order: (views, level) of each row's request.
-ROUND = [("basis_maps", "maps", 0), ("basis_edited", "edited", 0), ("jnd", "edited", 0), ("scale_drag", "edited", 1),
-         ("scale_release", "edited", 0)]
+EXTRA: dict[str, str] = {}
+#: The page's render requests in one bench round, in order: the requests of each change (row, views, level: the
+#: edited preview's ``level`` or the maps' ``map_level``); a change's two requests may arrive in either order.
+ROUND = [(("basis_maps", "maps", 0), ("basis_edited", "edited", 0)), (("jnd", "edited", 0),),
+         (("scale_drag", "edited", 1),), (("scale_drag_steady", "edited", 1),), (("scale_release", "edited", 0),),
+         (("basis_drag_maps", "maps", 1), ("basis_drag_edited", "edited", 1))]
 
 
 def make_image(folder: str, size: int) -> str:
@@ -107,7 +112,9 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
         return 1e3 * (time.perf_counter() - t)
 
     def render(level: int, views: list[str], key: str = "") -> float:
-        body = {"basis": basis, "edit": dict(edit), "level": level, "map_level": 0, "views": views}
+        maps = views == maps_views  # the page asks for the maps at map_level, as for the edited preview at level
+        body = {"basis": basis, "edit": dict(edit), "level": 0 if maps else level, "map_level": level if maps else 0,
+                "views": views}
         return timed(key, lambda: app.post_render(body))
 
     def uncached(level: int, key: str = "") -> float:
@@ -122,7 +129,7 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
     render(0, edited_view)  # the page's first paint
     labels = {**LABELS, **EXTRA}
     rows: dict[str, list[float]] = {k: [] for k in labels}
-    base: dict[str, list[float]] = {k: [] for k in labels if k != "basis_maps"}
+    base: dict[str, list[float]] = {k: [] for k in labels if k not in ("basis_maps", "basis_drag_maps")}
     load0 = os.getloadavg()
     for i in range(n):
         p1, p2 = plane_from_vector(basis["melanin"])
@@ -137,12 +144,17 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
         edit["scale"] = math.exp(round(math.log(2) + 0.01 * (i + 1), 4))
         rows["scale_drag"].append(render(1, edited_view, "scale_drag"))
         base["scale_drag"].append(uncached(1, "scale_drag"))
-        edit["scale"] = math.exp(round(math.log(2) - 0.01 * (i + 1), 4))
-        rows["scale_release"].append(render(0, edited_view, "scale_release"))
-        base["scale_release"].append(uncached(0, "scale_release"))
         edit["scale"] = math.exp(round(math.log(2) + 0.01 * (i + 1) + 0.005, 4))
         rows["scale_drag_steady"].append(render(1, edited_view, "scale_drag_steady"))
         base["scale_drag_steady"].append(uncached(1, "scale_drag_steady"))
+        edit["scale"] = math.exp(round(math.log(2) - 0.01 * (i + 1), 4))
+        rows["scale_release"].append(render(0, edited_view, "scale_release"))
+        base["scale_release"].append(uncached(0, "scale_release"))
+        p1, p2 = plane_from_vector(basis["melanin"])
+        basis["melanin"] = [float(v) for v in vector_from_plane(p1, p2 + (-1 if i % 2 else 1) * 0.001 * (i + 1))]
+        rows["basis_drag_maps"].append(render(1, maps_views, "basis_drag_maps"))
+        rows["basis_drag_edited"].append(render(1, edited_view, "basis_drag_edited"))
+        base["basis_drag_edited"].append(uncached(1, "basis_drag_edited"))
     load1 = os.getloadavg()
     print(f"in-process (server's render handler, no HTTP): {n} changes of each kind; load average "
           f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end ({os.cpu_count()} CPUs)")
@@ -168,19 +180,22 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
 
 def _handler_times(calls: list[tuple[str, int, float]], n: int) -> dict[str, list[float]]:
     """Each row's render handler times: the page's first paint (maps and edited at level 0, in either order), then
-    ``n`` rounds of :data:`ROUND`'s requests (a round's maps and edited requests in either order); empty where the
+    ``n`` rounds of :data:`ROUND`'s requests (a change's maps and edited requests in either order); empty where the
     requests do not follow that pattern."""
-    out: dict[str, list[float]] = {k: [] for k, _, _ in ROUND}
-    seq = calls[2:2 + len(ROUND) * n]
-    if len(seq) < len(ROUND) * n or sorted(c[:2] for c in calls[:2]) != [("edited", 0), ("maps", 0)]:
+    out: dict[str, list[float]] = {k: [] for group in ROUND for k, _, _ in group}
+    per_round = sum(len(g) for g in ROUND)
+    seq = calls[2:2 + per_round * n]
+    if len(seq) < per_round * n or sorted(c[:2] for c in calls[:2]) != [("edited", 0), ("maps", 0)]:
         return {}
-    for i in range(n):
-        got = seq[len(ROUND) * i:len(ROUND) * (i + 1)]
-        head = sorted(got[:2], key=lambda c: c[0] != "maps")  # the basis change's two requests
-        for (key, kind, level), c in zip(ROUND, head + got[2:], strict=True):
-            if c[:2] != (kind, level):
-                return {}
-            out[key].append(c[2])
+    at = 0
+    for _ in range(n):
+        for group in ROUND:
+            got = sorted(seq[at:at + len(group)], key=lambda c: c[0] != "maps")
+            at += len(group)
+            for (key, kind, level), c in zip(group, got, strict=True):
+                if c[:2] != (kind, level):
+                    return {}
+                out[key].append(c[2])
     return out
 
 
@@ -221,7 +236,8 @@ def main() -> int:
             return handler(body)
         finally:
             kind = "edited" if "edited" in body.get("views", []) else "maps"
-            calls.append((kind, body.get("level", 0), 1e3 * (time.perf_counter() - t)))
+            level = body.get("level", 0) if kind == "edited" else body.get("map_level", 0)
+            calls.append((kind, level, 1e3 * (time.perf_counter() - t)))
 
     app.post_render = timed_render  # type: ignore[method-assign]
     srv = make_server(app, 0)

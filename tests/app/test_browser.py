@@ -433,3 +433,108 @@ def test_brush_region_and_region_history_in_chromium(own_runs, browser, shots, s
         assert "save 2 of 2" in page.inner_text("#saved-line")
         _shot(page, shots, "34-saves.png")
         ctx.close()
+
+
+IDLE = "() => !channels.maps.busy && !channels.maps.next && !channels.edited.busy && !channels.edited.next"
+
+
+def test_request_order_and_no_stale_paint_in_chromium(app, browser, shots):
+    """A basis change sends the edited request beside the maps request (not after the maps are painted); a handle's
+    drag asks for both at 0.25 MP (level 1) and its release for 1 MP; a response held back until a newer basis's maps
+    have come does not put its (older) numbers over theirs. The page's requests are held and let go through
+    Playwright's routing, so the order is what the page sends, not what the server's timing makes of it."""
+    from labrig.analysis.basis import default_basis
+
+    ctx, page = _open(browser, app.server)
+    sent: list[tuple[str, int]] = []
+    held: list = []
+    hold = {"maps": False, "edited": False}
+
+    def route(r):
+        body = json.loads(r.request.post_data or "{}")
+        kind = "edited" if "edited" in body.get("views", []) else "maps"
+        sent.append((kind, body["level"] if kind == "edited" else body["map_level"]))
+        if hold[kind]:
+            held.append((kind, r))
+        else:
+            r.continue_()
+
+    def wait(cond, what):
+        for _ in range(600):
+            if cond():
+                return
+            page.wait_for_timeout(25)
+        raise AssertionError(f"timed out waiting for {what}: sent {sent}, held {[k for k, _ in held]}")
+
+    def release(kind):
+        for k, r in [h for h in held if h[0] == kind]:
+            held.remove((k, r))
+            r.continue_()
+
+    page.route("**/api/render", route)
+    try:
+        page.locator("#scatter").focus()
+        page.keyboard.press("m")
+        # 1. the maps' response held: the edited request is sent all the same
+        hold["maps"] = True
+        page.keyboard.press("ArrowRight")
+        wait(lambda: ("edited", 0) in sent and any(k == "maps" for k, _ in held), "the edited request")
+        assert sent[:2] in ([("maps", 0), ("edited", 0)], [("edited", 0), ("maps", 0)])
+        assert [k for k, _ in held] == ["maps"]  # ... while the maps' response is still held back
+        hold["maps"] = False
+        release("maps")
+        page.wait_for_function(IDLE, timeout=TIMEOUT_MS)
+
+        # 2. a drag: both at level 1 while it moves, both at level 0 on release
+        sent.clear()
+        x, y = page.evaluate("""() => { const { c, cx, cy, R } = scatterGeom(), r = c.getBoundingClientRect();
+                                        const [p1, p2] = planeFromVec(S.basis.melanin);
+                                        return [r.left + cx + p1 * R, r.top + cy - p2 * R]; }""")
+        page.mouse.move(x, y)
+        page.mouse.down()
+        page.mouse.move(x + 10, y - 6, steps=3)
+        page.mouse.up()
+        page.wait_for_function(IDLE, timeout=TIMEOUT_MS)
+        assert ("maps", 1) in sent and ("edited", 1) in sent, sent
+        assert [s for s in sent if s[0] == "maps"][-1] == ("maps", 0)
+        assert [s for s in sent if s[0] == "edited"][-1] == ("edited", 0)
+        assert page.evaluate("() => S.shown.maps > 0 && S.shown.edited > 0")
+
+        # 3. no stale numbers: basis A's edited response held while A's maps, then basis B's maps, are painted; let
+        # go, A's edited image is painted (the newest of its channel) but A's check does not replace B's
+        sent.clear()
+        hold["edited"] = True
+        page.keyboard.press("ArrowRight")  # basis A
+        wait(lambda: len(held) == 1 and sent.count(("maps", 0)) == 1, "basis A's requests")
+        page.wait_for_function("() => !channels.maps.busy && !channels.maps.next", timeout=TIMEOUT_MS)
+        basis_a = page.evaluate("() => structuredClone(S.basis.melanin)")
+        page.keyboard.press("ArrowRight")  # basis B: its maps go through, its edited request waits behind A's
+        wait(lambda: sent.count(("maps", 0)) == 2, "basis B's maps request")
+        page.wait_for_function("() => !channels.maps.busy && !channels.maps.next", timeout=TIMEOUT_MS)
+        basis_b = page.evaluate("() => structuredClone(S.basis.melanin)")
+        shown_b = page.evaluate("() => S.shown.check")
+        release("edited")  # A's edited response comes back
+        page.wait_for_function("(n) => S.trace.some(t => t[0] === 'edited' && t[1] < n && t[3])", arg=shown_b,
+                               timeout=TIMEOUT_MS)
+        assert page.evaluate("() => S.shown.check") == shown_b  # A's check (older than B's maps) not shown
+        dm = default_basis("d").melanin
+        cell = page.inner_text("#vectors tbody tr:first-child td:last-child")
+
+        def to_default(v):
+            return f"{math.degrees(math.acos(min(1.0, float(_unit(v) @ _unit(dm))))):.2f}"
+
+        assert to_default(basis_a) != to_default(basis_b)  # the two checks differ where the page shows them
+        assert cell.startswith(to_default(basis_b)), (cell, to_default(basis_a), to_default(basis_b))
+        wait(lambda: len(held) == 1, "basis B's edited request")  # sent once A's image is painted
+        hold["edited"] = False
+        release("edited")
+        page.wait_for_function(IDLE, timeout=TIMEOUT_MS)
+        trace = page.evaluate("() => S.trace")
+        # every channel painted its responses in order of their requests, the last one B's
+        for ch in ("maps", "edited"):
+            seqs = [t[1] for t in trace if t[0] == ch and t[3]]
+            assert seqs == sorted(seqs), (ch, trace)
+        assert page.evaluate("() => S.shown.edited > S.shown.check - 2")
+    finally:
+        page.unroute("**/api/render")
+        ctx.close()

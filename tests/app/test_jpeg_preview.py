@@ -147,12 +147,14 @@ def test_jpeg_preview_takes_the_model_and_equals_the_export_at_full_level(jpeg75
     assert st.levels[0].crop.jpeg_noise is st.prep.jpeg_noise
     assert st.levels[1].crop.jpeg_noise == level_jpeg_noise(st.prep.jpeg_noise, 2)
     bm, bh = np.asarray(st.ica_choice.melanin), np.asarray(st.ica_choice.hemoglobin)
-    for e in (EditSettings(scale=0.5), EditSettings(scale=2.0, hemoglobin=1.5)):
+    sharpen = EditSettings(scale=0.5)  # the regularization acts where the change amplifies
+    for e in (EditSettings(scale=2.0, hemoglobin=1.5), sharpen):
         prev = st.preview(0, bm, bh, e)
         r0, r1, c0, c1 = st.levels[0].box
         ref = st.export_array(bm, bh, e)[r0:r1, c0:c1]
         assert prev.shape == ref.shape
         assert float(np.max(np.abs(prev - ref))) <= 1e-12 * float(np.max(np.abs(ref)))
+    e = sharpen
     c = st.levels[0].crop
     white = edit_skin(c.rgb, c.skin, st.source, st.target(e), st.pixel_mm, basis=basis_matrix(st.choice(bm, bh)),
                       density_noise=c.density_noise, edits=e.edits(), max_gain=e.max_gain).image

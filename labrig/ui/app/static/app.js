@@ -89,10 +89,18 @@ function paint(name, v) {
 // After the next frame is painted (rAF runs before the paint; a task queued from it runs after).
 function afterPaint() { return new Promise((res) => requestAnimationFrame(() => setTimeout(res, 0))); }
 
-// Latest-wins request channels: while one is in flight only the newest pending request is kept.
+// Request channels, one per set of views (the maps; the edited preview): one request in flight each, and while it
+// is, only the newest pending request is kept (latest wins). A basis change sends both at once (the server runs
+// them side by side: the maps need no FFT and do not wait for the edit). Every request takes a sequence number
+// (S.seq, one count for both channels): a response older than the last one painted on its views is dropped, and a
+// check (the vector table) older than the last one shown is not shown, so no late response paints over a newer one.
+// ``level``: the edited preview's level (edited) or the maps' map_level (maps): 1 (0.25 MP) while dragging.
 const channels = { maps: { busy: false, next: null }, edited: { busy: false, next: null } };
-function request(ch, level, t0, then) {
-  channels[ch].next = { level, t0, then, basis: structuredClone(S.basis), edit: structuredClone(S.edit) };
+S.seq = 0;
+S.shown = { maps: 0, edited: 0, check: 0 };
+S.trace = []; // [channel, seq, level, painted] of each response, in order of arrival (the browser tests read it)
+function request(ch, level, t0) {
+  channels[ch].next = { seq: ++S.seq, level, t0, basis: structuredClone(S.basis), edit: structuredClone(S.edit) };
   pump(ch);
 }
 async function pump(ch) {
@@ -100,22 +108,26 @@ async function pump(ch) {
   if (c.busy || !c.next) return;
   const job = c.next; c.next = null; c.busy = true;
   try {
-    const views = ch === "maps" ? ["melanin", "hemoglobin", "shading"] : ["edited"];
-    const body = { basis: job.basis, edit: editBody(job.edit), level: job.level, map_level: 0, views, ...runBody() };
+    const maps = ch === "maps", views = maps ? ["melanin", "hemoglobin", "shading"] : ["edited"];
+    const body = { basis: job.basis, edit: editBody(job.edit), level: maps ? 0 : job.level, map_level: maps ? job.level : 0, views, ...runBody() };
     const buf = await api("/api/render", body);
     const tResp = performance.now();
+    const fresh = job.seq > S.shown[ch];
+    S.trace.push([ch, job.seq, job.level, fresh]);
+    if (S.trace.length > 200) S.trace.shift();
+    if (!fresh) return; // a newer response is on these views already
+    S.shown[ch] = job.seq;
     const h = unpack(buf);
     for (const v of views) paint(v, h.images[v]);
     const tPut = performance.now();
-    if (ch === "maps") showMaps(h); else $("edited-level").textContent = `(skin box ${h.views[0].width}x${h.views[0].height} at 1/${h.factor} scale)`;
-    showCheck(h.check);
+    if (maps) showMaps(h); else $("edited-level").textContent = `(skin box ${h.views[0].width}x${h.views[0].height} at 1/${h.factor} scale)`;
+    if (job.seq > S.shown.check) { S.shown.check = job.seq; showCheck(h.check); }
     await afterPaint();
     const ms = performance.now() - job.t0;
     S.latency.push({ ch, level: job.level, ms, server: h.server_ms.total });
     $("timing").textContent = `last ${ch} paint: ${ms.toFixed(0)} ms input to pixels (server ${h.server_ms.total.toFixed(0)} ms, level ${job.level})`;
     const w = S.paintWaiters[ch]; S.paintWaiters[ch] = [];
     for (const f of w) f({ ms, level: job.level, server: h.server_ms.total, t0: job.t0, response: tResp - job.t0, put: tPut - job.t0 });
-    if (job.then !== undefined) request("edited", job.then, job.t0);
     status("ready");
   } catch (e) {
     status(e.message, true);
@@ -315,13 +327,15 @@ function useSaved(entry) {
   const t0 = performance.now(); request("maps", 0, t0); request("edited", 0, t0);
 }
 
-// A basis change: the maps at level 0 first (no FFT), then the edited image (level 1 while dragging, level 0
-// after), so the edit's FFTs do not hold up the maps.
+// A basis change: the maps (no FFT) and the edited image, requested together; while a handle is dragged both at
+// level 1 (0.25 MP), the full level (1 MP) on release.
 function setBasis(which, v, dragging, t0) {
   S.basis[which] = v;
   persist();
   drawScatter();
-  request("maps", 0, t0, dragging ? 1 : 0);
+  const level = dragging ? 1 : 0;
+  request("maps", level, t0);
+  request("edited", level, t0);
 }
 function setEdit(key, value, dragging, t0) {
   S.edit[key] = value;
@@ -627,7 +641,8 @@ async function main() {
 // Each change goes through the same handlers a person's input does (a synthetic event on the slider, the
 // scatter's own setBasis); the time is from the event to the frame after the new pixels were put.
 async function bench(n) {
-  const out = { basis_maps: [], basis_edited: [], jnd: [], scale_drag: [], scale_release: [], parts: {} };
+  const out = { basis_maps: [], basis_edited: [], jnd: [], scale_drag: [], scale_drag_steady: [], scale_release: [],
+    basis_drag_maps: [], basis_drag_edited: [], parts: {} };
   const part = (k, r) => { (out.parts[k] = out.parts[k] || []).push([r.server, r.response, r.put, r.ms]); return r.ms; };
   const fire = (el, type) => el.dispatchEvent(new Event(type));
   // every setting differs from all before it, so no change is served from the preview cache
@@ -641,8 +656,17 @@ async function bench(n) {
     w = waitPaint("edited", 0); fire(jel, "change"); out.jnd.push(part("jnd", await w));
     const sel = $("scale"); sel.value = (Math.log(2) + 0.01 * (i + 1)).toFixed(4);
     w = waitPaint("edited", 1); fire(sel, "input"); out.scale_drag.push(part("scale_drag", await w));
+    // a further step of the same drag: the 0.25 MP level has this basis already (a drag's steady state)
+    sel.value = (Math.log(2) + 0.01 * (i + 1) + 0.005).toFixed(4);
+    w = waitPaint("edited", 1); fire(sel, "input"); out.scale_drag_steady.push(part("scale_drag_steady", await w));
     sel.value = (Math.log(2) - 0.01 * (i + 1)).toFixed(4);
     w = waitPaint("edited", 0); fire(sel, "change"); out.scale_release.push(part("scale_release", await w));
+    // a step of a handle's drag: the maps and the edited preview at 0.25 MP (the next round's nudge releases it)
+    const [q1, q2] = planeFromVec(S.basis.melanin);
+    w = [waitPaint("maps", 1), waitPaint("edited", 1)];
+    setBasis("melanin", vecFromPlane(q1, q2 + (i % 2 ? -1 : 1) * 0.001 * (i + 1)), true, performance.now());
+    const [dm, de] = await Promise.all(w);
+    out.basis_drag_maps.push(part("basis_drag_maps", dm)); out.basis_drag_edited.push(part("basis_drag_edited", de));
   }
   out.levels = S.info.levels;
   out.checks = await selfChecks();

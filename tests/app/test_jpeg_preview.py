@@ -132,17 +132,44 @@ def test_level_noise_is_the_measured_noise_of_the_block_mean_image(jpeg75):
         assert np.all((r[1:] > 0.7) & (r[1:] < 1.6)) and np.all(r[0] < 2.0), np.round(r, 2)
 
 
+@pytest.fixture(scope="module")
+def jpeg_state(jpeg75):
+    from labrig.ui.app.state import AppState
+
+    return AppState(str(jpeg75[0]), source_psf=photos.SOURCE_PSF, pixel_mm=photos.PIXEL_MM, log=lambda *a: None)
+
+
+def test_jpeg_export_is_the_clis(jpeg_state, tmp_path):
+    """The app's export of a JPEG and ``labrig translucency`` with the command it writes give the same file: both
+    regularize with the JPEG's noise model (the app's state prepares with the file's coding)."""
+    import cv2
+
+    from labrig.ui.app.server import AppServer
+    from labrig.ui.cli import main
+
+    st = jpeg_state
+    basis = {"melanin": [float(v) for v in st.ica_choice.melanin],
+             "hemoglobin": [float(v) for v in st.ica_choice.hemoglobin]}
+    out = AppServer(st, out_dir=str(tmp_path)).post_export({"basis": basis, "edit": {"scale": 0.5}, "name": "jx.png"})
+    cmd = list(out["command"][2:])
+    cli_out = str(tmp_path / "cli.png")
+    cmd[cmd.index("-o") + 1] = cli_out
+    assert main(["translucency", *cmd]) == 0
+    a, b = cv2.imread(out["output"], cv2.IMREAD_UNCHANGED), cv2.imread(cli_out, cv2.IMREAD_UNCHANGED)
+    assert a.shape == (512, 512, 3)
+    np.testing.assert_array_equal(a, b)
+
+
 @needs_astronaut
-def test_jpeg_preview_takes_the_model_and_equals_the_export_at_full_level(jpeg75):
+def test_jpeg_preview_takes_the_model_and_equals_the_export_at_full_level(jpeg_state):
     """On a JPEG the app's state prepares with its noise model as labrig translucency does; the full level's preview
     (factor 1) is the export on the skin's box to the edit cache's tolerance, and not the white level's edit; the
     reduced level's cache holds the model carried to it."""
     from labrig.analysis.skin_edit import edit_skin
     from labrig.retouch import basis_matrix
-    from labrig.ui.app.state import AppState, EditSettings
+    from labrig.ui.app.state import EditSettings
 
-    path, _codes = jpeg75
-    st = AppState(str(path), source_psf=photos.SOURCE_PSF, pixel_mm=photos.PIXEL_MM, log=lambda *a: None)
+    st = jpeg_state
     assert st.prep.jpeg_noise is not None and st.levels[0].factor == 1 and st.levels[1].factor == 2
     assert st.levels[0].crop.jpeg_noise is st.prep.jpeg_noise
     assert st.levels[1].crop.jpeg_noise == level_jpeg_noise(st.prep.jpeg_noise, 2)

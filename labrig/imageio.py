@@ -58,6 +58,7 @@ from labrig.imageio_meta import (
     ImageMetadata,
     exif_orientation,
     exif_upright,
+    jpeg_colour_transform,
     jpeg_components,
     jpeg_sampling,
     load_exif,
@@ -164,6 +165,9 @@ def _read_pillow_side(p: str, ext: str) -> dict[str, Any]:
                 q = getattr(im, "quantization", None)
                 out["quantization"] = ({int(k): tuple(int(x) for x in v) for k, v in q.items()} if q else None)
                 out["components"] = jpeg_components(im)
+                out["colour"] = jpeg_colour_transform(im)
+                if out["colour"] != "YCbCr":
+                    out["rgb_components"] = jpeg_components(im, any_colour=True)
     except (OSError, SyntaxError, ValueError) as err:
         raise InputError(f"{p}: its header cannot be read ({type(err).__name__}: {err})", name="INPUT") from None
     finally:
@@ -303,7 +307,7 @@ def read_image(path: str | os.PathLike, *, encoding: str | None = None) -> Image
         else:
             enc = ("linear" if conv.linear_trc else "srgb") + bits
 
-    if coding is not None and not srgb_codes:
+    if coding is not None and not srgb_codes and not coding.unmodelled:
         # the noise is the file's codes', converted here through its profile's curves and matrix (or littleCMS):
         # the model's sRGB gains do not describe it, so the white noise level regularizes (prepare says so)
         coding = replace(coding, unmodelled=f"the file's ICC profile ({profile or 'not sRGB'}) was "
@@ -335,6 +339,14 @@ def _jpeg_coding(a: np.ndarray, side: dict[str, Any]) -> JpegCoding | None:
     """The JPEG's coding from its decoded codes as stored (the block grid starts at their top-left pixel), its tables
     and components; None where the file is not an 8-bit 3-component JPEG with its tables (no model then)."""
     comps, tables = side.get("components"), side.get("quantization")
+    rgb_comps = side.get("rgb_components")
+    if (a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] == 3 and comps is None and rgb_comps is not None
+            and tables and all(t in tables and len(tables[t]) == 64 for t in rgb_comps[0])):
+        # coded in RGB: the YCbCr model does not describe it; its tables are kept, marked, so that prepare() says so
+        return JpegCoding(tuple(tuple(tuple(float(v) for v in tables[t][8 * i: 8 * i + 8]) for i in range(8))
+                                for t in rgb_comps[0]), ((((0.0,) * 8),) * 8,) * 3, rgb_comps[1],
+                          unmodelled="the file is coded in RGB (Adobe transform 0 or components R, G, B), not in "
+                                     "JFIF's YCbCr, which the model describes")
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3 or comps is None or not tables:
         return None
     try:

@@ -94,11 +94,12 @@ def jpeg_colour_transform(im) -> str:
     return "YCbCr"
 
 
-def jpeg_components(im) -> tuple[tuple[int, int, int], tuple[int, int]] | None:
+def jpeg_components(im, *, any_colour: bool = False) -> tuple[tuple[int, int, int], tuple[int, int]] | None:
     """A 3-component JPEG's quantization table number per component (Y, Cb, Cr) and its chroma reduction factors
     (rows, columns) of the luma grid, from the frame header as Pillow reads it (``layer``: id, horizontal and
     vertical sampling factor, table number; ITU-T T.81 B.2.2); None for other layouts and for a file coded in RGB
-    (:func:`jpeg_colour_transform`), whose noise the YCbCr model would misstate: the white noise level then."""
+    (:func:`jpeg_colour_transform`), whose noise the YCbCr model would misstate (``any_colour``: its layout
+    whatever the colour space)."""
     layers = getattr(im, "layer", None)
     if not layers or len(layers) != 3:
         return None
@@ -106,7 +107,7 @@ def jpeg_components(im) -> tuple[tuple[int, int, int], tuple[int, int]] | None:
         (_, hy, vy, ty), (_, hb, vb, tb), (_, hr, vr, tr) = layers
     except (TypeError, ValueError):
         return None
-    if jpeg_colour_transform(im) != "YCbCr":
+    if not any_colour and jpeg_colour_transform(im) != "YCbCr":
         return None  # coded in RGB: the YCbCr model (matrix, chroma planes) does not describe its noise
     if (hb, vb) != (hr, vr) or not hb or not vb or hy % hb or vy % vb:
         return None

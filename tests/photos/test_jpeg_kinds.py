@@ -59,9 +59,12 @@ def test_rgb_coded_jpeg_takes_the_white_level(tmp_path):
     with PIL.open(rgb_path) as f:
         assert jpeg_colour_transform(f) == "RGB" and [lay[0] for lay in f.layer] == [82, 71, 66]
     rgb, ycc = read_image(rgb_path), read_image(ycc_path)
-    assert rgb.jpeg is None and ycc.jpeg is not None  # the YCbCr model is not that file's
+    assert ycc.jpeg is not None and ycc.jpeg.unmodelled == ""
+    assert rgb.jpeg is not None and "coded in RGB" in rgb.jpeg.unmodelled  # the YCbCr model is not that file's
     prep = prepare(rgb.rgb, rgb.encoding, pixel_mm=0.25, jpeg=rgb.jpeg, chroma_subsampling=rgb.chroma_subsampling)
     assert prep.jpeg_noise is None
+    assert any(n.startswith("JPEG noise model not used: the file is coded in RGB") for n in prep.notes)
+    assert prepare(ycc.rgb, ycc.encoding, pixel_mm=0.25, jpeg=ycc.jpeg).jpeg_noise is not None
     src = parse_psf_spec(photos.SOURCE_PSF)
     assert retouch(prep, src, src.scaled(0.5), 0.25).report["noise_model"] == "white"
 

@@ -212,3 +212,20 @@ def test_half_kernel_mirror_equals_full_grid(ny, nx):
     out = np.empty_like(spec)
     D._apply_kernel(spec, half, out)
     np.testing.assert_allclose(out, spec * full, rtol=1e-12)
+
+
+@pytest.mark.parametrize("gain", [1.3, 2.0, 4.0])
+def test_capped_sharpening_kernel_is_bounded_by_the_cap(gain):
+    """capped_targets' min(H_t, g H_s) keeps the change r <= g, and the kernel 1 + (r - 1) w stays in [1, g] for any
+    lambda, including none (a dipole PSF sharpened x0.5 with no cap asks for gains of 1e4 at Nyquist)."""
+    from labrig.analysis.channel_psf import as_transfers
+    from labrig.analysis.skin_edit import capped_targets
+    from labrig.analysis.translucency import parse_psf_spec
+
+    src = parse_psf_spec("dipole:n=1.4:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01")
+    f = np.linspace(0.0, 2.0 * math.sqrt(2.0), 400)  # up to the corner of a 0.25 mm grid
+    for s_k, t_k in zip(as_transfers(src), capped_targets(src, src.scaled(0.5), gain), strict=True):
+        assert float(np.max(t_k(f) / s_k(f))) == pytest.approx(gain)  # the cap is reached
+        for lam in (0.0, 1e-6, 1e-2, 1.0):
+            k = D.wiener_kernel(f, s_k, t_k, lam)
+            assert np.all(k >= 1.0 - 1e-12) and np.all(k <= gain * (1 + 1e-12)), (gain, lam, k.min(), k.max())

@@ -96,7 +96,9 @@ def test_wiener_kernel_bounded_and_normalized(s_src, s_tgt, lam):
     blur = (r <= 1.0) & known
     # a blur is exact (bounded: no regularization); sharpening shrinks the change toward the identity by the signal
     # share w = H_s^2 / (H_s^2 + lam) = S / (S + N): K = 1 + (r - 1) w (Hunt 1973 eq. 19 applied to the change)
-    np.testing.assert_allclose(k[blur], np.where(hs(f) > 0, r, 0.0)[blur], rtol=1e-12, atol=1e-40)  # H_t subnormal
+    normal = ht(f) > 1e-280  # H_t a normal number: the ratio exact to rounding (below, H_t loses digits, then is 0)
+    np.testing.assert_allclose(k[blur & normal], r[blur & normal], rtol=1e-12)
+    assert np.all((k[blur & ~normal] >= 0) & (k[blur & ~normal] <= 1))  # a ratio of subnormals: a blur still
     w = hs(f) ** 2 / (hs(f) ** 2 + lam)
     sharp = (r > 1.0) & known
     ok = sharp & np.isfinite(r) & (w > 0)

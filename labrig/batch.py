@@ -38,8 +38,8 @@ MAX_OPEN_SESSIONS = 16
 #: glibc's malloc setting that Dask's nanny puts into every worker's environment before it spawns it
 #: (distributed.nanny.pre-spawn-environ, 65536: freed memory goes back to the system at once). Any explicit
 #: trim threshold also switches off glibc's adaptive mmap threshold (mallopt(3), M_MMAP_THRESHOLD), so each
-#: array above 128 KiB is a fresh mmap, zero-filled page by page: a PSF fit in such a worker took ~450,000 page
-#: faults for 16 fits and 1.4-1.6x its CPU in-process (bench/batch.py's 1.3x instead of ~2x on 2 cores).
+#: array above 128 KiB is a fresh mmap, zero-filled page by page: 16 PSF fits in such a worker took ~450,000 page
+#: faults (in-process ~2,000) and 1.4-1.6x their thread's CPU in-process (docs/batch.md, "Measured").
 #: The embedded cluster's workers get the user's own setting, or none.
 MALLOC_TRIM = "MALLOC_TRIM_THRESHOLD_"
 #: the user's value, read before a cluster of this process could set it (the nanny sets it in os.environ too)

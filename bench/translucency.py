@@ -13,13 +13,14 @@ noise floor that labrig fits). ``--noise 0`` gives the noise-free scene, where t
 0.999-energy radius (the pads the issue's first figures were measured with).
 
 - labrig: ``change_translucency`` (float32, rfft2 with ``FFT_WORKERS`` threads). Per channel the
-  deconvolution by the source PSF and the convolution with the target's are one transfer function (the
-  Wiener-Hunt kernel ``H_t H_s / (H_s^2 + lambda)``), so each map takes one forward FFT and one inverse per
-  channel; the shading's one forward FFT serves its three channel kernels. Reflection padding only as wide as
-  the kernel's tail reaches above the map's noise (``kernels.pad_radius_px``: the edge error it leaves is under
-  half the noise's standard deviation); kernel grids cut to their band (values under u/N dropped, no
-  subnormals); the result formed as ``max(diffuse, floor) * T[h]/h * T[s]/s`` in planes (no density log/exp
-  pass), its elementwise work in cache-sized blocks on the same number of threads as the FFTs; kernels cached.
+  deconvolution by the source PSF and the convolution with the target's are one transfer function (the kernel
+  of ``kernels.wiener_kernel``: ``H_t / H_s`` for a blur, ``(H_t H_s + lambda) / (H_s^2 + lambda)`` where it
+  sharpens), so each map takes one forward FFT and one inverse per channel; the shading's one forward FFT serves
+  its three channel kernels. Reflection padding only as wide as the kernel's tail reaches above the map's noise
+  (``kernels.pad_radius_px``: the edge error it leaves is under half the noise's standard deviation); kernel
+  grids cut to their band (values under u/N dropped, no subnormals); the result formed as
+  ``max(diffuse, floor) * T[h]/h * T[s]/s`` in planes (no density log/exp pass), its elementwise work in
+  cache-sized blocks on the same number of threads as the FFTs; kernels cached.
   "warm" reuses the kernels, "cold" runs after ``clear_cache`` (kernel design and radii), "the process's first
   change" is cold and also the process's first FFTs of these sizes. "mask = the whole frame": a skin mask
   that covers every pixel (the skin fills the frame), which must cost what no mask costs.

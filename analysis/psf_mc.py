@@ -40,6 +40,11 @@ the data's bins instead: tridiagonal (neighbouring annuli share the fine bin at 
 quadratic forms :func:`tridiagonal_forms` evaluates for many walkers at once (docs/physics.md section 15). :meth:`MCTransportModel.effective_sample_size` reports (sum w)^2 / sum w^2 per
 radius: where rho L* is large, few photons carry the weight.
 
+The fit's tables are smoothed in ln r* when loaded (:func:`smooth_table`: a local cubic per ln rho row,
+bandwidth :data:`SMOOTH_BANDWIDTH`), so that the annuli's edges, which slide over the fine bins as musp scales
+r*, do not read each bin's own noise into the model's derivatives; each smoothed bin's variance bounds the
+smoothed table's correlated error from above (docs/physics.md section 15). The world's tables stay raw.
+
 Beyond the radius where a table bin's effective sample size drops below 30 (a far tail, ~1e-6 of the
 peak), the density continues as exp(-mu r*)/r*^2 with mu = sqrt(3 rho (1 + rho)) (the diffusion
 asymptote), anchored on the last decade of well-sampled bins, with a stated 25 % relative error.
@@ -59,6 +64,7 @@ from labrig.analysis.psf_mc_tables import CAMERA_S_MAX as CAMERA_S_MAX
 from labrig.analysis.psf_mc_tables import DEPOL_KP_TRANSPORT as DEPOL_KP_TRANSPORT
 from labrig.analysis.psf_mc_tables import (
     DETECTIONS,
+    SMOOTH_BANDWIDTH,
     TABLE_KINDS,
     MCTable,
     TableInterpolator,
@@ -66,6 +72,8 @@ from labrig.analysis.psf_mc_tables import (
     available_tables,
     camera_weight,
     load_table,
+    smooth_table,
+    smoothing_risk,
     tabulate,
 )
 from labrig.analysis.psf_mc_tables import table_name as table_name
@@ -73,7 +81,7 @@ from labrig.analysis.psf_models import PSFModel, check_index
 from labrig.errors import InputError
 
 __all__ = ["MCTransportModel", "MCTable", "load_table", "available_tables", "tabulate", "TABLE_KINDS",
-           "annulus_from_moments", "tridiagonal_forms",
+           "annulus_from_moments", "tridiagonal_forms", "smooth_table", "smoothing_risk", "SMOOTH_BANDWIDTH",
            "DETECTIONS", "camera_weight", "CAMERA_S_MAX", "DEPOL_KP_TRANSPORT"]
 
 
@@ -116,7 +124,8 @@ class MCTransportModel(PSFModel):
     exist: :func:`available_tables`), ``detection`` ("camera": what the rig's camera sees through the
     crossed analyzer; "flux": hemispherical exitance, the quantity of montecarlo.simulate and the
     diffusion models), ``table`` ("fit", or "world": the independent runs the simulated rig renders
-    with), ``beam_waist_mm``.
+    with), ``beam_waist_mm``, ``smooth`` (the table's smoothing bandwidth in ln r*, 0 for the raw table; default:
+    the fit's tables smoothed by :data:`SMOOTH_BANDWIDTH`, the world's raw: :func:`smooth_table`).
 
     Support: mua/musp within the table's [rho_min, rho_max] (1e-3 to 10); outside it the profile is NaN, so
     fits see zero likelihood there (the prior's lower bound on mua is rho_min * musp).
@@ -127,7 +136,7 @@ class MCTransportModel(PSFModel):
     bounds = ((1e-4, 10.0), (0.05, 100.0))
 
     def __init__(self, *, g: float = 0.8, n: float = 1.4, detection: str = "camera", table: str = "fit",
-                 beam_waist_mm: float = 0.0) -> None:
+                 beam_waist_mm: float = 0.0, smooth: float | None = None) -> None:
         super().__init__(beam_waist_mm=beam_waist_mm)
         self.n = check_index(n)
         try:
@@ -138,10 +147,27 @@ class MCTransportModel(PSFModel):
             raise InputError(f"detection must be one of {DETECTIONS}, got {detection!r}", name="detection")
         self.detection = detection
         self.table_kind = table
-        self.table = load_table(self.g, self.n, table)
+        self.table = load_table(self.g, self.n, table, smooth)
         self._ip = TableInterpolator(self.table, detection)
         self.rho_min, self.rho_max = self.table.rho_min, self.table.rho_max
-        self.settings.update(g=self.g, n=self.n, detection=detection, table=table)
+        self.smooth = float(self.table.meta.get("smooth_bandwidth", 0.0))
+        self.settings.update(g=self.g, n=self.n, detection=detection, table=table, smooth=self.smooth)
+
+    @classmethod
+    def from_table(cls, table: MCTable, *, detection: str = "camera", beam_waist_mm: float = 0.0) -> MCTransportModel:
+        """The model on a given table of a shipped (g, n) (a bench's own runs, a smoothed copy): the shipped raw
+        table's model with ``table`` in its place."""
+        if not isinstance(table, MCTable):
+            raise InputError(f"table must be an MCTable (tabulate or load_table), got {type(table).__name__}",
+                             name="table")
+        m = cls(g=table.g, n=table.n, detection=detection, table=table.kind, beam_waist_mm=beam_waist_mm,
+                smooth=0.0)
+        m.table = table
+        m._ip = TableInterpolator(table, detection)
+        m.rho_min, m.rho_max = table.rho_min, table.rho_max
+        m.smooth = float(table.meta.get("smooth_bandwidth", 0.0))
+        m.settings.update(smooth=m.smooth)
+        return m
 
     # -- core evaluation -------------------------------------------------------------------------------
     def _rho(self, mua: np.ndarray, musp: np.ndarray) -> np.ndarray:

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from typing import Any
 
 import numpy as np
-from scipy import interpolate, special
+from scipy import interpolate, sparse, special
 
 from labrig.errors import InputError
 
@@ -23,6 +23,14 @@ CAMERA_S_MAX = 0.5
 DEPOL_KP_TRANSPORT = 1.0
 ESS_TAIL = 30.0  # table bins with fewer effective photons continue as the diffusion asymptote
 TAIL_REL_ERR = 0.25
+#: the fit table's smoothing in ln r* (:func:`smooth_table`): Gaussian kernel sd, local polynomial degree, the
+#: kernel cut at SMOOTH_CUT sds. Rule (docs/physics.md section 15): the smallest bandwidth on the grid
+#: 0.1-0.5 whose Stein risk (:func:`smoothing_risk`) is within 0.03 of a bin's variance of its minimum, for
+#: every shipped fit table and both detections (0.25; the risk is flat beyond, the far tail's bias grows)
+SMOOTH_BANDWIDTH = 0.25
+SMOOTH_DEGREE = 3
+SMOOTH_CUT = 4.0
+SMOOTH_MAX_REL = 0.5
 
 
 def camera_weight(sin2_out: np.ndarray, scatterings: np.ndarray, g: float, *, s_max: float = CAMERA_S_MAX,
@@ -110,11 +118,128 @@ class MCTable:
                              if k.startswith("meta_")})
 
 
+def _smooth_row(lnD: np.ndarray, lnV: np.ndarray, tail: np.ndarray, dl: float, h: float, degree: int):
+    """One ln rho row: (ln D~, ln V~, the smoothed bins, W (J, J) sparse, Var(y) and y = D/P) (see
+    :func:`smooth_table`); the bins are uniform in ln r* (``dl`` wide), so the kernel is one band."""
+    J = lnD.size
+    s2 = np.exp(np.clip(lnV - 2.0 * lnD, -700.0, 700.0))  # the bins' relative variances V/D^2
+    # smoothed (and smoothing others): bins with a relative error below SMOOTH_MAX_REL; the emptiest (a sparse core,
+    # far bins at large rho) are kept as they are and left out of their neighbours' fits
+    good = ~tail & (lnD > -600.0) & (s2 < SMOOTH_MAX_REL ** 2)
+    w = int(SMOOTH_CUT * h / dl)
+    off = np.arange(-w, w + 1)
+    d = off * dl  # distance in ln r*
+    src = np.arange(J)[:, None] + off[None, :]  # (J, 2w + 1)
+    ok = (src >= 0) & (src < J)
+    ok &= good[np.clip(src, 0, J - 1)] & good[:, None]
+    # the kernel alone, no precision weights: weights 1/s2 from the same photons as the values they weight
+    # correlate with them (a heavy photon raises D and V together) and bias sparse tables; unweighted, the
+    # smoother has fixed coefficients
+    K = np.where(ok, np.exp(-0.5 * (d / h) ** 2)[None, :], 0.0)
+    X = d[:, None] ** np.arange(degree + 1)  # (o, p)
+    # a target with too few filled bins within two bandwidths (a sparse far tail, the emptiest core bins) is
+    # kept as it is: its row of W is the unit row
+    lone = ok[:, np.abs(off) * dl <= 2.0 * h].sum(axis=1) < 2 * (degree + 1)
+    K[lone] = 0.0
+    K[lone, w] = 1.0
+    A = np.einsum("to,op,oq->tpq", K, X, X)
+    A[lone | ~good] = np.eye(degree + 1)  # rows not smoothed (kept as they are below)
+    # the local fit's value at the target: e1' (X'KX)^-1 X'K (Fan & Gijbels 1996, Local Polynomial Modelling,
+    # eq. 3.5), one row of the linear smoother W per target
+    Wb = np.linalg.solve(A, (K[:, :, None] * X[None, :, :]).transpose(0, 2, 1))[:, 0, :]  # (t, o)
+    W = sparse.csr_matrix((Wb[ok], (np.nonzero(ok)[0], src[ok])), shape=(J, J))
+    # a pilot P: the same smoother on ln D (smooth, any bias of it is a smooth factor the next step restores);
+    # then D~ = P W (D/P), linear in the photons' weights, unbiased wherever D/P is locally cubic
+    lnP = np.where(good, W @ np.where(good, lnD, 0.0), lnD)
+    y = np.where(good, np.exp(np.clip(lnD - lnP, -50.0, 50.0)), 0.0)
+    vy = np.where(good, s2 * y * y, 0.0)  # Var(D/P) = V/P^2
+    yt = W @ y
+    keep = good & (yt > 0.0)  # (a ratio smoothed to <= 0 in a sparse row: that bin stays raw)
+    C = (W @ sparse.diags(vy) @ W.T).tocoo()  # Cov(D~/P) = W diag(V/P^2) W'
+    # Cov(D~) = diag(P) C diag(P); its absolute row sums bound it (diagonally dominant remainder: Gershgorin):
+    # V~_j = P_j sum_k |C_jk| P_k, in logs (D spans hundreds of e-folds at large rho)
+    with np.errstate(divide="ignore"):
+        e = np.log(np.abs(C.data)) + lnP[C.col] - lnP[C.row]
+    top = np.full(J, -np.inf)
+    np.maximum.at(top, C.row, e)
+    top = np.where(np.isfinite(top), top, 0.0)
+    ln_rowsum = top + np.log(np.bincount(C.row, np.exp(e - top[C.row]), minlength=J) + 1e-300)
+    outD, outV = lnD.copy(), lnV.copy()
+    outD[keep] = lnP[keep] + np.log(yt[keep])
+    outV[keep] = 2.0 * lnP[keep] + ln_rowsum[keep]
+    return outD, outV, np.flatnonzero(keep), W, vy, y
+
+
+def _bin_width(tab: MCTable) -> float:
+    le = np.log(tab.edges)
+    dl = float(le[1] - le[0])
+    if not np.allclose(np.diff(le), dl, rtol=1e-6):
+        raise InputError("smoothing needs a table of geometric bins in r* (as tabulate makes)", name="table")
+    return dl
+
+
+def smooth_table(tab: MCTable, bandwidth: float = SMOOTH_BANDWIDTH, degree: int = SMOOTH_DEGREE) -> MCTable:
+    """The table with each ln rho row of ln D smoothed in ln r* by a local polynomial (issue 15, item 5).
+
+    Why: the data's annuli are integrated over the fine bins after scaling by musp, so a fit's derivatives
+    d ln M / d ln musp read the density at the annuli's edges, fine bin by fine bin, and carry each bin's
+    independent MC noise (+-0.3-0.8 per annulus): a per-theta variance cannot hold that. Smoothed over a scale
+    (``bandwidth``, the Gaussian kernel's sd in ln r*) far above a posterior's width in ln musp, the table's
+    error is nearly constant over the posterior, as a variance at the fit's theta assumes.
+
+    How: per row, weighted local polynomial regression of degree ``degree`` of y = ln D + s2/2 on ln r*
+    (s2 = V/D^2, the bin's relative variance; weights kernel/s2), a linear smoother y~ = W y (Fan & Gijbels
+    1996, eq. 3.5), so Cov(ln D~) = W diag(s2) W' (first order in the bins' relative errors). The smoothed
+    bins are correlated over the kernel's width; the table keeps one variance per bin, so each bin's V~ is
+    D~^2 times the absolute row sum of that covariance: diag(sum_k |C_jk|) - C is diagonally dominant, hence
+    positive semi-definite (Gershgorin), and the fit's covariance F diag(V~) F' over the annuli bounds the
+    smoothed table's F C F' from above (intervals conservative, not narrow). Bins continued by the diffusion
+    asymptote (``tail``) and the core are kept as they are. The stored npz stays raw; :func:`load_table`
+    smooths the fit tables when loading them.
+    """
+    try:
+        h = float(bandwidth)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"smoothing bandwidth must be a number (ln r*), got {bandwidth!r}",
+                         name="smooth") from err
+    if not (0.02 <= h <= 2.0):
+        raise InputError(f"smoothing bandwidth must be within 0.02-2 in ln r* (the table's bins are "
+                         f"{math.log(tab.edges[1] / tab.edges[0]):.3f} wide), got {bandwidth!r}; 0 for none",
+                         name="smooth")
+    if degree not in (1, 2, 3):
+        raise InputError(f"smoothing degree must be 1, 2 or 3, got {degree!r}", name="degree")
+    dl = _bin_width(tab)
+    lnD: dict[str, np.ndarray] = {}
+    lnV: dict[str, np.ndarray] = {}
+    for d in tab.lnD:
+        rows = [_smooth_row(tab.lnD[d][i], tab.lnV[d][i], tab.tail[d][i], dl, h, degree)[:2]
+                for i in range(tab.u.size)]
+        lnD[d] = np.stack([r[0] for r in rows])
+        lnV[d] = np.stack([r[1] for r in rows])
+    meta = dict(tab.meta, smooth_bandwidth=h, smooth_degree=int(degree))
+    return replace(tab, lnD=lnD, lnV=lnV, meta=meta)
+
+
+def smoothing_risk(tab: MCTable, bandwidth: float, degree: int = SMOOTH_DEGREE, detection: str = "camera") -> float:
+    """Stein's unbiased risk of the smoothed ln D per bin, in units of each bin's own variance, over the table's
+    smoothed bins: mean of (y~ - y)^2/s2 - 1 + 2 W_jj (Stein 1981, Ann. Stat. 9:1135; for a linear smoother of
+    independent Gaussian errors). 1 is no smoothing's risk; the bandwidth rule reads its minimum."""
+    dl = _bin_width(tab)
+    tot, num = 0.0, 0
+    for i in range(tab.u.size):
+        _, _, idx, W, vy, y = _smooth_row(tab.lnD[detection][i], tab.lnV[detection][i], tab.tail[detection][i],
+                                          dl, float(bandwidth), degree)
+        res = (W @ y - y)[idx]
+        tot += float(np.sum(res * res / vy[idx]) - idx.size + 2.0 * W.diagonal()[idx].sum())
+        num += idx.size
+    return tot / max(num, 1)
+
+
 def table_name(g: float, n: float, kind: str) -> str:
     return f"mc_g{g:.2f}_n{n:.3f}_{kind}.npz"
 
 
-_TABLES: dict[tuple[float, float, str], MCTable] = {}
+_TABLES: dict[tuple[float, float, str, float], MCTable] = {}
 _TABLES_LOCK = threading.Lock()
 
 
@@ -129,15 +254,27 @@ def available_tables(kind: str = "fit") -> list[tuple[float, float]]:
     return sorted(out)
 
 
-def load_table(g: float, n: float, kind: str = "fit") -> MCTable:
+def load_table(g: float, n: float, kind: str = "fit", smooth: float | None = None) -> MCTable:
     """The shipped table of (g, n) and ``kind`` ("fit" or "world"), cached; InputError naming the available
-    ones when there is none."""
+    ones when there is none. ``smooth``: the bandwidth in ln r* of :func:`smooth_table`, 0 for the raw table;
+    None: the fit's tables smoothed by SMOOTH_BANDWIDTH, the world's raw (the world is the truth the simulated
+    rig renders; its own error is made small by photons, docs/physics.md section 15)."""
     if kind not in TABLE_KINDS:
         raise InputError(f"table kind must be one of {TABLE_KINDS}, got {kind!r}", name="table")
-    key = (round(float(g), 2), round(float(n), 3), kind)
+    h = default_smoothing(kind) if smooth is None else smooth
+    try:
+        h = float(h)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"smooth must be a bandwidth in ln r* (0: none), got {smooth!r}", name="smooth") from err
+    key = (round(float(g), 2), round(float(n), 3), kind, h)
     with _TABLES_LOCK:
         if key in _TABLES:
             return _TABLES[key]
+    if h != 0.0:
+        tab = smooth_table(load_table(g, n, kind, 0.0), h)
+        with _TABLES_LOCK:
+            _TABLES[key] = tab
+        return tab
     res = resources.files("labrig.analysis").joinpath("psf_tables", table_name(key[0], key[1], kind))
     if not res.is_file():
         have = ", ".join(f"(g={a:g}, n={b:g})" for a, b in available_tables(kind)) or "none"
@@ -148,6 +285,11 @@ def load_table(g: float, n: float, kind: str = "fit") -> MCTable:
     with _TABLES_LOCK:
         _TABLES[key] = tab
     return tab
+
+
+def default_smoothing(kind: str) -> float:
+    """The bandwidth :func:`load_table` smooths a table of ``kind`` with: the fit's SMOOTH_BANDWIDTH, the world's 0."""
+    return SMOOTH_BANDWIDTH if kind == "fit" else 0.0
 
 
 def tabulate(runs: list[dict[str, Any]], g: float, n: float, *, kind: str = "fit", seeds: tuple[int, ...] = (),

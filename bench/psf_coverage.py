@@ -110,11 +110,17 @@ def capture_session(folder: Path, seed: int, samples: list[str], lines: list[str
     return Path(session_path)
 
 
+#: --smooth: the mc fit table's smoothing bandwidth in ln r* (None: the model's default; 0: the raw table)
+MC_SMOOTH: float | None = None
+
+
 def model_settings(model: str, kind: str) -> dict[str, Any]:
     from labrig.ui.demo import SAMPLE_OPTICS
 
     optics = SAMPLE_OPTICS[kind]
-    return dict(optics) if model == "mc" else {"n": optics["n"]}
+    if model != "mc":
+        return {"n": optics["n"]}
+    return dict(optics) if MC_SMOOTH is None else dict(optics, smooth=MC_SMOOTH)
 
 
 def fit_seed(session_path: Path, models: list[str], *, seed: int, texture: str = "auto") -> list[dict[str, Any]]:
@@ -381,9 +387,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="fit_session's texture mode: the profile's full covariance where the texture estimate finds "
                          "one (auto, the default), always (on), or independent bins (off: the likelihood before "
                          "2026-12-25)")
+    ap.add_argument("--smooth", type=float, default=None,
+                    help="the mc fit table's smoothing bandwidth in ln r* (default: the model's, "
+                         "analysis/psf_mc_tables.py SMOOTH_BANDWIDTH; 0: the raw table, as before 2026-12-25)")
     a = ap.parse_args(argv)
     if a.seeds < 1:
         ap.error("--seeds must be >= 1")
+    global MC_SMOOTH
+    MC_SMOOTH = a.smooth
     lines = [x.strip() for x in a.lines.split(",") if x.strip()]
     samples = [x.strip() for x in a.samples.split(",") if x.strip()]
     if not a.no_absolute and "white" not in samples:

@@ -25,16 +25,13 @@ def test_psf_spot_session_fits_match_simulated_sample(tmp_path, capsys):
     waists = {line["waist_mm"] for line in world["lasers"]}
     assert len(waists) == 1
     # the world renders exact transport (issue 15): fit the exact-transport model of the sample's g and n (the
-    # dipole is 3x off in mua on this world). Since the world's tables were traced with 5.3x the fit table's
-    # photons, the fit table's own Monte Carlo error, smooth across the annuli, is what remains of the misfit
-    # (docs/physics.md section 15): on this capture the green fit's residuals show it (runs z -3.3 at a -3
-    # threshold), so the command exits 3 and says so. Every other check must pass.
-    rc = main(["fit-psf", str(path), "--model", "mc", "--g", str(sample["g"]), "--n", str(sample["n"]),
-               "--beam-waist-mm", str(waists.pop())])
+    # dipole is 3x off in mua on this world); its fit is adequate, exit 0. (With the raw fit table the green
+    # fit's residuals had structure, runs z -3.3, from the table's noise as it moved with musp; the fit table is
+    # smoothed in ln r* since, docs/physics.md section 15, and that warning is gone.)
+    assert main(["fit-psf", str(path), "--model", "mc", "--g", str(sample["g"]), "--n", str(sample["n"]),
+                 "--beam-waist-mm", str(waists.pop())]) == 0
     out = json.JSONDecoder().raw_decode(capsys.readouterr().out)[0]
-    warnings = [w for f in out["fitted"] for w in f.get("warnings", [])]
-    assert rc == (3 if warnings else 0)
-    assert all(w.startswith("not adequate: the normalized residuals have structure") for w in warnings), warnings
+    assert [w for f in out["fitted"] for w in f.get("warnings", [])] == []
     assert {f["channel"] for f in out["fitted"]} == {"R", "G", "B"}
     for f in out["fitted"]:
         c = "RGB".index(f["channel"])

@@ -14,7 +14,8 @@ rule that chose the default). ``--small-tables N``: N independent small tables (
 of their own) fitted to the truth (the shipped fit and world tables combined by inverse variance), raw and smoothed:
 the 95 % / 68 % coverage of their Laplace intervals over the phantoms' 15 pairs, with no world error in the data.
 
-Run: ``python bench/psf_table_error.py`` (a few seconds); ``--small-tables 22`` (about 10 minutes, one core).
+Run: ``python bench/psf_table_error.py`` (a few seconds); ``--small-tables 22`` (about 10 minutes, one core;
+Laplace intervals, which on tables this noisy do not describe the flat mu_a-mu_s' ridge: docs/physics.md section 15).
 """
 
 from __future__ import annotations

@@ -22,6 +22,16 @@ from labrig.errors import ArchiveError
 MEASUREMENT_SETTINGS = frozenset({"beam_waist_mm", "channel"})
 
 
+def _mc_table_key(settings: dict[str, Any]) -> dict[str, Any]:
+    """What of the mc model's table enters a fit's fingerprint: its kind and smoothing bandwidth in ln r* (the
+    default's, :func:`labrig.analysis.psf_mc_tables.default_smoothing`, when the settings name none)."""
+    from labrig.analysis.psf_mc_tables import default_smoothing
+
+    kind = str(settings.get("table", "fit"))
+    smooth = settings.get("smooth")
+    return {"table": kind, "smooth": float(default_smoothing(kind) if smooth is None else smooth)}
+
+
 def fit_path(capture: str, channel: str, model: str) -> str:
     """The analysis path of one fit: ``psf/<capture>/<channel>/<model>``."""
     return f"psf/{capture}/{channel}/{model}"
@@ -339,6 +349,8 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                 key["white_reflectance"] = float(white_reflectance)
             if cap_texture != "off":  # the likelihood's covariance follows the texture estimate (absent: as before)
                 key["texture"] = cap_texture
+            if model == "mc":  # the table as the model reads it: a fit on the raw table is not one on the smoothed
+                key["mc_table"] = _mc_table_key(ch_settings)
             if absolute == "prior":  # the calibration's error: the prior and what it came from (a new white
                 # capture, reflectance or its sd refits; the fixed mode's fingerprint is as it was)
                 prior, cal_key = _prior_for(session, cap, ch, calibrations, float(white_reflectance or 0.0),

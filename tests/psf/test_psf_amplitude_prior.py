@@ -287,3 +287,22 @@ def test_a_wrong_stated_reflectance_is_said_as_a_calibration_conflict(rig, tmp_p
     (entry,) = json.loads(out.out)["fitted"]
     check = entry["amplitude"]["check"]
     assert check["free"] == pytest.approx(0.90 / 0.99, rel=0.03) and check["z"] < -3
+
+
+def test_the_fingerprint_names_the_mc_table_as_the_model_reads_it(rig):
+    # a fit on the raw table (smooth 0) is another fit than one on the smoothed table the model loads by default
+    from labrig.analysis.psf_mc_tables import SMOOTH_BANDWIDTH
+    from labrig.psf_archive import FitJob, plan_fits
+    from labrig.session import open_session
+
+    def first(settings):
+        with open_session(rig.phantom) as s:
+            for job in plan_fits(s, model="mc", settings=settings, flat_capture="0001_white"):
+                assert isinstance(job, FitJob)
+                return job.fingerprint
+        raise AssertionError("no fit planned")
+
+    default = first({"g": 0.6, "n": 1.41})
+    raw = first({"g": 0.6, "n": 1.41, "smooth": 0.0})
+    stated = first({"g": 0.6, "n": 1.41, "smooth": SMOOTH_BANDWIDTH})
+    assert raw != default and stated != raw

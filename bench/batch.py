@@ -216,9 +216,11 @@ def main() -> int:
             os.environ[MALLOC_TRIM] = USER_MALLOC_TRIM
         ceiling: list[tuple[float, float, float]] = []  # (ratio, CPU s per fit alone, CPU s per fit two at once)
         try:
-            with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+            # each process warms itself as it starts (a warm-up task could go to either process, leaving one cold)
+            with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"), initializer=_fits_alone,
+                                     initargs=(jobs[:1],)) as pool:
                 halves = [jobs[0::2], jobs[1::2]]
-                list(pool.map(_fits_alone, [h[:1] for h in halves]))  # both processes up and warm
+                list(pool.map(time.sleep, [0.5, 0.5]))  # both processes started (the second while the first sleeps)
                 for rep in range(a.repeats):  # alternating, as above
                     for which in (("one", "two") if rep % 2 == 0 else ("two", "one")):
                         if which == "one":

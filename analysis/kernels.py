@@ -417,8 +417,56 @@ def kernel_table(source, target, nsr: PowerLaw | None, noise: float | NoiseSpect
     n = int(math.ceil(f_max / df)) + 2
     f = np.arange(n) * df
     vals = wiener_kernel(f, source, target, wiener_lambda(nsr, noise, f), _share(noise, f))
+    if source is not None and nsr is not None:
+        vals = _noise_band(vals, f, source, nsr, noise, df, f_max / math.sqrt(2.0))
     KERNEL_CACHE.put(key, vals)
     return vals
+
+
+#: The band of a change kernel ends where what lies beyond it adds less than this many standard deviations of the
+#: map's own noise to the output (the padding's rule, :func:`pad_radius_px`, in frequency).
+BAND_TAIL_SIGMA = 0.02
+
+
+def _square_arc(f: np.ndarray, a: float) -> np.ndarray:
+    """Length of the circle of radius ``f`` inside the square [-a, a]^2 (the FFT grid's band, cycles/mm)."""
+    out = 2.0 * np.pi * f
+    out_side = f > a
+    if np.any(out_side):
+        fo = f[out_side]
+        c = np.clip(a / fo, 0.0, 1.0)
+        out[out_side] = 4.0 * fo * np.maximum(np.arcsin(c) - np.arccos(c), 0.0)
+    return out
+
+
+def _noise_band(vals: np.ndarray, f: np.ndarray, source: RadialTransfer, nsr: PowerLaw, noise: float | NoiseSpectrum,
+                df: float, half_band: float) -> np.ndarray:
+    """The kernel table set to 0 beyond the frequency past which the output it would make has a variance under
+    (BAND_TAIL_SIGMA sigma)^2, sigma the map's noise: a blur's exact ratio H_t/H_s tends to 0 far more slowly than
+    the noise-limited kernels did, and its far band carries only attenuated noise.
+
+    Per-pixel normalized spectra (white noise of variance s^2 has power s^2, :class:`~labrig.analysis.spectra.
+    PowerLaw`): a field's variance is p^2 times the integral of its spectrum over the band, p = 1 / (2 a), and the
+    observed map's spectrum is S_y = |H_s|^2 S_x + N (:func:`~labrig.analysis.spectra.fit_power_law`). The dropped
+    variance p^2 sum_{f > f_c} K^2 S_y L(f) df (L: the circle's length inside the band) is held to
+    (BAND_TAIL_SIGMA)^2 p^2 sum N L df."""
+    nz = np.flatnonzero(vals)
+    if nz.size == 0:
+        return vals
+    hs = np.asarray(source(f), dtype=np.float64)
+    n_f = noise(f) if isinstance(noise, NoiseSpectrum) else np.full_like(f, float(noise) ** 2)
+    if not np.any(n_f > 0):
+        return vals
+    s_y = hs * hs * np.where(f > 0, nsr(f), 0.0) + n_f
+    length = _square_arc(f, half_band) * df
+    noise_var = float(np.sum(n_f * length))
+    tail = np.cumsum((vals * vals * s_y * length)[::-1])[::-1]  # tail[i]: the output variance from f >= f[i]
+    ok = np.flatnonzero(tail <= BAND_TAIL_SIGMA**2 * noise_var)
+    if ok.size == 0 or ok[0] > nz[-1]:
+        return vals
+    cut = vals.copy()
+    cut[ok[0]:] = 0.0
+    return cut
 
 
 def _share(noise: float | NoiseSpectrum, f: np.ndarray) -> np.ndarray | None:

@@ -18,7 +18,8 @@ noise floor that labrig fits). ``--noise 0`` gives the noise-free scene, where t
   sharpens), so each map takes one forward FFT and one inverse per channel; the shading's one forward FFT serves
   its three channel kernels. Reflection padding only as wide as the kernel's tail reaches above the map's noise
   (``kernels.pad_radius_px``: the edge error it leaves is under half the noise's standard deviation); kernel
-  grids cut to their band (values under u/N dropped, no subnormals); the result formed as
+  grids cut to their band (values under u/N dropped, no subnormals; a noisy map's kernel also beyond the
+  frequency past which it would add under 0.02 of the noise's sd, kernels._noise_band); the result formed as
   ``max(diffuse, floor) * T[h]/h * T[s]/s`` in planes (no density log/exp pass), its elementwise work in
   cache-sized blocks on the same number of threads as the FFTs; kernels cached.
   "warm" reuses the kernels, "cold" runs after ``clear_cache`` (kernel design and radii), "the process's first

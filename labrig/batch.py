@@ -207,7 +207,8 @@ def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dic
                  gain_e_per_count: float | None = None, read_noise_e: float | None = None, n_bins: int = 40,
                  refit: bool = False, flat_capture: str | None = None, samples: Any = None,
                  white_reflectance: float | None = None, white_reflectance_sd: float | None = None,
-                 log: TextIO | None = None, max_open: int = MAX_OPEN_SESSIONS) -> dict[str, Any]:
+                 texture: str = "auto", log: TextIO | None = None,
+                 max_open: int = MAX_OPEN_SESSIONS) -> dict[str, Any]:
     """Fit the PSF captures of many sessions on a Dask cluster, as :func:`labrig.psf_archive.fit_session` does
     each (the same fits, seeds, fingerprints and records).
 
@@ -233,7 +234,7 @@ def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dic
     opts: dict[str, Any] = dict(model=model, settings=settings, seed=seed, amplitude=amplitude, max_steps=max_steps,
                 nwalkers=nwalkers, gain_e_per_count=gain_e_per_count, read_noise_e=read_noise_e, n_bins=n_bins,
                 refit=refit, flat_capture=flat_capture, samples=samples, white_reflectance=white_reflectance,
-                white_reflectance_sd=white_reflectance_sd)
+                white_reflectance_sd=white_reflectance_sd, texture=texture)
 
     def finish(o: _Open) -> None:
         o.out["fitted"] = [e for _i, e in sorted(o.out["fitted"], key=lambda ie: ie[0])]  # the serial order

@@ -70,6 +70,8 @@ def test_equal_to_serial_and_fingerprints_hold_across_batches(serial, cluster, t
     assert fit_session(str(paths[0]), **FIT)["fitted"] == []  # and so does the serial command
     changed = fit_sessions(client, [str(paths[1])], **{**FIT, "seed": 4})  # another seed is another fit
     assert changed["fits"] == 2
+    textured = fit_sessions(client, [str(paths[2])], **{**FIT, "texture": "on"})  # the texture mode reaches the fits
+    assert textured["fits"] == 2 and fit_session(str(paths[2]), **{**FIT, "texture": "on"})["fitted"] == []
 
 
 def test_a_worker_killed_mid_run_has_its_tasks_retried(serial, cluster, tmp_path):
@@ -149,3 +151,16 @@ def test_samples_and_the_white_calibration_reach_every_session(serial, cluster, 
     cal = fit_sessions(client, one, **fixed, amplitude="prior", white_reflectance=0.99, white_reflectance_sd=0.01)
     (only,) = cal["sessions"]
     assert only["status"] != "done" and "white" in json.dumps(only).lower()
+
+
+def test_the_texture_option_reaches_the_fits(serial, cluster, tmp_path, capsys):
+    # labrig batch fit-psf took --texture from fit-psf's options and dropped it (the fits used "auto")
+    cl, _client = cluster
+    (a,) = _copies(serial, tmp_path, n=1)
+    rc = main(["batch", "fit-psf", str(a), "--scheduler", cl.scheduler_address, "--n", "1.4", "--seed", "3",
+               "--nwalkers", "16", "--max-steps", "600", "--accept-warnings", "--texture", "on"])
+    capsys.readouterr()
+    assert rc == 0
+    with open_session(a) as s:
+        modes = {s.analysis(x)[1]["covariance"] for x in s.analyses() if x.startswith("psf/")}
+    assert modes == {"full"}, modes

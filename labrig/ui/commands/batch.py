@@ -105,7 +105,7 @@ def run_fit_psf(args: argparse.Namespace) -> int:
                                max_steps=args.max_steps, nwalkers=args.nwalkers,
                                gain_e_per_count=args.gain_e_per_count, read_noise_e=args.read_noise_e,
                                n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture, samples=samples,
-                               **absolute)
+                               texture=args.texture or "auto", **absolute)
     print(json.dumps(summary, indent=args.indent if args.indent > 0 else None, default=str))
     rc = 0
     for s in summary["sessions"]:

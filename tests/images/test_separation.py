@@ -161,13 +161,19 @@ def test_paper_pca_plane_fails_under_strong_shading_but_gradient_does_not():
     assert max(basis_error_deg(B) for B in Bs) < 1.0
 
 
-def test_region_search_avoids_skin_that_breaks_the_model():
-    # Right third: the pigments vary together (a lesion, say): not independent, ICA is biased there.
-    d, cm, ch, _ = skin(4, ("laplace", "uniform"), shape=(240, 480))
+def lesion_skin() -> np.ndarray:
+    """Skin whose right third breaks the model: the pigments vary together there (a lesion, say), not
+    independent, so ICA is biased on it (240 x 480 densities)."""
+    d, _, _, _ = skin(4, ("laplace", "uniform"), shape=(240, 480))
     rng = np.random.default_rng(5)
     cm2 = texture("laplace", rng, (240, 160))
     ch2 = 0.3 + 0.8 * (cm2 - 0.3) + 0.5 * (texture("uniform", rng, (240, 160)) - 0.3)
     d[:, 320:] = np.stack([cm2, ch2, np.full_like(cm2, 0.2)], -1) @ TRUE_B.T + BIAS
+    return d
+
+
+def test_region_search_avoids_skin_that_breaks_the_model():
+    d = lesion_skin()
     whole = sep.separate(d, region=(slice(None), slice(None)))
     res = sep.separate(d)
     assert res.region.c1 <= 330, res.region
@@ -398,13 +404,9 @@ def test_physical_flag_for_negative_pigment_vectors():
 
 
 def test_a_painted_region_takes_its_pixels_not_its_box():
-    # The right third breaks the model (as above); a painted mask over the left two thirds and a 4-row stroke
-    # across the top has the whole image as its box: ICA on the box is biased, on the painted pixels it is not.
-    d, _, _, _ = skin(4, ("laplace", "uniform"), shape=(240, 480))
-    rng = np.random.default_rng(5)
-    cm2 = texture("laplace", rng, (240, 160))
-    ch2 = 0.3 + 0.8 * (cm2 - 0.3) + 0.5 * (texture("uniform", rng, (240, 160)) - 0.3)
-    d[:, 320:] = np.stack([cm2, ch2, np.full_like(cm2, 0.2)], -1) @ TRUE_B.T + BIAS
+    # A painted mask over the left two thirds and a 4-row stroke across the top has the whole image as its box:
+    # ICA on the box takes the lesion in and is biased, ICA on the painted pixels is not.
+    d = lesion_skin()
     painted = np.zeros((240, 480), dtype=bool)
     painted[:, :320] = True
     painted[:4, :] = True

@@ -4,20 +4,13 @@ backgrounds stay out. ``python bench/real_images.py`` prints the five-tone table
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
-
-BENCH = Path(__file__).resolve().parents[2] / "bench" / "real_images.py"
+from _labrig_testing.benches import load_bench
 
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
-    spec = importlib.util.spec_from_file_location("real_images_bench", BENCH)
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench("real_images")
     folder = tmp_path_factory.mktemp("tones")
     session = bench.sim_tone_session(folder, tones=(0.25, 2.4), sensor=(320, 240))
     return bench, bench.sim_tone_scenes(session, tones=(0.25, 2.4))

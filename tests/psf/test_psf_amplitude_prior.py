@@ -4,15 +4,14 @@ amplitude error, the bad inputs, and the fingerprint."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import re
 import warnings
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from _labrig_testing.benches import load_bench
 from scipy import integrate, stats
 
 from labrig.analysis.psf_fit import fit_psf
@@ -28,7 +27,6 @@ from labrig.psf_absolute import (
     power_reading,
 )
 
-BENCH = Path(__file__).resolve().parents[2] / "bench" / "psf_coverage.py"
 THETA = np.array([0.02, 1.0])  # mu_a, mu_s' (1/mm)
 
 
@@ -163,10 +161,7 @@ def test_photon_transfer_recovers_the_gain_of_simulated_frames():
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    spec = importlib.util.spec_from_file_location("psf_coverage_for_prior", BENCH)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_bench("psf_coverage")
 
     def make(name: str, samples: list[str]) -> str:
         return str(mod.capture_session(tmp_path_factory.mktemp(name), 1000, samples, ["green"]))

@@ -5,12 +5,11 @@ covariance; a wrong mode is refused naming the input."""
 
 from __future__ import annotations
 
-import importlib.util
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
+from _labrig_testing.benches import load_bench
 
 from labrig.errors import InputError
 from labrig.psf_archive import fit_path, fit_session
@@ -19,15 +18,10 @@ from labrig.ui.demo import SAMPLE_OPTICS
 
 pytestmark = pytest.mark.slow
 
-BENCH = Path(__file__).resolve().parents[2] / "bench" / "psf_coverage.py"
-
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    spec = importlib.util.spec_from_file_location("psf_coverage", BENCH)
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_bench("psf_coverage")
     return bench.capture_session(tmp_path_factory.mktemp("tex"), 1000, ["phantom_0.5", "skin"], ["green"])
 
 

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy import optimize
+from _labrig_testing.benches import load_bench
 
 from labrig.analysis import psf_mc_tables as T
 from labrig.analysis.psf_mc import SMOOTH_BANDWIDTH, MCTransportModel, load_table, smooth_table, smoothing_risk
@@ -118,34 +118,19 @@ def test_defaults_and_bad_input():
         MCTransportModel.from_table("not a table")
 
 
-def _fit_z(model: MCTransportModel, y: np.ndarray, t: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    def nll(p: np.ndarray) -> float:
-        m, v = model.annulus_mean(a, b, np.exp(p[:2]), want_var=True)
-        V = math.exp(2 * p[2]) * v + (1e-3 * y) ** 2
-        out = 0.5 * float(np.sum((y - math.exp(p[2]) * m) ** 2 / V + np.log(V)))
-        return out if math.isfinite(out) else 1e30
-
-    res = optimize.minimize(nll, np.r_[np.log(t), 0.0], method="Nelder-Mead",
-                            options={"xatol": 1e-7, "fatol": 1e-9, "maxiter": 4000})
-    h, E = 2e-3, np.eye(3) * 2e-3
-    H = np.array([[(nll(res.x + E[i] + E[j]) - nll(res.x + E[i] - E[j]) - nll(res.x - E[i] + E[j])
-                    + nll(res.x - E[i] - E[j])) / (4 * h * h) for j in range(3)] for i in range(3)])
-    return (res.x[:2] - np.log(t)) / np.sqrt(np.abs(np.diag(np.linalg.inv(H))))[:2]
-
-
 def test_noise_free_fits_of_the_world_land_within_their_intervals():
     """The world's annulus means at the truth, fitted with the fit table (bench/psf_table_error.py): phantom_0.05
     blue and skin green, where the raw table's noise put the fit 2.4-3.6 sds off."""
     from labrig.sim.samples import phantom_series, skin_sample
 
-    e = np.geomspace(0.1, 12.0, 41)
-    a, b = e[:-1], e[1:]
+    bench = load_bench("psf_table_error")  # its noise-free fit, on its annuli
+    a, b, _, _ = bench.annuli()
     ph = {s.id: s for s in phantom_series()}["phantom_0.05"]
     sk = skin_sample()
     for (g, n), t in (((ph.g, ph.n), np.array([ph.mua[2], ph.musp[2]])),
                       ((0.8, 1.4), np.array([sk.mua[1], sk.musp[1]]))):
         y = MCTransportModel(g=g, n=n, table="world").annulus_mean(a, b, t)
-        raw = _fit_z(MCTransportModel(g=g, n=n, smooth=0.0), y, t, a, b)
-        smoothed = _fit_z(MCTransportModel(g=g, n=n), y, t, a, b)
+        raw = bench.fit_z(MCTransportModel(g=g, n=n, smooth=0.0), y, t)
+        smoothed = bench.fit_z(MCTransportModel(g=g, n=n), y, t)
         assert np.abs(raw).max() > 2.3  # the case: the raw table's fit misses
         assert np.abs(smoothed).max() < 2.0, (g, raw, smoothed)

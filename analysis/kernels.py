@@ -1,6 +1,11 @@
 """Radial transfer functions and the kernels designed from them: the Wiener-Hunt kernel that changes a PSF,
 its radius, and its band-limited grid on an FFT frame.
 
+The module stays whole (~700 lines): the kernel's formula (:func:`change_gain`), the noise it is regularized by
+(:class:`NoiseSpectrum`), its table, band, grid, radii and cache are one definition that the FFT engine
+(:mod:`labrig.analysis.deconvolution`) and the app's edit cache (:mod:`labrig.analysis.edit_cache`) both evaluate;
+split, the two would have to agree across files on every cut and rounding.
+
 Forward model (one colour channel, one component map)::
 
     y = h_s * x + n,            n white, variance sigma^2 per pixel

@@ -1,6 +1,10 @@
 """The app's local server: a Starlette application served by uvicorn, a JSON API and the page's assets, which
 ship in this package (``labrig/ui/app/static``; nothing from a CDN).
 
+One module (~660 lines, much of it this API's description): the guard and every route it stands in front of are
+read together when the security rules below are checked; the work behind the routes lives in
+:mod:`~labrig.ui.app.state`, :mod:`~labrig.ui.app.saving` and :mod:`~labrig.ui.app.reference`.
+
 Security (docs/app.md, "Security"), enforced by :class:`Guard` in front of every request before any route runs:
 it binds to 127.0.0.1 unless told otherwise; a random token in the printed URL is required on every request (the
 first load moves it into a ``SameSite=Strict; HttpOnly`` cookie, so later requests and image data carry it); the

@@ -147,7 +147,7 @@ class MCTransportModel(PSFModel):
             raise InputError(f"detection must be one of {DETECTIONS}, got {detection!r}", name="detection")
         self.detection = detection
         self.table_kind = table
-        self.table = load_table(self.g, self.n, table, smooth)
+        self.table = load_table(self.g, self.n, table, smooth, detection)
         self._ip = TableInterpolator(self.table, detection)
         self.rho_min, self.rho_max = self.table.rho_min, self.table.rho_max
         self.smooth = float(self.table.meta.get("smooth_bandwidth", 0.0))

@@ -170,6 +170,68 @@ def _smooth_row(lnD: np.ndarray, lnV: np.ndarray, tail: np.ndarray, dl: float, h
     return outD, outV, np.flatnonzero(keep), W, vy, y
 
 
+def _smooth_rows(lnD: np.ndarray, lnV: np.ndarray, tail: np.ndarray, dl: float, h: float, degree: int,
+                 chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """(ln D~, ln V~) of every ln rho row at once: :func:`_smooth_row`'s smoother, row by row the same numbers to
+    rounding (tests/psf/test_psf_mc_smooth.py holds them to it), done ``chunk`` rows at a time on (rows, J, 2w + 1)
+    bands and one block-diagonal sparse product (a table's 81 rows in ~0.25 s of CPU instead of ~0.4 s). Two
+    rearrangements of the same algebra: each row of W is e1' A^-1 X'K = (A^-1 e1)' X'K (A = X'KX symmetric), so one
+    right-hand side is solved instead of 2w + 1; Cov = (W diag(vy)) W' is one sparse product."""
+    I, J = lnD.shape
+    outD, outV = lnD.copy(), lnV.copy()
+    p = degree + 1
+    w = int(SMOOTH_CUT * h / dl)
+    off = np.arange(-w, w + 1)
+    O = off.size
+    d = off * dl
+    src = np.arange(J)[:, None] + off[None, :]  # (J, O)
+    srcc = np.clip(src, 0, J - 1)
+    inside = (src >= 0) & (src < J)
+    kern = np.exp(-0.5 * (d / h) ** 2)
+    X = d[:, None] ** np.arange(p)  # (O, p)
+    XX = (X[:, :, None] * X[:, None, :]).reshape(O, p * p)
+    near = np.abs(off) * dl <= 2.0 * h
+    for lo in range(0, I, chunk):
+        sl = slice(lo, min(lo + chunk, I))
+        lD, lV = lnD[sl], lnV[sl]
+        n = lD.shape[0]
+        s2 = np.exp(np.clip(lV - 2.0 * lD, -700.0, 700.0))
+        good = ~tail[sl] & (lD > -600.0) & (s2 < SMOOTH_MAX_REL ** 2)  # as _smooth_row: the bins smoothed
+        ok = inside[None] & good[:, srcc] & good[:, :, None]  # (n, J, O)
+        K = np.where(ok, kern, 0.0)
+        lone = ok[:, :, near].sum(axis=2) < 2 * p  # kept as they are: unit rows of W
+        K[lone] = 0.0
+        K[lone, w] = 1.0
+        A = (K.reshape(-1, O) @ XX).reshape(n, J, p, p)
+        A[lone | ~good] = np.eye(p)
+        e1 = np.zeros((n, J, p, 1))
+        e1[:, :, 0] = 1.0
+        # the local fit's value at the target, e1' (X'KX)^-1 X'K (Fan & Gijbels 1996, eq. 3.5)
+        Wb = K * (np.linalg.solve(A, e1)[..., 0] @ X.T)  # (n, J, O): W's band
+        Wb[~ok] = 0.0
+        lnP = np.where(good, np.einsum("ijo,ijo->ij", Wb, np.where(good, lD, 0.0)[:, srcc]), lD)
+        y = np.where(good, np.exp(np.clip(lD - lnP, -50.0, 50.0)), 0.0)
+        vy = np.where(good, s2 * y * y, 0.0)
+        yt = np.einsum("ijo,ijo->ij", Wb, y[:, srcc])
+        keep = good & (yt > 0.0)
+        ii, tt, oo = np.nonzero(ok)
+        N = n * J
+        rows, cols, wv = ii * J + tt, ii * J + src[tt, oo], Wb[ii, tt, oo]
+        Wv = sparse.csr_matrix((wv * vy.ravel()[cols], (rows, cols)), shape=(N, N))
+        C = (Wv @ sparse.csr_matrix((wv, (cols, rows)), shape=(N, N))).tocoo()  # W diag(V/P^2) W', per row block
+        lP = lnP.ravel()
+        with np.errstate(divide="ignore"):
+            e = np.log(np.abs(C.data)) + lP[C.col] - lP[C.row]
+        top = np.full(N, -np.inf)
+        np.maximum.at(top, C.row, e)
+        top = np.where(np.isfinite(top), top, 0.0)
+        ln_rowsum = top + np.log(np.bincount(C.row, np.exp(e - top[C.row]), minlength=N) + 1e-300)
+        oD, oV = outD[sl], outV[sl]
+        oD[keep] = lnP[keep] + np.log(yt[keep])
+        oV[keep] = 2.0 * lnP[keep] + ln_rowsum.reshape(n, J)[keep]
+    return outD, outV
+
+
 def _bin_width(tab: MCTable) -> float:
     le = np.log(tab.edges)
     dl = float(le[1] - le[0])
@@ -178,7 +240,8 @@ def _bin_width(tab: MCTable) -> float:
     return dl
 
 
-def smooth_table(tab: MCTable, bandwidth: float = SMOOTH_BANDWIDTH, degree: int = SMOOTH_DEGREE) -> MCTable:
+def smooth_table(tab: MCTable, bandwidth: float = SMOOTH_BANDWIDTH, degree: int = SMOOTH_DEGREE,
+                 detections: tuple[str, ...] | None = None) -> MCTable:
     """The table with each ln rho row of ln D smoothed in ln r* by a local polynomial (issue 15, item 5).
 
     Why: the data's annuli are integrated over the fine bins after scaling by musp, so a fit's derivatives
@@ -195,7 +258,8 @@ def smooth_table(tab: MCTable, bandwidth: float = SMOOTH_BANDWIDTH, degree: int 
     positive semi-definite (Gershgorin), and the fit's covariance F diag(V~) F' over the annuli bounds the
     smoothed table's F C F' from above (intervals conservative, not narrow). Bins continued by the diffusion
     asymptote (``tail``) and the core are kept as they are. The stored npz stays raw; :func:`load_table`
-    smooths the fit tables when loading them.
+    smooths the fit tables when loading them. ``detections``: smooth (and keep) only these (a model reads one);
+    None: all the table has.
     """
     try:
         h = float(bandwidth)
@@ -209,15 +273,17 @@ def smooth_table(tab: MCTable, bandwidth: float = SMOOTH_BANDWIDTH, degree: int 
     if degree not in (1, 2, 3):
         raise InputError(f"smoothing degree must be 1, 2 or 3, got {degree!r}", name="degree")
     dl = _bin_width(tab)
+    dets = tuple(tab.lnD) if detections is None else tuple(detections)
+    for d in dets:
+        if d not in tab.lnD:
+            raise InputError(f"detection must be one of {tuple(tab.lnD)} (the table's), got {d!r}", name="detection")
     lnD: dict[str, np.ndarray] = {}
     lnV: dict[str, np.ndarray] = {}
-    for d in tab.lnD:
-        rows = [_smooth_row(tab.lnD[d][i], tab.lnV[d][i], tab.tail[d][i], dl, h, degree)[:2]
-                for i in range(tab.u.size)]
-        lnD[d] = np.stack([r[0] for r in rows])
-        lnV[d] = np.stack([r[1] for r in rows])
+    for d in dets:
+        lnD[d], lnV[d] = _smooth_rows(tab.lnD[d], tab.lnV[d], tab.tail[d], dl, h, degree)
     meta = dict(tab.meta, smooth_bandwidth=h, smooth_degree=int(degree))
-    return replace(tab, lnD=lnD, lnV=lnV, meta=meta)
+    return replace(tab, lnD=lnD, lnV=lnV, core={d: tab.core[d] for d in dets}, tail={d: tab.tail[d] for d in dets},
+                   meta=meta)
 
 
 def smoothing_risk(tab: MCTable, bandwidth: float, degree: int = SMOOTH_DEGREE, detection: str = "camera") -> float:
@@ -239,7 +305,7 @@ def table_name(g: float, n: float, kind: str) -> str:
     return f"mc_g{g:.2f}_n{n:.3f}_{kind}.npz"
 
 
-_TABLES: dict[tuple[float, float, str, float], MCTable] = {}
+_TABLES: dict[tuple[float, float, str, float, str | None], MCTable] = {}
 _TABLES_LOCK = threading.Lock()
 
 
@@ -254,28 +320,39 @@ def available_tables(kind: str = "fit") -> list[tuple[float, float]]:
     return sorted(out)
 
 
-def load_table(g: float, n: float, kind: str = "fit", smooth: float | None = None) -> MCTable:
+def load_table(g: float, n: float, kind: str = "fit", smooth: float | None = None,
+               detection: str | None = None) -> MCTable:
     """The shipped table of (g, n) and ``kind`` ("fit" or "world"), cached; InputError naming the available
     ones when there is none. ``smooth``: the bandwidth in ln r* of :func:`smooth_table`, 0 for the raw table;
     None: the fit's tables smoothed by SMOOTH_BANDWIDTH, the world's raw (the world is the truth the simulated
-    rig renders; its own error is made small by photons, docs/physics.md section 15)."""
+    rig renders; its own error is made small by photons, docs/physics.md section 15). ``detection``: a smoothed
+    table holds only that detection (smoothing is the cost of loading, paid per process: a model reads one);
+    None: all of them. A raw table always holds all."""
     if kind not in TABLE_KINDS:
         raise InputError(f"table kind must be one of {TABLE_KINDS}, got {kind!r}", name="table")
+    if detection is not None and detection not in DETECTIONS:
+        raise InputError(f"detection must be one of {DETECTIONS}, got {detection!r}", name="detection")
     h = default_smoothing(kind) if smooth is None else smooth
     try:
         h = float(h)
     except (TypeError, ValueError) as err:
         raise InputError(f"smooth must be a bandwidth in ln r* (0: none), got {smooth!r}", name="smooth") from err
-    key = (round(float(g), 2), round(float(n), 3), kind, h)
+    gk, nk = round(float(g), 2), round(float(n), 3)
+    key = (gk, nk, kind, h, None if h == 0.0 else detection)
     with _TABLES_LOCK:
         if key in _TABLES:
             return _TABLES[key]
+        whole = _TABLES.get((gk, nk, kind, h, None))
     if h != 0.0:
-        tab = smooth_table(load_table(g, n, kind, 0.0), h)
+        if whole is not None and detection is not None:  # all detections smoothed already: the one asked for
+            tab = replace(whole, **{f: {detection: getattr(whole, f)[detection]}  # type: ignore[arg-type]
+                                    for f in ("lnD", "lnV", "core", "tail")})
+        else:
+            tab = smooth_table(load_table(g, n, kind, 0.0), h, detections=None if detection is None else (detection,))
         with _TABLES_LOCK:
             _TABLES[key] = tab
         return tab
-    res = resources.files("labrig.analysis").joinpath("psf_tables", table_name(key[0], key[1], kind))
+    res = resources.files("labrig.analysis").joinpath("psf_tables", table_name(gk, nk, kind))
     if not res.is_file():
         have = ", ".join(f"(g={a:g}, n={b:g})" for a, b in available_tables(kind)) or "none"
         raise InputError(f"no Monte Carlo table for g={g:g}, n={n:g} ({kind}); shipped: {have}. Make one with "

@@ -29,6 +29,10 @@ noise level and the plain method: PSNR to the input, high-frequency gain, clippi
 nominal transfer up to the frequency where the signal is above the noise; and what the model costs (reading the
 coding, the edit), as ratios in one run.
 
+Question 4 (issue 16, item 8): what moves the face's mean colour at x2 (``shift_decomposition``): labrig's path, the
+change without its mean gain, shading or hemoglobin changed alone, no fill, and the change with a reflecting skin edge
+(light exchanged only between skin pixels: the image's light conserved exactly), per photograph and pixel scale.
+
 Run: ``python bench/real_images.py``.
 """
 
@@ -440,8 +444,125 @@ def scene_for_speed(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     return np.round(linear_to_srgb(np.clip(lin, 0, 1)) * 255).astype(np.uint8), c
 
 
+def conserving_change(q: np.ndarray, weight: np.ndarray, kernels: list[np.ndarray], pad: int) -> list[np.ndarray]:
+    """The PSF change of a linear map ``q`` (h, w) with a reflecting skin edge, per channel kernel (rfft2 grids of
+    the frame padded by ``pad``): ``out(x) = q(x) + sum_x' K(x - x') w(x') (q(x') - q(x))
+    = K*(w q) + q (1 - K*w)``. Skin pixels exchange light pairwise (x gains K(x - x') w(x) w(x') (q(x') - q(x))
+    and x' loses the same, K symmetric), so ``sum w (out - q)`` is 0 and the blend ``in + w (out - in)`` moves
+    light only between skin pixels: none leaves into the backdrop and none comes from it (docs/physics.md,
+    section 7, "The face's mean colour at x2"). A reference for the decomposition, FFT with reflected padding."""
+    def conv(a: np.ndarray, kgrid: np.ndarray) -> np.ndarray:
+        ap = np.pad(a, pad, mode="reflect")
+        return np.fft.irfft2(np.fft.rfft2(ap) * kgrid, s=ap.shape)[pad:-pad, pad:-pad]
+
+    return [conv(weight * q, kg) + q * (1.0 - conv(weight, kg)) for kg in kernels]
+
+
+def shift_rows(x: np.ndarray, weight: np.ndarray, face: np.ndarray, basis: np.ndarray, white: np.ndarray,
+               source, target, pixel_mm: float, noise=None, pad: int = 200) -> dict[str, np.ndarray]:
+    """Issue 16, item 8: the face's mean shift at the change ``source -> target`` (per channel R, G, B: mean of the
+    output over ``face`` / mean of the input - 1) taken apart. ``x`` linear (h, w, 3), ``weight`` the skin map, both
+    cropped to the skin's box; ``face`` a bool region of it. Rows:
+
+    - ``labrig``: edit_skin as it is (fill, change, the skin's weighted mean restored by one gain per channel, blend);
+    - ``no mean gain``: the same without that gain (what the change itself moves);
+    - ``shading only`` / ``hemoglobin only``: the other map held at its skin mean in the separation (its change is
+      then the identity), with the gain;
+    - ``surround as is``: no fill, the box's own pixels around the skin (hair, backdrop), with the gain;
+    - ``reflecting, maps``: :func:`conserving_change` of h and s per channel, their product as labrig forms it, no
+      gain; ``reflecting, h s``: of their product; ``reflecting, diffuse``: of the diffuse itself (the plain method
+      with a reflecting edge: the light of the image is conserved exactly).
+    """
+    from labrig.analysis.channel_psf import as_transfers
+    from labrig.analysis.fill import push_pull_fill
+    from labrig.analysis.skin_edit import capped_targets, edit_skin
+    from labrig.analysis.translucency import Components
+
+    wb = np.where(np.all(x > 0, axis=2), weight, 0.0)
+    tgt = capped_targets(source, target, 2.0)
+    s_tr, t_tr = as_transfers(source), as_transfers(tgt)
+    hh, ww = wb.shape
+    fr = np.hypot(np.fft.fftfreq(hh + 2 * pad)[:, None], np.fft.rfftfreq(ww + 2 * pad)[None, :]) / pixel_mm
+    kernels = [t_tr[k](fr) / s_tr[k](fr) for k in range(3)]  # a blur: r = H_t / H_s exactly (section 7)
+
+    def shift(out: np.ndarray) -> np.ndarray:
+        return out[face].mean(axis=0) / x[face].mean(axis=0) - 1.0
+
+    def blend(e: np.ndarray, gain: bool) -> np.ndarray:
+        if gain:
+            e = e * (np.einsum("hw,hwc->c", wb, x) / np.einsum("hw,hwc->c", wb, e))
+        return x + wb[..., None] * (e - x)
+
+    jpeg = noise if hasattr(noise, "map_spectrum") else None  # a JPEG's noise per frequency, as retouch passes it
+    rows = {"labrig": shift(edit_skin(x, wb, source, target, pixel_mm, basis=basis, white=white, margin=0,
+                                      density_noise=None if jpeg is not None else noise, jpeg_noise=jpeg).image)}
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = -np.log(np.where(wb[..., None] > 0, x, 1.0) / white)
+    inv = np.linalg.inv(basis)
+    c = push_pull_fill(np.moveaxis(np.tensordot(d, inv.T, axes=1), -1, 0), wb)
+    filled = white * np.exp(-np.moveaxis(np.tensordot(basis, c, axes=1), 0, -1))
+
+    def change(cf: np.ndarray, img: np.ndarray) -> np.ndarray:
+        return np.asarray(change_translucency(img, None, Components(cf[0], cf[1], cf[2], basis), source, tgt,
+                                              pixel_mm, white=white, noise=noise).image)
+
+    e = change(c, filled)
+    rows["no mean gain"] = shift(blend(e, False))
+    for label, j in (("shading only", 1), ("hemoglobin only", 2)):
+        cj = c.copy()
+        cj[j] = float(np.sum(wb * c[j]) / np.sum(wb))
+        rows[label] = shift(blend(change(cj, filled), True))
+    xr = np.clip(x, 1e-4, None)
+    craw = np.moveaxis(np.tensordot(-np.log(xr / white), inv.T, axes=1), -1, 0)
+    rows["surround as is"] = shift(blend(change(craw, xr), True))
+    h = [np.exp(-basis[k, 1] * c[1]) for k in range(3)]
+    s = np.exp(-c[2])
+    ts = conserving_change(s, wb, kernels, pad)
+    rows["reflecting, maps"] = shift(blend(np.stack(
+        [filled[..., k] * conserving_change(h[k], wb, [kernels[k]], pad)[0] / h[k] * ts[k] / s for k in range(3)],
+        -1), False))
+    rows["reflecting, h s"] = shift(blend(np.stack(
+        [filled[..., k] * conserving_change(h[k] * s, wb, [kernels[k]], pad)[0] / (h[k] * s) for k in range(3)],
+        -1), False))
+    rows["reflecting, diffuse"] = shift(blend(np.stack(
+        [conserving_change(filled[..., k], wb, [kernels[k]], pad)[0] for k in range(3)], -1), False))
+    return rows
+
+
+def shift_decomposition(names: tuple[str, ...] = ("astronaut", "grace_hopper"),
+                        scales: tuple[float, ...] = (0.25, 0.5, 1.5)) -> None:
+    """Issue 16, item 8: what moves the face's mean colour at x2 (:func:`shift_rows`), per photograph and pixel scale
+    (the image's ICA-or-default basis and skin map as labrig translucency makes them)."""
+    from labrig.analysis.skin_edit import regularization_noise, skin_bbox
+    from labrig.retouch import basis_matrix, prepare
+
+    print("\nThe face's mean shift at x2 taken apart (%, R G B; docs/physics.md section 7): labrig's path, its parts, "
+          "and the change with a reflecting skin edge")
+    for name in names:
+        if name not in photos.available():
+            continue
+        photo = photos.PHOTOS[name]
+        img = read_image(photos.photo_path(name))  # type: ignore[arg-type]
+        x = img.rgb
+        face = photos.region_mask(x.shape[:2], photo.face, cut=photo.face_cut)
+        src = parse_psf_spec(photos.SOURCE_PSF)
+        for p in scales:
+            prep = prepare(x, img.encoding, method="components", pixel_mm=p, jpeg=getattr(img, "jpeg", None))
+            assert prep.basis is not None
+            w = np.asarray(prep.skin.weight, dtype=np.float64)
+            r0, r1, c0, c1 = box = skin_bbox(w, 8)
+            usable = (w[r0:r1, c0:c1] > 0) & np.all(x[r0:r1, c0:c1] > 0, axis=2)
+            noise, _ = regularization_noise(prep.density_noise, box, usable, prep.jpeg_noise)
+            rows = shift_rows(x[r0:r1, c0:c1], w[r0:r1, c0:c1], face[r0:r1, c0:c1], basis_matrix(prep.basis),
+                              prep.skin.white, src, src.scaled(2.0), p, noise=noise)
+            print(f"  {name} at {p:g} mm/px")
+            for label, v in rows.items():
+                print(f"    {label:<20} " + " ".join(f"{100 * a:+6.2f}" for a in v))
+
+
 def main() -> None:
     real_photographs()
+    shift_decomposition()
     jpeg_sharpening()
     jpeg_speed()
     tones()

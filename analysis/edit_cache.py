@@ -547,6 +547,61 @@ class SkinEditCache:
                              density_noise=self.density_noise, white=self.white_arg, edits=edits,
                              margin=self.margin, max_gain=max_gain, jpeg_noise=self.jpeg_noise, dtype=self.wdt).image
 
+    def compose_parts(self, basis: np.ndarray, target: Any, *,
+                      max_gain: float = MAX_GAIN) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(A, W)``, each shaped as ``rgb``, with ``edit(basis, target, edits=E, max_gain).image`` equal to
+        ``A + f(E) W`` for every JND setting ``E`` (to rounding), ``f(E)_k = exp(-(dm b_M + dh b_H + ds 1)_k)``
+        with ``dm, dh, ds`` the JND steps of :meth:`jnd_steps` times the settings.
+
+        Why it holds: a JND edit multiplies channel ``k`` of the JND-free change ``P`` and of the skin's mean
+        light it restores by the same ``f_k``, so the restored change ``f_k P_k expected_k / sum(w P_k)`` is
+        ``f_k Q_k``, and the blend with the input ``x`` by the skin weight ``w`` is ``(1 - w) x + w f_k Q_k``:
+        ``A = (1 - w) x`` (``x`` outside the box) does not depend on the basis, ``W = w Q`` on no JND setting.
+        The page composes a JND change from them (docs/app.md). None where ``edit`` runs ``edit_skin`` itself
+        (an input it refuses or treats specially)."""
+        b = np.asarray(basis, dtype=np.float64)
+        if not self.ok or not (max_gain >= 1.0):
+            return None
+        try:
+            bs = self._basis(b)
+            planes = self._change(bs, target, max_gain)
+        except _Fallback:
+            return None
+        p = np.array(np.moveaxis(planes, 0, -1), dtype=np.float64)
+        wb = self.wb
+        total = np.einsum("hw,hwc->c", wb, p)
+        if not np.all(total > 1e-300):  # _edit's floor of the sum: not a scale there
+            return None
+        p *= self.expected / total
+        r0, r1, c0, c1 = self.box
+        a = self.x.copy()
+        w = np.zeros_like(self.x)
+        if self.full_box:
+            a[r0:r1, c0:c1] = 0.0
+            w[r0:r1, c0:c1] = p
+        else:
+            wb3 = wb[..., None]
+            a[r0:r1, c0:c1] = (1.0 - wb3) * self.xb
+            w[r0:r1, c0:c1] = np.where(wb3 == 0, 0.0, wb3 * p)
+        return a, w
+
+    def jnd_future(self, basis: np.ndarray) -> Future | None:
+        """The JND steps ``edit`` uses for this basis, as a Future of a :class:`~labrig.analysis.jnd.JND`: the one
+        the JND thread runs after the basis' first preview, or one found now if there is none; None where
+        ``edit`` runs ``edit_skin`` itself. Call it as ``edit`` is called (one caller at a time); wait for the
+        result outside that caller's lock. A Future dropped for a later basis raises CancelledError: ask again."""
+        b = np.asarray(basis, dtype=np.float64)
+        if not self.ok:
+            return None
+        try:
+            bs = self._basis(b)
+        except _Fallback:
+            return None
+        if bs.jnd is None or bs.jnd.cancelled():
+            bs.jnd = Future()
+            bs.jnd.set_result(JND.for_colour(b, np.clip(bs.ref, 1e-6, None)))
+        return bs.jnd
+
     # -------------------------------------------------------------------------------------------- stages
     def _basis(self, b: np.ndarray) -> _Basis:
         key = tuple(b.ravel())

@@ -49,17 +49,17 @@ from typing import Any
 
 import numpy as np
 
-TARGETS_MS = {"basis_maps": 50, "basis_edited": 50, "jnd": 50, "scale_drag": 100, "scale_drag_steady": 100,
+TARGETS_MS = {"basis_maps": 50, "basis_edited": 50, "jnd": 50, "jnd_exact": 50, "scale_drag": 100, "scale_drag_steady": 100,
               "scale_release": 300, "basis_drag_maps": 50, "basis_drag_edited": 50}
 LABELS = {"basis_maps": "basis -> maps (1 MP)", "basis_edited": "basis -> edited (1 MP)",
-          "jnd": "JND -> edited (1 MP)", "scale_drag": "scale drag (0.25 MP)",
+          "jnd": "JND -> composed (1 MP)", "jnd_exact": "JND -> server's (1 MP)", "scale_drag": "scale drag (0.25 MP)",
           "scale_drag_steady": "scale drag, same basis", "scale_release": "scale release (1 MP)",
           "basis_drag_maps": "handle drag -> maps (0.25 MP)", "basis_drag_edited": "handle drag -> edited (0.25 MP)"}
 #: In-process rows with no browser twin.
 EXTRA: dict[str, str] = {}
 #: The page's render requests in one bench round, in order: the requests of each change (row, views, level: the
 #: edited preview's ``level`` or the maps' ``map_level``); a change's two requests may arrive in either order.
-ROUND = [(("basis_maps", "maps", 0), ("basis_edited", "edited", 0)), (("jnd", "edited", 0),),
+ROUND = [(("basis_maps", "maps", 0), ("basis_edited", "edited", 0)), (("jnd_exact", "edited", 0),),
          (("scale_drag", "edited", 1),), (("scale_drag_steady", "edited", 1),), (("scale_release", "edited", 0),),
          (("basis_drag_maps", "maps", 1), ("basis_drag_edited", "edited", 1))]
 
@@ -104,6 +104,7 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
     maps_views, edited_view = ["melanin", "hemoglobin", "shading"], ["edited"]
 
     cpu: dict[str, list[float]] = {}
+    sent_base: list[bool] = []
 
     def timed(key: str, fn: Any) -> float:
         c, t = time.process_time(), time.perf_counter()
@@ -115,6 +116,9 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
         maps = views == maps_views  # the page asks for the maps at map_level, as for the edited preview at level
         body = {"basis": basis, "edit": dict(edit), "level": 0 if maps else level, "map_level": level if maps else 0,
                 "views": views}
+        if not maps and level == 0:  # as the page asks: with the parts of a JND change (A once)
+            body["compose"] = True if sent_base else "base"
+            sent_base.append(True)
         return timed(key, lambda: app.post_render(body))
 
     def uncached(level: int, key: str = "") -> float:
@@ -127,7 +131,7 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
 
     render(0, maps_views)
     render(0, edited_view)  # the page's first paint
-    labels = {**LABELS, **EXTRA}
+    labels = {k: v for k, v in {**LABELS, **EXTRA}.items() if k != "jnd"}  # "jnd": composed in the page
     rows: dict[str, list[float]] = {k: [] for k in labels}
     base: dict[str, list[float]] = {k: [] for k in labels if k not in ("basis_maps", "basis_drag_maps")}
     load0 = os.getloadavg()
@@ -139,8 +143,8 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
         rows["basis_edited"].append(render(0, edited_view, "basis_edited"))
         base["basis_edited"].append(uncached(0, "basis_edited"))
         edit["hemoglobin"] = round(0.1 * (i + 1), 1)
-        rows["jnd"].append(render(0, edited_view, "jnd"))
-        base["jnd"].append(uncached(0, "jnd"))
+        rows["jnd_exact"].append(render(0, edited_view, "jnd_exact"))
+        base["jnd_exact"].append(uncached(0, "jnd_exact"))
         edit["scale"] = math.exp(round(math.log(2) + 0.01 * (i + 1), 4))
         rows["scale_drag"].append(render(1, edited_view, "scale_drag"))
         base["scale_drag"].append(uncached(1, "scale_drag"))
@@ -266,17 +270,29 @@ def main() -> int:
           f"{os.cpu_count()} CPU(s); load average {load_start:.1f} at the start")
     per_row = _handler_times(calls, args.n)
     print(f"{'change':28s} {'median ms':>10s} {'p95 ms':>8s} {'target':>8s}  met   median ms of it: server, "
-          "handler, response in, pixels put")
+          "handler; from the event: sent, headers in, body in, unpacked, pixels put")
     rows: dict[str, dict[str, Any]] = {}
     for key, label in LABELS.items():
         v = np.asarray(res[key], dtype=float)
         med, p95 = float(np.median(v)), float(np.percentile(v, 95))
         rows[key] = {"median_ms": med, "p95_ms": p95, "target_ms": TARGETS_MS[key], "n": int(v.size)}
         parts = np.median(np.asarray(res["parts"][key], dtype=float), axis=0)
-        hnd = float(np.median(per_row[key])) if per_row else float("nan")
+        hnd = float(np.median(per_row[key])) if per_row.get(key) else float("nan")
         rows[key]["median_parts_ms"] = {"server": parts[0], "handler": hnd, "response": parts[1], "put": parts[2]}
+        if parts.size >= 7:
+            rows[key]["median_parts_ms"].update({"sent": parts[4], "headers": parts[5], "unpacked": parts[6]})
         print(f"{label:28s} {med:10.1f} {p95:8.1f} {TARGETS_MS[key]:8d}  {'yes' if p95 <= TARGETS_MS[key] else 'no ':4s}"
-              f"  {parts[0]:6.1f} {hnd:6.1f} {parts[1]:6.1f} {parts[2]:6.1f}")
+              f"  {parts[0]:6.1f} {hnd:6.1f} " + (f"{parts[4]:6.1f} {parts[5]:6.1f} " if parts.size >= 7 else "")
+              + f"{parts[1]:6.1f} " + (f"{parts[6]:6.1f} " if parts.size >= 7 else "") + f"{parts[2]:6.1f}")
+    if res.get("compose_wait"):
+        cw = np.asarray(res["compose_wait"], dtype=float)
+        print(f"JND composed in the page in {sum(map(bool, res['jnd_composed']))} of {len(res['jnd_composed'])} changes; "
+              f"before each, the wait for its parts after the basis' preview was painted: median {np.median(cw):.1f} ms, "
+              f"max {cw.max():.1f} ms")
+    if res.get("idle_frame"):
+        fr = np.asarray(res["idle_frame"], dtype=float)
+        print(f"a frame with nothing new to paint (the page's afterPaint alone): median {np.median(fr):.1f} ms, "
+              f"p95 {np.percentile(fr, 95):.1f} ms")
     if not per_row:
         print("(handler times left out: the page's render requests were not the bench's rounds)")
     print(f"load average at the end of the browser run: {os.getloadavg()[0]:.1f}")

@@ -25,6 +25,11 @@ def unpack(data: bytes) -> tuple[dict, dict[str, np.ndarray]]:
     base = 4 + n
     views = {}
     for v in head["views"]:
+        if v.get("format") == "u16x3":  # 16-bit codes of three channels (a JND change's parts)
+            size = v["width"] * v["height"] * 6
+            views[v["name"]] = np.frombuffer(data[base + v["offset"]: base + v["offset"] + size],
+                                             dtype="<u2").reshape(v["height"], v["width"], 3)
+            continue
         size = v["width"] * v["height"] * 4
         views[v["name"]] = np.frombuffer(data[base + v["offset"]: base + v["offset"] + size],
                                          dtype=np.uint8).reshape(v["height"], v["width"], 4)
@@ -289,3 +294,52 @@ def test_no_skin_and_wrong_file_are_clear_errors(tmp_path, capsys):
     assert "bad.png" in err and "Traceback" not in err
     assert main(["app", str(tmp_path / "missing.png"), "--no-browser"]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_render_compose_parts_make_any_jnd_preview(app, level):
+    """A render asked with ``compose`` brings A and W (16-bit codes and scales) and B, and /api/jnd the steps:
+    A + f W, with f from the JND settings, the steps and B as the page forms it, is the server's own preview of
+    those settings (its linear values to the codes' rounding, its 8-bit pixels within one code)."""
+    from labrig.ui.app.server import to_srgb8
+
+    st = app.state
+    edit = {"scale": 1.6, "max_gain": 2.0}
+    body = {"basis": USER, "edit": edit, "level": level, "views": ["edited"], "compose": "base"}
+    code, data = app.client.post("/api/render", body)
+    assert code == 200
+    head, views = unpack(data)
+    meta = {v["name"]: v for v in head["views"]}
+    assert set(meta) == {"edited", "compose_w", "compose_a"}
+    assert all((meta[k]["x"], meta[k]["y"], meta[k]["width"], meta[k]["height"])
+               == (meta["edited"]["x"], meta["edited"]["y"], meta["edited"]["width"], meta["edited"]["height"])
+               for k in ("compose_w", "compose_a"))
+    a = views["compose_a"] * meta["compose_a"]["scale"]
+    w = views["compose_w"] * meta["compose_w"]["scale"]
+    b = np.array(head["compose"]["B"])
+    code, raw = app.client.post("/api/jnd", {"basis": USER, "level": level})
+    assert code == 200
+    steps = json.loads(raw)["steps"]
+    assert set(steps) == {"melanin", "hemoglobin", "shading", "melanin_down", "hemoglobin_down", "shading_down"}
+    bm, bh = np.array(USER["melanin"]), np.array(USER["hemoglobin"])
+    for m, h, s in [(0.0, 0.0, 0.0), (2.0, -3.5, 0.5), (-6.0, 4.0, -1.0)]:
+        d = {k: n * (steps[k] if n >= 0 else steps[k + "_down"])
+             for k, n in (("melanin", m), ("hemoglobin", h), ("shading", s))}
+        f = np.exp(-(d["melanin"] * b[:, 0] + d["hemoglobin"] * b[:, 1] + d["shading"] * b[:, 2]))
+        got = a + f * w
+        ref = st.preview(level, bm, bh, EditSettings.from_mapping({**edit, "melanin": m, "hemoglobin": h,
+                                                                   "shading": s}))
+        assert got.shape == ref.shape
+        # the codes' rounding: half a code of A's scale and of f W's
+        tol = 0.5 * meta["compose_a"]["scale"] + 0.5 * float(f.max()) * meta["compose_w"]["scale"] + 1e-12
+        assert float(np.max(np.abs(got - ref))) <= tol
+        assert int(np.max(np.abs(to_srgb8(got).astype(int) - to_srgb8(ref).astype(int)))) <= 1
+        if (m, h, s) != (0.0, 0.0, 0.0):
+            assert float(np.max(np.abs(got - a - w))) > 10 * tol  # the settings change the preview
+    # without "compose" nothing extra; a bad value is refused with the field named
+    head2, _ = unpack(app.client.post("/api/render", {**body, "compose": False})[1])
+    assert [v["name"] for v in head2["views"]] == ["edited"] and "compose" not in head2
+    code, data = app.client.post("/api/render", {**body, "compose": "yes"})
+    assert code == 400 and b"compose" in data
+    code, data = app.client.post("/api/jnd", {"basis": USER, "level": 3})
+    assert code == 400 and b"level" in data

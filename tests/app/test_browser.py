@@ -538,3 +538,48 @@ def test_request_order_and_no_stale_paint_in_chromium(app, browser, shots):
     finally:
         page.unroute("**/api/render")
         ctx.close()
+
+
+def test_jnd_change_composed_in_the_page_in_chromium(app, browser, shots):
+    """A JND slider's change is painted from the parts the server sent with the basis (no request while it moves):
+    the composed pixels are the server's preview of the same settings within one 8-bit code, and on release the
+    server's own preview follows and is painted after them."""
+    ctx, page = _open(browser, app.server)
+    try:
+        page.wait_for_function("() => !channels.maps.busy && !channels.edited.busy", timeout=TIMEOUT_MS)
+        res = page.evaluate("""async () => {
+            await composeSettled(10000);
+            if (!composeReady()) return { ready: false };
+            S.edit.hemoglobin = 2.5; S.edit.melanin = -1.5; S.edit.shading = 0.5;
+            const before = S.seq, ok = composeJnd(performance.now()), m = S.compose.meta;
+            const px = canvasOf("edited").getContext("2d").getImageData(m.x, m.y, m.width, m.height).data;
+            const h = unpack(await api("/api/render", { basis: S.basis, edit: editBody(S.edit), level: 0, views: ["edited"] }));
+            const v = h.images.edited, e = v.img.data;
+            let mx = 0;
+            for (let i = 0; i < e.length; i++) { const d = Math.abs(e[i] - px[i]); if (d > mx) mx = d; }
+            const A = S.composeA.codes;
+            return { ready: true, ok, mx, n: e.length, same: [v.meta.x, v.meta.y, v.meta.width, v.meta.height].join() === [m.x, m.y, m.width, m.height].join(),
+                     seq: S.shown.edited > before, a: A.length };
+        }""")
+        assert res["ready"] and res["ok"], res
+        assert res["same"] and res["n"] > 0 and res["a"] * 4 == res["n"] * 3
+        assert res["mx"] <= 1, res  # within one code of the server's preview
+        assert res["seq"]
+        # the slider, as a person moves it: composed while it moves (no render request), the server's on release
+        page.wait_for_function("() => !channels.edited.busy && !channels.edited.next", timeout=TIMEOUT_MS)
+        renders: list[int] = []
+        page.on("request", lambda r: renders.append(1) if r.url.endswith("/api/render") else None)
+        n0 = page.evaluate("() => S.trace.length")
+        page.evaluate("""() => { const el = $("hemoglobin"); el.value = "1.2"; el.dispatchEvent(new Event("input"));
+                                  el.value = "1.4"; el.dispatchEvent(new Event("input")); }""")
+        page.wait_for_function("(n) => S.trace.slice(n).filter(t => t[0] === 'composed').length === 2", arg=n0,
+                               timeout=TIMEOUT_MS)
+        assert renders == []
+        page.evaluate("""() => { const el = $("hemoglobin"); el.value = "1.6"; el.dispatchEvent(new Event("change")); }""")
+        page.wait_for_function("(n) => S.trace.slice(n).some(t => t[0] === 'edited' && t[3])", arg=n0, timeout=TIMEOUT_MS)
+        trace = page.evaluate("(n) => S.trace.slice(n)", n0)
+        assert [t[0] for t in trace] == ["composed", "composed", "composed", "edited"], trace
+        assert trace[-1][1] > trace[-2][1] and renders == [1]
+        _shot(page, shots, "12-jnd-composed.png")
+    finally:
+        ctx.close()

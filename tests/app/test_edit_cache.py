@@ -292,3 +292,31 @@ def test_jpeg_noise_is_edit_skins(tmp_path):
         ec.close()
     with pytest.raises(InputError, match="jpeg_noise"):
         SkinEditCache(prep.rgb, prep.skin, SOURCE, p, density_noise=prep.density_noise, jpeg_noise="q75")
+
+
+@pytest.mark.parametrize("full", [False, True], ids=["feathered", "skin-fills-box"])
+def test_compose_parts_are_the_edit_of_every_jnd_setting(full):
+    """A + f W (SkinEditCache.compose_parts, f from the JND steps of jnd_future and the basis) is edit_skin's image
+    for each JND setting of a basis and target, and A does not depend on the basis."""
+    prep = _patch(full=full)
+    cache = SkinEditCache(prep.rgb, prep.skin, SOURCE, 0.1, density_noise=prep.density_noise)
+    targets = [SOURCE.scaled(2.0), SOURCE.scaled(0.6)]
+    a_first = None
+    for bi, ti, gain in [(0, 0, 2.0), (1, 1, 1.3), (0, 1, np.inf)]:
+        b = BASES[bi]
+        a, w = cache.compose_parts(b, targets[ti], max_gain=gain)
+        if a_first is None:
+            a_first = a
+        assert np.array_equal(a, a_first)
+        steps = cache.jnd_future(b).result()
+        for m, h, s in [(0.0, 0.0, 0.0), (1.0, -2.0, 0.5), (-4.0, 3.0, -1.5)]:
+            e = Edits(melanin=m, hemoglobin=h, shading=s)
+            d = [steps.density(c, n) for c, n in (("melanin", m), ("hemoglobin", h), ("shading", s))]
+            f = np.exp(-(d[0] * b[:, 0] + d[1] * b[:, 1] + d[2] * b[:, 2]))
+            ref = edit_skin(prep.rgb, prep.skin, SOURCE, targets[ti], 0.1, basis=b, density_noise=prep.density_noise,
+                            edits=e, max_gain=gain).image
+            _close(a + f * w, ref)
+            _close(cache.edit(b, targets[ti], edits=e, max_gain=gain), ref)
+    # where edit runs edit_skin itself there are no parts
+    assert cache.compose_parts(BASES[0], targets[0], max_gain=0.5) is None
+    cache.close()

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import importlib.resources
 import json
+import math
 import os
 import secrets
 import socket
@@ -109,6 +110,15 @@ def _gray(a: np.ndarray, on: np.ndarray, lo: float, hi: float) -> np.ndarray:
     rgb = np.repeat((g * 255.0 + 0.5).astype(np.uint8)[..., None], 3, axis=2)
     rgb[~on] = (28, 30, 44)
     return rgb
+
+
+def _u16(a: np.ndarray) -> tuple[np.ndarray, float]:
+    """``a`` (>= 0) as 16-bit codes of ``a / scale`` (rounded) and the scale (the largest value over 65535)."""
+    top = float(np.max(a)) if a.size else 0.0
+    scale = top / 65535.0 if top > 0 and math.isfinite(top) else 1.0
+    q = np.empty(a.shape, dtype=np.uint16)
+    np.rint(np.clip(np.nan_to_num(a) / scale, 0.0, 65535.0), out=q, casting="unsafe")
+    return q, scale
 
 
 def pack_views(header: dict[str, Any], views: list[tuple[str, np.ndarray, dict[str, Any]]]) -> bytes:
@@ -266,11 +276,15 @@ class AppServer:
         want = body.get("views", ["edited", "melanin", "hemoglobin", "shading"])
         if not (isinstance(want, list) and set(want) <= {"edited", "melanin", "hemoglobin", "shading"}):
             raise BadRequest('"views" must list some of edited, melanin, hemoglobin, shading')
+        compose = body.get("compose", False)
+        if compose not in (False, True, "base"):
+            raise BadRequest('"compose" must be false, true (the parts of a JND change) or "base" (with A as well)')
         st = self.state
         t0 = time.perf_counter()
         views: list[tuple[str, np.ndarray, dict[str, Any]]] = []
         ranges: dict[str, list[float]] = {}
         stats: dict[str, dict[str, float]] = {}
+        extra: dict[str, Any] = {}
         mlv = body.get("map_level", 0)
         if mlv not in (0, 1):
             raise BadRequest('"map_level" must be 0 or 1')
@@ -295,11 +309,30 @@ class AppServer:
             except LabrigError as err:
                 raise BadRequest(f"the edit failed: {err}") from None
             ev = st.levels[level]
-            views.insert(0, ("edited", _rgba(to_srgb8(img)), {"x": ev.box[2], "y": ev.box[0], "factor": ev.factor}))
+            where = {"x": ev.box[2], "y": ev.box[0], "factor": ev.factor}
+            views.insert(0, ("edited", _rgba(to_srgb8(img)), where))
+            if compose:
+                parts = st.compose(level, bm, bh, e)
+                if parts is not None:
+                    a, w, bmat = parts
+                    extra["compose"] = {"B": bmat.tolist()}
+                    for name, arr in (("compose_w", w), *((("compose_a", a),) if compose == "base" else ())):
+                        q, scale = _u16(arr)
+                        views.append((name, q, {**where, "format": "u16x3", "scale": scale}))
         t_all = time.perf_counter() - t0
         header = {"level": level, "map_level": mlv, "factor": st.levels[level].factor, "ranges": ranges, "stats": stats,
                   "check": self.check(bm, bh, self.current_run(body)), "server_ms": {"maps": 1e3 * t_maps, "total": 1e3 * t_all}}
+        header.update(extra)
         return pack_views(json_safe(header), views)
+
+    def post_jnd(self, body: dict) -> dict[str, Any]:
+        """The JND steps the previews of ``level`` use for the basis (``{"steps": {...} | null}``): with a
+        render's ``compose`` parts the page makes a JND change's pixels itself."""
+        bm, bh = self.basis(body)
+        level = body.get("level", 0)
+        if level not in (0, 1):
+            raise BadRequest('"level" must be 0 (about 1 MP) or 1 (about 0.25 MP)')
+        return {"steps": self.state.jnd_steps(level, bm, bh)}
 
     def post_check(self, body: dict) -> dict[str, Any]:
         bm, bh = self.basis(body)
@@ -592,7 +625,7 @@ def make_app(server: AppServer) -> Any:
     for path, method in (("/api/render", server.post_render), ("/api/check", server.post_check),
                          ("/api/region", server.post_region), ("/api/export", server.post_export),
                          ("/api/save", server.post_save), ("/api/save-basis", server.post_save_basis),
-                         ("/api/reference", server.post_reference),
+                         ("/api/reference", server.post_reference), ("/api/jnd", server.post_jnd),
                          ("/api/bench", server.post_bench)):
         routes.append(Route(path, post(method), methods=["POST"]))
 
@@ -628,6 +661,10 @@ class ServerThread:
         except OSError as err:
             self.sock.close()
             raise ConfigError(f"cannot listen on {server.host}:{port}: {err.strerror or err}", source="--host/--port") from None
+        # no Nagle delay (accepted sockets inherit the option on Linux): uvicorn writes a response's headers and
+        # its body apart, and without it a small body waited for the client's delayed ACK, 40-44 ms per JSON
+        # answer (/api/check 44 ms -> 1 ms, measured from a Python client)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.sock.listen(128)
         server.port = int(self.sock.getsockname()[1])
         self.app = server

@@ -530,6 +530,34 @@ class AppState:
                 lv.cache.popitem(last=False)
             return img
 
+    def compose(self, level: int, bm: np.ndarray, bh: np.ndarray,
+                e: EditSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(A, W, B)`` on the level's skin box for this basis and edit (its JND settings aside):
+        :meth:`preview` of any JND setting is ``A + f W`` (:meth:`SkinEditCache.compose_parts`, with ``f`` from
+        :meth:`jnd_steps` and ``B``, the basis matrix); None where the preview runs edit_skin itself."""
+        lv = self.levels[level]
+        with self.lock:
+            b = basis_matrix(self.choice(bm, bh))
+            parts = lv.edit_cache(self.source).compose_parts(b, self.target(e), max_gain=e.max_gain)
+        return None if parts is None else (parts[0], parts[1], b)
+
+    def jnd_steps(self, level: int, bm: np.ndarray, bh: np.ndarray) -> dict[str, float] | None:
+        """The density per JND step (up and ``*_down``) of each component that the level's previews use for
+        this basis (found in the background after its first preview; waited for here, outside the lock)."""
+        from concurrent.futures import CancelledError
+
+        lv = self.levels[level]
+        for _ in range(3):
+            with self.lock:
+                fut = lv.edit_cache(self.source).jnd_future(basis_matrix(self.choice(bm, bh)))
+            if fut is None:
+                return None
+            try:
+                return {k: float(v) for k, v in dataclasses.asdict(fut.result()).items()}
+            except CancelledError:  # dropped for a later basis while waited for: ask again
+                continue
+        return None
+
     def export_array(self, bm: np.ndarray, bh: np.ndarray, e: EditSettings) -> np.ndarray:
         """The full-resolution result, as ``labrig translucency`` computes it (specular added back)."""
         with self.lock:

@@ -30,7 +30,7 @@ const S = {
   paint: { strokes: [], cur: null },
   current: null, // the region history's selected run (index in allRuns()), null: the latest
   dims: { w: 1, h: 1, f: 1 },
-  paintWaiters: { maps: [], edited: [] },
+  paintWaiters: { maps: [], edited: [], composed: [] },
   latency: [],
   drawn: { reference: null },
 };
@@ -61,7 +61,11 @@ function unpack(buf) {
   const head = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
   const base = 4 + n;
   head.images = {};
-  for (const v of head.views) head.images[v.name] = { meta: v, img: new ImageData(new Uint8ClampedArray(buf, base + v.offset, v.width * v.height * 4), v.width, v.height) };
+  for (const v of head.views) {
+    // 16-bit codes of three channels (a JND change's parts, below), else RGBA pixels
+    head.images[v.name] = v.format === "u16x3" ? { meta: v, codes: new Uint16Array(buf.slice(base + v.offset, base + v.offset + v.width * v.height * 6)) }
+      : { meta: v, img: new ImageData(new Uint8ClampedArray(buf, base + v.offset, v.width * v.height * 4), v.width, v.height) };
+  }
   return head;
 }
 
@@ -110,7 +114,12 @@ async function pump(ch) {
   try {
     const maps = ch === "maps", views = maps ? ["melanin", "hemoglobin", "shading"] : ["edited"];
     const body = { basis: job.basis, edit: editBody(job.edit), level: maps ? 0 : job.level, map_level: maps ? job.level : 0, views, ...runBody() };
-    const buf = await api("/api/render", body);
+    if (!maps && job.level === 0) body.compose = S.composeA ? true : "base"; // the parts of a JND change (below)
+    const tSend = performance.now();
+    const r = await fetch("/api/render", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+    const tHead = performance.now();
+    if (!r.ok) { const ct = r.headers.get("Content-Type") || ""; const e = new Error(ct.includes("json") ? (await r.json()).error : await r.text()); e.status = r.status; throw e; }
+    const buf = await r.arrayBuffer();
     const tResp = performance.now();
     const fresh = job.seq > S.shown[ch];
     S.trace.push([ch, job.seq, job.level, fresh]);
@@ -118,16 +127,19 @@ async function pump(ch) {
     if (!fresh) return; // a newer response is on these views already
     S.shown[ch] = job.seq;
     const h = unpack(buf);
+    const tUnp = performance.now();
     for (const v of views) paint(v, h.images[v]);
     const tPut = performance.now();
     if (maps) showMaps(h); else $("edited-level").textContent = `(skin box ${h.views[0].width}x${h.views[0].height} at 1/${h.factor} scale)`;
+    if (!maps && h.compose && h.images.compose_w) keepCompose(job, h);
     if (job.seq > S.shown.check) { S.shown.check = job.seq; showCheck(h.check); }
     await afterPaint();
     const ms = performance.now() - job.t0;
     S.latency.push({ ch, level: job.level, ms, server: h.server_ms.total });
     $("timing").textContent = `last ${ch} paint: ${ms.toFixed(0)} ms input to pixels (server ${h.server_ms.total.toFixed(0)} ms, level ${job.level})`;
     const w = S.paintWaiters[ch]; S.paintWaiters[ch] = [];
-    for (const f of w) f({ ms, level: job.level, server: h.server_ms.total, t0: job.t0, response: tResp - job.t0, put: tPut - job.t0 });
+    for (const f of w) f({ ms, level: job.level, server: h.server_ms.total, t0: job.t0, response: tResp - job.t0, put: tPut - job.t0,
+      send: tSend - job.t0, head: tHead - job.t0, unpacked: tUnp - job.t0 });
     status("ready");
   } catch (e) {
     status(e.message, true);
@@ -341,7 +353,70 @@ function setEdit(key, value, dragging, t0) {
   S.edit[key] = value;
   syncLabels();
   persist();
+  // a JND change is composed here from the parts the server sent with this basis and edit (no request while a
+  // slider moves); on release the server's own preview follows and replaces it
+  if (JND_KEYS.includes(key) && composeJnd(t0)) { if (!dragging) request("edited", 0, t0); return; }
   request("edited", dragging ? 1 : 0, t0);
+}
+
+// ------------------------------------------------------------------ a JND change in the page (docs/app.md)
+// A JND change multiplies channel k of the JND-free restored change Q by f_k = exp(-(dm b_M + dh b_H + ds 1)_k)
+// (dm, dh, ds: the JND settings times the basis' steps), so the preview of any JND setting is A + f W, with
+// A = (1 - w) x and W = w Q (labrig.analysis.edit_cache.SkinEditCache.compose_parts). A level-0 edited response
+// brings W (and A, the same for every basis, once) as 16-bit codes and B; the steps come from /api/jnd. The
+// page then makes a JND change's pixels itself: the same sRGB table as the server's (to_srgb8); within one code
+// of the server's preview (tests/app/test_browser.py) and replaced by it on the slider's release.
+const JND_KEYS = ["melanin", "hemoglobin", "shading"];
+const SRGB8 = (() => {
+  const t = new Uint8Array(16384);
+  for (let i = 0; i < 16384; i++) { const v = i / 16383; t[i] = Math.round(255 * (v <= 0.0031308 ? 12.92 * v : 1.055 * Math.pow(v, 1 / 2.4) - 0.055)); }
+  return t;
+})();
+S.compose = null; // { key, B, meta, codes, scale, steps }: W of the last level-0 edited response
+S.composeA = null; // { meta, codes, scale }: A of level 0
+function composeKey(basis, e) { return JSON.stringify([basis.melanin, basis.hemoglobin, e.target && e.target.trim() ? e.target.trim() : e.scale, e.max_gain]); }
+function keepCompose(job, h) {
+  const w = h.images.compose_w, a = h.images.compose_a;
+  if (a) S.composeA = { meta: a.meta, codes: a.codes, scale: a.meta.scale };
+  const key = composeKey(job.basis, job.edit);
+  const old = S.compose && S.compose.key === key ? S.compose.steps : null;
+  const c = S.compose = { key, B: h.compose.B, meta: w.meta, codes: w.codes, scale: w.meta.scale, steps: old };
+  if (!old) {
+    c.asked = api("/api/jnd", { basis: job.basis, level: 0 }).then((r) => { c.steps = r.steps; }).catch(() => { /* the server's previews stay */ });
+  }
+}
+function composeReady() {
+  const c = S.compose, a = S.composeA;
+  return !!(c && c.steps && a && a.meta.width === c.meta.width && a.meta.height === c.meta.height && c.key === composeKey(S.basis, S.edit));
+}
+function composeJnd(t0) {
+  if (!composeReady()) return false;
+  const c = S.compose, e = S.edit, st = c.steps, B = c.B;
+  const d = (k) => e[k] * (e[k] >= 0 ? st[k] : st[k + "_down"]);
+  const dm = d("melanin"), dh = d("hemoglobin"), ds = d("shading");
+  const f = [0, 1, 2].map((k) => Math.exp(-(dm * B[k][0] + dh * B[k][1] + ds * B[k][2])) * c.scale * 16383);
+  const A = S.composeA.codes, sa = S.composeA.scale * 16383, W = c.codes, n = c.meta.width * c.meta.height;
+  const img = new ImageData(c.meta.width, c.meta.height), px = img.data;
+  for (let i = 0, j = 0, q = 0; i < n; i++, j += 4, q += 3) {
+    for (let k = 0; k < 3; k++) {
+      const v = A[q + k] * sa + f[k] * W[q + k] + 0.5; // the server's index: linear * 16383 + 0.5, clipped
+      px[j + k] = SRGB8[v < 0 ? 0 : v > 16383 ? 16383 : v | 0];
+    }
+    px[j + 3] = 255;
+  }
+  const seq = ++S.seq;
+  S.shown.edited = Math.max(S.shown.edited, seq); // an older response in flight must not paint over these pixels
+  paint("edited", { meta: c.meta, img });
+  const tPut = performance.now();
+  S.trace.push(["composed", seq, 0, true]);
+  afterPaint().then(() => {
+    const ms = performance.now() - t0;
+    S.latency.push({ ch: "composed", level: 0, ms, server: 0 });
+    $("timing").textContent = `last composed JND paint: ${ms.toFixed(0)} ms input to pixels (no request)`;
+    const w = S.paintWaiters.composed; S.paintWaiters.composed = [];
+    for (const fn of w) fn({ ms, level: 0, server: 0, t0, response: 0, put: tPut - t0, send: 0, head: 0, unpacked: 0 });
+  });
+  return true;
 }
 
 function syncLabels() {
@@ -641,9 +716,9 @@ async function main() {
 // Each change goes through the same handlers a person's input does (a synthetic event on the slider, the
 // scatter's own setBasis); the time is from the event to the frame after the new pixels were put.
 async function bench(n) {
-  const out = { basis_maps: [], basis_edited: [], jnd: [], scale_drag: [], scale_drag_steady: [], scale_release: [],
-    basis_drag_maps: [], basis_drag_edited: [], parts: {} };
-  const part = (k, r) => { (out.parts[k] = out.parts[k] || []).push([r.server, r.response, r.put, r.ms]); return r.ms; };
+  const out = { basis_maps: [], basis_edited: [], jnd: [], jnd_exact: [], jnd_composed: [], compose_wait: [], scale_drag: [],
+    scale_drag_steady: [], scale_release: [], basis_drag_maps: [], basis_drag_edited: [], parts: {} };
+  const part = (k, r) => { (out.parts[k] = out.parts[k] || []).push([r.server, r.response, r.put, r.ms, r.send, r.head, r.unpacked]); return r.ms; };
   const fire = (el, type) => el.dispatchEvent(new Event(type));
   // every setting differs from all before it, so no change is served from the preview cache
   for (let i = 0; i < n; i++) {
@@ -652,8 +727,15 @@ async function bench(n) {
     setBasis("melanin", vecFromPlane(p1 + d, p2), false, performance.now());
     const [a, b] = await Promise.all(w);
     out.basis_maps.push(part("basis_maps", a)); out.basis_edited.push(part("basis_edited", b));
+    // a JND slider's release: composed in the page once the parts for this basis are in (the /api/jnd steps are
+    // asked for when the basis' preview arrives; the wait for them is recorded), then the server's preview
+    const tw = performance.now(); await composeSettled(); out.compose_wait.push(performance.now() - tw);
+    const composed = composeReady(); out.jnd_composed.push(composed);
     const jel = $("hemoglobin"); jel.value = (0.1 * (i + 1)).toFixed(1);
-    w = waitPaint("edited", 0); fire(jel, "change"); out.jnd.push(part("jnd", await w));
+    const we = waitPaint("edited", 0), wc = composed ? waitPaint("composed", 0) : we;
+    fire(jel, "change");
+    const [rc, re] = await Promise.all([wc, we]);
+    out.jnd.push(part("jnd", rc)); out.jnd_exact.push(part("jnd_exact", re));
     const sel = $("scale"); sel.value = (Math.log(2) + 0.01 * (i + 1)).toFixed(4);
     w = waitPaint("edited", 1); fire(sel, "input"); out.scale_drag.push(part("scale_drag", await w));
     // a further step of the same drag: the 0.25 MP level has this basis already (a drag's steady state)
@@ -669,9 +751,22 @@ async function bench(n) {
     out.basis_drag_maps.push(part("basis_drag_maps", dm)); out.basis_drag_edited.push(part("basis_drag_edited", de));
   }
   out.levels = S.info.levels;
+  // the wait for a frame with nothing new to paint (the floor under every row's last part)
+  out.idle_frame = [];
+  for (let i = 0; i < 20; i++) { const t = performance.now(); await afterPaint(); out.idle_frame.push(performance.now() - t); }
   out.checks = await selfChecks();
   await api("/api/bench", out);
   document.body.dataset.bench = "done";
+}
+
+// Until the parts of a JND change for the current basis and edit are in (at most ``ms``).
+async function composeSettled(ms = 3000) {
+  const t = performance.now();
+  while (!composeReady() && performance.now() - t < ms) {
+    const asked = S.compose && S.compose.asked;
+    await Promise.race([asked || Promise.resolve(), new Promise((r) => setTimeout(r, 10))]);
+    if (!asked) await new Promise((r) => setTimeout(r, 10));
+  }
 }
 
 // What a person does besides dragging, through the same listeners: a keyboard nudge, undo, a region drawn.

@@ -49,19 +49,21 @@ from typing import Any
 
 import numpy as np
 
-TARGETS_MS = {"basis_maps": 50, "basis_edited": 50, "jnd": 50, "jnd_exact": 50, "scale_drag": 100, "scale_drag_steady": 100,
-              "scale_release": 300, "basis_drag_maps": 50, "basis_drag_edited": 50}
-LABELS = {"basis_maps": "basis -> maps (1 MP)", "basis_edited": "basis -> edited (1 MP)",
+TARGETS_MS = {"basis_maps": 50, "basis_maps_server": 50, "basis_edited": 50, "jnd": 50, "jnd_exact": 50, "scale_drag": 100, "scale_drag_steady": 100,
+              "scale_release": 300, "basis_drag_maps": 50, "basis_drag_maps_server": 50, "basis_drag_edited": 50}
+LABELS = {"basis_maps": "basis -> maps, page's (1 MP)", "basis_maps_server": "basis -> maps, server's",
+          "basis_edited": "basis -> edited (1 MP)",
           "jnd": "JND -> composed (1 MP)", "jnd_exact": "JND -> server's (1 MP)", "scale_drag": "scale drag (0.25 MP)",
           "scale_drag_steady": "scale drag, same basis", "scale_release": "scale release (1 MP)",
-          "basis_drag_maps": "handle drag -> maps (0.25 MP)", "basis_drag_edited": "handle drag -> edited (0.25 MP)"}
+          "basis_drag_maps": "handle drag -> maps, page's", "basis_drag_maps_server": "handle drag -> maps, server's",
+          "basis_drag_edited": "handle drag -> edited (0.25 MP)"}
 #: In-process rows with no browser twin.
 EXTRA: dict[str, str] = {}
 #: The page's render requests in one bench round, in order: the requests of each change (row, views, level: the
 #: edited preview's ``level`` or the maps' ``map_level``); a change's two requests may arrive in either order.
-ROUND = [(("basis_maps", "maps", 0), ("basis_edited", "edited", 0)), (("jnd_exact", "edited", 0),),
+ROUND = [(("basis_maps_server", "maps", 0), ("basis_edited", "edited", 0)), (("jnd_exact", "edited", 0),),
          (("scale_drag", "edited", 1),), (("scale_drag_steady", "edited", 1),), (("scale_release", "edited", 0),),
-         (("basis_drag_maps", "maps", 1), ("basis_drag_edited", "edited", 1))]
+         (("basis_drag_maps_server", "maps", 1), ("basis_drag_edited", "edited", 1))]
 
 
 def make_image(folder: str, size: int) -> str:
@@ -131,15 +133,16 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
 
     render(0, maps_views)
     render(0, edited_view)  # the page's first paint
-    labels = {k: v for k, v in {**LABELS, **EXTRA}.items() if k != "jnd"}  # "jnd": composed in the page
+    # made in the page: the JND change composed, the maps
+    labels = {k: v for k, v in {**LABELS, **EXTRA}.items() if k not in ("jnd", "basis_maps", "basis_drag_maps")}
     rows: dict[str, list[float]] = {k: [] for k in labels}
-    base: dict[str, list[float]] = {k: [] for k in labels if k not in ("basis_maps", "basis_drag_maps")}
+    base: dict[str, list[float]] = {k: [] for k in labels if k not in ("basis_maps_server", "basis_drag_maps_server")}
     load0 = os.getloadavg()
     for i in range(n):
         p1, p2 = plane_from_vector(basis["melanin"])
         d = (-1 if i % 2 else 1) * 0.002 * (i + 1)
         basis["melanin"] = [float(v) for v in vector_from_plane(p1 + d, p2)]
-        rows["basis_maps"].append(render(0, maps_views, "basis_maps"))
+        rows["basis_maps_server"].append(render(0, maps_views, "basis_maps_server"))
         rows["basis_edited"].append(render(0, edited_view, "basis_edited"))
         base["basis_edited"].append(uncached(0, "basis_edited"))
         edit["hemoglobin"] = round(0.1 * (i + 1), 1)
@@ -156,7 +159,7 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
         base["scale_release"].append(uncached(0, "scale_release"))
         p1, p2 = plane_from_vector(basis["melanin"])
         basis["melanin"] = [float(v) for v in vector_from_plane(p1, p2 + (-1 if i % 2 else 1) * 0.001 * (i + 1))]
-        rows["basis_drag_maps"].append(render(1, maps_views, "basis_drag_maps"))
+        rows["basis_drag_maps_server"].append(render(1, maps_views, "basis_drag_maps_server"))
         rows["basis_drag_edited"].append(render(1, edited_view, "basis_drag_edited"))
         base["basis_drag_edited"].append(uncached(1, "basis_drag_edited"))
     load1 = os.getloadavg()

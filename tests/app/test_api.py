@@ -343,3 +343,17 @@ def test_render_compose_parts_make_any_jnd_preview(app, level):
     assert code == 400 and b"compose" in data
     code, data = app.client.post("/api/jnd", {"basis": USER, "level": 3})
     assert code == 400 and b"level" in data
+
+
+def test_render_maps_numbers_without_pixels(app):
+    """``"pixels": false``: the maps' ranges and stats (the same as with their pixels) and the check, no views."""
+    body = {"basis": USER, "edit": {"scale": 2.0}, "level": 0, "views": ["melanin", "hemoglobin", "shading"]}
+    head, views = unpack(app.client.post("/api/render", body)[1])
+    code, data = app.client.post("/api/render", {**body, "pixels": False})
+    assert code == 200
+    head2, views2 = unpack(data)
+    assert views2 == {} and len(views) == 3
+    assert head2["ranges"] == head["ranges"] and head2["stats"] == head["stats"]
+    assert head2["check"] == head["check"]
+    code, data = app.client.post("/api/render", {**body, "pixels": "no"})
+    assert code == 400 and b"pixels" in data

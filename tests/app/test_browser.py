@@ -583,3 +583,47 @@ def test_jnd_change_composed_in_the_page_in_chromium(app, browser, shots):
         _shot(page, shots, "12-jnd-composed.png")
     finally:
         ctx.close()
+
+
+def test_maps_made_in_the_page_are_the_servers_in_chromium(app, browser):
+    """A basis change's maps are painted by the page from the level-0 densities (before any response): their pixels
+    are the server's maps of that basis within one code (the same float64 sums in another order), their 1-99 % ranges,
+    means and sds the server's to 1e-9."""
+    ctx, page = _open(browser, app.server)
+    try:
+        page.wait_for_function("() => !channels.maps.busy && !channels.edited.busy && S.dens", timeout=TIMEOUT_MS)
+        page.locator("#scatter").focus()
+        page.keyboard.press("m")
+        n0 = page.evaluate("() => S.trace.length")
+        page.keyboard.press("ArrowLeft")  # a nudge of b_M: the maps made here at once
+        page.wait_for_function("(n) => S.trace.slice(n).some(t => t[0] === 'maps' && t[3])", arg=n0, timeout=TIMEOUT_MS)
+        kinds = page.evaluate("(n) => S.trace.slice(n).map(t => t[0])", n0)
+        assert kinds.index("maps_local") < kinds.index("maps"), kinds
+        res = page.evaluate("""async () => {
+            const views = ["melanin", "hemoglobin", "shading"], m = S.dens.meta;
+            const h = unpack(await api("/api/render", { basis: S.basis, edit: editBody(S.edit), level: 0, map_level: 0, views }));
+            const mine = S.latency.filter(l => l.ch === "maps_local").length;
+            const out = { diff: {}, meta: {}, ranges: h.ranges, stats: h.stats, local: mine };
+            for (const k of views) {
+              const px = canvasOf(k).getContext("2d").getImageData(m.x, m.y, m.width, m.height).data, e = h.images[k].img.data;
+              let mx = 0, n = 0; for (let i = 0; i < e.length; i++) { const d = Math.abs(e[i] - px[i]); if (d > mx) mx = d; if (d) n++; }
+              out.diff[k] = [mx, n, e.length];
+              const v = h.images[k].meta; out.meta[k] = [v.x, v.y, v.width, v.height].join() === [m.x, m.y, m.width, m.height].join();
+            }
+            // the page's own numbers for the same basis
+            S.paintWaiters.maps_local.push((r) => { window.__mine = r; });
+            localMaps(performance.now());
+            await new Promise((r) => { const f = () => (window.__mine ? r() : setTimeout(f, 5)); f(); });
+            out.mine = { ranges: window.__mine.ranges, stats: window.__mine.stats };
+            return out;
+        }""")
+        for k in ("melanin", "hemoglobin", "shading"):
+            assert res["meta"][k], res["meta"]
+            mx, _n, size = res["diff"][k]
+            assert size > 0 and mx <= 1, (k, res["diff"][k])
+            assert res["mine"]["ranges"][k] == pytest.approx(res["ranges"][k], rel=1e-9, abs=1e-12)
+            for s in ("mean", "std"):
+                assert res["mine"]["stats"][k][s] == pytest.approx(res["stats"][k][s], rel=1e-9, abs=1e-12)
+        assert res["local"] >= 2
+    finally:
+        ctx.close()

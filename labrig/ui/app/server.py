@@ -20,11 +20,17 @@ API (JSON unless said):
     save left for this input (or null), ``saved_runs``: the ICA runs that decision kept which this opening has
     not run again, and ``reference``: the hemoglobin direction measured by pressure blanching
     (:mod:`labrig.ui.app.reference`; ``record`` or null, and ``reason`` when null).
-``GET /api/view?name=diffuse|skin``
-    A fixed view, binary (see :func:`pack_views`).
+``GET /api/view?name=diffuse|skin|density``
+    A fixed view, binary (see :func:`pack_views`); ``density``: the level-0 skin box's densities (``f64x3``) and
+    skin pixels (``u8``), of which the page makes a basis' maps as ``/api/render`` does.
 ``POST /api/render`` ``{"basis": {"melanin": [R,G,B], "hemoglobin": [R,G,B]}, "edit": {...}, "level": 0|1,
 "views": [...]}``
-    The maps of the basis and the edited preview, binary, with their numbers.
+    The maps of the basis and the edited preview, binary, with their numbers (``"pixels": false``: the maps'
+    numbers without their pixels, which the page makes itself from the ``density`` view).
+    With ``"compose": true`` (``"base"``: and A), a level's edited preview comes with the parts of a JND change,
+    ``compose_w`` (and ``compose_a``) as 16-bit codes (``u16x3``, times ``scale``) and ``"compose": {"B": ...}``.
+``POST /api/jnd`` ``{"basis": ..., "level": 0|1}``
+    The JND steps that level's previews use for the basis (``{"steps": {...}}``; null where there are none).
 ``POST /api/check`` ``{"basis": ...}``
     The physical check, condition and angles to the ICA and default vectors (and, with a hemoglobin reference,
     ``reference``: its angles to the user's, the ICA and the default b_H).
@@ -265,7 +271,15 @@ class AppServer:
         if name == "skin":
             g = (np.clip(lv.prep.skin.weight, 0, 1) * 255 + 0.5).astype(np.uint8)
             return pack_views({}, [("skin", _rgba(np.repeat(g[..., None], 3, axis=2)), where)])
-        raise BadRequest(f"no view {name!r}: diffuse or skin")
+        if name == "density":
+            # the densities the maps are made of (AppState.maps), on the skin box: the page makes a basis'
+            # maps from them as post_render does (float64, little-endian), and ``on``, the skin (1) or not (0)
+            r0, r1, c0, c1 = lv.box
+            at = {**where, "x": c0, "y": r0}
+            return pack_views({}, [("density", np.ascontiguousarray(lv.density[r0:r1, c0:c1], dtype="<f8"),
+                                    {**at, "format": "f64x3"}),
+                                   ("on", lv.on[r0:r1, c0:c1].astype(np.uint8), {**at, "format": "u8"})])
+        raise BadRequest(f"no view {name!r}: diffuse, skin or density")
 
     def post_render(self, body: dict) -> bytes:
         bm, bh = self.basis(body)
@@ -276,6 +290,9 @@ class AppServer:
         want = body.get("views", ["edited", "melanin", "hemoglobin", "shading"])
         if not (isinstance(want, list) and set(want) <= {"edited", "melanin", "hemoglobin", "shading"}):
             raise BadRequest('"views" must list some of edited, melanin, hemoglobin, shading')
+        pixels = body.get("pixels", True)
+        if pixels not in (False, True):
+            raise BadRequest('"pixels" must be true or false (false: the maps\' numbers without their pixels)')
         compose = body.get("compose", False)
         if compose not in (False, True, "base"):
             raise BadRequest('"compose" must be false, true (the parts of a JND change) or "base" (with A as well)')
@@ -301,7 +318,8 @@ class AppServer:
                     ranges[k] = [lo, hi]
                     stats[k] = {"mean": float(vals.mean()) if vals.size else 0.0,
                                 "std": float(vals.std()) if vals.size else 0.0}
-                    views.append((k, _rgba(_gray(maps[k], on, lo, hi)), where))
+                    if pixels:
+                        views.append((k, _rgba(_gray(maps[k], on, lo, hi)), where))
         t_maps = time.perf_counter() - t0
         if "edited" in want:
             try:

@@ -30,7 +30,7 @@ const S = {
   paint: { strokes: [], cur: null },
   current: null, // the region history's selected run (index in allRuns()), null: the latest
   dims: { w: 1, h: 1, f: 1 },
-  paintWaiters: { maps: [], edited: [], composed: [] },
+  paintWaiters: { maps: [], edited: [], composed: [], maps_local: [] },
   latency: [],
   drawn: { reference: null },
 };
@@ -63,8 +63,11 @@ function unpack(buf) {
   head.images = {};
   for (const v of head.views) {
     // 16-bit codes of three channels (a JND change's parts, below), else RGBA pixels
-    head.images[v.name] = v.format === "u16x3" ? { meta: v, codes: new Uint16Array(buf.slice(base + v.offset, base + v.offset + v.width * v.height * 6)) }
-      : { meta: v, img: new ImageData(new Uint8ClampedArray(buf, base + v.offset, v.width * v.height * 4), v.width, v.height) };
+    const at = base + v.offset, n = v.width * v.height;
+    head.images[v.name] = v.format === "u16x3" ? { meta: v, codes: new Uint16Array(buf.slice(at, at + n * 6)) }
+      : v.format === "f64x3" ? { meta: v, values: new Float64Array(buf.slice(at, at + n * 24)) }
+        : v.format === "u8" ? { meta: v, codes: new Uint8Array(buf.slice(at, at + n)) }
+          : { meta: v, img: new ImageData(new Uint8ClampedArray(buf, at, n * 4), v.width, v.height) };
   }
   return head;
 }
@@ -104,7 +107,8 @@ S.seq = 0;
 S.shown = { maps: 0, edited: 0, check: 0 };
 S.trace = []; // [channel, seq, level, painted] of each response, in order of arrival (the browser tests read it)
 function request(ch, level, t0) {
-  channels[ch].next = { seq: ++S.seq, level, t0, basis: structuredClone(S.basis), edit: structuredClone(S.edit) };
+  const local = ch === "maps" && localMaps(t0); // painted here first (below); the server's numbers and check follow
+  channels[ch].next = { seq: ++S.seq, level, t0, local, basis: structuredClone(S.basis), edit: structuredClone(S.edit) };
   pump(ch);
 }
 async function pump(ch) {
@@ -115,6 +119,7 @@ async function pump(ch) {
     const maps = ch === "maps", views = maps ? ["melanin", "hemoglobin", "shading"] : ["edited"];
     const body = { basis: job.basis, edit: editBody(job.edit), level: maps ? 0 : job.level, map_level: maps ? job.level : 0, views, ...runBody() };
     if (!maps && job.level === 0) body.compose = S.composeA ? true : "base"; // the parts of a JND change (below)
+    if (maps && job.local) body.pixels = false; // the page made these maps: their numbers and the check only
     const tSend = performance.now();
     const r = await fetch("/api/render", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
     const tHead = performance.now();
@@ -128,7 +133,8 @@ async function pump(ch) {
     S.shown[ch] = job.seq;
     const h = unpack(buf);
     const tUnp = performance.now();
-    for (const v of views) paint(v, h.images[v]);
+    // the maps of this basis made here are the same pixels at level 0: not put again (nor a coarser level's)
+    if (!(maps && S.localMaps === mapsKey(job.basis))) for (const v of views) if (h.images[v]) paint(v, h.images[v]);
     const tPut = performance.now();
     if (maps) showMaps(h); else $("edited-level").textContent = `(skin box ${h.views[0].width}x${h.views[0].height} at 1/${h.factor} scale)`;
     if (!maps && h.compose && h.images.compose_w) keepCompose(job, h);
@@ -357,6 +363,90 @@ function setEdit(key, value, dragging, t0) {
   // slider moves); on release the server's own preview follows and replaces it
   if (JND_KEYS.includes(key) && composeJnd(t0)) { if (!dragging) request("edited", 0, t0); return; }
   request("edited", dragging ? 1 : 0, t0);
+}
+
+// ------------------------------------------------------------------ a basis' maps in the page (docs/app.md)
+// The maps are c = B^-1 d per pixel of the densities d (GET /api/view?name=density, level 0's skin box, float64),
+// shown on each map's 1..99 % range (np.percentile's linear rule) as the server's /api/render makes them: the page
+// paints them at once on a basis change, at level 0 even while a handle is dragged; the server's response brings
+// the numbers (ranges, mean, sd) and the check, and its pixels are put only if the page has no maps of that basis.
+S.dens = null; // { meta, d: Float64Array (n x 3), idx: the skin pixels' indices, blank: the off-skin RGBA words }
+S.localMaps = null; // the basis whose maps the page painted last
+function mapsKey(basis) { return JSON.stringify([basis.melanin, basis.hemoglobin]); }
+function inv3(m) {
+  const [a, b, c] = m[0], [d, e, f] = m[1], [g, h, i] = m[2];
+  const A = e * i - f * h, B = -(d * i - f * g), C = d * h - e * g, det = a * A + b * B + c * C;
+  return [[A / det, -(b * i - c * h) / det, (b * f - c * e) / det], [B / det, (a * i - c * g) / det, -(a * f - c * d) / det],
+    [C / det, -(a * h - b * g) / det, (a * e - b * d) / det]];
+}
+// the k-th smallest of a (reordered in place: a[0..k-1] <= a[k] <= a[k+1..])
+function kth(a, k) {
+  let l = 0, r = a.length - 1;
+  while (r > l) {
+    const x = a[(l + r) >> 1]; let i = l, j = r;
+    while (i <= j) { while (a[i] < x) i++; while (a[j] > x) j--; if (i <= j) { const t = a[i]; a[i] = a[j]; a[j] = t; i++; j--; } }
+    if (k <= j) r = j; else if (k >= i) l = i; else break;
+  }
+  return a[k];
+}
+// numpy.percentile(a, q) (its default, linear) of a Float64Array (reordered)
+function percentile(a, q) {
+  const n = a.length, qq = q / 100, vi = n * qq + (1 + qq * (1 - 1 - 1)) - 1;
+  const lo = Math.min(Math.max(Math.floor(vi), 0), n - 1), t = vi - lo;
+  const x = kth(a, lo);
+  if (lo + 1 >= n || t === 0) return x;
+  let y = Infinity; for (let i = lo + 1; i < n; i++) if (a[i] < y) y = a[i];
+  const diff = y - x;
+  return t >= 0.5 ? y - diff * (1 - t) : x + diff * t;
+}
+function localMaps(t0) {
+  const D = S.dens; if (!D) return false;
+  const bm = unit(S.basis.melanin), bh = unit(S.basis.hemoglobin);
+  const inv = inv3([[bm[0], bh[0], 1], [bm[1], bh[1], 1], [bm[2], bh[2], 1]]);
+  const m = D.meta, d = D.d, idx = D.idx, count = idx.length;
+  const seq = ++S.seq;
+  S.shown.maps = Math.max(S.shown.maps, seq);
+  const ranges = {}, stats = {}, vals = new Float64Array(count), sel = new Float64Array(count);
+  ["melanin", "hemoglobin", "shading"].forEach((name, k) => {
+    const r0 = inv[k][0], r1 = inv[k][1], r2 = inv[k][2];
+    let sum = 0;
+    for (let j = 0; j < count; j++) { const q = 3 * idx[j], v = d[q] * r0 + d[q + 1] * r1 + d[q + 2] * r2; vals[j] = v; sum += v; }
+    const mean = count ? sum / count : 0;
+    let ss = 0; for (let j = 0; j < count; j++) { const e = vals[j] - mean; ss += e * e; }
+    sel.set(vals);
+    const lo = count ? percentile(sel, 1) : 0, hi = count ? percentile(sel, 99) : 1, span = hi > lo ? hi - lo : 1;
+    ranges[name] = [lo, hi]; stats[name] = { mean, std: count ? Math.sqrt(ss / count) : 0 };
+    // RGBA as one little-endian word per pixel: off the skin the server's (28, 30, 44)
+    const img = new ImageData(m.width, m.height), px = new Uint32Array(img.data.buffer);
+    px.set(D.blank);
+    for (let j = 0; j < count; j++) {
+      let g = (vals[j] - lo) / span; g = g < 0 ? 0 : g > 1 ? 1 : g;
+      const c = (g * 255 + 0.5) | 0;
+      px[idx[j]] = (0xff000000 | (c << 16) | (c << 8) | c) >>> 0;
+    }
+    paint(name, { meta: m, img });
+  });
+  S.localMaps = mapsKey(S.basis);
+  showMaps({ ranges, stats });
+  const tPut = performance.now();
+  S.trace.push(["maps_local", seq, 0, true]);
+  afterPaint().then(() => {
+    const ms = performance.now() - t0;
+    S.latency.push({ ch: "maps_local", level: 0, ms, server: 0 });
+    const w = S.paintWaiters.maps_local; S.paintWaiters.maps_local = [];
+    for (const fn of w) fn({ ms, level: 0, server: 0, t0, response: 0, put: tPut - t0, send: 0, head: 0, unpacked: 0, ranges, stats });
+  });
+  return true;
+}
+async function loadDensity() {
+  try {
+    const h = unpack(await api("/api/view?name=density"));
+    const on = h.images.on.codes, n = on.length;
+    let count = 0; for (let i = 0; i < n; i++) count += on[i] ? 1 : 0;
+    const idx = new Int32Array(count), blank = new Uint32Array(n).fill(((0xff << 24) | (44 << 16) | (30 << 8) | 28) >>> 0);
+    for (let i = 0, j = 0; i < n; i++) if (on[i]) idx[j++] = i;
+    S.dens = { meta: { ...h.images.density.meta, factor: S.info.levels[0].factor }, d: h.images.density.values, idx, blank };
+  } catch (e) { S.dens = null; /* the server's maps stay */ }
 }
 
 // ------------------------------------------------------------------ a JND change in the page (docs/app.md)
@@ -701,7 +791,7 @@ async function main() {
     status("exporting at full resolution ...");
     try { const r = await api("/api/export", { basis: S.basis, edit: editBody(S.edit), name: $("export-name").value, ...runBody() }); status(`wrote ${r.output} (${r.seconds.toFixed(1)} s); reproduce: ${r.command.join(" ")}`); } catch (e) { status(e.message, true); }
   };
-  await Promise.all([loadStatic("diffuse"), loadStatic("skin")]);
+  await Promise.all([loadStatic("diffuse"), loadStatic("skin"), loadDensity()]);
   initCanvases(); drawOverlay();
   const t0 = performance.now();
   const p = Promise.all([waitPaint("maps", 0), waitPaint("edited", 0)]);
@@ -716,17 +806,18 @@ async function main() {
 // Each change goes through the same handlers a person's input does (a synthetic event on the slider, the
 // scatter's own setBasis); the time is from the event to the frame after the new pixels were put.
 async function bench(n) {
-  const out = { basis_maps: [], basis_edited: [], jnd: [], jnd_exact: [], jnd_composed: [], compose_wait: [], scale_drag: [],
+  const out = { basis_maps: [], basis_maps_server: [], basis_drag_maps_server: [], basis_edited: [], jnd: [], jnd_exact: [], jnd_composed: [], compose_wait: [], scale_drag: [],
     scale_drag_steady: [], scale_release: [], basis_drag_maps: [], basis_drag_edited: [], parts: {} };
   const part = (k, r) => { (out.parts[k] = out.parts[k] || []).push([r.server, r.response, r.put, r.ms, r.send, r.head, r.unpacked]); return r.ms; };
   const fire = (el, type) => el.dispatchEvent(new Event(type));
   // every setting differs from all before it, so no change is served from the preview cache
   for (let i = 0; i < n; i++) {
     const [p1, p2] = planeFromVec(S.basis.melanin), d = (i % 2 ? -1 : 1) * 0.002 * (i + 1);
-    let w = [waitPaint("maps", 0), waitPaint("edited", 0)];
+    let w = [waitPaint("maps_local", 0), waitPaint("maps", 0), waitPaint("edited", 0)];
     setBasis("melanin", vecFromPlane(p1 + d, p2), false, performance.now());
-    const [a, b] = await Promise.all(w);
-    out.basis_maps.push(part("basis_maps", a)); out.basis_edited.push(part("basis_edited", b));
+    const [a0, a, b] = await Promise.all(w);
+    out.basis_maps.push(part("basis_maps", a0)); out.basis_maps_server.push(part("basis_maps_server", a));
+    out.basis_edited.push(part("basis_edited", b));
     // a JND slider's release: composed in the page once the parts for this basis are in (the /api/jnd steps are
     // asked for when the basis' preview arrives; the wait for them is recorded), then the server's preview
     const tw = performance.now(); await composeSettled(); out.compose_wait.push(performance.now() - tw);
@@ -745,10 +836,11 @@ async function bench(n) {
     w = waitPaint("edited", 0); fire(sel, "change"); out.scale_release.push(part("scale_release", await w));
     // a step of a handle's drag: the maps and the edited preview at 0.25 MP (the next round's nudge releases it)
     const [q1, q2] = planeFromVec(S.basis.melanin);
-    w = [waitPaint("maps", 1), waitPaint("edited", 1)];
+    w = [waitPaint("maps_local", 0), waitPaint("maps", 1), waitPaint("edited", 1)];
     setBasis("melanin", vecFromPlane(q1, q2 + (i % 2 ? -1 : 1) * 0.001 * (i + 1)), true, performance.now());
-    const [dm, de] = await Promise.all(w);
-    out.basis_drag_maps.push(part("basis_drag_maps", dm)); out.basis_drag_edited.push(part("basis_drag_edited", de));
+    const [dm0, dm, de] = await Promise.all(w);
+    out.basis_drag_maps.push(part("basis_drag_maps", dm0)); out.basis_drag_maps_server.push(part("basis_drag_maps_server", dm));
+    out.basis_drag_edited.push(part("basis_drag_edited", de));
   }
   out.levels = S.info.levels;
   // the wait for a frame with nothing new to paint (the floor under every row's last part)

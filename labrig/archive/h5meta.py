@@ -12,6 +12,7 @@ per-frame and analysis arrays) has its own checksums and is not hashed here.
 from __future__ import annotations
 
 import json
+from collections.abc import Collection, Iterable
 from typing import Any
 
 import h5py
@@ -39,12 +40,15 @@ def _value_bytes(v: Any) -> bytes:
 
 def object_digest(obj: Any) -> str:
     """XXH3-128 (hex) of what a reader sees of one group or dataset, bulk values aside."""
+    return _digest(obj, ((name, obj.attrs[name]) for name in sorted(obj.attrs) if name != DIGEST_ATTR))
+
+
+def _digest(obj: Any, attrs: Iterable[tuple[str, Any]]) -> str:
+    """:func:`object_digest` of ``obj`` with its attributes' (name, value) given, in sorted order."""
     h = xxhash.xxh3_128()
-    for name in sorted(obj.attrs):
-        if name == DIGEST_ATTR:
-            continue
+    for name, value in attrs:
         h.update(b"\x00a" + name.encode() + b"\x00")
-        h.update(_value_bytes(obj.attrs[name]))
+        h.update(_value_bytes(value))
     if isinstance(obj, h5py.Group):
         for name in sorted(obj):
             h.update(b"\x00m" + name.encode())
@@ -52,6 +56,32 @@ def object_digest(obj: Any) -> str:
         h.update(f"\x00d{obj.shape}{obj.dtype.str}{obj.chunks}{obj.compression}{obj.scaleoffset}"
                  f"{obj.shuffle}".encode())
     return h.hexdigest()
+
+
+def _fixed_attrs(obj: Any) -> list[tuple[str, Any]]:
+    """:func:`_fix_strings` and the attributes' (name, value) as ``obj.attrs[name]`` reads them, each attribute
+    opened once: a plain value is read from the open attribute as h5py's AttributeManager reads it (a zeroed
+    array of its dtype, read with that dtype's HDF5 type; a scalar as arr[()]); the rest (empty, array-typed,
+    variable-length strings, rewritten fixed-length first) through obj.attrs."""
+    out: list[tuple[str, Any]] = []
+    for name in sorted(obj.attrs):
+        if name == DIGEST_ATTR:
+            continue
+        aid = obj.attrs.get_id(name)
+        shape, dt = aid.shape, aid.dtype
+        info = h5py.check_string_dtype(dt)
+        if info is not None and info.length is None:
+            del aid  # (closed first: an attribute deleted while open still reads back through its name)
+            data, _ = fixed_string(obj.attrs[name])
+            del obj.attrs[name]
+            obj.attrs[name] = data
+        elif shape is not None and dt.subdtype is None:
+            arr = np.zeros(shape, dtype=dt)
+            aid.read(arr, mtype=h5py.h5t.py_create(dt))
+            out.append((name, arr[()] if arr.ndim == 0 else arr))
+            continue
+        out.append((name, obj.attrs[name]))
+    return out
 
 
 def _objects(f: Any) -> list[tuple[str, Any]]:
@@ -82,13 +112,17 @@ def _fix_strings(obj: Any) -> None:
             obj.attrs[name] = data
 
 
-def stamp(f: Any) -> None:
+def stamp(f: Any, keep: Collection[str] = ()) -> None:
     """Write every object's digest (after everything else of the file is written); strings made fixed-length
-    first (see _fix_strings)."""
+    first (see _fix_strings). ``keep``: paths ("/session/captures/C1") of subtrees that were stamped before and
+    not changed since (their attributes and members as they were), whose digests stand as they are: a
+    consolidation restamps only what it wrote (a stored capture's ~15 objects cost ~0.5 ms each to digest)."""
     f.attrs["meta_digests"] = np.int64(1)
-    for _, obj in _objects(f):
-        _fix_strings(obj)
-        obj.attrs[DIGEST_ATTR] = fixed_string(object_digest(obj))[0]
+    kept = tuple(k.rstrip("/") + "/" for k in keep)
+    for path, obj in _objects(f):
+        if kept and (path + "/").startswith(kept):
+            continue
+        obj.attrs[DIGEST_ATTR] = fixed_string(_digest(obj, _fixed_attrs(obj)))[0]
 
 
 def check(f: Any, *, bulk: frozenset[str] = frozenset({"frames"})) -> list[Problem]:

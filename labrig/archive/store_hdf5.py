@@ -509,6 +509,7 @@ class Hdf5Store:
         shutil.copyfile(self.path, tmp)
         try:
             with h5py.File(tmp, "a", libver=h5meta.LIBVER) as f:
+                keep = self._unchanged(f, state)
                 write_header(f, state)
                 caps = f["session/captures"]
                 for m in sorted(state.captures.values(), key=lambda c: c.seq):
@@ -528,17 +529,32 @@ class Hdf5Store:
                 for a in state.analyses.values():
                     if a.part is None:
                         continue
+                    *up, last = a.path.split("/")
                     g = f["analysis"]
-                    for seg in a.path.split("/"):
+                    for seg in up:
                         g = g.require_group(seg)
                         if "NX_class" not in g.attrs:
                             g.attrs["NX_class"] = "NXcollection"
                     with h5py.File(self._part(a.part), "r") as pf:
-                        write_analysis_group(g, a, read_analysis_arrays(pf["analysis"]))
+                        old = g.get(last)
+                        if self.salvaging or (old is not None and any(isinstance(v, h5py.Group)
+                                                                      for v in old.values())):
+                            # (analyses stored below it stay: rewritten in place; a salvage rewrites from the
+                            # records it checked)
+                            g = g.require_group(last)
+                            if "NX_class" not in g.attrs:
+                                g.attrs["NX_class"] = "NXcollection"
+                            write_analysis_group(g, a, read_analysis_arrays(pf["analysis"]))
+                        else:
+                            # the part's group is what write_analysis_group wrote from the same record: copied
+                            # whole, its datasets and ~100 attributes in one HDF5 object copy
+                            if old is not None:
+                                del g[last]
+                            pf.copy(pf["analysis"], g, name=last)
                 f.attrs["generation"] = np.int64(self.generation + 1)
                 f.attrs["absorbed_journal"] = self.journal_id or f"salvaged-{uuid.uuid4().hex}"
                 f.attrs["updated_by"] = __version__
-                h5meta.stamp(f)
+                h5meta.stamp(f, keep)
             if self.salvaging:
                 self._check_consolidated(tmp, state)
             replace_atomically(tmp, self.path, durable=self.durable)
@@ -554,6 +570,27 @@ class Hdf5Store:
             os.replace(self.wal, self.kept_wal)
             return
         self._drop_wal()
+
+    def _unchanged(self, f: Any, state: SessionState) -> list[str]:
+        """Subtrees of the file being consolidated (opened, before any change) that this consolidation leaves as
+        they are and whose metadata digests stand: stored captures whose part was folded in before and whose
+        ``superseded`` flag holds, stored analyses not replaced with nothing new below them. None unless the file
+        carries digests (h5meta.stamp) and this is not a salvage (which restamps everything it checked)."""
+        if self.salvaging or "meta_digests" not in f.attrs:
+            return []
+        out: list[str] = []
+        caps = f.get("session/captures")
+        for m in state.captures.values():
+            if m.part is None and caps is not None and m.name in caps:
+                g = caps[m.name]
+                if h5meta.DIGEST_ATTR in g.attrs and bool(g.attrs.get("superseded", False)) == bool(m.superseded):
+                    out.append(f"/session/captures/{m.name}")
+        new = [a.path for a in state.analyses.values() if a.part is not None]
+        for a in state.analyses.values():
+            if a.part is None and f"analysis/{a.path}" in f and not any(p.startswith(a.path + "/") for p in new):
+                if h5meta.DIGEST_ATTR in f[f"analysis/{a.path}"].attrs:
+                    out.append(f"/analysis/{a.path}")
+        return out
 
     def _check_consolidated(self, tmp: Path, state: SessionState) -> None:
         """Read the consolidated copy back: every capture's frames and per-frame data, every analysis's

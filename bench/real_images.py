@@ -74,10 +74,36 @@ def frame_scores(name: str) -> dict:
             "roundtrip_psnr": photos.psnr(cb[face], c0[face]), "face_recall": 1.0, "not_skin_in_map": 1.0}
 
 
+def face_scale_shift(name: str, method: str) -> tuple[float, float]:
+    """(the pixel scale the photograph's own face suggests, mm/px; the face's largest per-channel mean shift at x2 at
+    that scale) for ``method`` ("components", "plain", or "frame plain": the whole frame per channel). The scale is
+    ``labrig.faces.scale_from_faces`` of the faces found, the estimate ``labrig translucency`` prints."""
+    from labrig.faces import detect_faces, scale_from_faces
+    from labrig.retouch import prepare, retouch
+
+    img = read_image(photos.photo_path(name))  # type: ignore[arg-type]
+    x = img.rgb
+    photo = photos.PHOTOS[name]
+    face = photos.region_mask(x.shape[:2], photo.face, cut=photo.face_cut)
+    found = detect_faces(x)
+    p = scale_from_faces(found)
+    if p is None:
+        return float("nan"), float("nan")
+    src = parse_psf_spec(photos.SOURCE_PSF)
+    if method == "frame plain":
+        up = change_translucency(x, None, None, src, src.scaled(2.0), p).image
+    else:
+        prep = prepare(x, img.encoding, method=method, pixel_mm=p, faces=found,
+                       chroma_subsampling=getattr(img, "chroma_subsampling", None), jpeg=getattr(img, "jpeg", None))
+        up = retouch(prep, src, src.scaled(2.0), p).image
+    return p, float(np.max(np.abs(up[face].mean(axis=0) / x[face].mean(axis=0) - 1.0)))
+
+
 def real_photographs() -> None:
     print("Real photographs (README command: Skin1 dipole, 0.25 mm/px; regions drawn by hand)\n")
     head = (f"{'photo':<13} {'method':<11} {'recall':>6} {'not skin':>8} {'x2 shift':>8} {'x2 HF':>6} "
-            f"{'x2 other':>8} {'x2 clip':>7} {'x0.5 PSNR':>9} {'x0.5 HF':>7} {'round trip':>10} {'time':>6}")
+            f"{'x2 other':>8} {'x2 clip':>7} {'x0.5 PSNR':>9} {'x0.5 HF':>7} {'round trip':>10} {'face mm/px':>10} "
+            f"{'x2 @face':>8} {'time':>6}")
     print(head)
     print("-" * len(head))
     for name in photos.available():
@@ -89,12 +115,16 @@ def real_photographs() -> None:
         t = time.perf_counter()
         rows.append(("frame plain", frame_scores(name), time.perf_counter() - t))
         for method, s, dt in rows:
+            p_face, at_face = face_scale_shift(name, method)
             print(f"{name:<13} {method:<11} {s['face_recall']:6.3f} {s['not_skin_in_map']:8.3f} "
                   f"{100 * s['x2_mean_shift']:7.2f}% {s['x2_smoothing']:6.3f} {s['x2_not_skin_levels']:8.0f} "
                   f"{100 * s['x2_new_clipped']:6.2f}% {s['x05_psnr']:7.1f}dB {s['x05_sharpening']:7.3f} "
-                  f"{s['roundtrip_psnr']:8.1f}dB {dt:5.1f}s")
+                  f"{s['roundtrip_psnr']:8.1f}dB {p_face:10.3f} {100 * at_face:7.2f}% {dt:5.1f}s")
     print("\n'frame plain' is the whole frame changed per channel (labrig translucency --mask all --method plain);"
-          "\nits recall/not-skin columns are 1 by construction. Time: the three edits and their preparation.")
+          "\nits recall/not-skin columns are 1 by construction. Time: the three edits and their preparation."
+          "\nface mm/px: the scale the photograph's largest face suggests (labrig.faces.scale_from_faces, the estimate "
+          "labrig translucency prints: a face box ~140 mm wide); x2 @face: the x2 shift at that scale. The 3 % target "
+          "is judged there; the other columns are at the README's 0.25 mm/px.")
 
 
 def tone_scene(melanin: float, rng: np.random.Generator, shape=(240, 300)):
@@ -200,7 +230,9 @@ def degrade(rgb: np.ndarray, how: str) -> np.ndarray:
         ok, buf = cv2.imencode(".jpg", codes[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 75,
                                                           cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
                                                           cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420])
-        out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+        dec = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        assert ok and dec is not None
+        out = dec[..., ::-1]
     elif how == "demosaiced":
         mosaic = np.zeros(codes.shape[:2], np.uint8)
         mosaic[0::2, 0::2] = codes[0::2, 0::2, 0]
@@ -281,6 +313,18 @@ def _bands(a: np.ndarray, b: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarra
                     float(np.mean((fa[s] * fb[s].conj()).real)) / n))
     v = np.array(out)
     return v[:, 0], v[:, 1], v[:, 2], v[:, 3]
+
+
+def _band_nominal(a: np.ndarray, nominal, nb: int) -> np.ndarray:
+    """Per band of :func:`_bands`, the nominal transfer ``nominal(f)`` (f in cycles/px) weighted by the power of the
+    Hann-windowed map ``a``: what ``cross / power`` of :func:`_bands` reads when the output is exactly the nominal
+    transfer of ``a`` (the band centre's value misreads the lowest band, whose power sits near DC)."""
+    win = np.hanning(a.shape[0])[:, None] * np.hanning(a.shape[1])[None, :]
+    pw = np.abs(np.fft.fft2((a - a.mean()) * win)) ** 2
+    fr = np.hypot(np.fft.fftfreq(a.shape[0])[:, None], np.fft.fftfreq(a.shape[1])[None, :])
+    edges = np.linspace(0.0, 0.5, nb + 1)
+    return np.array([float(np.sum(pw[s] * nominal(fr[s])) / np.sum(pw[s]))
+                     for s in ((fr >= edges[i]) & (fr < edges[i + 1]) for i in range(nb))])
 
 
 #: Per photograph, rows and columns of a box on the face's skin (the eyes and the mouth left out) whose transfer the
@@ -444,6 +488,169 @@ def scene_for_speed(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     return np.round(linear_to_srgb(np.clip(lin, 0, 1)) * 255).astype(np.uint8), c
 
 
+#: Sensor noise of a phone camera at base ISO for the degraded ground truth, in electrons: a full well of 4000 e-
+#: (about 2000 e- per square micron of a 1.4 um pixel) and a read noise of 2.5 e- rms (R. N. Clark, "Digital camera
+#: sensor performance summary", clarkvision.com: full wells scale with pixel area at roughly 1700-2000 e-/um^2 and
+#: modern CMOS read noise is 1.5-3 e- at base ISO). Full scale (linear 1.0) is the full well.
+PHONE_FULL_WELL_E = 4000.0
+PHONE_READ_NOISE_E = 2.5
+#: A camera's sharpening after demosaicing: unsharp mask of a Gaussian of 1 px, amount 0.8 (in the range of phone
+#: and raw-converter defaults: radius 0.5-1.5 px, amount 50-100 %).
+USM_SIGMA_PX, USM_AMOUNT = 1.0, 0.8
+#: The high-ISO row's light, against base ISO: ISO 1600 on a base-ISO-100 phone collects 16x fewer electrons at the
+#: same codes (the read noise in electrons kept), so the full well's codes hold 250 e-.
+HIGH_ISO_GAIN = 16.0
+
+
+def camera(rgb: np.ndarray, *, noise: bool, sharpen: bool, rng: np.random.Generator, iso_gain: float = 1.0
+           ) -> np.ndarray:
+    """8-bit sRGB codes (H, W, 3) of linear ``rgb`` through a phone-like camera: with ``noise`` shot and read noise
+    (Poisson-Gaussian, :data:`PHONE_FULL_WELL_E` / ``iso_gain`` electrons at full scale, :data:`PHONE_READ_NOISE_E`)
+    per photosite before the RGGB mosaic,
+    8-bit sRGB, the mosaic demosaiced bilinearly (:func:`degrade`'s), then with ``sharpen`` an unsharp mask
+    (:data:`USM_SIGMA_PX`, :data:`USM_AMOUNT`) on the codes."""
+    from scipy import ndimage
+
+    from labrig.imageio import linear_to_srgb
+
+    x = np.clip(rgb, 0, 1)
+    if noise:
+        full = PHONE_FULL_WELL_E / iso_gain
+        e = x * full
+        x = (e + np.sqrt(e) * rng.standard_normal(e.shape) + PHONE_READ_NOISE_E * rng.standard_normal(e.shape)) / full
+    codes = np.round(np.clip(linear_to_srgb(np.clip(x, 0, 1)), 0, 1) * 255)
+    out = np.round(np.clip(linear_to_srgb(degrade(srgb_to_linear(codes / 255.0), "demosaiced")), 0, 1) * 255)
+    if sharpen:
+        blur = np.stack([ndimage.gaussian_filter(out[..., k], USM_SIGMA_PX) for k in range(3)], -1)
+        out = np.round(np.clip(out + USM_AMOUNT * (out - blur), 0, 255))
+    return out.astype(np.uint8)
+
+
+#: The degradations of the ground-truth sharpening check (:func:`degraded_sharpening`).
+DEGRADED = ("8-bit", "JPEG 75 4:2:0", "demosaiced", "+ sensor noise", "+ unsharp mask", "+ noise + unsharp",
+            "+ ISO 1600 noise")
+
+
+def degraded_input(rgb: np.ndarray, how: str, rng: np.random.Generator):
+    """(linear RGB as read, the JPEG's coding or None) of the clean linear ``rgb`` degraded by ``how`` (one of
+    :data:`DEGRADED`; the JPEG is written and read back through labrig's reader, so its noise model applies)."""
+    import os
+    import tempfile
+
+    from PIL import Image as PILImage
+
+    from labrig.imageio import linear_to_srgb
+
+    if how == "JPEG 75 4:2:0":
+        codes = np.round(np.clip(linear_to_srgb(np.clip(rgb, 0, 1)), 0, 1) * 255).astype(np.uint8)
+        with tempfile.TemporaryDirectory(prefix="labrig-bench-gt-") as tmp:
+            path = os.path.join(tmp, "face.jpg")
+            PILImage.fromarray(codes).save(path, "JPEG", quality=75, subsampling="4:2:0")
+            img = read_image(path)
+        return img.rgb, img.jpeg
+    if how in ("8-bit", "demosaiced"):
+        return degrade(rgb, how), None
+    codes = camera(rgb, noise="noise" in how, sharpen="unsharp" in how, rng=rng,
+                   iso_gain=HIGH_ISO_GAIN if "ISO" in how else 1.0)
+    return srgb_to_linear(codes / 255.0), None
+
+
+def degraded_sharpening(melanins: tuple[float, ...] = (0.6, 1.8), scale: float = 0.5, shape=(480, 600),
+                        pixel_mm: float = 0.25, inputs: tuple[str, ...] = DEGRADED) -> list[dict]:
+    """Issue 16, item 4: sharpening (x``scale``) on ground truth degraded as photographs are: :func:`tone_scene`'s
+    face (the density model, default basis) through each of :data:`DEGRADED`, labrig's path (``prepare`` with no
+    face detector, ``retouch``), the component and the plain method.
+
+    Per row, on the true skin: PSNR of the result to the input as read (and to the clean face), the high-frequency
+    gain (fine detail after / before), newly clipped pixels, the code noise labrig estimated against the true one
+    (sd of the input's codes less the clean codes, on the skin), and per channel R, G, B the delivered transfer on
+    a box inside the face (as :func:`jpeg_sharpening`: ``f_sn`` the last band, cycles/mm, up to which the input's
+    signal there is above 4x the *true* noise's power, the input less the clean, per band; ``err`` the median
+    |delivered / nominal - 1| up to it). Returns the rows."""
+    from labrig.analysis.channel_psf import as_transfers
+    from labrig.analysis.skin_edit import MAX_GAIN
+    from labrig.imageio import linear_to_srgb
+    from labrig.retouch import basis_matrix, prepare, retouch
+
+    src = parse_psf_spec(photos.SOURCE_PSF)
+    tgt = src.scaled(scale)
+    s_tr, t_tr = as_transfers(src), as_transfers(tgt)
+    h, w = shape
+    box = (slice(h // 3, 2 * h // 3), slice(w // 2 - w // 8, w // 2 + w // 8))  # inside the face's ellipse
+    rows = []
+    for m in melanins:
+        clean, truth = tone_scene(m, np.random.default_rng(int(10 * m)), shape)
+        c_clean = photos.codes8(clean)
+        v_clean = linear_to_srgb(np.clip(clean, 0, 1)) * 255  # the clean face's codes before rounding
+        for how in inputs:
+            x, jpeg = degraded_input(clean, how, np.random.default_rng(7))
+            c0 = photos.codes8(x)
+            true_sd = np.std((np.round(linear_to_srgb(np.clip(x, 0, 1)) * 255) - v_clean)[truth], axis=0)
+            for method in ("components", "plain"):
+                prep = prepare(x, "srgb8", method=method, pixel_mm=pixel_mm, faces=(), jpeg=jpeg,
+                               chroma_subsampling="4:2:0" if jpeg is not None else None)
+                t0 = time.perf_counter()
+                y = retouch(prep, src, tgt, pixel_mm).image
+                dt = time.perf_counter() - t0
+                cy = photos.codes8(y)
+                white = prep.skin.white
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    d_in, d_out, d_cl = (-np.log(np.clip(a, 1e-6, None) / white) for a in (x, y, clean))
+                cells = []
+                b = None if prep.basis is None else basis_matrix(prep.basis)
+                for k in range(3):
+                    if b is None:
+                        v_in, v_out, v_cl = d_in[..., k], d_out[..., k], d_cl[..., k]
+                    else:
+                        inv0 = np.linalg.inv(b)[0]
+                        cm_in = np.tensordot(d_in, inv0, axes=([2], [0]))
+                        v_in = d_in[..., k] - b[k, 0] * cm_in
+                        v_out = d_out[..., k] - b[k, 0] * cm_in  # melanin is left as it was
+                        v_cl = d_cl[..., k] - b[k, 0] * np.tensordot(d_cl, inv0, axes=([2], [0]))
+                    f, p_in, _, cross = _bands(v_in[box], v_out[box], 12)
+                    _, n_pw, _, _ = _bands(v_in[box] - v_cl[box], v_in[box], 12)
+                    f_mm = f / pixel_mm
+                    nominal = _band_nominal(v_in[box], lambda fp, k=k: np.minimum(  # type: ignore[misc]
+                        t_tr[k](fp / pixel_mm) / s_tr[k](fp / pixel_mm), MAX_GAIN), 12)
+                    delivered = cross / p_in
+                    above = p_in > 5.0 * n_pw
+                    last = int(np.argmin(above)) if not above.all() else len(f)
+                    err = float(np.median(np.abs(delivered[:last] / nominal[:last] - 1))) if last else float("nan")
+                    cells.append((float(f_mm[last - 1]) if last else 0.0, err))
+                rows.append({
+                    "melanin": m, "input": how, "method": method,
+                    "basis": None if prep.basis is None else prep.basis.source,
+                    "psnr": photos.psnr(cy[truth], c0[truth]), "psnr_clean": photos.psnr(cy[truth], c_clean[truth]),
+                    "hf": photos.fine_detail(cy, truth) / photos.fine_detail(c0, truth),
+                    "clip": float(np.mean(np.any(y > 1, 2) & ~np.any(x >= 1, 2) | np.any(y < 0, 2))),
+                    "sigma_est": float(np.mean(prep.code_sigma)), "sigma_true": float(np.mean(true_sd)),
+                    "transfer": cells, "time": dt})
+    return rows
+
+
+def degraded_ground_truth() -> None:
+    """Print :func:`degraded_sharpening`'s rows, and whether the component method is wilder than plain anywhere."""
+    print("\nSharpening (Skin1 dipole x0.5, 0.25 mm/px) on ground truth degraded as photographs are: the density-model "
+          "face, no face detector")
+    head = (f"{'mel':>4} {'input':<18} {'method':<10} {'PSNR':>6} {'clean':>6} {'HF gain':>7} {'clip':>6} "
+            f"{'sd est/true':>11}  " + "  ".join(f"{ch} f_sn/err " for ch in "RGB") + f"{'wilder':>7}")
+    print(head)
+    print("-" * len(head))
+    rows = degraded_sharpening()
+    for i, r in enumerate(rows):
+        wild = ""
+        if r["method"] == "components":
+            p = rows[i + 1]
+            wild = "yes" if (r["psnr"] < p["psnr"] or r["hf"] > p["hf"] or r["clip"] > p["clip"]) else "no"
+        print(f"{r['melanin']:4.1f} {r['input']:<18} {r['method']:<10} {r['psnr']:5.1f}dB {r['psnr_clean']:5.1f}dB "
+              f"{r['hf']:7.3f} {100 * r['clip']:5.2f}% {r['sigma_est']:5.2f}/{r['sigma_true']:5.2f}  "
+              + "  ".join(f"{f:4.2f}/{e:5.3f}" for f, e in r["transfer"]) + f"{wild:>7}")
+    print("\nPSNR: the face after x0.5 against the input as read (clean: against the undegraded face); sd: code noise "
+          "labrig estimated / the input's codes less the clean ones (mean of R, G, B); f_sn: cycles/mm up to which the "
+          "face's signal is above 4x the true noise; err: median relative departure of the delivered transfer from the "
+          "nominal there; wilder: the component method below plain in PSNR, above it in HF gain or clipping.")
+
+
 def conserving_change(q: np.ndarray, weight: np.ndarray, kernels: list[np.ndarray], pad: int) -> list[np.ndarray]:
     """The PSF change of a linear map ``q`` (h, w) with a reflecting skin edge, per channel kernel (rfft2 grids of
     the frame padded by ``pad``): ``out(x) = q(x) + sum_x' K(x - x') w(x') (q(x') - q(x))
@@ -563,6 +770,7 @@ def shift_decomposition(names: tuple[str, ...] = ("astronaut", "grace_hopper"),
 def main() -> None:
     real_photographs()
     shift_decomposition()
+    degraded_ground_truth()
     jpeg_sharpening()
     jpeg_speed()
     tones()

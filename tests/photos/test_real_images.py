@@ -41,3 +41,20 @@ def test_sharpening_is_graceful_and_the_round_trip_holds(scores):
     # x2 then x0.5 from the x2 PSF, the same basis both ways (was 6-9 dB): at least the plain method's
     assert comp["roundtrip_psnr"] >= plain["roundtrip_psnr"]
     assert comp["roundtrip_psnr"] >= 24.0
+
+
+@pytest.mark.parametrize("name", sorted(photos.PHOTOS))
+def test_the_face_keeps_its_colour_at_x2_at_its_own_scale(name):
+    """The 3 % target is judged at the pixel scale the face itself suggests (labrig.faces.scale_from_faces, the
+    estimate labrig translucency prints); at the README's 0.25 mm/px the astronaut's face is 23 mm wide."""
+    from _labrig_testing.benches import load_bench
+
+    from labrig.faces import FACE_WIDTH_MM
+
+    if photos.photo_path(name) is None:
+        pytest.skip(f"{photos.PHOTOS[name].package} (a dev dependency) is not installed")
+    bench = load_bench("real_images")
+    p, shift = bench.face_scale_shift(name, "components")
+    faces = {"astronaut": 93, "grace_hopper": 231}  # the cascade's face box, px wide (measured)
+    assert p == pytest.approx(FACE_WIDTH_MM / faces[name])
+    assert shift <= 0.03  # measured 0.24 % (astronaut, 1.51 mm/px) and 0.82 % (Grace Hopper, 0.61 mm/px)

@@ -500,17 +500,22 @@ USM_SIGMA_PX, USM_AMOUNT = 1.0, 0.8
 #: The high-ISO row's light, against base ISO: ISO 1600 on a base-ISO-100 phone collects 16x fewer electrons at the
 #: same codes (the read noise in electrons kept), so the full well's codes hold 250 e-.
 HIGH_ISO_GAIN = 16.0
+#: A phone's noise reduction for the high-ISO row: in JFIF's YCbCr, luma smoothed by a Gaussian of 0.7 px and chroma by
+#: one of 2 px (phones remove chroma noise far more strongly than luma noise, which holds the detail).
+NR_LUMA_PX, NR_CHROMA_PX = 0.7, 2.0
 
 
-def camera(rgb: np.ndarray, *, noise: bool, sharpen: bool, rng: np.random.Generator, iso_gain: float = 1.0
-           ) -> np.ndarray:
+def camera(rgb: np.ndarray, *, noise: bool, sharpen: bool, rng: np.random.Generator, iso_gain: float = 1.0,
+           denoise: bool = False) -> np.ndarray:
     """8-bit sRGB codes (H, W, 3) of linear ``rgb`` through a phone-like camera: with ``noise`` shot and read noise
     (Poisson-Gaussian, :data:`PHONE_FULL_WELL_E` / ``iso_gain`` electrons at full scale, :data:`PHONE_READ_NOISE_E`)
     per photosite before the RGGB mosaic,
-    8-bit sRGB, the mosaic demosaiced bilinearly (:func:`degrade`'s), then with ``sharpen`` an unsharp mask
-    (:data:`USM_SIGMA_PX`, :data:`USM_AMOUNT`) on the codes."""
+    8-bit sRGB, the mosaic demosaiced bilinearly (:func:`degrade`'s), with ``denoise`` a noise reduction
+    (:data:`NR_LUMA_PX`, :data:`NR_CHROMA_PX`), then with ``sharpen`` an unsharp mask (:data:`USM_SIGMA_PX`,
+    :data:`USM_AMOUNT`) on the codes."""
     from scipy import ndimage
 
+    from labrig.analysis.photo_noise import JFIF_YCC
     from labrig.imageio import linear_to_srgb
 
     x = np.clip(rgb, 0, 1)
@@ -520,6 +525,11 @@ def camera(rgb: np.ndarray, *, noise: bool, sharpen: bool, rng: np.random.Genera
         x = (e + np.sqrt(e) * rng.standard_normal(e.shape) + PHONE_READ_NOISE_E * rng.standard_normal(e.shape)) / full
     codes = np.round(np.clip(linear_to_srgb(np.clip(x, 0, 1)), 0, 1) * 255)
     out = np.round(np.clip(linear_to_srgb(degrade(srgb_to_linear(codes / 255.0), "demosaiced")), 0, 1) * 255)
+    if denoise:
+        ycc = out @ JFIF_YCC.T
+        for k, sd in enumerate((NR_LUMA_PX, NR_CHROMA_PX, NR_CHROMA_PX)):
+            ycc[..., k] = ndimage.gaussian_filter(ycc[..., k], sd)
+        out = np.round(np.clip(ycc @ np.linalg.inv(JFIF_YCC).T, 0, 255))
     if sharpen:
         blur = np.stack([ndimage.gaussian_filter(out[..., k], USM_SIGMA_PX) for k in range(3)], -1)
         out = np.round(np.clip(out + USM_AMOUNT * (out - blur), 0, 255))
@@ -528,7 +538,7 @@ def camera(rgb: np.ndarray, *, noise: bool, sharpen: bool, rng: np.random.Genera
 
 #: The degradations of the ground-truth sharpening check (:func:`degraded_sharpening`).
 DEGRADED = ("8-bit", "JPEG 75 4:2:0", "demosaiced", "+ sensor noise", "+ unsharp mask", "+ noise + unsharp",
-            "+ ISO 1600 noise")
+            "+ ISO 1600 noise", "+ ISO 1600 + denoised")
 
 
 def degraded_input(rgb: np.ndarray, how: str, rng: np.random.Generator):
@@ -550,8 +560,8 @@ def degraded_input(rgb: np.ndarray, how: str, rng: np.random.Generator):
         return img.rgb, img.jpeg
     if how in ("8-bit", "demosaiced"):
         return degrade(rgb, how), None
-    codes = camera(rgb, noise="noise" in how, sharpen="unsharp" in how, rng=rng,
-                   iso_gain=HIGH_ISO_GAIN if "ISO" in how else 1.0)
+    codes = camera(rgb, noise="noise" in how or "ISO" in how, sharpen="unsharp" in how, rng=rng,
+                   iso_gain=HIGH_ISO_GAIN if "ISO" in how else 1.0, denoise="denoised" in how)
     return srgb_to_linear(codes / 255.0), None
 
 
@@ -566,7 +576,8 @@ def degraded_sharpening(melanins: tuple[float, ...] = (0.6, 1.8), scale: float =
     (sd of the input's codes less the clean codes, on the skin), and per channel R, G, B the delivered transfer on
     a box inside the face (as :func:`jpeg_sharpening`: ``f_sn`` the last band, cycles/mm, up to which the input's
     signal there is above 4x the *true* noise's power, the input less the clean, per band; ``err`` the median
-    |delivered / nominal - 1| up to it). Returns the rows."""
+    |delivered / nominal - 1| up to it), measured where each method makes its change: on the density less b_M c_M
+    for the components, on linear light for plain. Returns the rows."""
     from labrig.analysis.channel_psf import as_transfers
     from labrig.analysis.skin_edit import MAX_GAIN
     from labrig.imageio import linear_to_srgb
@@ -599,8 +610,8 @@ def degraded_sharpening(melanins: tuple[float, ...] = (0.6, 1.8), scale: float =
                 cells = []
                 b = None if prep.basis is None else basis_matrix(prep.basis)
                 for k in range(3):
-                    if b is None:
-                        v_in, v_out, v_cl = d_in[..., k], d_out[..., k], d_cl[..., k]
+                    if b is None:  # the plain method changes linear light, per channel: its transfer is there
+                        v_in, v_out, v_cl = x[..., k], y[..., k], clean[..., k]
                     else:
                         inv0 = np.linalg.inv(b)[0]
                         cm_in = np.tensordot(d_in, inv0, axes=([2], [0]))
@@ -632,7 +643,7 @@ def degraded_ground_truth() -> None:
     """Print :func:`degraded_sharpening`'s rows, and whether the component method is wilder than plain anywhere."""
     print("\nSharpening (Skin1 dipole x0.5, 0.25 mm/px) on ground truth degraded as photographs are: the density-model "
           "face, no face detector")
-    head = (f"{'mel':>4} {'input':<18} {'method':<10} {'PSNR':>6} {'clean':>6} {'HF gain':>7} {'clip':>6} "
+    head = (f"{'mel':>4} {'input':<22} {'method':<10} {'PSNR':>6} {'clean':>6} {'HF gain':>7} {'clip':>6} "
             f"{'sd est/true':>11}  " + "  ".join(f"{ch} f_sn/err " for ch in "RGB") + f"{'wilder':>7}")
     print(head)
     print("-" * len(head))
@@ -642,13 +653,13 @@ def degraded_ground_truth() -> None:
         if r["method"] == "components":
             p = rows[i + 1]
             wild = "yes" if (r["psnr"] < p["psnr"] or r["hf"] > p["hf"] or r["clip"] > p["clip"]) else "no"
-        print(f"{r['melanin']:4.1f} {r['input']:<18} {r['method']:<10} {r['psnr']:5.1f}dB {r['psnr_clean']:5.1f}dB "
+        print(f"{r['melanin']:4.1f} {r['input']:<22} {r['method']:<10} {r['psnr']:5.1f}dB {r['psnr_clean']:5.1f}dB "
               f"{r['hf']:7.3f} {100 * r['clip']:5.2f}% {r['sigma_est']:5.2f}/{r['sigma_true']:5.2f}  "
               + "  ".join(f"{f:4.2f}/{e:5.3f}" for f, e in r["transfer"]) + f"{wild:>7}")
     print("\nPSNR: the face after x0.5 against the input as read (clean: against the undegraded face); sd: code noise "
           "labrig estimated / the input's codes less the clean ones (mean of R, G, B); f_sn: cycles/mm up to which the "
           "face's signal is above 4x the true noise; err: median relative departure of the delivered transfer from the "
-          "nominal there; wilder: the component method below plain in PSNR, above it in HF gain or clipping.")
+          "nominal there (components: density less b_M c_M; plain: linear light); wilder: the component method below plain in PSNR, above it in HF gain or clipping.")
 
 
 def conserving_change(q: np.ndarray, weight: np.ndarray, kernels: list[np.ndarray], pad: int) -> list[np.ndarray]:

@@ -1,6 +1,7 @@
 """Issue 16, item 4: sharpening (x0.5) on ground truth degraded as photographs are (bench/real_images.py,
 ``degraded_sharpening``): the density-model face through 8-bit sRGB, JPEG 75 4:2:0, a bilinearly demosaiced Bayer
-mosaic, phone sensor noise at base ISO before the mosaic, and a camera's unsharp mask after it. The component method
+mosaic, phone sensor noise at base ISO before the mosaic, a camera's unsharp mask after it, and ISO 1600-class noise
+with a phone's noise reduction. The component method
 must never be wilder on the skin than the plain method (PSNR to the input, high-frequency gain, clipping) and must
 deliver the requested change up to the frequency where the signal is above the (true) noise."""
 
@@ -11,7 +12,8 @@ import pytest
 from _labrig_testing.benches import load_bench
 
 bench = load_bench("real_images")
-BASE_ISO = tuple(h for h in bench.DEGRADED if "ISO" not in h)
+# all but ISO 1600-class noise left as the demosaic made it (the xfail below); a denoised ISO 1600 holds
+HOLDS = tuple(h for h in bench.DEGRADED if h != "+ ISO 1600 noise")
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +22,7 @@ def rows():
     return {(r["input"], r["method"]): r for r in out}
 
 
-@pytest.mark.parametrize("how", BASE_ISO)
+@pytest.mark.parametrize("how", HOLDS)
 def test_components_never_wilder_than_plain(rows, how):
     comp, plain = rows[how, "components"], rows[how, "plain"]
     assert comp["psnr"] >= plain["psnr"]
@@ -29,7 +31,7 @@ def test_components_never_wilder_than_plain(rows, how):
     assert comp["hf"] >= 1.0  # it does sharpen
 
 
-@pytest.mark.parametrize("how", BASE_ISO)
+@pytest.mark.parametrize("how", HOLDS)
 def test_components_deliver_the_change_where_the_signal_is_above_the_noise(rows, how):
     for f_sn, err in rows[how, "components"]["transfer"]:
         if f_sn > 0:

@@ -341,7 +341,8 @@ def jpeg_sharpening(quality: int = 75, subsampling: str = "4:2:0", scale: float 
     newly clipped pixels; and per channel R, G, B the delivered transfer of the part of the density the edit
     changes (all of it for plain; hemoglobin and shading for the components: the density less b_M c_M), the
     cross-spectrum of output and input over the input's power per band, against the nominal ``min(H_t / H_s,
-    max_gain)``: ``f_sn`` the last band (cycles/mm) up to which the input's signal there stays above 4x the JPEG
+    max_gain)`` weighted by the input's power in the band (:func:`_band_nominal`); plain's on linear light, where it
+    makes its change (the model's density noise times the box's mean x^2 there): ``f_sn`` the last band (cycles/mm) up to which the input's signal there stays above 4x the JPEG
     model's noise (the kernel, 1 + (r - 1) S/(S + N), then delivers at least 4/5 of the change r - 1), ``err`` the
     median |delivered / nominal - 1| over the bands up to it."""
     import dataclasses
@@ -400,9 +401,9 @@ def jpeg_sharpening(quality: int = 75, subsampling: str = "4:2:0", scale: float 
                 d_out = -np.log(np.clip(y, 1e-6, None) / prep.skin.white)
             cells = []
             for k in range(3):
-                if b is None:
-                    v_in, v_out = d_in[..., k], d_out[..., k]
-                    noise_pw = prep.jpeg_noise.cov_array()[:, k, k]
+                if b is None:  # plain changes linear light: its transfer is there, the noise x^2 times the density's
+                    v_in, v_out = x[..., k], y[..., k]
+                    noise_pw = prep.jpeg_noise.cov_array()[:, k, k] * float(np.mean(x[box][..., k] ** 2))
                 else:
                     inv = np.linalg.inv(b)
                     cm_in = np.tensordot(d_in, inv[0], axes=([2], [0]))
@@ -413,7 +414,8 @@ def jpeg_sharpening(quality: int = 75, subsampling: str = "4:2:0", scale: float 
                 f, p_in, _, cross = _bands(v_in[box], v_out[box], 8)
                 n_at = np.interp(f, prep.jpeg_noise.f_px, noise_pw)
                 f_mm = f / p
-                nominal = np.minimum(t_tr[k](f_mm) / s_tr[k](f_mm), MAX_GAIN)
+                nominal = _band_nominal(v_in[box], lambda fp, k=k: np.minimum(  # type: ignore[misc]
+                    t_tr[k](fp / p) / s_tr[k](fp / p), MAX_GAIN), 8)
                 delivered = cross / p_in
                 above = p_in > 5.0 * n_at  # signal power (less the noise) at least 4x the noise's
                 last = int(np.argmin(above)) if not above.all() else len(f)

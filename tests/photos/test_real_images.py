@@ -25,8 +25,9 @@ def test_what_is_not_skin_is_left_alone_and_nothing_new_clips(scores):
 
 def test_the_face_keeps_its_colour_at_x2(scores):
     s = scores["components"]
-    # Measured 0.35 % (Grace Hopper) and 3.2 % (astronaut, whose face is 23 mm wide at the README's 0.25 mm
-    # per pixel, so the x2 kernel spans a third of it and moves light from cheeks to shadowed skin).
+    # Measured 0.41 % (Grace Hopper) and 3.09 % (astronaut, whose face is 23 mm wide at the README's 0.25 mm
+    # per pixel, so the x2 kernel spans a third of it and moves light from cheeks to shadowed skin; 2026-12-25).
+    # The 3 % target is judged at the face's own scale: test_the_face_keeps_its_colour_at_x2_at_its_own_scale.
     assert s["x2_mean_shift"] <= (0.035 if s["name"] == "astronaut" else 0.03)
     assert s["x2_smoothing"] < 1.0  # more translucent: the face's fine detail decreases
 
@@ -34,7 +35,7 @@ def test_the_face_keeps_its_colour_at_x2(scores):
 def test_sharpening_is_graceful_and_the_round_trip_holds(scores):
     comp, plain = scores["components"], scores["plain"]
     # x0.5 asks for more sharpening than the photographs hold: capped, not wild (the component method as
-    # shipped before gave 5-14 dB; measured now 28.2 and 19.7 dB, plain 22.4 and 20.2 dB)
+    # shipped before gave 5-14 dB; measured 2026-12-25 28.3 and 21.8 dB, plain 22.3 and 20.8 dB)
     assert comp["x05_psnr"] >= plain["x05_psnr"] - 1.0
     assert comp["x05_psnr"] >= 19.0
     assert all(f is not None for f in comp["x05_delivered_to"])  # the cap is reached, and said

@@ -664,6 +664,63 @@ def degraded_ground_truth() -> None:
           "nominal there (components: density less b_M c_M; plain: linear light); wilder: the component method below plain in PSNR, above it in HF gain or clipping.")
 
 
+def noise_estimates(melanin: float = 0.6, shape=(480, 600)) -> None:
+    """Issue 16, item 4: what the white noise estimate reads on the degraded face and on the two portraits, per
+    channel (codes): ``estimate_code_sigma`` as labrig uses it, the same operator on the 2x2-binned image times 2
+    (a per-band reading one octave down: equal for white noise), and its largest reading over the four 2x2 lattice
+    phases (a mosaic shows as one phase above the others), against the true noise (the degraded input less the same
+    path without noise, or the input less the clean face's unrounded codes)."""
+    from scipy import ndimage
+
+    from labrig.analysis import photo_noise
+    from labrig.imageio import linear_to_srgb
+    from labrig.retouch import prepare
+
+    def binned(v: np.ndarray) -> np.ndarray:
+        h, w = v.shape[0] // 2 * 2, v.shape[1] // 2 * 2
+        return v[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean(axis=(1, 3))
+
+    def readings(c: np.ndarray, where: np.ndarray) -> list[np.ndarray]:
+        plain = photo_noise.estimate_code_sigma(c, where)
+        two = 2.0 * photo_noise.estimate_code_sigma(binned(c), binned(where[..., None].astype(float))[..., 0] >= 1)
+        inner = ndimage.binary_erosion(where, iterations=1)
+        phase = np.array([max(float(np.median(r[i::2, j::2][inner[i::2, j::2]])) for i in (0, 1) for j in (0, 1))
+                          for r in (np.abs(ndimage.convolve(c[..., k], photo_noise._IMMERKAER, mode="reflect"))
+                                    for k in range(3))]) / (0.6745 * 6.0)
+        return [plain, two, phase]
+
+    def codes(x: np.ndarray) -> np.ndarray:
+        return np.round(linear_to_srgb(np.clip(x, 0, 1)) * 255)
+
+    print(f"\nThe white noise estimate on degraded input (codes, R G B; the density-model face, melanin {melanin:g}) "
+          "and on the portraits")
+    print(f"{'input':<24} {'labrig':>17} {'2x2 binned x2':>17} {'max over phases':>17} {'true noise':>17}")
+    fmt = lambda v: " ".join(f"{a:5.2f}" for a in v)  # noqa: E731
+    clean, truth = tone_scene(melanin, np.random.default_rng(int(10 * melanin)), shape)
+    v_clean = linear_to_srgb(np.clip(clean, 0, 1)) * 255
+    quiet = {"+ sensor noise": "demosaiced", "+ noise + unsharp": "+ unsharp mask"}
+    for how in DEGRADED:
+        x, _ = degraded_input(clean, how, np.random.default_rng(7))
+        c = codes(x)
+        if "ISO" in how:
+            ref = srgb_to_linear(camera(clean, noise=False, sharpen=False, rng=np.random.default_rng(7),
+                                        denoise="denoised" in how) / 255.0)
+            true = np.std((c - codes(ref))[truth], axis=0)
+        elif how in quiet:
+            true = np.std((c - codes(degraded_input(clean, quiet[how], np.random.default_rng(7))[0]))[truth], axis=0)
+        else:
+            true = np.std((c - v_clean)[truth], axis=0)
+        print(f"{how:<24} " + " ".join(f"{fmt(v):>17}" for v in readings(c, truth)) + f" {fmt(true):>17}")
+    for name in photos.available():
+        img = read_image(photos.photo_path(name))  # type: ignore[arg-type]
+        prep = prepare(img.rgb, img.encoding, method="plain", pixel_mm=photos.PIXEL_MM)
+        print(f"{name:<24} " + " ".join(f"{fmt(v):>17}" for v in readings(codes(img.rgb), prep.skin.weight >= 1.0))
+              + f" {'?':>17}")
+    print("\ntrue noise: the input less the same path without the sensor noise (rows with noise), else less the clean "
+          "face's unrounded codes (so for JPEG and the demosaic: their error). Immerkaer's reading is quantized in "
+          "steps of 1/(0.6745 x 6) = 0.247 code on integer codes (a median of integers).")
+
+
 def conserving_change(q: np.ndarray, weight: np.ndarray, kernels: list[np.ndarray], pad: int) -> list[np.ndarray]:
     """The PSF change of a linear map ``q`` (h, w) with a reflecting skin edge, per channel kernel (rfft2 grids of
     the frame padded by ``pad``): ``out(x) = q(x) + sum_x' K(x - x') w(x') (q(x') - q(x))
@@ -784,6 +841,7 @@ def main() -> None:
     real_photographs()
     shift_decomposition()
     degraded_ground_truth()
+    noise_estimates()
     jpeg_sharpening()
     jpeg_speed()
     tones()

@@ -15,7 +15,9 @@ the whole-frame change labrig made before the skin map ("frame"). Scores are tak
 - ``x2 clip``: share of pixels newly clipped at x2 (target <= 1 %);
 - ``x0.5 PSNR`` / ``x0.5 HF``: the face after sharpening against the original (not wilder than plain);
 - ``round trip``: x2, written as 8 bits, then x0.5 from the x2 PSF with the same basis, PSNR of the face
-  (target: at least the plain method's).
+  (target: at least the plain method's);
+- ``face mm/px`` / ``x2 @face``: the pixel scale the photograph's face suggests (``labrig.faces.scale_from_faces``,
+  the estimate ``labrig translucency`` prints) and the x2 shift there: the 3 % target is judged at that scale.
 
 Question 2: does the skin map hold across skin tones and the defects of real images? Synthetic skin (the
 density model, default basis, textured melanin and hemoglobin, smooth shading) of five melanin levels in an
@@ -32,6 +34,12 @@ coding, the edit), as ratios in one run.
 Question 4 (issue 16, item 8): what moves the face's mean colour at x2 (``shift_decomposition``): labrig's path, the
 change without its mean gain, shading or hemoglobin changed alone, no fill, and the change with a reflecting skin edge
 (light exchanged only between skin pixels: the image's light conserved exactly), per photograph and pixel scale.
+
+Question 5 (issue 16, item 4): sharpening (x0.5) on ground truth degraded as photographs are (``degraded_sharpening``):
+the density-model face through 8-bit, JPEG 75 4:2:0, a bilinear demosaic, phone sensor noise at base ISO before the
+mosaic, an unsharp mask after it, ISO 1600-class noise with and without a phone's noise reduction; is the component
+method ever wilder than plain, and does it deliver the change where the signal is above the true noise? And what the
+white noise estimate reads there (``noise_estimates``).
 
 Run: ``python bench/real_images.py``.
 """

@@ -547,8 +547,8 @@ class SkinEditCache:
                              density_noise=self.density_noise, white=self.white_arg, edits=edits,
                              margin=self.margin, max_gain=max_gain, jpeg_noise=self.jpeg_noise, dtype=self.wdt).image
 
-    def compose_parts(self, basis: np.ndarray, target: Any, *,
-                      max_gain: float = MAX_GAIN) -> tuple[np.ndarray, np.ndarray] | None:
+    def compose_parts(self, basis: np.ndarray, target: Any, *, max_gain: float = MAX_GAIN,
+                      base: bool = True) -> tuple[np.ndarray | None, np.ndarray] | None:
         """``(A, W)``, each shaped as ``rgb``, with ``edit(basis, target, edits=E, max_gain).image`` equal to
         ``A + f(E) W`` for every JND setting ``E`` (to rounding), ``f(E)_k = exp(-(dm b_M + dh b_H + ds 1)_k)``
         with ``dm, dh, ds`` the JND steps of :meth:`jnd_steps` times the settings.
@@ -557,8 +557,8 @@ class SkinEditCache:
         light it restores by the same ``f_k``, so the restored change ``f_k P_k expected_k / sum(w P_k)`` is
         ``f_k Q_k``, and the blend with the input ``x`` by the skin weight ``w`` is ``(1 - w) x + w f_k Q_k``:
         ``A = (1 - w) x`` (``x`` outside the box) does not depend on the basis, ``W = w Q`` on no JND setting.
-        The page composes a JND change from them (docs/app.md). None where ``edit`` runs ``edit_skin`` itself
-        (an input it refuses or treats specially)."""
+        The page composes a JND change from them (docs/app.md). ``base`` False: ``A`` is None (not computed). None
+        where ``edit`` runs ``edit_skin`` itself (an input it refuses or treats specially)."""
         b = np.asarray(basis, dtype=np.float64)
         if not self.ok or not (max_gain >= 1.0):
             return None
@@ -574,15 +574,17 @@ class SkinEditCache:
             return None
         p *= self.expected / total
         r0, r1, c0, c1 = self.box
-        a = self.x.copy()
         w = np.zeros_like(self.x)
+        wv = w[r0:r1, c0:c1]
         if self.full_box:
-            a[r0:r1, c0:c1] = 0.0
-            w[r0:r1, c0:c1] = p
+            wv[...] = p
         else:
-            wb3 = wb[..., None]
-            a[r0:r1, c0:c1] = (1.0 - wb3) * self.xb
-            w[r0:r1, c0:c1] = np.where(wb3 == 0, 0.0, wb3 * p)
+            np.multiply(p, wb[..., None], out=wv)
+            wv[wb == 0] = 0.0
+        if not base:
+            return None, w
+        a = self.x.copy()
+        a[r0:r1, c0:c1] = 0.0 if self.full_box else (1.0 - wb[..., None]) * self.xb
         return a, w
 
     def jnd_future(self, basis: np.ndarray) -> Future | None:

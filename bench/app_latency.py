@@ -118,6 +118,8 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
         maps = views == maps_views  # the page asks for the maps at map_level, as for the edited preview at level
         body = {"basis": basis, "edit": dict(edit), "level": 0 if maps else level, "map_level": level if maps else 0,
                 "views": views}
+        if maps:  # as the page asks: it makes the maps' pixels itself
+            body["pixels"] = False
         if not maps and level == 0:  # as the page asks: with the parts of a JND change (A once)
             body["compose"] = True if sent_base else "base"
             sent_base.append(True)
@@ -206,29 +208,14 @@ def _handler_times(calls: list[tuple[str, int, float]], n: int) -> dict[str, lis
     return out
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=30, help="changes of each kind [30]")
-    ap.add_argument("--size", type=int, default=1000, help="image side, px [1000: 1 MP]")
-    ap.add_argument("--chromium", default=shutil.which("chromium") or "chromium")
-    ap.add_argument("--timeout", type=float, default=900.0)
-    ap.add_argument("--json", metavar="FILE")
-    ap.add_argument("--in-process-only", action="store_true", help="only the in-process figures (no browser)")
-    args = ap.parse_args()
-
+def browser_run(args: Any, path: str, tmp: str, page: str) -> dict[str, Any] | None:
+    """One run of the page's bench in chromium on a fresh state (no cache from an earlier run); ``page``: "new"
+    (the page as it is) or "classic" (``&classic=1``: the server's maps and JND previews only, the page before it
+    made them itself). Prints its table and returns its figures (None if the page gave none)."""
     from labrig.ui import photos
     from labrig.ui.app.server import AppServer, make_server, url_of
     from labrig.ui.app.state import AppState
 
-    tmp = tempfile.mkdtemp(prefix="labrig-app-bench-")
-    path = make_image(tmp, args.size)
-    if args.in_process_only:
-        res_ip = in_process(path, args.size, args.n, tmp)
-        if args.json:
-            with open(args.json, "w", encoding="utf-8") as fh:
-                json.dump({"in_process": res_ip}, fh, indent=1)
-        shutil.rmtree(tmp, ignore_errors=True)
-        return 0
     t0 = time.perf_counter()
     state = AppState(path, source_psf=photos.SOURCE_PSF, pixel_mm=photos.PIXEL_MM * 512 / args.size,
                      log=lambda *a: None)
@@ -249,15 +236,16 @@ def main() -> int:
     app.post_render = timed_render  # type: ignore[method-assign]
     srv = make_server(app, 0)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
-    url = url_of(app) + f"&bench={args.n}"
+    url = url_of(app) + f"&bench={args.n}" + ("&classic=1" if page == "classic" else "")
+    profile = tempfile.mkdtemp(prefix="profile-", dir=tmp)
     cmd = [args.chromium, "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run",
-           f"--user-data-dir={os.path.join(tmp, 'profile')}", "--window-size=1600,1000", url]
+           f"--user-data-dir={profile}", "--window-size=1600,1000", url]
     load_start = os.getloadavg()[0]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         if not app.bench_event.wait(args.timeout):
             print(f"no result from the page within {args.timeout:g} s", file=sys.stderr)
-            return 1
+            return None
     finally:
         proc.terminate()
         try:
@@ -268,11 +256,11 @@ def main() -> int:
         srv.server_close()
     res = app.bench_results[-1]
     lv = res.get("levels")
-    print(f"image {state.w}x{state.h} ({state.w * state.h / 1e6:.2f} MP), prepare {t_prep:.1f} s; preview levels "
-          + ", ".join(f"{v['width']}x{v['height']}" for v in lv) + f"; {args.n} changes of each kind; "
-          f"{os.cpu_count()} CPU(s); load average {load_start:.1f} at the start")
+    print(f"page {page!r}: image {state.w}x{state.h} ({state.w * state.h / 1e6:.2f} MP), prepare {t_prep:.1f} s; "
+          "preview levels " + ", ".join(f"{v['width']}x{v['height']}" for v in lv) + f"; {args.n} changes of each "
+          f"kind; {os.cpu_count()} CPU(s); load average {load_start:.1f} at the start")
     per_row = _handler_times(calls, args.n)
-    print(f"{'change':28s} {'median ms':>10s} {'p95 ms':>8s} {'target':>8s}  met   median ms of it: server, "
+    print(f"{'change':32s} {'median ms':>10s} {'p95 ms':>8s} {'target':>8s}  met   median ms of it: server, "
           "handler; from the event: sent, headers in, body in, unpacked, pixels put")
     rows: dict[str, dict[str, Any]] = {}
     for key, label in LABELS.items():
@@ -281,12 +269,11 @@ def main() -> int:
         rows[key] = {"median_ms": med, "p95_ms": p95, "target_ms": TARGETS_MS[key], "n": int(v.size)}
         parts = np.median(np.asarray(res["parts"][key], dtype=float), axis=0)
         hnd = float(np.median(per_row[key])) if per_row.get(key) else float("nan")
-        rows[key]["median_parts_ms"] = {"server": parts[0], "handler": hnd, "response": parts[1], "put": parts[2]}
-        if parts.size >= 7:
-            rows[key]["median_parts_ms"].update({"sent": parts[4], "headers": parts[5], "unpacked": parts[6]})
-        print(f"{label:28s} {med:10.1f} {p95:8.1f} {TARGETS_MS[key]:8d}  {'yes' if p95 <= TARGETS_MS[key] else 'no ':4s}"
-              f"  {parts[0]:6.1f} {hnd:6.1f} " + (f"{parts[4]:6.1f} {parts[5]:6.1f} " if parts.size >= 7 else "")
-              + f"{parts[1]:6.1f} " + (f"{parts[6]:6.1f} " if parts.size >= 7 else "") + f"{parts[2]:6.1f}")
+        rows[key]["median_parts_ms"] = {"server": parts[0], "handler": hnd, "response": parts[1], "put": parts[2],
+                                        "sent": parts[4], "headers": parts[5], "unpacked": parts[6]}
+        print(f"{label:32s} {med:10.1f} {p95:8.1f} {TARGETS_MS[key]:8d}  {'yes' if p95 <= TARGETS_MS[key] else 'no ':4s}"
+              f"  {parts[0]:6.1f} {hnd:6.1f} {parts[4]:6.1f} {parts[5]:6.1f} {parts[1]:6.1f} {parts[6]:6.1f} "
+              f"{parts[2]:6.1f}")
     if res.get("compose_wait"):
         cw = np.asarray(res["compose_wait"], dtype=float)
         print(f"JND composed in the page in {sum(map(bool, res['jnd_composed']))} of {len(res['jnd_composed'])} changes; "
@@ -298,12 +285,54 @@ def main() -> int:
               f"p95 {np.percentile(fr, 95):.1f} ms")
     if not per_row:
         print("(handler times left out: the page's render requests were not the bench's rounds)")
-    print(f"load average at the end of the browser run: {os.getloadavg()[0]:.1f}")
+    load_end = os.getloadavg()[0]
+    print(f"load average at the end of the run: {load_end:.1f}")
     print()
+    return {"page": page, "rows": rows, "raw": res, "prepare_s": t_prep, "load_start": load_start,
+            "load_end": load_end}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=30, help="changes of each kind [30]")
+    ap.add_argument("--size", type=int, default=1000, help="image side, px [1000: 1 MP]")
+    ap.add_argument("--chromium", default=shutil.which("chromium") or "chromium")
+    ap.add_argument("--timeout", type=float, default=900.0)
+    ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--pages", default="new", help="pages to run, in turn: new (as it is), classic (the server's "
+                    "maps and JND previews only: the baseline) [new]; e.g. classic,new")
+    ap.add_argument("--runs", type=int, default=1, help="rounds of --pages, alternated [1]")
+    ap.add_argument("--in-process-only", action="store_true", help="only the in-process figures (no browser)")
+    args = ap.parse_args()
+    pages = [p.strip() for p in args.pages.split(",") if p.strip()]
+    if not pages or any(p not in ("new", "classic") for p in pages):
+        ap.error("--pages takes new and/or classic, comma-separated")
+
+    tmp = tempfile.mkdtemp(prefix="labrig-app-bench-")
+    path = make_image(tmp, args.size)
+    runs: list[dict[str, Any]] = []
+    if not args.in_process_only:
+        for _ in range(args.runs):
+            for page in pages:
+                r = browser_run(args, path, tmp, page)
+                if r is None:
+                    return 1
+                runs.append(r)
+        if len(runs) > 1:
+            print("over the runs: the range of the medians / of the p95s, ms")
+            for page in pages:
+                mine = [r for r in runs if r["page"] == page]
+                print(f"page {page!r} ({len(mine)} runs, load {min(r['load_start'] for r in mine):.1f}-"
+                      f"{max(r['load_end'] for r in mine):.1f})")
+                for key, label in LABELS.items():
+                    med = [r["rows"][key]["median_ms"] for r in mine]
+                    p95 = [r["rows"][key]["p95_ms"] for r in mine]
+                    print(f"  {label:32s} {min(med):6.0f}-{max(med):<6.0f} / {min(p95):6.0f}-{max(p95):<6.0f}")
+            print()
     res_ip = in_process(path, args.size, args.n, tmp)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump({"rows": rows, "raw": res, "prepare_s": t_prep, "in_process": res_ip}, fh, indent=1)
+            json.dump({"runs": runs, "in_process": res_ip}, fh, indent=1)
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
 

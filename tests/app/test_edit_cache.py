@@ -308,6 +308,8 @@ def test_compose_parts_are_the_edit_of_every_jnd_setting(full):
         if a_first is None:
             a_first = a
         assert np.array_equal(a, a_first)
+        none, w2 = cache.compose_parts(b, targets[ti], max_gain=gain, base=False)
+        assert none is None and np.array_equal(w2, w)
         steps = cache.jnd_future(b).result()
         for m, h, s in [(0.0, 0.0, 0.0), (1.0, -2.0, 0.5), (-4.0, 3.0, -1.5)]:
             e = Edits(melanin=m, hemoglobin=h, shading=s)

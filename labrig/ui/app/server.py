@@ -99,8 +99,13 @@ def to_srgb8(linear: np.ndarray) -> np.ndarray:
         v = np.linspace(0.0, 1.0, 16384)
         s = np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055)  # IEC 61966-2-1, eq. for sRGB'
         _SRGB_LUT = np.round(s * 255.0).astype(np.uint8)
-    idx = np.clip(np.nan_to_num(linear) * 16383.0 + 0.5, 0, 16383).astype(np.int32)
-    return _SRGB_LUT[idx]
+    # the same indices as np.clip(np.nan_to_num(linear) * 16383 + 0.5, 0, 16383).astype(int32), in one buffer
+    # (a preview's box: 8 -> 3 ms at load 7)
+    t = np.multiply(linear, 16383.0, dtype=np.float64)
+    t += 0.5
+    np.nan_to_num(t, copy=False, nan=0.5)
+    np.clip(t, 0, 16383, out=t)
+    return _SRGB_LUT[t.astype(np.int32)]
 
 
 def _rgba(rgb8: np.ndarray) -> np.ndarray:
@@ -330,11 +335,13 @@ class AppServer:
             where = {"x": ev.box[2], "y": ev.box[0], "factor": ev.factor}
             views.insert(0, ("edited", _rgba(to_srgb8(img)), where))
             if compose:
-                parts = st.compose(level, bm, bh, e)
+                parts = st.compose(level, bm, bh, e, base=compose == "base")
                 if parts is not None:
                     a, w, bmat = parts
                     extra["compose"] = {"B": bmat.tolist()}
-                    for name, arr in (("compose_w", w), *((("compose_a", a),) if compose == "base" else ())):
+                    for name, arr in (("compose_w", w), ("compose_a", a)):
+                        if arr is None:
+                            continue
                         q, scale = _u16(arr)
                         views.append((name, q, {**where, "format": "u16x3", "scale": scale}))
         t_all = time.perf_counter() - t0

@@ -530,15 +530,16 @@ class AppState:
                 lv.cache.popitem(last=False)
             return img
 
-    def compose(self, level: int, bm: np.ndarray, bh: np.ndarray,
-                e: EditSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def compose(self, level: int, bm: np.ndarray, bh: np.ndarray, e: EditSettings,
+                base: bool = True) -> tuple[np.ndarray | None, np.ndarray, np.ndarray] | None:
         """``(A, W, B)`` on the level's skin box for this basis and edit (its JND settings aside):
         :meth:`preview` of any JND setting is ``A + f W`` (:meth:`SkinEditCache.compose_parts`, with ``f`` from
-        :meth:`jnd_steps` and ``B``, the basis matrix); None where the preview runs edit_skin itself."""
+        :meth:`jnd_steps` and ``B``, the basis matrix; ``A``, the same for every basis, only with ``base``); None
+        where the preview runs edit_skin itself."""
         lv = self.levels[level]
         with self.lock:
             b = basis_matrix(self.choice(bm, bh))
-            parts = lv.edit_cache(self.source).compose_parts(b, self.target(e), max_gain=e.max_gain)
+            parts = lv.edit_cache(self.source).compose_parts(b, self.target(e), max_gain=e.max_gain, base=base)
         return None if parts is None else (parts[0], parts[1], b)
 
     def jnd_steps(self, level: int, bm: np.ndarray, bh: np.ndarray) -> dict[str, float] | None:

@@ -18,6 +18,8 @@ function vecFromPlane(p1, p2) {
 }
 function planeFromVec(v) { const u = unit(v); return [dot(u, U1), dot(u, U2)]; }
 
+// ``&classic=1`` (bench/app_latency.py's baseline): the page as it was before it made maps and JND changes itself
+const CLASSIC = new URLSearchParams(location.search).get("classic") === "1";
 const S = {
   info: null,
   basis: { melanin: [0, 0, 1], hemoglobin: [0, 1, 0] },
@@ -106,8 +108,10 @@ const channels = { maps: { busy: false, next: null }, edited: { busy: false, nex
 S.seq = 0;
 S.shown = { maps: 0, edited: 0, check: 0 };
 S.trace = []; // [channel, seq, level, painted] of each response, in order of arrival (the browser tests read it)
-function request(ch, level, t0) {
-  const local = ch === "maps" && localMaps(t0); // painted here first (below); the server's numbers and check follow
+function request(ch, level, t0, localSeq) {
+  // the maps painted here first (below; ``localSeq``: by the caller, after the requests), the server's numbers and
+  // check follow
+  const local = ch === "maps" && (localSeq ? true : localMaps(t0));
   channels[ch].next = { seq: ++S.seq, level, t0, local, basis: structuredClone(S.basis), edit: structuredClone(S.edit) };
   pump(ch);
 }
@@ -118,7 +122,7 @@ async function pump(ch) {
   try {
     const maps = ch === "maps", views = maps ? ["melanin", "hemoglobin", "shading"] : ["edited"];
     const body = { basis: job.basis, edit: editBody(job.edit), level: maps ? 0 : job.level, map_level: maps ? job.level : 0, views, ...runBody() };
-    if (!maps && job.level === 0) body.compose = S.composeA ? true : "base"; // the parts of a JND change (below)
+    if (!maps && job.level === 0 && !CLASSIC) body.compose = S.composeA ? true : "base"; // the parts of a JND change (below)
     if (maps && job.local) body.pixels = false; // the page made these maps: their numbers and the check only
     const tSend = performance.now();
     const r = await fetch("/api/render", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
@@ -352,8 +356,12 @@ function setBasis(which, v, dragging, t0) {
   persist();
   drawScatter();
   const level = dragging ? 1 : 0;
-  request("maps", level, t0);
+  // both requests sent before the page makes the maps (the server starts its edit meanwhile); the maps made here
+  // take the number before the requests', so the server's answers count as newer
+  const local = S.dens ? ++S.seq : 0;
+  request("maps", level, t0, local);
   request("edited", level, t0);
+  if (local) localMaps(t0, local);
 }
 function setEdit(key, value, dragging, t0) {
   S.edit[key] = value;
@@ -399,12 +407,12 @@ function percentile(a, q) {
   const diff = y - x;
   return t >= 0.5 ? y - diff * (1 - t) : x + diff * t;
 }
-function localMaps(t0) {
+function localMaps(t0, seqGiven) {
   const D = S.dens; if (!D) return false;
   const bm = unit(S.basis.melanin), bh = unit(S.basis.hemoglobin);
   const inv = inv3([[bm[0], bh[0], 1], [bm[1], bh[1], 1], [bm[2], bh[2], 1]]);
   const m = D.meta, d = D.d, idx = D.idx, count = idx.length;
-  const seq = ++S.seq;
+  const seq = seqGiven || ++S.seq;
   S.shown.maps = Math.max(S.shown.maps, seq);
   const ranges = {}, stats = {}, vals = new Float64Array(count), sel = new Float64Array(count);
   ["melanin", "hemoglobin", "shading"].forEach((name, k) => {
@@ -439,6 +447,7 @@ function localMaps(t0) {
   return true;
 }
 async function loadDensity() {
+  if (CLASSIC) return;
   try {
     const h = unpack(await api("/api/view?name=density"));
     const on = h.images.on.codes, n = on.length;
@@ -813,7 +822,8 @@ async function bench(n) {
   // every setting differs from all before it, so no change is served from the preview cache
   for (let i = 0; i < n; i++) {
     const [p1, p2] = planeFromVec(S.basis.melanin), d = (i % 2 ? -1 : 1) * 0.002 * (i + 1);
-    let w = [waitPaint("maps_local", 0), waitPaint("maps", 0), waitPaint("edited", 0)];
+    const first = (level) => (S.dens ? waitPaint("maps_local", 0) : waitPaint("maps", level)); // CLASSIC: the server's
+    let w = [first(0), waitPaint("maps", 0), waitPaint("edited", 0)];
     setBasis("melanin", vecFromPlane(p1 + d, p2), false, performance.now());
     const [a0, a, b] = await Promise.all(w);
     out.basis_maps.push(part("basis_maps", a0)); out.basis_maps_server.push(part("basis_maps_server", a));
@@ -836,7 +846,7 @@ async function bench(n) {
     w = waitPaint("edited", 0); fire(sel, "change"); out.scale_release.push(part("scale_release", await w));
     // a step of a handle's drag: the maps and the edited preview at 0.25 MP (the next round's nudge releases it)
     const [q1, q2] = planeFromVec(S.basis.melanin);
-    w = [waitPaint("maps_local", 0), waitPaint("maps", 1), waitPaint("edited", 1)];
+    w = [first(1), waitPaint("maps", 1), waitPaint("edited", 1)];
     setBasis("melanin", vecFromPlane(q1, q2 + (i % 2 ? -1 : 1) * 0.001 * (i + 1)), true, performance.now());
     const [dm0, dm, de] = await Promise.all(w);
     out.basis_drag_maps.push(part("basis_drag_maps", dm0)); out.basis_drag_maps_server.push(part("basis_drag_maps_server", dm));

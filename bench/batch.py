@@ -2,7 +2,7 @@
 photons/s and time to a target error with 1 and 2 workers, and the overhead per task. All ratios come from one
 run on one machine.
 
-    python bench/batch.py [--sessions 8] [--repeats 3] [--photons 400000] [--json]
+    python bench/batch.py [--sessions 8] [--repeats 3] [--photons 400000] [--json] [--fits-only]
 
 The PSF sessions are small simulated spots (tests/_labrig_testing/batch_sessions.py: 64 x 64 px, 3 exposures,
 two lit channels), fitted with fit-psf's defaults (dipole, 64 walkers, the convergence stop). Serial is
@@ -118,6 +118,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="serial/batch repetitions, alternating [3]")
     ap.add_argument("--photons", type=int, default=400_000)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--fits-only", action="store_true", help="the PSF fits and their controls, no Monte Carlo")
     a = ap.parse_args()
 
     from _labrig_testing.batch_sessions import make_psf_session
@@ -162,34 +163,36 @@ def main() -> int:
             for i in range(50):
                 c.submit(_noop, i, pure=False).result()
             res["overhead_ms_per_task_roundtrip"] = round(1e3 * (time.perf_counter() - t0) / 50, 3)
-            layer = Layer(mua=0.1, mus=10.0, g=0.9, n=1.4)
-            c.run(_warm)  # numba's kernels loaded in every worker
-            t0 = time.perf_counter()
-            r2 = simulate_on(c, layer, photons=a.photons, seed=1, log=devnull)
-            res["mc_photons_per_s_2_workers"] = round(r2.photons / (time.perf_counter() - t0))
-            # time to a target error: the issue's medium, 2 % median relative se over R(r)'s 20 bins to 3
-            # transport mfp (bench/mc_equal_error.py's target); the rounds and the stop are the serial run's
-            deep = Layer(mua=0.01, mus=1.0, g=0.9, n=1.4)
-            target = dict(target_error=0.02, target_on="R_r", radial_bins=20, r_max=3.0 / (0.01 + 0.1), seed=7)
-            t0 = time.perf_counter()
-            e2 = simulate_on(c, deep, log=devnull, **target)  # type: ignore[arg-type]
-            res["mc_target_s_2_workers"] = round(time.perf_counter() - t0, 3)
-        with connect(None, workers=1, dashboard=None, log=devnull) as cl:
-            # one worker, one numba thread: the per-core rate the two workers are compared with
-            cl.client.run(_warm)
-            t0 = time.perf_counter()
-            r1 = simulate_on(cl.client, layer, photons=a.photons, seed=1, threads=1, log=devnull)
-            res["mc_photons_per_s_1_worker"] = round(r1.photons / (time.perf_counter() - t0))
-            t0 = time.perf_counter()
-            e1 = simulate_on(cl.client, deep, threads=1, log=devnull, **target)  # type: ignore[arg-type]
-            res["mc_target_s_1_worker"] = round(time.perf_counter() - t0, 3)
-        assert r1.Rd == r2.Rd and (e1.photons, e1.Rd) == (e2.photons, e2.Rd)  # the same batches and seeds
-        res["mc_target_photons"] = e1.photons
-        simulate(layer, photons=20_000, seed=1, threads=1)
-        s1 = simulate(layer, photons=a.photons, seed=1, threads=1)
-        res["mc_photons_per_s_serial_1_thread"] = round(s1.photons / s1.seconds)
-        res["mc_speedup_2_workers"] = round(res["mc_photons_per_s_2_workers"] / res["mc_photons_per_s_1_worker"], 2)
-        res["mc_target_speedup_2_workers"] = round(res["mc_target_s_1_worker"] / res["mc_target_s_2_workers"], 2)
+            if not a.fits_only:
+                layer = Layer(mua=0.1, mus=10.0, g=0.9, n=1.4)
+                c.run(_warm)  # numba's kernels loaded in every worker
+                t0 = time.perf_counter()
+                r2 = simulate_on(c, layer, photons=a.photons, seed=1, log=devnull)
+                res["mc_photons_per_s_2_workers"] = round(r2.photons / (time.perf_counter() - t0))
+                # time to a target error: the issue's medium, 2 % median relative se over R(r)'s 20 bins to 3
+                # transport mfp (bench/mc_equal_error.py's target); the rounds and the stop are the serial run's
+                deep = Layer(mua=0.01, mus=1.0, g=0.9, n=1.4)
+                target = dict(target_error=0.02, target_on="R_r", radial_bins=20, r_max=3.0 / (0.01 + 0.1), seed=7)
+                t0 = time.perf_counter()
+                e2 = simulate_on(c, deep, log=devnull, **target)  # type: ignore[arg-type]
+                res["mc_target_s_2_workers"] = round(time.perf_counter() - t0, 3)
+        if not a.fits_only:
+            with connect(None, workers=1, dashboard=None, log=devnull) as cl:
+                # one worker, one numba thread: the per-core rate the two workers are compared with
+                cl.client.run(_warm)
+                t0 = time.perf_counter()
+                r1 = simulate_on(cl.client, layer, photons=a.photons, seed=1, threads=1, log=devnull)
+                res["mc_photons_per_s_1_worker"] = round(r1.photons / (time.perf_counter() - t0))
+                t0 = time.perf_counter()
+                e1 = simulate_on(cl.client, deep, threads=1, log=devnull, **target)  # type: ignore[arg-type]
+                res["mc_target_s_1_worker"] = round(time.perf_counter() - t0, 3)
+            assert r1.Rd == r2.Rd and (e1.photons, e1.Rd) == (e2.photons, e2.Rd)  # the same batches and seeds
+            res["mc_target_photons"] = e1.photons
+            simulate(layer, photons=20_000, seed=1, threads=1)
+            s1 = simulate(layer, photons=a.photons, seed=1, threads=1)
+            res["mc_photons_per_s_serial_1_thread"] = round(s1.photons / s1.seconds)
+            res["mc_speedup_2_workers"] = round(res["mc_photons_per_s_2_workers"] / res["mc_photons_per_s_1_worker"], 2)
+            res["mc_target_speedup_2_workers"] = round(res["mc_target_s_1_worker"] / res["mc_target_s_2_workers"], 2)
 
         # control 1: Dask's own settings, the same batch next to a serial pass
         env = {k: "1" for k in THREAD_ENV}
@@ -269,6 +272,10 @@ def main() -> int:
           f"{res['ceiling_spread']}; what the cores give now), CPU s per fit {res['ceiling_cpu_per_fit_one']} alone, "
           f"{res['ceiling_cpu_per_fit_two']} two at once; the batch on a LocalCluster with Dask's default settings "
           f"{res['dask_defaults_ratio']}x serial")
+    if a.fits_only:
+        print(f"overhead per task: {res['overhead_ms_per_task_burst']} ms in a burst of 400, "
+              f"{res['overhead_ms_per_task_roundtrip']} ms one after another (submit to result)")
+        return 0
     print(f"Monte Carlo: {res['mc_photons_per_s_1_worker']} photons/s with 1 worker, "
           f"{res['mc_photons_per_s_2_workers']} with 2 ({res['mc_speedup_2_workers']}x); serial 1 thread "
           f"{res['mc_photons_per_s_serial_1_thread']} photons/s")

@@ -356,12 +356,20 @@ function setBasis(which, v, dragging, t0) {
   persist();
   drawScatter();
   const level = dragging ? 1 : 0;
-  // both requests sent before the page makes the maps (the server starts its edit meanwhile); the maps made here
-  // take the number before the requests', so the server's answers count as newer
+  // the maps made here are painted first, and both requests sent once the frame that shows them is out: on two
+  // busy cores the server's edit, started at once, held the page's maps and their frame back (put 22 ms and shown
+  // 57 ms after the event, against 3 ms and one frame alone); the edited preview comes a frame later. The maps made
+  // here take the number before the requests', so the server's answers count as newer. A newer basis before the
+  // frame sends its own requests.
   const local = S.dens ? ++S.seq : 0;
-  request("maps", level, t0, local);
-  request("edited", level, t0);
-  if (local) localMaps(t0, local);
+  if (!local) { request("maps", level, t0); request("edited", level, t0); return; }
+  localMaps(t0, local);
+  const key = mapsKey(S.basis);
+  afterPaint().then(() => {
+    if (mapsKey(S.basis) !== key) return;
+    request("maps", level, t0, local);
+    request("edited", level, t0);
+  });
 }
 function setEdit(key, value, dragging, t0) {
   S.edit[key] = value;
@@ -830,7 +838,7 @@ async function bench(n) {
     out.basis_edited.push(part("basis_edited", b));
     // a JND slider's release: composed in the page once the parts for this basis are in (the /api/jnd steps are
     // asked for when the basis' preview arrives; the wait for them is recorded), then the server's preview
-    const tw = performance.now(); await composeSettled(); out.compose_wait.push(performance.now() - tw);
+    const tw = performance.now(); if (!CLASSIC) await composeSettled(); out.compose_wait.push(performance.now() - tw);
     const composed = composeReady(); out.jnd_composed.push(composed);
     const jel = $("hemoglobin"); jel.value = (0.1 * (i + 1)).toFixed(1);
     const we = waitPaint("edited", 0), wc = composed ? waitPaint("composed", 0) : we;

@@ -6,7 +6,7 @@ PSF (with its gain cap) and JND edits, the image ``edit_skin`` gives for them, b
 same order except for two transforms that compute the same sums faster (tested equal to ``edit_skin`` to 1e-12
 relative; 2e-15 measured on the app's astronaut previews, where the committed replica was bit for bit): the
 kernel-radius probes' rings from a DCT-I of the probe's quarter, and an exact mirror frame of a map of slow
-FFT lengths as the DCT-II frame it equals (see :func:`_rings` and ``_channels``). It stays one module (~790
+FFT lengths as the DCT-II frame it equals (see :func:`_rings` and ``_channels``). It stays one module (~850
 lines) for that reason: each cached step sits beside the step of ``edit_skin`` and ``change_translucency`` it
 mirrors, so that the two are read, and changed, together. What each change costs:
 
@@ -14,7 +14,8 @@ mirrors, so that the two are read, and changed, together. What each change costs
   ``exp(-(dm b_M + dh b_H + ds 1))_k`` after every filter, and ``edit_skin`` folds the same factor into the mean
   it restores, so the edited image of a JND setting is the cached JND-free change times a factor per channel,
   then the mean restoration and the blend: elementwise work on the box, no FFT (the JND steps of a basis are
-  found with the basis).
+  found with the basis). The same factor cancels in the mean restoration but for itself, so the image of every
+  JND setting is ``A + f W`` (:meth:`SkinEditCache.compose_parts`), which the app's page composes itself.
 - **Target PSF or gain cap**: the maps, their noise, their signal spectra and fitted power laws do not depend
   on the target; what does is each channel's kernel, the padding radius (the engine's rule:
   ``kernel_radius_px``, or ``pad_radius_px`` where the engine has it), the padded frame (forward spectra are

@@ -12,17 +12,23 @@ change through the handlers a person's input goes through (the scatter's setBasi
 ``putImageData`` of the new pixels (the frame that shows them), then posts the figures back to the server.
 Each change waits for the previous one's pixels (no overlap).
 
-Rows: ``basis -> maps`` (a b_M nudge: the melanin/hemoglobin/shading maps at 1 MP), ``basis -> edited``
-(the same nudge: the edited preview at 1 MP; the page sends both requests together), ``JND -> edited`` (a
-hemoglobin slider release, 1 MP), ``scale drag`` (the translucency slider moving: 0.25 MP), ``scale drag, same
-basis`` (its next step: the level has the basis, a drag's steady state), ``scale release`` (1 MP), ``handle drag ->
-maps`` and ``-> edited`` (a step of b_M's handle dragged: both at 0.25 MP, the maps at ``map_level`` 1; the next
+Rows: ``basis -> maps, page's`` (a b_M nudge: the melanin/hemoglobin/shading maps the page makes itself from
+the level-0 densities, 1 MP), ``basis -> maps, server's`` (the same nudge: the server's answer with the maps'
+numbers and the check), ``basis -> edited`` (the same nudge: the edited preview at 1 MP), ``JND -> composed`` (a
+hemoglobin slider release: the page's pixels composed from the parts of the basis, 1 MP; before it the bench waits
+until the page has them, and prints that wait) and ``JND -> server's`` (the server's preview of that setting, which
+follows), ``scale drag`` (the translucency slider moving: 0.25 MP), ``scale drag, same basis`` (its next step: the
+level has the basis, a drag's steady state), ``scale release`` (1 MP), ``handle drag -> maps`` (page's: at 1 MP;
+server's: its answer at ``map_level`` 1) and ``-> edited`` (a step of b_M's handle dragged, 0.25 MP; the next
 round's nudge is its release). Each round nudges the basis first, so its scale drag is the first step of a drag
-after a basis change (the 0.25 MP level meets that basis then). Beside each median: the server's own time (the page's ``server_ms``: the edit, the maps and the sRGB
-conversion), the render handler's whole time (timed here around ``AppServer.post_render``: with the check and
-the packing), and when (from the event) the response had arrived and the pixels were put, so that response -
-handler is the HTTP exchange and the page's own work before and after it, and the rest up to the total is the
-wait for the frame that shows the pixels.
+after a basis change (the 0.25 MP level meets that basis then). Beside each median: the server's own time (the
+page's ``server_ms``: the edit, the maps and the sRGB conversion), the render handler's whole time (timed here
+around ``AppServer.post_render``: with the check and the packing), and when (from the event) the request was sent,
+its headers and its body had arrived, the views were unpacked and the pixels were put, so that headers - sent -
+handler is the HTTP exchange, and the rest up to the total is the wait for the frame that shows the pixels (a frame
+with nothing new to paint is timed too). ``--pages classic,new --runs K`` alternates the page as it is with
+``&classic=1``, the page before it made maps and JND changes itself (the server's maps and JND previews only, the
+same server), each run on a fresh state, and prints the range over the runs.
 
 Then the same changes in-process (``--in-process-only``: these alone, no browser), on a fresh state so nothing
 is served from the browser run's caches: each ``/api/render`` body the page sends goes to the server's own

@@ -1,7 +1,7 @@
 """The app's local server: a Starlette application served by uvicorn, a JSON API and the page's assets, which
 ship in this package (``labrig/ui/app/static``; nothing from a CDN).
 
-One module (~660 lines, much of it this API's description): the guard and every route it stands in front of are
+One module (~720 lines, much of it this API's description): the guard and every route it stands in front of are
 read together when the security rules below are checked; the work behind the routes lives in
 :mod:`~labrig.ui.app.state`, :mod:`~labrig.ui.app.saving` and :mod:`~labrig.ui.app.reference`.
 

@@ -250,7 +250,8 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
             max_steps: int = 20000, min_steps: int | None = None, check_every: int = 100, tau_factor: float = 50.0,
             tau_rtol: float = 0.02, fixed_steps: int | None = None, max_chain: int = 4000, move: str = "de",
             sampler: str = "mixture", target_ess: float = TARGET_ESS, covariance: str = "auto",
-            rng: np.random.Generator | None = None, seed: int | None = None) -> PSFFit:
+            texture_scale: str = "model", rng: np.random.Generator | None = None,
+            seed: int | None = None) -> PSFFit:
     """MCMC posterior of a PSF model fitted to one channel's radial profile (sampler: module notes).
 
     Parameters
@@ -277,6 +278,10 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
         all zero), else "diagonal"; "diagonal": the bins independent (a texture estimate is ignored); "full": the
         profile's covariance with the texture's correlation across bins and the model's exact Monte Carlo
         covariance (tridiagonal for the mc model). Recorded in ``PSFFit.extra["covariance"]``.
+    texture_scale : full covariance with a texture: "model" (default) scales the relative texture covariance K
+        by the model, a0^2 (M M') o K, as the texture multiplies the spot; "data" by the profile, (y y') o K, the
+        likelihood before 2026-12-25, whose weights favour bins that fluctuated low and pull the fit along
+        constant mu_eff (docs/physics.md section 15). Recorded in ``PSFFit.extra["texture_scale"]``.
     rng, seed : randomness (keyword-only): a numpy Generator, or a seed for a fresh one.
 
     Returns
@@ -303,7 +308,8 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
     check_covariance(covariance)
     texture = None if covariance == "diagonal" else profile_texture(profile, r.size)
     signal = check_signal(r, y, s)
-    prob = Problem(model, r, y, s, amplitude, rsd, covariance=covariance, texture=texture)
+    prob = Problem(model, r, y, s, amplitude, rsd, covariance=covariance, texture=texture,
+                   texture_scale=texture_scale)
     sol, q, free_amp = _lsq_core(prob)
     u_model = sol.x[:q]
     a0 = math.exp(sol.x[q]) if free_amp else 1.0
@@ -386,7 +392,8 @@ def fit_psf(profile: Any, model: PSFModel, *, amplitude: str = "free", nwalkers:
         ess=ess, steps=int(steps), nwalkers=int(nwalkers), seconds=time.perf_counter() - t0,
         profile_sha=profile_digest(r, y, s, rsd, prob.texture), amplitude_mode=amplitude,
         extra={"burn": burn, "thin": thin, "fixed_steps": fixed_steps, "lsq_x": np.exp(sol.x).tolist(),
-               "covariance": prob.covariance, "texture": prob.texture is not None, **sampler_extra},
+               "covariance": prob.covariance, "texture": prob.texture is not None,
+               **({"texture_scale": prob.texture_scale} if prob.texture is not None else {}), **sampler_extra},
         checks=checks, derived=derived,
     )
 

@@ -57,6 +57,9 @@ JITTER_BOUNDS = (1e-4, 1.0)  # prior bounds on the fractional extra scatter s (l
 LN2PI = math.log(2.0 * math.pi)
 #: the likelihood's covariance modes (module notes)
 COVARIANCES = ("diagonal", "full")
+#: what scales a relative texture covariance K into the profile's units (module notes): the data, y_k y_l, or the
+#: model, a0^2 M_k M_l (fit_psf's: the data's weights favour bins that fluctuated low)
+TEXTURE_SCALES = ("data", "model")
 #: half-width in ln a of the sampler's box around a prior's median: max(AMP_BOX_SD prior sds, AMP_BOX_MIN); a
 #: posterior piled at its edge is a calibration the profile contradicts (a factor e^0.5 = 1.65 at least)
 AMP_BOX_SD, AMP_BOX_MIN = 12.0, 0.5
@@ -146,7 +149,13 @@ class Problem:
     """Log-parameter bookkeeping shared by least squares and MCMC."""
 
     def __init__(self, model: PSFModel, r, y, s, amplitude: str, rsd: np.ndarray | None = None, *,
-                 covariance: str = "diagonal", texture: np.ndarray | None = None) -> None:
+                 covariance: str = "diagonal", texture: np.ndarray | None = None,
+                 texture_scale: str = "data") -> None:
+        if texture_scale not in TEXTURE_SCALES:
+            raise InputError(f"texture_scale must be one of {', '.join(TEXTURE_SCALES)}, got {texture_scale!r}",
+                             name="texture_scale")
+        #: what scales the relative texture covariance K (module notes): "data" (y y') or "model" (a0^2 M M')
+        self.texture_scale = texture_scale
         if check_covariance(covariance) == "auto":
             covariance = "full" if texture is not None else "diagonal"
         if covariance == "diagonal" and texture is not None:
@@ -259,8 +268,15 @@ class LogProb:
         self.full = prob.covariance == "full"
         #: the data's own covariance without the jitter: diag(sigma^2) + (y y') o K (full mode; None: diagonal)
         self.S_data: np.ndarray | None = None
+        #: texture scaled by the model: K, added per sample as amp_ref^2 (M M') o K (None: scaled by the data)
+        self.K_model: np.ndarray | None = None
         if self.full and prob.texture is not None:
-            self.S_data = np.diag(prob.var0) + np.outer(prob.y, prob.y) * prob.texture
+            if prob.texture_scale == "model":
+                self.S_data = np.diag(prob.var0)
+                self.K_model = prob.texture
+                self._tex_w = 1.0 / (prob.var0 + prob.y * prob.y * np.diag(prob.texture))
+            else:
+                self.S_data = np.diag(prob.var0) + np.outer(prob.y, prob.y) * prob.texture
 
     @property
     def dense(self) -> bool:
@@ -296,7 +312,22 @@ class LogProb:
         S[:, i, i] += d - (0.0 if self.S_data is None else self.p.var0)
         S[:, i[:-1], i[1:]] += e
         S[:, i[1:], i[:-1]] += e
+        if self.K_model is not None:  # the texture multiplies the spot: its covariance scales with the model
+            aM = self.texture_scale_of(M)
+            S += aM[:, :, None] * aM[:, None, :] * self.K_model[None]
         return M, S
+
+    def texture_scale_of(self, M: np.ndarray) -> np.ndarray:
+        """What scales K at each sample's model M (n, m) under texture_scale "model": the model in the data's
+        units, a_hat(theta) M, a_hat = sum w y M / sum w M^2 with w = 1 / (sigma^2 + y^2 K_kk) (free amplitude:
+        a fixed a0 instead would let ln det S favour shapes whose unit-amplitude M is small, a pull the a-integral
+        does not balance); the amplitude fixed or sampled: M itself (it carries the amplitude)."""
+        if self.p.amplitude != "free":
+            return M
+        w = self._tex_w
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a_hat = (M * w) @ self.p.y / np.einsum("nm,nm->n", M * w, M)
+        return np.where(np.isfinite(a_hat), a_hat, self.a0)[:, None] * M
 
     def _forms(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Full mode: (q = y'S^-1 y, b = M'S^-1 y, c = M'S^-1 M, ln det S, finite) per sample; rows whose S is

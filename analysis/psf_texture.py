@@ -22,7 +22,8 @@ TEXTURE_BIN_TERMS = 5
 
 
 def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise: np.ndarray | None,
-                       bins: np.ndarray, n_bins: int, *, noise_model: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                       bins: np.ndarray, n_bins: int, *, noise_model: bool = True,
+                       detrended: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Relative covariance of bin means under a stationary multiplicative texture, from the image itself.
 
     Parameters
@@ -33,6 +34,10 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     bins : (n,) bin index 0..n_bins-1 of each sample.
     noise_model : ``noise`` is the noise model's variance (taken off at lag 0); False: only a proxy for the
         weights (the bin's own pixel scatter), nothing taken off.
+    detrended : ``u`` are residuals about each bin's fit of :data:`TEXTURE_BIN_TERMS` terms (what
+        radial_profile passes): the fits take the part of the texture smooth over each bin, the ring means
+        included, so the residuals' autocovariance underestimates the texture's (by 2-3x on the simulated
+        skin); it is corrected (:func:`debias_autocovariance`). False: ``u`` is the texture itself.
 
     Returns
     -------
@@ -49,6 +54,8 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     positive (initial positive sequence: Geyer 1992, Stat. Sci. 7:473). Then K_kl = sum_{i in k, j in l, i != j}
     c(|x_i - x_j|) / (n_k n_l): one FFT convolution of each bin's indicator with c (zero padded, so no wrap).
     Samples with an infinite ``noise`` do not inform c (their bin's residuals are not clean) but are counted.
+    With ``detrended`` (radial_profile's residuals) c is then the texture's own, not its residuals'
+    (:func:`debias_autocovariance`: the bins' fits took the part smooth over each bin).
     """
     K = np.zeros((n_bins, n_bins))
     nz = np.zeros(u.size) if noise is None else noise
@@ -100,6 +107,149 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     cut = cc.size
     if cut == 1:  # no correlation beyond lag 0: independent per pixel, which the pixel scatter holds
         return K, cc
+    if detrended:
+        raw = np.full(c_lag.size, np.nan)
+        raw[have] = c_lag[have]
+        raw[0] = c_0
+        cc = debias_autocovariance(rows, cols, bins, wt, cc, raw, lag, pairs_ok, den)
+    return bin_mean_covariance(rows, cols, bins, n_bins, cc), cc
+
+
+#: debias_autocovariance: simulated fields (the same white noise for every dictionary entry), and the dictionary of
+#: Gaussian autocovariances exp(-d^2 / (2 l^2)) it fits with non-negative weights (l in pixels)
+DEBIAS_FIELDS = 8
+DEBIAS_LENGTHS = (0.75, 1.5, 3.0, 5.0, 8.0, 13.0, 20.0, 32.0)
+#: lags the fit matches (at most), and the share of c(0) below which the fitted autocovariance is cut
+DEBIAS_MAX_LAG = 64
+DEBIAS_CUT = 1e-3
+#: residuals whose autocovariance is cut (Geyer) at this many lags or fewer are left as they are
+DEBIAS_MIN_CUT = 3
+
+
+def _bin_projectors(rows: np.ndarray, cols: np.ndarray, bins: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per bin (pixel indices, orthonormal basis of its fit's terms): 1, dr, dr^2, cos phi, sin phi about the
+    centre, as radial_profile fits them before the texture's residuals (unweighted least squares). The centre is
+    the centroid of the innermost bins' pixels (whole rings about it)."""
+    order = np.unique(bins)
+    inner = np.isin(bins, order[:3])
+    cy, cx = float(rows[inner].mean()), float(cols[inner].mean())
+    out = []
+    for b in order:
+        idx = np.flatnonzero(bins == b)
+        n = idx.size
+        if n <= 2 * TEXTURE_BIN_TERMS:  # radial_profile does not fit these (and they do not inform c)
+            continue
+        ry, rx = rows[idx] - cy, cols[idx] - cx
+        r = np.hypot(ry, rx)
+        dr = r - r.mean()
+        phi = np.arctan2(ry, rx)
+        X = np.stack([np.ones(n), dr, dr * dr, np.cos(phi), np.sin(phi)], axis=1)
+        q, _ = np.linalg.qr(X)
+        out.append((idx, q))
+    return out
+
+
+def debias_autocovariance(rows: np.ndarray, cols: np.ndarray, bins: np.ndarray, wt: np.ndarray, c_cut: np.ndarray,
+                          c_raw: np.ndarray, lag: np.ndarray, pairs_ok: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """The texture's autocovariance from that of its per-bin residuals.
+
+    Each bin's fit (:data:`TEXTURE_BIN_TERMS` terms) takes the part of the texture smooth over the bin, so
+    E[c_res] = A c, A linear (the residuals' covariance is (I - H) C (I - H), H the bins' hat matrix), and it
+    shrinks most where the weights sit (the bright inner bins, rings not much larger than the texture's
+    correlation length). c is sought as a non-negative mixture of Gaussian autocovariances
+    c(d) = a_0 [d = 0] + sum_j a_j exp(-d^2 / (2 l_j^2)) (:data:`DEBIAS_LENGTHS`; positive definite by
+    construction: a positive mixture of Gaussian kernels, Schoenberg 1938), the white part a_0 going to the pixel
+    scatter. A is applied to each Gaussian by simulation: fields of that autocovariance on the pixel grid
+    (spectral synthesis, sqrt of the circulant kernel's spectrum times white noise, the same noise for every
+    l_j), detrended per bin as radial_profile does (with its sqrt(n / (n - 5)) scaling), their weighted
+    autocovariance taken as the data's; then non-negative least squares (Lawson & Hanson 1974) of the residuals'
+    autocovariance c_raw over lags 0 to twice its positive run (at most DEBIAS_MAX_LAG) on the simulated columns.
+    Residuals correlated over DEBIAS_MIN_CUT lags or fewer are returned as they are. Deterministic (fixed seed).
+    Returns c by lag, cut where it falls below DEBIAS_CUT of c(0).
+    """
+    from scipy.optimize import nnls
+
+    r0, c0 = int(rows.min()), int(cols.min())
+    h, w = int(rows.max()) - r0 + 1, int(cols.max()) - c0 + 1
+    ri, ci = rows - r0, cols - c0
+    if c_cut.size <= DEBIAS_MIN_CUT:  # correlated over a lag or two: no bin's fit takes a part of that
+        return c_cut
+    # the lags the residuals inform: their positive run and as far again (where the fits' negative lobe lies);
+    # beyond, their noise alone would buy long-range terms the residuals barely see
+    L = int(min(DEBIAS_MAX_LAG, c_raw.size, 2 * c_cut.size + 2))
+    k = np.arange(L)
+    known = np.isfinite(c_raw[:L])
+    if np.count_nonzero(known) < 3:
+        return c_cut
+    lmax = max(DEBIAS_LENGTHS)
+    pad = int(min(4 * lmax, 2 * L))
+    P, Q = h + pad, w + pad  # periodic grid: wrapped pairs are > pad apart
+    py = np.minimum(np.arange(P), P - np.arange(P))
+    qx = np.minimum(np.arange(Q), Q - np.arange(Q))
+    d2 = py[:, None].astype(float) ** 2 + qx[None, :].astype(float) ** 2
+    rng = np.random.default_rng(20261225)
+    white_f = np.fft.rfft2(rng.standard_normal((DEBIAS_FIELDS, P, Q)), axes=(1, 2))
+    projs = _bin_projectors(ri, ci, bins)
+    informs = wt > 0
+    sh = (2 * h, 2 * w)
+    w2 = float(np.sum(wt * wt))
+    sel_lag = lag[pairs_ok]
+    den_l = np.bincount(sel_lag, weights=den[pairs_ok], minlength=L)[:L]
+
+    def residual_autocov(fields: np.ndarray) -> np.ndarray:
+        acc = np.zeros(L)
+        for g in fields:
+            t = g[ri, ci]
+            u = np.zeros_like(t)
+            for idx, q in projs:
+                n = idx.size
+                tb = t[idx]
+                u[idx] = (tb - q @ (q.T @ tb)) * np.sqrt(n / (n - TEXTURE_BIN_TERMS))
+            u = np.where(informs, u, 0.0)
+            img = np.zeros((h, w))
+            img[ri, ci] = wt * u
+            f = np.fft.rfft2(img, s=sh)
+            num = np.fft.irfft2(f * np.conj(f), s=sh)
+            num_l = np.bincount(sel_lag, weights=num[pairs_ok], minlength=L)[:L]
+            cl = np.where(den_l > 0, num_l / np.where(den_l > 0, den_l, 1.0), 0.0)
+            cl[0] = float(np.sum(wt * wt * u * u)) / w2
+            acc += cl
+        return acc / fields.shape[0]
+
+    cols_A = [np.where(k == 0, 1.0, 0.0)]  # white: the pixel's own variance (no pair correlates)
+    for ell in DEBIAS_LENGTHS:
+        spec = np.maximum(np.fft.rfft2(np.exp(-d2 / (2.0 * ell * ell))).real, 0.0)
+        fields = np.fft.irfft2(np.sqrt(spec)[None] * white_f, s=(P, Q), axes=(1, 2))
+        cols_A.append(residual_autocov(fields))
+    A = np.stack(cols_A, axis=1)[known]
+    b = c_raw[:L][known]
+    scale = float(np.max(np.abs(b)))
+    if not scale > 0:
+        return c_cut
+    coef, _ = nnls(A / scale, b / scale)
+    lags = np.arange(int(8 * lmax) + 1, dtype=float)
+    c = coef[0] * (lags == 0) + sum(a * np.exp(-lags**2 / (2.0 * ell * ell))
+                                  for a, ell in zip(coef[1:], DEBIAS_LENGTHS, strict=True))
+    if not c[0] > 0:
+        return c_cut
+    keep = np.flatnonzero(c >= DEBIAS_CUT * c[0])
+    return c[:keep[-1] + 1]
+
+
+def bin_mean_covariance(rows: np.ndarray, cols: np.ndarray, bins: np.ndarray, n_bins: int,
+                        c: np.ndarray) -> np.ndarray:
+    """Relative covariance of bin means from pairs of distinct pixels under a stationary isotropic texture of
+    relative autocovariance ``c`` by lag (pixels, rounded; zero beyond its length):
+    K_kl = sum_{i in k, j in l, i != j} c(|x_i - x_j|) / (n_k n_l), by one zero-padded FFT convolution of each
+    bin's indicator with c; made positive semidefinite (its nearest such matrix: Higham 1988)."""
+    K = np.zeros((n_bins, n_bins))
+    cc = np.asarray(c, dtype=float)
+    cut = cc.size
+    if cut <= 1 or rows.size == 0:
+        return K
+    r0, c0 = int(rows.min()), int(cols.min())
+    h, w = int(rows.max()) - r0 + 1, int(cols.max()) - c0 + 1
+    ri, ci = rows - r0, cols - c0
     # the autocovariance as a kernel on lags (|dy|, |dx|) < cut, isotropic
     ky = np.arange(-cut + 1, cut)
     kd = np.rint(np.hypot(ky[:, None], ky[None, :])).astype(np.intp)
@@ -122,7 +272,7 @@ def texture_covariance(rows: np.ndarray, cols: np.ndarray, u: np.ndarray, noise:
     lam, vec = np.linalg.eigh(K)
     if lam.min() < 0:
         K = (vec * np.maximum(lam, 0.0)) @ vec.T
-    return K, cc
+    return K
 
 
 def texture_share(value: np.ndarray, sigma: np.ndarray, K: np.ndarray | None) -> float:

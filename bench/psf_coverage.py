@@ -22,7 +22,11 @@ coverage over seeds is conditional on the fit table; vary the samples and lines 
 independent draws as the (sample, line) pairs, not the intervals (docs/physics.md section 15). Skin's spot is
 multiplied by its melanin texture, correlated across bins: fit_session's texture mode (``--texture``, default auto:
 on skin, where found) gives the fit the profile's full covariance (analysis/psf_texture.py, analysis/psf_fit_problem.py;
-docs/physics.md section 15); ``--texture off`` is the independent-bin likelihood of before.
+docs/physics.md section 15); ``--texture off`` is the independent-bin likelihood of before. Since 2026-12-25 the
+texture's autocovariance is the texture's own, not that of the per-bin residuals it is estimated from (those fits
+took the part smooth over each bin: the bin means' texture variance came out 0.34-0.52 of the world's; now
+0.76-0.92), and the fit scales it by the model, not the data (analysis/psf_texture.py debias_autocovariance,
+fit_psf(texture_scale="model")).
 
 ``--sensitivity`` (on the first seed's absolute profiles): how the fitted values move with the assumed g (the mc
 model's shipped tables: g 0.6 at n 1.41, 0.8 and 0.9 at n 1.4) and n (the dipole at 1.33, 1.4, 1.45), and the mc

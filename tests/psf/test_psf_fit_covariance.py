@@ -237,3 +237,65 @@ def test_fits_with_the_full_covariance_cover_a_correlated_error():
     assert hits["full"] >= n - 5
     assert hits["diagonal"] <= hits["full"] - 8  # independent bins: intervals 2x too narrow here
     assert adequate >= n - 3
+
+
+def test_model_scaled_texture_matches_brute_force_integration():
+    """texture_scale "model": S's texture part is (a_hat M)(a_hat M)' o K, a_hat the w-weighted least-squares
+    amplitude at theta (w = 1 / (sigma^2 + y^2 K_kk)); the a-integral of scipy's multivariate normal with that S,
+    by quadrature, against LogProb's closed form."""
+    rng = np.random.default_rng(15)
+    y, s = data(rng)
+    K = texture_K(R.size)
+    prob = Problem(TriCovModel(), R, y, s, "free", covariance="full", texture=K, texture_scale="model")
+    a0 = 2.9
+    logp = LogProb(prob, a0)
+    assert logp.dense
+    for u in ([math.log(0.05), math.log(1.5), math.log(0.01)], [math.log(0.07), math.log(1.2), math.log(0.05)]):
+        u = np.array(u)
+        M, S = dense_S(logp, u, a0)
+        S -= np.outer(y, y) * K  # dense_S scales K by the data; here the model does
+        w = 1.0 / (s * s + y * y * np.diag(K))
+        a_hat = float(np.sum(w * y * M) / np.sum(w * M * M))
+        S += np.outer(a_hat * M, a_hat * M) * K
+        mvn = stats.multivariate_normal(mean=np.zeros(R.size), cov=S)
+        peak = float(M @ np.linalg.solve(S, y) / (M @ np.linalg.solve(S, M)))
+        ref = mvn.logpdf(y - peak * M)
+
+        def f(a, M=M, mvn=mvn, ref=ref):
+            return math.exp(mvn.logpdf(y - a * M) - ref)
+
+        val, _err = integrate.quad(f, peak - 2.0, peak + 2.0, epsabs=0, epsrel=1e-12, limit=200, points=[peak])
+        np.testing.assert_allclose(logp.loglike(u[None, :])[0], ref + math.log(val), rtol=0, atol=1e-8)
+    with pytest.raises(InputError, match="texture_scale"):
+        Problem(TriCovModel(), R, y, s, "free", covariance="full", texture=K, texture_scale="profile")
+
+
+def test_data_scaled_texture_biases_the_amplitude_low_and_the_model_scaled_does_not():
+    """Why fit_psf scales K by the model: y = a M (1 + t), t ~ N(0, K) (a multiplicative texture), c0 = 0.02.
+    The amplitude's conditional posterior mean b/c with S = (y y') o K + diag(sigma^2) weights the bins that
+    fluctuated low more (Neyman's chi-square): biased low by about the texture's relative variance; with the model
+    scaling the mean over 4000 draws is a to within its standard error."""
+    m = R.size
+    K = texture_K(m, c0=0.02, length=1.0)
+    M = get_model("dipole", n=1.4).profile(R, np.array(TRUE))
+    a = 3.0
+    L = np.linalg.cholesky(K)
+    rng = np.random.default_rng(16)
+    est: dict[str, list[float]] = {"data": [], "model": []}
+    u = np.array([[math.log(TRUE[0]), math.log(TRUE[1]), math.log(1e-4)]])
+    for _ in range(4000):
+        y = a * M * (1.0 + L @ rng.standard_normal(m))
+        s = 1e-3 * a * M
+        for scale in est:
+            logp = LogProb(Problem(get_model("dipole", n=1.4), R, y, s, "free", covariance="full", texture=K,
+                                   texture_scale=scale), a)
+            _q, b, c, _ld, ok = logp._forms(u)
+            assert ok[0]
+            est[scale].append(float(b[0] / c[0]))
+    for scale, vals in est.items():
+        v = np.array(vals)
+        se = v.std() / math.sqrt(v.size)
+        if scale == "data":
+            assert v.mean() < a - 5 * se  # biased low
+        else:
+            assert abs(v.mean() - a) < 3 * se

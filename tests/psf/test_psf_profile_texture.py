@@ -55,6 +55,7 @@ def realizations():
     return out
 
 
+@pytest.mark.slow  # 48 profiles, each with its texture's autocovariance debiased by simulation
 def test_the_texture_term_matches_the_scatter_over_realizations(realizations):
     vals = np.array([p.value for p in realizations])
     truth = vals.std(axis=0, ddof=1)  # the bin values' standard error: the independent check
@@ -70,6 +71,7 @@ def test_the_texture_term_matches_the_scatter_over_realizations(realizations):
     assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
 
 
+@pytest.mark.slow
 def test_the_texture_covariance_is_relative_and_correlated(realizations):
     p = realizations[0]
     K = p.texture_rel_cov
@@ -145,7 +147,7 @@ def test_texture_covariance_of_a_smooth_field_counts_the_pairs():
     rows, cols = np.mgrid[0:80, 0:80]
     rows, cols = rows.ravel(), cols.ravel()
     bins = np.minimum(np.hypot(rows - 40, cols - 40).astype(int) // 10, 3)
-    K, c = pp.texture_covariance(rows, cols, u.ravel(), None, bins, 4)
+    K, c = pp.texture_covariance(rows, cols, u.ravel(), None, bins, 4, detrended=False)  # u: the field itself
     # Gaussian-filtered white noise: autocovariance exp(-d^2 / (4 s^2)) times the variance
     d = np.arange(c.size)
     assert c[0] == pytest.approx(0.03**2, rel=0.35)

@@ -113,6 +113,7 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
 
     cpu: dict[str, list[float]] = {}
     sent_base: list[bool] = []
+    composed: list[Any] = [None]
 
     def timed(key: str, fn: Any) -> float:
         c, t = time.process_time(), time.perf_counter()
@@ -126,9 +127,12 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
                 "views": views}
         if maps:  # as the page asks: it makes the maps' pixels itself
             body["pixels"] = False
-        if not maps and level == 0:  # as the page asks: with the parts of a JND change (A once)
+        ckey = (tuple(basis["melanin"]), tuple(basis["hemoglobin"]), edit.get("scale"), edit.get("max_gain"))
+        if not maps and level == 0 and ckey != composed[0]:
+            # as the page asks: with the parts of a JND change (A once), unless it has those of this basis and edit
             body["compose"] = True if sent_base else "base"
             sent_base.append(True)
+            composed[0] = ckey
         return timed(key, lambda: app.post_render(body))
 
     def uncached(level: int, key: str = "") -> float:

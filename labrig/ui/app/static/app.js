@@ -122,7 +122,10 @@ async function pump(ch) {
   try {
     const maps = ch === "maps", views = maps ? ["melanin", "hemoglobin", "shading"] : ["edited"];
     const body = { basis: job.basis, edit: editBody(job.edit), level: maps ? 0 : job.level, map_level: maps ? job.level : 0, views, ...runBody() };
-    if (!maps && job.level === 0 && !CLASSIC) body.compose = S.composeA ? true : "base"; // the parts of a JND change (below)
+    // the parts of a JND change (below), unless the page has those of this basis and edit (a JND release)
+    if (!maps && job.level === 0 && !CLASSIC && !(S.composeA && S.compose && S.compose.key === composeKey(job.basis, job.edit))) {
+      body.compose = S.composeA ? true : "base";
+    }
     if (maps && job.local) body.pixels = false; // the page made these maps: their numbers and the check only
     const tSend = performance.now();
     const r = await fetch("/api/render", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });

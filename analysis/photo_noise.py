@@ -17,6 +17,11 @@ A JPEG's noise is not white (issue 16, item 4; docs/physics.md section 10): :fun
 coded its blocks (``labrig.imageio.read_image`` does it at load), :func:`jpeg_code_spectrum` gives the 3x3 noise
 spectrum of its RGB codes per radial frequency band, and :func:`jpeg_density_noise` the densities' and, through
 ``B^-1``, the components' (:class:`JpegNoise`), which ``change_translucency(noise=...)`` regularizes with.
+
+A bilinearly demosaiced image's noise is not white either: :func:`bayer_raw_sigma` finds a Bayer mosaic's signature
+and reads the raw noise on each channel's own sampling lattice, :func:`demosaic_code_spectrum` gives the spectrum the
+demosaic leaves and :func:`demosaic_density_noise` the same :class:`JpegNoise` interface for it (docs/physics.md
+section 10).
 """
 
 from __future__ import annotations
@@ -33,7 +38,8 @@ from labrig.analysis.kernels import NoiseSpectrum
 from labrig.errors import InputError
 
 __all__ = ["QUANTIZATION_SIGMA", "estimate_code_sigma", "srgb8_density_noise", "linear_density_noise", "JpegCoding",
-           "jpeg_coding", "jpeg_code_spectrum", "JpegNoise", "jpeg_density_noise", "srgb8_gain", "JFIF_YCC"]
+           "jpeg_coding", "jpeg_code_spectrum", "JpegNoise", "jpeg_density_noise", "srgb8_gain", "JFIF_YCC",
+           "BayerNoise", "bayer_raw_sigma", "demosaic_code_spectrum", "demosaic_density_noise"]
 
 #: Standard deviation of uniform quantization, in codes.
 QUANTIZATION_SIGMA = 1.0 / np.sqrt(12.0)
@@ -352,6 +358,7 @@ class JpegNoise:
     kept: tuple[float, ...]
     gain: tuple[float, float, float]
     subsampled: bool
+    kind: str = "JPEG"  # what made the noise: "JPEG", or "demosaic" (:func:`demosaic_density_noise`)
 
     def cov_array(self) -> np.ndarray:
         return np.asarray(self.cov, dtype=np.float64).reshape(-1, 3, 3)
@@ -409,18 +416,161 @@ def jpeg_density_noise(coding: JpegCoding, level: np.ndarray, code_sigma: np.nda
 
     ``code_sigma``: the image's own noise in codes per channel (:func:`estimate_code_sigma`); what it holds above
     the rounding floor (1/12 code^2, already in the JPEG model) is added as white noise."""
+    lev = _check_level(level)
+    f, cov, kept = jpeg_code_spectrum(coding, nbins=nbins)
+    if code_sigma is not None:
+        extra = np.maximum(np.broadcast_to(np.asarray(code_sigma, dtype=np.float64), (3,)) ** 2 - _ROUND, 0.0)
+        cov = cov + np.diag(extra)[None]
+    return _in_density(f, cov, kept, lev, coding.subsampled, "JPEG")
+
+
+def _in_density(f: np.ndarray, cov: np.ndarray, kept: np.ndarray, lev: np.ndarray, subsampled: bool,
+                kind: str) -> JpegNoise:
+    """A code-space noise cross-spectrum (nbins, 3, 3) as the densities' at the linear colours ``lev`` (N, 3): times
+    the mean product of the sRGB gains ``E[g_a g_b]`` (eq. 1, per code)."""
+    gs = srgb8_gain(lev[None])[0]  # (N, 3)
+    g = srgb8_gain(np.median(lev, axis=0)[None, None, :])[0, 0]
+    dcov = cov * (gs.T @ gs / gs.shape[0])[None]
+    return JpegNoise(tuple(float(v) for v in f), tuple(tuple(float(v) for v in m.ravel()) for m in dcov),
+                     tuple(float(v) for v in kept), (float(g[0]), float(g[1]), float(g[2])), subsampled, kind)
+
+
+def _check_level(level: np.ndarray) -> np.ndarray:
     lev = np.asarray(level, dtype=np.float64)
     lev = lev.reshape(-1, 3) if lev.ndim == 2 and lev.shape[1] == 3 else lev
     if lev.size == 0 or lev.shape[-1] != 3 or lev.ndim > 2 or not np.all(np.isfinite(lev)) or np.any(lev <= 0):
         raise InputError(f"the level must be positive linear colours, (3,) or (N, 3), got shape {np.shape(level)}",
                          name="level")
-    lev = lev.reshape(-1, 3)
-    f, cov, kept = jpeg_code_spectrum(coding, nbins=nbins)
-    if code_sigma is not None:
-        extra = np.maximum(np.broadcast_to(np.asarray(code_sigma, dtype=np.float64), (3,)) ** 2 - _ROUND, 0.0)
-        cov = cov + np.diag(extra)[None]
-    gs = srgb8_gain(lev[None])[0]  # (N, 3)
-    g = srgb8_gain(np.median(lev, axis=0)[None, None, :])[0, 0]
-    dcov = cov * (gs.T @ gs / gs.shape[0])[None]
-    return JpegNoise(tuple(float(v) for v in f), tuple(tuple(float(v) for v in m.ravel()) for m in dcov),
-                     tuple(float(v) for v in kept), (float(g[0]), float(g[1]), float(g[2])), coding.subsampled)
+    return lev.reshape(-1, 3)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Demosaicing: a Bayer mosaic's noise through a bilinear demosaic, as a noise spectrum (issue 16, item 4)
+# ------------------------------------------------------------------------------------------------------------
+#
+# A Bayer sensor samples each channel k on its own lattice: R and B on one site of each 2x2 tile (density
+# rho = 1/4), G on two diagonal ones (rho = 1/2, a quincunx) (Bayer, US patent 3,971,065, 1976). A bilinear demosaic
+# fills the rest by convolving the channel's samples (zeros elsewhere) with h_RB = (1/2, 1, 1/2)^T (1/2, 1, 1/2) or
+# h_G = the cross (1 at the centre, 1/4 at the four neighbours) (Gunturk et al., "Demosaicking: color filter array
+# interpolation", IEEE Signal Processing Magazine 22(1):44, 2005, section "bilinear"). Raw noise white of variance
+# s_k^2 per site then leaves the channel's noise h_k * (1_k n), cyclostationary over the tile; averaged over the tile's
+# phase its autocorrelation is rho_k s_k^2 sum_v h_k(v) h_k(v + t), so its spectrum (Wiener-Khinchin) is
+#
+#     S_k(w) = rho_k s_k^2 |H_k(w)|^2,  H_RB = (1 + cos w_x)(1 + cos w_y),  H_G = 1 + (cos w_x + cos w_y) / 2,   (2)
+#
+# 4 s^2 at DC and 0 at Nyquist for R and B (per-pixel variance 9/16 s^2; G: 2 s^2 at DC, 5/8 s^2): a white estimate
+# at high frequency reads almost none of it. The channels come from disjoint sites: their noises are uncorrelated.
+# The demosaic's 8-bit output adds its rounding, 1/12 code^2, white.
+#
+# Finding the mosaic: Immerkaer's operator L (a separable second difference) convolved with h_RB vanishes at the
+# three phases of a tile where R was not sampled (L * h_RB is non-zero only on the sampling lattice), whatever the
+# raw values: there the operator reads only the output's rounding, at the sampling phase the raw content. An image
+# without a mosaic has four statistically equal phases. So a bilinear Bayer demosaic shows as R's and B's operator
+# reading highest at one phase each, at least BAYER_RATIO times their other phases', the two diagonally opposite in
+# the tile. The raw noise s_k is then Immerkaer's estimate on the channel's own sampling lattice (every second row and
+# column at its phase; G's two lattices pooled), where the samples are the raw values and their noise is white.
+
+#: How far R's and B's sampling phase must read above their other three phases for a bilinear mosaic to be found
+#: (ideally without limit: the others read only the rounding; equal phases differ by sampling error and one step of
+#: the median of integer codes, a factor up to 2 at the rounding floor).
+BAYER_RATIO = 3.0
+
+
+@dataclass(frozen=True)
+class BayerNoise:
+    """A bilinear Bayer mosaic found in an image (:func:`bayer_raw_sigma`): the tile phase (row, column) where R and
+    B were sampled, and the raw noise per channel before the demosaic (the image's units)."""
+
+    r_phase: tuple[int, int]
+    b_phase: tuple[int, int]
+    raw_sigma: tuple[float, float, float]
+
+    def pixel_sigma(self) -> np.ndarray:
+        """The demosaiced noise per pixel and channel (eq. 2's integral: 9/16 s^2 for R and B, 5/8 s^2 for G)."""
+        s = np.asarray(self.raw_sigma, dtype=np.float64)
+        return s * np.sqrt(np.array([9 / 16, 5 / 8, 9 / 16]))
+
+
+def _phase_readings(v: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """(3, 2, 2): Immerkaer's robust reading of each channel at each phase of the 2x2 tile, on ``inner``."""
+    out = np.zeros((3, 2, 2))
+    for k in range(3):
+        r = np.abs(ndimage.convolve(v[..., k], _IMMERKAER, mode="reflect"))
+        for i in (0, 1):
+            for j in (0, 1):
+                sel = r[i::2, j::2][inner[i::2, j::2]]
+                out[k, i, j] = float(np.median(sel)) / (0.6745 * 6.0) if sel.size >= 25 else 0.0
+    return out
+
+
+def bayer_raw_sigma(values: np.ndarray, where: np.ndarray | None = None) -> BayerNoise | None:
+    """The bilinear Bayer mosaic an (H, W, 3) image was demosaiced from, and its raw noise per channel (the notes
+    above eq. 2), or None where no mosaic shows. ``where``: the pixels to measure over (the skin)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 3 or v.shape[2] != 3:
+        raise InputError(f"expected an (H, W, 3) image, got shape {v.shape}", name="values")
+    m = np.ones(v.shape[:2], bool) if where is None else np.asarray(where, dtype=bool)
+    if m.shape != v.shape[:2]:
+        raise InputError(f"shape {m.shape} differs from the image's {v.shape[:2]}", name="where")
+    inner = ndimage.binary_erosion(m, iterations=2, border_value=0)
+    if inner.sum() < 400:
+        return None
+    ph = _phase_readings(v, inner)
+    found = []
+    for k in (0, 2):
+        flat = ph[k].ravel()
+        top = int(np.argmax(flat))
+        rest = np.delete(flat, top)
+        if not flat[top] >= BAYER_RATIO * max(float(np.max(rest)), 1e-12):
+            return None
+        found.append((top // 2, top % 2))
+    (ri, rj), (bi, bj) = found
+    if (ri != 1 - bi) or (rj != 1 - bj):
+        return None  # not one Bayer tile: R and B sampled at diagonally opposite sites
+    sig = []
+    for k, phases in ((0, [(ri, rj)]), (1, [(ri, 1 - rj), (1 - ri, rj)]), (2, [(bi, bj)])):
+        resp = []
+        for i, j in phases:
+            sub, sm = v[i::2, j::2, k], ndimage.binary_erosion(m[i::2, j::2], iterations=1, border_value=0)
+            resp.append(np.abs(ndimage.convolve(sub, _IMMERKAER, mode="reflect"))[sm])
+        r = np.concatenate(resp)
+        sig.append(float(np.median(r)) / (0.6745 * 6.0) if r.size else 0.0)
+    return BayerNoise((ri, rj), (bi, bj), (sig[0], sig[1], sig[2]))
+
+
+def demosaic_code_spectrum(raw_sigma: np.ndarray | tuple, *, nbins: int = 48, nf: int = 128,
+                           rounding: float = _ROUND) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. (2) per radial frequency band, as :func:`jpeg_code_spectrum` gives it: (band centres in cycles/px, the
+    3x3 noise cross-spectrum of (R, G, B) per band (diagonal: the channels come from disjoint sites), the share of
+    signal kept: 1). ``raw_sigma``: the raw noise per channel (the image's units); ``rounding``: the output's white
+    rounding variance (1/12 for 8-bit codes)."""
+    s = np.broadcast_to(np.asarray(raw_sigma, dtype=np.float64), (3,))
+    if not np.all(np.isfinite(s) & (s >= 0)):
+        raise InputError(f"the raw noise must be three finite values >= 0, got {raw_sigma!r}", name="raw_sigma")
+    w = 2.0 * np.pi * np.arange(nf) / nf
+    cy, cx = np.cos(w)[:, None], np.cos(w)[None, :]
+    h_rb = ((1.0 + cy) * (1.0 + cx)) ** 2
+    h_g = (1.0 + 0.5 * (cy + cx)) ** 2
+    grid = np.zeros((nf, nf, 3, 3))
+    for k, (rho, h2) in enumerate(((0.25, h_rb), (0.5, h_g), (0.25, h_rb))):
+        grid[..., k, k] = rho * s[k] ** 2 * h2 + rounding
+    f = np.arange(nf) / nf
+    f = np.where(f >= 0.5, f - 1.0, f)
+    fr = np.hypot(f[:, None], f[None, :])
+    edges = np.linspace(0.0, math.sqrt(0.5), nbins + 1)
+    idx = np.clip(np.searchsorted(edges, fr.ravel(), side="right") - 1, 0, nbins - 1)
+    cnt = np.bincount(idx, minlength=nbins).astype(np.float64)
+    keep = cnt > 0
+    cov = np.stack([np.bincount(idx, weights=grid.reshape(-1, 9)[:, j], minlength=nbins) for j in range(9)], -1)
+    fc = np.bincount(idx, weights=fr.ravel(), minlength=nbins)
+    return fc[keep] / cnt[keep], (cov[keep] / cnt[keep, None]).reshape(-1, 3, 3), np.ones(int(keep.sum()))
+
+
+def demosaic_density_noise(raw_sigma: np.ndarray | tuple, level: np.ndarray, *, nbins: int = 48) -> JpegNoise:
+    """The densities' noise per frequency of an 8-bit sRGB image bilinearly demosaiced from a mosaic whose raw codes
+    held ``raw_sigma`` (per channel, codes; :func:`bayer_raw_sigma`), at the linear colours ``level`` ((3,) or (N, 3),
+    as :func:`jpeg_density_noise`): eq. (2) through the sRGB gains (eq. 1), in the interface the kernels take
+    (:class:`JpegNoise`, ``kind`` "demosaic")."""
+    lev = _check_level(level)
+    f, cov, kept = demosaic_code_spectrum(raw_sigma, nbins=nbins)
+    return _in_density(f, cov, kept, lev, False, "demosaic")

@@ -676,8 +676,10 @@ def noise_estimates(melanin: float = 0.6, shape=(480, 600)) -> None:
     """Issue 16, item 4: what the white noise estimate reads on the degraded face and on the two portraits, per
     channel (codes): ``estimate_code_sigma`` as labrig uses it, the same operator on the 2x2-binned image times 2
     (a per-band reading one octave down: equal for white noise), and its largest reading over the four 2x2 lattice
-    phases (a mosaic shows as one phase above the others), against the true noise (the degraded input less the same
-    path without noise, or the input less the clean face's unrounded codes)."""
+    phases (a mosaic shows as one phase above the others), the bilinear Bayer model's (``bayer_raw_sigma``: the
+    mosaic found, the raw noise read on each channel's own lattice, eq. (2)'s per-pixel noise with the rounding; nan
+    where no mosaic shows), against the true noise (the degraded input less the same path without noise, or the
+    input less the clean face's unrounded codes)."""
     from scipy import ndimage
 
     from labrig.analysis import photo_noise
@@ -695,14 +697,17 @@ def noise_estimates(melanin: float = 0.6, shape=(480, 600)) -> None:
         phase = np.array([max(float(np.median(r[i::2, j::2][inner[i::2, j::2]])) for i in (0, 1) for j in (0, 1))
                           for r in (np.abs(ndimage.convolve(c[..., k], photo_noise._IMMERKAER, mode="reflect"))
                                     for k in range(3))]) / (0.6745 * 6.0)
-        return [plain, two, phase]
+        bayer = photo_noise.bayer_raw_sigma(c, where)  # the mosaic's signature, then eq. (2) per pixel
+        mosaic = np.full(3, np.nan) if bayer is None else np.sqrt(bayer.pixel_sigma() ** 2 + 1.0 / 12.0)
+        return [plain, two, phase, mosaic]
 
     def codes(x: np.ndarray) -> np.ndarray:
         return np.round(linear_to_srgb(np.clip(x, 0, 1)) * 255)
 
     print(f"\nThe white noise estimate on degraded input (codes, R G B; the density-model face, melanin {melanin:g}) "
           "and on the portraits")
-    print(f"{'input':<24} {'labrig':>17} {'2x2 binned x2':>17} {'max over phases':>17} {'true noise':>17}")
+    print(f"{'input':<24} {'labrig':>17} {'2x2 binned x2':>17} {'max over phases':>17} {'Bayer model':>17} "
+          f"{'true noise':>17}")
     fmt = lambda v: " ".join(f"{a:5.2f}" for a in v)  # noqa: E731
     clean, truth = tone_scene(melanin, np.random.default_rng(int(10 * melanin)), shape)
     v_clean = linear_to_srgb(np.clip(clean, 0, 1)) * 255

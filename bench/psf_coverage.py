@@ -25,7 +25,7 @@ on skin, where found) gives the fit the profile's full covariance (analysis/psf_
 docs/physics.md section 15); ``--texture off`` is the independent-bin likelihood of before. Since 2026-12-25 the
 texture's autocovariance is the texture's own, not that of the per-bin residuals it is estimated from (those fits
 took the part smooth over each bin: the bin means' texture variance came out 0.34-0.52 of the world's; now
-0.76-0.92), and the fit scales it by the model, not the data (analysis/psf_texture.py debias_autocovariance,
+0.67-1.0), and the fit scales it by the model, not the data (analysis/psf_texture.py debias_autocovariance,
 fit_psf(texture_scale="model")).
 
 ``--sensitivity`` (on the first seed's absolute profiles): how the fitted values move with the assumed g (the mc

@@ -20,6 +20,11 @@ from labrig.errors import ArchiveError
 
 #: Settings that describe the measurement, not the sample's PSF (the laser beam): dropped from a PSFSpec.
 MEASUREMENT_SETTINGS = frozenset({"beam_waist_mm", "channel"})
+#: What a fit that estimates the texture takes, in its fingerprint beside ``texture``: the texture's own
+#: autocovariance (analysis/psf_texture.py debias_autocovariance) and its covariance scaled by the model
+#: (fit_psf texture_scale "model"), both 2026-12-25. Fits stored with the residuals' autocovariance scaled by the
+#: data gave other intervals (docs/physics.md section 15): they refit rather than stand as this likelihood's.
+TEXTURE_LIKELIHOOD = "own autocovariance, model-scaled"
 
 
 def _mc_table_key(settings: dict[str, Any]) -> dict[str, Any]:
@@ -349,6 +354,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                 key["white_reflectance"] = float(white_reflectance)
             if cap_texture != "off":  # the likelihood's covariance follows the texture estimate (absent: as before)
                 key["texture"] = cap_texture
+                key["texture_likelihood"] = TEXTURE_LIKELIHOOD
             if model == "mc":  # the table as the model reads it: a fit on the raw table is not one on the smoothed
                 key["mc_table"] = _mc_table_key(ch_settings)
             if absolute == "prior":  # the calibration's error: the prior and what it came from (a new white

@@ -72,3 +72,17 @@ def test_skin_takes_its_texture_covariance_and_phantoms_do_not(session):
 def test_a_wrong_texture_mode_is_refused(session):
     with pytest.raises(InputError, match="texture"):
         _fit(session, "skin", "skin", texture="yes")
+
+
+def test_a_skin_fit_made_with_another_texture_likelihood_is_refitted(session, monkeypatch):
+    """The texture's estimate and scaling enter the fingerprint (labrig.psf_archive.TEXTURE_LIKELIHOOD): a skin fit
+    stored under the likelihood before 2026-12-25 (residuals' autocovariance, scaled by the data) is refitted, not
+    skipped as if it were this likelihood's; one made with the same likelihood is skipped."""
+    import labrig.psf_archive as pa
+
+    _fit(session, "skin", "skin")  # made (or found) under today's likelihood
+    again = _fit(session, "skin", "skin")
+    assert not again["fitted"] and len(again["skipped"]) == 1
+    monkeypatch.setattr(pa, "TEXTURE_LIKELIHOOD", "residuals' autocovariance, data-scaled")
+    other = _fit(session, "skin", "skin")
+    assert len(other["fitted"]) == 1 and not other["skipped"]

@@ -454,7 +454,8 @@ def _noise_band(vals: np.ndarray, f: np.ndarray, source: RadialTransfer, nsr: Po
     PowerLaw`): a field's variance is p^2 times the integral of its spectrum over the band, p = 1 / (2 a), and the
     observed map's spectrum is S_y = |H_s|^2 S_x + N (:func:`~labrig.analysis.spectra.fit_power_law`). The dropped
     variance p^2 sum_{f > f_c} K^2 S_y L(f) df (L: the circle's length inside the band) is held to
-    (BAND_TAIL_SIGMA)^2 p^2 sum N L df."""
+    (BAND_TAIL_SIGMA)^2 p^2 sum N L df. The cut starts past the last frequency where ``|K| >= 1``: a band that does
+    not attenuate is never cut."""
     nz = np.flatnonzero(vals)
     if nz.size == 0:
         return vals
@@ -467,10 +468,16 @@ def _noise_band(vals: np.ndarray, f: np.ndarray, source: RadialTransfer, nsr: Po
     noise_var = float(np.sum(n_f * length))
     tail = np.cumsum((vals * vals * s_y * length)[::-1])[::-1]  # tail[i]: the output variance from f >= f[i]
     ok = np.flatnonzero(tail <= BAND_TAIL_SIGMA**2 * noise_var)
-    if ok.size == 0 or ok[0] > nz[-1]:
+    # only a band that attenuates is cut: where |K| >= 1 (sharpening, the identity where noise dominates) what lies
+    # there is the map's content kept as it is, not attenuated noise, and a noise model whose tail falls to the
+    # rounding (a demosaic's, photo_noise eq. 2) would otherwise cut it away
+    keeps = np.flatnonzero(np.abs(vals) >= 1.0)
+    start = int(ok[0]) if ok.size else vals.size
+    start = max(start, int(keeps[-1]) + 1) if keeps.size else start
+    if start > nz[-1]:
         return vals
     cut = vals.copy()
-    cut[ok[0]:] = 0.0
+    cut[start:] = 0.0
     return cut
 
 

@@ -221,7 +221,7 @@ def edit_skin(rgb: np.ndarray, skin: SkinMap | np.ndarray, source: Any, target: 
     report = {"n_skin": int(np.count_nonzero(on)), "mean_gain": tuple(float(g) for g in gain),
               "delivered_to": delivered, "n_new_above_one": new_hi, "n_new_below_zero": new_lo,
               "box": box, "noise_model": "white" if jpeg_noise is None else
-              ("JPEG per frequency, chroma subsampled" if jpeg_noise.subsampled else "JPEG per frequency"),
+              (f"{jpeg_noise.kind} per frequency" + (", chroma subsampled" if jpeg_noise.subsampled else "")),
               **change.report}
     return SkinEditResult(image=out, box=box, noise=float("nan") if noise is None else noise, change=change,
                           components=components, report=report)

@@ -361,10 +361,14 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
 
     def noise_of(a: np.ndarray, gain: float, j: int, beta: float, channels: Sequence[int] = (0, 1, 2)) -> Any:
         if spectral:
-            # component j's noise spectrum in the linear map exp(-beta c_j) (beta times its mean per density), as
-            # each output channel's change shows it (hemoglobin's and shading's noise are correlated through B)
+            # component j's own noise spectrum in the linear map exp(-beta c_j) (beta times its mean per density):
+            # the engine fits the map's signal as its observed spectrum less this noise (S_y = |H_s|^2 S_x + N), so
+            # N must be the noise that spectrum holds. The noise as one channel's change shows it (map_spectrum's
+            # channel=, below the map's own where hemoglobin's and shading's noise anticorrelate through B^-1) made
+            # pure-noise bins read as signal (lambda ~ 0: issue 16, item 4; docs/physics.md section 10); the own
+            # noise over-states what the image shows there, so it errs towards less sharpening
             scale = abs(beta) * float(np.mean(a if m is None else a[region]))
-            return [noise.map_spectrum(B, j, scale, pixel_mm, channel=k) for k in channels]
+            return [noise.map_spectrum(B, j, scale, pixel_mm)] * len(channels)
         if sig_d is None or sig_d == 0:
             return sig_d
         return sig_d * gain * float(np.mean(a if m is None else a[region]))

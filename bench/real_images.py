@@ -587,7 +587,8 @@ def degraded_sharpening(melanins: tuple[float, ...] = (0.6, 1.8), scale: float =
     a box inside the face (as :func:`jpeg_sharpening`: ``f_sn`` the last band, cycles/mm, up to which the input's
     signal there is above 4x the *true* noise's power, the input less the clean, per band; ``err`` the median
     |delivered / nominal - 1| up to it), measured where each method makes its change: on the density less b_M c_M
-    for the components, on linear light for plain. Returns the rows."""
+    for the components, on linear light for plain; ``bands``: per channel the 12 bands' centres (cycles/mm), delivered
+    and nominal transfers; ``notes``: prepare's notes. Returns the rows."""
     from labrig.analysis.channel_psf import as_transfers
     from labrig.analysis.skin_edit import MAX_GAIN
     from labrig.imageio import linear_to_srgb
@@ -617,7 +618,7 @@ def degraded_sharpening(melanins: tuple[float, ...] = (0.6, 1.8), scale: float =
                 white = prep.skin.white
                 with np.errstate(divide="ignore", invalid="ignore"):
                     d_in, d_out, d_cl = (-np.log(np.clip(a, 1e-6, None) / white) for a in (x, y, clean))
-                cells = []
+                cells, bands = [], []
                 b = None if prep.basis is None else basis_matrix(prep.basis)
                 for k in range(3):
                     if b is None:  # the plain method changes linear light, per channel: its transfer is there
@@ -638,6 +639,8 @@ def degraded_sharpening(melanins: tuple[float, ...] = (0.6, 1.8), scale: float =
                     last = int(np.argmin(above)) if not above.all() else len(f)
                     err = float(np.median(np.abs(delivered[:last] / nominal[:last] - 1))) if last else float("nan")
                     cells.append((float(f_mm[last - 1]) if last else 0.0, err))
+                    bands.append((tuple(float(v) for v in f_mm), tuple(float(v) for v in delivered),
+                                  tuple(float(v) for v in nominal)))
                 rows.append({
                     "melanin": m, "input": how, "method": method,
                     "basis": None if prep.basis is None else prep.basis.source,
@@ -645,7 +648,7 @@ def degraded_sharpening(melanins: tuple[float, ...] = (0.6, 1.8), scale: float =
                     "hf": photos.fine_detail(cy, truth) / photos.fine_detail(c0, truth),
                     "clip": float(np.mean(np.any(y > 1, 2) & ~np.any(x >= 1, 2) | np.any(y < 0, 2))),
                     "sigma_est": float(np.mean(prep.code_sigma)), "sigma_true": float(np.mean(true_sd)),
-                    "transfer": cells, "time": dt})
+                    "transfer": cells, "bands": bands, "notes": prep.notes, "time": dt})
     return rows
 
 

@@ -16,8 +16,11 @@ import numpy as np
 
 from labrig.analysis.basis import BasisChoice, choose_basis, default_basis
 from labrig.analysis.photo_noise import (
+    BayerNoise,
     JpegCoding,
     JpegNoise,
+    bayer_raw_sigma,
+    demosaic_density_noise,
     estimate_code_sigma,
     jpeg_density_noise,
     linear_density_noise,
@@ -44,7 +47,9 @@ class Prepared:
     basis: BasisChoice | None  # None for the plain method
     notes: tuple[str, ...] = field(default_factory=tuple)
     chroma_subsampling: str | None = None  # JPEG's "4:2:0", "4:2:2", "4:4:4", or None
-    jpeg_noise: JpegNoise | None = None  # a JPEG's noise per spatial frequency at the skin's level (8-bit JPEG input)
+    #: the noise per spatial frequency at the skin's level: a JPEG's (8-bit JPEG input, ``kind`` "JPEG"), or a
+    #: bilinear demosaic's where its mosaic shows (8-bit input without a JPEG model, ``kind`` "demosaic")
+    jpeg_noise: JpegNoise | None = None
 
     def describe(self) -> list[str]:
         unit = "codes" if self.encoding.endswith("8") else "of full scale"
@@ -80,13 +85,25 @@ def _srgb_encode(rgb: np.ndarray) -> np.ndarray:
     return np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.maximum(rgb, 0.0031308) ** (1 / 2.4) - 0.055)
 
 
-def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None,
+           mosaic: bool = False) -> tuple[np.ndarray, np.ndarray, BayerNoise | None]:
+    """(density noise per pixel, noise in the file's units per channel, the Bayer mosaic found or None).
+
+    ``mosaic``: look for a bilinear demosaic's signature on ``where`` (8-bit input): where it shows, the white
+    estimate reads the demosaic's low-passed noise near the rounding floor, and the noise per pixel is eq. (2)'s
+    (:func:`~labrig.analysis.photo_noise.bayer_raw_sigma`) with the output's rounding."""
     if encoding.startswith("srgb") and encoding.endswith("8"):
-        v = _srgb_encode(rgb)
-        sig = estimate_code_sigma(v * 255.0, where)
-        return srgb8_density_noise(rgb, sig), np.maximum(sig, 1 / np.sqrt(12))
+        v = _srgb_encode(rgb) * 255.0
+        bayer = bayer_raw_sigma(v, where) if mosaic else None
+        if bayer is not None:
+            # photo_noise eq. (2) per pixel (9/16, 5/8, 9/16 s^2; Gunturk et al. 2005's bilinear demosaic) plus the
+            # output's rounding, 1/12 code^2 (Widrow and Kollar 2008, eq. 5.4)
+            sig = np.sqrt(bayer.pixel_sigma() ** 2 + 1.0 / 12.0)
+        else:
+            sig = estimate_code_sigma(v, where)
+        return srgb8_density_noise(rgb, sig), np.maximum(sig, 1 / np.sqrt(12)), bayer
     sig = estimate_code_sigma(rgb, where)
-    return linear_density_noise(rgb, np.maximum(sig, 1e-6)), sig
+    return linear_density_noise(rgb, np.maximum(sig, 1e-6)), sig, None
 
 
 def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis: str | tuple = "ica",
@@ -101,10 +118,13 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
     ``white``: the white of the densities when it is known (a session's diffuse is already divided by its white
     reference: 1); default the illuminant estimated from the image. ``jpeg``: how a JPEG coded the image
     (``labrig.imageio.Image.jpeg``): with 8-bit sRGB input its noise per spatial frequency
-    (:func:`~labrig.analysis.photo_noise.jpeg_density_noise`, at the skin's median colour) regularizes the edit."""
+    (:func:`~labrig.analysis.photo_noise.jpeg_density_noise`, at the skin's median colour) regularizes the edit.
+    Other 8-bit sRGB input is searched for a bilinear Bayer demosaic's signature on the skin
+    (:func:`~labrig.analysis.photo_noise.bayer_raw_sigma`): where it shows, the noise per pixel is eq. (2)'s there and
+    its noise per frequency (:func:`~labrig.analysis.photo_noise.demosaic_density_noise`) regularizes the edit."""
     x = np.asarray(rgb, dtype=np.float64)
     notes: list[str] = []
-    dn0, _ = _noise(x, encoding, None)
+    dn0, _, _ = _noise(x, encoding, None)
     close_up = pixel_mm is not None and max(x.shape[:2]) * pixel_mm < FACE_MIN_MM
     if close_up:
         # A field of view narrower than a face holds no face: whatever the detector finds there is skin texture.
@@ -132,7 +152,7 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
     if not np.any(sk.weight > 0):
         raise InputError("no skin found in the image (the skin weight is 0 everywhere): give --mask FILE with the "
                          "skin region, or check the image shows skin under neutral light", name="INPUT")
-    dn, sig = _noise(x, encoding, sk.weight >= 1.0)
+    dn, sig, bayer = _noise(x, encoding, sk.weight >= 1.0, mosaic=jpeg is None and encoding == "srgb8")
     if pixel_mm is not None and not close_up:
         warn = check_scale(pixel_mm, found)
         if warn:
@@ -157,6 +177,14 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
             notes.append("JPEG noise per spatial frequency (its quantization tables" + (
                 f", chroma {chroma_subsampling}: no pigment signal above a quarter cycle per pixel" if jpeg.subsampled
                 else "") + ") regularizes the edit")
+    if bayer is not None:
+        # found on the skin's core (bayer_raw_sigma needs 400 pixels of it): eq. (2)'s noise at the core's colours
+        lv = x[sk.weight >= 1.0]
+        jn = demosaic_density_noise(bayer.raw_sigma, np.maximum(lv[:: max(1, lv.shape[0] // 100_000)], 1e-4))
+        notes.append("the image was demosaiced bilinearly from a Bayer mosaic (its signature found on the skin): "
+                     "its noise is the photosites' (" + ", ".join(f"{s:.2g}" for s in bayer.raw_sigma) + " codes, "
+                     "R, G, B) low-passed, so fine detail holds less noise than the per-pixel level above; that noise "
+                     "per spatial frequency regularizes the edit")
     if jn is None and chroma_subsampling in ("4:2:0", "4:2:2"):
         notes.append(f"JPEG chroma {chroma_subsampling}: the pigment maps hold no detail finer than 2 px, and "
                      "without the file's noise model the regularization does not model that")
@@ -211,7 +239,7 @@ def retouch(prep: Prepared, source: Any, target: Any, pixel_mm: float, *, edits:
     """The edit of a prepared image: the component method with the chosen basis, or plain without one.
 
     ``noise``: the density noise to regularize with (one white level), instead of the prepared noise model's
-    (which for a JPEG is its noise per spatial frequency, ``prep.jpeg_noise``)."""
+    (which for a JPEG or a found demosaic is its noise per spatial frequency, ``prep.jpeg_noise``)."""
     b = None if prep.basis is None else basis_matrix(prep.basis)
     dn = prep.density_noise if noise is None else float(noise)
     return edit_skin(prep.rgb, prep.skin, source, target, pixel_mm, basis=b, density_noise=dn, edits=edits,

@@ -12,7 +12,9 @@ import pytest
 from _labrig_testing.benches import load_bench
 
 bench = load_bench("real_images")
-# all but ISO 1600-class noise left as the demosaic made it (the xfail below); a denoised ISO 1600 holds
+# all but ISO 1600-class noise left as the demosaic made it (its own test below, on light and dark skin: no band of
+# the components' maps holds signal above 4x its noise there, so it checks the delivered transfer per band); a
+# denoised ISO 1600 holds
 HOLDS = tuple(h for h in bench.DEGRADED if h != "+ ISO 1600 noise")
 
 
@@ -71,15 +73,31 @@ def test_band_nominal_reads_what_a_known_transfer_delivers():
     assert abs(k(f[0]) - cross[0] / p_in[0]) > abs(nominal[0] - cross[0] / p_in[0])
 
 
-@pytest.mark.xfail(strict=True, reason="where it fails (docs/real_images.md): ISO 1600-class noise through a bilinear "
-                   "demosaic is low-passed; Immerkaer's white estimate reads R and B near the floor and the component "
-                   "method sharpens the noise more than plain")
-def test_high_iso_noise_through_a_demosaic(rows_high_iso):
-    comp, plain = rows_high_iso
+@pytest.mark.parametrize("melanin", [0.6, 1.8], ids=["light", "dark"])
+def test_high_iso_noise_through_a_demosaic(rows_high_iso, melanin):
+    """ISO 1600-class noise left as a bilinear demosaic made it: the mosaic is found and its noise modelled per
+    frequency (analysis/photo_noise.py eq. 2), and the component method is no wilder than plain, on light and dark
+    skin (before the model: fine detail x1.58 against plain's x1.22 on the light face)."""
+    comp, plain = rows_high_iso[melanin]
+    assert any("Bayer mosaic" in n for n in comp["notes"])
     assert comp["hf"] <= plain["hf"]
+    assert comp["psnr"] >= plain["psnr"]
+    assert comp["clip"] <= plain["clip"]
+    # the per-pixel noise the model reads (mean of R, G, B) within 20 % of the input's true error (the white
+    # estimate read R and B near the rounding floor, 0.49 code, about a tenth of it)
+    assert comp["sigma_est"] == pytest.approx(comp["sigma_true"], rel=0.2)
+    # no band of the face holds signal above 4x this noise in the components' maps (so the bench's f_sn is 0 and the
+    # transfer check of the other rows does not apply); per band, the delivered transfer is what the kernel
+    # 1 + (r - 1) S/(S + N) allows: never below the identity (the bands' scatter: 0.05), never beyond the request,
+    # and some of the change where the face's signal lies (the lowest band)
+    for (_, delivered, nominal), (f_sn, _) in zip(comp["bands"], comp["transfer"], strict=True):
+        assert f_sn == 0.0
+        assert min(delivered) >= 0.95
+        assert all(d <= n + 0.05 for d, n in zip(delivered, nominal, strict=True))
+        assert delivered[0] >= 1.02
 
 
 @pytest.fixture(scope="module")
 def rows_high_iso():
-    out = bench.degraded_sharpening(melanins=(0.6,), shape=(240, 300), inputs=("+ ISO 1600 noise",))
-    return out[0], out[1]
+    out = bench.degraded_sharpening(melanins=(0.6, 1.8), shape=(240, 300), inputs=("+ ISO 1600 noise",))
+    return {r["melanin"]: (r, p) for r, p in zip(out[::2], out[1::2], strict=True)}

@@ -279,7 +279,7 @@ def level_jpeg_noise(jn: JpegNoise | None, factor: int, *, nf: int = 128) -> Jpe
     ksum = np.bincount(idx, weights=np.interp(fr / factor, jn.f_px, jn.kept), minlength=len(jn.f_px))
     kept = ksum[cnt > 0] / cnt[cnt > 0]
     return JpegNoise(tuple(float(x) for x in fl), tuple(tuple(float(x) for x in m.ravel()) for m in cov),
-                     tuple(float(x) for x in kept), jn.gain, jn.subsampled)
+                     tuple(float(x) for x in kept), jn.gain, jn.subsampled, jn.kind)
 
 
 @dataclass

@@ -31,6 +31,10 @@ SMOOTH_BANDWIDTH = 0.25
 SMOOTH_DEGREE = 3
 SMOOTH_CUT = 4.0
 SMOOTH_MAX_REL = 0.5
+#: The smoothed table's per-bin variance, in a fit's fingerprint (labrig.psf_archive) beside the bandwidth: a fit
+#: stored under another bound gave other intervals and refits. 2026-12-25: V~_j = P_j^2 C_jj sum_k |R_jk|
+#: (:func:`_ln_bound`); before, P_j sum_k |C_jk| P_k, which took a far bin's brighter neighbours into its variance.
+SMOOTH_VARIANCE = "P_j^2 C_jj sum_k |R_jk|"
 
 
 def camera_weight(sin2_out: np.ndarray, scatterings: np.ndarray, g: float, *, s_max: float = CAMERA_S_MAX,
@@ -118,6 +122,25 @@ class MCTable:
                              if k.startswith("meta_")})
 
 
+def _ln_bound(C: sparse.coo_matrix, n: int) -> np.ndarray:
+    """ln (V~_j / P_j^2) per row j: the smoothed table's per-bin variance (:func:`smooth_table`) over P_j^2, from
+    C = Cov(D~/P) (sparse, symmetric, (n, n)).
+
+    V~_j = P_j^2 C_jj sum_k |R_jk| (R = C's correlations) bounds Cov(D~) = diag(P) C diag(P) in the Loewner order:
+    for symmetric A and any positive v, diag(sum_k |A_jk| v_k / v_j) - A is positive semi-definite (Gershgorin's
+    discs of diag(v)^-1 A diag(v), whose eigenvalues are A's: Horn & Johnson, Matrix Analysis, 2nd ed. 2013,
+    sec. 6.1); here v = 1/sd(D~), which makes the bound invariant to any per-bin scale. The scale matters where D
+    and its relative error are steep (large rho, far bins): v = 1 (the bound before 2026-12-25,
+    V~_j = P_j sum_k |C_jk| P_k) let the brighter bins nearer the source into a far bin's variance, 2-130x a raw
+    bin's at rho 0.5 and r* 5-12 (so the likelihood's model variance grew with rho there); with v = 1/sd it is
+    0.9-1.8x (docs/physics.md section 15)."""
+    d = np.zeros(n)
+    on = C.row == C.col
+    d[C.row[on]] = C.data[on]
+    sd = np.sqrt(np.maximum(d, 1e-300))
+    return np.log(sd * np.bincount(C.row, np.abs(C.data) / sd[C.col], minlength=n) + 1e-300)
+
+
 def _smooth_row(lnD: np.ndarray, lnV: np.ndarray, tail: np.ndarray, dl: float, h: float, degree: int):
     """One ln rho row: (ln D~, ln V~, the smoothed bins, W (J, J) sparse, Var(y) and y = D/P) (see
     :func:`smooth_table`); the bins are uniform in ln r* (``dl`` wide), so the kernel is one band."""
@@ -156,14 +179,8 @@ def _smooth_row(lnD: np.ndarray, lnV: np.ndarray, tail: np.ndarray, dl: float, h
     yt = W @ y
     keep = good & (yt > 0.0)  # (a ratio smoothed to <= 0 in a sparse row: that bin stays raw)
     C = (W @ sparse.diags(vy) @ W.T).tocoo()  # Cov(D~/P) = W diag(V/P^2) W'
-    # Cov(D~) = diag(P) C diag(P); its absolute row sums bound it (diagonally dominant remainder: Gershgorin):
-    # V~_j = P_j sum_k |C_jk| P_k, in logs (D spans hundreds of e-folds at large rho)
-    with np.errstate(divide="ignore"):
-        e = np.log(np.abs(C.data)) + lnP[C.col] - lnP[C.row]
-    top = np.full(J, -np.inf)
-    np.maximum.at(top, C.row, e)
-    top = np.where(np.isfinite(top), top, 0.0)
-    ln_rowsum = top + np.log(np.bincount(C.row, np.exp(e - top[C.row]), minlength=J) + 1e-300)
+    # Cov(D~) = diag(P) C diag(P) is bounded by V~_j = P_j^2 C_jj sum_k |R_jk|, R = C's correlations (_ln_bound)
+    ln_rowsum = _ln_bound(C, J)
     outD, outV = lnD.copy(), lnV.copy()
     outD[keep] = lnP[keep] + np.log(yt[keep])
     outV[keep] = 2.0 * lnP[keep] + ln_rowsum[keep]
@@ -219,13 +236,7 @@ def _smooth_rows(lnD: np.ndarray, lnV: np.ndarray, tail: np.ndarray, dl: float, 
         rows, cols, wv = ii * J + tt, ii * J + src[tt, oo], Wb[ii, tt, oo]
         Wv = sparse.csr_matrix((wv * vy.ravel()[cols], (rows, cols)), shape=(N, N))
         C = (Wv @ sparse.csr_matrix((wv, (cols, rows)), shape=(N, N))).tocoo()  # W diag(V/P^2) W', per row block
-        lP = lnP.ravel()
-        with np.errstate(divide="ignore"):
-            e = np.log(np.abs(C.data)) + lP[C.col] - lP[C.row]
-        top = np.full(N, -np.inf)
-        np.maximum.at(top, C.row, e)
-        top = np.where(np.isfinite(top), top, 0.0)
-        ln_rowsum = top + np.log(np.bincount(C.row, np.exp(e - top[C.row]), minlength=N) + 1e-300)
+        ln_rowsum = _ln_bound(C, N)  # as _smooth_row: V~_j = P_j^2 C_jj sum_k |R_jk|
         oD, oV = outD[sl], outV[sl]
         oD[keep] = lnP[keep] + np.log(yt[keep])
         oV[keep] = 2.0 * lnP[keep] + ln_rowsum.reshape(n, J)[keep]
@@ -250,13 +261,14 @@ def smooth_table(tab: MCTable, bandwidth: float = SMOOTH_BANDWIDTH, degree: int 
     (``bandwidth``, the Gaussian kernel's sd in ln r*) far above a posterior's width in ln musp, the table's
     error is nearly constant over the posterior, as a variance at the fit's theta assumes.
 
-    How: per row, weighted local polynomial regression of degree ``degree`` of y = ln D + s2/2 on ln r*
-    (s2 = V/D^2, the bin's relative variance; weights kernel/s2), a linear smoother y~ = W y (Fan & Gijbels
-    1996, eq. 3.5), so Cov(ln D~) = W diag(s2) W' (first order in the bins' relative errors). The smoothed
-    bins are correlated over the kernel's width; the table keeps one variance per bin, so each bin's V~ is
-    D~^2 times the absolute row sum of that covariance: diag(sum_k |C_jk|) - C is diagonally dominant, hence
-    positive semi-definite (Gershgorin), and the fit's covariance F diag(V~) F' over the annuli bounds the
-    smoothed table's F C F' from above (intervals conservative, not narrow). Bins continued by the diffusion
+    How: per row, a local polynomial regression of degree ``degree`` in ln r* with a Gaussian kernel (no precision
+    weights), a linear smoother W (Fan & Gijbels 1996, eq. 3.5), applied to y = D/P, P a pilot (the same smoother
+    on ln D): D~ = P W y, linear in the photons' weights, so Cov(D~) = diag(P) C diag(P), C = W diag(V/P^2) W'. The
+    smoothed bins are correlated over the kernel's width; the table keeps one variance per bin,
+    V~_j = P_j^2 C_jj sum_k |R_jk| (R: C's correlations), whose diagonal bounds Cov(D~) in the Loewner order
+    (:func:`_ln_bound`), so the fit's covariance F diag(V~) F' over the annuli bounds the smoothed table's
+    F Cov(D~) F' from above (intervals conservative, not narrow). Bins with a relative error above
+    SMOOTH_MAX_REL, bins with too few filled neighbours, bins continued by the diffusion
     asymptote (``tail``) and the core are kept as they are. The stored npz stays raw; :func:`load_table`
     smooths the fit tables when loading them. ``detections``: smooth (and keep) only these (a model reads one);
     None: all the table has.

@@ -29,12 +29,18 @@ TEXTURE_LIKELIHOOD = "own autocovariance, model-scaled"
 
 def _mc_table_key(settings: dict[str, Any]) -> dict[str, Any]:
     """What of the mc model's table enters a fit's fingerprint: its kind and smoothing bandwidth in ln r* (the
-    default's, :func:`labrig.analysis.psf_mc_tables.default_smoothing`, when the settings name none)."""
-    from labrig.analysis.psf_mc_tables import default_smoothing
+    default's, :func:`labrig.analysis.psf_mc_tables.default_smoothing`, when the settings name none) and, where it
+    smooths, the smoothed bins' variance bound (:data:`labrig.analysis.psf_mc_tables.SMOOTH_VARIANCE`: fits stored
+    under another bound refit; a raw table's fingerprint is as it was)."""
+    from labrig.analysis.psf_mc_tables import SMOOTH_VARIANCE, default_smoothing
 
     kind = str(settings.get("table", "fit"))
     smooth = settings.get("smooth")
-    return {"table": kind, "smooth": float(default_smoothing(kind) if smooth is None else smooth)}
+    bandwidth = float(default_smoothing(kind) if smooth is None else smooth)
+    key: dict[str, Any] = {"table": kind, "smooth": bandwidth}
+    if bandwidth > 0.0:
+        key["smooth_variance"] = SMOOTH_VARIANCE
+    return key
 
 
 def fit_path(capture: str, channel: str, model: str) -> str:

@@ -301,3 +301,24 @@ def test_the_fingerprint_names_the_mc_table_as_the_model_reads_it(rig):
     raw = first({"g": 0.6, "n": 1.41, "smooth": 0.0})
     stated = first({"g": 0.6, "n": 1.41, "smooth": SMOOTH_BANDWIDTH})
     assert raw != default and stated != raw
+
+
+def test_a_fit_on_the_table_smoothed_under_another_variance_bound_is_refitted(rig, monkeypatch):
+    # the smoothed table's per-bin variance (psf_mc_tables.SMOOTH_VARIANCE, 2026-12-25: P_j^2 C_jj sum_k |R_jk|)
+    # enters the fingerprint: a fit stored under the bound before has other intervals and is planned again; a fit
+    # on the raw table (smooth 0), which no bound touches, keeps its fingerprint
+    import labrig.analysis.psf_mc_tables as T
+    from labrig.psf_archive import FitJob, plan_fits
+    from labrig.session import open_session
+
+    def first(settings):
+        with open_session(rig.phantom) as s:
+            for job in plan_fits(s, model="mc", settings=settings, flat_capture="0001_white"):
+                assert isinstance(job, FitJob)
+                return job.fingerprint
+        raise AssertionError("no fit planned")
+
+    smoothed, raw = first({"g": 0.6, "n": 1.41}), first({"g": 0.6, "n": 1.41, "smooth": 0.0})
+    monkeypatch.setattr(T, "SMOOTH_VARIANCE", "P_j sum_k |C_jk| P_k")
+    assert first({"g": 0.6, "n": 1.41}) != smoothed
+    assert first({"g": 0.6, "n": 1.41, "smooth": 0.0}) == raw

@@ -134,3 +134,66 @@ def test_noise_free_fits_of_the_world_land_within_their_intervals():
         smoothed = bench.fit_z(MCTransportModel(g=g, n=n), y, t)
         assert np.abs(raw).max() > 2.3  # the case: the raw table's fit misses
         assert np.abs(smoothed).max() < 2.0, (g, raw, smoothed)
+
+
+BANDS_NEAR = ((0.1, 0.3), (0.3, 1.0), (1.0, 3.0))
+BANDS_FAR = ((3.0, 5.0), (5.0, 7.0), (7.0, 10.0), (10.0, 14.0))
+
+
+def test_at_large_rho_the_smoothed_bands_are_unbiased_and_their_stated_error_is_their_own():
+    """Skin blue's rho (0.48, the largest of the samples: D falls like exp(-sqrt(3 rho (1 + rho)) r*), its relative
+    error from 1.6 % near the source to 20 % at r* 12): repeated noisy draws of the g 0.8 fit table's row at rho 0.5
+    about a smooth truth (the world's row smoothed at h 0.5), each bin's error as the fit table's. Near and far from
+    the source the smoothed band sums are unbiased within their spread, and the stated variance bounds their
+    variance without swamping it: with the bound scaled by 1 (before 2026-12-25) a far bin's stated variance took in
+    its brighter neighbours nearer the source, 2.9x (r* 7-10) and 8.5x (r* 10-14) the band's true sd."""
+    rng = np.random.default_rng(11)
+    lc = np.sqrt(EDGES[1:] * EDGES[:-1])
+    dl = math.log(EDGES[1] / EDGES[0])
+    f, w = load_table(0.8, 1.4, "fit", 0.0), load_table(0.8, 1.4, "world", 0.0)
+    i = int(np.argmin(np.abs(f.u - math.log(0.5))))
+    tail = f.tail["camera"][i]
+    rel = np.exp(0.5 * f.lnV["camera"][i] - f.lnD["camera"][i])  # the fit table's relative error per bin
+    truth = np.exp(T._smooth_row(w.lnD["camera"][i], w.lnV["camera"][i], tail, dl, 0.5, 3)[0])
+    k = 1.0 / np.maximum(rel, 1e-3) ** 2
+    draws, stated = [], []
+    for _ in range(300):  # D = D0 x Gamma(mean 1, sd rel): positive and skewed, as a bin's sum of photon scores
+        D = truth * rng.gamma(k, 1.0 / k)
+        out = T._smooth_row(np.log(D), 2.0 * np.log(D * rel), tail, dl, SMOOTH_BANDWIDTH, T.SMOOTH_DEGREE)
+        draws.append(np.exp(out[0]))
+        stated.append(np.exp(out[1]))
+    S, V = np.array(draws), np.array(stated)
+    for lo, hi in BANDS_NEAR + BANDS_FAR:
+        m = (lc >= lo) & (lc < hi) & ~tail
+        rel_sum = S[:, m].sum(axis=1) / truth[m].sum() - 1.0
+        sd = rel_sum.std()
+        sd_stated = math.sqrt(V[:, m].sum(axis=1).mean()) / truth[m].sum()
+        assert abs(rel_sum.mean()) < 4.0 * sd / math.sqrt(S.shape[0]) + 5e-4, (lo, rel_sum.mean(), sd)  # unbiased
+        assert abs(rel_sum.mean()) < 0.1 * sd_stated, (lo, rel_sum.mean(), sd_stated)  # far within the stated error
+        assert sd <= 1.1 * sd_stated, (lo, sd, sd_stated)  # the bound holds (300 draws: sd to ~4 %)
+        assert sd_stated < 2.2 * sd, (lo, sd, sd_stated)  # and is the band's own error, not its brighter neighbours'
+
+
+def test_at_large_rho_the_smoothed_fit_table_against_the_world_within_the_stated_error():
+    """The g 0.8 fit table smoothed as loaded against the world's independent raw table (2.7x the photons), band sums
+    near and far from the source at rho 0.3, 0.5 (skin blue) and 1: within 2.5 sds of the two tables' stated errors;
+    and the smoothed table's stated variance of a far band stays about that of the raw bins (1.2-1.9x; the bound
+    scaled by 1, before 2026-12-25, gave 1.6-45x at r* 5-14, more the larger rho)."""
+    lc = np.sqrt(EDGES[1:] * EDGES[:-1])
+    raw, fs, w = load_table(0.8, 1.4, "fit", 0.0), load_table(0.8, 1.4, "fit"), load_table(0.8, 1.4, "world")
+    for rho in (0.3, 0.5, 1.0):
+        i = int(np.argmin(np.abs(w.u - math.log(rho))))
+        cut = ~w.tail["camera"][i] & ~fs.tail["camera"][i]
+        for lo, hi in BANDS_NEAR + BANDS_FAR:
+            m = (lc >= lo) & (lc < hi) & cut
+            if m.sum() < 3:
+                continue
+            Df, Dw = np.exp(fs.lnD["camera"][i, m]).sum(), np.exp(w.lnD["camera"][i, m]).sum()
+            sd = math.sqrt(np.exp(fs.lnV["camera"][i, m]).sum() / Df**2 + np.exp(w.lnV["camera"][i, m]).sum() / Dw**2)
+            assert abs(Df / Dw - 1.0) < 2.5 * sd, (rho, lo, Df / Dw - 1.0, sd)
+        for lo, hi in BANDS_FAR:  # a band's stated variance over its raw variance (both sums of per-bin values)
+            m = (lc >= lo) & (lc < hi) & cut & (fs.lnV["camera"][i] != raw.lnV["camera"][i])
+            if m.sum() < 3:
+                continue
+            ratio = np.exp(fs.lnV["camera"][i, m]).sum() / np.exp(raw.lnV["camera"][i, m]).sum()
+            assert 1.0 < ratio < 2.2, (rho, lo, ratio)

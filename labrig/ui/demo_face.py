@@ -153,8 +153,8 @@ def report_photo(rep: Any, name: str = "grace_hopper") -> dict[str, float] | Non
 
     img = read_image(path)
     src = parse_psf_spec(photos.SOURCE_PSF)
-    p = photos.PIXEL_MM
-    prep = prepare(img.rgb, img.encoding, pixel_mm=p, chroma_subsampling=img.chroma_subsampling)
+    p = photos.PHOTOS[name].pixel_mm  # the scale its face implies (issue 16's 0.25 mm/px makes it 58 mm wide)
+    prep = prepare(img.rgb, img.encoding, pixel_mm=p, chroma_subsampling=img.chroma_subsampling, jpeg=img.jpeg)
     up = retouch(prep, src, src.scaled(2.0), p)
     down = retouch(prep, src, src.scaled(0.5), p)
     photo = photos.PHOTOS[name]
@@ -177,8 +177,9 @@ def report_photo(rep: Any, name: str = "grace_hopper") -> dict[str, float] | Non
         ax.set_title(title, fontsize=9)
         ax.axis("off")
     rep.figure(fig, f"{photo.credit}: the README's command (`labrig translucency {os.path.basename(path)} -o out.png "
-                    f"--source-psf {photos.SOURCE_PSF} --pixel-mm {p} --scale 2`, and `--scale 0.5`), through the same "
-                    "code. Only the skin changes; every other pixel is the input's.", "photo")
+                    f"--source-psf {photos.SOURCE_PSF} --pixel-mm {p} --scale 2`, and `--scale 0.5`; {p} mm per pixel: "
+                    "the scale the face found implies), through the same code. Only the skin changes; every other "
+                    "pixel is the input's.", "photo")
     rep.text("What the command prints: " + "; ".join(prep.describe()) + "; delivered at x0.5: "
              + ", ".join(f"{ch} {'all frequencies' if f is None else f'up to {f:.2g} cycles/mm'}"
                          for ch, f in zip("RGB", down.report["delivered_to"], strict=True)) + ".")

@@ -25,7 +25,9 @@ import numpy as np
 __all__ = ["Photo", "PHOTOS", "available", "photo_path", "region_mask", "score_photo", "codes8", "psnr", "fine_detail",
            "SOURCE_PSF", "PIXEL_MM"]
 
-#: The README's example PSF (Jensen et al. 2001 Skin1 as a dipole, docs/physics.md §5) and pixel pitch.
+#: The README's example PSF (Jensen et al. 2001 Skin1 as a dipole, docs/physics.md §5) and the pixel pitch of issue
+#: 16's command, which the bench and the tests keep for comparison. It is no scale for these two portraits: their
+#: faces would be 23 and 58 mm wide; each photograph's own scale is :attr:`Photo.pixel_mm`.
 SOURCE_PSF = "dipole:mua=0.032,0.17,0.48:musp=0.74,0.88,1.01"
 PIXEL_MM = 0.25
 
@@ -41,6 +43,9 @@ class Photo:
     face: tuple[tuple[int, int], ...]  # polygon, (row, col) vertices
     face_cut: tuple[Box, ...]  # not skin inside the polygon: eyes, brows, glasses, mouth
     not_skin: tuple[Box, ...]
+    #: mm per pixel on the skin that the face implies: OpenCV's frontal-face box (astronaut 93 px, Grace Hopper
+    #: 231 px) taken as 140 mm wide (labrig.faces.scale_from_faces; Farkas 1994's adult bizygomatic breadth), 2 digits
+    pixel_mm: float
 
 
 PHOTOS = {
@@ -50,13 +55,15 @@ PHOTOS = {
               (125, 188), (100, 188)),
         face_cut=((92, 110, 193, 224), (92, 110, 230, 260), (136, 156, 203, 247)),
         not_skin=((20, 200, 0, 50), (10, 60, 310, 380), (330, 480, 40, 130), (380, 480, 300, 440),
-                  (120, 200, 380, 410))),
+                  (120, 200, 380, 410)),
+        pixel_mm=1.5),
     "grace_hopper": Photo(
         "grace_hopper", "matplotlib", "mpl-data/sample_data/grace_hopper.jpg",
         "Grace Hopper, US Navy (public domain), via Matplotlib",
         face=((236, 182), (236, 338), (280, 345), (320, 320), (340, 285), (340, 245), (315, 205), (280, 180)),
         face_cut=((266, 288, 232, 298),),
-        not_skin=((150, 330, 420, 505), (0, 200, 0, 130), (450, 590, 20, 150), (480, 590, 380, 500))),
+        not_skin=((150, 330, 420, 505), (0, 200, 0, 130), (450, 590, 20, 150), (480, 590, 380, 500)),
+        pixel_mm=0.61),
 }
 
 

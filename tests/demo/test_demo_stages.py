@@ -192,6 +192,10 @@ def test_report_photo_runs_the_cli_path_on_a_shipped_portrait(tmp_path):
     assert scores["drawn face skin inside the skin map (%)"] >= 90
     assert (tmp_path / "r" / "photo.png").exists()
     assert any("skin map:" in p for p in rep.parts)  # the CLI's own report lines
+    # as the CLI reads the file: the JPEG's own noise model (the demo took the white level), and at the scale its face
+    # implies, so the command's scale warning is not in the report
+    assert any("JPEG noise per spatial frequency" in p for p in rep.parts)
+    assert not any("cannot be right for a face" in p for p in rep.parts)
 
 
 def test_face_uncertainty_is_none_without_a_posterior():

@@ -58,4 +58,5 @@ def test_the_face_keeps_its_colour_at_x2_at_its_own_scale(name):
     p, shift = bench.face_scale_shift(name, "components")
     faces = {"astronaut": 93, "grace_hopper": 231}  # the cascade's face box, px wide (measured)
     assert p == pytest.approx(FACE_WIDTH_MM / faces[name])
+    assert photos.PHOTOS[name].pixel_mm == pytest.approx(p, abs=0.01)  # the scale labrig app and the demo take
     assert shift <= 0.03  # measured 0.24 % (astronaut, 1.51 mm/px) and 0.82 % (Grace Hopper, 0.61 mm/px)

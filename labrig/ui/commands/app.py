@@ -8,7 +8,8 @@ basis, region and edit: in a session's /analysis/app/<sample> (its writer lock t
 STEM.app.json with the reproducing command; the app reopened on the input offers it. A hemoglobin direction
 measured by pressure blanching is a third handle: the opened session's (when it holds the blanching captures of the
 hemoglobin-reference protocol), or --hemoglobin-reference FILE's. See docs/app.md.
-Without INPUT it opens the shipped public-domain portrait (scikit-image's astronaut) when installed.
+Without INPUT it opens the shipped public-domain portrait (scikit-image's astronaut) when installed, at the scale
+its face implies (1.5 mm per pixel: the face box is 93 px wide).
 """
 
 from __future__ import annotations
@@ -59,13 +60,13 @@ def run(args: argparse.Namespace) -> int:
 
     path, source, pixel = args.input, args.source_psf, args.pixel_mm
     if path is None:
-        from labrig.ui.photos import PIXEL_MM, SOURCE_PSF, photo_path
+        from labrig.ui.photos import PHOTOS, SOURCE_PSF, photo_path
 
         path = photo_path("astronaut")
         if path is None:
             raise ConfigError("give an IMAGE or SESSION.h5 (the shipped portrait needs scikit-image)", source="INPUT")
         source = source or SOURCE_PSF
-        pixel = pixel or PIXEL_MM
+        pixel = pixel or PHOTOS["astronaut"].pixel_mm  # its face's scale (93 px wide: 1.5 mm/px), not issue 16's 0.25
     if not os.path.isfile(path):
         raise ConfigError(f"no such file {path}", source="INPUT")
     out_dir = os.path.abspath(args.out_dir or os.getcwd())

@@ -677,7 +677,8 @@ def degraded_ground_truth() -> None:
 
 def noise_estimates(melanin: float = 0.6, shape=(480, 600)) -> None:
     """Issue 16, item 4: what the white noise estimate reads on the degraded face and on the two portraits, per
-    channel (codes): ``estimate_code_sigma`` as labrig uses it, the same operator on the 2x2-binned image times 2
+    channel (codes): ``estimate_code_sigma`` (labrig's reading where no JPEG model applies and no mosaic shows; where
+    one shows, labrig reads the Bayer model's column), the same operator on the 2x2-binned image times 2
     (a per-band reading one octave down: equal for white noise), and its largest reading over the four 2x2 lattice
     phases (a mosaic shows as one phase above the others), the bilinear Bayer model's (``bayer_raw_sigma``: the
     mosaic found, the raw noise read on each channel's own lattice, eq. (2)'s per-pixel noise with the rounding; nan
@@ -709,7 +710,7 @@ def noise_estimates(melanin: float = 0.6, shape=(480, 600)) -> None:
 
     print(f"\nThe white noise estimate on degraded input (codes, R G B; the density-model face, melanin {melanin:g}) "
           "and on the portraits")
-    print(f"{'input':<24} {'labrig':>17} {'2x2 binned x2':>17} {'max over phases':>17} {'Bayer model':>17} "
+    print(f"{'input':<24} {'white':>17} {'2x2 binned x2':>17} {'max over phases':>17} {'Bayer model':>17} "
           f"{'true noise':>17}")
     fmt = lambda v: " ".join(f"{a:5.2f}" for a in v)  # noqa: E731
     clean, truth = tone_scene(melanin, np.random.default_rng(int(10 * melanin)), shape)

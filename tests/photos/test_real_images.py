@@ -35,7 +35,7 @@ def test_the_face_keeps_its_colour_at_x2(scores):
 def test_sharpening_is_graceful_and_the_round_trip_holds(scores):
     comp, plain = scores["components"], scores["plain"]
     # x0.5 asks for more sharpening than the photographs hold: capped, not wild (the component method as
-    # shipped before gave 5-14 dB; measured 2026-12-25 28.3 and 21.8 dB, plain 22.3 and 20.8 dB)
+    # shipped before gave 5-14 dB; measured 2026-12-25 28.3 and 22.0 dB, plain 22.3 and 20.8 dB)
     assert comp["x05_psnr"] >= plain["x05_psnr"] - 1.0
     assert comp["x05_psnr"] >= 19.0
     assert all(f is not None for f in comp["x05_delivered_to"])  # the cap is reached, and said

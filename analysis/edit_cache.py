@@ -6,7 +6,7 @@ PSF (with its gain cap) and JND edits, the image ``edit_skin`` gives for them, b
 same order except for two transforms that compute the same sums faster (tested equal to ``edit_skin`` to 1e-12
 relative; 2e-15 measured on the app's astronaut previews, where the committed replica was bit for bit): the
 kernel-radius probes' rings from a DCT-I of the probe's quarter, and an exact mirror frame of a map of slow
-FFT lengths as the DCT-II frame it equals (see :func:`_rings` and ``_channels``). It stays one module (~850
+FFT lengths as the DCT-II frame it equals (see :func:`_rings` and ``_channels``). It stays one module (~950
 lines) for that reason: each cached step sits beside the step of ``edit_skin`` and ``change_translucency`` it
 mirrors, so that the two are read, and changed, together. What each change costs:
 
@@ -36,6 +36,14 @@ mirrors, so that the two are read, and changed, together. What each change costs
   ``d`` (fixed weights) and could be done once in density space, ``B^-1 fill(d)``, but push_pull_fill runs its
   pyramid in float32: that differs from ``fill(B^-1 d)`` by up to 4e-6 on components of range 8.7 (the 1 MP
   astronaut), float32's rounding and not float64's, so it is not done (the fill is 18 ms of a basis change).
+  What a basis change still shares with the others, all the same values: the source's and target's transfers
+  on the kernel tables' frequencies (:func:`_tabled`), the radial spectra's window and bins
+  (:func:`_radial_power`), the probes' kernels made at their distinct frequencies (:func:`_rings`); the JND
+  reference colour is made with the JND steps on their thread. On the 1 MP astronaut at load 10 these took the
+  edit and its JND parts from 60 to 49 ms of CPU (x1.24; 0.25 MP: 31 -> 24 ms, x1.30), the module as it was and as
+  it is alternated in one process on distinct bases; left: the fill 6-7, the maps' spectra 5, the probes 5, the
+  tables 4, the ten transforms (two maps on padded rfft2 frames up to 486 x 486, two on DCT-II frames) and
+  products 11-14.
 
 Pure: no I/O. Module-level caches hold the radii's probe parts and results (keyed by the exact arguments);
 the kernel grids are the engine's, in :data:`labrig.analysis.kernels.KERNEL_CACHE`. Any input ``edit_skin``
@@ -70,13 +78,13 @@ from labrig.analysis.kernels import (
     round_key,
     wiener_lambda,
 )
+from labrig.analysis.maps import check_map
 from labrig.analysis.skin import SkinMap
 from labrig.analysis.skin_edit import MAX_GAIN, capped_targets, edit_skin, regularization_noise, skin_bbox
 from labrig.analysis.spectra import (
     estimate_noise,
     fit_power_law,
     frequency_radius,
-    radial_power_spectrum,
     rounding_noise,
 )
 from labrig.analysis.translucency import MAX_BASIS_CONDITION, Components, Edits, change_translucency
@@ -103,7 +111,7 @@ class _Probe:
     ``fy >= 0, fx >= 0`` quarter where the probe is even-sized (see :func:`_rings`), else on its rfft2 grid."""
 
     fr: np.ndarray
-    smooth: np.ndarray | None
+    smooth: np.ndarray | None  # a coarse probe's smoothing at the distinct frequencies ``unique``
     rr: np.ndarray
     unique: np.ndarray  # the distinct values of fr (the probe is square: fr[i, j] = fr[j, i], and even in fy)
     index: np.ndarray  # fr = unique[index]
@@ -167,29 +175,30 @@ def _probe(pixel_mm: float, m: int, probe: int) -> _Probe:
             yy, xx = np.indices((probe, probe))
             rr = np.rint(np.hypot(yy - probe // 2, xx - probe // 2)).astype(np.int64).ravel()
         # as kernel_radius_px smooths a coarse probe (labrig.analysis.kernels)
-        smooth = np.exp(-2.0 * (math.pi * q * fr) ** 2) if m > 1 else None
         unique, index = np.unique(fr, return_inverse=True)
+        smooth = np.exp(-2.0 * (math.pi * q * unique) ** 2) if m > 1 else None  # at the distinct frequencies
         hit = _Probe(fr, smooth, rr, unique, index.reshape(fr.shape), mult)
         _lru_put(_PROBES, key, hit, 16)
     return hit
 
 
 def _eval(t: RadialTransfer, pixel_mm: float, m: int, probe: int, pr: _Probe) -> np.ndarray:
-    """``t(fr)`` on a probe, evaluated once per distinct frequency (an elementwise function: the same values)."""
+    """``t`` at a probe's distinct frequencies ``pr.unique`` (``t(fr)`` is this at ``pr.index``)."""
     key = (t, pixel_mm, m, probe)
     hit = _lru_get(_EVALS, key)
     if hit is None:
-        hit = t(pr.unique)[pr.index]
+        hit = t(pr.unique)
         _lru_put(_EVALS, key, hit, 64)
     return hit
 
 
-def _lambda(nsr: Any, noise: float, pixel_mm: float, m: int, probe: int, fr: np.ndarray) -> np.ndarray:
-    """wiener_kernel's noise-to-signal ratio on a probe (a map's, whatever the target)."""
+def _lambda(nsr: Any, noise: float, pixel_mm: float, m: int, probe: int, f: np.ndarray) -> np.ndarray:
+    """wiener_kernel's noise-to-signal ratio at a probe's distinct frequencies ``f`` (a map's, whatever the
+    target)."""
     key = (nsr, noise, pixel_mm, m, probe)
     hit = _lru_get(_EVALS, key)
     if hit is None:
-        hit = np.asarray(np.broadcast_to(wiener_lambda(nsr, noise, fr), fr.shape), dtype=np.float64)
+        hit = np.asarray(np.broadcast_to(wiener_lambda(nsr, noise, f), f.shape), dtype=np.float64)
         if np.any(hit < 0) or not np.all(np.isfinite(hit)):
             raise InputError("noise-to-signal ratio must be finite and >= 0", name="noise_to_signal")
         _lru_put(_EVALS, key, hit, 64)
@@ -200,28 +209,35 @@ def _rings(source: RadialTransfer | None, target: RadialTransfer | None, pixel_m
            nsr: Any, noise: float, cap: tuple | None, workers: int) -> np.ndarray:
     """The ring sums of ``|k|`` on probe ``m``, as kernel_radius_px (and pad_radius_px) form them: the
     kernel ``wiener_kernel(fr, source, target, wiener_lambda(nsr, noise, fr))`` operation for operation,
-    smoothed on a coarse probe, transformed back, ``|k|`` summed over rings."""
+    smoothed on a coarse probe, transformed back, ``|k|`` summed over rings.
+
+    The kernel is made at the probe's distinct frequencies and then spread over the probe: every step is
+    elementwise in ``fr`` (the transfers, the ratio, the smoothing; change_gain's value where both transfers
+    underflowed is the one at the highest frequency where one has not, the same frequency either way), so the
+    values are the same, for about half the points (the quarter is symmetric about its diagonal): 1.6 -> 1.0 ms
+    per probe at load 10, four probes per basis change."""
     key = (source, target, nsr, noise, pixel_mm, m, probe)
     hit = _lru_get(_RINGS, key)
     if hit is not None:
         return hit
     pr = _probe(pixel_mm, m, probe)
-    fr = pr.fr
+    fu = pr.unique
     if target is None:
-        ht = np.ones_like(fr)
+        ht = np.ones_like(fu)
     elif cap is not None:  # capped_targets' min(H_t, g H_s), from the cached transfers
         t_raw, s_raw, g = cap
         ht = np.minimum(_eval(t_raw, pixel_mm, m, probe, pr), g * _eval(s_raw, pixel_mm, m, probe, pr))
     else:
         ht = _eval(target, pixel_mm, m, probe, pr)
     if source is None:
-        kf = ht
+        ku = ht
     else:
         hs = _eval(source, pixel_mm, m, probe, pr)
-        lam = _lambda(nsr, noise, pixel_mm, m, probe, fr)
-        kf = change_gain(ht, hs, lam, None, fr)
+        lam = _lambda(nsr, noise, pixel_mm, m, probe, fu)
+        ku = change_gain(ht, hs, lam, None, fu)
     if pr.smooth is not None:
-        kf = kf * pr.smooth
+        ku = ku * pr.smooth
+    kf = ku[pr.index]
     if pr.mult is not None:
         # kf is real and even in fy and fx, so its inverse rfft2 is even about 0 on both axes and, on the quarter
         # 0..probe/2, the DCT-I of kf's quarter over probe^2 (a DCT-I of N/2 + 1 samples is the DFT of their even
@@ -267,6 +283,32 @@ def _probe_rings(source: RadialTransfer | None, target: RadialTransfer | None, p
     res = (out, m, outside)
     _lru_put(_RADII, key, res, 512)
     return res
+
+
+#: The transfers' values on the kernel tables' frequencies (kernel_table's ``f = 0, df, 2 df, ...``: one array per
+#: frame size), which no basis changes; keyed by (transfer, length, last frequency), the array itself compared.
+_VALUES: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+
+
+def _tabled(t: RadialTransfer | None) -> RadialTransfer | None:
+    """``t`` with its values on a frequency array seen before taken from :data:`_VALUES`: equal to ``t`` (a
+    RadialTransfer compares and hashes by name and parameters, so kernel_table's cache keys are the same) and
+    the same values, bit for bit (those ``t`` gave for an equal array). A basis change makes six kernel tables
+    (the maps' signal spectra change), each evaluating the source twice and the target once on ~12 000
+    frequencies at 1 MP: 5 ms of the diffusion model's transfers per change at load 8, now looked up."""
+    if t is None:
+        return None
+
+    def func(f: np.ndarray, t: RadialTransfer = t) -> np.ndarray:
+        key = (t, f.shape, float(f.flat[-1]) if f.size else 0.0)
+        hit = _lru_get(_VALUES, key)
+        if hit is not None and np.array_equal(hit[0], f):
+            return hit[1].copy()
+        v = t(f)
+        _lru_put(_VALUES, key, (f.copy(), v.copy()), 96)
+        return v
+
+    return RadialTransfer(t.name, t.params, func)
 
 
 def probe_radius_px(source: RadialTransfer | None, target: RadialTransfer | None, pixel_mm: float, *,
@@ -379,6 +421,39 @@ class _Map:
         return hit
 
 
+_BINS: OrderedDict[tuple, tuple] = OrderedDict()
+
+
+def _radial_power(image: np.ndarray, pixel_mm: float, nbins: int, workers: int) -> tuple:
+    """:func:`labrig.analysis.spectra.radial_power_spectrum` (Hann window), by its operations, with what depends on
+    the map's shape alone kept (the window, the frequency radius, each sample's bin, the bins' counts and mean
+    frequencies): the same values. Each of a basis change's four maps takes one (2.5 -> 1.6 ms at load 10)."""
+    y = check_map(image, "image").astype(np.float64)
+    shape = y.shape
+    key = (shape, pixel_mm, nbins)
+    hit = _lru_get(_BINS, key)
+    if hit is None:
+        wy = np.hanning(shape[0] + 2)[1:-1]
+        wx = np.hanning(shape[1] + 2)[1:-1]
+        norm = float(np.mean(wy**2) * np.mean(wx**2))
+        fr = frequency_radius(shape, pixel_mm)
+        # spectra._bin_radial's bins
+        edges = np.geomspace(2.0 / (min(shape) * pixel_mm), 0.5 / pixel_mm, nbins + 1)
+        idx = np.searchsorted(edges, fr.ravel()) - 1
+        ok = (idx >= 0) & (idx < nbins)
+        counts = np.bincount(idx[ok], minlength=nbins).astype(np.float64)
+        fsum = np.bincount(idx[ok], weights=fr.ravel()[ok], minlength=nbins)
+        keep = counts > 0
+        hit = (wy, wx, norm, idx[ok], ok, counts, keep, fsum[keep] / counts[keep])
+        _lru_put(_BINS, key, hit, 8)
+    wy, wx, norm, io, ok, counts, keep, f = hit
+    y = y - y.mean()
+    y = y * wy[:, None] * wx[None, :]
+    spec = np.abs(sfft.rfft2(y, workers=workers)) ** 2 / (y.size * norm)
+    psum = np.bincount(io, weights=spec.ravel()[ok], minlength=nbins)
+    return f, psum[keep] / counts[keep], counts[keep]
+
+
 def _new_map(x: np.ndarray, sources: list, noise: float | None, wdt: np.dtype, p: float,
              value_range: float) -> _Map:
     """PSFChange's noise floor, noise and signal spectrum of ``x`` (box = the whole map)."""
@@ -401,7 +476,7 @@ def _new_map(x: np.ndarray, sources: list, noise: float | None, wdt: np.dtype, p
         stride = max(1, int(math.ceil(math.sqrt(core.size / 250_000))))
         if stride > 1:
             sub = core[::stride, ::stride]
-        spectrum = radial_power_spectrum(sub, p * stride, nbins=40, workers=_workers(sub.size))
+        spectrum = _radial_power(sub, p * stride, 40, _workers(sub.size))
     return _Map(x, sources, sig_tot, spectrum, value_range, stride=stride)
 
 
@@ -415,7 +490,7 @@ class _Basis:
     b: np.ndarray
     cf: np.ndarray  # (3, h, w) the filled components
     filled: np.ndarray
-    ref: np.ndarray
+    white: np.ndarray  # (3,) the white level the reference colour is in units of
     lin_s: np.ndarray
     lin_h: list[np.ndarray]
     base: np.ndarray  # (3, h, w) max(filled, floor)
@@ -423,6 +498,20 @@ class _Basis:
     shading: _Map | None = None
     hemoglobin: list[_Map | None] = field(default_factory=lambda: [None, None, None])
     jnd: Future | None = None  # JND.for_colour of the basis at the skin's mean colour, found in the background
+    _ref: np.ndarray | None = None
+
+    def ref(self) -> np.ndarray:
+        """change_translucency's JND reference colour: the filled image's mean over the box in units of the white
+        (its operations). Made with the JND steps, on their thread (3.4 ms on the 1 MP box at load 8), not before
+        the preview."""
+        if self._ref is None:
+            hw = self.filled.shape[:2]
+            self._ref = np.mean(self.filled[np.broadcast_to(True, hw)] / self.white, axis=0)
+        return self._ref
+
+    def jnd_steps(self) -> JND:
+        """The basis' JND steps at the skin's mean colour (change_translucency's JND.for_colour)."""
+        return JND.for_colour(self.b, np.clip(self.ref(), 1e-6, None))
 
 
 def _mix(a: np.ndarray, m: np.ndarray) -> np.ndarray:
@@ -602,7 +691,7 @@ class SkinEditCache:
             return None
         if bs.jnd is None or bs.jnd.cancelled():
             bs.jnd = Future()
-            bs.jnd.set_result(JND.for_colour(b, np.clip(bs.ref, 1e-6, None)))
+            bs.jnd.set_result(bs.jnd_steps())
         return bs.jnd
 
     # -------------------------------------------------------------------------------------------- stages
@@ -651,8 +740,7 @@ class SkinEditCache:
             lh += wdt.type(b[k, 1] * ch_mean)
             np.exp(lh, out=lh)
             lin_h.append(lh)
-        ref = np.mean(filled[np.broadcast_to(True, hw)] / self.w, axis=0)
-        out = _Basis(b, cf, filled, ref, lin_s, lin_h, base, stats)
+        out = _Basis(b.copy(), cf, filled, self.w, lin_s, lin_h, base, stats)
         _lru_put(self._bases, key, out, self.keep)
         return out
 
@@ -730,7 +818,7 @@ class SkinEditCache:
             gkey = ("grid", mp.sources[k], tgts[k], sig, round_key(mp.sig_tot), df, grid_shape, self.wdt.str)
             kg = KERNEL_CACHE.get(gkey)
             if kg is None:
-                tab = kernel_table(mp.sources[k], tgts[k], sig, mp.sig_tot, df, f_max)
+                tab = kernel_table(_tabled(mp.sources[k]), _tabled(tgts[k]), sig, mp.sig_tot, df, f_max)
                 kg = kernel_grid(tab, grid_shape, p, df, gkey, self.wdt)
             buf = np.zeros(spec.shape, spec.dtype)
             if dct:  # the kernel's fy >= 0, fx >= 0 quarter on the DCT grid, zero outside its band
@@ -813,7 +901,7 @@ class SkinEditCache:
         if edits is not None and not edits.is_zero():
             if bs.jnd is None:
                 bs.jnd = Future()
-                bs.jnd.set_result(JND.for_colour(b, np.clip(bs.ref, 1e-6, None)))
+                bs.jnd.set_result(bs.jnd_steps())
             jnd = bs.jnd.result()
             dm, dh, ds = (jnd.density(c, getattr(edits, c)) for c in ("melanin", "hemoglobin", "shading"))
             shift3 = dm * b[:, 0] + dh * b[:, 1] + ds * b[:, 2]
@@ -845,6 +933,6 @@ class SkinEditCache:
             last = self._jnd_last
             if last is not None and last.jnd is not None and last.jnd.cancel():
                 last.jnd = None
-            bs.jnd = self._jnd_pool.submit(JND.for_colour, b.copy(), np.clip(bs.ref, 1e-6, None))
+            bs.jnd = self._jnd_pool.submit(bs.jnd_steps)
             self._jnd_last = bs
         return out

@@ -35,7 +35,10 @@ is served from the browser run's caches: each ``/api/render`` body the page send
 handler (``AppServer.post_render``: the edit, the maps, the sRGB conversion and packing; no HTTP, no browser), and
 beside each edited preview the uncached path it replaced (``labrig.retouch.retouch`` on the level's crop, the
 same image) is timed on the same setting, so the speed-up is a ratio within one run. These figures are less sensitive to a shared machine's load than the browser's (the load averages are
-printed with them).
+printed with them). Last, where the server's part of a basis change goes (:func:`basis_parts`): more b_M nudges
+with each part of the handler and the edit (:data:`PARTS`: the fill, the maps' spectra, the radii's probes, the
+kernel tables and grids, the forward transforms, the JND parts, the sRGB conversion, the packing) timed in thread
+CPU and wall ms per change.
 
 Run: ``python bench/app_latency.py`` (``--n 10`` for a quick run; ``--json FILE`` writes the figures).
 """
@@ -194,7 +197,76 @@ def in_process(path: str, size: int, n: int, out_dir: str) -> dict:
                         "median_speedup": ratio, "uncached_raw": base[key]})
         out["rows"][key] = row
         print(line)
+    m = max(4, n // 2)
+    parts = basis_parts(app, basis, edit, m)
+    print(f"where the render handler's time goes in a basis change (1 MP, edited preview and W; {m} more b_M nudges; "
+          f"load {os.getloadavg()[0]:.1f}), ms per change: thread CPU, wall (a part includes those indented under it)")
+    for label, v in parts.items():
+        print(f"  {label:36s} {v['cpu_ms']:6.1f} {v['wall_ms']:6.1f}  ({v['calls']:g} calls)")
+    out["basis_parts"] = parts
     return out
+
+
+#: The parts of the server's basis change timed by :func:`basis_parts` (module, attribute, label), outermost first:
+#: a part's time includes those listed after it that it calls.
+PARTS = [("labrig.ui.app.server", "AppServer.post_render", "render handler"),
+         ("labrig.analysis.edit_cache", "SkinEditCache._edit", "  the edit"),
+         ("labrig.analysis.edit_cache", "SkinEditCache._basis", "    basis: components, fill, maps"),
+         ("labrig.analysis.edit_cache", "push_pull_fill", "      push-pull fill"),
+         ("labrig.analysis.edit_cache", "SkinEditCache._change", "    change: 4 maps, 6 channels"),
+         ("labrig.analysis.edit_cache", "_new_map", "      maps' noise, radial spectra"),
+         ("labrig.analysis.edit_cache", "SkinEditCache._channels", "      channels"),
+         ("labrig.analysis.edit_cache", "probe_pad_px", "        radii (probes)"),
+         ("labrig.analysis.edit_cache", "kernel_table", "        kernel tables"),
+         ("labrig.analysis.edit_cache", "kernel_grid", "        kernel grids"),
+         ("labrig.analysis.edit_cache", "_Map.forward", "        forward transforms"),
+         ("labrig.analysis.edit_cache", "SkinEditCache.compose_parts", "  JND parts (W)"),
+         ("labrig.ui.app.server", "_u16", "  W as 16-bit codes"),
+         ("labrig.ui.app.server", "to_srgb8", "  sRGB"),
+         ("labrig.ui.app.server", "pack_views", "  packing")]
+
+
+def basis_parts(app: Any, basis: dict, edit: dict, n: int) -> dict[str, dict[str, float]]:
+    """Where the server's part of a basis change goes: ``n`` more b_M nudges at level 0 (the edited preview with
+    the JND parts, as the page asks), each part of :data:`PARTS` timed (thread CPU and wall, ms per change)
+    by wrapping it for these changes only (restored after). 0.15 s between changes: the JND steps' thread runs
+    then, as it does while the page paints."""
+    import functools
+    import importlib
+
+    from labrig.ui.app.state import plane_from_vector, vector_from_plane
+
+    got: dict[str, list[tuple[float, float]]] = {label: [] for _, _, label in PARTS}
+    saved = []
+    for mod_name, attr, label in PARTS:
+        owner: Any = importlib.import_module(mod_name)
+        name = attr
+        if "." in attr:
+            cls, name = attr.split(".")
+            owner = getattr(owner, cls)
+        fn = owner.__dict__[name]
+        saved.append((owner, name, fn))
+
+        def timed(*a: Any, _fn: Any = fn, _label: str = label, **k: Any) -> Any:
+            c, t = time.thread_time(), time.perf_counter()
+            try:
+                return _fn(*a, **k)
+            finally:
+                got[_label].append((1e3 * (time.thread_time() - c), 1e3 * (time.perf_counter() - t)))
+
+        setattr(owner, name, functools.wraps(fn)(timed))
+    try:
+        for i in range(n):
+            p1, p2 = plane_from_vector(basis["melanin"])
+            basis["melanin"] = [float(v) for v in vector_from_plane(p1 + (-1 if i % 2 else 1) * 0.0013 * (i + 1), p2)]
+            app.post_render({"basis": basis, "edit": dict(edit), "level": 0, "map_level": 0, "views": ["edited"],
+                             "compose": True})
+            time.sleep(0.15)
+    finally:
+        for owner, name, fn in saved:
+            setattr(owner, name, fn)
+    return {label: {"cpu_ms": sum(v[0] for v in got[label]) / n, "wall_ms": sum(v[1] for v in got[label]) / n,
+                    "calls": len(got[label]) / n} for _, _, label in PARTS}
 
 
 def _handler_times(calls: list[tuple[str, int, float]], n: int) -> dict[str, list[float]]:

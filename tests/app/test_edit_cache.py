@@ -16,14 +16,16 @@ from labrig.analysis.edit_cache import (
     SkinEditCache,
     _mix,
     _probe,
+    _radial_power,
     _rings,
     _smooth_len,
+    _tabled,
     probe_pad_px,
     probe_radius_px,
 )
 from labrig.analysis.kernels import kernel_radius_px
 from labrig.analysis.skin_edit import capped_targets, edit_skin
-from labrig.analysis.spectra import PowerLaw, frequency_radius
+from labrig.analysis.spectra import PowerLaw, frequency_radius, radial_power_spectrum
 from labrig.analysis.translucency import Edits, parse_psf_spec
 from labrig.errors import InputError
 from labrig.retouch import prepare, retouch
@@ -205,6 +207,36 @@ def test_probe_rings_are_the_full_probes(probe, m):
     assert got.shape == ref.shape
     assert np.allclose(got, ref, rtol=1e-12, atol=1e-14 * ref.sum())
     assert (_probe(p, m, probe).mult is None) == (probe % 2 == 1)
+
+
+def test_tabled_transfer_is_the_transfer_bit_for_bit():
+    """A transfer with its values looked up is the transfer: equal, the same hash (kernel_table's cache keys), and
+    the same values on a frequency array seen before, a copy each time (a caller may write to it), and on a new
+    one."""
+    src = SOURCE.transfers()[0]
+    t = _tabled(src)
+    assert t == src and hash(t) == hash(src) and _tabled(None) is None
+    f = np.arange(12041) * 0.0125
+    first = t(f)
+    np.testing.assert_array_equal(first, src(f))
+    first[:] = -1.0
+    np.testing.assert_array_equal(t(np.arange(12041) * 0.0125), src(f))  # seen before: the kept values, not first
+    g = f * 1.5
+    np.testing.assert_array_equal(t(g), src(g))
+
+
+@pytest.mark.parametrize("shape, p", [((266, 265), 0.125), ((141, 141), 0.25), ((37, 90), 0.5)])
+def test_radial_power_is_radial_power_spectrum_bit_for_bit(shape, p):
+    """The maps' radial spectra with their bins kept are spectra.radial_power_spectrum's, bit for bit, also on the
+    second call of a shape (the kept bins); a non-finite map is refused as it refuses it."""
+    rng = np.random.default_rng(shape[0])
+    for _ in range(2):
+        x = np.exp(-rng.normal(0.0, 0.3, size=shape))
+        for a, b in zip(_radial_power(x, p, 40, 1), radial_power_spectrum(x, p, nbins=40, workers=1), strict=True):
+            np.testing.assert_array_equal(a, b)
+    x[3, 4] = np.nan
+    with pytest.raises(InputError):
+        _radial_power(x, p, 40, 1)
 
 
 def test_mix_is_tensordot_bit_for_bit():

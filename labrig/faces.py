@@ -16,7 +16,7 @@ import numpy as np
 
 from labrig.analysis.skin import Face
 
-__all__ = ["detect_faces", "FACE_WIDTH_MM", "FACE_MIN_MM", "scale_from_faces", "check_scale"]
+__all__ = ["detect_faces", "FACE_WIDTH_MM", "FACE_MIN_MM", "scale_from_faces", "check_scale", "scale_hint"]
 
 #: Typical width of the frontal-face box on an adult face, mm (see the module notes).
 FACE_WIDTH_MM = 140.0
@@ -57,3 +57,14 @@ def check_scale(pixel_mm: float, faces: tuple[Face, ...]) -> str | None:
     return (f"at {pixel_mm:g} mm per pixel the face found ({faces[0].w} px wide) is {width:.0f} mm wide, which "
             f"cannot be right for a face ({_PLAUSIBLE_MM[0]:.0f}..{_PLAUSIBLE_MM[1]:.0f} mm); the face suggests "
             f"about --pixel-mm {est:.2g}")
+
+
+def scale_hint(rgb_linear: np.ndarray) -> str:
+    """For an image without a pixel scale: what its largest face suggests (``"; the face found (W px wide) suggests
+    about --pixel-mm P"``), or "" without a face or without OpenCV."""
+    try:
+        faces = detect_faces(rgb_linear)
+    except ImportError:
+        return ""
+    est = scale_from_faces(faces)
+    return "" if est is None else f"; the face found ({faces[0].w} px wide) suggests about --pixel-mm {est:.2g}"

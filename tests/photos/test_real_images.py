@@ -60,3 +60,22 @@ def test_the_face_keeps_its_colour_at_x2_at_its_own_scale(name):
     assert p == pytest.approx(FACE_WIDTH_MM / faces[name])
     assert photos.PHOTOS[name].pixel_mm == pytest.approx(p, abs=0.01)  # the scale labrig app and the demo take
     assert shift <= 0.03  # measured 0.24 % (astronaut, 1.51 mm/px) and 0.82 % (Grace Hopper, 0.61 mm/px)
+
+
+def test_an_image_without_a_scale_is_refused_with_the_faces_estimate(tmp_path, capsys):
+    """Issue 16, item 7: a portrait without a pixel scale (a PNG) is refused, and the refusal offers the scale its
+    face suggests, the same estimate the scale warning gives (the astronaut: a 93-px face box, 1.5 mm/px); the
+    app's state refuses it the same way."""
+    from labrig.errors import ConfigError
+    from labrig.ui.app.state import AppState
+    from labrig.ui.cli import main
+
+    path = photos.photo_path("astronaut")
+    if path is None:
+        pytest.skip("scikit-image (a dev dependency) is not installed")
+    rc = main(["translucency", path, "-o", str(tmp_path / "out.png"), "--source-psf", photos.SOURCE_PSF, "--scale", "2"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "carries no pixel scale" in err and "the face found (93 px wide) suggests about --pixel-mm 1.5" in err
+    with pytest.raises(ConfigError, match=r"suggests about --pixel-mm 1\.5"):
+        AppState(path, source_psf=photos.SOURCE_PSF, log=lambda *a: None)

@@ -357,8 +357,10 @@ class AppState:
         self.encoding = encoding
         self.pixel_mm = pixel_mm if pixel_mm is not None else file_pixel
         if self.pixel_mm is None or not self.pixel_mm > 0:
-            raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
-                              source="--pixel-mm")
+            from labrig.faces import scale_hint
+
+            raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)"
+                              + scale_hint(diffuse), source="--pixel-mm")
         self.usable = usable
         if source_psf:
             self.source_text = source_psf

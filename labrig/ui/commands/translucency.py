@@ -380,8 +380,10 @@ def run(args: argparse.Namespace) -> int:
     diffuse, specular, encoding, file_pixel, usable, centred, img = load_input(args.input, args.extinction, ica, args.sample)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
-        raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)",
-                          source="--pixel-mm")
+        from labrig.faces import scale_hint
+
+        raise ConfigError("the image carries no pixel scale; give --pixel-mm P (mm per pixel on the skin)"
+                          + scale_hint(diffuse), source="--pixel-mm")
     region = parse_region(args.region, diffuse.shape[:2])
 
     if args.source_psf:

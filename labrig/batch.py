@@ -6,8 +6,10 @@ through dask-jobqueue) instead of one of our own. Only this module imports it, a
 - :func:`connect`: an embedded ``LocalCluster`` on 127.0.0.1 (processes, one per core; each worker's numba
   threads set so workers x threads = cores), or an existing scheduler (``tcp://HOST:8786``, ``tls://...``).
 - :func:`fit_sessions`: ``labrig batch fit-psf``. The client opens each session for writing (its lock is held
-  from the read to the last write), makes the profiles (:func:`labrig.psf_archive.plan_fits`), ships them (not
-  the files) to the workers (:func:`labrig.psf_archive.run_fit`) and records each result in its session
+  from the read to the last write), reads each PSF capture's frames and darks (:func:`labrig.psf_archive.plan_fits`
+  with ``defer``), ships them (not the files) to the workers, which make the profile (HDR merge, spot centre,
+  radial profile: on a 640 x 480 capture more CPU than a default fit, and serial in the client before) and fit
+  it (:func:`labrig.psf_archive.run_fit`), and records each result in its session
   (:func:`labrig.psf_archive.write_fit`). Same seeds and fingerprints as ``labrig fit-psf``: equal numbers on the
   same machine, and a fit already stored for the same inputs is skipped, whichever command made it. Workers
   write nothing, so a worker that dies leaves nothing half-written; its tasks run again elsewhere.
@@ -257,7 +259,7 @@ def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dic
             return
         o = opened[path] = _Open(path, session, out)
         try:
-            for job in plan_fits(session, **opts):
+            for job in plan_fits(session, defer=True, **opts):  # the profiles are made on the workers
                 if isinstance(job, FitJob):
                     fut = client.submit(run_fit, job, pure=False, key=f"fit-{job.fingerprint[:16]}-{n_sub}")
                     jobs[fut.key] = (path, job, o.remaining)

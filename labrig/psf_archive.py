@@ -193,40 +193,79 @@ def _noise_params(session: Any, gain: float | None, read: float | None) -> tuple
 
 def capture_rate(session: Any, cap: Any, noise: tuple[float, float] | None) -> tuple[Any, Any, Any, Any, list]:
     """HDR-merge one PSF capture: (rate counts/s, variance or None, valid, saturated, dark capture names)."""
-    import numpy as np
+    return merge_capture(read_capture(session, cap, noise))
 
-    from labrig.analysis.raw import merge_exposures
+
+@dataclass(frozen=True)
+class CaptureFrames:
+    """One PSF capture's frames and darks as read from its session (:func:`read_capture`), the input of its HDR
+    merge (:func:`merge_capture`): what a batch ships to a worker so that the merge and the profile, most of a
+    capture's cost before its fit, run there and not in the client that reads the sessions."""
+
+    name: str
+    frames: Any  # (n, H, W) raw counts as stored
+    exposure_s: list[float]
+    black: float
+    white: float
+    gain0: float  # the first frame's analogue gain
+    dark_names: list[str]  # per frame ([] without darks)
+    dark_frames: dict[str, Any]  # dark capture name -> its frames as stored
+    pattern: str | None
+    noise: tuple[float, float] | None
+    flat: Any = None  # the flat capture's relative response (flat_field), or None
+
+
+def read_capture(session: Any, cap: Any, noise: tuple[float, float] | None,
+                 flat_capture: str | None = None) -> CaptureFrames:
+    """A PSF capture's frames, darks and levels (and the flat's relative response, where named), read."""
     from labrig.errors import ArchiveError
 
     pf = cap.per_frame
     frames = cap.frames
-    pattern = cap.attrs.get("bayer") or None
     dark_names = [str(d) for d in pf["dark"]] if "dark" in pf else []
+    dark_frames: dict[str, Any] = {}
+    for d in dark_names:
+        if d not in dark_frames:
+            try:
+                dark_frames[d] = session.capture(d).frames
+            except ArchiveError as err:
+                raise ArchiveError(f"PSF capture {cap.name} names dark {d!r}, which is missing: {err}",
+                                   path=str(session.path)) from None
+    pattern = cap.attrs.get("bayer") or None
+    flat = None
+    if flat_capture is not None:
+        flat = flat_field(session, flat_capture, frames.shape[1:], str(pattern or ""))
+    return CaptureFrames(cap.name, frames, list(pf["exposure_s"]), float(pf["black_level"][0]),
+                         float(pf["white_level"][0]), float(pf["gain"][0]), dark_names, dark_frames, pattern, noise,
+                         flat)
+
+
+def merge_capture(cf: CaptureFrames) -> tuple[Any, Any, Any, Any, list]:
+    """:func:`capture_rate` of a capture read by :func:`read_capture` (no file is read: runs in any process),
+    divided by the flat's response where it has one."""
+    import numpy as np
+
+    from labrig.analysis.raw import merge_exposures
+
     darks = None
-    if dark_names:
-        cache: dict[str, Any] = {}
-        for d in dark_names:
-            if d not in cache:
-                try:
-                    cache[d] = session.capture(d).frames.astype(np.float64).mean(axis=0)
-                except ArchiveError as err:
-                    raise ArchiveError(f"PSF capture {cap.name} names dark {d!r}, which is missing: {err}",
-                                       path=str(session.path)) from None
-        darks = [cache[d] for d in dark_names]
-    black = float(pf["black_level"][0])
-    white = float(pf["white_level"][0])
-    if noise is None:
+    if cf.dark_names:
+        means = {d: f.astype(np.float64).mean(axis=0) for d, f in cf.dark_frames.items()}
+        darks = [means[d] for d in cf.dark_names]
+    if cf.noise is None:
         # no camera noise model: merge with unit conversion gain and read noise from the darks' scatter;
         # the merged variance is then not trusted and the profile uses the pixel scatter only
-        read = float(np.std(darks[0] - black)) if darks else 1.0
+        read = float(np.std(darks[0] - cf.black)) if darks else 1.0
         g, rn = 1.0, max(read, 1e-3)
     else:
-        g, rn = noise
-    gains = np.asarray(pf["gain"], dtype=float)
-    merged = merge_exposures(frames, list(pf["exposure_s"]), black, white, gain_e_per_count=g / float(gains[0]),
-                             read_noise_e=rn, darks=darks, pattern=pattern)
-    var = merged.variance if noise is not None else None
-    return merged.rate, var, merged.valid, merged.saturated, sorted(set(dark_names))
+        g, rn = cf.noise
+    merged = merge_exposures(cf.frames, cf.exposure_s, cf.black, cf.white, gain_e_per_count=g / cf.gain0,
+                             read_noise_e=rn, darks=darks, pattern=cf.pattern)
+    var = merged.variance if cf.noise is not None else None
+    out = (merged.rate, var, merged.valid, merged.saturated, sorted(set(cf.dark_names)))
+    if cf.flat is not None:
+        fl = cf.flat
+        out = (out[0] / fl, None if out[1] is None else out[1] / fl**2, *out[2:])
+    return out
 
 
 def flat_field(session: Any, name: str, shape: tuple[int, ...], pattern: str) -> Any:
@@ -285,6 +324,60 @@ class FitJob:
     flat_capture: str | None
     notes: tuple[str, ...] = ()  # warnings the plan makes (a skin sample's fixed absolute amplitude), recorded
     covariance: str = "auto"  # the fit's likelihood covariance (fit_psf's covariance; from fit_session's texture)
+    #: plan_fits(defer=True): the capture as read, whose profile run_fit makes before the fit (profile,
+    #: profile_arrays, centre and has_variance are then placeholders, filled from the outcome by write_fit)
+    work: ProfileWork | None = None
+
+
+@dataclass(frozen=True)
+class ProfileWork:
+    """What makes one job's profile where it is fitted (:func:`make_profile`): the capture read, the channel."""
+
+    frames: CaptureFrames
+    channel: str
+    pixel_mm: float
+    n_bins: int
+    texture: str  # the capture's texture mode ("auto", "on", "off")
+
+
+#: the FitJob fields a deferred job's profile fills (make_profile's keys)
+MADE_FIELDS = ("profile", "profile_arrays", "centre", "has_variance")
+
+
+def _channel_profile(merged: tuple[Any, ...], pattern: str, ch: str, pixel_mm: float, n_bins: int,
+                     cap_texture: str) -> tuple[Any, tuple[float, ...]]:
+    """(radial profile, spot centre) of one channel of a merged capture."""
+    from labrig.analysis.psf_profile import radial_profile, spot_centre
+    from labrig.analysis.psf_texture import TEXTURE_MIN_SHARE, texture_share
+
+    rate, var, valid, saturated, _dark_names = merged
+    centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
+    prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins,
+                          texture=cap_texture != "off")
+    if (cap_texture == "auto"
+            and texture_share(prof.value, prof.sigma, prof.texture_rel_cov) < TEXTURE_MIN_SHARE):
+        prof = replace(prof, texture_rel_cov=None)  # none found: the independent-bin likelihood
+    return prof, tuple(centre)
+
+
+def _profile_arrays(prof: Any) -> dict[str, Any]:
+    import numpy as np
+
+    arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma, "n_pixels": prof.n_pixels.astype(np.int64),
+              "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm)}
+    if prof.texture_rel_cov is not None:  # what the fit's full covariance took (docs/physics.md section 15)
+        arrays["texture_rel_cov"] = np.asarray(prof.texture_rel_cov, dtype=float)
+    return arrays
+
+
+def make_profile(work: ProfileWork) -> dict[str, Any]:
+    """A deferred job's profile (the HDR merge, the spot centre, the radial profile, as plan_fits makes them in
+    the session's process): its :data:`MADE_FIELDS`. No file is read: runs in any process."""
+    merged = merge_capture(work.frames)
+    prof, centre = _channel_profile(merged, str(work.frames.pattern or ""), work.channel, work.pixel_mm,
+                                    work.n_bins, work.texture)
+    return {"profile": prof, "profile_arrays": _profile_arrays(prof), "centre": centre,
+            "has_variance": merged[1] is not None}
 
 
 @dataclass(frozen=True)
@@ -296,6 +389,7 @@ class FitOutcome:
     model_settings: dict[str, Any]
     warnings: list[str]  # what the fit said (its own warnings and the ConvergenceWarnings caught)
     amplitude_check: dict[str, Any] | None = None  # under an amplitude prior: the shape's own amplitude against it
+    made: dict[str, Any] | None = None  # a deferred job's profile fields (make_profile), which write_fit records
 
 
 def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int = 0, amplitude: str = "free",
@@ -303,17 +397,19 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
               read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
               flat_capture: str | None = None, samples: Any = None,
               white_reflectance: float | None = None,
-              white_reflectance_sd: float | None = None, texture: str = "auto") -> Iterator[FitJob | dict[str, Any]]:
+              white_reflectance_sd: float | None = None, texture: str = "auto",
+              defer: bool = False) -> Iterator[FitJob | dict[str, Any]]:
     """The fits of a session's PSF captures, in order, as :func:`fit_session` makes them (lazily: a capture is
     HDR-merged when its first channel needs a fit): a :class:`FitJob` per fit to make, and the entry of
-    ``fit_session``'s "skipped" list (a dict) where a fit with the same fingerprint is stored already."""
+    ``fit_session``'s "skipped" list (a dict) where a fit with the same fingerprint is stored already.
+
+    ``defer``: a job carries its capture as read (:class:`ProfileWork`) and :func:`run_fit` makes the profile
+    (the same code on the same arrays: the same profile), so the merge and the profile, which on a 640 x 480
+    capture cost more than a default fit, run where the fit runs (``labrig batch fit-psf``). Absolute profiles
+    (``white_reflectance``) read the white standard's capture and are made here as without it."""
     import hashlib
 
-    import numpy as np
-
     from labrig import __version__
-    from labrig.analysis.psf_profile import radial_profile, spot_centre
-    from labrig.analysis.psf_texture import TEXTURE_MIN_SHARE, texture_share
 
     path = str(session.path)
     texture = _check_texture(texture)
@@ -343,7 +439,8 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
             raise ArchiveError(f"PSF capture {cap.name} is not a Bayer mosaic (no 'bayer' attribute)", path=path)
         pixel_mm = float(attrs["pixel_mm"])
         channels = [str(c).upper() for c in (attrs.get("channels") or ["R", "G", "B"])]
-        merged = None
+        merged: tuple[Any, ...] | None = None
+        read: CaptureFrames | None = None
         # "auto" estimates the texture on skin only (melanin multiplies the spot; a phantom has none to find, and
         # the estimate costs 1.5 s a profile at 1280 x 960): phantoms fit, and keep their fingerprints, as "off"
         cap_texture = "off" if texture == "auto" and not is_skin(sample_info, cap.sample) else texture
@@ -377,37 +474,34 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                 yield {"capture": cap.name, "channel": ch, "analysis": where, "checks_ok": prev.get("checks_ok"),
                        "warnings": [str(w) for w in (prev.get("warnings") or [])]}
                 continue
+            job_notes = (skin_note[cap.sample],) if cap.sample in skin_note else ()
+            if defer and absolute is None:
+                if read is None:
+                    read = read_capture(session, cap, noise, flat_capture)
+                flat_src = [flat_capture] if flat_capture is not None else []
+                sources = [cap.name, *sorted(set(read.dark_names)), *flat_src]
+                yield FitJob(capture=cap.name, channel=ch, where=where, fingerprint=fp, model=model,
+                             settings=ch_settings, amplitude=amplitude, seed=seed, max_steps=max_steps,
+                             nwalkers=nwalkers, profile=None, profile_arrays={}, sources=sources, centre=(),
+                             pixel_mm=pixel_mm, has_variance=False, flat_capture=flat_capture, notes=job_notes,
+                             covariance=TEXTURE_COVARIANCE[cap_texture],
+                             work=ProfileWork(read, ch, pixel_mm, n_bins, cap_texture))
+                continue
             if merged is None:
-                merged = capture_rate(session, cap, noise)
-                if flat_capture is not None:
-                    fl = flat_field(session, flat_capture, merged[0].shape, pattern)
-                    merged = (merged[0] / fl, None if merged[1] is None else merged[1] / fl**2, *merged[2:])
-            rate, var, valid, saturated, dark_names = merged
-            sources = [cap.name, *dark_names] + ([flat_capture] if flat_capture is not None else [])
-            centre = spot_centre(rate, valid, pattern=pattern, channel=ch, saturated=saturated & ~valid)
-            prof = radial_profile(rate, var, valid, pattern, ch, centre, pixel_mm, n_bins=n_bins,
-                                  texture=cap_texture != "off")
-            if (cap_texture == "auto"
-                    and texture_share(prof.value, prof.sigma, prof.texture_rel_cov) < TEXTURE_MIN_SHARE):
-                prof = replace(prof, texture_rel_cov=None)  # none found: the independent-bin likelihood
+                merged = merge_capture(read_capture(session, cap, noise, flat_capture))
+            sources = [cap.name, *merged[4]] + ([flat_capture] if flat_capture is not None else [])
+            prof, centre = _channel_profile(merged, pattern, ch, pixel_mm, n_bins, cap_texture)
             job_amplitude: str = amplitude
             if absolute is not None:  # absolute R(r) from the line's spot on the white standard
                 prof, white_name = _absolute(session, cap, prof, ch, ch_settings, pixel_mm, float(white_reflectance or 0),
                                              flat_capture, noise)
                 sources.append(white_name)
                 job_amplitude = "fixed" if prior is None else prior
-            profile_arrays = {"r_mm": prof.r_mm, "value": prof.value, "sigma": prof.sigma,
-                              "n_pixels": prof.n_pixels.astype(np.int64),
-                              "r_sd_mm": prof.r_sd_mm if prof.r_sd_mm is not None else np.zeros_like(prof.r_mm)}
-            if prof.texture_rel_cov is not None:  # what the fit's full covariance took (docs/physics.md section 15)
-                profile_arrays["texture_rel_cov"] = np.asarray(prof.texture_rel_cov, dtype=float)
             yield FitJob(capture=cap.name, channel=ch, where=where, fingerprint=fp, model=model,
                          settings=ch_settings, amplitude=job_amplitude, seed=seed, max_steps=max_steps,
-                         nwalkers=nwalkers, profile=prof, profile_arrays=profile_arrays, sources=sources,
-                         centre=tuple(centre), pixel_mm=pixel_mm, has_variance=var is not None,
-                         flat_capture=flat_capture,
-                         notes=(skin_note[cap.sample],) if cap.sample in skin_note else (),
-                         covariance=TEXTURE_COVARIANCE[cap_texture])
+                         nwalkers=nwalkers, profile=prof, profile_arrays=_profile_arrays(prof), sources=sources,
+                         centre=centre, pixel_mm=pixel_mm, has_variance=merged[1] is not None,
+                         flat_capture=flat_capture, notes=job_notes, covariance=TEXTURE_COVARIANCE[cap_texture])
 
 
 #: sample kind of a person (labrig.archive.checks.SAMPLE_KINDS): the epidermis attenuates the spot
@@ -520,6 +614,10 @@ def run_fit(job: FitJob) -> FitOutcome:
     from labrig.analysis.psf_models import get_model
     from labrig.errors import ConvergenceWarning
 
+    made = None
+    if job.work is not None:  # plan_fits(defer=True): the profile first
+        made = make_profile(job.work)
+        job = replace(job, work=None, **made)
     m = get_model(job.model, **job.settings)
     try:
         with warnings.catch_warnings(record=True) as caught:
@@ -527,7 +625,7 @@ def run_fit(job: FitJob) -> FitOutcome:
             fit = fit_psf(job.profile, m, amplitude=job.amplitude, seed=job.seed, max_steps=job.max_steps,
                           nwalkers=job.nwalkers, covariance=job.covariance)
     except NoSignalError as err:  # recorded, not fitted: the session's other fits go on
-        return FitOutcome(None, err.checks, dict(m.settings), list(err.checks.warnings))
+        return FitOutcome(None, err.checks, dict(m.settings), list(err.checks.warnings), made=made)
     said = list(fit.warnings)
     said += [str(w.message) for w in caught if str(w.message) not in said]
     check = _amplitude_check(job, m, fit)
@@ -537,7 +635,7 @@ def run_fit(job: FitJob) -> FitOutcome:
                     f"{check['prior_median']:g} +- {100 * check['prior_sd_ln']:.2g} % (z = {check['z']:.2g}); the "
                     "calibration, or the model's assumed optics (g, n) or its table, is off, and the intervals "
                     "under the prior lean on it")
-    return FitOutcome(fit, None, dict(m.settings), said, check)
+    return FitOutcome(fit, None, dict(m.settings), said, check, made)
 
 
 #: |z| of the free least-squares amplitude against the prior above which a fit says "calibration conflict"
@@ -594,6 +692,8 @@ def _amplitude_check(job: FitJob, model: Any, fit: Any = None) -> dict[str, Any]
 
 def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
     """Record one fit in a session open for writing; returns its entry of ``fit_session``'s "fitted" list."""
+    if outcome.made is not None:  # a deferred job: its profile as run_fit made it
+        job = replace(job, work=None, **outcome.made)
     where, ch = job.where, job.channel
     if outcome.fit is None:
         ck = outcome.checks

@@ -11,9 +11,10 @@ FIT = {"model": "dipole", "settings": {"n": 1.4, "beam_waist_mm": 0.0}, "seed": 
        "max_steps": 600}
 
 
-def make_psf_session(path: Path, seed: int, *, mua: float = 0.05, musp: float = 1.5, size: int = 64) -> Path:
+def make_psf_session(path: Path, seed: int, *, mua: float = 0.05, musp: float = 1.5, size: int = 64,
+                     flat: bool = False) -> Path:
     """A session with one bracketed PSF capture (RGGB, 12 bit, G channel) of a dipole spot and its darks, as
-    tests/psf/test_fit_checks.py makes them, smaller."""
+    tests/psf/test_fit_checks.py makes them, smaller; ``flat``: and a flat capture (20 % corner vignetting)."""
     from labrig.analysis.bayer import channel_map
     from labrig.analysis.psf_models import get_model
     from labrig.session import create_session
@@ -46,6 +47,31 @@ def make_psf_session(path: Path, seed: int, *, mua: float = 0.05, musp: float = 
                                                 "black_level": [black] * n, "white_level": [white] * n,
                                                 "timestamp": [0.0] * n, "dark": darks},
                       sample="P1", step="psf", attrs={"bayer": "RGGB", "pixel_mm": p_mm, "channels": ["G", "R"]})
+        if flat:
+            vig = 1.0 - 0.2 * (rr / rr.max()) ** 2
+            fl = black + 2000.0 * gains * vig + rng.normal(0, 2.0, (4, h, w))
+            s.add_capture("flat", np.clip(np.rint(fl), 0, white).astype(np.uint16),
+                          {"exposure_s": [0.01] * 4, "gain": [1.0] * 4, "black_level": [black] * 4,
+                           "white_level": [white] * 4, "timestamp": [0.0] * 4}, sample=None, step="psf",
+                          attrs={"bayer": "RGGB"})
         s.set_calibration("camera", {"e_per_count": k_e, "read_noise_e": 2.5})
         s.finish_step("psf")
+    return path
+
+
+def make_rig_psf_session(path: Path, seed: int) -> Path:
+    """A session as ``labrig run psf-spot --rig sim`` makes it, the world's seed ``seed``: the simulated rig's
+    camera (640 x 480 RGGB, 0.05 mm pixels), phantom_0.5, one capture per laser line (red, green, blue: one lit
+    channel each) with its exposure bracket to the noise floor and a dark per exposure. What a user's PSF
+    session holds, against :func:`make_psf_session`'s 64 x 64 spot."""
+    import dataclasses
+
+    from labrig.protocols import load_protocol, run_protocol
+    from labrig.rig import load_rig
+
+    rig = load_rig("sim")
+    rig = dataclasses.replace(rig, simulation={**(rig.simulation or {}), "seed": int(seed)})
+    session = run_protocol(load_protocol("psf-spot"), rig, path, operator_name="bench", progress=False,
+                           handle_sigint=False)
+    session.close()
     return path

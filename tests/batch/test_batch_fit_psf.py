@@ -74,6 +74,38 @@ def test_equal_to_serial_and_fingerprints_hold_across_batches(serial, cluster, t
     assert textured["fits"] == 2 and fit_session(str(paths[2]), **{**FIT, "texture": "on"})["fitted"] == []
 
 
+@pytest.mark.parametrize("opts", [{}, {"texture": "on"}, {"flat": True}, {"gain_e_per_count": None, "flat": True}])
+def test_deferred_profiles_are_the_ones_made_beside_the_session(tmp_path, opts):
+    """plan_fits(defer=True), as batches plan: the worker's profile (make_profile) is the one the session's own
+    process makes, bit for bit, with the same sources; and run_fit + write_fit record the serial fit."""
+    import numpy as np
+
+    from labrig.psf_archive import FitJob, make_profile, plan_fits, run_fit, write_fit
+
+    p = make_psf_session(tmp_path / "d.h5", 5, flat=bool(opts.get("flat")))
+    q = tmp_path / "q.h5"
+    shutil.copy(p, q)
+    kw = {k: v for k, v in opts.items() if k != "flat"}
+    with open_session(p, "a") as s:
+        if opts.get("flat"):
+            kw["flat_capture"] = s.captures(kind="flat")[0].name
+        now = list(plan_fits(s, **FIT, **kw))
+        later = list(plan_fits(s, **FIT, **kw, defer=True))
+    assert len(now) == len(later) == 2 and all(isinstance(j, FitJob) for j in now + later)
+    for a, b in zip(now, later, strict=True):
+        assert b.profile is None and b.work is not None and (b.fingerprint, b.sources) == (a.fingerprint, a.sources)
+        made = make_profile(b.work)
+        assert made["centre"] == a.centre and made["has_variance"] == a.has_variance
+        assert made["profile_arrays"].keys() == a.profile_arrays.keys()
+        for k, v in a.profile_arrays.items():
+            assert np.array_equal(made["profile_arrays"][k], v), k
+    fit_session(str(q), **FIT, **kw)
+    with open_session(p, "a") as s:
+        for b in later:
+            write_fit(s, b, run_fit(b))
+    assert _fits(p) == _fits(q)
+
+
 def test_a_worker_killed_mid_run_has_its_tasks_retried(serial, cluster, tmp_path):
     cl, client = cluster
     client.wait_for_workers(2, timeout=60)

@@ -11,7 +11,7 @@ Dask scheduler runs whatever its clients send it: use TLS or a trusted network.
 fit-psf: the fits ``labrig fit-psf SESSION.h5`` makes, with its seeds and fingerprints (a fit stored for the
 same inputs is skipped, whichever command made it; the numbers equal the serial command's on the same
 machine). This process reads each session and writes the results into it, holding its lock; the workers
-get the radial profiles only, so they need no access to the files. A session open elsewhere is skipped
+get each capture's frames as read (they make the profile and fit it), so they need no access to the files. A session open elsewhere is skipped
 and said; a file that is not a session with PSF captures is said, and the others are done. The JSON printed
 holds one entry per session (``status``: done, locked, bad or failed).
 

@@ -274,6 +274,8 @@ def wiener_kernel(
     target: RadialTransfer | None,
     noise_to_signal: Callable[[np.ndarray], np.ndarray] | np.ndarray | float,
     signal_share: np.ndarray | None = None,
+    *,
+    h_source: np.ndarray | None = None,
 ) -> np.ndarray:
     """Kernel that changes the PSF from ``source`` to ``target``, regularized where the source meets the noise.
 
@@ -300,6 +302,8 @@ def wiener_kernel(
         ``s(f)`` in [0, 1], the share of the map's content that holds signal (:class:`NoiseSpectrum`); the rest has
         none and gets ``min(1, r)``: the change where it attenuates, the identity where it would amplify (with no
         signal there is nothing to restore), so ``K = s K + (1 - s) min(1, r)``.
+    h_source : ndarray, optional
+        ``source(f_per_mm)`` already made (:func:`kernel_table` evaluates it once for the kernel and its band).
 
     Returns
     -------
@@ -312,7 +316,7 @@ def wiener_kernel(
     ht = np.ones_like(f) if target is None else target(f)
     if source is None:
         return ht
-    hs = source(f)
+    hs = source(f) if h_source is None else h_source
     lam = noise_to_signal(f) if callable(noise_to_signal) else np.broadcast_to(noise_to_signal, f.shape)
     lam = np.asarray(lam, dtype=np.float64)
     if np.any(lam < 0) or not np.all(np.isfinite(lam)):
@@ -403,6 +407,7 @@ KERNEL_CACHE = KernelCache()
 def clear_cache() -> None:
     """Empty the kernel and frequency-grid caches."""
     KERNEL_CACHE.clear()
+    _table_band.cache_clear()
 
 
 def round_key(x: float) -> float:
@@ -419,13 +424,30 @@ def kernel_table(source, target, nsr: PowerLaw | None, noise: float | NoiseSpect
     hit = KERNEL_CACHE.get(key)
     if hit is not None:
         return hit  # type: ignore[return-value]
-    n = int(math.ceil(f_max / df)) + 2
-    f = np.arange(n) * df
-    vals = wiener_kernel(f, source, target, wiener_lambda(nsr, noise, f), _share(noise, f))
+    f, length = _table_band(float(df), float(f_max))
+    # the source's transfer and the signal spectrum once each, for the kernel and its band: the same values
+    hs = None if source is None else source(f)
+    s_x = None if nsr is None else nsr(f)
+    vals = wiener_kernel(f, source, target, wiener_lambda(nsr, noise, f, s_x), _share(noise, f), h_source=hs)
     if source is not None and nsr is not None:
-        vals = _noise_band(vals, f, source, nsr, noise, df, f_max / math.sqrt(2.0))
+        vals = _noise_band(vals, f, source, nsr, noise, df, f_max / math.sqrt(2.0), length=length, s_x=s_x,
+                           h_source=hs)
     KERNEL_CACHE.put(key, vals)
     return vals
+
+
+@functools.lru_cache(maxsize=64)
+def _table_band(df: float, f_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """A kernel table's frequencies ``f = 0, df, 2 df, ...`` past ``f_max`` and the weights ``L(f) df`` of its band
+    cut (:func:`_noise_band`: ``L`` the circle's length inside the FFT grid's band, half-width ``f_max / sqrt 2``):
+    what no source, target, signal or noise changes, made once per ``(df, f_max)`` (a basis change redoes each
+    map's tables on the same frames), read-only; the same values as made per call."""
+    n = int(math.ceil(f_max / df)) + 2
+    f = np.arange(n) * df
+    length = _square_arc(f, f_max / math.sqrt(2.0)) * df
+    f.setflags(write=False)
+    length.setflags(write=False)
+    return f, length
 
 
 #: The band of a change kernel ends where what lies beyond it adds less than this many standard deviations of the
@@ -445,7 +467,8 @@ def _square_arc(f: np.ndarray, a: float) -> np.ndarray:
 
 
 def _noise_band(vals: np.ndarray, f: np.ndarray, source: RadialTransfer, nsr: PowerLaw, noise: float | NoiseSpectrum,
-                df: float, half_band: float) -> np.ndarray:
+                df: float, half_band: float, *, length: np.ndarray | None = None,
+                s_x: np.ndarray | None = None, h_source: np.ndarray | None = None) -> np.ndarray:
     """The kernel table set to 0 beyond the frequency past which the output it would make has a variance under
     (BAND_TAIL_SIGMA sigma)^2, sigma the map's noise: a blur's exact ratio H_t/H_s tends to 0 far more slowly than
     the noise-limited kernels did, and its far band carries only attenuated noise.
@@ -455,16 +478,20 @@ def _noise_band(vals: np.ndarray, f: np.ndarray, source: RadialTransfer, nsr: Po
     observed map's spectrum is S_y = |H_s|^2 S_x + N (:func:`~labrig.analysis.spectra.fit_power_law`). The dropped
     variance p^2 sum_{f > f_c} K^2 S_y L(f) df (L: the circle's length inside the band) is held to
     (BAND_TAIL_SIGMA)^2 p^2 sum N L df. The cut starts past the last frequency where ``|K| >= 1``: a band that does
-    not attenuate is never cut."""
+    not attenuate is never cut.
+
+    ``length`` (``L(f) df``), ``s_x`` (``nsr(f)``) and ``h_source`` (``source(f)``), optional: those values
+    already made on ``f`` (:func:`kernel_table`'s, the same values)."""
     nz = np.flatnonzero(vals)
     if nz.size == 0:
         return vals
-    hs = np.asarray(source(f), dtype=np.float64)
+    hs = np.asarray(source(f) if h_source is None else h_source, dtype=np.float64)
     n_f = noise(f) if isinstance(noise, NoiseSpectrum) else np.full_like(f, float(noise) ** 2)
     if not np.any(n_f > 0):
         return vals
-    s_y = hs * hs * np.where(f > 0, nsr(f), 0.0) + n_f
-    length = _square_arc(f, half_band) * df
+    s_y = hs * hs * np.where(f > 0, nsr(f) if s_x is None else s_x, 0.0) + n_f
+    if length is None:
+        length = _square_arc(f, half_band) * df
     noise_var = float(np.sum(n_f * length))
     tail = np.cumsum((vals * vals * s_y * length)[::-1])[::-1]  # tail[i]: the output variance from f >= f[i]
     ok = np.flatnonzero(tail <= BAND_TAIL_SIGMA**2 * noise_var)
@@ -485,12 +512,14 @@ def _share(noise: float | NoiseSpectrum, f: np.ndarray) -> np.ndarray | None:
     return noise.signal_share(f) if isinstance(noise, NoiseSpectrum) else None
 
 
-def wiener_lambda(nsr: PowerLaw | None, noise: float | NoiseSpectrum, f: np.ndarray) -> np.ndarray | float:
+def wiener_lambda(nsr: PowerLaw | None, noise: float | NoiseSpectrum, f: np.ndarray,
+                  s_x: np.ndarray | None = None) -> np.ndarray | float:
     """lambda(f) = sigma^2 / S_x(f) (``N(f) / S_x(f)`` for a :class:`NoiseSpectrum`), and 0 at f = 0: the mean is
-    measured by all N pixels and H(0) = 1 exactly, so it is never regularized (a constant map stays constant)."""
+    measured by all N pixels and H(0) = 1 exactly, so it is never regularized (a constant map stays constant).
+    ``s_x``, optional: ``nsr(f)`` already made."""
     if nsr is None:
         return 0.0
-    lam = (noise(f) if isinstance(noise, NoiseSpectrum) else noise**2) / nsr(f)
+    lam = (noise(f) if isinstance(noise, NoiseSpectrum) else noise**2) / (nsr(f) if s_x is None else s_x)
     return np.where(f == 0, 0.0, lam)
 
 

@@ -57,3 +57,35 @@ def test_noise_free_and_sharpening_kernels_are_not_cut():
     exact = kernels.kernel_table(hs_t, src.scaled(1.5).transfers()[0], nsr, 0.0, df, f_max)  # noise 0: no cut
     np.testing.assert_array_equal(exact, kernels.wiener_kernel(f_tab, hs_t, src.scaled(1.5).transfers()[0],
                                                                kernels.wiener_lambda(nsr, 0.0, f_tab)))
+
+
+def test_a_table_with_its_band_cached_is_the_table_made_per_call_bit_for_bit():
+    """kernel_table keeps its frequencies and the band cut's weights per (df, f_max) (kernels._table_band) and
+    evaluates the signal spectrum once for lambda and the cut: every value is the one the per-call construction
+    (wiener_kernel, then _noise_band with nothing given) makes, for white noise and a spectrum, blur and sharpening,
+    on three frames, and a second call on the same frame (the band reused) too."""
+    from labrig.analysis.kernels import NoiseSpectrum
+
+    p, n = 0.05, 512
+    src = parse_psf_spec(SKIN1)
+    f_max = float(np.hypot(0.5 / p, 0.5 / p))
+    spectrum = NoiseSpectrum((0.0, 5.0, 15.0), (4e-5, 1e-5, 2e-6), (1.0, 1.0, 0.4))
+    kernels.clear_cache()
+    for m in (n, 600, 777):
+        df = 1.0 / (32 * m * p)
+        for c in range(3):
+            hs_t = src.transfers()[c]
+            for scale in (1.5, 0.7):
+                ht_t = src.scaled(scale).transfers()[c]
+                for amp, noise in ((1e-6, 0.005), (3e-6, spectrum)):
+                    nsr = PowerLaw(amplitude=amp, beta=3.0)
+                    f = np.arange(int(np.ceil(f_max / df)) + 2) * df
+                    lam = kernels.wiener_lambda(nsr, noise, f)
+                    share = noise.signal_share(f) if isinstance(noise, NoiseSpectrum) else None
+                    ref = kernels._noise_band(kernels.wiener_kernel(f, hs_t, ht_t, lam, share), f, hs_t, nsr, noise,
+                                              df, f_max / np.sqrt(2.0))
+                    got = kernels.kernel_table(hs_t, ht_t, nsr, noise, df, f_max)
+                    np.testing.assert_array_equal(got, ref)
+    f_tab, length = kernels._table_band(1.0 / (32 * n * p), f_max)
+    assert not f_tab.flags.writeable and not length.flags.writeable
+    assert kernels._table_band.cache_info().currsize == 3

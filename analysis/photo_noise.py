@@ -11,7 +11,9 @@ which grows without bound towards black (in the linear toe, ``f'/f = 1/v``): dar
 density. ``sigma_q`` is estimated from the image itself with Immerkaer's Laplacian-difference operator
 (Immerkaer, "Fast noise variance estimation", CVIU 64:300, 1996, eq. 2), made robust to edges and texture
 by a median (a MAD over the pixels asked for, e.g. the skin), and never taken below the quantization floor.
-For linear data the same operator gives the noise in linear units, and ``sigma_d = sigma_x / x``.
+For linear data ``sigma_d = sigma_x / x`` with the sensor's noise: the camera's calibration carried to the image
+(:class:`SensorNoise`), else ``var x = a x + b`` fitted to the image (:func:`fit_poisson_gaussian`), else one white
+level from the same operator (the notes at the end of the module).
 
 A JPEG's noise is not white (issue 16, item 4; docs/physics.md section 10): :func:`jpeg_coding` reads how the file
 coded its blocks (``labrig.imageio.read_image`` does it at load), :func:`jpeg_code_spectrum` gives the 3x3 noise
@@ -39,7 +41,8 @@ from labrig.errors import InputError
 
 __all__ = ["QUANTIZATION_SIGMA", "estimate_code_sigma", "srgb8_density_noise", "linear_density_noise", "JpegCoding",
            "jpeg_coding", "jpeg_code_spectrum", "JpegNoise", "jpeg_density_noise", "srgb8_gain", "JFIF_YCC",
-           "BayerNoise", "bayer_raw_sigma", "demosaic_code_spectrum", "demosaic_density_noise"]
+           "BayerNoise", "bayer_raw_sigma", "demosaic_code_spectrum", "demosaic_density_noise", "SensorNoise",
+           "PoissonGaussian", "fit_poisson_gaussian"]
 
 #: Standard deviation of uniform quantization, in codes.
 QUANTIZATION_SIGMA = 1.0 / np.sqrt(12.0)
@@ -574,3 +577,168 @@ def demosaic_density_noise(raw_sigma: np.ndarray | tuple, level: np.ndarray, *, 
     lev = _check_level(level)
     f, cov, kept = demosaic_code_spectrum(raw_sigma, nbins=nbins)
     return _in_density(f, cov, kept, lev, False, "demosaic")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Linear 16-bit and sensor input: the sensor's signal-dependent noise (issue 16, item 4)
+# ------------------------------------------------------------------------------------------------------------
+#
+# A linear image straight from a sensor holds Poisson-Gaussian noise: in counts, var(y) = y / K + (sigma_r / K)^2
+# (+ 1/12 of rounding; EMVA 1288 Release 4.0, section 2.2), K electrons per count. With the camera's calibration
+# (a session's "camera" calibration) the variance is known per pixel (labrig.pipeline.pair_images(variance=True)
+# carries it to the diffuse: :class:`SensorNoise`). Without one it is estimated from the image itself,
+# var(y) = a y + b (Foi, Trimeche, Katkovnik and Egiazarian, "Practical Poissonian-Gaussian noise modeling and
+# fitting for single-image raw-data", IEEE TIP 17(10):1737, 2008, eqs. 3-5): the diagonal Haar detail of 2x2
+# blocks, zero for a locally linear signal, holds the noise alone (its variance is the block's mean variance),
+# the block mean gives the level; blocks whose mean is not smooth against the noise are left out, the rest are
+# binned by level (their level sets), each bin's variance read robustly (a MAD) and a y + b fitted by weighted
+# least squares to the bins (:func:`fit_poisson_gaussian`). The fit is identified where the bins span a range of
+# levels wide enough to separate a from b; elsewhere prepare takes the white level and says so.
+
+#: A fit's signal-dependent part is taken when its standard error is below this fraction of a (each channel).
+PG_MAX_REL_ERROR = 0.2
+#: Fewest level bins and blocks per bin for a fit.
+PG_MIN_BINS, PG_MIN_PER_BIN = 8, 100
+#: Blocks a fit reads at most (a 6 MP image holds 1.5 million).
+PG_MAX_BLOCKS = 250_000
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """A linear image's noise variance per pixel and channel (H, W, 3), in the image's own units, from the camera's
+    calibration (``source`` says which), as :func:`labrig.pipeline.pair_images` (``variance=True``) gives it."""
+
+    variance: np.ndarray
+    source: str
+
+
+@dataclass(frozen=True)
+class PoissonGaussian:
+    """var(y) = a y + b per channel, fitted to an image (:func:`fit_poisson_gaussian`); ``identified`` False (and
+    ``reason`` why) where the image does not separate a from b."""
+
+    a: np.ndarray  # (3,)
+    b: np.ndarray  # (3,)
+    a_error: np.ndarray  # (3,) standard errors of a
+    levels: tuple[float, float]  # the lowest and highest bin level fitted
+    identified: bool
+    reason: str = ""
+
+    def variance(self, values: np.ndarray) -> np.ndarray:
+        """a y + b per pixel and channel, floored at a quarter of the fitted variance at the lowest level fitted
+        (b may fit below 0: Foi et al. 2008's pedestal or a clipped toe)."""
+        y = np.clip(np.asarray(values, dtype=np.float64), 0.0, None)
+        floor = 0.25 * np.maximum(self.a * self.levels[0] + self.b, 1e-20)
+        return np.maximum(self.a * y + self.b, floor)
+
+    def describe(self) -> str:
+        return ("signal-dependent noise fitted to the image (Foi et al. 2008): var = a x + b, a = "
+                + ", ".join(f"{v:.3g}" for v in self.a) + "; b = " + ", ".join(f"{v:.3g}" for v in self.b)
+                + " (R, G, B; x in full scale)")
+
+
+def _haar_blocks(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(block mean, diagonal Haar detail) of the 2x2 blocks of a plane: d = (x00 - x01 - x10 + x11) / 2 has the
+    block's mean variance and no linear signal."""
+    h, w = (v.shape[0] // 2) * 2, (v.shape[1] // 2) * 2
+    a, b, c, d = v[0:h:2, 0:w:2], v[0:h:2, 1:w:2], v[1:h:2, 0:w:2], v[1:h:2, 1:w:2]
+    return (a + b + c + d) / 4.0, (a - b - c + d) / 2.0
+
+
+def _level_bins(level: np.ndarray, detail: np.ndarray, nbins: int,
+                pred: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean level, MAD variance, count) per bin of levels (equal widths between the 0.1 and 99.9 percentiles, so
+    that the darkest levels, where b shows, get bins of their own) with at least PG_MIN_PER_BIN blocks. ``pred``: a
+    first fit's variance per block: the detail is read in its units and scaled back by the bin's mean (a MAD of a
+    scale mixture reads below its mean variance, by up to 20 % in a dark bin whose variance spans 3x)."""
+    if level.size < PG_MIN_PER_BIN:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    lo, hi = np.quantile(level, [0.001, 0.999])
+    edges = np.linspace(lo, hi, nbins + 1) if hi > lo else np.array([lo, lo + 1e-12])
+    idx = np.searchsorted(edges, level, side="right") - 1
+    mu, var, n = [], [], []
+    for j in range(len(edges) - 1):
+        sel = idx == j
+        k = int(np.count_nonzero(sel))
+        if k < PG_MIN_PER_BIN:
+            continue
+        mu.append(float(np.mean(level[sel])))
+        # MAD of a zero-mean Gaussian: median |d| = 0.6745 sigma
+        if pred is None:
+            var.append((float(np.median(np.abs(detail[sel]))) / 0.6745) ** 2)
+        else:
+            ps = pred[sel]
+            var.append((float(np.median(np.abs(detail[sel]) / np.sqrt(ps))) / 0.6745) ** 2 * float(np.mean(ps)))
+        n.append(k)
+    return np.array(mu), np.array(var), np.array(n, dtype=np.float64)
+
+
+def _wls_line(mu: np.ndarray, var: np.ndarray, n: np.ndarray) -> tuple[float, float, float]:
+    """(a, b, se(a)) of var = a mu + b, weighted by each bin variance's own: a MAD's variance of sigma^2 is about
+    2 sigma^4 / (0.37 n) (its Gaussian efficiency 37 %); two passes, the weights at the first fit's values."""
+    x = np.column_stack([mu, np.ones_like(mu)])
+    fit = np.maximum(var, 1e-30)
+    for _ in range(2):
+        wgt = n * 0.37 / (2.0 * fit**2)
+        cov = np.linalg.pinv(x.T @ (x * wgt[:, None]))
+        a, b = cov @ (x.T @ (wgt * var))
+        fit = np.maximum(a * mu + b, 0.05 * np.maximum(var, 1e-30))
+    return float(a), float(b), float(np.sqrt(max(cov[0, 0], 0.0)))
+
+
+def fit_poisson_gaussian(values: np.ndarray, where: np.ndarray | None = None, *, full_scale: float = 1.0,
+                         nbins: int = 24) -> PoissonGaussian:
+    """var(y) = a y + b per channel of a linear (H, W, 3) image (the notes above; Foi et al. 2008).
+
+    ``where``: the pixels to fit over (default all); blocks with a pixel at or below 0 or at 99.5 % of
+    ``full_scale`` (clipped) are left out."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 3 or v.shape[2] != 3:
+        raise InputError(f"expected an (H, W, 3) image, got shape {v.shape}", name="values")
+    m = np.ones(v.shape[:2], bool) if where is None else np.asarray(where, dtype=bool)
+    if m.shape != v.shape[:2]:
+        raise InputError(f"shape {m.shape} differs from the image's {v.shape[:2]}", name="where")
+    a_s, b_s, e_s = np.zeros(3), np.zeros(3), np.full(3, np.inf)
+    lo, hi, reasons = np.inf, -np.inf, []
+    for k in range(3):
+        plane = v[..., k]
+        mean, det = _haar_blocks(plane)
+        mn, _ = _haar_blocks(np.where(m & np.isfinite(plane), plane, np.nan))
+        ok = np.isfinite(mn)
+        for sl in (plane[0::2, 0::2], plane[0::2, 1::2], plane[1::2, 0::2], plane[1::2, 1::2]):
+            s = sl[: mean.shape[0], : mean.shape[1]]
+            ok &= (s > 0) & (s < 0.995 * full_scale)
+        if np.count_nonzero(ok) < PG_MIN_BINS * PG_MIN_PER_BIN:
+            reasons.append(f"{'RGB'[k]}: too few unclipped 2x2 blocks")
+            continue
+        # level: the block means smoothed over 3x3 blocks; smoothness: the local energy of the block means' Laplacian
+        # (m - its 3x3 mean) over 5x5 blocks, which for noise alone is 72/81 of the block mean's variance (a quarter of
+        # the detail's); pass 1 bins all blocks, pass 2 keeps those whose energy is within 1.6x of pass 1's noise
+        mean0 = np.where(ok, mean, 0.0)
+        lev = ndimage.uniform_filter(mean0, 3, mode="reflect")
+        lap2 = ndimage.uniform_filter((mean0 - lev) ** 2, 5, mode="reflect")
+        sel = ok
+        a = b = se = 0.0
+        mu = np.zeros(0)
+        pred = None
+        for pass_ in range(2):
+            # at most PG_MAX_BLOCKS blocks, evenly strided (a bin's variance to about 3 %)
+            pick = np.flatnonzero(sel)[:: max(1, int(np.count_nonzero(sel)) // PG_MAX_BLOCKS)]
+            mu, var, n = _level_bins(lev.ravel()[pick], det.ravel()[pick], nbins,
+                                     None if pred is None else pred.ravel()[pick])
+            if mu.size < PG_MIN_BINS:
+                break
+            a, b, se = _wls_line(mu, var, n)
+            if pass_ == 0:
+                pred = np.maximum(a * lev + b, 0.05 * float(np.min(var)))
+                sel = ok & (lap2 <= 1.6 * (72.0 / 81.0) * pred / 4.0)
+        if mu.size < PG_MIN_BINS:
+            reasons.append(f"{'RGB'[k]}: the smooth blocks fill fewer than {PG_MIN_BINS} level bins")
+            continue
+        a_s[k], b_s[k], e_s[k] = a, b, se
+        lo, hi = min(lo, float(mu.min())), max(hi, float(mu.max()))
+        if not (a > 0 and se <= PG_MAX_REL_ERROR * a):
+            reasons.append(f"{'RGB'[k]}: a = {a:.3g} +- {se:.3g} (levels {mu.min():.3g}-{mu.max():.3g})")
+        elif not np.all(a * mu + b > 0):
+            reasons.append(f"{'RGB'[k]}: a x + b < 0 at the lowest level {mu.min():.3g}")
+    return PoissonGaussian(a_s, b_s, e_s, (float(lo), float(hi)), not reasons, "; ".join(reasons))

@@ -19,9 +19,12 @@ from labrig.analysis.photo_noise import (
     BayerNoise,
     JpegCoding,
     JpegNoise,
+    PoissonGaussian,
+    SensorNoise,
     bayer_raw_sigma,
     demosaic_density_noise,
     estimate_code_sigma,
+    fit_poisson_gaussian,
     jpeg_density_noise,
     linear_density_noise,
     srgb8_density_noise,
@@ -50,12 +53,16 @@ class Prepared:
     #: the noise per spatial frequency at the skin's level: a JPEG's (8-bit JPEG input, ``kind`` "JPEG"), or a
     #: bilinear demosaic's where its mosaic shows (8-bit input without a JPEG model, ``kind`` "demosaic")
     jpeg_noise: JpegNoise | None = None
+    #: which noise model the density noise comes from, in words
+    noise_model: str = ""
 
     def describe(self) -> list[str]:
         unit = "codes" if self.encoding.endswith("8") else "of full scale"
         lines = [f"skin map: {self.skin.describe()}",
                  f"noise: {', '.join(f'{s:.3g}' for s in self.code_sigma)} {unit} (R, G, B); median density noise "
                  f"on the skin {self.median_noise():.3g}"]
+        if self.noise_model:
+            lines.append(f"noise model: {self.noise_model}")
         if self.basis is not None:
             lines.append(f"basis: {self.basis.describe()}")
         lines += [f"note: {n}" for n in self.notes + self.skin.notes]
@@ -85,13 +92,14 @@ def _srgb_encode(rgb: np.ndarray) -> np.ndarray:
     return np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.maximum(rgb, 0.0031308) ** (1 / 2.4) - 0.055)
 
 
-def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None,
-           mosaic: bool = False) -> tuple[np.ndarray, np.ndarray, BayerNoise | None]:
+def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None, mosaic: bool = False,
+           linear: SensorNoise | PoissonGaussian | None = None) -> tuple[np.ndarray, np.ndarray, BayerNoise | None]:
     """(density noise per pixel, noise in the file's units per channel, the Bayer mosaic found or None).
 
     ``mosaic``: look for a bilinear demosaic's signature on ``where`` (8-bit input): where it shows, the white
     estimate reads the demosaic's low-passed noise near the rounding floor, and the noise per pixel is eq. (2)'s
-    (:func:`~labrig.analysis.photo_noise.bayer_raw_sigma`) with the output's rounding."""
+    (:func:`~labrig.analysis.photo_noise.bayer_raw_sigma`) with the output's rounding. ``linear``: linear input's
+    noise variance per pixel (the camera's calibration) or its fit a x + b; without it the white level."""
     if encoding.startswith("srgb") and encoding.endswith("8"):
         v = _srgb_encode(rgb) * 255.0
         bayer = bayer_raw_sigma(v, where) if mosaic else None
@@ -102,14 +110,41 @@ def _noise(rgb: np.ndarray, encoding: str, where: np.ndarray | None,
         else:
             sig = estimate_code_sigma(v, where)
         return srgb8_density_noise(rgb, sig), np.maximum(sig, 1 / np.sqrt(12)), bayer
+    if linear is not None:
+        var = linear.variance if isinstance(linear, SensorNoise) else linear.variance(rgb)
+        # var(-ln y) = var(y) / y^2 (first order, the delta method)
+        dn = linear_density_noise(rgb, np.sqrt(np.clip(var, 0.0, None)))
+        on = np.all(np.isfinite(var), axis=-1) & (True if where is None else np.asarray(where, bool))
+        sig = np.sqrt(np.median(var[on], axis=0)) if on.any() else np.sqrt(np.nanmedian(var.reshape(-1, 3), 0))
+        return dn, sig, None
     sig = estimate_code_sigma(rgb, where)
     return linear_density_noise(rgb, np.maximum(sig, 1e-6)), sig, None
+
+
+def _linear_model(x: np.ndarray, sensor: SensorNoise | None,
+                  usable: np.ndarray | None) -> tuple[SensorNoise | PoissonGaussian | None, str, str | None]:
+    """Linear input's noise model: (the model or None for the white level, the model in words, a note or None)."""
+    if sensor is not None:
+        if not isinstance(sensor, SensorNoise):
+            raise InputError(f"sensor must be a SensorNoise, got {type(sensor).__name__}", name="sensor")
+        if sensor.variance.shape != x.shape:
+            raise InputError(f"the sensor noise has shape {sensor.variance.shape}, the image {x.shape}",
+                             name="sensor")
+        return sensor, ("the sensor's noise per pixel from " + sensor.source + ": var = x/K + (sigma_r/K)^2 + "
+                        "1/12 counts^2 through the dark, the PP/PS split and the white reference"), None
+    pg = fit_poisson_gaussian(x, usable)
+    if pg.identified:
+        return pg, pg.describe(), None
+    return None, "one white level per channel (Immerkaer 1996)", (
+        "the image's signal-dependent noise a x + b is not identified (" + pg.reason + "): the white noise level "
+        "regularizes the edit")
 
 
 def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis: str | tuple = "ica",
             mask: np.ndarray | None = None, usable: np.ndarray | None = None, region: Any = None,
             pixel_mm: float | None = None, faces: Any = None, rng: int = 0, white: Any = None,
-            chroma_subsampling: str | None = None, jpeg: JpegCoding | None = None) -> Prepared:
+            chroma_subsampling: str | None = None, jpeg: JpegCoding | None = None,
+            sensor: SensorNoise | None = None) -> Prepared:
     """Noise, skin map and basis for ``rgb`` (linear (H, W, 3)).
 
     ``basis``: "ica" (ICA on the skin, used only when :func:`choose_basis` accepts it), "default",
@@ -121,10 +156,22 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
     (:func:`~labrig.analysis.photo_noise.jpeg_density_noise`, at the skin's median colour) regularizes the edit.
     Other 8-bit sRGB input is searched for a bilinear Bayer demosaic's signature on the skin
     (:func:`~labrig.analysis.photo_noise.bayer_raw_sigma`): where it shows, the noise per pixel is eq. (2)'s there and
-    its noise per frequency (:func:`~labrig.analysis.photo_noise.demosaic_density_noise`) regularizes the edit."""
+    its noise per frequency (:func:`~labrig.analysis.photo_noise.demosaic_density_noise`) regularizes the edit.
+    Linear input (16-bit, a session's diffuse): the sensor's noise per pixel, from ``sensor`` (the camera's
+    calibration carried to the image: ``labrig.pipeline.pair_images(variance=True)``) or else fitted to the image
+    (var = a x + b, :func:`~labrig.analysis.photo_noise.fit_poisson_gaussian`), or where that fit is not identified
+    one white level (said in the notes)."""
     x = np.asarray(rgb, dtype=np.float64)
     notes: list[str] = []
-    dn0, _, _ = _noise(x, encoding, None)
+    eight = encoding.startswith("srgb") and encoding.endswith("8")
+    lin: SensorNoise | PoissonGaussian | None = None
+    if eight:
+        model = "8-bit sRGB: the codes' noise through the sRGB curve (eq. 1)"
+    else:
+        lin, model, note = _linear_model(x, sensor, usable)
+        if note:
+            notes.append(note)
+    dn0, _, _ = _noise(x, encoding, None, linear=lin)
     close_up = pixel_mm is not None and max(x.shape[:2]) * pixel_mm < FACE_MIN_MM
     if close_up:
         # A field of view narrower than a face holds no face: whatever the detector finds there is skin texture.
@@ -152,7 +199,7 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
     if not np.any(sk.weight > 0):
         raise InputError("no skin found in the image (the skin weight is 0 everywhere): give --mask FILE with the "
                          "skin region, or check the image shows skin under neutral light", name="INPUT")
-    dn, sig, bayer = _noise(x, encoding, sk.weight >= 1.0, mosaic=jpeg is None and encoding == "srgb8")
+    dn, sig, bayer = _noise(x, encoding, sk.weight >= 1.0, mosaic=jpeg is None and encoding == "srgb8", linear=lin)
     if pixel_mm is not None and not close_up:
         warn = check_scale(pixel_mm, found)
         if warn:
@@ -174,6 +221,7 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
             # (at most about 100 000 of them)
             lv = x[core]
             jn = jpeg_density_noise(jpeg.on(x, core), np.maximum(lv[:: max(1, lv.shape[0] // 100_000)], 1e-4), sig)
+            model = "JPEG: its quantization tables' noise per spatial frequency"
             notes.append("JPEG noise per spatial frequency (its quantization tables" + (
                 f", chroma {chroma_subsampling}: no pigment signal above a quarter cycle per pixel" if jpeg.subsampled
                 else "") + ") regularizes the edit")
@@ -181,6 +229,7 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
         # found on the skin's core (bayer_raw_sigma needs 400 pixels of it): eq. (2)'s noise at the core's colours
         lv = x[sk.weight >= 1.0]
         jn = demosaic_density_noise(bayer.raw_sigma, np.maximum(lv[:: max(1, lv.shape[0] // 100_000)], 1e-4))
+        model = "8-bit sRGB demosaiced bilinearly: the photosites' noise low-passed (photo_noise eq. 2)"
         notes.append("the image was demosaiced bilinearly from a Bayer mosaic (its signature found on the skin): "
                      "its noise is the photosites' (" + ", ".join(f"{s:.2g}" for s in bayer.raw_sigma) + " codes, "
                      "R, G, B) low-passed, so fine detail holds less noise than the per-pixel level above; that noise "
@@ -192,7 +241,7 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
     if method == "components":
         choice = _choose(x, sk, basis, region, rng)
     return Prepared(rgb=x, encoding=encoding, density_noise=dn, code_sigma=sig, skin=sk, basis=choice,
-                    notes=tuple(notes), chroma_subsampling=chroma_subsampling, jpeg_noise=jn)
+                    notes=tuple(notes), chroma_subsampling=chroma_subsampling, jpeg_noise=jn, noise_model=model)
 
 
 def centred_basis(centred: Any, weight: np.ndarray, *, region: Any = None, rng: int = 0) -> tuple[BasisChoice, Any]:

@@ -86,12 +86,16 @@ def report_face(rep: Any, session: Any, specs: dict[str, Any], truth: Any, *, se
     from labrig.retouch import centred_basis, prepare, retouch
     from labrig.ui.figures_components import components_figure
 
-    pi = pair_images(session, skin_pairs[-1])
+    pi = pair_images(session, skin_pairs[-1], variance=True)
     # The path of `labrig translucency SESSION.h5` (labrig.retouch): the diffuse is divided by the white
     # reference (white 1), the skin map finds the skin, the basis comes from superpixels with R and B centred
     # on their tile (channels compared at one point) under the one basis policy, the edit runs on the skin.
     pi_c = pair_images(session, skin_pairs[-1], centre=True)
-    prep = prepare(pi.diffuse, "linear16", basis="default", usable=pi.valid, pixel_mm=pi.pixel_mm, white=np.ones(3))
+    from labrig.analysis.photo_noise import SensorNoise
+
+    sensor = None if pi.diffuse_var is None else SensorNoise(pi.diffuse_var, str(pi.noise_source))
+    prep = prepare(pi.diffuse, "linear16", basis="default", usable=pi.valid, pixel_mm=pi.pixel_mm, white=np.ones(3),
+                   sensor=sensor)
     choice, sep_ica = centred_basis(pi_c, prep.skin.weight, rng=seed)
     prep = dataclasses.replace(prep, basis=choice)
     if sep_ica is not None:

@@ -87,7 +87,8 @@ def test_session_pair_input_is_split_and_normalized(tmp_path, scenes, capsys):
     spec[10:20, 10:30] = 0.3
     path = tmp_path / "s.h5"
     pair_session(path, dif * white, spec * white, white, eps=0.002)
-    d, s, pixel, usable, centred = _load_session(str(path), None)
+    d, s, pixel, usable, centred, sensor = _load_session(str(path), None)
+    assert sensor is None  # no camera calibration in the session
     assert centred is None  # only asked for by an ICA separation
     assert usable is None  # nothing saturated
     assert pixel == pytest.approx(P)

@@ -351,7 +351,7 @@ class AppState:
         self.sample = sample
         self.extinction = extinction
         self.lock = threading.RLock()
-        diffuse, specular, encoding, file_pixel, usable, _c, img = load_input(path, extinction, False, sample)
+        diffuse, specular, encoding, file_pixel, usable, _c, img, sensor = load_input(path, extinction, False, sample)
         self.img = img
         self.specular = specular
         self.encoding = encoding
@@ -379,7 +379,7 @@ class AppState:
         # (a session's diffuse is divided by its white reference already: its white is 1, as the CLI takes it)
         base = prepare(diffuse, encoding, method="components", basis="default", usable=usable,
                        pixel_mm=self.pixel_mm, chroma_subsampling=chroma, white=np.ones(3) if img is None else None,
-                       jpeg=None if img is None else img.jpeg)
+                       jpeg=None if img is None else img.jpeg, sensor=sensor)
         self.rng = rng
         self.runs: list[RegionRun] = []
         est_choice = self.run_ica(base, None)

@@ -178,7 +178,8 @@ def _load_session(path: str, extinction: float | None, centred: bool = False, sa
     """PP/PS pairs of a session -> (diffuse, specular) normalized by the white reference's diffuse, pixel_mm,
     mask of usable pixels (see :func:`labrig.pipeline.pair_images`; repeats are averaged), and with
     ``centred`` the same pairs with Bayer R and B centred on their tiles (PairImages, for the basis
-    estimate; else None)."""
+    estimate; else None), and the diffuse's sensor noise from the session's camera calibration
+    (:class:`labrig.analysis.photo_noise.SensorNoise`, or None without one)."""
 
     import numpy as np
 
@@ -207,12 +208,17 @@ def _load_session(path: str, extinction: float | None, centred: bool = False, sa
             raise ArchiveError("the session holds no white reference (kind 'white') to normalize by", path=path)
         # the caller's extinction, when given, instead of the session's calibration
         view = session if extinction is None else _WithExtinction(session, float(extinction))
-        img = pair_images(view, pairs)
+        img = pair_images(view, pairs, variance=True)
         img_c = pair_images(view, pairs, centre=True) if centred else None
     n_bad = int(np.count_nonzero(~img.valid))
     print(f"session {path}: {len(pairs)} PP/PS pair(s) of sample {pairs[0].sample}, extinction {img.extinction:g}, {img.pixel_mm:g} mm/px "
           f"(2x2 binned); {n_bad} saturated or unreferenced pixel(s) left unchanged")
-    return img.diffuse, img.specular, img.pixel_mm, (None if n_bad == 0 else img.valid), img_c
+    sensor = None
+    if img.diffuse_var is not None:
+        from labrig.analysis.photo_noise import SensorNoise
+
+        sensor = SensorNoise(img.diffuse_var, str(img.noise_source))
+    return img.diffuse, img.specular, img.pixel_mm, (None if n_bad == 0 else img.valid), img_c, sensor
 
 
 class _WithExtinction:
@@ -231,19 +237,19 @@ class _WithExtinction:
 
 def load_input(path: str, extinction: float | None = None, centred: bool = False, sample: str | None = None):
     """-> (diffuse, specular or None, encoding, pixel_mm or None, mask of usable pixels or None, centred pairs or
-    None, the decoded Image or None for a session)."""
+    None, the decoded Image or None for a session, a session's sensor noise from its camera calibration or None)."""
     from labrig.imageio import read_image
 
     if path.lower().endswith((".h5", ".hdf5")):
-        diffuse, specular, pixel_mm, usable, img_c = _load_session(path, extinction, centred, sample)
-        return diffuse, specular, "linear16", pixel_mm, usable, img_c, None
+        diffuse, specular, pixel_mm, usable, img_c, sensor = _load_session(path, extinction, centred, sample)
+        return diffuse, specular, "linear16", pixel_mm, usable, img_c, None, sensor
     img = read_image(path)
     if img.orientation != 1:
         print(f"{path}: EXIF orientation {img.orientation} applied")
     if img.profile is not None and not img.profile.lower().startswith("srgb"):
         print(f"{path}: colour profile {img.profile!r} converted to linear sRGB"
               + (f"; {img.n_out_of_gamut} pixel(s) lie outside sRGB" if img.n_out_of_gamut else ""))
-    return img.rgb, None, img.encoding, img.pixel_mm, None, None, img
+    return img.rgb, None, img.encoding, img.pixel_mm, None, None, img, None
 
 
 def _separate(diffuse, basis, centred=None, region=None):
@@ -377,7 +383,8 @@ def run(args: argparse.Namespace) -> int:
     _check_files(args)
     whole = args.mask == "all"
     ica = args.method == "components" and args.basis == "ica"
-    diffuse, specular, encoding, file_pixel, usable, centred, img = load_input(args.input, args.extinction, ica, args.sample)
+    diffuse, specular, encoding, file_pixel, usable, centred, img, sensor = load_input(args.input, args.extinction, ica,
+                                                                                       args.sample)
     pixel_mm = args.pixel_mm if args.pixel_mm is not None else file_pixel
     if pixel_mm is None or not pixel_mm > 0:
         from labrig.faces import scale_hint
@@ -407,7 +414,7 @@ def run(args: argparse.Namespace) -> int:
                                          basis_arg, region, max_gain)
     else:
         image, comps, info = _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits,
-                                        basis_arg, region, max_gain, img, centred)
+                                        basis_arg, region, max_gain, img, centred, sensor)
     enc = encoding if encoding in ("linear16", "srgb8", "srgb16") else "linear16"
     jpeg = args.output.lower().endswith((".jpg", ".jpeg"))
     if jpeg:
@@ -443,7 +450,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits, basis, region, max_gain,
-               img=None, centred=None):
+               img=None, centred=None, sensor=None):
     """The default: only the skin, through labrig.retouch (the path the demo and the app take)."""
     import numpy as np
 
@@ -457,7 +464,7 @@ def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_
                    usable=usable, region=region, pixel_mm=pixel_mm,
                    chroma_subsampling=None if img is None else img.chroma_subsampling,
                    jpeg=None if img is None else img.jpeg,
-                   white=np.ones(3) if img is None else None)
+                   white=np.ones(3) if img is None else None, sensor=sensor)
     if session_ica:
         import dataclasses
 

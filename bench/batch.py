@@ -3,9 +3,14 @@ photons/s and time to a target error with 1 and 2 workers, and the overhead per 
 run on one machine.
 
     python bench/batch.py [--sessions 8] [--repeats 3] [--photons 400000] [--json] [--fits-only]
+                          [--rig [--rig-sessions 8]]
 
 The PSF sessions are small simulated spots (tests/_labrig_testing/batch_sessions.py: 64 x 64 px, 3 exposures,
-two lit channels), fitted with fit-psf's defaults (dipole, 64 walkers, the convergence stop). Serial is
+two lit channels), fitted with fit-psf's defaults (dipole, 64 walkers, the convergence stop); this part is the
+quick one (CI smoke). ``--rig`` adds, in the same run and on the same cluster, sessions as ``labrig run psf-spot
+--rig sim`` makes them (make_rig_psf_session: 640 x 480 RGGB, phantom_0.5, red, green and blue lines, each
+bracketed to the noise floor with its darks), where reading the frames and making each profile (HDR merge, spot
+centre, radial profile) costs more CPU than the default fit: their ratio is reported beside the small one's. Serial is
 labrig.psf_archive.fit_session per session in this process (labrig fit-psf); batch is labrig.batch.fit_sessions
 on an embedded LocalCluster started beforehand (its start-up is reported apart). Serial and batch alternate over
 ``--repeats`` repetitions (fresh copies of the sessions each time), so a burst of load elsewhere hits both; the
@@ -112,6 +117,33 @@ def _batch(client: Any, paths: list[str], log: Any) -> tuple[float, float, int]:
     return wall, sum(w1[k] - w0[k] for k in w1 if k in w0) + time.process_time() - c0, out["fits"]
 
 
+def _fit_rows(c: Any, fresh: list[Path], tmp: Path, repeats: int, tag: str, log: Any) -> list[dict[str, float]]:
+    """Serial and batch over copies of ``fresh``, alternating over ``repeats``: one row per repetition."""
+    rows: list[dict[str, float]] = []
+    for rep in range(repeats):
+        row: dict[str, float] = {}
+        for which in (("serial", "batch") if rep % 2 == 0 else ("batch", "serial")):
+            paths = _copies(fresh, tmp, f"{tag}{which}{rep}")
+            wall, cpu, n = _serial(paths) if which == "serial" else _batch(c, paths, log)
+            row.update({f"{which}_s": wall, f"{which}_cpu_s": cpu, "fits": n})
+        row["ratio"] = row["serial_s"] / row["batch_s"]
+        rows.append(row)
+    return rows
+
+
+def _summary(rows: list[dict[str, float]]) -> dict[str, Any]:
+    ratios = [r["ratio"] for r in rows]
+    med = statistics.median
+    return dict(fits=int(rows[0]["fits"]), repeats=len(rows), fit_speedup_2_workers=round(med(ratios), 2),
+                fit_speedup_min=round(min(ratios), 2), fit_speedup_max=round(max(ratios), 2),
+                ratios=[round(x, 2) for x in ratios],
+                serial_s=round(med(r["serial_s"] for r in rows), 2), batch_s=round(med(r["batch_s"] for r in rows), 2),
+                serial_cores_used=round(med(r["serial_cpu_s"] / r["serial_s"] for r in rows), 2),
+                batch_cores_used=round(med(r["batch_cpu_s"] / r["batch_s"] for r in rows), 2),
+                cpu_per_fit_serial=round(med(r["serial_cpu_s"] for r in rows) / rows[0]["fits"], 3),
+                cpu_per_fit_batch=round(med(r["batch_cpu_s"] for r in rows) / rows[0]["fits"], 3))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sessions", type=int, default=8)
@@ -119,9 +151,11 @@ def main() -> int:
     ap.add_argument("--photons", type=int, default=400_000)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--fits-only", action="store_true", help="the PSF fits and their controls, no Monte Carlo")
+    ap.add_argument("--rig", action="store_true", help="also sessions as `labrig run psf-spot --rig sim` makes them")
+    ap.add_argument("--rig-sessions", type=int, default=8, help="how many with --rig [8]")
     a = ap.parse_args()
 
-    from _labrig_testing.batch_sessions import make_psf_session
+    from _labrig_testing.batch_sessions import make_psf_session, make_rig_psf_session
     from distributed import Client, LocalCluster
 
     from labrig.batch import MALLOC_TRIM, USER_MALLOC_TRIM, connect
@@ -135,25 +169,23 @@ def main() -> int:
     devnull = open(os.devnull, "w")  # the progress lines are not the figures
     try:
         fresh = [make_psf_session(tmp / f"fresh{i}.h5", i, mua=0.02 + 0.01 * (i % 5)) for i in range(a.sessions)]
+        rig = [make_rig_psf_session(tmp / f"rig{i}.h5", i) for i in range(a.rig_sessions if a.rig else 0)]
         _warm_fits()
         _serial(_copies(fresh[:1], tmp, "warm"))  # the first fit's one-time costs out of the clock
 
         t0 = time.perf_counter()
-        rows: list[dict[str, float]] = []
         with connect(None, workers=2, dashboard=None, log=devnull) as cl:
             c = cl.client
             c.gather(c.map(_noop, range(4)))  # the workers are up
             c.run(_warm_fits)
             res["cluster_start_s"] = round(time.perf_counter() - t0, 2)
             _batch(c, _copies(fresh[:2], tmp, "warmb"), devnull)  # each worker's first fit out of the clock
-            for rep in range(a.repeats):
-                row: dict[str, float] = {}
-                for tag in (("serial", "batch") if rep % 2 == 0 else ("batch", "serial")):
-                    paths = _copies(fresh, tmp, f"{tag}{rep}")
-                    wall, cpu, n = _serial(paths) if tag == "serial" else _batch(c, paths, devnull)
-                    row.update({f"{tag}_s": wall, f"{tag}_cpu_s": cpu, "fits": n})
-                row["ratio"] = row["serial_s"] / row["batch_s"]
-                rows.append(row)
+            rows = _fit_rows(c, fresh, tmp, a.repeats, "small", devnull)
+            if rig:
+                _serial(_copies(rig[:1], tmp, "warmr"))  # the large frames' first merge and profile out of the clock
+                _batch(c, _copies(rig[:2], tmp, "warmrb"), devnull)
+                res["rig"] = _summary(_fit_rows(c, rig, tmp, a.repeats, "rig", devnull))
+                res["rig"]["sessions"] = len(rig)
             # overhead per task: trivial tasks, in a burst and one after another
             n = 400
             t0 = time.perf_counter()
@@ -247,16 +279,7 @@ def main() -> int:
         devnull.close()
         shutil.rmtree(tmp, ignore_errors=True)
 
-    ratios = [r["ratio"] for r in rows]
-    res.update(fits=int(rows[0]["fits"]), repeats=len(rows), fit_speedup_2_workers=round(statistics.median(ratios), 2),
-               fit_speedup_min=round(min(ratios), 2), fit_speedup_max=round(max(ratios), 2),
-               serial_s=round(statistics.median(r["serial_s"] for r in rows), 2),
-               batch_s=round(statistics.median(r["batch_s"] for r in rows), 2),
-               serial_cores_used=round(statistics.median(r["serial_cpu_s"] / r["serial_s"] for r in rows), 2),
-               batch_cores_used=round(statistics.median(r["batch_cpu_s"] / r["batch_s"] for r in rows), 2),
-               cpu_per_fit_serial=round(statistics.median(r["serial_cpu_s"] for r in rows) / rows[0]["fits"], 3),
-               cpu_per_fit_batch=round(statistics.median(r["batch_cpu_s"] for r in rows) / rows[0]["fits"], 3),
-               load_end=_load())
+    res.update(_summary(rows), load_end=_load())
     if a.json:
         print(json.dumps(res))
         return 0
@@ -264,10 +287,17 @@ def main() -> int:
     print(f"PSF fits: {res['fits']} fits over {res['sessions']} sessions, {res['repeats']} alternating repetitions: "
           f"serial {res['serial_s']} s, 2 workers {res['batch_s']} s (medians): {res['fit_speedup_2_workers']}x "
           f"(spread {res['fit_speedup_min']}-{res['fit_speedup_max']}x; target >= 1.8x); each: "
-          + ", ".join(f"{r['ratio']:.2f}x" for r in rows))
+          + ", ".join(f"{x:.2f}x" for x in res["ratios"]))
     print(f"  cores used (CPU s / wall s) serial {res['serial_cores_used']}, batch {res['batch_cores_used']} (workers "
           f"and client); CPU s per fit serial {res['cpu_per_fit_serial']}, batch {res['cpu_per_fit_batch']}; "
           f"cluster start-up {res['cluster_start_s']} s apart")
+    if "rig" in res:
+        r = res["rig"]
+        print(f"PSF fits on rig-size sessions (640 x 480, 3 lines): {r['fits']} fits over {r['sessions']} sessions: "
+              f"serial {r['serial_s']} s, 2 workers {r['batch_s']} s (medians): {r['fit_speedup_2_workers']}x (spread "
+              f"{r['fit_speedup_min']}-{r['fit_speedup_max']}x); each: " + ", ".join(f"{x:.2f}x" for x in r["ratios"]))
+        print(f"  cores used serial {r['serial_cores_used']}, batch {r['batch_cores_used']}; CPU s per fit (reading "
+              f"and profile included) serial {r['cpu_per_fit_serial']}, batch {r['cpu_per_fit_batch']}")
     print(f"  controls: the fits alone (no session I/O) on 2 plain processes {res['ceiling_ratio']}x one (spread "
           f"{res['ceiling_spread']}; what the cores give now), CPU s per fit {res['ceiling_cpu_per_fit_one']} alone, "
           f"{res['ceiling_cpu_per_fit_two']} two at once; the batch on a LocalCluster with Dask's default settings "

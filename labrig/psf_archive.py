@@ -4,7 +4,7 @@ One place for the layout ``/analysis/psf/<capture>/<channel>/<model>`` (:func:`f
 as stored (``settings_json``, read back by :func:`fit_settings`), fitting a session's PSF captures
 (:func:`fit_session`, used by ``labrig fit-psf SESSION.h5`` and the demo) and reading the fitted PSF of a
 sample back as a :class:`labrig.analysis.translucency.PSFSpec` (:func:`fitted_spec`, used by
-``labrig translucency --source-psf SESSION.h5:SAMPLE`` and the demo). It stays one module (~650 lines): the
+``labrig translucency --source-psf SESSION.h5:SAMPLE`` and the demo). It stays one module (~830 lines): the
 fits' layout, fingerprints and records are written by plan -> run -> write here and read back here, so the
 two sides cannot drift; the absolute calibration's archive side (its private helpers) belongs to that path.
 """

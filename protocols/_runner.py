@@ -15,6 +15,8 @@ from __future__ import annotations
 import signal
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -109,6 +111,8 @@ class Runner:
         self.progress = progress
         self.handle_sigint = handle_sigint
         self._pause_requested = False
+        self._defer = False  # inside the runner's own archive writes: a SIGTERM/SIGHUP waits for them (_deferred)
+        self._pending: tuple[str, int] | None = None
         self.ctx = Context(rig, session, operator, session_kind=spec.session_kind, budget_mj=spec.budget_mj,
                            progress=progress, pause_check=self._safe_point)
         used = session.calibration("laser_energy")
@@ -118,6 +122,10 @@ class Runner:
     # -- pause ---------------------------------------------------------------------------------------
     def _on_sigint(self, signum: int, frame: Any) -> None:
         if self._pause_requested:  # a second Ctrl-C: stop now (the laser guard switches lasers off)
+            if self._defer:  # once the runner's own record is written (_deferred)
+                self.rig.lasers_off()
+                self._pending = ("Ctrl-C", signal.SIGINT)
+                return
             raise KeyboardInterrupt
         self._pause_requested = True
         print("\npause requested: stopping at the next safe point (Ctrl-C again to stop now)",
@@ -167,7 +175,38 @@ class Runner:
         from labrig.drivers.laser_guard import all_lasers_off
 
         all_lasers_off()  # first, whatever the process was doing
+        if self._defer:  # the runner is writing the step's record: raise once that write is whole
+            self._pending = (signal.Signals(signum).name, signum)
+            return
         raise Interrupted(signal.Signals(signum).name, signum)
+
+    @contextmanager
+    def _deferred(self) -> Iterator[None]:
+        """The runner's own records between a step's body (begin, state, stats, finish): a SIGTERM or SIGHUP
+        there switches the lasers off at once and is raised when the block ends, so the step's record is whole
+        and the interrupt is handled as one inside the step (the session aborted, the resume command said).
+        The step's body is not deferred: its captures commit atomically and a signal stops it at once."""
+        self._defer = True
+        try:
+            yield
+        finally:
+            self._defer = False
+        if self._pending is not None:
+            why, signum = self._pending
+            self._pending = None
+            raise Interrupted(why, signum)
+
+    def _interrupted(self, step_id: str | None, err: KeyboardInterrupt) -> Interrupted:
+        """A Ctrl-C, SIGTERM or SIGHUP: lasers off, the running step failed, the session aborted; the
+        Interrupted to raise, with the session and what it keeps."""
+        why = err.why if isinstance(err, Interrupted) else "Ctrl-C"
+        self.rig.lasers_off()
+        if step_id is not None and self.session.step(step_id).status == "running":
+            self.session.finish_step(step_id, status="failed", reason=f"interrupted ({why})")
+        self._abort(f"interrupted ({why})")
+        path = None if self.session.path is None else str(self.session.path)
+        return Interrupted(why, err.signum if isinstance(err, Interrupted) else signal.SIGINT, path,
+                           len(self.session.captures()))
 
     def run(self) -> str:
         """Run to completion; returns the session status ("complete" or "aborted")."""
@@ -197,28 +236,29 @@ class Runner:
             if rec is not None and rec.status in ("done", "skipped"):
                 continue
             replay = None
-            if first:
-                # Resuming. Inside a step whose attempt committed its decisions with its captures: that
-                # attempt continues, its captures stay, and the step runs again from its start taking every
-                # decision the attempt committed from the record (Context.once), so that it goes on at the
-                # next capture. Otherwise begin_step supersedes the unfinished attempt's captures and the
-                # step is taken again. Either way the simulated world continues from where that step (or
-                # the last finished one) started, and from each recorded decision's state, so frames replay
-                # exactly.
-                first = False
-                replay = attempt_log(self.session, st.id)
-                self._restore(self.session.calibration(f"sim_state/{st.id}")
-                              or self.session.calibration("sim_state/_last"))
-            self.ctx.step_id = st.id
-            if replay is not None:
-                self.session.begin_step(st.id, continue_attempt=True)
-            else:
-                self.session.begin_step(st.id)
-                state = self._world_state()
-                if state is not None:
-                    self.session.set_calibration(f"sim_state/{st.id}", state)
-            self.ctx.begin_attempt(st.id, self.session.step(st.id).attempts, replay)
             try:
+                with self._deferred():
+                    if first:
+                        # Resuming. Inside a step whose attempt committed its decisions with its captures: that
+                        # attempt continues, its captures stay, and the step runs again from its start taking
+                        # every decision the attempt committed from the record (Context.once), so that it goes
+                        # on at the next capture. Otherwise begin_step supersedes the unfinished attempt's
+                        # captures and the step is taken again. Either way the simulated world continues from
+                        # where that step (or the last finished one) started, and from each recorded decision's
+                        # state, so frames replay exactly.
+                        first = False
+                        replay = attempt_log(self.session, st.id)
+                        self._restore(self.session.calibration(f"sim_state/{st.id}")
+                                      or self.session.calibration("sim_state/_last"))
+                    self.ctx.step_id = st.id
+                    if replay is not None:
+                        self.session.begin_step(st.id, continue_attempt=True)
+                    else:
+                        self.session.begin_step(st.id)
+                        state = self._world_state()
+                        if state is not None:
+                            self.session.set_calibration(f"sim_state/{st.id}", state)
+                    self.ctx.begin_attempt(st.id, self.session.step(st.id).attempts, replay)
                 st.step.run(self.ctx)
             except Pause as err:
                 self.session.finish_step(st.id, status="failed", reason=str(err))
@@ -231,23 +271,25 @@ class Runner:
                 self._save_stats()
                 continue
             except KeyboardInterrupt as err:
-                why = err.why if isinstance(err, Interrupted) else "Ctrl-C"
-                self.rig.lasers_off()
-                self.session.finish_step(st.id, status="failed", reason=f"interrupted ({why})")
-                self._abort(f"interrupted ({why})")
-                path = None if self.session.path is None else str(self.session.path)
-                raise Interrupted(why, err.signum if isinstance(err, Interrupted) else signal.SIGINT, path,
-                                  len(self.session.captures())) from None
+                raise self._interrupted(st.id, err) from None
             except (DeviceError, LabrigError) as err:
                 self.session.finish_step(st.id, status="failed", reason=f"{type(err).__name__}: {err}")
                 self._abort(f"{type(err).__name__}: {err}")
                 raise
-            state = self._world_state()
-            if state is not None:  # before finish_step: a kill in between reruns this step from its own state
-                self.session.set_calibration("sim_state/_last", state)
-            self._save_stats()
-            self.session.finish_step(st.id, status="done")
-        self.session.set_status("complete")
+            try:
+                with self._deferred():
+                    state = self._world_state()
+                    if state is not None:  # before finish_step: a kill in between reruns this step from its state
+                        self.session.set_calibration("sim_state/_last", state)
+                    self._save_stats()
+                    self.session.finish_step(st.id, status="done")
+            except KeyboardInterrupt as err:  # a signal that waited for the step's record (the step is done)
+                raise self._interrupted(st.id, err) from None
+        try:
+            with self._deferred():
+                self.session.set_status("complete")
+        except Interrupted:  # the signal came as the run completed: nothing is left to stop
+            pass
         return "complete"
 
     def _save_stats(self) -> None:

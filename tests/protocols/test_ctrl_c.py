@@ -21,10 +21,15 @@ def signal_a_run(out: Path, sig: int) -> tuple[int, str, str]:
                              "--no-progress"], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while not (out.with_name(out.name + ".wal") / "parts").is_dir() and time.monotonic() < deadline:
+        # signal once the journal holds a committed capture (a fixed delay let a loaded machine's run be signalled
+        # before its first capture, so there was nothing to keep), then a little more so one may be in flight
+        journal = out.with_name(out.name + ".wal") / "journal.jsonl"
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and proc.poll() is None:
+            if journal.is_file() and '"op":"capture"' in journal.read_text(errors="replace"):
+                break
             time.sleep(0.05)
-        time.sleep(1.5)  # let it capture something
+        time.sleep(0.3)
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
@@ -60,3 +65,42 @@ def test_sigterm_and_sighup_say_what_was_kept_and_how_to_resume(tmp_path: Path, 
     with open_session(out) as s:
         assert s.status == "aborted" and name in (s.status_reason or "")
         assert s.verify() == [] and len(s.captures()) >= 1
+
+
+@pytest.mark.parametrize("where", ["finish_step", "begin_step", "set_calibration"])
+def test_a_term_signal_between_steps_is_handled_as_one_inside_a_step(tmp_path: Path, monkeypatch, where: str) -> None:
+    """SIGTERM while the runner writes a step's own record (begin, world state, stats, finish), not inside the
+    step's body: the write completes, then the run stops as for a signal inside a step (the session aborted with
+    the signal named, the running step failed, the captures kept, the resume command said). Before, the
+    Interrupted left with no session path (the message lacked `labrig resume ...`) and the step's record could be
+    cut; a loaded machine met it in about one run in five."""
+    import os
+
+    from labrig.archive.core import Session
+    from labrig.protocols import load_protocol, run_protocol
+    from labrig.protocols._runner import Interrupted
+    from labrig.rig import load_rig
+
+    real = getattr(Session, where)
+    calls = {"n": 0}
+
+    def hooked(self, *args, **kwargs):  # the signal arrives inside the runner's record write
+        calls["n"] += 1
+        if calls["n"] == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Session, where, hooked)
+    out = tmp_path / "s.h5"
+    with pytest.raises(Interrupted) as e:
+        run_protocol(load_protocol("phantom-series"), load_rig("sim"), out, progress=False)
+    monkeypatch.setattr(Session, where, real)
+    err = e.value
+    assert err.why == "SIGTERM" and err.exit_code == 143 and err.session_path == str(out)
+    assert f"labrig resume {out}" in err.advice()
+    with open_session(out) as s:
+        assert s.status == "aborted" and "SIGTERM" in (s.status_reason or "")
+        assert s.verify() == []
+        assert s.current_step is None  # no step left running: the one that was is failed or done
+        assert len(s.captures()) == err.n_captures
+        assert all(r.status in ("done", "failed", "pending") for r in s.steps)

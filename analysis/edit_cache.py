@@ -124,6 +124,12 @@ _RINGS: OrderedDict[tuple, np.ndarray] = OrderedDict()
 _RADII: OrderedDict[tuple, tuple] = OrderedDict()
 
 
+#: The replica's self-check, per working dtype: its first change may differ from the engine's (same dtype) by at
+#: most this fraction of the planes' largest value, else the engine runs every change. float64: the export's
+#: operations (1e-12; 2e-15 measured). float32, a preview for display only: the two paths round differently
+#: (6e-7 of full scale measured on the 1 MP astronaut against the float64 engine), and 1e-5 in linear light moves
+#: an 8-bit sRGB code by at most 1e-5 * 12.92 * 255 = 0.03 (sRGB's steepest slope, IEC 61966-2-1's 12.92).
+CHECK_TOLERANCE = {np.dtype(np.float64): 1e-12, np.dtype(np.float32): 1e-5}
 #: Transforms of fewer points than this run on one thread. A preview's transforms are small (the 1 MP astronaut's
 #: skin box is 266 x 265, a probe's quarter 257^2: 0.5 to 2 ms each), and splitting them over the engine's
 #: FFT_WORKERS threads bought nothing at load 4-5 on 2 CPUs (a basis change 134 -> 130 ms, a drag's step 80 -> 68
@@ -853,7 +859,8 @@ class SkinEditCache:
                 # engine changed since would show here), else the engine runs every change from now on
                 ref = self._engine_change(bs, tgt)
                 self.checked = True
-                if not float(np.max(np.abs(dplan - ref))) <= 1e-12 * float(np.max(np.abs(ref))):
+                tol = CHECK_TOLERANCE.get(self.wdt, 1e-12)
+                if not float(np.max(np.abs(dplan - ref))) <= tol * float(np.max(np.abs(ref))):
                     self.replica = False
                     dplan = ref
         _lru_put(self._changes, key, dplan, self.keep)

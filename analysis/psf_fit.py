@@ -155,6 +155,11 @@ def sampler_version(sampler: str = "mixture", move: str = "de", target_ess: floa
 # ---------------------------------------------------------------------------------------------------------
 
 
+#: The least squares' residual per bin where the model is not finite (:func:`_lsq_core`): a wall, far above any
+#: profile's residual in its sds, that a step of the polish backs away from.
+LSQ_WALL = 1e8
+
+
 def _lsq_core(prob: Problem, n_grid: int = 9, n_starts: int = 3):
     """Multi-start grid (amplitude profiled linearly) then Levenberg-style polish in log parameters."""
     q = len(prob.free_idx)
@@ -178,7 +183,11 @@ def _lsq_core(prob: Problem, n_grid: int = 9, n_starts: int = 3):
     def resid(x):
         m = prob.shape(x[:q])
         amp = math.exp(x[q]) if free_amp else 1.0
-        return (prob.y - amp * m) / prob.sig
+        out = (prob.y - amp * m) / prob.sig
+        # where the model cannot be evaluated (a table's edge inside the prior box: the mc model at mu_a/mu_s'
+        # beyond its rows), a wall of residual LSQ_WALL, not NaN, which a step or finite-difference Jacobian of
+        # scipy's least_squares cannot take (it raised on one skin seed in twenty)
+        return np.where(np.isfinite(out), out, LSQ_WALL)
 
     best = None
     # polish the few best grid points (degenerate shapes have long valleys with local minima on bounds)

@@ -222,7 +222,9 @@ def camera_noise(session: Any) -> tuple[float, float, str] | None:
     if not (np.isfinite(g) and g > 0 and np.isfinite(r) and r >= 0):
         raise ArchiveError(f"the session's camera calibration has e_per_count {g!r} and read_noise_e {r!r}; both "
                            "must be finite, e_per_count > 0", path=str(session.path))
-    return g, r, f"the session's camera calibration ({g:g} e-/count at unit gain, read noise {r:g} e-)"
+    src = cal.get("source")  # where the rig file's values came from (labrig.rig.NOISE_SOURCES), if recorded
+    src_words = f"; source: {src}" if src else ""
+    return g, r, f"the session's camera calibration ({g:g} e-/count at unit gain, read noise {r:g} e-{src_words})"
 
 
 def _count_var(frame: np.ndarray, black: float, gain: float, cam: tuple[float, float, str]) -> np.ndarray:

@@ -71,9 +71,14 @@ KIND_KEYS: dict[str, frozenset[str]] = {
     "rotator": frozenset({"extinction_ratio", "parallel_deg", "candidate_ports"}),
     # beam_waist_mm: the spot's 1/e^2 radius, recorded with the rig for the PSF fit
     "laser": frozenset({"line", "wavelength_nm", "channels", "max_mw_phantom", "max_mw_subject", "beam_waist_mm"}),
-    # resolution: [width, height] in pixels, for the free-disk check before a run (labrig/ui/commands/_disk.py)
-    "camera": frozenset({"pixel_mm", "exposure_range_s", "resolution"}),
+    # resolution: [width, height] in pixels, for the free-disk check before a run (labrig/ui/commands/_disk.py);
+    # noise: the sensor's noise calibration ([devices.CAMERA.noise], CameraNoise), recorded in every session
+    "camera": frozenset({"pixel_mm", "exposure_range_s", "resolution", "noise"}),
 }
+
+#: the keys of a camera's ``[devices.CAMERA.noise]`` table, and where a noise calibration may come from
+NOISE_KEYS = ("e_per_count", "read_noise_e", "source", "at_gain", "reference")
+NOISE_SOURCES = ("datasheet", "EMVA 1288 report", "photon transfer", "simulator")
 
 #: the rig file schema this labrig writes and reads (``schema = N`` at the top of the file; absent: 1)
 RIG_SCHEMA = 1
@@ -113,6 +118,79 @@ class LaserLine:
 
 
 @dataclass(frozen=True)
+class CameraNoise:
+    """The camera's noise calibration as its rig file states it (``[devices.CAMERA.noise]``).
+
+    The sensor model is EMVA 1288 (release 4.0, sec. 2.2): a pixel of mean ``mu_e`` electrons reads
+    ``y = (n_e + read noise) / K + black`` counts with K electrons per count at the gain used, so
+    ``var y = (y - black) / K + (sigma_r / K)^2`` (+ 1/12 of quantization). ``e_per_count`` is K at ``at_gain``
+    as the datasheet or report states it; sessions record K at unit gain (K(g) = K(1) / g), as the sessions'
+    "camera" calibration and :func:`labrig.pipeline.camera_noise` read it.
+    """
+
+    e_per_count: float  # electrons per count at ``at_gain``, as stated
+    read_noise_e: float  # read noise, electrons r.m.s. (input-referred, the same at every gain)
+    source: str  # one of NOISE_SOURCES
+    at_gain: float = 1.0  # the analogue gain (factor) ``e_per_count`` was stated at
+    reference: str = ""  # the report, datasheet revision or date, in words
+
+    @property
+    def e_per_count_unit_gain(self) -> float:
+        return self.e_per_count * self.at_gain
+
+    def calibration(self, camera: str) -> dict[str, Any]:
+        """The session's "camera" calibration: K at unit gain, the read noise, and where they came from."""
+        return {"e_per_count": self.e_per_count_unit_gain, "read_noise_e": self.read_noise_e,
+                "source": self.source, "stated_e_per_count": self.e_per_count, "stated_at_gain": self.at_gain,
+                "reference": self.reference or None, "stated_in": f"rig file [devices.{camera}.noise]"}
+
+
+def _camera_noise(table: Any, camera: str, source: str, where: Lines) -> CameraNoise:
+    """Validate a camera's ``noise`` table; every error names the key, its line and the fix."""
+    head = f"[devices.{camera}.noise]"
+    line = where.table(f"devices.{camera}.noise") or where.table(f"devices.{camera}")
+
+    def bad(msg: str, key: str | None = None) -> ConfigError:
+        at = where.key_after(line, key) if key is not None else line
+        return ConfigError(f"{head} {msg}" if not msg.startswith(head) else msg, source=source, line=at)
+
+    if not isinstance(table, dict):
+        raise bad(f"must be a table: e_per_count = K (electrons per count), read_noise_e = sigma (electrons), "
+                  f"source = one of {list(NOISE_SOURCES)}")
+    if (msg := unknown_key(table, NOISE_KEYS, head)) is not None:
+        raise bad(f"{msg}; fix or remove it", sorted(set(table) - set(NOISE_KEYS))[0])
+    for key in ("e_per_count", "read_noise_e", "source"):
+        if key not in table:
+            raise bad(f"needs {key} (e_per_count: the conversion gain, electrons per count, at at_gain (default "
+                      f"1); read_noise_e: the read noise in electrons r.m.s.; source: one of {list(NOISE_SOURCES)})")
+
+    def number(key: str, lo: float, hi: float, *, lo_open: bool, what: str) -> float:
+        v = table[key]
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and (
+            (v > lo) if lo_open else (v >= lo)) and v <= hi
+        if not ok:
+            raise bad(f"{key} = {v!r}; give {what}", key)
+        return float(v)
+
+    k = number("e_per_count", 0.0, 1e5, lo_open=True, what="the conversion gain in electrons per count, a number "
+               "> 0 (e.g. 5.0; a datasheet's 0.2 counts/e- is 5.0 e-/count)")
+    r = number("read_noise_e", 0.0, 1e4, lo_open=False, what="the read noise in electrons r.m.s., a number >= 0 "
+               "(e.g. 2.5)")
+    g = number("at_gain", 0.0, 1e4, lo_open=True, what="the analogue gain factor e_per_count was stated at, "
+               "> 0 (1 = unit gain; 6 dB is 2.0)") if "at_gain" in table else 1.0
+    src = table["source"]
+    canon = {s.lower(): s for s in NOISE_SOURCES}
+    if not isinstance(src, str) or src.strip().lower() not in canon:
+        raise bad(f"source = {src!r}; say where the values came from: one of {list(NOISE_SOURCES)}", "source")
+    ref = table.get("reference", "")
+    if not isinstance(ref, str):
+        raise bad(f"reference = {ref!r} must be a string (the report or datasheet, e.g. \"EMVA 1288 report "
+                  "2026-03, s/n 1234\")", "reference")
+    return CameraNoise(e_per_count=k, read_noise_e=r, source=canon[src.strip().lower()], at_gain=g,
+                       reference=ref)
+
+
+@dataclass(frozen=True)
 class RigConfig:
     name: str
     devices: Mapping[str, DeviceConfig]
@@ -123,6 +201,8 @@ class RigConfig:
     simulation: Mapping[str, Any] | None
     text: str
     source: str
+    #: the camera's noise calibration as the rig states it, or None
+    camera_noise: CameraNoise | None = None
 
     @property
     def simulated(self) -> bool:
@@ -241,11 +321,14 @@ def parse_rig(text: str, source: str = "<rig>", *, stored: bool = False) -> RigC
             isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 100_000 for v in res)):
         raise fail(f"devices.{cams[0]}: resolution = {res!r}; give the frame's [width, height] in pixels "
                    "(e.g. [6000, 4000])", f"[devices.{cams[0]}]", "resolution")
+    noise_table = devices[cams[0]].options.get("noise")
+    noise = None if noise_table is None else _camera_noise(noise_table, cams[0], source, where)
     sim = doc.get("simulation")
     if sim is not None and not isinstance(sim, dict):
         raise fail("[simulation] must be a table", "[simulation]")
     return RigConfig(name=str(rig.get("name", source)), devices=devices, lines=lines, camera=cams[0],
-                     rotator=analyzer, pixel_mm=float(pixel_mm), simulation=sim, text=text, source=source)
+                     rotator=analyzer, pixel_mm=float(pixel_mm), simulation=sim, text=text, source=source,
+                     camera_noise=noise)
 
 
 def frame_size(config: RigConfig, world_config: Any = None) -> tuple[int, int] | None:

@@ -52,7 +52,20 @@ def start_session(spec: ProtocolSpec, rig: Any, path: str | Path | None, *, oper
         session.add_instrument(name, asdict(ident))
     for sid, sample in spec.samples.items():
         session.add_sample(sid, sample.kind, **sample.attrs)
+    record_camera_noise(session, rig.config)
     return session
+
+
+def record_camera_noise(session: Any, rig_config: RigConfig) -> bool:
+    """Record the camera's noise calibration as the rig states it (``[devices.CAMERA.noise]``) as the session's
+    "camera" calibration (K at unit gain, read noise, source); the translucency tools
+    (:func:`labrig.pipeline.camera_noise`) and the PSF fit model the pixel noise from it. A session that has one
+    keeps it (a resume, or one recorded otherwise); a rig that states none records nothing. True if recorded."""
+    noise = rig_config.camera_noise
+    if noise is None or session.calibration("camera") is not None:
+        return False
+    session.set_calibration("camera", noise.calibration(rig_config.camera))
+    return True
 
 
 def run_protocol(spec: ProtocolSpec, rig_config: RigConfig, path: str | Path | None, *, operator: Any = None,
@@ -120,6 +133,7 @@ def _resume(session: Any, path: str | Path, *, operator: Any, progress: bool, ha
         for sid, sample in spec.samples.items():
             if sid not in known:
                 session.add_sample(sid, sample.kind, **sample.attrs)
+        record_camera_noise(session, rig_config)  # a kill before start_session recorded it
         session.set_status("running")
         _, frames, seconds = dry_run(spec)
         runner = Runner(spec, rig, session, _operator_for(rig, operator, spec),

@@ -205,7 +205,9 @@ class SimCamera(Camera):
 
 _KNOWN_KEYS = {"world", "serial", "dng_folder", "dropped_frames", "faults", "readout_s",
                # keys of the rig's device table that are not the camera's own settings
-               "kind", "driver", "pixel_mm", "port"}
+               "kind", "driver", "pixel_mm", "port",
+               # the noise calibration the rig states (labrig.rig.CameraNoise), recorded in the session only
+               "noise"}
 
 
 def from_config(name: str, cfg: dict[str, Any]) -> SimCamera:

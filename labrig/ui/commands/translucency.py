@@ -411,7 +411,7 @@ def run(args: argparse.Namespace) -> int:
                           source="--uncertainty")
     if whole:
         image, comps, info = _edit_frame(args, diffuse, specular, usable, centred, source, target, pixel_mm, edits,
-                                         basis_arg, region, max_gain)
+                                         basis_arg, region, max_gain, sensor)
     else:
         image, comps, info = _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_mm, edits,
                                         basis_arg, region, max_gain, img, centred, sensor)
@@ -519,8 +519,10 @@ def _edit_skin(args, diffuse, specular, encoding, usable, source, target, pixel_
     return image, comps, info
 
 
-def _edit_frame(args, diffuse, specular, usable, centred, source, target, pixel_mm, edits, basis, region, max_gain):
-    """``--mask all``: the whole frame is skin (a close-up, the simulated face)."""
+def _edit_frame(args, diffuse, specular, usable, centred, source, target, pixel_mm, edits, basis, region, max_gain,
+                sensor=None):
+    """``--mask all``: the whole frame is skin (a close-up, the simulated face). It regularizes with one white
+    level per map (``--noise``, else each map's own estimate), not the sensor's noise model: it says so."""
     import numpy as np
 
     from labrig.analysis.skin_edit import capped_targets
@@ -537,6 +539,12 @@ def _edit_frame(args, diffuse, specular, usable, centred, source, target, pixel_
     pads = sorted({f.radius_px for fl in res.filters.values() for f in fl if not f.skipped})
     info = [f"method: {res.method} on the whole frame; padding radius {pads or [0]} px; skipped channels: "
             f"{sum(f.skipped for fl in res.filters.values() for f in fl)}"]
+    if args.noise is not None:
+        info.append(f"noise model: one white level, --noise {args.noise:g}")
+    else:
+        info.append("noise model: one white level per map, estimated from the map itself (--mask all)"
+                    + ("" if sensor is None else f"; {sensor.source} is not used on this path: --mask auto or a "
+                       "mask FILE models the sensor's noise per pixel from it"))
     comps = {"diffuse": res.diffuse}
     if "hemoglobin" in res.components:
         comps["hemoglobin"] = res.components["hemoglobin"]

@@ -122,7 +122,11 @@ def check_survivor(path: Path, logs: list[Path]) -> str:
             assert steps[sid].status == "done"
         nxt = next(sid for sid in W.STEPS if sid not in done) if len(done) < len(W.STEPS) else None
         allowed = {running, None} if running is not None else {None, nxt}
-        assert s.current_step in allowed, (s.current_step, allowed, last)
+        # (seen once, 2026-12-25, a fresh clone's suite at load 10: 's04' against {'s00', None} after an END, not
+        # reproduced in 15 runs since; the message now carries what is needed to tell the logs from the file)
+        assert s.current_step in allowed, (s.current_step, allowed, last, {r.id: r.status for r in s.steps},
+                                           sorted(caps), [(lg.name, lg.read_text() if lg.exists() else None)
+                                                          for lg in logs])
         if s.status == "complete":
             assert any(e[0] == "COMPLETE" for e in ev) or last == "END"
     return last

@@ -324,6 +324,7 @@ def spot_centre(image: ArrayLike, valid: ArrayLike | None = None, *, pattern: st
     w2 = 2.0 * float(window_px) ** 2
     good_f = (~(~(ok & np.isfinite(img)) & ~sat)).astype(float)  # 0 at invalid pixels of any channel
     h, wd = shape
+    cols_f, rows_f = cols.astype(float), rows.astype(float)
     for _ in range(max_iter):
         # symmetric support: weight a sample by the validity at its mirror point about the current centre
         # (bilinear in the valid mask, so the excluded set is the exact mirror of the invalid one)
@@ -340,7 +341,9 @@ def spot_centre(image: ArrayLike, valid: ArrayLike | None = None, *, pattern: st
         if s <= 0:
             raise InputError("the spot vanished inside the centring window; check valid/saturated masks",
                              name="image")
-        nx, ny = float(np.dot(g, cols) / s), float(np.dot(g, rows) / s)
+        # einsum, not np.dot: a dot of this size (10^5 samples, every iteration) is threaded by OpenBLAS, whose
+        # threads then spin-wait between calls (twice the CPU of a capture's profiles under two BLAS threads)
+        nx, ny = float(np.einsum("i,i->", g, cols_f) / s), float(np.einsum("i,i->", g, rows_f) / s)
         done = math.hypot(nx - x, ny - y) < tol_px
         x, y = nx, ny
         if done:
@@ -464,11 +467,12 @@ def radial_profile(mosaic: ArrayLike, variance: ArrayLike | None, valid: ArrayLi
         rb, yb = rs[take], vs[take]
         rbar, ybar = float(rb.mean()), float(yb.mean())
         dr = rb - rbar
-        sxx = float(np.dot(dr, dr))
-        slope = float(np.dot(dr, yb - ybar)) / sxx if sxx > 0 else 0.0
+        # einsum, not np.dot: the outer bins' dots (10^4 samples) are threaded by OpenBLAS (see spot_centre)
+        sxx = float(np.einsum("i,i->", dr, dr))
+        slope = float(np.einsum("i,i->", dr, yb - ybar)) / sxx if sxx > 0 else 0.0
         res = yb - ybar - slope * dr
         dof = n - 2 if sxx > 0 else n - 1
-        s_sc = math.sqrt(float(np.dot(res, res)) / max(dof, 1)) / math.sqrt(n)
+        s_sc = math.sqrt(float(np.einsum("i,i->", res, res)) / max(dof, 1)) / math.sqrt(n)
         s_no = math.sqrt(float(vv[take].sum())) / n if vv is not None else float("nan")
         sig = s_sc if vv is None else max(s_sc, s_no)
         if texture and ybar != 0:

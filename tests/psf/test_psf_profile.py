@@ -223,3 +223,73 @@ def test_bin_average_removes_curvature_bias():
     assert abs(naive["mua"] / th[0] - 1) > 0.008
     assert abs(averaged["mua"] / th[0] - 1) < 0.004
     assert abs(averaged["musp"] / th[1] - 1) < 0.003
+
+
+class _DotNumpy:
+    """numpy with einsum's dot products done by np.dot (BLAS), as spot_centre and radial_profile did before."""
+
+    def __getattr__(self, name):
+        return getattr(np, name)
+
+    @staticmethod
+    def einsum(spec, a, b):
+        assert spec == "i,i->"
+        return np.dot(a, b)
+
+
+def _rig_size_spot(seed=3):
+    """A noisy dipole spot on a 640 x 480 mosaic (the simulated rig's camera), saturated core and a glint."""
+    rng = np.random.default_rng(seed)
+    img = render(lambda r: 1e9 * DIPOLE.profile(r, np.array([0.05, 1.5])), (321.3, 238.7), (480, 640), 0.05, q=1)
+    noisy = img + rng.normal(0, 1.0, img.shape) * np.sqrt(img + 1.0)
+    sat = noisy >= 0.3 * noisy.max()
+    valid = ~sat
+    valid[250:253, 300:304] = False
+    return np.minimum(noisy, 0.3 * noisy.max()), img + 1.0, valid, sat
+
+
+def test_centre_and_bins_without_blas_dots_equal_them_to_rounding(monkeypatch):
+    # the dots of spot_centre's iteration and of the bins' line fits are einsum sums, not np.dot: at 10^4-10^5
+    # samples OpenBLAS threads np.dot, and its threads' spin-waits doubled a capture's profile CPU under two
+    img, var, valid, sat = _rig_size_spot()
+    new_c = pp.spot_centre(img, valid, pattern="RGGB", channel="G", saturated=sat)
+    new_p = pp.radial_profile(img, var, valid, "RGGB", "G", new_c, 0.05)
+    monkeypatch.setattr(pp, "np", _DotNumpy())
+    old_c = pp.spot_centre(img, valid, pattern="RGGB", channel="G", saturated=sat)
+    old_p = pp.radial_profile(img, var, valid, "RGGB", "G", new_c, 0.05)
+    assert math.hypot(new_c[0] - old_c[0], new_c[1] - old_c[1]) < 1e-9
+    assert new_p.r_mm.size == old_p.r_mm.size > 30
+    np.testing.assert_array_equal(new_p.value, old_p.value)
+    for a, b in ((new_p.sigma, old_p.sigma), (new_p.sigma_scatter, old_p.sigma_scatter),
+                 (new_p.r_sd_mm, old_p.r_sd_mm)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
+
+
+_THREADS_SCRIPT = """
+import sys, numpy as np
+sys.path.insert(0, sys.argv[1])
+import test_psf_profile as t
+from labrig.analysis import psf_profile as pp
+img, var, valid, sat = t._rig_size_spot()
+c = pp.spot_centre(img, valid, pattern="RGGB", channel="R", saturated=sat)
+p = pp.radial_profile(img, var, valid, "RGGB", "R", c, 0.05)
+print(repr(c), p.sigma.tobytes().hex(), p.r_sd_mm.tobytes().hex())
+"""
+
+
+def test_profile_is_the_same_under_one_and_two_blas_threads():
+    # np.dot split its sum over OpenBLAS's threads, so the centre moved at rounding with their number (a batch
+    # worker runs one, the serial command two) and an MCMC chain then diverged from it; einsum's sums do not
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = []
+    for n in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": n}
+        run = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, str(Path(__file__).parent)], env=env,
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        out.append(run.stdout)
+    assert out[0] == out[1]

@@ -228,6 +228,21 @@ def from_config(name: str, cfg: dict[str, Any]) -> SimCamera:
         if not math.isclose(px, world.config.optics.pixel_mm, rel_tol=1e-9):
             raise ConfigError(f"devices.{name}: pixel_mm = {px} but the simulated world's optics have "
                               f"{world.config.optics.pixel_mm} mm; make them agree")
+    noise = cfg.get("noise")
+    if isinstance(noise, dict) and str(noise.get("source", "")).strip().lower() == "simulator":
+        # a rig that says its noise calibration is the simulator's must state this world's sensor (a
+        # [simulation] world_config with another sensor needs its own values)
+        sensor = world.config.sensor
+        try:
+            k1 = float(noise["e_per_count"]) * float(noise.get("at_gain", 1.0))
+            read = float(noise["read_noise_e"])
+        except (KeyError, TypeError, ValueError):
+            k1, read = math.nan, math.nan  # the rig's own check names the key
+        if not (math.isclose(k1, sensor.e_per_count, rel_tol=1e-9)
+                and math.isclose(read, sensor.read_noise_e, rel_tol=1e-9, abs_tol=1e-12)):
+            raise ConfigError(f"devices.{name}.noise: e_per_count = {k1:g} (at unit gain), read_noise_e = {read:g} "
+                              f"with source \"simulator\", but the simulated world's sensor has "
+                              f"{sensor.e_per_count:g} e-/count and {sensor.read_noise_e:g} e-; make them agree")
     drops = cfg.get("dropped_frames", [])
     if not isinstance(drops, (list, tuple)):
         raise ConfigError(f"devices.{name}: dropped_frames must be a list of capture indices")

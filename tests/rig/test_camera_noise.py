@@ -155,3 +155,22 @@ def test_labrig_run_then_translucency_says_the_noise_model(tmp_path: Path, capsy
     text = capsys.readouterr().out
     assert "noise model: one white level per map, estimated from the map itself (--mask all)" in text
     assert ("is not used on this path" in text) == stated
+
+
+def test_the_simulator_as_source_must_state_the_worlds_sensor(tmp_path: Path) -> None:
+    import dataclasses
+    import json
+
+    from labrig.errors import RigOpenError
+    from labrig.sim.config import WorldConfig
+
+    cfg = WorldConfig()
+    cfg = dataclasses.replace(cfg, sensor=dataclasses.replace(cfg.sensor, width=64, height=48, e_per_count=2.0))
+    world = tmp_path / "world.toml"
+    world.write_text(cfg.to_toml(), encoding="utf-8")
+    text = SIM.replace("instant = true", f"instant = true\nworld_config = {json.dumps(str(world))}", 1)
+    with pytest.raises(RigOpenError, match=r"camera.noise: e_per_count = 5 .* sensor has 2 e-/count .*make them"):
+        open_rig(parse_rig(text, "r.toml")).close()
+    # a datasheet's values on the simulated rig are the user's to state (e.g. to try a wrong one)
+    open_rig(parse_rig(text.replace('source = "simulator"', 'source = "datasheet"'), "r.toml")).close()
+    open_rig(parse_rig(text.replace("e_per_count = 5.0 ", "e_per_count = 2.0 "), "r.toml")).close()

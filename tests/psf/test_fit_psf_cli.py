@@ -135,7 +135,9 @@ def test_session_mode_writes_and_skips(tmp_path, capsys):
     assert not again["fitted"] and again["skipped"][0]["analysis"] == where
     # (an exponential cannot describe a dipole spot: the fit is recorded, and says so with exit 3; issue 15)
     assert main(["fit-psf", str(path), "--seed", "2", "--model", "exponential"]) == 3
-    assert len(json.loads(capsys.readouterr().out)["fitted"]) == 1
+    captured = capsys.readouterr()
+    assert len(json.loads(captured.out)["fitted"]) == 1
+    assert "not adequate" in captured.err and "note:" not in captured.err  # not simulated: no world's model to name
 
 
 def test_session_mode_without_psf_captures(tmp_path, capsys):

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -276,8 +277,63 @@ def run_session(args: argparse.Namespace) -> int:
     for e in failed:
         print(f"labrig fit-psf: warning: {e['capture']} {e['channel']}: " + "; ".join(e.get("warnings") or []),
               file=sys.stderr)
+    hint = simulated_transport_hint(args.session, args.model, model_settings(args), failed)
+    if hint:
+        print(f"labrig fit-psf: note: {hint}", file=sys.stderr)
     if failed and not args.accept_warnings:
         print(f"labrig fit-psf: exit {EXIT_CHECKS}: {len(failed)} fit(s) did not pass their checks; pass "
               "--accept-warnings to accept them", file=sys.stderr)
         return EXIT_CHECKS
     return 0
+
+
+def simulated_transport_hint(session_path: str, model: str, settings: dict[str, Any],
+                             failed: list[dict[str, Any]]) -> str | None:
+    """On a simulated session, the model that is the world's own for the fits that were not adequate: the world
+    renders each sample's spot by exact transport (the ``mc`` model of the sample's g and n on its own Monte
+    Carlo tables, sim/render_parts.py ``sample_model``), so the dipole, or ``mc`` at another (g, n), is a
+    different model there and the adequacy checks are right to flag it (docs/physics.md section 15, "Adequacy
+    on the simulated rig's own spot"). None where the session is not simulated, every fit was adequate, or
+    the fits already used the world's model."""
+    inadequate = [e for e in failed if any(str(w).startswith("not adequate") for w in e.get("warnings") or [])]
+    if not inadequate:
+        return None
+    from labrig.session import open_session
+
+    with open_session(session_path) as s:
+        if not s.sim_config:
+            return None
+        from labrig.sim.config import WorldConfig
+
+        world = WorldConfig.from_toml(s.sim_config)
+        caps = {c.name: c for c in s.captures(kind="psf")}
+    if (getattr(world.render, "transport", "exact") or "exact") != "exact":
+        return None
+    waist = {line.name: line.waist_mm for line in world.lasers}
+    wanted: dict[tuple[str, float, float, float | None], list[str]] = {}
+    for e in inadequate:
+        cap = caps.get(e["capture"])
+        if cap is None or cap.sample is None:
+            continue
+        if cap.sample not in world.sample_ids():  # a sample the world does not hold: nothing to suggest
+            continue
+        smp = world.sample(cap.sample)
+        if smp.psf_model != "dipole" or smp.psf_theta is not None:  # an explicit shape model: not exact transport
+            continue
+        w = waist.get(str(cap.attrs.get("line")))
+        if model == "mc" and math.isclose(settings.get("g", -1.0), smp.g) and math.isclose(settings.get("n", -1.0),
+                                                                                             smp.n):
+            continue  # the world's own model already: the misfit is elsewhere
+        wanted.setdefault((smp.id, smp.g, smp.n, w), []).append(f"{e['capture']} {e['channel']}")
+    if not wanted:
+        return None
+    parts = []
+    for (sid, g, n, w), fits in wanted.items():
+        opt = f"--model mc --g {g:g} --n {n:g}" + ("" if w is None else f" --beam-waist-mm {w:g}")
+        parts.append(f"{sid} ({', '.join(fits)}): {opt}")
+    what = "the dipole (diffusion)" if model == "dipole" else f"{model}"
+    if model == "mc":
+        what = f"mc at g {settings.get('g'):g}, n {settings.get('n'):g}"
+    return (f"this session is simulated: its world renders each sample's spot by exact transport (Monte Carlo) at "
+            f"the sample's own g and n, which {what} is not, so these adequacy warnings are expected; the world's "
+            "own model is " + "; ".join(parts))

@@ -16,8 +16,18 @@ quantization's). EMVA 1288 steps the exposure over a uniform field; a session ha
 is not uniform (vignetting, the white's illumination, the colour channels' quantum efficiencies), so each pair's
 pixels are binned by level, per colour-filter site, and each bin is a point of the curve. The sum and the
 difference of two frames of equal variance are uncorrelated, so binning by the mean does not bias the variance
-of the difference. Pixels above 70 % of the range above black are left out (sec. 6.3 fits up to 70 % of
-saturation), and pixels whose difference is a 6-sigma outlier (a defect or a hot pixel).
+of the difference. The line is fitted by least squares weighted by each point's sampling variance, 2 var^2 / n
+for n pixels, with var the line's own value, reweighted three times: weighted by the measured variance instead,
+a point read low weighs more and the slope comes out low by about 4 / n (1 % with bins of 400 pixels; for
+chi-square X of k degrees of freedom E[1/X] / E[1/X^2] = k - 4). Pixels above 70 % of the range above black are
+left out (sec. 6.3 fits up to 70 % of saturation), and pixels whose difference is a 6-sigma outlier (a defect or a
+hot pixel).
+
+A session without a dark capture of two frames at a gain (a white reference and PSF brackets: one dark frame per
+exposure) pairs its two shortest dark frames of that gain instead. Their difference cancels the offset's fixed
+pattern but not the dark signal's change between the two exposures (dark current and its non-uniformity, times
+the exposures' difference), which the shortest keep small: 0.015 e- mean on the simulated sensor at 1 and 4 ms,
+against 6.25 e-^2 of read noise variance. Without any, the dark variance is the fit's intercept.
 
 :func:`photon_transfer` does it; ``labrig calibrate-camera SESSION.h5`` prints it, compares it with the
 calibration the session recorded, and with ``--record`` stores it as the session's "camera" calibration.
@@ -39,6 +49,7 @@ MAX_FRACTION = 0.70
 LEVEL_BINS = 12  # level bins per colour-filter site and frame pair
 MIN_BIN_PIXELS = 200
 QUANTIZATION_VAR = 1.0 / 12.0  # counts^2 (EMVA 1288 sec. 2.2, sigma_q^2)
+FIT_ITERATIONS = 3  # reweightings of the photon transfer line by its own variance (module notes)
 
 
 @dataclass(frozen=True)
@@ -142,7 +153,7 @@ def _pair_stat(ca: Any, i: int, cb: Any, j: int, dark: bool, dark_mean: np.ndarr
                 continue
             dd = d[keep]
             means.append(float(np.mean(m[keep])) - black)
-            vars_.append(0.5 * float(np.mean((dd - dd.mean()) ** 2)))  # EMVA 1288 eq. 62
+            vars_.append(0.5 * float(np.var(dd, ddof=1)))  # EMVA 1288 eq. 62 (unbiased: over n - 1)
             ns.append(n)
             continue
         mk, dk = m[keep], d[keep]
@@ -157,13 +168,38 @@ def _pair_stat(ca: Any, i: int, cb: Any, j: int, dark: bool, dark_mean: np.ndarr
                 continue
             db = dk[sel]
             means.append(float(np.mean(mk[sel])) - off)
-            vars_.append(0.5 * float(np.mean((db - db.mean()) ** 2)))
+            vars_.append(0.5 * float(np.var(db, ddof=1)))
             ns.append(n)
     if not means:
         return None
     name = ca.name if ca.name == cb.name else f"{ca.name}+{cb.name}"
     return PairStat(name, (i, j), float(pf["exposure_s"][i]), float(pf["gain"][i]), dark,
                     np.asarray(means), np.asarray(vars_), np.asarray(ns))
+
+
+def _cross_darks(caps: list[Any], paired_gains: set[float]) -> list[PairStat]:
+    """Where a gain has no dark capture of two frames: one pair of its two shortest single dark frames (two
+    captures, same gain and black level, different exposures; module notes). Their difference holds the dark
+    signal's change between the two exposures, dark current times the exposures' difference, as if it were
+    temporal noise: the shortest are taken, where it is least (5 e-/s over 3 ms on the simulated sensor)."""
+    by: dict[tuple[float, float], list[tuple[float, Any, int]]] = {}
+    for c in caps:
+        if c.kind != "dark":
+            continue
+        pf = c.per_frame
+        for i in range(c.n_frames):
+            g = round(float(pf["gain"][i]), 6)
+            if g not in paired_gains:
+                by.setdefault((g, float(pf["black_level"][i])), []).append((float(pf["exposure_s"][i]), c, i))
+    out = []
+    for frames in by.values():
+        if len(frames) < 2:
+            continue
+        (_ta, a, i), (_tb, b, j) = sorted(frames, key=lambda f: (f[0], f[1].name, f[2]))[:2]
+        st = _pair_stat(a, i, b, j, True, None)
+        if st is not None:
+            out.append(st)
+    return out
 
 
 def photon_transfer(session: Any) -> PhotonTransfer:
@@ -185,6 +221,7 @@ def photon_transfer(session: Any) -> PhotonTransfer:
             st = _pair_stat(a, i, b, j, True, None)
             if st is not None:
                 darks.append(st)
+    darks += _cross_darks(caps, {round(p.gain, 6) for p in darks})
     bright: list[PairStat] = []
     # a step's lit captures of one sample: its repeats are captures of their own (a pair's repeats = 2)
     steps: dict[tuple, list[Any]] = {}
@@ -214,6 +251,8 @@ def photon_transfer(session: Any) -> PhotonTransfer:
         notes.append(f"frames at gains {gains}: only gain {gain:g}'s are used")
     bright = [p for p in bright if p.gain == gain]
     darks_g = [p for p in darks if p.gain == gain]
+    notes += [f"no dark capture of two frames: the dark pair is {p.capture}'s shortest frames, of two exposures "
+              "(the dark current's change between them is read as noise)" for p in darks_g if "+" in p.capture]
     mu = np.concatenate([p.mean for p in bright])
     v = np.concatenate([p.var for p in bright])
     n = np.concatenate([p.n for p in bright]).astype(np.float64)
@@ -221,9 +260,11 @@ def photon_transfer(session: Any) -> PhotonTransfer:
         wd = np.concatenate([p.n for p in darks_g]).astype(np.float64)
         v0 = float(np.sum(wd * np.concatenate([p.var for p in darks_g])) / np.sum(wd))
         v0_se = v0 * np.sqrt(2.0 / np.sum(wd))  # a variance of N normal values: sd = var sqrt(2 / N)
-        # var_i - v0 = s mu_i, weighted by var(v_i) = 2 v_i^2 / n_i
-        w = n / (2.0 * v**2)
-        s = float(np.sum(w * mu * (v - v0)) / np.sum(w * mu**2))
+        # var_i - v0 = s mu_i, weighted by var(v_i) = 2 var_i^2 / n_i, var_i the line's (module notes)
+        s = float(np.sum(mu * (v - v0)) / np.sum(mu**2))
+        for _ in range(FIT_ITERATIONS):
+            w = n / (2.0 * np.maximum(v0 + s * mu, QUANTIZATION_VAR) ** 2)
+            s = float(np.sum(w * mu * (v - v0)) / np.sum(w * mu**2))
         resid = v - v0 - s * mu
         dof = max(len(mu) - 1, 1)
         s_se = float(np.sqrt(max(float(np.sum(w * resid**2)) / dof, 1.0) / np.sum(w * mu**2)))
@@ -233,10 +274,12 @@ def photon_transfer(session: Any) -> PhotonTransfer:
     else:
         notes.append("no dark pair (a dark capture of >= 2 frames): the dark variance is the fit's intercept, "
                      "known only as well as the lit levels spread")
-        w = n / (2.0 * v**2)
         a = np.stack([np.ones_like(mu), mu], -1)
-        cov = np.linalg.inv(a.T @ (w[:, None] * a))
-        v0, s = (cov @ (a.T @ (w * v))).tolist()
+        v0, s = np.linalg.lstsq(a, v, rcond=None)[0].tolist()
+        for _ in range(FIT_ITERATIONS):
+            w = n / (2.0 * np.maximum(v0 + s * mu, QUANTIZATION_VAR) ** 2)
+            cov = np.linalg.inv(a.T @ (w[:, None] * a))
+            v0, s = (cov @ (a.T @ (w * v))).tolist()
         resid = v - v0 - s * mu
         scale = max(float(np.sum(w * resid**2)) / max(len(mu) - 2, 1), 1.0)
         v0_se, s_se = float(np.sqrt(cov[0, 0] * scale)), float(np.sqrt(cov[1, 1] * scale))

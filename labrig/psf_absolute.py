@@ -30,9 +30,9 @@ as stated by the user. They add in quadrature into the width of a log-normal pri
 ln A ~ N(0, sd_ln^2) (docs/physics.md, "The amplitude prior").
 
 The pixel noise comes from a camera noise model (the session's "camera" calibration or the command line's
-gain and read noise); without one, from the photon transfer of the session's white reference: the
-frame-to-frame variance of repeated frames against their mean level, var = mean/K + read^2 in counts, K the
-electrons per count (J. R. Janesick, Photon Transfer, SPIE Press 2007, ch. 5).
+gain and read noise); without one, from the photon transfer of the session's own repeated frames
+(:func:`labrig.photon_transfer.photon_transfer`, EMVA 1288 sec. 6.3: the white reference's repeats, a pair's
+repeats and the darks; ``labrig calibrate-camera`` prints the same numbers).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from typing import Any
 from labrig.errors import ArchiveError, InputError
 
 __all__ = ["fresnel_t_in", "white_psf_capture", "incident_rate", "absolute_profile", "power_reading",
-           "photon_transfer", "WhiteCalibration", "white_calibration", "AmplitudePrior", "amplitude_prior",
+           "WhiteCalibration", "white_calibration", "AmplitudePrior", "amplitude_prior",
            "check_reflectance", "parse_reflectance", "POWER_SPREAD_MAX"]
 
 #: the most relative spread (max - min) / mean of one capture's per-frame laser power readings taken as readback
@@ -159,57 +159,6 @@ def parse_reflectance(text: str) -> tuple[float, float | None]:
     return check_reflectance(s)
 
 
-def photon_transfer(cap: Any, *, read_counts: float = 0.0) -> tuple[float, float]:
-    """(electrons per count at unit gain, read noise in electrons) from a capture of repeated frames of a uniformly
-    lit diffuser (the session's white reference): per analyzer setting, the variance of each pixel over the
-    frames (each frame scaled to the group's mean level, so that a lamp's drift is not read as noise) against the
-    pixels' mean level above black, per Bayer channel; var = mean/K + read^2 in counts fitted through the stated
-    read noise (Janesick, Photon Transfer, 2007, ch. 5: the shot-noise transfer curve)."""
-    import numpy as np
-
-    from labrig.analysis.bayer import channel_map
-
-    frames = np.asarray(cap.frames, dtype=np.float64)
-    pf = cap.per_frame
-    black = float(pf["black_level"][0])
-    white = float(pf["white_level"][0])
-    gain = float(np.asarray(pf["gain"], dtype=float)[0])
-    groups = list(cap.attrs.get("analyzer") or ["all"] * frames.shape[0])
-    pattern = cap.attrs.get("bayer") or ""
-    cmap = channel_map(pattern, frames.shape[1:]) if pattern else np.zeros(frames.shape[1:], dtype=int)
-    ok = np.all(frames < white - 1, axis=0)
-    mean_l, var_l = [], []
-    for g in dict.fromkeys(groups):
-        idx = [i for i, x in enumerate(groups) if x == g]
-        if len(idx) < 2:
-            continue
-        x = frames[idx] - black
-        for c in np.unique(cmap):
-            sel = (cmap == c) & ok
-            if sel.sum() < 100:
-                continue
-            v = x[:, sel]
-            lev = v.mean(axis=1, keepdims=True)
-            if not np.all(lev > 0):
-                continue
-            v = v * (lev.mean() / lev)
-            mean_l.append(float(v.mean()))
-            var_l.append(float(np.var(v, axis=0, ddof=1).mean()))
-    if not mean_l:
-        raise ArchiveError(f"capture {cap.name} has no repeated unsaturated frames to measure the camera's noise from "
-                           "(photon transfer); give the camera's gain and read noise (--gain-e-per-count, "
-                           "--read-noise-e) or a 'camera' calibration")
-    mu = np.asarray(mean_l)
-    shot = np.asarray(var_l) - read_counts**2 - 1.0 / 12.0  # 1/12: the quantization of integer counts
-    k_inv = float(np.sum(mu * shot) / np.sum(mu * mu))  # least squares of shot = mu/K through the origin
-    if not (math.isfinite(k_inv) and k_inv > 0):
-        raise ArchiveError(f"capture {cap.name}: the frame-to-frame variance does not grow with the level (photon "
-                           "transfer failed); give the camera's gain and read noise (--gain-e-per-count, "
-                           "--read-noise-e)")
-    k = 1.0 / k_inv
-    return k * gain, read_counts * k
-
-
 @dataclasses.dataclass(frozen=True)
 class WhiteCalibration:
     """The absolute scale from a line's spot on the white standard, and its error terms (module notes).
@@ -218,7 +167,7 @@ class WhiteCalibration:
     p_white : the white capture's mean laser power (mW).
     terms : relative standard deviation of ``incident`` per source: "white_noise", "flat_noise", "power_white",
         "reflectance" (each an sd of ln incident).
-    noise_source : where the pixel noise came from ("camera noise model" or "photon transfer of <capture>").
+    noise_source : where the pixel noise came from ("camera noise model" or "photon transfer of <captures>").
     capture : the white standard's PSF capture; reflectance, reflectance_sd : as given.
     """
 
@@ -269,9 +218,10 @@ def white_calibration(session: Any, white_cap: Any, channel: str, *, reflectance
     """:func:`incident_rate` (the same value) with its error terms (module notes).
 
     The pixel variance of the white capture comes from ``noise`` (electrons per count at unit gain, read noise in
-    electrons) or, without it, from the photon transfer of the session's latest white reference; the capture is
-    merged again with that noise model for the variance only, so the incident rate equals :func:`incident_rate`'s.
-    Raises ArchiveError when neither gives a noise model."""
+    electrons) or, without it, from the photon transfer of the session's repeated frames
+    (:func:`labrig.photon_transfer.photon_transfer`); the capture is merged again with that noise model for the
+    variance only, so the incident rate equals :func:`incident_rate`'s. Raises ArchiveError when neither gives a
+    noise model."""
     import numpy as np
 
     from labrig.analysis.bayer import channel_map
@@ -284,18 +234,19 @@ def white_calibration(session: Any, white_cap: Any, channel: str, *, reflectance
     if noise is not None:
         noise_v, source = noise, "camera noise model"
     else:
-        refs = session.captures(kind="white")
-        if not refs:
-            raise ArchiveError("no camera noise model to weigh the white standard's capture by: give --gain-e-per-count "
-                               "and --read-noise-e, record a 'camera' calibration, or take a white reference (its "
-                               "repeated frames give the noise by photon transfer)", path=str(session.path))
-        ref = refs[-1]
-        darks = [c for c in session.captures(kind="dark")]
-        read_counts = 0.0
-        if darks:
-            d = np.asarray(darks[-1].frames[0], dtype=np.float64) - float(darks[-1].per_frame["black_level"][0])
-            read_counts = float(np.std(d))
-        noise_v, source = photon_transfer(ref, read_counts=read_counts), f"photon transfer of {ref.name}"
+        from labrig.photon_transfer import photon_transfer
+
+        try:
+            pt = photon_transfer(session)
+        except ArchiveError as e:
+            why = str(e).removeprefix(f"{e.path}: ") if e.path else str(e)
+            raise ArchiveError(f"no camera noise model to weigh the white standard's capture by, and the session's "
+                               f"own frames give none ({why}): give --gain-e-per-count and --read-noise-e, "
+                               "record a 'camera' calibration (labrig calibrate-camera --record, or the rig file's "
+                               "[devices.CAMERA.noise]), or take a white reference (its repeated frames give the "
+                               "noise by photon transfer)", path=str(session.path)) from None
+        noise_v = (pt.e_per_count, pt.read_noise_e)
+        source = f"photon transfer of {', '.join(sorted({p.capture for p in pt.pairs}))}"
     rate, var, valid, _sat, _d = capture_rate(session, white_cap, noise_v)
     pattern = white_cap.attrs.get("bayer") or ""
     use = channel_map(pattern, rate.shape) == "RGB".index(str(channel).upper())

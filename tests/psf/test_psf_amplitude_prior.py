@@ -23,7 +23,6 @@ from labrig.psf_absolute import (
     amplitude_prior,
     check_reflectance,
     parse_reflectance,
-    photon_transfer,
     power_reading,
 )
 
@@ -139,22 +138,6 @@ def test_power_readings_scatter_enters_and_a_spread_is_refused():
         AmplitudePrior(1.0, 0.0)
 
 
-def test_photon_transfer_recovers_the_gain_of_simulated_frames():
-    """Poisson frames of a flat field at electrons per count K = 4 and read noise 3 e-: the shot-noise transfer curve
-    gives K back (to its statistical error, about 1 % here)."""
-    rng = np.random.default_rng(0)
-    k, read_e, black = 4.0, 3.0, 100.0
-    level = np.where((np.indices((64, 64)).sum(axis=0) % 2) == 0, 6000.0, 2000.0)  # electrons, two levels
-    frames = np.stack([np.round((rng.poisson(level) + read_e * rng.standard_normal(level.shape)) / k + black)
-                       for _ in range(4)])
-    cap = SimpleNamespace(name="w", frames=frames.astype(np.uint16),
-                          per_frame={"black_level": [black] * 4, "white_level": [4095.0] * 4, "gain": [1.0] * 4},
-                          attrs={"analyzer": ["parallel"] * 4, "bayer": "RGGB"})
-    g, rn = photon_transfer(cap, read_counts=read_e / k)
-    assert g == pytest.approx(k, rel=0.03)
-    assert rn == pytest.approx(read_e, rel=0.05)
-
-
 # ------------------------------------------------------------------------------------------------------------
 # sessions of the simulated rig (about a second each)
 
@@ -168,6 +151,60 @@ def rig(tmp_path_factory):
 
     return SimpleNamespace(phantom=make("phantom", ["white", "phantom_0.5"]), skin=make("skin", ["white", "skin"]),
                            no_white=make("nowhite", ["phantom_0.5"]))
+
+
+def _unstated_session(folder, steps: str) -> str:
+    """A psf_coverage session (seed 1000, 320 x 240) whose rig states no camera noise, from protocol ``steps``."""
+    from labrig.ui import demo
+
+    mod = load_bench("psf_coverage")
+    rig = mod.write_world(folder, 1000)
+    text = rig.read_text(encoding="utf-8")
+    rig.write_text(text[:text.index("# The camera's noise calibration")], encoding="utf-8")
+    proto = folder / "p.toml"
+    proto.write_text(steps, encoding="utf-8")
+    path = folder / "s.h5"
+    demo.capture(str(rig), path, protocol=str(proto), progress=False)
+    return str(path)
+
+
+def test_without_a_camera_calibration_the_white_is_weighed_by_the_sessions_photon_transfer(tmp_path):
+    """No stated noise: the white standard's capture is weighed by labrig.photon_transfer's estimate from the
+    white reference and the two shortest dark frames (a psf_coverage session has no dark capture of two frames),
+    and its noise term comes out as with the simulated sensor's truth (5 e-/count, 2.5 e-) to 2 %. The older
+    estimate here read the read noise from the 1 s dark frame's spatial scatter (dark current in it): 3.7 e-."""
+    from labrig.photon_transfer import photon_transfer
+    from labrig.psf_absolute import white_calibration, white_psf_capture
+    from labrig.session import open_session
+
+    mod = load_bench("psf_coverage")
+    path = _unstated_session(tmp_path, mod.protocol_text(["white", "phantom_0.5"], ["green"]))
+    with open_session(path) as s:
+        assert s.calibration("camera") is None
+        pt = photon_transfer(s)
+        assert pt.e_per_count == pytest.approx(5.0, rel=0.03) and pt.read_noise_e == pytest.approx(2.5, rel=0.05)
+        w = white_psf_capture(s, "green")
+        got = white_calibration(s, w, "G", reflectance=0.99)
+        truth = white_calibration(s, w, "G", reflectance=0.99, noise=(5.0, 2.5))
+    assert got.noise_source.startswith("photon transfer of ") and "0001_white" in got.noise_source
+    assert truth.noise_source == "camera noise model"
+    assert got.incident == pytest.approx(truth.incident, rel=1e-4)  # the HDR merge's weights: no noise model
+    assert got.terms["white_noise"] == pytest.approx(truth.terms["white_noise"], rel=0.02)
+
+
+def test_without_a_camera_calibration_nor_repeated_frames_the_white_is_refused(tmp_path):
+    from labrig.psf_absolute import white_calibration, white_psf_capture
+    from labrig.session import open_session
+
+    steps = ('[protocol]\nname = "psf-only"\ndescription = "A PSF capture on the white standard."\n\n'
+             '[[step]]\ntype = "psf"\nsample = "white"\nlines = ["green"]\npower_mw = 0.02\n')
+    path = _unstated_session(tmp_path, steps)
+    with open_session(path) as s, pytest.raises(ArchiveError) as err:
+        white_calibration(s, white_psf_capture(s, "green"), "G", reflectance=0.99)
+    msg = str(err.value)
+    assert "no camera noise model" in msg and "no two lit frames" in msg
+    assert "--gain-e-per-count" in msg and "calibrate-camera" in msg and "white reference" in msg
+    assert msg.count(path) == 1
 
 
 def _first_fingerprint(path: str, **kw) -> str:

@@ -7,7 +7,9 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from labrig.errors import ArchiveError
@@ -60,6 +62,52 @@ def test_the_photon_transfer_reads_the_simulated_sensors_truth(other_sensor) -> 
     kinds = {p.capture.split("+")[0].split("_", 1)[1] for p in res.pairs if not p.dark}
     assert kinds == {"white", "pair"}  # the white's repeats per analyzer and the pair's repeats (repeats = 2)
     assert any(p.dark for p in res.pairs) and res.gain == 1.0
+
+
+def _synthetic(seed: int, *, dark_pair: bool, k: float = 4.0, read_e: float = 3.0, size: int = 112,
+               pairs: int = 16) -> SimpleNamespace:
+    """A session of Poisson frames of a two-level field at K e-/count and read_e e- read noise (black 100): a white
+    capture of 2 * pairs frames of one setting, and a dark capture of two frames or (dark_pair False) single dark
+    frames at 1 ms, 4 ms and 1 s without dark current."""
+    rng = np.random.default_rng(seed)
+    level = np.where((np.indices((size, size)).sum(axis=0) % 2) == 0, 6000.0, 2000.0)  # electrons per site
+
+    def frame(lv):
+        return np.round((rng.poisson(lv) + read_e * rng.standard_normal(lv.shape)) / k + 100.0)
+
+    def cap(name, kind, frames, exposure_s):
+        n = len(frames)
+        return SimpleNamespace(name=name, kind=kind, sample="white", step="white:white", n_frames=n,
+                               frames=np.asarray(frames, np.uint16),
+                               per_frame={"exposure_s": [exposure_s] * n, "gain": [1.0] * n,
+                                          "black_level": [100.0] * n, "white_level": [4095.0] * n})
+
+    dark = np.zeros(level.shape)
+    caps = [cap("0001_white", "white", [frame(level) for _ in range(2 * pairs)], 0.01)]
+    if dark_pair:
+        caps.append(cap("0002_dark", "dark", [frame(dark), frame(dark)], 0.01))
+    else:
+        caps += [cap(f"000{i + 2}_dark", "dark", [frame(dark)], t) for i, t in enumerate((0.004, 0.001, 1.0))]
+    return SimpleNamespace(path="synthetic.h5", captures=lambda: caps)
+
+
+def test_synthetic_frames_give_back_the_gain_and_read_noise_unbiased() -> None:
+    """K = 4 e-/count, read noise 3 e-, level bins of 261 pixels: the line weighted by its own variance and each
+    bin's variance over n - 1 give K to 1 % (weighted by the measured variances, over n, it read 4.06-4.09 on these
+    seeds: +1.6 to +2.3 %). Single dark frames at 1 ms, 4 ms and 1 s: the two shortest are the dark pair, said in a
+    note, with the same result as a dark capture of two frames."""
+    for seed in (0, 1, 2):
+        res = photon_transfer(_synthetic(seed, dark_pair=True))  # type: ignore[arg-type]
+        assert res.e_per_count == pytest.approx(4.0, rel=0.01)
+        assert res.read_noise_e == pytest.approx(3.0, rel=0.03)
+        assert res.e_per_count_se == pytest.approx(0.013, rel=0.2)
+        cross = photon_transfer(_synthetic(seed, dark_pair=False))  # type: ignore[arg-type]
+        assert cross.e_per_count == pytest.approx(4.0, rel=0.01)
+        assert cross.read_noise_e == pytest.approx(3.0, rel=0.03)
+        (dk,) = [p for p in cross.pairs if p.dark]
+        assert dk.capture == "0003_dark+0002_dark"  # 1 ms and 4 ms, not the 1 s frame
+        assert any("the dark pair is 0003_dark+0002_dark" in n for n in cross.notes)
+        assert not any("intercept" in n for n in cross.notes)
 
 
 def test_calibrate_camera_records_it_and_translucency_uses_it(other_sensor, tmp_path, capsys) -> None:

@@ -22,7 +22,9 @@ Layout of SESSION.h5 (NeXus classes in ``NX_class`` attributes)::
 from __future__ import annotations
 
 import json
+import pickle
 from collections import deque
+from collections.abc import Collection
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -263,7 +265,29 @@ def read_analysis_arrays(g: Any) -> dict[str, np.ndarray]:
 # header (everything but captures and analyses), written at creation and at every consolidation
 
 
-def write_header(f: Any, state: SessionState) -> None:
+#: the /session subtrees write_header makes from the state (deleted and written whole, unless kept)
+HEADER_SECTIONS = ("provenance", "steps", "instrument", "samples", "calibrations")
+
+
+def header_sections(state: SessionState) -> dict[str, bytes]:
+    """Each of :data:`HEADER_SECTIONS`' state as pickled bytes: equal bytes are the same values of the same types,
+    so write_header would write that subtree as it did (unequal bytes may still be equal values: rewritten). A
+    section that does not pickle is left out (and so always written)."""
+    of = {"provenance": state.header.get("provenance"), "steps": state.steps, "instrument": state.instruments,
+          "samples": state.samples, "calibrations": state.calibrations}
+    out: dict[str, bytes] = {}
+    for name in HEADER_SECTIONS:
+        try:
+            out[name] = pickle.dumps(of[name], protocol=5)
+        except Exception:  # (pickle raises PicklingError, TypeError, AttributeError, ... by what it meets)
+            continue
+    return out
+
+
+def write_header(f: Any, state: SessionState, keep: Collection[str] = ()) -> None:
+    """The file's and /session's attributes and the :data:`HEADER_SECTIONS` subtrees from ``state``. ``keep``:
+    paths ("/session/steps") of sections the file holds as the state has them, left untouched (their digests
+    stand; see Hdf5Store._unchanged)."""
     h = state.header
     f.attrs["NX_class"] = "NXroot"
     _set_attrs(f, {"format_version": h["format_version"], "labrig_version": h["labrig_version"],
@@ -280,29 +304,35 @@ def write_header(f: Any, state: SessionState) -> None:
         s.attrs["sim_config"] = h["sim_config"]
     if h.get("seed") is not None:
         s.attrs["seed"] = np.int64(h["seed"])
-    for name in ("provenance", "steps", "instrument", "samples", "calibrations"):
+    write = [name for name in HEADER_SECTIONS if f"/session/{name}" not in keep or name not in s]
+    for name in write:
         if name in s:
             del s[name]
-    _set_attrs(_group(s, "provenance", "NXcollection"), h["provenance"])
-    steps = _group(s, "steps", "NXcollection")
-    steps.attrs["order"] = np.array(list(state.steps), dtype=h5py.string_dtype())
-    for r in state.steps.values():
-        _set_attrs(_group(steps, r.id, "NXcollection"),
-                   {"status": r.status, "reason": r.reason or "", "started": r.started or "",
-                    "finished": r.finished or "", "attempts": r.attempts})
-    ins = _group(s, "instrument", "NXinstrument")
-    for name, ident in state.instruments.items():
-        _set_attrs(_group(ins, name, _NX_OF_DRIVER.get(str(ident.get("driver", "")), "NXcollection")), ident)
-    sam = _group(s, "samples", "NXcollection")
-    for sid, attrs in state.samples.items():
-        _set_attrs(_group(sam, sid, "NXsample"), attrs)
-    cal = _group(s, "calibrations", "NXcollection")
-    for name, vals in state.calibrations.items():
-        g = cal
-        for seg in name.split("/")[:-1]:
-            g = g.require_group(seg)
-            g.attrs.setdefault("NX_class", "NXcollection")
-        _set_attrs(_group(g, name.split("/")[-1], "NXparameters"), vals)
+    if "provenance" in write:
+        _set_attrs(_group(s, "provenance", "NXcollection"), h["provenance"])
+    if "steps" in write:
+        steps = _group(s, "steps", "NXcollection")
+        steps.attrs["order"] = np.array(list(state.steps), dtype=h5py.string_dtype())
+        for r in state.steps.values():
+            _set_attrs(_group(steps, r.id, "NXcollection"),
+                       {"status": r.status, "reason": r.reason or "", "started": r.started or "",
+                        "finished": r.finished or "", "attempts": r.attempts})
+    if "instrument" in write:
+        ins = _group(s, "instrument", "NXinstrument")
+        for name, ident in state.instruments.items():
+            _set_attrs(_group(ins, name, _NX_OF_DRIVER.get(str(ident.get("driver", "")), "NXcollection")), ident)
+    if "samples" in write:
+        sam = _group(s, "samples", "NXcollection")
+        for sid, attrs in state.samples.items():
+            _set_attrs(_group(sam, sid, "NXsample"), attrs)
+    if "calibrations" in write:
+        cal = _group(s, "calibrations", "NXcollection")
+        for name, vals in state.calibrations.items():
+            g = cal
+            for seg in name.split("/")[:-1]:
+                g = g.require_group(seg)
+                g.attrs.setdefault("NX_class", "NXcollection")
+            _set_attrs(_group(g, name.split("/")[-1], "NXparameters"), vals)
     _group(s, "captures", "NXcollection")
     _group(f, "analysis", "NXcollection")
 

@@ -90,6 +90,25 @@ def _objects(f: Any) -> list[tuple[str, Any]]:
     return out
 
 
+def _objects_outside(f: Any, kept: tuple[str, ...]) -> list[tuple[str, Any]]:
+    """:func:`_objects` but for the subtrees below ``kept`` (paths ending in "/"), which are not opened: the
+    objects reached by hard links, as H5Ovisit (visititems) reaches them."""
+    out: list[tuple[str, Any]] = [("/", f)]
+
+    def walk(g: Any, base: str) -> None:
+        for name in g:
+            path = base + name
+            if (path + "/").startswith(kept) or not isinstance(g.get(name, getlink=True), h5py.HardLink):
+                continue
+            obj = g[name]
+            out.append((path, obj))
+            if isinstance(obj, h5py.Group):
+                walk(obj, path + "/")
+
+    walk(f, "/")
+    return out
+
+
 def fixed_string(values: Any) -> tuple[np.ndarray, Any]:
     """Strings (one or an array) as fixed-length UTF-8 for h5py: (data, dtype)."""
     a = np.asarray(values, dtype=object)
@@ -116,12 +135,11 @@ def stamp(f: Any, keep: Collection[str] = ()) -> None:
     """Write every object's digest (after everything else of the file is written); strings made fixed-length
     first (see _fix_strings). ``keep``: paths ("/session/captures/C1") of subtrees that were stamped before and
     not changed since (their attributes and members as they were), whose digests stand as they are: a
-    consolidation restamps only what it wrote (a stored capture's ~15 objects cost ~0.5 ms each to digest)."""
+    consolidation restamps only what it wrote (a stored capture's ~15 objects cost ~0.5 ms each to digest), and
+    does not open the kept subtrees' objects (visiting them cost as much as digesting the rest of a fit's close)."""
     f.attrs["meta_digests"] = np.int64(1)
     kept = tuple(k.rstrip("/") + "/" for k in keep)
-    for path, obj in _objects(f):
-        if kept and (path + "/").startswith(kept):
-            continue
+    for _path, obj in (_objects_outside(f, kept) if kept else _objects(f)):
         obj.attrs[DIGEST_ATTR] = fixed_string(_digest(obj, _fixed_attrs(obj)))[0]
 
 

@@ -31,6 +31,7 @@ from labrig.archive.h5layout import (
     compression_of,
     describe_part,
     from_h5,
+    header_sections,
     load_file,
     read_analysis_arrays,
     read_per_frame_group,
@@ -124,6 +125,9 @@ class Hdf5Store:
         self.kept_wal: Path | None = None  # after a salvage: where the side folder was set aside
         self.notes: list[str] = []
         self.problems: list[Problem] = []
+        #: header_sections of the state as the file holds it (at its creation, or as read with no problem found):
+        #: a consolidation leaves the sections the state still has as they are (_unchanged)
+        self.header_as_stored: dict[str, bytes] | None = None
 
     # -- creation and opening ---------------------------------------------------------------------------
     @classmethod
@@ -145,6 +149,7 @@ class Hdf5Store:
                 f.attrs["generation"] = np.int64(0)
                 h5meta.stamp(f)
             replace_atomically(tmp, path, durable=durable)
+            self.header_as_stored = header_sections(state)
         except BaseException:  # Ctrl-C or an error before the session exists: no half-made file is left
             tmp.unlink(missing_ok=True)
             raise
@@ -169,6 +174,8 @@ class Hdf5Store:
         try:
             try:
                 state, self.problems = load_file(self.base, str(path))
+                if not self.problems:  # (before the journal's replay: what the file holds)
+                    self.header_as_stored = header_sections(state)
                 self.session_uuid = str(from_h5(self.base.attrs.get("session_uuid", "")))
                 self.generation = int(self.base.attrs.get("generation", 0))
                 absorbed = str(from_h5(self.base.attrs.get("absorbed_journal", "")))
@@ -510,7 +517,7 @@ class Hdf5Store:
         try:
             with h5py.File(tmp, "a", libver=h5meta.LIBVER) as f:
                 keep = self._unchanged(f, state)
-                write_header(f, state)
+                write_header(f, state, keep)
                 caps = f["session/captures"]
                 for m in sorted(state.captures.values(), key=lambda c: c.seq):
                     if m.part is not None:
@@ -574,11 +581,19 @@ class Hdf5Store:
     def _unchanged(self, f: Any, state: SessionState) -> list[str]:
         """Subtrees of the file being consolidated (opened, before any change) that this consolidation leaves as
         they are and whose metadata digests stand: stored captures whose part was folded in before and whose
-        ``superseded`` flag holds, stored analyses not replaced with nothing new below them. None unless the file
-        carries digests (h5meta.stamp) and this is not a salvage (which restamps everything it checked)."""
+        ``superseded`` flag holds, stored analyses not replaced with nothing new below them, the header's sections
+        (steps, instruments, samples, calibrations, provenance) whose state is as the file held it
+        (``header_as_stored``; write_header leaves them). None unless the file carries digests (h5meta.stamp) and
+        this is not a salvage (which restamps everything it checked)."""
         if self.salvaging or "meta_digests" not in f.attrs:
             return []
         out: list[str] = []
+        if self.header_as_stored is not None:
+            now = header_sections(state)
+            for name, was in self.header_as_stored.items():
+                g = f.get(f"session/{name}")
+                if name in now and now[name] == was and isinstance(g, h5py.Group) and h5meta.DIGEST_ATTR in g.attrs:
+                    out.append(f"/session/{name}")
         caps = f.get("session/captures")
         for m in state.captures.values():
             if m.part is None and caps is not None and m.name in caps:

@@ -138,8 +138,8 @@ def die_inside_close(point: str) -> None:
     if point == "mid_write":
         orig = store.write_header
 
-        def write_header(f, state):  # type: ignore[no-untyped-def]
-            orig(f, state)
+        def write_header(f, state, *args):  # type: ignore[no-untyped-def]
+            orig(f, state, *args)
             if f.filename.endswith(".consolidating.tmp"):  # not the file written at creation
                 f.flush()
                 die()

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 
 from labrig.archive import h5meta
-from labrig.archive.h5layout import write_analysis_group
+from labrig.archive.h5layout import from_h5, write_analysis_group
 from labrig.session import create_session, open_session
 
 
@@ -105,3 +105,57 @@ def test_the_copied_analysis_group_is_what_write_analysis_group_writes(tmp_path,
                 (r[k].dtype, r[k].shape, r[k].chunks, r[k].compression)
             np.testing.assert_array_equal(g[k][()], r[k][()])
             assert g[k].attrs["xxh3"] == r[k].attrs["xxh3"]
+
+
+def _foreign_mark(path, where, name, value):
+    """An attribute as the state does not have it (the steps' attributes read are named, a NX_class is not read),
+    set on a header object with its digest made true again."""
+    with h5py.File(path, "a") as f:
+        obj = f[where]
+        obj.attrs[name] = value
+        obj.attrs[h5meta.DIGEST_ATTR] = h5meta.fixed_string(h5meta.object_digest(obj))[0]
+
+
+MARKS = {"session/steps": ("mark", np.int64(7)), "session/samples/P1": ("NX_class", "NXnote"),
+         "session/provenance": ("NX_class", "NXnote")}
+
+
+def _marked(f, where):
+    name, value = MARKS[where]
+    return name in f[where].attrs and from_h5(f[where].attrs[name]) == value
+
+
+def test_header_sections_the_state_has_as_stored_are_left_as_they_are(tmp_path, mk):
+    p = tmp_path / "s.h5"
+    _session(p, mk)
+    for where, (name, value) in MARKS.items():
+        _foreign_mark(p, where, name, value)
+    with open_session(p, "a") as s:  # a fit-like close: nothing of the header changes
+        s.write_analysis("fit/P1", {"x": np.arange(3.0)}, {}, sources=["0001_dark"], fingerprint="fp")
+    assert digests_hold(p) == []
+    with h5py.File(p, "r") as f:  # not rewritten from the state (which would drop the marks)
+        assert all(_marked(f, w) for w in MARKS)
+    with open_session(p, "a") as s:  # a step and a sample change: those sections are written from the state
+        s.add_sample("P2", "phantom", note="second")
+        s.finish_step("a")
+    assert digests_hold(p) == []
+    with h5py.File(p, "r") as f:
+        assert not _marked(f, "session/steps") and not _marked(f, "session/samples/P1")
+        assert _marked(f, "session/provenance")
+    with open_session(p, "r") as s:
+        assert s.verify() == []
+        assert sorted(s.samples()) == ["P1", "P2"] and s.samples()["P2"]["note"] == "second"
+        assert s._state.steps["a"].status == "done"
+
+
+def test_a_damaged_header_section_is_not_restamped_over(tmp_path, mk):
+    p = tmp_path / "s.h5"
+    _session(p, mk)
+    with h5py.File(p, "a") as f:  # a flipped attribute of a sample, its digest left as it was
+        f["session/samples/P1"].attrs["kind"] = h5meta.fixed_string("flipped")[0]
+    with open_session(p, "a") as s:
+        s.write_analysis("fit/P1", {"x": np.arange(3.0)}, {}, sources=["0001_dark"], fingerprint="fp")
+    # (before, the close rewrote the header from what it read, the flip with it, and stamped it as true)
+    assert "/session/samples/P1" in digests_hold(p)
+    with open_session(p, "r") as s:
+        assert any("P1" in str(pr) for pr in s.verify())

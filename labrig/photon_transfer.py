@@ -20,8 +20,8 @@ of the difference. The line is fitted by least squares weighted by each point's 
 for n pixels, with var the line's own value, reweighted three times: weighted by the measured variance instead,
 a point read low weighs more and the slope comes out low by about 4 / n (1 % with bins of 400 pixels; for
 chi-square X of k degrees of freedom E[1/X] / E[1/X^2] = k - 4). Pixels above 70 % of the range above black are
-left out (sec. 6.3 fits up to 70 % of saturation), and pixels whose difference is a 6-sigma outlier (a defect or a
-hot pixel).
+left out (sec. 6.3 fits up to 70 % of saturation), and pixels whose difference is a 6-sigma outlier of its level
+bin (a defect or a hot pixel).
 
 A session without a dark capture of two frames at a gain (a white reference and PSF brackets: one dark frame per
 exposure) pairs its two shortest dark frames of that gain instead. Their difference cancels the offset's fixed
@@ -145,9 +145,9 @@ def _pair_stat(ca: Any, i: int, cb: Any, j: int, dark: bool, dark_mean: np.ndarr
     for s, (a, b) in enumerate(zip(_site_planes(fa), _site_planes(fb), strict=True)):
         d = a - b
         m = 0.5 * (a + b)
-        keep = _robust(d, np.ones(d.shape, bool) if dark else (np.maximum(a, b) < top))
         off = black if dark_mean is None else float(dark_mean[s])
         if dark:
+            keep = _robust(d, np.ones(d.shape, bool))
             n = int(keep.sum())
             if n < MIN_BIN_PIXELS:
                 continue
@@ -156,6 +156,9 @@ def _pair_stat(ca: Any, i: int, cb: Any, j: int, dark: bool, dark_mean: np.ndarr
             vars_.append(0.5 * float(np.var(dd, ddof=1)))  # EMVA 1288 eq. 62 (unbiased: over n - 1)
             ns.append(n)
             continue
+        # lit: the 6-sigma clip within each level bin, against that bin's own spread (the variance grows with the
+        # level: one clip over the whole frame, mostly dark, cut the bright bins' noise, K read 16 % high)
+        keep = np.maximum(a, b) < top
         mk, dk = m[keep], d[keep]
         if mk.size < MIN_BIN_PIXELS * 2:
             continue
@@ -163,6 +166,7 @@ def _pair_stat(ca: Any, i: int, cb: Any, j: int, dark: bool, dark_mean: np.ndarr
         which = np.clip(np.searchsorted(edges, mk, side="right") - 1, 0, LEVEL_BINS - 1)
         for k in range(LEVEL_BINS):
             sel = which == k
+            sel[sel] = _robust(dk[sel], np.ones(int(sel.sum()), bool))
             n = int(sel.sum())
             if n < MIN_BIN_PIXELS:
                 continue

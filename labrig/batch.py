@@ -210,14 +210,15 @@ def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dic
                  refit: bool = False, flat_capture: str | None = None, samples: Any = None,
                  white_reflectance: float | None = None, white_reflectance_sd: float | None = None,
                  texture: str = "auto", log: TextIO | None = None,
-                 max_open: int = MAX_OPEN_SESSIONS) -> dict[str, Any]:
+                 max_open: int = MAX_OPEN_SESSIONS, kind_optics: bool = False) -> dict[str, Any]:
     """Fit the PSF captures of many sessions on a Dask cluster, as :func:`labrig.psf_archive.fit_session` does
     each (the same fits, seeds, fingerprints and records).
 
     Returns ``{"sessions": [...], "fits": n, "failed": n, "seconds": s}``: per session (in the order given) its
     ``fit_session`` summary with ``status`` "done", "locked" (open in another process: not touched), "bad" (not
     a readable session with PSF captures: ``error`` says why) or "failed" (a fit's task failed, e.g. its
-    workers kept dying: ``errors`` lists them; the other fits are recorded)."""
+    workers kept dying: ``errors`` lists them; the other fits are recorded). ``kind_optics``: as fit_session's
+    (model mc: each sample at its kind's g and n, a g or n in ``settings`` for all)."""
     from labrig.analysis.psf_models import get_model
     from labrig.psf_archive import FitJob, plan_fits, run_fit, write_fit
     from labrig.session import open_session
@@ -236,7 +237,7 @@ def fit_sessions(client: Any, paths: Sequence[str], *, model: str, settings: dic
     opts: dict[str, Any] = dict(model=model, settings=settings, seed=seed, amplitude=amplitude, max_steps=max_steps,
                 nwalkers=nwalkers, gain_e_per_count=gain_e_per_count, read_noise_e=read_noise_e, n_bins=n_bins,
                 refit=refit, flat_capture=flat_capture, samples=samples, white_reflectance=white_reflectance,
-                white_reflectance_sd=white_reflectance_sd, texture=texture)
+                white_reflectance_sd=white_reflectance_sd, texture=texture, kind_optics=kind_optics)
 
     def finish(o: _Open) -> None:
         o.out["fitted"] = [e for _i, e in sorted(o.out["fitted"], key=lambda ie: ie[0])]  # the serial order

@@ -327,6 +327,8 @@ class FitJob:
     #: plan_fits(defer=True): the capture as read, whose profile run_fit makes before the fit (profile,
     #: profile_arrays, centre and has_variance are then placeholders, filled from the outcome by write_fit)
     work: ProfileWork | None = None
+    #: the settings of the fit stored at ``where`` that this one replaces (other optics), None where it replaces none
+    replaces: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -398,7 +400,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
               flat_capture: str | None = None, samples: Any = None,
               white_reflectance: float | None = None,
               white_reflectance_sd: float | None = None, texture: str = "auto",
-              defer: bool = False) -> Iterator[FitJob | dict[str, Any]]:
+              defer: bool = False, kind_optics: bool = False) -> Iterator[FitJob | dict[str, Any]]:
     """The fits of a session's PSF captures, in order, as :func:`fit_session` makes them (lazily: a capture is
     HDR-merged when its first channel needs a fit): a :class:`FitJob` per fit to make, and the entry of
     ``fit_session``'s "skipped" list (a dict) where a fit with the same fingerprint is stored already.
@@ -406,7 +408,12 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
     ``defer``: a job carries its capture as read (:class:`ProfileWork`) and :func:`run_fit` makes the profile
     (the same code on the same arrays: the same profile), so the merge and the profile, which on a 640 x 480
     capture cost more than a default fit, run where the fit runs (``labrig batch fit-psf``). Absolute profiles
-    (``white_reflectance``) read the white standard's capture and are made here as without it."""
+    (``white_reflectance``) read the white standard's capture and are made here as without it.
+
+    ``kind_optics`` (model "mc"): each capture's g and n are its sample's kind's (:func:`sample_optics`), a g or
+    n in ``settings`` replacing them for every sample. A fit stored at the same path (``psf/<capture>/<channel>/
+    <model>``, one per model) with other settings is replaced: the job's ``replaces`` holds the stored one's
+    settings, and fit_session's entry says so."""
     import hashlib
 
     from labrig import __version__
@@ -446,6 +453,8 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
         cap_texture = "off" if texture == "auto" and not is_skin(sample_info, cap.sample) else texture
         for ch in channels:
             ch_settings = dict(settings)
+            if kind_optics and model == "mc":
+                ch_settings.update(sample_optics(sample_info, cap.sample, settings))
             if model == "sog":
                 ch_settings["channel"] = ch
             key = {"capture_checksum": cap.checksum, "capture": cap.name, "channel": ch, "model": model,
@@ -475,6 +484,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                        "warnings": [str(w) for w in (prev.get("warnings") or [])]}
                 continue
             job_notes = (skin_note[cap.sample],) if cap.sample in skin_note else ()
+            replaces = _replaced_settings(session, where, ch_settings)
             if defer and absolute is None:
                 if read is None:
                     read = read_capture(session, cap, noise, flat_capture)
@@ -485,7 +495,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                              nwalkers=nwalkers, profile=None, profile_arrays={}, sources=sources, centre=(),
                              pixel_mm=pixel_mm, has_variance=False, flat_capture=flat_capture, notes=job_notes,
                              covariance=TEXTURE_COVARIANCE[cap_texture],
-                             work=ProfileWork(read, ch, pixel_mm, n_bins, cap_texture))
+                             work=ProfileWork(read, ch, pixel_mm, n_bins, cap_texture), replaces=replaces)
                 continue
             if merged is None:
                 merged = merge_capture(read_capture(session, cap, noise, flat_capture))
@@ -501,7 +511,19 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                          settings=ch_settings, amplitude=job_amplitude, seed=seed, max_steps=max_steps,
                          nwalkers=nwalkers, profile=prof, profile_arrays=_profile_arrays(prof), sources=sources,
                          centre=centre, pixel_mm=pixel_mm, has_variance=merged[1] is not None,
-                         flat_capture=flat_capture, notes=job_notes, covariance=TEXTURE_COVARIANCE[cap_texture])
+                         flat_capture=flat_capture, notes=job_notes, covariance=TEXTURE_COVARIANCE[cap_texture],
+                         replaces=replaces)
+
+
+def _replaced_settings(session: Any, where: str, settings: dict[str, Any]) -> dict[str, Any] | None:
+    """The settings of the fit stored at ``where`` where it differs from ``settings`` in one they both state (an
+    mc fit at another g or n, a dipole at another n): the new fit replaces it (one fit per capture, channel and
+    model); None where none is stored or it differs only in its fingerprint (a new labrig, a seed, the noise)."""
+    stored = session.analysis(where)
+    if stored is None:
+        return None
+    before = fit_settings(stored[1])
+    return before if any(k in before and before[k] != v for k, v in settings.items()) else None
 
 
 #: sample kind of a person (labrig.archive.checks.SAMPLE_KINDS): the epidermis attenuates the spot
@@ -519,6 +541,27 @@ def is_skin(sample_info: dict[str, Any], sample: Any) -> bool:
     """A person (sample kind "subject") or a sample named as skin (the simulated rig's "skin" is recorded as a
     phantom): the epidermis attenuates the spot (absolute profiles) and its melanin textures it (texture "auto")."""
     return (sample_info.get(sample) or {}).get("kind") == SKIN_KIND or str(sample or "").lower().startswith("skin")
+
+
+#: What the lab assumes of its samples' optics for the exact-transport fits (the 'mc' model scales one Monte
+#: Carlo run per (g, n)), per kind of sample: the silicone phantoms' recipe, and skin's usual anisotropy and index
+#: (docs/physics.md section 5). ``labrig fit-psf SESSION.h5`` (its default model, mc) and the demo take each
+#: sample's from here (:func:`sample_optics`) unless g or n are given, which then apply to every sample.
+SAMPLE_OPTICS: dict[str, dict[str, float]] = {"phantom": {"g": 0.6, "n": 1.41}, "skin": {"g": 0.8, "n": 1.4}}
+
+
+def optics_kind(sample_info: dict[str, Any], sample: Any) -> str:
+    """The :data:`SAMPLE_OPTICS` kind of a sample: "skin" where :func:`is_skin`, else "phantom" (the white
+    standard and the phantoms)."""
+    return "skin" if is_skin(sample_info, sample) else "phantom"
+
+
+def sample_optics(sample_info: dict[str, Any], sample: Any, given: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The mc model's g and n for a sample: its kind's (:data:`SAMPLE_OPTICS`), each replaced by ``given``'s
+    where that holds it (a g or n stated for every sample)."""
+    out: dict[str, Any] = dict(SAMPLE_OPTICS[optics_kind(sample_info, sample)])
+    out.update({k: v for k, v in (given or {}).items() if k in ("g", "n") and v is not None})
+    return out
 
 
 def _check_texture(texture: str) -> str:
@@ -705,7 +748,8 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
             "centre_px": list(job.centre), "pixel_mm": job.pixel_mm, "seed": job.seed,
             "flat_capture": job.flat_capture or ""}, sources=job.sources, fingerprint=job.fingerprint)
         return {"capture": job.capture, "channel": ch, "analysis": where, "params": {}, "converged": False,
-                "checks_ok": False, "warnings": list(ck.warnings), "amplitude": _amplitude_entry(job)}
+                "checks_ok": False, "warnings": list(ck.warnings), "amplitude": _amplitude_entry(job),
+                **_replaces_entry(job)}
     fit = outcome.fit
     ck = fit.checks
     said = list(outcome.warnings) + [n for n in job.notes if n not in outcome.warnings]
@@ -735,7 +779,12 @@ def write_fit(session: Any, job: FitJob, outcome: FitOutcome) -> dict[str, Any]:
     session.write_analysis(where, arrays, fa, sources=job.sources, fingerprint=job.fingerprint)
     return {"capture": job.capture, "channel": ch, "analysis": where, "params": fit.params, "derived": fit.derived,
             "converged": bool(fit.converged), "checks_ok": None if ck is None else bool(ck.ok), "warnings": said,
-            "amplitude": _amplitude_entry(job, outcome)}
+            "amplitude": _amplitude_entry(job, outcome), **_replaces_entry(job)}
+
+
+def _replaces_entry(job: FitJob) -> dict[str, Any]:
+    """fit_session's entry of a fit that replaced a stored one at other settings: ``replaces`` (its settings)."""
+    return {} if job.replaces is None else {"replaces": dict(job.replaces)}
 
 
 def _amplitude_entry(job: FitJob, outcome: FitOutcome | None = None) -> dict[str, Any]:
@@ -759,7 +808,7 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
                 read_noise_e: float | None = None, n_bins: int = 40, refit: bool = False,
                 flat_capture: str | None = None, samples: Any = None,
                 white_reflectance: float | None = None, white_reflectance_sd: float | None = None,
-                texture: str = "auto") -> dict[str, Any]:
+                texture: str = "auto", kind_optics: bool = False) -> dict[str, Any]:
     """Fit every PSF capture of a session (or of the ``samples`` named), one fit per channel the capture's laser
     line lights.
 
@@ -802,10 +851,15 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     :func:`plan_fits` (read the captures, make the profiles), :func:`run_fit` (fit one profile) and
     :func:`write_fit` (record it).
 
+    ``kind_optics`` (model "mc"): each sample's g and n from its kind (:func:`sample_optics`: the phantoms' and
+    skin's, :data:`SAMPLE_OPTICS`), a g or n in ``settings`` replacing them for every sample; the result's
+    ``optics`` says what each sample got. A fit that replaces one stored at other settings (the same capture,
+    channel and model: another g or n) says so in its entry's ``replaces`` (the stored one's settings).
+
     Returns
     -------
     dict: {"session", "fitted": [...], "skipped": [...]} with one entry per (capture, channel), each with
-    ``checks_ok`` and ``warnings``.
+    ``checks_ok`` and ``warnings``; for model "mc" also "optics": {sample: {"kind", "g", "n", "from"}}.
     """
     from labrig.analysis.psf_models import get_model
     from labrig.session import open_session
@@ -813,13 +867,37 @@ def fit_session(path: str, *, model: str, settings: dict[str, Any], seed: int = 
     get_model(model, **settings)  # validate before opening the archive for writing
     out: dict[str, Any] = {"session": str(path), "fitted": [], "skipped": []}
     with open_session(path, "a") as session:
+        if model == "mc":
+            out["optics"] = optics_summary(session, settings, kind_optics=kind_optics, samples=samples)
         for job in plan_fits(session, model=model, settings=settings, seed=seed, amplitude=amplitude,
                              max_steps=max_steps, nwalkers=nwalkers, gain_e_per_count=gain_e_per_count,
                              read_noise_e=read_noise_e, n_bins=n_bins, refit=refit, flat_capture=flat_capture,
                              samples=samples, white_reflectance=white_reflectance,
-                             white_reflectance_sd=white_reflectance_sd, texture=texture):
+                             white_reflectance_sd=white_reflectance_sd, texture=texture, kind_optics=kind_optics):
             if isinstance(job, FitJob):
                 out["fitted"].append(write_fit(session, job, run_fit(job)))
             else:
                 out["skipped"].append(job)
+    return out
+
+
+def optics_summary(session: Any, settings: dict[str, Any], *, kind_optics: bool,
+                   samples: Any = None) -> dict[str, dict[str, Any]]:
+    """The mc model's g and n for each sample with a PSF capture (of ``samples``, where given), as
+    :func:`plan_fits` gives them: {sample: {"kind", "g", "n", "from"}}, "from" naming where each came from."""
+    info = session.samples()
+    out: dict[str, dict[str, Any]] = {}
+    for cap in session.captures(kind="psf"):
+        name = cap.sample
+        if (samples is not None and name not in set(samples)) or str(name) in out:
+            continue
+        kind = optics_kind(info, name)
+        if kind_optics:
+            got = sample_optics(info, name, settings)
+            said = {k: ("given" if settings.get(k) is not None else f"the {kind}s' default") for k in ("g", "n")}
+            src = said["g"] if said["g"] == said["n"] else f"g {said['g']}, n {said['n']}"
+        else:
+            got = {k: settings.get(k) for k in ("g", "n")}
+            src = "given"
+        out[str(name)] = {"kind": kind, "g": got.get("g"), "n": got.get("n"), "from": src}
     return out

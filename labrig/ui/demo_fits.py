@@ -12,14 +12,15 @@ from typing import Any
 
 import numpy as np
 
+from labrig.psf_archive import SAMPLE_OPTICS, optics_kind
+
 # ----------------------------------------------------------------------------------------------------------
 # 2. fits
 
 
-#: What the lab assumes of its samples' optics for the exact-transport fits (the 'mc' model scales one Monte
-#: Carlo run per (g, n)): the silicone phantoms' recipe, and skin's usual anisotropy and index (docs/physics.md
-#: §5). The fits tables are made with seeds independent of the simulated world's (docs/physics.md §12).
-SAMPLE_OPTICS = {"phantom": {"g": 0.6, "n": 1.41}, "skin": {"g": 0.8, "n": 1.4}}
+# What the lab assumes of its samples' optics for the exact-transport fits, per kind: one table, shared with
+# `labrig fit-psf SESSION.h5` (labrig.psf_archive.SAMPLE_OPTICS, re-exported by labrig.ui.demo). The fits tables
+# are made with seeds independent of the simulated world's (docs/physics.md §12).
 
 
 def fit_worker_init() -> None:
@@ -58,7 +59,9 @@ def fit(session_path: Path, *, seed: int, workers: int | None = None) -> float:
 
     The fits are those of :func:`labrig.psf_archive.fit_session` per kind of sample (same profiles, seeds,
     fingerprints and records), run in ``workers`` processes (:func:`run_fits`) and written in the serial
-    order."""
+    order. Each process makes its fit's profile too (``plan_fits(defer=True)``: this one only reads the
+    captures), so the merges and profiles (the skin's texture estimate most) run over the cores, not one after
+    the other ahead of the fits."""
     from labrig.psf_archive import FitJob, plan_fits, write_fit
     from labrig.session import open_session
 
@@ -69,15 +72,16 @@ def fit(session_path: Path, *, seed: int, workers: int | None = None) -> float:
     with open_session(session_path, "a") as session:
         whites = [c.name for c in session.captures(kind="white")]
         groups: dict[str, list[str]] = {}
+        info = session.samples()
         for c in session.captures(kind="psf"):
             if c.sample is not None:
-                kind = "skin" if c.sample == "skin" else "phantom"
+                kind = optics_kind(info, c.sample)
                 groups.setdefault(kind, [])
                 if c.sample not in groups[kind]:
                     groups[kind].append(c.sample)
         jobs = (job for kind, samples in groups.items()
                 for job in plan_fits(session, model="mc", settings=SAMPLE_OPTICS[kind], seed=seed,
-                                     flat_capture=whites[-1] if whites else None, samples=samples)
+                                     flat_capture=whites[-1] if whites else None, samples=samples, defer=True)
                 if isinstance(job, FitJob))
         for job, outcome in run_fits(jobs, workers):
             write_fit(session, job, outcome)

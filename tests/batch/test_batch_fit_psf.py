@@ -149,7 +149,8 @@ def test_locked_session_and_bad_files_are_reported_and_the_rest_done(serial, clu
     held = open_session(a, "a")  # open elsewhere: its lock is taken
     try:
         rc = main(["batch", "fit-psf", str(a), str(bad), str(no_psf), str(b), "--scheduler", cl.scheduler_address,
-                   "--n", "1.4", "--seed", "3", "--nwalkers", "16", "--max-steps", "600", "--accept-warnings"])
+                   "--model", "dipole", "--n", "1.4", "--seed", "3", "--nwalkers", "16", "--max-steps", "600",
+                   "--accept-warnings"])
     finally:
         held.close()
     cap = capsys.readouterr()
@@ -189,7 +190,8 @@ def test_the_texture_option_reaches_the_fits(serial, cluster, tmp_path, capsys):
     # labrig batch fit-psf took --texture from fit-psf's options and dropped it (the fits used "auto")
     cl, _client = cluster
     (a,) = _copies(serial, tmp_path, n=1)
-    rc = main(["batch", "fit-psf", str(a), "--scheduler", cl.scheduler_address, "--n", "1.4", "--seed", "3",
+    rc = main(["batch", "fit-psf", str(a), "--scheduler", cl.scheduler_address, "--model", "dipole", "--n", "1.4",
+               "--seed", "3",
                "--nwalkers", "16", "--max-steps", "600", "--accept-warnings", "--texture", "on"])
     capsys.readouterr()
     assert rc == 0

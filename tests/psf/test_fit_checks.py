@@ -204,10 +204,10 @@ def test_session_fits_record_the_checks_and_go_on_past_a_capture_without_signal(
     assert rows[0]["summary"]["mua"].endswith("/mm") and "–" in rows[0]["summary"]["mua"]
     assert rows[1]["summary"] == {} and rows[1]["warnings"]
     # the CLI says it: exit 3 (a re-run skips both fits and reads their recorded checks back)
-    assert main(["fit-psf", str(path), "--seed", "1", "--n", "1.4"]) == 3
+    assert main(["fit-psf", str(path), "--seed", "1", "--model", "dipole", "--n", "1.4"]) == 3
     again = json.loads(capsys.readouterr().out)
     assert not again["fitted"] and [e["checks_ok"] for e in again["skipped"]] == [True, False]
-    assert main(["fit-psf", str(path), "--seed", "1", "--n", "1.4", "--accept-warnings"]) == 0
+    assert main(["fit-psf", str(path), "--seed", "1", "--model", "dipole", "--n", "1.4", "--accept-warnings"]) == 0
 
 
 def test_the_psf_figure_shows_the_checks():

@@ -13,6 +13,8 @@ from labrig.analysis.psf_profile import RadialProfile
 from labrig.ui.cli import main
 
 DIPOLE = get_model("dipole", n=1.4)
+#: the sessions here render a dipole spot: fit it with the dipole (the session mode's default is mc)
+DIPOLE_ARGS = ("--model", "dipole", "--n", "1.4")
 TRUTH = (0.05, 1.5)
 
 
@@ -68,7 +70,7 @@ def test_cli_errors_are_reported_not_raised(tmp_path, capsys):
     assert "unknown PSF model" in capsys.readouterr().err
 
 
-def _session_with_psf(path, rng, vignetting=0.0):
+def _session_with_psf(path, rng, vignetting=0.0, sample=None):
     """An HDF5 session with one bracketed PSF capture of a dipole spot (RGGB, 12 bit), its darks and a flat
     (uniformly lit diffuser) capture; ``vignetting`` s gives the optics a response (1 + s r^2/r_c^2)^-2."""
     from labrig.session import create_session
@@ -86,6 +88,8 @@ def _session_with_psf(path, rng, vignetting=0.0):
     s = create_session(path, protocol="psf-spot", protocol_text="", operator="test", rig_toml="", steps=["psf"],
                        durable=False)
     with s:
+        if sample is not None:
+            s.add_sample(sample, "phantom")
         s.begin_step("psf")
         dark_names, frames = [], []
         for t in exposures:
@@ -100,7 +104,7 @@ def _session_with_psf(path, rng, vignetting=0.0):
         s.add_capture("psf", np.stack(frames), {"exposure_s": exposures, "gain": [1.0] * n,
                                                 "black_level": [black] * n, "white_level": [white] * n,
                                                 "timestamp": [0.0] * n, "dark": dark_names},
-                      sample=None, step="psf", attrs={"bayer": "RGGB", "pixel_mm": p_mm, "channels": ["G"]})
+                      sample=sample, step="psf", attrs={"bayer": "RGGB", "pixel_mm": p_mm, "channels": ["G"]})
         flat = black + 2000.0 * gains * vig + rng.normal(0, 2.0, (8, h, w))
         s.add_capture("flat", np.clip(np.rint(flat), 0, white).astype(np.uint16),
                       {"exposure_s": [0.01] * 8, "gain": [1.0] * 8, "black_level": [black] * 8,
@@ -115,7 +119,7 @@ def test_session_mode_writes_and_skips(tmp_path, capsys):
     from labrig.session import open_session
 
     path = _session_with_psf(tmp_path / "s.h5", np.random.default_rng(5))
-    assert main(["fit-psf", str(path), "--seed", "2"]) == 0
+    assert main(["fit-psf", str(path), "--seed", "2", *DIPOLE_ARGS]) == 0
     out = json.loads(capsys.readouterr().out)
     assert len(out["fitted"]) == 1 and not out["skipped"]
     where = out["fitted"][0]["analysis"]
@@ -130,7 +134,7 @@ def test_session_mode_writes_and_skips(tmp_path, capsys):
         assert arrays["chain"].shape[1] == 4 and arrays["r_mm"].size == arrays["value"].size
         assert np.all(arrays["r_sd_mm"] > 0) and np.all(arrays["r_sd_mm"] < arrays["r_mm"])
     # a re-run with the same inputs skips; a different model fits anew
-    assert main(["fit-psf", str(path), "--seed", "2"]) == 0
+    assert main(["fit-psf", str(path), "--seed", "2", *DIPOLE_ARGS]) == 0
     again = json.loads(capsys.readouterr().out)
     assert not again["fitted"] and again["skipped"][0]["analysis"] == where
     # (an exponential cannot describe a dipole spot: the fit is recorded, and says so with exit 3; issue 15)
@@ -138,6 +142,68 @@ def test_session_mode_writes_and_skips(tmp_path, capsys):
     captured = capsys.readouterr()
     assert len(json.loads(captured.out)["fitted"]) == 1
     assert "not adequate" in captured.err and "note:" not in captured.err  # not simulated: no world's model to name
+
+
+def test_session_default_is_mc_at_each_samples_kinds_optics_and_a_replaced_fit_is_said(tmp_path, capsys):
+    """Issue 15: ``labrig fit-psf SESSION.h5`` fits mc by default, each sample at its kind's g and n
+    (labrig.psf_archive.SAMPLE_OPTICS: a phantom g 0.6, n 1.41), and says so; --g/--n apply to every sample. A fit
+    at other optics replaces the one stored at psf/<capture>/<channel>/mc, and its entry and a note say so."""
+    from labrig.session import open_session
+
+    path = _session_with_psf(tmp_path / "m.h5", np.random.default_rng(7), sample="P1")
+    quick = ["--seed", "2", "--nwalkers", "16", "--max-steps", "300", "--accept-warnings"]
+    assert main(["fit-psf", str(path), "--g", "0.8", "--n", "1.4", *quick]) == 0  # skin's optics, given for all
+    first = json.loads(capsys.readouterr().out)
+    assert first["optics"] == {"P1": {"kind": "phantom", "g": 0.8, "n": 1.4, "from": "given"}}
+    assert "replaces" not in first["fitted"][0]
+    where = first["fitted"][0]["analysis"]
+    assert where.endswith("/G/mc")
+    assert main(["fit-psf", str(path), *quick]) == 0  # the default: mc at the phantom's own optics
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert out["optics"] == {"P1": {"kind": "phantom", "g": 0.6, "n": 1.41, "from": "the phantoms' default"}}
+    assert "mc optics: P1 (phantom) g 0.6, n 1.41" in cap.err
+    (entry,) = out["fitted"]
+    assert entry["analysis"] == where and entry["replaces"]["g"] == 0.8 and entry["replaces"]["n"] == 1.4
+    assert f"note: {where} replaces the fit stored there at other settings (g 0.8, n 1.4" in cap.err
+    with open_session(path) as s:
+        attrs = s.analysis(where)[1]
+        assert attrs["model"] == "mc"
+        assert (json.loads(attrs["settings_json"])["g"], json.loads(attrs["settings_json"])["n"]) == (0.6, 1.41)
+    # the phantom's optics given explicitly are the same fit (the same fingerprint): skipped, nothing replaced
+    assert main(["fit-psf", str(path), "--model", "mc", "--g", "0.6", "--n", "1.41", *quick]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert not again["fitted"] and again["skipped"][0]["analysis"] == where
+    # a --g alone applies to every sample, n staying the kind's: here a (g, n) with no shipped table, refused so
+    assert main(["fit-psf", str(path), "--g", "0.8", *quick]) == 1
+    assert "no Monte Carlo table for g=0.8, n=1.41" in capsys.readouterr().err
+    # --g is mc's: refused with another model
+    assert main(["fit-psf", str(path), "--model", "dipole", "--g", "0.8"]) == 1
+    assert "--g applies to --model mc" in capsys.readouterr().err
+
+
+def test_sample_optics_table():
+    from labrig.psf_archive import SAMPLE_OPTICS, sample_optics
+    from labrig.ui.demo import SAMPLE_OPTICS as DEMO_OPTICS
+
+    assert DEMO_OPTICS is SAMPLE_OPTICS  # one table: the demo's fits and fit-psf's default
+    info = {"P1": {"kind": "phantom"}, "cheek": {"kind": "subject"}}
+    assert sample_optics(info, "P1") == {"g": 0.6, "n": 1.41}
+    assert sample_optics(info, "cheek") == {"g": 0.8, "n": 1.4}  # a person
+    assert sample_optics(info, "skin") == {"g": 0.8, "n": 1.4}  # the simulated rig's skin (recorded as a phantom)
+    assert sample_optics(info, "white") == {"g": 0.6, "n": 1.41}
+    assert sample_optics(info, "cheek", {"n": 1.33, "g": None}) == {"g": 0.8, "n": 1.33}
+
+
+def test_profile_mode_default_stays_the_dipole(tmp_path, capsys):
+    """A profile CSV names no sample, so no optics to take: its default model is the dipole at n 1.4 (--help
+    says so and how to fit mc)."""
+    assert main(["fit-psf", "--profile", str(_csv(tmp_path)), "--seed", "3"]) == 0
+    assert json.loads(capsys.readouterr().out)["model"] == "dipole"
+    with pytest.raises(SystemExit):
+        main(["fit-psf", "--help"])
+    said = " ".join(capsys.readouterr().out.split())
+    assert "[mc for a SESSION.h5, each sample at its kind's g and n; dipole with --profile]" in said
 
 
 def test_session_mode_without_psf_captures(tmp_path, capsys):
@@ -188,11 +254,11 @@ def test_session_mode_flat_field_removes_vignetting_bias(tmp_path, capsys):
 
     path = _session_with_psf(tmp_path / "v.h5", np.random.default_rng(6), vignetting=0.5)
     # vignetting left in is a misfit the checks see (exit 3; issue 15)
-    assert main(["fit-psf", str(path), "--seed", "1"]) == 3
+    assert main(["fit-psf", str(path), "--seed", "1", *DIPOLE_ARGS]) == 3
     raw = json.loads(capsys.readouterr().out)["fitted"][0]["params"]["mua"]
     with open_session(path) as s:
         flat_name = s.captures(kind="flat")[0].name
-    assert main(["fit-psf", str(path), "--seed", "1", "--flat-capture", flat_name]) == 0
+    assert main(["fit-psf", str(path), "--seed", "1", "--flat-capture", flat_name, *DIPOLE_ARGS]) == 0
     out = json.loads(capsys.readouterr().out)
     fl = out["fitted"][0]["params"]["mua"]
     assert fl["ci95"][0] < TRUTH[0] < fl["ci95"][1]

@@ -38,14 +38,17 @@ def test_psf_spot_session_fits_match_simulated_sample(psf_spot_session, tmp_path
     capsys.readouterr()
     sample, waist = _world_sample(path)
     assert sample["psf_model"] == "dipole"
-    # the world renders exact transport (issue 15): fit the exact-transport model of the sample's g and n (the
-    # dipole is 3x off in mua on this world); its fit is adequate, exit 0. (With the raw fit table the green
-    # fit's residuals had structure, runs z -3.3, from the table's noise as it moved with musp; the fit table is
-    # smoothed in ln r* since, docs/physics.md section 15, and that warning is gone.)
-    assert main(["fit-psf", str(path), "--model", "mc", "--g", str(sample["g"]), "--n", str(sample["n"]),
-                 "--beam-waist-mm", str(waist)]) == 0
+    # the world renders exact transport (issue 15): fit-psf's default model is the exact-transport one, mc, at
+    # the phantom kind's g and n (labrig.psf_archive.SAMPLE_OPTICS, the world's phantom's: the dipole is 3x off in
+    # mua on this world); its fit is adequate, exit 0. (With the raw fit table the green fit's residuals had
+    # structure, runs z -3.3, from the table's noise as it moved with musp; the fit table is smoothed in ln r*
+    # since, docs/physics.md section 15, and that warning is gone.)
+    assert main(["fit-psf", str(path), "--beam-waist-mm", str(waist)]) == 0
     captured = capsys.readouterr()
     out = json.JSONDecoder().raw_decode(captured.out)[0]
+    (optics,) = out["optics"].values()
+    assert (optics["g"], optics["n"]) == (sample["g"], sample["n"]) and optics["kind"] == "phantom"
+    assert f"(phantom) g {sample['g']:g}, n {sample['n']:g}" in captured.err
     assert [w for f in out["fitted"] for w in f.get("warnings", [])] == []
     assert "note:" not in captured.err  # the world's own model: no hint
     assert {f["channel"] for f in out["fitted"]} == {"R", "G", "B"}
@@ -62,16 +65,16 @@ def test_psf_spot_session_fits_match_simulated_sample(psf_spot_session, tmp_path
 
 
 @pytest.mark.slow
-def test_psf_spot_default_model_is_not_adequate_on_exact_transport(psf_spot_session, tmp_path, capsys):
+def test_psf_spot_dipole_is_not_adequate_on_exact_transport(psf_spot_session, tmp_path, capsys):
     """The adequacy checks keep their power on the rig's own spot (docs/physics.md section 15, "Adequacy on the
-    simulated rig's own spot"): ``labrig fit-psf SESSION`` with its default model, the dipole, fails them on all
+    simulated rig's own spot"): ``labrig fit-psf SESSION --model dipole`` (the default before) fails them on all
     three lines (chi^2/dof 2.8e3-3.2e4, jitter 64-227x the noise on world seeds 1-4), as the world renders exact
     transport; so does mc at skin's g 0.8, n 1.4 on the green line (runs z -4.4); the CLI names the world's model."""
     sample, waist = _world_sample(psf_spot_session)
     path = tmp_path / "psf.h5"
     shutil.copy(psf_spot_session, path)
     capsys.readouterr()
-    assert main(["fit-psf", str(path)]) == 3  # the default model: the dipole
+    assert main(["fit-psf", str(path), "--model", "dipole"]) == 3  # diffusion, on exact transport
     captured = capsys.readouterr()
     out = json.JSONDecoder().raw_decode(captured.out)[0]
     assert {f["channel"] for f in out["fitted"]} == {"R", "G", "B"}

@@ -101,7 +101,8 @@ def run_fit_psf(args: argparse.Namespace) -> int:
     absolute = fit_psf_cmd.absolute_options(args)  # checked before the cluster starts
     samples = fit_psf_cmd.samples_of(args)
     with connect(args.scheduler, workers=args.workers) as cl:
-        summary = fit_sessions(cl.client, args.sessions, model=args.model, settings=settings, seed=args.seed,
+        summary = fit_sessions(cl.client, args.sessions, model=fit_psf_cmd.model_of(args), settings=settings,
+                               seed=args.seed, kind_optics=fit_psf_cmd.kind_optics(args),
                                max_steps=args.max_steps, nwalkers=args.nwalkers,
                                gain_e_per_count=args.gain_e_per_count, read_noise_e=args.read_noise_e,
                                n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture, samples=samples,

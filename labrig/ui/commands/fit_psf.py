@@ -1,6 +1,15 @@
 """``labrig fit-psf``: fit a PSF model to a radial profile (CSV) and print the posterior as JSON.
 
-    labrig fit-psf --profile FILE.csv --model dipole --n 1.4 [--seed S] [--beam-waist-mm W]
+    labrig fit-psf --profile FILE.csv [--model dipole] [--n 1.4] [--seed S] [--beam-waist-mm W]
+    labrig fit-psf SESSION.h5 [--model mc] [--g G] [--n N] [--beam-waist-mm W] ...
+
+The default model: in session mode ``mc`` (exact transport: one Monte Carlo run per (g, n), scaled), each
+sample at its kind's optics (phantoms g 0.6, n 1.41; skin g 0.8, n 1.4: labrig.psf_archive.SAMPLE_OPTICS) unless
+--g or --n is given, which then applies to every sample; the output's "optics" (and a line on stderr) says what
+each sample got. With --profile the default is ``dipole`` at n 1.4: a CSV names no sample, so there are no
+optics to take, and mc's answer moves with the g assumed (give --model mc --g G --n N, default g 0.8, n 1.4:
+skin's). One fit per capture, channel and model is stored (psf/<capture>/<channel>/<model>): a fit at other
+settings (another g or n) replaces the stored one, and its entry's "replaces" (and a note) says so.
 
 The CSV has a header row naming ``r_mm``, ``intensity`` and ``sigma`` (other columns ignored), then one row
 per radial bin; '#' lines are metadata (as written by ``RadialProfile.to_csv``). The JSON printed is
@@ -60,13 +69,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("session", nargs="?", help="a session archive (SESSION.h5): fit every PSF capture in it")
     p.add_argument("--profile", help="radial profile CSV (r_mm, intensity, sigma)")
-    p.add_argument("--model", default="dipole",
+    p.add_argument("--model", default=None,
                    help="dipole | multipole | sog | normalized_diffusion | exponential | kienle_patterson | mc "
-                        "[dipole]")
-    p.add_argument("--g", type=float, default=0.8, help="anisotropy g for --model mc (a shipped table's) [0.8]")
+                        "[mc for a SESSION.h5, each sample at its kind's g and n; dipole with --profile]")
+    p.add_argument("--g", type=float, default=None,
+                   help="anisotropy g for --model mc (a shipped table's), for every sample [session: each sample's "
+                        "kind's, phantom 0.6, skin 0.8; --profile: 0.8]")
     p.add_argument("--detection", choices=("camera", "flux"), default="camera",
                    help="--model mc: camera (crossed analyzer, normal view) or flux (hemispherical) [camera]")
-    p.add_argument("--n", type=float, default=1.4, help="sample refractive index, ambient 1 [1.4]")
+    p.add_argument("--n", type=float, default=None,
+                   help="sample refractive index, ambient 1, for every sample [session mc: each sample's kind's, "
+                        "phantom 1.41, skin 1.4; otherwise 1.4]")
     p.add_argument("--beam-waist-mm", type=float, default=0.0, help="1/e^2 radius of the laser beam, mm [0]")
     p.add_argument("--thickness-mm", type=float, default=None, help="slab thickness for --model multipole (mm)")
     p.add_argument("--channel", default=None, help="R, G or B: the d'Eon table column for --model sog")
@@ -109,23 +122,48 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+#: --g and --n where no sample's kind gives them (a profile CSV, a model other than mc): skin's
+DEFAULT_G, DEFAULT_N = 0.8, 1.4
+
+
+def model_of(args: argparse.Namespace) -> str:
+    """The model to fit: --model, else mc for a session (each sample at its kind's optics) and dipole for a
+    profile CSV (which names no sample to take optics from)."""
+    if args.model is not None:
+        return str(args.model)
+    return "dipole" if getattr(args, "profile", None) is not None else "mc"
+
+
+def kind_optics(args: argparse.Namespace) -> bool:
+    """Whether each sample takes its kind's g and n (session mode, model mc; a --g or --n given applies to all)."""
+    return getattr(args, "profile", None) is None and model_of(args) == "mc"
+
+
 def model_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """Settings for :func:`get_model` from the command line (only those the model takes)."""
+    """Settings for :func:`get_model` from the command line (only those the model takes). In session mode with
+    model mc, g and n are there only where given (each sample's kind's otherwise: :func:`kind_optics`)."""
+    model = model_of(args)
     s: dict[str, Any] = {"beam_waist_mm": args.beam_waist_mm}
-    if args.model in ("dipole", "multipole", "kienle_patterson", "mc"):
-        s["n"] = args.n
-    if args.model == "mc":
-        s.update(g=args.g, detection=args.detection)
-    if args.model == "multipole":
+    per_kind = kind_optics(args)
+    if model in ("dipole", "multipole", "kienle_patterson", "mc"):
+        if not (per_kind and args.n is None):
+            s["n"] = DEFAULT_N if args.n is None else args.n
+    if model == "mc":
+        if not (per_kind and args.g is None):
+            s["g"] = DEFAULT_G if args.g is None else args.g
+        s["detection"] = args.detection
+    elif args.g is not None:
+        raise ConfigError(f"--g applies to --model mc, not {model}", source="--g")
+    if model == "multipole":
         if args.thickness_mm is None:
             raise ConfigError("--model multipole needs --thickness-mm (slab thickness in mm)", source="--thickness-mm")
         s["thickness_mm"] = args.thickness_mm
     elif args.thickness_mm is not None:
-        raise ConfigError(f"--thickness-mm applies to --model multipole, not {args.model}", source="--thickness-mm")
-    if args.model == "sog":
+        raise ConfigError(f"--thickness-mm applies to --model multipole, not {model}", source="--thickness-mm")
+    if model == "sog":
         s["channel"] = args.channel or "R"
     elif args.channel is not None:
-        raise ConfigError(f"--channel applies to --model sog, not {args.model}", source="--channel")
+        raise ConfigError(f"--channel applies to --model sog, not {model}", source="--channel")
     return s
 
 
@@ -161,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--amplitude prior comes from the white standard's calibration in a session: fit "
                           "SESSION.h5 --white-reflectance R[+-SD]", source="--amplitude")
     amplitude = args.amplitude or "free"
-    model = get_model(args.model, **model_settings(args))
+    model = get_model(model_of(args), **model_settings(args))
     about = {"path": str(path), "bins": int(profile.r_mm.size), "channel": profile.channel, "units": profile.units}
     try:
         with warnings.catch_warnings(record=True):
@@ -262,13 +300,24 @@ def run_session(args: argparse.Namespace) -> int:
     """Fit every PSF capture of a session and write the results under /analysis/psf/..."""
     from labrig.psf_archive import fit_session
 
-    summary = fit_session(args.session, model=args.model, settings=model_settings(args), seed=args.seed,
+    model = model_of(args)
+    settings = model_settings(args)
+    summary = fit_session(args.session, model=model, settings=settings, seed=args.seed,
                           max_steps=args.max_steps, nwalkers=args.nwalkers,
                           gain_e_per_count=args.gain_e_per_count, read_noise_e=args.read_noise_e,
                           n_bins=args.bins, refit=args.refit, flat_capture=args.flat_capture,
                           samples=samples_of(args), texture=args.texture or "auto",
-                          **absolute_options(args))
+                          kind_optics=kind_optics(args), **absolute_options(args))
     print(json.dumps(summary, indent=args.indent if args.indent > 0 else None))
+    if summary.get("optics"):
+        print("labrig fit-psf: mc optics: " + "; ".join(f"{name} ({o['kind']}) g {o['g']:g}, n {o['n']:g} ({o['from']})"
+                                                      for name, o in summary["optics"].items()), file=sys.stderr)
+    for e in summary["fitted"]:
+        if e.get("replaces") is not None:
+            before = ", ".join(f"{k} {e['replaces'][k]:g}" for k in ("g", "n", "thickness_mm", "beam_waist_mm")
+                               if isinstance(e["replaces"].get(k), (int, float))) or json.dumps(e["replaces"])
+            print(f"labrig fit-psf: note: {e['analysis']} replaces the fit stored there at other settings ({before}): "
+                  "one fit per capture, channel and model is kept", file=sys.stderr)
     failed = [e for e in summary["fitted"] + summary["skipped"] if e.get("checks_ok") is False]
     for e in summary["fitted"]:  # a calibration the profile contradicts is said even where the checks passed
         said = [w for w in e.get("warnings") or [] if w.startswith("calibration conflict")]
@@ -277,7 +326,7 @@ def run_session(args: argparse.Namespace) -> int:
     for e in failed:
         print(f"labrig fit-psf: warning: {e['capture']} {e['channel']}: " + "; ".join(e.get("warnings") or []),
               file=sys.stderr)
-    hint = simulated_transport_hint(args.session, args.model, model_settings(args), failed)
+    hint = simulated_transport_hint(args.session, model, settings, failed, summary.get("optics"))
     if hint:
         print(f"labrig fit-psf: note: {hint}", file=sys.stderr)
     if failed and not args.accept_warnings:
@@ -288,13 +337,15 @@ def run_session(args: argparse.Namespace) -> int:
 
 
 def simulated_transport_hint(session_path: str, model: str, settings: dict[str, Any],
-                             failed: list[dict[str, Any]]) -> str | None:
+                             failed: list[dict[str, Any]],
+                             optics: dict[str, dict[str, Any]] | None = None) -> str | None:
     """On a simulated session, the model that is the world's own for the fits that were not adequate: the world
     renders each sample's spot by exact transport (the ``mc`` model of the sample's g and n on its own Monte
     Carlo tables, sim/render_parts.py ``sample_model``), so the dipole, or ``mc`` at another (g, n), is a
     different model there and the adequacy checks are right to flag it (docs/physics.md section 15, "Adequacy
     on the simulated rig's own spot"). None where the session is not simulated, every fit was adequate, or
-    the fits already used the world's model."""
+    the fits already used the world's model. ``optics``: the g and n each sample was fitted at (fit_session's
+    "optics"), where they were not the same for all (``settings``)."""
     inadequate = [e for e in failed if any(str(w).startswith("not adequate") for w in e.get("warnings") or [])]
     if not inadequate:
         return None
@@ -311,6 +362,7 @@ def simulated_transport_hint(session_path: str, model: str, settings: dict[str, 
         return None
     waist = {line.name: line.waist_mm for line in world.lasers}
     wanted: dict[tuple[str, float, float, float | None], list[str]] = {}
+    fitted_at: dict[str, dict[str, Any]] = {}
     for e in inadequate:
         cap = caps.get(e["capture"])
         if cap is None or cap.sample is None:
@@ -321,9 +373,10 @@ def simulated_transport_hint(session_path: str, model: str, settings: dict[str, 
         if smp.psf_model != "dipole" or smp.psf_theta is not None:  # an explicit shape model: not exact transport
             continue
         w = waist.get(str(cap.attrs.get("line")))
-        if model == "mc" and math.isclose(settings.get("g", -1.0), smp.g) and math.isclose(settings.get("n", -1.0),
-                                                                                             smp.n):
+        used = (optics or {}).get(str(cap.sample)) or settings
+        if model == "mc" and math.isclose(used.get("g", -1.0), smp.g) and math.isclose(used.get("n", -1.0), smp.n):
             continue  # the world's own model already: the misfit is elsewhere
+        fitted_at[smp.id] = used
         wanted.setdefault((smp.id, smp.g, smp.n, w), []).append(f"{e['capture']} {e['channel']}")
     if not wanted:
         return None
@@ -333,7 +386,7 @@ def simulated_transport_hint(session_path: str, model: str, settings: dict[str, 
         parts.append(f"{sid} ({', '.join(fits)}): {opt}")
     what = "the dipole (diffusion)" if model == "dipole" else f"{model}"
     if model == "mc":
-        what = f"mc at g {settings.get('g'):g}, n {settings.get('n'):g}"
+        what = "mc at " + "; ".join(sorted({f"g {o.get('g'):g}, n {o.get('n'):g}" for o in fitted_at.values()}))
     return (f"this session is simulated: its world renders each sample's spot by exact transport (Monte Carlo) at "
             f"the sample's own g and n, which {what} is not, so these adequacy warnings are expected; the world's "
             "own model is " + "; ".join(parts))

@@ -50,9 +50,11 @@ class Interrupted(KeyboardInterrupt):
     lasers were switched off, the step marked failed and the session marked aborted; carries what the user is
     told: the signal, the session file and how many captures it keeps."""
 
-    def __init__(self, why: str, signum: int, session_path: str | None = None, n_captures: int = 0) -> None:
+    def __init__(self, why: str, signum: int, session_path: str | None = None, n_captures: int = 0, *,
+                 complete: bool = False) -> None:
         super().__init__(why)
         self.why, self.signum, self.session_path, self.n_captures = why, signum, session_path, n_captures
+        self.complete = complete  # the signal came as the run completed: the session is whole
 
     @property
     def exit_code(self) -> int:
@@ -61,6 +63,9 @@ class Interrupted(KeyboardInterrupt):
     def advice(self) -> str:
         if self.session_path is None:
             return f"interrupted ({self.why}); lasers are off"
+        if self.complete:
+            return (f"interrupted ({self.why}) as the run completed; lasers are off; {self.session_path} is complete "
+                    f"with its {self.n_captures} capture(s)")
         return (f"interrupted ({self.why}); lasers are off; {self.session_path} keeps the {self.n_captures} "
                 f"capture(s) completed; continue with `labrig resume {self.session_path}`")
 
@@ -288,8 +293,9 @@ class Runner:
         try:
             with self._deferred():
                 self.session.set_status("complete")
-        except Interrupted:  # the signal came as the run completed: nothing is left to stop
-            pass
+        except Interrupted as err:  # the signal came as the run completed: the session is whole, the process stops
+            path = None if self.session.path is None else str(self.session.path)
+            raise Interrupted(err.why, err.signum, path, len(self.session.captures()), complete=True) from None
         return "complete"
 
     def _save_stats(self) -> None:

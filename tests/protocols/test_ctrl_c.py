@@ -104,3 +104,31 @@ def test_a_term_signal_between_steps_is_handled_as_one_inside_a_step(tmp_path: P
         assert s.current_step is None  # no step left running: the one that was is failed or done
         assert len(s.captures()) == err.n_captures
         assert all(r.status in ("done", "failed", "pending") for r in s.steps)
+
+
+def test_a_term_signal_as_the_run_completes_stops_the_process_with_the_session_whole(tmp_path: Path,
+                                                                                     monkeypatch) -> None:
+    """SIGTERM inside the last write (the session's status 'complete'): the write completes and the signal still
+    stops the process (exit 143; `labrig demo` must not carry on), saying the session is complete."""
+    import os
+
+    from labrig.archive.core import Session
+    from labrig.protocols import load_protocol, run_protocol
+    from labrig.protocols._runner import Interrupted
+    from labrig.rig import load_rig
+
+    real = Session.set_status
+
+    def hooked(self, status, *args, **kwargs):
+        if status == "complete":
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(self, status, *args, **kwargs)
+
+    monkeypatch.setattr(Session, "set_status", hooked)
+    out = tmp_path / "s.h5"
+    with pytest.raises(Interrupted) as e:
+        run_protocol(load_protocol("phantom-series"), load_rig("sim"), out, progress=False)
+    monkeypatch.setattr(Session, "set_status", real)
+    assert e.value.complete and e.value.exit_code == 143 and "is complete" in e.value.advice()
+    with open_session(out) as s:
+        assert s.status == "complete" and s.verify() == [] and len(s.captures()) == e.value.n_captures > 0

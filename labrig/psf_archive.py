@@ -117,11 +117,17 @@ def _spec_of(rows: list[dict[str, Any]], model: str, where: str) -> Any:
     return PSFSpec(model, tuple(theta), tuple(sorted((settings or {}).items())))
 
 
+#: the model fitted_spec(model=None) reads when a sample holds several models' fits: the session mode's default of
+#: ``labrig fit-psf`` first (mc since issue 15), then the dipole (the default before it)
+MODEL_PREFERENCE = ("mc", "dipole")
+
+
 def fitted_spec(session: Any, sample: str, model: str | None = None) -> tuple[Any, str, list[str]]:
     """The fitted PSF of ``sample`` as a PSFSpec of posterior medians: (spec, model, the captures used).
 
     Per channel, the sample's last PSF capture that has a fit for that channel (a rig whose lines each light
-    one channel fits R, G and B from three captures). ``model`` None: "dipole" when fitted, else the first.
+    one channel fits R, G and B from three captures). ``model`` None: the fit ``labrig fit-psf SESSION.h5`` makes
+    by default (MODEL_PREFERENCE: "mc", then "dipole"), else the first fitted in name order.
     Raises ArchiveError when the sample has no PSF capture or a channel has no fit."""
     caps = session.captures(kind="psf", sample=sample)
     if not caps:
@@ -133,7 +139,7 @@ def fitted_spec(session: Any, sample: str, model: str | None = None) -> tuple[An
         raise ArchiveError(f"the PSF captures of sample {sample!r} have no fit; run labrig fit-psf "
                            f"{session.path}")
     if model is None:
-        model = "dipole" if "dipole" in fitted else fitted[0]
+        model = next((m for m in MODEL_PREFERENCE if m in fitted), fitted[0])
     if model not in fitted:
         raise ArchiveError(f"no {model!r} fit for sample {sample!r}; fitted models: {', '.join(fitted)}")
     rows = [r for r in fit_rows(session, model=model) if r["sample"] == sample]

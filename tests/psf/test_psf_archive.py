@@ -62,3 +62,26 @@ def test_channels_fitted_with_other_settings_are_refused(tmp_path):
     with open_session(path) as s:
         with pytest.raises(ArchiveError, match="differ in settings"):
             fitted_spec(s, "P050")
+
+
+def test_fitted_spec_without_a_model_reads_the_session_default_mc_before_the_dipole(tmp_path):
+    """``labrig fit-psf SESSION.h5`` fits mc by default (issue 15): where a sample holds both models' fits,
+    model None reads the mc one (it read the dipole before); a sample with the dipole alone still reads it."""
+    path = tmp_path / "s.h5"
+    _session(path, True)
+    with open_session(path) as s:
+        assert fitted_spec(s, "P050")[1] == "dipole"  # the dipole alone
+    mc = (0.02, 0.15, 0.40), (0.70, 0.85, 0.95)
+    with open_session(path, "a") as s:
+        for k, cap in enumerate(c.name for c in s.captures(kind="psf")):
+            ch = "RGB"[k]
+            s.write_analysis(fit_path(cap, ch, "mc"), {"r_mm": np.arange(3.0)},
+                             {"model": "mc", "param_names": ["mua", "musp", "amplitude"],
+                              "settings_json": json.dumps({"g": 0.6, "n": 1.41, "beam_waist_mm": 0.05}),
+                              "mua_median": mc[0][k], "musp_median": mc[1][k], "amplitude_median": 3.0},
+                             sources=[cap], fingerprint=f"m{ch}")
+    with open_session(path) as s:
+        spec, model, caps = fitted_spec(s, "P050")
+        assert model == "mc" and len(caps) == 3
+        assert spec.theta == tuple(zip(*mc, strict=True)) and dict(spec.settings) == {"g": 0.6, "n": 1.41}
+        assert fitted_spec(s, "P050", "dipole")[1] == "dipole"  # a model named is still read

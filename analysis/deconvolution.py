@@ -434,8 +434,8 @@ class PSFChange:
         # mirror images there differ from the true surroundings by about the map's spread (a constant map is
         # reflected exactly). A noisy map's padding leaves at most half its noise (pad_radius_px).
         floor = math.hypot(rounding_noise(rms, core.size, wdt), (1.0 - energy) * spread)
-        # A noise per channel: spectra (a JPEG's), one for each output channel (the map's noise as that channel's
-        # result shows it, :meth:`labrig.analysis.photo_noise.JpegNoise.map_spectrum`).
+        # A noise per channel: spectra (a JPEG's), one for each output channel (labrig.analysis.translucency
+        # passes the map's own noise, :meth:`labrig.analysis.photo_noise.JpegNoise.map_spectrum`, for each).
         per_channel: list[NoiseSpectrum] | None = None
         if isinstance(noise, (list, tuple)):
             if len(noise) != nchan or not all(isinstance(n, NoiseSpectrum) for n in noise):

@@ -379,26 +379,11 @@ class JpegNoise:
         y = JFIF_YCC @ (-b / g[:, None])  # (3 ycc, 3 components)
         return np.sum(y[1:] ** 2, axis=0) / np.maximum(np.sum(y**2, axis=0), 1e-300)
 
-    def correlation_factor(self, basis: np.ndarray, k: int) -> np.ndarray:
-        """Per band, what the correlation of hemoglobin's and shading's noise does to channel ``k``'s change: the
-        change acts on ``v . c`` with ``v = (0, b_H,k, 1)`` (both maps get channel k's kernel), whose noise power is
-        ``v^T C v``, not the sum ``v^T diag(C) v`` of the two maps' (C the components' cross-spectrum): their ratio."""
-        c = self.component_cov(basis)
-        v = np.array([0.0, float(np.asarray(basis)[k, 1]), 1.0])
-        full = np.einsum("a,nab,b->n", v, c, v)
-        diag = np.einsum("a,nab,b->n", v, c * np.eye(3)[None], v)
-        return np.clip(full / np.maximum(diag, 1e-300), 0.0, None)
-
-    def map_spectrum(self, basis: np.ndarray, j: int, scale: float, pixel_mm: float,
-                     channel: int | None = None) -> NoiseSpectrum:
-        """Component ``j``'s noise in a map of units ``scale`` per density unit (a linear map ``exp(-beta c)`` near
-        its mean: ``beta * mean``), per frequency in cycles/mm, with its signal share: 1 below the chroma cut, and
-        above it only the part of the component that luminance carries (``1 - chi_j (1 - kept)``). ``channel``:
-        the noise as that colour channel's change shows it (hemoglobin and shading together), the map's own noise
-        times :meth:`correlation_factor`; so each map's Wiener filter sees the noise the image will hold."""
+    def map_spectrum(self, basis: np.ndarray, j: int, scale: float, pixel_mm: float) -> NoiseSpectrum:
+        """Component ``j``'s own noise in a map of units ``scale`` per density unit (a linear map ``exp(-beta c)``
+        near its mean: ``beta * mean``), per frequency in cycles/mm, with its signal share: 1 below the chroma cut,
+        and above it only the part of the component that luminance carries (``1 - chi_j (1 - kept)``)."""
         power = self.component_cov(basis)[:, j, j] * float(scale) ** 2
-        if channel is not None and j in (1, 2):
-            power = power * self.correlation_factor(basis, channel)
         share = None
         if self.subsampled:
             chi = float(self.chroma_share(basis)[j])

@@ -363,8 +363,8 @@ def _components_on(rows: RowBlocks, work: np.ndarray, separation: SeparationLike
         if spectral:
             # component j's own noise spectrum in the linear map exp(-beta c_j) (beta times its mean per density):
             # the engine fits the map's signal as its observed spectrum less this noise (S_y = |H_s|^2 S_x + N), so
-            # N must be the noise that spectrum holds. The noise as one channel's change shows it (map_spectrum's
-            # channel=, below the map's own where hemoglobin's and shading's noise anticorrelate through B^-1) made
+            # N must be the noise that spectrum holds. The noise as one channel's change shows it (the map's own
+            # times v^T C v / v^T diag(C) v, below 1 where hemoglobin's and shading's noise anticorrelate) made
             # pure-noise bins read as signal (lambda ~ 0: issue 16, item 4; docs/physics.md section 10); the own
             # noise over-states what the image shows there, so it errs towards less sharpening
             scale = abs(beta) * float(np.mean(a if m is None else a[region]))

@@ -102,3 +102,40 @@ def test_alongside_returns_the_call_result_and_stop_ends_a_running_call():
     running = demo.Alongside(time.sleep, 60)
     running.stop()
     assert time.perf_counter() - t0 < 30  # ended, not waited for
+
+
+
+@pytest.mark.slow
+def test_the_demo_fits_make_their_profiles_where_they_fit_and_record_what_fit_session_does(tmp_path, monkeypatch):
+    # demo.fit plans with defer=True (run_fit makes the profile, in the fit's process); the records are those of
+    # fit_session's in-process profiles: the same fingerprints, profiles and chains
+    import shutil
+
+    from _labrig_testing.batch_sessions import make_psf_session
+
+    import labrig.psf_archive as pa
+    from labrig.session import open_session
+
+    src = make_psf_session(tmp_path / "src.h5", 1)
+    a, b = tmp_path / "demo.h5", tmp_path / "serial.h5"
+    shutil.copy(src, a)
+    shutil.copy(src, b)
+    deferred, plan = [], pa.plan_fits
+
+    def spy(*args, **kw):
+        deferred.append(kw.get("defer", False))
+        return plan(*args, **kw)
+
+    monkeypatch.setattr(pa, "plan_fits", spy)
+    demo.fit(a, seed=0, workers=1)
+    assert deferred and all(deferred)
+    monkeypatch.setattr(pa, "plan_fits", plan)
+    pa.fit_session(str(b), model="mc", settings=demo.SAMPLE_OPTICS["phantom"], seed=0)
+    with open_session(a) as sa, open_session(b) as sb:
+        assert sa.analyses() == sb.analyses() and sa.analyses()
+        for where in sa.analyses():
+            (arr_a, att_a), (arr_b, att_b) = sa.analysis(where), sb.analysis(where)
+            assert att_a["fingerprint"] == att_b["fingerprint"]
+            assert sorted(arr_a) == sorted(arr_b)
+            for k in arr_a:
+                np.testing.assert_array_equal(arr_a[k], arr_b[k])

@@ -61,12 +61,14 @@ class Interrupted(KeyboardInterrupt):
         return 128 + int(self.signum)  # the shell's convention for death by a signal
 
     def advice(self) -> str:
+        cause = self.__cause__
+        failed = "" if cause is None else f"; the record being written then failed ({type(cause).__name__}: {cause})"
         if self.session_path is None:
-            return f"interrupted ({self.why}); lasers are off"
+            return f"interrupted ({self.why}); lasers are off{failed}"
         if self.complete:
             return (f"interrupted ({self.why}) as the run completed; lasers are off; {self.session_path} is complete "
-                    f"with its {self.n_captures} capture(s)")
-        return (f"interrupted ({self.why}); lasers are off; {self.session_path} keeps the {self.n_captures} "
+                    f"with its {self.n_captures} capture(s){failed}")
+        return (f"interrupted ({self.why}); lasers are off{failed}; {self.session_path} keeps the {self.n_captures} "
                 f"capture(s) completed; continue with `labrig resume {self.session_path}`")
 
 
@@ -190,10 +192,19 @@ class Runner:
         """The runner's own records between a step's body (begin, state, stats, finish): a SIGTERM or SIGHUP
         there switches the lasers off at once and is raised when the block ends, so the step's record is whole
         and the interrupt is handled as one inside the step (the session aborted, the resume command said).
-        The step's body is not deferred: its captures commit atomically and a signal stops it at once."""
+        The step's body is not deferred: its captures commit atomically and a signal stops it at once. A write
+        that fails after the signal came raises the Interrupted (the error its cause), so the signal's exit code
+        and the resume advice are not lost to the error."""
         self._defer = True
         try:
             yield
+        except Exception as err:  # the write failed after a signal came: the signal still stops the run
+            self._defer = False
+            if self._pending is None:
+                raise
+            why, signum = self._pending
+            self._pending = None
+            raise Interrupted(why, signum) from err
         finally:
             self._defer = False
         if self._pending is not None:
@@ -276,7 +287,7 @@ class Runner:
                 self._save_stats()
                 continue
             except KeyboardInterrupt as err:
-                raise self._interrupted(st.id, err) from None
+                raise self._interrupted(st.id, err) from err.__cause__
             except (DeviceError, LabrigError) as err:
                 self.session.finish_step(st.id, status="failed", reason=f"{type(err).__name__}: {err}")
                 self._abort(f"{type(err).__name__}: {err}")
@@ -289,13 +300,13 @@ class Runner:
                     self._save_stats()
                     self.session.finish_step(st.id, status="done")
             except KeyboardInterrupt as err:  # a signal that waited for the step's record (the step is done)
-                raise self._interrupted(st.id, err) from None
+                raise self._interrupted(st.id, err) from err.__cause__
         try:
             with self._deferred():
                 self.session.set_status("complete")
         except Interrupted as err:  # the signal came as the run completed: the session is whole, the process stops
             path = None if self.session.path is None else str(self.session.path)
-            raise Interrupted(err.why, err.signum, path, len(self.session.captures()), complete=True) from None
+            raise Interrupted(err.why, err.signum, path, len(self.session.captures()), complete=True) from err.__cause__
         return "complete"
 
     def _save_stats(self) -> None:

@@ -132,3 +132,38 @@ def test_a_term_signal_as_the_run_completes_stops_the_process_with_the_session_w
     assert e.value.complete and e.value.exit_code == 143 and "is complete" in e.value.advice()
     with open_session(out) as s:
         assert s.status == "complete" and s.verify() == [] and len(s.captures()) == e.value.n_captures > 0
+
+
+def test_a_term_signal_then_a_failing_record_write_still_stops_as_the_signal(tmp_path: Path, monkeypatch) -> None:
+    """SIGTERM arrives inside the runner's record write and that write then fails (a full disk, say): the run
+    stops as for the signal (exit 143, the resume command said), with the write's error as its cause. Before,
+    the pending signal was dropped and the process left with the write's error instead."""
+    import os
+
+    from labrig.archive.core import Session
+    from labrig.protocols import load_protocol, run_protocol
+    from labrig.protocols._runner import Interrupted
+    from labrig.rig import load_rig
+
+    real = Session.finish_step
+    calls = {"n": 0}
+
+    def hooked(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the second step's finish: the signal, then the write fails
+            os.kill(os.getpid(), signal.SIGTERM)
+            raise OSError(28, "No space left on device")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Session, "finish_step", hooked)
+    out = tmp_path / "s.h5"
+    with pytest.raises(Interrupted) as e:
+        run_protocol(load_protocol("phantom-series"), load_rig("sim"), out, progress=False)
+    monkeypatch.setattr(Session, "finish_step", real)
+    err = e.value
+    assert err.why == "SIGTERM" and err.exit_code == 143 and err.session_path == str(out)
+    assert isinstance(err.__cause__, OSError) and err.__cause__.errno == 28
+    assert "No space left on device" in err.advice() and f"labrig resume {out}" in err.advice()
+    with open_session(out) as s:
+        assert s.status == "aborted" and "SIGTERM" in (s.status_reason or "")
+        assert s.verify() == [] and len(s.captures()) == err.n_captures > 0

@@ -147,14 +147,22 @@ def fitted_spec(session: Any, sample: str, model: str | None = None) -> tuple[An
     return spec, model, sorted({r["capture"] for r in rows})
 
 
-def fitted_specs(session: Any, *, model: str = "dipole") -> dict[str, Any]:
-    """Every sample whose three channels are fitted with ``model``: sample -> PSFSpec (see fitted_spec)."""
-    rows = fit_rows(session, model=model)
-    out = {}
-    for sample in dict.fromkeys(r["sample"] for r in rows if r["sample"] is not None):
-        mine = [r for r in rows if r["sample"] == sample]
-        if {r["channel"] for r in mine} >= {"R", "G", "B"}:
-            out[sample] = _spec_of(mine, model, f"sample {sample!r}")
+def fitted_specs(session: Any, *, model: str | None = None) -> dict[str, Any]:
+    """Every sample whose three channels are fitted with ``model``: sample -> PSFSpec (see fitted_spec).
+    ``model`` None: per sample, the first of MODEL_PREFERENCE fitted on all three channels (as fitted_spec
+    prefers), else the first such model in name order."""
+    if model is not None:
+        candidates: tuple[str, ...] = (model,)
+    else:
+        fitted = sorted({a.split("/")[3] for a in session.analyses() if a.startswith("psf/") and a.count("/") == 3})
+        candidates = (*[m for m in MODEL_PREFERENCE if m in fitted], *[m for m in fitted if m not in MODEL_PREFERENCE])
+    out: dict[str, Any] = {}
+    for m in candidates:
+        rows = fit_rows(session, model=m)
+        for sample in dict.fromkeys(r["sample"] for r in rows if r["sample"] is not None):
+            mine = [r for r in rows if r["sample"] == sample]
+            if sample not in out and {r["channel"] for r in mine} >= {"R", "G", "B"}:
+                out[sample] = _spec_of(mine, m, f"sample {sample!r}")
     return out
 
 

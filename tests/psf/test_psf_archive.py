@@ -85,3 +85,5 @@ def test_fitted_spec_without_a_model_reads_the_session_default_mc_before_the_dip
         assert model == "mc" and len(caps) == 3
         assert spec.theta == tuple(zip(*mc, strict=True)) and dict(spec.settings) == {"g": 0.6, "n": 1.41}
         assert fitted_spec(s, "P050", "dipole")[1] == "dipole"  # a model named is still read
+        assert fitted_specs(s) == {"P050": spec}  # every sample's, by the same preference
+        assert fitted_specs(s, model="dipole")["P050"].model == "dipole"

@@ -305,6 +305,8 @@ class Runner:
             with self._deferred():
                 self.session.set_status("complete")
         except Interrupted as err:  # the signal came as the run completed: the session is whole, the process stops
+            if self.session.status != "complete":  # the write failed after the signal: stopped as any interrupt
+                raise self._interrupted(None, err) from err.__cause__
             path = None if self.session.path is None else str(self.session.path)
             raise Interrupted(err.why, err.signum, path, len(self.session.captures()), complete=True) from err.__cause__
         return "complete"

@@ -167,3 +167,39 @@ def test_a_term_signal_then_a_failing_record_write_still_stops_as_the_signal(tmp
     with open_session(out) as s:
         assert s.status == "aborted" and "SIGTERM" in (s.status_reason or "")
         assert s.verify() == [] and len(s.captures()) == err.n_captures > 0
+
+
+def test_a_term_signal_then_a_failing_complete_write_is_not_told_complete(tmp_path: Path, monkeypatch) -> None:
+    """SIGTERM inside the last write (the session's status 'complete') and that write then fails (a full disk):
+    the session was not marked complete, so the run stops as an interrupt (the session aborted with the signal
+    named, the resume command said, the write's error its cause), not as a complete run. Before, the Interrupted
+    said 'is complete' of a session whose status was still 'running'."""
+    import os
+
+    from labrig.archive.core import Session
+    from labrig.protocols import load_protocol, run_protocol
+    from labrig.protocols._runner import Interrupted
+    from labrig.rig import load_rig
+
+    real = Session.set_status
+
+    def hooked(self, status, *args, **kwargs):
+        if status == "complete":
+            os.kill(os.getpid(), signal.SIGTERM)
+            raise OSError(28, "No space left on device")
+        return real(self, status, *args, **kwargs)
+
+    monkeypatch.setattr(Session, "set_status", hooked)
+    out = tmp_path / "s.h5"
+    with pytest.raises(Interrupted) as e:
+        run_protocol(load_protocol("phantom-series"), load_rig("sim"), out, progress=False)
+    monkeypatch.setattr(Session, "set_status", real)
+    err = e.value
+    assert not err.complete and err.exit_code == 143 and err.session_path == str(out)
+    assert isinstance(err.__cause__, OSError) and err.__cause__.errno == 28
+    assert "is complete" not in err.advice() and f"labrig resume {out}" in err.advice()
+    assert "No space left on device" in err.advice()
+    with open_session(out) as s:
+        assert s.status == "aborted" and "SIGTERM" in (s.status_reason or "")
+        assert s.verify() == [] and s.current_step is None and len(s.captures()) == err.n_captures > 0
+        assert all(r.status == "done" for r in s.steps)

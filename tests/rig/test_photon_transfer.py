@@ -157,3 +157,29 @@ def test_a_damaged_or_missing_file_is_a_named_error(tmp_path, capsys) -> None:
         assert main(["calibrate-camera", str(path)]) == 1
         err = capsys.readouterr().err
         assert path.name in err and "Traceback" not in err, err
+
+
+def test_the_recorded_calibration_is_read_as_the_tools_read_it(other_sensor, tmp_path, capsys) -> None:
+    """calibrate-camera compares with the session's calibration as labrig.pipeline.camera_noise reads it (the
+    translucency tools' reader: ``gain_e_per_count`` or ``e_per_count``); one it cannot use (e_per_count 0) is
+    named, not a traceback, and ``--record --replace`` replaces it. Before, the first said 'the session has no
+    camera calibration' (then refused --record: it has one) and the second raised ZeroDivisionError."""
+    src, _truth = other_sensor
+    path = tmp_path / "s.h5"
+    path.write_bytes(src.read_bytes())
+    with open_session(path, "a") as s:
+        s.set_calibration("camera", {"gain_e_per_count": 2.0, "read_noise_e": 4.0, "source": "datasheet"})
+    assert main(["calibrate-camera", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "the session's camera calibration: 2 e-/count at unit gain, read noise 4 e-" in out, out
+    assert "has no camera calibration" not in out
+    with open_session(path, "a") as s:
+        s.set_calibration("camera", {"e_per_count": 0.0, "read_noise_e": 4.0, "source": "datasheet"})
+    assert main(["calibrate-camera", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "the session's camera calibration cannot be used" in out and "e_per_count 0.0" in out, out
+    assert main(["calibrate-camera", str(path), "--record"]) == 1  # still refused without --replace
+    assert "give --replace" in capsys.readouterr().err
+    assert main(["calibrate-camera", str(path), "--record", "--replace"]) == 0
+    with open_session(path) as s:
+        assert s.calibration("camera")["source"] == "photon transfer"

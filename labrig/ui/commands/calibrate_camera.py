@@ -26,8 +26,9 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from labrig.errors import ConfigError
+    from labrig.errors import ArchiveError, ConfigError
     from labrig.photon_transfer import photon_transfer
+    from labrig.pipeline import camera_noise
     from labrig.session import open_session
 
     if args.replace and not args.record:
@@ -37,13 +38,23 @@ def run(args: argparse.Namespace) -> int:
         for line in res.describe():
             print(line)
         old = session.calibration("camera")
-        if old and old.get("e_per_count") is not None and old.get("read_noise_e") is not None:
-            k, r = float(old["e_per_count"]), float(old["read_noise_e"])
-            print(f"the session's camera calibration: {k:g} e-/count at unit gain, read noise {r:g} e- (source: "
-                  f"{old.get('source', 'not recorded')}); measured / recorded: conversion gain "
-                  f"{res.e_per_count / k:.3f}, read noise " + (f"{res.read_noise_e / r:.3f}" if r > 0 else "-"))
+        recorded = None
+        try:  # as the translucency tools read it
+            recorded = camera_noise(session)
+        except ArchiveError as err:  # (e_per_count <= 0, not finite): said; --record --replace replaces it
+            why = str(err).removeprefix(f"{err.path}: ") if err.path else str(err)
+            print(f"the session's camera calibration cannot be used ({why}); --record --replace replaces it")
         else:
-            print("the session has no camera calibration")
+            if recorded is not None:
+                k, r, _words = recorded
+                print(f"the session's camera calibration: {k:g} e-/count at unit gain, read noise {r:g} e- "
+                      f"(source: {(old or {}).get('source', 'not recorded')}); measured / recorded: conversion "
+                      f"gain {res.e_per_count / k:.3f}, read noise " + (f"{res.read_noise_e / r:.3f}" if r > 0 else "-"))
+            elif old:  # (camera_noise reads none without both)
+                print("the session's camera calibration lacks e_per_count or read_noise_e (it has "
+                      f"{', '.join(sorted(old))}); --record --replace replaces it")
+            else:
+                print("the session has no camera calibration")
         if args.record:
             if old and not args.replace:
                 src = old.get("source", "not recorded")
@@ -52,3 +63,4 @@ def run(args: argparse.Namespace) -> int:
             session.set_calibration("camera", res.calibration())
             print(f"recorded as the session's camera calibration (source: photon transfer) in {args.session}")
     return 0
+

@@ -197,9 +197,11 @@ def _noise_params(session: Any, gain: float | None, read: float | None) -> tuple
     """(electrons per count, read noise in electrons) from the command line or a "camera" calibration."""
     if gain is not None and read is not None:
         return float(gain), float(read)
-    cal = session.calibration("camera") or {}
-    g = gain if gain is not None else cal.get("gain_e_per_count", cal.get("e_per_count"))
-    r = read if read is not None else cal.get("read_noise_e")
+    from labrig.pipeline import camera_noise
+
+    cam = camera_noise(session)  # the one reader of the calibration, with its checks (a 0 or NaN gain refused)
+    g = gain if gain is not None else (cam[0] if cam else None)
+    r = read if read is not None else (cam[1] if cam else None)
     if g is None or r is None:
         return None
     return float(g), float(r)
@@ -450,6 +452,8 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
     if absolute is None:
         skin_note = {}
     sample_info = session.samples()
+    if kind_optics and model == "mc":
+        _check_kind_optics(caps, sample_info, settings)
     if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
         raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
                            f"{[c.name for c in session.captures()]}", path=path)
@@ -576,6 +580,32 @@ def sample_optics(sample_info: dict[str, Any], sample: Any, given: dict[str, Any
     out: dict[str, Any] = dict(SAMPLE_OPTICS[optics_kind(sample_info, sample)])
     out.update({k: v for k, v in (given or {}).items() if k in ("g", "n") and v is not None})
     return out
+
+
+def _check_kind_optics(caps: list[Any], sample_info: dict[str, Any], settings: dict[str, Any]) -> None:
+    """Every sample's mc model at its own g and n (:func:`sample_optics`) exists, checked before any fit is made:
+    a g given for all samples (``--g 0.9``) with a kind's default n that has no table refused up front, naming the
+    sample and where each value came from, instead of after the other samples' fits were written."""
+    from labrig.analysis.psf_models import get_model
+    from labrig.errors import InputError, LabrigError
+
+    seen: set[tuple[Any, Any]] = set()
+    for cap in caps:
+        optics = sample_optics(sample_info, cap.sample, settings)
+        key = (optics.get("g"), optics.get("n"))
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            get_model("mc", **{**settings, **optics})
+        except LabrigError as err:
+            kind = optics_kind(sample_info, cap.sample)
+            default = f"the {kind}s' default"
+            said = ", ".join(f"{k} {optics.get(k)} ({'given' if settings.get(k) is not None else default})"
+                             for k in ("g", "n"))
+            raise InputError(f"sample {cap.sample!r} ({kind}) would be fitted with the mc model at {said}, and "
+                             f"{err}; nothing was fitted. Give both --g and --n of a shipped table, or fit the "
+                             "samples apart (--samples)") from None
 
 
 def _check_texture(texture: str) -> str:

@@ -292,3 +292,37 @@ def test_binary_and_bom_csv_files(tmp_path, capsys):
     bom = tmp_path / "bom.csv"
     bom.write_bytes(b"\xef\xbb\xbf" + _csv(tmp_path).read_bytes())
     assert main(["fit-psf", "--profile", str(bom), "--model", "dipole", "--max-steps", "300"]) == 0
+
+
+def test_a_given_g_is_checked_for_every_samples_optics_before_any_fit():
+    """A ``--g`` given for all samples keeps each kind's n: where that (g, n) has no table for one sample, the
+    whole command is refused before any fit is made (before, the samples ahead of it were fitted and written,
+    then the run stopped there), naming the sample and where each value came from (a reviewer's finding)."""
+    from types import SimpleNamespace
+
+    from labrig.errors import InputError
+    from labrig.psf_archive import _check_kind_optics
+
+    caps = [SimpleNamespace(sample="skin"), SimpleNamespace(sample="P1")]  # skin g 0.8 n 1.4 has a table
+    info = {"P1": {"kind": "phantom"}}
+    _check_kind_optics(caps[:1], info, {"g": 0.8})
+    with pytest.raises(InputError) as e:
+        _check_kind_optics(caps, info, {"g": 0.8})
+    msg = str(e.value)
+    assert "sample 'P1' (phantom)" in msg and "g 0.8 (given), n 1.41 (the phantoms' default)" in msg
+    assert "no Monte Carlo table for g=0.8, n=1.41" in msg and "nothing was fitted" in msg
+    _check_kind_optics(caps, info, {"g": 0.8, "n": 1.4})  # both given: one shipped table for all
+
+
+def test_an_unusable_camera_calibration_is_named_not_passed_to_the_merge(tmp_path, capsys):
+    """A session whose recorded camera calibration has e_per_count 0 is refused naming the calibration (the
+    reader labrig.pipeline.camera_noise's check): before, fit-psf read it apart and handed the 0 to the HDR merge,
+    whose error named a gain_e_per_count argument the user never gave (a reviewer's finding)."""
+    from labrig.session import open_session
+
+    path = _session_with_psf(tmp_path / "c.h5", np.random.default_rng(3))
+    with open_session(path, "a") as s:
+        s.set_calibration("camera", {"e_per_count": 0.0, "read_noise_e": 2.5})
+    assert main(["fit-psf", str(path), "--seed", "2", *DIPOLE_ARGS]) == 1
+    err = capsys.readouterr().err
+    assert "camera calibration has e_per_count 0.0" in err and "Traceback" not in err

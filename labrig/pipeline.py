@@ -140,7 +140,7 @@ def pair_images(session: Any, capture: str | Any | list[Any], *, white: np.ndarr
     it is off by default.
 
     ``variance=True``: with the session's "camera" calibration (``e_per_count``, ``read_noise_e``) and without
-    ``centre``, the diffuse's noise variance per pixel (:func:`diffuse_variance`) in ``diffuse_var``.
+    ``centre``, the diffuse's noise variance per pixel (``_diffuse_var``) in ``diffuse_var``.
     """
     given = capture if isinstance(capture, list) else [capture]
     caps: list[Any] = [_capture(session, c) if isinstance(c, str) else c for c in given]

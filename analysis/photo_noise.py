@@ -457,33 +457,84 @@ def _check_level(level: np.ndarray) -> np.ndarray:
 # reading highest at one phase each, at least BAYER_RATIO times their other phases', the two diagonally opposite in
 # the tile. The raw noise s_k is then Immerkaer's estimate on the channel's own sampling lattice (every second row and
 # column at its phase; G's two lattices pooled), where the samples are the raw values and their noise is white.
+#
+# A colour matrix after the demosaic (camera RGB -> the output's primaries, applied in linear light before the tone
+# curve) mixes the raw channels: output c's noise is sum_k M_ck d_k, d_k the demosaiced noise of raw channel k, and
+# through the sRGB curve (locally affine) e_c = sum_k a_ck h_k * (1_k n_k) in codes, a_ck = g_c M_ck s_k (g_c the
+# curve's slope at c's level, n_k unit white noise). Its spectrum is then not diagonal:
+#
+#     S(w) = sum_k a_k a_k^T rho_k |H_k(w)|^2 + I / 12,    a_k = (a_Rk, a_Gk, a_Bk), the raw channel's column,      (3)
+#
+# eq. (2) when the matrix is the identity (a_k = s_k e_k). R's and B's off-lattice phases no longer read the
+# rounding alone (G's noise is in them), so the test above misses the mosaic. But each phase's reading still has a
+# known profile (Immerkaer 1996's operator L on eq. 2's channels): L * e_c at a pixel of tile phase p has the
+# variance sum_k a_ck^2 P_k(p) (+ 36/12 of rounding: L's
+# squared taps sum to 36), P_k(p) = sum of (L * h_k)(v)^2 over the offsets v that reach k's lattice from p
+# (:func:`_phase_profile`): R and B 2.25 at their own site and 0 at the other three; G 5 at its two sites and 1.5 at
+# the R and B sites. Immerkaer's reading (the operator's sd / 6) squared at the four phases, y_c(p) = sum_k a_ck^2
+# P_k(p) / 36 + 1/12, gives a_ck^2 by back-substitution: G's from its two sites, then R's and B's from their own
+# (:func:`_phase_fit`). The same for the sums and differences e_c +- e_c' (rounding 2/12) gives (a_ck +- a_c'k)^2,
+# hence a_ck a_c'k = ((a_ck + a_c'k)^2 - (a_ck - a_c'k)^2) / 4 (the polarization identity): the 3x3 matrix
+# C_k = a_k a_k^T per raw channel, of rank one, whose leading eigenvector gives a_k (sign: a_kk > 0). The mosaic
+# shows when, for R and B, the excess of their own site's reading over what G explains (a_kk^2 P_RB / 36) is at
+# least BAYER_RATIO^2 - 1 times what the other colour's site holds beyond G (a_k'k^2 P_RB / 36) plus the rounding:
+# with no mosaic the four phases are statistically equal and these two excesses are equal; with the identity matrix
+# it is the test above (own-site reading against the rounding). The image's own detail at the operator's scale
+# reads about the same at the four phases (a term T_cc' added to every phase's reading of channels c, c'); through
+# the back-substitution it enters C_k as w_k T (:data:`_DETAIL_WEIGHT`), which a rank-one C_k cannot hold, so T is
+# fitted beside the a_k (:func:`_noise_columns`; left in, it read dark skin's G noise 18 % high). The fit is made
+# only where the test above fails: where it holds, R's and B's off-lattice phases read the rounding alone, so no
+# matrix mixes much into them (G at most about 5 % of their variance, the other colour a tenth), and eq. (2) as
+# read on each lattice is kept (G's share is not taken from the fit there: a demosaic whose G is not bilinear,
+# e.g. OpenCV's edge-aware one, reads as G mixed with R and B).
 
 #: How far R's and B's sampling phase must read above their other three phases for a bilinear mosaic to be found
 #: (ideally without limit: the others read only the rounding; equal phases differ by sampling error and one step of
 #: the median of integer codes, a factor up to 2 at the rounding floor).
 BAYER_RATIO = 3.0
+#: The bilinear demosaic's kernels (Gunturk et al. 2005): R and B, G.
+H_RB = np.outer([0.5, 1.0, 0.5], [0.5, 1.0, 0.5])
+H_G = np.array([[0.0, 0.25, 0.0], [0.25, 1.0, 0.25], [0.0, 0.25, 0.0]])
+#: Most pixels one of eq. (3)'s phase readings takes (evenly strided; a MAD's sigma to about 0.3 %).
+PHASE_MAX_PIXELS = 200_000
 
 
 @dataclass(frozen=True)
 class BayerNoise:
     """A bilinear Bayer mosaic found in an image (:func:`bayer_raw_sigma`): the tile phase (row, column) where R and
-    B were sampled, and the raw noise per channel before the demosaic (the image's units)."""
+    B were sampled, and the raw noise per channel before the demosaic (the image's units). ``mixing``: where a colour
+    matrix followed the demosaic (eq. 3), the amplitude a_ck of raw channel k's noise in output channel c (row c,
+    column k; ``raw_sigma`` is then its diagonal); None: no mixing (eq. 2)."""
 
     r_phase: tuple[int, int]
     b_phase: tuple[int, int]
     raw_sigma: tuple[float, float, float]
+    mixing: tuple[tuple[float, float, float], ...] | None = None
+
+    def amplitudes(self) -> np.ndarray:
+        """(3, 3): a_ck, output channel c's noise per unit of raw channel k's (eq. 3); diag(raw_sigma) unmixed."""
+        if self.mixing is None:
+            return np.diag(np.asarray(self.raw_sigma, dtype=np.float64))
+        return np.asarray(self.mixing, dtype=np.float64)
+
+    def mixed_share(self) -> np.ndarray:
+        """(3,): per output channel, the share of its demosaiced noise variance that the other raw channels bring
+        (0 without mixing)."""
+        part = self.amplitudes() ** 2 * np.array([9 / 16, 5 / 8, 9 / 16])
+        return 1.0 - np.diag(part) / np.maximum(np.sum(part, axis=1), 1e-300)
 
     def pixel_sigma(self) -> np.ndarray:
-        """The demosaiced noise per pixel and channel (eq. 2's integral: 9/16 s^2 for R and B, 5/8 s^2 for G)."""
-        s = np.asarray(self.raw_sigma, dtype=np.float64)
-        return s * np.sqrt(np.array([9 / 16, 5 / 8, 9 / 16]))
+        """The demosaiced noise per pixel and channel (eq. 2's integral: 9/16 s^2 for R and B, 5/8 s^2 for G; with a
+        colour matrix the sum over the raw channels of a_ck^2 times the same)."""
+        return np.sqrt(self.amplitudes() ** 2 @ np.array([9 / 16, 5 / 8, 9 / 16]))
 
 
-def _phase_readings(v: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """(3, 2, 2): Immerkaer's robust reading of each channel at each phase of the 2x2 tile, on ``inner``."""
+def _phase_readings(lo: list[np.ndarray], inner: np.ndarray) -> np.ndarray:
+    """(3, 2, 2): Immerkaer's robust reading of each channel at each phase of the 2x2 tile, on ``inner``; ``lo``: the
+    operator's output per channel."""
     out = np.zeros((3, 2, 2))
     for k in range(3):
-        r = np.abs(ndimage.convolve(v[..., k], _IMMERKAER, mode="reflect"))
+        r = np.abs(lo[k])
         for i in (0, 1):
             for j in (0, 1):
                 sel = r[i::2, j::2][inner[i::2, j::2]]
@@ -491,9 +542,128 @@ def _phase_readings(v: np.ndarray, inner: np.ndarray) -> np.ndarray:
     return out
 
 
+def _phase_profile(h: np.ndarray, lattice: np.ndarray) -> np.ndarray:
+    """(2, 2): P(p), the variance of Immerkaer's operator at tile phase p on a demosaiced channel of unit raw noise:
+    the sum of (L * h)(v)^2 over the offsets v from p to a site of ``lattice`` ((2, 2) bool, the channel's sampling
+    sites in the tile)."""
+    k = ndimage.convolve(np.pad(_IMMERKAER, 2), h, mode="constant")  # L * h, 7x7 around the centre
+    c = k.shape[0] // 2
+    out = np.zeros((2, 2))
+    for i in (0, 1):
+        for j in (0, 1):
+            for a in range(k.shape[0]):
+                for b in range(k.shape[1]):
+                    if lattice[(i - (a - c)) % 2, (j - (b - c)) % 2]:
+                        out[i, j] += k[a, b] ** 2
+    return out
+
+
+#: Eq. (3)'s profiles for an RGGB tile (R at (0, 0)), per unit raw variance: R, G, B.
+_PROFILES = (_phase_profile(H_RB, np.array([[True, False], [False, False]])),
+             _phase_profile(H_G, np.array([[False, True], [True, False]])),
+             _phase_profile(H_RB, np.array([[False, False], [False, True]])))
+
+
+def _median_continuous(a: np.ndarray) -> float:
+    """The median of values that are integers (an integer image's operator output, to 1e-6), interpolated within
+    its unit class (the textbook median of grouped data, L + (n/2 - F) / f times the class width: here
+    m - 1/2 + (n/2 - below) / at, m the middle value): a plain median moves in steps of 1, 8 % of a reading of 6.
+    Of other values the plain median."""
+    if a.size == 0:
+        return 0.0
+    r = np.round(a)
+    if float(np.max(np.abs(a - r))) > 1e-6:
+        return float(np.median(a))
+    m = float(np.partition(r, r.size // 2)[r.size // 2])
+    below = int(np.count_nonzero(r < m))
+    at = int(np.count_nonzero(r == m))
+    return m - 0.5 + (0.5 * r.size - below) / at
+
+
+def _phase_fit(lo: list[np.ndarray], inner: np.ndarray,
+               rounding: float) -> tuple[tuple[int, int], np.ndarray | None]:
+    """Eq. (3)'s fit on ``inner`` (``lo``: Immerkaer's operator per channel): (R's phase, C (3 raw, 3, 3) with
+    C_k = a_k a_k^T, or None where the mosaic does not show: the notes above eq. 3)."""
+    sel = [inner[i::2, j::2] for i in (0, 1) for j in (0, 1)]
+    step = [max(1, int(np.count_nonzero(s)) // PHASE_MAX_PIXELS) for s in sel]
+
+    def squared(r: np.ndarray) -> np.ndarray:  # Immerkaer's reading squared per phase
+        out = np.zeros((2, 2))
+        for n, (i, j) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+            x = np.abs(r[i::2, j::2][sel[n]][:: step[n]])
+            out[i, j] = (_median_continuous(x) / (0.6745 * 6.0)) ** 2 if x.size >= 25 else 0.0
+        return out
+
+    p_own, p_gg, p_grb = _PROFILES[0][0, 0] / 36.0, _PROFILES[1][0, 1] / 36.0, _PROFILES[1][0, 0] / 36.0
+
+    def solve(y: np.ndarray, r: float, rp: tuple[int, int]) -> np.ndarray:
+        """(a_R^2, a_G^2, a_B^2) of one channel's four readings: G's sites hold G alone (R's and B's profiles are 0
+        there), then R's and B's own sites less G's share there."""
+        bp, g1, g2 = (1 - rp[0], 1 - rp[1]), (rp[0], 1 - rp[1]), (1 - rp[0], rp[1])
+        qg = (0.5 * (y[g1] + y[g2]) - r) / p_gg
+        return np.array([(y[rp] - r - qg * p_grb) / p_own, qg, (y[bp] - r - qg * p_grb) / p_own])
+
+    read = [squared(lo[c]) for c in range(3)]
+    best: tuple[float, tuple[int, int]] | None = None
+    for rp in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        qr, qb = solve(read[0], rounding, rp), solve(read[2], rounding, rp)
+        # R's and B's own-site excess over what G explains, against the other colour's site's and the rounding
+        own = np.array([qr[0], qb[2]]) * p_own
+        rest = np.maximum(np.array([qr[2], qb[0]]), 0.0) * p_own + rounding
+        score = float(np.min(own / rest))
+        if best is None or score > best[0]:
+            best = (score, rp)
+    assert best is not None
+    score, rp = best
+    if not score >= BAYER_RATIO**2 - 1.0:
+        return rp, None
+    cm = np.zeros((3, 3, 3))
+    for c in range(3):
+        cm[:, c, c] = solve(read[c], rounding, rp)
+        for d in range(c + 1, 3):
+            plus = solve(squared(lo[c] + lo[d]), 2.0 * rounding, rp)
+            minus = solve(squared(lo[c] - lo[d]), 2.0 * rounding, rp)
+            cm[:, c, d] = cm[:, d, c] = (plus - minus) / 4.0  # the polarization identity
+    return rp, cm
+
+
+def _rank_one(cm: np.ndarray) -> np.ndarray:
+    """(3, 3) a (column k: a_k) from C_k = a_k a_k^T, each the leading eigenvector times the root of its eigenvalue,
+    with a_kk >= 0."""
+    a = np.zeros((3, 3))
+    for k in range(3):
+        w, u = np.linalg.eigh(cm[k])
+        col = math.sqrt(max(float(w[-1]), 0.0)) * u[:, -1]
+        a[:, k] = -col if col[k] < 0 else col
+    return a
+
+
+#: How the image's own detail enters eq. (3)'s fit: a reading T added at all four phases alike enters C_k as w_k T
+#: through the back-substitution (:func:`_phase_fit`): G 1/P_G(G site), R and B (1 - P_G(R site)/P_G(G site))/P_RB.
+_DETAIL_WEIGHT = np.array([(1.0 - _PROFILES[1][0, 0] / _PROFILES[1][0, 1]) * 36.0 / _PROFILES[0][0, 0],
+                           36.0 / _PROFILES[1][0, 1],
+                           (1.0 - _PROFILES[1][0, 0] / _PROFILES[1][0, 1]) * 36.0 / _PROFILES[2][1, 1]])
+
+
+def _noise_columns(cm: np.ndarray, iterations: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """(a, T): eq. (3)'s columns a_k and the detail term T (3x3, positive semi-definite) of C_k = a_k a_k^T + w_k T
+    (:data:`_DETAIL_WEIGHT`), by alternating least squares: a_k the rank-one part of C_k - w_k T, T the w-weighted
+    mean of what the a_k leave, projected onto the positive semi-definite matrices."""
+    w = _DETAIL_WEIGHT
+    t = np.zeros((3, 3))
+    a = _rank_one(cm)
+    for _ in range(iterations):
+        a = _rank_one(cm - w[:, None, None] * t[None])
+        res = cm - np.einsum("ck,dk->kcd", a, a)
+        ev, u = np.linalg.eigh(np.einsum("k,kcd->cd", w, res) / float(np.sum(w**2)))
+        t = (u * np.maximum(ev, 0.0)) @ u.T
+    return a, t
+
+
 def bayer_raw_sigma(values: np.ndarray, where: np.ndarray | None = None) -> BayerNoise | None:
     """The bilinear Bayer mosaic an (H, W, 3) image was demosaiced from, and its raw noise per channel (the notes
-    above eq. 2), or None where no mosaic shows. ``where``: the pixels to measure over (the skin)."""
+    above eq. 2), or None where no mosaic shows. ``where``: the pixels to measure over (the skin). Where a colour
+    matrix followed the demosaic, its mixing of the raw channels' noise (eq. 3, ``BayerNoise.mixing``)."""
     v = np.asarray(values, dtype=np.float64)
     if v.ndim != 3 or v.shape[2] != 3:
         raise InputError(f"expected an (H, W, 3) image, got shape {v.shape}", name="values")
@@ -503,7 +673,22 @@ def bayer_raw_sigma(values: np.ndarray, where: np.ndarray | None = None) -> Baye
     inner = ndimage.binary_erosion(m, iterations=2, border_value=0)
     if inner.sum() < 400:
         return None
-    ph = _phase_readings(v, inner)
+    lo = [ndimage.convolve(v[..., k], _IMMERKAER, mode="reflect") for k in range(3)]
+    diag = _diagonal_mosaic(v, m, _phase_readings(lo, inner))
+    if diag is not None:
+        return diag  # R and B read the rounding off their lattice: no colour matrix mixes them (eq. 2 as today)
+    rp, cm = _phase_fit(lo, inner, _ROUND)
+    if cm is None:
+        return None
+    a, _ = _noise_columns(cm)
+    return BayerNoise(rp, (1 - rp[0], 1 - rp[1]), (float(a[0, 0]), float(a[1, 1]), float(a[2, 2])),
+                      tuple((float(r[0]), float(r[1]), float(r[2])) for r in a))
+
+
+def _diagonal_mosaic(v: np.ndarray, m: np.ndarray, ph: np.ndarray) -> BayerNoise | None:
+    """Eq. (2)'s mosaic (the notes above it) from the phase readings ``ph`` (:func:`_phase_readings`): R and B each
+    read highest at one phase, BAYER_RATIO times their other three, diagonally opposite; the raw noise read on each
+    channel's own lattice."""
     found = []
     for k in (0, 2):
         flat = ph[k].ravel()
@@ -528,20 +713,30 @@ def bayer_raw_sigma(values: np.ndarray, where: np.ndarray | None = None) -> Baye
 
 def demosaic_code_spectrum(raw_sigma: np.ndarray | tuple, *, nbins: int = 48, nf: int = 128,
                            rounding: float = _ROUND) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eq. (2) per radial frequency band, as :func:`jpeg_code_spectrum` gives it: (band centres in cycles/px, the
-    3x3 noise cross-spectrum of (R, G, B) per band (diagonal: the channels come from disjoint sites), the share of
-    signal kept: 1). ``raw_sigma``: the raw noise per channel (the image's units); ``rounding``: the output's white
-    rounding variance (1/12 for 8-bit codes)."""
-    s = np.broadcast_to(np.asarray(raw_sigma, dtype=np.float64), (3,))
-    if not np.all(np.isfinite(s) & (s >= 0)):
-        raise InputError(f"the raw noise must be three finite values >= 0, got {raw_sigma!r}", name="raw_sigma")
+    """Eq. (2) or (3) per radial frequency band, as :func:`jpeg_code_spectrum` gives it: (band centres in cycles/px,
+    the 3x3 noise cross-spectrum of (R, G, B) per band (eq. 2's diagonal: the channels come from disjoint sites),
+    the share of signal kept: 1). ``raw_sigma``: the raw noise per channel (the image's units), or (3, 3) the
+    amplitudes a_ck of a colour matrix's mixing (:meth:`BayerNoise.amplitudes`; eq. 3, not diagonal);
+    ``rounding``: the output's white rounding variance (1/12 for 8-bit codes)."""
+    raw = np.asarray(raw_sigma, dtype=np.float64)
+    if raw.shape == (3, 3):
+        a = raw
+    elif raw.shape in ((), (1,), (3,)) and np.all(raw >= 0):
+        a = np.diag(np.broadcast_to(raw, (3,)))
+    else:
+        a = np.full((3, 3), np.nan)
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"the raw noise must be three finite values >= 0, or a (3, 3) mixing of finite values, got "
+                         f"{raw_sigma!r}", name="raw_sigma")
     w = 2.0 * np.pi * np.arange(nf) / nf
     cy, cx = np.cos(w)[:, None], np.cos(w)[None, :]
     h_rb = ((1.0 + cy) * (1.0 + cx)) ** 2
     h_g = (1.0 + 0.5 * (cy + cx)) ** 2
     grid = np.zeros((nf, nf, 3, 3))
     for k, (rho, h2) in enumerate(((0.25, h_rb), (0.5, h_g), (0.25, h_rb))):
-        grid[..., k, k] = rho * s[k] ** 2 * h2 + rounding
+        # eq. (3): rho_k a_k a_k^T |H_k|^2 (eq. 2 on the diagonal where a is diagonal)
+        grid += (rho * np.outer(a[:, k], a[:, k]))[None, None] * h2[..., None, None]
+    grid += rounding * np.eye(3)[None, None]
     f = np.arange(nf) / nf
     f = np.where(f >= 0.5, f - 1.0, f)
     fr = np.hypot(f[:, None], f[None, :])
@@ -556,9 +751,10 @@ def demosaic_code_spectrum(raw_sigma: np.ndarray | tuple, *, nbins: int = 48, nf
 
 def demosaic_density_noise(raw_sigma: np.ndarray | tuple, level: np.ndarray, *, nbins: int = 48) -> JpegNoise:
     """The densities' noise per frequency of an 8-bit sRGB image bilinearly demosaiced from a mosaic whose raw codes
-    held ``raw_sigma`` (per channel, codes; :func:`bayer_raw_sigma`), at the linear colours ``level`` ((3,) or (N, 3),
-    as :func:`jpeg_density_noise`): eq. (2) through the sRGB gains (eq. 1), in the interface the kernels take
-    (:class:`JpegNoise`, ``kind`` "demosaic")."""
+    held ``raw_sigma`` (per channel, codes; :func:`bayer_raw_sigma`; or (3, 3) a colour matrix's mixing,
+    :meth:`BayerNoise.amplitudes`), at the linear colours ``level`` ((3,) or (N, 3), as :func:`jpeg_density_noise`):
+    eq. (2) or (3) through the sRGB gains (eq. 1), in the interface the kernels take (:class:`JpegNoise`, ``kind``
+    "demosaic")."""
     lev = _check_level(level)
     f, cov, kept = demosaic_code_spectrum(raw_sigma, nbins=nbins)
     return _in_density(f, cov, kept, lev, False, "demosaic")

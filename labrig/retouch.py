@@ -155,8 +155,9 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
     (``labrig.imageio.Image.jpeg``): with 8-bit sRGB input its noise per spatial frequency
     (:func:`~labrig.analysis.photo_noise.jpeg_density_noise`, at the skin's median colour) regularizes the edit.
     Other 8-bit sRGB input is searched for a bilinear Bayer demosaic's signature on the skin
-    (:func:`~labrig.analysis.photo_noise.bayer_raw_sigma`): where it shows, the noise per pixel is eq. (2)'s there and
-    its noise per frequency (:func:`~labrig.analysis.photo_noise.demosaic_density_noise`) regularizes the edit.
+    (:func:`~labrig.analysis.photo_noise.bayer_raw_sigma`): where it shows, the noise per pixel is eq. (2)'s there (or
+    eq. (3)'s, mixed across the channels, where a colour matrix followed the demosaic) and its noise per frequency
+    (:func:`~labrig.analysis.photo_noise.demosaic_density_noise`) regularizes the edit.
     Linear input (16-bit, a session's diffuse): the sensor's noise per pixel, from ``sensor`` (the camera's
     calibration carried to the image: ``labrig.pipeline.pair_images(variance=True)``) or else fitted to the image
     (var = a x + b, :func:`~labrig.analysis.photo_noise.fit_poisson_gaussian`), or where that fit is not identified
@@ -226,14 +227,25 @@ def prepare(rgb: np.ndarray, encoding: str, *, method: str = "components", basis
                 f", chroma {chroma_subsampling}: no pigment signal above a quarter cycle per pixel" if jpeg.subsampled
                 else "") + ") regularizes the edit")
     if bayer is not None:
-        # found on the skin's core (bayer_raw_sigma needs 400 pixels of it): eq. (2)'s noise at the core's colours
+        # found on the skin's core (bayer_raw_sigma needs 400 pixels of it): eq. (2)'s or (3)'s noise at its colours
         lv = x[sk.weight >= 1.0]
-        jn = demosaic_density_noise(bayer.raw_sigma, np.maximum(lv[:: max(1, lv.shape[0] // 100_000)], 1e-4))
-        model = "8-bit sRGB demosaiced bilinearly: the photosites' noise low-passed (photo_noise eq. 2)"
-        notes.append("the image was demosaiced bilinearly from a Bayer mosaic (its signature found on the skin): "
-                     "its noise is the photosites' (" + ", ".join(f"{s:.2g}" for s in bayer.raw_sigma) + " codes, "
-                     "R, G, B) low-passed, so fine detail holds less noise than the per-pixel level above; that noise "
-                     "per spatial frequency regularizes the edit")
+        jn = demosaic_density_noise(bayer.amplitudes(), np.maximum(lv[:: max(1, lv.shape[0] // 100_000)], 1e-4))
+        if bayer.mixing is None:
+            model = "8-bit sRGB demosaiced bilinearly: the photosites' noise low-passed (photo_noise eq. 2)"
+            notes.append("the image was demosaiced bilinearly from a Bayer mosaic (its signature found on the skin): "
+                         "its noise is the photosites' (" + ", ".join(f"{s:.2g}" for s in bayer.raw_sigma) + " codes, "
+                         "R, G, B) low-passed, so fine detail holds less noise than the per-pixel level above; that "
+                         "noise per spatial frequency regularizes the edit")
+        else:
+            model = ("8-bit sRGB demosaiced bilinearly, then a colour matrix: the photosites' noise low-passed and "
+                     "mixed across the channels (photo_noise eq. 3)")
+            notes.append("the image was demosaiced bilinearly from a Bayer mosaic and then mixed by a colour matrix "
+                         "(its signature found on the skin, each tile phase's noise fitted): its noise is the "
+                         "photosites' (" + ", ".join(f"{s:.2g}" for s in bayer.raw_sigma) + " codes in their own "
+                         "channel, R, G, B; the other raw channels bring " + ", ".join(
+                             f"{100 * v:.0f} %" for v in bayer.mixed_share())
+                         + " of R's, G's and B's) low-passed and correlated across the channels; that noise per "
+                         "spatial frequency regularizes the edit")
     if jn is None and chroma_subsampling in ("4:2:0", "4:2:2"):
         notes.append(f"JPEG chroma {chroma_subsampling}: the pigment maps hold no detail finer than 2 px, and "
                      "without the file's noise model the regularization does not model that")

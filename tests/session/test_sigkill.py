@@ -120,10 +120,19 @@ def check_survivor(path: Path, logs: list[Path]) -> str:
         steps = {r.id: r for r in s.steps}
         for sid in done:
             assert steps[sid].status == "done"
-        nxt = next(sid for sid in W.STEPS if sid not in done) if len(done) < len(W.STEPS) else None
-        allowed = {running, None} if running is not None else {None, nxt}
-        # (seen once, 2026-12-25, a fresh clone's suite at load 10: 's04' against {'s00', None} after an END, not
-        # reproduced in 15 runs since; the message now carries what is needed to tell the logs from the file)
+        # Steps run in order, so a step begun (logged BEGIN) means every step before it was finished, logged or
+        # not: a writer killed between finish_step's return and its END line leaves that step done in the file
+        # and not in the log, and the next writer goes on from the step after it. (Taking the first step without
+        # an END as the next one read such a chain as 's04' against {'s00', None}: seen once, 2026-12-25, in a
+        # fresh clone's suite at load 10.)
+        begun = [W.STEPS.index(e[1]) for e in ev if e[0] == "BEGIN"]
+        finished = done | set(W.STEPS[:max(begun, default=0)])
+        nxt = next((sid for sid in W.STEPS if sid not in finished), None)
+        if running is not None:  # that step may have finished unlogged, and the next one begun unlogged
+            after = W.STEPS.index(running) + 1
+            allowed = {running, None, W.STEPS[after] if after < len(W.STEPS) else None}
+        else:
+            allowed = {None, nxt}
         assert s.current_step in allowed, (s.current_step, allowed, last, {r.id: r.status for r in s.steps},
                                            sorted(caps), [(lg.name, lg.read_text() if lg.exists() else None)
                                                           for lg in logs])
@@ -237,3 +246,26 @@ def test_sigkill_inside_consolidation(tmp_path, zygote, point, checksum):
         assert all(c.checksum == frames_checksum(c.frames) for c in s.captures())
     assert not path.with_name("s.h5.wal").exists()
     assert not path.with_name("s.h5.consolidating.tmp").exists()
+
+
+def test_a_step_finished_but_not_logged_before_a_kill(tmp_path):
+    """The checker's own reading of a chain: a writer killed between finish_step's return and its END line
+    leaves the step done in the file and absent from the log; the next writer goes on from the step after it.
+    Here s00 is finished without its END, s01-s03 are run and logged, and s04 is begun without its BEGIN (a
+    kill right after begin_step): the file is right, and the checker must accept it (it read s00 as the next
+    step, 's04' against {'s00', None}: the failure seen once in a fresh clone's suite)."""
+    path, log = tmp_path / "s.h5", tmp_path / "w.log"
+    W.writer(str(path), str(log), False, True, max_steps=4)  # s00-s03, logged, then closed
+    lines = log.read_text().splitlines()
+    lines.remove("END s00")
+    log.write_text("\n".join(lines) + "\n")
+    with open_session(path, "a") as s:
+        s.begin_step("s04")
+    assert check_survivor(path, [log]) == "CLOSED"
+    # s00 finished unlogged and s01 begun unlogged (the next writer killed right after its begin_step)
+    path, log = tmp_path / "t.h5", tmp_path / "t.log"
+    W.writer(str(path), str(log), False, True, max_steps=1)
+    log.write_text("".join(f"{ln}\n" for ln in log.read_text().splitlines() if ln != "END s00"))
+    with open_session(path, "a") as s:
+        s.begin_step("s01")
+    assert check_survivor(path, [log]) == "CLOSED"

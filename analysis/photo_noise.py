@@ -662,14 +662,19 @@ def _noise_columns(cm: np.ndarray, iterations: int = 50) -> tuple[np.ndarray, np
 
 def bayer_raw_sigma(values: np.ndarray, where: np.ndarray | None = None) -> BayerNoise | None:
     """The bilinear Bayer mosaic an (H, W, 3) image was demosaiced from, and its raw noise per channel (the notes
-    above eq. 2), or None where no mosaic shows. ``where``: the pixels to measure over (the skin). Where a colour
-    matrix followed the demosaic, its mixing of the raw channels' noise (eq. 3, ``BayerNoise.mixing``)."""
+    above eq. 2), or None where no mosaic shows. ``where``: the pixels to measure over (the skin; pixels that are
+    not finite are left out). Where a colour matrix followed the demosaic, its mixing of the raw channels' noise
+    (eq. 3, ``BayerNoise.mixing``)."""
     v = np.asarray(values, dtype=np.float64)
     if v.ndim != 3 or v.shape[2] != 3:
         raise InputError(f"expected an (H, W, 3) image, got shape {v.shape}", name="values")
     m = np.ones(v.shape[:2], bool) if where is None else np.asarray(where, dtype=bool)
     if m.shape != v.shape[:2]:
         raise InputError(f"shape {m.shape} differs from the image's {v.shape[:2]}", name="where")
+    finite = np.all(np.isfinite(v), axis=2)
+    if not np.all(finite):  # a NaN or inf pixel is not measured, as outside ``where``; filled so that it spreads none
+        m = m & finite
+        v = np.where(finite[..., None], v, 0.0)
     inner = ndimage.binary_erosion(m, iterations=2, border_value=0)
     if inner.sum() < 400:
         return None

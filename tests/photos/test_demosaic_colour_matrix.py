@@ -220,3 +220,32 @@ def test_a_bad_mixing_names_it():
     with pytest.raises(InputError) as e:
         pn.demosaic_code_spectrum(np.ones((2, 3)))
     assert e.value.name == "raw_sigma"
+
+
+@pytest.mark.parametrize("ccm", [np.eye(3), CCM], ids=["eq2", "eq3"])
+def test_pixels_that_are_not_finite_are_not_measured(ccm):
+    """NaN or inf pixels are left out as if outside ``where``: sparse ones leave the reading finite and near the
+    clean image's (eq. 2's lattice reading took the NaN into its median: G's raw noise read NaN); where they leave
+    fewer than 400 measurable pixels, or cover more than half a channel, no mosaic is found (eq. 3's median of
+    integer codes divided by zero: a ZeroDivisionError)."""
+    rng = np.random.default_rng(4)
+    yy, xx = np.mgrid[0:240, 0:300]
+    base = 120.0 + 20.0 * np.sin(xx / 40.0) * np.cos(yy / 55.0)
+    img = np.round(_demosaic(base[..., None] + np.array([6.0, 4.0, 8.0]) * rng.standard_normal(base.shape + (3,)),
+                             (0, 0)) @ ccm.T)
+    clean = pn.bayer_raw_sigma(img)
+    assert clean is not None and (clean.mixing is None) == bool(np.all(ccm == np.eye(3)))
+    bad = img.copy()
+    bad.reshape(-1, 3)[rng.integers(0, bad.shape[0] * bad.shape[1], 200), 1] = np.nan
+    bad[100, 100, 0] = np.inf
+    found = pn.bayer_raw_sigma(bad)
+    assert found is not None and (found.mixing is None) == (clean.mixing is None)
+    assert np.all(np.isfinite(found.amplitudes()))
+    np.testing.assert_allclose(found.pixel_sigma(), clean.pixel_sigma(), rtol=0.05)
+    half = img.copy()
+    half[:130, :, 1] = np.nan  # G not finite on more than half of the image
+    assert pn.bayer_raw_sigma(half) is not None  # the other half is measured
+    half[:, :, 1] = np.nan
+    assert pn.bayer_raw_sigma(half) is None
+    assert pn.bayer_raw_sigma(np.full_like(img, np.nan)) is None
+    assert pn.bayer_raw_sigma(np.full_like(img, np.inf)) is None

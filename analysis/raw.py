@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -299,6 +300,49 @@ def merge_exposures(frames: Sequence[np.ndarray] | np.ndarray, exposures_s: Sequ
         read_var *= 1.0 + 1.0 / int(n_dark)
     read_var += 1.0 / 12.0  # quantization noise of a unit step (EMVA 1288 [1]_, sigma_q**2 = 1/12 DN**2)
 
+    # the levels resolved on the whole frame (a Bayer tile's map follows the frame's rows, not a block's), then
+    # merged block by block of rows: every step is per pixel (sums and maxima run over the frames), so the
+    # result does not depend on the block size, bit for bit
+    white_map = _level_map(white, shape, pattern, "white_level")
+    black_map = black if all(d is not None for d in dark_list) else _level_map(black, shape, pattern, "black_level")
+    rate = np.empty(shape, dtype=np.float64)
+    variance = np.empty(shape, dtype=np.float64)
+    valid = np.empty(shape, dtype=bool)
+    n_used = np.empty(shape, dtype=np.int16)
+    saturated = np.empty(shape, dtype=bool)
+    if len(shape) == 0:
+        blocks: list[tuple[slice, ...]] = [()]
+    else:
+        step = max(1, MERGE_BLOCK_ELEMENTS // max(1, int(np.prod(shape[1:]))))
+        blocks = [(slice(r, r + step),) for r in range(0, shape[0], step)]
+    for sl in blocks:
+        part = _merge_block([f[sl] for f in frs], t, [None if d is None else np.asarray(d)[sl] for d in dark_list],
+                            _rows(black_map, sl, shape), _rows(white_map, sl, shape), g=g, read_var=read_var,
+                            saturation_margin=saturation_margin, pattern=pattern, guard_sigma=guard_sigma,
+                            iterations=iterations)
+        rate[sl], variance[sl], valid[sl], n_used[sl], saturated[sl] = part
+    return HDRMerge(rate, variance, valid, n_used, saturated)
+
+
+#: elements of a frame merged at a time (a block of rows; 32768: 51 rows of a 640 x 480 mosaic): the merge's
+#: per-sample arrays (frames x block, float64, about 2 MB at 8 frames) stay in the CPU's caches. Merged whole, a
+#: bracket of 6-8 frames of 640 x 480 streamed some 20 arrays of 15-20 MB through memory per pass: 1.5x the CPU
+#: alone, 1.7x with two processes merging at once (labrig batch fit-psf's workers; docs/batch.md, "Measured")
+MERGE_BLOCK_ELEMENTS = 1 << 15
+
+
+def _rows(level: Any, sl: tuple[slice, ...], shape: tuple[int, ...]) -> Any:
+    """A level resolved on the whole frame, cut to the block ``sl`` where it is a map of the frame's shape."""
+    return level[sl] if isinstance(level, np.ndarray) and level.shape == shape else level
+
+
+def _merge_block(frs: list[np.ndarray], t: np.ndarray, dark_list: list[np.ndarray | None], black: Any, white: Any, *,
+                 g: float, read_var: float, saturation_margin: float, pattern: str | None, guard_sigma: float,
+                 iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`merge_exposures` on one block of the frames (the levels given for that block): (rate, variance,
+    valid, n_used, saturated)."""
+    n = len(frs)
+    shape = frs[0].shape
     sig = np.empty((n,) + shape, dtype=np.float64)
     ok = np.empty((n,) + shape, dtype=bool)
     headroom = np.empty((n,) + shape, dtype=np.float64)
@@ -339,4 +383,4 @@ def merge_exposures(frames: Sequence[np.ndarray] | np.ndarray, exposures_s: Sequ
     bound = (headroom / tt).max(axis=0)  # saturated in frame i means rate >= headroom_i / t_i, for every i
     rate = np.where(saturated, bound, np.where(valid, rate, 0.0))
     variance = np.where(valid, variance, rate**2)
-    return HDRMerge(rate, variance, valid, n_used, saturated)
+    return rate, variance, valid, n_used, saturated

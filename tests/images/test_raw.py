@@ -109,6 +109,42 @@ def test_merge_flags_pixels_saturated_everywhere_and_uses_darks():
         raw.merge_exposures(frames, [1e-3], 0, WHITE, gain_e_per_count=GAIN, read_noise_e=READ_E)
 
 
+@pytest.mark.parametrize("case", ["bayer", "rgb", "darks"])
+def test_merge_by_blocks_of_rows_equals_the_whole_frame_bit_for_bit(monkeypatch, case):
+    """merge_exposures merges a frame block by block of rows (MERGE_BLOCK_ELEMENTS, for the CPU's caches): every
+    step is per pixel, so any block size gives the merge of the whole frame at once, bit for bit, the levels of a
+    Bayer tile following the frame's rows across blocks that start at odd rows."""
+    rng = np.random.default_rng(11)
+    h, w = 37, 24
+    yy, xx = np.mgrid[0:h, 0:w]
+    rate = 1e8 * np.exp(-((yy - h / 2) ** 2 + (xx - w / 2) ** 2) / 20.0) + 50.0  # saturated in every frame at the top
+    t = [1e-4, 1e-3, 1e-2, 1e-1]
+    kw: dict = {"gain_e_per_count": GAIN, "read_noise_e": READ_E}
+    if case == "rgb":
+        rate = rate[..., None] * np.array([1.0, 0.6, 0.3])
+        black, white = np.array([60.0, 64.0, 70.0]), WHITE
+    else:
+        black, white = np.array([[60.0, 62.0], [63.0, 66.0]]), np.array([4000.0, 4095.0, 3900.0])
+        kw["pattern"] = "RGGB"
+    frames = [render(rate, ti, rng) for ti in t]
+    if case == "darks":
+        kw["darks"] = np.stack([BLACK + rng.normal(0.0, 1.0, rate.shape) for _ in t])
+    per_row = int(np.prod(rate.shape[1:]))
+    monkeypatch.setattr(raw, "MERGE_BLOCK_ELEMENTS", 10**9)
+    whole = raw.merge_exposures(frames, t, black, white, **kw)
+    assert whole.saturated.any() and whole.valid.any() and (whole.n_used < len(t)).any()  # saturation exercised
+    for rows in (1, 2, 5, 7):
+        monkeypatch.setattr(raw, "MERGE_BLOCK_ELEMENTS", rows * per_row)
+        m = raw.merge_exposures(frames, t, black, white, **kw)
+        for f in ("rate", "variance", "valid", "n_used", "saturated"):
+            assert np.array_equal(getattr(m, f), getattr(whole, f)), (rows, f)
+    bad = [f.astype(np.float64) for f in frames]
+    bad[2][-1, 0] = np.nan  # in the last block: still refused
+    monkeypatch.setattr(raw, "MERGE_BLOCK_ELEMENTS", 5 * per_row)
+    with pytest.raises(InputError, match="NaN"):
+        raw.merge_exposures(bad, t, black, white, **kw)
+
+
 def test_linearize_rgb_frame_with_per_channel_black():
     r = np.full((2, 2, 3), 100, dtype=np.uint16)
     lin, ok = raw.linearize(r, [10, 20, 30], 4095)

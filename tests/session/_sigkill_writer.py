@@ -1,7 +1,7 @@
 """Session writers to be killed, for test_sigkill.py.
 
 Run as a script, this is a zygote: it imports numpy, h5py and labrig once, then for each line on stdin
-``<path> <log> <durable 0|1> <mode kill|finish> <delay s> <checksum capture|close>`` it forks a writer child, prints ``pid <pid>``,
+``<path> <log> <durable 0|1> <mode kill|killcap|finish> <delay s> <checksum capture|close>`` it forks a writer child, prints ``pid <pid>``,
 SIGKILLs the child after ``delay`` seconds unless it ended first, reaps it and prints
 ``exit <pid> <signal or 0> <exit code or -1>``. Forking from a warm process makes a kill cost milliseconds
 instead of an interpreter start, so the test can afford many kill moments; the child is an ordinary process
@@ -147,6 +147,14 @@ def die_inside_close(point: str) -> None:
         store.write_header = write_header  # type: ignore[assignment]
 
 
+def _logged(log: str, event: bytes) -> bool:
+    try:
+        with open(log, "rb") as f:
+            return event in f.read()
+    except FileNotFoundError:
+        return False
+
+
 def main() -> None:
     for line in sys.stdin:
         path, log, durable, mode, delay, checksum = line.split()
@@ -164,12 +172,23 @@ def main() -> None:
                 code = 1
             os._exit(code)
         print(f"pid {pid}", flush=True)
-        # Kill it from here, before it is reaped, so the pid cannot belong to anybody else.
+        # Kill it from here, before it is reaped, so the pid cannot belong to anybody else. Mode "killcap" counts
+        # the delay from the writer's first CAPSTART line in its log (a kill aimed inside add_capture, whatever
+        # the machine's load makes of the session's creation before it), else from the fork.
+        armed = mode != "killcap"
         deadline = time.monotonic() + float(delay)
+        give_up = time.monotonic() + 120.0
         while True:
             done, status = os.waitpid(pid, os.WNOHANG)
             if done:
                 break
+            if not armed:
+                now = time.monotonic()
+                if _logged(log, b"CAPSTART") or now > give_up:
+                    armed, deadline = True, now + float(delay)
+                else:
+                    time.sleep(0.0002)
+                    continue
             left = deadline - time.monotonic()
             if left <= 0:
                 os.kill(pid, signal.SIGKILL)

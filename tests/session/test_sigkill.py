@@ -154,7 +154,6 @@ def test_sigkill_at_random_moments(tmp_path, zygote):
     rng = np.random.default_rng(20261213)
     kills = 0
     last_events: list[str] = []
-    delays: list[tuple[float, str]] = []  # (kill delay, last event before it), to aim extra kills
     for chain in range(N_CHAINS):
         path = tmp_path / f"chain{chain}.h5"
         logs: list[Path] = []
@@ -167,7 +166,6 @@ def test_sigkill_at_random_moments(tmp_path, zygote):
             assert code in (0, -1), f"writer failed (exit {code}) in chain {chain} after {k} kills"
             kills += sig == 9
             last_events.append(check_survivor(path, logs))
-            delays.append((delay, last_events[-1]))
         # resume at the archive level: continue, close, and the file verifies with everything in it
         if not path.exists():  # every writer of the chain was killed before create_session returned
             assert not any(e[0] == "CREATED" for e in _events(logs))
@@ -197,24 +195,23 @@ def test_sigkill_at_random_moments(tmp_path, zygote):
     # (test_sigkill_inside_consolidation kills close() at each of its stages deterministically)
     inside = last_events.count("CAPSTART")
     # How much of the run is spent inside add_capture depends on the machine (a fast disk leaves most of the
-    # time to close()): aim extra kills, in fresh sessions, at delays near those that landed inside it
-    # (a fresh writer reaches the same phase at about the same delay), else near the capture phase.
-    hits = [d for d, e in delays if e == "CAPSTART"]
-    near = [d for d, e in delays if e in ("CAP", "BEGIN", "END")] or [MAX_DELAY_S / 4]
+    # time to close(); a loaded one, to creating the session). Aim extra kills, in fresh sessions, inside add_capture: the delay counted from the writer's first CAPSTART
+    # line (mode "killcap"), so the machine's load before it (the session's creation) does not move the aim; the
+    # span shrinks while kills land after the capture returned
+    span = 0.02
     extra = 0
     while inside < 10 and extra < 200:
-        base = hits if hits and rng.uniform() < 0.8 else near
-        delay = float(base[int(rng.integers(len(base)))] * rng.uniform(0.93, 1.07))
+        delay = float(rng.uniform(0.0, span))
         path = tmp_path / f"aimed{extra}.h5"
         log = tmp_path / f"aimed{extra}.log"
-        sig, code = zygote.run(path, log, durable=True, mode="kill", delay=delay)
+        sig, code = zygote.run(path, log, durable=True, mode="killcap", delay=delay)
         assert code in (0, -1), f"writer failed (exit {code}) in aimed kill {extra}"
         event = check_survivor(path, [log])
+        last_events.append(event)
         if event == "CAPSTART":
             inside += 1
-            hits.append(delay)
-        elif event in ("CAP", "BEGIN", "END"):
-            near.append(delay)
+        elif sig == 9:
+            span = max(span * 0.7, 1e-4)
         extra += 1
     print(f"{extra} aimed kills; {inside} kills inside add_capture in all")
     assert inside >= 10, f"only {inside} kills landed inside add_capture ({extra} aimed): {last_events}"

@@ -249,3 +249,34 @@ def test_pixels_that_are_not_finite_are_not_measured(ccm):
     assert pn.bayer_raw_sigma(half) is None
     assert pn.bayer_raw_sigma(np.full_like(img, np.nan)) is None
     assert pn.bayer_raw_sigma(np.full_like(img, np.inf)) is None
+
+
+def test_one_colour_with_the_signature_is_no_mosaic():
+    """Eq. (3)'s test asks R's and B's own-site excess to stand out both: an image whose R alone was demosaiced
+    bilinearly (G and B white noise of 1 code, mixed by the matrix: R's own site reads 20x its B site beyond G,
+    B's not above its R site) holds no Bayer mosaic; all three demosaiced from their lattices (B's raw noise 6 codes) are one."""
+    rng = np.random.default_rng(8)
+    yy, xx = np.mgrid[0:240, 0:300]
+    base = 120.0 + 20.0 * np.sin(xx / 40.0) * np.cos(yy / 55.0)
+    noisy = base[..., None] + np.array([6.0, 1.0, 1.0]) * rng.standard_normal(base.shape + (3,))
+    img = noisy.copy()
+    img[..., 0] = _demosaic(noisy, (0, 0))[..., 0]
+    assert pn.bayer_raw_sigma(np.round(img @ CCM.T)) is None
+    noisy[..., 2] = base + 6.0 * rng.standard_normal(base.shape)  # B's raw noise 1 code would not show
+    assert pn.bayer_raw_sigma(np.round(_demosaic(noisy, (0, 0)) @ CCM.T)) is not None
+
+
+def test_the_mixed_share_is_what_demosaiced_noise_of_each_raw_channel_brings():
+    """BayerNoise.mixed_share against the variance each raw channel's demosaiced white noise brings to each output
+    channel through a = CCM diag(s), measured one raw channel at a time."""
+    rng = np.random.default_rng(12)
+    a = CCM * np.array([6.0, 4.0, 8.0])[None, :]
+    part = np.zeros((3, 3))
+    for k in range(3):
+        raw = np.zeros((256, 256, 3))
+        raw[..., k] = rng.standard_normal((256, 256))
+        part[:, k] = np.var(_demosaic(raw, (0, 0), mode="wrap") @ a.T, axis=(0, 1))
+    want = 1.0 - np.diag(part) / part.sum(axis=1)
+    got = pn.BayerNoise((0, 0), (1, 1), (6.0, 4.0, 8.0), tuple(tuple(r) for r in a)).mixed_share()
+    np.testing.assert_allclose(got, want, rtol=0.05)
+    assert np.all(pn.BayerNoise((0, 0), (1, 1), (6.0, 4.0, 8.0)).mixed_share() == 0.0)

@@ -85,8 +85,8 @@ def test_a_colour_matrix_after_the_demosaic(melanin):
     no wilder than plain (before eq. 3: x1.50 against x1.02 on light skin, x2.03 against x1.13 on dark)."""
     comp, plain = _rows(CCM, melanin)
     assert any("Bayer mosaic" in n and "colour matrix" in n for n in comp["notes"])
-    # the per-pixel noise (mean of R, G, B) against the input's codes less the clean face's (measured 10.31 / 11.16
-    # light, 13.24 / 12.85 dark; the white estimate read 2.3 codes against 11.2)
+    # the per-pixel noise (mean of R, G, B) against the input's codes less the clean face's (measured 10.29 / 11.16
+    # light, 12.83 / 12.85 dark; the white estimate read 2.3 codes against 11.2)
     assert comp["sigma_est"] == pytest.approx(comp["sigma_true"], rel=0.2)
     assert comp["hf"] <= plain["hf"] and comp["psnr"] >= plain["psnr"] and comp["clip"] <= plain["clip"]
     # per band, the delivered transfer is what the kernel 1 + (r - 1) S/(S + N) allows: never below the identity

@@ -23,6 +23,15 @@ Two controls in the same run say what the figure is measured against:
 * Dask's defaults: the same batch on a LocalCluster with Dask's own settings (its MALLOC_TRIM_THRESHOLD_ in the
   workers, its periodic chores), which labrig.batch.connect changes (see MALLOC_TRIM, EMBEDDED_CONFIG there).
 
+With ``--rig`` the ceiling is also taken on the rig-size jobs as the batch ships them (the capture as read; each
+process makes the profile and fits it), whose merges and profiles are what two processes at once share most.
+
+Each batch is accounted for: from Dask's task stream (when each task computed, on which worker) the share of
+2 workers x wall each worker idled before its first fit, between fits, in the tail (done while the other still
+fits) and after the last fit (its session's write and close); and the CPU by thread (the client's main thread,
+which reads, writes and closes the sessions; its other threads, Dask's client and scheduler; the workers' task
+threads, the profiles and fits; their other threads, Dask's worker), against the serial run's main thread.
+
 Other processes on the machine take cores too: the load average is printed before and after.
 """
 
@@ -56,6 +65,51 @@ def _cpu() -> float:
     return time.process_time()
 
 
+def _threads_cpu() -> dict[str, float]:
+    """CPU s of this process so far: its main thread, Dask's task threads (a worker's executor) and all threads."""
+    import threading
+
+    main = task = 0.0
+    for t in threading.enumerate():
+        if t.ident is None:
+            continue
+        try:
+            c = time.clock_gettime(time.pthread_getcpuclockid(t.ident))
+        except (OSError, ValueError):  # the thread ended meanwhile
+            continue
+        if t is threading.main_thread():
+            main += c
+        elif "Dask-Default-Threads" in t.name:
+            task += c
+    return {"main": main, "task": task, "all": time.process_time()}
+
+
+def _timeline(stream: list[dict[str, Any]], t0: float, t1: float, workers: int) -> dict[str, float]:
+    """Where the workers' time went in one batch, from Dask's task stream (each task's compute on its worker), in %
+    of workers x wall: idle before each one's first fit (the client reading the first session, the dispatch),
+    between fits, in the tail (a worker done while another still fits) and after the last fit (its session's
+    write and close); the rest is fitting."""
+    per: dict[str, list[tuple[float, float]]] = {}
+    for d in stream:
+        for ss in d.get("startstops", ()):
+            if ss.get("action") == "compute":
+                per.setdefault(str(d["worker"]), []).append((float(ss["start"]), float(ss["stop"])))
+    cap = workers * (t1 - t0)
+    if not per or cap <= 0:
+        return {}
+    last = max(b for iv in per.values() for _a, b in iv)
+    before = (workers - len(per)) * (last - t0)  # a worker that got no task idled until the end
+    between = tail = 0.0
+    for iv in per.values():
+        iv.sort()
+        before += iv[0][0] - t0
+        between += sum(max(0.0, b0 - a1) for (_a0, a1), (b0, _b1) in zip(iv, iv[1:], strict=False))
+        tail += last - iv[-1][1]
+    after = workers * (t1 - last)
+    return {k: 100.0 * v / cap for k, v in (("before_first", before), ("between", between), ("tail", tail),
+                                            ("after_last", after))}
+
+
 def _warm_fits() -> None:
     """The fit's modules imported (in serial and in each worker before the clock starts)."""
     import labrig.analysis.psf_fit
@@ -82,6 +136,16 @@ def _fits_alone(jobs: list[Any], warm: bool = True) -> tuple[float, float]:
     return time.perf_counter() - t0, time.thread_time() - c0
 
 
+def _warm_jobs(jobs: list[Any]) -> None:
+    """Each job run once, out of any clock (the ceiling's processes, as they start: first-call costs, the large
+    frames' first merge)."""
+    from labrig.psf_archive import run_fit
+
+    _warm_fits()
+    for j in jobs:
+        run_fit(j)
+
+
 def _load() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
@@ -97,24 +161,47 @@ def _copies(fresh: list[Path], tmp: Path, tag: str) -> list[str]:
 
 def _serial(paths: list[str]) -> tuple[float, float, int]:
     """(wall s, CPU s, fits) of labrig fit-psf over ``paths`` in this process."""
+    w, c, n, _main = _serial_threads(paths)
+    return w, c, n
+
+
+def _serial_threads(paths: list[str]) -> tuple[float, float, int, float]:
+    """(wall s, CPU s, fits, CPU s of the main thread: the command's own) of labrig fit-psf over ``paths``."""
     from labrig.psf_archive import fit_session
 
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
     n = sum(len(fit_session(p, **FIT)["fitted"]) for p in paths)
-    return time.perf_counter() - t0, time.process_time() - c0, n
+    return time.perf_counter() - t0, time.process_time() - c0, n, time.thread_time() - m0
 
 
 def _batch(client: Any, paths: list[str], log: Any) -> tuple[float, float, int]:
     """(wall s, CPU s of the workers and this process, fits) of fit_sessions over ``paths``."""
+    wall, cpu, n, _acct = _batch_accounted(client, paths, log)
+    return wall, cpu, n
+
+
+def _batch_accounted(client: Any, paths: list[str], log: Any) -> tuple[float, float, int, dict[str, float]]:
+    """_batch, and where its time went: the workers' idle shares (:func:`_timeline`) and CPU s by thread (this
+    process's main thread: reading, writing and closing the sessions; its other threads: Dask's client and
+    scheduler; the workers' task threads: profiles and fits; their other threads: Dask's worker)."""
+    from distributed import get_task_stream
+
     from labrig.batch import fit_sessions
 
-    w0, c0 = client.run(_cpu), time.process_time()
-    t0 = time.perf_counter()
-    out = fit_sessions(client, paths, log=log, **FIT)
-    wall = time.perf_counter() - t0
-    w1 = client.run(_cpu)
+    w0, c0 = client.run(_threads_cpu), _threads_cpu()
+    with get_task_stream(client) as ts:
+        t0w, t0 = time.time(), time.perf_counter()
+        out = fit_sessions(client, paths, log=log, **FIT)
+        wall = time.perf_counter() - t0
+        t1w = time.time()
+    w1, c1 = client.run(_threads_cpu), _threads_cpu()
     assert out["failed"] == 0
-    return wall, sum(w1[k] - w0[k] for k in w1 if k in w0) + time.process_time() - c0, out["fits"]
+    dw = {k: sum(w1[w][k] - w0[w][k] for w in w1 if w in w0) for k in ("task", "all")}
+    acct = {"client_main_cpu_s": c1["main"] - c0["main"], "client_other_cpu_s": (c1["all"] - c0["all"])
+            - (c1["main"] - c0["main"]), "worker_task_cpu_s": dw["task"], "worker_other_cpu_s": dw["all"] - dw["task"],
+            **_timeline(list(ts.data), t0w, t1w, len(w1))}
+    cpu = dw["all"] + c1["all"] - c0["all"]
+    return wall, cpu, out["fits"], acct
 
 
 def _fit_rows(c: Any, fresh: list[Path], tmp: Path, repeats: int, tag: str, log: Any) -> list[dict[str, float]]:
@@ -124,7 +211,12 @@ def _fit_rows(c: Any, fresh: list[Path], tmp: Path, repeats: int, tag: str, log:
         row: dict[str, float] = {}
         for which in (("serial", "batch") if rep % 2 == 0 else ("batch", "serial")):
             paths = _copies(fresh, tmp, f"{tag}{which}{rep}")
-            wall, cpu, n = _serial(paths) if which == "serial" else _batch(c, paths, log)
+            if which == "serial":
+                wall, cpu, n, main = _serial_threads(paths)
+                row["serial_main_cpu_s"] = main
+            else:
+                wall, cpu, n, acct = _batch_accounted(c, paths, log)
+                row.update(acct)
             row.update({f"{which}_s": wall, f"{which}_cpu_s": cpu, "fits": n})
         row["ratio"] = row["serial_s"] / row["batch_s"]
         rows.append(row)
@@ -141,7 +233,25 @@ def _summary(rows: list[dict[str, float]]) -> dict[str, Any]:
                 serial_cores_used=round(med(r["serial_cpu_s"] / r["serial_s"] for r in rows), 2),
                 batch_cores_used=round(med(r["batch_cpu_s"] / r["batch_s"] for r in rows), 2),
                 cpu_per_fit_serial=round(med(r["serial_cpu_s"] for r in rows) / rows[0]["fits"], 3),
-                cpu_per_fit_batch=round(med(r["batch_cpu_s"] for r in rows) / rows[0]["fits"], 3))
+                cpu_per_fit_batch=round(med(r["batch_cpu_s"] for r in rows) / rows[0]["fits"], 3),
+                # where the batch's time went (medians over the repetitions)
+                idle_pct={k: round(med(r.get(k, float("nan")) for r in rows), 1)
+                          for k in ("before_first", "between", "tail", "after_last")},
+                cpu_s={k: round(med(r[k] for r in rows), 2)
+                       for k in ("serial_main_cpu_s", "client_main_cpu_s", "client_other_cpu_s", "worker_task_cpu_s",
+                                 "worker_other_cpu_s")})
+
+
+def _accounting_lines(r: dict[str, Any]) -> list[str]:
+    """The summary's idle shares and CPU by thread, in words."""
+    i, c = r["idle_pct"], r["cpu_s"]
+    return [f"  where the batch's time went (medians): workers idle before their first fit {i['before_first']} %, "
+            f"between fits {i['between']} %, in the tail (one done, the other fitting) {i['tail']} %, after the last "
+            f"fit (its session's write and close) {i['after_last']} % of 2 workers x wall",
+            f"  CPU s by thread: serial {c['serial_main_cpu_s']} (main thread); batch: client main thread (reading, "
+            f"writing, closing) {c['client_main_cpu_s']}, client's other threads (Dask client, scheduler) "
+            f"{c['client_other_cpu_s']}, workers' task threads (profiles, fits) {c['worker_task_cpu_s']}, workers' "
+            f"other threads (Dask) {c['worker_other_cpu_s']}"]
 
 
 def main() -> int:
@@ -241,7 +351,11 @@ def main() -> int:
         for p in _copies(fresh, tmp, "plan"):
             with open_session(p, "a") as s:
                 jobs += [j for j in plan_fits(s, **FIT) if isinstance(j, FitJob)]
-        _fits_alone(jobs[:1])
+        rig_jobs: list[Any] = []  # as the batch ships them: the capture read, its profile made with the fit
+        for p in _copies(rig, tmp, "planrig"):
+            with open_session(p, "a") as s:
+                rig_jobs += [j for j in plan_fits(s, defer=True, **FIT) if isinstance(j, FitJob)]
+        _warm_jobs(jobs[:1] + rig_jobs[:1])
         # two fresh processes as the embedded workers start: one thread each, glibc's malloc as in this process
         # (the LocalCluster above left Dask's MALLOC_TRIM_THRESHOLD_ in os.environ)
         saved = {k: os.environ.get(k) for k in (*THREAD_ENV, MALLOC_TRIM)}
@@ -249,32 +363,43 @@ def main() -> int:
         os.environ.pop(MALLOC_TRIM, None)
         if USER_MALLOC_TRIM is not None:
             os.environ[MALLOC_TRIM] = USER_MALLOC_TRIM
-        ceiling: list[tuple[float, float, float]] = []  # (ratio, CPU s per fit alone, CPU s per fit two at once)
+        ceilings: dict[str, list[tuple[float, float, float]]] = {"small": [], "rig": []}  # (ratio, CPU s per fit
+        # alone, CPU s per fit two at once)
         try:
             # each process warms itself as it starts (a warm-up task could go to either process, leaving one cold)
-            with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"), initializer=_fits_alone,
-                                     initargs=(jobs[:1],)) as pool:
-                halves = [jobs[0::2], jobs[1::2]]
+            with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"), initializer=_warm_jobs,
+                                     initargs=(jobs[:1] + rig_jobs[:1],)) as pool:
                 list(pool.map(time.sleep, [0.5, 0.5]))  # both processes started (the second while the first sleeps)
-                for rep in range(a.repeats):  # alternating, as above
-                    for which in (("one", "two") if rep % 2 == 0 else ("two", "one")):
-                        if which == "one":
-                            one, one_cpu = _fits_alone(jobs, False)
-                        else:
-                            parts = list(pool.map(_fits_alone, halves, [False, False]))
-                            two = max(w for w, _c in parts)  # each half's own clock: the slower
-                            two_cpu = sum(c for _w, c in parts)
-                    ceiling.append((one / two, one_cpu / len(jobs), two_cpu / len(jobs)))
+                for tag, js in (("small", jobs), ("rig", rig_jobs)):
+                    if not js:
+                        continue
+                    halves = [js[0::2], js[1::2]]
+                    for rep in range(a.repeats):  # alternating, as above
+                        for which in (("one", "two") if rep % 2 == 0 else ("two", "one")):
+                            if which == "one":
+                                one, one_cpu = _fits_alone(js, False)
+                            else:
+                                parts = list(pool.map(_fits_alone, halves, [False, False]))
+                                two = max(w for w, _c in parts)  # each half's own clock: the slower
+                                two_cpu = sum(c for _w, c in parts)
+                        ceilings[tag].append((one / two, one_cpu / len(js), two_cpu / len(js)))
         finally:
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
+        ceiling = ceilings["small"]
         res["ceiling_ratio"] = round(statistics.median(r[0] for r in ceiling), 2)
         res["ceiling_spread"] = f"{min(r[0] for r in ceiling):.2f}-{max(r[0] for r in ceiling):.2f}"
         res["ceiling_cpu_per_fit_one"] = round(statistics.median(r[1] for r in ceiling), 3)
         res["ceiling_cpu_per_fit_two"] = round(statistics.median(r[2] for r in ceiling), 3)
+        if ceilings["rig"]:
+            rc = ceilings["rig"]
+            res["rig"].update(ceiling_ratio=round(statistics.median(r[0] for r in rc), 2),
+                              ceiling_spread=f"{min(r[0] for r in rc):.2f}-{max(r[0] for r in rc):.2f}",
+                              ceiling_cpu_per_fit_one=round(statistics.median(r[1] for r in rc), 3),
+                              ceiling_cpu_per_fit_two=round(statistics.median(r[2] for r in rc), 3))
     finally:
         devnull.close()
         shutil.rmtree(tmp, ignore_errors=True)
@@ -291,6 +416,8 @@ def main() -> int:
     print(f"  cores used (CPU s / wall s) serial {res['serial_cores_used']}, batch {res['batch_cores_used']} (workers "
           f"and client); CPU s per fit serial {res['cpu_per_fit_serial']}, batch {res['cpu_per_fit_batch']}; "
           f"cluster start-up {res['cluster_start_s']} s apart")
+    for line in _accounting_lines(res):
+        print(line)
     if "rig" in res:
         r = res["rig"]
         print(f"PSF fits on rig-size sessions (640 x 480, 3 lines): {r['fits']} fits over {r['sessions']} sessions: "
@@ -298,6 +425,11 @@ def main() -> int:
               f"{r['fit_speedup_min']}-{r['fit_speedup_max']}x); each: " + ", ".join(f"{x:.2f}x" for x in r["ratios"]))
         print(f"  cores used serial {r['serial_cores_used']}, batch {r['batch_cores_used']}; CPU s per fit (reading "
               f"and profile included) serial {r['cpu_per_fit_serial']}, batch {r['cpu_per_fit_batch']}")
+        for line in _accounting_lines(r):
+            print(line)
+        print(f"  control: these jobs alone (the capture as read; profile and fit, no session I/O) on 2 plain processes "
+              f"{r['ceiling_ratio']}x one (spread {r['ceiling_spread']}), CPU s per job {r['ceiling_cpu_per_fit_one']} "
+              f"alone, {r['ceiling_cpu_per_fit_two']} two at once")
     print(f"  controls: the fits alone (no session I/O) on 2 plain processes {res['ceiling_ratio']}x one (spread "
           f"{res['ceiling_spread']}; what the cores give now), CPU s per fit {res['ceiling_cpu_per_fit_one']} alone, "
           f"{res['ceiling_cpu_per_fit_two']} two at once; the batch on a LocalCluster with Dask's default settings "

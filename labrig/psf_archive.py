@@ -232,21 +232,28 @@ class CaptureFrames:
 
 
 def read_capture(session: Any, cap: Any, noise: tuple[float, float] | None,
-                 flat_capture: str | None = None) -> CaptureFrames:
-    """A PSF capture's frames, darks and levels (and the flat's relative response, where named), read."""
+                 flat_capture: str | None = None, darks_read: dict[str, Any] | None = None) -> CaptureFrames:
+    """A PSF capture's frames, darks and levels (and the flat's relative response, where named), read.
+
+    ``darks_read``: dark frames already read from this session (name -> frames), taken from there and filled with
+    the ones read here: a session's PSF captures share most of their darks (the rig's bracket of each laser line
+    takes a dark per exposure, mostly the same exposures: 9 dark captures for the 20 frames of its three)."""
     from labrig.errors import ArchiveError
 
     pf = cap.per_frame
     frames = cap.frames
     dark_names = [str(d) for d in pf["dark"]] if "dark" in pf else []
     dark_frames: dict[str, Any] = {}
+    known = {} if darks_read is None else darks_read
     for d in dark_names:
         if d not in dark_frames:
-            try:
-                dark_frames[d] = session.capture(d).frames
-            except ArchiveError as err:
-                raise ArchiveError(f"PSF capture {cap.name} names dark {d!r}, which is missing: {err}",
-                                   path=str(session.path)) from None
+            if d not in known:
+                try:
+                    known[d] = session.capture(d).frames
+                except ArchiveError as err:
+                    raise ArchiveError(f"PSF capture {cap.name} names dark {d!r}, which is missing: {err}",
+                                       path=str(session.path)) from None
+            dark_frames[d] = known[d]
     pattern = cap.attrs.get("bayer") or None
     flat = None
     if flat_capture is not None:
@@ -457,6 +464,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
     if flat_capture is not None and flat_capture not in {c.name for c in session.captures()}:
         raise ArchiveError(f"no flat capture {flat_capture!r}; the session's captures are "
                            f"{[c.name for c in session.captures()]}", path=path)
+    darks_read: dict[str, Any] = {}  # each dark capture read once for all the captures that name it
     for cap in caps:
         attrs = cap.attrs
         pattern = attrs.get("bayer") or ""
@@ -505,7 +513,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
             replaces = _replaced_settings(session, where, ch_settings)
             if defer and absolute is None:
                 if read is None:
-                    read = read_capture(session, cap, noise, flat_capture)
+                    read = read_capture(session, cap, noise, flat_capture, darks_read)
                 flat_src = [flat_capture] if flat_capture is not None else []
                 sources = [cap.name, *sorted(set(read.dark_names)), *flat_src]
                 yield FitJob(capture=cap.name, channel=ch, where=where, fingerprint=fp, model=model,
@@ -516,7 +524,7 @@ def plan_fits(session: Any, *, model: str, settings: dict[str, Any], seed: int =
                              work=ProfileWork(read, ch, pixel_mm, n_bins, cap_texture), replaces=replaces)
                 continue
             if merged is None:
-                merged = merge_capture(read_capture(session, cap, noise, flat_capture))
+                merged = merge_capture(read_capture(session, cap, noise, flat_capture, darks_read))
             sources = [cap.name, *merged[4]] + ([flat_capture] if flat_capture is not None else [])
             prof, centre = _channel_profile(merged, pattern, ch, pixel_mm, n_bins, cap_texture)
             job_amplitude: str = amplitude

@@ -106,6 +106,66 @@ def test_deferred_profiles_are_the_ones_made_beside_the_session(tmp_path, opts):
     assert _fits(p) == _fits(q)
 
 
+def _two_captures_sharing_darks(path):
+    """Two bracketed PSF captures of one sample (lines lighting R and G) that name the same three darks, as the
+    rig's psf-spot session has its laser lines share the darks of their common exposures."""
+    import numpy as np
+
+    from labrig.analysis.psf_models import get_model
+    from labrig.session import create_session
+
+    rng = np.random.default_rng(7)
+    h = w = 48
+    p_mm, black, white, k_e = 0.06, 64.0, 4095.0, 5.0
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    rr = np.hypot(xx - w / 2 + 0.2, yy - h / 2 - 0.3) * p_mm
+    lit = 3e8 * get_model("dipole", n=1.4).profile(rr.ravel(), (0.05, 1.5)).reshape(h, w) * p_mm**2
+    t = [1e-3, 1e-2, 1e-1]
+    s = create_session(path, protocol="psf-spot", protocol_text="", operator="test", rig_toml="", steps=["psf"],
+                       durable=False)
+    with s:
+        s.add_sample("P1", "phantom")
+        s.begin_step("psf")
+        levels = {"gain": [1.0], "black_level": [black], "white_level": [white], "timestamp": [0.0]}
+        darks = [s.add_capture("dark", np.clip(np.rint(black + rng.normal(0, 0.5, (1, h, w))), 0, white)
+                               .astype(np.uint16), {"exposure_s": [ti], **levels}, sample=None, step="psf")
+                 for ti in t]
+        for ch in ("R", "G"):
+            e = np.stack([lit * ti * k_e for ti in t])
+            frames = np.clip(np.rint((e + rng.normal(0, 1, e.shape) * np.sqrt(e + 2.5**2)) / k_e + black), 0, white)
+            s.add_capture("psf", frames.astype(np.uint16), {"exposure_s": t, **{k: v * 3 for k, v in levels.items()},
+                                                            "dark": darks},
+                          sample="P1", step="psf", attrs={"bayer": "RGGB", "pixel_mm": p_mm, "channels": [ch]})
+        s.set_calibration("camera", {"e_per_count": k_e, "read_noise_e": 2.5})
+        s.finish_step("psf")
+    return path
+
+
+@pytest.mark.parametrize("defer", [True, False])
+def test_a_dark_shared_by_captures_is_read_once(tmp_path, defer):
+    """plan_fits reads each dark capture once for all the session's captures that name it (before, once per
+    capture: the client's reading of a rig-size session went over 20 dark frames for 9 darks)."""
+    from labrig.psf_archive import FitJob, plan_fits
+
+    p = _two_captures_sharing_darks(tmp_path / "two.h5")
+    with open_session(p, "a") as s:
+        darks = {c.name for c in s.captures(kind="dark")}
+        reads = []
+        real = s.capture
+
+        def counted(name, *a, **kw):
+            reads.append(name)
+            return real(name, *a, **kw)
+
+        s.capture = counted
+        jobs = [j for j in plan_fits(s, **FIT, defer=defer) if isinstance(j, FitJob)]
+    assert len(jobs) == 2 and len(darks) == 3
+    assert sorted(r for r in reads if r in darks) == sorted(darks)  # each once
+    if defer:  # the two jobs carry the same arrays
+        a, b = (j.work.frames for j in jobs)
+        assert a.dark_names == b.dark_names and all(a.dark_frames[d] is b.dark_frames[d] for d in a.dark_names)
+
+
 def test_a_worker_killed_mid_run_has_its_tasks_retried(serial, cluster, tmp_path):
     cl, client = cluster
     client.wait_for_workers(2, timeout=60)

@@ -6,7 +6,8 @@ run on one machine.
                           [--rig [--rig-sessions 8]]
 
 The PSF sessions are small simulated spots (tests/_labrig_testing/batch_sessions.py: 64 x 64 px, 3 exposures,
-two lit channels), fitted with fit-psf's defaults (dipole, 64 walkers, the convergence stop); this part is the
+two lit channels), fitted with the dipole (``FIT``; ``labrig fit-psf SESSION.h5`` itself now fits mc), 64 walkers and
+the convergence stop, the figures comparable with earlier runs; this part is the
 quick one (CI smoke). ``--rig`` adds, in the same run and on the same cluster, sessions as ``labrig run psf-spot
 --rig sim`` makes them (make_rig_psf_session: 640 x 480 RGGB, phantom_0.5, red, green and blue lines, each
 bracketed to the noise floor with its darks), where reading the frames and making each profile (HDR merge, spot

@@ -480,7 +480,8 @@ def _check_level(level: np.ndarray) -> np.ndarray:
 # least BAYER_RATIO^2 - 1 times what the other colour's site holds beyond G (a_k'k^2 P_RB / 36) plus the rounding:
 # with no mosaic the four phases are statistically equal and these two excesses are equal; with the identity matrix
 # it is the test above (own-site reading against the rounding). The image's own detail at the operator's scale
-# reads about the same at the four phases (a term T_cc' added to every phase's reading of channels c, c'); through
+# is taken to read the same at the four phases (a term T_cc' added to every phase's reading of channels c, c'; detail
+# that went through the demosaic does not: it reads like the noise and is over-read as noise); through
 # the back-substitution it enters C_k as w_k T (:data:`_DETAIL_WEIGHT`), which a rank-one C_k cannot hold, so T is
 # fitted beside the a_k (:func:`_noise_columns`; left in, it read dark skin's G noise 18 % high). The fit is made
 # only where the test above fails: where it holds, R's and B's off-lattice phases read the rounding alone, so no

@@ -661,17 +661,24 @@ def _noise_columns(cm: np.ndarray, iterations: int = 50) -> tuple[np.ndarray, np
     return a, t
 
 
-def bayer_raw_sigma(values: np.ndarray, where: np.ndarray | None = None) -> BayerNoise | None:
-    """The bilinear Bayer mosaic an (H, W, 3) image was demosaiced from, and its raw noise per channel (the notes
-    above eq. 2), or None where no mosaic shows. ``where``: the pixels to measure over (the skin; pixels that are
-    not finite are left out). Where a colour matrix followed the demosaic, its mixing of the raw channels' noise
-    (eq. 3, ``BayerNoise.mixing``)."""
+def _image_and_where(values: np.ndarray, where: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """An (H, W, 3) image as float64 and the mask of the pixels to measure over (all where ``where`` is None),
+    each checked."""
     v = np.asarray(values, dtype=np.float64)
     if v.ndim != 3 or v.shape[2] != 3:
         raise InputError(f"expected an (H, W, 3) image, got shape {v.shape}", name="values")
     m = np.ones(v.shape[:2], bool) if where is None else np.asarray(where, dtype=bool)
     if m.shape != v.shape[:2]:
         raise InputError(f"shape {m.shape} differs from the image's {v.shape[:2]}", name="where")
+    return v, m
+
+
+def bayer_raw_sigma(values: np.ndarray, where: np.ndarray | None = None) -> BayerNoise | None:
+    """The bilinear Bayer mosaic an (H, W, 3) image was demosaiced from, and its raw noise per channel (the notes
+    above eq. 2), or None where no mosaic shows. ``where``: the pixels to measure over (the skin; pixels that are
+    not finite are left out). Where a colour matrix followed the demosaic, its mixing of the raw channels' noise
+    (eq. 3, ``BayerNoise.mixing``)."""
+    v, m = _image_and_where(values, where)
     finite = np.all(np.isfinite(v), axis=2)
     if not np.all(finite):  # a NaN or inf pixel is not measured, as outside ``where``; filled so that it spreads none
         m = m & finite
@@ -879,12 +886,7 @@ def fit_poisson_gaussian(values: np.ndarray, where: np.ndarray | None = None, *,
 
     ``where``: the pixels to fit over (default all); blocks with a pixel at or below 0 or at 99.5 % of
     ``full_scale`` (clipped) are left out."""
-    v = np.asarray(values, dtype=np.float64)
-    if v.ndim != 3 or v.shape[2] != 3:
-        raise InputError(f"expected an (H, W, 3) image, got shape {v.shape}", name="values")
-    m = np.ones(v.shape[:2], bool) if where is None else np.asarray(where, dtype=bool)
-    if m.shape != v.shape[:2]:
-        raise InputError(f"shape {m.shape} differs from the image's {v.shape[:2]}", name="where")
+    v, m = _image_and_where(values, where)
     a_s, b_s, e_s = np.zeros(3), np.zeros(3), np.full(3, np.inf)
     lo, hi, reasons = np.inf, -np.inf, []
     for k in range(3):

@@ -67,13 +67,11 @@ def test_sigterm_and_sighup_say_what_was_kept_and_how_to_resume(tmp_path: Path, 
         assert s.verify() == [] and len(s.captures()) >= 1
 
 
-@pytest.mark.parametrize("where", ["finish_step", "begin_step", "set_calibration"])
-def test_a_term_signal_between_steps_is_handled_as_one_inside_a_step(tmp_path: Path, monkeypatch, where: str) -> None:
-    """SIGTERM while the runner writes a step's own record (begin, world state, stats, finish), not inside the
-    step's body: the write completes, then the run stops as for a signal inside a step (the session aborted with
-    the signal named, the running step failed, the captures kept, the resume command said). Before, the
-    Interrupted left with no session path (the message lacked `labrig resume ...`) and the step's record could be
-    cut; a loaded machine met it in about one run in five."""
+def _term_inside(tmp_path: Path, monkeypatch, method: str, when, fail: Exception | None = None):
+    """``labrig run phantom-series`` on the simulated rig in this process, SIGTERM sent inside the runner's call of
+    ``Session.<method>`` for which ``when(n, args)`` holds (n counts the calls from 1), that call then raising
+    ``fail`` where given (a write that fails, a full disk say) or completing: (the Interrupted raised, the
+    session's path)."""
     import os
 
     from labrig.archive.core import Session
@@ -81,21 +79,37 @@ def test_a_term_signal_between_steps_is_handled_as_one_inside_a_step(tmp_path: P
     from labrig.protocols._runner import Interrupted
     from labrig.rig import load_rig
 
-    real = getattr(Session, where)
+    real = getattr(Session, method)
     calls = {"n": 0}
 
     def hooked(self, *args, **kwargs):  # the signal arrives inside the runner's record write
         calls["n"] += 1
-        if calls["n"] == 3:
+        if when(calls["n"], args):
             os.kill(os.getpid(), signal.SIGTERM)
+            if fail is not None:
+                raise fail
         return real(self, *args, **kwargs)
 
-    monkeypatch.setattr(Session, where, hooked)
+    monkeypatch.setattr(Session, method, hooked)
     out = tmp_path / "s.h5"
     with pytest.raises(Interrupted) as e:
         run_protocol(load_protocol("phantom-series"), load_rig("sim"), out, progress=False)
-    monkeypatch.setattr(Session, where, real)
-    err = e.value
+    monkeypatch.setattr(Session, method, real)
+    return e.value, out
+
+
+def _disk_full() -> OSError:
+    return OSError(28, "No space left on device")
+
+
+@pytest.mark.parametrize("where", ["finish_step", "begin_step", "set_calibration"])
+def test_a_term_signal_between_steps_is_handled_as_one_inside_a_step(tmp_path: Path, monkeypatch, where: str) -> None:
+    """SIGTERM while the runner writes a step's own record (begin, world state, stats, finish), not inside the
+    step's body: the write completes, then the run stops as for a signal inside a step (the session aborted with
+    the signal named, the running step failed, the captures kept, the resume command said). Before, the
+    Interrupted left with no session path (the message lacked `labrig resume ...`) and the step's record could be
+    cut; a loaded machine met it in about one run in five."""
+    err, out = _term_inside(tmp_path, monkeypatch, where, lambda n, args: n == 3)
     assert err.why == "SIGTERM" and err.exit_code == 143 and err.session_path == str(out)
     assert f"labrig resume {out}" in err.advice()
     with open_session(out) as s:
@@ -110,57 +124,18 @@ def test_a_term_signal_as_the_run_completes_stops_the_process_with_the_session_w
                                                                                      monkeypatch) -> None:
     """SIGTERM inside the last write (the session's status 'complete'): the write completes and the signal still
     stops the process (exit 143; `labrig demo` must not carry on), saying the session is complete."""
-    import os
-
-    from labrig.archive.core import Session
-    from labrig.protocols import load_protocol, run_protocol
-    from labrig.protocols._runner import Interrupted
-    from labrig.rig import load_rig
-
-    real = Session.set_status
-
-    def hooked(self, status, *args, **kwargs):
-        if status == "complete":
-            os.kill(os.getpid(), signal.SIGTERM)
-        return real(self, status, *args, **kwargs)
-
-    monkeypatch.setattr(Session, "set_status", hooked)
-    out = tmp_path / "s.h5"
-    with pytest.raises(Interrupted) as e:
-        run_protocol(load_protocol("phantom-series"), load_rig("sim"), out, progress=False)
-    monkeypatch.setattr(Session, "set_status", real)
-    assert e.value.complete and e.value.exit_code == 143 and "is complete" in e.value.advice()
+    err, out = _term_inside(tmp_path, monkeypatch, "set_status", lambda n, args: args[0] == "complete")
+    assert err.complete and err.exit_code == 143 and "is complete" in err.advice()
     with open_session(out) as s:
-        assert s.status == "complete" and s.verify() == [] and len(s.captures()) == e.value.n_captures > 0
+        assert s.status == "complete" and s.verify() == [] and len(s.captures()) == err.n_captures > 0
 
 
 def test_a_term_signal_then_a_failing_record_write_still_stops_as_the_signal(tmp_path: Path, monkeypatch) -> None:
     """SIGTERM arrives inside the runner's record write and that write then fails (a full disk, say): the run
     stops as for the signal (exit 143, the resume command said), with the write's error as its cause. Before,
     the pending signal was dropped and the process left with the write's error instead."""
-    import os
-
-    from labrig.archive.core import Session
-    from labrig.protocols import load_protocol, run_protocol
-    from labrig.protocols._runner import Interrupted
-    from labrig.rig import load_rig
-
-    real = Session.finish_step
-    calls = {"n": 0}
-
-    def hooked(self, *args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:  # the second step's finish: the signal, then the write fails
-            os.kill(os.getpid(), signal.SIGTERM)
-            raise OSError(28, "No space left on device")
-        return real(self, *args, **kwargs)
-
-    monkeypatch.setattr(Session, "finish_step", hooked)
-    out = tmp_path / "s.h5"
-    with pytest.raises(Interrupted) as e:
-        run_protocol(load_protocol("phantom-series"), load_rig("sim"), out, progress=False)
-    monkeypatch.setattr(Session, "finish_step", real)
-    err = e.value
+    # the second step's finish: the signal, then the write fails
+    err, out = _term_inside(tmp_path, monkeypatch, "finish_step", lambda n, args: n == 2, _disk_full())
     assert err.why == "SIGTERM" and err.exit_code == 143 and err.session_path == str(out)
     assert isinstance(err.__cause__, OSError) and err.__cause__.errno == 28
     assert "No space left on device" in err.advice() and f"labrig resume {out}" in err.advice()
@@ -174,27 +149,8 @@ def test_a_term_signal_then_a_failing_complete_write_is_not_told_complete(tmp_pa
     the session was not marked complete, so the run stops as an interrupt (the session aborted with the signal
     named, the resume command said, the write's error its cause), not as a complete run. Before, the Interrupted
     said 'is complete' of a session whose status was still 'running'."""
-    import os
-
-    from labrig.archive.core import Session
-    from labrig.protocols import load_protocol, run_protocol
-    from labrig.protocols._runner import Interrupted
-    from labrig.rig import load_rig
-
-    real = Session.set_status
-
-    def hooked(self, status, *args, **kwargs):
-        if status == "complete":
-            os.kill(os.getpid(), signal.SIGTERM)
-            raise OSError(28, "No space left on device")
-        return real(self, status, *args, **kwargs)
-
-    monkeypatch.setattr(Session, "set_status", hooked)
-    out = tmp_path / "s.h5"
-    with pytest.raises(Interrupted) as e:
-        run_protocol(load_protocol("phantom-series"), load_rig("sim"), out, progress=False)
-    monkeypatch.setattr(Session, "set_status", real)
-    err = e.value
+    err, out = _term_inside(tmp_path, monkeypatch, "set_status", lambda n, args: args[0] == "complete",
+                            _disk_full())
     assert not err.complete and err.exit_code == 143 and err.session_path == str(out)
     assert isinstance(err.__cause__, OSError) and err.__cause__.errno == 28
     assert "is complete" not in err.advice() and f"labrig resume {out}" in err.advice()

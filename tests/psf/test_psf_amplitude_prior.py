@@ -321,22 +321,25 @@ def test_a_wrong_stated_reflectance_is_said_as_a_calibration_conflict(rig, tmp_p
     assert check["free"] == pytest.approx(0.90 / 0.99, rel=0.03) and check["z"] < -3
 
 
-def test_the_fingerprint_names_the_mc_table_as_the_model_reads_it(rig):
-    # a fit on the raw table (smooth 0) is another fit than one on the smoothed table the model loads by default
-    from labrig.analysis.psf_mc_tables import SMOOTH_BANDWIDTH
+def _first_mc_fingerprint(rig, settings):
+    """The fingerprint of the first mc fit plan_fits plans on the phantom session with ``settings``."""
     from labrig.psf_archive import FitJob, plan_fits
     from labrig.session import open_session
 
-    def first(settings):
-        with open_session(rig.phantom) as s:
-            for job in plan_fits(s, model="mc", settings=settings, flat_capture="0001_white"):
-                assert isinstance(job, FitJob)
-                return job.fingerprint
-        raise AssertionError("no fit planned")
+    with open_session(rig.phantom) as s:
+        for job in plan_fits(s, model="mc", settings=settings, flat_capture="0001_white"):
+            assert isinstance(job, FitJob)
+            return job.fingerprint
+    raise AssertionError("no fit planned")
 
-    default = first({"g": 0.6, "n": 1.41})
-    raw = first({"g": 0.6, "n": 1.41, "smooth": 0.0})
-    stated = first({"g": 0.6, "n": 1.41, "smooth": SMOOTH_BANDWIDTH})
+
+def test_the_fingerprint_names_the_mc_table_as_the_model_reads_it(rig):
+    # a fit on the raw table (smooth 0) is another fit than one on the smoothed table the model loads by default
+    from labrig.analysis.psf_mc_tables import SMOOTH_BANDWIDTH
+
+    default = _first_mc_fingerprint(rig, {"g": 0.6, "n": 1.41})
+    raw = _first_mc_fingerprint(rig, {"g": 0.6, "n": 1.41, "smooth": 0.0})
+    stated = _first_mc_fingerprint(rig, {"g": 0.6, "n": 1.41, "smooth": SMOOTH_BANDWIDTH})
     assert raw != default and stated != raw
 
 
@@ -345,17 +348,9 @@ def test_a_fit_on_the_table_smoothed_under_another_variance_bound_is_refitted(ri
     # enters the fingerprint: a fit stored under the bound before has other intervals and is planned again; a fit
     # on the raw table (smooth 0), which no bound touches, keeps its fingerprint
     import labrig.analysis.psf_mc_tables as T
-    from labrig.psf_archive import FitJob, plan_fits
-    from labrig.session import open_session
 
-    def first(settings):
-        with open_session(rig.phantom) as s:
-            for job in plan_fits(s, model="mc", settings=settings, flat_capture="0001_white"):
-                assert isinstance(job, FitJob)
-                return job.fingerprint
-        raise AssertionError("no fit planned")
-
-    smoothed, raw = first({"g": 0.6, "n": 1.41}), first({"g": 0.6, "n": 1.41, "smooth": 0.0})
+    smoothed = _first_mc_fingerprint(rig, {"g": 0.6, "n": 1.41})
+    raw = _first_mc_fingerprint(rig, {"g": 0.6, "n": 1.41, "smooth": 0.0})
     monkeypatch.setattr(T, "SMOOTH_VARIANCE", "P_j sum_k |C_jk| P_k")
-    assert first({"g": 0.6, "n": 1.41}) != smoothed
-    assert first({"g": 0.6, "n": 1.41, "smooth": 0.0}) == raw
+    assert _first_mc_fingerprint(rig, {"g": 0.6, "n": 1.41}) != smoothed
+    assert _first_mc_fingerprint(rig, {"g": 0.6, "n": 1.41, "smooth": 0.0}) == raw

@@ -594,7 +594,7 @@ def _check_kind_optics(caps: list[Any], sample_info: dict[str, Any], settings: d
     """Every sample's mc model at its own g and n (:func:`sample_optics`) exists, checked before any fit is made:
     a g given for all samples (``--g 0.9``) with a kind's default n that has no table refused up front, naming the
     sample and where each value came from, instead of after the other samples' fits were written."""
-    from labrig.analysis.psf_models import get_model
+    from labrig.analysis.psf_mc_tables import load_table
     from labrig.errors import InputError, LabrigError
 
     seen: set[tuple[Any, Any]] = set()
@@ -604,8 +604,8 @@ def _check_kind_optics(caps: list[Any], sample_info: dict[str, Any], settings: d
         if key in seen:
             continue
         seen.add(key)
-        try:
-            get_model("mc", **{**settings, **optics})
+        try:  # the raw table (a file read, cached): the smoothing the model does on load is paid where it fits
+            load_table(float(optics["g"]), float(optics["n"]), str(settings.get("table", "fit")), 0.0)
         except LabrigError as err:
             kind = optics_kind(sample_info, cap.sample)
             default = f"the {kind}s' default"
